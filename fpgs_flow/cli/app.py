@@ -1,0 +1,199 @@
+"""Main typer app: the engine commands live here; the commands of each area
+(data, gaussians, semantics, style) are registered from the sibling modules.
+Heavy imports happen inside the commands so that the CLI starts fast."""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import typer
+
+from . import data, gaussians, semantics, style
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    help="fpgs-flow: large-scale and 4D scenes as 3D Gaussians, stylised photorealistically and feed-forward.",
+)
+
+PIPELINE_ARG = typer.Argument(Path("pipeline.yaml"), help="the pipeline file")
+VERBOSE = typer.Option(False, "--verbose", "-v", help="show tracebacks")
+
+
+def fail(message: str, code: int = 2) -> None:
+    """Print one clear line to stderr and exit."""
+    typer.echo(f"error: {message}", err=True)
+    raise typer.Exit(code)
+
+
+def guarded(verbose: bool, fn: Callable[[], Any]) -> Any:
+    """Run ``fn``; turn user-facing errors into one line (traceback with -v)."""
+    from fpgs_flow.engine.config import PipelineError
+    from fpgs_flow.engine.lock import WorkspaceLocked
+    from fpgs_flow.engine.stage import StageError
+
+    try:
+        return fn()
+    except typer.Exit:
+        raise
+    except (PipelineError, WorkspaceLocked, StageError, FileNotFoundError, ValueError, KeyError) as exc:
+        if verbose:
+            import traceback
+
+            traceback.print_exc()
+        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        fail(msg)
+
+
+def _load(pipeline: Path):
+    from fpgs_flow.engine.config import load_pipeline
+
+    return load_pipeline(pipeline)
+
+
+def _run(pipeline: Path, *, workers, scheduler, force, retries, dry_run, progress, verbose, mode) -> None:
+    from fpgs_flow.engine.execute import run_pipeline
+
+    from .progress import RichReporter
+
+    t0 = time.time()
+
+    def go():
+        p = _load(pipeline)
+        with RichReporter(enabled=progress, dry_run=dry_run) as rep:
+            res = run_pipeline(
+                p, workers=workers, address=scheduler, retries=retries, force=force,
+                dry_run=dry_run, reporter=rep, mode=mode,
+            )
+        return p, res
+
+    p, res = guarded(verbose, go)
+    wall = time.time() - t0
+    counts = res.counts
+    if dry_run:
+        n_run = counts.get("would run", 0)
+        typer.echo(f"plan: {n_run} task(s) would run, {counts.get('cached', 0)} cached", err=True)
+        for stage_name, why in res.waiting.items():
+            typer.echo(f"  {stage_name}[*]: {why}", err=True)
+        return
+    summary = ", ".join(f"{counts.get(k, 0)} {k}" for k in ("executed", "cached", "failed", "skipped"))
+    typer.echo(f"run {res.run_id}: {summary} ({wall:.1f} s); record: {p.workspace / 'runs' / (res.run_id + '.json')}", err=True)
+    for task_id, err in res.errors.items():
+        if res.statuses.get(task_id) == "failed":
+            typer.echo(f"  failed {task_id}: {err.splitlines()[0] if err else ''}", err=True)
+    for stage_name, why in res.waiting.items():
+        typer.echo(f"  not run {stage_name}[*]: {why}", err=True)
+    if not res.ok:
+        typer.echo("  fix the cause, then `fpgs-flow resume` re-runs only what failed or is missing", err=True)
+        raise typer.Exit(1)
+
+
+@app.command()
+def run(
+    pipeline: Path = PIPELINE_ARG,
+    workers: int = typer.Option(None, "--workers", "-w", help="start a dask LocalCluster of N worker processes (0: in this process)"),
+    scheduler: str = typer.Option(None, "--scheduler", help="address of an existing dask.distributed scheduler, e.g. tcp://HOST:8786"),
+    force: list[str] = typer.Option([], "--force", help="re-execute this stage even when cached (repeatable)"),
+    retries: int = typer.Option(None, "--retries", help="retries of a failed task"),
+    dry_run: bool = typer.Option(False, "--dry-run", help="show what would run and why, run nothing"),
+    progress: bool = typer.Option(True, "--progress/--no-progress"),
+    verbose: bool = VERBOSE,
+) -> None:
+    """Run a pipeline; cached stage partitions are not executed again."""
+    _run(pipeline, workers=workers, scheduler=scheduler, force=force, retries=retries, dry_run=dry_run,
+         progress=progress, verbose=verbose, mode="run")
+
+
+@app.command()
+def resume(
+    pipeline: Path = PIPELINE_ARG,
+    workers: int = typer.Option(None, "--workers", "-w"),
+    scheduler: str = typer.Option(None, "--scheduler"),
+    retries: int = typer.Option(None, "--retries"),
+    progress: bool = typer.Option(True, "--progress/--no-progress"),
+    verbose: bool = VERBOSE,
+) -> None:
+    """Re-run only the failed, missing or stale partitions of the last run."""
+    _run(pipeline, workers=workers, scheduler=scheduler, force=[], retries=retries, dry_run=False,
+         progress=progress, verbose=verbose, mode="resume")
+
+
+@app.command()
+def plan(pipeline: Path = PIPELINE_ARG, verbose: bool = VERBOSE) -> None:
+    """What `run` would execute and why (new, params changed, input changed,
+    code version changed, upstream changed)."""
+    _run(pipeline, workers=None, scheduler=None, force=[], retries=None, dry_run=True,
+         progress=True, verbose=verbose, mode="plan")
+
+
+@app.command()
+def status(
+    pipeline: Path = PIPELINE_ARG,
+    as_json: bool = typer.Option(False, "--json", help="machine-readable output"),
+    verbose: bool = VERBOSE,
+) -> None:
+    """Stage x partition table: done / cached / failed / missing, with timings."""
+    from fpgs_flow.engine.status import pipeline_status
+
+    rows = guarded(verbose, lambda: pipeline_status(_load(pipeline)))
+    if as_json:
+        typer.echo(json.dumps([r.as_dict() for r in rows], indent=1))
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    colours = {"done": "green", "cached": "cyan", "failed": "red", "missing": "yellow", "waiting": "magenta"}
+    table = Table(title=f"{pipeline}")
+    for col in ("stage", "partition", "state", "seconds", "detail"):
+        table.add_column(col)
+    for r in rows:
+        secs = f"{r.seconds:.2f}" if r.seconds is not None else ""
+        table.add_row(r.stage, r.partition, f"[{colours[r.state]}]{r.state}[/]", secs, r.detail)
+    Console().print(table)
+
+
+@app.command()
+def clean(
+    pipeline: Path = PIPELINE_ARG,
+    all_: bool = typer.Option(False, "--all", help="delete every artifact, not only unused ones"),
+    verbose: bool = VERBOSE,
+) -> None:
+    """Delete artifacts the pipeline no longer uses (or all with --all)."""
+    from fpgs_flow.engine.lock import WorkspaceLock
+    from fpgs_flow.engine.status import clean_workspace
+
+    def go():
+        p = _load(pipeline)
+        with WorkspaceLock(p.workspace):
+            return clean_workspace(p, everything=all_)
+
+    n = guarded(verbose, go)
+    typer.echo(f"removed {n} artifact folder(s)", err=True)
+
+
+@app.command("stages")
+def list_stages() -> None:
+    """List the registered stage types with their partitionings and version."""
+    from fpgs_flow.engine.discovery import load_stage_types
+
+    for name, st in sorted(load_stage_types().items()):
+        first = st.doc.splitlines()[0] if st.doc else ""
+        typer.echo(f"{name:22s} v{st.version:5s} [{', '.join(st.partitionings)}]  {first}")
+
+
+for _area in (data, gaussians, semantics, style):
+    _area.register(app)
+
+
+def main() -> None:
+    try:
+        app()
+    except KeyboardInterrupt:
+        typer.echo("interrupted", err=True)
+        sys.exit(130)

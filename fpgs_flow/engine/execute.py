@@ -1,0 +1,357 @@
+"""Executing a pipeline on dask.
+
+One dask task per stage partition. Dependencies are passed to dask as
+futures, so dask schedules and places the work; the client only expands
+stages whose partitions become known (a partitioner's blocks) and records
+what happened. A failed task makes dask fail its dependents, which are
+recorded as skipped; every other task still runs.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+from .config import Pipeline, ResolvedStage, publisher_of
+from .lock import WorkspaceLock
+from .plan import Planner, Task
+from .runrecord import RunRecord
+from .task import PROGRESS_TOPIC, TaskSpec, execute_task
+
+log = logging.getLogger("fpgs_flow.engine")
+
+FAIL_ENV = "FPGS_FLOW_FAIL"
+
+
+class Reporter(Protocol):
+    def stage_expanded(self, stage: str, tasks: list[Task]) -> None: ...
+    def task_finished(self, task: Task, status: str, info: dict[str, Any]) -> None: ...
+    def task_progress(self, task_id: str, fraction: float, message: str) -> None: ...
+    def stage_skipped(self, stage: str, reason: str) -> None: ...
+
+
+class NullReporter:
+    def stage_expanded(self, stage: str, tasks: list[Task]) -> None:
+        pass
+
+    def task_finished(self, task: Task, status: str, info: dict[str, Any]) -> None:
+        pass
+
+    def task_progress(self, task_id: str, fraction: float, message: str) -> None:
+        pass
+
+    def stage_skipped(self, stage: str, reason: str) -> None:
+        pass
+
+
+@dataclass
+class RunResult:
+    run_id: str | None
+    statuses: dict[str, str] = field(default_factory=dict)
+    errors: dict[str, str] = field(default_factory=dict)
+    reasons: dict[str, str] = field(default_factory=dict)
+    waiting: dict[str, str] = field(default_factory=dict)  # stage -> why not expanded
+
+    def ids(self, status: str) -> list[str]:
+        return [k for k, v in self.statuses.items() if v == status]
+
+    @property
+    def ok(self) -> bool:
+        return not any(v in ("failed", "skipped") for v in self.statuses.values()) and not self.waiting
+
+    @property
+    def counts(self) -> dict[str, int]:
+        out: dict[str, int] = {}
+        for v in self.statuses.values():
+            out[v] = out.get(v, 0) + 1
+        return out
+
+
+def _injected(spec: str | None) -> set[str]:
+    return {s.strip() for s in (spec or "").split(",") if s.strip()}
+
+
+def _threads(p: Pipeline, workers: int) -> int:
+    if p.scheduler.threads_per_task:
+        return p.scheduler.threads_per_task
+    return max(1, (os.cpu_count() or 1) // max(1, workers))
+
+
+class TorchThreads:
+    """dask worker plugin: give each worker its share of the cores so that
+    torch does not oversubscribe them."""
+
+    name = "fpgs-flow-torch-threads"
+
+    def __init__(self, n: int):
+        self.n = n
+
+    def setup(self, worker: Any) -> None:
+        os.environ["OMP_NUM_THREADS"] = str(self.n)
+        try:
+            import torch
+
+            torch.set_num_threads(self.n)
+        except ImportError:
+            pass
+
+
+@contextlib.contextmanager
+def dask_client(workers: int, address: str | None, threads: int):
+    """A distributed Client: remote (``address``), a LocalCluster of
+    ``workers`` processes, or in this process (``workers == 0``)."""
+    import distributed
+    from distributed.diagnostics.plugin import WorkerPlugin
+
+    plugin_cls = type("TorchThreadsPlugin", (TorchThreads, WorkerPlugin), {})
+    # task errors are reported by the engine, once, as one line each
+    logging.getLogger("distributed").setLevel(logging.CRITICAL)
+    cluster = None
+    if address:
+        client = distributed.Client(address, timeout="30s")
+    elif workers > 0:
+        cluster = distributed.LocalCluster(
+            n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+            silence_logs=logging.CRITICAL,
+        )
+        client = distributed.Client(cluster)
+    else:
+        client = distributed.Client(
+            processes=False, n_workers=1, threads_per_worker=1, dashboard_address=None,
+            silence_logs=logging.CRITICAL,
+        )
+    try:
+        client.register_plugin(plugin_cls(threads))
+        yield client
+    finally:
+        with contextlib.suppress(Exception):
+            client.close()
+        if cluster is not None:
+            with contextlib.suppress(Exception):
+                cluster.close()
+
+
+def run_pipeline(
+    pipeline: Pipeline,
+    *,
+    workers: int | None = None,
+    address: str | None = None,
+    retries: int | None = None,
+    force: Iterable[str] = (),
+    dry_run: bool = False,
+    reporter: Reporter | None = None,
+    mode: str = "run",
+) -> RunResult:
+    """Run (or, with ``dry_run``, plan) a pipeline; cached tasks are not
+    executed. Returns what happened to every task."""
+    rep = reporter or NullReporter()
+    force = set(force)
+    unknown = force - {s.name for s in pipeline.stages}
+    if unknown:
+        raise ValueError(f"--force names unknown stage(s): {', '.join(sorted(unknown))}")
+    n_workers = pipeline.scheduler.workers if workers is None else workers
+    address = address or pipeline.scheduler.address
+    n_retries = pipeline.scheduler.retries if retries is None else retries
+    threads = _threads(pipeline, n_workers)
+    inject = _injected(os.environ.get(FAIL_ENV))
+
+    if dry_run:
+        return _plan_only(pipeline, force, rep)
+
+    with WorkspaceLock(pipeline.workspace):
+        planner = Planner(pipeline, force)
+        planner.store.remove_incomplete()
+        record = RunRecord(pipeline.workspace, pipeline.path, mode)
+        result = RunResult(run_id=record.run_id)
+        runner = _Runner(pipeline, planner, record, result, rep, n_workers, address, n_retries, threads, inject, force)
+        try:
+            runner.run()
+        finally:
+            record.finish()
+    return result
+
+
+class _Runner:
+    def __init__(self, p, planner, record, result, rep, workers, address, retries, threads, inject, force):
+        self.p: Pipeline = p
+        self.planner: Planner = planner
+        self.record: RunRecord = record
+        self.result: RunResult = result
+        self.rep: Reporter = rep
+        self.workers, self.address, self.retries, self.threads = workers, address, retries, threads
+        self.inject: set[str] = inject
+        self.force: set[str] = force
+        self.by_id: dict[str, Task] = {}
+        self.futures: dict[str, Any] = {}  # task id -> future, while running
+        self.key_to_id: dict[str, str] = {}
+        self._client_cm = None
+        self.client = None
+        self.ac = None
+
+    # -- client, lazily: an all-cached run never starts dask ------------------
+
+    def _ensure_client(self) -> None:
+        if self.client is not None:
+            return
+        import distributed
+
+        self._client_cm = dask_client(self.workers, self.address, self.threads)
+        self.client = self._client_cm.__enter__()
+        self.ac = distributed.as_completed()
+
+        def on_event(event: Any) -> None:
+            msg = event[1] if isinstance(event, tuple) and len(event) == 2 else event
+            with contextlib.suppress(Exception):
+                self.rep.task_progress(msg["task"], float(msg["fraction"]), str(msg.get("message", "")))
+
+        with contextlib.suppress(Exception):
+            self.client.subscribe_topic(PROGRESS_TOPIC, on_event)
+
+    def _close_client(self) -> None:
+        if self._client_cm is not None:
+            self._client_cm.__exit__(None, None, None)
+            self._client_cm = None
+            self.client = None
+
+    # -- bookkeeping ----------------------------------------------------------
+
+    def _set(self, task: Task, status: str, **info: Any) -> None:
+        self.result.statuses[task.id] = status
+        self.result.reasons[task.id] = task.reason
+        if "error" in info:
+            self.result.errors[task.id] = info["error"]
+        self.record.set(task.id, status, stage=task.stage, partition=task.partition, key=task.key, reason=task.reason, **info)
+        if status not in ("running", "pending"):
+            self.rep.task_finished(task, status, info)
+
+    def _bad(self, task_id: str) -> bool:
+        return self.result.statuses.get(task_id) in ("failed", "skipped")
+
+    def _stage_blocked(self, s: ResolvedStage) -> str | None:
+        for r in s.inputs.values():
+            if r.stage in self.result.waiting:
+                return f"upstream {r.stage} did not run"
+        for d in s.dims:
+            if d in ("sequence", "style"):
+                continue
+            pub = publisher_of(self.p, s.name, d)
+            if pub in self.planner.tasks and any(self._bad(t.id) for t in self.planner.tasks[pub]):
+                return f"{pub} failed, so its {d} partitions are unknown"
+        return None
+
+    def _spec(self, t: Task, s: ResolvedStage) -> TaskSpec:
+        return TaskSpec(
+            task_id=t.id, stage=t.stage, stage_type=s.type.name, plugins=list(self.p.plugins),
+            base=str(self.p.path.parent), params=s.params.model_dump(mode="python"), partition=t.partition,
+            inputs={k: ({lk: str(lv) for lk, lv in v.items()} if isinstance(v, dict) else str(v)) for k, v in t.inputs.items()},
+            key=t.key, identity=t.identity, artifact_dir=str(t.artifact_dir), outputs=list(s.type.outputs),
+            dataset=self.p.dataset, partition_files={k: [str(x) for x in v] for k, v in t.partition_files.items()},
+            num_threads=self.threads, force=t.stage in self.force,
+            inject_failure=(t.id in self.inject or t.stage in self.inject),
+        )
+
+    def _submit(self, t: Task, s: ResolvedStage) -> None:
+        self._ensure_client()
+        deps = [self.futures[d] for d in t.deps if d in self.futures]
+        dask_key = f"{t.stage}-{t.label}-{t.key[:12]}-{self.record.run_id}"
+        fut = self.client.submit(execute_task, self._spec(t, s), *deps, key=dask_key, retries=self.retries, pure=False)
+        self.futures[t.id] = fut
+        self.key_to_id[dask_key] = t.id
+        self.ac.add(fut)
+        self._set(t, "running")
+
+    # -- main loop ------------------------------------------------------------
+
+    def run(self) -> None:
+        pending = list(self.p.stages)
+        try:
+            while True:
+                progressed = True
+                while progressed:
+                    progressed = False
+                    for s in list(pending):
+                        why = self._stage_blocked(s)
+                        if why:
+                            self.result.waiting[s.name] = why
+                            self.record.set(f"{s.name}[*]", "skipped", stage=s.name, error=why)
+                            self.rep.stage_skipped(s.name, why)
+                            pending.remove(s)
+                            progressed = True
+                        elif self.planner.can_expand(s):
+                            self._expand(s)
+                            pending.remove(s)
+                            progressed = True
+                if not pending and not self._outstanding():
+                    break
+                if not self._outstanding():  # nothing running, yet stages wait: should not happen
+                    for s in pending:
+                        self.result.waiting[s.name] = "waits for " + ", ".join(self.planner.waiting_on(s))
+                    break
+                self._collect_one()
+            self._classify()
+        finally:
+            self._close_client()
+
+    def _outstanding(self) -> bool:
+        return self.ac is not None and not self.ac.is_empty()
+
+    def _expand(self, s: ResolvedStage) -> None:
+        tasks = self.planner.expand(s)
+        self.rep.stage_expanded(s.name, tasks)
+        for t in tasks:
+            self.by_id[t.id] = t
+            if t.cached:
+                self._set(t, "cached", seconds=t.cached_meta.get("seconds"))
+            elif any(self._bad(d) for d in t.deps):
+                self._set(t, "skipped", error="an upstream task failed")
+            else:
+                self._submit(t, s)
+
+    def _collect_one(self) -> None:
+        fut = next(self.ac)
+        t = self.by_id[self.key_to_id[fut.key]]
+        if fut.status == "finished":
+            res = fut.result()
+            self.planner.published[t.id] = res.get("published", {})
+            self._set(t, "executed" if res["status"] == "executed" else "cached", seconds=res.get("seconds"))
+        else:
+            try:
+                exc = fut.exception()
+                error = f"{type(exc).__name__}: {exc}"
+            except BaseException as e:  # cancelled
+                error = f"{type(e).__name__}: {e}"
+            dep_failed = any(self._bad(d) or (d in self.futures and self.futures[d].status == "error") for d in t.deps)
+            if dep_failed:
+                self._set(t, "skipped", error="an upstream task failed")
+            else:
+                self._set(t, "failed", error=error)
+        # finished dependencies are on disk: later submissions need not wait on them
+        del self.futures[t.id]
+
+    def _classify(self) -> None:
+        """Errors reach the client in any order: a task whose upstream failed
+        is skipped, not failed."""
+        for s in self.p.stages:
+            for t in self.planner.tasks.get(s.name, []):
+                if self.result.statuses.get(t.id) == "failed" and any(self._bad(d) for d in t.deps):
+                    self._set(t, "skipped", error="an upstream task failed")
+
+
+def _plan_only(pipeline: Pipeline, force: set[str], rep: Reporter) -> RunResult:
+    planner = Planner(pipeline, force)
+    result = RunResult(run_id=None)
+    for s in pipeline.stages:
+        if planner.can_expand(s):
+            for t in planner.expand(s):
+                result.statuses[t.id] = "cached" if t.cached else "would run"
+                result.reasons[t.id] = t.reason
+            rep.stage_expanded(s.name, planner.tasks[s.name])
+        else:
+            waits = planner.waiting_on(s)
+            result.waiting[s.name] = "partitions known once " + ", ".join(waits) + " has run"
+    return result
+

@@ -1,0 +1,199 @@
+"""Expanding a pipeline into tasks (one per stage partition) with cache keys.
+
+A task's key hashes the stage type and version, the canonical params, the
+partition, the keys of the upstream artifacts it reads, and content digests
+of the external files it declares (dataset files, style images). Partitions
+published by a stage (the blocks of a partitioner) are known only once that
+stage's artifacts exist, so stages are expanded incrementally: the executor
+calls :meth:`Planner.expand` whenever what a stage needs is known.
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .artifacts import ArtifactStore, partition_label
+from .config import Pipeline, ResolvedStage, publisher_of
+from .hashing import FingerprintCache, hash_obj
+
+
+@dataclass
+class Task:
+    stage: str
+    partition: dict[str, str]
+    label: str
+    key: str
+    identity: dict[str, Any]
+    inputs: dict[str, Path | dict[str, Path]]
+    deps: list[str]  # ids of upstream tasks
+    artifact_dir: Path
+    partition_files: dict[str, list[Path]] = field(default_factory=dict)
+    cached_meta: dict[str, Any] | None = None
+    reason: str = ""
+
+    @property
+    def id(self) -> str:
+        return f"{self.stage}[{self.label}]"
+
+    @property
+    def cached(self) -> bool:
+        return self.cached_meta is not None
+
+
+class Planner:
+    def __init__(self, pipeline: Pipeline, force: set[str] | None = None):
+        self.p = pipeline
+        self.store = ArtifactStore(pipeline.workspace)
+        self.fingerprints = FingerprintCache(pipeline.workspace / "cache" / "fingerprints.json")
+        self.force = set(force or ())
+        self.tasks: dict[str, list[Task]] = {}  # stage -> tasks, once expanded
+        self.published: dict[str, dict[str, list[str]]] = {}  # task id -> published dims
+        dataset = dict(pipeline.dataset or {})
+        dataset.pop("references", None)  # they feed the style dimension, hashed per style
+        self._dataset_hash = hash_obj(dataset)
+
+    # -- partition values ---------------------------------------------------
+
+    def _dim_values(self, s: ResolvedStage, dim: str) -> list[str] | None:
+        if dim == "sequence":
+            seqs = (self.p.dataset or {}).get("sequences") or []
+            return [str(q["name"]) if isinstance(q, dict) else str(q) for q in seqs]
+        if dim == "style":
+            return list(self.p.styles)
+        pub = publisher_of(self.p, s.name, dim)
+        assert pub is not None  # checked when the pipeline was loaded
+        tasks = self.tasks.get(pub)
+        if tasks is None:
+            return None
+        if dim in self.p.stage(pub).dims:
+            return sorted({t.partition[dim] for t in tasks})
+        values: set[str] = set()
+        for t in tasks:
+            pubd = self.published.get(t.id)
+            if pubd is None:
+                return None  # the publisher has not finished yet
+            values.update(pubd.get(dim, []))
+        return sorted(values)
+
+    def waiting_on(self, s: ResolvedStage) -> list[str]:
+        """Stages whose completion this stage's expansion waits for."""
+        out = [r.stage for r in s.inputs.values() if r.stage not in self.tasks]
+        for d in s.dims:
+            if d not in ("sequence", "style"):
+                pub = publisher_of(self.p, s.name, d)
+                if pub in self.tasks and self._dim_values(s, d) is None:
+                    out.append(pub)
+        return out
+
+    def can_expand(self, s: ResolvedStage) -> bool:
+        return s.name not in self.tasks and not self.waiting_on(s)
+
+    # -- keys ---------------------------------------------------------------
+
+    def _external(self, s: ResolvedStage, partition: dict[str, str], files: dict[str, list[Path]]) -> dict[str, str]:
+        paths: list[Path] = []
+        if s.type.external_inputs is not None:
+            paths.extend(s.type.external_inputs(s.params, self.p.dataset, partition))
+        for group in files.values():
+            paths.extend(group)
+        # named relative to the pipeline's folder: a project moved or copied
+        # elsewhere keeps its keys (the content digest is what matters)
+        base = self.p.path.parent
+        return {os.path.relpath(Path(q).resolve(), base): self.fingerprints.digest(Path(q)) for q in paths}
+
+    def expand(self, s: ResolvedStage) -> list[Task]:
+        dims = s.dims
+        value_lists = []
+        for d in dims:
+            vals = self._dim_values(s, d)
+            assert vals is not None
+            value_lists.append(vals)
+        tasks: list[Task] = []
+        for combo in itertools.product(*value_lists) if dims else [()]:
+            partition = dict(zip(dims, combo))
+            label = partition_label(partition)
+            files: dict[str, list[Path]] = {}
+            if "style" in partition:
+                files["style"] = list(self.p.styles[partition["style"]])
+            inputs: dict[str, Path | dict[str, Path]] = {}
+            upstream: dict[str, Any] = {}
+            deps: list[str] = []
+            for in_name, ref in sorted(s.inputs.items()):
+                up_stage = self.p.stage(ref.stage)
+                shared = set(up_stage.dims) & set(dims)
+                matches = [t for t in self.tasks[ref.stage] if all(t.partition[d] == partition[d] for d in shared)]
+                deps.extend(t.id for t in matches)
+
+                def out_path(t: Task) -> Path:
+                    return t.artifact_dir / ref.output if ref.output else t.artifact_dir
+
+                if set(up_stage.dims) <= set(dims):
+                    if len(matches) != 1:
+                        raise RuntimeError(f"{s.name}[{label}]: expected one partition of {ref.stage}, found {len(matches)}")
+                    inputs[in_name] = out_path(matches[0])
+                    upstream[in_name] = {"ref": str(ref), "key": matches[0].key}
+                else:
+                    inputs[in_name] = {t.label: out_path(t) for t in matches}
+                    upstream[in_name] = {"ref": str(ref), "keys": {t.label: t.key for t in matches}}
+            identity = {
+                "stage_type": s.type.name,
+                "version": s.type.version,
+                "params": s.params.model_dump(mode="json"),
+                "partition": partition,
+                "upstream": upstream,
+                "external": self._external(s, partition, files),
+                "dataset": self._dataset_hash,
+            }
+            key = hash_obj(identity)[:32]
+            task = Task(
+                stage=s.name, partition=partition, label=label, key=key, identity=identity,
+                inputs=inputs, deps=sorted(set(deps)), artifact_dir=self.store.path(s.name, label, key),
+                partition_files=files,
+            )
+            meta = self.store.valid(s.name, label, key)
+            if meta is not None and s.name not in self.force:
+                task.cached_meta = meta
+                self.published[task.id] = meta.get("published", {})
+            task.reason = "cached" if task.cached else self.explain(task, s)
+            tasks.append(task)
+        self.tasks[s.name] = tasks
+        self.fingerprints.save()
+        return tasks
+
+    # -- why a task runs -------------------------------------------------------
+
+    def explain(self, task: Task, s: ResolvedStage) -> str:
+        if s.name in self.force and self.store.valid(s.name, task.label, task.key):
+            return "forced"
+        prev = self.store.previous(s.name, task.label)
+        if prev is None or "identity" not in prev:
+            return "new"
+        old = prev["identity"]
+        new = task.identity
+        if old.get("version") != new["version"]:
+            return f"code version changed ({old.get('version')} -> {new['version']})"
+        if old.get("params") != new["params"]:
+            changed = sorted(
+                k for k in set(old.get("params", {})) | set(new["params"])
+                if old.get("params", {}).get(k) != new["params"].get(k)
+            )
+            return "params changed (" + ", ".join(changed) + ")"
+        if old.get("external") != new["external"]:
+            changed = sorted(
+                k for k in set(old.get("external", {})) | set(new["external"])
+                if old.get("external", {}).get(k) != new["external"].get(k)
+            )
+            shown = ", ".join(Path(c).name for c in changed[:3]) + (" ..." if len(changed) > 3 else "")
+            return f"input changed ({shown})"
+        if old.get("dataset") != new["dataset"]:
+            return "dataset manifest changed"
+        if old.get("upstream") != new["upstream"]:
+            ups = sorted(
+                v["ref"] for k, v in new["upstream"].items() if old.get("upstream", {}).get(k) != v
+            )
+            return "upstream changed (" + ", ".join(ups) + ")"
+        return "artifact missing"

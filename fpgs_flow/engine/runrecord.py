@@ -1,0 +1,74 @@
+"""Run records: what each run did with every task (executed / cached /
+failed / skipped, with the error), written as the run goes so that a killed
+run still leaves its record."""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import sys
+import time
+import uuid
+from pathlib import Path
+from typing import Any
+
+STATUSES = ("executed", "cached", "failed", "skipped", "running", "pending")
+
+
+class RunRecord:
+    def __init__(self, workspace: Path, pipeline_path: Path, mode: str):
+        self.dir = Path(workspace) / "runs"
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self.run_id = time.strftime("%Y%m%d-%H%M%S") + "-" + uuid.uuid4().hex[:6]
+        self.data: dict[str, Any] = {
+            "run_id": self.run_id,
+            "pipeline": str(pipeline_path),
+            "mode": mode,
+            "command": " ".join([Path(sys.argv[0]).name] + sys.argv[1:]),
+            "host": socket.gethostname(),
+            "started": time.time(),
+            "finished": None,
+            "tasks": {},
+        }
+        self.save()
+        (self.dir / "latest").write_text(self.run_id)
+
+    def set(self, task_id: str, status: str, **info: Any) -> None:
+        assert status in STATUSES, status
+        entry = self.data["tasks"].setdefault(task_id, {})
+        entry.update(info, status=status)
+        self.save()
+
+    def finish(self) -> None:
+        self.data["finished"] = time.time()
+        self.data["summary"] = self.summary()
+        self.save()
+
+    def summary(self) -> dict[str, int]:
+        counts = {s: 0 for s in ("executed", "cached", "failed", "skipped")}
+        for t in self.data["tasks"].values():
+            if t["status"] in counts:
+                counts[t["status"]] += 1
+        return counts
+
+    def save(self) -> None:
+        path = self.dir / f"{self.run_id}.json"
+        tmp = path.with_suffix(".part")
+        tmp.write_text(json.dumps(self.data, indent=1, default=str))
+        os.replace(tmp, path)
+
+
+def latest_record(workspace: Path) -> dict[str, Any] | None:
+    d = Path(workspace) / "runs"
+    try:
+        run_id = (d / "latest").read_text().strip()
+        return json.loads((d / f"{run_id}.json").read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def last_failures(workspace: Path) -> dict[str, dict[str, Any]]:
+    """task id -> entry for tasks that failed in the latest run."""
+    rec = latest_record(workspace) or {}
+    return {k: v for k, v in rec.get("tasks", {}).items() if v.get("status") == "failed"}

@@ -1,0 +1,184 @@
+"""The stage contract: how a stage type is declared, registered and called.
+
+A stage type is a pure function of its declared inputs. It is registered under
+a name with :func:`stage`, declares a pydantic parameter model, named inputs
+(other stages' outputs), named outputs (files or folders it creates inside the
+directory the engine hands it), the partitionings it supports and a version
+string that is part of every cache key (bump it when the code's results
+change).
+
+The engine knows nothing about what a stage computes; stages know nothing
+about dask. Heavy libraries (torch, cv2, zarr) are imported inside the stage
+function, so that reading a pipeline and checking the cache stays fast.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict
+
+#: Partition dimensions the engine knows how to enumerate. ``sequence`` values
+#: come from the dataset manifest, ``style`` values from the pipeline's
+#: ``styles:`` section; any other dimension (``block``) must be published by an
+#: upstream stage through :meth:`StageContext.publish_partitions`.
+PARTITIONINGS: dict[str, tuple[str, ...]] = {
+    "none": (),
+    "block": ("block",),
+    "sequence": ("sequence",),
+    "style": ("style",),
+    "sequence_style": ("sequence", "style"),
+}
+
+
+class NoParams(BaseModel):
+    """Parameter model of a stage that takes none."""
+
+    model_config = ConfigDict(extra="forbid")
+
+
+class StageParams(BaseModel):
+    """Base class for stage parameter models: unknown keys are errors."""
+
+    model_config = ConfigDict(extra="forbid")
+
+
+class StageError(RuntimeError):
+    """A stage failed for a reason the user can act on (bad input, missing
+    weights). Its message is shown as the one-line error of the task."""
+
+
+@dataclass
+class StageContext:
+    """What a stage run may use. A stage reads only ``inputs``, ``dataset``
+    and ``partition_files`` and writes only under ``out_dir``."""
+
+    stage_name: str
+    params: BaseModel
+    #: input name -> path of the upstream output. When the upstream stage has
+    #: several partitions that feed this one (a merge over blocks), the value
+    #: is a dict partition label -> path, e.g. {"block=b000": Path(...)}.
+    inputs: Mapping[str, Path | dict[str, Path]]
+    out_dir: Path
+    #: This task's partition, e.g. {"block": "b003"} or {} for "none".
+    partition: Mapping[str, str]
+    #: The loaded dataset manifest (data_manifests/*.yaml) with ``root``
+    #: resolved to an absolute path, or None when the pipeline names none.
+    dataset: Mapping[str, Any] | None = None
+    #: Files attached to this partition's values, e.g. the reference images
+    #: of a style: {"style": [Path, ...]}.
+    partition_files: Mapping[str, list[Path]] = field(default_factory=dict)
+    #: Threads this task may use (torch.set_num_threads is already applied).
+    num_threads: int = 1
+    log: logging.Logger = field(default_factory=lambda: logging.getLogger("fpgs_flow.stage"))
+    _progress: Callable[[float, str], None] | None = None
+    _published: dict[str, list[str]] = field(default_factory=dict)
+    _extra_meta: dict[str, Any] = field(default_factory=dict)
+
+    def output(self, name: str) -> Path:
+        """Path of a declared output inside this task's directory."""
+        return self.out_dir / name
+
+    def progress(self, fraction: float, message: str = "") -> None:
+        """Report progress in [0, 1] for long work."""
+        if self._progress is not None:
+            self._progress(max(0.0, min(1.0, float(fraction))), message)
+
+    def publish_partitions(self, dimension: str, values: Sequence[str]) -> None:
+        """Declare the partition values this artifact defines for downstream
+        stages (e.g. the block ids a partitioner produced)."""
+        self._published[dimension] = [str(v) for v in values]
+
+    def record(self, **info: Any) -> None:
+        """Attach JSON-serialisable facts to the artifact's metadata (which
+        encoder or weights were used, metrics...)."""
+        self._extra_meta.update(info)
+
+
+#: Returns the external files a task depends on (fingerprinted into its key).
+ExternalInputs = Callable[[BaseModel, "Mapping[str, Any] | None", Mapping[str, str]], list[Path]]
+
+
+@dataclass(frozen=True)
+class StageType:
+    name: str
+    version: str
+    func: Callable[[StageContext], None]
+    params_model: type[BaseModel]
+    inputs: Mapping[str, bool]  # input name -> required
+    outputs: tuple[str, ...]
+    partitionings: tuple[str, ...]
+    external_inputs: ExternalInputs | None = None
+    #: Partition dimensions this stage's artifacts define for downstream
+    #: stages (through StageContext.publish_partitions).
+    publishes: tuple[str, ...] = ()
+    doc: str = ""
+
+    @property
+    def default_partitioning(self) -> str:
+        return self.partitionings[0]
+
+
+_REGISTRY: dict[str, StageType] = {}
+
+
+def stage(
+    name: str,
+    *,
+    version: str,
+    params: type[BaseModel] = NoParams,
+    inputs: Mapping[str, bool] | Sequence[str] = (),
+    outputs: Sequence[str] = (),
+    partitioning: str | Sequence[str] = "none",
+    external_inputs: ExternalInputs | None = None,
+    publishes: Sequence[str] = (),
+) -> Callable[[Callable[[StageContext], None]], Callable[[StageContext], None]]:
+    """Register a stage type.
+
+    ``inputs`` is a list of required input names or a mapping name ->
+    required. ``partitioning`` is one partitioning or a sequence of the
+    supported ones, the first being the default. ``publishes`` names the
+    partition dimensions (e.g. ``block``) that this stage defines for its
+    downstream stages.
+    """
+    parts = (partitioning,) if isinstance(partitioning, str) else tuple(partitioning)
+    for p in parts:
+        if p not in PARTITIONINGS:
+            raise ValueError(f"stage {name!r}: unknown partitioning {p!r}; allowed: {', '.join(PARTITIONINGS)}")
+    ins = {n: True for n in inputs} if not isinstance(inputs, Mapping) else dict(inputs)
+
+    def register(func: Callable[[StageContext], None]) -> Callable[[StageContext], None]:
+        if name in _REGISTRY and _REGISTRY[name].func is not func:
+            existing = _REGISTRY[name].func
+            if (existing.__module__, existing.__qualname__) != (func.__module__, func.__qualname__):
+                raise ValueError(f"stage type {name!r} is registered twice ({existing.__module__} and {func.__module__})")
+        _REGISTRY[name] = StageType(
+            name=name,
+            version=str(version),
+            func=func,
+            params_model=params,
+            inputs=ins,
+            outputs=tuple(outputs),
+            partitionings=parts,
+            external_inputs=external_inputs,
+            publishes=tuple(publishes),
+            doc=(func.__doc__ or "").strip(),
+        )
+        return func
+
+    return register
+
+
+def registry() -> Mapping[str, StageType]:
+    return _REGISTRY
+
+
+def get_stage_type(name: str) -> StageType:
+    try:
+        return _REGISTRY[name]
+    except KeyError:
+        raise KeyError(name) from None

@@ -1,0 +1,85 @@
+"""What the workspace holds for a pipeline: one row per stage partition."""
+
+from __future__ import annotations
+
+import shutil
+from dataclasses import asdict, dataclass
+from typing import Any
+
+from .config import Pipeline
+from .plan import Planner
+from .runrecord import latest_record
+
+
+@dataclass
+class StatusRow:
+    stage: str
+    partition: str
+    state: str  # done | cached | failed | missing | waiting
+    seconds: float | None = None
+    key: str | None = None
+    detail: str = ""
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def pipeline_status(p: Pipeline) -> list[StatusRow]:
+    """done: built by the latest run; cached: built earlier and still valid;
+    failed: the latest run failed it (the error is the detail); missing:
+    never built, stale or skipped; waiting: partitions unknown yet."""
+    planner = Planner(p)
+    last = latest_record(p.workspace) or {"tasks": {}}
+    rows: list[StatusRow] = []
+    for s in p.stages:
+        if not planner.can_expand(s):
+            entry = last["tasks"].get(f"{s.name}[*]", {})
+            detail = entry.get("error") or "partitions known once " + ", ".join(planner.waiting_on(s)) + " has run"
+            rows.append(StatusRow(s.name, "*", "waiting", detail=detail))
+            continue
+        for t in planner.expand(s):
+            entry = last["tasks"].get(t.id, {})
+            if t.cached:
+                state = "done" if entry.get("status") == "executed" and entry.get("key") == t.key else "cached"
+                rows.append(StatusRow(s.name, t.label, state, t.cached_meta.get("seconds"), t.key))
+            elif entry.get("status") == "failed" and entry.get("key") == t.key:
+                rows.append(StatusRow(s.name, t.label, "failed", None, t.key, entry.get("error", "")))
+            else:
+                why = entry.get("error") if entry.get("status") == "skipped" else t.reason
+                rows.append(StatusRow(s.name, t.label, "missing", None, t.key, why or ""))
+    return rows
+
+
+def clean_workspace(p: Pipeline, everything: bool = False) -> int:
+    """Delete artifacts the current pipeline does not use (older keys,
+    removed stages, temporary folders); with ``everything``, all of them.
+    Returns the number of folders removed. Call under the workspace lock."""
+    planner = Planner(p)
+    root = planner.store.root
+    if not root.is_dir():
+        return 0
+    if everything:
+        n = sum(1 for _ in root.glob("*/*/*"))
+        shutil.rmtree(root)
+        return n
+    removed = planner.store.remove_incomplete()
+    keep: dict[str, set[str]] = {}
+    unknown_stages: set[str] = set()
+    for s in p.stages:
+        if planner.can_expand(s):
+            keep[s.name] = {str(t.artifact_dir) for t in planner.expand(s)}
+        else:
+            unknown_stages.add(s.name)  # partitions unknown: keep what is there
+    for stage_dir in root.iterdir():
+        if stage_dir.name in unknown_stages:
+            continue
+        for art in stage_dir.glob("*/*"):
+            if str(art) not in keep.get(stage_dir.name, set()):
+                shutil.rmtree(art, ignore_errors=True)
+                removed += 1
+        for part in stage_dir.iterdir():
+            if part.is_dir() and not any(part.iterdir()):
+                part.rmdir()
+        if not any(stage_dir.iterdir()):
+            stage_dir.rmdir()
+    return removed

@@ -1,0 +1,118 @@
+"""What runs on a dask worker: one stage partition, written atomically."""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import socket
+import time
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .artifacts import ArtifactStore, commit, write_meta_last
+from .hashing import tree_digest
+from .stage import StageContext, StageError
+
+PROGRESS_TOPIC = "fpgs-flow-progress"
+
+
+@dataclass
+class TaskSpec:
+    """Everything a worker needs; picklable and independent of the client."""
+
+    task_id: str
+    stage: str
+    stage_type: str
+    plugins: list[str]
+    base: str  # pipeline folder (plugins import from there)
+    params: dict[str, Any]
+    partition: dict[str, str]
+    inputs: dict[str, Any]
+    key: str
+    identity: dict[str, Any]
+    artifact_dir: str
+    outputs: list[str]
+    dataset: dict[str, Any] | None
+    partition_files: dict[str, list[str]] = field(default_factory=dict)
+    num_threads: int = 1
+    force: bool = False
+    inject_failure: bool = False
+
+
+def _emit_progress(task_id: str, fraction: float, message: str) -> None:
+    try:
+        from distributed import get_worker
+
+        get_worker().log_event(PROGRESS_TOPIC, {"task": task_id, "fraction": fraction, "message": message})
+    except (ImportError, ValueError):  # not on a dask worker
+        pass
+
+
+def execute_task(spec: TaskSpec, *upstream: Any) -> dict[str, Any]:
+    """Run one stage partition into a temporary folder, then rename it into
+    place. ``upstream`` only orders the task after its dependencies."""
+    from .discovery import load_stage_types
+
+    types = load_stage_types(spec.plugins, Path(spec.base))
+    st = types[spec.stage_type]
+    final = Path(spec.artifact_dir)
+    store = ArtifactStore(final.parents[3])
+    if not spec.force:
+        meta = store.valid(spec.stage, final.parent.name, spec.key)
+        if meta is not None:  # done meanwhile (a retried or duplicated task)
+            return {"task": spec.task_id, "status": "cached", "published": meta.get("published", {}), "seconds": 0.0}
+
+    if spec.inject_failure:
+        raise StageError(f"injected failure in {spec.task_id} (FPGS_FLOW_FAIL)")
+
+    tmp = final.parent / f".tmp-{spec.key[:12]}-{uuid.uuid4().hex[:8]}"
+    tmp.mkdir(parents=True)
+    try:
+        params = st.params_model.model_validate(spec.params)
+        inputs = {
+            k: ({lk: Path(lv) for lk, lv in v.items()} if isinstance(v, dict) else Path(v))
+            for k, v in spec.inputs.items()
+        }
+        ctx = StageContext(
+            stage_name=spec.stage,
+            params=params,
+            inputs=inputs,
+            out_dir=tmp,
+            partition=dict(spec.partition),
+            dataset=spec.dataset,
+            partition_files={k: [Path(p) for p in v] for k, v in spec.partition_files.items()},
+            num_threads=spec.num_threads,
+            log=logging.getLogger(f"fpgs_flow.stage.{spec.stage}"),
+            _progress=lambda f, m: _emit_progress(spec.task_id, f, m),
+        )
+        started = time.time()
+        st.func(ctx)
+        finished = time.time()
+        missing = [o for o in st.outputs if not (tmp / o).exists()]
+        if missing:
+            raise StageError(f"stage {spec.stage!r} did not write its declared output(s): {', '.join(missing)}")
+        meta = {
+            "key": spec.key,
+            "stage": spec.stage,
+            "stage_type": spec.stage_type,
+            "partition": spec.partition,
+            "identity": spec.identity,
+            "outputs": list(st.outputs),
+            "outputs_digest": tree_digest(tmp),
+            "published": ctx._published,
+            "record": ctx._extra_meta,
+            "started": started,
+            "finished": finished,
+            "seconds": round(finished - started, 4),
+            "host": socket.gethostname(),
+            "pid": os.getpid(),
+        }
+        write_meta_last(tmp, meta)
+        commit(tmp, final, replace=spec.force)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return {"task": spec.task_id, "status": "executed", "published": meta["published"], "seconds": meta["seconds"]}

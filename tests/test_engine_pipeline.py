@@ -1,0 +1,420 @@
+"""Engine behaviour on the small stages of tests/engine_stages.py: caching,
+invalidation, failure isolation, resume, kill -9, validation, locking."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+
+from fpgs_flow.engine.config import PipelineError, load_pipeline
+from fpgs_flow.engine.execute import run_pipeline
+from fpgs_flow.engine.lock import WorkspaceLock, WorkspaceLocked
+from fpgs_flow.engine.runrecord import latest_record
+from fpgs_flow.engine.status import clean_workspace, pipeline_status
+
+HERE = Path(__file__).parent
+FPGS = [sys.executable, "-m", "fpgs_flow.cli"]
+
+PIPELINE = """\
+workspace: ws
+plugins: [engine_stages]
+styles: styles
+stages:
+  - name: source
+    uses: t_source
+    params: {{blocks: {blocks}}}
+  - name: blocks
+    uses: t_block
+    inputs: {{source: source}}
+    params: {{scale: {scale}, steps: {steps}, sleep: {sleep}}}
+  - name: merge
+    uses: t_merge
+    inputs: {{blocks: blocks}}
+  - name: styled
+    uses: t_style
+    inputs: {{total: merge}}
+"""
+
+
+def make_pipeline(folder: Path, blocks: int = 3, scale: int = 2, steps: int = 1, sleep: float = 0.0) -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    shutil.copy(HERE / "engine_stages.py", folder / "engine_stages.py")
+    styles = folder / "styles"
+    styles.mkdir(exist_ok=True)
+    (styles / "red.png").write_bytes(b"red-image")
+    (styles / "blue.png").write_bytes(b"blue-image-data")
+    path = folder / "pipeline.yaml"
+    path.write_text(PIPELINE.format(blocks=blocks, scale=scale, steps=steps, sleep=sleep))
+    return path
+
+
+def executed(res) -> list[str]:
+    return sorted(res.ids("executed"))
+
+
+def artifact_digests(ws: Path) -> dict[str, str]:
+    out = {}
+    for meta in sorted((ws / "artifacts").glob("*/*/*/_meta.json")):
+        m = json.loads(meta.read_text())
+        out[f"{m['stage']}[{meta.parent.parent.name}]"] = (m["key"], m["outputs_digest"])
+    return out
+
+
+def test_second_run_executes_nothing(tmp_path):
+    p = load_pipeline(make_pipeline(tmp_path))
+    first = run_pipeline(p)
+    assert first.ok
+    assert len(executed(first)) == 1 + 3 + 1 + 2
+    total = json.loads(next((p.workspace / "artifacts" / "merge").glob("*/*/total.json")).read_text())
+    assert total["total"] == (1 + 2 + 3) * 2
+    second = run_pipeline(load_pipeline(p.path))
+    assert executed(second) == []
+    assert len(second.ids("cached")) == 7
+
+
+def test_param_change_reruns_stage_and_downstream_only(tmp_path):
+    path = make_pipeline(tmp_path)
+    run_pipeline(load_pipeline(path))
+    make_pipeline(tmp_path, scale=5)
+    plan = run_pipeline(load_pipeline(path), dry_run=True)
+    assert plan.reasons["blocks[block=b000]"] == "params changed (scale)"
+    assert plan.statuses["source[_]"] == "cached"
+    res = run_pipeline(load_pipeline(path))
+    assert executed(res) == sorted(
+        ["blocks[block=b000]", "blocks[block=b001]", "blocks[block=b002]", "merge[_]", "styled[style=blue]", "styled[style=red]"]
+    )
+    assert res.reasons["merge[_]"] == "upstream changed (blocks)"
+
+
+def test_style_file_change_reruns_that_style_only(tmp_path):
+    path = make_pipeline(tmp_path)
+    run_pipeline(load_pipeline(path))
+    (tmp_path / "styles" / "red.png").write_bytes(b"another red image")
+    res = run_pipeline(load_pipeline(path))
+    assert executed(res) == ["styled[style=red]"]
+    assert res.reasons["styled[style=red]"].startswith("input changed (red.png")
+    (tmp_path / "styles" / "green.png").write_bytes(b"g")
+    res = run_pipeline(load_pipeline(path))
+    assert executed(res) == ["styled[style=green]"]
+
+
+def test_failure_is_isolated_and_resume_reruns_only_it(tmp_path, monkeypatch):
+    path = make_pipeline(tmp_path)
+    monkeypatch.setenv("FPGS_FLOW_FAIL", "blocks[block=b001]")
+    res = run_pipeline(load_pipeline(path))
+    assert res.statuses["blocks[block=b001]"] == "failed"
+    assert "injected failure" in res.errors["blocks[block=b001]"]
+    assert res.statuses["blocks[block=b000]"] == "executed"
+    assert res.statuses["blocks[block=b002]"] == "executed"
+    assert res.statuses["merge[_]"] == "skipped"
+    assert not res.ok
+    rows = {(r.stage, r.partition): r for r in pipeline_status(load_pipeline(path))}
+    assert rows[("blocks", "block=b001")].state == "failed"
+    assert "injected failure" in rows[("blocks", "block=b001")].detail
+    assert rows[("blocks", "block=b000")].state == "done"
+
+    monkeypatch.delenv("FPGS_FLOW_FAIL")
+    res = run_pipeline(load_pipeline(path), mode="resume")
+    assert res.ok
+    assert executed(res) == ["blocks[block=b001]", "merge[_]", "styled[style=blue]", "styled[style=red]"]
+    record = latest_record(load_pipeline(path).workspace)
+    assert record["mode"] == "resume"
+    assert {k for k, v in record["tasks"].items() if v["status"] == "executed"} == set(executed(res))
+
+
+def test_failed_publisher_skips_its_partitioned_downstream(tmp_path, monkeypatch):
+    path = make_pipeline(tmp_path)
+    monkeypatch.setenv("FPGS_FLOW_FAIL", "source")
+    res = run_pipeline(load_pipeline(path))
+    assert res.statuses["source[_]"] == "failed"
+    assert "blocks" in res.waiting and "merge" in res.waiting
+    assert not res.ok
+
+
+def test_force_reexecutes_one_stage(tmp_path):
+    path = make_pipeline(tmp_path)
+    run_pipeline(load_pipeline(path))
+    before = artifact_digests(load_pipeline(path).workspace)
+    res = run_pipeline(load_pipeline(path), force=["merge"])
+    assert executed(res) == ["merge[_]"]
+    assert res.reasons["merge[_]"] == "forced"
+    assert artifact_digests(load_pipeline(path).workspace) == before
+
+
+def test_kill9_then_resume_matches_clean_run(tmp_path):
+    clean = make_pipeline(tmp_path / "clean", steps=3, sleep=0.3)
+    run_pipeline(load_pipeline(clean))
+    expected = artifact_digests(tmp_path / "clean" / "ws")
+
+    killed = make_pipeline(tmp_path / "killed", steps=3, sleep=0.3)
+    env = dict(os.environ, PYTHONPATH=str(HERE.parent))
+    proc = subprocess.Popen(
+        FPGS + ["run", str(killed), "--no-progress"], env=env,
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True,
+    )
+    ws = tmp_path / "killed" / "ws"
+    deadline = time.time() + 60
+    # kill once a block task has written a partial file into its temporary folder
+    while time.time() < deadline:
+        if list(ws.glob("artifacts/blocks/*/.tmp-*/step0.txt")):
+            break
+        time.sleep(0.02)
+    else:
+        proc.kill()
+        pytest.fail("the run never reached a block task")
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert artifact_digests(ws) != expected  # it really was interrupted
+    assert list(ws.glob("artifacts/blocks/*/.tmp-*"))  # and left a partial folder
+    out = subprocess.run(FPGS + ["resume", str(killed), "--no-progress"], env=env, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert artifact_digests(ws) == expected
+    assert not list(ws.glob("artifacts/*/*/.tmp-*"))
+
+
+def test_cli_second_run_is_fast_and_executes_nothing(tmp_path):
+    path = make_pipeline(tmp_path)
+    env = dict(os.environ, PYTHONPATH=str(HERE.parent))
+    first = subprocess.run(FPGS + ["run", str(path), "--no-progress"], env=env, capture_output=True, text=True)
+    assert first.returncode == 0, first.stderr
+    t0 = time.perf_counter()
+    second = subprocess.run(FPGS + ["run", str(path), "--no-progress"], env=env, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    assert second.returncode == 0, second.stderr
+    assert "0 executed, 7 cached" in second.stderr
+    # not a benchmark: a generous bound that catches dask being started for nothing
+    assert wall < 10
+
+
+def test_cli_failure_exit_code_and_one_line(tmp_path):
+    path = make_pipeline(tmp_path)
+    env = dict(os.environ, PYTHONPATH=str(HERE.parent), FPGS_FLOW_FAIL="blocks[block=b002]")
+    out = subprocess.run(FPGS + ["run", str(path), "--no-progress"], env=env, capture_output=True, text=True)
+    assert out.returncode == 1
+    assert "failed blocks[block=b002]: StageError: injected failure" in out.stderr
+    assert "Traceback" not in out.stderr
+    status = subprocess.run(FPGS + ["status", str(path), "--json"], env=env, capture_output=True, text=True)
+    rows = json.loads(status.stdout)
+    failed = [r for r in rows if r["state"] == "failed"]
+    assert [(r["stage"], r["partition"]) for r in failed] == [("blocks", "block=b002")]
+
+
+def test_workspace_lock_names_holder(tmp_path):
+    path = make_pipeline(tmp_path)
+    p = load_pipeline(path)
+    with WorkspaceLock(p.workspace):
+        with pytest.raises(WorkspaceLocked, match=rf"pid {os.getpid()} on "):
+            run_pipeline(p)
+
+
+def test_clean_removes_stale_artifacts(tmp_path):
+    path = make_pipeline(tmp_path)
+    run_pipeline(load_pipeline(path))
+    make_pipeline(tmp_path, scale=3)
+    run_pipeline(load_pipeline(path))
+    p = load_pipeline(path)
+    n_before = len(list((p.workspace / "artifacts").glob("*/*/*")))
+    with WorkspaceLock(p.workspace):
+        removed = clean_workspace(p)
+    assert removed == 6  # old blocks x3, merge, styled x2
+    assert len(list((p.workspace / "artifacts").glob("*/*/*"))) == n_before - 6
+    assert executed(run_pipeline(load_pipeline(path))) == []
+
+
+def test_local_cluster_two_workers(tmp_path):
+    path = make_pipeline(tmp_path, blocks=4)
+    res = run_pipeline(load_pipeline(path), workers=2)
+    assert res.ok and len(executed(res)) == 1 + 4 + 1 + 2
+    hosts_pids = {
+        json.loads(m.read_text())["pid"] for m in (load_pipeline(path).workspace / "artifacts" / "blocks").glob("*/*/_meta.json")
+    }
+    assert os.getpid() not in hosts_pids  # ran in worker processes
+
+
+@pytest.mark.slow
+def test_remote_cluster_through_scheduler_address(tmp_path):
+    path = make_pipeline(tmp_path, blocks=4)
+    env = dict(os.environ, PYTHONPATH=str(HERE.parent))
+    bindir = Path(sys.executable).parent
+    port = _free_port()
+    procs = [subprocess.Popen([str(bindir / "dask"), "scheduler", "--host", "127.0.0.1", "--port", str(port),
+                               "--no-dashboard"], env=env, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+    try:
+        for _ in range(2):
+            procs.append(subprocess.Popen(
+                [str(bindir / "dask"), "worker", f"tcp://127.0.0.1:{port}", "--nthreads", "1", "--no-dashboard",
+                 "--host", "127.0.0.1", "--no-nanny"],
+                env=env, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+            ))
+        _wait_workers(f"tcp://127.0.0.1:{port}", 2)
+        out = subprocess.run(FPGS + ["run", str(path), "--scheduler", f"tcp://127.0.0.1:{port}", "--no-progress"],
+                             env=env, capture_output=True, text=True, timeout=120)
+        assert out.returncode == 0, out.stderr
+        assert "8 executed" in out.stderr
+        pids = {json.loads(m.read_text())["pid"] for m in (tmp_path / "ws" / "artifacts").glob("*/*/*/_meta.json")}
+        assert pids <= {pr.pid for pr in procs[1:]}  # every task ran on the cluster's workers
+    finally:
+        for pr in procs:
+            pr.terminate()
+        for pr in procs:
+            try:
+                pr.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                pr.kill()
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _wait_workers(address: str, n: int) -> None:
+    from distributed import Client
+
+    with Client(address, timeout="30s") as c:
+        c.wait_for_workers(n, timeout=60)
+
+
+# -- validation --------------------------------------------------------------
+
+
+def _write(tmp_path: Path, text: str) -> Path:
+    shutil.copy(HERE / "engine_stages.py", tmp_path / "engine_stages.py")
+    p = tmp_path / "pipeline.yaml"
+    p.write_text(textwrap.dedent(text))
+    return p
+
+
+def test_unknown_key_names_path_and_line(tmp_path):
+    p = _write(tmp_path, """\
+        plugins: [engine_stages]
+        stages:
+          - name: source
+            uses: t_source
+            params:
+              blocks: 2
+              colour: red
+        """)
+    with pytest.raises(PipelineError, match=r"pipeline.yaml:7: stages\[0\]\.params\.colour: unknown key"):
+        load_pipeline(p)
+
+
+def test_wrong_type_names_field(tmp_path):
+    p = _write(tmp_path, """\
+        plugins: [engine_stages]
+        stages:
+          - name: source
+            uses: t_source
+            params: {blocks: many}
+        """)
+    with pytest.raises(PipelineError, match=r"pipeline.yaml:5: stages\[0\]\.params\.blocks: Input should be a valid integer"):
+        load_pipeline(p)
+
+
+def test_missing_input_and_unknown_reference(tmp_path):
+    p = _write(tmp_path, """\
+        plugins: [engine_stages]
+        stages:
+          - name: blocks
+            uses: t_block
+        """)
+    with pytest.raises(PipelineError, match=r"stages\[0\]\.inputs: missing required input 'source'"):
+        load_pipeline(p)
+    p = _write(tmp_path, """\
+        plugins: [engine_stages]
+        stages:
+          - name: blocks
+            uses: t_block
+            partition: none
+            inputs: {source: nowhere}
+        """)
+    with pytest.raises(PipelineError, match=r"pipeline.yaml:6: stages\[0\]\.inputs\.source: refers to unknown stage 'nowhere'"):
+        load_pipeline(p)
+
+
+def test_cycle_is_reported(tmp_path):
+    p = _write(tmp_path, """\
+        plugins: [engine_stages]
+        stages:
+          - name: a
+            uses: t_block
+            partition: none
+            inputs: {source: b}
+          - name: b
+            uses: t_block
+            partition: none
+            inputs: {source: a}
+        """)
+    with pytest.raises(PipelineError, match=r"cycle: a -> b -> a"):
+        load_pipeline(p)
+
+
+def test_unknown_stage_type_and_partition(tmp_path):
+    p = _write(tmp_path, """\
+        plugins: [engine_stages]
+        stages:
+          - name: a
+            uses: t_nothing
+        """)
+    with pytest.raises(PipelineError, match=r"pipeline.yaml:4: stages\[0\]\.uses: unknown stage type 't_nothing'; known: .*t_source"):
+        load_pipeline(p)
+    p = _write(tmp_path, """\
+        plugins: [engine_stages]
+        stages:
+          - name: a
+            uses: t_source
+            partition: block
+        """)
+    with pytest.raises(PipelineError, match=r"does not support partition 'block'; allowed: none"):
+        load_pipeline(p)
+
+
+def test_top_level_typo_and_bad_yaml(tmp_path):
+    p = _write(tmp_path, """\
+        plugins: [engine_stages]
+        stagse: []
+        """)
+    with pytest.raises(PipelineError, match=r"pipeline.yaml:2: stagse: unknown key"):
+        load_pipeline(p)
+    p = tmp_path / "bad.yaml"
+    p.write_text("stages: [\n  - name: a\n")
+    with pytest.raises(PipelineError, match=r"bad.yaml:\d+: invalid YAML"):
+        load_pipeline(p)
+
+
+def test_yaml_is_loaded_safely(tmp_path):
+    p = _write(tmp_path, """\
+        plugins: [engine_stages]
+        stages:
+          - name: source
+            uses: !!python/object/apply:os.system ["echo pwned"]
+        """)
+    with pytest.raises(PipelineError, match="invalid YAML|could not determine a constructor"):
+        load_pipeline(p)
+
+
+def test_cli_validation_error_is_one_line(tmp_path):
+    p = _write(tmp_path, """\
+        plugins: [engine_stages]
+        stages:
+          - name: source
+            uses: t_source
+            params: {blocks: many}
+        """)
+    env = dict(os.environ, PYTHONPATH=str(HERE.parent))
+    out = subprocess.run(FPGS + ["run", str(p)], env=env, capture_output=True, text=True)
+    assert out.returncode == 2
+    lines = [ln for ln in out.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: ") and "stages[0].params.blocks" in lines[0]
