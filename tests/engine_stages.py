@@ -58,3 +58,21 @@ def t_style(ctx: StageContext) -> None:
     total = json.loads((ctx.inputs["total"] / "total.json").read_text())["total"]
     size = sum(p.stat().st_size for p in ctx.partition_files["style"])
     ctx.output("styled.json").write_text(json.dumps({"style": ctx.partition["style"], "v": total + size}))
+
+
+class ThreadsParams(StageParams):
+    flaky_marker: str = ""  # a file: the first attempt creates it and fails
+
+
+@stage("t_threads", version="1", params=ThreadsParams, outputs=["threads.json"])
+def t_threads(ctx: StageContext) -> None:
+    """Records the torch thread count it was given; optionally fails once."""
+    from pathlib import Path
+
+    import torch
+
+    marker = ctx.params.flaky_marker
+    if marker and not Path(marker).exists():
+        Path(marker).write_text("attempted")
+        raise RuntimeError("transient failure")
+    ctx.output("threads.json").write_text(json.dumps({"torch": torch.get_num_threads(), "ctx": ctx.num_threads}))

@@ -418,3 +418,64 @@ def test_cli_validation_error_is_one_line(tmp_path):
     assert out.returncode == 2
     lines = [ln for ln in out.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and lines[0].startswith("error: ") and "stages[0].params.blocks" in lines[0]
+
+
+def _threads_pipeline(tmp_path: Path, marker: str = "") -> Path:
+    return _write(tmp_path, f"""\
+        workspace: ws
+        plugins: [engine_stages]
+        stages:
+          - name: threads
+            uses: t_threads
+            params: {{flaky_marker: "{marker}"}}
+        """)
+
+
+def test_torch_threads_are_set_per_worker(tmp_path):
+    p = load_pipeline(_threads_pipeline(tmp_path))
+    assert run_pipeline(p, workers=2).ok
+    got = json.loads(next(p.workspace.glob("artifacts/threads/*/*/threads.json")).read_text())
+    share = max(1, (os.cpu_count() or 1) // 2)
+    assert got == {"torch": share, "ctx": share}
+
+
+def test_retries_cover_a_transient_failure(tmp_path):
+    marker = tmp_path / "attempted"
+    p = load_pipeline(_threads_pipeline(tmp_path, str(marker)))
+    res = run_pipeline(p, retries=0)
+    assert res.statuses["threads[_]"] == "failed" and "transient failure" in res.errors["threads[_]"]
+    marker.unlink()
+    res = run_pipeline(load_pipeline(p.path), retries=1)
+    assert res.statuses["threads[_]"] == "executed" and marker.exists()
+
+
+class _Recorder:
+    def __init__(self):
+        self.progress: list[tuple[str, float, str]] = []
+        self.finished: list[tuple[str, str]] = []
+
+    def stage_expanded(self, stage, tasks):
+        pass
+
+    def task_finished(self, task, status, info):
+        self.finished.append((task.id, status))
+
+    def task_progress(self, task_id, fraction, message):
+        self.progress.append((task_id, fraction, message))
+
+    def stage_skipped(self, stage, reason):
+        pass
+
+
+def test_progress_events_reach_the_client(tmp_path):
+    rec = _Recorder()
+    p = load_pipeline(make_pipeline(tmp_path, blocks=1, steps=3, sleep=0.05))
+    assert run_pipeline(p, workers=1, reporter=rec).ok
+    block_events = [e for e in rec.progress if e[0] == "blocks[block=b000]"]
+    # events travel worker -> scheduler -> client asynchronously: the last ones
+    # may still be in flight when the run ends
+    assert block_events, rec.progress
+    fractions = [round(f, 2) for _, f, _ in block_events]
+    assert fractions == sorted(fractions) and set(fractions) <= {0.33, 0.67, 1.0}
+    assert all(m.startswith("step ") for _, _, m in block_events)
+    assert ("merge[_]", "executed") in rec.finished
