@@ -1,0 +1,25 @@
+"""Stage ``merge``: one global Gaussian store from the per-block ones."""
+
+from __future__ import annotations
+
+import json
+
+from fpgs_flow.engine import StageContext, StageError, stage
+
+
+@stage("merge", version="1", inputs=["blocks", "stores"], outputs=["store", "merge.json"])
+def merge(ctx: StageContext) -> None:
+    """Crop every block to its core and concatenate (block id kept per Gaussian)."""
+    from fpgs_flow.blocks.manifest import read_blocks
+    from fpgs_flow.blocks.merge import merge_block_stores
+
+    stores = ctx.inputs["stores"]
+    if not isinstance(stores, dict):
+        raise StageError("merge: `stores` must come from a stage partitioned per block")
+    by_block = {label.split("=", 1)[1]: path for label, path in stores.items() if label.startswith("block=")}
+    if len(by_block) != len(stores):
+        raise StageError(f"merge: `stores` partitions are not blocks: {sorted(stores)}")
+    layout = read_blocks(ctx.inputs["blocks"])
+    stats = merge_block_stores(layout, by_block, ctx.output("store"), progress=ctx.progress)
+    ctx.output("merge.json").write_text(json.dumps(stats, indent=1))
+    ctx.record(gaussians={k: v["kept"] for k, v in stats.items()})

@@ -1,0 +1,66 @@
+"""Stage ``partition``: split the scene into blocks on the ground plane."""
+
+from __future__ import annotations
+
+import json
+from typing import Literal
+
+from pydantic import Field
+
+from fpgs_flow.engine import StageContext, StageError, StageParams, stage
+
+
+class PartitionParams(StageParams):
+    #: (columns, rows) of blocks; ignored when cameras_per_block is set
+    grid: tuple[int, int] = (2, 2)
+    #: choose the grid so that blocks hold about this many cameras
+    cameras_per_block: int | None = Field(None, ge=1)
+    edges: Literal["camera_quantiles", "point_quantiles", "uniform"] = "camera_quantiles"
+    expand: float = Field(0.2, ge=0.0, le=2.0)
+    visibility_threshold: float = Field(0.25, gt=0.0, le=1.0)
+    #: world up direction; None estimates it from the cameras
+    up: tuple[float, float, float] | None = None
+
+
+@stage("partition", version="1", params=PartitionParams, inputs=["manifest"], outputs=["blocks", "blocks.png"],
+       publishes=["block"])
+def partition(ctx: StageContext) -> None:
+    """Blocks with core and expanded regions, cameras by location and visibility."""
+    import math
+
+    import numpy as np
+    import pyarrow.parquet as pq
+
+    from fpgs_flow.blocks.manifest import write_blocks
+    from fpgs_flow.blocks.partition import partition_scene
+    from fpgs_flow.blocks.plot import draw_blocks
+
+    p: PartitionParams = ctx.params
+    mdir = ctx.inputs["manifest"]
+    frames_path = mdir / "frames.parquet"
+    if not frames_path.exists():
+        raise StageError(f"{frames_path}: missing (is the input an ingest manifest?)")
+    frames = pq.read_table(frames_path).to_pydict()
+    c2w = np.asarray(frames["cam_to_world"], np.float64).reshape(-1, 4, 4)
+    if not np.all(np.isfinite(c2w)):
+        raise StageError(f"{frames_path}: cam_to_world holds non-finite values")
+    intr = np.stack([frames[k] for k in ("fx", "fy", "cx", "cy", "width", "height")], axis=1).astype(np.float64)
+    points = None
+    if (mdir / "points.parquet").exists():
+        pt = pq.read_table(mdir / "points.parquet", columns=["x", "y", "z"]).to_pydict()
+        points = np.stack([pt["x"], pt["y"], pt["z"]], axis=1)
+    grid = tuple(p.grid)
+    if p.cameras_per_block:
+        k = max(1, round(len(c2w) / p.cameras_per_block))
+        cols = max(1, int(math.floor(math.sqrt(k))))
+        grid = (cols, max(1, int(math.ceil(k / cols))))
+    layout = partition_scene(
+        c2w, frames["frame_id"], intr, points, grid=grid, edges=p.edges, expand=p.expand,
+        visibility_threshold=p.visibility_threshold, up=p.up,
+    )
+    write_blocks(layout, ctx.output("blocks"), params=p.model_dump(mode="json") | {"grid": list(grid)})
+    draw_blocks(layout, c2w[:, :3, 3], points, ctx.output("blocks.png"))
+    ctx.publish_partitions("block", [b.block_id for b in layout.blocks])
+    ctx.record(blocks={b.block_id: {"cameras": len(b.frame_ids), "by_visibility": b.by_visibility, "points": b.n_points}
+                       for b in layout.blocks})
+    ctx.log.info("partition: %s", json.dumps({b.block_id: len(b.frame_ids) for b in layout.blocks}))
