@@ -83,7 +83,7 @@ def _threads(p: Pipeline, workers: int) -> int:
 
 class TorchThreads:
     """dask worker plugin: give each worker its share of the cores so that
-    torch does not oversubscribe them."""
+    torch (and numba kernels) do not oversubscribe them."""
 
     name = "fpgs-flow-torch-threads"
 
@@ -91,7 +91,15 @@ class TorchThreads:
         self.n = n
 
     def setup(self, worker: Any) -> None:
+        import sys
+
         os.environ["OMP_NUM_THREADS"] = str(self.n)
+        if "numba" in sys.modules:
+            import numba
+
+            numba.set_num_threads(min(self.n, numba.config.NUMBA_NUM_THREADS))
+        else:  # read when numba is first imported
+            os.environ["NUMBA_NUM_THREADS"] = str(self.n)
         try:
             import torch
 
