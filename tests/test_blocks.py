@@ -186,3 +186,21 @@ def test_partition_stage_writes_manifest_picture_and_publishes(tmp_path):
     assert ctx._published["block"] == ["b000", "b001", "b002", "b003"]
     assert json.loads((out / "blocks" / "blocks.json").read_text())["params"]["grid"] == [2, 2]
     assert sum(v["cameras"] for v in ctx._extra_meta["blocks"].values()) >= n
+
+
+def test_manifest_world_bounds_hold_the_expanded_region(tmp_path):
+    from fpgs_flow.blocks.manifest import expanded_world_bounds
+
+    rng = np.random.default_rng(5)
+    c2w = street_cameras(rng, n=20)
+    pts = np.column_stack([rng.uniform(-40, 40, (2000, 2)), rng.uniform(0, 10, 2000)])
+    layout = partition_scene(c2w, [str(i) for i in range(20)], np.tile(INTR, (20, 1)), pts, grid=(2, 2))
+    write_blocks(layout, tmp_path)
+    rows = pq.read_table(tmp_path / "blocks.parquet").to_pylist()
+    from fpgs_flow.blocks.partition import points_in_expanded
+
+    for b, row in zip(layout.blocks, rows):
+        lo, hi = np.asarray(row["bounds"][:3]), np.asarray(row["bounds"][3:])
+        assert row["bounds"] == expanded_world_bounds(layout, b)
+        inside = points_in_expanded(layout, b, pts)
+        assert np.all((pts[inside] >= lo - 1e-9) & (pts[inside] <= hi + 1e-9))

@@ -16,6 +16,15 @@ from .partition import Block, BlockLayout, GroundFrame
 SCHEMA_VERSION = 1
 
 
+def expanded_world_bounds(layout: BlockLayout, block: Block) -> list[float]:
+    """World-axis-aligned box holding the block's expanded 3D region."""
+    f = layout.frame
+    corners = np.array([[u, v, h] for u in (block.expanded_min[0], block.expanded_max[0])
+                        for v in (block.expanded_min[1], block.expanded_max[1]) for h in block.height_range])
+    world = corners @ f.matrix + f.origin  # the ground basis is orthonormal
+    return [*world.min(axis=0).tolist(), *world.max(axis=0).tolist()]
+
+
 def write_blocks(layout: BlockLayout, folder: Path, params: dict | None = None) -> None:
     folder.mkdir(parents=True, exist_ok=True)
     bs = layout.blocks
@@ -33,6 +42,9 @@ def write_blocks(layout: BlockLayout, folder: Path, params: dict | None = None) 
         "n_by_location": pa.array([b.by_location for b in bs], pa.int32()),
         "n_by_visibility": pa.array([b.by_visibility for b in bs], pa.int32()),
         "n_points": pa.array([b.n_points for b in bs], pa.int64()),
+        # world-axis box around the expanded region (xmin ymin zmin xmax ymax zmax),
+        # for consumers that crop points without the ground frame
+        "bounds": [expanded_world_bounds(layout, b) for b in bs],
     })
     pq.write_table(table, folder / "blocks.parquet")
     meta = {

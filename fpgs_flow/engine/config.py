@@ -210,7 +210,8 @@ def _load_dataset(ref: str, base: Path) -> tuple[Path, dict[str, Any]]:
     except ImportError:  # engine used without the data package
         load_dataset_spec = None
     if load_dataset_spec is not None:
-        spec = dict(load_dataset_spec(path))
+        # a synthetic sample whose root is absent is generated there first
+        spec = dict(load_dataset_spec(path, generate_missing=True))
     else:
         spec = yaml.safe_load(path.read_text()) or {}
         if not isinstance(spec, dict):

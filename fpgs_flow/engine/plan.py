@@ -52,8 +52,10 @@ class Planner:
         self.force = set(force or ())
         self.tasks: dict[str, list[Task]] = {}  # stage -> tasks, once expanded
         self.published: dict[str, dict[str, list[str]]] = {}  # task id -> published dims
-        dataset = dict(pipeline.dataset or {})
-        dataset.pop("references", None)  # they feed the style dimension, hashed per style
+        # references feed the style dimension (hashed per style); where the
+        # files live is not part of a key (their content is, via the stages'
+        # external inputs), so a moved project keeps its cache
+        dataset = {k: v for k, v in (pipeline.dataset or {}).items() if k not in ("references", "root", "spec_path")}
         self._dataset_hash = hash_obj(dataset)
 
     # -- partition values ---------------------------------------------------
