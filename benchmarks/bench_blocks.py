@@ -1,0 +1,166 @@
+"""Large-scale benchmark: the synthetic city split 2x2, per-block
+reconstruction as dask tasks, merge; against one reconstruction of the whole
+scene with the same total iterations.
+
+Prints JSON with
+- wall clock of the 4 block tasks with --workers 1 and --workers 2 (same
+  pipeline, separate workspaces, one benchmark run) and their ratio;
+- held-out PSNR of the merged scene and of the single-block scene;
+- PSNR of test views that look across block boundaries versus views inside
+  one block (a view is "across" when less than ``--inside-share`` of its
+  rendered surface falls in one block's core).
+
+    python benchmarks/bench_blocks.py --size small --iterations 600 --out /tmp/bench_blocks
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+PIPELINE = """\
+workspace: {ws}
+dataset: {dataset}
+stages:
+  - name: ingest
+    uses: ingest
+  - name: partition
+    uses: partition
+    inputs: {{manifest: ingest.manifest}}
+    params: {{grid: [2, 2]}}
+  - name: reconstruct
+    uses: reconstruct
+    partition: block
+    inputs: {{manifest: ingest.manifest, blocks: partition.blocks}}
+    params: {params_block}
+  - name: merge
+    uses: merge
+    inputs: {{blocks: partition.blocks, stores: reconstruct.store}}
+  - name: single
+    uses: reconstruct
+    inputs: {{manifest: ingest.manifest}}
+    params: {params_single}
+"""
+
+
+def write_pipeline(folder: Path, dataset: Path, params: dict, iterations: int, upto: str) -> Path:
+    """The pipeline up to and including stage ``upto`` (partition, merge or single)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    text = PIPELINE.format(
+        ws=folder / "ws", dataset=dataset,
+        params_block=json.dumps({**params, "iterations": iterations}),
+        params_single=json.dumps({**params, "iterations": 4 * iterations}),
+    )
+    following = {"partition": "  - name: reconstruct", "merge": "  - name: single", "single": None}[upto]
+    if following:
+        text = text[: text.index(following)]
+    path = folder / "pipeline.yaml"
+    path.write_text(text)
+    return path
+
+
+def artifact(ws: Path, stage: str, label: str = "_") -> Path:
+    return next(p for p in (ws / "artifacts" / stage / label).iterdir() if not p.name.startswith("."))
+
+
+def view_psnrs(store: Path, manifest: Path, layout, inside_share: float) -> list[dict]:
+    import torch
+
+    from fpgs_flow.gaussians.render import render
+    from fpgs_flow.gaussians.store import GaussianTensors
+    from fpgs_flow.recon.losses import psnr
+    from fpgs_flow.recon.views import load_views
+
+    g = GaussianTensors.from_store(store)
+    out = []
+    with torch.no_grad():
+        for v in load_views(manifest, "test"):
+            r = render(g, v.camera)
+            cam = v.camera
+            h, w = r.depth.shape
+            ys, xs = np.mgrid[0:h, 0:w]
+            d = r.depth.numpy()
+            valid = r.alpha.numpy() > 0.5
+            rays = np.stack([(xs + 0.5 - cam.cx) / cam.fx, (ys + 0.5 - cam.cy) / cam.fy, np.ones_like(d, dtype=np.float64)], -1)
+            pts_cam = rays[valid] * d[valid][:, None]
+            c2w = cam.cam_to_world
+            pts = pts_cam @ c2w[:3, :3].T + c2w[:3, 3]
+            share = np.bincount(layout.assign_core(pts), minlength=len(layout.blocks)) / max(1, len(pts))
+            out.append({"psnr": psnr(r.rgb, v.image), "max_block_share": float(share.max()),
+                        "across": bool(share.max() < inside_share)})
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--size", default="small", choices=["tiny", "small", "medium"])
+    ap.add_argument("--iterations", type=int, default=600, help="per block (the single scene gets 4x)")
+    ap.add_argument("--params", default="{}", help="extra reconstruct params as JSON")
+    ap.add_argument("--inside-share", type=float, default=0.8)
+    ap.add_argument("--out", type=Path, default=Path("/tmp/fpgs_bench_blocks"))
+    ap.add_argument("--keep", action="store_true", help="reuse earlier workspaces (no timing)")
+    args = ap.parse_args()
+
+    from fpgs_flow.blocks.manifest import read_blocks
+    from fpgs_flow.data.synth.city import generate_city
+    from fpgs_flow.engine.config import load_pipeline
+    from fpgs_flow.engine.execute import run_pipeline
+
+    params = json.loads(args.params)
+    data_root = args.out / f"city_{args.size}"
+    if not data_root.exists():
+        generate_city(data_root, args.size, 0)
+    dataset = args.out / "city.yaml"
+    dataset.write_text(f"name: city\nreader: colmap\nroot: {data_root}\nsequences: ['0']\ntest_every: 8\n")
+
+    result: dict = {"size": args.size, "iterations_per_block": args.iterations, "params": params}
+    walls = {}
+    for workers in (2, 1):
+        folder = args.out / f"w{workers}"
+        if folder.exists() and not args.keep:
+            shutil.rmtree(folder)
+        # ingest + partition first, so that the timed part is the block tasks (+ merge)
+        run_pipeline(load_pipeline(write_pipeline(folder, dataset, params, args.iterations, "partition")))
+        t0 = time.perf_counter()
+        res = run_pipeline(load_pipeline(write_pipeline(folder, dataset, params, args.iterations, "merge")),
+                           workers=workers)
+        walls[workers] = time.perf_counter() - t0
+        if not res.ok:
+            print(json.dumps({"error": res.errors}), file=sys.stderr)
+            sys.exit(1)
+        if workers == 1:
+            t0 = time.perf_counter()
+            res = run_pipeline(load_pipeline(write_pipeline(folder, dataset, params, args.iterations, "single")))
+            result["single_seconds"] = round(time.perf_counter() - t0, 1)
+    result["blocks_wall_seconds"] = {f"workers_{k}": round(v, 1) for k, v in walls.items()}
+    result["speedup_workers_2"] = round(walls[1] / walls[2], 3)
+
+    ws = args.out / "w1" / "ws"
+    manifest = artifact(ws, "ingest") / "manifest"
+    layout = read_blocks(artifact(ws, "partition") / "blocks")
+    merged = view_psnrs(artifact(ws, "merge") / "store", manifest, layout, args.inside_share)
+    single = view_psnrs(artifact(ws, "single") / "store", manifest, layout, args.inside_share)
+    across = [v["psnr"] for v in merged if v["across"]]
+    inside = [v["psnr"] for v in merged if not v["across"]]
+    result.update({
+        "psnr_merged": round(float(np.mean([v["psnr"] for v in merged])), 3),
+        "psnr_single": round(float(np.mean([v["psnr"] for v in single])), 3),
+        "psnr_merged_across_boundaries": round(float(np.mean(across)), 3) if across else None,
+        "psnr_merged_inside_blocks": round(float(np.mean(inside)), 3) if inside else None,
+        "n_views_across": len(across), "n_views_inside": len(inside),
+        "cameras_per_block": {b.block_id: len(b.frame_ids) for b in layout.blocks},
+    })
+    result["merged_minus_single_db"] = round(result["psnr_merged"] - result["psnr_single"], 3)
+    if across and inside:
+        result["inside_minus_across_db"] = round(result["psnr_merged_inside_blocks"] - result["psnr_merged_across_boundaries"], 3)
+    print(json.dumps(result, indent=1))
+
+
+if __name__ == "__main__":
+    main()
