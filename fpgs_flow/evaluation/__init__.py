@@ -1,0 +1,6 @@
+"""Evaluation of stylised scenes: image metrics, multi-view warp error, the 2D
+per-frame baseline and the static HTML report.
+
+Science code only: nothing here knows about dask or the engine (the stages in
+``stages/render_views.py``, ``stages/evaluate.py`` and ``stages/report.py``
+adapt it)."""

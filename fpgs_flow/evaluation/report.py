@@ -1,0 +1,267 @@
+"""The static HTML report: ``index.html`` plus the images it shows, in one
+folder that opens in a browser without a server (images by relative path).
+
+Per style: the reference images, a grid of test views (original render,
+FPGS stylisation, 2D per-frame baseline, palette ground truth when the
+dataset has it), similarity / warp-error heatmaps, and the metrics tables;
+then the stage timings of the run record and which encoders and weights
+every stage used. The page carries a small script that marks, in the DOM,
+whether every image loaded (``<body data-images-ok=... data-images-failed=...>``),
+so that a headless browser can check it and a user sees a warning.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+PROVENANCE_KEYS = ("encoder", "weights", "mlp_vgg", "decoder", "autoencoder", "semantic", "style_encoder", "backend")
+
+
+@dataclass
+class ViewImages:
+    view_id: str
+    columns: dict[str, Path | None]  # column title -> image file (None: absent)
+
+
+@dataclass
+class StyleSection:
+    style: str
+    references: list[Path] = field(default_factory=list)
+    views: list[ViewImages] = field(default_factory=list)
+    heatmaps: list[tuple[str, Path]] = field(default_factory=list)  # (caption, file)
+    metrics: dict[str, Any] = field(default_factory=dict)  # one style's summary from evaluate_style
+
+
+def stage_timings(run_record: Mapping[str, Any] | None) -> list[dict[str, Any]]:
+    """Per stage: tasks, statuses and seconds (sum and max over partitions) of a run record."""
+    if not run_record:
+        return []
+    acc: dict[str, dict[str, Any]] = {}
+    for tid, t in run_record.get("tasks", {}).items():
+        name = t.get("stage") or tid.split("[")[0]
+        e = acc.setdefault(name, {"stage": name, "tasks": 0, "statuses": {}, "seconds": 0.0, "max_seconds": 0.0})
+        e["tasks"] += 1
+        st = t.get("status", "?")
+        e["statuses"][st] = e["statuses"].get(st, 0) + 1
+        s = t.get("seconds")
+        if isinstance(s, (int, float)):
+            e["seconds"] += float(s)
+            e["max_seconds"] = max(e["max_seconds"], float(s))
+    return sorted(acc.values(), key=lambda e: -e["seconds"])
+
+
+def provenance(workspace: Path | None, run_record: Mapping[str, Any] | None) -> list[dict[str, Any]]:
+    """Encoders and weights each task used: the facts its stage recorded in
+    the artifact's ``_meta.json`` whose names mention an encoder or weights."""
+    if workspace is None or not run_record:
+        return []
+    from fpgs_flow.engine.artifacts import ArtifactStore, partition_label
+
+    store = ArtifactStore(workspace)
+    out = []
+    for tid, t in sorted(run_record.get("tasks", {}).items()):
+        if not t.get("key") or not t.get("stage"):
+            continue
+        try:
+            label = partition_label(dict(t.get("partition") or {}))
+        except ValueError:
+            continue
+        meta = store.read_meta(store.path(t["stage"], label, t["key"])) or {}
+        facts = {k: v for k, v in (meta.get("record") or {}).items() if any(p in k for p in PROVENANCE_KEYS)}
+        if facts:
+            out.append({"task": tid, "facts": facts})
+    return out
+
+
+def _fmt(v: Any) -> str:
+    if v is None:
+        return "–"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        if not np.isfinite(v):
+            return "–"
+        return f"{v:.4f}" if abs(v) < 100 else f"{v:.1f}"
+    if isinstance(v, dict):
+        return ", ".join(f"{k}: {_fmt(x)}" for k, x in v.items())
+    if isinstance(v, (list, tuple)):
+        return ", ".join(_fmt(x) for x in v)
+    return str(v)
+
+
+def consistency_table(cons: Mapping[str, Any]) -> tuple[list[str], list[list[str]]]:
+    """Rows: pair setting (correspondence, baseline); columns: methods + ratio."""
+    methods = [m for m in ("original", "fpgs", "baseline2d") if any(m in c for c in cons.values())]
+    head = ["pairs (correspondence, offset)", "count", "valid px"] + [f"RMSE {m}" for m in methods] + ["FPGS / 2D"]
+    rows = []
+    for key, c in cons.items():
+        rows.append([key, _fmt(c.get("pairs")), _fmt(c.get("valid_fraction"))] + [_fmt(c.get(m)) for m in methods]
+                    + [_fmt(c.get("ratio_fpgs_to_baseline"))])
+    return head, rows
+
+
+def ground_truth_table(tv: Mapping[str, Any]) -> tuple[list[str], list[list[str]]]:
+    metrics = ["psnr_gt", "ssim_gt", "content_edge_ssim"]
+    head = ["method"] + ["PSNR vs palette GT (dB)", "SSIM vs palette GT", "content: edge SSIM vs original"]
+    rows = [[m] + [_fmt(tv[m].get(k)) for k in metrics] for m in ("original", "fpgs", "baseline2d") if isinstance(tv.get(m), dict)]
+    return head, rows
+
+
+def style_fidelity_table(sf: Mapping[str, Any]) -> tuple[list[str], list[list[str]]]:
+    head = ["method", "sliced W1 in Lab (all)", "mean/std dist. in Lab", "sliced W1 per region"]
+    rows = [[m, _fmt(sf[m].get("swd_lab")), _fmt(sf[m].get("meanstd_lab")), _fmt(sf[m].get("region_swd_lab"))]
+            for m in ("original", "fpgs", "baseline2d") if isinstance(sf.get(m), dict)]
+    return head, rows
+
+
+TEMPLATE = """<!doctype html>
+<html lang="en"><head><meta charset="utf-8"><title>{{ title }}</title>
+<style>
+body{font-family:system-ui,sans-serif;margin:24px;color:#222;max-width:1400px}
+h1{margin-bottom:4px} .sub{color:#666;margin-top:0}
+table{border-collapse:collapse;margin:8px 0 18px} td,th{border:1px solid #ccc;padding:4px 8px;font-size:14px;text-align:right}
+th{background:#f2f2f2} td:first-child,th:first-child{text-align:left}
+.grid{display:grid;gap:6px;align-items:start} .grid figure{margin:0} .grid img{width:100%;image-rendering:auto;border:1px solid #ddd}
+figcaption{font-size:12px;color:#555} .refs img{height:140px;margin-right:6px;border:1px solid #ddd}
+.heat img{height:160px;margin-right:8px} .ok{color:#1a7f37} .bad{color:#c62828}
+#img-warning{display:none;background:#fde7e7;padding:8px;border:1px solid #c62828}
+section{border-top:2px solid #eee;padding-top:8px;margin-top:18px}
+</style></head>
+<body>
+<h1>{{ title }}</h1>
+<p class="sub">generated {{ generated }}{% if run_id %} · run {{ run_id }}{% endif %}</p>
+<div id="img-warning">Some images of this report did not load.</div>
+{% if headline %}<h2>Summary</h2><table><tr>{% for h in headline.head %}<th>{{ h }}</th>{% endfor %}</tr>
+{% for r in headline.rows %}<tr>{% for c in r %}<td>{{ c }}</td>{% endfor %}</tr>{% endfor %}</table>{% endif %}
+{% for s in styles %}
+<section id="style-{{ s.style }}"><h2>Style: {{ s.style }}</h2>
+{% if s.references %}<h3>Reference images</h3><div class="refs">{% for r in s.references %}<img src="{{ r }}" alt="reference {{ loop.index }}">{% endfor %}</div>{% endif %}
+{% if s.views %}<h3>Test views</h3>
+<div class="grid" style="grid-template-columns:repeat({{ s.columns|length }},1fr)">
+{% for c in s.columns %}<div><b>{{ c }}</b></div>{% endfor %}
+{% for v in s.views %}{% for c in s.columns %}<figure>{% if v.columns[c] %}<img src="{{ v.columns[c] }}" alt="{{ c }} {{ v.view_id }}">{% else %}<figcaption>–</figcaption>{% endif %}{% if loop.first %}<figcaption>{{ v.view_id }}</figcaption>{% endif %}</figure>{% endfor %}{% endfor %}
+</div>{% endif %}
+{% if s.heatmaps %}<h3>Heatmaps</h3><div class="heat">{% for cap, f in s.heatmaps %}<figure style="display:inline-block;margin:0 8px 0 0"><img src="{{ f }}" alt="{{ cap }}"><figcaption>{{ cap }}</figcaption></figure>{% endfor %}</div>{% endif %}
+{% for t in s.tables %}<h3>{{ t.title }}</h3><table><tr>{% for h in t.head %}<th>{{ h }}</th>{% endfor %}</tr>
+{% for r in t.rows %}<tr>{% for c in r %}<td>{{ c }}</td>{% endfor %}</tr>{% endfor %}</table>{% if t.note %}<p class="sub">{{ t.note }}</p>{% endif %}{% endfor %}
+</section>{% endfor %}
+{% if semantic %}<section><h2>Semantic accuracy (lifted field vs. label maps)</h2><table><tr><th>pixel accuracy</th><th>mean IoU</th><th>views</th></tr>
+<tr><td>{{ semantic.pixel_accuracy }}</td><td>{{ semantic.miou }}</td><td>{{ semantic.views }}</td></tr></table></section>{% endif %}
+<section><h2>Stage timings</h2>{% if timings %}<table><tr><th>stage</th><th>tasks</th><th>status</th><th>seconds (sum)</th><th>seconds (max task)</th></tr>
+{% for t in timings %}<tr><td>{{ t.stage }}</td><td>{{ t.tasks }}</td><td>{{ t.status }}</td><td>{{ t.seconds }}</td><td>{{ t.max_seconds }}</td></tr>{% endfor %}</table>
+{% else %}<p>No run record was available.</p>{% endif %}</section>
+<section><h2>Encoders and weights used</h2>{% if provenance %}<table><tr><th>task</th><th>facts</th></tr>
+{% for p in provenance %}<tr><td>{{ p.task }}</td><td style="text-align:left">{{ p.facts }}</td></tr>{% endfor %}</table>
+{% else %}<p>No encoder or weight facts were recorded.</p>{% endif %}</section>
+<script>
+window.addEventListener('load', function () {
+  var imgs = document.getElementsByTagName('img'), ok = 0, bad = [];
+  for (var i = 0; i < imgs.length; i++) {
+    if (imgs[i].complete && imgs[i].naturalWidth > 0) ok++; else bad.push(imgs[i].getAttribute('src'));
+  }
+  document.body.setAttribute('data-images-ok', String(ok));
+  document.body.setAttribute('data-images-failed', bad.join('|'));
+  document.body.setAttribute('data-images-checked', 'yes');
+  if (bad.length) document.getElementById('img-warning').style.display = 'block';
+});
+</script>
+</body></html>
+"""
+
+
+def _copy(src: Path, dest_dir: Path, name: str, root: Path) -> str:
+    """Copy an image into the report; return its path relative to the report folder."""
+    src = Path(src)
+    if not src.is_file():
+        raise FileNotFoundError(f"report image not found: {src}")
+    dest_dir.mkdir(parents=True, exist_ok=True)
+    dest = dest_dir / (name + src.suffix.lower())
+    shutil.copyfile(src, dest)
+    return dest.relative_to(root).as_posix()
+
+
+def build_report(
+    out_dir: str | Path,
+    sections: Sequence[StyleSection],
+    *,
+    title: str = "fpgs-flow report",
+    run_record: Mapping[str, Any] | None = None,
+    provenance_rows: Sequence[Mapping[str, Any]] = (),
+    semantic: Mapping[str, Any] | None = None,
+    generated: str | None = None,
+) -> Path:
+    """Write ``out_dir/index.html`` and ``out_dir/images/`` (copies of every
+    image shown); returns the index path."""
+    import jinja2
+
+    root = Path(out_dir)
+    root.mkdir(parents=True, exist_ok=True)
+    styles = []
+    head_rows = []
+    for s in sections:
+        img_dir = root / "images" / s.style
+        refs = [_copy(p, img_dir, f"reference_{i:02d}", root) for i, p in enumerate(s.references)]
+        cols: list[str] = []
+        for v in s.views:
+            cols += [c for c in v.columns if c not in cols]
+        views = []
+        for v in s.views:
+            views.append({"view_id": v.view_id, "columns": {
+                c: (_copy(v.columns[c], img_dir, f"{v.view_id}_{c.replace(' ', '_').replace('/', '_')}", root)
+                    if v.columns.get(c) is not None else None) for c in cols}})
+        heat = [(cap, _copy(f, img_dir, f"heatmap_{i:02d}", root)) for i, (cap, f) in enumerate(s.heatmaps)]
+        tables = []
+        m = s.metrics or {}
+        if m.get("consistency"):
+            h, r = consistency_table(m["consistency"])
+            tables.append({"title": "Multi-view consistency: warp error (RMSE, lower is better)", "head": h, "rows": r,
+                           "note": "Correspondences and occlusion masks from the original scene's renders (depth + poses, "
+                                   "or DIS optical flow with a forward-backward check)."})
+            for key, c in m["consistency"].items():
+                head_rows.append([s.style, key, _fmt(c.get("fpgs")), _fmt(c.get("baseline2d")),
+                                  _fmt(c.get("ratio_fpgs_to_baseline"))])
+        if m.get("test_views"):
+            h, r = ground_truth_table(m["test_views"])
+            closer = m["test_views"].get("fpgs_closer_to_gt_than_original")
+            note = (f"FPGS closer to the palette ground truth than the original render in {closer['closer']} of "
+                    f"{closer['views']} views." if closer else "No palette ground truth for this dataset.")
+            tables.append({"title": "Fidelity and content preservation (test views)", "head": h, "rows": r, "note": note})
+        if m.get("style_fidelity") and "skipped" not in m["style_fidelity"]:
+            h, r = style_fidelity_table(m["style_fidelity"])
+            tables.append({"title": "Style fidelity: colour distance to the references (lower is better)", "head": h,
+                           "rows": r, "note": "per semantic region: " + _fmt(m["style_fidelity"].get("per_region"))})
+        styles.append({"style": s.style, "references": refs, "columns": cols, "views": views, "heatmaps": heat,
+                       "tables": tables})
+    timings = [{**t, "status": _fmt(t["statuses"]), "seconds": f"{t['seconds']:.2f}", "max_seconds": f"{t['max_seconds']:.2f}"}
+               for t in stage_timings(run_record)]
+    headline = {"head": ["style", "pairs", "RMSE FPGS", "RMSE 2D baseline", "FPGS / 2D"], "rows": head_rows} if head_rows else None
+    sem = None
+    if semantic and "skipped" not in semantic:
+        sem = {"pixel_accuracy": _fmt(semantic.get("pixel_accuracy")), "miou": _fmt(semantic.get("miou")),
+               "views": semantic.get("views")}
+    env = jinja2.Environment(autoescape=jinja2.select_autoescape(default=True, default_for_string=True))
+    html = env.from_string(TEMPLATE).render(
+        title=title, generated=generated or time.strftime("%Y-%m-%d %H:%M"), run_id=(run_record or {}).get("run_id"),
+        styles=styles, timings=timings, headline=headline, semantic=sem,
+        provenance=[{"task": p["task"], "facts": _fmt(p["facts"])} for p in provenance_rows])
+    index = root / "index.html"
+    index.write_text(html, encoding="utf-8")
+    return index
+
+
+def load_run_record(path: str | Path) -> dict[str, Any]:
+    p = Path(path)
+    try:
+        return json.loads(p.read_text())
+    except FileNotFoundError:
+        raise FileNotFoundError(f"run record not found: {p}") from None
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{p}: invalid JSON at line {e.lineno}: {e.msg}") from None

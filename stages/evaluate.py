@@ -1,0 +1,262 @@
+"""Stages ``baseline2d`` (the 2D per-frame stylisation of the original
+renders, per style) and ``evaluate`` (every metric; per style, or all styles
+at once when run unpartitioned)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field
+
+from fpgs_flow.engine import StageContext, StageError, StageParams, stage
+from fpgs_flow.evaluation.evaluate import EvalOptions
+from fpgs_flow.semantics.encoders import EncoderConfig
+
+from .render_views import single_input
+
+
+class Baseline2DParams(StageParams):
+    #: per-pixel semantics: rendered AE-decoded latents of the original scene,
+    #: the semantic encoder run on each image, or none (global AdaIN)
+    semantics: Literal["rendered", "image", "none"] = "rendered"
+    encoder: EncoderConfig = Field(default_factory=EncoderConfig)
+    iterations: int = Field(2, ge=1)
+    temperature: float = Field(100.0, gt=0)
+    attention: Literal["dot", "cosine"] = "dot"
+    eps: float = 0.01
+    #: pixels with at least this alpha define a frame's content statistics
+    alpha_min: float = Field(0.5, ge=0, le=1)
+    mlp_vgg: str | None = None
+    decoder: str | None = None
+
+
+def _dictionary_folder(p: Path) -> Path:
+    return p / "dictionary" if (p / "dictionary" / "dictionary.npz").is_file() else p
+
+
+def _autoencoder_file(p: Path) -> Path:
+    if p.is_file():
+        return p
+    cands = sorted(p.glob("*.pt")) + sorted(p.glob("*.pth")) + sorted(p.glob("*/*.pt"))
+    if not cands:
+        raise StageError(f"input 'autoencoder': no .pt/.pth file in {p}")
+    return cands[0]
+
+
+@stage(
+    "baseline2d",
+    version="1",
+    params=Baseline2DParams,
+    inputs={"views": True, "dictionary": True, "autoencoder": False},
+    outputs=["views", "views.parquet"],
+    partitioning=("style", "sequence_style"),
+)
+def baseline2d(ctx: StageContext) -> None:
+    """Stylise every original render on its own (the 2D per-frame baseline)."""
+    import json
+
+    import torch
+
+    from fpgs_flow.evaluation.baseline2d import normalize_rendered_features, stylize_image_2d
+    from fpgs_flow.evaluation.views import ViewSet, write_index, write_rgb_png
+    from fpgs_flow.style.dictionary import StyleDictionary
+    from fpgs_flow.style.networks import load_style_nets
+    from fpgs_flow.style.stylize import StylizeOptions
+
+    p: Baseline2DParams = ctx.params  # type: ignore[assignment]
+    try:
+        views = ViewSet.open(single_input(ctx, "views"))
+        dictionary = StyleDictionary.load(_dictionary_folder(single_input(ctx, "dictionary")))
+        nets, weights = load_style_nets(p.mlp_vgg, p.decoder)
+    except (FileNotFoundError, ValueError) as e:
+        raise StageError(str(e)) from None
+    semantic = p.semantics != "none" and dictionary.size > 1
+    opt = StylizeOptions(iterations=p.iterations, temperature=p.temperature, attention=p.attention, eps=p.eps,
+                         semantic=semantic)
+    decode, encoder = None, None
+    if semantic and p.semantics == "rendered":
+        ae_in = single_input(ctx, "autoencoder")
+        if ae_in is None:
+            raise StageError("baseline2d with semantics 'rendered' needs the scene's 'autoencoder' input "
+                             "(or semantics: image / none)")
+        from fpgs_flow.semantics.autoencoder import load_autoencoder
+
+        ae = load_autoencoder(_autoencoder_file(ae_in)).eval()
+        decode = ae.decode
+    elif semantic:
+        from fpgs_flow.semantics.encoders import build_encoder
+
+        try:
+            encoder = build_encoder(p.encoder)
+        except (FileNotFoundError, ValueError) as e:
+            raise StageError(str(e)) from None
+    out = ctx.output("views")
+    out.mkdir(parents=True)
+    root = views.info.get("dataset_root")
+    rows = []
+    for i, r in enumerate(views.rows):
+        img = views.image(r)
+        alpha = views.alpha(r)
+        sem = None
+        if semantic and decode is not None:
+            lat = views.latents(r)
+            if lat is None:
+                raise StageError(f"{views.folder}: view {r['view_id']} has no rendered latents (render a store with "
+                                 "semantic latents, or use semantics: image / none)")
+            sem = normalize_rendered_features(lat, alpha)
+        elif semantic:
+            sem = _image_semantics(encoder, img, r, root)
+        with torch.no_grad():
+            styl = stylize_image_2d(img, dictionary, nets, semantic_inputs=sem, decode=decode, mask=alpha >= p.alpha_min,
+                                    options=opt)
+        write_rgb_png(out / f"{r['view_id']}.png", styl)
+        rows.append({**r, "image": f"{r['view_id']}.png", "depth": None, "alpha": None, "latents": None,
+                     "render_seconds": None})
+        ctx.progress((i + 1) / len(views.rows), f"2D baseline {r['view_id']}")
+    write_index(rows, ctx.output("views.parquet"))
+    (out / "_info.json").write_text(json.dumps({**views.info, "baseline2d": p.model_dump(mode="json"),
+                                                "dictionary_rows": dictionary.size, **weights}, indent=1))
+    ctx.record(views=len(rows), semantics=p.semantics if semantic else "none",
+               style_encoder=dictionary.meta.get("style_encoder"), **weights)
+
+
+def _image_semantics(encoder, img, row, root):
+    """The semantic encoder on one image (dense ``labels`` encoders read the frame's label map)."""
+    import numpy as np
+
+    from fpgs_flow.evaluation.views import read_label_png
+
+    h, w = img.shape[:2]
+    if getattr(encoder, "dense", False):
+        if not row.get("semantic_path") or root is None:
+            raise StageError(f"view {row['view_id']}: the {encoder.name} encoder needs a label map, but the view has "
+                             "no captured frame label (interpolated trajectory view?); use semantics: rendered")
+        return encoder.encode(None, read_label_png(Path(root) / row["semantic_path"]), out_size=(h, w))
+    from fpgs_flow.semantics.guided import guided_upsample
+
+    u8 = (np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)
+    return guided_upsample(encoder.encode(u8, None), u8)
+
+
+class EvaluateParams(EvalOptions):
+    model_config = EvalOptions.model_config
+    #: semantic accuracy needs class keys: only the ``labels`` encoder has them
+    semantic_encoder: Literal["labels", "other"] = "labels"
+
+
+def _style_items(ctx: StageContext, name: str) -> dict[str, Path]:
+    """style name -> upstream path, from a style partition or a dict over styles."""
+    v = ctx.inputs.get(name)
+    if v is None:
+        return {}
+    if isinstance(v, dict):
+        out = {}
+        for label, path in v.items():
+            parts = dict(kv.split("=", 1) for kv in label.split(","))
+            out[parts.get("style", label)] = Path(path)
+        return out
+    style = ctx.partition.get("style")
+    if style is None:
+        raise StageError(f"input {name!r}: one artifact but no style partition; run evaluate per style or give "
+                         "stylised renders of every style")
+    return {style: Path(v)}
+
+
+def _references(ctx: StageContext, style: str, root: str | None) -> list[Path]:
+    files = list(ctx.partition_files.get("style", [])) if ctx.partition.get("style") == style else []
+    if not files and root is not None:
+        folder = Path(root) / "styles" / style / "images"
+        if folder.is_dir():
+            files = sorted(p for p in folder.iterdir() if p.suffix.lower() in (".png", ".jpg", ".jpeg"))
+    return [Path(f) for f in files if not str(f).endswith(".labels.png")]
+
+
+@stage(
+    "evaluate",
+    version="1",
+    params=EvaluateParams,
+    inputs={"original": True, "stylized": True, "baseline": False, "autoencoder": False},
+    outputs=["metrics.json", "metrics.parquet", "figures"],
+    partitioning=("style", "none"),
+)
+def evaluate(ctx: StageContext) -> None:
+    """Warp error (3D vs 2D baseline), palette ground truth, content, style fidelity, semantics."""
+    import json
+    import math
+
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from fpgs_flow.evaluation.evaluate import evaluate_style, semantic_accuracy_views
+    from fpgs_flow.evaluation.views import ViewSet
+
+    p: EvaluateParams = ctx.params  # type: ignore[assignment]
+    opt = EvalOptions(**{k: getattr(p, k) for k in EvalOptions.model_fields})
+    try:
+        original = ViewSet.open(single_input(ctx, "original"))
+        stylized = {s: ViewSet.open(v) for s, v in _style_items(ctx, "stylized").items()}
+        baseline = {s: ViewSet.open(v) for s, v in _style_items(ctx, "baseline").items()}
+    except (FileNotFoundError, ValueError) as e:
+        raise StageError(str(e)) from None
+    if not stylized:
+        raise StageError("input 'stylized': no stylised renders")
+    root = original.info.get("dataset_root") or (ctx.dataset or {}).get("root")
+    figures = ctx.output("figures")
+    figures.mkdir(parents=True)
+    result: dict = {"schema_version": 1, "styles": {}, "options": opt.model_dump(mode="json"),
+                    "renders": {"original": original.info, "stylized": {s: v.info for s, v in stylized.items()}}}
+    rows = []
+    for i, (style, sv) in enumerate(sorted(stylized.items())):
+        try:
+            summary, style_rows = evaluate_style(
+                style, original, sv, baseline.get(style), references=_references(ctx, style, root), dataset_root=root,
+                options=opt, figures=figures / style,
+                progress=lambda f, m, i=i: ctx.progress((i + f) / (len(stylized) + 1), m))
+        except (FileNotFoundError, ValueError) as e:
+            raise StageError(f"style {style!r}: {e}") from None
+        result["styles"][style] = summary
+        rows += style_rows
+    ae_in = single_input(ctx, "autoencoder")
+    if ae_in is not None and p.semantic_encoder == "labels":
+        import torch
+
+        from fpgs_flow.semantics.autoencoder import load_autoencoder
+        from fpgs_flow.semantics.labels import class_embedding_table
+
+        ae = load_autoencoder(_autoencoder_file(ae_in)).eval()
+
+        def decode(z):
+            with torch.no_grad():
+                return ae.decode(torch.from_numpy(z)).numpy()
+
+        sem, sem_rows = semantic_accuracy_views(original, decode, class_embedding_table(), opt, root)
+        result["semantic_accuracy"] = sem
+        rows += [{"style": None, **r} for r in sem_rows]
+    else:
+        result["semantic_accuracy"] = {"skipped": "needs the scene autoencoder and the labels encoder"}
+    ctx.output("metrics.json").write_text(json.dumps(_finite(result), indent=1))
+    table = pa.Table.from_pylist(
+        [{k: r.get(k) for k in ("style", "method", "metric", "view_id", "pair")} | {"value": float(r["value"])} for r in rows],
+        schema=pa.schema([("style", pa.string()), ("method", pa.string()), ("metric", pa.string()),
+                          ("view_id", pa.string()), ("pair", pa.string()), ("value", pa.float64())]))
+    pq.write_table(table, ctx.output("metrics.parquet"))
+    facts = {}
+    for style, s in result["styles"].items():
+        for key, c in s["consistency"].items():
+            if "ratio_fpgs_to_baseline" in c and not math.isnan(c["ratio_fpgs_to_baseline"]):
+                facts[f"{style}.{key}.ratio"] = round(c["ratio_fpgs_to_baseline"], 4)
+    ctx.record(styles=sorted(result["styles"]), **facts)
+
+
+def _finite(x):
+    """JSON without NaN/inf (they become null), so browsers and jq read it."""
+    import math
+
+    if isinstance(x, dict):
+        return {str(k): _finite(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_finite(v) for v in x]
+    if isinstance(x, float) and (math.isnan(x) or math.isinf(x)):
+        return None
+    return x

@@ -1,0 +1,89 @@
+"""Stage ``render``: render the evaluation views of a Gaussian store (the
+original scene, or one stylised scene per style partition)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field
+
+from fpgs_flow.engine import StageContext, StageError, StageParams, stage
+
+
+class RenderParams(StageParams):
+    split: Literal["test", "train", "all", "none"] = "test"
+    max_views: int | None = Field(None, ge=1)
+    #: render resolution relative to the frames' (0.5 = half width and height)
+    scale: float = Field(1.0, gt=0, le=4)
+    #: runs of consecutive frames for the warp error (0: none)
+    trajectory_runs: int = Field(1, ge=0)
+    #: rendered views per run; (i, i+5) needs 6
+    trajectory_length: int = Field(6, ge=2)
+    #: rendered poses per captured frame interval (>1 interpolates)
+    trajectory_substeps: int = Field(1, ge=1)
+    #: SH degree cap; the paper evaluates consistency with degree 0
+    sh_degree: int | None = Field(None, ge=0)
+    background: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    backend: Literal["auto", "cpu", "torch", "dense", "gsplat"] = "auto"
+    render_latents: bool = True
+
+
+def single_input(ctx: StageContext, name: str) -> Path | None:
+    """The one upstream path of an input (a one-entry partition dict is unwrapped)."""
+    v = ctx.inputs.get(name)
+    if v is None:
+        return None
+    if isinstance(v, dict):
+        if len(v) != 1:
+            raise StageError(f"input {name!r}: expected one artifact, got partitions {sorted(v)}")
+        v = next(iter(v.values()))
+    return Path(v)
+
+
+def store_folder(p: Path) -> Path:
+    """The Gaussian store inside an upstream artifact (its ``store`` output) or the folder itself."""
+    return p / "store" if (p / "store" / "zarr.json").is_file() else p
+
+
+@stage(
+    "render",
+    version="1",
+    params=RenderParams,
+    inputs={"store": True, "manifest": True},
+    outputs=["views", "views.parquet"],
+    partitioning=("none", "style"),
+)
+def render_views(ctx: StageContext) -> None:
+    """Render the test views and trajectory runs to PNG + depth/alpha .npy."""
+    from fpgs_flow.data.manifest import load_manifest
+    from fpgs_flow.evaluation.views import instance_transforms_by_frame, render_view_set, select_views, write_index
+    from fpgs_flow.gaussians.store import GaussianStore, GaussianTensors
+
+    p: RenderParams = ctx.params  # type: ignore[assignment]
+    try:
+        mpath = single_input(ctx, "manifest")
+        manifest = load_manifest(mpath / "manifest" if (mpath / "manifest" / "dataset.json").is_file() else mpath)
+        store = GaussianStore.open(store_folder(single_input(ctx, "store")), "r")
+        views = select_views(manifest.frame_rows(), split=p.split, max_views=p.max_views, scale=p.scale,
+                             trajectory_runs=p.trajectory_runs, trajectory_length=p.trajectory_length,
+                             trajectory_substeps=p.trajectory_substeps)
+    except (FileNotFoundError, ValueError) as e:
+        raise StageError(str(e)) from None
+    if not views:
+        raise StageError(f"{manifest.path}: no views to render (split {p.split!r} is empty and no trajectory fits)")
+    gaussians = GaussianTensors.from_store(store)
+    out = ctx.output("views")
+    rows = render_view_set(gaussians, views, out, sh_degree=p.sh_degree, background=p.background, backend=p.backend,
+                           render_latents=p.render_latents, instance_transforms=instance_transforms_by_frame(manifest.objects),
+                           progress=ctx.progress)
+    write_index(rows, ctx.output("views.parquet"))
+    info = {"dataset_root": str(manifest.root), "reader": manifest.info.get("reader"), "store": str(store.path),
+            "n_gaussians": store.n, "sh_degree": store.sh_degree, "stylized": store.attrs.get("stylized"),
+            "partition": dict(ctx.partition), "params": p.model_dump(mode="json")}
+    (out / "_info.json").write_text(json.dumps(info, indent=1))
+    secs = [r["render_seconds"] for r in rows]
+    ctx.record(views=len(rows), test_views=sum(r["kind"] == "test" for r in rows),
+               trajectory_views=sum(r["kind"] == "trajectory" for r in rows),
+               seconds_per_view=round(sum(secs) / len(secs), 4), n_gaussians=store.n)

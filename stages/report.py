@@ -1,0 +1,129 @@
+"""Stage ``report``: the static HTML report of a run (report/index.html)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import Field
+
+from fpgs_flow.engine import StageContext, StageError, StageParams, stage
+
+
+class ReportParams(StageParams):
+    title: str = "fpgs-flow: photorealistic style transfer of a Gaussian scene"
+    #: test views shown per style (evenly spread)
+    max_views: int = Field(4, ge=1)
+    #: explicit run record; default: the workspace's latest (the run that builds the report)
+    run_record: str | None = None
+
+
+def _items(ctx: StageContext, name: str) -> dict[str, Path]:
+    """label (style name, or '' for an unpartitioned artifact) -> path."""
+    v = ctx.inputs.get(name)
+    if v is None:
+        return {}
+    if isinstance(v, dict):
+        out = {}
+        for label, path in v.items():
+            parts = dict(kv.split("=", 1) for kv in label.split(",") if "=" in kv)
+            out[parts.get("style", label)] = Path(path)
+        return out
+    return {ctx.partition.get("style", ""): Path(v)}
+
+
+def find_workspace(path: Path) -> Path | None:
+    """The engine workspace holding an artifact path (the parent of its ``artifacts`` folder)."""
+    for parent in Path(path).resolve().parents:
+        if parent.name == "artifacts" and (parent.parent / "runs").is_dir():
+            return parent.parent
+    return None
+
+
+@stage(
+    "report",
+    version="1",
+    params=ReportParams,
+    inputs={"evaluation": True, "original": True, "stylized": True, "baseline": False, "heatmaps": False},
+    outputs=["report"],
+    partitioning=("none",),
+)
+def report(ctx: StageContext) -> None:
+    """Before/after grids, metrics tables, stage timings and provenance as one static page."""
+    import json
+
+    import numpy as np
+
+    from fpgs_flow.engine.runrecord import latest_record
+    from fpgs_flow.evaluation.evaluate import palette_ground_truth
+    from fpgs_flow.evaluation.report import StyleSection, ViewImages, build_report, load_run_record, provenance
+    from fpgs_flow.evaluation.views import ViewSet
+
+    p: ReportParams = ctx.params  # type: ignore[assignment]
+    metrics: dict = {"styles": {}}
+    for _, path in sorted(_items(ctx, "evaluation").items()):
+        f = path / "metrics.json"
+        if not f.is_file():
+            raise StageError(f"input 'evaluation': {f} not found")
+        m = json.loads(f.read_text())
+        metrics["styles"].update(m.get("styles", {}))
+        for k in ("semantic_accuracy", "renders", "options"):
+            metrics.setdefault(k, m.get(k))
+    try:
+        original = ViewSet.open(next(iter(_items(ctx, "original").values())))
+        stylized = {s: ViewSet.open(v) for s, v in _items(ctx, "stylized").items()}
+        baseline = {s: ViewSet.open(v) for s, v in _items(ctx, "baseline").items()}
+    except (FileNotFoundError, ValueError, StopIteration) as e:
+        raise StageError(f"report inputs: {e}") from None
+    evals = _items(ctx, "evaluation")
+    heat_in = _items(ctx, "heatmaps")
+    root = original.info.get("dataset_root")
+    tests = original.of_kind("test")
+    pick = [tests[i] for i in sorted(set(np.linspace(0, len(tests) - 1, min(p.max_views, len(tests))).round().astype(int)))] if tests else []
+    sections = []
+    for style in sorted(stylized):
+        sv, bv = stylized[style], baseline.get(style)
+        sv_ids, bv_ids = sv.by_id(), (bv.by_id() if bv else {})
+        views = []
+        for r in pick:
+            cols = {"original": original.folder / r["image"],
+                    "FPGS (3D)": sv.folder / sv_ids[r["view_id"]]["image"] if r["view_id"] in sv_ids else None}
+            if bv is not None:
+                cols["2D per-frame baseline"] = bv.folder / bv_ids[r["view_id"]]["image"] if r["view_id"] in bv_ids else None
+            gt = palette_ground_truth(root, style, r.get("image_path"))
+            if gt is not None:
+                cols["palette ground truth"] = gt
+            views.append(ViewImages(r["view_id"], cols))
+        sm = metrics["styles"].get(style, {})
+        refs = [Path(x) for x in (sm.get("style_fidelity") or {}).get("references", []) if Path(x).is_file()]
+        heat = []
+        ev = evals.get(style) or evals.get("")
+        if ev is not None:
+            for f in sorted((ev / "figures" / style).glob("warp_error_*.png")):
+                heat.append((f"warp error |I_t - W(I_s)|, {f.stem.removeprefix('warp_error_')}", f))
+        h = heat_in.get(style) or heat_in.get("")
+        if h is not None:
+            heat += [(f.stem.replace("_", " "), f) for f in sorted(Path(h).rglob("*.png"))]
+        sections.append(StyleSection(style, refs, views, heat, sm))
+    if p.run_record:
+        try:
+            record = load_run_record(p.run_record)
+        except (FileNotFoundError, ValueError) as e:
+            raise StageError(str(e)) from None
+        ws = Path(p.run_record).resolve().parent.parent
+        workspace = ws if (ws / "artifacts").is_dir() else None
+    else:
+        workspace = find_workspace(ctx.out_dir)
+        record = latest_record(workspace) if workspace is not None else None
+    prov = provenance(workspace, record)
+    out = ctx.output("report")
+    import time
+
+    started = (record or {}).get("started")  # the run's time, not the clock: same inputs, same page
+    try:
+        build_report(out, sections, title=p.title, run_record=record, provenance_rows=prov,
+                     semantic=metrics.get("semantic_accuracy"),
+                     generated=time.strftime("%Y-%m-%d %H:%M", time.localtime(started)) if started else "-")
+    except FileNotFoundError as e:
+        raise StageError(str(e)) from None
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=1))
+    ctx.record(styles=sorted(stylized), run_id=(record or {}).get("run_id"))

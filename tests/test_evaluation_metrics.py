@@ -1,0 +1,118 @@
+"""Image metrics against known values and independent implementations."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fpgs_flow.evaluation import metrics as M
+
+
+def smooth_image(h: int = 40, w: int = 52, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    y, x = np.mgrid[0:h, 0:w] / 10.0
+    img = np.stack([0.5 + 0.3 * np.sin(x * a + y * b) for a, b in rng.uniform(0.5, 2.0, (3, 2))], -1)
+    return np.clip(img + rng.normal(0, 0.02, img.shape), 0, 1).astype(np.float32)
+
+
+def test_psnr_known_value_and_mask():
+    a = np.zeros((8, 8, 3), np.float32)
+    b = a + 0.1
+    assert M.psnr(a, b) == pytest.approx(20.0)
+    assert M.psnr(a, a) == float("inf")
+    mask = np.zeros((8, 8), bool)
+    mask[:2] = True
+    b2 = b.copy()
+    b2[2:] = 0.5
+    assert M.psnr(a, b2, mask) == pytest.approx(20.0)
+    assert M.psnr(np.zeros((8, 8, 3), np.uint8), np.full((8, 8, 3), 255, np.uint8)) == pytest.approx(0.0)
+
+
+def test_ssim_constant_images_closed_form():
+    # constant images: SSIM = (2ab + C1) / (a^2 + b^2 + C1) exactly
+    a, b = 0.3, 0.6
+    c1 = 0.01**2
+    val = M.ssim(np.full((20, 20, 3), a, np.float32), np.full((20, 20, 3), b, np.float32))
+    assert val == pytest.approx((2 * a * b + c1) / (a * a + b * b + c1), rel=1e-6)
+
+
+def test_ssim_matches_scikit_image():
+    skm = pytest.importorskip("skimage.metrics")
+    a = smooth_image(seed=0)
+    b = np.clip(a * 0.8 + 0.1 + np.random.default_rng(3).normal(0, 0.05, a.shape), 0, 1).astype(np.float32)
+    ref = skm.structural_similarity(a, b, channel_axis=2, gaussian_weights=True, sigma=1.5,
+                                    use_sample_covariance=False, data_range=1.0)
+    assert M.ssim(a, b) == pytest.approx(ref, abs=1e-6)
+    assert M.ssim(a, a) == pytest.approx(1.0)
+
+
+def test_edge_ssim_keeps_structure_under_recolouring_but_not_under_blur():
+    import cv2
+
+    a = smooth_image(seed=1)
+    recoloured = np.clip(a[..., [2, 0, 1]] * 0.9 + 0.05, 0, 1)
+    shifted = np.roll(a, 6, axis=1)
+    s_recol = M.edge_ssim(a, np.clip(a * 0.7 + 0.2, 0, 1))
+    assert s_recol > 0.9
+    assert M.edge_ssim(a, shifted) < s_recol - 0.3
+    blurred = cv2.GaussianBlur(a, (0, 0), 3)
+    assert M.edge_ssim(a, blurred) < s_recol
+    assert np.isfinite(M.edge_ssim(a, recoloured))
+
+
+def test_sliced_wasserstein_against_scipy_and_properties():
+    from scipy.stats import wasserstein_distance
+
+    rng = np.random.default_rng(0)
+    x = rng.normal(0, 1, (1024, 1))
+    y = rng.normal(0.7, 2.0, (1024, 1))
+    # 1D: every projection is +-1, so SWD equals the exact W1 for equal sizes
+    assert M.sliced_wasserstein(x, y, quantiles=1024) == pytest.approx(wasserstein_distance(x[:, 0], y[:, 0]), rel=1e-9)
+    x3 = rng.normal(0, 1, (3000, 3))
+    assert M.sliced_wasserstein(x3, x3) == 0.0
+    near = M.sliced_wasserstein(x3, x3 + [0.1, 0, 0])
+    far = M.sliced_wasserstein(x3, x3 + [2.0, 0, 0])
+    assert 0 < near < far
+    assert M.sliced_wasserstein(x3, y.repeat(3, 1), seed=5) == M.sliced_wasserstein(x3, y.repeat(3, 1), seed=5)
+
+
+def test_lab_conversion_known_values():
+    lab = M.rgb_to_lab(np.array([[[1.0, 1.0, 1.0], [0.0, 0.0, 0.0]]], np.float32))
+    np.testing.assert_allclose(lab[0, 0], [100.0, 0.0, 0.0], atol=0.05)
+    np.testing.assert_allclose(lab[0, 1], [0.0, 0.0, 0.0], atol=0.05)
+
+
+def test_style_fidelity_regions():
+    rng = np.random.default_rng(0)
+    labels = np.zeros((20, 20), np.uint8)
+    labels[:, 10:] = 7
+    ref = np.zeros((20, 20, 3), np.float32)
+    ref[labels == 0] = [0.8, 0.3, 0.2]
+    ref[labels == 7] = [0.2, 0.3, 0.8]
+    good = ref + rng.normal(0, 0.01, ref.shape).astype(np.float32)
+    swapped = good[:, ::-1].copy()  # same colours overall, wrong regions
+    r_good = M.style_fidelity([good], [ref], stylized_labels=[labels], reference_labels=[labels])
+    r_swap = M.style_fidelity([swapped], [ref], stylized_labels=[labels], reference_labels=[labels])
+    # global statistics cannot tell them apart, the per-region distance can
+    assert r_swap["swd_lab"] == pytest.approx(r_good["swd_lab"], rel=0.3, abs=0.5)
+    assert r_swap["region_swd_lab"] > 10 * r_good["region_swd_lab"]
+    assert set(r_good["regions"]) == {0, 7}
+    assert M.style_fidelity([good], [ref])["meanstd_lab"] < 1.0
+
+
+def test_semantic_accuracy():
+    gt = np.array([[0, 0, 1, 1], [2, 2, 1, 255]])
+    pred = np.array([[0, 1, 1, 1], [2, 2, 1, 0]])
+    r = M.semantic_accuracy(pred, gt, ignore_ids=[255])
+    assert r["pixel_accuracy"] == pytest.approx(6 / 7)
+    assert r["iou"] == {0: 0.5, 1: 0.75, 2: 1.0}
+    assert r["miou"] == pytest.approx(0.75)
+
+
+def test_bad_inputs_are_clear():
+    with pytest.raises(ValueError, match="shapes differ"):
+        M.psnr(np.zeros((4, 4, 3)), np.zeros((4, 5, 3)))
+    with pytest.raises(ValueError, match="larger than"):
+        M.ssim(np.zeros((5, 5, 3)), np.zeros((5, 5, 3)))
+    with pytest.raises(ValueError, match="mask shape"):
+        M.psnr(np.zeros((4, 4, 3)), np.zeros((4, 4, 3)), np.ones((3, 3), bool))

@@ -1,0 +1,201 @@
+"""render -> baseline2d -> evaluate -> report on a tiny Gaussian plane scene."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from fpgs_flow.data.manifest import IngestResult, write_manifest
+from fpgs_flow.engine import StageContext, StageError
+from fpgs_flow.evaluation.evaluate import semantic_accuracy_views, EvalOptions
+from fpgs_flow.evaluation.views import ViewSet, write_rgb_png
+from fpgs_flow.gaussians.camera import Camera
+from fpgs_flow.gaussians.store import GaussianTensors
+from fpgs_flow.semantics.labels import class_keys
+from fpgs_flow.style.decoder import ColorDecoder, save_decoder
+from fpgs_flow.style.dictionary import global_dictionary
+from fpgs_flow.style.stylize import StyleNets, StylizeOptions, stylize_store
+from fpgs_flow.style.vgg import MLPVGG
+from stages.evaluate import Baseline2DParams, EvaluateParams, baseline2d, evaluate
+from stages.render_views import RenderParams, render_views
+from stages.report import ReportParams, report
+
+SH_C0 = 0.28209479177387814
+W, H = 48, 36
+CLASSES = (7, 8)  # road left of x = 0, sidewalk right of it
+
+
+def colour(x, y):
+    return np.clip(np.stack([0.5 + 0.3 * np.sin(2 * x), 0.5 + 0.3 * np.cos(3 * y), 0.5 + 0.2 * np.sin(x + y)], -1), 0, 1)
+
+
+def plane_gaussians(n: int = 40) -> GaussianTensors:
+    xs = np.linspace(-2, 2, n)
+    X, Y = np.meshgrid(xs, xs)
+    x, y = X.ravel(), Y.ravel()
+    lat = np.zeros((n * n, 16), np.float32)
+    lat[np.arange(n * n), (x >= 0).astype(int)] = 1.0  # one-hot class index
+    return GaussianTensors.from_arrays({
+        "means": np.stack([x, y, np.zeros_like(x)], 1), "quats": np.tile([1.0, 0, 0, 0], (n * n, 1)),
+        "log_scales": np.full((n * n, 3), np.log(0.07)), "opacity_logits": np.full(n * n, 3.0),
+        "sh_dc": (colour(x, y) - 0.5) / SH_C0, "sh_rest": np.zeros((n * n, 0, 3)), "latents": lat})
+
+
+def camera(k: int) -> Camera:
+    return Camera.look_at((0.15 * k - 0.4, 0.05 * k, 3.0), (0.15 * k - 0.3, 0.05 * k + 0.1, 0.0), up=(0, 1, 0),
+                          width=W, height=H, fov_x_deg=60)
+
+
+def raycast_labels(cam: Camera) -> np.ndarray:
+    v, u = np.meshgrid(np.arange(H) + 0.5, np.arange(W) + 0.5, indexing="ij")
+    d = np.stack([(u - cam.cx) / cam.fx, (v - cam.cy) / cam.fy, np.ones_like(u)], -1) @ cam.cam_to_world[:3, :3].T
+    t = -cam.cam_to_world[2, 3] / d[..., 2]
+    x = cam.cam_to_world[0, 3] + t * d[..., 0]
+    return np.where(x < 0, CLASSES[0], CLASSES[1]).astype(np.uint8)
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    import cv2
+
+    root = tmp_path_factory.mktemp("scene")
+    ds = root / "dataset"
+    frames = []
+    for k in range(8):
+        cam = camera(k)
+        name = f"view_{k:04d}.png"
+        split = "test" if k in (2, 6) else "train"
+        sem = f"semantics/{name}"
+        (ds / "semantics").mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(ds / sem), raycast_labels(cam))
+        frames.append({"frame_id": f"seq/{k}", "sequence": "seq", "camera": "cam0", "frame_index": k, "timestamp": None,
+                       "image_path": f"images/{name}", "width": W, "height": H, "camera_model": "PINHOLE", "fx": cam.fx,
+                       "fy": cam.fy, "cx": cam.cx, "cy": cam.cy, "distortion": [], "split": split,
+                       "cam_to_world": cam.cam_to_world.reshape(-1).tolist(), "semantic_path": sem, "depth_path": None})
+    manifest = write_manifest(IngestResult("colmap", ds, frames, ["seq"]), root / "manifest")
+    g = plane_gaussians()
+    store = g.to_store(root / "original_store")
+    # the style networks (random, saved in the published file formats)
+    torch.manual_seed(0)
+    mlp = MLPVGG()
+    with torch.no_grad():
+        for lin in mlp.model[1::2]:
+            lin.bias.add_(0.3)
+    dec = ColorDecoder()
+    torch.save(mlp.state_dict(), root / "mlp.pth")
+    save_decoder(dec, root / "dec.pth")
+    nets = StyleNets(mlp.eval(), dec.eval())
+    ref = (colour(*np.meshgrid(np.linspace(-3, 1, 40), np.linspace(0, 2, 30)))[..., [2, 1, 0]] * 255).astype(np.uint8)
+    (ds / "styles/warm/images").mkdir(parents=True)
+    write_rgb_png(ds / "styles/warm/images/ref_00.png", ref / 255.0)
+    dictionary = global_dictionary([ref], lambda x: nets.mlp_vgg(x.permute(0, 2, 3, 1)).permute(0, 3, 1, 2), ["ref_00.png"])
+    dictionary.save(root / "dictionary")
+    stylize_store(store, root / "stylized_store", dictionary, nets, options=StylizeOptions(semantic=False))
+    return {"root": root, "ds": ds, "manifest": manifest, "weights": (str(root / "mlp.pth"), str(root / "dec.pth"))}
+
+
+def ctx(name, params, inputs, out, partition=None, files=None) -> StageContext:
+    out.mkdir(parents=True)
+    return StageContext(stage_name=name, params=params, inputs=inputs, out_dir=out, partition=partition or {},
+                        partition_files=files or {})
+
+
+@pytest.fixture(scope="module")
+def pipeline(scene):
+    root = scene["root"]
+    rp = RenderParams(trajectory_runs=1, trajectory_length=6, backend="cpu")
+    render_views(ctx("render", rp, {"store": root / "original_store", "manifest": scene["manifest"]}, root / "r_orig"))
+    render_views(ctx("render", rp, {"store": root / "stylized_store", "manifest": scene["manifest"]}, root / "r_styl",
+                     {"style": "warm"}))
+    mlp, dec = scene["weights"]
+    baseline2d(ctx("baseline2d", Baseline2DParams(mlp_vgg=mlp, decoder=dec), {"views": root / "r_orig",
+               "dictionary": root / "dictionary"}, root / "b2d", {"style": "warm"}))
+    # palette ground truth for test views: the stylised render itself is a perfect "GT" here
+    gt_dir = scene["ds"] / "styles/warm/test_views"
+    gt_dir.mkdir(parents=True)
+    styl = ViewSet.open(root / "r_styl")
+    for r in styl.of_kind("test"):
+        write_rgb_png(gt_dir / Path(r["image_path"]).name, styl.image(r))
+    evaluate(ctx("evaluate", EvaluateParams(), {"original": root / "r_orig", "stylized": root / "r_styl",
+                                                 "baseline": root / "b2d"}, root / "eval", {"style": "warm"},
+                 {"style": [scene["ds"] / "styles/warm/images/ref_00.png"]}))
+    return root
+
+
+def test_render_outputs(pipeline):
+    vs = ViewSet.open(pipeline / "r_orig")
+    assert [r["view_id"] for r in vs.of_kind("test")] == ["test_0000", "test_0001"]
+    traj = vs.of_kind("trajectory")
+    assert len(traj) == 6 and [r["step"] for r in traj] == list(range(6))
+    r = traj[0]
+    assert vs.image(r).shape == (H, W, 3) and vs.alpha(r).mean() > 0.9
+    assert abs(float(np.median(vs.depth(r))) - 3.0) < 0.1
+    assert vs.latents(r).shape == (H, W, 16)
+    assert vs.info["n_gaussians"] == 1600
+
+
+def test_metrics_json_and_parquet(pipeline):
+    import pyarrow.parquet as pq
+
+    m = json.loads((pipeline / "eval/metrics.json").read_text())
+    s = m["styles"]["warm"]
+    c = s["consistency"]
+    assert set(c) == {"depth_short1", "depth_long3", "depth_long5", "flow_short1", "flow_long3", "flow_long5"}
+    assert c["depth_short1"]["pairs"] == 5 and c["depth_long5"]["pairs"] == 1
+    # the original scene warps onto itself almost exactly (depth + poses)
+    assert c["depth_short1"]["original"] < 0.03
+    assert c["depth_short1"]["fpgs"] < 0.03
+    assert c["depth_short1"]["ratio_fpgs_to_baseline"] is not None
+    tv = s["test_views"]
+    assert tv["views_with_ground_truth"] == 2
+    assert tv["fpgs"]["psnr_gt"] is None or tv["fpgs"]["psnr_gt"] > 40  # identical to GT (inf -> null)
+    assert tv["fpgs_closer_to_gt_than_original"]["all"] is True
+    assert 0 < tv["fpgs"]["content_edge_ssim"] <= 1
+    assert s["style_fidelity"]["fpgs"]["swd_lab"] > 0
+    t = pq.read_table(pipeline / "eval/metrics.parquet").to_pylist()
+    assert {r["method"] for r in t} == {"original", "fpgs", "baseline2d"}
+    assert any(r["metric"] == "warp_depth_long3" and r["pair"] == "traj00_000->traj00_003" for r in t)
+    assert (pipeline / "eval/figures/warm/warp_error_fpgs.png").is_file()
+
+
+def test_semantic_accuracy_of_rendered_latents(pipeline):
+    keys = class_keys(list(CLASSES))
+    table = np.zeros((16, 384), np.float32)
+    table[: len(CLASSES)] = keys
+    vs = ViewSet.open(pipeline / "r_orig")
+    from fpgs_flow.semantics.labels import class_embedding_table
+
+    res, rows = semantic_accuracy_views(vs, lambda z: z @ table, class_embedding_table(), EvalOptions(),
+                                        vs.info["dataset_root"])
+    assert res["views"] == 2 and res["pixel_accuracy"] > 0.95 and len(rows) == 2
+
+
+def test_report_stage_writes_page_with_all_images(pipeline, scene, tmp_path):
+    ws = tmp_path / "ws"
+    (ws / "runs").mkdir(parents=True)
+    rec = {"run_id": "r1", "started": 0, "tasks": {"render[_]": {"status": "executed", "stage": "render", "seconds": 1.5},
+                                                    "evaluate[style=warm]": {"status": "cached", "stage": "evaluate", "seconds": 2.0}}}
+    (ws / "runs/r1.json").write_text(json.dumps(rec))
+    (ws / "runs/latest").write_text("r1")
+    out = ws / "artifacts/report/_/.tmp-abc"
+    report(ctx("report", ReportParams(), {"evaluation": {"style=warm": pipeline / "eval"}, "original": pipeline / "r_orig",
+                                          "stylized": {"style=warm": pipeline / "r_styl"},
+                                          "baseline": {"style=warm": pipeline / "b2d"}}, out))
+    html = (out / "report/index.html").read_text()
+    import re
+
+    srcs = re.findall(r'<img src="([^"]+)"', html)
+    assert len(srcs) >= 2 * 4 + 1  # 2 views x (original, FPGS, 2D, GT) + reference
+    assert all((out / "report" / s).is_file() for s in srcs)
+    assert "evaluate" in html and "render" in html and "1.50" in html  # stage timings
+    assert "depth_long3" in html
+
+
+def test_missing_views_are_a_clear_error(pipeline, tmp_path):
+    with pytest.raises(StageError, match="no views.parquet"):
+        evaluate(ctx("evaluate", EvaluateParams(), {"original": tmp_path, "stylized": pipeline / "r_styl"},
+                     tmp_path / "e", {"style": "warm"}))
