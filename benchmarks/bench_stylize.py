@@ -1,0 +1,155 @@
+"""Benchmark of the streamed stylisation (issue 7 "Must show").
+
+Builds a synthetic N-Gaussian store (default 10M, SH degree 3, 16-d latents),
+a random AE decoder with the official architecture (16 -> 512 x4 -> 384), a
+3-reference x 10-cluster dictionary, builds the scene cache once, then
+stylises two styles (2 iterations each). Prints one JSON object: peak RSS,
+scene-cache seconds, seconds per style, Gaussians/s, FLOP rate reached and
+its fraction of this machine's float32 matmul rate measured in the same run,
+and the time to cluster one 448x448 reference's 113x113 tokens.
+
+    .venv/bin/python benchmarks/bench_stylize.py --n 10000000 --workdir /tmp/bench_style
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import shutil
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+def matmul_gflops(size: int = 2048, reps: int = 7) -> float:
+    a, b = torch.randn(size, size), torch.randn(size, size)
+    a @ b
+    ts = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        a @ b
+        ts.append(time.perf_counter() - t)
+    return 2 * size**3 / statistics.median(ts) / 1e9
+
+
+def rss_gb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
+
+
+def make_store(path: Path, n: int, sh_degree: int, seed: int = 0):
+    from fpgs_flow.gaussians.store import GaussianStore, num_sh_rest
+
+    st = GaussianStore.create(path, n, sh_degree=sh_degree, latent_dim=16)
+    rng = np.random.default_rng(seed)
+    k = num_sh_rest(sh_degree)
+    for s, e in st.shard_ranges():
+        m = e - s
+        st.write_rows(s, {
+            "means": rng.normal(size=(m, 3)).astype(np.float32),
+            "log_scales": rng.normal(-4, 0.5, (m, 3)).astype(np.float32),
+            "quats": rng.normal(size=(m, 4)).astype(np.float32),
+            "opacity_logits": rng.normal(0, 2, m).astype(np.float32),
+            "sh_dc": rng.normal(0, 0.8, (m, 3)).astype(np.float32),
+            "sh_rest": rng.normal(0, 0.05, (m, k, 3)).astype(np.float32),
+            "latents": rng.normal(size=(m, 16)).astype(np.float32),
+        })
+    return st
+
+
+def ae_decoder(seed: int = 0) -> torch.nn.Module:
+    torch.manual_seed(seed)
+    dims = [16, 512, 512, 512, 512, 384]
+    layers: list[torch.nn.Module] = []
+    for a, b in zip(dims[:-1], dims[1:]):
+        layers += [torch.nn.Linear(a, b), torch.nn.ReLU()]
+    return torch.nn.Sequential(*layers[:-1]).eval()
+
+
+def structured_tokens(h: int, w: int, d: int, k: int, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    centres = rng.normal(size=(k, d))
+    lab = rng.integers(0, k, (h // 8 + 1, w // 8 + 1)).repeat(8, 0).repeat(8, 1)[:h, :w]
+    return (centres[lab] + 0.3 * rng.normal(size=(h, w, d))).astype(np.float32)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--n", type=int, default=10_000_000)
+    ap.add_argument("--sh-degree", type=int, default=3)
+    ap.add_argument("--rank", type=int, default=32)
+    ap.add_argument("--workdir", default="/tmp/fpgs_bench_stylize")
+    ap.add_argument("--keep", action="store_true")
+    args = ap.parse_args()
+
+    from fpgs_flow.style.dictionary import build_image_dictionary
+    from fpgs_flow.style.networks import load_style_nets
+    from fpgs_flow.style.stylize import StylizeOptions, build_scene_cache, stylize_store
+    from fpgs_flow.style.vgg import mlp_vgg_pixels
+
+    torch.set_num_threads(2)
+    work = Path(args.workdir)
+    shutil.rmtree(work, ignore_errors=True)
+    work.mkdir(parents=True)
+    res: dict = {"n": args.n, "sh_degree": args.sh_degree, "rank": args.rank, "threads": torch.get_num_threads()}
+    res["matmul_gflops_before"] = matmul_gflops()
+
+    nets, _ = load_style_nets(allow_download=False)
+    enc = lambda x: mlp_vgg_pixels(nets.mlp_vgg, x)  # noqa: E731
+    # 3 references x 10 clusters; clustering time of one 448x448 reference (113x113 tokens)
+    parts, cluster_s = [], []
+    rng = np.random.default_rng(1)
+    for i in range(3):
+        img = rng.integers(0, 255, (448, 448, 3), dtype=np.uint8)
+        tok = structured_tokens(113, 113, 384, 10, seed=i)
+        d, _, t = build_image_dictionary(img, lambda im, lm, tok=tok: tok, enc, clusters=10, source=f"ref{i}")
+        parts.append(d)
+        cluster_s.append(t["cluster_s"])
+    from fpgs_flow.style.dictionary import StyleDictionary
+
+    dictionary = StyleDictionary.concat(parts)
+    res["dictionary_rows"] = dictionary.size
+    res["cluster_seconds_per_reference"] = cluster_s
+
+    t = time.perf_counter()
+    store = make_store(work / "scene", args.n, args.sh_degree)
+    res["make_store_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    with torch.no_grad():
+        cache = build_scene_cache(store, work / "cache", nets=nets, ae_decode=ae_decoder(), rank=args.rank)
+    res["scene_cache_s"] = time.perf_counter() - t
+    res["explained_variance"] = cache.group.attrs["explained_variance"]
+    res["rss_after_cache_gb"] = rss_gb()
+
+    styles = []
+    for k in range(2):
+        d = StyleDictionary.concat(parts[k:] + parts[:k])  # a different style each time
+        with torch.no_grad():
+            _, rep = stylize_store(store, work / f"out{k}", d, nets, cache=cache, options=StylizeOptions(iterations=2))
+        styles.append(rep)
+        shutil.rmtree(work / f"out{k}", ignore_errors=True)
+    rep = styles[-1]
+    res["style_seconds"] = [r.seconds for r in styles]
+    res["extra_style_seconds"] = rep.seconds
+    res["extra_style_pass_seconds"] = rep.pass_seconds
+    res["copy_and_other_seconds"] = rep.seconds - sum(rep.pass_seconds)
+    res["gaussians_per_s_per_iteration"] = rep.gaussians_per_s
+    res["gaussians_per_s_end_to_end"] = rep.n / rep.seconds
+    res["matmul_gflop"] = rep.flops / 1e9
+    res["gflops_reached"] = rep.flops / sum(rep.pass_seconds) / 1e9
+    res["matmul_gflops_after"] = matmul_gflops()
+    ref = max(res["matmul_gflops_before"], res["matmul_gflops_after"])
+    res["fraction_of_matmul_rate"] = res["gflops_reached"] / ref
+    res["peak_rss_gb"] = rss_gb()
+    res["targets"] = {"peak_rss_gb<=3": res["peak_rss_gb"] <= 3.0, "extra_style_s<=30": rep.seconds <= 30.0,
+                      "cluster_s<1": max(cluster_s) < 1.0}
+    if not args.keep:
+        shutil.rmtree(work, ignore_errors=True)
+    print(json.dumps(res, indent=1))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,131 @@
+"""Command-line commands of the style area (registered on the main app)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+
+def register(app: typer.Typer) -> None:
+    """Add this area's commands to the main `fpgs-flow` app."""
+    app.command("stylize")(stylize_cmd)
+    app.command("train-decoder")(train_decoder_cmd)
+
+
+def _fail(msg: str) -> None:
+    typer.echo(f"error: {msg}", err=True)
+    raise typer.Exit(2)
+
+
+def stylize_cmd(
+    scene: Path = typer.Option(..., "--scene", help="Gaussian store (zarr folder)"),
+    style: list[Path] = typer.Option(..., "--style", help="reference image; repeat for several references"),
+    out: Path = typer.Option(..., "--out", help="output folder (store/, scene.ply, dictionary/, report.json)"),
+    iterations: int = typer.Option(2, "--iterations"),
+    temperature: float = typer.Option(100.0, "--temperature"),
+    clusters: int = typer.Option(10, "--clusters"),
+    semantic: str = typer.Option("on", "--semantic", help="on | off (global AdaIN ablation)"),
+    autoencoder: Path | None = typer.Option(None, "--autoencoder", help="the scene's semantic AE (needed for semantic on)"),
+    encoder: str = typer.Option("dino_vits8", "--encoder", help="semantic encoder of the references: dino_vits8 | dinov2_vits14 | labels"),
+    cache: Path | None = typer.Option(None, "--cache", help="scene cache folder, reused when present (default OUT/scene_cache)"),
+    rank: int = typer.Option(32, "--rank", help="PCA rank of cached semantic features (0 = exact)"),
+    cnn_vgg: Path | None = typer.Option(None, "--cnn-vgg", help="CNN VGG19 weights for references (else MLP VGGNet per pixel)"),
+) -> None:
+    """Restyle a Gaussian scene feed-forward from reference photos."""
+    import json
+
+    import torch
+
+    from fpgs_flow.gaussians.store import GaussianStore
+    from fpgs_flow.semantics.encoders import EncoderConfig, build_encoder
+    from fpgs_flow.style.networks import dictionary_from_files, load_style_nets, reference_encoder
+    from fpgs_flow.style.stylize import SceneCache, StylizeOptions, build_scene_cache, stylize_store
+
+    if semantic not in ("on", "off"):
+        _fail(f"--semantic must be on or off, got {semantic!r}")
+    use_sem = semantic == "on"
+    try:
+        store = GaussianStore.open(scene, "r")
+        nets, weights = load_style_nets()
+        ref_enc, ref_name = reference_encoder(nets, str(cnn_vgg) if cnn_vgg else None)
+        sem = build_encoder(EncoderConfig(name=encoder)) if use_sem else None  # type: ignore[arg-type]
+        dictionary, _, timings = dictionary_from_files(list(style), sem, ref_enc, clusters=clusters)
+        dictionary.meta.update({"style_encoder": ref_name})
+        dictionary.save(out / "dictionary")
+        cache_dir = cache or out / "scene_cache"
+        sc = None
+        if use_sem:
+            if (cache_dir / "zarr.json").is_file():
+                sc = SceneCache.open(cache_dir)
+            else:
+                if autoencoder is None:
+                    _fail("--semantic on needs --autoencoder (the scene's semantic AE) or an existing --cache")
+                if store.latent_dim is None:
+                    _fail(f"{scene}: store has no latents; use --semantic off")
+                from fpgs_flow.semantics.autoencoder import load_autoencoder
+
+                ae = load_autoencoder(autoencoder).eval()
+                with torch.no_grad():
+                    sc = build_scene_cache(store, cache_dir, nets=nets, ae_decode=ae.decode, rank=rank or None)
+        with torch.no_grad():
+            _, report = stylize_store(store, out / "store", dictionary, nets, cache=sc,
+                                      options=StylizeOptions(iterations=iterations, temperature=temperature, semantic=use_sem),
+                                      ply_path=out / "scene.ply")
+    except (FileNotFoundError, ValueError, KeyError) as e:
+        _fail(str(e).strip("'\""))
+        return
+    info = {**report.to_dict(), "style_encoder": ref_name, "cluster_seconds": [t["cluster_s"] for t in timings], **weights}
+    (out / "report.json").write_text(json.dumps(info, indent=1))
+    typer.echo(f"stylised {report.n} Gaussians with {dictionary.size} style codes in {report.seconds:.1f} s -> {out / 'scene.ply'}")
+
+
+def train_decoder_cmd(
+    content: Path = typer.Option(..., "--content", help="folder of content images"),
+    style: Path = typer.Option(..., "--style", help="folder of style images"),
+    out: Path = typer.Option(..., "--out", help="decoder file to write"),
+    iterations: int = typer.Option(1000, "--iterations"),
+    lr: float = typer.Option(1e-4, "--lr"),
+    batch_size: int = typer.Option(8, "--batch-size"),
+    crop: int = typer.Option(128, "--crop"),
+    style_weight: float = typer.Option(10.0, "--style-weight"),
+    encoder: str = typer.Option("auto", "--encoder", help="cnn | mlp | auto (cnn when VGG19 weights are found)"),
+    cnn_vgg: Path | None = typer.Option(None, "--cnn-vgg"),
+    mlp_vgg: Path | None = typer.Option(None, "--mlp-vgg"),
+    seed: int = typer.Option(0, "--seed"),
+) -> None:
+    """Train a colour decoder D_VGG with AdaIN content + style losses."""
+    import torch
+
+    from fpgs_flow.style.decoder import save_decoder, train_decoder
+    from fpgs_flow.style.networks import list_images, read_rgb
+    from fpgs_flow.style.vgg import CNNVGGRelu21, MLPVGG
+    from fpgs_flow.style.weights import WeightsNotFoundError, resolve_weight
+
+    if encoder not in ("cnn", "mlp", "auto"):
+        _fail(f"--encoder must be cnn, mlp or auto, got {encoder!r}")
+    try:
+        to_t = lambda p: torch.from_numpy(read_rgb(p, 512)).permute(2, 0, 1).float() / 255.0  # noqa: E731
+        c_imgs = [to_t(p) for p in list_images(content)]
+        s_imgs = [to_t(p) for p in list_images(style)]
+        enc_name = encoder
+        if encoder in ("cnn", "auto"):
+            try:
+                cnn = CNNVGGRelu21.from_file(resolve_weight("vgg_normalised", cnn_vgg, allow_download=False)).eval()
+                enc, enc_name = cnn.forward_layers, "cnn"
+            except WeightsNotFoundError:
+                if encoder == "cnn":
+                    raise
+                enc_name = "mlp"
+        if enc_name == "mlp":
+            mlp = MLPVGG.from_file(resolve_weight("mlp_vgg", mlp_vgg)).eval()
+            enc = lambda x: [m.permute(0, 3, 1, 2) for m in mlp.forward_layers(x.permute(0, 2, 3, 1))]  # noqa: E731
+        for p_ in (*([cnn] if enc_name == "cnn" else []), *([mlp] if enc_name == "mlp" else [])):
+            p_.requires_grad_(False)
+        dec, hist = train_decoder(enc, c_imgs, s_imgs, iterations=iterations, lr=lr, batch_size=batch_size, crop=crop,
+                                  style_weight=style_weight, seed=seed)
+    except (FileNotFoundError, ValueError) as e:
+        _fail(str(e))
+        return
+    save_decoder(dec, out, encoder=enc_name, iterations=iterations, final_loss=hist[-1])
+    typer.echo(f"trained D_VGG ({enc_name} encoder) for {iterations} iterations: loss {hist[0]:.4f} -> {hist[-1]:.4f}; wrote {out}")

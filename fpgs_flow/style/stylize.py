@@ -1,0 +1,446 @@
+"""Feed-forward stylisation of a Gaussian store, streamed in row chunks.
+
+Equations (paper sec. 5.2-5.3), per Gaussian i and iteration t:
+
+    F_i    = D_AE(latent_i)                              (384-d semantic feature)
+    A_i    = softmax(F_i K^T / temperature)              (T dictionary rows)
+    M_w,i  = A_i mu,  S_w,i = A_i sigma
+    f_i^t  = E_VGG(clamp(C0 * dc_i^t + 0.5, 0, 1))       (MLP VGGNet)
+    mu_c^t, sigma_c^t = mean / unbiased std of f^t over Gaussians with opacity > thr
+    dc_i^{t+1} = (D_VGG(S_w,i (f_i^t - mu_c^t) / (sigma_c^t + eps) + M_w,i) - 0.5) / C0
+
+:func:`stylize_dense` evaluates exactly that on in-memory tensors (the
+reference). :func:`stylize_store` streams it: never more than one chunk of the
+scene in memory, global statistics merged exactly across chunks (Chan), and
+the statistics of iteration t+1 accumulated while iteration t is written, so
+T iterations cost T passes.
+
+Scene-only work is cached once per scene (:func:`build_scene_cache`): the
+384-d decoded semantic features are the expensive part (the AE decoder costs
+~2 MFLOP per Gaussian) and too big to keep (1.5 KB per Gaussian), so the cache
+holds their projection on a PCA basis (rank r, default 32, float16) plus the
+basis and mean: attention logits are then ``coeffs @ (B^T K^T) + mean K^T``,
+exact when ``rank=None`` (full basis, float32) and otherwise an approximation
+whose captured variance is recorded. The cache also holds the iteration-0
+content statistics. Each extra style then costs only the style-dependent work.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict, Field
+from torch import Tensor
+
+from .adain import RunningMoments, local_adain, style_attention
+from .decoder import ColorDecoder
+from .dictionary import StyleDictionary
+from .vgg import MLPVGG
+
+SH_C0 = 0.28209479177387814
+COMPUTE_ROWS = 8192
+
+#: (n, latent_dim) latents -> (n, D) decoded semantic features
+LatentDecoder = Callable[[Tensor], Tensor]
+Progress = Callable[[float, str], None]
+
+
+class StylizeOptions(BaseModel):
+    """Options of the transfer itself (shared by the stage, CLI and library)."""
+
+    model_config = ConfigDict(extra="forbid")
+    iterations: int = Field(2, ge=1, description="iterative transfer passes (paper: 2)")
+    temperature: float = Field(100.0, gt=0, description="softmax temperature of the style attention")
+    attention: Literal["dot", "cosine"] = "dot"
+    eps: float = Field(0.01, ge=0, description="added to sigma_c in AdaIN (official: 0.01)")
+    opacity_threshold: float = Field(0.0, ge=0, lt=1, description="statistics use Gaussians with opacity > this")
+    zero_sh_rest: bool = False
+    semantic: bool = True
+
+
+@dataclass
+class StyleNets:
+    """The two fixed networks: MLP VGGNet (RGB -> relu2_1) and D_VGG."""
+
+    mlp_vgg: MLPVGG
+    decoder: ColorDecoder
+
+    def fingerprint(self) -> str:
+        h = hashlib.sha256()
+        for m in (self.mlp_vgg, self.decoder):
+            for k, v in m.state_dict().items():
+                h.update(k.encode())
+                h.update(v.detach().float().cpu().numpy().tobytes())
+        return h.hexdigest()[:16]
+
+    def mlp_fingerprint(self) -> str:
+        h = hashlib.sha256()
+        for k, v in self.mlp_vgg.state_dict().items():
+            h.update(k.encode())
+            h.update(v.detach().float().cpu().numpy().tobytes())
+        return h.hexdigest()[:16]
+
+
+def dc_to_rgb(dc: Tensor) -> Tensor:
+    return (SH_C0 * dc + 0.5).clamp(0.0, 1.0)
+
+
+def rgb_to_dc(rgb: Tensor) -> Tensor:
+    return (rgb - 0.5) / SH_C0
+
+
+def _opaque(opacity_logits: Tensor, threshold: float) -> Tensor:
+    return torch.sigmoid(opacity_logits.reshape(-1)) > threshold
+
+
+# =========================================================================== dense reference
+@torch.no_grad()
+def stylize_dense(
+    sh_dc: Tensor,
+    opacity_logits: Tensor,
+    latents: Tensor | None,
+    dictionary: StyleDictionary,
+    nets: StyleNets,
+    ae_decode: LatentDecoder | None,
+    options: StyleOptionsLike = None,
+) -> Tensor:
+    """The paper's equations on whole in-memory tensors: returns the new SH DC (N, 3).
+
+    Reference implementation for tests; :func:`stylize_store` must match it."""
+    opt = options or StylizeOptions()
+    mu, sigma = dictionary.mu.float(), dictionary.sigma.float()
+    if opt.semantic and dictionary.size > 1:
+        if latents is None or ae_decode is None:
+            raise ValueError("semantic stylisation needs latents and an AE decoder")
+        attn = style_attention(ae_decode(latents.float()), dictionary.keys.float(), opt.temperature, opt.attention)
+        mean_w, std_w = attn @ mu, attn @ sigma
+    else:
+        mean_w, std_w = _global_code(dictionary, opt)
+    mask = _opaque(opacity_logits, opt.opacity_threshold)
+    dc = sh_dc.float()
+    for _ in range(opt.iterations):
+        f = nets.mlp_vgg(dc_to_rgb(dc))
+        fo = f[mask].double()
+        mu_c, sd_c = fo.mean(0).float(), fo.std(0, unbiased=True).float()
+        dc = rgb_to_dc(nets.decoder(local_adain(f, mu_c, sd_c, mean_w, std_w, opt.eps)))
+    return dc
+
+
+StyleOptionsLike = StylizeOptions | None
+
+
+def _global_code(dictionary: StyleDictionary, opt: StylizeOptions) -> tuple[Tensor, Tensor]:
+    """Style code used without semantics: the dictionary's single row, or the
+    pixel-weighted mean of its rows when a multi-row dictionary is given."""
+    if dictionary.size == 1:
+        return dictionary.mu[0].float(), dictionary.sigma[0].float()
+    w = torch.from_numpy(np.asarray(dictionary.pixel_fraction, dtype=np.float64)).float()
+    w = w / w.sum()
+    return w @ dictionary.mu.float(), w @ dictionary.sigma.float()
+
+
+# =========================================================================== scene cache
+class SceneCache:
+    """Scene-only precomputation (zarr group): projected semantic features
+    ``coeffs`` (N, r), their ``norms`` (N,), the PCA ``basis`` (D, r) and
+    ``mean`` (D,), and content statistics of the unstylised colours."""
+
+    def __init__(self, group: Any, path: Path) -> None:
+        self.group = group
+        self.path = path
+
+    @property
+    def n(self) -> int:
+        return int(self.group.attrs["n"])
+
+    @property
+    def has_semantics(self) -> bool:
+        return bool(self.group.attrs.get("semantic", False))
+
+    @classmethod
+    def open(cls, path: str | Path, mode: str = "r") -> SceneCache:
+        import zarr
+
+        path = Path(path)
+        if not (path / "zarr.json").is_file():
+            raise FileNotFoundError(f"scene style cache not found: {path}")
+        g = zarr.open_group(str(path), mode=mode, zarr_format=3)
+        if g.attrs.get("kind") != "fpgs_flow.style.scene_cache":
+            raise ValueError(f"{path}: not a scene style cache")
+        return cls(g, path)
+
+    def basis(self) -> tuple[Tensor, Tensor]:
+        return torch.from_numpy(np.asarray(self.group["basis"][:])), torch.from_numpy(np.asarray(self.group["mean"][:]))
+
+    def content_moments(self, mlp_fingerprint: str) -> RunningMoments | None:
+        d = self.group.attrs.get("content_moments", {}).get(mlp_fingerprint)
+        return RunningMoments.from_dict(d) if d else None
+
+
+def _chunks(n: int, rows: int) -> list[tuple[int, int]]:
+    return [(s, min(s + rows, n)) for s in range(0, n, rows)]
+
+
+@torch.no_grad()
+def build_scene_cache(
+    store: Any,
+    out: str | Path,
+    *,
+    nets: StyleNets | None,
+    ae_decode: LatentDecoder | None,
+    rank: int | None = 32,
+    dtype: Literal["float16", "float32"] = "float16",
+    sample_rows: int = 262_144,
+    opacity_threshold: float = 0.0,
+    chunk_rows: int | None = None,
+    progress: Progress | None = None,
+    info: dict[str, Any] | None = None,
+) -> SceneCache:
+    """Compute the scene-only work once (see module doc). ``ae_decode=None``
+    (or a store without latents) gives a cache without semantics, usable
+    for ``semantic: off``. ``rank=None`` stores the full basis (exact)."""
+    import zarr
+
+    out = Path(out)
+    n = store.n
+    rows = int(chunk_rows or store.chunk_rows)
+    semantic = ae_decode is not None and "latents" in store.fields
+    g = zarr.open_group(str(out), mode="w", zarr_format=3)
+    attrs: dict[str, Any] = {"kind": "fpgs_flow.style.scene_cache", "version": 1, "n": n, "semantic": semantic,
+                             "chunk_rows": rows, **(info or {})}
+    ranges = _chunks(n, rows)
+    if semantic:
+        # 1) PCA basis from a deterministic sample (every m-th chunk, whole),
+        #    covariance accumulated chunk by chunk around a fixed shift.
+        step = max(1, int(np.ceil(len(ranges) * rows / max(sample_rows, rows))))
+        shift = s1 = s2 = None
+        count = 0
+        for s, e in ranges[::step]:
+            f = ae_decode(torch.from_numpy(store.read(["latents"], s, e)["latents"]).float()).double()
+            if shift is None:
+                shift = f.mean(0)
+                s1 = torch.zeros_like(shift)
+                s2 = torch.zeros(f.shape[1], f.shape[1], dtype=torch.float64)
+            c = f - shift
+            s1 += c.sum(0)
+            s2 += c.T @ c
+            count += f.shape[0]
+        dim = shift.shape[0]
+        mean = shift + s1 / count
+        if rank is None or rank >= dim:
+            basis, explained, dtype = torch.eye(dim, dtype=torch.float64), 1.0, "float32"
+        else:
+            cov = (s2 - torch.outer(s1, s1) / count) / max(1, count - 1)
+            evals, evecs = torch.linalg.eigh(cov)
+            order = torch.argsort(evals, descending=True)
+            evals, evecs = evals[order].clamp_min(0), evecs[:, order]
+            basis = evecs[:, :rank]
+            explained = float(evals[:rank].sum() / evals.sum().clamp_min(1e-30))
+        r = basis.shape[1]
+        basis32, mean32 = basis.float(), mean.float()
+        g.create_array("basis", data=basis32.numpy())
+        g.create_array("mean", data=mean32.numpy())
+        coeffs = g.create_array("coeffs", shape=(n, r), chunks=(rows, r), dtype=dtype, fill_value=0)
+        norms = g.create_array("norms", shape=(n,), chunks=(rows,), dtype="float32", fill_value=0)
+        attrs.update({"rank": int(r), "feature_dim": int(dim), "explained_variance": explained, "dtype": dtype})
+    moments = RunningMoments.empty(128)
+    fields = ["sh_dc", "opacity_logits"] + (["latents"] if semantic else [])
+    t0 = time.perf_counter()
+    for i, (s, e) in enumerate(ranges):
+        chunk = store.read(fields, s, e)
+        if semantic:
+            f = ae_decode(torch.from_numpy(chunk["latents"]).float())
+            coeffs[s:e] = ((f - mean32) @ basis32).numpy().astype(dtype)
+            norms[s:e] = f.norm(dim=1).numpy()
+        if nets is not None:
+            fc = nets.mlp_vgg(dc_to_rgb(torch.from_numpy(chunk["sh_dc"])))
+            moments = moments.add(fc[_opaque(torch.from_numpy(chunk["opacity_logits"]), opacity_threshold)])
+        if progress is not None:
+            progress((i + 1) / len(ranges), f"scene cache {e}/{n} Gaussians")
+    if nets is not None:
+        attrs["content_moments"] = {nets.mlp_fingerprint(): moments.to_dict()}
+        attrs["opacity_threshold"] = opacity_threshold
+    attrs["build_seconds"] = time.perf_counter() - t0
+    g.attrs.update(attrs)
+    return SceneCache(g, out)
+
+
+# =========================================================================== streamed transfer
+@dataclass
+class StylizeReport:
+    n: int
+    iterations: int
+    semantic: bool
+    dictionary_rows: int
+    seconds: float
+    pass_seconds: list[float]
+    gaussians_per_s: float
+    flops: float
+    content_mean_before: list[float]
+    used_cached_stats: bool
+
+    def to_dict(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+
+def _flops_per_gaussian(nets: StyleNets, rank: int, t_rows: int, semantic: bool) -> float:
+    """Matmul FLOPs per Gaussian per pass (2 * MACs), for throughput reports."""
+    mlp = sum(p.numel() for n_, p in nets.mlp_vgg.named_parameters() if n_.endswith("weight"))
+    dec = sum(p.numel() for p in nets.decoder.parameters())
+    c = nets.mlp_vgg.model[5].out_features
+    att = (rank * t_rows + 2 * t_rows * c) if semantic else 0
+    return 2.0 * (2 * mlp + dec + att)  # MLP twice: this pass and next stats
+
+
+class _AttentionFromCache:
+    """Style codes (M_w, S_w) for rows of a cache, one style dictionary."""
+
+    def __init__(self, cache: SceneCache, dictionary: StyleDictionary, opt: StylizeOptions) -> None:
+        basis, mean = cache.basis()
+        keys = dictionary.keys.float()
+        if keys.shape[1] != basis.shape[0]:
+            raise ValueError(f"dictionary keys are {keys.shape[1]}-d but the scene's semantic features are {basis.shape[0]}-d "
+                             "(different semantic encoders for scene and references?)")
+        self.cosine = opt.attention == "cosine"
+        k = torch.nn.functional.normalize(keys, dim=-1) if self.cosine else keys
+        self.proj = (basis.T @ k.T) / opt.temperature  # (r, T)
+        self.offset = (mean @ k.T) / opt.temperature  # (T,)
+        self.mu_sigma = torch.cat([dictionary.mu.float(), dictionary.sigma.float()], dim=1)  # (T, 2C)
+        self.c = dictionary.mu.shape[1]
+        self.cache = cache
+
+    def block(self, bs: int, be: int) -> Callable[[int, int], tuple[Tensor, Tensor]]:
+        """Read rows [bs, be) of the cache once; return codes(s, e) for sub-ranges of that block."""
+        coeffs = np.asarray(self.cache.group["coeffs"][bs:be])
+        norms = np.asarray(self.cache.group["norms"][bs:be]) if self.cosine else None
+
+        def codes(s: int, e: int) -> tuple[Tensor, Tensor]:
+            logits = torch.from_numpy(coeffs[s:e]).float() @ self.proj + self.offset
+            if norms is not None:
+                logits = logits / torch.from_numpy(norms[s:e]).clamp_min(1e-12)[:, None]
+            ms = torch.softmax(logits, dim=-1) @ self.mu_sigma
+            return ms[:, : self.c], ms[:, self.c :]
+
+        return codes
+
+
+def _clone_store(src: Any, dst: Path) -> Any:
+    """Copy the input store to ``dst`` (file copy for local stores: no
+    re-encoding), open it for writing. The input is never opened writable."""
+    from fpgs_flow.gaussians.store import GaussianStore
+
+    if dst.exists():
+        shutil.rmtree(dst)
+    src_path = Path(str(src.path))
+    if "://" not in str(src.path) and src_path.is_dir():
+        shutil.copytree(src_path, dst)
+    else:
+        src.copy_to(dst)
+    return GaussianStore.open(dst, mode="r+")
+
+
+@torch.no_grad()
+def stylize_store(
+    store: Any,
+    out_path: str | Path,
+    dictionary: StyleDictionary,
+    nets: StyleNets,
+    *,
+    cache: SceneCache | None = None,
+    options: StyleOptionsLike = None,
+    chunk_rows: int | None = None,
+    ply_path: str | Path | None = None,
+    progress: Progress | None = None,
+) -> tuple[Any, StylizeReport]:
+    """Stylise ``store`` into a new store at ``out_path`` (and optionally a .ply).
+
+    Semantic mode needs ``cache`` (from :func:`build_scene_cache`) with
+    semantics; without semantics the dictionary's global code is used."""
+    opt = options or StylizeOptions()
+    semantic = opt.semantic and dictionary.size > 1
+    if semantic and (cache is None or not cache.has_semantics):
+        raise ValueError("semantic stylisation needs a scene cache built from the store's latents "
+                         "and the scene's AE decoder (or run with semantic off)")
+    if cache is not None and cache.n != store.n:
+        raise ValueError(f"scene cache {cache.path} has {cache.n} rows, store {store.path} has {store.n}")
+    # compute in small sub-chunks (they stay in CPU caches: elementwise work
+    # on 65,536 x 128 tensors is memory-bound here), read/write whole shards
+    rows = int(chunk_rows or COMPUTE_ROWS)
+    n = store.n
+    t_start = time.perf_counter()
+    out = _clone_store(store, Path(out_path))
+    attention = _AttentionFromCache(cache, dictionary, opt) if semantic else None
+    g_mean, g_std = _global_code(dictionary, opt)
+
+    moments = cache.content_moments(nets.mlp_fingerprint()) if cache is not None else None
+    if moments is not None and cache.group.attrs.get("opacity_threshold", 0.0) != opt.opacity_threshold:
+        moments = None
+    used_cached = moments is not None
+    if moments is None:  # first streaming pass: statistics of the input colours
+        moments = RunningMoments.empty(nets.mlp_vgg.model[5].out_features)
+        for bs, be in _chunks(n, max(rows, int(store.shard_rows))):
+            blk = store.read(["sh_dc", "opacity_logits"], bs, be)
+            for s, e in _chunks(be - bs, rows):
+                f = nets.mlp_vgg(dc_to_rgb(torch.from_numpy(blk["sh_dc"][s:e])))
+                moments = moments.add(f[_opaque(torch.from_numpy(blk["opacity_logits"][s:e]), opt.opacity_threshold)])
+    mean_before = moments.mean.tolist()
+    pass_seconds = []
+    num_rest = out.array("sh_rest").shape[1]
+    io_ranges = _chunks(n, max(rows, int(out.shard_rows)))  # write whole shards: no read-modify-write
+    for it in range(opt.iterations):
+        tp = time.perf_counter()
+        mu_c = torch.from_numpy(moments.mean).float()
+        sd_c = torch.from_numpy(moments.std(unbiased=True)).float()
+        last = it == opt.iterations - 1
+        nxt = RunningMoments.empty(mu_c.shape[0])
+        for i, (bs, be) in enumerate(io_ranges):
+            block = out.read(["sh_dc", "opacity_logits"], bs, be)
+            codes = attention.block(bs, be) if attention is not None else None
+            new_dc = np.empty_like(block["sh_dc"])
+            for s, e in _chunks(be - bs, rows):
+                f = nets.mlp_vgg(dc_to_rgb(torch.from_numpy(block["sh_dc"][s:e])))
+                mean_w, std_w = codes(s, e) if codes is not None else (g_mean, g_std)
+                dc = rgb_to_dc(nets.decoder(local_adain(f, mu_c, sd_c, mean_w, std_w, opt.eps)))
+                new_dc[s:e] = dc.numpy()
+                if not last:
+                    f2 = nets.mlp_vgg(dc_to_rgb(dc))
+                    nxt = nxt.add(f2[_opaque(torch.from_numpy(block["opacity_logits"][s:e]), opt.opacity_threshold)])
+            write = {"sh_dc": new_dc}
+            if last and opt.zero_sh_rest and num_rest:
+                write["sh_rest"] = np.zeros((be - bs, num_rest, 3), np.float32)
+            out.write_rows(bs, write)
+            if progress is not None:
+                progress((it + (i + 1) / len(io_ranges)) / opt.iterations, f"iteration {it + 1}/{opt.iterations}: {be}/{n}")
+        moments = nxt
+        pass_seconds.append(time.perf_counter() - tp)
+    out.update_attrs(stylized=json.dumps({"semantic": semantic, "iterations": opt.iterations,
+                                          "temperature": opt.temperature, "sources": dictionary.sources}))
+    if ply_path is not None:
+        write_store_ply(out, ply_path, rows)
+    seconds = time.perf_counter() - t_start
+    r = cache.group.attrs.get("rank", 0) if (cache is not None and semantic) else 0
+    flops = _flops_per_gaussian(nets, int(r), dictionary.size, semantic) * n * opt.iterations
+    report = StylizeReport(
+        n=n, iterations=opt.iterations, semantic=semantic, dictionary_rows=dictionary.size, seconds=seconds,
+        pass_seconds=pass_seconds, gaussians_per_s=n * opt.iterations / max(sum(pass_seconds), 1e-9), flops=flops,
+        content_mean_before=[float(np.mean(mean_before))], used_cached_stats=used_cached,
+    )
+    return out, report
+
+
+def write_store_ply(store: Any, path: str | Path, rows: int | None = None) -> None:
+    """Stream a store to a standard 3DGS .ply."""
+    from .plyio import write_ply_stream
+
+    fields = ["means", "sh_dc", "sh_rest", "opacity_logits", "log_scales", "quats"]
+    chunks = (c for _, _, c in store.iter_chunks(fields, rows))
+    write_ply_stream(path, store.n, store.array("sh_rest").shape[1], chunks)

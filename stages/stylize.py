@@ -1,0 +1,142 @@
+"""Stages ``style_scene_cache`` (scene-only work, once per scene) and
+``stylize`` (one style over the scene, partitioned per style)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field
+
+from fpgs_flow.engine import StageContext, StageError, StageParams, stage
+
+
+class StyleSceneCacheParams(StageParams):
+    #: PCA rank of the cached semantic features; null = exact (full 384-d).
+    rank: int | None = Field(32, ge=1)
+    dtype: Literal["float16", "float32"] = "float16"
+    sample_rows: int = Field(262_144, ge=1)
+    opacity_threshold: float = 0.0
+    mlp_vgg: str | None = None
+    decoder: str | None = None
+
+
+class StylizeParams(StageParams):
+    iterations: int = Field(2, ge=1)
+    temperature: float = Field(100.0, gt=0)
+    attention: Literal["dot", "cosine"] = "dot"
+    eps: float = 0.01
+    opacity_threshold: float = 0.0
+    zero_sh_rest: bool = False
+    semantic: bool = True
+    write_ply: bool = True
+    chunk_rows: int | None = None
+    mlp_vgg: str | None = None
+    decoder: str | None = None
+
+
+def _single(ctx: StageContext, name: str) -> Path | None:
+    v = ctx.inputs.get(name)
+    if v is None:
+        return None
+    if isinstance(v, dict):
+        if len(v) != 1:
+            raise StageError(f"input {name!r}: expected one artifact, got partitions {sorted(v)}")
+        v = next(iter(v.values()))
+    return Path(v)
+
+
+def _store_path(p: Path) -> Path:
+    """The store folder inside an upstream artifact (the artifact itself or its ``store`` output)."""
+    return p / "store" if (p / "store" / "zarr.json").is_file() else p
+
+
+def _autoencoder_file(p: Path) -> Path:
+    if p.is_file():
+        return p
+    cands = sorted(p.glob("*.pt")) + sorted(p.glob("*.pth"))
+    if not cands:
+        raise StageError(f"input 'autoencoder': no .pt/.pth file in {p}")
+    return cands[0]
+
+
+@stage(
+    "style_scene_cache",
+    version="1",
+    params=StyleSceneCacheParams,
+    inputs={"store": True, "autoencoder": False},
+    outputs=["cache"],
+    partitioning=("none", "sequence"),
+)
+def style_scene_cache(ctx: StageContext) -> None:
+    """Decode and project the scene's semantic features once, for all styles."""
+    import torch
+
+    from fpgs_flow.gaussians.store import GaussianStore
+    from fpgs_flow.style.networks import load_style_nets
+    from fpgs_flow.style.stylize import build_scene_cache
+
+    p: StyleSceneCacheParams = ctx.params  # type: ignore[assignment]
+    try:
+        store = GaussianStore.open(_store_path(_single(ctx, "store")), "r")
+        nets, weights = load_style_nets(p.mlp_vgg, p.decoder)
+    except (FileNotFoundError, ValueError) as e:
+        raise StageError(str(e)) from None
+    ae_decode, ae_info = None, None
+    ae_in = _single(ctx, "autoencoder")
+    if ae_in is not None:
+        from fpgs_flow.semantics.autoencoder import load_autoencoder
+
+        ae_file = _autoencoder_file(ae_in)
+        ae = load_autoencoder(ae_file).eval()
+        ae_decode, ae_info = ae.decode, str(ae_file)
+        if store.latent_dim is None:
+            raise StageError(f"{store.path}: store has no 'latents' field; lift semantics first or stylise with semantic off")
+    with torch.no_grad():
+        cache = build_scene_cache(store, ctx.output("cache"), nets=nets, ae_decode=ae_decode, rank=p.rank, dtype=p.dtype,
+                                  sample_rows=p.sample_rows, opacity_threshold=p.opacity_threshold, progress=ctx.progress,
+                                  info={"store": str(store.path), "autoencoder": ae_info})
+    ctx.record(semantic=cache.has_semantics, rank=cache.group.attrs.get("rank"),
+               explained_variance=cache.group.attrs.get("explained_variance"), **weights)
+
+
+@stage(
+    "stylize",
+    version="1",
+    params=StylizeParams,
+    inputs={"store": True, "dictionary": True, "scene_cache": False},
+    outputs=["store", "scene.ply", "report.json"],
+    partitioning=("style", "sequence_style"),
+)
+def stylize(ctx: StageContext) -> None:
+    """Restyle every Gaussian of the scene with one style dictionary."""
+    import json
+
+    from fpgs_flow.gaussians.store import GaussianStore
+    from fpgs_flow.style.dictionary import StyleDictionary
+    from fpgs_flow.style.networks import load_style_nets
+    from fpgs_flow.style.stylize import SceneCache, StylizeOptions, stylize_store
+
+    p: StylizeParams = ctx.params  # type: ignore[assignment]
+    try:
+        store = GaussianStore.open(_store_path(_single(ctx, "store")), "r")
+        d_in = _single(ctx, "dictionary")
+        dictionary = StyleDictionary.load(d_in / "dictionary" if (d_in / "dictionary").is_dir() else d_in)
+        cache_in = _single(ctx, "scene_cache")
+        cache = None
+        if cache_in is not None:
+            cache = SceneCache.open(cache_in / "cache" if (cache_in / "cache").is_dir() else cache_in)
+        nets, weights = load_style_nets(p.mlp_vgg, p.decoder)
+        opts = StylizeOptions(iterations=p.iterations, temperature=p.temperature, attention=p.attention, eps=p.eps,
+                              opacity_threshold=p.opacity_threshold, zero_sh_rest=p.zero_sh_rest, semantic=p.semantic)
+        _, report = stylize_store(store, ctx.output("store"), dictionary, nets, cache=cache, options=opts,
+                                  chunk_rows=p.chunk_rows, ply_path=ctx.output("scene.ply") if p.write_ply else None,
+                                  progress=ctx.progress)
+    except (FileNotFoundError, ValueError) as e:
+        raise StageError(str(e)) from None
+    if not p.write_ply:
+        ctx.output("scene.ply").write_bytes(b"")  # declared output; empty when disabled
+    info = {**report.to_dict(), "style_encoder": dictionary.meta.get("style_encoder"), **weights}
+    ctx.output("report.json").write_text(json.dumps(info, indent=1))
+    ctx.record(**{k: info[k] for k in ("n", "semantic", "dictionary_rows", "seconds", "gaussians_per_s", "used_cached_stats")},
+               style_encoder=info["style_encoder"])

@@ -1,0 +1,163 @@
+"""Streamed stylisation over real Gaussian stores against the dense equations."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from fpgs_flow.gaussians.store import GaussianStore
+from fpgs_flow.style.decoder import ColorDecoder, load_decoder
+from fpgs_flow.style.dictionary import StyleDictionary, global_dictionary
+from fpgs_flow.style.stylize import (SH_C0, StyleNets, StylizeOptions, build_scene_cache, stylize_dense,
+                                     stylize_store)
+from fpgs_flow.style.vgg import MLPVGG, VGGRelu21Weights, mlp_vgg_pixels
+from fpgs_flow.style.weights import find_weights_folder
+
+from test_style_nets import random_vgg_state_dict
+
+WEIGHTS = find_weights_folder()
+needs_weights = pytest.mark.skipif(
+    WEIGHTS is None or not (WEIGHTS / "decoder_relu2_1_tcnn.pth").is_file(), reason="published weights folder absent"
+)
+
+
+def make_store(path: Path, n: int, chunk_rows: int, seed: int = 0, colours: np.ndarray | None = None) -> GaussianStore:
+    rng = np.random.default_rng(seed)
+    st = GaussianStore.create(path, n, sh_degree=1, latent_dim=16, chunk_rows=chunk_rows, shard_rows=chunk_rows * 2)
+    rgb = colours if colours is not None else rng.uniform(0.05, 0.95, (n, 3))
+    st.write_rows(0, {
+        "means": rng.normal(size=(n, 3)).astype(np.float32),
+        "log_scales": np.full((n, 3), -3, np.float32),
+        "quats": np.tile(np.array([1, 0, 0, 0], np.float32), (n, 1)),
+        "opacity_logits": rng.normal(0, 3, n).astype(np.float32),
+        "sh_dc": ((rgb - 0.5) / SH_C0).astype(np.float32),
+        "sh_rest": rng.normal(0, 0.05, (n, 3, 3)).astype(np.float32),
+        "latents": rng.normal(size=(n, 16)).astype(np.float32),
+    })
+    return st
+
+
+def random_nets(seed: int = 0) -> StyleNets:
+    torch.manual_seed(seed)
+    mlp = MLPVGG.from_vgg(VGGRelu21Weights.from_state_dict(random_vgg_state_dict("adain", seed)))
+    return StyleNets(mlp, ColorDecoder())
+
+
+def random_ae_decoder(seed: int = 0) -> torch.nn.Module:
+    torch.manual_seed(seed)
+    dims = [16, 512, 512, 384]
+    layers: list[torch.nn.Module] = []
+    for a, b in zip(dims[:-1], dims[1:]):
+        layers += [torch.nn.Linear(a, b), torch.nn.ReLU()]
+    return torch.nn.Sequential(*layers[:-1]).eval()
+
+
+def random_dictionary(t: int, seed: int = 0) -> StyleDictionary:
+    g = torch.Generator().manual_seed(seed)
+    return StyleDictionary(
+        keys=torch.randn(t, 384, generator=g), mu=torch.rand(t, 128, generator=g) * 2,
+        sigma=torch.rand(t, 128, generator=g) + 0.1, source_index=np.zeros(t, np.int64),
+        cluster_id=np.arange(t), pixel_fraction=np.full(t, 1.0 / t), sources=["ref.png"],
+    )
+
+
+def test_streamed_equals_dense(tmp_path: Path) -> None:
+    n = 3000
+    store = make_store(tmp_path / "in", n, chunk_rows=256)
+    nets, ae, d = random_nets(), random_ae_decoder(), random_dictionary(12)
+    opts = StylizeOptions(iterations=2, temperature=5.0)
+    with torch.no_grad():
+        cache = build_scene_cache(store, tmp_path / "cache", nets=nets, ae_decode=ae, rank=None, chunk_rows=256)
+        out, report = stylize_store(store, tmp_path / "out", d, nets, cache=cache, options=opts, chunk_rows=256,
+                                    ply_path=tmp_path / "s.ply")
+        arr = store.read(["sh_dc", "opacity_logits", "latents"])
+        dense = stylize_dense(torch.from_numpy(arr["sh_dc"]), torch.from_numpy(arr["opacity_logits"]),
+                              torch.from_numpy(arr["latents"]), d, nets, ae, opts)
+    got = out.read(["sh_dc"])["sh_dc"]
+    diff = np.abs(got - dense.numpy()).max()
+    assert diff <= 1e-4, diff
+    assert np.abs(got - arr["sh_dc"]).max() > 0.1  # something actually changed
+    assert report.used_cached_stats and report.n == n and len(report.pass_seconds) == 2
+    # the input store is untouched; other fields are copied verbatim
+    np.testing.assert_array_equal(GaussianStore.open(tmp_path / "in").read(["sh_dc"])["sh_dc"], arr["sh_dc"])
+    np.testing.assert_array_equal(out.read(["sh_rest"])["sh_rest"], store.read(["sh_rest"])["sh_rest"])
+    from plyfile import PlyData
+
+    ply = PlyData.read(str(tmp_path / "s.ply"))["vertex"]
+    assert ply.count == n and "f_rest_8" in ply.data.dtype.names
+    np.testing.assert_allclose(ply["f_dc_1"], got[:, 1])
+    np.testing.assert_allclose(ply["f_rest_3"], store.read(["sh_rest"])["sh_rest"][:, 0, 1])  # channel-major
+
+
+def test_without_cached_stats_and_global_mode_match_dense(tmp_path: Path) -> None:
+    store = make_store(tmp_path / "in", 1000, chunk_rows=128, seed=3)
+    nets = random_nets(1)
+    d1 = random_dictionary(1, seed=2)
+    opts = StylizeOptions(iterations=3, semantic=False, zero_sh_rest=True, opacity_threshold=0.3)
+    with torch.no_grad():
+        out, report = stylize_store(store, tmp_path / "out", d1, nets, options=opts)
+        arr = store.read(["sh_dc", "opacity_logits"])
+        dense = stylize_dense(torch.from_numpy(arr["sh_dc"]), torch.from_numpy(arr["opacity_logits"]), None, d1, nets, None, opts)
+    assert not report.used_cached_stats and not report.semantic
+    assert np.abs(out.read(["sh_dc"])["sh_dc"] - dense.numpy()).max() <= 1e-4
+    assert not out.read(["sh_rest"])["sh_rest"].any()
+
+
+def test_low_rank_cache_is_close_and_records_variance(tmp_path: Path) -> None:
+    store = make_store(tmp_path / "in", 2000, chunk_rows=512, seed=5)
+    nets, ae, d = random_nets(), random_ae_decoder(), random_dictionary(10, seed=4)
+    opts = StylizeOptions(temperature=20.0)
+    with torch.no_grad():
+        cache = build_scene_cache(store, tmp_path / "c", nets=nets, ae_decode=ae, rank=32, dtype="float16")
+        out, _ = stylize_store(store, tmp_path / "o", d, nets, cache=cache, options=opts)
+        arr = store.read(["sh_dc", "opacity_logits", "latents"])
+        dense = stylize_dense(*(torch.from_numpy(arr[k]) for k in ("sh_dc", "opacity_logits", "latents")), d, nets, ae, opts)
+    ev = cache.group.attrs["explained_variance"]
+    assert 0.5 < ev < 1.0  # random AE + random latents: far from low-rank, a hard case
+    err = np.abs(SH_C0 * (out.read(["sh_dc"])["sh_dc"] - dense.numpy())).mean()
+    change = np.abs(SH_C0 * (dense.numpy() - arr["sh_dc"])).mean()
+    print(f"rank-32 colour error {err:.4f}, stylisation change {change:.4f}, explained {ev:.3f}")
+    assert err < 0.1 * change
+
+
+def test_semantic_needs_cache(tmp_path: Path) -> None:
+    store = make_store(tmp_path / "in", 100, chunk_rows=64)
+    with pytest.raises(ValueError, match="scene cache"):
+        stylize_store(store, tmp_path / "o", random_dictionary(3), random_nets())
+
+
+def _published_nets() -> StyleNets:
+    return StyleNets(MLPVGG.from_file(WEIGHTS / "mlp_vgg_relu2_1.pth"), load_decoder(WEIGHTS / "decoder_relu2_1_tcnn.pth"))
+
+
+def _scene_colours(n: int) -> np.ndarray:
+    rng = np.random.default_rng(0)
+    base = np.array([[0.55, 0.55, 0.6], [0.3, 0.5, 0.25], [0.6, 0.45, 0.35]])
+    return np.clip(base[rng.integers(0, 3, n)] + rng.normal(0, 0.08, (n, 3)), 0.02, 0.98)
+
+
+@needs_weights
+def test_own_render_as_reference_keeps_colours(tmp_path: Path) -> None:
+    n = 4096
+    colours = _scene_colours(n)
+    store = make_store(tmp_path / "in", n, chunk_rows=1024, colours=colours)
+    store.write_rows(0, {"opacity_logits": np.full(n, 5, np.float32)})
+    nets = _published_nets()
+    enc = lambda x: mlp_vgg_pixels(nets.mlp_vgg, x)  # noqa: E731
+    render = (colours.reshape(64, 64, 3) * 255).round().astype(np.uint8)  # the scene seen as an image
+    warm = np.clip(render.astype(np.float32) * np.array([1.25, 1.0, 0.7]) + np.array([25, 5, 0]), 0, 255).astype(np.uint8)
+    with torch.no_grad():
+        out_self, _ = stylize_store(store, tmp_path / "self", global_dictionary([render], enc), nets,
+                                    options=StylizeOptions(semantic=False))
+        out_warm, _ = stylize_store(store, tmp_path / "warm", global_dictionary([warm], enc), nets,
+                                    options=StylizeOptions(semantic=False))
+    rgb0 = colours
+    rgb_self = np.clip(SH_C0 * out_self.read(["sh_dc"])["sh_dc"] + 0.5, 0, 1)
+    rgb_warm = np.clip(SH_C0 * out_warm.read(["sh_dc"])["sh_dc"] + 0.5, 0, 1)
+    assert np.abs(rgb_self - rgb0).mean() < 0.08
+    ratio = lambda c: float(np.mean(c[:, 0] / np.maximum(c[:, 2], 1e-3)))  # noqa: E731
+    assert ratio(rgb_warm) > ratio(rgb0) * 1.15
+    assert np.abs(rgb_warm - rgb0).mean() > np.abs(rgb_self - rgb0).mean()
