@@ -479,3 +479,28 @@ def test_progress_events_reach_the_client(tmp_path):
     assert fractions == sorted(fractions) and set(fractions) <= {0.33, 0.67, 1.0}
     assert all(m.startswith("step ") for _, _, m in block_events)
     assert ("merge[_]", "executed") in rec.finished
+
+
+def test_batch_stylize_runs_only_new_styles(tmp_path):
+    path = make_pipeline(tmp_path)
+    extra = tmp_path / "more_styles"
+    for name in ("dusk", "fog"):
+        (extra / name / "images").mkdir(parents=True)
+        (extra / name / "images" / "ref.png").write_bytes(name.encode() * 3)
+    env = dict(os.environ, PYTHONPATH=str(HERE.parent))
+    first = subprocess.run(FPGS + ["batch-stylize", str(path), "--styles", str(extra), "--no-progress"],
+                           env=env, capture_output=True, text=True)
+    assert first.returncode == 0, first.stderr
+    assert "styled[style=dusk]" in first.stdout and "styled[style=fog]" in first.stdout
+    (extra / "rain" / "images").mkdir(parents=True)
+    (extra / "rain" / "images" / "ref.png").write_bytes(b"rain")
+    second = subprocess.run(FPGS + ["batch-stylize", str(path), "--styles", str(extra), "--no-progress"],
+                            env=env, capture_output=True, text=True)
+    assert second.returncode == 0, second.stderr
+    record = latest_record(tmp_path / "ws")
+    assert record["mode"] == "batch-stylize"
+    assert [k for k, v in record["tasks"].items() if v["status"] == "executed"] == ["styled[style=rain]"]
+    dup = subprocess.run(FPGS + ["batch-stylize", str(path), "--styles", str(extra / "dusk" / "images" / "ref.png"),
+                                 "--styles", str(extra / "fog" / "images" / "ref.png"), "--no-progress"],
+                         env=env, capture_output=True, text=True)
+    assert dup.returncode == 2 and "both named 'ref'" in dup.stderr

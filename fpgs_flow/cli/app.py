@@ -51,13 +51,13 @@ def guarded(verbose: bool, fn: Callable[[], Any]) -> Any:
         fail(msg)
 
 
-def _load(pipeline: Path):
+def _load(pipeline: Path, styles: str | list[str] | None = None):
     from fpgs_flow.engine.config import load_pipeline
 
-    return load_pipeline(pipeline)
+    return load_pipeline(pipeline, styles=styles)
 
 
-def _run(pipeline: Path, *, workers, scheduler, force, retries, dry_run, progress, verbose, mode) -> None:
+def _run(pipeline: Path, *, workers, scheduler, force, retries, dry_run, progress, verbose, mode, styles=None):
     from fpgs_flow.engine.execute import run_pipeline
 
     from .progress import RichReporter
@@ -65,7 +65,7 @@ def _run(pipeline: Path, *, workers, scheduler, force, retries, dry_run, progres
     t0 = time.time()
 
     def go():
-        p = _load(pipeline)
+        p = _load(pipeline, styles)
         with RichReporter(enabled=progress, dry_run=dry_run) as rep:
             res = run_pipeline(
                 p, workers=workers, address=scheduler, retries=retries, force=force,
@@ -92,6 +92,7 @@ def _run(pipeline: Path, *, workers, scheduler, force, retries, dry_run, progres
     if not res.ok:
         typer.echo("  fix the cause, then `fpgs-flow resume` re-runs only what failed or is missing", err=True)
         raise typer.Exit(1)
+    return p, res
 
 
 @app.command()
@@ -130,6 +131,31 @@ def plan(pipeline: Path = PIPELINE_ARG, verbose: bool = VERBOSE) -> None:
     code version changed, upstream changed)."""
     _run(pipeline, workers=None, scheduler=None, force=[], retries=None, dry_run=True,
          progress=True, verbose=verbose, mode="plan")
+
+
+@app.command("batch-stylize")
+def batch_stylize(
+    pipeline: Path = PIPELINE_ARG,
+    styles: list[str] = typer.Option([], "--styles", help="a styles folder, or reference images/globs (one style each); default: the pipeline's styles"),
+    workers: int = typer.Option(None, "--workers", "-w"),
+    scheduler: str = typer.Option(None, "--scheduler"),
+    retries: int = typer.Option(None, "--retries"),
+    progress: bool = typer.Option(True, "--progress/--no-progress"),
+    verbose: bool = VERBOSE,
+) -> None:
+    """Every sequence x every style: stylised stores, .ply files and renders,
+    each cached per (sequence, style); a new style runs only its own tasks."""
+    override: str | list[str] | None = None
+    if len(styles) == 1 and Path(styles[0]).is_dir():
+        override = str(Path(styles[0]).resolve())
+    elif styles:
+        override = list(styles)
+    p, res = _run(pipeline, workers=workers, scheduler=scheduler, force=[], retries=retries, dry_run=False,
+                  progress=progress, verbose=verbose, mode="batch-stylize", styles=override)
+    style_stages = {s.name for s in p.stages if "style" in s.dims}
+    for task_id, state in sorted(res.statuses.items()):
+        if task_id.split("[", 1)[0] in style_stages and state in ("executed", "cached"):
+            typer.echo(f"{task_id:56s} {state:8s} {res.artifacts[task_id]}")
 
 
 @app.command()

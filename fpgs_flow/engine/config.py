@@ -232,7 +232,9 @@ def _expand_styles(styles: Any, base: Path, cfg_path: Path, lines: Mapping[tuple
             raise located_error(cfg_path, lines, ("styles",), f"styles folder {folder} does not exist")
         for entry in sorted(folder.iterdir()):
             if entry.is_dir():
-                imgs = sorted(p for p in entry.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+                # a style folder holds its images, or an images/ folder (beside semantics/)
+                holder = entry / "images" if (entry / "images").is_dir() else entry
+                imgs = sorted(p for p in holder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
                 if imgs:
                     out[entry.name] = imgs
             elif entry.suffix.lower() in IMAGE_SUFFIXES:
@@ -252,8 +254,11 @@ def _expand_styles(styles: Any, base: Path, cfg_path: Path, lines: Mapping[tuple
     return out
 
 
-def load_pipeline(path: str | Path) -> Pipeline:
-    """Read, validate and resolve a pipeline file. Raises PipelineError."""
+def load_pipeline(path: str | Path, styles: str | list[str] | None = None) -> Pipeline:
+    """Read, validate and resolve a pipeline file. Raises PipelineError.
+
+    ``styles`` replaces the file's ``styles:`` (a folder, or a list of image
+    paths/globs, each one style named by its file stem)."""
     from .discovery import load_stage_types  # late: imports the stages package
 
     cfg_path = Path(path)
@@ -280,8 +285,25 @@ def load_pipeline(path: str | Path) -> Pipeline:
         except (FileNotFoundError, ValueError) as exc:
             raise located_error(cfg_path, lines, ("dataset",), str(exc).splitlines()[0]) from None
 
-    styles_cfg = cfg.styles
-    styles = _expand_styles(styles_cfg, base, cfg_path, lines)
+    styles_cfg: Any = cfg.styles
+    if styles is not None:
+        if isinstance(styles, str):
+            styles_cfg = styles
+        else:
+            styles_cfg = {}
+            for pattern in styles:
+                for match in sorted(glob.glob(str(Path(pattern).expanduser()))) or [pattern]:
+                    name = Path(match).stem
+                    if name in styles_cfg:
+                        raise PipelineError(
+                            f"--styles: two reference images are both named {name!r} ({styles_cfg[name][0]}, {match});"
+                            " rename one or pass a folder of style folders"
+                        )
+                    styles_cfg[name] = [str(Path(match).resolve())]
+        base_for_styles = Path.cwd()
+    else:
+        base_for_styles = base
+    styles = _expand_styles(styles_cfg, base_for_styles, cfg_path, lines)
     if not styles and dataset and dataset.get("references"):
         refs = dataset["references"]
         ref_base = dataset_path.parent if dataset_path else base

@@ -14,6 +14,7 @@ import logging
 import os
 from collections.abc import Iterable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Protocol
 
 from .config import Pipeline, ResolvedStage, publisher_of
@@ -55,6 +56,7 @@ class RunResult:
     errors: dict[str, str] = field(default_factory=dict)
     reasons: dict[str, str] = field(default_factory=dict)
     waiting: dict[str, str] = field(default_factory=dict)  # stage -> why not expanded
+    artifacts: dict[str, Path] = field(default_factory=dict)  # task id -> artifact folder
 
     def ids(self, status: str) -> list[str]:
         return [k for k, v in self.statuses.items() if v == status]
@@ -230,6 +232,7 @@ class _Runner:
     def _set(self, task: Task, status: str, **info: Any) -> None:
         self.result.statuses[task.id] = status
         self.result.reasons[task.id] = task.reason
+        self.result.artifacts[task.id] = task.artifact_dir
         if "error" in info:
             self.result.errors[task.id] = info["error"]
         self.record.set(task.id, status, stage=task.stage, partition=task.partition, key=task.key, reason=task.reason, **info)
