@@ -1,0 +1,148 @@
+"""Command-line commands of the data area (registered on the main app):
+``fpgs-flow ingest colmap|kitti360|nerfstudio`` and ``fpgs-flow synth city|drive``."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Callable, Optional
+
+import typer
+
+ingest_app = typer.Typer(no_args_is_help=True, help="Read a dataset into a parquet manifest folder.")
+synth_app = typer.Typer(no_args_is_help=True, help="Generate a synthetic dataset in a real on-disk format.")
+
+SIZE_HELP = "tiny (tests), small (demo / reconstruction), medium (benchmarks)"
+
+
+def _fail(e: Exception) -> None:
+    typer.echo(f"error: {str(e).splitlines()[0] if str(e) else type(e).__name__}", err=True)
+    raise typer.Exit(1)
+
+
+def _progress() -> tuple[Callable[[float, str], None], Callable[[], None]]:
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    prog = Progress(BarColumn(), TextColumn("{task.percentage:>3.0f}%"), TimeElapsedColumn(), TextColumn("{task.description}"), transient=True)
+    task = prog.add_task("", total=1.0)
+    prog.start()
+
+    def update(f: float, msg: str) -> None:
+        prog.update(task, completed=f, description=msg)
+
+    return update, prog.stop
+
+
+def _summary(m, seconds: float) -> None:
+    info = m.info
+    skipped = ", ".join(f"{k}: {v}" for k, v in info.get("skipped", {}).items() if v) or "none"
+    splits = m.frames.column("split").to_pylist()
+    typer.echo(
+        f"{m.path}: {m.n_frames} frames ({splits.count('train')} train, {splits.count('test')} test), "
+        f"{m.objects.num_rows if m.objects is not None else 0} object rows, {m.points.num_rows if m.points is not None else 0} points; "
+        f"skipped {skipped}; images decoded {info.get('images_decoded', 0)}, reused {info.get('images_reused', 0)}; {seconds:.1f} s"
+    )
+
+
+def _run_ingest(reader: str, root: Path, out: Path, **opts) -> None:
+    from fpgs_flow.data.ingest import ingest, ingest_sequences
+
+    update, stop = _progress()
+    t0 = time.perf_counter()
+    try:
+        if reader == "kitti360":
+            m = ingest_sequences(root, opts.pop("sequences"), out, progress=update, **opts)
+        else:
+            m = ingest(reader, root, out, progress=update, **opts)
+    except (ValueError, FileNotFoundError, OSError) as e:
+        stop()
+        _fail(e)
+        return
+    stop()
+    _summary(m, time.perf_counter() - t0)
+
+
+@ingest_app.command("colmap")
+def ingest_colmap(
+    root: Path = typer.Argument(..., help="Dataset root holding images/ and sparse/0/ (or sparse/)."),
+    out: Path = typer.Option(..., "--out", help="Manifest folder to write."),
+    test_every: int = typer.Option(8, help="Every N-th image (sorted by name) is a test image; 0 = none."),
+    images: str = typer.Option("images", help="Image folder under ROOT."),
+    undistort: str = typer.Option("carry", help="carry: keep distortion coefficients; opencv: undistort into --cache."),
+    cache: Optional[Path] = typer.Option(None, help="Undistortion cache folder (default OUT/undistorted)."),
+) -> None:
+    """COLMAP model (text or binary) + images."""
+    _run_ingest("colmap", root, out, test_every=test_every, images_dir=images, undistort=undistort, cache_dir=cache or out / "undistorted")
+
+
+@ingest_app.command("kitti360")
+def ingest_kitti360(
+    root: Path = typer.Argument(..., help="KITTI-360 root (calibration/, data_poses/, data_2d_raw/ ...)."),
+    sequence: list[str] = typer.Option(..., "--sequence", help="Sequence name, e.g. 2013_05_28_drive_0000_sync (repeatable)."),
+    out: Path = typer.Option(..., "--out", help="Manifest folder to write."),
+    frames: Optional[str] = typer.Option(None, help="Frame range START:END (inclusive)."),
+    cameras: str = typer.Option("00,01", help="Comma-separated perspective cameras."),
+    test_every: int = typer.Option(8, help="Every N-th posed frame is a test frame; 0 = none."),
+) -> None:
+    """KITTI-360 sequence(s), rectified perspective cameras."""
+    cams = tuple(c.strip().zfill(2) for c in cameras.split(",") if c.strip())
+    _run_ingest("kitti360", root, out, sequences=list(sequence), frames=frames, cameras=cams, test_every=test_every)
+
+
+@ingest_app.command("nerfstudio")
+def ingest_nerfstudio(
+    root: Path = typer.Argument(..., help="Folder holding transforms.json."),
+    out: Path = typer.Option(..., "--out", help="Manifest folder to write."),
+    test_every: int = typer.Option(8, help="Every N-th frame (sorted by file path) is a test frame; 0 = none."),
+    transforms: str = typer.Option("transforms.json", help="Name of the transforms file."),
+) -> None:
+    """nerfstudio transforms.json capture."""
+    _run_ingest("nerfstudio", root, out, test_every=test_every, transforms=transforms)
+
+
+def _run_synth(kind: str, out: Path, size: str, seed: int) -> None:
+    update, stop = _progress()
+    t0 = time.perf_counter()
+    try:
+        if kind == "city":
+            from fpgs_flow.data.synth.city import generate_city
+
+            r = generate_city(out, size, seed, progress=update)
+            what = f"{len(r.cameras)} views ({len(r.test_names)} test), {len(r.points_xyz)} points3D, styles {', '.join(r.styles)}"
+        else:
+            from fpgs_flow.data.synth.drive import generate_drive
+
+            r = generate_drive(out, size, seed, progress=update)
+            what = f"sequence {r.sequence}, {len(r.frames)} posed frames x {len(r.cameras)} cameras, {len(r.boxes)} box elements"
+    except (ValueError, OSError) as e:
+        stop()
+        _fail(e)
+        return
+    stop()
+    typer.echo(f"{out}: synthetic {kind} ({size}, seed {seed}): {what}; {time.perf_counter() - t0:.1f} s")
+
+
+@synth_app.command("city")
+def synth_city(
+    out: Path = typer.Option(..., "--out", help="Dataset folder to write (COLMAP layout)."),
+    size: str = typer.Option("small", help=SIZE_HELP),
+    seed: int = typer.Option(0, help="Random seed; same seed, same dataset."),
+) -> None:
+    """Procedural town as a COLMAP dataset with labels, depth and style references."""
+    _run_synth("city", out, size, seed)
+
+
+@synth_app.command("drive")
+def synth_drive(
+    out: Path = typer.Option(..., "--out", help="Dataset folder to write (KITTI-360 layout)."),
+    size: str = typer.Option("small", help=SIZE_HELP),
+    seed: int = typer.Option(0, help="Random seed; same seed, same dataset."),
+) -> None:
+    """Stereo drive with moving cars in the KITTI-360 layout."""
+    _run_synth("drive", out, size, seed)
+
+
+def register(app: typer.Typer) -> None:
+    """Add this area's commands to the main `fpgs-flow` app."""
+    app.add_typer(ingest_app, name="ingest")
+    app.add_typer(synth_app, name="synth")

@@ -1,0 +1,253 @@
+"""COLMAP reader (text or binary models through pycolmap) into a manifest.
+
+ROOT holds ``images/`` and a model in ``sparse/0/`` (or directly ``sparse/``).
+Camera models PINHOLE, SIMPLE_PINHOLE, SIMPLE_RADIAL, RADIAL and OPENCV are
+supported. Distortion is either carried (``camera_model = "OPENCV"`` with
+``distortion = [k1, k2, p1, p2]``) or, with ``undistort="opencv"``, removed
+with OpenCV into a cache folder that mirrors the dataset layout and becomes
+the manifest root (``dataset.json`` then says ``undistorted: true`` and keeps
+``source_root``).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from .common import DEPTH_DIRS, IMAGE_EXTS, SEMANTIC_DIRS, ImageChecker, check_rigid, check_size, find_sidecar, split_for
+from .manifest import IngestResult
+
+SUPPORTED_MODELS = ("PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
+
+
+def find_model_dir(root: Path) -> Path:
+    for cand in (root / "sparse" / "0", root / "sparse"):
+        if any((cand / f"cameras{ext}").is_file() for ext in (".bin", ".txt")):
+            return cand
+    raise FileNotFoundError(f"{root}: no COLMAP model found (looked for sparse/0/cameras.bin|txt and sparse/cameras.bin|txt)")
+
+
+def camera_params(model: str, params: np.ndarray, where: str) -> tuple[float, float, float, float, list[float]]:
+    """(fx, fy, cx, cy, OpenCV [k1, k2, p1, p2]) of a COLMAP camera."""
+    p = [float(x) for x in params]
+    if model == "PINHOLE":
+        return p[0], p[1], p[2], p[3], []
+    if model == "SIMPLE_PINHOLE":
+        return p[0], p[0], p[1], p[2], []
+    if model == "SIMPLE_RADIAL":
+        return p[0], p[0], p[1], p[2], [p[3], 0.0, 0.0, 0.0]
+    if model == "RADIAL":
+        return p[0], p[0], p[1], p[2], [p[3], p[4], 0.0, 0.0]
+    if model == "OPENCV":
+        return p[0], p[1], p[2], p[3], p[4:8]
+    raise ValueError(f"{where}: camera model {model} is not supported (supported: {', '.join(SUPPORTED_MODELS)})")
+
+
+def _text_line_of_image(model_dir: Path, image_id: int) -> str:
+    """'images.txt line N' for error messages on text models."""
+    f = model_dir / "images.txt"
+    if not f.is_file():
+        return str(model_dir / "images.bin")
+    with open(f) as fh:
+        for n, line in enumerate(fh, 1):
+            if line.startswith("#") or not line.strip():
+                continue
+            if line.split()[0] == str(image_id):
+                return f"{f} line {n}"
+    return str(f)
+
+
+def precheck_text_images(path: Path) -> None:
+    """Check the pose lines of a text ``images.txt`` before pycolmap reads it,
+    so that malformed numbers and NaN poses are reported with their line
+    (pycolmap's own parse errors name no line)."""
+    pose_line = True
+    with open(path) as fh:
+        for n, line in enumerate(fh, 1):
+            if line.startswith("#") or (pose_line and not line.strip()):
+                continue
+            if pose_line:
+                parts = line.split()
+                if len(parts) < 10:
+                    raise ValueError(f"{path} line {n}: expected 'IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME', got {len(parts)} fields")
+                try:
+                    int(parts[0]), int(parts[8])
+                    vals = np.array([float(x) for x in parts[1:8]])
+                except ValueError:
+                    raise ValueError(f"{path} line {n}: pose fields must be numbers") from None
+                if not np.all(np.isfinite(vals)):
+                    raise ValueError(f"{path} line {n}: pose contains NaN or infinite values")
+                if np.linalg.norm(vals[:4]) < 1e-8:
+                    raise ValueError(f"{path} line {n}: zero rotation quaternion")
+            pose_line = not pose_line
+
+
+def _model_files(model_dir: Path) -> str:
+    ext = ".txt" if (model_dir / "cameras.txt").is_file() else ".bin"
+    return str(model_dir / f"cameras{ext}")
+
+
+def read_colmap(
+    root: str | Path,
+    *,
+    images_dir: str = "images",
+    test_every: int = 8,
+    undistort: str = "carry",
+    cache_dir: str | Path | None = None,
+    checker: ImageChecker | None = None,
+    progress: Callable[[float, str], None] | None = None,
+) -> IngestResult:
+    import pycolmap
+
+    root = Path(root).resolve()
+    if not root.is_dir():
+        raise FileNotFoundError(f"{root}: dataset root not found")
+    if undistort not in ("carry", "opencv"):
+        raise ValueError(f"undistort must be 'carry' or 'opencv', got {undistort!r}")
+    model_dir = find_model_dir(root)
+    if (model_dir / "images.txt").is_file():
+        precheck_text_images(model_dir / "images.txt")
+    try:
+        rec = pycolmap.Reconstruction(str(model_dir))
+    except Exception as e:  # pycolmap raises plain RuntimeErrors with C++ text
+        raise ValueError(f"{model_dir}: cannot read COLMAP model: {str(e).strip().splitlines()[-1] if str(e).strip() else type(e).__name__}") from None
+    report = progress or (lambda f, m: None)
+    checker = checker or ImageChecker()
+    cams: dict[int, tuple] = {}
+    for cid, cam in rec.cameras.items():
+        where = f"{_model_files(model_dir)} camera {cid}"
+        cams[cid] = (cam.model_name, int(cam.width), int(cam.height)) + camera_params(cam.model_name, cam.params, where)
+
+    images = sorted(rec.images.values(), key=lambda im: im.name)
+    skipped = {"no_pose": 0}
+    posed = []
+    for im in images:
+        if not im.has_pose:
+            skipped["no_pose"] += 1
+            continue
+        posed.append(im)
+    # Images on disk that the model does not pose are skipped and counted.
+    img_root = root / images_dir
+    if not img_root.is_dir():
+        raise FileNotFoundError(f"{img_root}: images folder not found")
+    named = {im.name for im in images}
+    on_disk = [p for p in img_root.rglob("*") if p.suffix.lower() in IMAGE_EXTS]
+    skipped["no_pose"] += sum(1 for p in on_disk if p.relative_to(img_root).as_posix() not in named)
+
+    undist_root = None
+    if undistort == "opencv" and any(cams[im.camera_id][7] for im in posed):
+        undist_root = Path(cache_dir) if cache_dir is not None else root / ".fpgs_undistorted"
+        undist_root = undist_root.resolve()
+
+    frames = []
+    sequence = model_dir.name if model_dir.parent.name == "sparse" else "0"
+    for i, im in enumerate(posed):
+        model_name, w, h, fx, fy, cx, cy, dist = cams[im.camera_id]
+        rel = f"{images_dir}/{im.name}"
+        listed = f"{model_dir}/images (image {im.image_id})"
+        size = checker.size(root / rel, listed)
+        check_size(root / rel, size, (w, h), f"{_model_files(model_dir)} camera {im.camera_id}")
+        w2c = np.vstack([im.cam_from_world().matrix(), [0.0, 0.0, 0.0, 1.0]])
+        where = _text_line_of_image(model_dir, im.image_id) if (model_dir / "images.txt").is_file() else f"{model_dir / 'images.bin'} image {im.image_id} ({im.name})"
+        w2c = check_rigid(w2c, where)
+        c2w = np.linalg.inv(w2c)
+        c2w[3] = (0.0, 0.0, 0.0, 1.0)
+        sem = find_sidecar(root, rel, SEMANTIC_DIRS, (".png",))
+        dep = find_sidecar(root, rel, DEPTH_DIRS, (".npy", ".png", ".exr"))
+        row = {
+            "frame_id": im.name,
+            "sequence": sequence,
+            "camera": str(im.camera_id),
+            "frame_index": i,
+            "timestamp": None,
+            "image_path": rel,
+            "width": w,
+            "height": h,
+            "camera_model": "OPENCV" if dist else "PINHOLE",
+            "fx": fx,
+            "fy": fy,
+            "cx": cx,
+            "cy": cy,
+            "distortion": list(dist),
+            "cam_to_world": c2w.reshape(-1).tolist(),
+            "split": split_for(i, test_every),
+            "semantic_path": sem,
+            "depth_path": dep,
+        }
+        if undist_root is not None:
+            row = _undistort_row(root, undist_root, row)
+        frames.append(row)
+        report((i + 1) / max(1, len(posed)), f"checked {im.name}")
+
+    points = None
+    if rec.num_points3D():
+        ids = sorted(rec.points3D.keys())
+        xyz = np.array([rec.points3D[k].xyz for k in ids], dtype=np.float64).reshape(-1, 3)
+        rgb = np.array([rec.points3D[k].color for k in ids], dtype=np.uint8).reshape(-1, 3)
+        points = {"x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2], "r": rgb[:, 0], "g": rgb[:, 1], "b": rgb[:, 2], "sequence": [sequence] * len(ids)}
+    return IngestResult(
+        reader="colmap",
+        root=undist_root if undist_root is not None else root,
+        source_root=root if undist_root is not None else None,
+        frames=frames,
+        sequences=[sequence],
+        points=points,
+        undistorted=undist_root is not None,
+        skipped=skipped,
+        extra={"model_dir": str(model_dir), "test_every": test_every},
+    )
+
+
+def _undistort_row(src_root: Path, dst_root: Path, row: dict) -> dict:
+    """Undistort a frame's image (bilinear) and label/depth maps (nearest)
+    with OpenCV into ``dst_root``; the new intrinsics keep the image size
+    (alpha = 0: only valid pixels). Files already there and newer than their
+    source are reused."""
+    import cv2
+
+    if not row["distortion"]:
+        out = dict(row)
+        for key in ("image_path", "semantic_path", "depth_path"):
+            if out[key]:
+                _link_or_copy(src_root / out[key], dst_root / out[key])
+        return out
+    w, h = row["width"], row["height"]
+    k = np.array([[row["fx"], 0, row["cx"]], [0, row["fy"], row["cy"]], [0, 0, 1]], dtype=np.float64)
+    dist = np.array(row["distortion"], dtype=np.float64)
+    new_k, _ = cv2.getOptimalNewCameraMatrix(k, dist, (w, h), 0.0, (w, h))
+    maps = cv2.initUndistortRectifyMap(k, dist, None, new_k, (w, h), cv2.CV_32FC1)
+    for key, interp in (("image_path", cv2.INTER_LINEAR), ("semantic_path", cv2.INTER_NEAREST), ("depth_path", cv2.INTER_NEAREST)):
+        rel = row[key]
+        if not rel:
+            continue
+        src, dst = src_root / rel, dst_root / rel
+        if dst.is_file() and dst.stat().st_mtime_ns >= src.stat().st_mtime_ns:
+            continue
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        if src.suffix == ".npy":
+            arr = np.load(src)
+            np.save(dst, cv2.remap(arr, maps[0], maps[1], interp))
+        else:
+            img = cv2.imread(str(src), cv2.IMREAD_UNCHANGED)
+            if img is None:
+                raise ValueError(f"{src}: image is unreadable or corrupt")
+            if not cv2.imwrite(str(dst), cv2.remap(img, maps[0], maps[1], interp)):
+                raise OSError(f"{dst}: cannot write undistorted image")
+    out = dict(row)
+    out.update(camera_model="PINHOLE", distortion=[], fx=float(new_k[0, 0]), fy=float(new_k[1, 1]), cx=float(new_k[0, 2]), cy=float(new_k[1, 2]))
+    return out
+
+
+def _link_or_copy(src: Path, dst: Path) -> None:
+    import os
+    import shutil
+
+    if dst.exists():
+        return
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        os.link(src, dst)
+    except OSError:
+        shutil.copy2(src, dst)

@@ -1,0 +1,122 @@
+"""Checks and helpers shared by the dataset readers."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
+SEMANTIC_DIRS = ("semantics", "semantic")
+DEPTH_DIRS = ("depths", "depth")
+
+
+def check_rigid(m: np.ndarray, where: str, tol: float = 1e-5) -> np.ndarray:
+    """Return ``m`` as a 4x4 float64 rigid transform, or raise ValueError
+    naming ``where`` (file, line) when it has NaNs or a non-rotation block."""
+    m = np.asarray(m, dtype=np.float64)
+    if m.shape == (3, 4):
+        m = np.vstack([m, [0.0, 0.0, 0.0, 1.0]])
+    if m.shape != (4, 4):
+        raise ValueError(f"{where}: expected a 3x4 or 4x4 pose, got shape {m.shape}")
+    if not np.all(np.isfinite(m)):
+        raise ValueError(f"{where}: pose contains NaN or infinite values")
+    r = m[:3, :3]
+    err = np.abs(r @ r.T - np.eye(3)).max()
+    if err > tol or abs(np.linalg.det(r) - 1.0) > tol:
+        raise ValueError(f"{where}: pose rotation is not orthonormal (|R R^T - I| = {err:.2e}, det = {np.linalg.det(r):.4f})")
+    if np.abs(m[3] - [0.0, 0.0, 0.0, 1.0]).max() > tol:
+        raise ValueError(f"{where}: last pose row is {m[3].tolist()}, expected [0, 0, 0, 1]")
+    return m
+
+
+def split_for(index: int, test_every: int) -> str:
+    """LLFF/3DGS rule: every ``test_every``-th frame (index % n == 0) is a
+    test frame; ``test_every <= 0`` puts every frame in train."""
+    return "test" if test_every > 0 and index % test_every == 0 else "train"
+
+
+def find_sidecar(root: Path, rel_image: str, dirs: tuple[str, ...], exts: tuple[str, ...]) -> str | None:
+    """A label/depth file with the same stem as the image under one of
+    ``dirs`` at the dataset root, as a path relative to ``root``."""
+    stem = Path(rel_image).with_suffix("")
+    # images/<sub>/<stem> -> <dir>/<sub>/<stem>
+    parts = stem.parts[1:] if len(stem.parts) > 1 else stem.parts
+    for d in dirs:
+        for ext in exts:
+            rel = Path(d, *parts).with_suffix(ext)
+            if (root / rel).is_file():
+                return rel.as_posix()
+    return None
+
+
+class ImageChecker:
+    """Decodes images once to check they exist, are readable and have the
+    expected size; remembers (size, mtime) fingerprints in a JSON cache so a
+    re-run only re-reads the files that changed."""
+
+    def __init__(self, cache_file: Path | None = None) -> None:
+        self.cache_file = cache_file
+        self.cache: dict[str, list] = {}
+        if cache_file is not None and cache_file.is_file():
+            try:
+                self.cache = json.loads(cache_file.read_text())
+            except (OSError, json.JSONDecodeError):
+                self.cache = {}
+        self.decoded = 0
+        self.reused = 0
+
+    def size(self, path: Path, listed_in: str) -> tuple[int, int]:
+        """(width, height) of an image file; raises FileNotFoundError /
+        ValueError naming the file and where it was listed."""
+        try:
+            st = path.stat()
+        except FileNotFoundError:
+            raise FileNotFoundError(f"{path}: image not found (listed in {listed_in})") from None
+        key = str(path.resolve())
+        fp = [st.st_size, st.st_mtime_ns]
+        hit = self.cache.get(key)
+        if hit is not None and hit[:2] == fp:
+            self.reused += 1
+            return int(hit[2]), int(hit[3])
+        import cv2
+
+        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if img is None:
+            raise ValueError(f"{path}: image is unreadable or corrupt (listed in {listed_in})")
+        self.decoded += 1
+        h, w = img.shape[:2]
+        self.cache[key] = fp + [w, h]
+        return w, h
+
+    def save(self) -> None:
+        if self.cache_file is None:
+            return
+        self.cache_file.parent.mkdir(parents=True, exist_ok=True)
+        tmp = self.cache_file.with_suffix(".tmp")
+        tmp.write_text(json.dumps(self.cache))
+        os.replace(tmp, self.cache_file)
+
+
+def check_size(path: Path, got: tuple[int, int], want: tuple[int, int], source: str) -> None:
+    if tuple(got) != tuple(want):
+        raise ValueError(f"{path}: image is {got[0]}x{got[1]} but {source} says {want[0]}x{want[1]}")
+
+
+def parse_frame_range(text: str | None) -> tuple[int | None, int | None]:
+    """'START:END' (END inclusive, either side may be empty) -> (start, end)."""
+    if text is None or text == "":
+        return None, None
+    if ":" not in text:
+        raise ValueError(f"frame range {text!r} must look like START:END (e.g. 100:250)")
+    a, b = text.split(":", 1)
+    try:
+        start = int(a) if a.strip() else None
+        end = int(b) if b.strip() else None
+    except ValueError:
+        raise ValueError(f"frame range {text!r}: START and END must be integers") from None
+    if start is not None and end is not None and end < start:
+        raise ValueError(f"frame range {text!r}: END is before START")
+    return start, end

@@ -1,0 +1,124 @@
+"""Dataset manifests (``data_manifests/*.yaml``): which reader, where, what.
+
+Example::
+
+    name: sample_city
+    reader: colmap                      # colmap | kitti360 | nerfstudio
+    root: ../workspace/datasets/sample_city   # relative to this YAML file
+    sequences: ["0"]
+    frames: "0:63"                      # START:END, inclusive (optional)
+    cameras: ["00", "01"]               # kitti360 cameras (optional)
+    test_every: 8                       # every 8th frame is a test frame
+    references:                         # style name -> images (globs, relative to root)
+      sunset: styles/sunset/images/*.png
+    synthetic: {kind: city, size: small, seed: 0}   # how to regenerate root
+
+:func:`load_dataset_spec` validates the file (errors name the file, the
+field and its line) and returns a plain dict with ``root`` absolute and the
+reference patterns absolute.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from .common import parse_frame_range
+
+
+class SyntheticSpec(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    kind: Literal["city", "drive"]
+    size: Literal["tiny", "small", "medium"] = "small"
+    seed: int = 0
+
+
+class DatasetSpec(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    name: str
+    reader: Literal["colmap", "kitti360", "nerfstudio"]
+    root: str
+    sequences: list[str] = Field(default_factory=list)
+    frames: str | None = None
+    cameras: list[str] | None = None
+    test_every: int = 8
+    references: dict[str, str | list[str]] = Field(default_factory=dict)
+    synthetic: SyntheticSpec | None = None
+    description: str | None = None
+
+    @field_validator("frames")
+    @classmethod
+    def _frames(cls, v: str | None) -> str | None:
+        parse_frame_range(v)
+        return v
+
+    @field_validator("cameras", mode="before")
+    @classmethod
+    def _cameras(cls, v: Any) -> Any:
+        if v is None:
+            return v
+        return [str(c).zfill(2) if str(c).isdigit() else str(c) for c in v]
+
+
+def _line_of(text: str, key: str) -> int | None:
+    for n, line in enumerate(text.splitlines(), 1):
+        if line.lstrip().startswith(f"{key}:") and not line.startswith(" "):
+            return n
+    return None
+
+
+def load_dataset_spec(path: str | Path, *, generate_missing: bool = False) -> dict[str, Any]:
+    """Read and validate a dataset manifest YAML.
+
+    A ``synthetic`` dataset whose root does not exist yet is generated there
+    when ``generate_missing`` is true; otherwise its ``references`` are left
+    out (they cannot match yet) and ``pending`` says how to create it.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"{p}: dataset manifest not found")
+    text = p.read_text()
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        where = f"{p} line {mark.line + 1}" if mark is not None else str(p)
+        raise ValueError(f"{where}: invalid YAML ({getattr(e, 'problem', e)})") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"{p}: a dataset manifest must be a YAML mapping")
+    try:
+        spec = DatasetSpec.model_validate(data)
+    except ValidationError as e:
+        err = e.errors()[0]
+        field = ".".join(str(x) for x in err["loc"]) or "(top level)"
+        line = _line_of(text, str(err["loc"][0])) if err["loc"] else None
+        where = f"{p} line {line}" if line else str(p)
+        raise ValueError(f"{where}: field '{field}': {err['msg']}") from None
+    root = (p.resolve().parent / spec.root).resolve()
+    out = spec.model_dump()
+    out["root"] = str(root)
+    out["spec_path"] = str(p.resolve())
+    if spec.synthetic is not None and not root.exists():
+        if generate_missing:
+            generate_synthetic(spec.synthetic, root)
+        else:
+            out["references"] = {}
+            out["pending"] = f"synthetic dataset not generated yet: run `fpgs-flow synth {spec.synthetic.kind} --size {spec.synthetic.size} --seed {spec.synthetic.seed} --out {root}`"
+            return out
+    out["references"] = {name: [str(root / g) for g in ([pat] if isinstance(pat, str) else pat)] for name, pat in spec.references.items()}
+    return out
+
+
+def generate_synthetic(syn: SyntheticSpec, root: Path) -> Path:
+    if syn.kind == "city":
+        from .synth.city import generate_city
+
+        generate_city(root, syn.size, syn.seed)
+    else:
+        from .synth.drive import generate_drive
+
+        generate_drive(root, syn.size, syn.seed)
+    return root

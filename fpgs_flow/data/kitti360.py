@@ -1,0 +1,305 @@
+"""KITTI-360 reader (official layout) into a manifest.
+
+Rectified perspective cameras 00 and 01 only. Camera-to-world is
+``pose @ cam_to_pose @ inv(R_rect)`` as in the official devkit, from
+``data_poses/<seq>/poses.txt`` (IMU -> world); when only
+``cam0_to_world.txt`` exists, camera 01 is placed through the calibrated rig.
+3D boxes come from ``data_3d_bboxes/train_full/<seq>.xml`` (else ``train/``):
+dynamic objects give one ``objects.parquet`` row per annotated frame,
+static ones a single row with ``frame_index = -1``. Static LiDAR maps
+(``data_3d_semantics/train/<seq>/static/*.ply``) become ``points.parquet``.
+"""
+
+from __future__ import annotations
+
+import xml.etree.ElementTree as ET
+from datetime import datetime
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from . import labels as L
+from .common import ImageChecker, check_rigid, check_size, parse_frame_range, split_for
+from .manifest import IngestResult
+
+CAMERAS = ("00", "01")
+
+
+def _floats(text: str, where: str) -> np.ndarray:
+    try:
+        return np.array([float(x) for x in text.split()], dtype=np.float64)
+    except ValueError:
+        raise ValueError(f"{where}: expected numbers, got {text.strip()[:60]!r}") from None
+
+
+def _key_values(path: Path) -> dict[str, tuple[np.ndarray, int]]:
+    """'KEY: v v v' lines -> {KEY: (values, line number)}; non-numeric
+    entries (calib_time) are skipped."""
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: calibration file not found")
+    out: dict[str, tuple[np.ndarray, int]] = {}
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        if ":" not in line:
+            if line.strip():
+                raise ValueError(f"{path} line {n}: expected 'KEY: values', got {line.strip()[:60]!r}")
+            continue
+        key, val = line.split(":", 1)
+        key = key.strip()
+        if key == "calib_time":
+            continue
+        out[key] = (_floats(val, f"{path} line {n} ({key})"), n)
+    return out
+
+
+def _need(kv: dict, path: Path, key: str, count: int) -> np.ndarray:
+    if key not in kv:
+        raise ValueError(f"{path}: missing entry {key}")
+    vals, line = kv[key]
+    if len(vals) != count:
+        raise ValueError(f"{path} line {line}: {key} has {len(vals)} values, expected {count}")
+    if not np.all(np.isfinite(vals)):
+        raise ValueError(f"{path} line {line}: {key} contains NaN or infinite values")
+    return vals
+
+
+def read_calibration(root: Path, cameras=CAMERAS) -> dict[str, dict]:
+    """Per camera: K (3x3), size (w, h), R_rect (4x4), cam_to_pose (4x4)."""
+    persp = root / "calibration" / "perspective.txt"
+    c2p_file = root / "calibration" / "calib_cam_to_pose.txt"
+    kv = _key_values(persp)
+    c2p = _key_values(c2p_file)
+    out = {}
+    for cam in cameras:
+        p = _need(kv, persp, f"P_rect_{cam}", 12).reshape(3, 4)
+        r = np.eye(4)
+        r[:3, :3] = _need(kv, persp, f"R_rect_{cam}", 9).reshape(3, 3)
+        r = check_rigid(r, f"{persp} line {kv[f'R_rect_{cam}'][1]} (R_rect_{cam})")
+        size = _need(kv, persp, f"S_rect_{cam}", 2)
+        m = check_rigid(_need(c2p, c2p_file, f"image_{cam}", 12).reshape(3, 4), f"{c2p_file} line {c2p[f'image_{cam}'][1]} (image_{cam})")
+        out[cam] = {"K": p[:, :3], "size": (int(size[0]), int(size[1])), "R_rect": r, "cam_to_pose": m}
+    return out
+
+
+def read_poses(path: Path, values_per_line: int) -> dict[int, np.ndarray]:
+    """'frame v...' lines (12 -> 3x4, 16 -> 4x4) -> {frame: 4x4}; NaN or
+    non-rigid poses raise ValueError with the line number."""
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: pose file not found")
+    poses: dict[int, np.ndarray] = {}
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        vals = _floats(line, f"{path} line {n}")
+        if len(vals) != values_per_line + 1:
+            raise ValueError(f"{path} line {n}: expected a frame index and {values_per_line} numbers, got {len(vals)} values")
+        frame = int(vals[0])
+        m = vals[1:].reshape(3, 4) if values_per_line == 12 else vals[1:].reshape(4, 4)
+        poses[frame] = check_rigid(m, f"{path} line {n} (frame {frame})")
+    return poses
+
+
+def read_timestamps(path: Path) -> list[float] | None:
+    """data_2d_raw timestamps.txt ('YYYY-mm-dd HH:MM:SS.fffffffff' per frame)
+    -> seconds since the first line, or None when absent."""
+    if not path.is_file():
+        return None
+    out: list[float] = []
+    t0 = None
+    for n, line in enumerate(path.read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        day, _, frac = line.strip().partition(".")
+        try:
+            whole = datetime.strptime(day, "%Y-%m-%d %H:%M:%S")
+            t = (whole, float("0." + frac) if frac else 0.0)
+        except ValueError:
+            raise ValueError(f"{path} line {n}: bad timestamp {line.strip()!r}") from None
+        t0 = t if t0 is None else t0
+        # Whole seconds and the fraction separately: no float epoch round-off.
+        out.append((t[0] - t0[0]).total_seconds() + (t[1] - t0[1]))
+    return out
+
+
+def read_bboxes(path: Path, sequence: str, start: int | None = None, end: int | None = None) -> list[dict]:
+    """Objects of a data_3d_bboxes XML as objects.parquet rows."""
+    try:
+        tree = ET.parse(path)
+    except ET.ParseError as e:
+        line, col = e.position
+        raise ValueError(f"{path} line {line} column {col}: malformed XML ({e.msg if hasattr(e, 'msg') else e})") from None
+    rows = []
+    for obj in tree.getroot():
+        where = f"{path} <{obj.tag}>"
+
+        def text(tag: str) -> str:
+            node = obj.find(tag)
+            if node is None or node.text is None:
+                raise ValueError(f"{where}: missing <{tag}>")
+            return node.text
+
+        tr = obj.find("transform")
+        if tr is None or tr.find("data") is None:
+            raise ValueError(f"{where}: missing <transform><data>")
+        m = _floats(tr.find("data").text or "", f"{where} <transform>")
+        if len(m) != 16 or not np.all(np.isfinite(m)):
+            raise ValueError(f"{where}: <transform> must hold 16 finite numbers, got {len(m)}")
+        try:
+            kitti_id = int(text("semanticId"))
+            label_id = L.kitti_id_to_label_id(kitti_id)
+            inst = int(text("instanceId"))
+            ts = int(text("timestamp"))
+            s, e = int(text("start_frame")), int(text("end_frame"))
+        except ValueError as err:
+            raise ValueError(f"{where}: {err}") from None
+        if ts >= 0:
+            if (start is not None and ts < start) or (end is not None and ts > end):
+                continue
+        elif (start is not None and e < start) or (end is not None and s > end):
+            continue
+        rows.append(
+            {
+                "instance_id": label_id * 1000 + inst,
+                "semantic_id": label_id,
+                "label": L.BY_ID[label_id].name,
+                "frame_index": ts,
+                "obj_to_world": m.tolist(),
+                "sequence": sequence,
+                "dynamic": ts >= 0,
+                "start_frame": s,
+                "end_frame": e,
+            }
+        )
+    return rows
+
+
+def read_static_points(seq_dir: Path, sequence: str, start: int | None, end: int | None) -> dict[str, np.ndarray] | None:
+    from plyfile import PlyData
+
+    files = sorted((seq_dir / "static").glob("*.ply")) if (seq_dir / "static").is_dir() else []
+    parts = []
+    for f in files:
+        try:
+            a, b = (int(x) for x in f.stem.split("_"))
+        except ValueError:
+            continue
+        if (start is not None and b < start) or (end is not None and a > end):
+            continue
+        try:
+            v = PlyData.read(str(f))["vertex"]
+        except Exception as e:
+            raise ValueError(f"{f}: cannot read PLY ({e})") from None
+        parts.append(np.stack([v["x"], v["y"], v["z"]], axis=1).astype(np.float64))
+        parts.append(np.stack([v["red"], v["green"], v["blue"]], axis=1).astype(np.uint8))
+    if not parts:
+        return None
+    xyz = np.concatenate(parts[0::2])
+    rgb = np.concatenate(parts[1::2])
+    return {"x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2], "r": rgb[:, 0], "g": rgb[:, 1], "b": rgb[:, 2], "sequence": [sequence] * len(xyz)}
+
+
+def read_kitti360(
+    root: str | Path,
+    sequence: str,
+    *,
+    frames: str | tuple[int | None, int | None] | None = None,
+    cameras: tuple[str, ...] | list[str] = CAMERAS,
+    test_every: int = 8,
+    checker: ImageChecker | None = None,
+    progress: Callable[[float, str], None] | None = None,
+) -> IngestResult:
+    root = Path(root).resolve()
+    if not root.is_dir():
+        raise FileNotFoundError(f"{root}: dataset root not found")
+    cameras = tuple(str(c).zfill(2) for c in cameras)
+    for c in cameras:
+        if c not in CAMERAS:
+            raise ValueError(f"camera {c!r} is not a perspective camera (choose from {', '.join(CAMERAS)})")
+    start, end = parse_frame_range(frames) if isinstance(frames, str) or frames is None else frames
+    report = progress or (lambda f, m: None)
+    checker = checker or ImageChecker()
+    calib = read_calibration(root, cameras)
+
+    pose_dir = root / "data_poses" / sequence
+    if (pose_dir / "poses.txt").is_file():
+        imu = read_poses(pose_dir / "poses.txt", 12)
+        cam_poses = {c: {f: p @ calib[c]["cam_to_pose"] @ np.linalg.inv(calib[c]["R_rect"]) for f, p in imu.items()} for c in cameras}
+        pose_source = "poses.txt"
+    elif (pose_dir / "cam0_to_world.txt").is_file():
+        cam0 = read_poses(pose_dir / "cam0_to_world.txt", 16)
+        rig = read_calibration(root, ("00",) + tuple(c for c in cameras if c != "00"))
+        rect_to_pose = {c: rig[c]["cam_to_pose"] @ np.linalg.inv(rig[c]["R_rect"]) for c in rig}
+        cam_poses = {c: {f: p @ np.linalg.inv(rect_to_pose["00"]) @ rect_to_pose[c] for f, p in cam0.items()} for c in cameras}
+        pose_source = "cam0_to_world.txt"
+    else:
+        raise FileNotFoundError(f"{pose_dir}: neither poses.txt nor cam0_to_world.txt found")
+
+    raw = root / "data_2d_raw" / sequence
+    if not raw.is_dir():
+        raise FileNotFoundError(f"{raw}: image folder of sequence {sequence!r} not found")
+    in_range = lambda f: (start is None or f >= start) and (end is None or f <= end)  # noqa: E731
+    posed = sorted(f for f in cam_poses[cameras[0]] if in_range(f))
+    on_disk = set()
+    for c in cameras:
+        d = raw / f"image_{c}" / "data_rect"
+        if d.is_dir():
+            on_disk |= {int(p.stem) for p in d.glob("*.png") if p.stem.isdigit() and in_range(int(p.stem))}
+    skipped = {"no_pose": len(on_disk - set(posed))}
+    rows = []
+    total = len(posed) * len(cameras)
+    done = 0
+    for c in cameras:
+        stamps = read_timestamps(raw / f"image_{c}" / "timestamps.txt")
+        k = calib[c]["K"]
+        w, h = calib[c]["size"]
+        for i, f in enumerate(posed):
+            rel = f"data_2d_raw/{sequence}/image_{c}/data_rect/{f:010d}.png"
+            size = checker.size(root / rel, f"{pose_dir / pose_source} frame {f}")
+            check_size(root / rel, size, (w, h), f"{root / 'calibration' / 'perspective.txt'} S_rect_{c}")
+            sem = f"data_2d_semantics/train/{sequence}/image_{c}/semantic/{f:010d}.png"
+            dep = f"depths/{sequence}/image_{c}/{f:010d}.npy"
+            c2w = cam_poses[c][f]
+            rows.append(
+                {
+                    "frame_id": f"{sequence}/image_{c}/{f:010d}",
+                    "sequence": sequence,
+                    "camera": c,
+                    "frame_index": int(f),
+                    "timestamp": stamps[f] if stamps is not None and f < len(stamps) else None,
+                    "image_path": rel,
+                    "width": w,
+                    "height": h,
+                    "camera_model": "PINHOLE",
+                    "fx": float(k[0, 0]),
+                    "fy": float(k[1, 1]),
+                    "cx": float(k[0, 2]),
+                    "cy": float(k[1, 2]),
+                    "distortion": [],
+                    "cam_to_world": c2w.reshape(-1).tolist(),
+                    "split": split_for(i, test_every),
+                    "semantic_path": sem if (root / sem).is_file() else None,
+                    "depth_path": dep if (root / dep).is_file() else None,
+                }
+            )
+            done += 1
+            report(done / max(1, total), f"checked frame {f} camera {c}")
+
+    objects = None
+    for split in ("train_full", "train"):
+        xml = root / "data_3d_bboxes" / split / f"{sequence}.xml"
+        if xml.is_file():
+            lo = posed[0] if posed and start is None else start
+            hi = posed[-1] if posed and end is None else end
+            objects = read_bboxes(xml, sequence, lo, hi)
+            break
+    points = read_static_points(root / "data_3d_semantics" / "train" / sequence, sequence, start, end)
+    return IngestResult(
+        reader="kitti360",
+        root=root,
+        frames=rows,
+        sequences=[sequence],
+        objects=objects,
+        points=points,
+        skipped=skipped,
+        extra={"pose_source": pose_source, "cameras": list(cameras), "frame_range": [start, end], "test_every": test_every},
+    )

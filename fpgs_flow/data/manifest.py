@@ -1,0 +1,235 @@
+"""The ingest manifest: parquet tables that every downstream stage reads.
+
+Schema version 1 (documented in docs/datasets.md):
+
+- ``frames.parquet``: one row per image (see :data:`FRAMES_SCHEMA`).
+- ``objects.parquet`` (optional): one row per tracked object and annotated
+  frame (static objects: ``frame_index = -1``).
+- ``points.parquet`` (optional): initial 3D points with colours.
+- ``dataset.json``: schema_version, reader, root (absolute dataset root; image
+  paths are relative to it), sequences, undistorted, counts of skipped frames.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+SCHEMA_VERSION = 1
+
+FRAMES_SCHEMA = pa.schema(
+    [
+        ("frame_id", pa.string()),
+        ("sequence", pa.string()),
+        ("camera", pa.string()),
+        ("frame_index", pa.int64()),
+        ("timestamp", pa.float64()),
+        ("image_path", pa.string()),
+        ("width", pa.int32()),
+        ("height", pa.int32()),
+        ("camera_model", pa.string()),
+        ("fx", pa.float64()),
+        ("fy", pa.float64()),
+        ("cx", pa.float64()),
+        ("cy", pa.float64()),
+        ("distortion", pa.list_(pa.float64())),
+        ("cam_to_world", pa.list_(pa.float64(), 16)),
+        ("split", pa.string()),
+        ("semantic_path", pa.string()),
+        ("depth_path", pa.string()),
+    ]
+)
+
+OBJECTS_SCHEMA = pa.schema(
+    [
+        ("instance_id", pa.int64()),
+        ("semantic_id", pa.int32()),
+        ("label", pa.string()),
+        ("frame_index", pa.int64()),
+        ("obj_to_world", pa.list_(pa.float64(), 16)),
+        ("sequence", pa.string()),
+        ("dynamic", pa.bool_()),
+        ("start_frame", pa.int64()),
+        ("end_frame", pa.int64()),
+    ]
+)
+
+POINTS_SCHEMA = pa.schema(
+    [
+        ("x", pa.float64()),
+        ("y", pa.float64()),
+        ("z", pa.float64()),
+        ("r", pa.uint8()),
+        ("g", pa.uint8()),
+        ("b", pa.uint8()),
+        ("sequence", pa.string()),
+    ]
+)
+
+#: Camera models a frame may carry: PINHOLE (no distortion) or OPENCV with
+#: ``distortion = [k1, k2, p1, p2]`` (every supported COLMAP model maps to it).
+FRAME_CAMERA_MODELS = ("PINHOLE", "OPENCV")
+
+
+@dataclass
+class Manifest:
+    """A loaded manifest folder."""
+
+    path: Path
+    root: Path
+    info: dict[str, Any]
+    frames: pa.Table
+    objects: pa.Table | None = None
+    points: pa.Table | None = None
+
+    @property
+    def n_frames(self) -> int:
+        return self.frames.num_rows
+
+    @property
+    def sequences(self) -> list[str]:
+        return list(self.info.get("sequences", []))
+
+    def cam_to_world(self) -> np.ndarray:
+        """(N, 4, 4) float64 camera-to-world matrices, OpenCV axes."""
+        flat = self.frames.column("cam_to_world").combine_chunks().flatten().to_numpy()
+        return flat.reshape(-1, 4, 4)
+
+    def intrinsics(self) -> np.ndarray:
+        """(N, 4) float64 [fx, fy, cx, cy]."""
+        return np.stack([self.frames.column(k).to_numpy() for k in ("fx", "fy", "cx", "cy")], axis=1)
+
+    def frame_rows(self, split: str | None = None) -> list[dict[str, Any]]:
+        rows = self.frames.to_pylist()
+        return rows if split is None else [r for r in rows if r["split"] == split]
+
+    def image_file(self, row: dict[str, Any]) -> Path:
+        return self.root / row["image_path"]
+
+    def points_xyz_rgb(self) -> tuple[np.ndarray, np.ndarray] | None:
+        if self.points is None:
+            return None
+        xyz = np.stack([self.points.column(k).to_numpy() for k in ("x", "y", "z")], axis=1)
+        rgb = np.stack([self.points.column(k).to_numpy() for k in ("r", "g", "b")], axis=1)
+        return xyz, rgb
+
+
+@dataclass
+class IngestResult:
+    """What a reader produced, before it is written."""
+
+    reader: str
+    root: Path
+    frames: list[dict[str, Any]]
+    sequences: list[str]
+    objects: list[dict[str, Any]] | None = None
+    points: dict[str, np.ndarray] | None = None  # x y z r g b [sequence]
+    undistorted: bool = False
+    source_root: Path | None = None
+    skipped: dict[str, int] = field(default_factory=dict)
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def frames_table(rows: list[dict[str, Any]]) -> pa.Table:
+    cols = {name: [r.get(name) for r in rows] for name in FRAMES_SCHEMA.names}
+    return pa.Table.from_pydict(cols, schema=FRAMES_SCHEMA)
+
+
+def objects_table(rows: list[dict[str, Any]]) -> pa.Table:
+    cols = {name: [r.get(name) for r in rows] for name in OBJECTS_SCHEMA.names}
+    return pa.Table.from_pydict(cols, schema=OBJECTS_SCHEMA)
+
+
+def points_table(points: dict[str, np.ndarray]) -> pa.Table:
+    n = len(points["x"])
+    seq = points.get("sequence")
+    cols = {
+        "x": pa.array(np.asarray(points["x"], np.float64)),
+        "y": pa.array(np.asarray(points["y"], np.float64)),
+        "z": pa.array(np.asarray(points["z"], np.float64)),
+        "r": pa.array(np.asarray(points["r"], np.uint8)),
+        "g": pa.array(np.asarray(points["g"], np.uint8)),
+        "b": pa.array(np.asarray(points["b"], np.uint8)),
+        "sequence": pa.array(list(seq) if seq is not None else [None] * n, pa.string()),
+    }
+    return pa.Table.from_pydict(cols, schema=POINTS_SCHEMA)
+
+
+def _atomic_write_table(table: pa.Table, path: Path) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        pq.write_table(table, tmp, compression="zstd")
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_manifest(result: IngestResult, out_dir: str | Path) -> Path:
+    """Write the tables and dataset.json into ``out_dir``. Each file is written
+    to a temporary name and renamed, so a failed ingest leaves an earlier
+    manifest intact."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if not result.frames:
+        raise ValueError(f"no frames to write for dataset {result.root} (skipped: {result.skipped})")
+    _atomic_write_table(frames_table(result.frames), out / "frames.parquet")
+    for name, rows, build in (("objects.parquet", result.objects, objects_table),):
+        if rows:
+            _atomic_write_table(build(rows), out / name)
+        else:
+            (out / name).unlink(missing_ok=True)
+    if result.points is not None and len(result.points["x"]):
+        _atomic_write_table(points_table(result.points), out / "points.parquet")
+    else:
+        (out / "points.parquet").unlink(missing_ok=True)
+    info = {
+        "schema_version": SCHEMA_VERSION,
+        "reader": result.reader,
+        "root": str(Path(result.root).resolve()),
+        "sequences": result.sequences,
+        "undistorted": bool(result.undistorted),
+        "n_frames": len(result.frames),
+        "skipped": result.skipped,
+    }
+    if result.source_root is not None:
+        info["source_root"] = str(Path(result.source_root).resolve())
+    info.update(result.extra)
+    tmp = out / "dataset.json.tmp"
+    tmp.write_text(json.dumps(info, indent=1))
+    os.replace(tmp, out / "dataset.json")
+    return out
+
+
+def load_manifest(path: str | Path) -> Manifest:
+    """Load a manifest folder written by the ingest stage."""
+    p = Path(path)
+    info_file = p / "dataset.json"
+    frames_file = p / "frames.parquet"
+    if not info_file.is_file():
+        raise FileNotFoundError(f"{info_file}: not found (is {p} an ingest manifest folder?)")
+    if not frames_file.is_file():
+        raise FileNotFoundError(f"{frames_file}: not found")
+    try:
+        info = json.loads(info_file.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{info_file}: invalid JSON at line {e.lineno}: {e.msg}") from None
+    version = info.get("schema_version")
+    if version != SCHEMA_VERSION:
+        raise ValueError(f"{info_file}: schema_version {version!r} is not supported (this code reads {SCHEMA_VERSION})")
+    frames = pq.read_table(frames_file)
+    missing = [n for n in FRAMES_SCHEMA.names if n not in frames.column_names]
+    if missing:
+        raise ValueError(f"{frames_file}: missing columns {', '.join(missing)}")
+    objects = pq.read_table(p / "objects.parquet") if (p / "objects.parquet").is_file() else None
+    points = pq.read_table(p / "points.parquet") if (p / "points.parquet").is_file() else None
+    return Manifest(path=p, root=Path(info["root"]), info=info, frames=frames, objects=objects, points=points)

@@ -1,0 +1,111 @@
+"""Compiled (numba) intersection loop of :mod:`.raycast`; imported lazily
+so that numba is only loaded when a synthetic dataset is rendered. Compiled
+code is cached on disk (``__pycache__``) after the first run."""
+
+import numba
+import numpy as np
+
+
+@numba.njit(cache=True, inline="always")
+def aabb_enter(ox, oy, oz, ix, iy, iz, lo, hi, g):
+    t1 = (lo[g, 0] - ox) * ix
+    t2 = (hi[g, 0] - ox) * ix
+    tn, tf = min(t1, t2), max(t1, t2)
+    t1 = (lo[g, 1] - oy) * iy
+    t2 = (hi[g, 1] - oy) * iy
+    tn, tf = max(tn, min(t1, t2)), min(tf, max(t1, t2))
+    t1 = (lo[g, 2] - oz) * iz
+    t2 = (hi[g, 2] - oz) * iz
+    tn, tf = max(tn, min(t1, t2)), min(tf, max(t1, t2))
+    if tf < tn or tf < 1e-4:
+        return np.inf
+    return max(tn, 0.0)
+
+
+@numba.njit(cache=True)
+def kernel(o, d, bc, bh, brt, sc, sr, gb_lo, gb_hi, gb_start, gb_idx, gs_lo, gs_hi, gs_start, gs_idx, any_hit):
+    n = o.shape[0]
+    t_out = np.full(n, np.inf)
+    kind_out = np.full(n, -1, dtype=np.int64)
+    idx_out = np.full(n, -1, dtype=np.int64)
+    for r in range(n):
+        ox, oy, oz = o[r, 0], o[r, 1], o[r, 2]
+        dx, dy, dz = d[r, 0], d[r, 1], d[r, 2]
+        ix = 1.0 / dx if abs(dx) > 1e-12 else 1e12
+        iy = 1.0 / dy if abs(dy) > 1e-12 else 1e12
+        iz = 1.0 / dz if abs(dz) > 1e-12 else 1e12
+        best = np.inf
+        kind = -1
+        idx = -1
+        if not any_hit and dz < -1e-9:
+            tg = -oz / dz
+            if tg > 1e-4:
+                best = tg
+                kind = 0
+                idx = 0
+        found = False
+        # Visit box groups front to back and stop at the first group that
+        # starts beyond the closest hit so far.
+        ng = gb_lo.shape[0]
+        enter = np.empty(ng)
+        for g in range(ng):
+            enter[g] = aabb_enter(ox, oy, oz, ix, iy, iz, gb_lo, gb_hi, g)
+        order = np.argsort(enter)
+        for q in range(ng):
+            g = order[q]
+            if found or enter[g] > best * (1.0 + 1e-9) + 1e-9:
+                break
+            for j in range(gb_start[g], gb_start[g + 1]):
+                m = gb_idx[j]
+                px, py, pz = ox - bc[m, 0], oy - bc[m, 1], oz - bc[m, 2]
+                tnear = -np.inf
+                tfar = np.inf
+                for a in range(3):
+                    ol = brt[m, a, 0] * px + brt[m, a, 1] * py + brt[m, a, 2] * pz
+                    dl = brt[m, a, 0] * dx + brt[m, a, 1] * dy + brt[m, a, 2] * dz
+                    if abs(dl) < 1e-12:
+                        dl = 1e-12
+                    t1 = (-bh[m, a] - ol) / dl
+                    t2 = (bh[m, a] - ol) / dl
+                    if t1 > t2:
+                        t1, t2 = t2, t1
+                    if t1 > tnear:
+                        tnear = t1
+                    if t2 < tfar:
+                        tfar = t2
+                if tfar >= tnear and tnear > 1e-4 and (tnear < best or (tnear == best and kind == 1 and m < idx)):
+                    best = tnear
+                    kind = 1
+                    idx = m
+                    if any_hit:
+                        found = True
+                        break
+        if not found:
+            ns = gs_lo.shape[0]
+            enter_s = np.empty(ns)
+            for g in range(ns):
+                enter_s[g] = aabb_enter(ox, oy, oz, ix, iy, iz, gs_lo, gs_hi, g)
+            order_s = np.argsort(enter_s)
+            for q in range(ns):
+                g = order_s[q]
+                if found or enter_s[g] > best * (1.0 + 1e-9) + 1e-9:
+                    break
+                for j in range(gs_start[g], gs_start[g + 1]):
+                    s = gs_idx[j]
+                    qx, qy, qz = ox - sc[s, 0], oy - sc[s, 1], oz - sc[s, 2]
+                    b = qx * dx + qy * dy + qz * dz
+                    c = qx * qx + qy * qy + qz * qz - sr[s] * sr[s]
+                    disc = b * b - c
+                    if disc >= 0.0:
+                        ts = -b - np.sqrt(disc)
+                        if ts > 1e-4 and (ts < best or (ts == best and kind == 2 and s < idx)):
+                            best = ts
+                            kind = 2
+                            idx = s
+                            if any_hit:
+                                found = True
+                                break
+        t_out[r] = best
+        kind_out[r] = kind
+        idx_out[r] = idx
+    return t_out, kind_out, idx_out

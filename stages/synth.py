@@ -1,0 +1,34 @@
+"""Stage ``synth``: render a synthetic dataset (city as COLMAP, drive as
+KITTI-360) into the ``dataset`` output folder. Deterministic in its params."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from fpgs_flow.engine import StageContext, StageError, StageParams, stage
+
+
+class SynthParams(StageParams):
+    kind: Literal["city", "drive"] = "city"
+    size: Literal["tiny", "small", "medium"] = "small"
+    seed: int = 0
+
+
+@stage("synth", version="1", params=SynthParams, outputs=["dataset"], partitioning="none")
+def synth(ctx: StageContext) -> None:
+    """Generate the synthetic city or drive (see docs/datasets.md)."""
+    p: SynthParams = ctx.params  # type: ignore[assignment]
+    out = ctx.output("dataset")
+    try:
+        if p.kind == "city":
+            from fpgs_flow.data.synth.city import generate_city
+
+            r = generate_city(out, p.size, p.seed, progress=ctx.progress)
+            ctx.record(kind="city", views=len(r.cameras), test_views=len(r.test_names), points3D=int(len(r.points_xyz)))
+        else:
+            from fpgs_flow.data.synth.drive import generate_drive
+
+            r = generate_drive(out, p.size, p.seed, progress=ctx.progress)
+            ctx.record(kind="drive", sequence=r.sequence, frames=len(r.frames), cameras=sorted(r.cameras))
+    except (ValueError, OSError) as e:
+        raise StageError(str(e)) from None
