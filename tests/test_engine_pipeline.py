@@ -504,3 +504,21 @@ def test_batch_stylize_runs_only_new_styles(tmp_path):
                                  "--styles", str(extra / "fog" / "images" / "ref.png"), "--no-progress"],
                          env=env, capture_output=True, text=True)
     assert dup.returncode == 2 and "both named 'ref'" in dup.stderr
+
+
+def test_publish_links_stable_paths_to_artifacts(tmp_path):
+    path = make_pipeline(tmp_path)
+    path.write_text(path.read_text() + "publish:\n  results/total.json: merge.total.json\n  results/{style}.json: styled.styled.json\n")
+    res = run_pipeline(load_pipeline(path))
+    assert res.ok
+    total = tmp_path / "results" / "total.json"
+    assert total.is_symlink() and json.loads(total.read_text())["total"] == 12
+    assert json.loads((tmp_path / "results" / "red.json").read_text())["style"] == "red"
+    make_pipeline(tmp_path, scale=3)
+    path.write_text(path.read_text() + "publish:\n  results/total.json: merge.total.json\n")
+    run_pipeline(load_pipeline(path))
+    assert json.loads(total.read_text())["total"] == 18  # re-pointed at the new artifact
+    bad = path.read_text().replace("merge.total.json", "styled.styled.json")
+    path.write_text(bad)
+    with pytest.raises(PipelineError, match=r"publish.results/total.json: 'styled' is partitioned by style"):
+        load_pipeline(path)

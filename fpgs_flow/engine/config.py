@@ -144,6 +144,9 @@ class PipelineConfig(BaseModel):
     styles: dict[str, list[str] | str] | str | None = None
     stages: list[StageConfig]
     scheduler: SchedulerConfig = Field(default_factory=SchedulerConfig)
+    #: stable paths for results: destination (relative to this file, with
+    #: {dimension} placeholders) -> "stage.output"; linked after each run
+    publish: dict[str, str] = Field(default_factory=dict)
 
 
 # ---------------------------------------------------------------------------
@@ -173,6 +176,11 @@ class ResolvedStage(BaseModel):
         return PARTITIONINGS[self.partition]
 
 
+class PublishRule(BaseModel):
+    destination: str
+    source: InputRef
+
+
 class Pipeline(BaseModel):
     model_config = ConfigDict(arbitrary_types_allowed=True)
     path: Path
@@ -183,6 +191,7 @@ class Pipeline(BaseModel):
     styles: dict[str, list[Path]]
     stages: list[ResolvedStage]  # topologically ordered
     scheduler: SchedulerConfig
+    publish: list[PublishRule] = []
 
     def stage(self, name: str) -> ResolvedStage:
         for s in self.stages:
@@ -362,6 +371,23 @@ def load_pipeline(path: str | Path, styles: str | list[str] | None = None) -> Pi
         )
 
     order = _topological_order(resolved, cfg_path, lines)
+    publish: list[PublishRule] = []
+    for dest, ref in cfg.publish.items():
+        ploc = ("publish", dest)
+        st_name, _, out = ref.partition(".")
+        if st_name not in resolved:
+            raise located_error(cfg_path, lines, ploc, f"refers to unknown stage {st_name!r}")
+        st = resolved[st_name]
+        if out and out not in st.type.outputs:
+            raise located_error(cfg_path, lines, ploc, f"stage {st_name!r} has no output {out!r}; outputs: {', '.join(st.type.outputs)}")
+        import string
+
+        fields = {f for _, f, _, _ in string.Formatter().parse(dest) if f}
+        if not fields <= set(st.dims):
+            raise located_error(cfg_path, lines, ploc, f"placeholders {sorted(fields - set(st.dims))} are not partition dimensions of {st_name!r} ({', '.join(st.dims) or 'none'})")
+        if set(st.dims) - fields:
+            raise located_error(cfg_path, lines, ploc, f"{st_name!r} is partitioned by {', '.join(st.dims)}: the destination needs a {{{sorted(set(st.dims) - fields)[0]}}} placeholder")
+        publish.append(PublishRule(destination=dest, source=InputRef(stage=st_name, output=out or None)))
     pipeline = Pipeline(
         path=cfg_path.resolve(),
         workspace=(base / cfg.workspace).resolve(),
@@ -371,6 +397,7 @@ def load_pipeline(path: str | Path, styles: str | list[str] | None = None) -> Pi
         styles=styles,
         stages=order,
         scheduler=cfg.scheduler,
+        publish=publish,
     )
     _check_dimensions(pipeline, cfg_path, lines)
     return pipeline

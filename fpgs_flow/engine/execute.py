@@ -57,6 +57,7 @@ class RunResult:
     reasons: dict[str, str] = field(default_factory=dict)
     waiting: dict[str, str] = field(default_factory=dict)  # stage -> why not expanded
     artifacts: dict[str, Path] = field(default_factory=dict)  # task id -> artifact folder
+    published: dict[str, Path] = field(default_factory=dict)  # destination -> artifact output
 
     def ids(self, status: str) -> list[str]:
         return [k for k, v in self.statuses.items() if v == status]
@@ -180,9 +181,34 @@ def run_pipeline(
         runner = _Runner(pipeline, planner, record, result, rep, n_workers, address, n_retries, threads, inject, force)
         try:
             runner.run()
+            result.published = publish_results(pipeline, planner, result)
         finally:
             record.finish()
     return result
+
+
+def publish_results(p: Pipeline, planner: Planner, result: RunResult) -> dict[str, Path]:
+    """Point each ``publish:`` destination at its artifact (a relative
+    symbolic link, replaced atomically) for every task that has one."""
+    out: dict[str, Path] = {}
+    base = p.path.parent
+    for rule in p.publish:
+        for t in planner.tasks.get(rule.source.stage, []):
+            if result.statuses.get(t.id) not in ("executed", "cached"):
+                continue
+            target = t.artifact_dir / rule.source.output if rule.source.output else t.artifact_dir
+            dest = base / rule.destination.format(**t.partition)
+            dest.parent.mkdir(parents=True, exist_ok=True)
+            if dest.exists() and not dest.is_symlink():
+                log.warning("publish: %s exists and is not a link; left as it is", dest)
+                continue
+            tmp = dest.with_name(f".{dest.name}.link-{os.getpid()}")
+            with contextlib.suppress(FileNotFoundError):
+                tmp.unlink()
+            os.symlink(os.path.relpath(target, dest.parent), tmp)
+            os.replace(tmp, dest)
+            out[str(dest)] = target
+    return out
 
 
 class _Runner:
