@@ -7,11 +7,12 @@ import json
 from fpgs_flow.engine import StageContext, StageError, stage
 
 
-@stage("merge", version="1", inputs=["blocks", "stores"], outputs=["store", "merge.json"])
+@stage("merge", version="2", inputs=["blocks", "stores"], outputs=["store", "scene.ply", "merge.json"])
 def merge(ctx: StageContext) -> None:
     """Crop every block to its core and concatenate (block id kept per Gaussian)."""
     from fpgs_flow.blocks.manifest import read_blocks
     from fpgs_flow.blocks.merge import merge_block_stores
+    from fpgs_flow.gaussians.ply import export_ply
 
     stores = ctx.inputs["stores"]
     if not isinstance(stores, dict):
@@ -21,5 +22,6 @@ def merge(ctx: StageContext) -> None:
         raise StageError(f"merge: `stores` partitions are not blocks: {sorted(stores)}")
     layout = read_blocks(ctx.inputs["blocks"])
     stats = merge_block_stores(layout, by_block, ctx.output("store"), progress=ctx.progress)
+    export_ply(ctx.output("store"), ctx.output("scene.ply"))  # for any 3DGS viewer
     ctx.output("merge.json").write_text(json.dumps(stats, indent=1))
     ctx.record(gaussians={k: v["kept"] for k, v in stats.items()})

@@ -425,7 +425,9 @@ def stylize_store(
     out.update_attrs(stylized=json.dumps({"semantic": semantic, "iterations": opt.iterations,
                                           "temperature": opt.temperature, "sources": dictionary.sources}))
     if ply_path is not None:
-        write_store_ply(out, ply_path, rows)
+        from fpgs_flow.gaussians.ply import export_ply
+
+        export_ply(out, ply_path)
     seconds = time.perf_counter() - t_start
     r = cache.group.attrs.get("rank", 0) if (cache is not None and semantic) else 0
     flops = _flops_per_gaussian(nets, int(r), dictionary.size, semantic) * n * opt.iterations
@@ -435,12 +437,3 @@ def stylize_store(
         content_mean_before=[float(np.mean(mean_before))], used_cached_stats=used_cached,
     )
     return out, report
-
-
-def write_store_ply(store: Any, path: str | Path, rows: int | None = None) -> None:
-    """Stream a store to a standard 3DGS .ply."""
-    from .plyio import write_ply_stream
-
-    fields = ["means", "sh_dc", "sh_rest", "opacity_logits", "log_scales", "quats"]
-    chunks = (c for _, _, c in store.iter_chunks(fields, rows))
-    write_ply_stream(path, store.n, store.array("sh_rest").shape[1], chunks)
