@@ -1,0 +1,116 @@
+"""Command-line commands of the gaussians area (registered on the main app):
+``import-ply``, ``export`` and ``render``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+
+def _fail(msg: str) -> None:
+    typer.echo(f"error: {msg}", err=True)
+    raise typer.Exit(code=1)
+
+
+def import_ply_cmd(
+    ply: Path = typer.Argument(..., help="3DGS .ply file (INRIA / gsplat / splatfacto layout)"),
+    out: Path = typer.Option(..., "--out", help="Gaussian store (zarr folder) to create"),
+) -> None:
+    """Import a 3DGS .ply into a Gaussian store."""
+    from fpgs_flow.gaussians.ply import import_ply
+
+    try:
+        store = import_ply(ply, out)
+    except (FileNotFoundError, ValueError) as exc:
+        _fail(str(exc))
+    typer.echo(f"imported {store.n} Gaussians (SH degree {store.sh_degree}) into {out}")
+
+
+def export_cmd(
+    store: Path = typer.Argument(..., help="Gaussian store (zarr folder)"),
+    ply: Optional[Path] = typer.Option(None, "--ply", help="write an INRIA-layout .ply here"),
+    splat: Optional[Path] = typer.Option(None, "--splat", help="write a .splat (antimatter15 / gsplat) here"),
+    no_normals: bool = typer.Option(False, "--no-normals", help="omit nx ny nz (as gsplat's exporter)"),
+) -> None:
+    """Export a Gaussian store as .ply and/or .splat."""
+    from fpgs_flow.gaussians.ply import export_ply, export_splat
+    from fpgs_flow.gaussians.store import GaussianStore
+
+    if ply is None and splat is None:
+        _fail("nothing to do: give --ply and/or --splat")
+    try:
+        s = GaussianStore.open(store)
+    except (FileNotFoundError, ValueError) as exc:
+        _fail(str(exc))
+    if ply is not None:
+        export_ply(s, ply, normals=not no_normals)
+        typer.echo(f"wrote {s.n} Gaussians to {ply}")
+    if splat is not None:
+        export_splat(s, splat)
+        typer.echo(f"wrote {s.n} Gaussians to {splat}")
+
+
+def render_cmd(
+    scene: Path = typer.Option(..., "--scene", help="Gaussian store (zarr folder)"),
+    manifest: Path = typer.Option(..., "--manifest", help="ingest manifest folder (frames.parquet)"),
+    frames: Optional[str] = typer.Option(None, "--frames", help="comma-separated frame ids, 'train', 'test' or 'all' (default test)"),
+    out: Path = typer.Option(..., "--out", help="folder for the PNGs"),
+    scale: float = typer.Option(1.0, "--scale", help="resolution scale"),
+    backend: str = typer.Option("auto", "--backend", help="auto | cpu | torch | gsplat"),
+    depth: bool = typer.Option(False, "--depth", help="also write 16-bit depth PNGs (millimetres)"),
+) -> None:
+    """Render a store from manifest cameras into PNG files."""
+    import cv2
+    import numpy as np
+    import pyarrow.parquet as pq
+    import torch
+
+    from fpgs_flow.gaussians.camera import Camera
+    from fpgs_flow.gaussians.render import render
+    from fpgs_flow.gaussians.store import GaussianTensors
+
+    frames_file = manifest / "frames.parquet"
+    if not frames_file.is_file():
+        _fail(f"{frames_file}: not found")
+    rows = pq.read_table(frames_file).to_pylist()
+    sel = frames or "test"
+    if sel in ("train", "test"):
+        rows = [r for r in rows if r["split"] == sel]
+    elif sel != "all":
+        wanted = [f.strip() for f in sel.split(",") if f.strip()]
+        by_id = {r["frame_id"]: r for r in rows}
+        unknown = [f for f in wanted if f not in by_id]
+        if unknown:
+            _fail(f"{frames_file}: unknown frame id(s) {', '.join(unknown[:5])}")
+        rows = [by_id[f] for f in wanted]
+    if not rows:
+        _fail(f"no frames selected by --frames {sel}")
+    try:
+        g = GaussianTensors.from_store(scene)
+    except (FileNotFoundError, ValueError) as exc:
+        _fail(str(exc))
+    device = "cuda" if backend in ("auto", "gsplat") and torch.cuda.is_available() else "cpu"
+    g = g.to(device)
+    out.mkdir(parents=True, exist_ok=True)
+    with torch.no_grad():
+        for i, r in enumerate(rows):
+            cam = Camera.from_row(r)
+            if scale != 1.0:
+                cam = cam.scaled(scale)
+            res = render(g, cam, backend=backend)
+            rgb = (res.rgb.clamp(0, 1).cpu().numpy() * 255 + 0.5).astype(np.uint8)
+            name = Path(str(r["frame_id"])).stem
+            cv2.imwrite(str(out / f"{name}.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+            if depth:
+                d = np.clip(res.depth.cpu().numpy() * 1000.0, 0, 65535).astype(np.uint16)
+                cv2.imwrite(str(out / f"{name}_depth.png"), d)
+            typer.echo(f"[{i + 1}/{len(rows)}] {out / (name + '.png')}")
+
+
+def register(app: typer.Typer) -> None:
+    """Add this area's commands to the main `fpgs-flow` app."""
+    app.command("import-ply")(import_ply_cmd)
+    app.command("export")(export_cmd)
+    app.command("render")(render_cmd)

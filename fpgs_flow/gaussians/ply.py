@@ -1,0 +1,140 @@
+"""Standard 3DGS ``.ply`` import/export (INRIA layout) and gsplat/antimatter15
+``.splat`` export, streamed through the Gaussian store in chunks.
+
+PLY layout written (binary little endian, all float32, one ``vertex``
+element): ``x y z nx ny nz f_dc_0..2 f_rest_0..(3K-1) opacity scale_0..2
+rot_0..3`` with raw (pre-activation) values; ``f_rest`` is channel-major
+(``f_rest_{c*K + k-1}`` is coefficient k of channel c). Reading goes by
+property name, so files with or without ``nx ny nz`` (gsplat's exporter) and
+with any SH degree 0..3 are accepted; other properties are ignored.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .store import DEFAULT_CHUNK_ROWS, SH_C0, GaussianStore, num_sh_rest
+
+_REQUIRED = ["x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1", "scale_2",
+             "rot_0", "rot_1", "rot_2", "rot_3"]
+
+
+def ply_property_names(sh_degree: int, normals: bool = True) -> list[str]:
+    """INRIA property order for an SH degree."""
+    k = num_sh_rest(sh_degree)
+    names = ["x", "y", "z"] + (["nx", "ny", "nz"] if normals else []) + ["f_dc_0", "f_dc_1", "f_dc_2"]
+    names += [f"f_rest_{i}" for i in range(3 * k)]
+    names += ["opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]
+    return names
+
+
+def _chunk_to_records(chunk: dict[str, np.ndarray], names: list[str]) -> np.ndarray:
+    n = chunk["means"].shape[0]
+    rec = np.zeros(n, dtype=[(name, "<f4") for name in names])
+    for i, axis in enumerate("xyz"):
+        rec[axis] = chunk["means"][:, i]
+    for i in range(3):
+        rec[f"f_dc_{i}"] = chunk["sh_dc"][:, i]
+        rec[f"scale_{i}"] = chunk["log_scales"][:, i]
+    rest = chunk["sh_rest"]  # (n, K, 3) -> channel-major (n, 3K)
+    flat = np.transpose(rest, (0, 2, 1)).reshape(n, -1)
+    for j in range(flat.shape[1]):
+        rec[f"f_rest_{j}"] = flat[:, j]
+    rec["opacity"] = chunk["opacity_logits"]
+    for i in range(4):
+        rec[f"rot_{i}"] = chunk["quats"][:, i]
+    return rec
+
+
+def export_ply(store: GaussianStore | str | Path, path: str | Path, normals: bool = True,
+               rows: int = DEFAULT_CHUNK_ROWS) -> int:
+    """Stream a store to a binary INRIA .ply; returns the number of rows."""
+    if not isinstance(store, GaussianStore):
+        store = GaussianStore.open(store)
+    names = ply_property_names(store.sh_degree, normals)
+    header = ["ply", "format binary_little_endian 1.0", f"element vertex {store.n}"]
+    header += [f"property float {name}" for name in names] + ["end_header"]
+    fields = ["means", "sh_dc", "sh_rest", "opacity_logits", "log_scales", "quats"]
+    with open(path, "wb") as f:
+        f.write(("\n".join(header) + "\n").encode("ascii"))
+        for _, _, chunk in store.iter_chunks(fields, rows):
+            f.write(_chunk_to_records(chunk, names).tobytes())
+    return store.n
+
+
+def import_ply(path: str | Path, out: str | Path, rows: int = DEFAULT_CHUNK_ROWS,
+               chunk_rows: int = DEFAULT_CHUNK_ROWS) -> GaussianStore:
+    """Read a 3DGS .ply (memory-mapped when binary) into a new store."""
+    from plyfile import PlyData
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"ply file not found: {path}")
+    try:
+        ply = PlyData.read(str(path), mmap="r")
+    except Exception as exc:
+        raise ValueError(f"{path}: not a readable .ply file ({exc})") from exc
+    if "vertex" not in [e.name for e in ply.elements]:
+        raise ValueError(f"{path}: no 'vertex' element")
+    vert = ply["vertex"].data
+    props = set(vert.dtype.names or ())
+    missing = [p for p in _REQUIRED if p not in props]
+    if missing:
+        raise ValueError(f"{path}: not a 3DGS .ply, missing vertex properties: {', '.join(missing)}")
+    n_rest = sum(1 for p in props if p.startswith("f_rest_"))
+    degree = {0: 0, 9: 1, 24: 2, 45: 3}.get(n_rest)
+    if degree is None:
+        raise ValueError(f"{path}: {n_rest} f_rest_* properties do not match an SH degree 0..3 (0, 9, 24 or 45)")
+    missing_rest = [f"f_rest_{i}" for i in range(n_rest) if f"f_rest_{i}" not in props]
+    if missing_rest:
+        raise ValueError(f"{path}: f_rest_* properties are not numbered 0..{n_rest - 1} (missing {missing_rest[0]})")
+    k = num_sh_rest(degree)
+    n = len(vert)
+    store = GaussianStore.create(out, n, sh_degree=degree, chunk_rows=chunk_rows, attrs={"source": path.name})
+
+    def col(block: np.ndarray, names: list[str]) -> np.ndarray:
+        return np.stack([np.asarray(block[nm], dtype=np.float32) for nm in names], axis=1)
+
+    step = max(rows, store.shard_rows)  # whole shards per write
+    for start in range(0, n, step):
+        block = vert[start:start + step]
+        m = len(block)
+        rest = col(block, [f"f_rest_{i}" for i in range(3 * k)]) if k else np.zeros((m, 0), np.float32)
+        store.write_rows(start, {
+            "means": col(block, ["x", "y", "z"]),
+            "sh_dc": col(block, ["f_dc_0", "f_dc_1", "f_dc_2"]),
+            "sh_rest": np.transpose(rest.reshape(m, 3, k), (0, 2, 1)),
+            "opacity_logits": np.asarray(block["opacity"], dtype=np.float32),
+            "log_scales": col(block, ["scale_0", "scale_1", "scale_2"]),
+            "quats": col(block, ["rot_0", "rot_1", "rot_2", "rot_3"]),
+        })
+    return store
+
+
+def export_splat(store: GaussianStore | str | Path, path: str | Path, rows: int = DEFAULT_CHUNK_ROWS) -> int:
+    """Write the 32-byte-per-Gaussian ``.splat`` format (position f32x3,
+    scale f32x3, RGBA u8x4, quaternion wxyz u8x4), most important first
+    (exp(sum of log scales) * opacity, as the reference converter). Holds
+    32 bytes per Gaussian in memory for the sort."""
+    if not isinstance(store, GaussianStore):
+        store = GaussianStore.open(store)
+    rec_dtype = np.dtype([("pos", "<f4", 3), ("scale", "<f4", 3), ("rgba", "u1", 4), ("rot", "u1", 4)])
+    records = np.empty(store.n, rec_dtype)
+    importance = np.empty(store.n, np.float32)
+    for start, stop, c in store.iter_chunks(["means", "log_scales", "sh_dc", "opacity_logits", "quats"], rows):
+        opacity = 1.0 / (1.0 + np.exp(-c["opacity_logits"].astype(np.float64)))
+        rgb = np.clip((0.5 + SH_C0 * c["sh_dc"]) * 255.0, 0, 255)
+        q = c["quats"] / np.maximum(np.linalg.norm(c["quats"], axis=1, keepdims=True), 1e-12)
+        r = records[start:stop]
+        r["pos"] = c["means"]
+        r["scale"] = np.exp(c["log_scales"])
+        r["rgba"] = np.concatenate([rgb, np.clip(opacity * 255.0, 0, 255)[:, None]], axis=1).astype(np.uint8)
+        r["rot"] = np.clip(q * 128.0 + 128.0, 0, 255).astype(np.uint8)
+        importance[start:stop] = np.exp(c["log_scales"].astype(np.float64).sum(1)) * opacity
+    order = np.argsort(-importance, kind="stable")
+    with open(path, "wb") as f:
+        for start in range(0, store.n, rows):
+            f.write(records[order[start:start + rows]].tobytes())
+    return store.n

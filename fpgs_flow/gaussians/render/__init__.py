@@ -1,0 +1,173 @@
+"""One differentiable render function for every caller.
+
+``render(gaussians, camera)`` returns RGB, expected depth, alpha and optional
+extra feature channels. The pipeline is the same on every backend: rigid
+per-instance transforms (4D) -> world covariances -> SH colours -> raster.
+Backends (``backend=``):
+
+- ``"auto"``: ``"gsplat"`` when the means are on CUDA, else ``"cpu"``.
+- ``"cpu"``: fused numba tile kernels (:mod:`.tiles_numba`), falling back to
+  ``"torch"`` when numba is not installed.
+- ``"torch"``: plain-torch sparse pixel/Gaussian pairs (:mod:`.pairs`).
+- ``"dense"``: brute-force reference (:mod:`.dense`), tiny scenes only.
+- ``"gsplat"``: gsplat's CUDA ``rasterization``, imported lazily.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from ..camera import Camera
+from ..store import GaussianTensors
+from .projection import covariance_3d, project
+from .sh import eval_sh
+
+BACKENDS = ("auto", "cpu", "torch", "dense", "gsplat")
+
+
+@dataclass
+class RenderResult:
+    rgb: torch.Tensor  # (H, W, 3)
+    depth: torch.Tensor  # (H, W) expected depth (sum w z / alpha), 0 where empty
+    alpha: torch.Tensor  # (H, W)
+    features: torch.Tensor | None = None  # (H, W, C)
+    #: means2d (N, 2) screen positions (retain_grad() works on it), radii
+    #: (N,) footprint in pixels, visible (N,) bool; used by densification.
+    meta: dict[str, Any] = field(default_factory=dict)
+
+
+def _numba_available() -> bool:
+    try:
+        import numba  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def resolve_backend(backend: str, device: torch.device) -> str:
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown render backend {backend!r}; choose one of {', '.join(BACKENDS)}")
+    if backend == "auto":
+        backend = "gsplat" if device.type == "cuda" else "cpu"
+    if backend == "cpu":
+        backend = "numba" if _numba_available() else "torch"
+    if backend in ("numba", "torch", "dense") and device.type != "cpu":
+        raise ValueError(f"render backend {backend!r} needs CPU tensors (got {device}); use backend='gsplat' on CUDA")
+    return backend
+
+
+def apply_instance_transforms(gaussians: GaussianTensors, transforms: Mapping[int, Any] | None,
+                              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """World means (N,3), covariances (N,3,3) and, for moved Gaussians, the
+    matrices A^-1 (N,3,3) that map world view directions back into the
+    object frame (for SH). ``transforms`` maps instance id -> 4x4
+    object-to-world at this time (scale may be baked into the 3x3 part, as
+    KITTI-360 boxes do); rows of instances missing from it are hidden."""
+    means = gaussians.means
+    covars = covariance_3d(gaussians.quats, gaussians.log_scales)
+    if not transforms or gaussians.instance_ids is None:
+        return means, covars, None
+    dt, dev = means.dtype, means.device
+    ids = gaussians.instance_ids
+    eye = torch.eye(4, dtype=dt, device=dev)
+    n = means.shape[0]
+    mats = eye.expand(n, 4, 4).clone()
+    hidden = (ids >= 0).clone()
+    for inst, m in transforms.items():
+        sel = ids == int(inst)
+        if bool(sel.any()):
+            mats[sel] = torch.as_tensor(np.asarray(m, dtype=np.float64).reshape(4, 4), dtype=dt, device=dev)
+            hidden &= ~sel
+    a, t = mats[:, :3, :3], mats[:, :3, 3]
+    means = (a @ means[:, :, None])[:, :, 0] + t
+    covars = a @ covars @ a.transpose(1, 2)
+    # Instances without a pose at this time are pushed behind every camera.
+    means = torch.where(hidden[:, None], torch.full_like(means, float("nan")), means)
+    return means, covars, torch.linalg.inv(a)
+
+
+def render(
+    gaussians: GaussianTensors,
+    camera: Camera,
+    *,
+    sh_degree: int | None = None,
+    features: torch.Tensor | None = None,
+    background: torch.Tensor | tuple[float, float, float] | None = None,
+    backend: str = "auto",
+    instance_transforms: Mapping[int, Any] | None = None,
+    colors: torch.Tensor | None = None,
+    near: float = 0.01,
+) -> RenderResult:
+    """Render one view; differentiable w.r.t. every Gaussian tensor and
+    ``features`` (N, C). ``colors`` (N, 3) replaces the SH colours (e.g.
+    decoded style colours). ``sh_degree`` caps the SH degree used."""
+    g = gaussians
+    n = g.n
+    dt, dev = g.means.dtype, g.means.device
+    if features is not None and (features.dim() != 2 or features.shape[0] != n):
+        raise ValueError(f"features must be (N={n}, C), got {tuple(features.shape)}")
+    if colors is not None and tuple(colors.shape) != (n, 3):
+        raise ValueError(f"colors must be (N={n}, 3), got {tuple(colors.shape)}")
+    be = resolve_backend(backend, dev)
+    deg = g.sh_degree if sh_degree is None else max(0, min(int(sh_degree), g.sh_degree))
+
+    means, covars, inv_a = apply_instance_transforms(g, instance_transforms)
+    hidden = torch.isnan(means).any(-1)
+    opacities = torch.where(hidden, torch.zeros_like(g.opacity_logits), torch.sigmoid(g.opacity_logits))
+    means = torch.nan_to_num(means, nan=0.0)
+    if colors is None:
+        cam_pos = torch.as_tensor(camera.center, dtype=dt, device=dev)
+        dirs = means - cam_pos
+        if inv_a is not None:
+            dirs = (inv_a @ dirs[:, :, None])[:, :, 0]
+        dirs = dirs / dirs.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        dirs = torch.nan_to_num(dirs)
+        colors = torch.clamp_min(eval_sh(g.sh, dirs, deg) + 0.5, 0.0)
+    if background is None:
+        bg = torch.zeros(3, dtype=dt, device=dev)
+    else:
+        bg = torch.as_tensor(background, dtype=dt, device=dev).reshape(3)
+    n_feat = 0 if features is None else int(features.shape[1])
+    bg_all = torch.cat([bg, torch.zeros(1 + n_feat, dtype=dt, device=dev)])
+    w2c = torch.as_tensor(camera.world_to_cam, dtype=dt, device=dev)
+    depth_cam = (means @ w2c[:3, :3].T + w2c[:3, 3])[:, 2:3]
+    channels = [colors, depth_cam] + ([features.to(dt)] if features is not None else [])
+    values = torch.cat(channels, dim=1)
+    h, w = camera.height, camera.width
+
+    if be == "gsplat":
+        from .gsplat_backend import rasterize_gsplat
+
+        image, alpha, meta = rasterize_gsplat(means, covars, opacities, values,
+                                              camera, bg_all, near=near)
+    else:
+        proj = project(means, covars, opacities, camera, near=near)
+        visible = proj.visible
+        idx = torch.nonzero(visible, as_tuple=False)[:, 0]
+        args = (proj.means2d[idx], proj.conics[idx], opacities[idx], values[idx], proj.depths[idx])
+        if be == "dense":
+            from .dense import rasterize_dense
+
+            image, alpha = rasterize_dense(*args, w, h, bg_all)
+        elif be == "torch":
+            from .pairs import rasterize_pairs
+
+            image, alpha = rasterize_pairs(*args, proj.bbox[idx], w, h, bg_all)
+        else:
+            from .tiles_numba import rasterize_tiles
+
+            image, alpha = rasterize_tiles(*args, proj.bbox[idx], w, h, bg_all)
+        meta = {"means2d": proj.means2d, "radii": proj.radii, "visible": visible}
+    rgb = image[..., :3]
+    acc_depth = image[..., 3]
+    depth = torch.where(alpha > 1e-6, acc_depth / alpha.clamp_min(1e-6), torch.zeros_like(acc_depth))
+    feats = image[..., 4:] if features is not None else None
+    return RenderResult(rgb=rgb, depth=depth, alpha=alpha, features=feats, meta=meta)
+
+
+__all__ = ["BACKENDS", "RenderResult", "apply_instance_transforms", "render", "resolve_backend"]

@@ -1,0 +1,346 @@
+"""3DGS trainer following the INRIA recipe on :func:`render`.
+
+Adam with the usual per-parameter learning rates (positions decayed
+exponentially and scaled by the scene extent), loss (1 - 0.2) L1 + 0.2 D-SSIM,
+SH degree raised every ``sh_increase_every`` iterations, densification
+(clone small / split large Gaussians with a high view-space positional
+gradient, prune transparent or huge ones) and periodic opacity resets. One
+seeded generator drives view order and split sampling, so a run is a pure
+function of its inputs. Checkpoints go into the Gaussian store itself (the
+rows) plus ``<store>.trainer_state.pt`` beside it (optimizer moments,
+densification statistics, RNG state, iteration); :func:`train` resumes from
+such a checkpoint and reproduces the uninterrupted run exactly.
+
+Deliberate differences from INRIA: iteration counts are parameters (the CPU
+defaults are short); gradients of clamped alphas (> 0.99) are zero.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict
+
+from ..gaussians.render import render
+from ..gaussians.render.projection import quat_to_rotmat
+from ..gaussians.store import GaussianStore, GaussianTensors
+from .losses import photometric_loss, psnr
+from .views import View
+
+PARAM_NAMES = ("means", "quats", "log_scales", "opacity_logits", "sh_dc", "sh_rest")
+STATE_SUFFIX = ".trainer_state.pt"
+
+
+def state_path_for(store_path: str | Path) -> Path:
+    """Where the trainer state of a checkpoint store lives (beside it)."""
+    p = Path(store_path)
+    return p.with_name(p.name + STATE_SUFFIX)
+
+
+class TrainConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    iterations: int = 3000
+    seed: int = 0
+    sh_degree: int = 3
+    sh_increase_every: int = 1000
+    lambda_dssim: float = 0.2
+    background: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    # Learning rates (INRIA defaults); positions are scaled by the scene extent.
+    lr_means_init: float = 1.6e-4
+    lr_means_final: float = 1.6e-6
+    lr_sh_dc: float = 2.5e-3
+    lr_sh_rest: float = 2.5e-3 / 20
+    lr_opacity: float = 0.05
+    lr_scales: float = 5e-3
+    lr_quats: float = 1e-3
+    # Densification (INRIA defaults, in iterations).
+    densify_from: int = 500
+    densify_until: int = 15000
+    densify_every: int = 100
+    densify_grad_threshold: float = 2e-4
+    percent_dense: float = 0.01
+    opacity_reset_every: int = 3000
+    min_opacity: float = 0.005
+    max_screen_size: float = 20.0
+    max_gaussians: int = 2_000_000
+    # Checkpoints (0 = only at the end).
+    checkpoint_every: int = 500
+    # Stop early (with a checkpoint) after this many seconds; 0 = no limit.
+    time_budget_s: float = 0.0
+
+
+@dataclass
+class TrainResult:
+    gaussians: GaussianTensors
+    iterations: int
+    seconds: float
+    resumed_from: int
+    train_loss: float
+    n_gaussians: int
+
+
+def _expon_lr(step: int, lr_init: float, lr_final: float, max_steps: int) -> float:
+    t = min(max(step / max(max_steps, 1), 0.0), 1.0)
+    return math.exp(math.log(lr_init) * (1 - t) + math.log(lr_final) * t)
+
+
+class GaussianModel:
+    """Trainable Gaussians (leaf tensors) with their Adam optimizer and the
+    densification statistics."""
+
+    def __init__(self, g: GaussianTensors, cfg: TrainConfig, extent: float) -> None:
+        self.cfg, self.extent = cfg, extent
+        self.max_degree = min(cfg.sh_degree, g.sh_degree)
+        k = (self.max_degree + 1) ** 2
+        sh = g.sh[:, :k].float()
+        tensors = {
+            "means": g.means.float(), "quats": g.quats.float(), "log_scales": g.log_scales.float(),
+            "opacity_logits": g.opacity_logits.float(), "sh_dc": sh[:, :1].contiguous(),
+            "sh_rest": sh[:, 1:].contiguous(),
+        }
+        self.params = {k_: torch.nn.Parameter(v.detach().clone().contiguous()) for k_, v in tensors.items()}
+        lrs = {"means": cfg.lr_means_init * extent, "quats": cfg.lr_quats, "log_scales": cfg.lr_scales,
+               "opacity_logits": cfg.lr_opacity, "sh_dc": cfg.lr_sh_dc, "sh_rest": cfg.lr_sh_rest}
+        self.opt = torch.optim.Adam([{"params": [self.params[n]], "lr": lrs[n], "name": n} for n in PARAM_NAMES],
+                                    lr=0.0, eps=1e-15)
+        self.reset_stats()
+
+    @property
+    def n(self) -> int:
+        return int(self.params["means"].shape[0])
+
+    def reset_stats(self) -> None:
+        self.grad_accum = torch.zeros(self.n)
+        self.denom = torch.zeros(self.n)
+        self.max_radii = torch.zeros(self.n)
+
+    def gaussians(self) -> GaussianTensors:
+        p = self.params
+        return GaussianTensors(p["means"], p["quats"], p["log_scales"], p["opacity_logits"],
+                               torch.cat([p["sh_dc"], p["sh_rest"]], dim=1))
+
+    # ---------------------------------------------------------------- optimizer surgery
+    def _replace(self, new: dict[str, torch.Tensor], state_fn: Callable[[torch.Tensor], torch.Tensor]) -> None:
+        for group in self.opt.param_groups:
+            name = group["name"]
+            old = group["params"][0]
+            param = torch.nn.Parameter(new[name].contiguous())
+            st = self.opt.state.pop(old, None)
+            if st:
+                st["exp_avg"] = state_fn(st["exp_avg"])
+                st["exp_avg_sq"] = state_fn(st["exp_avg_sq"])
+                self.opt.state[param] = st
+            group["params"][0] = param
+            self.params[name] = param
+
+    def append(self, extra: dict[str, torch.Tensor]) -> None:
+        n_new = extra["means"].shape[0]
+        new = {k: torch.cat([self.params[k].detach(), extra[k]]) for k in PARAM_NAMES}
+        self._replace(new, lambda s: torch.cat([s, torch.zeros((n_new, *s.shape[1:]), dtype=s.dtype)]))
+        pad = torch.zeros(n_new)
+        self.grad_accum = torch.cat([self.grad_accum, pad])
+        self.denom = torch.cat([self.denom, pad])
+        self.max_radii = torch.cat([self.max_radii, pad])
+
+    def keep(self, mask: torch.Tensor) -> None:
+        new = {k: self.params[k].detach()[mask] for k in PARAM_NAMES}
+        self._replace(new, lambda s: s[mask])
+        self.grad_accum, self.denom, self.max_radii = self.grad_accum[mask], self.denom[mask], self.max_radii[mask]
+
+    # ---------------------------------------------------------------- densification
+    def add_stats(self, meta: dict, width: int, height: int) -> None:
+        m2d = meta["means2d"]
+        if m2d.grad is None:
+            return
+        vis = meta["visible"]
+        # INRIA thresholds the gradient in NDC units: d/d ndc = d/d pixel * size / 2.
+        g = m2d.grad[vis] * torch.tensor([0.5 * width, 0.5 * height])
+        self.grad_accum[vis] += g.norm(dim=-1)
+        self.denom[vis] += 1
+        self.max_radii[vis] = torch.maximum(self.max_radii[vis], meta["radii"][vis].float())
+
+    def densify_and_prune(self, gen: torch.Generator, screen_limit: float | None) -> None:
+        cfg = self.cfg
+        grads = torch.nan_to_num(self.grad_accum / self.denom.clamp_min(1))
+        grads[self.denom == 0] = 0
+        scales = torch.exp(self.params["log_scales"].detach())
+        max_scale = scales.max(dim=1).values
+        high = grads >= cfg.densify_grad_threshold
+        room = max(cfg.max_gaussians - self.n, 0)
+        clone = high & (max_scale <= cfg.percent_dense * self.extent)
+        split = high & (max_scale > cfg.percent_dense * self.extent)
+        # Respect the Gaussian budget: keep the strongest candidates.
+        n_c, n_s = int(clone.sum()), int(split.sum())
+        if n_c + n_s > room:
+            cand = torch.nonzero(clone | split)[:, 0]
+            top = cand[torch.argsort(grads[cand], descending=True, stable=True)[:room]]
+            sel = torch.zeros_like(clone)
+            sel[top] = True
+            clone, split = clone & sel, split & sel
+        p = {k: v.detach() for k, v in self.params.items()}
+        extra_clone = {k: p[k][clone] for k in PARAM_NAMES}
+        # Split: two samples from each large Gaussian, scales shrunk by 1.6.
+        idx = torch.nonzero(split)[:, 0]
+        stds = scales[idx].repeat(2, 1)
+        samples = torch.randn(stds.shape, generator=gen) * stds
+        rots = quat_to_rotmat(p["quats"][idx]).repeat(2, 1, 1)
+        extra_split = {k: p[k][idx].repeat(2, *([1] * (p[k].dim() - 1))) for k in PARAM_NAMES}
+        extra_split["means"] = (rots @ samples[:, :, None])[:, :, 0] + p["means"][idx].repeat(2, 1)
+        extra_split["log_scales"] = torch.log(scales[idx].repeat(2, 1) / 1.6)
+        n_before = self.n
+        self.append({k: torch.cat([extra_clone[k], extra_split[k]]) for k in PARAM_NAMES})
+        prune = torch.zeros(self.n, dtype=torch.bool)
+        prune[:n_before] = split
+        opac = torch.sigmoid(self.params["opacity_logits"].detach())
+        prune |= opac < cfg.min_opacity
+        if screen_limit is not None:
+            big_world = torch.exp(self.params["log_scales"].detach()).max(dim=1).values > 0.1 * self.extent
+            prune |= (self.max_radii > screen_limit) | big_world
+        if bool(prune.all()):  # never prune everything
+            prune[torch.argmax(opac)] = False
+        self.keep(~prune)
+        self.reset_stats()
+
+    def reset_opacity(self) -> None:
+        cur = self.params["opacity_logits"].detach()
+        capped = torch.minimum(cur, torch.logit(torch.tensor(0.01)))
+        for group in self.opt.param_groups:
+            if group["name"] == "opacity_logits":
+                old = group["params"][0]
+                param = torch.nn.Parameter(capped.clone())
+                st = self.opt.state.pop(old, None)
+                if st:
+                    st["exp_avg"] = torch.zeros_like(st["exp_avg"])
+                    st["exp_avg_sq"] = torch.zeros_like(st["exp_avg_sq"])
+                    self.opt.state[param] = st
+                group["params"][0] = param
+                self.params["opacity_logits"] = param
+
+
+# -------------------------------------------------------------------- checkpoints
+def save_checkpoint(model: GaussianModel, path: str | Path, iteration: int, gen: torch.Generator,
+                    order: list[int], complete: bool) -> None:
+    """Write the Gaussians as a store at ``path`` and the trainer state
+    beside it (removed when ``complete``)."""
+    g = model.gaussians().detach()
+    g.to_store(path, attrs={"iteration": iteration, "complete": complete})
+    state_path = state_path_for(path)
+    if complete:
+        state_path.unlink(missing_ok=True)
+        return
+    opt_state = {name: {"exp_avg": model.opt.state[model.params[name]]["exp_avg"],
+                        "exp_avg_sq": model.opt.state[model.params[name]]["exp_avg_sq"],
+                        "step": model.opt.state[model.params[name]]["step"]}
+                 for name in PARAM_NAMES if model.params[name] in model.opt.state}
+    tmp = state_path.with_suffix(".tmp")
+    torch.save({"iteration": iteration, "opt": opt_state, "rng": gen.get_state(), "order": order,
+                "grad_accum": model.grad_accum, "denom": model.denom, "max_radii": model.max_radii,
+                "max_degree": model.max_degree}, tmp)
+    tmp.replace(state_path)
+
+
+def load_checkpoint(path: str | Path, cfg: TrainConfig, extent: float,
+                    gen: torch.Generator) -> tuple[GaussianModel, int, list[int]] | None:
+    """The model, next iteration and view order of a resumable checkpoint."""
+    state_path = state_path_for(path)
+    if not state_path.is_file():
+        return None
+    state = torch.load(state_path, weights_only=False)
+    g = GaussianTensors.from_store(path)
+    model = GaussianModel(g, cfg, extent)
+    for name, st in state["opt"].items():
+        model.opt.state[model.params[name]] = {"exp_avg": st["exp_avg"], "exp_avg_sq": st["exp_avg_sq"],
+                                               "step": st["step"]}
+    model.grad_accum, model.denom, model.max_radii = state["grad_accum"], state["denom"], state["max_radii"]
+    gen.set_state(state["rng"])
+    return model, int(state["iteration"]), list(state["order"])
+
+
+def _finished_store(path: str | Path | None, cfg: TrainConfig) -> GaussianTensors | None:
+    if path is None or "://" in str(path) or not (Path(path) / "zarr.json").is_file():
+        return None
+    try:
+        store = GaussianStore.open(path)
+    except ValueError:
+        return None
+    a = store.attrs
+    if a.get("complete") and int(a.get("iteration", -1)) >= cfg.iterations:
+        return GaussianTensors.from_store(store)
+    return None
+
+
+# -------------------------------------------------------------------- training
+def train(views: Sequence[View], init: GaussianTensors, cfg: TrainConfig, extent: float,
+          checkpoint_path: str | Path | None = None,
+          progress: Callable[[float, str], None] | None = None) -> TrainResult:
+    """Train Gaussians on ``views`` starting from ``init`` (or from the
+    checkpoint at ``checkpoint_path`` when one is there)."""
+    if not views:
+        raise ValueError("no training views")
+    t0 = time.perf_counter()
+    gen = torch.Generator().manual_seed(cfg.seed)
+    done = _finished_store(checkpoint_path, cfg)
+    if done is not None:
+        return TrainResult(done, cfg.iterations, 0.0, cfg.iterations, float("nan"), done.n)
+    resumed = load_checkpoint(checkpoint_path, cfg, extent, gen) if checkpoint_path else None
+    if resumed is not None:
+        model, start, order = resumed
+    else:
+        model, start, order = GaussianModel(init, cfg, extent), 0, []
+    bg = torch.tensor(cfg.background, dtype=torch.float32)
+    loss_ema = 0.0
+    it = start
+    while it < cfg.iterations:
+        it += 1  # INRIA counts iterations from 1
+        for group in model.opt.param_groups:
+            if group["name"] == "means":
+                group["lr"] = _expon_lr(it, cfg.lr_means_init * extent, cfg.lr_means_final * extent, cfg.iterations)
+        degree = min(model.max_degree, (it - 1) // max(cfg.sh_increase_every, 1))
+        if not order:
+            order = torch.randperm(len(views), generator=gen).tolist()
+        view = views[order.pop()]
+        out = render(model.gaussians(), view.camera, sh_degree=degree, background=bg)
+        out.meta["means2d"].retain_grad()
+        loss = photometric_loss(out.rgb, view.image, cfg.lambda_dssim)
+        loss.backward()
+        lv = float(loss.detach())
+        loss_ema = lv if it == start + 1 else 0.6 * lv + 0.4 * loss_ema
+        with torch.no_grad():
+            if it < cfg.densify_until:
+                model.add_stats(out.meta, view.camera.width, view.camera.height)
+                if it > cfg.densify_from and it % cfg.densify_every == 0:
+                    # INRIA prunes by screen/world size only after the first opacity reset.
+                    limit = cfg.max_screen_size if 0 < cfg.opacity_reset_every < it else None
+                    model.densify_and_prune(gen, limit)
+                if cfg.opacity_reset_every > 0 and it % cfg.opacity_reset_every == 0:
+                    model.reset_opacity()
+        model.opt.step()
+        model.opt.zero_grad(set_to_none=True)
+        out_of_time = cfg.time_budget_s > 0 and time.perf_counter() - t0 > cfg.time_budget_s
+        if checkpoint_path and ((cfg.checkpoint_every and it % cfg.checkpoint_every == 0) or out_of_time):
+            save_checkpoint(model, checkpoint_path, it, gen, order, complete=False)
+        if progress is not None and (it % 25 == 0 or it == cfg.iterations):
+            progress(it / cfg.iterations, f"iteration {it}/{cfg.iterations}, {model.n} Gaussians, loss {loss_ema:.4f}")
+        if out_of_time:
+            break
+    if checkpoint_path:
+        save_checkpoint(model, checkpoint_path, it, gen, order, complete=it >= cfg.iterations)
+    return TrainResult(model.gaussians().detach(), it, time.perf_counter() - t0, start, loss_ema, model.n)
+
+
+def evaluate(gaussians: GaussianTensors, views: Sequence[View], background: Sequence[float] = (0.0, 0.0, 0.0),
+             ) -> dict[str, float]:
+    """Mean PSNR over ``views`` (and per-view values)."""
+    values = []
+    with torch.no_grad():
+        for v in views:
+            out = render(gaussians, v.camera, background=torch.tensor(background, dtype=torch.float32))
+            values.append(psnr(out.rgb, v.image))
+    return {"psnr": float(np.mean(values)) if values else float("nan"), "psnr_per_view": values}

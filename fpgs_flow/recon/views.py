@@ -1,0 +1,87 @@
+"""Training views: cameras and images from an ingest manifest, plus the
+initial points, optionally limited to one sequence or a list of frame ids."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ..gaussians.camera import Camera
+
+
+@dataclass
+class View:
+    camera: Camera
+    image: torch.Tensor  # (H, W, 3) float32 in [0, 1]
+    frame_id: str
+
+
+def load_image(path: Path, camera: Camera, distortion: Sequence[float] | None, scale: float) -> np.ndarray:
+    """RGB float32 [0, 1] image, undistorted (OpenCV k1 k2 p1 p2) and resized
+    to ``camera`` (already scaled)."""
+    import cv2
+
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise FileNotFoundError(f"cannot read image {path}")
+    img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    if distortion is not None and any(abs(float(d)) > 0 for d in distortion):
+        k = np.array([[camera.fx / scale, 0, camera.cx / scale], [0, camera.fy / scale, camera.cy / scale], [0, 0, 1]])
+        img = cv2.undistort(img, k, np.asarray(list(distortion), dtype=np.float64))
+    if (img.shape[1], img.shape[0]) != (camera.width, camera.height):
+        img = cv2.resize(img, (camera.width, camera.height), interpolation=cv2.INTER_AREA)
+    return img.astype(np.float32) / 255.0
+
+
+def load_views(manifest_dir: str | Path, split: str | None = "train", sequence: str | None = None,
+               frame_ids: Sequence[str] | None = None, scale: float = 1.0) -> list[View]:
+    """Views of one split (None = all), filtered by sequence / frame ids."""
+    from ..data.manifest import load_manifest
+
+    m = load_manifest(manifest_dir)
+    rows = m.frame_rows(split)
+    if sequence is not None:
+        rows = [r for r in rows if r["sequence"] == sequence]
+    if frame_ids is not None:
+        wanted = set(frame_ids)
+        rows = [r for r in rows if r["frame_id"] in wanted]
+    views = []
+    for r in rows:
+        cam = Camera.from_row(r)
+        if scale != 1.0:
+            cam = cam.scaled(scale)
+        img = load_image(m.image_file(r), cam, r.get("distortion"), scale)
+        views.append(View(cam, torch.from_numpy(img), str(r["frame_id"])))
+    return views
+
+
+def load_points(manifest_dir: str | Path, sequence: str | None = None) -> tuple[np.ndarray, np.ndarray] | None:
+    """(xyz float64 (N,3), rgb uint8 (N,3)) of points.parquet, or None."""
+    import pyarrow.parquet as pq
+
+    path = Path(manifest_dir) / "points.parquet"
+    if not path.is_file():
+        return None
+    t = pq.read_table(path)
+    if sequence is not None and "sequence" in t.column_names:
+        seq = np.asarray(t.column("sequence").to_pylist(), dtype=object)
+        keep = (seq == sequence) | (seq == None)  # noqa: E711 - points without a sequence are shared
+        t = t.filter(keep)
+    if t.num_rows == 0:
+        return None
+    xyz = np.stack([t.column(k).to_numpy() for k in ("x", "y", "z")], axis=1).astype(np.float64)
+    rgb = np.stack([t.column(k).to_numpy() for k in ("r", "g", "b")], axis=1).astype(np.uint8)
+    return xyz, rgb
+
+
+def scene_extent(cameras: Sequence[Camera]) -> tuple[np.ndarray, float]:
+    """INRIA's normalisation: camera-centre mean and 1.1 x the largest
+    distance of a centre from it (never below 1e-3)."""
+    centers = np.stack([c.center for c in cameras])
+    mid = centers.mean(0)
+    radius = float(np.linalg.norm(centers - mid, axis=1).max()) * 1.1 if len(centers) > 1 else 1.0
+    return mid, max(radius, 1e-3)

@@ -1,0 +1,161 @@
+"""Stage ``reconstruct``: 3DGS training per scene, sequence or block.
+
+Inputs: ``manifest`` (ingest output) and optionally ``blocks`` (the
+large-scale partitioner's output, read by :func:`read_blocks`). Outputs: the
+Gaussian ``store`` (zarr) and ``metrics.json`` (held-out PSNR, time, counts).
+Checkpoints are written into the output store while training, so a task
+that is re-run in the same output folder resumes from its last checkpoint.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Literal
+
+from fpgs_flow.engine import StageContext, StageError, StageParams, stage
+
+
+class ReconstructParams(StageParams):
+    iterations: int = 3000
+    seed: int = 0
+    sh_degree: int = 3
+    #: Image scale for training and evaluation (0.5 = half resolution).
+    resolution_scale: float = 1.0
+    init: Literal["points", "random"] = "points"
+    #: Cap on initial points (random subset); random init uses this many.
+    max_init_points: int = 200_000
+    #: Extra Gaussians on a far sphere around the scene for sky/background.
+    sky_points: int = 0
+    background: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    densify_from: int = 500
+    densify_until: int = 15000
+    densify_every: int = 100
+    densify_grad_threshold: float = 2e-4
+    opacity_reset_every: int = 3000
+    sh_increase_every: int = 1000
+    max_gaussians: int = 2_000_000
+    checkpoint_every: int = 500
+    time_budget_s: float = 0.0
+
+
+def read_blocks(path: Path, block_id: str) -> tuple[list[str], list[float] | None]:
+    """Frame ids and bounds of one block from ``blocks.parquet`` (columns
+    ``block_id`` str, ``frame_ids`` list<str> (the block's cameras),
+    ``bounds`` list<float64> of 6: xmin ymin zmin xmax ymax zmax, optional).
+    ``path`` is the file or the folder holding it."""
+    import pyarrow.parquet as pq
+
+    f = path / "blocks.parquet" if path.is_dir() else path
+    if not f.is_file():
+        raise StageError(f"{f}: blocks.parquet not found")
+    t = pq.read_table(f)
+    for col in ("block_id", "frame_ids"):
+        if col not in t.column_names:
+            raise StageError(f"{f}: missing column {col!r} (have {', '.join(t.column_names)})")
+    for row in t.to_pylist():
+        if str(row["block_id"]) == block_id:
+            bounds = row.get("bounds")
+            if bounds is not None and len(bounds) != 6:
+                raise StageError(f"{f}: block {block_id}: bounds must have 6 values, got {len(bounds)}")
+            return [str(x) for x in row["frame_ids"]], None if bounds is None else [float(b) for b in bounds]
+    raise StageError(f"{f}: no block {block_id!r}")
+
+
+@stage("reconstruct", version="1", params=ReconstructParams,
+       inputs={"manifest": True, "blocks": False}, outputs=["store", "metrics.json"],
+       partitioning=("none", "sequence", "block"))
+def reconstruct(ctx: StageContext) -> None:
+    """Train 3D Gaussians on the manifest's train views; report held-out PSNR."""
+    import numpy as np
+    import torch
+
+    from fpgs_flow.recon.init import gaussians_from_points, random_points
+    from fpgs_flow.recon.trainer import TrainConfig, evaluate, train
+    from fpgs_flow.recon.views import load_points, load_views, scene_extent
+
+    p: ReconstructParams = ctx.params  # type: ignore[assignment]
+    torch.manual_seed(p.seed)
+    try:  # the raster kernels use this task's thread allowance
+        from fpgs_flow.gaussians.render.tiles_numba import set_threads
+
+        set_threads(ctx.num_threads)
+    except ImportError:
+        pass
+    manifest = ctx.inputs["manifest"]
+    if isinstance(manifest, dict):
+        raise StageError("reconstruct: 'manifest' input must be one manifest folder")
+    sequence = ctx.partition.get("sequence")
+    frame_ids, bounds = None, None
+    if "block" in ctx.partition:
+        blocks = ctx.inputs.get("blocks")
+        if blocks is None or isinstance(blocks, dict):
+            raise StageError("reconstruct: a block partition needs the 'blocks' input (one folder)")
+        frame_ids, bounds = read_blocks(Path(blocks), ctx.partition["block"])
+    try:
+        ctx.progress(0.0, "loading views")
+        train_views = load_views(manifest, "train", sequence, frame_ids, p.resolution_scale)
+        test_views = load_views(manifest, "test", sequence, None if frame_ids is None else frame_ids,
+                                p.resolution_scale)
+    except (FileNotFoundError, ValueError) as exc:
+        raise StageError(f"reconstruct: {exc}") from exc
+    if not train_views:
+        raise StageError(f"reconstruct: no train views in {manifest} for partition {dict(ctx.partition) or 'all'}")
+    center, extent = scene_extent([v.camera for v in train_views])
+    pts = load_points(manifest, sequence) if p.init == "points" else None
+    if pts is not None and bounds is not None:
+        lo, hi = np.asarray(bounds[:3]), np.asarray(bounds[3:])
+        keep = np.all((pts[0] >= lo) & (pts[0] <= hi), axis=1)
+        pts = (pts[0][keep], pts[1][keep]) if keep.any() else None
+    if pts is None:
+        if p.init == "points":
+            ctx.log.warning("reconstruct: no initial points; using random points in the camera bounds")
+        lo = np.asarray(bounds[:3]) if bounds else center - extent
+        hi = np.asarray(bounds[3:]) if bounds else center + extent
+        pts = random_points(p.max_init_points, lo, hi, seed=p.seed)
+    xyz, rgb = pts
+    if p.sky_points > 0:
+        xyz, rgb = _add_sky_points(xyz, rgb, train_views, center, extent, p.sky_points, p.seed)
+    init = gaussians_from_points(xyz, rgb, sh_degree=p.sh_degree, max_points=p.max_init_points + p.sky_points,
+                                 seed=p.seed)
+    cfg = TrainConfig(**{k: v for k, v in p.model_dump().items() if k in TrainConfig.model_fields})
+    store_path = ctx.output("store")
+
+    def progress(frac: float, msg: str) -> None:
+        ctx.progress(0.02 + 0.93 * frac, msg)
+
+    # The raster kernels carry the parallel work; torch's own ops here are small
+    # per-Gaussian ones, and a multi-threaded torch pool beside the kernel
+    # threads was 3-8x slower on 2 shared cores (benchmarks/bench_render.py).
+    torch_threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        result = train(train_views, init, cfg, extent, checkpoint_path=store_path, progress=progress)
+    finally:
+        torch.set_num_threads(torch_threads)
+    ctx.progress(0.96, "evaluating held-out views")
+    ev = evaluate(result.gaussians, test_views, p.background) if test_views else {"psnr": None, "psnr_per_view": []}
+    metrics = {
+        "psnr_test": ev["psnr"], "psnr_test_per_view": ev["psnr_per_view"],
+        "n_train_views": len(train_views), "n_test_views": len(test_views),
+        "iterations": result.iterations, "train_seconds": round(result.seconds, 2),
+        "resumed_from": result.resumed_from, "n_gaussians": result.n_gaussians,
+        "partition": dict(ctx.partition), "extent": extent,
+    }
+    ctx.output("metrics.json").write_text(json.dumps(metrics, indent=1))
+    ctx.record(psnr_test=ev["psnr"], n_gaussians=result.n_gaussians, iterations=result.iterations)
+    ctx.progress(1.0, f"done: {result.n_gaussians} Gaussians, held-out PSNR {ev['psnr']}")
+
+
+def _add_sky_points(xyz, rgb, views, center, extent, n, seed):  # type: ignore[no-untyped-def]
+    """Points on a sphere of 3x the scene extent, coloured by the mean image
+    colour, so distant background (sky) has Gaussians to fit it."""
+    import numpy as np
+
+    rng = np.random.default_rng(seed + 1)
+    d = rng.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    radius = 3.0 * extent + float(np.linalg.norm(xyz - center, axis=1).max()) if len(xyz) else 3.0 * extent
+    mean_rgb = np.mean([v.image.reshape(-1, 3).mean(0).numpy() for v in views], axis=0)
+    sky = np.repeat((np.clip(mean_rgb, 0, 1) * 255).astype(np.uint8)[None], n, axis=0)
+    return np.concatenate([xyz, center + radius * d]), np.concatenate([rgb, sky])
