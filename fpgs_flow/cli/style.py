@@ -11,6 +11,7 @@ def register(app: typer.Typer) -> None:
     """Add this area's commands to the main `fpgs-flow` app."""
     app.command("stylize")(stylize_cmd)
     app.command("train-decoder")(train_decoder_cmd)
+    app.command("scribble")(scribble_cmd)
 
 
 def _fail(msg: str) -> None:
@@ -129,3 +130,58 @@ def train_decoder_cmd(
         return
     save_decoder(dec, out, encoder=enc_name, iterations=iterations, final_loss=hist[-1])
     typer.echo(f"trained D_VGG ({enc_name} encoder) for {iterations} iterations: loss {hist[0]:.4f} -> {hist[-1]:.4f}; wrote {out}")
+
+
+def scribble_cmd(
+    scene: Path = typer.Option(..., "--scene", help="Gaussian store with semantic latents (the lift stage's output)"),
+    manifest: Path = typer.Option(..., "--manifest", help="ingest manifest folder holding the view's camera"),
+    view: str = typer.Option(..., "--view", help="frame id (or index) of the camera to paint over"),
+    autoencoder: Path = typer.Option(..., "--autoencoder", help="the scene's semantic autoencoder"),
+    scribble: Path | None = typer.Option(None, "--scribble", help="the painted view; omit it to write the view to paint on"),
+    out: Path = typer.Option(..., "--out", help="output folder"),
+    clusters: int = typer.Option(10, "--clusters"),
+    iterations: int = typer.Option(2, "--iterations"),
+    temperature: float = typer.Option(100.0, "--temperature"),
+) -> None:
+    """Stylise the scene with colours painted over one of its rendered views
+    (FPGS appendix A). Without --scribble, writes OUT/view.png to paint on."""
+    import json
+
+    import cv2
+    import numpy as np
+    import torch
+
+    from fpgs_flow.gaussians.store import GaussianStore, GaussianTensors
+    from fpgs_flow.semantics.autoencoder import load_autoencoder
+    from fpgs_flow.style.networks import load_style_nets, reference_encoder
+    from fpgs_flow.style.scribble import load_camera, render_view_features, scribble_dictionary
+    from fpgs_flow.style.stylize import StylizeOptions, build_scene_cache, stylize_store
+
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        store = GaussianStore.open(scene, "r")
+        camera = load_camera(manifest, view)
+        ae = load_autoencoder(autoencoder).eval()
+        rgb, feats, mask = render_view_features(GaussianTensors.from_store(store), camera, ae.decode)
+        if scribble is None:
+            cv2.imwrite(str(out / "view.png"), rgb[..., ::-1])
+            typer.echo(f"wrote {out / 'view.png'} ({rgb.shape[1]}x{rgb.shape[0]}): paint over it, then pass it as --scribble")
+            return
+        img = cv2.imread(str(scribble), cv2.IMREAD_COLOR)
+        if img is None:
+            _fail(f"{scribble}: not a readable image")
+        nets, weights = load_style_nets()
+        ref_enc, _ = reference_encoder(nets, None)
+        dictionary, cmap = scribble_dictionary(np.ascontiguousarray(img[..., ::-1]), feats, mask, ref_enc, clusters=clusters)
+        dictionary.save(out / "dictionary")
+        cv2.imwrite(str(out / "clusters.png"), (cmap * (255 // max(1, int(cmap.max())))).astype(np.uint8))
+        with torch.no_grad():
+            cache = build_scene_cache(store, out / "scene_cache", nets=nets, ae_decode=ae.decode, rank=None)
+            _, report = stylize_store(store, out / "store", dictionary, nets, cache=cache,
+                                      options=StylizeOptions(iterations=iterations, temperature=temperature),
+                                      ply_path=out / "scene.ply")
+    except (FileNotFoundError, ValueError, KeyError) as e:
+        _fail(str(e).strip("\'\""))
+        return
+    (out / "report.json").write_text(json.dumps({**report.to_dict(), "view": view, **weights}, indent=1))
+    typer.echo(f"stylised {report.n} Gaussians from the scribble ({dictionary.size} regions) -> {out / 'scene.ply'}")

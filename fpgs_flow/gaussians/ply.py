@@ -31,21 +31,19 @@ def ply_property_names(sh_degree: int, normals: bool = True) -> list[str]:
 
 
 def _chunk_to_records(chunk: dict[str, np.ndarray], names: list[str]) -> np.ndarray:
+    """(n, P) float32 rows in ``names`` order: the bytes of the vertex
+    element (every property is a float32), built column block by column block."""
     n = chunk["means"].shape[0]
-    rec = np.zeros(n, dtype=[(name, "<f4") for name in names])
-    for i, axis in enumerate("xyz"):
-        rec[axis] = chunk["means"][:, i]
-    for i in range(3):
-        rec[f"f_dc_{i}"] = chunk["sh_dc"][:, i]
-        rec[f"scale_{i}"] = chunk["log_scales"][:, i]
     rest = chunk["sh_rest"]  # (n, K, 3) -> channel-major (n, 3K)
-    flat = np.transpose(rest, (0, 2, 1)).reshape(n, -1)
-    for j in range(flat.shape[1]):
-        rec[f"f_rest_{j}"] = flat[:, j]
-    rec["opacity"] = chunk["opacity_logits"]
-    for i in range(4):
-        rec[f"rot_{i}"] = chunk["quats"][:, i]
-    return rec
+    parts = [chunk["means"]]
+    if "nx" in names:
+        parts.append(np.zeros((n, 3), np.float32))
+    parts += [chunk["sh_dc"], np.transpose(rest, (0, 2, 1)).reshape(n, -1),
+              chunk["opacity_logits"].reshape(n, 1), chunk["log_scales"], chunk["quats"]]
+    rows = np.concatenate(parts, axis=1).astype("<f4", copy=False)
+    if rows.shape[1] != len(names):
+        raise ValueError(f"chunk gives {rows.shape[1]} properties, the header names {len(names)}")
+    return np.ascontiguousarray(rows)
 
 
 def export_ply(store: GaussianStore | str | Path, path: str | Path, normals: bool = True,

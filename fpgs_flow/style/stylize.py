@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import shutil
 import time
 from collections.abc import Callable
@@ -333,18 +334,36 @@ class _AttentionFromCache:
         return codes
 
 
-def _clone_store(src: Any, dst: Path) -> Any:
-    """Copy the input store to ``dst`` (file copy for local stores: no
-    re-encoding), open it for writing. The input is never opened writable."""
+def _clone_store(src: Any, dst: Path, rewritten: set[str]) -> Any:
+    """A copy of the input store at ``dst``, open for writing; the input is
+    never opened writable. For local stores the chunk files of arrays that
+    stay unchanged are hard links (no bytes copied: a style of a 10M-Gaussian
+    scene writes only its colours); metadata files are copied, since zarr
+    rewrites them in place, and the chunks of ``rewritten`` arrays are left
+    out (they are written whole)."""
     from fpgs_flow.gaussians.store import GaussianStore
 
     if dst.exists():
         shutil.rmtree(dst)
     src_path = Path(str(src.path))
-    if "://" not in str(src.path) and src_path.is_dir():
-        shutil.copytree(src_path, dst)
-    else:
+    if "://" in str(src.path) or not src_path.is_dir():
         src.copy_to(dst)
+        return GaussianStore.open(dst, mode="r+")
+    for root, _, files in os.walk(src_path):
+        rel = Path(root).relative_to(src_path)
+        (dst / rel).mkdir(parents=True, exist_ok=True)
+        array = rel.parts[0] if rel.parts else None
+        for name in files:
+            s, d = Path(root) / name, dst / rel / name
+            if name == "zarr.json" or array is None:
+                shutil.copy2(s, d)
+            elif array in rewritten:
+                continue
+            else:
+                try:
+                    os.link(s, d)
+                except OSError:  # another file system: copy
+                    shutil.copy2(s, d)
     return GaussianStore.open(dst, mode="r+")
 
 
@@ -377,7 +396,9 @@ def stylize_store(
     rows = int(chunk_rows or COMPUTE_ROWS)
     n = store.n
     t_start = time.perf_counter()
-    out = _clone_store(store, Path(out_path))
+    num_rest = store.array("sh_rest").shape[1]
+    rewritten = {"sh_dc"} | ({"sh_rest"} if opt.zero_sh_rest and num_rest else set())
+    out = _clone_store(store, Path(out_path), rewritten)
     attention = _AttentionFromCache(cache, dictionary, opt) if semantic else None
     g_mean, g_std = _global_code(dictionary, opt)
 
@@ -394,7 +415,6 @@ def stylize_store(
                 moments = moments.add(f[_opaque(torch.from_numpy(blk["opacity_logits"][s:e]), opt.opacity_threshold)])
     mean_before = moments.mean.tolist()
     pass_seconds = []
-    num_rest = out.array("sh_rest").shape[1]
     io_ranges = _chunks(n, max(rows, int(out.shard_rows)))  # write whole shards: no read-modify-write
     for it in range(opt.iterations):
         tp = time.perf_counter()
@@ -403,7 +423,7 @@ def stylize_store(
         last = it == opt.iterations - 1
         nxt = RunningMoments.empty(mu_c.shape[0])
         for i, (bs, be) in enumerate(io_ranges):
-            block = out.read(["sh_dc", "opacity_logits"], bs, be)
+            block = (store if it == 0 else out).read(["sh_dc", "opacity_logits"], bs, be)
             codes = attention.block(bs, be) if attention is not None else None
             new_dc = np.empty_like(block["sh_dc"])
             for s, e in _chunks(be - bs, rows):
@@ -415,7 +435,7 @@ def stylize_store(
                     f2 = nets.mlp_vgg(dc_to_rgb(dc))
                     nxt = nxt.add(f2[_opaque(torch.from_numpy(block["opacity_logits"][s:e]), opt.opacity_threshold)])
             write = {"sh_dc": new_dc}
-            if last and opt.zero_sh_rest and num_rest:
+            if it == 0 and "sh_rest" in rewritten:
                 write["sh_rest"] = np.zeros((be - bs, num_rest, 3), np.float32)
             out.write_rows(bs, write)
             if progress is not None:
