@@ -1,0 +1,216 @@
+"""Per-scene semantic autoencoder 384 -> 16 -> 384 (FPGS, after LangSplat).
+
+Architecture as the official code (1x1 convolutions, i.e. per-pixel linear
+layers, with ReLU): encoder 384 -> 384, 384, 384, 384 -> 16, decoder
+16 -> 512, 512, 512, 512 -> 384. Loss: mean squared error + 1.0 x (1 - cosine).
+Adam, lr 1e-3 (the official code; the paper's appendix says 1e-4), 5 epochs of
+random H/4 x W/4 crops. Weights start from He initialisation (a choice of
+ours; it converges faster on the small scenes we test).
+
+Training streams frames from a feature store: one frame map is in memory at a
+time (plus the batch of crops taken from it), so scenes with thousands of
+frames train in constant memory.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+FORMAT = "fpgs_flow.semantic_autoencoder"
+
+
+def _mlp(dims: Sequence[int]) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for i in range(len(dims) - 1):
+        layers.append(nn.Linear(dims[i], dims[i + 1]))
+        if i < len(dims) - 2:
+            layers.append(nn.ReLU())
+    return nn.Sequential(*layers)
+
+
+class SemanticAutoencoder(nn.Module):
+    """Per-pixel autoencoder; works on any tensor whose last dim is ``in_dim``."""
+
+    def __init__(self, in_dim: int = 384, latent_dim: int = 16,
+                 encoder_hidden: Sequence[int] = (384, 384, 384, 384),
+                 decoder_hidden: Sequence[int] = (512, 512, 512, 512)) -> None:
+        super().__init__()
+        self.in_dim, self.latent_dim = int(in_dim), int(latent_dim)
+        self.encoder_hidden, self.decoder_hidden = tuple(encoder_hidden), tuple(decoder_hidden)
+        self.encoder = _mlp([in_dim, *encoder_hidden, latent_dim])
+        self.decoder = _mlp([latent_dim, *decoder_hidden, in_dim])
+        # He init keeps activations at scale through the 5 ReLU layers; with
+        # PyTorch's default init the small unit-norm features shrink layer by
+        # layer and training needed ~3x more steps in our tests.
+        for m in self.modules():
+            if isinstance(m, nn.Linear):
+                nn.init.kaiming_normal_(m.weight, nonlinearity="relu")
+                nn.init.zeros_(m.bias)
+
+    def encode(self, x: torch.Tensor) -> torch.Tensor:
+        return self.encoder(x)
+
+    def decode(self, z: torch.Tensor) -> torch.Tensor:
+        return self.decoder(z)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.decode(self.encode(x))
+
+    def config(self) -> dict:
+        return {"in_dim": self.in_dim, "latent_dim": self.latent_dim,
+                "encoder_hidden": list(self.encoder_hidden), "decoder_hidden": list(self.decoder_hidden)}
+
+
+def save_autoencoder(model: SemanticAutoencoder, path: str | Path, extra: dict | None = None) -> None:
+    """Save config + weights (+ JSON-able facts such as the encoder used)."""
+    torch.save({"format": FORMAT, "format_version": 1, "config": model.config(),
+                "state_dict": model.state_dict(), "extra": dict(extra or {})}, str(path))
+
+
+def load_autoencoder(path: str | Path, device: str = "cpu") -> SemanticAutoencoder:
+    p = Path(path)
+    if p.is_dir():
+        p = p / "autoencoder.pt"
+    if not p.is_file():
+        raise FileNotFoundError(f"{p}: autoencoder file not found")
+    blob = torch.load(str(p), map_location=device, weights_only=True)
+    if not isinstance(blob, dict) or blob.get("format") != FORMAT:
+        raise ValueError(f"{p}: not a semantic autoencoder file (format={blob.get('format') if isinstance(blob, dict) else type(blob).__name__!r})")
+    model = SemanticAutoencoder(**blob["config"])
+    model.load_state_dict(blob["state_dict"], strict=True)
+    return model.to(device).eval()
+
+
+def autoencoder_extra(path: str | Path) -> dict:
+    """The facts saved with an autoencoder (e.g. which encoder fed it)."""
+    p = Path(path)
+    p = p / "autoencoder.pt" if p.is_dir() else p
+    return dict(torch.load(str(p), map_location="cpu", weights_only=True).get("extra") or {})
+
+
+def autoencoder_loss(recon: torch.Tensor, target: torch.Tensor, cos_weight: float = 1.0) -> torch.Tensor:
+    """MSE + cos_weight * (1 - cosine similarity), both averaged over pixels."""
+    return F.mse_loss(recon, target) + cos_weight * (1.0 - F.cosine_similarity(recon, target, dim=-1)).mean()
+
+
+@dataclass
+class AETrainConfig:
+    epochs: int = 5
+    lr: float = 1e-3
+    cos_weight: float = 1.0
+    #: Crops per frame per epoch; each crop is (h/crop_div, w/crop_div).
+    crops_per_frame: int = 4
+    crop_div: int = 4
+    #: Frames whose crops form one optimiser step.
+    frames_per_step: int = 1
+    #: Cap on pixels per step (random subset of the crops), bounds step time.
+    max_pixels_per_step: int = 8192
+    #: Small scenes have few frames: run extra epochs until at least this many steps.
+    min_steps: int = 300
+    latent_dim: int = 16
+    seed: int = 0
+
+
+@dataclass
+class AETrainResult:
+    model: SemanticAutoencoder
+    losses: list[float] = field(default_factory=list)
+    steps: int = 0
+    epochs: int = 0
+
+
+class FrameSource:
+    """Anything with ``read(i) -> (h, w, C) float32``; a FeatureStore qualifies."""
+
+    def read(self, i: int) -> np.ndarray:  # pragma: no cover - protocol
+        raise NotImplementedError
+
+
+def train_autoencoder(source: FrameSource, frames: Sequence[int], cfg: AETrainConfig | None = None,
+                      progress: Callable[[float, str], None] | None = None) -> AETrainResult:
+    """Train on the feature maps of ``frames`` read one at a time from ``source``."""
+    cfg = cfg or AETrainConfig()
+    if not frames:
+        raise ValueError("autoencoder: no training frames")
+    gen = torch.Generator().manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    torch.manual_seed(cfg.seed)  # layer init
+    first = source.read(frames[0])
+    model = SemanticAutoencoder(in_dim=first.shape[-1], latent_dim=cfg.latent_dim)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    result = AETrainResult(model=model)
+    steps_per_epoch = -(-len(frames) // cfg.frames_per_step)
+    epochs = max(cfg.epochs, -(-cfg.min_steps // steps_per_epoch))
+    result.epochs = epochs
+    total = epochs * len(frames)
+    done = 0
+    for epoch in range(epochs):
+        order = rng.permutation(len(frames))
+        for s in range(0, len(order), cfg.frames_per_step):
+            batch = []
+            for j in order[s : s + cfg.frames_per_step]:
+                fmap = source.read(frames[int(j)])
+                batch.append(_random_crops(fmap, cfg, rng))
+                done += 1
+            x = torch.from_numpy(np.concatenate(batch))
+            if x.shape[0] > cfg.max_pixels_per_step:
+                x = x[torch.randperm(x.shape[0], generator=gen)[: cfg.max_pixels_per_step]]
+            loss = autoencoder_loss(model(x), x, cfg.cos_weight)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            result.losses.append(float(loss.detach()))
+            result.steps += 1
+            if progress is not None:
+                progress(done / total, f"epoch {epoch + 1}/{epochs} loss {result.losses[-1]:.4f}")
+    model.eval()
+    return result
+
+
+def _random_crops(fmap: np.ndarray, cfg: AETrainConfig, rng: np.random.Generator) -> np.ndarray:
+    h, w, c = fmap.shape
+    ch, cw = max(1, h // cfg.crop_div), max(1, w // cfg.crop_div)
+    crops = []
+    for _ in range(cfg.crops_per_frame):
+        y0 = int(rng.integers(0, h - ch + 1))
+        x0 = int(rng.integers(0, w - cw + 1))
+        crops.append(fmap[y0 : y0 + ch, x0 : x0 + cw].reshape(-1, c))
+    return np.concatenate(crops).astype(np.float32, copy=False)
+
+
+@torch.no_grad()
+def evaluate_autoencoder(model: SemanticAutoencoder, source: FrameSource, frames: Sequence[int],
+                         rows_per_step: int = 65536) -> dict[str, float]:
+    """Mean (and 5th percentile) reconstruction cosine over every pixel of ``frames``."""
+    if not frames:
+        raise ValueError("autoencoder evaluation: no held-out frames")
+    total, count, sq = 0.0, 0, 0.0
+    lows = []
+    for i in frames:
+        x = torch.from_numpy(source.read(i).reshape(-1, model.in_dim))
+        for s in range(0, x.shape[0], rows_per_step):
+            xb = x[s : s + rows_per_step]
+            rec = model(xb)
+            cos = F.cosine_similarity(rec, xb, dim=-1)
+            total += float(cos.sum())
+            count += cos.numel()
+            sq += float(((rec - xb) ** 2).sum())
+            lows.append(cos[:: max(1, cos.numel() // 4096)].numpy())
+    return {"cosine_mean": total / count, "cosine_p05": float(np.percentile(np.concatenate(lows), 5)),
+            "mse": sq / (count * model.in_dim), "pixels": count}
+
+
+@torch.no_grad()
+def encode_map(model: SemanticAutoencoder, fmap: np.ndarray, rows_per_step: int = 65536) -> np.ndarray:
+    """(h, w, C) feature map -> (h, w, latent) float32 latents."""
+    h, w, c = fmap.shape
+    x = torch.from_numpy(np.ascontiguousarray(fmap, dtype=np.float32).reshape(-1, c))
+    out = torch.cat([model.encode(x[s : s + rows_per_step]) for s in range(0, x.shape[0], rows_per_step)])
+    return out.reshape(h, w, -1).numpy()

@@ -1,0 +1,81 @@
+"""Stage ``autoencoder``: the per-scene semantic autoencoder 384 -> 16 -> 384,
+trained by streaming the stored feature maps; reports held-out cosine."""
+
+from __future__ import annotations
+
+from fpgs_flow.engine import StageContext, StageError, StageParams, stage
+
+
+class AutoencoderParams(StageParams):
+    epochs: int = 5
+    min_steps: int = 300
+    lr: float = 1e-3
+    cos_weight: float = 1.0
+    crops_per_frame: int = 4
+    crop_div: int = 4
+    max_pixels_per_step: int = 8192
+    latent_dim: int = 16
+    #: Held-out frames: the "test" split when the store has it, else every k-th frame.
+    holdout_every: int = 8
+    seed: int = 0
+
+
+class _Frames:
+    """Frames of one or several feature stores behind one index."""
+
+    def __init__(self, stores) -> None:
+        self.stores = stores
+        self.index = [(s, i) for s in stores for i in range(len(s))]
+
+    def read(self, k: int):
+        s, i = self.index[k]
+        return s.read(i)
+
+    def split(self, k: int) -> str:
+        s, i = self.index[k]
+        return s.splits[i]
+
+
+@stage("autoencoder", version="1", params=AutoencoderParams, inputs={"features": True},
+       outputs=["autoencoder.pt", "report.json"], partitioning=("none", "sequence"))
+def autoencoder(ctx: StageContext) -> None:
+    """Train the scene autoencoder on every stored frame map except the held-out ones."""
+    import json
+    import time
+
+    from fpgs_flow.semantics.autoencoder import AETrainConfig, evaluate_autoencoder, save_autoencoder, train_autoencoder
+    from fpgs_flow.semantics.features import FeatureStore
+
+    p: AutoencoderParams = ctx.params  # type: ignore[assignment]
+    src = ctx.inputs["features"]
+    paths = list(src.values()) if isinstance(src, dict) else [src]
+    try:
+        stores = [FeatureStore.open(x) for x in sorted(paths, key=str)]
+    except (FileNotFoundError, ValueError) as e:
+        raise StageError(str(e)) from None
+    encoders = {s.encoder.get("encoder") for s in stores}
+    if len(encoders) != 1:
+        raise StageError(f"autoencoder: feature stores come from different encoders {sorted(map(str, encoders))}")
+    frames = _Frames(stores)
+    n = len(frames.index)
+    test = [k for k in range(n) if frames.split(k) == "test"]
+    train = [k for k in range(n) if frames.split(k) == "train"]
+    if not test:
+        test = train[:: max(1, p.holdout_every)]
+        train = [k for k in train if k not in set(test)]
+    if not train or not test:
+        raise StageError(f"autoencoder: need training and held-out frames, have {len(train)} train / {len(test)} held out")
+    cfg = AETrainConfig(epochs=p.epochs, lr=p.lr, cos_weight=p.cos_weight, crops_per_frame=p.crops_per_frame,
+                        crop_div=p.crop_div, max_pixels_per_step=p.max_pixels_per_step, min_steps=p.min_steps,
+                        latent_dim=p.latent_dim, seed=p.seed)
+    t0 = time.perf_counter()
+    res = train_autoencoder(frames, train, cfg, progress=lambda f, m: ctx.progress(0.95 * f, m))
+    train_s = time.perf_counter() - t0
+    ev = evaluate_autoencoder(res.model, frames, test)
+    encoder = stores[0].encoder
+    save_autoencoder(res.model, ctx.output("autoencoder.pt"), extra={"encoder": encoder})
+    report = {"encoder": encoder, "train_frames": len(train), "heldout_frames": len(test), "steps": res.steps,
+              "epochs": res.epochs, "final_loss": res.losses[-1], "heldout": ev, "train_seconds": round(train_s, 3)}
+    ctx.output("report.json").write_text(json.dumps(report, indent=2))
+    ctx.progress(1.0, f"held-out cosine {ev['cosine_mean']:.4f}")
+    ctx.record(encoder=encoder.get("encoder"), heldout_cosine=ev["cosine_mean"], steps=res.steps)

@@ -1,0 +1,58 @@
+"""Stage ``features``: per-frame semantic feature maps of the training images
+(DINO ViT-S/8, DINOv2 ViT-S/14 or label-map embeddings) in a zarr store."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from fpgs_flow.engine import StageContext, StageError, StageParams, stage
+from fpgs_flow.semantics.encoders import EncoderConfig
+
+
+class FeaturesParams(StageParams):
+    encoder: EncoderConfig = EncoderConfig()
+    #: Which frames.parquet splits to encode (the autoencoder holds out "test").
+    splits: list[str] = ["train", "test"]
+    #: Longer side of the stored maps (pixels); FPGS filters at 448.
+    max_side: int = 448
+    #: None: guided-filter token-grid encoders, not the (exact) labels encoder.
+    guided: bool | None = None
+    guided_radius: int = 30
+    guided_eps: float = 1e-3
+
+
+def _weights(params, dataset, partition) -> list[Path]:
+    from fpgs_flow.semantics.encoders import weights_file_for
+
+    w = weights_file_for(params.encoder)
+    return [Path(w)] if w and Path(w).is_file() else []
+
+
+@stage("features", version="1", params=FeaturesParams, inputs={"manifest": True},
+       outputs=["features.zarr", "report.json"], partitioning=("none", "sequence"), external_inputs=_weights)
+def features(ctx: StageContext) -> None:
+    """Encode every selected frame, guided-filter to image resolution, store float16 per frame."""
+    import json
+    import time
+
+    from fpgs_flow.semantics.encoders import build_encoder
+    from fpgs_flow.semantics.features import extract_features, read_manifest_frames
+
+    p: FeaturesParams = ctx.params  # type: ignore[assignment]
+    try:
+        frames = read_manifest_frames(ctx.inputs["manifest"], splits=p.splits, sequence=ctx.partition.get("sequence"))
+        enc = build_encoder(p.encoder)
+    except (FileNotFoundError, ValueError) as e:
+        raise StageError(str(e)) from None
+    if not frames:
+        raise StageError(f"features: no frames in splits {p.splits} (partition {dict(ctx.partition) or 'none'})")
+    t0 = time.perf_counter()
+    try:
+        store = extract_features(enc, frames, ctx.output("features.zarr"), max_side=p.max_side, guided=p.guided,
+                                 radius=p.guided_radius, eps=p.guided_eps, progress=ctx.progress)
+    except (FileNotFoundError, ValueError) as e:
+        raise StageError(str(e)) from None
+    report = {"encoder": enc.info(), "frames": len(store), "height": store.height, "width": store.width,
+              "dim": store.dim, "guided": store.attrs["guided"], "seconds": round(time.perf_counter() - t0, 3)}
+    ctx.output("report.json").write_text(json.dumps(report, indent=2))
+    ctx.record(encoder=enc.info()["encoder"], weights_sha256=enc.info().get("weights_sha256"), frames=len(store))

@@ -1,0 +1,124 @@
+"""Stage ``lift``: a 16-d semantic latent on every Gaussian (``average``:
+training-free render-weighted average; ``distill``: L1 optimisation through
+the rasterizer), written to a new store; plus debug pictures."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from fpgs_flow.engine import StageContext, StageError, StageParams, stage
+
+
+class LiftParams(StageParams):
+    method: Literal["average", "distill"] = "average"
+    #: Frames whose maps are lifted (frames.parquet split).
+    splits: list[str] = ["train"]
+    # distill only. Zero init, not the official randn: the autoencoder's
+    # latents are ~0.02 in size, so N(0, 1) starts far off (12% accuracy after
+    # 600 iterations on the synthetic city, vs 92% after 100 from zeros).
+    iterations: int = 300
+    lr: float = 0.0025
+    init: Literal["randn", "zeros"] = "zeros"
+    seed: int = 0
+    backend: str = "auto"
+    #: Debug pictures from this frame (default: first test frame, else first frame); None/"" disables with debug=False.
+    debug: bool = True
+    debug_frame: str | None = None
+    #: Reference patch for the similarity heatmap: a frame of the feature store and a position (fractions).
+    query_frame: str | None = None
+    query_xy: tuple[float, float] = (0.5, 0.5)
+
+
+def _store_path(p):
+    from pathlib import Path
+
+    p = Path(p)
+    return p / "store" if (p / "store" / "zarr.json").is_file() and not (p / "zarr.json").is_file() else p
+
+
+@stage("lift", version="1", params=LiftParams,
+       inputs={"gaussians": True, "manifest": True, "features": True, "autoencoder": True},
+       outputs=["store", "report.json", "debug"], partitioning=("none", "block"))
+def lift(ctx: StageContext) -> None:
+    """Encode each training view's features with the scene autoencoder, lift them onto the Gaussians."""
+    import json
+    import time
+
+    import numpy as np
+    import torch
+
+    from fpgs_flow.gaussians.store import GaussianStore, GaussianTensors
+    from fpgs_flow.semantics import debug
+    from fpgs_flow.semantics.autoencoder import autoencoder_extra, load_autoencoder
+    from fpgs_flow.semantics.features import FeatureStore, camera_at, read_manifest_frames
+    from fpgs_flow.semantics.lifting import lift as run_lift
+    from fpgs_flow.semantics.lifting import render_weight
+    from fpgs_flow.semantics.views import EncodedViews, read_instance_transforms
+
+    p: LiftParams = ctx.params  # type: ignore[assignment]
+    for name in ("gaussians", "features", "autoencoder"):
+        if isinstance(ctx.inputs[name], dict):
+            raise StageError(f"lift: input {name!r} has several partitions; run lift per partition")
+    try:
+        src = GaussianStore.open(_store_path(ctx.inputs["gaussians"]))
+        feats = FeatureStore.open(ctx.inputs["features"])
+        model = load_autoencoder(ctx.inputs["autoencoder"])
+        ae_encoder = (autoencoder_extra(ctx.inputs["autoencoder"]).get("encoder") or {}).get("encoder")
+        rows = [f.row for f in read_manifest_frames(ctx.inputs["manifest"], splits=p.splits)]
+        transforms = read_instance_transforms(ctx.inputs["manifest"])
+    except (FileNotFoundError, ValueError, KeyError) as e:
+        raise StageError(str(e)) from None
+    if ae_encoder is not None and ae_encoder != feats.encoder.get("encoder"):
+        raise StageError(f"lift: autoencoder was trained on {ae_encoder} features but the feature store holds "
+                         f"{feats.encoder.get('encoder')}")
+    have = set(feats.frame_ids)
+    rows = [r for r in rows if str(r["frame_id"]) in have]
+    if not rows:
+        raise StageError(f"lift: no frames of splits {p.splits} have features in {feats.path}")
+    g = GaussianTensors.from_store(src)
+    ctx.progress(0.0, f"encoding {len(rows)} views")
+    cache = ctx.out_dir / "_latent_maps.npy"
+    views = EncodedViews(feats, rows, model, cache_file=cache, instance_transforms=transforms,
+                         progress=lambda f, m: ctx.progress(0.1 * f, m))
+    t0 = time.perf_counter()
+    kwargs = {"backend": p.backend, "progress": lambda f, m: ctx.progress(0.1 + 0.8 * f, m)}
+    if p.method == "distill":
+        kwargs.update(iterations=p.iterations, lr=p.lr, init=p.init, seed=p.seed)
+    res = run_lift(p.method, g, views, **kwargs)
+    lift_s = time.perf_counter() - t0
+    latents = res.latents.numpy().astype(np.float32)
+    # total render weight per Gaussian (0 = no training view sees it)
+    weight_t = res.weight if p.method == "average" else render_weight(g, views, backend=p.backend)
+    weight = weight_t.numpy().astype(np.float32)
+    src.copy_to(ctx.output("store"), overrides={"latents": latents, "semantic_weight": weight})
+    out = GaussianStore.open(ctx.output("store"), mode="r+")
+    out.update_attrs(semantic={"method": p.method, "encoder": feats.encoder, "latent_dim": int(latents.shape[1])})
+
+    dbg = ctx.output("debug")
+    dbg.mkdir(parents=True, exist_ok=True)
+    pictures = {}
+    if p.debug:
+        all_rows = [f.row for f in read_manifest_frames(ctx.inputs["manifest"])]
+        pick = next((r for r in all_rows if str(r["frame_id"]) == p.debug_frame), None) if p.debug_frame else \
+            next((r for r in all_rows if r.get("split") == "test"), all_rows[0])
+        if pick is None:
+            raise StageError(f"lift: debug_frame {p.debug_frame!r} is not in the manifest")
+        cam = camera_at(pick, (feats.height, feats.width))
+        lat_t = torch.from_numpy(latents)
+        opac = torch.sigmoid(g.opacity_logits)
+        pictures["rgb"] = str(debug.write_png(dbg / "rgb.png", debug.render_rgb(g, cam, p.backend)).name)
+        pictures["pca"] = str(debug.write_png(dbg / "pca.png", debug.render_pca(g, lat_t, cam, opac, p.backend)).name)
+        qf = p.query_frame or str(pick["frame_id"])
+        if qf in have:
+            query = debug.reference_patch_feature(feats.read(feats.index_of(qf)), *p.query_xy)
+            sim = debug.gaussian_similarity(lat_t, model.decode, query)
+            heat = debug.render_similarity(g, sim, cam, rgb=debug.render_rgb(g, cam, p.backend), backend=p.backend)
+            pictures["similarity"] = str(debug.write_png(dbg / "similarity.png", heat).name)
+            pictures["query"] = {"frame": qf, "xy": list(p.query_xy)}
+        pictures["view"] = str(pick["frame_id"])
+    cache.unlink(missing_ok=True)
+    report = {"method": p.method, "encoder": feats.encoder, "gaussians": g.n, "views": len(views),
+              "seen_fraction": float((weight_t > 0).double().mean()), "seconds": round(lift_s, 3),
+              "iterations": res.iterations, "final_loss": res.final_loss, "debug": pictures}
+    ctx.output("report.json").write_text(json.dumps(report, indent=2))
+    ctx.record(method=p.method, encoder=feats.encoder.get("encoder"), gaussians=g.n, lift_seconds=round(lift_s, 3))

@@ -1,0 +1,125 @@
+"""Feature extraction to zarr and the semantic autoencoder."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from fpgs_flow.semantics.autoencoder import (
+    AETrainConfig,
+    SemanticAutoencoder,
+    evaluate_autoencoder,
+    load_autoencoder,
+    save_autoencoder,
+    train_autoencoder,
+)
+from fpgs_flow.semantics.features import FeatureStore, extract_features, read_manifest_frames
+from fpgs_flow.semantics.labels import LabelsEncoder, class_keys
+
+CLASSES = [7, 8, 11, 17, 21, 23, 26]
+
+
+def write_tiny_manifest(root, n_frames=6, w=48, h=32):
+    """Dataset root with images and label maps + a manifest folder (frames.parquet, dataset.json)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    (root / "images").mkdir(parents=True)
+    (root / "semantic").mkdir()
+    rows = []
+    for i in range(n_frames):
+        lm = np.zeros((h, w), np.uint8)
+        for k, c in enumerate(CLASSES):
+            lm[:, (k * w) // len(CLASSES):] = c
+        lm = np.roll(lm, 3 * i, axis=1)
+        img = np.stack([lm * 5, 255 - lm * 3, lm * 2], -1).astype(np.uint8)
+        cv2.imwrite(str(root / "images" / f"{i:03d}.png"), img)
+        cv2.imwrite(str(root / "semantic" / f"{i:03d}.png"), lm)
+        c2w = np.eye(4)
+        c2w[0, 3] = 0.1 * i
+        rows.append({"frame_id": f"s/cam0/{i:03d}", "sequence": "s", "camera": "cam0", "frame_index": i,
+                     "timestamp": None, "image_path": f"images/{i:03d}.png", "width": w, "height": h,
+                     "camera_model": "PINHOLE", "fx": 40.0, "fy": 40.0, "cx": w / 2, "cy": h / 2,
+                     "distortion": [], "cam_to_world": c2w.flatten().tolist(),
+                     "split": "test" if i == n_frames - 1 else "train",
+                     "semantic_path": f"semantic/{i:03d}.png", "depth_path": None})
+    man = root / "manifest"
+    man.mkdir()
+    pq.write_table(pa.Table.from_pylist(rows), man / "frames.parquet")
+    (man / "dataset.json").write_text(json.dumps({"schema_version": 1, "reader": "colmap", "root": str(root),
+                                                  "sequences": ["s"], "undistorted": True}))
+    return man
+
+
+def test_extract_labels_features_to_zarr(tmp_path):
+    man = write_tiny_manifest(tmp_path / "ds")
+    frames = read_manifest_frames(man)
+    store = extract_features(LabelsEncoder(), frames, tmp_path / "features.zarr", max_side=24)
+    assert (store.height, store.width, store.dim) == (16, 24, 384)
+    assert store.array.dtype == np.float16 and store.array.chunks == (1, 16, 24, 384)
+    re = FeatureStore.open(tmp_path)  # a folder holding features.zarr works too
+    assert re.frame_ids == [f.frame_id for f in frames] and re.splits[-1] == "test"
+    assert re.encoder["encoder"] == "labels" and re.attrs["guided"] is None
+    # each pixel is exactly (to float16) its class key
+    lm = cv2.imread(str(frames[2].semantic_path), cv2.IMREAD_UNCHANGED)
+    lm_small = lm[1::2, 1::2]
+    np.testing.assert_allclose(re.read(2), class_keys(lm_small.reshape(-1)).reshape(16, 24, 384), atol=1e-3)
+
+
+def test_manifest_errors_name_the_file(tmp_path):
+    with pytest.raises(FileNotFoundError, match="frames.parquet"):
+        read_manifest_frames(tmp_path)
+    man = write_tiny_manifest(tmp_path / "ds", n_frames=1)
+    frames = read_manifest_frames(man)
+    frames[0].semantic_path.unlink()
+    with pytest.raises(FileNotFoundError, match="label map"):
+        extract_features(LabelsEncoder(), frames, tmp_path / "f.zarr")
+
+
+def test_autoencoder_shapes_and_roundtrip(tmp_path):
+    model = SemanticAutoencoder()
+    assert [m.out_features for m in model.encoder if hasattr(m, "out_features")] == [384, 384, 384, 384, 16]
+    assert [m.out_features for m in model.decoder if hasattr(m, "out_features")] == [512, 512, 512, 512, 384]
+    x = torch.randn(2, 5, 384)
+    assert model.encode(x).shape == (2, 5, 16) and model.decode(model.encode(x)).shape == x.shape
+    save_autoencoder(model, tmp_path / "ae.pt", extra={"encoder": "labels"})
+    again = load_autoencoder(tmp_path / "ae.pt")
+    torch.testing.assert_close(again(x), model.eval()(x))
+    torch.save({"x": 1}, tmp_path / "other.pt")
+    with pytest.raises(ValueError, match="not a semantic autoencoder"):
+        load_autoencoder(tmp_path / "other.pt")
+
+
+class CountingSource:
+    """Frame maps generated on demand; records the most maps alive at once."""
+
+    def __init__(self, n, h=24, w=32):
+        self.n, self.h, self.w, self.reads = n, h, w, 0
+
+    def read(self, i):
+        self.reads += 1
+        lm = np.zeros((self.h, self.w), np.int64)
+        for k, c in enumerate(CLASSES):
+            lm[:, (k * self.w) // len(CLASSES):] = c
+        lm = np.roll(lm, 2 * i, axis=1)
+        return class_keys(lm.reshape(-1)).reshape(self.h, self.w, 384).astype(np.float16).astype(np.float32)
+
+
+def test_autoencoder_streaming_training_reaches_high_cosine():
+    src = CountingSource(8)
+    cfg = AETrainConfig(min_steps=120, max_pixels_per_step=1024, crops_per_frame=2)
+    res = train_autoencoder(src, list(range(6)), cfg)
+    assert res.steps == 120 and src.reads == 120 + 1  # one frame per step (+1 to size the model)
+    assert res.losses[-1] < 0.2 * res.losses[0]
+    ev = evaluate_autoencoder(res.model, src, [6, 7])
+    assert ev["cosine_mean"] >= 0.95, ev
+    # the decoded features still pick the right class keys
+    x = torch.from_numpy(src.read(7).reshape(-1, 384))
+    keys = torch.from_numpy(class_keys(CLASSES))
+    with torch.no_grad():
+        pred = (res.model(x) @ keys.T).argmax(-1)
+    assert (pred == (x @ keys.T).argmax(-1)).float().mean() > 0.99

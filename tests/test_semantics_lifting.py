@@ -1,0 +1,146 @@
+"""Lifting latents onto Gaussians (average and distill) and the debug pictures."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from fpgs_flow.gaussians.camera import Camera
+from fpgs_flow.gaussians.render import render
+from fpgs_flow.gaussians.store import GaussianTensors
+from fpgs_flow.semantics import debug
+from fpgs_flow.semantics.lifting import ListViews, class_accuracy, classify, lift, lift_average, lift_distill
+
+D = 16
+
+
+def wall_scene(nx=18, ny=12, n_classes=3, seed=0):
+    """Gaussians on the plane z = 6 facing the cameras, class = vertical stripe."""
+    xs = np.linspace(-3, 3, nx)
+    ys = np.linspace(-2, 2, ny)
+    X, Y = np.meshgrid(xs, ys)
+    n = X.size
+    means = np.stack([X.ravel(), Y.ravel(), np.full(n, 6.0)], 1).astype(np.float32)
+    cls = np.minimum(((X.ravel() + 3) / 6 * n_classes).astype(int), n_classes - 1)
+    spacing = xs[1] - xs[0]
+    g = GaussianTensors(
+        means=torch.from_numpy(means),
+        quats=torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1),
+        log_scales=torch.full((n, 3), float(np.log(0.6 * spacing))),
+        opacity_logits=torch.full((n,), 2.0),
+        sh=torch.zeros(n, 1, 3),
+    )
+    codes = torch.randn(n_classes, D, generator=torch.Generator().manual_seed(seed))
+    return g, torch.from_numpy(cls), codes
+
+
+def cameras(k=4, w=48, h=36):
+    cams = []
+    for i in range(k):
+        ang = (i - (k - 1) / 2) * 0.12
+        eye = [3.0 * np.sin(ang), 0.3 * (i % 2), 6.0 - 6.0 * np.cos(ang)]
+        cams.append(Camera.look_at(eye, [0.0, 0.0, 6.0], width=w, height=h, fov_x_deg=70))
+    return cams
+
+
+def target_maps(g, cls, codes, cams):
+    """Per-pixel class code of the front-most covering class (hard labels, as an image segmentation)."""
+    maps = []
+    onehot = torch.nn.functional.one_hot(cls, codes.shape[0]).float()
+    for cam in cams:
+        with torch.no_grad():
+            r = render(g, cam, features=onehot)
+        pix = r.features.argmax(-1)
+        z = codes[pix] * (r.alpha > 0.3).float()[..., None]
+        maps.append(z.numpy())
+    return maps
+
+
+def test_average_matches_bruteforce_weights():
+    g, cls, codes = wall_scene(nx=6, ny=4)
+    cams = cameras(2, 24, 18)
+    maps = target_maps(g, cls, codes, cams)
+    res = lift_average(g, ListViews(cams, maps))
+    # brute force: render each Gaussian's one-hot feature to get its weight map
+    n = g.n
+    num = torch.zeros(n, D, dtype=torch.float64)
+    den = torch.zeros(n, dtype=torch.float64)
+    eye = torch.eye(n)
+    for cam, z in zip(cams, maps):
+        with torch.no_grad():
+            w = render(g, cam, features=eye).features.double()  # (H, W, N): weight of each Gaussian per pixel
+        num += torch.einsum("hwn,hwd->nd", w, torch.from_numpy(z).double())
+        den += w.sum((0, 1))
+    seen = den > 1e-8
+    torch.testing.assert_close(res.weight[seen], den[seen], rtol=1e-4, atol=1e-6)
+    torch.testing.assert_close(res.latents[seen].double(), num[seen] / den[seen, None], rtol=1e-3, atol=1e-4)
+    assert torch.all(res.latents[~seen] == 0)
+
+
+def test_average_and_distill_recover_classes():
+    g, cls, codes = wall_scene()
+    cams = cameras(4)
+    views = ListViews(cams, target_maps(g, cls, codes, cams))
+    opacity = torch.sigmoid(g.opacity_logits)
+    avg = lift("average", g, views)
+    acc_avg = class_accuracy(classify(avg.latents, codes), cls, opacity * avg.seen)
+    dist = lift_distill(g, views, iterations=300, lr=0.05, init="zeros")
+    acc_dist = class_accuracy(classify(dist.latents, codes), cls, opacity * avg.seen)
+    assert acc_avg >= 0.95, acc_avg
+    assert acc_dist >= 0.9, acc_dist
+    assert dist.final_loss is not None and dist.iterations == 300
+    # geometry untouched
+    assert not g.means.requires_grad
+
+
+def test_distill_is_deterministic_and_rejects_bad_init():
+    g, cls, codes = wall_scene(nx=6, ny=4)
+    cams = cameras(2, 24, 18)
+    views = ListViews(cams, target_maps(g, cls, codes, cams))
+    a = lift_distill(g, views, iterations=5, seed=3)
+    b = lift_distill(g, views, iterations=5, seed=3)
+    torch.testing.assert_close(a.latents, b.latents)
+    with pytest.raises(ValueError, match="init"):
+        lift_distill(g, views, iterations=1, init="ones")
+    with pytest.raises(ValueError, match="method"):
+        lift("median", g, views)
+
+
+def test_debug_pictures(tmp_path):
+    g, cls, codes = wall_scene()
+    cams = cameras(3)
+    views = ListViews(cams, target_maps(g, cls, codes, cams))
+    res = lift_average(g, views)
+    cols = debug.pca_colors(res.latents, torch.sigmoid(g.opacity_logits))
+    assert cols.shape == (g.n, 3) and float(cols.min()) >= 0 and float(cols.max()) <= 1
+    # Gaussians of one class get one colour, classes differ
+    means = torch.stack([cols[cls == c].mean(0) for c in range(3)])
+    assert torch.cdist(means, means)[~torch.eye(3, dtype=bool)].min() > 0.2
+    img = debug.render_pca(g, res.latents, cams[0])
+    assert img.shape == (36, 48, 3) and img.dtype == np.uint8
+    # similarity of a class-1 query: high on class-1 Gaussians
+    sim = debug.gaussian_similarity(res.latents, lambda z: z, codes[1].numpy())
+    assert sim[cls == 1].mean() > 0.9 and sim[cls != 1].mean() < sim[cls == 1].mean() - 0.3
+    heat = debug.render_similarity(g, sim, cams[0], rgb=debug.render_rgb(g, cams[0]))
+    assert heat.shape == (36, 48, 3)
+    p = debug.write_png(tmp_path / "pca.png", img)
+    assert p.stat().st_size > 0
+    q = debug.reference_patch_feature(views[0][1], 0.5, 0.5)
+    assert q.shape == (D,)
+
+
+def test_instance_transforms_from_objects_parquet(tmp_path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    from fpgs_flow.semantics.views import read_instance_transforms
+
+    assert read_instance_transforms(tmp_path) is None
+    m = np.eye(4)
+    m[0, 3] = 2.0
+    pq.write_table(pa.Table.from_pylist([
+        {"instance_id": 5, "semantic_id": 26, "label": "car", "frame_index": 3, "obj_to_world": m.ravel().tolist(),
+         "sequence": "s"}]), tmp_path / "objects.parquet")
+    tr = read_instance_transforms(tmp_path)
+    assert list(tr) == [("s", 3)] and np.allclose(tr[("s", 3)][5], m)

@@ -1,0 +1,157 @@
+"""The features -> autoencoder -> lift stage chain on a tiny scene whose label
+maps are rendered from known Gaussians (so the right answer is known)."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from fpgs_flow.engine import StageContext, StageError
+from fpgs_flow.gaussians.render import render
+from fpgs_flow.gaussians.store import GaussianStore
+from fpgs_flow.semantics.labels import class_keys
+from fpgs_flow.semantics.lifting import class_accuracy, classify
+from stages.autoencoder import AutoencoderParams, autoencoder
+from stages.features import FeaturesParams, features
+from stages.lift import LiftParams, lift
+from test_semantics_lifting import cameras, wall_scene
+
+CLASS_IDS = [11, 21, 26]  # building, vegetation, car
+
+
+def write_scene_dataset(root, g, cls, cams):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    (root / "images").mkdir(parents=True)
+    (root / "semantic").mkdir()
+    onehot = torch.nn.functional.one_hot(cls, 3).float()
+    pal = np.array([[200, 60, 60], [60, 200, 60], [60, 60, 200]], np.float32) / 255
+    rows = []
+    for i, cam in enumerate(cams):
+        with torch.no_grad():
+            r = render(g, cam, features=torch.cat([onehot, torch.from_numpy(pal)[cls]], 1))
+        lab = np.array(CLASS_IDS, np.uint8)[r.features[..., :3].argmax(-1).numpy()]
+        lab[r.alpha.numpy() < 0.3] = 0
+        rgb = (np.clip(r.features[..., 3:].numpy(), 0, 1) * 255).astype(np.uint8)
+        cv2.imwrite(str(root / "images" / f"{i:03d}.png"), rgb[..., ::-1])
+        cv2.imwrite(str(root / "semantic" / f"{i:03d}.png"), lab)
+        rows.append({"frame_id": f"f{i:03d}", "sequence": "s", "camera": "c", "frame_index": i, "timestamp": None,
+                     "image_path": f"images/{i:03d}.png", "width": cam.width, "height": cam.height,
+                     "camera_model": "PINHOLE", "fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy,
+                     "distortion": [], "cam_to_world": cam.cam_to_world.flatten().tolist(),
+                     "split": "test" if i == len(cams) - 1 else "train",
+                     "semantic_path": f"semantic/{i:03d}.png", "depth_path": None})
+    man = root / "manifest"
+    man.mkdir()
+    pq.write_table(pa.Table.from_pylist(rows), man / "frames.parquet")
+    (man / "dataset.json").write_text(json.dumps({"schema_version": 1, "reader": "colmap", "root": str(root),
+                                                  "sequences": ["s"], "undistorted": True}))
+    return man
+
+
+def ctx_for(name, params, inputs, out):
+    out.mkdir(parents=True)
+    return StageContext(stage_name=name, params=params, inputs=inputs, out_dir=out, partition={})
+
+
+@pytest.fixture(scope="module")
+def chain(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("chain")
+    g, cls, _ = wall_scene()
+    cams = cameras(5)
+    man = write_scene_dataset(tmp / "ds", g, cls, cams)
+    g.to_store(tmp / "scene")
+    fctx = ctx_for("features", FeaturesParams(encoder={"name": "labels"}), {"manifest": man}, tmp / "features")
+    features(fctx)
+    actx = ctx_for("autoencoder", AutoencoderParams(min_steps=150, max_pixels_per_step=1024, crops_per_frame=2),
+                   {"features": tmp / "features"}, tmp / "ae")
+    autoencoder(actx)
+    return tmp, man, g, cls, fctx, actx
+
+
+def test_features_and_autoencoder_reports(chain):
+    tmp, man, g, cls, fctx, actx = chain
+    rep = json.loads((tmp / "features" / "report.json").read_text())
+    assert rep["encoder"]["encoder"] == "labels" and rep["frames"] == 5 and rep["guided"] is None
+    assert fctx._extra_meta["encoder"] == "labels"
+    ae = json.loads((tmp / "ae" / "report.json").read_text())
+    assert ae["heldout_frames"] == 1 and ae["train_frames"] == 4
+    assert ae["heldout"]["cosine_mean"] >= 0.95, ae
+    assert actx._extra_meta["heldout_cosine"] == ae["heldout"]["cosine_mean"]
+
+
+def test_lift_average_stage_writes_new_store(chain):
+    tmp, man, g, cls, _, _ = chain
+    inputs = {"gaussians": tmp / "scene", "manifest": man, "features": tmp / "features", "autoencoder": tmp / "ae"}
+    before = sorted(p.name for p in (tmp / "scene").iterdir())
+    lctx = ctx_for("lift", LiftParams(method="average"), inputs, tmp / "lift")
+    lift(lctx)
+    assert sorted(p.name for p in (tmp / "scene").iterdir()) == before  # input untouched
+    store = GaussianStore.open(tmp / "lift" / "store")
+    assert store.latent_dim == 16 and "latents" not in GaussianStore.open(tmp / "scene").fields
+    lat = torch.from_numpy(store.read(["latents"])["latents"])
+    from fpgs_flow.semantics.autoencoder import load_autoencoder
+
+    model = load_autoencoder(tmp / "ae")
+    with torch.no_grad():
+        pred = classify(model.decode(lat), torch.from_numpy(class_keys(CLASS_IDS)))
+    w = torch.from_numpy(store.read(["semantic_weight"])["semantic_weight"]) > 0
+    acc = class_accuracy(pred, cls, torch.sigmoid(g.opacity_logits) * w)
+    assert acc >= 0.95, acc
+    rep = json.loads((tmp / "lift" / "report.json").read_text())
+    assert rep["encoder"]["encoder"] == "labels" and rep["views"] == 4
+    for f in ("rgb.png", "pca.png", "similarity.png"):
+        assert (tmp / "lift" / "debug" / f).stat().st_size > 0
+    assert not (tmp / "lift" / "_latent_maps.npy").exists()
+
+
+def test_lift_distill_stage_runs(chain):
+    tmp, man, g, cls, _, _ = chain
+    inputs = {"gaussians": tmp / "scene", "manifest": man, "features": tmp / "features", "autoencoder": tmp / "ae"}
+    lctx = ctx_for("lift", LiftParams(method="distill", iterations=20, debug=False), inputs, tmp / "lift_d")
+    lift(lctx)
+    rep = json.loads((tmp / "lift_d" / "report.json").read_text())
+    assert rep["iterations"] == 20 and rep["final_loss"] is not None and rep["seen_fraction"] > 0.5
+
+
+def test_stage_errors_are_one_line(tmp_path, chain, monkeypatch):
+    tmp, man, *_ = chain
+    monkeypatch.setenv("FPGS_FLOW_CACHE", str(tmp_path / "cache"))
+    monkeypatch.delenv("FPGS_FLOW_WEIGHTS", raising=False)
+    with pytest.raises(StageError, match="frames.parquet"):
+        features(ctx_for("features", FeaturesParams(encoder={"name": "labels"}), {"manifest": tmp_path}, tmp_path / "o"))
+    with pytest.raises(StageError, match="FPGS_FLOW_WEIGHTS"):
+        features(ctx_for("features", FeaturesParams(encoder={"name": "dino_vits8", "weights": None}),
+                         {"manifest": man}, tmp_path / "o2"))
+    with pytest.raises(StageError, match="no feature store"):
+        autoencoder(ctx_for("autoencoder", AutoencoderParams(), {"features": tmp_path}, tmp_path / "o3"))
+
+
+def test_cli_features_info_and_semantic_view(chain):
+    from typer.testing import CliRunner
+
+    from fpgs_flow.cli.app import app
+
+    tmp, man, *_ = chain
+    if not (tmp / "lift" / "store").exists():
+        inputs = {"gaussians": tmp / "scene", "manifest": man, "features": tmp / "features", "autoencoder": tmp / "ae"}
+        lift(ctx_for("lift", LiftParams(debug=False), inputs, tmp / "lift"))
+    runner = CliRunner()
+    r = runner.invoke(app, ["features-info", str(tmp / "features")])
+    assert r.exit_code == 0, r.output
+    info = json.loads(r.output)
+    assert info["encoder"]["encoder"] == "labels" and info["frames"] == 5 and info["splits"] == {"test": 1, "train": 4}
+    r = runner.invoke(app, ["semantic-view", "--scene", str(tmp / "lift" / "store"), "--autoencoder", str(tmp / "ae"),
+                            "--manifest", str(man), "--features", str(tmp / "features"), "--query-frame", "f000",
+                            "--x", "0.2", "--out", str(tmp / "view")])
+    assert r.exit_code == 0, r.output
+    for f in ("rgb.png", "pca.png", "similarity.png"):
+        assert cv2.imread(str(tmp / "view" / f)).shape == (36, 48, 3)
+    r = runner.invoke(app, ["semantic-view", "--scene", str(tmp / "scene"), "--autoencoder", str(tmp / "ae"),
+                            "--manifest", str(man), "--out", str(tmp / "v2")])
+    assert r.exit_code == 1 and "no latents" in r.output
