@@ -22,7 +22,10 @@ stages:
     uses: reconstruct
     partition: block
     inputs: {manifest: ingest.manifest, blocks: partition.blocks}
-    params: {iterations: 1200, sh_degree: 1, densify_from: 200, densify_until: 900, densify_every: 100}
+    # the INRIA recipe compressed to fit the sample's time budget (no opacity
+    # reset: with few iterations there is no time to recover from one)
+    params: {iterations: 500, sh_increase_every: 150, densify_from: 100, densify_every: 100, densify_until: 400,
+             opacity_reset_every: 0, sky_points: 2000}
 
   - name: merge
     uses: merge
@@ -38,6 +41,8 @@ stages:
   - name: autoencoder
     uses: autoencoder
     inputs: {features: features}
+    # label features compress easily: fewer, smaller steps than the paper's 5 epochs
+    params: {epochs: 2, min_steps: 120, max_pixels_per_step: 2048}
 
   - name: lift
     uses: lift
