@@ -60,8 +60,17 @@ def render_cmd(
     scale: float = typer.Option(1.0, "--scale", help="resolution scale"),
     backend: str = typer.Option("auto", "--backend", help="auto | cpu | torch | gsplat"),
     depth: bool = typer.Option(False, "--depth", help="also write 16-bit depth PNGs (millimetres)"),
+    boxes: Optional[Path] = typer.Option(None, "--boxes", help="4D: boxes.json of reconstruct_4d; --frames are then frame indices (all | A:B[:STEP] | 4,5.5)"),
+    times: Optional[str] = typer.Option(None, "--times", help="4D: capture times in seconds instead of --frames, e.g. 0.5,1.25"),
+    camera: str = typer.Option("00", "--camera", help="4D: which camera of the sequence"),
+    video: Optional[Path] = typer.Option(None, "--video", help="4D: also write an mp4 of the frames"),
+    fps: float = typer.Option(10.0, "--fps"),
 ) -> None:
-    """Render a store from manifest cameras into PNG files."""
+    """Render a store from manifest cameras into PNG files; with --boxes, a
+    4D scene at any frame index or timestamp (static + moving instances)."""
+    if boxes is not None:
+        _render_4d(scene, manifest, boxes, frames, times, camera, out, scale, backend, depth, video, fps)
+        return
     import cv2
     import numpy as np
     import pyarrow.parquet as pq
@@ -107,6 +116,34 @@ def render_cmd(
                 d = np.clip(res.depth.cpu().numpy() * 1000.0, 0, 65535).astype(np.uint16)
                 cv2.imwrite(str(out / f"{name}_depth.png"), d)
             typer.echo(f"[{i + 1}/{len(rows)}] {out / (name + '.png')}")
+
+
+def _render_4d(scene: Path, manifest: Path, boxes: Path, frames: Optional[str], times: Optional[str], camera: str,
+               out: Path, scale: float, backend: str, depth: bool, video: Optional[Path], fps: float) -> None:
+    from fpgs_flow.data.manifest import load_manifest
+    from fpgs_flow.dynamic.boxes import BoxTracks, parse_frame_selection
+    from fpgs_flow.dynamic.render import render_sequence, write_video
+    from fpgs_flow.gaussians.store import GaussianTensors
+
+    try:
+        tracks = BoxTracks.load(boxes)
+        m = load_manifest(manifest)
+        rows = [r for r in m.frame_rows() if tracks.sequence is None or r["sequence"] == tracks.sequence]
+        cam_frames = [int(r["frame_index"]) for r in rows if str(r["camera"]) == camera]
+        if not cam_frames:
+            _fail(f"{manifest}: no frames of camera {camera!r} in sequence {tracks.sequence}")
+        if times is not None:
+            sel = [tracks.frame_at_time(float(t)) for t in times.split(",") if t.strip()]
+        else:
+            sel = parse_frame_selection(frames or "all", cam_frames)
+        g = GaussianTensors.from_store(scene)
+        pngs = render_sequence(g, tracks, rows, sel, out, camera=camera, scale=scale, depth=depth, backend=backend,
+                               progress=lambda f, msg: typer.echo(msg))
+        if video is not None:
+            write_video(pngs, video, fps)
+            typer.echo(f"wrote {video}")
+    except (FileNotFoundError, ValueError) as exc:
+        _fail(str(exc).splitlines()[0])
 
 
 def register(app: typer.Typer) -> None:

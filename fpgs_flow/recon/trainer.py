@@ -13,15 +13,21 @@ such a checkpoint and reproduces the uninterrupted run exactly.
 
 Deliberate differences from INRIA: iteration counts are parameters (the CPU
 defaults are short); gradients of clamped alphas (> 0.99) are zero.
+
+4D scenes (:mod:`fpgs_flow.dynamic`) reuse this trainer through a
+:class:`TrainHook`: it supplies the per-view instance transforms, an optional
+regulariser and its own optimizer step; ``instance_ids`` follow every
+Gaussian through densification.
 """
 
 from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, Protocol
 
 import numpy as np
 import torch
@@ -86,6 +92,21 @@ class TrainResult:
     n_gaussians: int
 
 
+class TrainHook(Protocol):
+    """Extra per-iteration behaviour (4D scenes): instance transforms of a
+    view, a loss term, and a step of the hook's own parameters."""
+
+    def transforms(self, view: View) -> Mapping[int, Any] | None: ...
+
+    def regularizer(self) -> torch.Tensor | None: ...
+
+    def step(self) -> None: ...
+
+    def state_dict(self) -> dict: ...
+
+    def load_state_dict(self, state: dict) -> None: ...
+
+
 def _expon_lr(step: int, lr_init: float, lr_final: float, max_steps: int) -> float:
     t = min(max(step / max(max_steps, 1), 0.0), 1.0)
     return math.exp(math.log(lr_init) * (1 - t) + math.log(lr_final) * t)
@@ -106,6 +127,8 @@ class GaussianModel:
             "sh_rest": sh[:, 1:].contiguous(),
         }
         self.params = {k_: torch.nn.Parameter(v.detach().clone().contiguous()) for k_, v in tensors.items()}
+        #: dynamic instance of each Gaussian (-1 static), None for static scenes
+        self.instance_ids = None if g.instance_ids is None else g.instance_ids.detach().clone().long()
         lrs = {"means": cfg.lr_means_init * extent, "quats": cfg.lr_quats, "log_scales": cfg.lr_scales,
                "opacity_logits": cfg.lr_opacity, "sh_dc": cfg.lr_sh_dc, "sh_rest": cfg.lr_sh_rest}
         self.opt = torch.optim.Adam([{"params": [self.params[n]], "lr": lrs[n], "name": n} for n in PARAM_NAMES],
@@ -124,7 +147,7 @@ class GaussianModel:
     def gaussians(self) -> GaussianTensors:
         p = self.params
         return GaussianTensors(p["means"], p["quats"], p["log_scales"], p["opacity_logits"],
-                               torch.cat([p["sh_dc"], p["sh_rest"]], dim=1))
+                               torch.cat([p["sh_dc"], p["sh_rest"]], dim=1), instance_ids=self.instance_ids)
 
     # ---------------------------------------------------------------- optimizer surgery
     def _replace(self, new: dict[str, torch.Tensor], state_fn: Callable[[torch.Tensor], torch.Tensor]) -> None:
@@ -140,8 +163,11 @@ class GaussianModel:
             group["params"][0] = param
             self.params[name] = param
 
-    def append(self, extra: dict[str, torch.Tensor]) -> None:
+    def append(self, extra: dict[str, torch.Tensor], extra_ids: torch.Tensor | None = None) -> None:
         n_new = extra["means"].shape[0]
+        if self.instance_ids is not None:
+            ids = extra_ids if extra_ids is not None else torch.full((n_new,), -1, dtype=torch.int64)
+            self.instance_ids = torch.cat([self.instance_ids, ids])
         new = {k: torch.cat([self.params[k].detach(), extra[k]]) for k in PARAM_NAMES}
         self._replace(new, lambda s: torch.cat([s, torch.zeros((n_new, *s.shape[1:]), dtype=s.dtype)]))
         pad = torch.zeros(n_new)
@@ -152,6 +178,8 @@ class GaussianModel:
     def keep(self, mask: torch.Tensor) -> None:
         new = {k: self.params[k].detach()[mask] for k in PARAM_NAMES}
         self._replace(new, lambda s: s[mask])
+        if self.instance_ids is not None:
+            self.instance_ids = self.instance_ids[mask]
         self.grad_accum, self.denom, self.max_radii = self.grad_accum[mask], self.denom[mask], self.max_radii[mask]
 
     # ---------------------------------------------------------------- densification
@@ -195,7 +223,10 @@ class GaussianModel:
         extra_split["means"] = (rots @ samples[:, :, None])[:, :, 0] + p["means"][idx].repeat(2, 1)
         extra_split["log_scales"] = torch.log(scales[idx].repeat(2, 1) / 1.6)
         n_before = self.n
-        self.append({k: torch.cat([extra_clone[k], extra_split[k]]) for k in PARAM_NAMES})
+        extra_ids = None
+        if self.instance_ids is not None:
+            extra_ids = torch.cat([self.instance_ids[clone], self.instance_ids[idx].repeat(2)])
+        self.append({k: torch.cat([extra_clone[k], extra_split[k]]) for k in PARAM_NAMES}, extra_ids)
         prune = torch.zeros(self.n, dtype=torch.bool)
         prune[:n_before] = split
         opac = torch.sigmoid(self.params["opacity_logits"].detach())
@@ -226,7 +257,7 @@ class GaussianModel:
 
 # -------------------------------------------------------------------- checkpoints
 def save_checkpoint(model: GaussianModel, path: str | Path, iteration: int, gen: torch.Generator,
-                    order: list[int], complete: bool) -> None:
+                    order: list[int], complete: bool, hook: TrainHook | None = None) -> None:
     """Write the Gaussians as a store at ``path`` and the trainer state
     beside it (removed when ``complete``)."""
     g = model.gaussians().detach()
@@ -242,12 +273,12 @@ def save_checkpoint(model: GaussianModel, path: str | Path, iteration: int, gen:
     tmp = state_path.with_suffix(".tmp")
     torch.save({"iteration": iteration, "opt": opt_state, "rng": gen.get_state(), "order": order,
                 "grad_accum": model.grad_accum, "denom": model.denom, "max_radii": model.max_radii,
-                "max_degree": model.max_degree}, tmp)
+                "max_degree": model.max_degree, "hook": None if hook is None else hook.state_dict()}, tmp)
     tmp.replace(state_path)
 
 
-def load_checkpoint(path: str | Path, cfg: TrainConfig, extent: float,
-                    gen: torch.Generator) -> tuple[GaussianModel, int, list[int]] | None:
+def load_checkpoint(path: str | Path, cfg: TrainConfig, extent: float, gen: torch.Generator,
+                    hook: TrainHook | None = None) -> tuple[GaussianModel, int, list[int]] | None:
     """The model, next iteration and view order of a resumable checkpoint."""
     state_path = state_path_for(path)
     if not state_path.is_file():
@@ -260,6 +291,8 @@ def load_checkpoint(path: str | Path, cfg: TrainConfig, extent: float,
                                                "step": st["step"]}
     model.grad_accum, model.denom, model.max_radii = state["grad_accum"], state["denom"], state["max_radii"]
     gen.set_state(state["rng"])
+    if hook is not None and state.get("hook") is not None:
+        hook.load_state_dict(state["hook"])
     return model, int(state["iteration"]), list(state["order"])
 
 
@@ -279,9 +312,11 @@ def _finished_store(path: str | Path | None, cfg: TrainConfig) -> GaussianTensor
 # -------------------------------------------------------------------- training
 def train(views: Sequence[View], init: GaussianTensors, cfg: TrainConfig, extent: float,
           checkpoint_path: str | Path | None = None,
-          progress: Callable[[float, str], None] | None = None) -> TrainResult:
+          progress: Callable[[float, str], None] | None = None,
+          hook: TrainHook | None = None) -> TrainResult:
     """Train Gaussians on ``views`` starting from ``init`` (or from the
-    checkpoint at ``checkpoint_path`` when one is there)."""
+    checkpoint at ``checkpoint_path`` when one is there). ``hook`` adds
+    per-view instance transforms and their learnable corrections (4D)."""
     if not views:
         raise ValueError("no training views")
     t0 = time.perf_counter()
@@ -289,7 +324,7 @@ def train(views: Sequence[View], init: GaussianTensors, cfg: TrainConfig, extent
     done = _finished_store(checkpoint_path, cfg)
     if done is not None:
         return TrainResult(done, cfg.iterations, 0.0, cfg.iterations, float("nan"), done.n)
-    resumed = load_checkpoint(checkpoint_path, cfg, extent, gen) if checkpoint_path else None
+    resumed = load_checkpoint(checkpoint_path, cfg, extent, gen, hook) if checkpoint_path else None
     if resumed is not None:
         model, start, order = resumed
     else:
@@ -306,9 +341,13 @@ def train(views: Sequence[View], init: GaussianTensors, cfg: TrainConfig, extent
         if not order:
             order = torch.randperm(len(views), generator=gen).tolist()
         view = views[order.pop()]
-        out = render(model.gaussians(), view.camera, sh_degree=degree, background=bg)
+        tf = hook.transforms(view) if hook is not None else None
+        out = render(model.gaussians(), view.camera, sh_degree=degree, background=bg, instance_transforms=tf)
         out.meta["means2d"].retain_grad()
         loss = photometric_loss(out.rgb, view.image, cfg.lambda_dssim)
+        reg = hook.regularizer() if hook is not None else None
+        if reg is not None:
+            loss = loss + reg
         loss.backward()
         lv = float(loss.detach())
         loss_ema = lv if it == start + 1 else 0.6 * lv + 0.4 * loss_ema
@@ -323,24 +362,28 @@ def train(views: Sequence[View], init: GaussianTensors, cfg: TrainConfig, extent
                     model.reset_opacity()
         model.opt.step()
         model.opt.zero_grad(set_to_none=True)
+        if hook is not None:
+            hook.step()
         out_of_time = cfg.time_budget_s > 0 and time.perf_counter() - t0 > cfg.time_budget_s
         if checkpoint_path and ((cfg.checkpoint_every and it % cfg.checkpoint_every == 0) or out_of_time):
-            save_checkpoint(model, checkpoint_path, it, gen, order, complete=False)
+            save_checkpoint(model, checkpoint_path, it, gen, order, complete=False, hook=hook)
         if progress is not None and (it % 25 == 0 or it == cfg.iterations):
             progress(it / cfg.iterations, f"iteration {it}/{cfg.iterations}, {model.n} Gaussians, loss {loss_ema:.4f}")
         if out_of_time:
             break
     if checkpoint_path:
-        save_checkpoint(model, checkpoint_path, it, gen, order, complete=it >= cfg.iterations)
+        save_checkpoint(model, checkpoint_path, it, gen, order, complete=it >= cfg.iterations, hook=hook)
     return TrainResult(model.gaussians().detach(), it, time.perf_counter() - t0, start, loss_ema, model.n)
 
 
 def evaluate(gaussians: GaussianTensors, views: Sequence[View], background: Sequence[float] = (0.0, 0.0, 0.0),
-             ) -> dict[str, float]:
-    """Mean PSNR over ``views`` (and per-view values)."""
+             transforms: Callable[[View], Mapping[int, Any] | None] | None = None) -> dict[str, float]:
+    """Mean PSNR over ``views`` (and per-view values); ``transforms`` gives a
+    view's instance transforms (4D)."""
     values = []
     with torch.no_grad():
         for v in views:
-            out = render(gaussians, v.camera, background=torch.tensor(background, dtype=torch.float32))
+            out = render(gaussians, v.camera, background=torch.tensor(background, dtype=torch.float32),
+                         instance_transforms=None if transforms is None else transforms(v))
             values.append(psnr(out.rgb, v.image))
     return {"psnr": float(np.mean(values)) if values else float("nan"), "psnr_per_view": values}

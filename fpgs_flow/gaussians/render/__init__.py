@@ -67,7 +67,8 @@ def apply_instance_transforms(gaussians: GaussianTensors, transforms: Mapping[in
     matrices A^-1 (N,3,3) that map world view directions back into the
     object frame (for SH). ``transforms`` maps instance id -> 4x4
     object-to-world at this time (scale may be baked into the 3x3 part, as
-    KITTI-360 boxes do); rows of instances missing from it are hidden."""
+    KITTI-360 boxes do; a torch tensor keeps its autograd graph); rows of
+    instances missing from it are hidden."""
     means = gaussians.means
     covars = covariance_3d(gaussians.quats, gaussians.log_scales)
     if not transforms or gaussians.instance_ids is None:
@@ -81,7 +82,10 @@ def apply_instance_transforms(gaussians: GaussianTensors, transforms: Mapping[in
     for inst, m in transforms.items():
         sel = ids == int(inst)
         if bool(sel.any()):
-            mats[sel] = torch.as_tensor(np.asarray(m, dtype=np.float64).reshape(4, 4), dtype=dt, device=dev)
+            if isinstance(m, torch.Tensor):  # may carry gradients (learnable box corrections)
+                mats[sel] = m.reshape(4, 4).to(dtype=dt, device=dev)
+            else:
+                mats[sel] = torch.as_tensor(np.asarray(m, dtype=np.float64).reshape(4, 4), dtype=dt, device=dev)
             hidden &= ~sel
     a, t = mats[:, :3, :3], mats[:, :3, 3]
     means = (a @ means[:, :, None])[:, :, 0] + t

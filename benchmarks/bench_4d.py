@@ -1,0 +1,244 @@
+"""4D benchmark (issue 8 "Must show"), prints one JSON object.
+
+  recon:        synthetic drive (small): held-out PSNR of the 4D model and PSNR
+                inside the moving cars' boxes, versus a static-only model
+                trained with the same iterations (reference in the same run).
+  consistency:  warp error between consecutive rendered stylised frames
+                (correspondences from the ORIGINAL renders' depth plus the
+                instance transforms) for the 3D stylised scene versus
+                stylising each rendered frame in 2D with the same MLP VGGNet,
+                decoder and (global) style dictionary.
+  batch:        batch-stylize a 2-sequence drive (tiny) x 3 styles, then add a
+                4th style: the run record must show only 2 new stylize tasks.
+
+  FPGS_FLOW_WEIGHTS=../shared/weights .venv/bin/python benchmarks/bench_4d.py \
+      --work /tmp/bench4d --iterations 1500 [--parts recon,consistency,batch]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+
+SEQ = "2013_05_28_drive_0000_sync"
+
+
+def _dataset(work: Path, size: str) -> tuple[Path, Path]:
+    from fpgs_flow.data.ingest import ingest_sequences
+    from fpgs_flow.data.synth.drive import generate_drive
+
+    root, man = work / f"drive_{size}", work / f"drive_{size}_manifest"
+    if not (root / "drive.json").is_file():
+        generate_drive(root, size, 0)
+    if not (man / "frames.parquet").is_file():
+        ingest_sequences(root, [SEQ], man)
+    return root, man
+
+
+def bench_recon(work: Path, iterations: int) -> dict:
+    import torch
+
+    from fpgs_flow.data.manifest import load_manifest
+    from fpgs_flow.dynamic.boxes import BoxTracks
+    from fpgs_flow.dynamic.metrics import evaluate_4d
+    from fpgs_flow.dynamic.scene import build_dynamic_init
+    from fpgs_flow.dynamic.train import train_4d
+    from fpgs_flow.recon.init import gaussians_from_points
+    from fpgs_flow.recon.trainer import TrainConfig, train
+    from fpgs_flow.recon.views import load_points, load_views, scene_extent
+
+    _, man = _dataset(work, "small")
+    m = load_manifest(man)
+    tracks = BoxTracks.from_objects(m.objects, SEQ, m.frames)
+    tr, te = load_views(man, "train", SEQ), load_views(man, "test", SEQ)
+    _, extent = scene_extent([v.camera for v in tr])
+    xyz, rgb = load_points(man, SEQ)
+    cfg = TrainConfig(iterations=iterations, sh_degree=1, sh_increase_every=max(iterations // 3, 1),
+                      densify_from=min(200, iterations // 4), densify_until=int(iterations * 0.7), densify_every=100,
+                      opacity_reset_every=100_000, checkpoint_every=0)
+    torch.set_num_threads(1)
+    out: dict = {"iterations": iterations, "train_views": len(tr), "test_views": len(te),
+                 "instances": tracks.instance_ids}
+    t0 = time.perf_counter()
+    init, sources = build_dynamic_init(xyz, rgb, tracks, sh_degree=1, seed=0)
+    res, tracks_out, _ = train_4d(tr, init, tracks, cfg, extent)
+    ev = evaluate_4d(res.gaussians, tracks_out, te)
+    out["dynamic_4d"] = {"psnr_test": ev["psnr"], "psnr_in_moving_boxes": ev["psnr_dynamic"],
+                         "n_gaussians": res.n_gaussians, "seconds": round(time.perf_counter() - t0, 1),
+                         "init": sources}
+    res.gaussians.to_store(work / "model_4d")
+    tracks_out.save(work / "model_4d_boxes.json")
+    t0 = time.perf_counter()
+    res_s = train(tr, gaussians_from_points(xyz, rgb, sh_degree=1, seed=0), cfg, extent)
+    ev_s = evaluate_4d(res_s.gaussians, tracks, te)
+    out["static_only"] = {"psnr_test": ev_s["psnr"], "psnr_in_moving_boxes": ev_s["psnr_dynamic"],
+                          "n_gaussians": res_s.n_gaussians, "seconds": round(time.perf_counter() - t0, 1)}
+    out["dynamic_pixel_fraction_test"] = ev["dynamic_fraction"]
+    out["targets"] = {"psnr_test>=25": ev["psnr"] >= 25, "psnr_boxes>=22": (ev["psnr_dynamic"] or 0) >= 22,
+                      "static_lower_in_boxes": (ev_s["psnr_dynamic"] or 0) < (ev["psnr_dynamic"] or 0)}
+    return out
+
+
+def bench_consistency(work: Path, n_frames: int = 12, style: str = "sunset") -> dict:
+    import torch
+
+    from fpgs_flow.data.manifest import load_manifest
+    from fpgs_flow.dynamic.boxes import BoxTracks
+    from fpgs_flow.dynamic.render import camera_at, render_at
+    from fpgs_flow.dynamic.warp import dynamic_depth_correspondence, instance_map
+    from fpgs_flow.evaluation.baseline2d import stylize_image_2d
+    from fpgs_flow.evaluation.warp import warp_error
+    from fpgs_flow.gaussians.store import GaussianTensors
+    from fpgs_flow.style.dictionary import global_dictionary
+    from fpgs_flow.style.networks import list_images, load_style_nets, read_rgb, reference_encoder
+    from fpgs_flow.style.stylize import StylizeOptions, stylize_dense
+
+    root, man = _dataset(work, "small")
+    g = GaussianTensors.from_store(work / "model_4d")
+    tracks = BoxTracks.load(work / "model_4d_boxes.json")
+    rows = load_manifest(man).frame_rows()
+    nets, _ = load_style_nets()
+    enc, enc_name = reference_encoder(nets)
+    refs = list_images(root / "styles" / style / "images")
+    with torch.no_grad():
+        dictionary = global_dictionary([read_rgb(p) for p in refs], enc, [str(p) for p in refs])
+        opts = StylizeOptions(semantic=False)
+        dc = stylize_dense(g.sh[:, 0], g.opacity_logits, None, dictionary, nets, None, opts)
+    sh = g.sh.clone()
+    sh[:, 0] = dc
+    sh[:, 1:] = 0  # Lambertian renders, as the paper's consistency evaluation
+    g_sty = GaussianTensors(g.means, g.quats, g.log_scales, g.opacity_logits, sh, instance_ids=g.instance_ids)
+    frames = sorted({int(r["frame_index"]) for r in rows if r["camera"] == "00"})[:n_frames]
+    orig, sty3d, sty2d = [], [], []
+    for f in frames:
+        cam = camera_at(rows, f, "00")
+        o = render_at(g, tracks, cam, f, sh_degree=0)
+        s = render_at(g_sty, tracks, cam, f, sh_degree=0)
+        o.inst = instance_map(g, cam, o.transforms)
+        orig.append(o)
+        sty3d.append(s.rgb)
+        sty2d.append(stylize_image_2d(o.rgb, dictionary, nets, mask=o.alpha > 0.5, options=opts))
+    e3, e2, valid, e3_dyn, e2_dyn = [], [], [], [], []
+    for a, b in zip(range(len(frames) - 1), range(1, len(frames))):
+        t, s_ = orig[b], orig[a]
+        corr = dynamic_depth_correspondence(t.camera, t.depth, t.inst, t.transforms, s_.camera, s_.depth,
+                                            s_.transforms, alpha_t=t.alpha, alpha_s=s_.alpha)
+        e3.append(warp_error(sty3d[b], sty3d[a], corr))
+        e2.append(warp_error(sty2d[b], sty2d[a], corr))
+        valid.append(corr.valid_fraction)
+        dyn = corr.valid & (t.inst >= 0)
+        if dyn.sum() > 20:
+            from fpgs_flow.evaluation.warp import Correspondence
+
+            cd = Correspondence(corr.grid, dyn, corr.method)
+            e3_dyn.append(warp_error(sty3d[b], sty3d[a], cd))
+            e2_dyn.append(warp_error(sty2d[b], sty2d[a], cd))
+    r = float(np.mean(e3) / np.mean(e2))
+    return {"style": style, "style_encoder": enc_name, "frames": frames, "pairs": len(e3),
+            "warp_error_3d": float(np.mean(e3)), "warp_error_2d_per_frame": float(np.mean(e2)), "ratio_3d_over_2d": r,
+            "warp_error_3d_dynamic_pixels": float(np.mean(e3_dyn)) if e3_dyn else None,
+            "warp_error_2d_dynamic_pixels": float(np.mean(e2_dyn)) if e2_dyn else None,
+            "dynamic_pairs": len(e3_dyn), "valid_fraction_mean": float(np.mean(valid)), "target_ratio<=0.6": r <= 0.6}
+
+
+def two_sequence_drive(work: Path) -> Path:
+    """The tiny drive with its sequence also copied under a second name (the
+    synthetic generator writes one sequence; the copy is a second, identical
+    sequence for the batch bookkeeping)."""
+    from fpgs_flow.data.synth.drive import generate_drive
+
+    root = work / "drive2"
+    if (root / "drive.json").is_file():
+        return root
+    generate_drive(root, "tiny", 0)
+    other = "2013_05_28_drive_0002_sync"
+    for sub in ("data_2d_raw", "data_poses", "data_2d_semantics/train", "data_3d_semantics/train", "depths"):
+        shutil.copytree(root / sub / SEQ, root / sub / other)
+    for split in ("train", "train_full"):
+        shutil.copy(root / "data_3d_bboxes" / split / f"{SEQ}.xml", root / "data_3d_bboxes" / split / f"{other}.xml")
+    return root
+
+
+PIPELINE = """workspace: ws
+dataset: drive2.yaml
+styles: styles
+stages:
+  - {name: ingest, uses: ingest, partition: sequence}
+  - name: recon
+    uses: reconstruct_4d
+    partition: sequence
+    inputs: {manifest: ingest.manifest}
+    params: {iterations: 60, sh_degree: 0, densify_from: 1000, random_points_per_box: 300, checkpoint_every: 0}
+  - {name: dictionary, uses: style_dictionary, partition: style, params: {semantic: false}}
+  - name: stylize
+    uses: stylize
+    partition: sequence_style
+    inputs: {store: recon.store, dictionary: dictionary}
+    params: {semantic: false}
+  - name: frames
+    uses: render_frames
+    partition: sequence_style
+    inputs: {store: stylize.store, boxes: recon, manifest: ingest.manifest}
+"""
+
+
+def bench_batch(work: Path) -> dict:
+    from fpgs_flow.engine.config import load_pipeline
+    from fpgs_flow.engine.execute import run_pipeline
+
+    root = two_sequence_drive(work)
+    bdir = work / "batch"
+    shutil.rmtree(bdir, ignore_errors=True)
+    (bdir / "styles").mkdir(parents=True)
+    for s in ("sunset", "winter", "night"):
+        shutil.copytree(root / "styles" / s / "images", bdir / "styles" / s / "images")
+    (bdir / "drive2.yaml").write_text(f"name: drive2\nreader: kitti360\nroot: {root}\n"
+                                      f"sequences: [{SEQ}, 2013_05_28_drive_0002_sync]\ntest_every: 4\n")
+    (bdir / "pipeline.yaml").write_text(PIPELINE)
+    t0 = time.perf_counter()
+    r1 = run_pipeline(load_pipeline(bdir / "pipeline.yaml"))
+    t1 = time.perf_counter() - t0
+    shutil.copytree(root / "styles" / "sunset" / "images", bdir / "styles" / "dusk" / "images")
+    img = bdir / "styles" / "dusk" / "images" / "ref_00.png"
+    import cv2
+
+    cv2.imwrite(str(img), (cv2.imread(str(img)) * 0.6).astype(np.uint8))  # a different, 4th style
+    t0 = time.perf_counter()
+    r2 = run_pipeline(load_pipeline(bdir / "pipeline.yaml"))
+    t2 = time.perf_counter() - t0
+    executed = sorted(k for k, v in r2.statuses.items() if v == "executed")
+    rec = sorted((bdir / "ws" / "runs").glob("*.json"))[-1]
+    return {"first_run": {"ok": r1.ok, "counts": r1.counts, "seconds": round(t1, 1),
+                          "stylize_executed": sum(1 for k, v in r1.statuses.items()
+                                                  if k.startswith("stylize[") and v == "executed")},
+            "after_4th_style": {"ok": r2.ok, "counts": r2.counts, "seconds": round(t2, 1), "executed": executed,
+                                "record": str(rec)},
+            "new_stylize_tasks": sum(1 for k in executed if k.startswith("stylize[")),
+            "target_only_2_new_stylize": sum(1 for k in executed if k.startswith("stylize[")) == 2}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--work", type=Path, default=Path("/tmp/bench4d"))
+    ap.add_argument("--iterations", type=int, default=1500)
+    ap.add_argument("--parts", default="recon,consistency,batch")
+    a = ap.parse_args()
+    a.work.mkdir(parents=True, exist_ok=True)
+    out: dict = {}
+    parts = a.parts.split(",")
+    if "recon" in parts:
+        out["recon"] = bench_recon(a.work, a.iterations)
+    if "consistency" in parts:
+        out["consistency"] = bench_consistency(a.work)
+    if "batch" in parts:
+        out["batch"] = bench_batch(a.work)
+    print(json.dumps(out, indent=1, default=str))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,137 @@
+"""Stage ``reconstruct_4d``: time-variant 3DGS per sequence (VEGS-style).
+
+Inputs: ``manifest`` (ingest output with objects.parquet boxes). Outputs: the
+Gaussian ``store`` (``instance_id`` per Gaussian; instances in box-local
+unit cubes), ``metrics.json`` (held-out PSNR, PSNR inside moving boxes,
+counts) and ``boxes.json`` (the per-frame instance transforms, corrected when
+``learn_box_corrections``), which the renderer needs.
+"""
+
+from __future__ import annotations
+
+import json
+
+from fpgs_flow.engine import StageContext, StageError, StageParams, stage
+
+
+class Reconstruct4DParams(StageParams):
+    iterations: int = 3000
+    seed: int = 0
+    sh_degree: int = 3
+    resolution_scale: float = 1.0
+    max_init_points: int = 200_000
+    #: random points per box when no LiDAR point lies inside it (VEGS: 8196)
+    random_points_per_box: int = 8196
+    learn_box_corrections: bool = False
+    background: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    densify_from: int = 500
+    densify_until: int = 15000
+    densify_every: int = 100
+    densify_grad_threshold: float = 2e-4
+    opacity_reset_every: int = 3000
+    sh_increase_every: int = 1000
+    max_gaussians: int = 2_000_000
+    checkpoint_every: int = 500
+    time_budget_s: float = 0.0
+
+
+@stage("reconstruct_4d", version="1", params=Reconstruct4DParams,
+       inputs={"manifest": True}, outputs=["store", "metrics.json", "boxes.json"],
+       partitioning=("sequence", "none"))
+def reconstruct_4d(ctx: StageContext) -> None:
+    """Train static + per-instance Gaussians moved by the sequence's 3D boxes."""
+    import torch
+
+    from fpgs_flow.data.manifest import load_manifest
+    from fpgs_flow.dynamic.boxes import BoxTracks
+    from fpgs_flow.dynamic.metrics import evaluate_4d
+    from fpgs_flow.dynamic.scene import build_dynamic_init
+    from fpgs_flow.dynamic.train import train_4d
+    from fpgs_flow.recon.init import random_points
+    from fpgs_flow.recon.trainer import TrainConfig
+    from fpgs_flow.recon.views import load_points, load_views, scene_extent
+
+    p: Reconstruct4DParams = ctx.params  # type: ignore[assignment]
+    torch.manual_seed(p.seed)
+    try:
+        from fpgs_flow.gaussians.render.tiles_numba import set_threads
+
+        set_threads(ctx.num_threads)
+    except ImportError:
+        pass
+    manifest = ctx.inputs["manifest"]
+    if isinstance(manifest, dict):
+        raise StageError("reconstruct_4d: 'manifest' input must be one manifest folder")
+    try:
+        m = load_manifest(manifest)
+    except (FileNotFoundError, ValueError) as exc:
+        raise StageError(f"reconstruct_4d: {exc}") from exc
+    sequence = ctx.partition.get("sequence")
+    if sequence is None:
+        seqs = m.sequences or sorted({r["sequence"] for r in m.frame_rows()})
+        if len(seqs) != 1:
+            raise StageError(f"reconstruct_4d: {manifest} holds sequences {seqs}; use partition: sequence")
+        sequence = seqs[0]
+    try:
+        tracks = BoxTracks.from_objects(m.objects, sequence, m.frames)
+        ctx.progress(0.0, "loading views")
+        train_views = load_views(manifest, "train", sequence, None, p.resolution_scale)
+        test_views = load_views(manifest, "test", sequence, None, p.resolution_scale)
+    except (FileNotFoundError, ValueError) as exc:
+        raise StageError(f"reconstruct_4d: {exc}") from exc
+    if not train_views:
+        raise StageError(f"reconstruct_4d: no train views of sequence {sequence} in {manifest}")
+    center, extent = scene_extent([v.camera for v in train_views])
+    pts = load_points(manifest, sequence)
+    if pts is None:
+        ctx.log.warning("reconstruct_4d: no points.parquet; random static points in the camera bounds")
+        static = random_points(p.max_init_points, center - extent, center + extent, seed=p.seed)
+    else:
+        static = pts
+    init, sources = build_dynamic_init(static[0], static[1], tracks, point_instances=_point_instances(manifest, sequence)
+                                       if pts is not None else None, sh_degree=p.sh_degree,
+                                       n_random=p.random_points_per_box, max_static_points=p.max_init_points,
+                                       seed=p.seed)
+    cfg = TrainConfig(**{k: v for k, v in p.model_dump().items() if k in TrainConfig.model_fields})
+    torch_threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # the raster kernels carry the parallel work (see stages/reconstruct.py)
+    try:
+        result, tracks_out, hook = train_4d(
+            train_views, init, tracks, cfg, extent, learn_corrections=p.learn_box_corrections,
+            checkpoint_path=ctx.output("store"), progress=lambda f, msg: ctx.progress(0.02 + 0.9 * f, msg))
+    finally:
+        torch.set_num_threads(torch_threads)
+    tracks_out.save(ctx.output("boxes.json"))
+    ctx.progress(0.95, "evaluating held-out frames")
+    ev = evaluate_4d(result.gaussians, tracks_out, test_views, background=p.background) if test_views else {}
+    metrics = {
+        "sequence": sequence, "psnr_test": ev.get("psnr"), "psnr_test_per_view": ev.get("psnr_per_view", []),
+        "psnr_dynamic_boxes": ev.get("psnr_dynamic"), "dynamic_pixel_fraction": ev.get("dynamic_fraction"),
+        "n_train_views": len(train_views), "n_test_views": len(test_views), "iterations": result.iterations,
+        "train_seconds": round(result.seconds, 2), "resumed_from": result.resumed_from,
+        "n_gaussians": result.n_gaussians,
+        "n_dynamic_gaussians": int((result.gaussians.instance_ids >= 0).sum()) if result.gaussians.instance_ids is not None else 0,
+        "instances": {str(k): v for k, v in sources.items()}, "box_corrections": hook.correction_magnitudes(),
+        "extent": extent,
+    }
+    ctx.output("metrics.json").write_text(json.dumps(metrics, indent=1))
+    ctx.record(psnr_test=ev.get("psnr"), psnr_dynamic_boxes=ev.get("psnr_dynamic"), n_gaussians=result.n_gaussians,
+               instances=len(tracks.tracks))
+    ctx.progress(1.0, f"done: {result.n_gaussians} Gaussians, {len(tracks.tracks)} instances, PSNR {ev.get('psnr')}")
+
+
+def _point_instances(manifest, sequence):  # type: ignore[no-untyped-def]
+    """Per-point instance ids of points.parquet (same filter as load_points),
+    when it has an ``instance_id`` column (a dynamic LiDAR map); else None."""
+    from pathlib import Path
+
+    import numpy as np
+    import pyarrow.parquet as pq
+
+    t = pq.read_table(Path(manifest) / "points.parquet")
+    if "instance_id" not in t.column_names:
+        return None
+    if sequence is not None and "sequence" in t.column_names:
+        seq = np.asarray(t.column("sequence").to_pylist(), dtype=object)
+        t = t.filter((seq == sequence) | (seq == None))  # noqa: E711
+    return t.column("instance_id").to_numpy(zero_copy_only=False)

@@ -1,0 +1,91 @@
+"""Stage ``render_frames``: a 4D scene (original or stylised) rendered at a
+run of frame indices of one camera into a PNG sequence and an mp4, plus a
+.ply of static and dynamic Gaussians placed at one chosen frame.
+
+Inputs: ``store`` (a Gaussian store with instance ids, e.g. ``reconstruct_4d``
+or ``stylize``), ``boxes`` (the ``reconstruct_4d`` artifact or its
+boxes.json), ``manifest`` (cameras). Partitioned per sequence, or per
+(sequence, style) after a stylisation.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from pydantic import Field
+
+from fpgs_flow.engine import StageContext, StageError, StageParams, stage
+
+
+class RenderFramesParams(StageParams):
+    #: "all", "START:END[:STEP]" (inclusive, STEP may be fractional) or "4,5.5,9"
+    frames: str = "all"
+    camera: str = "00"
+    scale: float = Field(1.0, gt=0, le=4)
+    fps: float = Field(10.0, gt=0)
+    video: bool = True
+    #: frame of the objects in scene.ply; null = the middle rendered frame
+    ply_frame: float | None = None
+    sh_degree: int | None = Field(None, ge=0)
+    background: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    depth: bool = False
+
+
+def _one(ctx: StageContext, name: str) -> Path:
+    v = ctx.inputs[name]
+    if isinstance(v, dict):
+        if len(v) != 1:
+            raise StageError(f"input {name!r}: expected one artifact, got partitions {sorted(v)}")
+        v = next(iter(v.values()))
+    return Path(v)
+
+
+@stage("render_frames", version="1", params=RenderFramesParams,
+       inputs={"store": True, "boxes": True, "manifest": True}, outputs=["frames", "video.mp4", "scene.ply"],
+       partitioning=("sequence", "sequence_style", "none"))
+def render_frames(ctx: StageContext) -> None:
+    """Render a 4D scene at frame indices to PNGs + mp4, and a .ply at one frame."""
+    from fpgs_flow.data.manifest import load_manifest
+    from fpgs_flow.dynamic.boxes import BoxTracks, parse_frame_selection
+    from fpgs_flow.dynamic.render import render_sequence, write_video
+    from fpgs_flow.dynamic.scene import world_gaussians_at
+    from fpgs_flow.gaussians.ply import export_ply
+    from fpgs_flow.gaussians.store import GaussianTensors
+
+    p: RenderFramesParams = ctx.params  # type: ignore[assignment]
+    try:
+        store = _one(ctx, "store")
+        store = store / "store" if (store / "store" / "zarr.json").is_file() else store
+        tracks = BoxTracks.load(_one(ctx, "boxes"))
+        mpath = _one(ctx, "manifest")
+        m = load_manifest(mpath)
+        seq = ctx.partition.get("sequence") or tracks.sequence
+        rows = [r for r in m.frame_rows() if seq is None or r["sequence"] == seq]
+        cam_rows = [r for r in rows if str(r["camera"]) == p.camera]
+        if not cam_rows:
+            raise StageError(f"{mpath}: no frames of camera {p.camera!r} in sequence {seq}")
+        frames = parse_frame_selection(p.frames, [int(r["frame_index"]) for r in cam_rows])
+        g = GaussianTensors.from_store(store)
+        ctx.progress(0.0, f"rendering {len(frames)} frames")
+        pngs = render_sequence(g, tracks, rows, frames, ctx.output("frames"), camera=p.camera, scale=p.scale,
+                               depth=p.depth, sh_degree=p.sh_degree, background=p.background,
+                               progress=lambda f, msg: ctx.progress(0.9 * f, msg))
+        if p.video:
+            write_video(pngs, ctx.output("video.mp4"), p.fps)
+        else:
+            ctx.output("video.mp4").write_bytes(b"")  # declared output; empty when disabled
+        ply_frame = p.ply_frame if p.ply_frame is not None else frames[len(frames) // 2]
+        placed = world_gaussians_at(g, tracks.transforms_at(float(ply_frame)))
+        tmp_store = ctx.out_dir / ".ply_store"
+        placed.to_store(tmp_store)
+        export_ply(tmp_store, ctx.output("scene.ply"))
+        import shutil
+
+        shutil.rmtree(tmp_store)
+    except (FileNotFoundError, ValueError) as e:
+        raise StageError(str(e).splitlines()[0]) from None
+    (ctx.output("frames") / "_info.json").write_text(json.dumps(
+        {"sequence": seq, "camera": p.camera, "frames": frames, "ply_frame": ply_frame, "store": str(store),
+         "partition": dict(ctx.partition)}, indent=1))
+    ctx.record(frames=len(frames), ply_frame=ply_frame, n_gaussians=g.n, ply_gaussians=placed.n)
