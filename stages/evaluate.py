@@ -13,7 +13,6 @@ from fpgs_flow.engine import StageContext, StageError, StageParams, stage
 from fpgs_flow.evaluation.evaluate import EvalOptions
 from fpgs_flow.semantics.encoders import EncoderConfig
 
-from .render_views import single_input
 
 
 class Baseline2DParams(StageParams):
@@ -66,8 +65,8 @@ def baseline2d(ctx: StageContext) -> None:
 
     p: Baseline2DParams = ctx.params  # type: ignore[assignment]
     try:
-        views = ViewSet.open(single_input(ctx, "views"))
-        dictionary = StyleDictionary.load(_dictionary_folder(single_input(ctx, "dictionary")))
+        views = ViewSet.open(ctx.single_input("views"))
+        dictionary = StyleDictionary.load(_dictionary_folder(ctx.single_input("dictionary")))
         nets, weights = load_style_nets(p.mlp_vgg, p.decoder)
     except (FileNotFoundError, ValueError) as e:
         raise StageError(str(e)) from None
@@ -76,7 +75,7 @@ def baseline2d(ctx: StageContext) -> None:
                          semantic=semantic)
     decode, encoder = None, None
     if semantic and p.semantics == "rendered":
-        ae_in = single_input(ctx, "autoencoder")
+        ae_in = ctx.single_input("autoencoder")
         if ae_in is None:
             raise StageError("baseline2d with semantics 'rendered' needs the scene's 'autoencoder' input "
                              "(or semantics: image / none)")
@@ -147,20 +146,11 @@ class EvaluateParams(EvalOptions):
 
 def _style_items(ctx: StageContext, name: str) -> dict[str, Path]:
     """style name -> upstream path, from a style partition or a dict over styles."""
-    v = ctx.inputs.get(name)
-    if v is None:
-        return {}
-    if isinstance(v, dict):
-        out = {}
-        for label, path in v.items():
-            parts = dict(kv.split("=", 1) for kv in label.split(","))
-            out[parts.get("style", label)] = Path(path)
-        return out
-    style = ctx.partition.get("style")
-    if style is None:
+    items = ctx.inputs_by(name, "style")
+    if "" in items:
         raise StageError(f"input {name!r}: one artifact but no style partition; run evaluate per style or give "
                          "stylised renders of every style")
-    return {style: Path(v)}
+    return items
 
 
 def _references(ctx: StageContext, style: str, root: str | None) -> list[Path]:
@@ -194,7 +184,7 @@ def evaluate(ctx: StageContext) -> None:
     p: EvaluateParams = ctx.params  # type: ignore[assignment]
     opt = EvalOptions(**{k: getattr(p, k) for k in EvalOptions.model_fields})
     try:
-        original = ViewSet.open(single_input(ctx, "original"))
+        original = ViewSet.open(ctx.single_input("original"))
         stylized = {s: ViewSet.open(v) for s, v in _style_items(ctx, "stylized").items()}
         baseline = {s: ViewSet.open(v) for s, v in _style_items(ctx, "baseline").items()}
     except (FileNotFoundError, ValueError) as e:
@@ -217,7 +207,7 @@ def evaluate(ctx: StageContext) -> None:
             raise StageError(f"style {style!r}: {e}") from None
         result["styles"][style] = summary
         rows += style_rows
-    ae_in = single_input(ctx, "autoencoder")
+    ae_in = ctx.single_input("autoencoder")
     if ae_in is not None and p.semantic_encoder == "labels":
         import torch
 

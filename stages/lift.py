@@ -29,13 +29,6 @@ class LiftParams(StageParams):
     query_xy: tuple[float, float] = (0.5, 0.5)
 
 
-def _store_path(p):
-    from pathlib import Path
-
-    p = Path(p)
-    return p / "store" if (p / "store" / "zarr.json").is_file() and not (p / "zarr.json").is_file() else p
-
-
 @stage("lift", version="1", params=LiftParams,
        inputs={"gaussians": True, "manifest": True, "features": True, "autoencoder": True},
        outputs=["store", "report.json", "debug"], partitioning=("none", "block"))
@@ -47,7 +40,7 @@ def lift(ctx: StageContext) -> None:
     import numpy as np
     import torch
 
-    from fpgs_flow.gaussians.store import GaussianStore, GaussianTensors
+    from fpgs_flow.gaussians.store import GaussianStore, GaussianTensors, store_folder
     from fpgs_flow.semantics import debug
     from fpgs_flow.semantics.autoencoder import autoencoder_extra, load_autoencoder
     from fpgs_flow.semantics.features import FeatureStore, camera_at, read_manifest_frames
@@ -60,7 +53,7 @@ def lift(ctx: StageContext) -> None:
         if isinstance(ctx.inputs[name], dict):
             raise StageError(f"lift: input {name!r} has several partitions; run lift per partition")
     try:
-        src = GaussianStore.open(_store_path(ctx.inputs["gaussians"]))
+        src = GaussianStore.open(store_folder(ctx.single_input("gaussians")))
         feats = FeatureStore.open(ctx.inputs["features"])
         model = load_autoencoder(ctx.inputs["autoencoder"])
         ae_encoder = (autoencoder_extra(ctx.inputs["autoencoder"]).get("encoder") or {}).get("encoder")

@@ -30,23 +30,6 @@ class RenderParams(StageParams):
     render_latents: bool = True
 
 
-def single_input(ctx: StageContext, name: str) -> Path | None:
-    """The one upstream path of an input (a one-entry partition dict is unwrapped)."""
-    v = ctx.inputs.get(name)
-    if v is None:
-        return None
-    if isinstance(v, dict):
-        if len(v) != 1:
-            raise StageError(f"input {name!r}: expected one artifact, got partitions {sorted(v)}")
-        v = next(iter(v.values()))
-    return Path(v)
-
-
-def store_folder(p: Path) -> Path:
-    """The Gaussian store inside an upstream artifact (its ``store`` output) or the folder itself."""
-    return p / "store" if (p / "store" / "zarr.json").is_file() else p
-
-
 @stage(
     "render",
     version="1",
@@ -59,13 +42,13 @@ def render_views(ctx: StageContext) -> None:
     """Render the test views and trajectory runs to PNG + depth/alpha .npy."""
     from fpgs_flow.data.manifest import load_manifest
     from fpgs_flow.evaluation.views import instance_transforms_by_frame, render_view_set, select_views, write_index
-    from fpgs_flow.gaussians.store import GaussianStore, GaussianTensors
+    from fpgs_flow.gaussians.store import GaussianStore, GaussianTensors, store_folder
 
     p: RenderParams = ctx.params  # type: ignore[assignment]
     try:
-        mpath = single_input(ctx, "manifest")
+        mpath = ctx.single_input("manifest")
         manifest = load_manifest(mpath / "manifest" if (mpath / "manifest" / "dataset.json").is_file() else mpath)
-        store = GaussianStore.open(store_folder(single_input(ctx, "store")), "r")
+        store = GaussianStore.open(store_folder(ctx.single_input("store")), "r")
         views = select_views(manifest.frame_rows(), split=p.split, max_views=p.max_views, scale=p.scale,
                              trajectory_runs=p.trajectory_runs, trajectory_length=p.trajectory_length,
                              trajectory_substeps=p.trajectory_substeps)

@@ -17,20 +17,6 @@ class ReportParams(StageParams):
     run_record: str | None = None
 
 
-def _items(ctx: StageContext, name: str) -> dict[str, Path]:
-    """label (style name, or '' for an unpartitioned artifact) -> path."""
-    v = ctx.inputs.get(name)
-    if v is None:
-        return {}
-    if isinstance(v, dict):
-        out = {}
-        for label, path in v.items():
-            parts = dict(kv.split("=", 1) for kv in label.split(",") if "=" in kv)
-            out[parts.get("style", label)] = Path(path)
-        return out
-    return {ctx.partition.get("style", ""): Path(v)}
-
-
 def find_workspace(path: Path) -> Path | None:
     """The engine workspace holding an artifact path (the parent of its ``artifacts`` folder)."""
     for parent in Path(path).resolve().parents:
@@ -60,7 +46,7 @@ def report(ctx: StageContext) -> None:
 
     p: ReportParams = ctx.params  # type: ignore[assignment]
     metrics: dict = {"styles": {}}
-    for _, path in sorted(_items(ctx, "evaluation").items()):
+    for _, path in sorted(ctx.inputs_by("evaluation", "style").items()):
         f = path / "metrics.json"
         if not f.is_file():
             raise StageError(f"input 'evaluation': {f} not found")
@@ -69,13 +55,13 @@ def report(ctx: StageContext) -> None:
         for k in ("semantic_accuracy", "renders", "options"):
             metrics.setdefault(k, m.get(k))
     try:
-        original = ViewSet.open(next(iter(_items(ctx, "original").values())))
-        stylized = {s: ViewSet.open(v) for s, v in _items(ctx, "stylized").items()}
-        baseline = {s: ViewSet.open(v) for s, v in _items(ctx, "baseline").items()}
+        original = ViewSet.open(next(iter(ctx.inputs_by("original", "style").values())))
+        stylized = {s: ViewSet.open(v) for s, v in ctx.inputs_by("stylized", "style").items()}
+        baseline = {s: ViewSet.open(v) for s, v in ctx.inputs_by("baseline", "style").items()}
     except (FileNotFoundError, ValueError, StopIteration) as e:
         raise StageError(f"report inputs: {e}") from None
-    evals = _items(ctx, "evaluation")
-    heat_in = _items(ctx, "heatmaps")
+    evals = ctx.inputs_by("evaluation", "style")
+    heat_in = ctx.inputs_by("heatmaps", "style")
     root = original.info.get("dataset_root")
     tests = original.of_kind("test")
     pick = [tests[i] for i in sorted(set(np.linspace(0, len(tests) - 1, min(p.max_views, len(tests))).round().astype(int)))] if tests else []

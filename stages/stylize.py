@@ -35,22 +35,6 @@ class StylizeParams(StageParams):
     decoder: str | None = None
 
 
-def _single(ctx: StageContext, name: str) -> Path | None:
-    v = ctx.inputs.get(name)
-    if v is None:
-        return None
-    if isinstance(v, dict):
-        if len(v) != 1:
-            raise StageError(f"input {name!r}: expected one artifact, got partitions {sorted(v)}")
-        v = next(iter(v.values()))
-    return Path(v)
-
-
-def _store_path(p: Path) -> Path:
-    """The store folder inside an upstream artifact (the artifact itself or its ``store`` output)."""
-    return p / "store" if (p / "store" / "zarr.json").is_file() else p
-
-
 def _autoencoder_file(p: Path) -> Path:
     if p.is_file():
         return p
@@ -72,18 +56,18 @@ def style_scene_cache(ctx: StageContext) -> None:
     """Decode and project the scene's semantic features once, for all styles."""
     import torch
 
-    from fpgs_flow.gaussians.store import GaussianStore
+    from fpgs_flow.gaussians.store import GaussianStore, store_folder
     from fpgs_flow.style.networks import load_style_nets
     from fpgs_flow.style.stylize import build_scene_cache
 
     p: StyleSceneCacheParams = ctx.params  # type: ignore[assignment]
     try:
-        store = GaussianStore.open(_store_path(_single(ctx, "store")), "r")
+        store = GaussianStore.open(store_folder(ctx.single_input("store")), "r")
         nets, weights = load_style_nets(p.mlp_vgg, p.decoder)
     except (FileNotFoundError, ValueError) as e:
         raise StageError(str(e)) from None
     ae_decode, ae_info = None, None
-    ae_in = _single(ctx, "autoencoder")
+    ae_in = ctx.single_input("autoencoder")
     if ae_in is not None:
         from fpgs_flow.semantics.autoencoder import load_autoencoder
 
@@ -112,17 +96,17 @@ def stylize(ctx: StageContext) -> None:
     """Restyle every Gaussian of the scene with one style dictionary."""
     import json
 
-    from fpgs_flow.gaussians.store import GaussianStore
+    from fpgs_flow.gaussians.store import GaussianStore, store_folder
     from fpgs_flow.style.dictionary import StyleDictionary
     from fpgs_flow.style.networks import load_style_nets
     from fpgs_flow.style.stylize import SceneCache, StylizeOptions, stylize_store
 
     p: StylizeParams = ctx.params  # type: ignore[assignment]
     try:
-        store = GaussianStore.open(_store_path(_single(ctx, "store")), "r")
-        d_in = _single(ctx, "dictionary")
+        store = GaussianStore.open(store_folder(ctx.single_input("store")), "r")
+        d_in = ctx.single_input("dictionary")
         dictionary = StyleDictionary.load(d_in / "dictionary" if (d_in / "dictionary").is_dir() else d_in)
-        cache_in = _single(ctx, "scene_cache")
+        cache_in = ctx.single_input("scene_cache")
         cache = None
         if cache_in is not None:
             cache = SceneCache.open(cache_in / "cache" if (cache_in / "cache").is_dir() else cache_in)

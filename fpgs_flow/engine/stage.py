@@ -83,6 +83,33 @@ class StageContext:
         """Path of a declared output inside this task's directory."""
         return self.out_dir / name
 
+    def single_input(self, name: str) -> Path | None:
+        """The one upstream path of an input (a one-entry partition dict is
+        unwrapped); None when the input is not connected."""
+        v = self.inputs.get(name)
+        if v is None:
+            return None
+        if isinstance(v, dict):
+            if len(v) != 1:
+                raise StageError(f"input {name!r}: expected one artifact, got partitions {sorted(v)}")
+            v = next(iter(v.values()))
+        return Path(v)
+
+    def inputs_by(self, name: str, dimension: str) -> dict[str, Path]:
+        """An input keyed by one partition dimension's value, e.g. style name
+        -> path, whether the upstream is partitioned by it (a dict) or this
+        task's own partition picks one artifact ('' when neither says)."""
+        v = self.inputs.get(name)
+        if v is None:
+            return {}
+        if isinstance(v, dict):
+            out = {}
+            for label, path in v.items():
+                parts = dict(kv.split("=", 1) for kv in label.split(",") if "=" in kv)
+                out[parts.get(dimension, label)] = Path(path)
+            return out
+        return {self.partition.get(dimension, ""): Path(v)}
+
     def progress(self, fraction: float, message: str = "") -> None:
         """Report progress in [0, 1] for long work."""
         if self._progress is not None:

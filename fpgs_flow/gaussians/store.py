@@ -73,6 +73,13 @@ def _field_specs(sh_degree: int, latent_dim: int | None) -> dict[str, tuple[tupl
     return specs
 
 
+def store_folder(path: str | Path) -> Path:
+    """The Gaussian store in an upstream artifact: its ``store`` output, or
+    the folder itself when that is the store."""
+    p = Path(path)
+    return p / "store" if (p / "store" / "zarr.json").is_file() else p
+
+
 def _store_url(path: str | Path) -> str:
     s = str(path)
     return s if "://" in s else str(Path(s))
