@@ -49,13 +49,23 @@ stages:
 """
 
 
+def scaled_schedule(params: dict, iterations: int, factor: int) -> dict:
+    """The per-block schedule stretched to ``factor`` times the iterations
+    (densification window and SH steps too), for the single-scene run."""
+    out = {**params, "iterations": factor * iterations}
+    for key in ("densify_until", "sh_increase_every"):
+        if key in params:
+            out[key] = factor * params[key]
+    return out
+
+
 def write_pipeline(folder: Path, dataset: Path, params: dict, iterations: int, upto: str) -> Path:
     """The pipeline up to and including stage ``upto`` (partition, merge or single)."""
     folder.mkdir(parents=True, exist_ok=True)
     text = PIPELINE.format(
         ws=folder / "ws", dataset=dataset,
         params_block=json.dumps({**params, "iterations": iterations}),
-        params_single=json.dumps({**params, "iterations": 4 * iterations}),
+        params_single=json.dumps(scaled_schedule(params, iterations, 4)),
     )
     following = {"partition": "  - name: reconstruct", "merge": "  - name: single", "single": None}[upto]
     if following:

@@ -145,7 +145,7 @@ class PipelineConfig(BaseModel):
     stages: list[StageConfig]
     scheduler: SchedulerConfig = Field(default_factory=SchedulerConfig)
     #: stable paths for results: destination (relative to this file, with
-    #: {dimension} placeholders) -> "stage.output"; linked after each run
+    #: {dimension} fields) -> "stage.output"; linked after each run
     publish: dict[str, str] = Field(default_factory=dict)
 
 
@@ -384,9 +384,9 @@ def load_pipeline(path: str | Path, styles: str | list[str] | None = None) -> Pi
 
         fields = {f for _, f, _, _ in string.Formatter().parse(dest) if f}
         if not fields <= set(st.dims):
-            raise located_error(cfg_path, lines, ploc, f"placeholders {sorted(fields - set(st.dims))} are not partition dimensions of {st_name!r} ({', '.join(st.dims) or 'none'})")
+            raise located_error(cfg_path, lines, ploc, f"fields {sorted(fields - set(st.dims))} are not partition dimensions of {st_name!r} ({', '.join(st.dims) or 'none'})")
         if set(st.dims) - fields:
-            raise located_error(cfg_path, lines, ploc, f"{st_name!r} is partitioned by {', '.join(st.dims)}: the destination needs a {{{sorted(set(st.dims) - fields)[0]}}} placeholder")
+            raise located_error(cfg_path, lines, ploc, f"{st_name!r} is partitioned by {', '.join(st.dims)}: the destination needs a {{{sorted(set(st.dims) - fields)[0]}}} field")
         publish.append(PublishRule(destination=dest, source=InputRef(stage=st_name, output=out or None)))
     pipeline = Pipeline(
         path=cfg_path.resolve(),

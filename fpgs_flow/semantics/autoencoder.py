@@ -17,6 +17,7 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 import torch
@@ -126,11 +127,10 @@ class AETrainResult:
     epochs: int = 0
 
 
-class FrameSource:
+class FrameSource(Protocol):
     """Anything with ``read(i) -> (h, w, C) float32``; a FeatureStore qualifies."""
 
-    def read(self, i: int) -> np.ndarray:  # pragma: no cover - protocol
-        raise NotImplementedError
+    def read(self, i: int) -> np.ndarray: ...
 
 
 def train_autoencoder(source: FrameSource, frames: Sequence[int], cfg: AETrainConfig | None = None,

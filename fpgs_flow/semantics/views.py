@@ -57,7 +57,7 @@ class EncodedViews:
         r = self.rows[k]
         tr = self.instance_transforms.get((str(r.get("sequence") or ""), int(r["frame_index"])))
         # render() hides instances missing from a non-empty mapping; an empty one
-        # would leave them unmoved, so a frame without boxes gets a placeholder id.
+        # would leave them unmoved, so a frame without boxes gets a stand-in id.
         return {"instance_transforms": tr if tr else {-2: np.eye(4)}}
 
 
