@@ -18,6 +18,10 @@ from fpgs_flow.engine import StageContext, StageError, StageParams, stage
 
 class ReconstructParams(StageParams):
     iterations: int = 3000
+    #: A block starts from the initial points in its expanded region only;
+    #: False starts it from all points (it can then model what its cameras
+    #: see beyond the block; the merge keeps only its core anyway).
+    crop_points_to_block: bool = True
     seed: int = 0
     sh_degree: int = 3
     #: Image scale for training and evaluation (0.5 = half resolution).
@@ -103,7 +107,7 @@ def reconstruct(ctx: StageContext) -> None:
         raise StageError(f"reconstruct: no train views in {manifest} for partition {dict(ctx.partition) or 'all'}")
     center, extent = scene_extent([v.camera for v in train_views])
     pts = load_points(manifest, sequence) if p.init == "points" else None
-    if pts is not None and bounds is not None:
+    if pts is not None and bounds is not None and p.crop_points_to_block:
         lo, hi = np.asarray(bounds[:3]), np.asarray(bounds[3:])
         keep = np.all((pts[0] >= lo) & (pts[0] <= hi), axis=1)
         pts = (pts[0][keep], pts[1][keep]) if keep.any() else None
