@@ -41,6 +41,8 @@ BENCHMARKS: dict[str, tuple[str, list[str], int, str]] = {
     "lifting": ("bench_lifting.py", [], 2400, "issue 6: average vs distill lifting, accuracy and time"),
     "4d": ("bench_4d.py", ["--work", str(WORK / "4d"), "--iterations", "1500"], 3600,
            "issue 8: 4D reconstruction PSNR (all / moving boxes vs static-only), temporal consistency, batch caching"),
+    "semantic_ablation": ("bench_semantic_ablation.py", [], 900,
+                          "issue 7: semantic vs semantic off on the palette ground truth (after `fpgs-flow run pipeline.yaml`)"),
     "stylize": ("bench_stylize.py", ["--n", "10000000", "--workdir", str(WORK / "stylize")], 3600,
                 "issue 7: 10M Gaussians, 3 references, per-extra-style wall, peak RSS, FLOP share"),
 }
