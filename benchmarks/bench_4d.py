@@ -40,7 +40,7 @@ def _dataset(work: Path, size: str) -> tuple[Path, Path]:
     return root, man
 
 
-def bench_recon(work: Path, iterations: int) -> dict:
+def bench_recon(work: Path, iterations: int, reuse_4d: bool = False) -> dict:
     import torch
 
     from fpgs_flow.data.manifest import load_manifest
@@ -65,14 +65,22 @@ def bench_recon(work: Path, iterations: int) -> dict:
     out: dict = {"iterations": iterations, "train_views": len(tr), "test_views": len(te),
                  "instances": tracks.instance_ids}
     t0 = time.perf_counter()
-    init, sources = build_dynamic_init(xyz, rgb, tracks, sh_degree=1, seed=0)
-    res, tracks_out, _ = train_4d(tr, init, tracks, cfg, extent)
-    ev = evaluate_4d(res.gaussians, tracks_out, te)
-    out["dynamic_4d"] = {"psnr_test": ev["psnr"], "psnr_in_moving_boxes": ev["psnr_dynamic"],
-                         "n_gaussians": res.n_gaussians, "seconds": round(time.perf_counter() - t0, 1),
-                         "init": sources}
-    res.gaussians.to_store(work / "model_4d")
-    tracks_out.save(work / "model_4d_boxes.json")
+    if reuse_4d and (work / "model_4d").is_dir():  # evaluate the saved 4D model of an earlier run
+        from fpgs_flow.gaussians.store import GaussianTensors
+
+        g4, tracks_out = GaussianTensors.from_store(work / "model_4d"), BoxTracks.load(work / "model_4d_boxes.json")
+        ev = evaluate_4d(g4, tracks_out, te)
+        out["dynamic_4d"] = {"psnr_test": ev["psnr"], "psnr_in_moving_boxes": ev["psnr_dynamic"],
+                             "n_gaussians": g4.n, "reused": str(work / "model_4d")}
+    else:
+        init, sources = build_dynamic_init(xyz, rgb, tracks, sh_degree=1, seed=0)
+        res, tracks_out, _ = train_4d(tr, init, tracks, cfg, extent)
+        ev = evaluate_4d(res.gaussians, tracks_out, te)
+        out["dynamic_4d"] = {"psnr_test": ev["psnr"], "psnr_in_moving_boxes": ev["psnr_dynamic"],
+                             "n_gaussians": res.n_gaussians, "seconds": round(time.perf_counter() - t0, 1),
+                             "init": sources}
+        res.gaussians.to_store(work / "model_4d")
+        tracks_out.save(work / "model_4d_boxes.json")
     t0 = time.perf_counter()
     res_s = train(tr, gaussians_from_points(xyz, rgb, sh_degree=1, seed=0), cfg, extent)
     ev_s = evaluate_4d(res_s.gaussians, tracks, te)
@@ -227,12 +235,13 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=Path("/tmp/bench4d"))
     ap.add_argument("--iterations", type=int, default=1500)
     ap.add_argument("--parts", default="recon,consistency,batch")
+    ap.add_argument("--reuse-4d", action="store_true", help="evaluate the 4D model saved in --work instead of training it")
     a = ap.parse_args()
     a.work.mkdir(parents=True, exist_ok=True)
     out: dict = {}
     parts = a.parts.split(",")
     if "recon" in parts:
-        out["recon"] = bench_recon(a.work, a.iterations)
+        out["recon"] = bench_recon(a.work, a.iterations, reuse_4d=a.reuse_4d)
     if "consistency" in parts:
         out["consistency"] = bench_consistency(a.work)
     if "batch" in parts:
