@@ -16,21 +16,16 @@ from typing import Literal
 from fpgs_flow.engine import StageContext, StageError, StageParams, stage
 
 
-class ReconstructParams(StageParams):
+class TrainingParams(StageParams):
+    """The 3DGS training schedule, shared by the static and 4D reconstructions."""
+
     iterations: int = 3000
-    #: A block starts from the initial points in its expanded region only;
-    #: False starts it from all points (it can then model what its cameras
-    #: see beyond the block; the merge keeps only its core anyway).
-    crop_points_to_block: bool = True
     seed: int = 0
     sh_degree: int = 3
     #: Image scale for training and evaluation (0.5 = half resolution).
     resolution_scale: float = 1.0
-    init: Literal["points", "random"] = "points"
     #: Cap on initial points (random subset); random init uses this many.
     max_init_points: int = 200_000
-    #: Extra Gaussians on a far sphere around the scene for sky/background.
-    sky_points: int = 0
     background: tuple[float, float, float] = (0.0, 0.0, 0.0)
     densify_from: int = 500
     densify_until: int = 15000
@@ -41,6 +36,16 @@ class ReconstructParams(StageParams):
     max_gaussians: int = 2_000_000
     checkpoint_every: int = 500
     time_budget_s: float = 0.0
+
+
+class ReconstructParams(TrainingParams):
+    #: A block starts from the initial points in its expanded region only;
+    #: False starts it from all points (it can then model what its cameras
+    #: see beyond the block; the merge keeps only its core anyway).
+    crop_points_to_block: bool = True
+    init: Literal["points", "random"] = "points"
+    #: Extra Gaussians on a far sphere around the scene for sky/background.
+    sky_points: int = 0
 
 
 def read_blocks(path: Path, block_id: str) -> tuple[list[str], list[float] | None]:

@@ -11,28 +11,15 @@ from __future__ import annotations
 
 import json
 
-from fpgs_flow.engine import StageContext, StageError, StageParams, stage
+from fpgs_flow.engine import StageContext, StageError, stage
+
+from .reconstruct import TrainingParams
 
 
-class Reconstruct4DParams(StageParams):
-    iterations: int = 3000
-    seed: int = 0
-    sh_degree: int = 3
-    resolution_scale: float = 1.0
-    max_init_points: int = 200_000
+class Reconstruct4DParams(TrainingParams):
     #: random points per box when no LiDAR point lies inside it (VEGS: 8196)
     random_points_per_box: int = 8196
     learn_box_corrections: bool = False
-    background: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    densify_from: int = 500
-    densify_until: int = 15000
-    densify_every: int = 100
-    densify_grad_threshold: float = 2e-4
-    opacity_reset_every: int = 3000
-    sh_increase_every: int = 1000
-    max_gaussians: int = 2_000_000
-    checkpoint_every: int = 500
-    time_budget_s: float = 0.0
 
 
 @stage("reconstruct_4d", version="1", params=Reconstruct4DParams,

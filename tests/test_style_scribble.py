@@ -64,7 +64,7 @@ def test_scribble_dictionary_clusters_the_render_and_reads_codes_from_the_scribb
 
 
 @needs_weights
-def test_scribble_stylises_the_matching_gaussians(tmp_path):
+def test_scribble_stylises_the_matching_gaussians(tmp_path, monkeypatch):
     from fpgs_flow.gaussians.camera import Camera
     from fpgs_flow.gaussians.store import GaussianStore
     from fpgs_flow.semantics.autoencoder import SemanticAutoencoder
@@ -72,6 +72,7 @@ def test_scribble_stylises_the_matching_gaussians(tmp_path):
     from fpgs_flow.style.scribble import render_view_features, scribble_dictionary
     from fpgs_flow.style.stylize import StylizeOptions, build_scene_cache, dc_to_rgb, stylize_store
 
+    monkeypatch.setenv("FPGS_FLOW_WEIGHTS", str(WEIGHTS))  # found beside the checkout without the variable too
     torch.manual_seed(0)
     g, left = two_region_scene()
     g.to_store(tmp_path / "scene")

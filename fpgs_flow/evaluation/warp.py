@@ -24,7 +24,7 @@ Pixel convention as :mod:`fpgs_flow.gaussians.camera`: the centre of pixel
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -64,8 +64,14 @@ def depth_correspondence(
     alpha_s: np.ndarray | None = None,
     alpha_min: float = 0.5,
     rel_tol: float = 0.05,
+    world_motion: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None,
+    method: str = "depth",
 ) -> Correspondence:
     """Correspondences target -> source from rendered z-depth and poses.
+
+    ``world_motion`` maps the target pixels' world points (N, 3) to where
+    they are at the source time and a validity mask (N,), for scenes where
+    things move between the two views (4D); None means a static scene.
 
     ``cam_*`` have width, height, fx, fy, cx, cy and a 4x4 ``cam_to_world``
     (OpenCV axes; :class:`fpgs_flow.gaussians.camera.Camera`); ``depth_*``
@@ -82,15 +88,21 @@ def depth_correspondence(
     pts = np.stack([(u - cx) / fx * dt, (v - cy) / fy * dt, dt], axis=-1).reshape(-1, 3)
     t2w = np.asarray(cam_t.cam_to_world, np.float64).reshape(4, 4)
     s2w = np.asarray(cam_s.cam_to_world, np.float64).reshape(4, 4)
-    t2s = np.linalg.inv(s2w) @ t2w
-    ps = pts @ t2s[:3, :3].T + t2s[:3, 3]
+    moved = np.ones(len(pts), bool)
+    if world_motion is None:
+        t2s = np.linalg.inv(s2w) @ t2w
+        ps = pts @ t2s[:3, :3].T + t2s[:3, 3]
+    else:
+        pw, moved = world_motion(pts @ t2w[:3, :3].T + t2w[:3, 3])
+        w2s = np.linalg.inv(s2w)
+        ps = pw @ w2s[:3, :3].T + w2s[:3, 3]
     z = ps[:, 2]
     sfx, sfy, scx, scy = _intrinsics(cam_s)
     with np.errstate(divide="ignore", invalid="ignore"):
         xs = sfx * ps[:, 0] / z + scx
         ys = sfy * ps[:, 1] / z + scy
     hs, ws = ds.shape
-    valid = (dt.reshape(-1) > 0) & (z > 1e-6) & np.isfinite(xs) & np.isfinite(ys)
+    valid = moved & (dt.reshape(-1) > 0) & (z > 1e-6) & np.isfinite(xs) & np.isfinite(ys)
     valid &= (xs >= 0) & (xs < ws) & (ys >= 0) & (ys < hs)
     # depth test at the nearest source pixel (bilinear depth would blend
     # foreground and background across silhouettes)
@@ -104,7 +116,7 @@ def depth_correspondence(
         valid &= np.asarray(alpha_s)[iy, ix] >= alpha_min
     grid = np.stack([xs, ys], axis=-1).reshape(h, w, 2)
     grid = np.where(valid.reshape(h, w, 1), grid, -1.0).astype(np.float32)
-    return Correspondence(grid=grid, valid=valid.reshape(h, w), method="depth")
+    return Correspondence(grid=grid, valid=valid.reshape(h, w), method=method)
 
 
 def _gray_u8(img: np.ndarray) -> np.ndarray:
