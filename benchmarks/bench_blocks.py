@@ -11,6 +11,12 @@ Prints JSON with
   rendered surface falls in one block's core).
 
     python benchmarks/bench_blocks.py --size small --iterations 600 --out /tmp/bench_blocks
+
+``--figure PNG`` also writes the seam picture of the docs: for the test view
+that looks most across block boundaries, the ground truth, the blocks
+concatenated as trained (before: every block's Gaussians, overlapping
+regions modelled twice, each block's floaters beyond its region kept), the
+merged scene (after: each block cropped to its core) and the single scene.
 """
 
 from __future__ import annotations
@@ -107,6 +113,42 @@ def view_psnrs(store: Path, manifest: Path, layout, inside_share: float) -> list
     return out
 
 
+def seam_figure(path: Path, ws: Path, manifest: Path, layout, merged: list[dict]) -> dict:
+    """Before/after picture of the merge on the most boundary-crossing test view."""
+    import cv2
+    import torch
+
+    from fpgs_flow.gaussians.render import render
+    from fpgs_flow.gaussians.store import GaussianTensors
+    from fpgs_flow.recon.losses import psnr
+    from fpgs_flow.recon.views import load_views
+
+    views = load_views(manifest, "test")
+    k = int(np.argmin([v["max_block_share"] for v in merged]))
+    view = views[k]
+    labels = sorted(p.name for p in (ws / "artifacts" / "reconstruct").iterdir() if p.is_dir())
+    parts = [GaussianTensors.from_store(artifact(ws, "reconstruct", label) / "store").to_arrays() for label in labels]
+    union = GaussianTensors.from_arrays({f: np.concatenate([a[f] for a in parts]) for f in parts[0]})
+    scenes = {"ground truth": None, "before: blocks as trained": union,
+              "after: merged (cores)": GaussianTensors.from_store(artifact(ws, "merge") / "store"),
+              "single scene": GaussianTensors.from_store(artifact(ws, "single") / "store")}
+    tiles, scores = [], {}
+    with torch.no_grad():
+        for name, g in scenes.items():
+            img = view.image if g is None else render(g, view.camera).rgb.clamp(0, 1)
+            if g is not None:
+                scores[name] = round(psnr(img, view.image), 2)
+            tile = (img.numpy() * 255).astype(np.uint8)[..., ::-1].copy()
+            tile = cv2.resize(tile, (tile.shape[1] * 2, tile.shape[0] * 2), interpolation=cv2.INTER_NEAREST)
+            label = name if g is None else f"{name} {scores[name]:.1f} dB"
+            cv2.putText(tile, label, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (255, 255, 255), 1, cv2.LINE_AA)
+            tiles.append(tile)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), np.concatenate(tiles, axis=1))
+    return {"figure": str(path), "figure_view": k, "figure_max_block_share": merged[k]["max_block_share"],
+            "figure_psnr": scores}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--size", default="small", choices=["tiny", "small", "medium"])
@@ -115,6 +157,7 @@ def main() -> None:
     ap.add_argument("--inside-share", type=float, default=0.8)
     ap.add_argument("--out", type=Path, default=Path("/tmp/fpgs_bench_blocks"))
     ap.add_argument("--keep", action="store_true", help="reuse earlier workspaces (no timing)")
+    ap.add_argument("--figure", type=Path, default=None, help="write the before/after seam picture here (PNG)")
     args = ap.parse_args()
 
     from fpgs_flow.blocks.manifest import read_blocks
@@ -167,6 +210,8 @@ def main() -> None:
         "cameras_per_block": {b.block_id: len(b.frame_ids) for b in layout.blocks},
     })
     result["merged_minus_single_db"] = round(result["psnr_merged"] - result["psnr_single"], 3)
+    if args.figure is not None:
+        result.update(seam_figure(args.figure, ws, manifest, layout, merged))
     if across and inside:
         result["inside_minus_across_db"] = round(result["psnr_merged_inside_blocks"] - result["psnr_merged_across_boundaries"], 3)
     print(json.dumps(result, indent=1))

@@ -4,7 +4,8 @@ Builds a synthetic N-Gaussian store (default 10M, SH degree 3, 16-d latents),
 a random AE decoder with the official architecture (16 -> 512 x4 -> 384), a
 3-reference x 10-cluster dictionary, builds the scene cache once, then
 stylises two styles (2 iterations each). Prints one JSON object: peak RSS,
-scene-cache seconds, seconds per style, Gaussians/s, FLOP rate reached and
+scene-cache seconds, seconds per style (the stylised store and its .ply,
+written from the scene's .ply template as the stage does), Gaussians/s, FLOP rate reached and
 its fraction of this machine's float32 matmul rate measured in the same run,
 and the time to cluster one 448x448 reference's 113x113 tokens.
 
@@ -83,6 +84,8 @@ def main() -> None:
     ap.add_argument("--rank", type=int, default=32)
     ap.add_argument("--workdir", default="/tmp/fpgs_bench_stylize")
     ap.add_argument("--keep", action="store_true")
+    ap.add_argument("--no-ply", dest="ply", action="store_false",
+                    help="time the stylised store only (the stage also writes a .ply per style)")
     args = ap.parse_args()
 
     from fpgs_flow.style.dictionary import build_image_dictionary
@@ -121,6 +124,13 @@ def main() -> None:
     with torch.no_grad():
         cache = build_scene_cache(store, work / "cache", nets=nets, ae_decode=ae_decoder(), rank=args.rank)
     res["scene_cache_s"] = time.perf_counter() - t
+    t = time.perf_counter()
+    template = work / "template.ply"
+    if args.ply:  # the stage writes the scene's own .ply once with the cache
+        from fpgs_flow.gaussians.ply import export_ply
+
+        export_ply(store, template)
+    res["ply_template_s"] = time.perf_counter() - t
     res["explained_variance"] = cache.group.attrs["explained_variance"]
     res["rss_after_cache_gb"] = rss_gb()
 
@@ -128,14 +138,18 @@ def main() -> None:
     for k in range(2):
         d = StyleDictionary.concat(parts[k:] + parts[:k])  # a different style each time
         with torch.no_grad():
-            _, rep = stylize_store(store, work / f"out{k}", d, nets, cache=cache, options=StylizeOptions(iterations=2))
+            _, rep = stylize_store(store, work / f"out{k}", d, nets, cache=cache, options=StylizeOptions(iterations=2),
+                                   ply_path=work / f"out{k}.ply" if args.ply else None, ply_template=template)
         styles.append(rep)
+        if args.ply:
+            res["ply_bytes"] = (work / f"out{k}.ply").stat().st_size
+            (work / f"out{k}.ply").unlink()
         shutil.rmtree(work / f"out{k}", ignore_errors=True)
     rep = styles[-1]
     res["style_seconds"] = [r.seconds for r in styles]
     res["extra_style_seconds"] = rep.seconds
     res["extra_style_pass_seconds"] = rep.pass_seconds
-    res["copy_and_other_seconds"] = rep.seconds - sum(rep.pass_seconds)
+    res["copy_ply_and_other_seconds"] = rep.seconds - sum(rep.pass_seconds)
     res["gaussians_per_s_per_iteration"] = rep.gaussians_per_s
     res["gaussians_per_s_end_to_end"] = rep.n / rep.seconds
     res["matmul_gflop"] = rep.flops / 1e9

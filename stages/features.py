@@ -28,7 +28,7 @@ def _weights(params, dataset, partition) -> list[Path]:
     return [Path(w)] if w and Path(w).is_file() else []
 
 
-@stage("features", version="1", params=FeaturesParams, inputs={"manifest": True},
+@stage("features", version="2", params=FeaturesParams, inputs={"manifest": True},
        outputs=["features.zarr", "report.json"], partitioning=("none", "sequence"), external_inputs=_weights)
 def features(ctx: StageContext) -> None:
     """Encode every selected frame, guided-filter to image resolution, store float16 per frame."""

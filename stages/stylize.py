@@ -19,6 +19,10 @@ class StyleSceneCacheParams(StageParams):
     opacity_threshold: float = 0.0
     mlp_vgg: str | None = None
     decoder: str | None = None
+    #: Also write the scene's own .ply once, so every style's .ply is written
+    #: by replacing its colour columns (a sequential copy) instead of reading
+    #: the whole stylised store back.
+    ply_template: bool = True
 
 
 class StylizeParams(StageParams):
@@ -46,10 +50,10 @@ def _autoencoder_file(p: Path) -> Path:
 
 @stage(
     "style_scene_cache",
-    version="1",
+    version="2",
     params=StyleSceneCacheParams,
     inputs={"store": True, "autoencoder": False},
-    outputs=["cache"],
+    outputs=["cache", "template.ply"],
     partitioning=("none", "sequence"),
 )
 def style_scene_cache(ctx: StageContext) -> None:
@@ -80,6 +84,13 @@ def style_scene_cache(ctx: StageContext) -> None:
         cache = build_scene_cache(store, ctx.output("cache"), nets=nets, ae_decode=ae_decode, rank=p.rank, dtype=p.dtype,
                                   sample_rows=p.sample_rows, opacity_threshold=p.opacity_threshold, progress=ctx.progress,
                                   info={"store": str(store.path), "autoencoder": ae_info})
+    if p.ply_template:
+        from fpgs_flow.gaussians.ply import export_ply
+
+        ctx.progress(0.99, "scene .ply template")
+        export_ply(store, ctx.output("template.ply"))
+    else:
+        ctx.output("template.ply").write_bytes(b"")  # declared output; empty when disabled
     ctx.record(semantic=cache.has_semantics, rank=cache.group.attrs.get("rank"),
                explained_variance=cache.group.attrs.get("explained_variance"), **weights)
 
@@ -107,15 +118,16 @@ def stylize(ctx: StageContext) -> None:
         d_in = ctx.single_input("dictionary")
         dictionary = StyleDictionary.load(d_in / "dictionary" if (d_in / "dictionary").is_dir() else d_in)
         cache_in = ctx.single_input("scene_cache")
-        cache = None
+        cache, template = None, None
         if cache_in is not None:
             cache = SceneCache.open(cache_in / "cache" if (cache_in / "cache").is_dir() else cache_in)
+            template = cache_in / "template.ply" if (cache_in / "template.ply").is_file() else None
         nets, weights = load_style_nets(p.mlp_vgg, p.decoder)
         opts = StylizeOptions(iterations=p.iterations, temperature=p.temperature, attention=p.attention, eps=p.eps,
                               opacity_threshold=p.opacity_threshold, zero_sh_rest=p.zero_sh_rest, semantic=p.semantic)
         _, report = stylize_store(store, ctx.output("store"), dictionary, nets, cache=cache, options=opts,
                                   chunk_rows=p.chunk_rows, ply_path=ctx.output("scene.ply") if p.write_ply else None,
-                                  progress=ctx.progress)
+                                  ply_template=template, progress=ctx.progress)
     except (FileNotFoundError, ValueError) as e:
         raise StageError(str(e)) from None
     if not p.write_ply:

@@ -6,7 +6,7 @@ from plyfile import PlyData, PlyElement
 from typer.testing import CliRunner
 
 from fpgs_flow.cli.app import app
-from fpgs_flow.gaussians.ply import export_ply, export_splat, import_ply, ply_property_names
+from fpgs_flow.gaussians.ply import export_ply, export_ply_from_template, export_splat, import_ply, ply_property_names
 from fpgs_flow.gaussians.store import GaussianStore
 from fpgs_flow.gaussians.synthetic import random_gaussians
 
@@ -24,6 +24,37 @@ def test_round_trip_exact(tmp_path, deg, normals):
     # A second export is byte-identical.
     export_ply(back, tmp_path / "b.ply", normals=normals)
     assert (tmp_path / "a.ply").read_bytes() == (tmp_path / "b.ply").read_bytes()
+
+
+@pytest.mark.parametrize("normals", [True, False])
+@pytest.mark.parametrize("zero_rest", [False, True])
+def test_template_ply_equals_a_fresh_export_when_only_colours_change(tmp_path, normals, zero_rest):
+    g = random_gaussians(1000, sh_degree=3, seed=1)
+    src = g.to_store(tmp_path / "src", chunk_rows=128)
+    export_ply(src, tmp_path / "template.ply", normals=normals)
+    new = src.copy_to(tmp_path / "new")
+    new = GaussianStore.open(tmp_path / "new", "r+")
+    rng = np.random.default_rng(0)
+    new.write_rows(0, {"sh_dc": rng.normal(size=(1000, 3)).astype(np.float32)})
+    if zero_rest:
+        new.write_rows(0, {"sh_rest": np.zeros((1000, 15, 3), np.float32)})
+    export_ply_from_template(tmp_path / "template.ply", new, tmp_path / "patched.ply", zero_sh_rest=zero_rest, rows=300)
+    export_ply(new, tmp_path / "fresh.ply", normals=normals)
+    assert (tmp_path / "patched.ply").read_bytes() == (tmp_path / "fresh.ply").read_bytes()
+
+
+def test_template_of_another_scene_is_refused(tmp_path):
+    a = random_gaussians(200, sh_degree=1, seed=1).to_store(tmp_path / "a")
+    b = random_gaussians(200, sh_degree=1, seed=2).to_store(tmp_path / "b")
+    c = random_gaussians(150, sh_degree=1, seed=1).to_store(tmp_path / "c")
+    export_ply(a, tmp_path / "a.ply")
+    with pytest.raises(ValueError, match="positions differ"):
+        export_ply_from_template(tmp_path / "a.ply", b, tmp_path / "out.ply")
+    with pytest.raises(ValueError, match="150"):
+        export_ply_from_template(tmp_path / "a.ply", c, tmp_path / "out.ply")
+    with pytest.raises(ValueError, match="SH degree 3"):
+        export_ply_from_template(tmp_path / "a.ply", random_gaussians(200, sh_degree=3).to_store(tmp_path / "d"),
+                                 tmp_path / "out.ply")
 
 
 def test_plyfile_reads_inria_names_in_order(tmp_path):

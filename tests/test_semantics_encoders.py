@@ -154,10 +154,11 @@ def test_missing_dino_weights_message(tmp_path, monkeypatch):
     assert "\n" not in msg and "dino_deitsmall8_300ep_pretrain.pth" in msg and "pipeline.yaml" in msg
 
 
-def test_labels_embedding_is_orthonormal_and_exact():
+def test_labels_embedding_is_orthogonal_and_exact():
     t = labels.class_embedding_table()
     assert t.shape == (256, 384)
-    np.testing.assert_allclose(t @ t.T, np.eye(256), atol=1e-6)
+    n2 = labels.FEATURE_NORM ** 2
+    np.testing.assert_allclose(t @ t.T / n2, np.eye(256), atol=1e-6)
     lm = np.array([[0, 26], [7, 255]], np.uint8)
     f = labels.LabelsEncoder().encode(None, lm)
     assert f.shape == (2, 2, 384)
@@ -167,6 +168,19 @@ def test_labels_embedding_is_orthonormal_and_exact():
     np.testing.assert_array_equal(big, f)
     with pytest.raises(ValueError, match="label map"):
         labels.LabelsEncoder().encode(None, None)
+
+
+def test_labels_features_select_their_class_under_the_official_temperature():
+    """softmax(F K^T / 100) on label features must put its weight on the rows of
+    the feature's own class (unit-length embeddings would give a uniform attention)."""
+    from fpgs_flow.style.adain import style_attention
+
+    t = torch.from_numpy(np.array(labels.class_embedding_table()))
+    classes = [1, 4, 7, 9, 12]
+    keys = t[[c for c in classes for _ in range(6)]]  # 30 rows, 6 per class
+    attn = style_attention(t[classes], keys, temperature=100.0)
+    own = torch.stack([attn[i, 6 * i:6 * i + 6].sum() for i in range(len(classes))])
+    assert bool((own > 0.999).all()), own
 
 
 def test_guided_filter_matches_reference():

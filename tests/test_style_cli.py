@@ -114,6 +114,12 @@ def test_stages_end_to_end(tmp_path: Path) -> None:
     sctx.out_dir.mkdir()
     st.stylize(sctx)
     assert GaussianStore.open(tmp_path / "out" / "store").n == 1500
+    # the .ply written from the scene's template is what a fresh export gives
+    from fpgs_flow.gaussians.ply import export_ply
+
+    assert (tmp_path / "cache" / "template.ply").stat().st_size > 1500 * 4 * 14
+    export_ply(tmp_path / "out" / "store", tmp_path / "fresh.ply")
+    assert (tmp_path / "out" / "scene.ply").read_bytes() == (tmp_path / "fresh.ply").read_bytes()
     assert sctx._extra_meta["semantic"] is True and sctx._extra_meta["used_cached_stats"] is True
     bad = StageContext(stage_name="style_dictionary", params=sd.StyleDictionaryParams(), inputs={}, out_dir=tmp_path / "x",
                        partition={"style": "none"}, partition_files={"style": []})

@@ -62,6 +62,73 @@ def export_ply(store: GaussianStore | str | Path, path: str | Path, normals: boo
     return store.n
 
 
+def _read_ply_header(f) -> tuple[int, list[str]]:  # type: ignore[no-untyped-def]
+    """(vertex count, property names) of a binary little-endian all-float32
+    vertex-only .ply written by :func:`export_ply`; the file is left just past
+    the header. ValueError for any other layout."""
+    first = f.readline()
+    if first.strip() != b"ply":
+        raise ValueError("not a .ply file")
+    n, names = None, []
+    while True:
+        line = f.readline()
+        if not line:
+            raise ValueError("no end_header")
+        words = line.decode("ascii", "replace").split()
+        if words == ["end_header"]:
+            break
+        if words[:1] == ["format"] and words[1:2] != ["binary_little_endian"]:
+            raise ValueError(f"format {words[1:2]} is not binary_little_endian")
+        if words[:1] == ["element"]:
+            if words[1] != "vertex" or n is not None:
+                raise ValueError(f"element {words[1]!r}: only one vertex element is supported")
+            n = int(words[2])
+        if words[:1] == ["property"]:
+            if words[1] != "float":
+                raise ValueError(f"property {words[-1]} is {words[1]}, not float")
+            names.append(words[2])
+    if n is None:
+        raise ValueError("no vertex element")
+    return n, names
+
+
+def export_ply_from_template(template: str | Path, store: GaussianStore | str | Path, path: str | Path,
+                             zero_sh_rest: bool = False, rows: int = DEFAULT_CHUNK_ROWS) -> int:
+    """Write ``store`` as a .ply by copying ``template`` (the .ply of the store
+    it was derived from) and replacing only the ``f_dc`` columns (and zeroing
+    ``f_rest`` when asked). The result is byte for byte what :func:`export_ply`
+    writes for ``store`` when only the colours changed, as after stylisation,
+    at the cost of one sequential copy instead of reading every field back.
+    ValueError when the template does not match the store's rows, layout or
+    positions (checked chunk by chunk; ``path`` is then incomplete)."""
+    if not isinstance(store, GaussianStore):
+        store = GaussianStore.open(store)
+    with open(template, "rb") as src:
+        n, names = _read_ply_header(src)
+        if n != store.n:
+            raise ValueError(f"{template}: {n} vertices, the store has {store.n}")
+        if names not in (ply_property_names(store.sh_degree, True), ply_property_names(store.sh_degree, False)):
+            raise ValueError(f"{template}: properties do not match an SH degree {store.sh_degree} 3DGS layout")
+        header_bytes = src.tell()
+        dc = names.index("f_dc_0")
+        rest = [i for i, nm in enumerate(names) if nm.startswith("f_rest_")]
+        src.seek(0)
+        with open(path, "wb") as dst:
+            dst.write(src.read(header_bytes))
+            for start, stop, chunk in store.iter_chunks(["sh_dc", "means"], rows):
+                block = np.fromfile(src, dtype="<f4", count=(stop - start) * len(names))
+                if block.size != (stop - start) * len(names):
+                    raise ValueError(f"{template}: truncated at vertex {start}")
+                block = block.reshape(stop - start, len(names))
+                if not np.array_equal(block[:, :3], chunk["means"]):  # the template is of another scene
+                    raise ValueError(f"{template}: positions differ from the store's from vertex {start} on")
+                block[:, dc:dc + 3] = chunk["sh_dc"]
+                if zero_sh_rest and rest:
+                    block[:, rest[0]:rest[-1] + 1] = 0.0
+                dst.write(block.tobytes())
+    return n
+
+
 def import_ply(path: str | Path, out: str | Path, rows: int = DEFAULT_CHUNK_ROWS,
                chunk_rows: int = DEFAULT_CHUNK_ROWS) -> GaussianStore:
     """Read a 3DGS .ply (memory-mapped when binary) into a new store."""

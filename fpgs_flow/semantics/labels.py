@@ -2,10 +2,17 @@
 
 For datasets with semantic label maps (KITTI-360, the synthetic city) and for
 reference images that come with a label map. Each 8-bit class id c gets row c
-of a 256x256 Sylvester-Hadamard matrix, scaled to unit length and placed in
-the first 256 of 384 channels: the embeddings are exactly orthonormal, need no
-random numbers or LAPACK (identical on every machine) and give exact ground
-truth for lifting and matching tests.
+of a 256x256 Sylvester-Hadamard matrix placed in the first 256 of 384
+channels: the embeddings are exactly orthogonal, need no random numbers or
+LAPACK (identical on every machine) and give exact ground truth for lifting
+and matching tests.
+
+They have length :data:`FEATURE_NORM`, not 1. The official style attention is
+softmax(F K^T / 100) on raw dot products, a temperature set for DINO tokens,
+whose lengths are tens. Unit-length embeddings would give logits of at most
+0.01 there, a uniform attention and no semantic matching at all; at length 32
+a matching key scores 10.24 logits above any other class, so the official
+temperature selects the class as it does for DINO.
 """
 
 from __future__ import annotations
@@ -16,16 +23,18 @@ import numpy as np
 
 NUM_IDS = 256
 DIM = 384
+#: Length of every class embedding (see the module docstring).
+FEATURE_NORM = 32.0
 
 
 @lru_cache(maxsize=1)
 def class_embedding_table() -> np.ndarray:
-    """(256, 384) float32, row c = embedding of class id c (orthonormal rows)."""
+    """(256, 384) float32, row c = embedding of class id c (orthogonal rows of length FEATURE_NORM)."""
     h = np.ones((1, 1), dtype=np.float32)
     while h.shape[0] < NUM_IDS:
         h = np.block([[h, h], [h, -h]])
     table = np.zeros((NUM_IDS, DIM), dtype=np.float32)
-    table[:, :NUM_IDS] = h / np.sqrt(NUM_IDS)
+    table[:, :NUM_IDS] = h * (FEATURE_NORM / np.sqrt(NUM_IDS))
     table.setflags(write=False)
     return table
 
@@ -57,7 +66,7 @@ class LabelsEncoder:
     dense = True  # already at (output) image resolution; no guided upsampling
 
     def info(self) -> dict:
-        return {"encoder": self.name, "embedding": "hadamard256", "dim": DIM}
+        return {"encoder": self.name, "embedding": "hadamard256", "norm": FEATURE_NORM, "dim": DIM}
 
     def encode(self, image: np.ndarray | None, label_map: np.ndarray | None, out_size: tuple[int, int] | None = None) -> np.ndarray:
         if label_map is None:

@@ -378,9 +378,14 @@ def stylize_store(
     options: StyleOptionsLike = None,
     chunk_rows: int | None = None,
     ply_path: str | Path | None = None,
+    ply_template: str | Path | None = None,
     progress: Progress | None = None,
 ) -> tuple[Any, StylizeReport]:
     """Stylise ``store`` into a new store at ``out_path`` (and optionally a .ply).
+
+    ``ply_template``, the input store's own .ply (written once per scene with
+    the scene cache), lets the .ply be written by replacing its colour
+    columns instead of reading every field of the new store back.
 
     Semantic mode needs ``cache`` (from :func:`build_scene_cache`) with
     semantics; without semantics the dictionary's global code is used."""
@@ -445,9 +450,14 @@ def stylize_store(
     out.update_attrs(stylized=json.dumps({"semantic": semantic, "iterations": opt.iterations,
                                           "temperature": opt.temperature, "sources": dictionary.sources}))
     if ply_path is not None:
-        from fpgs_flow.gaussians.ply import export_ply
+        from fpgs_flow.gaussians.ply import export_ply, export_ply_from_template
 
-        export_ply(out, ply_path)
+        try:
+            if ply_template is None or not Path(ply_template).is_file():
+                raise ValueError("no template")
+            export_ply_from_template(ply_template, out, ply_path, zero_sh_rest="sh_rest" in rewritten)
+        except ValueError:  # no usable template (another scene or layout): write it from the store
+            export_ply(out, ply_path)
     seconds = time.perf_counter() - t_start
     r = cache.group.attrs.get("rank", 0) if (cache is not None and semantic) else 0
     flops = _flops_per_gaussian(nets, int(r), dictionary.size, semantic) * n * opt.iterations
