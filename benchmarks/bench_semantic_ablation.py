@@ -2,10 +2,12 @@
 palette ground truth of the synthetic city, from a finished run of the
 default pipeline.
 
-Re-stylises the lifted scene of that run with each style's dictionary but
-with semantics off, renders the test views of the original, the semantic and
-the semantic-off stores in the same way, and prints PSNR to the
-palette-swapped ground truth per style.
+Re-stylises the lifted scene of that run with each style's dictionary three
+ways: semantic matching with the official global content statistics,
+semantic matching with per-row matched content statistics
+(``content_stats: matched``), and one global style code (``semantic: off``);
+renders the test views of the original and of each result in the same way
+and prints PSNR to the palette-swapped ground truth per style.
 
     python benchmarks/bench_semantic_ablation.py --workspace workspace/run --dataset workspace/datasets/sample_city
 """
@@ -63,19 +65,28 @@ def main() -> None:
             out.append(float(10 * np.log10(1.0 / np.mean((img - gt) ** 2))))
         return out
 
+    from fpgs_flow.style.stylize import SceneCache
+
+    cache = SceneCache.open(one(str(art / "scene_cache/_/*/cache")))
+    modes = {"semantic_global": StylizeOptions(content_stats="global"),
+             "semantic_matched": StylizeOptions(content_stats="matched"),
+             "semantic_off": StylizeOptions(semantic=False)}
     result: dict = {}
     with tempfile.TemporaryDirectory() as tmp:
         for style in args.styles.split(","):
             d = StyleDictionary.load(one(str(art / f"dictionary/style={style}/*/dictionary")))
-            semantic = GaussianStore.open(one(str(art / f"stylize/style={style}/*/store")))
-            with torch.no_grad():
-                off, _ = stylize_store(lifted, Path(tmp) / style, d, nets, options=StylizeOptions(semantic=False))
-            o, s, g = psnrs(lifted, style), psnrs(semantic, style), psnrs(off, style)
-            result[style] = {
-                "psnr_original": round(float(np.mean(o)), 3), "psnr_semantic": round(float(np.mean(s)), 3),
-                "psnr_semantic_off": round(float(np.mean(g)), 3),
-                "views_semantic_beats_off": int(sum(a > b for a, b in zip(s, g))), "views": len(s),
-            }
+            scores = {"original": psnrs(lifted, style)}
+            for mode, opts in modes.items():
+                with torch.no_grad():
+                    out, _ = stylize_store(lifted, Path(tmp) / f"{style}_{mode}", d, nets, cache=cache, options=opts)
+                scores[mode] = psnrs(out, style)
+            off = scores["semantic_off"]
+            result[style] = {f"psnr_{k}": round(float(np.mean(v)), 3) for k, v in scores.items()}
+            result[style]["views"] = len(off)
+            result[style]["per_view"] = {k: [round(x, 2) for x in v] for k, v in scores.items()}
+            for mode in ("semantic_global", "semantic_matched"):
+                result[style][f"views_{mode}_beats_off"] = int(sum(a > b for a, b in zip(scores[mode], off)))
+                result[style][f"views_{mode}_beats_original"] = int(sum(a > b for a, b in zip(scores[mode], scores["original"])))
     print(json.dumps(result, indent=1))
 
 

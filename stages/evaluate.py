@@ -24,6 +24,8 @@ class Baseline2DParams(StageParams):
     temperature: float = Field(100.0, gt=0)
     attention: Literal["dot", "cosine"] = "dot"
     eps: float = 0.01
+    #: as the 3D stylisation's (set both the same for a fair comparison)
+    content_stats: Literal["global", "matched"] = "global"
     #: pixels with at least this alpha define a frame's content statistics
     alpha_min: float = Field(0.5, ge=0, le=1)
     mlp_vgg: str | None = None
@@ -72,7 +74,7 @@ def baseline2d(ctx: StageContext) -> None:
         raise StageError(str(e)) from None
     semantic = p.semantics != "none" and dictionary.size > 1
     opt = StylizeOptions(iterations=p.iterations, temperature=p.temperature, attention=p.attention, eps=p.eps,
-                         semantic=semantic)
+                         semantic=semantic, content_stats=p.content_stats)
     decode, encoder = None, None
     if semantic and p.semantics == "rendered":
         ae_in = ctx.single_input("autoencoder")

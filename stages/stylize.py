@@ -33,6 +33,9 @@ class StylizeParams(StageParams):
     opacity_threshold: float = 0.0
     zero_sh_rest: bool = False
     semantic: bool = True
+    #: AdaIN content statistics: global over the scene (official FPGS) or per
+    #: matched dictionary row (see fpgs_flow.style.stylize)
+    content_stats: Literal["global", "matched"] = "global"
     write_ply: bool = True
     chunk_rows: int | None = None
     mlp_vgg: str | None = None
@@ -124,7 +127,8 @@ def stylize(ctx: StageContext) -> None:
             template = cache_in / "template.ply" if (cache_in / "template.ply").is_file() else None
         nets, weights = load_style_nets(p.mlp_vgg, p.decoder)
         opts = StylizeOptions(iterations=p.iterations, temperature=p.temperature, attention=p.attention, eps=p.eps,
-                              opacity_threshold=p.opacity_threshold, zero_sh_rest=p.zero_sh_rest, semantic=p.semantic)
+                              opacity_threshold=p.opacity_threshold, zero_sh_rest=p.zero_sh_rest, semantic=p.semantic,
+                              content_stats=p.content_stats)
         _, report = stylize_store(store, ctx.output("store"), dictionary, nets, cache=cache, options=opts,
                                   chunk_rows=p.chunk_rows, ply_path=ctx.output("scene.ply") if p.write_ply else None,
                                   ply_template=template, progress=ctx.progress)

@@ -34,17 +34,19 @@ def dictionary(t: int = 6, seed: int = 0) -> StyleDictionary:
                            cluster_id=np.arange(t), pixel_fraction=np.full(t, 1 / t), sources=["ref.png"])
 
 
-def test_chunked_2d_equals_dense_equations_on_pixels():
+@pytest.mark.parametrize("content_stats", ["global", "matched"])
+def test_chunked_2d_equals_dense_equations_on_pixels(content_stats):
     rng = np.random.default_rng(0)
     img = rng.uniform(0.05, 0.95, (12, 17, 3)).astype(np.float32)
     lat = rng.normal(size=(12, 17, 16)).astype(np.float32)
     mask = rng.random((12, 17)) > 0.3
     n, d, dec = nets(), dictionary(), decoder16()
-    opt = StylizeOptions(iterations=2)
+    opt = StylizeOptions(iterations=2, temperature=5.0, content_stats=content_stats)
     ours = stylize_image_2d(img, d, n, semantic_inputs=lat, decode=dec, mask=mask, options=opt, chunk_pixels=50)
     logits = torch.from_numpy(np.where(mask.reshape(-1), 20.0, -20.0).astype(np.float32))
     ref_dc = stylize_dense(rgb_to_dc(torch.from_numpy(img.reshape(-1, 3))), logits, torch.from_numpy(lat.reshape(-1, 16)),
-                           d, n, dec, StylizeOptions(iterations=2, opacity_threshold=0.5))
+                           d, n, dec, StylizeOptions(iterations=2, temperature=5.0, opacity_threshold=0.5,
+                                                     content_stats=content_stats))
     ref = (0.28209479177387814 * ref_dc + 0.5).clamp(0, 1).reshape(12, 17, 3).numpy()
     np.testing.assert_allclose(ours, ref, atol=2e-5)
     assert np.abs(ours - img).mean() > 0.01  # it did restyle

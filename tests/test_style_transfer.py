@@ -64,11 +64,12 @@ def random_dictionary(t: int, seed: int = 0) -> StyleDictionary:
     )
 
 
-def test_streamed_equals_dense(tmp_path: Path) -> None:
+@pytest.mark.parametrize("content_stats", ["global", "matched"])
+def test_streamed_equals_dense(tmp_path: Path, content_stats: str) -> None:
     n = 3000
     store = make_store(tmp_path / "in", n, chunk_rows=256)
     nets, ae, d = random_nets(), random_ae_decoder(), random_dictionary(12)
-    opts = StylizeOptions(iterations=2, temperature=5.0)
+    opts = StylizeOptions(iterations=2, temperature=5.0, content_stats=content_stats)
     with torch.no_grad():
         cache = build_scene_cache(store, tmp_path / "cache", nets=nets, ae_decode=ae, rank=None, chunk_rows=256)
         out, report = stylize_store(store, tmp_path / "out", d, nets, cache=cache, options=opts, chunk_rows=256,
@@ -161,3 +162,26 @@ def test_own_render_as_reference_keeps_colours(tmp_path: Path) -> None:
     ratio = lambda c: float(np.mean(c[:, 0] / np.maximum(c[:, 2], 1e-3)))  # noqa: E731
     assert ratio(rgb_warm) > ratio(rgb0) * 1.15
     assert np.abs(rgb_warm - rgb0).mean() > np.abs(rgb_self - rgb0).mean()
+
+
+def test_matched_moments_are_the_per_part_statistics_under_hard_attention() -> None:
+    from fpgs_flow.style.stylize import MatchedMoments
+
+    g = torch.Generator().manual_seed(0)
+    part = torch.randint(0, 3, (500,), generator=g)
+    f = torch.randn(500, 8, generator=g) + part[:, None].float() * 5.0  # parts with different content means
+    attn = torch.nn.functional.one_hot(part, 4).float()  # row 3 is attended by nobody
+    mm = MatchedMoments.empty(4, 8)
+    for s in range(0, 500, 64):  # chunked accumulation
+        mm = mm.add(attn[s:s + 64], f[s:s + 64])
+    fallback_mean, fallback_std = torch.full((8,), -1.0), torch.full((8,), 2.0)
+    mean, std = mm.finalize(fallback_mean, fallback_std)
+    for k in range(3):
+        torch.testing.assert_close(mean[k], f[part == k].mean(0), atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(std[k], f[part == k].std(0, unbiased=True), atol=1e-5, rtol=1e-5)
+    assert torch.equal(mean[3], fallback_mean) and torch.equal(std[3], fallback_std)
+    # with these statistics each part's AdaIN output has exactly its style mean
+    style_mean = torch.randn(4, 8, generator=g)
+    out = (f - attn @ mean) / (attn @ std + 0.01) * 1.0 + attn @ style_mean
+    for k in range(3):
+        torch.testing.assert_close(out[part == k].mean(0), style_mean[k], atol=1e-4, rtol=1e-4)

@@ -32,7 +32,7 @@ from torch import Tensor
 
 from fpgs_flow.style.adain import RunningMoments, local_adain, style_attention
 from fpgs_flow.style.dictionary import StyleDictionary
-from fpgs_flow.style.stylize import StyleNets, StylizeOptions, _global_code
+from fpgs_flow.style.stylize import MatchedMoments, StyleNets, StylizeOptions, _global_code
 
 #: (n, d) per-pixel semantic inputs -> (n, D) features comparable with the dictionary keys
 FeatureDecoder = Callable[[Tensor], Tensor]
@@ -81,23 +81,32 @@ def stylize_image_2d(
     keys = dictionary.keys.float()
     ranges = [(s, min(s + chunk_pixels, h * w)) for s in range(0, h * w, chunk_pixels)]
 
-    def codes(s: int, e: int) -> tuple[Tensor, Tensor]:
-        if feats is None:
-            return g_mean, g_std
-        f = feats[s:e] if decode is None else decode(feats[s:e])
-        attn = style_attention(f.float(), keys, opt.temperature, opt.attention)
-        return attn @ mu, attn @ sigma
+    attn = None
+    if feats is not None:  # per-pixel attention, fixed over the iterations
+        attn = [style_attention((feats[s:e] if decode is None else decode(feats[s:e])).float(), keys,
+                                opt.temperature, opt.attention) for s, e in ranges]
+    matched = attn is not None and opt.content_stats == "matched"
+    dim = nets.mlp_vgg.model[5].out_features
 
     for _ in range(opt.iterations):
-        moments = RunningMoments.empty(nets.mlp_vgg.model[5].out_features)
-        for s, e in ranges:
-            moments = moments.add(nets.mlp_vgg(rgb[s:e])[m[s:e]])
+        moments = RunningMoments.empty(dim)
+        rows = MatchedMoments.empty(dictionary.size, dim) if matched else None
+        for i, (s, e) in enumerate(ranges):
+            f = nets.mlp_vgg(rgb[s:e])[m[s:e]]
+            moments = moments.add(f)
+            if rows is not None:
+                rows = rows.add(attn[i][m[s:e]], f)
         mu_c = torch.from_numpy(moments.mean).float()
         sd_c = torch.from_numpy(moments.std(unbiased=True)).float()
+        row_codes = torch.cat(rows.finalize(mu_c, sd_c), dim=1) if rows is not None else None
         out = torch.empty_like(rgb)
-        for s, e in ranges:
-            mean_w, std_w = codes(s, e)
-            out[s:e] = nets.decoder(local_adain(nets.mlp_vgg(rgb[s:e]), mu_c, sd_c, mean_w, std_w, opt.eps))
+        for i, (s, e) in enumerate(ranges):
+            mean_w, std_w = (attn[i] @ mu, attn[i] @ sigma) if attn is not None else (g_mean, g_std)
+            mean_c, std_c = mu_c, sd_c
+            if row_codes is not None:
+                mc = attn[i] @ row_codes
+                mean_c, std_c = mc[:, :dim], mc[:, dim:]
+            out[s:e] = nets.decoder(local_adain(nets.mlp_vgg(rgb[s:e]), mean_c, std_c, mean_w, std_w, opt.eps))
         rgb = out.clamp(0.0, 1.0)
     return rgb.reshape(h, w, 3).numpy()
 

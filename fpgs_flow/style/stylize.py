@@ -9,6 +9,15 @@ Equations (paper sec. 5.2-5.3), per Gaussian i and iteration t:
     mu_c^t, sigma_c^t = mean / unbiased std of f^t over Gaussians with opacity > thr
     dc_i^{t+1} = (D_VGG(S_w,i (f_i^t - mu_c^t) / (sigma_c^t + eps) + M_w,i) - 0.5) / C0
 
+``content_stats: matched`` (beyond the official code, which normalises every
+Gaussian by the global mu_c, sigma_c) gives each dictionary row k its own
+content statistics, the attention-weighted moments of the content features
+m_k = sum_i A_ik f_i / sum_i A_ik (and the same for the std), and each
+Gaussian mu_c,i = A_i m, sigma_c,i = A_i s: every semantic part's content
+distribution is mapped onto its own part of the references. With the global
+statistics a part whose content mean differs from the scene's keeps that
+offset, scaled by its style std, on top of its style mean.
+
 :func:`stylize_dense` evaluates exactly that on in-memory tensors (the
 reference). :func:`stylize_store` streams it: never more than one chunk of the
 scene in memory, global statistics merged exactly across chunks (Chan), and
@@ -66,6 +75,8 @@ class StylizeOptions(BaseModel):
     opacity_threshold: float = Field(0.0, ge=0, lt=1, description="statistics use Gaussians with opacity > this")
     zero_sh_rest: bool = False
     semantic: bool = True
+    content_stats: Literal["global", "matched"] = Field(
+        "global", description="content mean/std of AdaIN: global over the scene (official) or per matched dictionary row")
 
 
 @dataclass
@@ -119,6 +130,7 @@ def stylize_dense(
     Reference implementation for tests; :func:`stylize_store` must match it."""
     opt = options or StylizeOptions()
     mu, sigma = dictionary.mu.float(), dictionary.sigma.float()
+    attn = None
     if opt.semantic and dictionary.size > 1:
         if latents is None or ae_decode is None:
             raise ValueError("semantic stylisation needs latents and an AE decoder")
@@ -132,8 +144,45 @@ def stylize_dense(
         f = nets.mlp_vgg(dc_to_rgb(dc))
         fo = f[mask].double()
         mu_c, sd_c = fo.mean(0).float(), fo.std(0, unbiased=True).float()
+        if attn is not None and opt.content_stats == "matched":
+            rows = MatchedMoments.empty(attn.shape[1], f.shape[1]).add(attn[mask], f[mask])
+            row_mean, row_std = rows.finalize(mu_c, sd_c)
+            mu_c, sd_c = attn @ row_mean, attn @ row_std
         dc = rgb_to_dc(nets.decoder(local_adain(f, mu_c, sd_c, mean_w, std_w, opt.eps)))
     return dc
+
+
+@dataclass
+class MatchedMoments:
+    """Attention-weighted content moments per dictionary row (``content_stats:
+    matched``): sums of A_ik, A_ik f_i and A_ik f_i^2 in float64, merged across
+    chunks by addition."""
+
+    weight: Tensor  # (T,)
+    s1: Tensor  # (T, C)
+    s2: Tensor  # (T, C)
+
+    @classmethod
+    def empty(cls, rows: int, dim: int) -> MatchedMoments:
+        z = torch.zeros(rows, dim, dtype=torch.float64)
+        return cls(torch.zeros(rows, dtype=torch.float64), z, z.clone())
+
+    def add(self, attn: Tensor, f: Tensor) -> MatchedMoments:
+        """Accumulate rows (opaque Gaussians only): attention (n, T), features (n, C)."""
+        a, x = attn.double(), f.double()
+        return MatchedMoments(self.weight + a.sum(0), self.s1 + a.T @ x, self.s2 + a.T @ (x * x))
+
+    def finalize(self, fallback_mean: Tensor, fallback_std: Tensor) -> tuple[Tensor, Tensor]:
+        """(T, C) mean and std (weighted, with the n/(n-1) correction of an
+        unbiased std); rows that almost no Gaussian attends to take the global
+        statistics (their weight in any Gaussian's mix is negligible anyway)."""
+        w = self.weight[:, None]
+        mean = self.s1 / w.clamp_min(1e-12)
+        var = (self.s2 / w.clamp_min(1e-12) - mean * mean).clamp_min(0.0) * (w / (w - 1.0).clamp_min(1e-12))
+        used = self.weight > 1.0
+        mean = torch.where(used[:, None], mean, fallback_mean.double()[None])
+        std = torch.where(used[:, None], var.sqrt(), fallback_std.double()[None])
+        return mean.float(), std.float()
 
 
 StyleOptionsLike = StylizeOptions | None
@@ -319,19 +368,24 @@ class _AttentionFromCache:
         self.c = dictionary.mu.shape[1]
         self.cache = cache
 
-    def block(self, bs: int, be: int) -> Callable[[int, int], tuple[Tensor, Tensor]]:
-        """Read rows [bs, be) of the cache once; return codes(s, e) for sub-ranges of that block."""
+    def block(self, bs: int, be: int) -> Callable[[int, int], Tensor]:
+        """Read rows [bs, be) of the cache once; return weights(s, e), the
+        attention (e - s, T) of sub-ranges of that block."""
         coeffs = np.asarray(self.cache.group["coeffs"][bs:be])
         norms = np.asarray(self.cache.group["norms"][bs:be]) if self.cosine else None
 
-        def codes(s: int, e: int) -> tuple[Tensor, Tensor]:
+        def weights(s: int, e: int) -> Tensor:
             logits = torch.from_numpy(coeffs[s:e]).float() @ self.proj + self.offset
             if norms is not None:
                 logits = logits / torch.from_numpy(norms[s:e]).clamp_min(1e-12)[:, None]
-            ms = torch.softmax(logits, dim=-1) @ self.mu_sigma
-            return ms[:, : self.c], ms[:, self.c :]
+            return torch.softmax(logits, dim=-1)
 
-        return codes
+        return weights
+
+    def codes(self, attn: Tensor) -> tuple[Tensor, Tensor]:
+        """(M_w, S_w) of attention rows."""
+        ms = attn @ self.mu_sigma
+        return ms[:, : self.c], ms[:, self.c :]
 
 
 def _clone_store(src: Any, dst: Path, rewritten: set[str]) -> Any:
@@ -407,17 +461,26 @@ def stylize_store(
     attention = _AttentionFromCache(cache, dictionary, opt) if semantic else None
     g_mean, g_std = _global_code(dictionary, opt)
 
+    matched = attention is not None and opt.content_stats == "matched"
+    dim = nets.mlp_vgg.model[5].out_features
     moments = cache.content_moments(nets.mlp_fingerprint()) if cache is not None else None
     if moments is not None and cache.group.attrs.get("opacity_threshold", 0.0) != opt.opacity_threshold:
         moments = None
     used_cached = moments is not None
-    if moments is None:  # first streaming pass: statistics of the input colours
-        moments = RunningMoments.empty(nets.mlp_vgg.model[5].out_features)
+    rows_stats = MatchedMoments.empty(dictionary.size, dim) if matched else None
+    if moments is None or matched:  # first streaming pass: statistics of the input colours
+        scan = RunningMoments.empty(dim)
         for bs, be in _chunks(n, max(rows, int(store.shard_rows))):
             blk = store.read(["sh_dc", "opacity_logits"], bs, be)
+            weights = attention.block(bs, be) if matched else None
             for s, e in _chunks(be - bs, rows):
                 f = nets.mlp_vgg(dc_to_rgb(torch.from_numpy(blk["sh_dc"][s:e])))
-                moments = moments.add(f[_opaque(torch.from_numpy(blk["opacity_logits"][s:e]), opt.opacity_threshold)])
+                opaque = _opaque(torch.from_numpy(blk["opacity_logits"][s:e]), opt.opacity_threshold)
+                if moments is None:
+                    scan = scan.add(f[opaque])
+                if weights is not None:
+                    rows_stats = rows_stats.add(weights(s, e)[opaque], f[opaque])
+        moments = moments or scan
     mean_before = moments.mean.tolist()
     pass_seconds = []
     io_ranges = _chunks(n, max(rows, int(out.shard_rows)))  # write whole shards: no read-modify-write
@@ -425,30 +488,42 @@ def stylize_store(
         tp = time.perf_counter()
         mu_c = torch.from_numpy(moments.mean).float()
         sd_c = torch.from_numpy(moments.std(unbiased=True)).float()
+        row_codes = torch.cat(rows_stats.finalize(mu_c, sd_c), dim=1) if matched else None  # (T, 2C)
         last = it == opt.iterations - 1
-        nxt = RunningMoments.empty(mu_c.shape[0])
+        nxt = RunningMoments.empty(dim)
+        nxt_rows = MatchedMoments.empty(dictionary.size, dim) if matched else None
         for i, (bs, be) in enumerate(io_ranges):
             block = (store if it == 0 else out).read(["sh_dc", "opacity_logits"], bs, be)
-            codes = attention.block(bs, be) if attention is not None else None
+            weights = attention.block(bs, be) if attention is not None else None
             new_dc = np.empty_like(block["sh_dc"])
             for s, e in _chunks(be - bs, rows):
                 f = nets.mlp_vgg(dc_to_rgb(torch.from_numpy(block["sh_dc"][s:e])))
-                mean_w, std_w = codes(s, e) if codes is not None else (g_mean, g_std)
-                dc = rgb_to_dc(nets.decoder(local_adain(f, mu_c, sd_c, mean_w, std_w, opt.eps)))
+                attn = weights(s, e) if weights is not None else None
+                mean_w, std_w = attention.codes(attn) if attn is not None else (g_mean, g_std)
+                if row_codes is not None:
+                    mc = attn @ row_codes
+                    mean_c, std_c = mc[:, :dim], mc[:, dim:]
+                else:
+                    mean_c, std_c = mu_c, sd_c
+                dc = rgb_to_dc(nets.decoder(local_adain(f, mean_c, std_c, mean_w, std_w, opt.eps)))
                 new_dc[s:e] = dc.numpy()
                 if not last:
                     f2 = nets.mlp_vgg(dc_to_rgb(dc))
-                    nxt = nxt.add(f2[_opaque(torch.from_numpy(block["opacity_logits"][s:e]), opt.opacity_threshold)])
+                    opaque = _opaque(torch.from_numpy(block["opacity_logits"][s:e]), opt.opacity_threshold)
+                    nxt = nxt.add(f2[opaque])
+                    if nxt_rows is not None:
+                        nxt_rows = nxt_rows.add(attn[opaque], f2[opaque])
             write = {"sh_dc": new_dc}
             if it == 0 and "sh_rest" in rewritten:
                 write["sh_rest"] = np.zeros((be - bs, num_rest, 3), np.float32)
             out.write_rows(bs, write)
             if progress is not None:
                 progress((it + (i + 1) / len(io_ranges)) / opt.iterations, f"iteration {it + 1}/{opt.iterations}: {be}/{n}")
-        moments = nxt
+        moments, rows_stats = nxt, nxt_rows
         pass_seconds.append(time.perf_counter() - tp)
     out.update_attrs(stylized=json.dumps({"semantic": semantic, "iterations": opt.iterations,
-                                          "temperature": opt.temperature, "sources": dictionary.sources}))
+                                          "temperature": opt.temperature, "content_stats": opt.content_stats if semantic else "global",
+                                          "sources": dictionary.sources}))
     if ply_path is not None:
         from fpgs_flow.gaussians.ply import export_ply, export_ply_from_template
 
