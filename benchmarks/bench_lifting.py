@@ -5,15 +5,37 @@ features of every frame -> scene autoencoder (held-out cosine on the test
 split) -> Gaussians -> latents lifted from the training views by both methods
 -> each Gaussian's decoded 384-d feature matched to the class keys.
 
-The Gaussians are NOT a reconstruction: they are surfels placed from the
-city's ground-truth depth maps (every ``stride``-th pixel of each training
-view, back-projected, flat along the depth-map normal, overlapping so
-surfaces are opaque, coloured from the image), so each Gaussian's true class
-is the label of the pixel it came from.
+Two Gaussian scenes (``--scenes``), each with a ground-truth class per Gaussian:
+
+- ``surfels``: flat discs placed from the city's ground-truth depth maps by an
+  adaptive quadtree. A disc of spacing s px (8, 4, 2, 1) has sigma 0.5 s px in
+  its source view, lies in the surface (depth-map normal; stretched along the
+  foreshortened direction so it covers exactly the surface its pixels show)
+  and is only placed where the label is constant over its +-2 sigma window;
+  otherwise the cell is split. The 1-px discs that remain along class
+  boundaries are "boundary" discs (label not constant over their 3x3
+  window). Truth = label of the source pixel, which is then the label of the
+  whole footprint (except for the boundary discs).
+- ``recon``: a real 3DGS reconstruction of the city (``--recon-store``, or
+  trained here with the ``reconstruct`` stage). Truth of a Gaussian = the
+  majority label at its centre's projection over the views (train and test)
+  where its depth agrees with the ground-truth depth map (relative
+  ``--depth-tol``); a Gaussian that projects onto sky in every view that
+  sees its centre is sky; any other Gaussian (floaters, Gaussians hidden
+  inside surfaces) has no truth and is left out (its opacity share is
+  reported).
+
+For each scene: the ``one_hot_ceiling`` (``average`` lifting of the exact
+per-pixel one-hot labels, no autoencoder: what the geometry itself allows),
+``average`` (timed before and after the distill runs, the slower is used for
+the ratio) and each ``--distill`` run, whose accuracy is evaluated every
+``--eval-every`` iterations (evaluation time excluded): the ratio is distill's
+time to reach ``average``'s accuracy (or, if it never does, to its best)
+divided by ``average``'s time.
 
 Prints one JSON object. Example:
     .venv/bin/python benchmarks/bench_lifting.py --city /tmp/fpgs_city_small \
-        --manifest /tmp/fpgs_city_small_manifest --distill tuned:0.05:zeros:600,paper:0.0025:randn:600
+        --manifest /tmp/fpgs_city_small_manifest --scenes surfels,recon --recon-store /tmp/bench_recon/run/store
 """
 
 from __future__ import annotations
@@ -29,73 +51,307 @@ import numpy as np
 import torch
 
 
-def _normals_cam(depth: np.ndarray, fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
-    """Per-pixel camera-space unit normals from a z-depth map (central differences)."""
+# ------------------------------------------------------------------ surfels
+def _load_frame(fr):
+    import cv2
+
+    depth = np.load(Path(fr.image_path).parents[1] / fr.row["depth_path"]).astype(np.float64)
+    lab = cv2.imread(str(fr.semantic_path), cv2.IMREAD_UNCHANGED)
+    img = cv2.cvtColor(cv2.imread(str(fr.image_path)), cv2.COLOR_BGR2RGB).astype(np.float32) / 255
+    return depth, lab, img
+
+
+def _points_cam(depth: np.ndarray, row: dict) -> np.ndarray:
     h, w = depth.shape
     v, u = np.mgrid[0:h, 0:w]
-    p = np.stack([(u + 0.5 - cx) / fx * depth, (v + 0.5 - cy) / fy * depth, depth], -1)
-    du = np.zeros_like(p)
-    dv = np.zeros_like(p)
-    du[:, 1:-1] = p[:, 2:] - p[:, :-2]
-    dv[1:-1] = p[2:] - p[:-2]
-    n = np.cross(du, dv)
-    n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
-    return n
+    return np.stack([(u + 0.5 - row["cx"]) / row["fx"] * depth, (v + 0.5 - row["cy"]) / row["fy"] * depth, depth], -1)
 
 
-def gaussians_from_depth(frames, stride: int, opacity: float = 0.8, seed: int = 0, max_depth: float = 100.0,
-                         scale: float = 0.35, flat: bool = False):
-    """Surfels from every ``stride``-th pixel with depth > 0 of the given frames:
-    flat discs along the depth-map normal, sized to overlap their neighbours so
-    surfaces are opaque (as a reconstruction's are). Pixels farther than
-    ``max_depth`` (the ground plane runs to the horizon) are skipped: their
-    footprints would be tens of metres wide."""
+def robust_normals(p: np.ndarray) -> np.ndarray:
+    """Camera-space unit normals of a (h, w, 3) point map. Per image axis the
+    shorter of the two one-sided differences is used, so a pixel beside a depth
+    discontinuity takes the slope of its own surface."""
+
+    def diff(axis: int) -> np.ndarray:
+        d = np.diff(p, axis=axis)
+        pad_f = [(0, 0)] * 3
+        pad_b = [(0, 0)] * 3
+        pad_f[axis] = (0, 1)
+        pad_b[axis] = (1, 0)
+        f = np.pad(d, pad_f, mode="edge")
+        b = np.pad(d, pad_b, mode="edge")
+        pick = np.linalg.norm(f, axis=-1, keepdims=True) <= np.linalg.norm(b, axis=-1, keepdims=True)
+        return np.where(pick, f, b)
+
+    n = np.cross(diff(1), diff(0))
+    return n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+
+
+def adaptive_surfels(frames, levels=(8, 4, 2, 1), scale: float = 0.5, opacity: float = 0.9,
+                     max_depth: float = 100.0, thickness: float = 0.1, min_cos: float = 0.2, strict: bool = True):
+    """Flat surfels from ground-truth depth maps, refined where labels change (see the module docstring).
+
+    Returns (GaussianTensors, label per Gaussian, boundary flag per Gaussian, spacing in px per Gaussian)."""
     import cv2
+    from scipy.spatial.transform import Rotation
 
     from fpgs_flow.gaussians.store import SH_C0, GaussianTensors
 
-    rng = np.random.default_rng(seed)
-    means, scales, quats, cols, labels, interior = [], [], [], [], [], []
+    levels = sorted({int(s) for s in levels}, reverse=True)
+    out = {k: [] for k in ("means", "scales", "quats", "cols", "labels", "boundary", "spacing")}
     for fr in frames:
         row = fr.row
-        depth = np.load(Path(fr.image_path).parents[1] / row["depth_path"]).astype(np.float64)
-        lab = cv2.imread(str(fr.semantic_path), cv2.IMREAD_UNCHANGED)
-        img = cv2.cvtColor(cv2.imread(str(fr.image_path)), cv2.COLOR_BGR2RGB).astype(np.float32) / 255
-        normals = _normals_cam(depth, row["fx"], row["fy"], row["cx"], row["cy"])
-        k = np.ones((stride | 1, stride | 1), np.uint8)  # label constant over the sample's footprint
-        same = cv2.erode(lab, k) == cv2.dilate(lab, k)
-        oy, ox = rng.integers(0, stride, 2)
-        v, u = np.mgrid[oy : depth.shape[0] : stride, ox : depth.shape[1] : stride]
-        z = depth[v, u]
-        ok = (z > 0) & (z < max_depth)
-        v, u, z = v[ok], u[ok], z[ok]
-        xc = np.stack([(u + 0.5 - row["cx"]) / row["fx"] * z, (v + 0.5 - row["cy"]) / row["fy"] * z, z], 1)
+        depth, lab, img = _load_frame(fr)
+        h, w = depth.shape
+        p = _points_cam(depth, row)
+        normals = robust_normals(p)
+        valid = ((depth > 0) & (depth < max_depth)).astype(np.uint8)
+        covered = np.zeros((h, w), bool)
         c2w = np.asarray(row["cam_to_world"], np.float64).reshape(4, 4)
-        means.append(xc @ c2w[:3, :3].T + c2w[:3, 3])
-        n_cam = normals[v, u]
-        ray = xc / np.linalg.norm(xc, axis=1, keepdims=True)
-        cos = np.clip(np.abs((n_cam * ray).sum(1)), 0.3, 1.0) if flat else 1.0  # slanted: larger footprint
-        s_t = scale * stride * z / row["fx"] / cos
-        scales.append(np.stack([s_t, s_t, (0.05 if flat else 1.0) * s_t], 1))
-        if not flat:
-            n_cam = np.tile([0.0, 0.0, 1.0], (len(z), 1)) @ c2w[:3, :3]  # world +Z: identity rotation
-        n_w = n_cam @ c2w[:3, :3].T
-        n_w[n_w[:, 2] < 0] *= -1  # discs are symmetric: keep n_z >= 0 for the rotation below
-        q = np.stack([1 + n_w[:, 2], -n_w[:, 1], n_w[:, 0], np.zeros(len(n_w))], 1)  # rotates +Z onto n
-        quats.append(q / np.linalg.norm(q, axis=1, keepdims=True))
-        cols.append(img[v, u])
-        labels.append(lab[v, u])
-        interior.append(same[v, u])
-    means = np.concatenate(means).astype(np.float32)
-    n = len(means)
+        for s in levels:
+            r = max(1, int(np.ceil(2 * scale * s)))  # +-2 sigma
+            k = np.ones((2 * r + 1, 2 * r + 1), np.uint8)
+            pure = cv2.erode(lab, k) == cv2.dilate(lab, k)
+            all_valid = cv2.erode(valid, k, borderType=cv2.BORDER_REPLICATE) > 0
+            nh, nw = -(-h // s), -(-w // s)
+            cov = np.zeros((nh * s, nw * s), bool)
+            cov[:h, :w] = covered
+            cell_free = ~cov.reshape(nh, s, nw, s).any((1, 3))
+            ci, cj = np.mgrid[0:nh, 0:nw]
+            cv_ = np.minimum(ci * s + s // 2, h - 1)
+            cu_ = np.minimum(cj * s + s // 2, w - 1)
+            if s == levels[-1] and not strict:
+                accept = cell_free & (valid[cv_, cu_] > 0)
+            else:
+                accept = cell_free & pure[cv_, cu_] & all_valid[cv_, cu_]
+            ai, aj = np.nonzero(accept)
+            if len(ai) == 0:
+                continue
+            for i, j in zip(ai, aj):
+                covered[i * s:(i + 1) * s, j * s:(j + 1) * s] = True
+            v, u = cv_[ai, aj], cu_[ai, aj]
+            xc = p[v, u]
+            z = xc[:, 2]
+            n = normals[v, u]
+            ray = xc / np.linalg.norm(xc, axis=1, keepdims=True)
+            n = np.where(((n * ray).sum(1) > 0)[:, None], -n, n)  # face the camera
+            cos = np.clip(np.abs((n * ray).sum(1)), min_cos, 1.0)
+            t1 = ray - (ray * n).sum(1, keepdims=True) * n  # foreshortened direction in the surface
+            t1n = np.linalg.norm(t1, axis=1, keepdims=True)
+            alt = np.cross(n, np.where(np.abs(n[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]]))
+            alt /= np.linalg.norm(alt, axis=1, keepdims=True)
+            t1 = np.where(t1n > 1e-6, t1 / np.maximum(t1n, 1e-12), alt)
+            t2 = np.cross(n, t1)
+            rot = c2w[:3, :3] @ np.stack([t1, t2, n], -1)  # local x, y, z axes in world
+            q = Rotation.from_matrix(rot).as_quat()  # x, y, z, w
+            sig = scale * s * z / row["fx"]
+            out["means"].append(xc @ c2w[:3, :3].T + c2w[:3, 3])
+            out["scales"].append(np.stack([sig / cos, sig, thickness * sig], 1))
+            out["quats"].append(q[:, [3, 0, 1, 2]])
+            out["cols"].append(img[v, u])
+            out["labels"].append(lab[v, u])
+            out["boundary"].append(~pure[v, u] if s == levels[-1] else np.zeros(len(v), bool))
+            out["spacing"].append(np.full(len(v), s))
+    cat = {k: np.concatenate(v) for k, v in out.items()}
+    n = len(cat["means"])
     g = GaussianTensors(
-        means=torch.from_numpy(means),
-        quats=torch.from_numpy(np.concatenate(quats).astype(np.float32)),
-        log_scales=torch.from_numpy(np.log(np.concatenate(scales)).astype(np.float32)),
+        means=torch.from_numpy(cat["means"].astype(np.float32)),
+        quats=torch.from_numpy(cat["quats"].astype(np.float32)),
+        log_scales=torch.from_numpy(np.log(cat["scales"]).astype(np.float32)),
         opacity_logits=torch.full((n,), float(np.log(opacity / (1 - opacity)))),
-        sh=torch.from_numpy(((np.concatenate(cols) - 0.5) / SH_C0).astype(np.float32))[:, None, :],
+        sh=torch.from_numpy(((cat["cols"] - 0.5) / SH_C0).astype(np.float32))[:, None, :],
     )
-    return g, np.concatenate(labels).astype(np.int64), np.concatenate(interior)
+    return g, cat["labels"].astype(np.int64), cat["boundary"], cat["spacing"]
+
+
+# ------------------------------------------------- truth of reconstructed Gaussians
+def truth_from_ground_truth(means: np.ndarray, frames, sky_label: int, rel_tol: float = 0.03) -> dict:
+    """Each Gaussian's class from the generator's label and depth maps (see the module docstring).
+
+    Returns {"label": (N,) int (-1 = no truth), "votes": (N,) number of depth-agreeing views,
+    "agreement": (N,) share of those votes that are the majority label, "sky": (N,) bool}."""
+    n = len(means)
+    counts: dict[int, np.ndarray] = {}
+    in_view = np.zeros(n, np.int64)
+    on_sky = np.zeros(n, np.int64)
+    for fr in frames:
+        depth, lab, _ = _load_frame(fr)
+        row = fr.row
+        h, w = depth.shape
+        c2w = np.asarray(row["cam_to_world"], np.float64).reshape(4, 4)
+        xc = (means - c2w[:3, 3]) @ c2w[:3, :3]
+        z = xc[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = np.floor(row["fx"] * xc[:, 0] / z + row["cx"])
+            v = np.floor(row["fy"] * xc[:, 1] / z + row["cy"])
+        inside = (z > 1e-3) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        idx = np.nonzero(inside)[0]
+        ui, vi = u[idx].astype(np.int64), v[idx].astype(np.int64)
+        d = depth[vi, ui]
+        lb = lab[vi, ui].astype(np.int64)
+        in_view[idx] += 1
+        on_sky[idx[(d == 0) & (lb == sky_label)]] += 1
+        agree = (d > 0) & (np.abs(z[idx] - d) < rel_tol * d)
+        for c in np.unique(lb[agree]):
+            sel = idx[agree & (lb == c)]
+            counts.setdefault(int(c), np.zeros(n, np.int64))
+            np.add.at(counts[int(c)], sel, 1)
+    ids = sorted(counts)
+    table = np.stack([counts[c] for c in ids], 1) if ids else np.zeros((n, 1), np.int64)
+    votes = table.sum(1)
+    best = table.argmax(1)
+    label = np.where(votes > 0, np.asarray(ids or [-1])[best], -1)
+    sky = (votes == 0) & (in_view > 0) & (on_sky == in_view)
+    label = np.where(sky, sky_label, label)
+    agreement = np.where(votes > 0, table.max(1) / np.maximum(votes, 1), np.where(sky, 1.0, 0.0))
+    return {"label": label, "votes": votes, "agreement": agreement, "sky": sky}
+
+
+def train_reconstruction(manifest: Path, out_dir: Path, iterations: int, budget_s: float) -> Path:
+    """The ``reconstruct`` stage with bench_recon's city schedule; returns the store path."""
+    import os
+    import shutil
+
+    from fpgs_flow.engine import StageContext
+    from stages.reconstruct import ReconstructParams, reconstruct
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from bench_recon import CITY_PARAMS
+
+    shutil.rmtree(out_dir, ignore_errors=True)
+    out_dir.mkdir(parents=True)
+    params = ReconstructParams(**{**CITY_PARAMS, "iterations": iterations, "time_budget_s": budget_s})
+    ctx = StageContext(stage_name="reconstruct", params=params, inputs={"manifest": manifest}, out_dir=out_dir,
+                       partition={}, num_threads=os.cpu_count() or 1,
+                       _progress=lambda f, m: log(m) if "00/" in m else None)
+    reconstruct(ctx)
+    return out_dir / "store"
+
+
+# ------------------------------------------------------------------ measuring
+def one_hot_views(frames, ids: list[int], size: tuple[int, int]):
+    """Exact per-pixel one-hot label maps of the frames (no autoencoder), at the feature-map size."""
+    import cv2
+
+    from fpgs_flow.semantics.features import camera_at
+    from fpgs_flow.semantics.lifting import ListViews
+
+    lut = np.full(256, -1, np.int64)
+    lut[ids] = np.arange(len(ids))
+    cams, maps = [], []
+    for fr in frames:
+        lab = cv2.imread(str(fr.semantic_path), cv2.IMREAD_UNCHANGED)
+        lab = cv2.resize(lab, (size[1], size[0]), interpolation=cv2.INTER_NEAREST)
+        maps.append(np.eye(len(ids), dtype=np.float32)[lut[lab]])
+        cams.append(camera_at(fr.row, size))
+    return ListViews(cams, maps)
+
+
+def run_scene(name: str, g, truth_idx: np.ndarray, weight: np.ndarray, subsets: dict[str, np.ndarray], views,
+              onehot_views, model, keys, distill_specs: list[str], eval_every: int, stop_at_match: bool = False,
+              average_subsets: tuple[int, ...] = ()) -> dict:
+    """Both methods on one scene. ``weight``: opacity x has-truth; ``subsets``: extra 0/1 masks to report."""
+    from fpgs_flow.semantics.lifting import (class_accuracy, classify, decode_latents, lift_average, lift_distill,
+                                            views_subset)
+
+    res: dict = {"gaussians": g.n, "truth_weight_share": float(weight.sum() / torch.sigmoid(g.opacity_logits).sum())}
+
+    def accuracy(pred: np.ndarray) -> dict:
+        r = {"all": class_accuracy(pred, truth_idx, weight)}
+        for k, m in subsets.items():
+            r[k] = class_accuracy(pred, truth_idx, weight * m)
+        return r
+
+    def acc_latents(lat: torch.Tensor) -> dict:
+        return accuracy(classify(decode_latents(model.decode, lat), keys).numpy())
+
+    log(f"{name}: {g.n} Gaussians; one-hot ceiling")
+    lift_average(g, _first(views))  # warm the renderer (numba compile) outside the timings
+    oh = lift_average(g, onehot_views)
+    res["one_hot_ceiling"] = accuracy(oh.latents.argmax(-1).numpy())
+    log(f"{name}: one-hot ceiling {res['one_hot_ceiling']}")
+
+    def timed_average() -> tuple[float, object]:
+        t = time.perf_counter()
+        a = lift_average(g, views)
+        return time.perf_counter() - t, a
+
+    avg_s, avg = timed_average()
+    seen = (avg.weight > 0).numpy().astype(np.float64)
+    res["average"] = {"seconds": round(avg_s, 3), "passes": len(views),
+                      "seen_share": float((weight * seen).sum() / weight.sum()), "accuracy": acc_latents(avg.latents)}
+    target = res["average"]["accuracy"]["all"]
+    log(f"{name}: average {res['average']}")
+
+    res["distill"] = {}
+    for spec in distill_specs:
+        run_name, lr, init, iters, *extra = spec.split(":")
+        lr, iters = float(lr), int(iters)
+        kwargs = {}
+        for kv in (extra[0].split("/") if extra else []):
+            k, v = kv.split("=")
+            kwargs[k] = type_of(v)
+        stop_run = bool(kwargs.pop("stop", stop_at_match))  # per-run override of --stop-at-match
+        curve: list[dict] = []
+        eval_time = [0.0]
+        t_d = time.perf_counter()
+
+        def cb(it: int, lat: torch.Tensor) -> bool:
+            if it % eval_every == 0 or it == iters:
+                t0 = time.perf_counter()
+                acc = acc_latents(lat)
+                eval_time[0] += time.perf_counter() - t0
+                curve.append({"iteration": it, "elapsed_s": round(time.perf_counter() - t_d - eval_time[0], 3),
+                              "all": round(acc["all"], 5)})
+                log(f"{name} distill {run_name} {curve[-1]}")
+                return stop_run and acc["all"] >= target
+            return False
+
+        log(f"{name}: distill {run_name}: lr {lr} init {init} {iters} iterations {kwargs}")
+        dist = lift_distill(g, views, iterations=iters, lr=lr, init=init, callback=cb, **kwargs)
+        dist_s = time.perf_counter() - t_d - eval_time[0]
+        match = next((c for c in curve if c["all"] >= target), None)
+        best = max(curve, key=lambda c: c["all"])
+        res["distill"][run_name] = {
+            "seconds": round(dist_s, 3), "iterations": dist.iterations, "lr": lr, "init": init, "options": kwargs,
+            "final_l1": dist.final_loss, "accuracy": acc_latents(dist.latents),
+            "best": best, "reached_average": match is not None,
+            "time_to_match_or_best_s": (match or best)["elapsed_s"], "curve": curve}
+
+    avg2_s, _ = timed_average()
+    res["average"]["seconds_after_distill"] = round(avg2_s, 3)
+    slow = max(avg_s, avg2_s)
+    for r in res["distill"].values():
+        r["ratio_to_average"] = round(r["time_to_match_or_best_s"] / slow, 2)
+        r["average_accuracy_ge_distill_best"] = target >= r["best"]["all"]
+    # average over every k-th view only: its accuracy, time, and each distill run's time to that accuracy
+    res["average_view_subsets"] = {}
+    for k in average_subsets:
+        if k <= 1:
+            continue
+        sub = views_subset(views, list(range(0, len(views), k)))
+        t = time.perf_counter()
+        a = lift_average(g, sub)
+        sub_s = time.perf_counter() - t
+        acc = acc_latents(a.latents)
+        row = {"views": len(sub), "seconds": round(sub_s, 3), "accuracy": acc, "distill_time_to_match_s": {},
+               "ratio": {}}
+        for run_name, r in res["distill"].items():
+            m = next((c for c in r["curve"] if c["all"] >= acc["all"]), None)
+            row["distill_time_to_match_s"][run_name] = m["elapsed_s"] if m else None
+            row["ratio"][run_name] = round(m["elapsed_s"] / sub_s, 2) if m else None
+        res["average_view_subsets"][f"every_{k}"] = row
+        log(f"{name}: average every {k}th view {row}")
+    return res
+
+
+def type_of(v: str):
+    for t in (int, float):
+        try:
+            return t(v)
+        except ValueError:
+            pass
+    return {"true": True, "false": False}.get(v.lower(), v)
 
 
 def main() -> None:
@@ -103,14 +359,22 @@ def main() -> None:
     ap.add_argument("--city", type=Path, default=Path("/tmp/fpgs_city_small"))
     ap.add_argument("--manifest", type=Path, default=Path("/tmp/fpgs_city_small_manifest"))
     ap.add_argument("--size", default="small", help="city size to generate when --city does not exist")
-    ap.add_argument("--stride", type=int, default=8)
+    ap.add_argument("--scenes", default="surfels,recon", help="comma-separated: surfels, recon")
     ap.add_argument("--max-side", type=int, default=192)
-    ap.add_argument("--scale", type=float, default=0.35, help="Gaussian sigma as a fraction of the sample spacing")
-    ap.add_argument("--opacity", type=float, default=0.8)
-    ap.add_argument("--distill", default="tuned:0.05:zeros:600,paper:0.0025:randn:600",
-                    help="comma-separated name:lr:init:iterations distill runs")
-    ap.add_argument("--eval-every", type=int, default=100)
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--levels", default="8,4,2", help="surfel spacings in px, coarse to fine")
+    ap.add_argument("--source-every", type=int, default=2, help="surfels from every k-th training view")
+    ap.add_argument("--scale", type=float, default=0.5, help="surfel sigma as a fraction of its spacing")
+    ap.add_argument("--opacity", type=float, default=0.9)
+    ap.add_argument("--recon-store", type=Path, default=None, help="trained store (default: train one into workdir)")
+    ap.add_argument("--recon-iterations", type=int, default=1100)
+    ap.add_argument("--depth-tol", type=float, default=0.03)
+    ap.add_argument("--distill", default="official:0.0025:randn:600,sparse:0.05:zeros:1200:optimizer=sparse_adam/lr_final=0.005",
+                    help="comma-separated name:lr:init:iterations[:key=value/key=value] distill runs (keys: lift_distill "
+                         "arguments, and stop=0/1 to override --stop-at-match)")
+    ap.add_argument("--eval-every", type=int, default=25)
+    ap.add_argument("--average-subsets", default="2,4", help="also time average over every k-th training view")
+    ap.add_argument("--stop-at-match", action="store_true", help="stop a distill run once it reaches average's accuracy")
+    ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--ae-steps", type=int, default=200, help="autoencoder min_steps")
     ap.add_argument("--ae-pixels", type=int, default=1024, help="autoencoder pixels per step")
     ap.add_argument("--workdir", type=Path, default=None)
@@ -121,8 +385,7 @@ def main() -> None:
     from fpgs_flow.semantics.autoencoder import (AETrainConfig, evaluate_autoencoder, load_autoencoder,
                                                  save_autoencoder, train_autoencoder)
     from fpgs_flow.semantics.features import FeatureStore, extract_features, read_manifest_frames
-    from fpgs_flow.semantics.labels import LabelsEncoder, class_keys
-    from fpgs_flow.semantics.lifting import class_accuracy, classify, decode_latents, lift_average, lift_distill
+    from fpgs_flow.semantics.labels import FEATURE_NORM, LabelsEncoder, class_keys
     from fpgs_flow.semantics.views import EncodedViews
 
     work = args.workdir or Path(tempfile.mkdtemp(prefix="bench_lifting_"))
@@ -135,9 +398,10 @@ def main() -> None:
         from fpgs_flow.data.ingest import ingest
 
         ingest("colmap", args.city, args.manifest)
+    sky_label = int(json.loads((args.city / "scene.json").read_text())["sky_label"])
 
-    out: dict = {"benchmark": "lifting", "encoder": "labels", "city": str(args.city), "threads": args.threads,
-                 "gaussians_from": "ground-truth depth maps (not a reconstruction)"}
+    out: dict = {"benchmark": "lifting", "encoder": "labels", "feature_norm": FEATURE_NORM, "city": str(args.city),
+                 "threads": args.threads}
     frames = read_manifest_frames(args.manifest)
     t = time.perf_counter()
     if args.reuse and (work / "features.zarr").exists():
@@ -164,10 +428,8 @@ def main() -> None:
                               "heldout": evaluate_autoencoder(ae.model, fstore, test_idx)}
         model = ae.model.eval()
         save_autoencoder(model, work / "autoencoder.pt", extra={"encoder": fstore.encoder})
+    log(f"autoencoder {out['autoencoder']}")
 
-    train_frames = [f for f in frames if f.row["split"] == "train"]
-    g, truth, interior = gaussians_from_depth(train_frames, args.stride, opacity=args.opacity, scale=args.scale)
-    # class keys: every label id present in any label map (sky included)
     import cv2
 
     present = set()
@@ -175,64 +437,56 @@ def main() -> None:
         present |= {int(x) for x in np.unique(cv2.imread(str(f.semantic_path), cv2.IMREAD_UNCHANGED))}
     ids = sorted(present)
     keys = torch.from_numpy(class_keys(ids))
-    truth_idx = np.searchsorted(ids, truth)  # truth labels are a subset of ids
-    opacity = torch.sigmoid(g.opacity_logits).numpy()
-    out["gaussians"] = g.n
-    out["gaussian_proxy"] = {"stride": args.stride, "scale_x_spacing": args.scale, "opacity": args.opacity,
-                             "isotropic": True, "interior_fraction": float(interior.mean())}
     out["class_ids"] = ids
-
-    log(f"autoencoder done {out['autoencoder']}; {g.n} Gaussians; encoding views")
+    train_frames = [f for f in frames if f.row["split"] == "train"]
     views = EncodedViews(fstore, [f.row for f in train_frames], model)
+    onehot = one_hot_views(train_frames, ids, (fstore.height, fstore.width))
     out["views"] = len(views)
+    out["latent_abs_mean"] = float(np.abs(views.maps).astype(np.float32).mean())
+    specs = [s for s in args.distill.split(",") if s]
+    subsets_k = tuple(int(x) for x in args.average_subsets.split(",") if x)
+    scenes = [s for s in args.scenes.split(",") if s]
+    unknown = set(scenes) - {"surfels", "recon"}
+    if unknown:
+        ap.error(f"unknown scenes {sorted(unknown)}")
 
-    def accuracy(latents: torch.Tensor, seen: np.ndarray | None = None) -> dict:
-        pred = classify(decode_latents(model.decode, latents), keys).numpy()
-        r = {"all": class_accuracy(pred, truth_idx, opacity),
-             "interior": class_accuracy(pred, truth_idx, opacity * interior)}
-        if seen is not None:
-            r["seen"] = class_accuracy(pred, truth_idx, opacity * seen)
-        return r
+    if "surfels" in scenes:
+        levels = [int(x) for x in args.levels.split(",")]
+        g, truth, boundary, spacing = adaptive_surfels(train_frames[:: args.source_every], levels=levels,
+                                                       scale=args.scale, opacity=args.opacity)
+        opacity = torch.sigmoid(g.opacity_logits).numpy().astype(np.float64)
+        res = run_scene("surfels", g, np.searchsorted(ids, truth), opacity,
+                        {"interior": (~boundary).astype(np.float64), "boundary": boundary.astype(np.float64)},
+                        views, onehot, model, keys, specs, args.eval_every, args.stop_at_match, subsets_k)
+        res["construction"] = {"from": "ground-truth depth maps (not a reconstruction)", "levels_px": levels,
+                               "source_views": len(train_frames[:: args.source_every]), "sigma_x_spacing": args.scale,
+                               "opacity": args.opacity, "boundary_share": float(boundary.mean()),
+                               "count_per_spacing": {str(s): int((spacing == s).sum()) for s in levels}}
+        out["surfels"] = res
 
-    # warm the renderer (numba compile) outside the timings
-    lift_average(g, _first(views))
+    if "recon" in scenes:
+        from fpgs_flow.gaussians.store import GaussianStore, GaussianTensors
 
-    log("lifting: average")
-    t = time.perf_counter()
-    avg = lift_average(g, views)
-    avg_s = time.perf_counter() - t
-    seen = (avg.weight > 0).numpy().astype(np.float64)
-    out["average"] = {"seconds": round(avg_s, 3), "passes": len(views), "seen_fraction": float(seen.mean()),
-                      "accuracy": accuracy(avg.latents, seen)}
-    out["latent_abs_mean"] = float(avg.latents[avg.weight > 0].abs().mean())
-    log(f"average {out['average']} latent |z| mean {out['latent_abs_mean']:.3f}")
-
-    out["distill"] = {}
-    for spec in args.distill.split(","):
-        name, lr, init, iters = spec.split(":")
-        lr, iters = float(lr), int(iters)
-        curve: list[dict] = []
-        eval_time = [0.0]
-        t_d = time.perf_counter()
-
-        def cb(it: int, lat: torch.Tensor) -> None:
-            if it % args.eval_every == 0 or it == iters:
-                t0 = time.perf_counter()
-                acc = accuracy(lat, seen)
-                eval_time[0] += time.perf_counter() - t0
-                curve.append({"iteration": it, "elapsed_s": round(time.perf_counter() - t_d - eval_time[0], 3),
-                              "accuracy": acc})
-                log(f"distill {name} {curve[-1]}")
-
-        log(f"distill {name}: lr {lr} init {init} {iters} iterations")
-        dist = lift_distill(g, views, iterations=iters, lr=lr, init=init, callback=cb)
-        dist_s = time.perf_counter() - t_d - eval_time[0]
-        match = next((c for c in curve if c["accuracy"]["all"] >= out["average"]["accuracy"]["all"]), None)
-        out["distill"][name] = {"seconds": round(dist_s, 3), "iterations": iters, "lr": lr, "init": init,
-                                "final_l1": dist.final_loss, "accuracy": accuracy(dist.latents, seen),
-                                "speedup_average_vs_distill": round(dist_s / avg_s, 2),
-                                "time_to_match_average_s": match["elapsed_s"] if match else None,
-                                "curve": curve}
+        store_path = args.recon_store
+        if store_path is None:
+            t = time.perf_counter()
+            store_path = train_reconstruction(args.manifest, work / "recon", args.recon_iterations, 0.0)
+            out["recon_train_seconds"] = round(time.perf_counter() - t, 1)
+        store = GaussianStore.open(store_path)
+        g = GaussianTensors.from_store(store).detach()
+        tr = truth_from_ground_truth(g.means.double().numpy(), frames, sky_label, args.depth_tol)
+        has = tr["label"] >= 0
+        opacity = torch.sigmoid(g.opacity_logits).double().numpy()
+        truth_idx = np.where(has, np.searchsorted(ids, np.where(has, tr["label"], ids[0])), -1)
+        unanimous = (tr["agreement"] >= 1.0).astype(np.float64)
+        res = run_scene("recon", g, truth_idx, opacity * has, {"unanimous": unanimous}, views, onehot, model, keys,
+                        specs, args.eval_every, args.stop_at_match, subsets_k)
+        res["construction"] = {"store": str(store_path), "store_attrs": {k: store.attrs.get(k) for k in
+                                                                         ("iteration", "psnr_test") if k in store.attrs},
+                               "depth_tol": args.depth_tol, "with_truth": int(has.sum()),
+                               "sky_truth": int(tr["sky"].sum()),
+                               "unanimous_share": float((opacity * has * unanimous).sum() / (opacity * has).sum())}
+        out["recon"] = res
     json.dump(out, sys.stdout, indent=2)
     print()
 

@@ -13,12 +13,17 @@ class LiftParams(StageParams):
     method: Literal["average", "distill"] = "average"
     #: Frames whose maps are lifted (frames.parquet split).
     splits: list[str] = ["train"]
-    # distill only. Zero init, not the official randn: the autoencoder's
-    # latents are ~0.02 in size, so N(0, 1) starts far off (12% accuracy after
-    # 600 iterations on the synthetic city, vs 92% after 100 from zeros).
+    # distill only. Official: randn init, Adam lr 0.0025, constant. Ours by
+    # default: zero init, lr 0.05 decayed log-linearly to 0.005 (on the
+    # synthetic city with the labels encoder this reaches 99% class accuracy
+    # in ~100 iterations, the official settings 14% after 200; see
+    # docs/semantics.md). ``optimizer: sparse_adam`` updates only the
+    # Gaussians each view reaches.
     iterations: int = 300
-    lr: float = 0.0025
+    lr: float = 0.05
+    lr_final: float | None = 0.005
     init: Literal["randn", "zeros"] = "zeros"
+    optimizer: Literal["adam", "sparse_adam"] = "adam"
     seed: int = 0
     backend: str = "auto"
     #: Debug pictures from this frame (default: first test frame, else first frame); None/"" disables with debug=False.
@@ -76,7 +81,8 @@ def lift(ctx: StageContext) -> None:
     t0 = time.perf_counter()
     kwargs = {"backend": p.backend, "progress": lambda f, m: ctx.progress(0.1 + 0.8 * f, m)}
     if p.method == "distill":
-        kwargs.update(iterations=p.iterations, lr=p.lr, init=p.init, seed=p.seed)
+        kwargs.update(iterations=p.iterations, lr=p.lr, lr_final=p.lr_final, init=p.init, seed=p.seed,
+                      optimizer=p.optimizer)
     res = run_lift(p.method, g, views, **kwargs)
     lift_s = time.perf_counter() - t0
     latents = res.latents.numpy().astype(np.float32)

@@ -144,3 +144,68 @@ def test_instance_transforms_from_objects_parquet(tmp_path):
          "sequence": "s"}]), tmp_path / "objects.parquet")
     tr = read_instance_transforms(tmp_path)
     assert list(tr) == [("s", 3)] and np.allclose(tr[("s", 3)][5], m)
+
+
+def test_sparse_adam_matches_adam_on_dense_gradients_and_skips_unseen_rows():
+    from fpgs_flow.semantics.lifting import SparseAdam
+
+    torch.manual_seed(0)
+    a = torch.randn(5, 3, requires_grad=True)
+    b = a.detach().clone().requires_grad_(True)
+    ref = torch.optim.Adam([a], lr=0.01)
+    sp = SparseAdam(b, lr=0.01)
+    grads = [torch.randn(5, 3) for _ in range(4)]
+    for gr in grads:  # every row has a gradient: identical to torch's Adam
+        a.grad, b.grad = gr.clone(), gr.clone()
+        ref.step()
+        sp.step()
+    torch.testing.assert_close(a, b)
+    # rows 0-1 lose their gradient: torch's Adam keeps moving them, SparseAdam does not
+    frozen_a, frozen_b = a.detach()[:2].clone(), b.detach()[:2].clone()
+    for _ in range(3):
+        gr = torch.randn(5, 3)
+        gr[:2] = 0
+        a.grad, b.grad = gr.clone(), gr.clone()
+        ref.step()
+        assert sp.step() == 3
+    assert not torch.allclose(a.detach()[:2], frozen_a)
+    torch.testing.assert_close(b.detach()[:2], frozen_b, rtol=0, atol=0)
+    assert torch.all(sp.t[:2] == 4) and torch.all(sp.t[2:] == 7)
+
+
+def test_distill_sparse_adam_recovers_classes_and_leaves_unseen_gaussians():
+    g, cls, codes = wall_scene()
+    # one extra Gaussian far behind the cameras: no view reaches it
+    g = GaussianTensors(means=torch.cat([g.means, torch.tensor([[0.0, 0.0, -50.0]])]),
+                        quats=torch.cat([g.quats, g.quats[:1]]), log_scales=torch.cat([g.log_scales, g.log_scales[:1]]),
+                        opacity_logits=torch.cat([g.opacity_logits, g.opacity_logits[:1]]),
+                        sh=torch.cat([g.sh, g.sh[:1]]))
+    cls = torch.cat([cls, torch.tensor([0])])
+    cams = cameras(4)
+    views = ListViews(cams, target_maps(g, cls, codes, cams))
+    opacity = torch.sigmoid(g.opacity_logits)
+    seen = lift_average(g, views).seen
+    assert not seen[-1] and seen[:-1].all()
+    dist = lift_distill(g, views, iterations=200, lr=0.05, init="randn", optimizer="sparse_adam", lr_final=0.005)
+    acc = class_accuracy(classify(dist.latents, codes), cls, opacity * seen)
+    assert acc >= 0.95, acc
+    start = torch.randn(g.n, D, generator=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(dist.latents[-1], start[-1], rtol=0, atol=0)
+    with pytest.raises(ValueError, match="optimizer"):
+        lift_distill(g, views, iterations=1, optimizer="sgd")
+    with pytest.raises(ValueError, match="positive"):
+        lift_distill(g, views, iterations=1, lr_final=0.0)
+
+
+def test_distill_callback_can_stop_early():
+    g, cls, codes = wall_scene(nx=6, ny=4)
+    cams = cameras(2, 24, 18)
+    views = ListViews(cams, target_maps(g, cls, codes, cams))
+    seen_its = []
+
+    def cb(it, lat):
+        seen_its.append(it)
+        return it == 7
+
+    res = lift_distill(g, views, iterations=50, init="zeros", callback=cb)
+    assert seen_its == list(range(1, 8)) and res.iterations == 7

@@ -123,18 +123,70 @@ def render_weight(gaussians, views: LatentViews, *, backend: str = "auto") -> to
     return den
 
 
+class SparseAdam:
+    """Adam that updates only the rows with a non-zero gradient in this step,
+    with per-row step counts for the bias correction (as gsplat's
+    ``SelectiveAdam`` / 3DGS's sparse Adam for Gaussians outside the view).
+
+    Plain Adam keeps moving a row for ~1/(1-beta1) = 10 steps after its last
+    non-zero gradient (the first moment decays, the second barely does), so a
+    Gaussian that one view in fifty sees moves ~10 x lr per visit in the
+    direction of that visit, whatever the other views say."""
+
+    def __init__(self, param: torch.Tensor, lr: float, betas: tuple[float, float] = (0.9, 0.999),
+                 eps: float = 1e-8) -> None:
+        self.param, self.lr, self.betas, self.eps = param, lr, betas, eps
+        self.m = torch.zeros_like(param)
+        self.v = torch.zeros_like(param)
+        self.t = torch.zeros(param.shape[0], dtype=torch.float64, device=param.device)
+
+    @torch.no_grad()
+    def step(self) -> int:
+        """One step; returns the number of rows updated."""
+        grad = self.param.grad
+        if grad is None:
+            return 0
+        rows = torch.nonzero((grad != 0).any(-1), as_tuple=False)[:, 0]
+        if rows.numel() == 0:
+            return 0
+        b1, b2 = self.betas
+        gr = grad[rows]
+        self.t[rows] += 1
+        t = self.t[rows, None]
+        m = self.m[rows].mul_(b1).add_(gr, alpha=1 - b1)
+        v = self.v[rows].mul_(b2).addcmul_(gr, gr, value=1 - b2)
+        self.m[rows], self.v[rows] = m, v
+        mhat = m / (1 - b1 ** t).to(m.dtype)
+        vhat = v / (1 - b2 ** t).to(v.dtype)
+        self.param[rows] -= self.lr * mhat / (vhat.sqrt() + self.eps)
+        return int(rows.numel())
+
+    def zero_grad(self) -> None:
+        self.param.grad = None
+
+
 def lift_distill(gaussians, views: LatentViews, *, iterations: int = 3000, lr: float = 0.0025,
-                 init: str = "randn", seed: int = 0, backend: str = "auto",
+                 init: str = "randn", seed: int = 0, backend: str = "auto", optimizer: str = "adam",
+                 lr_final: float | None = None,
                  progress: Callable[[float, str], None] | None = None,
-                 callback: Callable[[int, torch.Tensor], None] | None = None) -> LiftResult:
+                 callback: Callable[[int, torch.Tensor], bool | None] | None = None) -> LiftResult:
     """Optimise per-Gaussian latents through the rasterizer with an L1 loss.
 
     Views are visited in seeded random order (a fresh permutation per pass).
-    ``callback(iteration, latents)`` is called after each step (for curves)."""
+    The defaults are the official ones (Adam, lr 0.0025, randn init).
+    ``optimizer="sparse_adam"`` updates only the Gaussians this view reaches
+    (see :class:`SparseAdam`); ``lr_final`` decays the learning rate
+    log-linearly from ``lr`` to ``lr_final`` over the iterations (as 3DGS does
+    for positions). ``callback(iteration, latents)`` is called after each step
+    (for curves); if it returns True the optimisation stops there."""
     from fpgs_flow.gaussians.render import render
 
     if len(views) == 0:
         raise ValueError("lift_distill: no views")
+    if optimizer not in ("adam", "sparse_adam"):
+        raise ValueError(f"lift_distill: optimizer must be 'adam' or 'sparse_adam', got {optimizer!r}")
+    if lr <= 0 or (lr_final is not None and lr_final <= 0):
+        raise ValueError(f"lift_distill: learning rates must be positive, got lr={lr} lr_final={lr_final}")
     g = _frozen(gaussians)
     _, z0 = views[0]
     d = int(np.asarray(z0).shape[-1])
@@ -146,10 +198,19 @@ def lift_distill(gaussians, views: LatentViews, *, iterations: int = 3000, lr: f
     else:
         raise ValueError(f"lift_distill: init must be 'randn' or 'zeros', got {init!r}")
     latents = lat0.to(g.means.device).requires_grad_(True)
-    opt = torch.optim.Adam([latents], lr=lr)
+    opt = SparseAdam(latents, lr=lr) if optimizer == "sparse_adam" else torch.optim.Adam([latents], lr=lr)
     order: list[int] = []
     loss_val = None
+    done = 0
     for it in range(iterations):
+        if lr_final is not None:
+            frac = it / max(iterations - 1, 1)
+            cur = float(np.exp(np.log(lr) * (1 - frac) + np.log(lr_final) * frac))
+            if isinstance(opt, SparseAdam):
+                opt.lr = cur
+            else:
+                for group in opt.param_groups:
+                    group["lr"] = cur
         if not order:
             order = torch.randperm(len(views), generator=gen).tolist()
         vi = order.pop()
@@ -157,16 +218,17 @@ def lift_distill(gaussians, views: LatentViews, *, iterations: int = 3000, lr: f
         z = torch.as_tensor(np.ascontiguousarray(zmap), dtype=torch.float32, device=g.means.device)
         res = render(g, cam, features=latents, backend=backend, **_render_kwargs(views, vi))
         loss = (res.features - z).abs().mean()
-        opt.zero_grad(set_to_none=True)
+        opt.zero_grad()
         loss.backward()
         opt.step()
         loss_val = float(loss.detach())
-        if callback is not None:
-            callback(it + 1, latents.detach())
+        done = it + 1
         if progress is not None and (it % 10 == 0 or it == iterations - 1):
             progress((it + 1) / iterations, f"distill: iteration {it + 1}/{iterations} L1 {loss_val:.4f}")
+        if callback is not None and callback(it + 1, latents.detach()):
+            break
     return LiftResult(latents=latents.detach().float().cpu(), weight=torch.ones(g.n, dtype=torch.float64),
-                      method="distill", views_used=len(views), iterations=iterations, final_loss=loss_val)
+                      method="distill", views_used=len(views), iterations=done, final_loss=loss_val)
 
 
 @torch.no_grad()
