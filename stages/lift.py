@@ -16,7 +16,7 @@ class LiftParams(StageParams):
     # distill only. Official: randn init, Adam lr 0.0025, constant. Ours by
     # default: zero init, lr 0.05 decayed log-linearly to 0.005 (on the
     # synthetic city with the labels encoder this reaches 99% class accuracy
-    # in ~100 iterations, the official settings 14% after 200; see
+    # in ~100 iterations, the official settings 88% after 2,000; see
     # docs/semantics.md). ``optimizer: sparse_adam`` updates only the
     # Gaussians each view reaches.
     iterations: int = 300
