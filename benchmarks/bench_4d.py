@@ -40,7 +40,9 @@ def _dataset(work: Path, size: str) -> tuple[Path, Path]:
     return root, man
 
 
-def bench_recon(work: Path, iterations: int, reuse_4d: bool = False) -> dict:
+def bench_recon(work: Path, iterations: int, reuse_4d: bool = False, dynamic_view_weight: float = 1.0,
+                cube_margin: float | None = 0.0, world_units: bool = True,
+                view_dependent_instances: bool = False, static_reference: bool = True) -> dict:
     import torch
 
     from fpgs_flow.data.manifest import load_manifest
@@ -63,7 +65,9 @@ def bench_recon(work: Path, iterations: int, reuse_4d: bool = False) -> dict:
                       opacity_reset_every=100_000, checkpoint_every=0)
     torch.set_num_threads(1)
     out: dict = {"iterations": iterations, "train_views": len(tr), "test_views": len(te),
-                 "instances": tracks.instance_ids}
+                 "instances": tracks.instance_ids,
+                 "options_4d": {"dynamic_view_weight": dynamic_view_weight, "cube_margin": cube_margin,
+                                "world_units": world_units, "view_dependent_instances": view_dependent_instances}}
     t0 = time.perf_counter()
     if reuse_4d and (work / "model_4d").is_dir():  # evaluate the saved 4D model of an earlier run
         from fpgs_flow.gaussians.store import GaussianTensors
@@ -74,13 +78,19 @@ def bench_recon(work: Path, iterations: int, reuse_4d: bool = False) -> dict:
                              "n_gaussians": g4.n, "reused": str(work / "model_4d")}
     else:
         init, sources = build_dynamic_init(xyz, rgb, tracks, sh_degree=1, seed=0)
-        res, tracks_out, _ = train_4d(tr, init, tracks, cfg, extent)
+        res, tracks_out, _ = train_4d(tr, init, tracks, cfg, extent, dynamic_view_weight=dynamic_view_weight,
+                                      cube_margin=cube_margin, world_units=world_units,
+                                      view_dependent_instances=view_dependent_instances)
         ev = evaluate_4d(res.gaussians, tracks_out, te)
         out["dynamic_4d"] = {"psnr_test": ev["psnr"], "psnr_in_moving_boxes": ev["psnr_dynamic"],
                              "n_gaussians": res.n_gaussians, "seconds": round(time.perf_counter() - t0, 1),
                              "init": sources}
         res.gaussians.to_store(work / "model_4d")
         tracks_out.save(work / "model_4d_boxes.json")
+    if not static_reference:  # the static-only path does not depend on the 4D options
+        out["targets"] = {"psnr_test>=25": ev["psnr"] >= 25, "psnr_boxes>=22": (ev["psnr_dynamic"] or 0) >= 22}
+        out["dynamic_pixel_fraction_test"] = ev["dynamic_fraction"]
+        return out
     t0 = time.perf_counter()
     res_s = train(tr, gaussians_from_points(xyz, rgb, sh_degree=1, seed=0), cfg, extent)
     ev_s = evaluate_4d(res_s.gaussians, tracks, te)
@@ -236,12 +246,24 @@ def main() -> None:
     ap.add_argument("--iterations", type=int, default=1500)
     ap.add_argument("--parts", default="recon,consistency,batch")
     ap.add_argument("--reuse-4d", action="store_true", help="evaluate the 4D model saved in --work instead of training it")
+    ap.add_argument("--dynamic-view-weight", type=float, default=1.0,
+                    help="4D: draw views with large moving boxes more often (0: every view once per epoch)")
+    ap.add_argument("--cube-margin", type=float, default=0.0,
+                    help="4D: instance means stay in the unit cube plus this margin (negative: unconstrained)")
+    ap.add_argument("--box-units", action="store_true",
+                    help="4D: densify / step instance Gaussians in box-local units (the old behaviour)")
+    ap.add_argument("--no-static", action="store_true", help="recon: skip the static-only reference")
+    ap.add_argument("--view-dependent-instances", action="store_true",
+                    help="4D: instance Gaussians keep SH bands above DC (default: DC only)")
     a = ap.parse_args()
     a.work.mkdir(parents=True, exist_ok=True)
     out: dict = {}
     parts = a.parts.split(",")
     if "recon" in parts:
-        out["recon"] = bench_recon(a.work, a.iterations, reuse_4d=a.reuse_4d)
+        out["recon"] = bench_recon(a.work, a.iterations, reuse_4d=a.reuse_4d, dynamic_view_weight=a.dynamic_view_weight,
+                                   cube_margin=None if a.cube_margin < 0 else a.cube_margin,
+                                   world_units=not a.box_units, view_dependent_instances=a.view_dependent_instances,
+                                   static_reference=not a.no_static)
     if "consistency" in parts:
         out["consistency"] = bench_consistency(a.work)
     if "batch" in parts:

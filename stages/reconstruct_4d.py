@@ -20,9 +20,17 @@ class Reconstruct4DParams(TrainingParams):
     #: random points per box when no LiDAR point lies inside it (VEGS: 8196)
     random_points_per_box: int = 8196
     learn_box_corrections: bool = False
+    #: views with large moving boxes enter an epoch up to 4 times (0: once)
+    dynamic_view_weight: float = 1.0
+    #: instance means stay in the unit cube plus this margin (None: free)
+    cube_margin: float | None = 0.0
+    #: instance Gaussians densify and move in world units (box sizes), not cube units
+    world_units: bool = True
+    #: instance Gaussians keep SH bands above DC (False: DC only, view-independent)
+    view_dependent_instances: bool = False
 
 
-@stage("reconstruct_4d", version="1", params=Reconstruct4DParams,
+@stage("reconstruct_4d", version="2", params=Reconstruct4DParams,
        inputs={"manifest": True}, outputs=["store", "metrics.json", "boxes.json"],
        partitioning=("sequence", "none"))
 def reconstruct_4d(ctx: StageContext) -> None:
@@ -85,7 +93,9 @@ def reconstruct_4d(ctx: StageContext) -> None:
     try:
         result, tracks_out, hook = train_4d(
             train_views, init, tracks, cfg, extent, learn_corrections=p.learn_box_corrections,
-            checkpoint_path=ctx.output("store"), progress=lambda f, msg: ctx.progress(0.02 + 0.9 * f, msg))
+            checkpoint_path=ctx.output("store"), progress=lambda f, msg: ctx.progress(0.02 + 0.9 * f, msg),
+            world_units=p.world_units, cube_margin=p.cube_margin, dynamic_view_weight=p.dynamic_view_weight,
+            view_dependent_instances=p.view_dependent_instances)
     finally:
         torch.set_num_threads(torch_threads)
     tracks_out.save(ctx.output("boxes.json"))

@@ -39,8 +39,17 @@ class BoxHook:
     """Per-view instance transforms, with optional learnable box corrections."""
 
     def __init__(self, tracks: BoxTracks, learn_corrections: bool = False, lr: float = 0.005,
-                 l2: float = 0.001) -> None:
+                 l2: float = 0.001, world_units: bool = True, cube_margin: float | None = 0.0,
+                 view_dependent_instances: bool = False) -> None:
         self.tracks, self.learn, self.l2 = tracks, learn_corrections, l2
+        #: False: instance colours are SH DC only (higher bands held at 0)
+        self.view_dependent = view_dependent_instances
+        #: instance means are kept in [-0.5 - margin, 0.5 + margin]^3 (None: free)
+        self.cube_margin = cube_margin
+        #: box sizes (world length of the unit cube's axes) per instance, for
+        #: world-unit densification and position steps (``axis_factors``)
+        self.world_units = world_units
+        self.box_sizes = {i: box_size(t.obj_to_world) for i, t in tracks.tracks.items()}
         self.params: dict[int, torch.nn.Parameter] = {}
         if learn_corrections and tracks.tracks:
             # one row per annotated box: rot(3) log_scale(3) trans(3)
@@ -65,6 +74,40 @@ class BoxHook:
         if not self.learn:
             return base
         return {i: torch.as_tensor(m) @ self._delta(i, float(frame)) for i, m in base.items()}
+
+    def axis_factors(self, instance_ids: torch.Tensor) -> torch.Tensor | None:
+        """(N, 3) world length of a unit step along each axis of every
+        Gaussian's frame: the box size for instance Gaussians (unit cube),
+        1 for static ones. The trainer compares densification scales in the
+        world with it and divides position steps by it, so instance
+        Gaussians move and split as static ones of the same world size do."""
+        if not self.world_units or not self.box_sizes:
+            return None
+        f = torch.ones(len(instance_ids), 3)
+        for i, size in self.box_sizes.items():
+            sel = instance_ids == int(i)
+            if bool(sel.any()):
+                f[sel] = torch.as_tensor(size, dtype=torch.float32)
+        return f
+
+    def constrain(self, params: dict[str, torch.Tensor], instance_ids: torch.Tensor) -> None:
+        """After each optimizer step: instance Gaussians stay in their box
+        (means clamped to the unit cube plus ``cube_margin``), so an object
+        cannot grow floaters outside the box that moves it; without
+        ``view_dependent_instances`` their SH bands above DC stay 0. A
+        passing car is seen from very different directions in only a few
+        frames: view-dependent colour lets each of them be fitted by
+        semi-transparent Gaussians at wrong depths, which held-out frames
+        then expose."""
+        sel = instance_ids >= 0
+        if not bool(sel.any()):
+            return
+        if self.cube_margin is not None:
+            lim = 0.5 + float(self.cube_margin)
+            m = params["means"]
+            m[sel] = m[sel].clamp(-lim, lim)
+        if not self.view_dependent and params["sh_rest"].shape[1] > 0:
+            params["sh_rest"][sel] = 0.0
 
     def regularizer(self) -> torch.Tensor | None:
         if not self.learn or not self._used:
@@ -109,12 +152,50 @@ class BoxHook:
                 "translation_box_units_max": float(allp[:, 6:].norm(dim=1).max())}
 
 
+def box_size(obj_to_world: np.ndarray) -> np.ndarray:
+    """(3,) mean world length of the box axes (column norms of the 3x3 part)
+    over an instance's annotated boxes."""
+    m = np.asarray(obj_to_world, np.float64).reshape(-1, 4, 4)
+    return np.linalg.norm(m[:, :3, :3], axis=1).mean(axis=0)
+
+
+def dynamic_view_repeats(views: Sequence[View], tracks: BoxTracks, weight: float, max_repeats: int = 4) -> list[int]:
+    """How often each view enters a training epoch: ``1 + round(weight *
+    f / mean f)`` (at most ``max_repeats``), f the fraction of its pixels
+    inside projected boxes (mean over the views that see a box), so views
+    where the moving objects are large are drawn more often. ``weight`` 0:
+    every view once."""
+    from .metrics import box_mask
+
+    if weight <= 0 or not tracks.tracks:
+        return [1] * len(views)
+    frac = []
+    for v in views:
+        frame = v.camera.frame_index
+        tf = tracks.transforms_at(float(frame)) if frame is not None else {}
+        frac.append(float(box_mask(v.camera, tf).mean()) if tf else 0.0)
+    f = np.asarray(frac)
+    if not (f > 0).any():
+        return [1] * len(views)
+    rel = f / f[f > 0].mean()
+    return [int(min(max_repeats, 1 + round(weight * r))) for r in rel]
+
+
 def train_4d(views: Sequence[View], init, tracks: BoxTracks, cfg: TrainConfig, extent: float, *,
              learn_corrections: bool = False, checkpoint_path: str | Path | None = None,
-             progress: Callable[[float, str], None] | None = None) -> tuple[TrainResult, BoxTracks, BoxHook]:
+             progress: Callable[[float, str], None] | None = None, world_units: bool = True,
+             cube_margin: float | None = 0.0, view_dependent_instances: bool = False,
+             dynamic_view_weight: float = 0.0) -> tuple[TrainResult, BoxTracks, BoxHook]:
     """Train static + dynamic Gaussians (``init`` with ``instance_ids``) on
     ``views`` whose cameras carry frame indices; returns the result, the
-    (corrected) tracks and the hook."""
-    hook = BoxHook(tracks, learn_corrections=learn_corrections)
+    (corrected) tracks and the hook. ``world_units``: instance Gaussians
+    densify and move in world units (see :meth:`BoxHook.axis_factors`);
+    ``cube_margin``: instance means stay in the unit cube plus this margin
+    (None: unconstrained); ``dynamic_view_weight``: draw views with large
+    boxes more often (:func:`dynamic_view_repeats`)."""
+    hook = BoxHook(tracks, learn_corrections=learn_corrections, world_units=world_units, cube_margin=cube_margin,
+                   view_dependent_instances=view_dependent_instances)
+    reps = dynamic_view_repeats(views, tracks, dynamic_view_weight)
+    views = [v for v, r in zip(views, reps) for _ in range(r)]
     result = train(views, init, cfg, extent, checkpoint_path=checkpoint_path, progress=progress, hook=hook)
     return result, hook.corrected_tracks(), hook

@@ -17,7 +17,11 @@ defaults are short); gradients of clamped alphas (> 0.99) are zero.
 4D scenes (:mod:`fpgs_flow.dynamic`) reuse this trainer through a
 :class:`TrainHook`: it supplies the per-view instance transforms, an optional
 regulariser and its own optimizer step; ``instance_ids`` follow every
-Gaussian through densification.
+Gaussian through densification. A hook may also give ``axis_factors``: the
+world length of one unit along each axis of every Gaussian's frame (box size
+for instance Gaussians in unit cubes, 1 for static ones); densification then
+compares world-space scales, and position steps are divided by the factors so
+the position learning rate stays in world units.
 """
 
 from __future__ import annotations
@@ -105,6 +109,9 @@ class TrainHook(Protocol):
     def state_dict(self) -> dict: ...
 
     def load_state_dict(self, state: dict) -> None: ...
+
+    # Optional: ``axis_factors(instance_ids) -> (N, 3) tensor | None`` (see the module doc) and
+    # ``constrain(params, instance_ids)``, called without gradients after every optimizer step.
 
 
 def _expon_lr(step: int, lr_init: float, lr_final: float, max_steps: int) -> float:
@@ -194,12 +201,23 @@ class GaussianModel:
         self.denom[vis] += 1
         self.max_radii[vis] = torch.maximum(self.max_radii[vis], meta["radii"][vis].float())
 
-    def densify_and_prune(self, gen: torch.Generator, screen_limit: float | None) -> None:
+    def world_max_scale(self, axis_factors: torch.Tensor | None = None) -> torch.Tensor:
+        """Largest world-space standard deviation of each Gaussian; with
+        ``axis_factors`` (N, 3) the Gaussians live in frames whose unit axes
+        have those world lengths (column norms of diag(f) R diag(s))."""
+        scales = torch.exp(self.params["log_scales"].detach())
+        if axis_factors is None:
+            return scales.max(dim=1).values
+        rot = quat_to_rotmat(self.params["quats"].detach())
+        return (axis_factors[:, :, None] * rot * scales[:, None, :]).norm(dim=1).max(dim=1).values
+
+    def densify_and_prune(self, gen: torch.Generator, screen_limit: float | None,
+                          axis_factors: torch.Tensor | None = None) -> None:
         cfg = self.cfg
         grads = torch.nan_to_num(self.grad_accum / self.denom.clamp_min(1))
         grads[self.denom == 0] = 0
         scales = torch.exp(self.params["log_scales"].detach())
-        max_scale = scales.max(dim=1).values
+        max_scale = self.world_max_scale(axis_factors)
         high = grads >= cfg.densify_grad_threshold
         room = max(cfg.max_gaussians - self.n, 0)
         clone = high & (max_scale <= cfg.percent_dense * self.extent)
@@ -232,7 +250,9 @@ class GaussianModel:
         opac = torch.sigmoid(self.params["opacity_logits"].detach())
         prune |= opac < cfg.min_opacity
         if screen_limit is not None:
-            big_world = torch.exp(self.params["log_scales"].detach()).max(dim=1).values > 0.1 * self.extent
+            if axis_factors is not None:
+                axis_factors = torch.cat([axis_factors, axis_factors[clone], axis_factors[idx].repeat(2, 1)])
+            big_world = self.world_max_scale(axis_factors) > 0.1 * self.extent
             prune |= (self.max_radii > screen_limit) | big_world
         if bool(prune.all()):  # never prune everything
             prune[torch.argmax(opac)] = False
@@ -330,6 +350,13 @@ def train(views: Sequence[View], init: GaussianTensors, cfg: TrainConfig, extent
     else:
         model, start, order = GaussianModel(init, cfg, extent), 0, []
     bg = torch.tensor(cfg.background, dtype=torch.float32)
+    axis_fn = getattr(hook, "axis_factors", None) if hook is not None else None
+    constrain_fn = getattr(hook, "constrain", None) if hook is not None else None
+
+    def _factors() -> torch.Tensor | None:
+        return None if axis_fn is None or model.instance_ids is None else axis_fn(model.instance_ids)
+
+    factors = _factors()
     loss_ema = 0.0
     it = start
     while it < cfg.iterations:
@@ -357,11 +384,20 @@ def train(views: Sequence[View], init: GaussianTensors, cfg: TrainConfig, extent
                 if it > cfg.densify_from and it % cfg.densify_every == 0:
                     # INRIA prunes by screen/world size only after the first opacity reset.
                     limit = cfg.max_screen_size if 0 < cfg.opacity_reset_every < it else None
-                    model.densify_and_prune(gen, limit)
+                    model.densify_and_prune(gen, limit, factors)
+                    factors = _factors()
                 if cfg.opacity_reset_every > 0 and it % cfg.opacity_reset_every == 0:
                     model.reset_opacity()
+        means_before = model.params["means"].detach().clone() if factors is not None else None
         model.opt.step()
+        if means_before is not None:  # position steps in world units (per-axis lr / factor)
+            with torch.no_grad():
+                m = model.params["means"]
+                m.copy_(means_before + (m - means_before) / factors)
         model.opt.zero_grad(set_to_none=True)
+        if constrain_fn is not None and model.instance_ids is not None:
+            with torch.no_grad():
+                constrain_fn(model.params, model.instance_ids)
         if hook is not None:
             hook.step()
         out_of_time = cfg.time_budget_s > 0 and time.perf_counter() - t0 > cfg.time_budget_s
