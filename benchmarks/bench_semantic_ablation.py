@@ -15,9 +15,9 @@ and prints PSNR to the palette-swapped ground truth per style.
 from __future__ import annotations
 
 import argparse
-import glob
 import json
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 
 import cv2
@@ -26,11 +26,21 @@ import pyarrow.parquet as pq
 import torch
 
 
-def one(pattern: str) -> str:
-    found = sorted(glob.glob(pattern))
-    if not found:
-        raise SystemExit(f"nothing matches {pattern}: run the default pipeline first")
-    return found[-1]
+def latest_run_artifacts(workspace: Path) -> Callable[[str, str, str], Path]:
+    """artifact(stage, partition_label, sub) of the workspace's latest run
+    (its run record names each task's key, so older artifacts are ignored)."""
+    runs = sorted((workspace / "runs").glob("2*.json"))
+    if not runs:
+        raise SystemExit(f"no run record in {workspace / 'runs'}: run the default pipeline first")
+    tasks = json.loads(runs[-1].read_text())["tasks"]
+
+    def artifact(stage: str, label: str = "_", sub: str = "") -> Path:
+        name = f"{stage}[{label}]"
+        if name not in tasks or tasks[name].get("status") not in ("executed", "cached"):
+            raise SystemExit(f"{runs[-1]}: no finished task {name}")
+        return workspace / "artifacts" / stage / label / tasks[name]["key"] / sub
+
+    return artifact
 
 
 def main() -> None:
@@ -48,10 +58,10 @@ def main() -> None:
     from fpgs_flow.style.stylize import StylizeOptions, stylize_store
 
     torch.set_num_threads(1)  # the numba render kernels use the cores
-    art = args.workspace / "artifacts"
-    frames = pq.read_table(one(str(art / "ingest/_/*/manifest/frames.parquet"))).to_pylist()
+    art = latest_run_artifacts(args.workspace)
+    frames = pq.read_table(art("ingest", "_", "manifest/frames.parquet")).to_pylist()
     test = [r for r in frames if r["split"] == "test"]
-    lifted = GaussianStore.open(one(str(art / "lift/_/*/store")))
+    lifted = GaussianStore.open(art("lift", "_", "store"))
     nets, _ = load_style_nets(allow_download=False)
 
     def psnrs(store: GaussianStore, style: str) -> list[float]:
@@ -67,14 +77,14 @@ def main() -> None:
 
     from fpgs_flow.style.stylize import SceneCache
 
-    cache = SceneCache.open(one(str(art / "scene_cache/_/*/cache")))
+    cache = SceneCache.open(art("scene_cache", "_", "cache"))
     modes = {"semantic_global": StylizeOptions(content_stats="global"),
              "semantic_matched": StylizeOptions(content_stats="matched"),
              "semantic_off": StylizeOptions(semantic=False)}
     result: dict = {}
     with tempfile.TemporaryDirectory() as tmp:
         for style in args.styles.split(","):
-            d = StyleDictionary.load(one(str(art / f"dictionary/style={style}/*/dictionary")))
+            d = StyleDictionary.load(art("dictionary", f"style={style}", "dictionary"))
             scores = {"original": psnrs(lifted, style)}
             for mode, opts in modes.items():
                 with torch.no_grad():
