@@ -24,7 +24,7 @@ stages:
     inputs: {manifest: ingest.manifest, blocks: partition.blocks}
     # the INRIA recipe compressed to fit the sample's time budget (no opacity
     # reset: with few iterations there is no time to recover from one)
-    params: {iterations: 500, sh_increase_every: 150, densify_from: 100, densify_every: 100, densify_until: 400,
+    params: {iterations: 800, sh_increase_every: 200, densify_from: 100, densify_every: 100, densify_until: 650,
              opacity_reset_every: 0, sky_points: 2000}
 
   - name: merge
@@ -63,7 +63,9 @@ stages:
     uses: stylize
     partition: style
     inputs: {store: lift.store, dictionary: dictionary, scene_cache: scene_cache}
-    params: {iterations: 2, temperature: 100}
+    # official temperature and iterations; content statistics matched per
+    # semantic part (content_stats: global is the official code's choice)
+    params: {iterations: 2, temperature: 100, content_stats: matched}
 
   - name: render_original
     uses: render
@@ -79,6 +81,7 @@ stages:
     uses: baseline2d
     partition: style
     inputs: {views: render_original.views, dictionary: dictionary, autoencoder: autoencoder}
+    params: {content_stats: matched}  # the same transfer as the 3D stylize stage
 
   - name: evaluate
     uses: evaluate
@@ -95,6 +98,7 @@ publish:
   outputs/stylized_{style}.ply: stylize.scene.ply
   outputs/blocks.png: partition.blocks.png
 
+# two dask workers of one thread each: the four blocks train two at a time
 scheduler:
-  workers: 0
+  workers: 2
   retries: 0
