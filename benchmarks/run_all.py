@@ -36,11 +36,16 @@ BENCHMARKS: dict[str, tuple[str, list[str], int, str]] = {
               "issue 4: 10M-Gaussian store write/read, peak RSS"),
     "recon": ("bench_recon.py", ["--out", str(WORK / "recon")], 1500,
               "issue 4: held-out PSNR on the small city within the time budget"),
-    "blocks": ("bench_blocks.py", ["--size", "small", "--iterations", "300", "--out", str(WORK / "blocks"), "--params",
+    "blocks": ("bench_blocks.py", ["--size", "small", "--iterations", "300", "--out", str(WORK / "blocks"),
+                                   "--figure", str(WORK / "blocks" / "blocks_seams.png"), "--params",
                                    '{"sh_increase_every": 100, "densify_from": 100, "densify_every": 100, '
                                    '"densify_until": 250, "opacity_reset_every": 0, "sky_points": 2000}'], 5400,
                "issue 5: 2x2 blocks vs one scene, --workers 2 vs 1, boundary views"),
-    "lifting": ("bench_lifting.py", [], 2400, "issue 6: average vs distill lifting, accuracy and time"),
+    "lifting": ("bench_lifting.py", ["--workdir", str(WORK / "lifting"), "--scenes", "surfels,recon", "--stop-at-match",
+                                     "--eval-every", "10", "--distill",
+                                     "official:0.0025:randn:200,adam:0.05:zeros:600:lr_final=0.005,"
+                                     "sparse:0.05:zeros:600:optimizer=sparse_adam/lr_final=0.005"], 4800,
+                "issue 6: average vs distill lifting on surfels and a trained scene, accuracy and time"),
     "4d": ("bench_4d.py", ["--work", str(WORK / "4d"), "--iterations", "1000"], 3600,
            "issue 8: 4D reconstruction PSNR (all / moving boxes vs static-only), temporal consistency, batch caching"),
     "semantic_ablation": ("bench_semantic_ablation.py", [], 900,
