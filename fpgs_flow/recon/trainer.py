@@ -114,7 +114,8 @@ class TrainHook(Protocol):
     # ``constrain(params, instance_ids)``, called without gradients after every optimizer step.
 
 
-def _expon_lr(step: int, lr_init: float, lr_final: float, max_steps: int) -> float:
+def log_linear_lr(step: int, lr_init: float, lr_final: float, max_steps: int) -> float:
+    """Learning rate decayed log-linearly from ``lr_init`` (step 0) to ``lr_final`` (``max_steps``), as 3DGS's positions."""
     t = min(max(step / max(max_steps, 1), 0.0), 1.0)
     return math.exp(math.log(lr_init) * (1 - t) + math.log(lr_final) * t)
 
@@ -363,7 +364,7 @@ def train(views: Sequence[View], init: GaussianTensors, cfg: TrainConfig, extent
         it += 1  # INRIA counts iterations from 1
         for group in model.opt.param_groups:
             if group["name"] == "means":
-                group["lr"] = _expon_lr(it, cfg.lr_means_init * extent, cfg.lr_means_final * extent, cfg.iterations)
+                group["lr"] = log_linear_lr(it, cfg.lr_means_init * extent, cfg.lr_means_final * extent, cfg.iterations)
         degree = min(model.max_degree, (it - 1) // max(cfg.sh_increase_every, 1))
         if not order:
             order = torch.randperm(len(views), generator=gen).tolist()

@@ -135,7 +135,8 @@ class SparseAdam:
 
     def __init__(self, param: torch.Tensor, lr: float, betas: tuple[float, float] = (0.9, 0.999),
                  eps: float = 1e-8) -> None:
-        self.param, self.lr, self.betas, self.eps = param, lr, betas, eps
+        self.param, self.betas, self.eps = param, betas, eps
+        self.param_groups = [{"lr": lr}]  # as torch optimizers, for learning-rate schedules
         self.m = torch.zeros_like(param)
         self.v = torch.zeros_like(param)
         self.t = torch.zeros(param.shape[0], dtype=torch.float64, device=param.device)
@@ -158,7 +159,7 @@ class SparseAdam:
         self.m[rows], self.v[rows] = m, v
         mhat = m / (1 - b1 ** t).to(m.dtype)
         vhat = v / (1 - b2 ** t).to(v.dtype)
-        self.param[rows] -= self.lr * mhat / (vhat.sqrt() + self.eps)
+        self.param[rows] -= self.param_groups[0]["lr"] * mhat / (vhat.sqrt() + self.eps)
         return int(rows.numel())
 
     def zero_grad(self) -> None:
@@ -180,6 +181,7 @@ def lift_distill(gaussians, views: LatentViews, *, iterations: int = 3000, lr: f
     for positions). ``callback(iteration, latents)`` is called after each step
     (for curves); if it returns True the optimisation stops there."""
     from fpgs_flow.gaussians.render import render
+    from fpgs_flow.recon.trainer import log_linear_lr
 
     if len(views) == 0:
         raise ValueError("lift_distill: no views")
@@ -204,13 +206,8 @@ def lift_distill(gaussians, views: LatentViews, *, iterations: int = 3000, lr: f
     done = 0
     for it in range(iterations):
         if lr_final is not None:
-            frac = it / max(iterations - 1, 1)
-            cur = float(np.exp(np.log(lr) * (1 - frac) + np.log(lr_final) * frac))
-            if isinstance(opt, SparseAdam):
-                opt.lr = cur
-            else:
-                for group in opt.param_groups:
-                    group["lr"] = cur
+            for group in opt.param_groups:
+                group["lr"] = log_linear_lr(it, lr, lr_final, iterations - 1)
         if not order:
             order = torch.randperm(len(views), generator=gen).tolist()
         vi = order.pop()
