@@ -33,7 +33,7 @@ import numpy as np
 PIPELINE = """\
 workspace: {ws}
 dataset: {dataset}
-stages:
+{scheduler}stages:
   - name: ingest
     uses: ingest
   - name: partition
@@ -65,11 +65,14 @@ def scaled_schedule(params: dict, iterations: int, factor: int) -> dict:
     return out
 
 
-def write_pipeline(folder: Path, dataset: Path, params: dict, iterations: int, upto: str) -> Path:
-    """The pipeline up to and including stage ``upto`` (partition, merge or single)."""
+def write_pipeline(folder: Path, dataset: Path, params: dict, iterations: int, upto: str,
+                   threads_per_task: int | None = None) -> Path:
+    """The pipeline up to and including stage ``upto`` (partition, merge or
+    single); ``threads_per_task`` None: the engine's default (cores / workers)."""
     folder.mkdir(parents=True, exist_ok=True)
     text = PIPELINE.format(
         ws=folder / "ws", dataset=dataset,
+        scheduler=f"scheduler: {{threads_per_task: {threads_per_task}}}\n" if threads_per_task else "",
         params_block=json.dumps({**params, "iterations": iterations}),
         params_single=json.dumps(scaled_schedule(params, iterations, 4)),
     )
@@ -158,6 +161,11 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("/tmp/fpgs_bench_blocks"))
     ap.add_argument("--keep", action="store_true", help="reuse earlier workspaces (no timing)")
     ap.add_argument("--figure", type=Path, default=None, help="write the before/after seam picture here (PNG)")
+    ap.add_argument("--threads-per-task", type=int, default=None,
+                    help="threads of every task in both runs (default: the engine's cores / workers, so that "
+                         "--workers 1 gives its one task all cores)")
+    ap.add_argument("--workers-runs", default="2,1",
+                    help="worker counts to time, comma separated; the PSNRs are read from the last one")
     args = ap.parse_args()
 
     from fpgs_flow.blocks.manifest import read_blocks
@@ -174,27 +182,30 @@ def main() -> None:
 
     result: dict = {"size": args.size, "iterations_per_block": args.iterations, "params": params}
     walls = {}
-    for workers in (2, 1):
+    runs = [int(x) for x in args.workers_runs.split(",")]
+    result["threads_per_task"] = args.threads_per_task or "cores / workers"
+    for workers in runs:
         folder = args.out / f"w{workers}"
         if folder.exists() and not args.keep:
             shutil.rmtree(folder)
         # ingest + partition first, so that the timed part is the block tasks (+ merge)
         run_pipeline(load_pipeline(write_pipeline(folder, dataset, params, args.iterations, "partition")))
         t0 = time.perf_counter()
-        res = run_pipeline(load_pipeline(write_pipeline(folder, dataset, params, args.iterations, "merge")),
-                           workers=workers)
+        res = run_pipeline(load_pipeline(write_pipeline(folder, dataset, params, args.iterations, "merge",
+                                                        args.threads_per_task)), workers=workers)
         walls[workers] = time.perf_counter() - t0
         if not res.ok:
             print(json.dumps({"error": res.errors}), file=sys.stderr)
             sys.exit(1)
-        if workers == 1:
+        if workers == runs[-1]:
             t0 = time.perf_counter()
             res = run_pipeline(load_pipeline(write_pipeline(folder, dataset, params, args.iterations, "single")))
             result["single_seconds"] = round(time.perf_counter() - t0, 1)
     result["blocks_wall_seconds"] = {f"workers_{k}": round(v, 1) for k, v in walls.items()}
-    result["speedup_workers_2"] = round(walls[1] / walls[2], 3)
+    if 1 in walls and 2 in walls:
+        result["speedup_workers_2"] = round(walls[1] / walls[2], 3)
 
-    ws = args.out / "w1" / "ws"
+    ws = args.out / f"w{runs[-1]}" / "ws"
     manifest = artifact(ws, "ingest") / "manifest"
     layout = read_blocks(artifact(ws, "partition") / "blocks")
     merged = view_psnrs(artifact(ws, "merge") / "store", manifest, layout, args.inside_share)
