@@ -27,6 +27,11 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 WORK = Path(os.environ.get("FPGS_BENCH_WORKDIR", "/tmp/fpgs_bench"))
 
+#: the documented blocks run: 2x2 blocks of 300 iterations with a compressed schedule
+BLOCKS_ARGS = ["--size", "small", "--iterations", "300", "--params",
+               '{"sh_increase_every": 100, "densify_from": 100, "densify_every": 100, '
+               '"densify_until": 250, "opacity_reset_every": 0, "sky_points": 2000}']
+
 #: name -> (script, arguments, timeout in seconds, what it measures)
 BENCHMARKS: dict[str, tuple[str, list[str], int, str]] = {
     "ingest": ("bench_ingest.py", ["--data", str(WORK / "data"), "--size", "small"], 1800,
@@ -36,11 +41,12 @@ BENCHMARKS: dict[str, tuple[str, list[str], int, str]] = {
               "issue 4: 10M-Gaussian store write/read, peak RSS"),
     "recon": ("bench_recon.py", ["--out", str(WORK / "recon")], 1500,
               "issue 4: held-out PSNR on the small city within the time budget"),
-    "blocks": ("bench_blocks.py", ["--size", "small", "--iterations", "300", "--out", str(WORK / "blocks"),
-                                   "--figure", str(WORK / "blocks" / "blocks_seams.png"), "--params",
-                                   '{"sh_increase_every": 100, "densify_from": 100, "densify_every": 100, '
-                                   '"densify_until": 250, "opacity_reset_every": 0, "sky_points": 2000}'], 5400,
+    "blocks": ("bench_blocks.py", BLOCKS_ARGS + ["--out", str(WORK / "blocks"),
+                                                 "--figure", str(WORK / "blocks" / "blocks_seams.png")], 5400,
                "issue 5: 2x2 blocks vs one scene, --workers 2 vs 1, boundary views"),
+    "blocks_one_thread": ("bench_blocks.py", BLOCKS_ARGS + ["--threads-per-task", "1",
+                                                            "--out", str(WORK / "blocks_one_thread")], 5400,
+                          "issue 5: the same with one thread per task in both runs (block parallelism alone)"),
     "lifting": ("bench_lifting.py", ["--workdir", str(WORK / "lifting"), "--scenes", "surfels,recon", "--stop-at-match",
                                      "--eval-every", "10", "--distill",
                                      "official:0.0025:randn:200,adam:0.05:zeros:600:lr_final=0.005,"
