@@ -9,8 +9,9 @@
 #
 # Adding a style runs only that style's dictionary / stylize / render_frames
 # tasks; a failed (sequence, style) task is redone alone by `fpgs-flow resume`.
-# Stylisation here uses the global style code (semantic: false): the lift
-# stage is not partitioned per sequence yet (see docs/dynamic.md).
+# The semantic field is lifted per sequence onto static and moving Gaussians
+# alike (each view rendered with its frame's boxes), so the stylisation
+# matches parts as in pipeline.yaml; colours do not depend on time.
 workspace: workspace/drive
 dataset: data_manifests/sample_drive.yaml
 # one style per sub-folder of the drive's styles/ (sunset, winter, night)
@@ -28,16 +29,41 @@ stages:
     params: {iterations: 1500, sh_degree: 1, sh_increase_every: 500, densify_from: 200, densify_until: 1000,
              densify_every: 100, opacity_reset_every: 100000}
 
+  # semantic field per sequence: label-map features (set encoder.name:
+  # dino_vits8 with its weights for DINO), the scene's autoencoder, lifting
+  - name: features
+    uses: features
+    partition: sequence
+    inputs: {manifest: ingest.manifest}
+    params: {encoder: {name: labels}}
+
+  - name: autoencoder
+    uses: autoencoder
+    partition: sequence
+    inputs: {features: features}
+    params: {epochs: 2, min_steps: 120, max_pixels_per_step: 2048}
+
+  - name: lift
+    uses: lift
+    partition: sequence
+    inputs: {gaussians: reconstruct.store, manifest: ingest.manifest, features: features, autoencoder: autoencoder}
+    params: {method: average}
+
+  - name: scene_cache
+    uses: style_scene_cache
+    partition: sequence
+    inputs: {store: lift.store, autoencoder: autoencoder}
+
   - name: dictionary
     uses: style_dictionary
     partition: style
-    params: {semantic: false}
+    params: {encoder: {name: labels}, clusters: 10}
 
   - name: stylize
     uses: stylize
     partition: sequence_style
-    inputs: {store: reconstruct.store, dictionary: dictionary}
-    params: {semantic: false, zero_sh_rest: true}
+    inputs: {store: lift.store, dictionary: dictionary, scene_cache: scene_cache}
+    params: {iterations: 2, temperature: 100, content_stats: matched, zero_sh_rest: true}
 
   - name: frames
     uses: render_frames

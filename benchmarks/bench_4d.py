@@ -8,7 +8,8 @@
                 instance transforms) for the 3D stylised scene versus
                 stylising each rendered frame in 2D with the same MLP VGGNet,
                 decoder and (global) style dictionary.
-  batch:        batch-stylize a 2-sequence drive (tiny) x 3 styles, then add a
+  batch:        batch-stylize a 2-sequence drive (tiny) x 3 styles with the semantic 4D
+                pipeline of pipeline_drive.yaml (labels encoder), then add a
                 4th style: the run record must show only 2 new stylize tasks.
 
   FPGS_FLOW_WEIGHTS=../shared/weights .venv/bin/python benchmarks/bench_4d.py \
@@ -192,12 +193,22 @@ stages:
     partition: sequence
     inputs: {manifest: ingest.manifest}
     params: {iterations: 60, sh_degree: 0, densify_from: 1000, random_points_per_box: 300, checkpoint_every: 0}
-  - {name: dictionary, uses: style_dictionary, partition: style, params: {semantic: false}}
+  - {name: features, uses: features, partition: sequence, inputs: {manifest: ingest.manifest},
+     params: {encoder: {name: labels}}}
+  - {name: autoencoder, uses: autoencoder, partition: sequence, inputs: {features: features},
+     params: {epochs: 1, min_steps: 60, max_pixels_per_step: 2048}}
+  - name: lift
+    uses: lift
+    partition: sequence
+    inputs: {gaussians: recon.store, manifest: ingest.manifest, features: features, autoencoder: autoencoder}
+    params: {debug: false}
+  - {name: scene_cache, uses: style_scene_cache, partition: sequence, inputs: {store: lift.store, autoencoder: autoencoder}}
+  - {name: dictionary, uses: style_dictionary, partition: style, params: {encoder: {name: labels}, clusters: 10}}
   - name: stylize
     uses: stylize
     partition: sequence_style
-    inputs: {store: recon.store, dictionary: dictionary}
-    params: {semantic: false}
+    inputs: {store: lift.store, dictionary: dictionary, scene_cache: scene_cache}
+    params: {content_stats: matched}
   - name: frames
     uses: render_frames
     partition: sequence_style
@@ -213,15 +224,17 @@ def bench_batch(work: Path) -> dict:
     bdir = work / "batch"
     shutil.rmtree(bdir, ignore_errors=True)
     (bdir / "styles").mkdir(parents=True)
-    for s in ("sunset", "winter", "night"):
-        shutil.copytree(root / "styles" / s / "images", bdir / "styles" / s / "images")
+    for s in ("sunset", "winter", "night"):  # reference photos and their label maps (labels encoder)
+        for sub in ("images", "semantics"):
+            shutil.copytree(root / "styles" / s / sub, bdir / "styles" / s / sub)
     (bdir / "drive2.yaml").write_text(f"name: drive2\nreader: kitti360\nroot: {root}\n"
                                       f"sequences: [{SEQ}, 2013_05_28_drive_0002_sync]\ntest_every: 4\n")
     (bdir / "pipeline.yaml").write_text(PIPELINE)
     t0 = time.perf_counter()
     r1 = run_pipeline(load_pipeline(bdir / "pipeline.yaml"))
     t1 = time.perf_counter() - t0
-    shutil.copytree(root / "styles" / "sunset" / "images", bdir / "styles" / "dusk" / "images")
+    for sub in ("images", "semantics"):
+        shutil.copytree(root / "styles" / "sunset" / sub, bdir / "styles" / "dusk" / sub)
     img = bdir / "styles" / "dusk" / "images" / "ref_00.png"
     import cv2
 

@@ -36,7 +36,7 @@ class LiftParams(StageParams):
 
 @stage("lift", version="1", params=LiftParams,
        inputs={"gaussians": True, "manifest": True, "features": True, "autoencoder": True},
-       outputs=["store", "report.json", "debug"], partitioning=("none", "block"))
+       outputs=["store", "report.json", "debug"], partitioning=("none", "block", "sequence"))
 def lift(ctx: StageContext) -> None:
     """Encode each training view's features with the scene autoencoder, lift them onto the Gaussians."""
     import json

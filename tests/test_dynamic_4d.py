@@ -208,3 +208,62 @@ def test_batch_stylize_adds_only_the_new_style(tiny_drive, tmp_path, monkeypatch
     assert executed == [f"dictionary[style=dusk]", f"frames[sequence={SEQ},style=dusk]", f"stylize[sequence={SEQ},style=dusk]"]
     record = json.loads(sorted((tmp_path / "ws" / "runs").glob("*.json"))[-1].read_text())
     assert sum(1 for t in record["tasks"].values() if t["status"] == "executed") == 3
+
+
+SEMANTIC_PIPELINE = """workspace: ws
+dataset: drive.yaml
+styles: styles
+stages:
+  - {name: ingest, uses: ingest, partition: sequence}
+  - name: recon
+    uses: reconstruct_4d
+    partition: sequence
+    inputs: {manifest: ingest.manifest}
+    params: {iterations: 30, sh_degree: 0, densify_from: 1000, random_points_per_box: 200, checkpoint_every: 0}
+  - {name: features, uses: features, partition: sequence, inputs: {manifest: ingest.manifest},
+     params: {encoder: {name: labels}}}
+  - {name: autoencoder, uses: autoencoder, partition: sequence, inputs: {features: features},
+     params: {epochs: 1, min_steps: 40, max_pixels_per_step: 1024}}
+  - name: lift
+    uses: lift
+    partition: sequence
+    inputs: {gaussians: recon.store, manifest: ingest.manifest, features: features, autoencoder: autoencoder}
+    params: {debug: false}
+  - {name: scene_cache, uses: style_scene_cache, partition: sequence, inputs: {store: lift.store, autoencoder: autoencoder}}
+  - {name: dictionary, uses: style_dictionary, partition: style, params: {encoder: {name: labels}, clusters: 4}}
+  - name: stylize
+    uses: stylize
+    partition: sequence_style
+    inputs: {store: lift.store, dictionary: dictionary, scene_cache: scene_cache}
+"""
+
+
+def test_semantic_stylisation_of_a_4d_scene(tiny_drive, tmp_path, monkeypatch):
+    """The semantic field is lifted onto static and instance Gaussians alike
+    (each view rendered with its frame's boxes), and the semantic stylisation
+    recolours both."""
+    import torch
+
+    from fpgs_flow.engine.config import load_pipeline
+    from fpgs_flow.engine.execute import run_pipeline
+    from fpgs_flow.gaussians.store import GaussianStore, GaussianTensors
+
+    monkeypatch.setenv("FPGS_FLOW_WEIGHTS", str(WEIGHTS))
+    shutil.copytree(tiny_drive / "styles" / "sunset", tmp_path / "styles" / "sunset")
+    (tmp_path / "drive.yaml").write_text(f"name: d\nreader: kitti360\nroot: {tiny_drive}\nsequences: [{SEQ}]\ntest_every: 4\n")
+    (tmp_path / "pipeline.yaml").write_text(SEMANTIC_PIPELINE)
+    res = run_pipeline(load_pipeline(tmp_path / "pipeline.yaml"))
+    assert res.ok, res.errors
+    art = tmp_path / "ws" / "artifacts"
+    lift_store = next(p for p in (art / "lift" / f"sequence={SEQ}").iterdir() if not p.name.startswith(".")) / "store"
+    lifted = GaussianTensors.from_store(lift_store)
+    sty_dir = art / "stylize" / f"sequence={SEQ},style=sunset"
+    styled = GaussianTensors.from_store(next(p for p in sty_dir.iterdir() if not p.name.startswith(".")) / "store")
+    dyn = lifted.instance_ids >= 0
+    assert int(dyn.sum()) > 0 and int((~dyn).sum()) > 0
+    assert lifted.latents is not None
+    seen = torch.from_numpy(np.asarray(GaussianStore.open(lift_store).read(["semantic_weight"])["semantic_weight"]) > 0)
+    assert float(seen[dyn].float().mean()) > 0.5 and float(seen[~dyn].float().mean()) > 0.5
+    changed = (styled.sh[:, 0] - lifted.sh[:, 0]).abs().amax(-1) > 1e-3
+    assert float(changed[dyn].float().mean()) > 0.9 and float(changed[~dyn].float().mean()) > 0.9
+    assert bool((styled.instance_ids == lifted.instance_ids).all())
