@@ -160,7 +160,8 @@ def test_reconstruct_4d_and_render_frames_stages(drive_manifest, tmp_path):
     assert r.exit_code == 1 and "outside the posed frames" in r.output
 
 
-PIPELINE = """workspace: ws
+# ingest and a short 4D reconstruction per sequence, shared by the pipelines below
+HEAD = """workspace: ws
 dataset: drive.yaml
 styles: styles
 stages:
@@ -170,7 +171,9 @@ stages:
     partition: sequence
     inputs: {manifest: ingest.manifest}
     params: {iterations: 15, sh_degree: 0, densify_from: 1000, random_points_per_box: 100, checkpoint_every: 0}
-  - {name: dictionary, uses: style_dictionary, partition: style, params: {semantic: false}}
+"""
+
+PIPELINE = HEAD + """  - {name: dictionary, uses: style_dictionary, partition: style, params: {semantic: false}}
   - name: stylize
     uses: stylize
     partition: sequence_style
@@ -210,17 +213,7 @@ def test_batch_stylize_adds_only_the_new_style(tiny_drive, tmp_path, monkeypatch
     assert sum(1 for t in record["tasks"].values() if t["status"] == "executed") == 3
 
 
-SEMANTIC_PIPELINE = """workspace: ws
-dataset: drive.yaml
-styles: styles
-stages:
-  - {name: ingest, uses: ingest, partition: sequence}
-  - name: recon
-    uses: reconstruct_4d
-    partition: sequence
-    inputs: {manifest: ingest.manifest}
-    params: {iterations: 30, sh_degree: 0, densify_from: 1000, random_points_per_box: 200, checkpoint_every: 0}
-  - {name: features, uses: features, partition: sequence, inputs: {manifest: ingest.manifest},
+SEMANTIC_PIPELINE = HEAD + """  - {name: features, uses: features, partition: sequence, inputs: {manifest: ingest.manifest},
      params: {encoder: {name: labels}}}
   - {name: autoencoder, uses: autoencoder, partition: sequence, inputs: {features: features},
      params: {epochs: 1, min_steps: 40, max_pixels_per_step: 1024}}
