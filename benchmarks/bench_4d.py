@@ -9,7 +9,7 @@
                 stylising each rendered frame in 2D with the same MLP VGGNet,
                 decoder and (global) style dictionary.
   batch:        batch-stylize a 2-sequence drive (tiny) x 3 styles with the semantic 4D
-                pipeline of pipeline_drive.yaml (labels encoder), then add a
+                pipeline_drive.yaml (labels encoder, short training), then add a
                 4th style: the run record must show only 2 new stylize tasks.
 
   FPGS_FLOW_WEIGHTS=../shared/weights .venv/bin/python benchmarks/bench_4d.py \
@@ -183,37 +183,28 @@ def two_sequence_drive(work: Path) -> Path:
     return root
 
 
-PIPELINE = """workspace: ws
-dataset: drive2.yaml
-styles: styles
-stages:
-  - {name: ingest, uses: ingest, partition: sequence}
-  - name: recon
-    uses: reconstruct_4d
-    partition: sequence
-    inputs: {manifest: ingest.manifest}
-    params: {iterations: 60, sh_degree: 0, densify_from: 1000, random_points_per_box: 300, checkpoint_every: 0}
-  - {name: features, uses: features, partition: sequence, inputs: {manifest: ingest.manifest},
-     params: {encoder: {name: labels}}}
-  - {name: autoencoder, uses: autoencoder, partition: sequence, inputs: {features: features},
-     params: {epochs: 1, min_steps: 60, max_pixels_per_step: 2048}}
-  - name: lift
-    uses: lift
-    partition: sequence
-    inputs: {gaussians: recon.store, manifest: ingest.manifest, features: features, autoencoder: autoencoder}
-    params: {debug: false}
-  - {name: scene_cache, uses: style_scene_cache, partition: sequence, inputs: {store: lift.store, autoencoder: autoencoder}}
-  - {name: dictionary, uses: style_dictionary, partition: style, params: {encoder: {name: labels}, clusters: 10}}
-  - name: stylize
-    uses: stylize
-    partition: sequence_style
-    inputs: {store: lift.store, dictionary: dictionary, scene_cache: scene_cache}
-    params: {content_stats: matched}
-  - name: frames
-    uses: render_frames
-    partition: sequence_style
-    inputs: {store: stylize.store, boxes: recon, manifest: ingest.manifest}
-"""
+#: pipeline_drive.yaml with a short reconstruction and autoencoder for the tiny drive
+SHORT_PARAMS = {
+    "reconstruct": {"iterations": 60, "sh_degree": 0, "densify_from": 1000, "random_points_per_box": 300,
+                    "checkpoint_every": 0},
+    "autoencoder": {"epochs": 1, "min_steps": 60, "max_pixels_per_step": 2048},
+}
+
+
+def batch_pipeline() -> str:
+    """The repository's pipeline_drive.yaml on the bench's dataset and styles,
+    with the short parameters above (so the benchmark runs the documented
+    stages, not a copy of them)."""
+    import yaml
+
+    cfg = yaml.safe_load((Path(__file__).resolve().parents[1] / "pipeline_drive.yaml").read_text())
+    cfg.update(workspace="ws", dataset="drive2.yaml", styles="styles")
+    cfg.pop("publish", None)
+    for stage in cfg["stages"]:
+        if stage["name"] in SHORT_PARAMS:
+            stage["params"] = SHORT_PARAMS[stage["name"]]
+    return yaml.safe_dump(cfg, sort_keys=False)
+
 
 
 def bench_batch(work: Path) -> dict:
@@ -229,7 +220,7 @@ def bench_batch(work: Path) -> dict:
             shutil.copytree(root / "styles" / s / sub, bdir / "styles" / s / sub)
     (bdir / "drive2.yaml").write_text(f"name: drive2\nreader: kitti360\nroot: {root}\n"
                                       f"sequences: [{SEQ}, 2013_05_28_drive_0002_sync]\ntest_every: 4\n")
-    (bdir / "pipeline.yaml").write_text(PIPELINE)
+    (bdir / "pipeline.yaml").write_text(batch_pipeline())
     t0 = time.perf_counter()
     r1 = run_pipeline(load_pipeline(bdir / "pipeline.yaml"))
     t1 = time.perf_counter() - t0
