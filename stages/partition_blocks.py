@@ -20,9 +20,13 @@ class PartitionParams(StageParams):
     visibility_threshold: float = Field(0.25, gt=0.0, le=1.0)
     #: world up direction; None estimates it from the cameras
     up: tuple[float, float, float] | None = None
+    #: points outside these per-axis quantiles [q, 1 - q] do not size the
+    #: blocks (the cameras' extent always does); far background points then
+    #: cannot stretch the edge blocks over the whole capture
+    extent_quantile: float = Field(0.05, ge=0.0, lt=0.5)
 
 
-@stage("partition", version="1", params=PartitionParams, inputs=["manifest"], outputs=["blocks", "blocks.png"],
+@stage("partition", version="2", params=PartitionParams, inputs=["manifest"], outputs=["blocks", "blocks.png"],
        publishes=["block"])
 def partition(ctx: StageContext) -> None:
     """Blocks with core and expanded regions, cameras by location and visibility."""
@@ -56,7 +60,7 @@ def partition(ctx: StageContext) -> None:
         grid = (cols, max(1, int(math.ceil(k / cols))))
     layout = partition_scene(
         c2w, frames["frame_id"], intr, points, grid=grid, edges=p.edges, expand=p.expand,
-        visibility_threshold=p.visibility_threshold, up=p.up,
+        visibility_threshold=p.visibility_threshold, up=p.up, extent_quantile=p.extent_quantile,
     )
     write_blocks(layout, ctx.output("blocks"), params=p.model_dump(mode="json") | {"grid": list(grid)})
     draw_blocks(layout, c2w[:, :3, 3], points, ctx.output("blocks.png"))

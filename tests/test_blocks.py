@@ -39,6 +39,25 @@ def street_cameras(rng, n=60, extent=40.0):
 INTR = [100.0, 100.0, 64.0, 48.0, 128, 96]
 
 
+def test_far_background_points_do_not_size_the_blocks():
+    """A few distant points (2 % here, like the synthetic city's far
+    background) must not stretch the edge blocks: each block's expanded
+    region then holds a part of the town, not all of it."""
+    rng = np.random.default_rng(3)
+    c2w = street_cameras(rng, extent=30.0)
+    town = np.column_stack([rng.uniform(-30, 30, (4900, 2)), rng.uniform(0, 15, 4900)])
+    far = np.column_stack([rng.uniform(-1, 1, (100, 2)) * 400.0, np.zeros(100)])
+    ids = [f"f{i:03d}" for i in range(len(c2w))]
+    layout = partition_scene(c2w, ids, np.tile(INTR, (len(c2w), 1)), np.concatenate([town, far]), grid=(2, 2))
+    g = layout.frame.to_ground(town)[:, :2]
+    for b in layout.blocks:
+        share = np.all((g >= b.expanded_min) & (g <= b.expanded_max), axis=1).mean()
+        assert 0.15 < share < 0.6, (b.block_id, share)
+        assert np.all(b.expanded_max - b.expanded_min < 60.0)
+    # the far points still belong to a core each (outer cores are unbounded)
+    assert np.bincount(layout.assign_core(far), minlength=4).sum() == len(far)
+
+
 def test_cores_tile_the_plane_and_cameras_are_covered():
     rng = np.random.default_rng(0)
     c2w = street_cameras(rng)

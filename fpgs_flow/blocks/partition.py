@@ -140,8 +140,12 @@ def partition_scene(
     expand: float = 0.2,
     visibility_threshold: float = 0.25,
     up: Sequence[float] | None = None,
+    extent_quantile: float = 0.05,
 ) -> BlockLayout:
-    """Lay out ``grid`` = (columns, rows) blocks and assign cameras and points."""
+    """Lay out ``grid`` = (columns, rows) blocks and assign cameras and points.
+    ``extent_quantile``: the points outside the [q, 1 - q] quantiles of each
+    ground axis do not size the blocks (they still fall in the unbounded
+    outer cores)."""
     c2w = np.asarray(cam_to_world, np.float64).reshape(-1, 4, 4)
     if len(c2w) == 0:
         raise ValueError("no cameras to partition")
@@ -150,9 +154,15 @@ def partition_scene(
     pts = frame.to_ground(points) if points is not None and len(points) else np.zeros((0, 3))
     everything = np.concatenate([cams, pts]) if len(pts) else cams
     lo, hi = everything.min(axis=0), everything.max(axis=0)
-    if len(pts):  # ignore far outliers of SfM when sizing blocks
-        lo[:2] = np.minimum(np.quantile(pts[:, :2], 0.005, axis=0), cams[:, :2].min(axis=0))
-        hi[:2] = np.maximum(np.quantile(pts[:, :2], 0.995, axis=0), cams[:, :2].max(axis=0))
+    if len(pts):
+        # The blocks' finite extent is the capture area: the cameras' extent
+        # and the central share of the points. Distant points (background,
+        # SfM outliers: about 1 % of the synthetic city's lie 5x farther out
+        # than its buildings) would otherwise size the edge blocks, and a
+        # 20 % margin of such a block spans the whole town.
+        q = float(np.clip(extent_quantile, 0.0, 0.5))
+        lo[:2] = np.minimum(np.quantile(pts[:, :2], q, axis=0), cams[:, :2].min(axis=0))
+        hi[:2] = np.maximum(np.quantile(pts[:, :2], 1.0 - q, axis=0), cams[:, :2].max(axis=0))
     ref = {"camera_quantiles": cams, "point_quantiles": pts if len(pts) else cams, "uniform": cams}.get(edges)
     if ref is None:
         raise ValueError(f"unknown edges mode {edges!r}; use camera_quantiles, point_quantiles or uniform")
