@@ -33,8 +33,13 @@ def _dataset(work: Path, size: str) -> tuple[Path, Path]:
     from fpgs_flow.data.ingest import ingest_sequences
     from fpgs_flow.data.synth.drive import generate_drive
 
+    from fpgs_flow.data.synth.drive import FORMAT_VERSION
+
     root, man = work / f"drive_{size}", work / f"drive_{size}_manifest"
-    if not (root / "drive.json").is_file():
+    facts = root / "drive.json"
+    if not facts.is_file() or json.loads(facts.read_text()).get("format_version") != FORMAT_VERSION:
+        shutil.rmtree(root, ignore_errors=True)
+        shutil.rmtree(man, ignore_errors=True)
         generate_drive(root, size, 0)
     if not (man / "frames.parquet").is_file():
         ingest_sequences(root, [SEQ], man)
@@ -49,7 +54,7 @@ def bench_recon(work: Path, iterations: int, reuse_4d: bool = False, dynamic_vie
     from fpgs_flow.data.manifest import load_manifest
     from fpgs_flow.dynamic.boxes import BoxTracks
     from fpgs_flow.dynamic.metrics import evaluate_4d
-    from fpgs_flow.dynamic.scene import build_dynamic_init
+    from fpgs_flow.dynamic.scene import build_dynamic_init, load_dynamic_points
     from fpgs_flow.dynamic.train import train_4d
     from fpgs_flow.recon.init import gaussians_from_points
     from fpgs_flow.recon.trainer import TrainConfig, train
@@ -78,7 +83,8 @@ def bench_recon(work: Path, iterations: int, reuse_4d: bool = False, dynamic_vie
         out["dynamic_4d"] = {"psnr_test": ev["psnr"], "psnr_in_moving_boxes": ev["psnr_dynamic"],
                              "n_gaussians": g4.n, "reused": str(work / "model_4d")}
     else:
-        init, sources = build_dynamic_init(xyz, rgb, tracks, sh_degree=1, seed=0)
+        init, sources = build_dynamic_init(xyz, rgb, tracks, sh_degree=1, seed=0,
+                                           dynamic_points=load_dynamic_points(man, SEQ))
         res, tracks_out, _ = train_4d(tr, init, tracks, cfg, extent, dynamic_view_weight=dynamic_view_weight,
                                       cube_margin=cube_margin, world_units=world_units,
                                       view_dependent_instances=view_dependent_instances)

@@ -30,7 +30,7 @@ class Reconstruct4DParams(TrainingParams):
     view_dependent_instances: bool = False
 
 
-@stage("reconstruct_4d", version="2", params=Reconstruct4DParams,
+@stage("reconstruct_4d", version="3", params=Reconstruct4DParams,
        inputs={"manifest": True}, outputs=["store", "metrics.json", "boxes.json"],
        partitioning=("sequence", "none"))
 def reconstruct_4d(ctx: StageContext) -> None:
@@ -40,7 +40,7 @@ def reconstruct_4d(ctx: StageContext) -> None:
     from fpgs_flow.data.manifest import load_manifest
     from fpgs_flow.dynamic.boxes import BoxTracks
     from fpgs_flow.dynamic.metrics import evaluate_4d
-    from fpgs_flow.dynamic.scene import build_dynamic_init
+    from fpgs_flow.dynamic.scene import build_dynamic_init, load_dynamic_points
     from fpgs_flow.dynamic.train import train_4d
     from fpgs_flow.recon.init import random_points
     from fpgs_flow.recon.trainer import TrainConfig
@@ -86,7 +86,7 @@ def reconstruct_4d(ctx: StageContext) -> None:
     init, sources = build_dynamic_init(static[0], static[1], tracks, point_instances=_point_instances(manifest, sequence)
                                        if pts is not None else None, sh_degree=p.sh_degree,
                                        n_random=p.random_points_per_box, max_static_points=p.max_init_points,
-                                       seed=p.seed)
+                                       seed=p.seed, dynamic_points=load_dynamic_points(manifest, sequence))
     cfg = TrainConfig(**{k: v for k, v in p.model_dump().items() if k in TrainConfig.model_fields})
     torch_threads = torch.get_num_threads()
     torch.set_num_threads(1)  # the raster kernels carry the parallel work (see stages/reconstruct.py)

@@ -89,6 +89,38 @@ def test_semantics_instances_and_points(drive, manifest):
     assert manifest.points is not None and manifest.points.num_rows > 100
 
 
+def test_dynamic_lidar_map(drive, manifest, tmp_path):
+    """dynamic/*.ply -> dynamic_points.parquet: moving-car points only, from
+    training frames only, each inside its instance's box at its timestamp."""
+    from fpgs_flow.dynamic.boxes import BoxTracks
+    from fpgs_flow.dynamic.scene import load_dynamic_points, points_in_box
+
+    d = load_dynamic_points(manifest.path, SEQUENCE)
+    assert d is not None and len(d.xyz) > 100
+    moving = {o["instance_id"] for o in manifest.objects.to_pylist() if o["dynamic"]}
+    assert set(np.unique(d.instance_ids).tolist()) == moving
+    assert not set(np.unique(d.timestamps).tolist()) & set(drive.test_frames)
+    tracks = BoxTracks.from_objects(manifest.objects, SEQUENCE, manifest.frames)
+    for inst in moving:
+        for ts in np.unique(d.timestamps[d.instance_ids == inst]):
+            sel = (d.instance_ids == inst) & (d.timestamps == ts)
+            inside, _ = points_in_box(d.xyz[sel], tracks.tracks[inst].box_at(float(ts)), margin=0.02)
+            assert inside.mean() > 0.99
+    # a dynamic map without timestamps is refused, naming the file
+    bad = tmp_path / "ds"
+    shutil.copytree(drive.root, bad)
+    from plyfile import PlyData, PlyElement
+
+    f = next((bad / "data_3d_semantics" / "train" / SEQUENCE / "dynamic").glob("*.ply"))
+    v = PlyData.read(str(f))["vertex"].data
+    stripped = np.empty(len(v), dtype=[(n, v.dtype[n]) for n in v.dtype.names if n != "timestamp"])
+    for n in stripped.dtype.names:
+        stripped[n] = v[n]
+    PlyData([PlyElement.describe(stripped, "vertex")]).write(str(f))
+    with pytest.raises(ValueError, match=rf"{f.name}: PLY vertex lacks timestamp"):
+        ingest("kitti360", bad, tmp_path / "m2", sequence=SEQUENCE)
+
+
 def test_frame_range_cameras_and_timestamps(drive, tmp_path):
     lo, hi = drive.frames[1], drive.frames[3]
     m = ingest("kitti360", drive.root, tmp_path / "m", sequence=SEQUENCE, frames=f"{lo}:{hi}", cameras=("01",))

@@ -64,6 +64,31 @@ def test_boxes_file_round_trip_and_errors(tmp_path):
         parse_frame_selection("4:x", [])
 
 
+def test_instances_start_from_their_timestamped_points():
+    """Dynamic-map points are placed by the box of the frame they were
+    measured at: the same object-space points come back from every frame,
+    also between annotated boxes; too few points fall back to random."""
+    from fpgs_flow.dynamic.scene import DynamicPoints, instance_init_points
+
+    tracks = _tracks()
+    rng = np.random.default_rng(1)
+    local = rng.uniform(-0.5, 0.5, (60, 3))
+    local[:, 2] = 0.5  # on the roof
+    xyz, ts = [], []
+    for f in (10.0, 11.0, 12.0, 14.0):  # 14: no box there, dropped
+        box = tracks.transforms_at(f).get(26001, _box(0.0, t=(50, 50, 0)))
+        xyz.append(local @ box[:3, :3].T + box[:3, 3])
+        ts.append(np.full(60, int(f)))
+    dyn = DynamicPoints(np.concatenate(xyz), np.full((240, 3), 90, np.uint8),
+                        np.full(240, 26001), np.concatenate(ts))
+    out, source, _ = instance_init_points(tracks, None, None, dynamic_points=dyn)
+    assert source == {26001: "lidar"} and len(out[26001][0]) == 180
+    assert np.allclose(out[26001][0], np.tile(local, (3, 1)), atol=1e-9)
+    few = DynamicPoints(dyn.xyz[:30], dyn.rgb[:30], dyn.instance_ids[:30], dyn.timestamps[:30])
+    out, source, _ = instance_init_points(tracks, None, None, dynamic_points=few, n_random=100)
+    assert source == {26001: "random"} and len(out[26001][0]) == 100
+
+
 @pytest.fixture(scope="module")
 def drive_manifest(tiny_drive, tmp_path_factory):
     from fpgs_flow.data.ingest import ingest_sequences

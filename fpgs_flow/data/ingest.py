@@ -67,19 +67,22 @@ def ingest_sequences(root: str | Path, sequences: list[str], out_dir: str | Path
         merged.sequences += extra.sequences
         if extra.objects:
             merged.objects = (merged.objects or []) + extra.objects
-        if extra.points is not None:
-            if merged.points is None:
-                merged.points = extra.points
-            else:
-                import numpy as np
-
-                merged.points = {k: np.concatenate([np.asarray(merged.points[k]), np.asarray(extra.points[k])]) for k in merged.points}
+        merged.points = _concat_points(merged.points, extra.points)
+        merged.dynamic_points = _concat_points(merged.dynamic_points, extra.dynamic_points)
         for k, v in extra.skipped.items():
             merged.skipped[k] = merged.skipped.get(k, 0) + v
     merged.extra["images_decoded"] = checker.decoded
     merged.extra["images_reused"] = checker.reused
     write_manifest(merged, out)
     return load_manifest(out)
+
+
+def _concat_points(a: dict | None, b: dict | None) -> dict | None:
+    import numpy as np
+
+    if a is None or b is None:
+        return a if b is None else b
+    return {k: np.concatenate([np.asarray(a[k]), np.asarray(b[k])]) for k in a}
 
 
 def detect_reader(root: str | Path) -> str:

@@ -7,7 +7,9 @@ Rectified perspective cameras 00 and 01 only. Camera-to-world is
 3D boxes come from ``data_3d_bboxes/train_full/<seq>.xml`` (else ``train/``):
 dynamic objects give one ``objects.parquet`` row per annotated frame,
 static ones a single row with ``frame_index = -1``. Static LiDAR maps
-(``data_3d_semantics/train/<seq>/static/*.ply``) become ``points.parquet``.
+(``data_3d_semantics/train/<seq>/static/*.ply``) become ``points.parquet``,
+dynamic ones (``dynamic/*.ply``, with instance ids and timestamps)
+``dynamic_points.parquet``.
 """
 
 from __future__ import annotations
@@ -174,10 +176,32 @@ def read_bboxes(path: Path, sequence: str, start: int | None = None, end: int | 
 
 
 def read_static_points(seq_dir: Path, sequence: str, start: int | None, end: int | None) -> dict[str, np.ndarray] | None:
+    """The static LiDAR maps ``static/<start>_<end>.ply`` overlapping the frame range."""
+    return _read_semantic_points(seq_dir / "static", sequence, start, end, dynamic=False)
+
+
+def read_dynamic_points(seq_dir: Path, sequence: str, start: int | None, end: int | None) -> dict[str, np.ndarray] | None:
+    """The dynamic LiDAR maps ``dynamic/<start>_<end>.ply``: points of moving
+    objects with their global ``instance`` id (semanticId * 1000 +
+    instanceId) and ``timestamp`` (the frame they were measured at); points
+    outside the frame range are dropped."""
+    pts = _read_semantic_points(seq_dir / "dynamic", sequence, start, end, dynamic=True)
+    if pts is None:
+        return None
+    keep = np.ones(len(pts["x"]), bool)
+    if start is not None:
+        keep &= pts["timestamp"] >= start
+    if end is not None:
+        keep &= pts["timestamp"] <= end
+    return {k: np.asarray(v)[keep] for k, v in pts.items()} if keep.any() else None
+
+
+def _read_semantic_points(folder: Path, sequence: str, start: int | None, end: int | None,
+                          dynamic: bool) -> dict[str, np.ndarray] | None:
     from plyfile import PlyData
 
-    files = sorted((seq_dir / "static").glob("*.ply")) if (seq_dir / "static").is_dir() else []
-    parts = []
+    files = sorted(folder.glob("*.ply")) if folder.is_dir() else []
+    parts: list[dict[str, np.ndarray]] = []
     for f in files:
         try:
             a, b = (int(x) for x in f.stem.split("_"))
@@ -189,13 +213,23 @@ def read_static_points(seq_dir: Path, sequence: str, start: int | None, end: int
             v = PlyData.read(str(f))["vertex"]
         except Exception as e:
             raise ValueError(f"{f}: cannot read PLY ({e})") from None
-        parts.append(np.stack([v["x"], v["y"], v["z"]], axis=1).astype(np.float64))
-        parts.append(np.stack([v["red"], v["green"], v["blue"]], axis=1).astype(np.uint8))
+        names = {p.name for p in v.properties}
+        need = ["x", "y", "z", "red", "green", "blue"] + (["instance", "timestamp"] if dynamic else [])
+        missing = [n for n in need if n not in names]
+        if missing:
+            raise ValueError(f"{f}: PLY vertex lacks {', '.join(missing)}")
+        part = {"x": np.asarray(v["x"], np.float64), "y": np.asarray(v["y"], np.float64),
+                "z": np.asarray(v["z"], np.float64), "r": np.asarray(v["red"], np.uint8),
+                "g": np.asarray(v["green"], np.uint8), "b": np.asarray(v["blue"], np.uint8)}
+        if dynamic:
+            part["instance_id"] = np.asarray(v["instance"], np.int64)
+            part["timestamp"] = np.asarray(v["timestamp"], np.int64)
+        parts.append(part)
     if not parts:
         return None
-    xyz = np.concatenate(parts[0::2])
-    rgb = np.concatenate(parts[1::2])
-    return {"x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2], "r": rgb[:, 0], "g": rgb[:, 1], "b": rgb[:, 2], "sequence": [sequence] * len(xyz)}
+    out = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    out["sequence"] = np.asarray([sequence] * len(out["x"]), dtype=object)
+    return out
 
 
 def read_kitti360(
@@ -293,6 +327,7 @@ def read_kitti360(
             objects = read_bboxes(xml, sequence, lo, hi)
             break
     points = read_static_points(root / "data_3d_semantics" / "train" / sequence, sequence, start, end)
+    dynamic_points = read_dynamic_points(root / "data_3d_semantics" / "train" / sequence, sequence, start, end)
     return IngestResult(
         reader="kitti360",
         root=root,
@@ -300,6 +335,7 @@ def read_kitti360(
         sequences=[sequence],
         objects=objects,
         points=points,
+        dynamic_points=dynamic_points,
         skipped=skipped,
         extra={"pose_source": pose_source, "cameras": list(cameras), "frame_range": [start, end], "test_every": test_every},
     )

@@ -6,6 +6,9 @@ Schema version 1 (documented in docs/datasets.md):
 - ``objects.parquet`` (optional): one row per tracked object and annotated
   frame (static objects: ``frame_index = -1``).
 - ``points.parquet`` (optional): initial 3D points with colours.
+- ``dynamic_points.parquet`` (optional): points of moving objects, each with
+  its instance id and the frame index it was measured at (KITTI-360's
+  dynamic LiDAR maps).
 - ``dataset.json``: schema_version, reader, root (absolute dataset root; image
   paths are relative to it), sequences, undistorted, counts of skipped frames.
 """
@@ -74,6 +77,10 @@ POINTS_SCHEMA = pa.schema(
     ]
 )
 
+DYNAMIC_POINTS_SCHEMA = pa.schema(
+    [*POINTS_SCHEMA, ("instance_id", pa.int64()), ("timestamp", pa.int64())]
+)
+
 #: Camera models a frame may carry: PINHOLE (no distortion) or OPENCV with
 #: ``distortion = [k1, k2, p1, p2]`` (every supported COLMAP model maps to it).
 FRAME_CAMERA_MODELS = ("PINHOLE", "OPENCV")
@@ -89,6 +96,7 @@ class Manifest:
     frames: pa.Table
     objects: pa.Table | None = None
     points: pa.Table | None = None
+    dynamic_points: pa.Table | None = None
 
     @property
     def n_frames(self) -> int:
@@ -132,6 +140,8 @@ class IngestResult:
     sequences: list[str]
     objects: list[dict[str, Any]] | None = None
     points: dict[str, np.ndarray] | None = None  # x y z r g b [sequence]
+    #: x y z r g b sequence instance_id timestamp (frame index)
+    dynamic_points: dict[str, np.ndarray] | None = None
     undistorted: bool = False
     source_root: Path | None = None
     skipped: dict[str, int] = field(default_factory=dict)
@@ -163,6 +173,13 @@ def points_table(points: dict[str, np.ndarray]) -> pa.Table:
     return pa.Table.from_pydict(cols, schema=POINTS_SCHEMA)
 
 
+def dynamic_points_table(points: dict[str, np.ndarray]) -> pa.Table:
+    base = points_table(points)
+    return pa.Table.from_arrays(
+        [*base.columns, pa.array(np.asarray(points["instance_id"], np.int64)),
+         pa.array(np.asarray(points["timestamp"], np.int64))], schema=DYNAMIC_POINTS_SCHEMA)
+
+
 def _atomic_write_table(table: pa.Table, path: Path) -> None:
     fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
     os.close(fd)
@@ -192,6 +209,10 @@ def write_manifest(result: IngestResult, out_dir: str | Path) -> Path:
         _atomic_write_table(points_table(result.points), out / "points.parquet")
     else:
         (out / "points.parquet").unlink(missing_ok=True)
+    if result.dynamic_points is not None and len(result.dynamic_points["x"]):
+        _atomic_write_table(dynamic_points_table(result.dynamic_points), out / "dynamic_points.parquet")
+    else:
+        (out / "dynamic_points.parquet").unlink(missing_ok=True)
     info = {
         "schema_version": SCHEMA_VERSION,
         "reader": result.reader,
@@ -232,4 +253,6 @@ def load_manifest(path: str | Path) -> Manifest:
         raise ValueError(f"{frames_file}: missing columns {', '.join(missing)}")
     objects = pq.read_table(p / "objects.parquet") if (p / "objects.parquet").is_file() else None
     points = pq.read_table(p / "points.parquet") if (p / "points.parquet").is_file() else None
-    return Manifest(path=p, root=Path(info["root"]), info=info, frames=frames, objects=objects, points=points)
+    dyn = pq.read_table(p / "dynamic_points.parquet") if (p / "dynamic_points.parquet").is_file() else None
+    return Manifest(path=p, root=Path(info["root"]), info=info, frames=frames, objects=objects, points=points,
+                    dynamic_points=dyn)

@@ -11,6 +11,7 @@ time and stylising the store once stylises every frame.
 from __future__ import annotations
 
 from collections.abc import Mapping
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -28,23 +29,85 @@ def points_in_box(xyz: np.ndarray, obj_to_world: np.ndarray, margin: float = 0.0
     return inside, local
 
 
+@dataclass(frozen=True)
+class DynamicPoints:
+    """Points of moving objects (KITTI-360's dynamic LiDAR maps): world xyz,
+    rgb, global instance id and the frame each was measured at."""
+
+    xyz: np.ndarray  # (N, 3) float64
+    rgb: np.ndarray  # (N, 3) uint8
+    instance_ids: np.ndarray  # (N,) int64
+    timestamps: np.ndarray  # (N,) int64 frame index
+
+
+def load_dynamic_points(manifest_dir, sequence: str | None = None) -> DynamicPoints | None:
+    """The manifest's ``dynamic_points.parquet`` (of one sequence), or None."""
+    from pathlib import Path
+
+    import pyarrow.parquet as pq
+
+    path = Path(manifest_dir) / "dynamic_points.parquet"
+    if not path.is_file():
+        return None
+    t = pq.read_table(path)
+    if sequence is not None:
+        seq = np.asarray(t.column("sequence").to_pylist(), dtype=object)
+        t = t.filter((seq == sequence) | (seq == None))  # noqa: E711 - points without a sequence are shared
+    if t.num_rows == 0:
+        return None
+    col = lambda k: t.column(k).to_numpy()  # noqa: E731
+    return DynamicPoints(np.stack([col("x"), col("y"), col("z")], axis=1).astype(np.float64),
+                         np.stack([col("r"), col("g"), col("b")], axis=1).astype(np.uint8),
+                         col("instance_id").astype(np.int64), col("timestamp").astype(np.int64))
+
+
+#: fewer timestamped points than this in a box: random initialisation instead
+MIN_LIDAR_POINTS = 50
+
+
+def timestamped_box_points(tracks: BoxTracks, inst: int, dyn: DynamicPoints,
+                           margin: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
+    """Object-space coordinates (clipped to the unit cube) and colours of the
+    dynamic points of instance ``inst``, each mapped by the box of the frame
+    it was measured at; points outside that box (plus ``margin``) or at
+    frames without a box are dropped."""
+    mine = np.flatnonzero(dyn.instance_ids == inst)
+    loc, col = [np.zeros((0, 3))], [np.zeros((0, 3), np.uint8)]
+    for ts in np.unique(dyn.timestamps[mine]):
+        box = tracks.tracks[inst].box_at(float(ts))
+        if box is None:
+            continue
+        sel = mine[dyn.timestamps[mine] == ts]
+        inside, local = points_in_box(dyn.xyz[sel], box, margin=margin)
+        loc.append(np.clip(local[inside], -0.5, 0.5))
+        col.append(dyn.rgb[sel][inside])
+    return np.concatenate(loc), np.concatenate(col).astype(np.uint8)
+
+
 def instance_init_points(tracks: BoxTracks, xyz: np.ndarray | None, rgb: np.ndarray | None,
                          point_instances: np.ndarray | None = None, n_random: int = RANDOM_POINTS_PER_BOX,
-                         seed: int = 0) -> tuple[dict[int, tuple[np.ndarray, np.ndarray]], dict[int, str], np.ndarray | None]:
-    """Initial object-space points per instance: the LiDAR points labelled
-    with its instance id (a dynamic map, as KITTI-360's ``dynamic/*.ply``)
-    that lie inside one of its boxes, else ``n_random`` uniform points in the
-    cube with random colours. Unlabelled points (a static map) are never
-    used: a box sweeping over the road would pick up road points. Returns
-    ({id: (local xyz, rgb uint8)}, {id: "lidar"|"random"}, mask of the world
-    points given to an instance)."""
+                         seed: int = 0, dynamic_points: DynamicPoints | None = None,
+                         ) -> tuple[dict[int, tuple[np.ndarray, np.ndarray]], dict[int, str], np.ndarray | None]:
+    """Initial object-space points per instance, VEGS-style: the instance's
+    timestamped points of a dynamic map (``dynamic_points``, each placed by
+    its own frame's box), else the points of ``xyz`` labelled with its
+    instance id (``point_instances``) that lie inside one of its boxes, else
+    ``n_random`` uniform points in the cube with random colours. Unlabelled
+    points (a static map) are never used: a box sweeping over the road would
+    pick up road points. Returns ({id: (local xyz, rgb uint8)}, {id:
+    "lidar"|"random"}, mask of the ``xyz`` points given to an instance)."""
     rng = np.random.default_rng(seed)
     used = None if xyz is None else np.zeros(len(xyz), bool)
     out, source = {}, {}
     for inst in tracks.instance_ids:
         tr = tracks.tracks[inst]
         loc_pts, cols = [], []
-        if xyz is not None and point_instances is not None and len(xyz):
+        if dynamic_points is not None:
+            loc, col = timestamped_box_points(tracks, inst, dynamic_points)
+            if len(loc) >= MIN_LIDAR_POINTS:
+                loc_pts.append(loc)
+                cols.append(col)
+        if not loc_pts and xyz is not None and point_instances is not None and len(xyz):
             mine = np.asarray(point_instances) == inst
             for m in tr.obj_to_world:
                 inside, local = points_in_box(xyz, m, margin=0.05)
@@ -66,9 +129,10 @@ def instance_init_points(tracks: BoxTracks, xyz: np.ndarray | None, rgb: np.ndar
 def build_dynamic_init(static_xyz: np.ndarray, static_rgb: np.ndarray, tracks: BoxTracks, *,
                        point_instances: np.ndarray | None = None, sh_degree: int = 3,
                        n_random: int = RANDOM_POINTS_PER_BOX, max_static_points: int | None = None,
-                       seed: int = 0, opacity: float = 0.1):
+                       seed: int = 0, opacity: float = 0.1, dynamic_points: DynamicPoints | None = None):
     """GaussianTensors: static Gaussians from the points (minus those given to
-    an instance, see :func:`instance_init_points`) followed by each
+    an instance, see :func:`instance_init_points`; ``dynamic_points``: a
+    dynamic map, see :class:`DynamicPoints`) followed by each
     instance's Gaussians in its unit cube, ``instance_ids`` set. Returns
     (gaussians, {instance id: "lidar"|"random"})."""
     import torch
@@ -77,7 +141,7 @@ def build_dynamic_init(static_xyz: np.ndarray, static_rgb: np.ndarray, tracks: B
     from ..recon.init import gaussians_from_points
 
     inst_pts, source, used = instance_init_points(tracks, static_xyz, static_rgb, point_instances,
-                                                  n_random=n_random, seed=seed)
+                                                  n_random=n_random, seed=seed, dynamic_points=dynamic_points)
     if used is not None and used.any():
         static_xyz, static_rgb = static_xyz[~used], static_rgb[~used]
     parts = [gaussians_from_points(static_xyz, static_rgb, sh_degree=sh_degree, max_points=max_static_points,

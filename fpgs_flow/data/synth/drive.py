@@ -15,6 +15,7 @@ one oncoming, more for larger sizes) are annotated per frame in
     data_2d_semantics/train/<seq>/image_0{0,1}/instance/%010d.png   uint16 id*1000+inst
     data_3d_bboxes/train/<seq>.xml, data_3d_bboxes/train_full/<seq>.xml
     data_3d_semantics/train/<seq>/static/<start>_<end>.ply   static points (x y z red green blue semantic instance visible)
+    data_3d_semantics/train/<seq>/dynamic/<start>_<end>.ply  moving-car points (the same + timestamp), training frames only
     depths/<seq>/image_0{0,1}/%010d.npy  float32 z-depth (m), 0 = sky (evaluation only)
     styles/<style>/images/ref_00.png, semantics/ref_00.png   style references
     styles/<style>/test_views/image_0x/%010d.png   palette-swapped test frames
@@ -40,7 +41,7 @@ from .raycast import CAR_HEIGHT, CAR_LENGTH, CAR_WIDTH, WALL, World, WorldBuilde
 from .views import TrueCamera, render_view
 
 SEQUENCE = "2013_05_28_drive_0000_sync"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 #: Full-size KITTI-360 perspective intrinsics (1408 x 376), scaled per size.
 KITTI_W, KITTI_H, KITTI_F, KITTI_CX, KITTI_CY = 1408, 376, 552.554261, 682.049453, 238.769549
 BASELINE = 0.6
@@ -261,13 +262,19 @@ def _write_calibration(root: Path, c2p: dict, r_rect: dict, k: np.ndarray, w: in
     (cal / "calib_cam_to_pose.txt").write_text("".join(f"image_{c}: {_fmt(c2p[c][:3])}\n" for c in ("00", "01", "02", "03")))
 
 
-def _write_static_ply(path: Path, xyz: np.ndarray, rgb: np.ndarray, sem: np.ndarray, inst: np.ndarray) -> None:
+def _write_static_ply(path: Path, xyz: np.ndarray, rgb: np.ndarray, sem: np.ndarray, inst: np.ndarray,
+                      timestamp: np.ndarray | None = None) -> None:
+    """A KITTI-360 semantic point map; with ``timestamp`` a dynamic one."""
     from plyfile import PlyData, PlyElement
 
-    v = np.empty(len(xyz), dtype=[("x", "f4"), ("y", "f4"), ("z", "f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1"), ("semantic", "i4"), ("instance", "i4"), ("visible", "u1")])
+    fields = [("x", "f4"), ("y", "f4"), ("z", "f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1"),
+              ("semantic", "i4"), ("instance", "i4"), ("visible", "u1")]
+    v = np.empty(len(xyz), dtype=fields + ([("timestamp", "i4")] if timestamp is not None else []))
     v["x"], v["y"], v["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
     v["red"], v["green"], v["blue"] = rgb[:, 0], rgb[:, 1], rgb[:, 2]
     v["semantic"], v["instance"], v["visible"] = sem, inst, 1
+    if timestamp is not None:
+        v["timestamp"] = timestamp
     path.parent.mkdir(parents=True, exist_ok=True)
     PlyData([PlyElement.describe(v, "vertex")], byte_order="<").write(str(path))
 
@@ -339,6 +346,10 @@ def generate_drive(
         ts.write_text("".join(f"2013-05-28 08:46:{2 + f // 10:02d}.{(f % 10) * 100000000:09d}\n" for f in all_frames))
     cams: dict[str, list[TrueCamera]] = {"00": [], "01": []}
     pts_xyz, pts_rgb, pts_sem, pts_inst = [], [], [], []
+    # moving-car points (the dynamic map) from a stream of their own, so the
+    # static map is the same as without them
+    dyn: dict[str, list] = {"xyz": [], "rgb": [], "sem": [], "inst": [], "ts": []}
+    dyn_rng = np.random.default_rng(seed + 91)
     done = 0
     def frame_world(f: int) -> World:
         """The static street plus the moving cars at frame ``f``."""
@@ -351,6 +362,7 @@ def generate_drive(
         )
 
     test_frames = [int(f) for f in frames[::test_every]] if test_every > 0 else []
+    test_set = set(test_frames)
     n_total = len(all_frames) * 2 + len(styles) * (n_refs + 2 * len(test_frames))
     for f in all_frames:
         wf = frame_world(int(f))
@@ -371,6 +383,8 @@ def generate_drive(
                 cams[cam].append(tc)
                 if cam == "00":
                     _collect_static_points(tc, view, spec.static_points_per_frame, rng, pts_xyz, pts_rgb, pts_sem, pts_inst, cars)
+                    if int(f) not in test_set:  # held-out frames give no points: their images are the test
+                        _collect_dynamic_points(tc, view, spec.static_points_per_frame // 5, dyn_rng, dyn, cars, int(f))
             done += 1
             report(done / n_total, f"rendered frame {int(f)} camera {cam}")
 
@@ -378,6 +392,11 @@ def generate_drive(
         _write_static_ply(
             root / "data_3d_semantics" / "train" / seq / "static" / f"{int(frames[0]):010d}_{int(frames[-1]):010d}.ply",
             np.concatenate(pts_xyz), np.concatenate(pts_rgb), np.concatenate(pts_sem), np.concatenate(pts_inst),
+        )
+    if dyn["xyz"]:
+        _write_static_ply(
+            root / "data_3d_semantics" / "train" / seq / "dynamic" / f"{int(frames[0]):010d}_{int(frames[-1]):010d}.ply",
+            *(np.concatenate(dyn[k]) for k in ("xyz", "rgb", "sem", "inst")), timestamp=np.concatenate(dyn["ts"]),
         )
 
     # Style references (other palettes, from raised / shifted viewpoints that
@@ -429,6 +448,25 @@ def generate_drive(
     }
     (root / "drive.json").write_text(json.dumps(facts, indent=1))
     return DriveResult(root, seq, [int(f) for f in frames], [int(f) for f in all_frames[:first]], cams, imu[frames], c2p, r_rect, boxes, test_frames, style_files)
+
+
+def _collect_dynamic_points(cam: TrueCamera, view, n: int, rng, out: dict[str, list], cars, frame: int) -> None:
+    """Back-project random moving-car pixels of one frame: a stand-in for the
+    dynamic LiDAR map (points with their instance id and frame)."""
+    moving = [L.CAR * 1000 + c["instance"] for c in cars]
+    ok = (view.depth.reshape(-1) > 0) & np.isin(view.instance.reshape(-1), moving)
+    idx = np.flatnonzero(ok)
+    if len(idx) == 0 or n <= 0:
+        return
+    pick = rng.choice(idx, size=min(n, len(idx)), replace=False)
+    v, u = np.divmod(pick, cam.width)
+    z = view.depth.reshape(-1)[pick].astype(np.float64)
+    pc = np.stack([(u + 0.5 - cam.cx) / cam.fx * z, (v + 0.5 - cam.cy) / cam.fy * z, z], axis=1)
+    out["xyz"].append(pc @ cam.cam_to_world[:3, :3].T + cam.cam_to_world[:3, 3])
+    out["rgb"].append(view.rgb.reshape(-1, 3)[pick])
+    out["sem"].append(view.label.reshape(-1)[pick].astype(np.int32))
+    out["inst"].append(view.instance.reshape(-1)[pick].astype(np.int32))
+    out["ts"].append(np.full(len(pick), frame, np.int32))
 
 
 def _collect_static_points(cam: TrueCamera, view, n: int, rng, xyz_out, rgb_out, sem_out, inst_out, cars) -> None:
