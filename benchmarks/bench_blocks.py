@@ -57,7 +57,10 @@ dataset: {dataset}
 
 def scaled_schedule(params: dict, iterations: int, factor: int) -> dict:
     """The per-block schedule stretched to ``factor`` times the iterations
-    (densification window and SH steps too), for the single-scene run."""
+    for the single-scene run: the end of densification and the SH steps.
+    The densification interval is not stretched, so the single scene
+    densifies 4x as often; blocks densifying as often (every 25 of their
+    300 iterations) scored lower, see docs/benchmarks.md."""
     out = {**params, "iterations": factor * iterations}
     for key in ("densify_until", "sh_increase_every"):
         if key in params:
@@ -85,7 +88,10 @@ def write_pipeline(folder: Path, dataset: Path, params: dict, iterations: int, u
 
 
 def artifact(ws: Path, stage: str, label: str = "_") -> Path:
-    return next(p for p in (ws / "artifacts" / stage / label).iterdir() if not p.name.startswith("."))
+    """The newest artifact of ``stage`` (a kept workspace also holds the
+    artifacts of earlier code versions and parameters)."""
+    found = [p for p in (ws / "artifacts" / stage / label).iterdir() if not p.name.startswith(".")]
+    return max(found, key=lambda p: (p / "_meta.json").stat().st_mtime if (p / "_meta.json").exists() else 0.0)
 
 
 def view_psnrs(store: Path, manifest: Path, layout, inside_share: float) -> list[dict]:

@@ -43,6 +43,10 @@ class ReconstructParams(TrainingParams):
     #: False starts it from all points (it can then model what its cameras
     #: see beyond the block; the merge keeps only its core anyway).
     crop_points_to_block: bool = True
+    #: A block's loss skips the pixels whose nearest initial point lies
+    #: outside its expanded region (foreign content it would otherwise fit
+    #: with floaters); see fpgs_flow.blocks.ownership.
+    mask_foreign_pixels: bool = True
     init: Literal["points", "random"] = "points"
     #: Extra Gaussians on a far sphere around the scene for sky/background.
     sky_points: int = 0
@@ -71,7 +75,7 @@ def read_blocks(path: Path, block_id: str) -> tuple[list[str], list[float] | Non
     raise StageError(f"{f}: no block {block_id!r}")
 
 
-@stage("reconstruct", version="1", params=ReconstructParams,
+@stage("reconstruct", version="2", params=ReconstructParams,
        inputs={"manifest": True, "blocks": False}, outputs=["store", "metrics.json"],
        partitioning=("none", "sequence", "block"))
 def reconstruct(ctx: StageContext) -> None:
@@ -112,6 +116,10 @@ def reconstruct(ctx: StageContext) -> None:
         raise StageError(f"reconstruct: no train views in {manifest} for partition {dict(ctx.partition) or 'all'}")
     center, extent = scene_extent([v.camera for v in train_views])
     pts = load_points(manifest, sequence) if p.init == "points" else None
+    foreign_share = None
+    if pts is not None and bounds is not None and p.mask_foreign_pixels:
+        ctx.progress(0.01, "masking the pixels of other blocks")
+        foreign_share = round(_mask_foreign_pixels(train_views, pts[0], bounds), 4)
     if pts is not None and bounds is not None and p.crop_points_to_block:
         lo, hi = np.asarray(bounds[:3]), np.asarray(bounds[3:])
         keep = np.all((pts[0] >= lo) & (pts[0] <= hi), axis=1)
@@ -150,10 +158,32 @@ def reconstruct(ctx: StageContext) -> None:
         "iterations": result.iterations, "train_seconds": round(result.seconds, 2),
         "resumed_from": result.resumed_from, "n_gaussians": result.n_gaussians,
         "partition": dict(ctx.partition), "extent": extent,
+        "foreign_pixel_share": foreign_share,
     }
     ctx.output("metrics.json").write_text(json.dumps(metrics, indent=1))
     ctx.record(psnr_test=ev["psnr"], n_gaussians=result.n_gaussians, iterations=result.iterations)
     ctx.progress(1.0, f"done: {result.n_gaussians} Gaussians, held-out PSNR {ev['psnr']}")
+
+
+def _mask_foreign_pixels(views, xyz, bounds) -> float:  # type: ignore[no-untyped-def]
+    """Set every view's loss mask to the pixels that do not show another
+    block (nearest initial point outside the expanded box); returns the
+    masked share of all pixels."""
+    import numpy as np
+    import torch
+
+    from fpgs_flow.blocks.ownership import foreign_pixel_mask, point_spacing
+
+    lo, hi = np.asarray(bounds[:3]), np.asarray(bounds[3:])
+    own = np.all((xyz >= lo) & (xyz <= hi), axis=1)
+    radius = point_spacing(xyz)
+    total = masked = 0
+    for v in views:
+        foreign = foreign_pixel_mask(v.camera, xyz, own, radius)
+        v.loss_mask = torch.from_numpy((~foreign).astype(np.float32))
+        total += foreign.size
+        masked += int(foreign.sum())
+    return masked / max(total, 1)
 
 
 def _add_sky_points(xyz, rgb, views, center, extent, n, seed):  # type: ignore[no-untyped-def]

@@ -223,3 +223,42 @@ def test_manifest_world_bounds_hold_the_expanded_region(tmp_path):
         assert row["bounds"] == expanded_world_bounds(layout, b)
         inside = points_in_expanded(layout, b, pts)
         assert np.all((pts[inside] >= lo - 1e-9) & (pts[inside] <= hi + 1e-9))
+
+
+def test_foreign_pixels_are_those_whose_nearest_point_is_outside_the_block():
+    """A block's own wall in front hides the foreign wall behind it; the rest
+    of the foreign wall is masked; pixels no point covers stay in the loss."""
+    from fpgs_flow.blocks.ownership import foreign_pixel_mask, point_spacing
+    from fpgs_flow.gaussians.camera import Camera
+
+    cam = Camera(64, 48, 40.0, 40.0, 32.0, 24.0)  # at the origin, looking down +Z
+    own_wall = np.array([[x, y, 5.0] for x in np.linspace(-2, 0, 81) for y in np.linspace(-2, 2, 161)])
+    # the foreign wall behind spans the upper half of the image only (OpenCV y down)
+    far_wall = np.array([[x, y, 10.0] for x in np.linspace(-6, 6, 121) for y in np.linspace(-3, 0, 31)])
+    xyz = np.concatenate([own_wall, far_wall])
+    own = np.arange(len(xyz)) < len(own_wall)
+    foreign = foreign_pixel_mask(cam, xyz, own, point_spacing(xyz))
+    assert foreign.shape == (48, 64)
+    # upper left: own wall in front of the foreign one
+    assert not foreign[13:22, 18:30].any()
+    # upper right: only the foreign wall
+    assert foreign[13:22, 36:54].all()
+    # lower right: no points at all
+    assert not foreign[28:46, 36:60].any()
+
+
+def test_masked_photometric_loss_ignores_masked_pixels():
+    import torch
+
+    from fpgs_flow.recon.losses import photometric_loss
+
+    target = torch.rand(20, 30, 3, generator=torch.Generator().manual_seed(0))
+    render = target.clone()
+    render[:, 15:] = 1.0 - render[:, 15:]  # wrong on the right half
+    mask = torch.zeros(20, 30)
+    mask[:, :10] = 1.0
+    assert float(photometric_loss(render, target, 0.0, mask=mask)) == pytest.approx(0.0, abs=1e-7)
+    assert float(photometric_loss(render, target, 0.2)) > 0.1
+    full = torch.ones(20, 30)
+    assert float(photometric_loss(render, target, 0.2, mask=full)) == pytest.approx(
+        float(photometric_loss(render, target, 0.2)), rel=1e-5)

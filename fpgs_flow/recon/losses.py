@@ -16,8 +16,10 @@ def _window(size: int, sigma: float, channels: int, dtype: torch.dtype, device: 
     return (g[:, None] * g[None, :]).expand(channels, 1, size, size).contiguous()
 
 
-def ssim(a: torch.Tensor, b: torch.Tensor, window: int = 11, sigma: float = 1.5) -> torch.Tensor:
-    """Mean SSIM of two (H, W, C) images in [0, 1] (zero-padded borders)."""
+def ssim(a: torch.Tensor, b: torch.Tensor, window: int = 11, sigma: float = 1.5,
+         mask: torch.Tensor | None = None) -> torch.Tensor:
+    """Mean SSIM of two (H, W, C) images in [0, 1] (zero-padded borders);
+    with ``mask`` (H, W) the mask-weighted mean of the SSIM map."""
     x = a.permute(2, 0, 1)[None]
     y = b.permute(2, 0, 1)[None]
     c = x.shape[1]
@@ -30,16 +32,25 @@ def ssim(a: torch.Tensor, b: torch.Tensor, window: int = 11, sigma: float = 1.5)
     sxy = F.conv2d(x * y, w, padding=pad, groups=c) - mu_x * mu_y
     c1, c2 = 0.01 ** 2, 0.03 ** 2
     s = ((2 * mu_x * mu_y + c1) * (2 * sxy + c2)) / ((mu_x * mu_x + mu_y * mu_y + c1) * (sxx + syy + c2))
-    return s.mean()
+    if mask is None:
+        return s.mean()
+    m = mask.to(s.dtype)
+    return (s[0].mean(0) * m).sum() / m.sum().clamp_min(1.0)
 
 
-def l1(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    return (a - b).abs().mean()
+def l1(a: torch.Tensor, b: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """Mean absolute difference; with ``mask`` (H, W) the mask-weighted mean."""
+    if mask is None:
+        return (a - b).abs().mean()
+    m = mask.to(a.dtype)
+    return ((a - b).abs().mean(-1) * m).sum() / m.sum().clamp_min(1.0)
 
 
-def photometric_loss(render: torch.Tensor, target: torch.Tensor, lambda_dssim: float = 0.2) -> torch.Tensor:
-    """(1 - lambda) * L1 + lambda * (1 - SSIM)."""
-    return (1.0 - lambda_dssim) * l1(render, target) + lambda_dssim * (1.0 - ssim(render, target))
+def photometric_loss(render: torch.Tensor, target: torch.Tensor, lambda_dssim: float = 0.2,
+                     mask: torch.Tensor | None = None) -> torch.Tensor:
+    """(1 - lambda) * L1 + lambda * (1 - SSIM), over the pixels of ``mask``
+    (H, W) weights when given."""
+    return (1.0 - lambda_dssim) * l1(render, target, mask) + lambda_dssim * (1.0 - ssim(render, target, mask=mask))
 
 
 def psnr(a: torch.Tensor, b: torch.Tensor) -> float:

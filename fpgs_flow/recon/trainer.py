@@ -372,7 +372,7 @@ def train(views: Sequence[View], init: GaussianTensors, cfg: TrainConfig, extent
         tf = hook.transforms(view) if hook is not None else None
         out = render(model.gaussians(), view.camera, sh_degree=degree, background=bg, instance_transforms=tf)
         out.meta["means2d"].retain_grad()
-        loss = photometric_loss(out.rgb, view.image, cfg.lambda_dssim)
+        loss = photometric_loss(out.rgb, view.image, cfg.lambda_dssim, mask=view.loss_mask)
         reg = hook.regularizer() if hook is not None else None
         if reg is not None:
             loss = loss + reg

@@ -18,6 +18,9 @@ class View:
     camera: Camera
     image: torch.Tensor  # (H, W, 3) float32 in [0, 1]
     frame_id: str
+    #: (H, W) float32 loss weights (None: every pixel counts), e.g. a block's
+    #: own pixels (:mod:`fpgs_flow.blocks.ownership`)
+    loss_mask: torch.Tensor | None = None
 
 
 def load_image(path: Path, camera: Camera, distortion: Sequence[float] | None, scale: float) -> np.ndarray:
