@@ -262,7 +262,7 @@ def _write_calibration(root: Path, c2p: dict, r_rect: dict, k: np.ndarray, w: in
     (cal / "calib_cam_to_pose.txt").write_text("".join(f"image_{c}: {_fmt(c2p[c][:3])}\n" for c in ("00", "01", "02", "03")))
 
 
-def _write_static_ply(path: Path, xyz: np.ndarray, rgb: np.ndarray, sem: np.ndarray, inst: np.ndarray,
+def _write_point_map(path: Path, xyz: np.ndarray, rgb: np.ndarray, sem: np.ndarray, inst: np.ndarray,
                       timestamp: np.ndarray | None = None) -> None:
     """A KITTI-360 semantic point map; with ``timestamp`` a dynamic one."""
     from plyfile import PlyData, PlyElement
@@ -389,12 +389,12 @@ def generate_drive(
             report(done / n_total, f"rendered frame {int(f)} camera {cam}")
 
     if pts_xyz:
-        _write_static_ply(
+        _write_point_map(
             root / "data_3d_semantics" / "train" / seq / "static" / f"{int(frames[0]):010d}_{int(frames[-1]):010d}.ply",
             np.concatenate(pts_xyz), np.concatenate(pts_rgb), np.concatenate(pts_sem), np.concatenate(pts_inst),
         )
     if dyn["xyz"]:
-        _write_static_ply(
+        _write_point_map(
             root / "data_3d_semantics" / "train" / seq / "dynamic" / f"{int(frames[0]):010d}_{int(frames[-1]):010d}.ply",
             *(np.concatenate(dyn[k]) for k in ("xyz", "rgb", "sem", "inst")), timestamp=np.concatenate(dyn["ts"]),
         )
@@ -450,6 +450,14 @@ def generate_drive(
     return DriveResult(root, seq, [int(f) for f in frames], [int(f) for f in all_frames[:first]], cams, imu[frames], c2p, r_rect, boxes, test_frames, style_files)
 
 
+def _backproject(cam: TrueCamera, depth: np.ndarray, pixels: np.ndarray) -> np.ndarray:
+    """World points of the flat pixel indices ``pixels`` at their z-depth."""
+    v, u = np.divmod(pixels, cam.width)
+    z = depth.reshape(-1)[pixels].astype(np.float64)
+    pc = np.stack([(u + 0.5 - cam.cx) / cam.fx * z, (v + 0.5 - cam.cy) / cam.fy * z, z], axis=1)
+    return pc @ cam.cam_to_world[:3, :3].T + cam.cam_to_world[:3, 3]
+
+
 def _collect_dynamic_points(cam: TrueCamera, view, n: int, rng, out: dict[str, list], cars, frame: int) -> None:
     """Back-project random moving-car pixels of one frame: a stand-in for the
     dynamic LiDAR map (points with their instance id and frame)."""
@@ -459,10 +467,7 @@ def _collect_dynamic_points(cam: TrueCamera, view, n: int, rng, out: dict[str, l
     if len(idx) == 0 or n <= 0:
         return
     pick = rng.choice(idx, size=min(n, len(idx)), replace=False)
-    v, u = np.divmod(pick, cam.width)
-    z = view.depth.reshape(-1)[pick].astype(np.float64)
-    pc = np.stack([(u + 0.5 - cam.cx) / cam.fx * z, (v + 0.5 - cam.cy) / cam.fy * z, z], axis=1)
-    out["xyz"].append(pc @ cam.cam_to_world[:3, :3].T + cam.cam_to_world[:3, 3])
+    out["xyz"].append(_backproject(cam, view.depth, pick))
     out["rgb"].append(view.rgb.reshape(-1, 3)[pick])
     out["sem"].append(view.label.reshape(-1)[pick].astype(np.int32))
     out["inst"].append(view.instance.reshape(-1)[pick].astype(np.int32))
@@ -477,10 +482,7 @@ def _collect_static_points(cam: TrueCamera, view, n: int, rng, xyz_out, rgb_out,
     if len(idx) == 0:
         return
     pick = rng.choice(idx, size=min(n, len(idx)), replace=False)
-    v, u = np.divmod(pick, cam.width)
-    z = view.depth.reshape(-1)[pick].astype(np.float64)
-    pc = np.stack([(u + 0.5 - cam.cx) / cam.fx * z, (v + 0.5 - cam.cy) / cam.fy * z, z], axis=1)
-    xyz_out.append(pc @ cam.cam_to_world[:3, :3].T + cam.cam_to_world[:3, 3])
+    xyz_out.append(_backproject(cam, view.depth, pick))
     rgb_out.append(view.rgb.reshape(-1, 3)[pick])
     sem_out.append(view.label.reshape(-1)[pick].astype(np.int32))
     inst = view.instance.reshape(-1)[pick]
