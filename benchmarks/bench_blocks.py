@@ -8,7 +8,9 @@ Prints JSON with
 - held-out PSNR of the merged scene and of the single-block scene;
 - PSNR of test views that look across block boundaries versus views inside
   one block (a view is "across" when less than ``--inside-share`` of its
-  rendered surface falls in one block's core).
+  rendered surface falls in one block's core), for the merged and the single
+  scene, and the seam penalty: how much more the merged scene loses against
+  the single one on the views across boundaries than on those inside.
 
     python benchmarks/bench_blocks.py --size small --iterations 600 --out /tmp/bench_blocks
 
@@ -231,6 +233,15 @@ def main() -> None:
         result.update(seam_figure(args.figure, ws, manifest, layout, merged))
     if across and inside:
         result["inside_minus_across_db"] = round(result["psnr_merged_inside_blocks"] - result["psnr_merged_across_boundaries"], 3)
+        # The two view groups differ in content (the single scene scores them
+        # several dB apart too), so a seam shows as a larger loss against the
+        # single scene on the views across boundaries than on those inside.
+        s_across = float(np.mean([v["psnr"] for v in single if v["across"]]))
+        s_inside = float(np.mean([v["psnr"] for v in single if not v["across"]]))
+        result["psnr_single_across_boundaries"] = round(s_across, 3)
+        result["psnr_single_inside_blocks"] = round(s_inside, 3)
+        result["seam_penalty_db"] = round((s_across - result["psnr_merged_across_boundaries"])
+                                          - (s_inside - result["psnr_merged_inside_blocks"]), 3)
     print(json.dumps(result, indent=1))
 
 
