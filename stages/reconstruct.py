@@ -117,13 +117,13 @@ def reconstruct(ctx: StageContext) -> None:
     center, extent = scene_extent([v.camera for v in train_views])
     pts = load_points(manifest, sequence) if p.init == "points" else None
     foreign_share = None
-    if pts is not None and bounds is not None and p.mask_foreign_pixels:
-        ctx.progress(0.01, "masking the pixels of other blocks")
-        foreign_share = round(_mask_foreign_pixels(train_views, pts[0], bounds), 4)
-    if pts is not None and bounds is not None and p.crop_points_to_block:
-        lo, hi = np.asarray(bounds[:3]), np.asarray(bounds[3:])
-        keep = np.all((pts[0] >= lo) & (pts[0] <= hi), axis=1)
-        pts = (pts[0][keep], pts[1][keep]) if keep.any() else None
+    if pts is not None and bounds is not None:
+        in_block = np.all((pts[0] >= np.asarray(bounds[:3])) & (pts[0] <= np.asarray(bounds[3:])), axis=1)
+        if p.mask_foreign_pixels:
+            ctx.progress(0.01, "masking the pixels of other blocks")
+            foreign_share = round(_mask_foreign_pixels(train_views, pts[0], in_block), 4)
+        if p.crop_points_to_block:
+            pts = (pts[0][in_block], pts[1][in_block]) if in_block.any() else None
     if pts is None:
         if p.init == "points":
             ctx.log.warning("reconstruct: no initial points; using random points in the camera bounds")
@@ -165,17 +165,15 @@ def reconstruct(ctx: StageContext) -> None:
     ctx.progress(1.0, f"done: {result.n_gaussians} Gaussians, held-out PSNR {ev['psnr']}")
 
 
-def _mask_foreign_pixels(views, xyz, bounds) -> float:  # type: ignore[no-untyped-def]
+def _mask_foreign_pixels(views, xyz, own) -> float:  # type: ignore[no-untyped-def]
     """Set every view's loss mask to the pixels that do not show another
-    block (nearest initial point outside the expanded box); returns the
-    masked share of all pixels."""
+    block (nearest initial point not ``own``, i.e. outside the expanded
+    box); returns the masked share of all pixels."""
     import numpy as np
     import torch
 
     from fpgs_flow.blocks.ownership import foreign_pixel_mask, point_spacing
 
-    lo, hi = np.asarray(bounds[:3]), np.asarray(bounds[3:])
-    own = np.all((xyz >= lo) & (xyz <= hi), axis=1)
     radius = point_spacing(xyz)
     total = masked = 0
     for v in views:

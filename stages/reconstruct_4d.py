@@ -122,13 +122,11 @@ def _point_instances(manifest, sequence):  # type: ignore[no-untyped-def]
     when it has an ``instance_id`` column (a dynamic LiDAR map); else None."""
     from pathlib import Path
 
-    import numpy as np
     import pyarrow.parquet as pq
+
+    from fpgs_flow.data.manifest import sequence_rows
 
     t = pq.read_table(Path(manifest) / "points.parquet")
     if "instance_id" not in t.column_names:
         return None
-    if sequence is not None and "sequence" in t.column_names:
-        seq = np.asarray(t.column("sequence").to_pylist(), dtype=object)
-        t = t.filter((seq == sequence) | (seq == None))  # noqa: E711
-    return t.column("instance_id").to_numpy(zero_copy_only=False)
+    return sequence_rows(t, sequence).column("instance_id").to_numpy(zero_copy_only=False)

@@ -180,6 +180,16 @@ def dynamic_points_table(points: dict[str, np.ndarray]) -> pa.Table:
          pa.array(np.asarray(points["timestamp"], np.int64))], schema=DYNAMIC_POINTS_SCHEMA)
 
 
+def sequence_rows(table: pa.Table, sequence: str | None) -> pa.Table:
+    """The rows of ``sequence`` plus the rows without one (shared by every
+    sequence); all rows when ``sequence`` is None or the table has no
+    ``sequence`` column."""
+    if sequence is None or "sequence" not in table.column_names:
+        return table
+    seq = np.asarray(table.column("sequence").to_pylist(), dtype=object)
+    return table.filter((seq == sequence) | (seq == None))  # noqa: E711
+
+
 def _atomic_write_table(table: pa.Table, path: Path) -> None:
     fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
     os.close(fd)

@@ -46,13 +46,12 @@ def load_dynamic_points(manifest_dir, sequence: str | None = None) -> DynamicPoi
 
     import pyarrow.parquet as pq
 
+    from ..data.manifest import sequence_rows
+
     path = Path(manifest_dir) / "dynamic_points.parquet"
     if not path.is_file():
         return None
-    t = pq.read_table(path)
-    if sequence is not None:
-        seq = np.asarray(t.column("sequence").to_pylist(), dtype=object)
-        t = t.filter((seq == sequence) | (seq == None))  # noqa: E711 - points without a sequence are shared
+    t = sequence_rows(pq.read_table(path), sequence)
     if t.num_rows == 0:
         return None
     col = lambda k: t.column(k).to_numpy()  # noqa: E731

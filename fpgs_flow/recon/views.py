@@ -66,14 +66,12 @@ def load_points(manifest_dir: str | Path, sequence: str | None = None) -> tuple[
     """(xyz float64 (N,3), rgb uint8 (N,3)) of points.parquet, or None."""
     import pyarrow.parquet as pq
 
+    from ..data.manifest import sequence_rows
+
     path = Path(manifest_dir) / "points.parquet"
     if not path.is_file():
         return None
-    t = pq.read_table(path)
-    if sequence is not None and "sequence" in t.column_names:
-        seq = np.asarray(t.column("sequence").to_pylist(), dtype=object)
-        keep = (seq == sequence) | (seq == None)  # noqa: E711 - points without a sequence are shared
-        t = t.filter(keep)
+    t = sequence_rows(pq.read_table(path), sequence)
     if t.num_rows == 0:
         return None
     xyz = np.stack([t.column(k).to_numpy() for k in ("x", "y", "z")], axis=1).astype(np.float64)
