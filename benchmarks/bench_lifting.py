@@ -422,7 +422,7 @@ def main() -> None:
     else:
         log("features done; training autoencoder")
         ae = train_autoencoder(fstore, train_idx, AETrainConfig(min_steps=args.ae_steps, max_pixels_per_step=args.ae_pixels,
-                                                                crops_per_frame=2),
+                                                                pixels_per_frame=1024),
                                progress=lambda f, m: log(m) if int(f * 1000) % 100 == 0 else None)
         out["autoencoder"] = {"train_seconds": round(time.perf_counter() - t, 3), "steps": ae.steps, "epochs": ae.epochs,
                               "heldout": evaluate_autoencoder(ae.model, fstore, test_idx)}

@@ -11,8 +11,8 @@ class AutoencoderParams(StageParams):
     min_steps: int = 300
     lr: float = 1e-3
     cos_weight: float = 1.0
-    crops_per_frame: int = 4
-    crop_div: int = 4
+    #: Pixels drawn per frame per epoch, uniformly over the frame.
+    pixels_per_frame: int = 8192
     max_pixels_per_step: int = 8192
     latent_dim: int = 16
     #: Held-out frames: the "test" split when the store has it, else every k-th frame.
@@ -36,7 +36,7 @@ class _Frames:
         return s.splits[i]
 
 
-@stage("autoencoder", version="1", params=AutoencoderParams, inputs={"features": True},
+@stage("autoencoder", version="2", params=AutoencoderParams, inputs={"features": True},
        outputs=["autoencoder.pt", "report.json"], partitioning=("none", "sequence"))
 def autoencoder(ctx: StageContext) -> None:
     """Train the scene autoencoder on every stored frame map except the held-out ones."""
@@ -65,8 +65,8 @@ def autoencoder(ctx: StageContext) -> None:
         train = [k for k in train if k not in set(test)]
     if not train or not test:
         raise StageError(f"autoencoder: need training and held-out frames, have {len(train)} train / {len(test)} held out")
-    cfg = AETrainConfig(epochs=p.epochs, lr=p.lr, cos_weight=p.cos_weight, crops_per_frame=p.crops_per_frame,
-                        crop_div=p.crop_div, max_pixels_per_step=p.max_pixels_per_step, min_steps=p.min_steps,
+    cfg = AETrainConfig(epochs=p.epochs, lr=p.lr, cos_weight=p.cos_weight, pixels_per_frame=p.pixels_per_frame,
+                        max_pixels_per_step=p.max_pixels_per_step, min_steps=p.min_steps,
                         latent_dim=p.latent_dim, seed=p.seed)
     t0 = time.perf_counter()
     res = train_autoencoder(frames, train, cfg, progress=lambda f, m: ctx.progress(0.95 * f, m))
@@ -76,6 +76,13 @@ def autoencoder(ctx: StageContext) -> None:
     save_autoencoder(res.model, ctx.output("autoencoder.pt"), extra={"encoder": encoder})
     report = {"encoder": encoder, "train_frames": len(train), "heldout_frames": len(test), "steps": res.steps,
               "epochs": res.epochs, "final_loss": res.losses[-1], "heldout": ev, "train_seconds": round(train_s, 3)}
+    # A class the autoencoder collapses onto another shows as a low 5th
+    # percentile long before it moves the mean (the sky is ~5 % of a view).
+    if ev["cosine_p05"] < 0.5:
+        report["warning"] = (f"5% of held-out pixels reconstruct with cosine < {ev['cosine_p05']:.2f}: "
+                             "a semantic class is probably lost; train longer (min_steps) or on more pixels")
     ctx.output("report.json").write_text(json.dumps(report, indent=2))
-    ctx.progress(1.0, f"held-out cosine {ev['cosine_mean']:.4f}")
+    ctx.record(heldout_cosine=round(ev["cosine_mean"], 4), heldout_cosine_p05=round(ev["cosine_p05"], 4))
+    ctx.progress(1.0, f"held-out cosine {ev['cosine_mean']:.4f} (5th percentile {ev['cosine_p05']:.4f})"
+                 + (f"; WARNING: {report['warning']}" if "warning" in report else ""))
     ctx.record(encoder=encoder.get("encoder"), heldout_cosine=ev["cosine_mean"], steps=res.steps)

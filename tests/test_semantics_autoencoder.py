@@ -14,6 +14,7 @@ from fpgs_flow.semantics.autoencoder import (
     SemanticAutoencoder,
     evaluate_autoencoder,
     load_autoencoder,
+    sample_pixels,
     save_autoencoder,
     train_autoencoder,
 )
@@ -111,7 +112,7 @@ class CountingSource:
 
 def test_autoencoder_streaming_training_reaches_high_cosine():
     src = CountingSource(8)
-    cfg = AETrainConfig(min_steps=120, max_pixels_per_step=1024, crops_per_frame=2)
+    cfg = AETrainConfig(min_steps=120, max_pixels_per_step=1024, pixels_per_frame=1024)
     res = train_autoencoder(src, list(range(6)), cfg)
     assert res.steps == 120 and src.reads == 120 + 1  # one frame per step (+1 to size the model)
     assert res.losses[-1] < 0.2 * res.losses[0]
@@ -123,3 +124,46 @@ def test_autoencoder_streaming_training_reaches_high_cosine():
     with torch.no_grad():
         pred = (res.model(x) @ keys.T).argmax(-1)
     assert (pred == (x @ keys.T).argmax(-1)).float().mean() > 0.99
+
+
+def test_pixel_sampling_reaches_every_pixel_equally_often():
+    h, w = 24, 32
+    fmap = np.arange(h * w, dtype=np.float32).reshape(h, w, 1)
+    rng = np.random.default_rng(0)
+    counts = np.zeros(h * w)
+    for _ in range(400):
+        picked = sample_pixels(fmap, 96, rng)[:, 0].astype(int)
+        assert len(set(picked.tolist())) == 96  # no repeats within a frame
+        counts[picked] += 1
+    grid = counts.reshape(h, w)
+    expected = 400 * 96 / (h * w)
+    # the frame's border (where a random crop rarely reaches) is drawn as often as its centre
+    for part in (grid[0], grid[-1], grid[:, 0], grid[:, -1], grid[8:16, 8:24].ravel()):
+        assert abs(part.mean() - expected) < 0.15 * expected
+    assert sample_pixels(fmap, 10_000, rng).shape == (h * w, 1)  # fewer pixels than asked: all of them
+
+
+class TopRowsSource:
+    """Label features where one class ("sky", 23) fills only the top two rows."""
+
+    def read(self, i, h=24, w=32):
+        lm = np.zeros((h, w), np.int64)
+        for k, c in enumerate([7, 8, 11, 21]):
+            lm[:, (k * w) // 4:] = c
+        lm = np.roll(lm, 3 * i, axis=1)
+        lm[:2] = 23
+        return class_keys(lm.reshape(-1)).reshape(h, w, 384)
+
+
+def test_autoencoder_keeps_a_class_that_only_fills_the_frame_edge():
+    src = TopRowsSource()
+    res = train_autoencoder(src, list(range(6)), AETrainConfig(min_steps=150, max_pixels_per_step=256, pixels_per_frame=256))
+    x = torch.from_numpy(src.read(7).reshape(-1, 384))
+    keys = torch.from_numpy(class_keys([7, 8, 11, 21, 23]))
+    truth = (x @ keys.T).argmax(-1)
+    with torch.no_grad():
+        pred = (res.model(x) @ keys.T).argmax(-1)
+    sky = truth == 4
+    assert sky.sum() == 64
+    assert (pred[sky] == 4).float().mean() > 0.99
+    assert (pred == truth).float().mean() > 0.99

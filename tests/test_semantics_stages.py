@@ -68,7 +68,7 @@ def chain(tmp_path_factory):
     g.to_store(tmp / "scene")
     fctx = ctx_for("features", FeaturesParams(encoder={"name": "labels"}), {"manifest": man}, tmp / "features")
     features(fctx)
-    actx = ctx_for("autoencoder", AutoencoderParams(min_steps=150, max_pixels_per_step=1024, crops_per_frame=2),
+    actx = ctx_for("autoencoder", AutoencoderParams(min_steps=150, max_pixels_per_step=1024, pixels_per_frame=1024),
                    {"features": tmp / "features"}, tmp / "ae")
     autoencoder(actx)
     return tmp, man, g, cls, fctx, actx

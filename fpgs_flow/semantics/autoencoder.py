@@ -106,9 +106,11 @@ class AETrainConfig:
     epochs: int = 5
     lr: float = 1e-3
     cos_weight: float = 1.0
-    #: Crops per frame per epoch; each crop is (h/crop_div, w/crop_div).
-    crops_per_frame: int = 4
-    crop_div: int = 4
+    #: Pixels drawn per frame per epoch, uniformly over the whole frame and
+    #: without replacement. (Random crops under-sample the frame's edges, where
+    #: the sky is: a crop-trained autoencoder lost the sky class on 2 of 3 seeds
+    #: on the sample city.)
+    pixels_per_frame: int = 8192
     #: Frames whose crops form one optimiser step.
     frames_per_step: int = 1
     #: Cap on pixels per step (random subset of the crops), bounds step time.
@@ -157,7 +159,7 @@ def train_autoencoder(source: FrameSource, frames: Sequence[int], cfg: AETrainCo
             batch = []
             for j in order[s : s + cfg.frames_per_step]:
                 fmap = source.read(frames[int(j)])
-                batch.append(_random_crops(fmap, cfg, rng))
+                batch.append(sample_pixels(fmap, cfg.pixels_per_frame, rng))
                 done += 1
             x = torch.from_numpy(np.concatenate(batch))
             if x.shape[0] > cfg.max_pixels_per_step:
@@ -174,15 +176,14 @@ def train_autoencoder(source: FrameSource, frames: Sequence[int], cfg: AETrainCo
     return result
 
 
-def _random_crops(fmap: np.ndarray, cfg: AETrainConfig, rng: np.random.Generator) -> np.ndarray:
+def sample_pixels(fmap: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
+    """``count`` feature vectors of an (h, w, C) map, every pixel equally likely (no repeats)."""
     h, w, c = fmap.shape
-    ch, cw = max(1, h // cfg.crop_div), max(1, w // cfg.crop_div)
-    crops = []
-    for _ in range(cfg.crops_per_frame):
-        y0 = int(rng.integers(0, h - ch + 1))
-        x0 = int(rng.integers(0, w - cw + 1))
-        crops.append(fmap[y0 : y0 + ch, x0 : x0 + cw].reshape(-1, c))
-    return np.concatenate(crops).astype(np.float32, copy=False)
+    flat = fmap.reshape(-1, c)
+    if count >= flat.shape[0]:
+        return flat.astype(np.float32, copy=False)
+    idx = np.sort(rng.choice(flat.shape[0], size=count, replace=False))
+    return flat[idx].astype(np.float32, copy=False)
 
 
 @torch.no_grad()
