@@ -149,6 +149,7 @@ def bench_consistency(work: Path, n_frames: int = 12, style: str = "sunset") -> 
         sty3d.append(s.rgb)
         sty2d.append(stylize_image_2d(o.rgb, dictionary, nets, mask=o.alpha > 0.5, options=opts))
     e3, e2, valid, e3_dyn, e2_dyn = [], [], [], [], []
+    eo_dyn, contrast = [], []  # the unstylised renders' own error there, and each image's contrast
     for a, b in zip(range(len(frames) - 1), range(1, len(frames))):
         t, s_ = orig[b], orig[a]
         corr = dynamic_depth_correspondence(t.camera, t.depth, t.inst, t.transforms, s_.camera, s_.depth,
@@ -163,11 +164,17 @@ def bench_consistency(work: Path, n_frames: int = 12, style: str = "sunset") -> 
             cd = Correspondence(corr.grid, dyn, corr.method)
             e3_dyn.append(warp_error(sty3d[b], sty3d[a], cd))
             e2_dyn.append(warp_error(sty2d[b], sty2d[a], cd))
+            eo_dyn.append(warp_error(orig[b].rgb, orig[a].rgb, cd))
+            on = torch.as_tensor(dyn)
+            contrast.append([float(torch.as_tensor(x)[on].std(0).mean()) for x in (orig[b].rgb, sty3d[b], sty2d[b])])
     r = float(np.mean(e3) / np.mean(e2))
     return {"style": style, "style_encoder": enc_name, "frames": frames, "pairs": len(e3),
             "warp_error_3d": float(np.mean(e3)), "warp_error_2d_per_frame": float(np.mean(e2)), "ratio_3d_over_2d": r,
             "warp_error_3d_dynamic_pixels": float(np.mean(e3_dyn)) if e3_dyn else None,
             "warp_error_2d_dynamic_pixels": float(np.mean(e2_dyn)) if e2_dyn else None,
+            # misregistration of the moving cars costs in proportion to their contrast
+            "warp_error_original_dynamic_pixels": float(np.mean(eo_dyn)) if eo_dyn else None,
+            "contrast_dynamic_pixels": dict(zip(("original", "3d", "2d"), np.mean(contrast, 0).round(4).tolist())) if contrast else None,
             "dynamic_pairs": len(e3_dyn), "valid_fraction_mean": float(np.mean(valid)), "target_ratio<=0.6": r <= 0.6}
 
 
