@@ -82,7 +82,7 @@ def autoencoder(ctx: StageContext) -> None:
         report["warning"] = (f"5% of held-out pixels reconstruct with cosine < {ev['cosine_p05']:.2f}: "
                              "a semantic class is probably lost; train longer (min_steps) or on more pixels")
     ctx.output("report.json").write_text(json.dumps(report, indent=2))
-    ctx.record(heldout_cosine=round(ev["cosine_mean"], 4), heldout_cosine_p05=round(ev["cosine_p05"], 4))
     ctx.progress(1.0, f"held-out cosine {ev['cosine_mean']:.4f} (5th percentile {ev['cosine_p05']:.4f})"
                  + (f"; WARNING: {report['warning']}" if "warning" in report else ""))
-    ctx.record(encoder=encoder.get("encoder"), heldout_cosine=ev["cosine_mean"], steps=res.steps)
+    ctx.record(encoder=encoder.get("encoder"), heldout_cosine=ev["cosine_mean"], heldout_cosine_p05=ev["cosine_p05"],
+               steps=res.steps)

@@ -3,13 +3,19 @@
 Architecture as the official code (1x1 convolutions, i.e. per-pixel linear
 layers, with ReLU): encoder 384 -> 384, 384, 384, 384 -> 16, decoder
 16 -> 512, 512, 512, 512 -> 384. Loss: mean squared error + 1.0 x (1 - cosine).
-Adam, lr 1e-3 (the official code; the paper's appendix says 1e-4), 5 epochs of
-random H/4 x W/4 crops. Weights start from He initialisation (a choice of
-ours; it converges faster on the small scenes we test).
+Adam, lr 1e-3 (the official code; the paper's appendix says 1e-4), 5 epochs.
+Weights start from He initialisation (a choice of ours; it converges faster on
+the small scenes we test).
+
+**Deviation:** the official code trains on random H/4 x W/4 crops; we draw
+pixels uniformly over the whole frame. Crops reach the frame's border rows
+far less often than its centre, and the sky lies along the top edge: on the
+sample city a crop-trained autoencoder decoded the sky as vegetation on 2 of
+3 seeds (docs/semantics.md).
 
 Training streams frames from a feature store: one frame map is in memory at a
-time (plus the batch of crops taken from it), so scenes with thousands of
-frames train in constant memory.
+time (plus the pixels drawn from it), so scenes with thousands of frames train
+in constant memory.
 """
 
 from __future__ import annotations
@@ -111,9 +117,9 @@ class AETrainConfig:
     #: the sky is: a crop-trained autoencoder lost the sky class on 2 of 3 seeds
     #: on the sample city.)
     pixels_per_frame: int = 8192
-    #: Frames whose crops form one optimiser step.
+    #: Frames whose pixels form one optimiser step.
     frames_per_step: int = 1
-    #: Cap on pixels per step (random subset of the crops), bounds step time.
+    #: Cap on pixels per step (random subset of the frames' pixels), bounds step time.
     max_pixels_per_step: int = 8192
     #: Small scenes have few frames: run extra epochs until at least this many steps.
     min_steps: int = 300
