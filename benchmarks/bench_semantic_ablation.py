@@ -7,7 +7,8 @@ ways: semantic matching with the official global content statistics,
 semantic matching with per-row matched content statistics
 (``content_stats: matched``), and one global style code (``semantic: off``);
 renders the test views of the original and of each result in the same way
-and prints PSNR to the palette-swapped ground truth per style.
+and prints PSNR to the palette-swapped ground truth per style, per view and,
+from the test views' label maps, per semantic class.
 
     python benchmarks/bench_semantic_ablation.py --workspace workspace/run --dataset workspace/datasets/sample_city
 """
@@ -43,6 +44,15 @@ def latest_run_artifacts(workspace: Path) -> Callable[[str, str, str], Path]:
     return artifact
 
 
+def label_map(dataset: Path, row: dict) -> np.ndarray | None:
+    """The test view's class-id map (``semantics/view_NNNN.png``), or None when the dataset has none."""
+    path = dataset / "semantics" / f"view_{int(row['frame_index']):04d}.png"
+    if not path.is_file():
+        return None
+    lab = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    return lab if lab.ndim == 2 else lab[..., 0]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--workspace", type=Path, default=Path("workspace/run"))
@@ -64,15 +74,24 @@ def main() -> None:
     lifted = GaussianStore.open(art("lift", "_", "store"))
     nets, _ = load_style_nets(allow_download=False)
 
-    def psnrs(store: GaussianStore, style: str) -> list[float]:
+    labels = [label_map(args.dataset, r) for r in test]
+
+    def psnrs(store: GaussianStore, style: str, per_class: dict | None = None) -> list[float]:
+        """PSNR per test view; ``per_class`` (class id -> [squared error, pixels]) is filled from the label maps."""
         g = GaussianTensors.from_store(store)
         out = []
-        for r in test:
+        for r, lab in zip(test, labels):
             gt_path = args.dataset / "styles" / style / "test_views" / f"view_{int(r['frame_index']):04d}.png"
             gt = cv2.imread(str(gt_path))[..., ::-1] / 255.0
             with torch.no_grad():
                 img = render(g, Camera.from_row(r)).rgb.clamp(0, 1).numpy()
-            out.append(float(10 * np.log10(1.0 / np.mean((img - gt) ** 2))))
+            err = ((img - gt) ** 2).mean(-1)
+            out.append(float(10 * np.log10(1.0 / err.mean())))
+            if per_class is not None and lab is not None:
+                for c in np.unique(lab):
+                    acc = per_class.setdefault(int(c), [0.0, 0])
+                    acc[0] += float(err[lab == c].sum())
+                    acc[1] += int((lab == c).sum())
         return out
 
     from fpgs_flow.style.stylize import SceneCache
@@ -85,15 +104,23 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for style in args.styles.split(","):
             d = StyleDictionary.load(art("dictionary", f"style={style}", "dictionary"))
-            scores = {"original": psnrs(lifted, style)}
+            classes: dict[str, dict] = {"original": {}}
+            scores = {"original": psnrs(lifted, style, classes["original"])}
             for mode, opts in modes.items():
                 with torch.no_grad():
                     out, _ = stylize_store(lifted, Path(tmp) / f"{style}_{mode}", d, nets, cache=cache, options=opts)
-                scores[mode] = psnrs(out, style)
+                classes[mode] = {}
+                scores[mode] = psnrs(out, style, classes[mode])
             off = scores["semantic_off"]
             result[style] = {f"psnr_{k}": round(float(np.mean(v)), 3) for k, v in scores.items()}
             result[style]["views"] = len(off)
             result[style]["per_view"] = {k: [round(x, 2) for x in v] for k, v in scores.items()}
+            if classes["original"]:
+                total = sum(n for _, n in classes["original"].values())
+                result[style]["per_class"] = {
+                    str(c): {"pixel_share": round(n / total, 4),
+                             **{f"psnr_{k}": round(float(10 * np.log10(n / v[c][0])), 2) for k, v in classes.items()}}
+                    for c, (_, n) in sorted(classes["original"].items())}
             for mode in ("semantic_global", "semantic_matched"):
                 result[style][f"views_{mode}_beats_off"] = int(sum(a > b for a, b in zip(scores[mode], off)))
                 result[style][f"views_{mode}_beats_original"] = int(sum(a > b for a, b in zip(scores[mode], scores["original"])))

@@ -107,6 +107,22 @@ def test_without_cached_stats_and_global_mode_match_dense(tmp_path: Path) -> Non
     assert not out.read(["sh_rest"])["sh_rest"].any()
 
 
+@pytest.mark.parametrize("template_scene", ["own", "other"])
+def test_ply_from_the_scene_template_equals_a_fresh_export(tmp_path: Path, template_scene: str) -> None:
+    from fpgs_flow.gaussians.ply import export_ply
+
+    store = make_store(tmp_path / "in", 1000, chunk_rows=128, seed=3)
+    # the scene's own .ply, or one of another scene with as many Gaussians (then the .ply is exported from the store)
+    export_ply(store if template_scene == "own" else make_store(tmp_path / "b", 1000, chunk_rows=128, seed=4),
+               tmp_path / "template.ply")
+    opts = StylizeOptions(iterations=2, semantic=False, zero_sh_rest=True)
+    with torch.no_grad():
+        out, _ = stylize_store(store, tmp_path / "out", random_dictionary(1, seed=2), random_nets(1), options=opts,
+                               ply_path=tmp_path / "out.ply", ply_template=tmp_path / "template.ply")
+    export_ply(out, tmp_path / "fresh.ply")
+    assert (tmp_path / "out.ply").read_bytes() == (tmp_path / "fresh.ply").read_bytes()
+
+
 def test_low_rank_cache_is_close_and_records_variance(tmp_path: Path) -> None:
     store = make_store(tmp_path / "in", 2000, chunk_rows=512, seed=5)
     nets, ae, d = random_nets(), random_ae_decoder(), random_dictionary(10, seed=4)

@@ -125,7 +125,7 @@ def export_ply_from_template(template: str | Path, store: GaussianStore | str | 
                 block[:, dc:dc + 3] = chunk["sh_dc"]
                 if zero_sh_rest and rest:
                     block[:, rest[0]:rest[-1] + 1] = 0.0
-                dst.write(block.tobytes())
+                dst.write(memoryview(block).cast("B"))  # no copy of the chunk
     return n
 
 

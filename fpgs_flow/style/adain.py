@@ -34,8 +34,18 @@ class RunningMoments:
 
     @classmethod
     def of(cls, x: Tensor | np.ndarray) -> RunningMoments:
-        """Moments of the rows of x (N, C)."""
-        a = x.detach().double().cpu().numpy() if isinstance(x, Tensor) else np.asarray(x, dtype=np.float64)
+        """Moments of the rows of x (N, C). A torch chunk is reduced in its own
+        precision (float32 over a chunk of a few thousand rows loses nothing
+        that matters, and converting the chunk to float64 first cost more than
+        the whole AdaIN pass); the chunks are merged in float64."""
+        if isinstance(x, Tensor):
+            t = x.detach()
+            if t.shape[0] == 0:
+                return cls.empty(t.shape[1])
+            mean = t.mean(0)
+            m2 = (t - mean).square_().sum(0)
+            return cls(float(t.shape[0]), mean.double().cpu().numpy(), m2.double().cpu().numpy())
+        a = np.asarray(x, dtype=np.float64)
         if a.shape[0] == 0:
             return cls.empty(a.shape[1])
         mean = a.mean(axis=0)
@@ -98,4 +108,4 @@ def local_adain(
     content: Tensor, mu_c: Tensor, sigma_c: Tensor, mean_w: Tensor, std_w: Tensor, eps: float = 0.01
 ) -> Tensor:
     """Sigma_w * (f - mu_c) / (sigma_c + eps) + M_w, rows = Gaussians."""
-    return (content - mu_c) / (sigma_c + eps) * std_w + mean_w
+    return torch.addcmul(mean_w, content - mu_c, std_w / (sigma_c + eps))
