@@ -1,8 +1,9 @@
 """AdaIN pieces: exact streaming statistics, style attention, local AdaIN.
 
 * :class:`RunningMoments` accumulates per-channel count, mean and M2 over
-  chunks and merges partial results exactly with Chan et al.'s pairwise
-  formula (float64), so chunked statistics equal a one-shot evaluation.
+  chunks (each chunk reduced in its own dtype) and merges them with Chan et
+  al.'s pairwise formula in float64, so chunked statistics equal a one-shot
+  evaluation up to the rounding inside each chunk.
 * :func:`style_attention` is softmax(F K^T / temperature) (the official code:
   raw dot products, temperature 100) or the same on unit vectors (cosine).
 * :func:`local_adain` is the paper's eq. for Gaussians:
