@@ -115,9 +115,10 @@ def export_ply_from_template(template: str | Path, store: GaussianStore | str | 
         src.seek(0)
         with open(path, "wb") as dst:
             dst.write(src.read(header_bytes))
+            buffer = np.empty(min(rows, max(n, 1)) * len(names), dtype="<f4")  # reused: no fresh pages per chunk
             for start, stop, chunk in store.iter_chunks(["sh_dc", "means"], rows):
-                block = np.fromfile(src, dtype="<f4", count=(stop - start) * len(names))
-                if block.size != (stop - start) * len(names):
+                block = buffer[: (stop - start) * len(names)]
+                if src.readinto(memoryview(block).cast("B")) != block.nbytes:
                     raise ValueError(f"{template}: truncated at vertex {start}")
                 block = block.reshape(stop - start, len(names))
                 if not np.array_equal(block[:, :3], chunk["means"]):  # the template is of another scene
