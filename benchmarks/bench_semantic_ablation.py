@@ -46,11 +46,10 @@ def latest_run_artifacts(workspace: Path) -> Callable[[str, str, str], Path]:
 
 def label_map(dataset: Path, row: dict) -> np.ndarray | None:
     """The test view's class-id map (``semantics/view_NNNN.png``), or None when the dataset has none."""
+    from fpgs_flow.semantics.labels import read_label_map
+
     path = dataset / "semantics" / f"view_{int(row['frame_index']):04d}.png"
-    if not path.is_file():
-        return None
-    lab = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    return lab if lab.ndim == 2 else lab[..., 0]
+    return read_label_map(path) if path.is_file() else None
 
 
 def main() -> None:

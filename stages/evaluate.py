@@ -126,14 +126,14 @@ def _image_semantics(encoder, img, row, root):
     """The semantic encoder on one image (dense ``labels`` encoders read the frame's label map)."""
     import numpy as np
 
-    from fpgs_flow.evaluation.views import read_label_png
+    from fpgs_flow.semantics.labels import read_label_map
 
     h, w = img.shape[:2]
     if getattr(encoder, "dense", False):
         if not row.get("semantic_path") or root is None:
             raise StageError(f"view {row['view_id']}: the {encoder.name} encoder needs a label map, but the view has "
                              "no captured frame label (interpolated trajectory view?); use semantics: rendered")
-        return encoder.encode(None, read_label_png(Path(root) / row["semantic_path"]), out_size=(h, w))
+        return encoder.encode(None, read_label_map(Path(root) / row["semantic_path"]), out_size=(h, w))
     from fpgs_flow.semantics.guided import guided_upsample
 
     u8 = (np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)

@@ -19,7 +19,9 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from . import metrics as M
-from .views import ViewSet, read_label_png, read_rgb_float
+from fpgs_flow.semantics.labels import read_label_map
+
+from .views import ViewSet, read_rgb_float
 from .warp import Correspondence, baseline_pairs, depth_correspondence, flow_correspondence, warp_image, warp_error
 
 ORIGINAL, FPGS, BASELINE = "original", "fpgs", "baseline2d"
@@ -217,13 +219,13 @@ def style_fidelity_metrics(
     ref_label_paths = [reference_label_map(Path(p)) for p in references]
     ref_labels = None
     if all(lp is not None for lp in ref_label_paths):
-        ref_labels = [_resize(read_label_png(lp), im.shape[:2], nearest=True) for lp, im in zip(ref_label_paths, refs)]
+        ref_labels = [_resize(read_label_map(lp), im.shape[:2], nearest=True) for lp, im in zip(ref_label_paths, refs)]
     tests = original.of_kind("test")
     masks = [original.alpha(r) >= opt.alpha_min for r in tests]
     labels = None
     if dataset_root is not None and tests and all(r.get("semantic_path") for r in tests):
         try:
-            labels = [_resize(read_label_png(Path(dataset_root) / r["semantic_path"]), m.shape, nearest=True)
+            labels = [_resize(read_label_map(Path(dataset_root) / r["semantic_path"]), m.shape, nearest=True)
                       for r, m in zip(tests, masks)]
         except FileNotFoundError:
             labels = None
@@ -265,7 +267,7 @@ def semantic_accuracy_views(
         h, w = alpha.shape
         feats = decode(lat.reshape(h * w, -1))
         pred = np.argmax(feats @ class_keys.T, axis=1).reshape(h, w)
-        gt = _resize(read_label_png(Path(dataset_root) / r["semantic_path"]), (h, w), nearest=True)
+        gt = _resize(read_label_map(Path(dataset_root) / r["semantic_path"]), (h, w), nearest=True)
         valid = alpha >= opt.alpha_min
         acc = M.semantic_accuracy(pred, gt, valid, opt.ignore_label_ids)
         rows.append({"method": FPGS, "metric": "semantic_pixel_accuracy", "view_id": r["view_id"], "pair": None,

@@ -151,15 +151,6 @@ def read_rgb_float(path: str | Path) -> np.ndarray:
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0
 
 
-def read_label_png(path: str | Path) -> np.ndarray:
-    import cv2
-
-    lm = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if lm is None:
-        raise FileNotFoundError(f"cannot read label map {path}")
-    return lm[..., 0] if lm.ndim == 3 else lm
-
-
 def view_row(v: ViewSpec, **files: Any) -> dict[str, Any]:
     c = v.camera
     row = {"view_id": v.view_id, "kind": v.kind, "trajectory": v.trajectory, "step": v.step, "frame_id": v.frame_id,

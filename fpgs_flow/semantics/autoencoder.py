@@ -113,9 +113,7 @@ class AETrainConfig:
     lr: float = 1e-3
     cos_weight: float = 1.0
     #: Pixels drawn per frame per epoch, uniformly over the whole frame and
-    #: without replacement. (Random crops under-sample the frame's edges, where
-    #: the sky is: a crop-trained autoencoder lost the sky class on 2 of 3 seeds
-    #: on the sample city.)
+    #: without replacement (not crops: see the module docstring).
     pixels_per_frame: int = 8192
     #: Frames whose pixels form one optimiser step.
     frames_per_step: int = 1

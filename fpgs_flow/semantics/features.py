@@ -27,6 +27,7 @@ import numpy as np
 
 from .encoders import SemanticEncoder
 from .guided import guided_upsample, resize_features
+from .labels import read_label_map
 
 FORMAT = "fpgs_flow.features"
 FORMAT_VERSION = 1
@@ -85,15 +86,6 @@ def read_image(path: Path) -> np.ndarray:
     if img is None:
         raise FileNotFoundError(f"{path}: image missing or unreadable")
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-
-
-def read_label_map(path: Path) -> np.ndarray:
-    import cv2
-
-    lm = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if lm is None:
-        raise FileNotFoundError(f"{path}: label map missing or unreadable")
-    return lm[..., 0] if lm.ndim == 3 else lm
 
 
 def storage_size(width: int, height: int, max_side: int) -> tuple[int, int]:

@@ -47,6 +47,16 @@ def class_keys(class_ids: np.ndarray | list[int]) -> np.ndarray:
     return class_embedding_table()[ids]
 
 
+def read_label_map(path) -> np.ndarray:  # type: ignore[no-untyped-def]
+    """(H, W) class ids of a label PNG (8- or 16-bit; the first channel of a 3-channel one)."""
+    import cv2
+
+    lm = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if lm is None:
+        raise FileNotFoundError(f"cannot read label map {path}")
+    return lm[..., 0] if lm.ndim == 3 else lm
+
+
 def resize_labels(label_map: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     """Nearest-neighbour resize of an (H,W) id map to ``size`` (h, w), sampling pixel centres."""
     H, W = label_map.shape[:2]

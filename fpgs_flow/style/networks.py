@@ -10,6 +10,8 @@ from typing import Literal
 import numpy as np
 from torch import Tensor
 
+from fpgs_flow.semantics.labels import read_label_map
+
 from .decoder import load_decoder
 from .stylize import StyleNets
 from .vgg import CNNVGGRelu21, MLPVGG, mlp_vgg_pixels
@@ -66,15 +68,6 @@ def label_map_for(image_path: str | Path) -> Path | None:
         if cand.is_file():
             return cand
     return None
-
-
-def read_label_map(path: str | Path) -> np.ndarray:
-    import cv2
-
-    lm = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if lm is None:
-        raise FileNotFoundError(f"cannot read label map {path}")
-    return lm[..., 0] if lm.ndim == 3 else lm
 
 
 def list_images(folder: str | Path) -> list[Path]:
