@@ -3,7 +3,9 @@
 Builds a synthetic N-Gaussian store (default 10M, SH degree 3, 16-d latents),
 a random AE decoder with the official architecture (16 -> 512 x4 -> 384), a
 3-reference x 10-cluster dictionary, builds the scene cache once, then
-stylises two styles (2 iterations each). Prints one JSON object: peak RSS,
+stylises two styles (2 iterations each) in float32 and the second once more
+with ``precision: bfloat16`` (its time, and how far its colours are from the
+float32 ones). Prints one JSON object: peak RSS,
 scene-cache seconds, seconds per style (the stylised store and its .ply,
 written from the scene's .ply template as the stage does), Gaussians/s, FLOP rate reached and
 its fraction of this machine's float32 matmul rate measured in the same run,
@@ -77,6 +79,23 @@ def structured_tokens(h: int, w: int, d: int, k: int, seed: int) -> np.ndarray:
     return (centres[lab] + 0.3 * rng.normal(size=(h, w, d))).astype(np.float32)
 
 
+def rgb_difference(a: Path, b: Path) -> dict:
+    """Mean, 99th percentile and max absolute difference of the rendered base
+    colours (clamp(C0 dc + 0.5)) of two stylised stores, chunk by chunk."""
+    from fpgs_flow.gaussians.store import GaussianStore
+    from fpgs_flow.style.stylize import SH_C0
+
+    sa, sb = GaussianStore.open(a), GaussianStore.open(b)
+    total, count, worst, p99 = 0.0, 0, 0.0, []
+    for (s, e) in sa.shard_ranges():
+        x = np.clip(SH_C0 * sa.read(["sh_dc"], s, e)["sh_dc"] + 0.5, 0, 1)
+        y = np.clip(SH_C0 * sb.read(["sh_dc"], s, e)["sh_dc"] + 0.5, 0, 1)
+        d = np.abs(x - y)
+        total, count, worst = total + float(d.sum()), count + d.size, max(worst, float(d.max()))
+        p99.append(float(np.quantile(d, 0.99)))
+    return {"mean": total / count, "p99_of_shards_max": max(p99), "max": worst}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--n", type=int, default=10_000_000)
@@ -86,10 +105,13 @@ def main() -> None:
     ap.add_argument("--keep", action="store_true")
     ap.add_argument("--no-ply", dest="ply", action="store_false",
                     help="time the stylised store only (the stage also writes a .ply per style)")
+    ap.add_argument("--no-bfloat16", dest="bf16", action="store_false",
+                    help="skip the third style, the second one again with precision bfloat16")
     args = ap.parse_args()
 
     from fpgs_flow.style.dictionary import build_image_dictionary
     from fpgs_flow.style.networks import load_style_nets
+    from fpgs_flow.style.kernel import bf16_matmul_supported
     from fpgs_flow.style.stylize import StylizeOptions, build_scene_cache, stylize_store
     from fpgs_flow.style.vgg import mlp_vgg_pixels
 
@@ -135,16 +157,29 @@ def main() -> None:
     res["rss_after_cache_gb"] = rss_gb()
 
     styles = []
-    for k in range(2):
+    # two styles in float32 (the second is the "extra style"), then with --bfloat16 the
+    # second again in bfloat16, compared colour by colour with its float32 result
+    runs = [(0, "float32"), (1, "float32")] + ([(1, "bfloat16")] if args.bf16 else [])
+    for j, (k, precision) in enumerate(runs):
         d = StyleDictionary.concat(parts[k:] + parts[:k])  # a different style each time
         with torch.no_grad():
-            _, rep = stylize_store(store, work / f"out{k}", d, nets, cache=cache, options=StylizeOptions(iterations=2),
-                                   ply_path=work / f"out{k}.ply" if args.ply else None, ply_template=template)
+            _, rep = stylize_store(store, work / f"out{j}", d, nets, cache=cache,
+                                   options=StylizeOptions(iterations=2, precision=precision),
+                                   ply_path=work / f"out{j}.ply" if args.ply else None, ply_template=template)
         styles.append(rep)
         if args.ply:
-            res["ply_bytes"] = (work / f"out{k}.ply").stat().st_size
-            (work / f"out{k}.ply").unlink()
-        shutil.rmtree(work / f"out{k}", ignore_errors=True)
+            res["ply_bytes"] = (work / f"out{j}.ply").stat().st_size
+            (work / f"out{j}.ply").unlink()
+        if j == 0:
+            shutil.rmtree(work / f"out{j}", ignore_errors=True)
+    if args.bf16:
+        res["bfloat16_native"] = bf16_matmul_supported()
+        res["bfloat16_extra_style_seconds"] = styles[2].seconds
+        res["bfloat16_extra_style_pass_seconds"] = styles[2].pass_seconds
+        res["bfloat16_rgb_difference"] = rgb_difference(work / "out1", work / "out2")
+        styles = styles[:2]
+    for j in range(1, len(runs)):
+        shutil.rmtree(work / f"out{j}", ignore_errors=True)
     rep = styles[-1]
     res["style_seconds"] = [r.seconds for r in styles]
     res["extra_style_seconds"] = rep.seconds
@@ -159,6 +194,7 @@ def main() -> None:
     res["fraction_of_matmul_rate"] = res["gflops_reached"] / ref
     res["peak_rss_gb"] = rss_gb()
     res["targets"] = {"peak_rss_gb<=3": res["peak_rss_gb"] <= 3.0, "extra_style_s<=30": rep.seconds <= 30.0,
+                      "bfloat16_extra_style_s<=30": res.get("bfloat16_extra_style_seconds", float("inf")) <= 30.0,
                       "cluster_s<1": max(cluster_s) < 1.0}
     if not args.keep:
         shutil.rmtree(work, ignore_errors=True)

@@ -36,6 +36,9 @@ class StylizeParams(StageParams):
     #: AdaIN content statistics: global over the scene (official FPGS) or per
     #: matched dictionary row (see fpgs_flow.style.stylize)
     content_stats: Literal["global", "matched"] = "global"
+    #: bfloat16 hidden layers: about 2x faster matmuls on CPUs with AMX or
+    #: AVX512-BF16, colours within ~1e-3 (fpgs_flow.style.kernel)
+    precision: Literal["float32", "bfloat16"] = "float32"
     write_ply: bool = True
     chunk_rows: int | None = None
     mlp_vgg: str | None = None
@@ -128,7 +131,7 @@ def stylize(ctx: StageContext) -> None:
         nets, weights = load_style_nets(p.mlp_vgg, p.decoder)
         opts = StylizeOptions(iterations=p.iterations, temperature=p.temperature, attention=p.attention, eps=p.eps,
                               opacity_threshold=p.opacity_threshold, zero_sh_rest=p.zero_sh_rest, semantic=p.semantic,
-                              content_stats=p.content_stats)
+                              content_stats=p.content_stats, precision=p.precision)
         _, report = stylize_store(store, ctx.output("store"), dictionary, nets, cache=cache, options=opts,
                                   chunk_rows=p.chunk_rows, ply_path=ctx.output("scene.ply") if p.write_ply else None,
                                   ply_template=template, progress=ctx.progress)
@@ -138,5 +141,8 @@ def stylize(ctx: StageContext) -> None:
         ctx.output("scene.ply").write_bytes(b"")  # declared output; empty when disabled
     info = {**report.to_dict(), "style_encoder": dictionary.meta.get("style_encoder"), **weights}
     ctx.output("report.json").write_text(json.dumps(info, indent=1))
-    ctx.record(**{k: info[k] for k in ("n", "semantic", "dictionary_rows", "seconds", "gaussians_per_s", "used_cached_stats")},
+    if report.warning:
+        ctx.progress(1.0, f"warning: {report.warning}")
+    ctx.record(**{k: info[k] for k in ("n", "semantic", "dictionary_rows", "seconds", "gaussians_per_s", "used_cached_stats",
+                                       "precision", "warning")},
                style_encoder=info["style_encoder"])

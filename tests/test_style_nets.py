@@ -216,3 +216,32 @@ def test_mlp_vgg_pixels_shape() -> None:
     mlp = MLPVGG()
     out = mlp_vgg_pixels(mlp, torch.rand(2, 3, 5, 6))
     assert out.shape == (2, 128, 5, 6)
+
+
+@pytest.mark.parametrize("mode", ["single_code", "global", "matched"])
+def test_transfer_kernel_equals_the_plain_modules(mode: str) -> None:
+    from fpgs_flow.style.kernel import TransferKernel
+    from fpgs_flow.style.stylize import StyleNets, dc_to_rgb, rgb_to_dc
+
+    torch.manual_seed(0)
+    nets = StyleNets(MLPVGG.from_vgg(VGGRelu21Weights.from_state_dict(random_vgg_state_dict("adain", 0))), ColorDecoder())
+    kernel = TransferKernel(nets, "float32")
+    rgb = torch.rand(500, 3)
+    f = nets.mlp_vgg(rgb)
+    assert torch.allclose(kernel.features(rgb), f, atol=1e-5, rtol=1e-5)
+    t = 1 if mode == "single_code" else 7
+    mu, sigma = torch.rand(t, 128) * 2, torch.rand(t, 128) + 0.1
+    attn = None if mode == "single_code" else torch.softmax(torch.randn(500, t) * 3, dim=1)
+    mu_c, sd_c = f.mean(0), f.std(0)
+    if mode == "matched":
+        row_mean, row_std = torch.rand(t, 128), torch.rand(t, 128) + 0.2
+        kernel.set_matched(mu, sigma, row_mean, row_std, eps=0.01)
+        mean_c, std_c = attn @ row_mean, attn @ row_std
+    else:
+        kernel.set_global(mu if attn is not None else mu[0], sigma if attn is not None else sigma[0], mu_c, sd_c, eps=0.01)
+        mean_c, std_c = mu_c, sd_c
+    mean_w, std_w = (attn @ mu, attn @ sigma) if attn is not None else (mu[0], sigma[0])
+    want = rgb_to_dc(nets.decoder(local_adain(f, mean_c, std_c, mean_w, std_w, 0.01)))
+    got = kernel.transfer(kernel.features(rgb), attn)
+    assert torch.allclose(got, want, atol=1e-4), (got - want).abs().max()
+    assert (dc_to_rgb(got) - dc_to_rgb(rgb_to_dc(rgb))).abs().max() > 0.05  # the colours did change

@@ -93,6 +93,26 @@ def test_streamed_equals_dense(tmp_path: Path, content_stats: str) -> None:
     np.testing.assert_allclose(ply["f_rest_3"], store.read(["sh_rest"])["sh_rest"][:, 0, 1])  # channel-major
 
 
+@pytest.mark.parametrize("content_stats", ["global", "matched"])
+def test_bfloat16_precision_stays_close_to_the_dense_float32_equations(tmp_path: Path, content_stats: str) -> None:
+    n = 2000
+    store = make_store(tmp_path / "in", n, chunk_rows=256, seed=5)
+    nets, ae, d = random_nets(2), random_ae_decoder(2), random_dictionary(12, seed=3)
+    opts = StylizeOptions(iterations=2, temperature=5.0, content_stats=content_stats, precision="bfloat16")
+    with torch.no_grad():
+        cache = build_scene_cache(store, tmp_path / "cache", nets=nets, ae_decode=ae, rank=None, chunk_rows=256)
+        out, report = stylize_store(store, tmp_path / "out", d, nets, cache=cache, options=opts, chunk_rows=256)
+        arr = store.read(["sh_dc", "opacity_logits", "latents"])
+        dense = stylize_dense(torch.from_numpy(arr["sh_dc"]), torch.from_numpy(arr["opacity_logits"]),
+                              torch.from_numpy(arr["latents"]), d, nets, ae, opts.model_copy(update={"precision": "float32"}))
+    rgb = lambda dc: np.clip(SH_C0 * dc + 0.5, 0, 1)  # noqa: E731
+    err = np.abs(rgb(out.read(["sh_dc"])["sh_dc"]) - rgb(dense.numpy()))
+    assert report.precision == "bfloat16"
+    assert err.mean() < 4e-3 and err.max() < 0.03, (err.mean(), err.max())  # bfloat16 has 8 significant bits
+    assert err.max() > 1e-4  # and is not silently float32 (which stays within 1e-5)
+    assert np.abs(rgb(dense.numpy()) - rgb(arr["sh_dc"])).mean() > 20 * err.mean()  # the change dwarfs the error
+
+
 def test_without_cached_stats_and_global_mode_match_dense(tmp_path: Path) -> None:
     store = make_store(tmp_path / "in", 1000, chunk_rows=128, seed=3)
     nets = random_nets(1)

@@ -32,6 +32,8 @@ def stylize_cmd(
     cache: Path | None = typer.Option(None, "--cache", help="scene cache folder, reused when present (default OUT/scene_cache)"),
     rank: int = typer.Option(32, "--rank", help="PCA rank of cached semantic features (0 = exact)"),
     cnn_vgg: Path | None = typer.Option(None, "--cnn-vgg", help="CNN VGG19 weights for references (else MLP VGGNet per pixel)"),
+    precision: str = typer.Option("float32", "--precision",
+                                  help="float32 | bfloat16 (hidden layers; ~2x faster on CPUs with AMX / AVX512-BF16)"),
 ) -> None:
     """Restyle a Gaussian scene feed-forward from reference photos."""
     import json
@@ -46,6 +48,8 @@ def stylize_cmd(
     if semantic not in ("on", "off"):
         _fail(f"--semantic must be on or off, got {semantic!r}")
     use_sem = semantic == "on"
+    if precision not in ("float32", "bfloat16"):
+        _fail(f"--precision must be float32 or bfloat16, got {precision!r}")
     try:
         store = GaussianStore.open(scene, "r")
         nets, weights = load_style_nets()
@@ -71,13 +75,16 @@ def stylize_cmd(
                     sc = build_scene_cache(store, cache_dir, nets=nets, ae_decode=ae.decode, rank=rank or None)
         with torch.no_grad():
             _, report = stylize_store(store, out / "store", dictionary, nets, cache=sc,
-                                      options=StylizeOptions(iterations=iterations, temperature=temperature, semantic=use_sem),
+                                      options=StylizeOptions(iterations=iterations, temperature=temperature, semantic=use_sem,
+                                                             precision=precision),  # type: ignore[arg-type]
                                       ply_path=out / "scene.ply")
     except (FileNotFoundError, ValueError, KeyError) as e:
         _fail(str(e).strip("'\""))
         return
     info = {**report.to_dict(), "style_encoder": ref_name, "cluster_seconds": [t["cluster_s"] for t in timings], **weights}
     (out / "report.json").write_text(json.dumps(info, indent=1))
+    if report.warning:
+        typer.echo(f"warning: {report.warning}", err=True)
     typer.echo(f"stylised {report.n} Gaussians with {dictionary.size} style codes in {report.seconds:.1f} s -> {out / 'scene.ply'}")
 
 

@@ -92,42 +92,84 @@ def _read_ply_header(f) -> tuple[int, list[str]]:  # type: ignore[no-untyped-def
     return n, names
 
 
+class TemplatePlyWriter:
+    """Writes a .ply by copying ``template`` (the .ply of the store the new
+    colours belong to) and replacing only its ``f_dc`` columns (and zeroing
+    ``f_rest`` when asked), rows in order, as they are computed.
+
+    The result is byte for byte what :func:`export_ply` writes when only the
+    colours changed, as after stylisation, at the cost of one sequential copy
+    instead of reading every field back. Written during the computation, the
+    disk's writeback overlaps it. ValueError when the template does not
+    match: its header on opening, its positions row by row (``path`` is
+    then incomplete). Use as a context manager; :meth:`close` checks that
+    every row was written."""
+
+    def __init__(self, template: str | Path, path: str | Path, n: int, sh_degree: int,
+                 zero_sh_rest: bool = False) -> None:
+        self.template, self.n = Path(template), n
+        self._src = open(template, "rb")
+        try:
+            count, names = _read_ply_header(self._src)
+            if count != n:
+                raise ValueError(f"{template}: {count} vertices, the store has {n}")
+            if names not in (ply_property_names(sh_degree, True), ply_property_names(sh_degree, False)):
+                raise ValueError(f"{template}: properties do not match an SH degree {sh_degree} 3DGS layout")
+            header_bytes = self._src.tell()
+            self._src.seek(0)
+            self._dst = open(path, "wb")
+        except BaseException:
+            self._src.close()
+            raise
+        self._dst.write(self._src.read(header_bytes))
+        self._width = len(names)
+        self._dc = names.index("f_dc_0")
+        rest = [i for i, nm in enumerate(names) if nm.startswith("f_rest_")]
+        self._rest = (rest[0], rest[-1] + 1) if (zero_sh_rest and rest) else None
+        self._buffer = np.empty(0, dtype="<f4")  # reused: no fresh pages per chunk
+        self.written = 0
+
+    def write_rows(self, sh_dc: np.ndarray, means: np.ndarray) -> None:
+        """The next rows: their new SH DC (m, 3) and, to check the template
+        against, their positions (m, 3)."""
+        m = sh_dc.shape[0]
+        if self._buffer.size < m * self._width:
+            self._buffer = np.empty(m * self._width, dtype="<f4")
+        block = self._buffer[: m * self._width]
+        if self._src.readinto(memoryview(block).cast("B")) != block.nbytes:
+            raise ValueError(f"{self.template}: truncated at vertex {self.written}")
+        block = block.reshape(m, self._width)
+        if not np.array_equal(block[:, :3], means):  # the template is of another scene
+            raise ValueError(f"{self.template}: positions differ from the store's from vertex {self.written} on")
+        block[:, self._dc:self._dc + 3] = sh_dc
+        if self._rest is not None:
+            block[:, self._rest[0]:self._rest[1]] = 0.0
+        self._dst.write(memoryview(block).cast("B"))  # no copy of the chunk
+        self.written += m
+
+    def close(self) -> None:
+        self._src.close()
+        self._dst.close()
+
+    def __enter__(self) -> TemplatePlyWriter:
+        return self
+
+    def __exit__(self, exc_type: object, *_: object) -> None:
+        self.close()
+        if exc_type is None and self.written != self.n:
+            raise ValueError(f"{self.template}: {self.written} of {self.n} rows written")
+
+
 def export_ply_from_template(template: str | Path, store: GaussianStore | str | Path, path: str | Path,
                              zero_sh_rest: bool = False, rows: int = DEFAULT_CHUNK_ROWS) -> int:
-    """Write ``store`` as a .ply by copying ``template`` (the .ply of the store
-    it was derived from) and replacing only the ``f_dc`` columns (and zeroing
-    ``f_rest`` when asked). The result is byte for byte what :func:`export_ply`
-    writes for ``store`` when only the colours changed, as after stylisation,
-    at the cost of one sequential copy instead of reading every field back.
-    ValueError when the template does not match the store's rows, layout or
-    positions (checked chunk by chunk; ``path`` is then incomplete)."""
+    """Write ``store`` as a .ply from ``template``, its ancestor's .ply,
+    replacing only the colours (see :class:`TemplatePlyWriter`)."""
     if not isinstance(store, GaussianStore):
         store = GaussianStore.open(store)
-    with open(template, "rb") as src:
-        n, names = _read_ply_header(src)
-        if n != store.n:
-            raise ValueError(f"{template}: {n} vertices, the store has {store.n}")
-        if names not in (ply_property_names(store.sh_degree, True), ply_property_names(store.sh_degree, False)):
-            raise ValueError(f"{template}: properties do not match an SH degree {store.sh_degree} 3DGS layout")
-        header_bytes = src.tell()
-        dc = names.index("f_dc_0")
-        rest = [i for i, nm in enumerate(names) if nm.startswith("f_rest_")]
-        src.seek(0)
-        with open(path, "wb") as dst:
-            dst.write(src.read(header_bytes))
-            buffer = np.empty(min(rows, max(n, 1)) * len(names), dtype="<f4")  # reused: no fresh pages per chunk
-            for start, stop, chunk in store.iter_chunks(["sh_dc", "means"], rows):
-                block = buffer[: (stop - start) * len(names)]
-                if src.readinto(memoryview(block).cast("B")) != block.nbytes:
-                    raise ValueError(f"{template}: truncated at vertex {start}")
-                block = block.reshape(stop - start, len(names))
-                if not np.array_equal(block[:, :3], chunk["means"]):  # the template is of another scene
-                    raise ValueError(f"{template}: positions differ from the store's from vertex {start} on")
-                block[:, dc:dc + 3] = chunk["sh_dc"]
-                if zero_sh_rest and rest:
-                    block[:, rest[0]:rest[-1] + 1] = 0.0
-                dst.write(memoryview(block).cast("B"))  # no copy of the chunk
-    return n
+    with TemplatePlyWriter(template, path, store.n, store.sh_degree, zero_sh_rest) as writer:
+        for _, _, chunk in store.iter_chunks(["sh_dc", "means"], rows):
+            writer.write_rows(chunk["sh_dc"], chunk["means"])
+    return store.n
 
 
 def import_ply(path: str | Path, out: str | Path, rows: int = DEFAULT_CHUNK_ROWS,

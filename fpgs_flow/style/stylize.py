@@ -54,6 +54,7 @@ from torch import Tensor
 from .adain import RunningMoments, local_adain, style_attention
 from .decoder import ColorDecoder
 from .dictionary import StyleDictionary
+from .kernel import Precision, TransferKernel, bf16_matmul_supported
 from .vgg import MLPVGG
 
 SH_C0 = 0.28209479177387814
@@ -77,6 +78,8 @@ class StylizeOptions(BaseModel):
     semantic: bool = True
     content_stats: Literal["global", "matched"] = Field(
         "global", description="content mean/std of AdaIN: global over the scene (official) or per matched dictionary row")
+    precision: Precision = Field(
+        "float32", description="float32, or bfloat16 hidden layers (about 2x faster on CPUs with AMX / AVX512-BF16)")
 
 
 @dataclass
@@ -299,7 +302,8 @@ def build_scene_cache(
         basis32, mean32 = basis.float(), mean.float()
         g.create_array("basis", data=basis32.numpy())
         g.create_array("mean", data=mean32.numpy())
-        coeffs = g.create_array("coeffs", shape=(n, r), chunks=(rows, r), dtype=dtype, fill_value=0)
+        # uncompressed: every style reads all of it, and zstd saves only ~10 % on these values
+        coeffs = g.create_array("coeffs", shape=(n, r), chunks=(rows, r), dtype=dtype, fill_value=0, compressors=None)
         norms = g.create_array("norms", shape=(n,), chunks=(rows,), dtype="float32", fill_value=0)
         attrs.update({"rank": int(r), "feature_dim": int(dim), "explained_variance": explained, "dtype": dtype})
     moments = RunningMoments.empty(128)
@@ -337,6 +341,8 @@ class StylizeReport:
     flops: float
     content_mean_before: list[float]
     used_cached_stats: bool
+    precision: str = "float32"
+    warning: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return dict(self.__dict__)
@@ -352,7 +358,7 @@ def _flops_per_gaussian(nets: StyleNets, rank: int, t_rows: int, semantic: bool)
 
 
 class _AttentionFromCache:
-    """Style codes (M_w, S_w) for rows of a cache, one style dictionary."""
+    """Attention rows over one style dictionary, from the rows of a cache."""
 
     def __init__(self, cache: SceneCache, dictionary: StyleDictionary, opt: StylizeOptions) -> None:
         basis, mean = cache.basis()
@@ -364,8 +370,6 @@ class _AttentionFromCache:
         k = torch.nn.functional.normalize(keys, dim=-1) if self.cosine else keys
         self.proj = (basis.T @ k.T) / opt.temperature  # (r, T)
         self.offset = (mean @ k.T) / opt.temperature  # (T,)
-        self.mu_sigma = torch.cat([dictionary.mu.float(), dictionary.sigma.float()], dim=1)  # (T, 2C)
-        self.c = dictionary.mu.shape[1]
         self.cache = cache
 
     def block(self, bs: int, be: int) -> Callable[[int, int], Tensor]:
@@ -381,11 +385,6 @@ class _AttentionFromCache:
             return torch.softmax(logits, dim=-1)
 
         return weights
-
-    def codes(self, attn: Tensor) -> tuple[Tensor, Tensor]:
-        """(M_w, S_w) of attention rows."""
-        ms = attn @ self.mu_sigma
-        return ms[:, : self.c], ms[:, self.c :]
 
 
 def _clone_store(src: Any, dst: Path, rewritten: set[str]) -> Any:
@@ -419,6 +418,31 @@ def _clone_store(src: Any, dst: Path, rewritten: set[str]) -> Any:
                 except OSError:  # another file system: copy
                     shutil.copy2(s, d)
     return GaussianStore.open(dst, mode="r+")
+
+
+def _open_template_ply(template: str | Path | None, path: str | Path, out: Any, zero_sh_rest: bool) -> Any:
+    """A :class:`TemplatePlyWriter` from the scene's own .ply, or None when
+    there is none or it does not fit this store (the .ply is then written
+    from the store after the last pass)."""
+    from fpgs_flow.gaussians.ply import TemplatePlyWriter
+
+    if template is None or not Path(template).is_file():
+        return None
+    try:
+        return TemplatePlyWriter(template, path, out.n, out.sh_degree, zero_sh_rest=zero_sh_rest)
+    except ValueError:
+        return None
+
+
+def _write_template_ply(writer: Any, sh_dc: np.ndarray, means: np.ndarray) -> Any:
+    """Append rows to the template .ply; on a mismatch close it and return
+    None (the caller then writes the .ply from the store)."""
+    try:
+        writer.write_rows(sh_dc, means)
+        return writer
+    except ValueError:
+        writer.close()
+        return None
 
 
 @torch.no_grad()
@@ -459,10 +483,14 @@ def stylize_store(
     rewritten = {"sh_dc"} | ({"sh_rest"} if opt.zero_sh_rest and num_rest else set())
     out = _clone_store(store, Path(out_path), rewritten)
     attention = _AttentionFromCache(cache, dictionary, opt) if semantic else None
-    g_mean, g_std = _global_code(dictionary, opt)
+    kernel = TransferKernel(nets, opt.precision)
+    if semantic:  # style code per dictionary row, picked by each Gaussian's attention
+        style_mean, style_std = dictionary.mu.float(), dictionary.sigma.float()
+    else:
+        style_mean, style_std = _global_code(dictionary, opt)
 
     matched = attention is not None and opt.content_stats == "matched"
-    dim = nets.mlp_vgg.model[5].out_features
+    dim = kernel.channels
     moments = cache.content_moments(nets.mlp_fingerprint()) if cache is not None else None
     if moments is not None and cache.group.attrs.get("opacity_threshold", 0.0) != opt.opacity_threshold:
         moments = None
@@ -474,7 +502,7 @@ def stylize_store(
             blk = store.read(["sh_dc", "opacity_logits"], bs, be)
             weights = attention.block(bs, be) if matched else None
             for s, e in _chunks(be - bs, rows):
-                f = nets.mlp_vgg(dc_to_rgb(torch.from_numpy(blk["sh_dc"][s:e])))
+                f = kernel.features(dc_to_rgb(torch.from_numpy(blk["sh_dc"][s:e]))).float()
                 opaque = _opaque(torch.from_numpy(blk["opacity_logits"][s:e]), opt.opacity_threshold)
                 if moments is None:
                     scan = scan.add(f[opaque])
@@ -484,31 +512,31 @@ def stylize_store(
     mean_before = moments.mean.tolist()
     pass_seconds = []
     io_ranges = _chunks(n, max(rows, int(out.shard_rows)))  # write whole shards: no read-modify-write
+    ply_writer = None  # the last pass writes the .ply as it goes: the disk's writeback overlaps the compute
     for it in range(opt.iterations):
         tp = time.perf_counter()
         mu_c = torch.from_numpy(moments.mean).float()
         sd_c = torch.from_numpy(moments.std(unbiased=True)).float()
-        row_codes = torch.cat(rows_stats.finalize(mu_c, sd_c), dim=1) if matched else None  # (T, 2C)
+        if matched:
+            kernel.set_matched(style_mean, style_std, *rows_stats.finalize(mu_c, sd_c), eps=opt.eps)
+        else:
+            kernel.set_global(style_mean, style_std, mu_c, sd_c, eps=opt.eps)
         last = it == opt.iterations - 1
+        if last and ply_path is not None:
+            ply_writer = _open_template_ply(ply_template, ply_path, out, zero_sh_rest="sh_rest" in rewritten)
         nxt = RunningMoments.empty(dim)
         nxt_rows = MatchedMoments.empty(dictionary.size, dim) if matched else None
         for i, (bs, be) in enumerate(io_ranges):
-            block = (store if it == 0 else out).read(["sh_dc", "opacity_logits"], bs, be)
+            fields = ["sh_dc", "opacity_logits"] + (["means"] if ply_writer is not None else [])
+            block = (store if it == 0 else out).read(fields, bs, be)
             weights = attention.block(bs, be) if attention is not None else None
             new_dc = np.empty_like(block["sh_dc"])
             for s, e in _chunks(be - bs, rows):
-                f = nets.mlp_vgg(dc_to_rgb(torch.from_numpy(block["sh_dc"][s:e])))
                 attn = weights(s, e) if weights is not None else None
-                mean_w, std_w = attention.codes(attn) if attn is not None else (g_mean, g_std)
-                if row_codes is not None:
-                    mc = attn @ row_codes
-                    mean_c, std_c = mc[:, :dim], mc[:, dim:]
-                else:
-                    mean_c, std_c = mu_c, sd_c
-                dc = rgb_to_dc(nets.decoder(local_adain(f, mean_c, std_c, mean_w, std_w, opt.eps)))
+                dc = kernel.transfer(kernel.features(dc_to_rgb(torch.from_numpy(block["sh_dc"][s:e]))), attn)
                 new_dc[s:e] = dc.numpy()
                 if not last:
-                    f2 = nets.mlp_vgg(dc_to_rgb(dc))
+                    f2 = kernel.features(dc_to_rgb(dc)).float()
                     opaque = _opaque(torch.from_numpy(block["opacity_logits"][s:e]), opt.opacity_threshold)
                     nxt = nxt.add(f2[opaque])
                     if nxt_rows is not None:
@@ -517,21 +545,21 @@ def stylize_store(
             if it == 0 and "sh_rest" in rewritten:
                 write["sh_rest"] = np.zeros((be - bs, num_rest, 3), np.float32)
             out.write_rows(bs, write)
+            if ply_writer is not None:
+                ply_writer = _write_template_ply(ply_writer, new_dc, block["means"])
             if progress is not None:
                 progress((it + (i + 1) / len(io_ranges)) / opt.iterations, f"iteration {it + 1}/{opt.iterations}: {be}/{n}")
         moments, rows_stats = nxt, nxt_rows
         pass_seconds.append(time.perf_counter() - tp)
     out.update_attrs(stylized=json.dumps({"semantic": semantic, "iterations": opt.iterations,
                                           "temperature": opt.temperature, "content_stats": opt.content_stats if semantic else "global",
-                                          "sources": dictionary.sources}))
+                                          "precision": opt.precision, "sources": dictionary.sources}))
     if ply_path is not None:
-        from fpgs_flow.gaussians.ply import export_ply, export_ply_from_template
+        if ply_writer is not None:
+            ply_writer.close()
+        if ply_writer is None or ply_writer.written != n:  # no usable template: write it from the store
+            from fpgs_flow.gaussians.ply import export_ply
 
-        try:
-            if ply_template is None or not Path(ply_template).is_file():
-                raise ValueError("no template")
-            export_ply_from_template(ply_template, out, ply_path, zero_sh_rest="sh_rest" in rewritten)
-        except ValueError:  # no usable template (another scene or layout): write it from the store
             export_ply(out, ply_path)
     seconds = time.perf_counter() - t_start
     r = cache.group.attrs.get("rank", 0) if (cache is not None and semantic) else 0
@@ -539,6 +567,8 @@ def stylize_store(
     report = StylizeReport(
         n=n, iterations=opt.iterations, semantic=semantic, dictionary_rows=dictionary.size, seconds=seconds,
         pass_seconds=pass_seconds, gaussians_per_s=n * opt.iterations / max(sum(pass_seconds), 1e-9), flops=flops,
-        content_mean_before=[float(np.mean(mean_before))], used_cached_stats=used_cached,
+        content_mean_before=[float(np.mean(mean_before))], used_cached_stats=used_cached, precision=opt.precision,
+        warning=(None if opt.precision == "float32" or bf16_matmul_supported() else
+                 "precision bfloat16 on a CPU without native bfloat16 matmuls: float32 is faster here"),
     )
     return out, report

@@ -1,0 +1,116 @@
+"""The per-chunk arithmetic of the streamed transfer, rearranged for speed.
+
+:func:`fpgs_flow.style.stylize.stylize_dense` evaluates the paper's equations
+with the plain modules (the reference); :class:`TransferKernel` computes the
+same thing on a chunk of rows with fewer passes over memory, and the tests
+compare the two. On CPUs the chunk's elementwise work costs as much as its
+matmuls, so the kernel:
+
+* composes MLP VGGNet's first two layers (a 1x1 colour transform followed by
+  a linear layer, no nonlinearity between them) into one;
+* applies every ReLU in place;
+* folds AdaIN with global content statistics into the style table: since the
+  attention rows sum to 1,
+  ``A sigma * (f - mu_c) / (sigma_c + eps) + A mu = f * (A sigma') + A (mu - sigma' mu_c)``
+  with ``sigma' = sigma / (sigma_c + eps)``, one matmul and one ``addcmul``;
+* with ``content_stats: matched`` fetches the four per-row tables (style
+  mean/std, content mean/std) with one matmul.
+
+``precision="bfloat16"`` runs the hidden layers (64 -> 64, 64 -> 128 and the
+decoder's 128 -> 128) and the table lookups in bfloat16, with float32 input
+layer, softmax, output layer and statistics. The official code evaluates
+these MLPs in half precision too (tiny-cuda-nn); on CPUs with AMX or
+AVX512-BF16 it is about twice as fast, elsewhere it is slower. Colours then
+differ from float32 by about 1e-3 on average (below one 8-bit step).
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+Precision = Literal["float32", "bfloat16"]
+SH_C0 = 0.28209479177387814
+
+
+def bf16_matmul_supported() -> bool:
+    """Whether this CPU has native bfloat16 matmuls (oneDNN with AVX512-BF16 or AMX)."""
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return False
+
+
+class TransferKernel:
+    """MLP VGGNet features and the AdaIN + decoder step for chunks of rows.
+
+    ``nets`` is a :class:`fpgs_flow.style.stylize.StyleNets`. Set the
+    statistics of a pass with :meth:`set_global` or :meth:`set_matched`,
+    then call :meth:`transfer` per chunk."""
+
+    def __init__(self, nets: object, precision: Precision = "float32") -> None:
+        if precision not in ("float32", "bfloat16"):
+            raise ValueError(f"unknown precision {precision!r} (float32 or bfloat16)")
+        self.dtype = torch.bfloat16 if precision == "bfloat16" else torch.float32
+        m = nets.mlp_vgg.model
+        w0, b0, w1, b1 = (t.detach().float() for t in (m[0].weight, m[0].bias, m[1].weight, m[1].bias))
+        self.w_in, self.b_in = w1 @ w0, w1 @ b0 + b1  # Linear(3,3) then Linear(3,64)
+        self.w_mid, self.b_mid = self._cast(m[3].weight), self._cast(m[3].bias)
+        self.w_feat, self.b_feat = self._cast(m[5].weight), self._cast(m[5].bias)
+        dec = nets.decoder
+        self.w_hid = self._cast(dec.hidden.weight)
+        self.b_hid = None if dec.hidden.bias is None else self._cast(dec.hidden.bias)
+        self.w_out = dec.out.weight.detach().float()
+        self.b_out = None if dec.out.bias is None else dec.out.bias.detach().float()
+        self.channels = int(self.w_feat.shape[0])
+        self._table: Tensor | None = None
+        self._matched = False
+        self._eps = 0.0
+
+    def _cast(self, t: Tensor | None) -> Tensor | None:
+        return None if t is None else t.detach().to(self.dtype)
+
+    # ------------------------------------------------------------------ features
+    def features(self, rgb: Tensor) -> Tensor:
+        """relu2_1 features (n, C) of colours (n, 3) in [0, 1], in the kernel's dtype."""
+        h = F.linear(rgb.float(), self.w_in, self.b_in).relu_().to(self.dtype)
+        h = F.linear(h, self.w_mid, self.b_mid).relu_()
+        return F.linear(h, self.w_feat, self.b_feat).relu_()
+
+    # ---------------------------------------------------------------- statistics
+    def set_global(self, style_mean: Tensor, style_std: Tensor, mu_c: Tensor, sd_c: Tensor, eps: float) -> None:
+        """Global content statistics (C,); the style code is per dictionary row
+        (T, C), or one row (1, C) / (C,) without semantics."""
+        scale = style_std.float().reshape(-1, self.channels) / (sd_c.float() + eps)
+        shift = style_mean.float().reshape(-1, self.channels) - scale * mu_c.float()
+        self._table, self._matched = torch.cat([scale, shift], dim=1), False
+
+    def set_matched(self, style_mean: Tensor, style_std: Tensor, row_mean: Tensor, row_std: Tensor, eps: float) -> None:
+        """Content statistics per dictionary row (T, C) (``content_stats: matched``)."""
+        self._table = torch.cat([t.float() for t in (style_mean, style_std, row_mean, row_std)], dim=1)
+        self._matched, self._eps = True, eps
+
+    def transfer(self, f: Tensor, attn: Tensor | None) -> Tensor:
+        """New SH DC (n, 3) of features ``f`` (from :meth:`features`) under
+        attention ``attn`` (n, T), or the single style code when ``None``."""
+        if self._table is None:
+            raise RuntimeError("set the pass's statistics first (set_global or set_matched)")
+        c = self.channels
+        if attn is None:
+            if self._matched:
+                raise ValueError("matched content statistics need the attention")
+            code = self._table[0].to(f.dtype)
+            x = torch.addcmul(code[c:], f, code[:c])
+        else:
+            codes = attn.to(f.dtype) @ self._table.to(f.dtype)
+            if self._matched:
+                mean_w, std_w, mean_c, std_c = codes.split(c, dim=1)
+                x = torch.addcmul(mean_w, f - mean_c, std_w / (std_c + self._eps))
+            else:
+                x = torch.addcmul(codes[:, c:], f, codes[:, :c])
+        h = F.linear(x, self.w_hid, self.b_hid).relu_()
+        rgb = torch.sigmoid_(F.linear(h.float(), self.w_out, self.b_out))
+        return rgb.sub_(0.5).div_(SH_C0)
