@@ -184,11 +184,11 @@ def main() -> None:
     res["style_seconds"] = [r.seconds for r in styles]
     res["extra_style_seconds"] = rep.seconds
     res["extra_style_pass_seconds"] = rep.pass_seconds
-    res["copy_ply_and_other_seconds"] = rep.seconds - sum(rep.pass_seconds)
+    res["outside_passes_seconds"] = rep.seconds - sum(rep.pass_seconds)  # the .ply is written in the last pass
     res["gaussians_per_s_per_iteration"] = rep.gaussians_per_s
     res["gaussians_per_s_end_to_end"] = rep.n / rep.seconds
     res["matmul_gflop"] = rep.flops / 1e9
-    res["gflops_reached"] = rep.flops / sum(rep.pass_seconds) / 1e9
+    res["gflops_reached"] = rep.flops / rep.seconds / 1e9  # over the whole style, .ply included
     res["matmul_gflops_after"] = matmul_gflops()
     ref = max(res["matmul_gflops_before"], res["matmul_gflops_after"])
     res["fraction_of_matmul_rate"] = res["gflops_reached"] / ref

@@ -348,13 +348,22 @@ class StylizeReport:
         return dict(self.__dict__)
 
 
-def _flops_per_gaussian(nets: StyleNets, rank: int, t_rows: int, semantic: bool) -> float:
-    """Matmul FLOPs per Gaussian per pass (2 * MACs), for throughput reports."""
+def _transfer_flops(nets: StyleNets, rank: int, t_rows: int, semantic: bool, matched: bool, iterations: int,
+                    scan_pass: bool) -> float:
+    """Matmul FLOPs per Gaussian of a whole transfer (2 * MACs), for throughput
+    reports: every pass evaluates MLP VGGNet, the style lookup and D_VGG, every
+    pass but the last MLP VGGNet once more for the next statistics, and a scan
+    pass (when the input's statistics are not cached, or matched) MLP VGGNet."""
     mlp = sum(p.numel() for n_, p in nets.mlp_vgg.named_parameters() if n_.endswith("weight"))
     dec = sum(p.numel() for p in nets.decoder.parameters())
     c = nets.mlp_vgg.model[5].out_features
-    att = (rank * t_rows + 2 * t_rows * c) if semantic else 0
-    return 2.0 * (2 * mlp + dec + att)  # MLP twice: this pass and next stats
+    logits = rank * t_rows if semantic else 0
+    lookup = t_rows * c * (4 if matched else 2) if semantic else 0
+    rows_moments = 2 * t_rows * c if matched else 0  # A^T f and A^T f^2
+    macs = iterations * (mlp + logits + lookup + dec) + (iterations - 1) * (mlp + rows_moments)
+    if scan_pass:
+        macs += mlp + (logits + rows_moments if matched else 0)
+    return 2.0 * macs
 
 
 class _AttentionFromCache:
@@ -563,7 +572,7 @@ def stylize_store(
             export_ply(out, ply_path)
     seconds = time.perf_counter() - t_start
     r = cache.group.attrs.get("rank", 0) if (cache is not None and semantic) else 0
-    flops = _flops_per_gaussian(nets, int(r), dictionary.size, semantic) * n * opt.iterations
+    flops = _transfer_flops(nets, int(r), dictionary.size, semantic, matched, opt.iterations, not used_cached or matched) * n
     report = StylizeReport(
         n=n, iterations=opt.iterations, semantic=semantic, dictionary_rows=dictionary.size, seconds=seconds,
         pass_seconds=pass_seconds, gaussians_per_s=n * opt.iterations / max(sum(pass_seconds), 1e-9), flops=flops,
