@@ -14,6 +14,7 @@ from typer.testing import CliRunner
 from fpgs_flow.cli.app import app
 from fpgs_flow.engine import StageContext, StageError
 from fpgs_flow.gaussians.store import GaussianStore
+from fpgs_flow.style.stylize import SH_C0
 from fpgs_flow.style.weights import find_weights_folder
 
 from test_style_transfer import make_store
@@ -71,11 +72,21 @@ def test_cli_stylize_semantic_off_and_on(tmp_path: Path) -> None:
     r = runner.invoke(app, args3 + ["--cache", str(tmp_path / "o2" / "scene_cache")])
     assert r.exit_code == 0, r.output
     assert json.loads((tmp_path / "o3" / "report.json").read_text())["used_cached_stats"] is True
+    # the same style in bfloat16: recorded, and colours within a few 8-bit steps of float32
+    args4 = [a if a != str(tmp_path / "o2") else str(tmp_path / "o4") for a in args]
+    r = runner.invoke(app, args4 + ["--cache", str(tmp_path / "o2" / "scene_cache"), "--precision", "bfloat16"])
+    assert r.exit_code == 0, r.output
+    assert json.loads((tmp_path / "o4" / "report.json").read_text())["precision"] == "bfloat16"
+    dc32, dc16 = (GaussianStore.open(tmp_path / o / "store").read(["sh_dc"])["sh_dc"] for o in ("o3", "o4"))
+    assert 0 < np.abs(dc32 - dc16).max() * SH_C0 < 0.03
 
 
 def test_cli_errors_are_one_line(tmp_path: Path) -> None:
     r = CliRunner().invoke(app, ["stylize", "--scene", str(tmp_path / "none"), "--style", "x.png", "--out", str(tmp_path / "o")])
     assert r.exit_code == 2 and "not found" in r.output
+    r = CliRunner().invoke(app, ["stylize", "--scene", str(tmp_path / "none"), "--style", "x.png", "--out", str(tmp_path / "o"),
+                                 "--precision", "float16"])
+    assert r.exit_code == 2 and "--precision must be float32 or bfloat16" in r.output
 
 
 def test_cli_train_decoder(tmp_path: Path) -> None:

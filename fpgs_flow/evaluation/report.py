@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-PROVENANCE_KEYS = ("encoder", "weights", "mlp_vgg", "decoder", "autoencoder", "semantic", "style_encoder", "backend")
+PROVENANCE_KEYS = ("encoder", "weights", "mlp_vgg", "decoder", "autoencoder", "semantic", "style_encoder", "backend", "precision")
 
 
 @dataclass

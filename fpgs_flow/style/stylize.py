@@ -521,45 +521,51 @@ def stylize_store(
     mean_before = moments.mean.tolist()
     pass_seconds = []
     io_ranges = _chunks(n, max(rows, int(out.shard_rows)))  # write whole shards: no read-modify-write
-    ply_writer = None  # the last pass writes the .ply as it goes: the disk's writeback overlaps the compute
-    for it in range(opt.iterations):
-        tp = time.perf_counter()
-        mu_c = torch.from_numpy(moments.mean).float()
-        sd_c = torch.from_numpy(moments.std(unbiased=True)).float()
-        if matched:
-            kernel.set_matched(style_mean, style_std, *rows_stats.finalize(mu_c, sd_c), eps=opt.eps)
-        else:
-            kernel.set_global(style_mean, style_std, mu_c, sd_c, eps=opt.eps)
-        last = it == opt.iterations - 1
-        if last and ply_path is not None:
-            ply_writer = _open_template_ply(ply_template, ply_path, out, zero_sh_rest="sh_rest" in rewritten)
-        nxt = RunningMoments.empty(dim)
-        nxt_rows = MatchedMoments.empty(dictionary.size, dim) if matched else None
-        for i, (bs, be) in enumerate(io_ranges):
-            fields = ["sh_dc", "opacity_logits"] + (["means"] if ply_writer is not None else [])
-            block = (store if it == 0 else out).read(fields, bs, be)
-            weights = attention.block(bs, be) if attention is not None else None
-            new_dc = np.empty_like(block["sh_dc"])
-            for s, e in _chunks(be - bs, rows):
-                attn = weights(s, e) if weights is not None else None
-                dc = kernel.transfer(kernel.features(dc_to_rgb(torch.from_numpy(block["sh_dc"][s:e]))), attn)
-                new_dc[s:e] = dc.numpy()
-                if not last:
-                    f2 = kernel.features(dc_to_rgb(dc)).float()
-                    opaque = _opaque(torch.from_numpy(block["opacity_logits"][s:e]), opt.opacity_threshold)
-                    nxt = nxt.add(f2[opaque])
-                    if nxt_rows is not None:
-                        nxt_rows = nxt_rows.add(attn[opaque], f2[opaque])
-            write = {"sh_dc": new_dc}
-            if it == 0 and "sh_rest" in rewritten:
-                write["sh_rest"] = np.zeros((be - bs, num_rest, 3), np.float32)
-            out.write_rows(bs, write)
-            if ply_writer is not None:
-                ply_writer = _write_template_ply(ply_writer, new_dc, block["means"])
-            if progress is not None:
-                progress((it + (i + 1) / len(io_ranges)) / opt.iterations, f"iteration {it + 1}/{opt.iterations}: {be}/{n}")
-        moments, rows_stats = nxt, nxt_rows
-        pass_seconds.append(time.perf_counter() - tp)
+    ply_writer = None  # the last pass writes the .ply as it goes: the colours are not read back
+    try:
+        for it in range(opt.iterations):
+            tp = time.perf_counter()
+            mu_c = torch.from_numpy(moments.mean).float()
+            sd_c = torch.from_numpy(moments.std(unbiased=True)).float()
+            if matched:
+                kernel.set_matched(style_mean, style_std, *rows_stats.finalize(mu_c, sd_c), eps=opt.eps)
+            else:
+                kernel.set_global(style_mean, style_std, mu_c, sd_c, eps=opt.eps)
+            last = it == opt.iterations - 1
+            if last and ply_path is not None:
+                ply_writer = _open_template_ply(ply_template, ply_path, out, zero_sh_rest="sh_rest" in rewritten)
+            nxt = RunningMoments.empty(dim)
+            nxt_rows = MatchedMoments.empty(dictionary.size, dim) if matched else None
+            for i, (bs, be) in enumerate(io_ranges):
+                fields = ["sh_dc", "opacity_logits"] + (["means"] if ply_writer is not None else [])
+                block = (store if it == 0 else out).read(fields, bs, be)
+                weights = attention.block(bs, be) if attention is not None else None
+                new_dc = np.empty_like(block["sh_dc"])
+                for s, e in _chunks(be - bs, rows):
+                    attn = weights(s, e) if weights is not None else None
+                    dc = kernel.transfer(kernel.features(dc_to_rgb(torch.from_numpy(block["sh_dc"][s:e]))), attn)
+                    new_dc[s:e] = dc.numpy()
+                    if not last:
+                        f2 = kernel.features(dc_to_rgb(dc)).float()
+                        opaque = _opaque(torch.from_numpy(block["opacity_logits"][s:e]), opt.opacity_threshold)
+                        nxt = nxt.add(f2[opaque])
+                        if nxt_rows is not None:
+                            nxt_rows = nxt_rows.add(attn[opaque], f2[opaque])
+                write = {"sh_dc": new_dc}
+                if it == 0 and "sh_rest" in rewritten:
+                    write["sh_rest"] = np.zeros((be - bs, num_rest, 3), np.float32)
+                out.write_rows(bs, write)
+                if ply_writer is not None:
+                    ply_writer = _write_template_ply(ply_writer, new_dc, block["means"])
+                if progress is not None:
+                    progress((it + (i + 1) / len(io_ranges)) / opt.iterations, f"iteration {it + 1}/{opt.iterations}: {be}/{n}")
+            moments, rows_stats = nxt, nxt_rows
+            pass_seconds.append(time.perf_counter() - tp)
+    except BaseException:
+        if ply_writer is not None:  # an incomplete .ply must not stay open (or look finished)
+            ply_writer.close()
+            Path(ply_path).unlink(missing_ok=True)
+        raise
     out.update_attrs(stylized=json.dumps({"semantic": semantic, "iterations": opt.iterations,
                                           "temperature": opt.temperature, "content_stats": opt.content_stats if semantic else "global",
                                           "precision": opt.precision, "sources": dictionary.sources}))
