@@ -454,6 +454,62 @@ def _write_template_ply(writer: Any, sh_dc: np.ndarray, means: np.ndarray) -> An
         return None
 
 
+def _scan_input(store: Any, kernel: TransferKernel, attention: _AttentionFromCache | None, t_rows: int, rows: int,
+                opacity_threshold: float, need_moments: bool) -> tuple[RunningMoments, MatchedMoments | None]:
+    """A pass over the input colours: their content moments (when not cached)
+    and, given the attention, their moments per dictionary row (``matched``)."""
+    scan = RunningMoments.empty(kernel.channels)
+    rows_stats = MatchedMoments.empty(t_rows, kernel.channels) if attention is not None else None
+    for bs, be in _chunks(store.n, max(rows, int(store.shard_rows))):
+        blk = store.read(["sh_dc", "opacity_logits"], bs, be)
+        weights = attention.block(bs, be) if attention is not None else None
+        for s, e in _chunks(be - bs, rows):
+            f = kernel.features(dc_to_rgb(torch.from_numpy(blk["sh_dc"][s:e]))).float()
+            opaque = _opaque(torch.from_numpy(blk["opacity_logits"][s:e]), opacity_threshold)
+            if need_moments:
+                scan = scan.add(f[opaque])
+            if weights is not None:
+                rows_stats = rows_stats.add(weights(s, e)[opaque], f[opaque])
+    return scan, rows_stats
+
+
+def _transfer_pass(
+    src: Any, out: Any, kernel: TransferKernel, attention: _AttentionFromCache | None, io_ranges: list[tuple[int, int]],
+    rows: int, opacity_threshold: float, *, next_stats: tuple[int, int | None] | None, zero_rest: int,
+    ply_writer: Any, progress: Progress | None,
+) -> tuple[RunningMoments | None, MatchedMoments | None, Any]:
+    """One iteration: read ``src``'s colours shard by shard, transfer them with
+    the kernel's current statistics, write them to ``out`` (and the .ply).
+    With ``next_stats`` = (channels, dictionary rows or None) the moments of
+    the new colours for the next iteration are accumulated on the way."""
+    nxt = RunningMoments.empty(next_stats[0]) if next_stats else None
+    nxt_rows = MatchedMoments.empty(next_stats[1], next_stats[0]) if next_stats and next_stats[1] else None
+    for i, (bs, be) in enumerate(io_ranges):
+        fields = ["sh_dc", "opacity_logits"] + (["means"] if ply_writer is not None else [])
+        block = src.read(fields, bs, be)
+        weights = attention.block(bs, be) if attention is not None else None
+        new_dc = np.empty_like(block["sh_dc"])
+        for s, e in _chunks(be - bs, rows):
+            attn = weights(s, e) if weights is not None else None
+            dc = kernel.transfer(kernel.features(dc_to_rgb(torch.from_numpy(block["sh_dc"][s:e]))), attn)
+            new_dc[s:e] = dc.numpy()
+            if nxt is not None:
+                f2 = kernel.features(dc_to_rgb(dc)).float()
+                opaque = _opaque(torch.from_numpy(block["opacity_logits"][s:e]), opacity_threshold)
+                nxt = nxt.add(f2[opaque])
+                if nxt_rows is not None:
+                    nxt_rows = nxt_rows.add(attn[opaque], f2[opaque])
+        write = {"sh_dc": new_dc}
+        if zero_rest:
+            write["sh_rest"] = np.zeros((be - bs, zero_rest, 3), np.float32)
+        out.write_rows(bs, write)
+        if ply_writer is not None:
+            ply_writer = _write_template_ply(ply_writer, new_dc, block["means"])
+        if progress is not None:
+            progress((i + 1) / len(io_ranges), f"{be}/{out.n}")
+    return nxt, nxt_rows, ply_writer
+
+
 @torch.no_grad()
 def stylize_store(
     store: Any,
@@ -504,19 +560,10 @@ def stylize_store(
     if moments is not None and cache.group.attrs.get("opacity_threshold", 0.0) != opt.opacity_threshold:
         moments = None
     used_cached = moments is not None
-    rows_stats = MatchedMoments.empty(dictionary.size, dim) if matched else None
+    rows_stats = None
     if moments is None or matched:  # first streaming pass: statistics of the input colours
-        scan = RunningMoments.empty(dim)
-        for bs, be in _chunks(n, max(rows, int(store.shard_rows))):
-            blk = store.read(["sh_dc", "opacity_logits"], bs, be)
-            weights = attention.block(bs, be) if matched else None
-            for s, e in _chunks(be - bs, rows):
-                f = kernel.features(dc_to_rgb(torch.from_numpy(blk["sh_dc"][s:e]))).float()
-                opaque = _opaque(torch.from_numpy(blk["opacity_logits"][s:e]), opt.opacity_threshold)
-                if moments is None:
-                    scan = scan.add(f[opaque])
-                if weights is not None:
-                    rows_stats = rows_stats.add(weights(s, e)[opaque], f[opaque])
+        scan, rows_stats = _scan_input(store, kernel, attention if matched else None, dictionary.size, rows,
+                                       opt.opacity_threshold, need_moments=moments is None)
         moments = moments or scan
     mean_before = moments.mean.tolist()
     pass_seconds = []
@@ -534,32 +581,12 @@ def stylize_store(
             last = it == opt.iterations - 1
             if last and ply_path is not None:
                 ply_writer = _open_template_ply(ply_template, ply_path, out, zero_sh_rest="sh_rest" in rewritten)
-            nxt = RunningMoments.empty(dim)
-            nxt_rows = MatchedMoments.empty(dictionary.size, dim) if matched else None
-            for i, (bs, be) in enumerate(io_ranges):
-                fields = ["sh_dc", "opacity_logits"] + (["means"] if ply_writer is not None else [])
-                block = (store if it == 0 else out).read(fields, bs, be)
-                weights = attention.block(bs, be) if attention is not None else None
-                new_dc = np.empty_like(block["sh_dc"])
-                for s, e in _chunks(be - bs, rows):
-                    attn = weights(s, e) if weights is not None else None
-                    dc = kernel.transfer(kernel.features(dc_to_rgb(torch.from_numpy(block["sh_dc"][s:e]))), attn)
-                    new_dc[s:e] = dc.numpy()
-                    if not last:
-                        f2 = kernel.features(dc_to_rgb(dc)).float()
-                        opaque = _opaque(torch.from_numpy(block["opacity_logits"][s:e]), opt.opacity_threshold)
-                        nxt = nxt.add(f2[opaque])
-                        if nxt_rows is not None:
-                            nxt_rows = nxt_rows.add(attn[opaque], f2[opaque])
-                write = {"sh_dc": new_dc}
-                if it == 0 and "sh_rest" in rewritten:
-                    write["sh_rest"] = np.zeros((be - bs, num_rest, 3), np.float32)
-                out.write_rows(bs, write)
-                if ply_writer is not None:
-                    ply_writer = _write_template_ply(ply_writer, new_dc, block["means"])
-                if progress is not None:
-                    progress((it + (i + 1) / len(io_ranges)) / opt.iterations, f"iteration {it + 1}/{opt.iterations}: {be}/{n}")
-            moments, rows_stats = nxt, nxt_rows
+            moments, rows_stats, ply_writer = _transfer_pass(
+                store if it == 0 else out, out, kernel, attention, io_ranges, rows, opt.opacity_threshold,
+                next_stats=None if last else (dim, dictionary.size if matched else None),
+                zero_rest=num_rest if (it == 0 and "sh_rest" in rewritten) else 0, ply_writer=ply_writer,
+                progress=None if progress is None else (
+                    lambda f, msg, it=it: progress((it + f) / opt.iterations, f"iteration {it + 1}/{opt.iterations}: {msg}")))
             pass_seconds.append(time.perf_counter() - tp)
     except BaseException:
         if ply_writer is not None:  # an incomplete .ply must not stay open (or look finished)
