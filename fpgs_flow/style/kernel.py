@@ -32,8 +32,9 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from fpgs_flow.gaussians.store import SH_C0
+
 Precision = Literal["float32", "bfloat16"]
-SH_C0 = 0.28209479177387814
 
 
 def bf16_matmul_supported() -> bool:

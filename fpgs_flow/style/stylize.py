@@ -51,13 +51,14 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field
 from torch import Tensor
 
+from fpgs_flow.gaussians.store import SH_C0
+
 from .adain import RunningMoments, local_adain, style_attention
 from .decoder import ColorDecoder
 from .dictionary import StyleDictionary
 from .kernel import Precision, TransferKernel, bf16_matmul_supported
 from .vgg import MLPVGG
 
-SH_C0 = 0.28209479177387814
 COMPUTE_ROWS = 8192
 
 #: (n, latent_dim) latents -> (n, D) decoded semantic features
