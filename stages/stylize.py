@@ -36,8 +36,8 @@ class StylizeParams(StageParams):
     #: AdaIN content statistics: global over the scene (official FPGS) or per
     #: matched dictionary row (see fpgs_flow.style.stylize)
     content_stats: Literal["global", "matched"] = "global"
-    #: bfloat16 hidden layers: about 2x faster matmuls on CPUs with AMX or
-    #: AVX512-BF16, colours within ~1e-3 (fpgs_flow.style.kernel)
+    #: bfloat16 hidden layers: 10-30 % faster on CPUs with AMX or AVX512-BF16,
+    #: colours within ~2e-3 on average (fpgs_flow.style.kernel)
     precision: Literal["float32", "bfloat16"] = "float32"
     write_ply: bool = True
     chunk_rows: int | None = None

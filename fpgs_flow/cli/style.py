@@ -33,7 +33,7 @@ def stylize_cmd(
     rank: int = typer.Option(32, "--rank", help="PCA rank of cached semantic features (0 = exact)"),
     cnn_vgg: Path | None = typer.Option(None, "--cnn-vgg", help="CNN VGG19 weights for references (else MLP VGGNet per pixel)"),
     precision: str = typer.Option("float32", "--precision",
-                                  help="float32 | bfloat16 (hidden layers; ~2x faster on CPUs with AMX / AVX512-BF16)"),
+                                  help="float32 | bfloat16 (hidden layers; faster on CPUs with AMX / AVX512-BF16)"),
 ) -> None:
     """Restyle a Gaussian scene feed-forward from reference photos."""
     import json

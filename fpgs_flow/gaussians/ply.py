@@ -99,8 +99,8 @@ class TemplatePlyWriter:
 
     The result is byte for byte what :func:`export_ply` writes when only the
     colours changed, as after stylisation, at the cost of one sequential copy
-    instead of reading every field back. Written during the computation, the
-    disk's writeback overlaps it. ValueError when the template does not
+    instead of reading every field back; written during the computation, the
+    new colours need not be read back either. ValueError when the template does not
     match: its header on opening, its positions row by row (``path`` is
     then incomplete). Use as a context manager; :meth:`close` checks that
     every row was written."""

@@ -19,9 +19,10 @@ matmuls, so the kernel:
 ``precision="bfloat16"`` runs the hidden layers (64 -> 64, 64 -> 128 and the
 decoder's 128 -> 128) and the table lookups in bfloat16, with float32 input
 layer, softmax, output layer and statistics. The official code evaluates
-these MLPs in half precision too (tiny-cuda-nn); on CPUs with AMX or
-AVX512-BF16 it is about twice as fast, elsewhere it is slower. Colours then
-differ from float32 by about 1e-3 on average (below one 8-bit step).
+these MLPs in half precision too (tiny-cuda-nn). On CPUs with AMX or
+AVX512-BF16 its matmuls are about 3x faster and a whole style 10-30 % faster;
+elsewhere it is slower. Colours then differ from float32 by about 2e-3 on
+average (below one 8-bit step).
 """
 
 from __future__ import annotations
@@ -87,11 +88,12 @@ class TransferKernel:
         (T, C), or one row (1, C) / (C,) without semantics."""
         scale = style_std.float().reshape(-1, self.channels) / (sd_c.float() + eps)
         shift = style_mean.float().reshape(-1, self.channels) - scale * mu_c.float()
-        self._table, self._matched = torch.cat([scale, shift], dim=1), False
+        # cast once per pass, not per chunk
+        self._table, self._matched = torch.cat([scale, shift], dim=1).to(self.dtype), False
 
     def set_matched(self, style_mean: Tensor, style_std: Tensor, row_mean: Tensor, row_std: Tensor, eps: float) -> None:
         """Content statistics per dictionary row (T, C) (``content_stats: matched``)."""
-        self._table = torch.cat([t.float() for t in (style_mean, style_std, row_mean, row_std)], dim=1)
+        self._table = torch.cat([t.float() for t in (style_mean, style_std, row_mean, row_std)], dim=1).to(self.dtype)
         self._matched, self._eps = True, eps
 
     def transfer(self, f: Tensor, attn: Tensor | None) -> Tensor:
@@ -103,10 +105,10 @@ class TransferKernel:
         if attn is None:
             if self._matched:
                 raise ValueError("matched content statistics need the attention")
-            code = self._table[0].to(f.dtype)
+            code = self._table[0]
             x = torch.addcmul(code[c:], f, code[:c])
         else:
-            codes = attn.to(f.dtype) @ self._table.to(f.dtype)
+            codes = attn.to(self.dtype) @ self._table
             if self._matched:
                 mean_w, std_w, mean_c, std_c = codes.split(c, dim=1)
                 x = torch.addcmul(mean_w, f - mean_c, std_w / (std_c + self._eps))

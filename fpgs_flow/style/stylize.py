@@ -80,7 +80,7 @@ class StylizeOptions(BaseModel):
     content_stats: Literal["global", "matched"] = Field(
         "global", description="content mean/std of AdaIN: global over the scene (official) or per matched dictionary row")
     precision: Precision = Field(
-        "float32", description="float32, or bfloat16 hidden layers (about 2x faster on CPUs with AMX / AVX512-BF16)")
+        "float32", description="float32, or bfloat16 hidden layers (faster on CPUs with AMX / AVX512-BF16; colours within ~2e-3)")
 
 
 @dataclass
