@@ -42,10 +42,10 @@ dataset: {dataset}
     uses: partition
     inputs: {{manifest: ingest.manifest}}
     params: {{grid: [2, 2]}}
-  - name: reconstruct
+{prior_stage}  - name: reconstruct
     uses: reconstruct
     partition: block
-    inputs: {{manifest: ingest.manifest, blocks: partition.blocks}}
+    inputs: {{manifest: ingest.manifest, blocks: partition.blocks{prior_input}}}
     params: {params_block}
   - name: merge
     uses: merge
@@ -70,16 +70,30 @@ def scaled_schedule(params: dict, iterations: int, factor: int) -> dict:
     return out
 
 
+PRIOR_STAGE = """\
+  - name: prior
+    uses: reconstruct
+    inputs: {{manifest: ingest.manifest}}
+    params: {params_prior}
+"""
+
+
 def write_pipeline(folder: Path, dataset: Path, params: dict, iterations: int, upto: str,
-                   threads_per_task: int | None = None) -> Path:
+                   threads_per_task: int | None = None, single: dict | None = None,
+                   prior: dict | None = None) -> Path:
     """The pipeline up to and including stage ``upto`` (partition, merge or
-    single); ``threads_per_task`` None: the engine's default (cores / workers)."""
+    single); ``threads_per_task`` None: the engine's default (cores / workers).
+    ``single``: the single scene's params (default: the block schedule
+    stretched 4x); ``prior``: params of a global prior that every block
+    fine-tunes (trained with the partition, before the timed block tasks)."""
     folder.mkdir(parents=True, exist_ok=True)
     text = PIPELINE.format(
         ws=folder / "ws", dataset=dataset,
         scheduler=f"scheduler: {{threads_per_task: {threads_per_task}}}\n" if threads_per_task else "",
+        prior_stage=PRIOR_STAGE.format(params_prior=json.dumps(prior)) if prior else "",
+        prior_input=", prior: prior.store" if prior else "",
         params_block=json.dumps({**params, "iterations": iterations}),
-        params_single=json.dumps(scaled_schedule(params, iterations, 4)),
+        params_single=json.dumps(single or scaled_schedule(params, iterations, 4)),
     )
     following = {"partition": "  - name: reconstruct", "merge": "  - name: single", "single": None}[upto]
     if following:
@@ -163,17 +177,25 @@ def seam_figure(path: Path, ws: Path, manifest: Path, layout, merged: list[dict]
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--size", default="small", choices=["tiny", "small", "medium"])
-    ap.add_argument("--iterations", type=int, default=600, help="per block (the single scene gets 4x)")
-    ap.add_argument("--params", default="{}", help="extra reconstruct params as JSON")
+    ap.add_argument("--iterations", type=int, default=600,
+                    help="per block (the single scene gets the prior's iterations + 4x)")
+    ap.add_argument("--params", default="{}", help="extra reconstruct params of the blocks as JSON")
+    ap.add_argument("--prior-params", default=None,
+                    help="reconstruct params (JSON, with iterations) of a global prior that every block "
+                         "fine-tunes; trained once, before the timed block tasks, and counted in the total")
+    ap.add_argument("--single-params", default=None,
+                    help="the single scene's params as JSON (default: the block params with the end of "
+                         "densification, the SH steps and the iterations stretched 4x)")
     ap.add_argument("--inside-share", type=float, default=0.8)
     ap.add_argument("--out", type=Path, default=Path("/tmp/fpgs_bench_blocks"))
-    ap.add_argument("--keep", action="store_true", help="reuse earlier workspaces (no timing)")
+    ap.add_argument("--keep", action="store_true",
+                    help="reuse earlier workspaces (the timing then covers only what is not cached)")
     ap.add_argument("--figure", type=Path, default=None, help="write the before/after seam picture here (PNG)")
     ap.add_argument("--threads-per-task", type=int, default=None,
                     help="threads of every task in both runs (default: the engine's cores / workers, so that "
                          "--workers 1 gives its one task all cores)")
     ap.add_argument("--workers-runs", default="2,1",
-                    help="worker counts to time, comma separated; the PSNRs are read from the last one")
+                    help="worker counts to time, comma separated; the PSNRs and the single scene come from the first")
     args = ap.parse_args()
 
     from fpgs_flow.blocks.manifest import read_blocks
@@ -182,38 +204,59 @@ def main() -> None:
     from fpgs_flow.engine.execute import run_pipeline
 
     params = json.loads(args.params)
+    prior = json.loads(args.prior_params) if args.prior_params else None
+    single = json.loads(args.single_params) if args.single_params else scaled_schedule(params, args.iterations, 4)
+    total_blocks = (prior or {}).get("iterations", 0) + 4 * args.iterations
+    if single.get("iterations", 3000) != total_blocks:
+        ap.error(f"the single scene gets {single.get('iterations', 3000)} iterations but the blocks "
+                 f"{total_blocks} in total (prior + 4 x --iterations)")
     data_root = args.out / f"city_{args.size}"
     if not data_root.exists():
         generate_city(data_root, args.size, 0)
     dataset = args.out / "city.yaml"
     dataset.write_text(f"name: city\nreader: colmap\nroot: {data_root}\nsequences: ['0']\ntest_every: 8\n")
 
-    result: dict = {"size": args.size, "iterations_per_block": args.iterations, "params": params}
+    result: dict = {"size": args.size, "iterations_per_block": args.iterations, "params": params,
+                    "prior_params": prior, "single_params": single, "total_iterations": total_blocks}
     walls = {}
     runs = [int(x) for x in args.workers_runs.split(",")]
     result["threads_per_task"] = args.threads_per_task or "cores / workers"
+    first_ws = args.out / f"w{runs[0]}" / "ws"
     for workers in runs:
         folder = args.out / f"w{workers}"
         if folder.exists() and not args.keep:
             shutil.rmtree(folder)
-        # ingest + partition first, so that the timed part is the block tasks (+ merge)
-        run_pipeline(load_pipeline(write_pipeline(folder, dataset, params, args.iterations, "partition")))
+
+        def pipeline(upto: str, threads: int | None = None) -> Path:
+            return write_pipeline(folder, dataset, params, args.iterations, upto, threads, single, prior)
+
+        prior_art = first_ws / "artifacts" / "prior"
+        if prior and workers != runs[0] and prior_art.is_dir() and not (folder / "ws" / "artifacts" / "prior").exists():
+            # the prior is content-addressed: a copy is a cache hit, so it is trained once per benchmark
+            shutil.copytree(prior_art, folder / "ws" / "artifacts" / "prior")
+        # ingest + partition (+ prior) first, so that the timed part is the block tasks (+ merge)
         t0 = time.perf_counter()
-        res = run_pipeline(load_pipeline(write_pipeline(folder, dataset, params, args.iterations, "merge",
-                                                        args.threads_per_task)), workers=workers)
+        res = run_pipeline(load_pipeline(pipeline("partition")))
+        if not res.ok:
+            print(json.dumps({"error": res.errors}), file=sys.stderr)
+            sys.exit(1)
+        if prior and workers == runs[0]:
+            result["prior_and_partition_seconds"] = round(time.perf_counter() - t0, 1)
+        t0 = time.perf_counter()
+        res = run_pipeline(load_pipeline(pipeline("merge", args.threads_per_task)), workers=workers)
         walls[workers] = time.perf_counter() - t0
         if not res.ok:
             print(json.dumps({"error": res.errors}), file=sys.stderr)
             sys.exit(1)
-        if workers == runs[-1]:
+        if workers == runs[0]:
             t0 = time.perf_counter()
-            res = run_pipeline(load_pipeline(write_pipeline(folder, dataset, params, args.iterations, "single")))
+            res = run_pipeline(load_pipeline(pipeline("single")))
             result["single_seconds"] = round(time.perf_counter() - t0, 1)
     result["blocks_wall_seconds"] = {f"workers_{k}": round(v, 1) for k, v in walls.items()}
     if 1 in walls and 2 in walls:
         result["speedup_workers_2"] = round(walls[1] / walls[2], 3)
 
-    ws = args.out / f"w{runs[-1]}" / "ws"
+    ws = first_ws
     manifest = artifact(ws, "ingest") / "manifest"
     layout = read_blocks(artifact(ws, "partition") / "blocks")
     merged = view_psnrs(artifact(ws, "merge") / "store", manifest, layout, args.inside_share)
@@ -229,6 +272,9 @@ def main() -> None:
         "cameras_per_block": {b.block_id: len(b.frame_ids) for b in layout.blocks},
     })
     result["merged_minus_single_db"] = round(result["psnr_merged"] - result["psnr_single"], 3)
+    if prior:  # what the block fine-tuning adds to the prior it starts from
+        result["psnr_prior"] = round(float(np.mean([v["psnr"] for v in view_psnrs(
+            artifact(ws, "prior") / "store", manifest, layout, args.inside_share)])), 3)
     if args.figure is not None:
         result.update(seam_figure(args.figure, ws, manifest, layout, merged))
     if across and inside:

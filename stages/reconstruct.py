@@ -1,8 +1,12 @@
 """Stage ``reconstruct``: 3DGS training per scene, sequence or block.
 
-Inputs: ``manifest`` (ingest output) and optionally ``blocks`` (the
-large-scale partitioner's output, read by :func:`read_blocks`). Outputs: the
-Gaussian ``store`` (zarr) and ``metrics.json`` (held-out PSNR, time, counts).
+Inputs: ``manifest`` (ingest output), optionally ``blocks`` (the
+large-scale partitioner's output, read by :func:`read_blocks`) and
+optionally ``prior``: a Gaussian store of the whole scene to fine-tune
+instead of starting from points (CityGaussian's coarse global prior; a block
+takes the prior's Gaussians in its expanded region plus those beyond every
+block, such as the sky). Outputs: the Gaussian ``store`` (zarr) and
+``metrics.json`` (held-out PSNR, time, counts).
 Checkpoints are written into the output store while training, so a task
 that is re-run in the same output folder resumes from its last checkpoint.
 """
@@ -57,26 +61,38 @@ def read_blocks(path: Path, block_id: str) -> tuple[list[str], list[float] | Non
     ``block_id`` str, ``frame_ids`` list<str> (the block's cameras),
     ``bounds`` list<float64> of 6: xmin ymin zmin xmax ymax zmax, optional).
     ``path`` is the file or the folder holding it."""
+    rows = _block_rows(path)
+    if block_id not in rows:
+        raise StageError(f"{_blocks_file(path)}: no block {block_id!r}")
+    return rows[block_id]
+
+
+def _blocks_file(path: Path) -> Path:
+    return path / "blocks.parquet" if path.is_dir() else path
+
+
+def _block_rows(path: Path) -> dict[str, tuple[list[str], list[float] | None]]:
+    """Frame ids and bounds of every block, by block id (see read_blocks)."""
     import pyarrow.parquet as pq
 
-    f = path / "blocks.parquet" if path.is_dir() else path
+    f = _blocks_file(path)
     if not f.is_file():
         raise StageError(f"{f}: blocks.parquet not found")
     t = pq.read_table(f)
     for col in ("block_id", "frame_ids"):
         if col not in t.column_names:
             raise StageError(f"{f}: missing column {col!r} (have {', '.join(t.column_names)})")
+    rows: dict[str, tuple[list[str], list[float] | None]] = {}
     for row in t.to_pylist():
-        if str(row["block_id"]) == block_id:
-            bounds = row.get("bounds")
-            if bounds is not None and len(bounds) != 6:
-                raise StageError(f"{f}: block {block_id}: bounds must have 6 values, got {len(bounds)}")
-            return [str(x) for x in row["frame_ids"]], None if bounds is None else [float(b) for b in bounds]
-    raise StageError(f"{f}: no block {block_id!r}")
+        bid, bounds = str(row["block_id"]), row.get("bounds")
+        if bounds is not None and len(bounds) != 6:
+            raise StageError(f"{f}: block {bid}: bounds must have 6 values, got {len(bounds)}")
+        rows[bid] = [str(x) for x in row["frame_ids"]], None if bounds is None else [float(b) for b in bounds]
+    return rows
 
 
 @stage("reconstruct", version="2", params=ReconstructParams,
-       inputs={"manifest": True, "blocks": False}, outputs=["store", "metrics.json"],
+       inputs={"manifest": True, "blocks": False, "prior": False}, outputs=["store", "metrics.json"],
        partitioning=("none", "sequence", "block"))
 def reconstruct(ctx: StageContext) -> None:
     """Train 3D Gaussians on the manifest's train views; report held-out PSNR."""
@@ -99,12 +115,16 @@ def reconstruct(ctx: StageContext) -> None:
     if isinstance(manifest, dict):
         raise StageError("reconstruct: 'manifest' input must be one manifest folder")
     sequence = ctx.partition.get("sequence")
-    frame_ids, bounds = None, None
+    frame_ids, bounds, all_bounds = None, None, []
     if "block" in ctx.partition:
         blocks = ctx.inputs.get("blocks")
         if blocks is None or isinstance(blocks, dict):
             raise StageError("reconstruct: a block partition needs the 'blocks' input (one folder)")
         frame_ids, bounds = read_blocks(Path(blocks), ctx.partition["block"])
+        all_bounds = [b for _, b in _block_rows(Path(blocks)).values() if b is not None]
+    prior = ctx.inputs.get("prior")
+    if isinstance(prior, dict):
+        raise StageError("reconstruct: 'prior' input must be one Gaussian store (an unpartitioned stage's store)")
     try:
         ctx.progress(0.0, "loading views")
         train_views = load_views(manifest, "train", sequence, frame_ids, p.resolution_scale)
@@ -115,27 +135,32 @@ def reconstruct(ctx: StageContext) -> None:
     if not train_views:
         raise StageError(f"reconstruct: no train views in {manifest} for partition {dict(ctx.partition) or 'all'}")
     center, extent = scene_extent([v.camera for v in train_views])
-    pts = load_points(manifest, sequence) if p.init == "points" else None
+    pts = load_points(manifest, sequence) if p.init == "points" or prior is not None else None
     foreign_share = None
     if pts is not None and bounds is not None:
-        in_block = np.all((pts[0] >= np.asarray(bounds[:3])) & (pts[0] <= np.asarray(bounds[3:])), axis=1)
+        in_block = _in_box(pts[0], bounds)
         if p.mask_foreign_pixels:
             ctx.progress(0.01, "masking the pixels of other blocks")
             foreign_share = round(_mask_foreign_pixels(train_views, pts[0], in_block), 4)
         if p.crop_points_to_block:
             pts = (pts[0][in_block], pts[1][in_block]) if in_block.any() else None
-    if pts is None:
-        if p.init == "points":
-            ctx.log.warning("reconstruct: no initial points; using random points in the camera bounds")
-        lo = np.asarray(bounds[:3]) if bounds else center - extent
-        hi = np.asarray(bounds[3:]) if bounds else center + extent
-        pts = random_points(p.max_init_points, lo, hi, seed=p.seed)
-    xyz, rgb = pts
-    if p.sky_points > 0:
-        xyz, rgb = _add_sky_points(xyz, rgb, train_views, center, extent, p.sky_points, p.seed)
-    init = gaussians_from_points(xyz, rgb, sh_degree=p.sh_degree, max_points=p.max_init_points + p.sky_points,
-                                 seed=p.seed)
     cfg = TrainConfig(**{k: v for k, v in p.model_dump().items() if k in TrainConfig.model_fields})
+    if prior is not None:
+        init, trained, degree = _prior_gaussians(Path(prior), bounds, all_bounds)
+        cfg = cfg.model_copy(update={"schedule_offset": trained, "initial_sh_degree": degree})
+        ctx.log.info(f"reconstruct: fine-tuning {init.n} Gaussians of the prior (trained {trained} iterations)")
+    else:
+        if pts is None:
+            if p.init == "points":
+                ctx.log.warning("reconstruct: no initial points; using random points in the camera bounds")
+            lo = np.asarray(bounds[:3]) if bounds else center - extent
+            hi = np.asarray(bounds[3:]) if bounds else center + extent
+            pts = random_points(p.max_init_points, lo, hi, seed=p.seed)
+        xyz, rgb = pts
+        if p.sky_points > 0:
+            xyz, rgb = _add_sky_points(xyz, rgb, train_views, center, extent, p.sky_points, p.seed)
+        init = gaussians_from_points(xyz, rgb, sh_degree=p.sh_degree, max_points=p.max_init_points + p.sky_points,
+                                     seed=p.seed)
     store_path = ctx.output("store")
 
     def progress(frac: float, msg: str) -> None:
@@ -159,10 +184,55 @@ def reconstruct(ctx: StageContext) -> None:
         "resumed_from": result.resumed_from, "n_gaussians": result.n_gaussians,
         "partition": dict(ctx.partition), "extent": extent,
         "foreign_pixel_share": foreign_share,
+        "initial_gaussians": init.n,
+        "prior_iterations": cfg.schedule_offset if prior is not None else None,
     }
     ctx.output("metrics.json").write_text(json.dumps(metrics, indent=1))
     ctx.record(psnr_test=ev["psnr"], n_gaussians=result.n_gaussians, iterations=result.iterations)
     ctx.progress(1.0, f"done: {result.n_gaussians} Gaussians, held-out PSNR {ev['psnr']}")
+
+
+def _in_box(xyz, box):  # type: ignore[no-untyped-def]
+    import numpy as np
+
+    return np.all((xyz >= np.asarray(box[:3])) & (xyz <= np.asarray(box[3:])), axis=1)
+
+
+def _prior_gaussians(path: Path, bounds: list[float] | None, all_bounds: list[list[float]]):  # type: ignore[no-untyped-def]
+    """The prior's Gaussians a task fine-tunes, the iterations they were
+    trained and the SH degree they reached. A block takes those in its
+    expanded box and those beyond every block's box (sky and far
+    background, which its views see too; the merge keeps them by core)."""
+    import numpy as np
+
+    from fpgs_flow.gaussians.store import GaussianStore, GaussianTensors
+
+    folder = path / "store" if not (path / "zarr.json").is_file() and (path / "store").is_dir() else path
+    try:
+        store = GaussianStore.open(folder)
+    except (FileNotFoundError, ValueError) as exc:
+        raise StageError(f"reconstruct: prior {folder}: {exc}") from exc
+    if store.attrs.get("complete") is False:
+        raise StageError(f"reconstruct: prior {folder}: an unfinished training checkpoint, not a trained scene")
+    fields = [f for f in ("means", "quats", "log_scales", "opacity_logits", "sh_dc", "sh_rest", "instance_id")
+              if f in store.fields]
+    data = store.read(fields)
+    if "instance_id" in data and bool((data["instance_id"] >= 0).any()):
+        raise StageError(f"reconstruct: prior {folder}: has dynamic instances; a prior must be a static scene")
+    data.pop("instance_id", None)
+    if bounds is not None:
+        xyz = data["means"]
+        elsewhere = np.zeros(len(xyz), bool)
+        for box in all_bounds:
+            elsewhere |= _in_box(xyz, box)
+        keep = _in_box(xyz, bounds) | ~elsewhere
+        if not keep.any():
+            raise StageError(f"reconstruct: prior {folder}: no Gaussian lies in the block's box {bounds}")
+        data = {k: v[keep] for k, v in data.items()}
+    attrs = store.attrs
+    trained = int(attrs.get("trained_iterations", attrs.get("iteration", 0)))
+    degree = int(attrs.get("active_sh_degree", store.sh_degree))
+    return GaussianTensors.from_arrays(data), trained, degree
 
 
 def _mask_foreign_pixels(views, xyz, own) -> float:  # type: ignore[no-untyped-def]

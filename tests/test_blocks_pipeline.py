@@ -76,3 +76,54 @@ def test_failed_block_is_resumed_alone_and_merge_is_seamless(tmp_path, tiny_city
     stats = json.loads((merge_dir / "merge.json").read_text())
     assert merged.n == sum(v["kept"] for v in stats.values())
     assert set(np.unique(data["block_id"])) == {0, 1, 2, 3}
+
+
+PRIOR_PIPELINE = """\
+workspace: ws
+dataset: city.yaml
+stages:
+  - name: ingest
+    uses: ingest
+  - name: partition
+    uses: partition
+    inputs: {manifest: ingest.manifest}
+    params: {grid: [2, 2]}
+  - name: prior
+    uses: reconstruct
+    inputs: {manifest: ingest.manifest}
+    params: {iterations: 30, densify_from: 10, densify_every: 10, sh_degree: 1, sh_increase_every: 10, sky_points: 100}
+  - name: reconstruct
+    uses: reconstruct
+    partition: block
+    inputs: {manifest: ingest.manifest, blocks: partition.blocks, prior: prior.store}
+    params: {iterations: 8, densify_from: 100, sh_degree: 1, sh_increase_every: 1000}
+  - name: merge
+    uses: merge
+    inputs: {blocks: partition.blocks, stores: reconstruct.store}
+"""
+
+
+def test_blocks_fine_tune_a_global_prior(tmp_path, tiny_city):
+    from fpgs_flow.gaussians.store import GaussianStore
+
+    path = write_pipeline(tmp_path, tiny_city)
+    path.write_text(PRIOR_PIPELINE)
+    res = run_pipeline(load_pipeline(path))
+    assert res.ok, res.errors
+    p = load_pipeline(path)
+    art = p.workspace / "artifacts"
+    prior = GaussianStore.open(next((art / "prior" / "_").iterdir()) / "store")
+    kept = 0
+    for block_dir in sorted((art / "reconstruct").iterdir()):
+        out = next(block_dir.iterdir())
+        m = json.loads((out / "metrics.json").read_text())
+        attrs = GaussianStore.open(out / "store").attrs
+        assert m["prior_iterations"] == 30 and attrs["trained_iterations"] == 38
+        assert attrs["active_sh_degree"] == 1  # the prior's degree, not restarted at 0
+        assert 0 < m["initial_gaussians"] < prior.n  # its own part of the prior (and the sky)
+        kept += m["initial_gaussians"]
+    assert kept > prior.n  # blocks overlap by their margins and all see the sky
+    merged = GaussianStore.open(next((art / "merge" / "_").iterdir()) / "store")
+    # no densification or pruning: the merge holds each prior Gaussian about once (a few
+    # near a core edge may cross it while fine-tuned, and be dropped or kept twice)
+    assert abs(merged.n - prior.n) <= 0.02 * prior.n, (merged.n, prior.n)

@@ -118,6 +118,24 @@ def test_resume_from_checkpoint_matches_uninterrupted(toy, tmp_path):
     assert again.seconds == 0.0 and torch.equal(again.gaussians.means, full.gaussians.means)
 
 
+def test_fine_tuning_continues_the_prior_schedule(toy, tmp_path):
+    views = load_views(toy, "train")
+    xyz, rgb = load_points(toy)
+    prior = train(views, gaussians_from_points(xyz, rgb, sh_degree=1), _cfg(iterations=20), 4.0).gaussians
+    steps = {}
+    for offset in (0, 5000):
+        cfg = _cfg(iterations=10, densify_from=100, sh_increase_every=1000, schedule_offset=offset,
+                   initial_sh_degree=1)
+        r = train(views, prior, cfg, 4.0, checkpoint_path=tmp_path / f"ft{offset}")
+        steps[offset] = float((r.gaussians.means - prior.means).norm(dim=1).mean())
+        attrs = GaussianStore.open(tmp_path / f"ft{offset}").attrs
+        assert attrs["trained_iterations"] == offset + 10
+        # the prior's degree is kept, although sh_increase_every alone would still render degree 0
+        assert attrs["active_sh_degree"] == 1
+    # late in a long schedule the positions move at a small fraction of the initial rate
+    assert steps[5000] < 0.2 * steps[0], steps
+
+
 def _ctx(params, inputs, out, partition=None):
     out.mkdir(parents=True, exist_ok=True)
     return StageContext(stage_name="reconstruct", params=params, inputs=inputs, out_dir=out,
@@ -154,6 +172,37 @@ def test_reconstruct_stage_block_partition(toy, tmp_path):
         rs.reconstruct(_ctx(p, {"manifest": toy, "blocks": tmp_path}, tmp_path / "o2", {"block": "b009"}))
     with pytest.raises(StageError, match="needs the 'blocks' input"):
         rs.reconstruct(_ctx(p, {"manifest": toy}, tmp_path / "o3", {"block": "b000"}))
+
+
+def test_reconstruct_block_fine_tunes_its_part_of_a_prior(toy, tmp_path):
+    import stages.reconstruct as rs
+
+    pq.write_table(pa.table({"block_id": ["b000", "b001"],
+                             "frame_ids": [["v001", "v002", "v003", "v005"], ["v006", "v007"]],
+                             "bounds": [[-3, -3, -3, 0, 3, 3], [0, -3, -3, 3, 3, 3]]}), tmp_path / "blocks.parquet")
+    xyz, rgb = load_points(toy)
+    far = np.array([[50.0, 0.0, 0.0], [0.0, 0.0, -60.0]])  # beyond every block: sky, far background
+    prior = gaussians_from_points(np.concatenate([xyz, far]), np.concatenate([rgb, rgb[:2]]), sh_degree=1)
+    prior.to_store(tmp_path / "prior", attrs={"iteration": 700, "complete": True, "active_sh_degree": 1})
+    p = rs.ReconstructParams(iterations=4, sh_degree=1, densify_from=100, checkpoint_every=0, sky_points=500)
+    ctx = _ctx(p, {"manifest": toy, "blocks": tmp_path, "prior": tmp_path / "prior"}, tmp_path / "out",
+               {"block": "b000"})
+    rs.reconstruct(ctx)
+    m = json.loads((tmp_path / "out" / "metrics.json").read_text())
+    pts = np.concatenate([xyz, far])
+    expected = int(((pts[:, 0] <= 0) & (np.abs(pts) <= 3).all(1)).sum()) + 2  # its box + the two far ones
+    assert 0 < expected - 2 < len(xyz)
+    # no sky points or point init: exactly the prior's Gaussians of this block, no densification
+    assert m["initial_gaussians"] == expected == m["n_gaussians"] and m["prior_iterations"] == 700
+    assert GaussianStore.open(tmp_path / "out" / "store").attrs["trained_iterations"] == 704
+    unfinished = tmp_path / "unfinished"
+    prior.to_store(unfinished, attrs={"iteration": 3, "complete": False})
+    with pytest.raises(StageError, match="unfinished training checkpoint"):
+        rs.reconstruct(_ctx(p, {"manifest": toy, "blocks": tmp_path, "prior": unfinished}, tmp_path / "o2",
+                            {"block": "b000"}))
+    with pytest.raises(StageError, match="prior .*missing"):
+        rs.reconstruct(_ctx(p, {"manifest": toy, "blocks": tmp_path, "prior": tmp_path / "missing"},
+                            tmp_path / "o3", {"block": "b000"}))
 
 
 def test_cli_render(toy, tmp_path):

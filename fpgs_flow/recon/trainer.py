@@ -84,6 +84,12 @@ class TrainConfig(BaseModel):
     checkpoint_every: int = 500
     # Stop early (with a checkpoint) after this many seconds; 0 = no limit.
     time_budget_s: float = 0.0
+    # Fine-tuning Gaussians trained elsewhere (a block from a global prior):
+    # the iterations they already had, so the position learning rate carries
+    # on the decay of one run of schedule_offset + iterations instead of
+    # starting high again, and the SH degree they already reached.
+    schedule_offset: int = 0
+    initial_sh_degree: int = 0
 
 
 @dataclass
@@ -118,6 +124,12 @@ def log_linear_lr(step: int, lr_init: float, lr_final: float, max_steps: int) ->
     """Learning rate decayed log-linearly from ``lr_init`` (step 0) to ``lr_final`` (``max_steps``), as 3DGS's positions."""
     t = min(max(step / max(max_steps, 1), 0.0), 1.0)
     return math.exp(math.log(lr_init) * (1 - t) + math.log(lr_final) * t)
+
+
+def sh_degree_at(iteration: int, cfg: TrainConfig, max_degree: int) -> int:
+    """The SH degree rendered at ``iteration`` (from 1): raised every ``sh_increase_every``, from ``initial_sh_degree``."""
+    raised = (iteration - 1) // max(cfg.sh_increase_every, 1)
+    return min(max_degree, max(cfg.initial_sh_degree, raised, 0))
 
 
 class GaussianModel:
@@ -282,7 +294,9 @@ def save_checkpoint(model: GaussianModel, path: str | Path, iteration: int, gen:
     """Write the Gaussians as a store at ``path`` and the trainer state
     beside it (removed when ``complete``)."""
     g = model.gaussians().detach()
-    g.to_store(path, attrs={"iteration": iteration, "complete": complete})
+    g.to_store(path, attrs={"iteration": iteration, "complete": complete,
+                            "active_sh_degree": sh_degree_at(iteration, model.cfg, model.max_degree),
+                            "trained_iterations": model.cfg.schedule_offset + iteration})
     state_path = state_path_for(path)
     if complete:
         state_path.unlink(missing_ok=True)
@@ -364,8 +378,9 @@ def train(views: Sequence[View], init: GaussianTensors, cfg: TrainConfig, extent
         it += 1  # INRIA counts iterations from 1
         for group in model.opt.param_groups:
             if group["name"] == "means":
-                group["lr"] = log_linear_lr(it, cfg.lr_means_init * extent, cfg.lr_means_final * extent, cfg.iterations)
-        degree = min(model.max_degree, (it - 1) // max(cfg.sh_increase_every, 1))
+                group["lr"] = log_linear_lr(cfg.schedule_offset + it, cfg.lr_means_init * extent,
+                                            cfg.lr_means_final * extent, cfg.schedule_offset + cfg.iterations)
+        degree = sh_degree_at(it, cfg, model.max_degree)
         if not order:
             order = torch.randperm(len(views), generator=gen).tolist()
         view = views[order.pop()]
