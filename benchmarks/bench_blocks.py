@@ -123,19 +123,21 @@ def view_psnrs(store: Path, manifest: Path, layout, inside_share: float) -> list
     with torch.no_grad():
         for v in load_views(manifest, "test"):
             r = render(g, v.camera)
-            cam = v.camera
-            h, w = r.depth.shape
-            ys, xs = np.mgrid[0:h, 0:w]
-            d = r.depth.numpy()
-            valid = r.alpha.numpy() > 0.5
-            rays = np.stack([(xs + 0.5 - cam.cx) / cam.fx, (ys + 0.5 - cam.cy) / cam.fy, np.ones_like(d, dtype=np.float64)], -1)
-            pts_cam = rays[valid] * d[valid][:, None]
-            c2w = cam.cam_to_world
-            pts = pts_cam @ c2w[:3, :3].T + c2w[:3, 3]
-            share = np.bincount(layout.assign_core(pts), minlength=len(layout.blocks)) / max(1, len(pts))
-            out.append({"psnr": psnr(r.rgb, v.image), "max_block_share": float(share.max()),
-                        "across": bool(share.max() < inside_share)})
+            share = surface_block_share(r.depth.numpy(), r.alpha.numpy(), v.camera, layout)
+            out.append({"psnr": psnr(r.rgb, v.image), "max_block_share": share, "across": bool(share < inside_share)})
     return out
+
+
+def surface_block_share(depth: np.ndarray, alpha: np.ndarray, cam, layout) -> float:
+    """The largest share of a rendered view's surface (alpha > 0.5) that one block's core holds."""
+    h, w = depth.shape
+    ys, xs = np.mgrid[0:h, 0:w]
+    valid = alpha > 0.5
+    rays = np.stack([(xs + 0.5 - cam.cx) / cam.fx, (ys + 0.5 - cam.cy) / cam.fy, np.ones_like(depth, dtype=np.float64)], -1)
+    pts_cam = rays[valid] * depth[valid][:, None]
+    pts = pts_cam @ cam.cam_to_world[:3, :3].T + cam.cam_to_world[:3, 3]
+    share = np.bincount(layout.assign_core(pts), minlength=len(layout.blocks)) / max(1, len(pts))
+    return float(share.max())
 
 
 def seam_figure(path: Path, ws: Path, manifest: Path, layout, merged: list[dict]) -> dict:

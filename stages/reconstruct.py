@@ -149,6 +149,8 @@ def reconstruct(ctx: StageContext) -> None:
         init, trained, degree = _prior_gaussians(Path(prior), bounds, all_bounds)
         cfg = cfg.model_copy(update={"schedule_offset": trained, "initial_sh_degree": degree})
         ctx.log.info(f"reconstruct: fine-tuning {init.n} Gaussians of the prior (trained {trained} iterations)")
+        if p.sky_points > 0 or p.init != "points":
+            ctx.log.warning("reconstruct: sky_points and init do not apply when fine-tuning a prior; ignored")
     else:
         if pts is None:
             if p.init == "points":
