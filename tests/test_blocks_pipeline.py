@@ -106,10 +106,20 @@ stages:
 def test_blocks_fine_tune_a_global_prior(tmp_path, tiny_city):
     from fpgs_flow.gaussians.store import GaussianStore
 
+    import os
+
     path = write_pipeline(tmp_path, tiny_city)
     path.write_text(PRIOR_PIPELINE)
-    res = run_pipeline(load_pipeline(path))
+    os.environ["FPGS_FLOW_FAIL"] = "reconstruct[block=b001]"
+    try:
+        res = run_pipeline(load_pipeline(path))
+    finally:
+        del os.environ["FPGS_FLOW_FAIL"]
+    assert res.statuses["reconstruct[block=b001]"] == "failed" and res.statuses["prior[_]"] == "executed"
+    # the resume redoes the failed block and the merge, not the prior
+    res = run_pipeline(load_pipeline(path), mode="resume")
     assert res.ok, res.errors
+    assert sorted(res.ids("executed")) == ["merge[_]", "reconstruct[block=b001]"]
     p = load_pipeline(path)
     art = p.workspace / "artifacts"
     prior = GaussianStore.open(next((art / "prior" / "_").iterdir()) / "store")
