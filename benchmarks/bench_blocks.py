@@ -103,13 +103,6 @@ def write_pipeline(folder: Path, dataset: Path, params: dict, iterations: int, u
     return path
 
 
-def artifact(ws: Path, stage: str, label: str = "_") -> Path:
-    """The newest artifact of ``stage`` (a kept workspace also holds the
-    artifacts of earlier code versions and parameters)."""
-    found = [p for p in (ws / "artifacts" / stage / label).iterdir() if not p.name.startswith(".")]
-    return max(found, key=lambda p: (p / "_meta.json").stat().st_mtime if (p / "_meta.json").exists() else 0.0)
-
-
 def view_psnrs(store: Path, manifest: Path, layout, inside_share: float) -> list[dict]:
     import torch
 
@@ -140,7 +133,7 @@ def surface_block_share(depth: np.ndarray, alpha: np.ndarray, cam, layout) -> fl
     return float(share.max())
 
 
-def seam_figure(path: Path, ws: Path, manifest: Path, layout, merged: list[dict]) -> dict:
+def seam_figure(path: Path, arts: dict[str, Path], manifest: Path, layout, merged: list[dict]) -> dict:
     """Before/after picture of the merge on the most boundary-crossing test view."""
     import cv2
     import torch
@@ -153,12 +146,12 @@ def seam_figure(path: Path, ws: Path, manifest: Path, layout, merged: list[dict]
     views = load_views(manifest, "test")
     k = int(np.argmin([v["max_block_share"] for v in merged]))
     view = views[k]
-    labels = sorted(p.name for p in (ws / "artifacts" / "reconstruct").iterdir() if p.is_dir())
-    parts = [GaussianTensors.from_store(artifact(ws, "reconstruct", label) / "store").to_arrays() for label in labels]
+    blocks = sorted(t for t in arts if t.startswith("reconstruct["))
+    parts = [GaussianTensors.from_store(arts[t] / "store").to_arrays() for t in blocks]
     union = GaussianTensors.from_arrays({f: np.concatenate([a[f] for a in parts]) for f in parts[0]})
     scenes = {"ground truth": None, "before: blocks as trained": union,
-              "after: merged (cores)": GaussianTensors.from_store(artifact(ws, "merge") / "store"),
-              "single scene": GaussianTensors.from_store(artifact(ws, "single") / "store")}
+              "after: merged (cores)": GaussianTensors.from_store(arts["merge[_]"] / "store"),
+              "single scene": GaussianTensors.from_store(arts["single[_]"] / "store")}
     tiles, scores = [], {}
     with torch.no_grad():
         for name, g in scenes.items():
@@ -207,10 +200,10 @@ def main() -> None:
 
     params = json.loads(args.params)
     prior = json.loads(args.prior_params) if args.prior_params else None
-    single = json.loads(args.single_params) if args.single_params else scaled_schedule(params, args.iterations, 4)
+    single_params = json.loads(args.single_params) if args.single_params else scaled_schedule(params, args.iterations, 4)
     total_blocks = (prior or {}).get("iterations", 0) + 4 * args.iterations
-    if single.get("iterations", 3000) != total_blocks:
-        ap.error(f"the single scene gets {single.get('iterations', 3000)} iterations but the blocks "
+    if single_params.get("iterations", 3000) != total_blocks:
+        ap.error(f"the single scene gets {single_params.get('iterations', 3000)} iterations but the blocks "
                  f"{total_blocks} in total (prior + 4 x --iterations)")
     data_root = args.out / f"city_{args.size}"
     if not data_root.exists():
@@ -219,18 +212,19 @@ def main() -> None:
     dataset.write_text(f"name: city\nreader: colmap\nroot: {data_root}\nsequences: ['0']\ntest_every: 8\n")
 
     result: dict = {"size": args.size, "iterations_per_block": args.iterations, "params": params,
-                    "prior_params": prior, "single_params": single, "total_iterations": total_blocks}
+                    "prior_params": prior, "single_params": single_params, "total_iterations": total_blocks}
     walls = {}
     runs = [int(x) for x in args.workers_runs.split(",")]
     result["threads_per_task"] = args.threads_per_task or "cores / workers"
     first_ws = args.out / f"w{runs[0]}" / "ws"
+    arts: dict[str, Path] = {}  # task id -> artifact folder, of the first workspace (its runs, cached or not)
     for workers in runs:
         folder = args.out / f"w{workers}"
         if folder.exists() and not args.keep:
             shutil.rmtree(folder)
 
         def pipeline(upto: str, threads: int | None = None) -> Path:
-            return write_pipeline(folder, dataset, params, args.iterations, upto, threads, single, prior)
+            return write_pipeline(folder, dataset, params, args.iterations, upto, threads, single_params, prior)
 
         prior_art = first_ws / "artifacts" / "prior"
         if prior and workers != runs[0] and prior_art.is_dir() and not (folder / "ws" / "artifacts" / "prior").exists():
@@ -242,8 +236,10 @@ def main() -> None:
         if not res.ok:
             print(json.dumps({"error": res.errors}), file=sys.stderr)
             sys.exit(1)
-        if prior and workers == runs[0]:
-            result["prior_and_partition_seconds"] = round(time.perf_counter() - t0, 1)
+        if workers == runs[0]:
+            arts.update(res.artifacts)
+            if prior:
+                result["prior_and_partition_seconds"] = round(time.perf_counter() - t0, 1)
         t0 = time.perf_counter()
         res = run_pipeline(load_pipeline(pipeline("merge", args.threads_per_task)), workers=workers)
         walls[workers] = time.perf_counter() - t0
@@ -251,18 +247,22 @@ def main() -> None:
             print(json.dumps({"error": res.errors}), file=sys.stderr)
             sys.exit(1)
         if workers == runs[0]:
+            arts.update(res.artifacts)
             t0 = time.perf_counter()
             res = run_pipeline(load_pipeline(pipeline("single")))
+            if not res.ok:
+                print(json.dumps({"error": res.errors}), file=sys.stderr)
+                sys.exit(1)
+            arts.update(res.artifacts)
             result["single_seconds"] = round(time.perf_counter() - t0, 1)
     result["blocks_wall_seconds"] = {f"workers_{k}": round(v, 1) for k, v in walls.items()}
     if 1 in walls and 2 in walls:
         result["speedup_workers_2"] = round(walls[1] / walls[2], 3)
 
-    ws = first_ws
-    manifest = artifact(ws, "ingest") / "manifest"
-    layout = read_blocks(artifact(ws, "partition") / "blocks")
-    merged = view_psnrs(artifact(ws, "merge") / "store", manifest, layout, args.inside_share)
-    single = view_psnrs(artifact(ws, "single") / "store", manifest, layout, args.inside_share)
+    manifest = arts["ingest[_]"] / "manifest"
+    layout = read_blocks(arts["partition[_]"] / "blocks")
+    merged = view_psnrs(arts["merge[_]"] / "store", manifest, layout, args.inside_share)
+    single = view_psnrs(arts["single[_]"] / "store", manifest, layout, args.inside_share)
     across = [v["psnr"] for v in merged if v["across"]]
     inside = [v["psnr"] for v in merged if not v["across"]]
     result.update({
@@ -276,9 +276,9 @@ def main() -> None:
     result["merged_minus_single_db"] = round(result["psnr_merged"] - result["psnr_single"], 3)
     if prior:  # what the block fine-tuning adds to the prior it starts from
         result["psnr_prior"] = round(float(np.mean([v["psnr"] for v in view_psnrs(
-            artifact(ws, "prior") / "store", manifest, layout, args.inside_share)])), 3)
+            arts["prior[_]"] / "store", manifest, layout, args.inside_share)])), 3)
     if args.figure is not None:
-        result.update(seam_figure(args.figure, ws, manifest, layout, merged))
+        result.update(seam_figure(args.figure, arts, manifest, layout, merged))
     if across and inside:
         result["inside_minus_across_db"] = round(result["psnr_merged_inside_blocks"] - result["psnr_merged_across_boundaries"], 3)
         # The two view groups differ in content (the single scene scores them
