@@ -5,16 +5,19 @@ from __future__ import annotations
 import json
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from fpgs_flow.engine import StageContext, StageError, StageParams, stage
 
 
 class PartitionParams(StageParams):
-    #: (columns, rows) of blocks; ignored when cameras_per_block is set
+    #: (columns, rows) of blocks; ignored when cameras_per_block or points_per_block is set
     grid: tuple[int, int] = (2, 2)
     #: choose the grid so that blocks hold about this many cameras
     cameras_per_block: int | None = Field(None, ge=1)
+    #: choose the grid so that blocks hold about this many points (of
+    #: points.parquet; pair with edges: point_quantiles)
+    points_per_block: int | None = Field(None, ge=1)
     edges: Literal["camera_quantiles", "point_quantiles", "uniform"] = "camera_quantiles"
     expand: float = Field(0.2, ge=0.0, le=2.0)
     visibility_threshold: float = Field(0.25, gt=0.0, le=1.0)
@@ -25,13 +28,26 @@ class PartitionParams(StageParams):
     #: cannot stretch the edge blocks over the whole capture
     extent_quantile: float = Field(0.05, ge=0.0, lt=0.5)
 
+    @model_validator(mode="after")
+    def _one_target(self) -> PartitionParams:
+        if self.cameras_per_block and self.points_per_block:
+            raise ValueError("set cameras_per_block or points_per_block, not both")
+        return self
+
+
+def grid_for(count: int, per_block: int) -> tuple[int, int]:
+    """(columns, rows), as square as possible, of about count / per_block blocks."""
+    import math
+
+    k = max(1, round(count / per_block))
+    cols = max(1, int(math.floor(math.sqrt(k))))
+    return cols, max(1, int(math.ceil(k / cols)))
+
 
 @stage("partition", version="2", params=PartitionParams, inputs=["manifest"], outputs=["blocks", "blocks.png"],
        publishes=["block"])
 def partition(ctx: StageContext) -> None:
     """Blocks with core and expanded regions, cameras by location and visibility."""
-    import math
-
     import numpy as np
     import pyarrow.parquet as pq
 
@@ -55,9 +71,11 @@ def partition(ctx: StageContext) -> None:
         points = np.stack([pt["x"], pt["y"], pt["z"]], axis=1)
     grid = tuple(p.grid)
     if p.cameras_per_block:
-        k = max(1, round(len(c2w) / p.cameras_per_block))
-        cols = max(1, int(math.floor(math.sqrt(k))))
-        grid = (cols, max(1, int(math.ceil(k / cols))))
+        grid = grid_for(len(c2w), p.cameras_per_block)
+    elif p.points_per_block:
+        if points is None or len(points) == 0:
+            raise StageError(f"{mdir / 'points.parquet'}: points_per_block needs the manifest's points, found none")
+        grid = grid_for(len(points), p.points_per_block)
     layout = partition_scene(
         c2w, frames["frame_id"], intr, points, grid=grid, edges=p.edges, expand=p.expand,
         visibility_threshold=p.visibility_threshold, up=p.up, extent_quantile=p.extent_quantile,

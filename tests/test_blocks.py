@@ -207,6 +207,46 @@ def test_partition_stage_writes_manifest_picture_and_publishes(tmp_path):
     assert sum(v["cameras"] for v in ctx._extra_meta["blocks"].values()) >= n
 
 
+def test_partition_grid_from_a_target_of_cameras_or_points_per_block(tmp_path):
+    from pydantic import ValidationError
+
+    from fpgs_flow.engine import StageError
+    from stages.partition_blocks import PartitionParams, grid_for, partition
+
+    assert grid_for(400, 100) == (2, 2) and grid_for(600, 100) == (2, 3) and grid_for(10, 100) == (1, 1)
+    rng = np.random.default_rng(5)
+    c2w = street_cameras(rng, n=24)
+    mdir = tmp_path / "manifest"
+    mdir.mkdir()
+    n = len(c2w)
+    pq.write_table(pa.table({
+        "frame_id": [f"f{i}" for i in range(n)], "cam_to_world": [m.reshape(-1).tolist() for m in c2w],
+        "fx": [100.0] * n, "fy": [100.0] * n, "cx": [64.0] * n, "cy": [48.0] * n,
+        "width": [128] * n, "height": [96] * n, "split": ["train"] * n,
+    }), mdir / "frames.parquet")
+    pts = np.column_stack([rng.uniform(-40, 40, (900, 2)), rng.uniform(0, 10, 900)])
+
+    def run(params, name):
+        out = tmp_path / name
+        out.mkdir()
+        ctx = StageContext(stage_name="partition", params=params, inputs={"manifest": mdir}, out_dir=out, partition={})
+        partition(ctx)
+        return ctx, json.loads((out / "blocks" / "blocks.json").read_text())["params"]["grid"]
+
+    with pytest.raises(StageError, match="points.parquet: points_per_block needs the manifest's points"):
+        run(PartitionParams(points_per_block=100), "none")
+    pq.write_table(pa.table({"x": pts[:, 0], "y": pts[:, 1], "z": pts[:, 2]}), mdir / "points.parquet")
+    ctx, grid = run(PartitionParams(points_per_block=100, edges="point_quantiles"), "points")
+    assert grid == [3, 3]  # 900 points / 100
+    counts = [v["points"] for v in ctx._extra_meta["blocks"].values()]
+    # point-quantile edges: every core holds about 100 points (each block also counts its margins)
+    assert len(counts) == 9 and min(counts) >= 100 and max(counts) < 3 * 100
+    _, grid = run(PartitionParams(cameras_per_block=12), "cameras")
+    assert grid == [1, 2]
+    with pytest.raises(ValidationError, match="not both"):
+        PartitionParams(cameras_per_block=12, points_per_block=100)
+
+
 def test_manifest_world_bounds_hold_the_expanded_region(tmp_path):
     from fpgs_flow.blocks.manifest import expanded_world_bounds
 
