@@ -15,9 +15,12 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 from fpgs_flow.engine import StageContext, StageError, StageParams, stage
+
+if TYPE_CHECKING:
+    from fpgs_flow.gaussians.store import GaussianTensors
 
 
 class TrainingParams(StageParams):
@@ -200,7 +203,8 @@ def _in_box(xyz, box):  # type: ignore[no-untyped-def]
     return np.all((xyz >= np.asarray(box[:3])) & (xyz <= np.asarray(box[3:])), axis=1)
 
 
-def _prior_gaussians(path: Path, bounds: list[float] | None, all_bounds: list[list[float]]):  # type: ignore[no-untyped-def]
+def _prior_gaussians(path: Path, bounds: list[float] | None,
+                     all_bounds: list[list[float]]) -> tuple[GaussianTensors, int, int]:
     """The prior's Gaussians a task fine-tunes, the iterations they were
     trained and the SH degree they reached. A block takes those in its
     expanded box and those beyond every block's box (sky and far

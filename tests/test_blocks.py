@@ -178,11 +178,8 @@ def test_merge_keeps_each_gaussian_once_in_its_core(tmp_path):
         merge_block_stores(layout, {"b000": stores["b000"]}, tmp_path / "partial")
 
 
-def test_partition_stage_writes_manifest_picture_and_publishes(tmp_path):
-    from stages.partition_blocks import PartitionParams, partition
-
-    rng = np.random.default_rng(4)
-    c2w = street_cameras(rng, n=24)
+def write_frames(tmp_path, c2w):
+    """A manifest folder whose frames.parquet holds these training cameras (128x96)."""
     mdir = tmp_path / "manifest"
     mdir.mkdir()
     n = len(c2w)
@@ -191,6 +188,15 @@ def test_partition_stage_writes_manifest_picture_and_publishes(tmp_path):
         "fx": [100.0] * n, "fy": [100.0] * n, "cx": [64.0] * n, "cy": [48.0] * n,
         "width": [128] * n, "height": [96] * n, "split": ["train"] * n,
     }), mdir / "frames.parquet")
+    return mdir
+
+
+def test_partition_stage_writes_manifest_picture_and_publishes(tmp_path):
+    from stages.partition_blocks import PartitionParams, partition
+
+    rng = np.random.default_rng(4)
+    c2w = street_cameras(rng, n=24)
+    mdir, n = write_frames(tmp_path, c2w), len(c2w)
     pts = np.column_stack([rng.uniform(-40, 40, (400, 2)), rng.uniform(0, 10, 400)])
     pq.write_table(pa.table({"x": pts[:, 0], "y": pts[:, 1], "z": pts[:, 2]}), mdir / "points.parquet")
     out = tmp_path / "out"
@@ -216,14 +222,7 @@ def test_partition_grid_from_a_target_of_cameras_or_points_per_block(tmp_path):
     assert grid_for(400, 100) == (2, 2) and grid_for(600, 100) == (2, 3) and grid_for(10, 100) == (1, 1)
     rng = np.random.default_rng(5)
     c2w = street_cameras(rng, n=24)
-    mdir = tmp_path / "manifest"
-    mdir.mkdir()
-    n = len(c2w)
-    pq.write_table(pa.table({
-        "frame_id": [f"f{i}" for i in range(n)], "cam_to_world": [m.reshape(-1).tolist() for m in c2w],
-        "fx": [100.0] * n, "fy": [100.0] * n, "cx": [64.0] * n, "cy": [48.0] * n,
-        "width": [128] * n, "height": [96] * n, "split": ["train"] * n,
-    }), mdir / "frames.parquet")
+    mdir, n = write_frames(tmp_path, c2w), len(c2w)
     pts = np.column_stack([rng.uniform(-40, 40, (900, 2)), rng.uniform(0, 10, 900)])
 
     def run(params, name):

@@ -78,17 +78,13 @@ def test_failed_block_is_resumed_alone_and_merge_is_seamless(tmp_path, tiny_city
     assert set(np.unique(data["block_id"])) == {0, 1, 2, 3}
 
 
-PRIOR_PIPELINE = """\
-workspace: ws
-dataset: city.yaml
-stages:
-  - name: ingest
-    uses: ingest
-  - name: partition
-    uses: partition
-    inputs: {manifest: ingest.manifest}
-    params: {grid: [2, 2]}
-  - name: prior
+# The same blocks, fine-tuned from a global prior (an unpartitioned reconstruct)
+PRIOR_PIPELINE = PIPELINE.replace("""  - name: reconstruct
+    uses: reconstruct
+    partition: block
+    inputs: {manifest: ingest.manifest, blocks: partition.blocks}
+    params: {iterations: 30, densify_from: 10, densify_every: 10, sh_degree: 1}
+""", """  - name: prior
     uses: reconstruct
     inputs: {manifest: ingest.manifest}
     params: {iterations: 30, densify_from: 10, densify_every: 10, sh_degree: 1, sh_increase_every: 10, sky_points: 100}
@@ -97,10 +93,8 @@ stages:
     partition: block
     inputs: {manifest: ingest.manifest, blocks: partition.blocks, prior: prior.store}
     params: {iterations: 8, densify_from: 100, sh_degree: 1, sh_increase_every: 1000}
-  - name: merge
-    uses: merge
-    inputs: {blocks: partition.blocks, stores: reconstruct.store}
-"""
+""")
+assert "prior.store" in PRIOR_PIPELINE
 
 
 def test_blocks_fine_tune_a_global_prior(tmp_path, tiny_city):
