@@ -64,7 +64,11 @@ def read_blocks(path: Path, block_id: str) -> tuple[list[str], list[float] | Non
     ``block_id`` str, ``frame_ids`` list<str> (the block's cameras),
     ``bounds`` list<float64> of 6: xmin ymin zmin xmax ymax zmax, optional).
     ``path`` is the file or the folder holding it."""
-    rows = _block_rows(path)
+    return _block_row(_block_rows(path), path, block_id)
+
+
+def _block_row(rows: dict[str, tuple[list[str], list[float] | None]], path: Path,
+               block_id: str) -> tuple[list[str], list[float] | None]:
     if block_id not in rows:
         raise StageError(f"{_blocks_file(path)}: no block {block_id!r}")
     return rows[block_id]
@@ -123,8 +127,9 @@ def reconstruct(ctx: StageContext) -> None:
         blocks = ctx.inputs.get("blocks")
         if blocks is None or isinstance(blocks, dict):
             raise StageError("reconstruct: a block partition needs the 'blocks' input (one folder)")
-        frame_ids, bounds = read_blocks(Path(blocks), ctx.partition["block"])
-        all_bounds = [b for _, b in _block_rows(Path(blocks)).values() if b is not None]
+        rows = _block_rows(Path(blocks))  # every block's box: a prior's far Gaussians are those in none
+        frame_ids, bounds = _block_row(rows, Path(blocks), ctx.partition["block"])
+        all_bounds = [b for _, b in rows.values() if b is not None]
     prior = ctx.inputs.get("prior")
     if isinstance(prior, dict):
         raise StageError("reconstruct: 'prior' input must be one Gaussian store (an unpartitioned stage's store)")
