@@ -169,6 +169,18 @@ def seam_figure(path: Path, arts: dict[str, Path], manifest: Path, layout, merge
             "figure_psnr": scores}
 
 
+def run_or_exit(pipeline_yaml: Path, workers: int | None = None):  # type: ignore[no-untyped-def]
+    """Run a benchmark pipeline; on a failed task print its errors as JSON and exit 1."""
+    from fpgs_flow.engine.config import load_pipeline
+    from fpgs_flow.engine.execute import run_pipeline
+
+    res = run_pipeline(load_pipeline(pipeline_yaml), workers=workers)
+    if not res.ok:
+        print(json.dumps({"error": res.errors}), file=sys.stderr)
+        sys.exit(1)
+    return res
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--size", default="small", choices=["tiny", "small", "medium"])
@@ -195,9 +207,6 @@ def main() -> None:
 
     from fpgs_flow.blocks.manifest import read_blocks
     from fpgs_flow.data.synth.city import generate_city
-    from fpgs_flow.engine.config import load_pipeline
-    from fpgs_flow.engine.execute import run_pipeline
-
     params = json.loads(args.params)
     prior = json.loads(args.prior_params) if args.prior_params else None
     single_params = json.loads(args.single_params) if args.single_params else scaled_schedule(params, args.iterations, 4)
@@ -232,27 +241,18 @@ def main() -> None:
             shutil.copytree(prior_art, folder / "ws" / "artifacts" / "prior")
         # ingest + partition (+ prior) first, so that the timed part is the block tasks (+ merge)
         t0 = time.perf_counter()
-        res = run_pipeline(load_pipeline(pipeline("partition")))
-        if not res.ok:
-            print(json.dumps({"error": res.errors}), file=sys.stderr)
-            sys.exit(1)
+        res = run_or_exit(pipeline("partition"))
         if workers == runs[0]:
             arts.update(res.artifacts)
             if prior:
                 result["prior_and_partition_seconds"] = round(time.perf_counter() - t0, 1)
         t0 = time.perf_counter()
-        res = run_pipeline(load_pipeline(pipeline("merge", args.threads_per_task)), workers=workers)
+        res = run_or_exit(pipeline("merge", args.threads_per_task), workers)
         walls[workers] = time.perf_counter() - t0
-        if not res.ok:
-            print(json.dumps({"error": res.errors}), file=sys.stderr)
-            sys.exit(1)
         if workers == runs[0]:
             arts.update(res.artifacts)
             t0 = time.perf_counter()
-            res = run_pipeline(load_pipeline(pipeline("single")))
-            if not res.ok:
-                print(json.dumps({"error": res.errors}), file=sys.stderr)
-                sys.exit(1)
+            res = run_or_exit(pipeline("single"))
             arts.update(res.artifacts)
             result["single_seconds"] = round(time.perf_counter() - t0, 1)
     result["blocks_wall_seconds"] = {f"workers_{k}": round(v, 1) for k, v in walls.items()}

@@ -47,7 +47,7 @@ def main() -> None:
     import torch
 
     from fpgs_flow.gaussians.render.tiles_numba import set_threads
-    from fpgs_flow.gaussians.store import GaussianStore, GaussianTensors
+    from fpgs_flow.recon.prior import load_prior
     from fpgs_flow.recon.trainer import TrainConfig, evaluate, train
     from fpgs_flow.recon.views import load_views, scene_extent
 
@@ -58,14 +58,12 @@ def main() -> None:
     prior_store = artifact_with(args.workspace, "prior", {"iterations": args.prior_iterations}) / "store"
     views, test = load_views(manifest, "train"), load_views(manifest, "test")
     _, extent = scene_extent([v.camera for v in views])
-    store = GaussianStore.open(prior_store)
-    g = GaussianTensors.from_store(store)
-    g = GaussianTensors(g.means, g.quats, g.log_scales, g.opacity_logits, g.sh)  # static: no instance/block ids
+    prior = load_prior(prior_store)  # the whole prior: no block box
+    g = prior.gaussians
     cfg = TrainConfig(iterations=args.iterations, sh_degree=g.sh_degree, opacity_reset_every=0, checkpoint_every=0,
                       densify_from=args.densify_from, densify_every=args.densify_every,
                       densify_until=args.densify_until,
-                      schedule_offset=int(store.attrs.get("trained_iterations", store.attrs["iteration"])),
-                      initial_sh_degree=int(store.attrs.get("active_sh_degree", g.sh_degree)))
+                      schedule_offset=prior.trained_iterations, initial_sh_degree=prior.sh_degree)
     t0 = time.perf_counter()
     result = train(views, g, cfg, extent)
     print(json.dumps({

@@ -15,12 +15,9 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import TYPE_CHECKING, Literal
+from typing import Literal
 
 from fpgs_flow.engine import StageContext, StageError, StageParams, stage
-
-if TYPE_CHECKING:
-    from fpgs_flow.gaussians.store import GaussianTensors
 
 
 class TrainingParams(StageParams):
@@ -107,6 +104,7 @@ def reconstruct(ctx: StageContext) -> None:
     import torch
 
     from fpgs_flow.recon.init import gaussians_from_points, random_points
+    from fpgs_flow.recon.prior import in_box, load_prior
     from fpgs_flow.recon.trainer import TrainConfig, evaluate, train
     from fpgs_flow.recon.views import load_points, load_views, scene_extent
 
@@ -146,7 +144,7 @@ def reconstruct(ctx: StageContext) -> None:
     pts = load_points(manifest, sequence) if p.init == "points" or prior is not None else None
     foreign_share = None
     if pts is not None and bounds is not None:
-        in_block = _in_box(pts[0], bounds)
+        in_block = in_box(pts[0], bounds)
         if p.mask_foreign_pixels:
             ctx.progress(0.01, "masking the pixels of other blocks")
             foreign_share = round(_mask_foreign_pixels(train_views, pts[0], in_block), 4)
@@ -154,9 +152,15 @@ def reconstruct(ctx: StageContext) -> None:
             pts = (pts[0][in_block], pts[1][in_block]) if in_block.any() else None
     cfg = TrainConfig(**{k: v for k, v in p.model_dump().items() if k in TrainConfig.model_fields})
     if prior is not None:
-        init, trained, degree = _prior_gaussians(Path(prior), bounds, all_bounds)
-        cfg = cfg.model_copy(update={"schedule_offset": trained, "initial_sh_degree": degree})
-        ctx.log.info(f"reconstruct: fine-tuning {init.n} Gaussians of the prior (trained {trained} iterations)")
+        try:
+            loaded = load_prior(prior, bounds, all_bounds)
+        except ValueError as exc:
+            raise StageError(f"reconstruct: {exc}") from exc
+        init = loaded.gaussians
+        cfg = cfg.model_copy(update={"schedule_offset": loaded.trained_iterations,
+                                     "initial_sh_degree": loaded.sh_degree})
+        ctx.log.info(f"reconstruct: fine-tuning {init.n} Gaussians of the prior "
+                     f"(trained {loaded.trained_iterations} iterations)")
         if p.sky_points > 0 or p.init != "points":
             ctx.log.warning("reconstruct: sky_points and init do not apply when fine-tuning a prior; ignored")
     else:
@@ -200,50 +204,6 @@ def reconstruct(ctx: StageContext) -> None:
     ctx.output("metrics.json").write_text(json.dumps(metrics, indent=1))
     ctx.record(psnr_test=ev["psnr"], n_gaussians=result.n_gaussians, iterations=result.iterations)
     ctx.progress(1.0, f"done: {result.n_gaussians} Gaussians, held-out PSNR {ev['psnr']}")
-
-
-def _in_box(xyz, box):  # type: ignore[no-untyped-def]
-    import numpy as np
-
-    return np.all((xyz >= np.asarray(box[:3])) & (xyz <= np.asarray(box[3:])), axis=1)
-
-
-def _prior_gaussians(path: Path, bounds: list[float] | None,
-                     all_bounds: list[list[float]]) -> tuple[GaussianTensors, int, int]:
-    """The prior's Gaussians a task fine-tunes, the iterations they were
-    trained and the SH degree they reached. A block takes those in its
-    expanded box and those beyond every block's box (sky and far
-    background, which its views see too; the merge keeps them by core)."""
-    import numpy as np
-
-    from fpgs_flow.gaussians.store import GaussianStore, GaussianTensors
-
-    folder = path / "store" if not (path / "zarr.json").is_file() and (path / "store").is_dir() else path
-    try:
-        store = GaussianStore.open(folder)
-    except (FileNotFoundError, ValueError) as exc:
-        raise StageError(f"reconstruct: prior {folder}: {exc}") from exc
-    if store.attrs.get("complete") is False:
-        raise StageError(f"reconstruct: prior {folder}: an unfinished training checkpoint, not a trained scene")
-    fields = [f for f in ("means", "quats", "log_scales", "opacity_logits", "sh_dc", "sh_rest", "instance_id")
-              if f in store.fields]
-    data = store.read(fields)
-    if "instance_id" in data and bool((data["instance_id"] >= 0).any()):
-        raise StageError(f"reconstruct: prior {folder}: has dynamic instances; a prior must be a static scene")
-    data.pop("instance_id", None)
-    if bounds is not None:
-        xyz = data["means"]
-        elsewhere = np.zeros(len(xyz), bool)
-        for box in all_bounds:
-            elsewhere |= _in_box(xyz, box)
-        keep = _in_box(xyz, bounds) | ~elsewhere
-        if not keep.any():
-            raise StageError(f"reconstruct: prior {folder}: no Gaussian lies in the block's box {bounds}")
-        data = {k: v[keep] for k, v in data.items()}
-    attrs = store.attrs
-    trained = int(attrs.get("trained_iterations", attrs.get("iteration", 0)))
-    degree = int(attrs.get("active_sh_degree", store.sh_degree))
-    return GaussianTensors.from_arrays(data), trained, degree
 
 
 def _mask_foreign_pixels(views, xyz, own) -> float:  # type: ignore[no-untyped-def]
