@@ -54,15 +54,17 @@ def find_sidecar(root: Path, rel_image: str, dirs: tuple[str, ...], exts: tuple[
 
 class ImageChecker:
     """Decodes images once to check they exist, are readable and have the
-    expected size; remembers (size, mtime) fingerprints in a JSON cache so a
-    re-run only re-reads the files that changed."""
+    expected size; remembers (size, mtime, inode, ctime) fingerprints in a
+    JSON cache so a re-run only re-reads the files that changed (an edit
+    whose mtime was put back with ``touch -r`` still changes the ctime)."""
 
     def __init__(self, cache_file: Path | None = None) -> None:
         self.cache_file = cache_file
         self.cache: dict[str, list] = {}
         if cache_file is not None and cache_file.is_file():
             try:
-                self.cache = json.loads(cache_file.read_text())
+                data = json.loads(cache_file.read_text())
+                self.cache = data if isinstance(data, dict) else {}
             except (OSError, json.JSONDecodeError):
                 self.cache = {}
         self.decoded = 0
@@ -76,11 +78,12 @@ class ImageChecker:
         except FileNotFoundError:
             raise FileNotFoundError(f"{path}: image not found (listed in {listed_in})") from None
         key = str(path.resolve())
-        fp = [st.st_size, st.st_mtime_ns]
+        fp = [st.st_size, st.st_mtime_ns, st.st_ino, st.st_ctime_ns]
         hit = self.cache.get(key)
-        if hit is not None and hit[:2] == fp:
+        # [*fp, w, h]; entries of another shape (older caches kept [size, mtime, w, h]) are decoded again
+        if isinstance(hit, list) and len(hit) == len(fp) + 2 and hit[: len(fp)] == fp:
             self.reused += 1
-            return int(hit[2]), int(hit[3])
+            return int(hit[-2]), int(hit[-1])
         import cv2
 
         img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)

@@ -66,6 +66,15 @@ class ArtifactStore:
                     best = meta
         return best
 
+    @staticmethod
+    def set_aside(artifact: Path) -> None:
+        """Remove an artifact folder so that its key can be built again: it
+        is first renamed to an ``.old-*`` name (atomic; a killed run leaves
+        that name, which :meth:`remove_incomplete` deletes), then deleted."""
+        old = artifact.with_name(f".old-{artifact.name}-{os.getpid()}")
+        os.replace(artifact, old)
+        shutil.rmtree(old, ignore_errors=True)
+
     def remove_incomplete(self) -> int:
         """Delete temporary folders left by killed runs (call under the lock)."""
         n = 0

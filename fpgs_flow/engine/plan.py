@@ -19,6 +19,7 @@ from typing import Any
 from .artifacts import ArtifactStore, partition_label
 from .config import Pipeline, ResolvedStage, publisher_of
 from .hashing import FingerprintCache, hash_obj
+from .verify import artifact_problem
 
 
 @dataclass
@@ -45,11 +46,18 @@ class Task:
 
 
 class Planner:
-    def __init__(self, pipeline: Pipeline, force: set[str] | None = None):
+    """``read_only``: never write into the workspace (plan, status, verify).
+    ``verify``: a cached artifact whose files no longer match the digests in
+    its metadata is moved aside and planned again (resume)."""
+
+    def __init__(self, pipeline: Pipeline, force: set[str] | None = None, *, read_only: bool = False, verify: bool = False):
+        if read_only and verify:
+            raise ValueError("a read-only planner cannot set corrupt artifacts aside")
         self.p = pipeline
         self.store = ArtifactStore(pipeline.workspace)
-        self.fingerprints = FingerprintCache(pipeline.workspace / "cache" / "fingerprints.json")
+        self.fingerprints = FingerprintCache(pipeline.workspace / "cache" / "fingerprints.json", persist=not read_only)
         self.force = set(force or ())
+        self.verify = verify
         self.tasks: dict[str, list[Task]] = {}  # stage -> tasks, once expanded
         self.published: dict[str, dict[str, list[str]]] = {}  # task id -> published dims
         # references feed the style dimension (hashed per style); where the
@@ -157,10 +165,20 @@ class Planner:
                 partition_files=files,
             )
             meta = self.store.valid(s.name, label, key)
+            problem = None
+            if meta is not None and self.verify and s.name not in self.force:
+                problem = artifact_problem(task.artifact_dir, meta)
+                if problem is not None:
+                    # same key: the recomputed folder takes the corrupt one's place
+                    self.store.set_aside(task.artifact_dir)
+                    meta = None
             if meta is not None and s.name not in self.force:
                 task.cached_meta = meta
                 self.published[task.id] = meta.get("published", {})
-            task.reason = "cached" if task.cached else self.explain(task, s)
+            if problem is not None:
+                task.reason = f"failed verification: {problem}"
+            else:
+                task.reason = "cached" if task.cached else self.explain(task, s)
             tasks.append(task)
         self.tasks[s.name] = tasks
         self.fingerprints.save()
