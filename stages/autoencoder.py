@@ -4,20 +4,21 @@ trained by streaming the stored feature maps; reports held-out cosine."""
 from __future__ import annotations
 
 from fpgs_flow.engine import StageContext, StageError, StageParams, stage
+from fpgs_flow.params import MAX_STEPS, float_field, int_field, seed_field
 
 
 class AutoencoderParams(StageParams):
-    epochs: int = 5
-    min_steps: int = 300
-    lr: float = 1e-3
-    cos_weight: float = 1.0
+    epochs: int = int_field(5, ge=1, le=100_000)
+    min_steps: int = int_field(300, ge=0, le=MAX_STEPS)
+    lr: float = float_field(1e-3, gt=0, le=10)
+    cos_weight: float = float_field(1.0, ge=0)
     #: Pixels drawn per frame per epoch, uniformly over the frame.
-    pixels_per_frame: int = 8192
-    max_pixels_per_step: int = 8192
-    latent_dim: int = 16
+    pixels_per_frame: int = int_field(8192, ge=1, le=100_000_000)
+    max_pixels_per_step: int = int_field(8192, ge=1, le=100_000_000)
+    latent_dim: int = int_field(16, ge=1, le=4096)
     #: Held-out frames: the "test" split when the store has it, else every k-th frame.
-    holdout_every: int = 8
-    seed: int = 0
+    holdout_every: int = int_field(8, ge=0, le=1_000_000)
+    seed: int = seed_field()
 
 
 class _Frames:

@@ -10,6 +10,7 @@ from typing import Literal
 from pydantic import Field
 
 from fpgs_flow.engine import StageContext, StageError, StageParams, stage
+from fpgs_flow.params import float_field, int_field
 from fpgs_flow.evaluation.evaluate import EvalOptions
 from fpgs_flow.semantics.encoders import EncoderConfig
 
@@ -20,14 +21,14 @@ class Baseline2DParams(StageParams):
     #: the semantic encoder run on each image, or none (global AdaIN)
     semantics: Literal["rendered", "image", "none"] = "rendered"
     encoder: EncoderConfig = Field(default_factory=EncoderConfig)
-    iterations: int = Field(2, ge=1)
-    temperature: float = Field(100.0, gt=0)
+    iterations: int = int_field(2, ge=1, le=1000)
+    temperature: float = float_field(100.0, gt=0)
     attention: Literal["dot", "cosine"] = "dot"
-    eps: float = 0.01
+    eps: float = float_field(0.01, ge=0)
     #: as the 3D stylisation's (set both the same for a fair comparison)
     content_stats: Literal["global", "matched"] = "global"
     #: pixels with at least this alpha define a frame's content statistics
-    alpha_min: float = Field(0.5, ge=0, le=1)
+    alpha_min: float = float_field(0.5, ge=0, le=1)
     mlp_vgg: str | None = None
     decoder: str | None = None
 

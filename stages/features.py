@@ -6,6 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from fpgs_flow.engine import StageContext, StageError, StageParams, stage
+from fpgs_flow.params import bool_field, float_field, int_field
 from fpgs_flow.semantics.encoders import EncoderConfig
 
 
@@ -14,11 +15,11 @@ class FeaturesParams(StageParams):
     #: Which frames.parquet splits to encode (the autoencoder holds out "test").
     splits: list[str] = ["train", "test"]
     #: Longer side of the stored maps (pixels); FPGS filters at 448.
-    max_side: int = 448
+    max_side: int = int_field(448, ge=1, le=16384)
     #: None: guided-filter token-grid encoders, not the (exact) labels encoder.
-    guided: bool | None = None
-    guided_radius: int = 30
-    guided_eps: float = 1e-3
+    guided: bool | None = bool_field(None)
+    guided_radius: int = int_field(30, ge=1, le=1024)
+    guided_eps: float = float_field(1e-3, gt=0)
 
 
 def _weights(params, dataset, partition) -> list[Path]:

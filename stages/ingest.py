@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any, Literal, Mapping
 
 from fpgs_flow.engine import StageContext, StageError, StageParams, stage
+from fpgs_flow.params import int_field
 
 
 class IngestParams(StageParams):
@@ -20,7 +21,8 @@ class IngestParams(StageParams):
     sequences: list[str] | None = None
     frames: str | None = None
     cameras: list[str] | None = None
-    test_every: int | None = None
+    #: every n-th frame is a test frame (0: none); None: the dataset manifest's
+    test_every: int | None = int_field(None, ge=0, le=1_000_000)
     undistort: Literal["carry", "opencv"] = "carry"
 
 

@@ -7,6 +7,9 @@ from __future__ import annotations
 from typing import Literal
 
 from fpgs_flow.engine import StageContext, StageError, StageParams, stage
+from fpgs_flow.params import MAX_STEPS, bool_field, float_field, float_item, int_field, seed_field
+
+Fraction = float_item(ge=0.0, le=1.0)
 
 
 class LiftParams(StageParams):
@@ -19,19 +22,19 @@ class LiftParams(StageParams):
     # in ~100 iterations, the official settings 88% after 2,000; see
     # docs/semantics.md). ``optimizer: sparse_adam`` updates only the
     # Gaussians each view reaches.
-    iterations: int = 300
-    lr: float = 0.05
-    lr_final: float | None = 0.005
+    iterations: int = int_field(300, ge=1, le=MAX_STEPS)
+    lr: float = float_field(0.05, gt=0, le=100)
+    lr_final: float | None = float_field(0.005, gt=0, le=100)
     init: Literal["randn", "zeros"] = "zeros"
     optimizer: Literal["adam", "sparse_adam"] = "adam"
-    seed: int = 0
+    seed: int = seed_field()
     backend: str = "auto"
     #: Debug pictures from this frame (default: first test frame, else first frame); None/"" disables with debug=False.
-    debug: bool = True
+    debug: bool = bool_field(True)
     debug_frame: str | None = None
     #: Reference patch for the similarity heatmap: a frame of the feature store and a position (fractions).
     query_frame: str | None = None
-    query_xy: tuple[float, float] = (0.5, 0.5)
+    query_xy: tuple[Fraction, Fraction] = (0.5, 0.5)
 
 
 @stage("lift", version="1", params=LiftParams,

@@ -5,28 +5,40 @@ from __future__ import annotations
 import json
 from typing import Literal
 
-from pydantic import Field, model_validator
+from pydantic import field_validator, model_validator
 
 from fpgs_flow.engine import StageContext, StageError, StageParams, stage
+from fpgs_flow.params import float_field, float_item, int_field, int_item
+
+GridSide = int_item(ge=1, le=1000)
+#: a direction component (the vector is normalised)
+Component = float_item(ge=-1.0, le=1.0)
 
 
 class PartitionParams(StageParams):
     #: (columns, rows) of blocks; ignored when cameras_per_block or points_per_block is set
-    grid: tuple[int, int] = (2, 2)
+    grid: tuple[GridSide, GridSide] = (2, 2)
     #: choose the grid so that blocks hold about this many cameras
-    cameras_per_block: int | None = Field(None, ge=1)
+    cameras_per_block: int | None = int_field(None, ge=1)
     #: choose the grid so that blocks hold about this many points (of
     #: points.parquet; pair with edges: point_quantiles)
-    points_per_block: int | None = Field(None, ge=1)
+    points_per_block: int | None = int_field(None, ge=1)
     edges: Literal["camera_quantiles", "point_quantiles", "uniform"] = "camera_quantiles"
-    expand: float = Field(0.2, ge=0.0, le=2.0)
-    visibility_threshold: float = Field(0.25, gt=0.0, le=1.0)
+    expand: float = float_field(0.2, ge=0.0, le=2.0)
+    visibility_threshold: float = float_field(0.25, gt=0.0, le=1.0)
     #: world up direction; None estimates it from the cameras
-    up: tuple[float, float, float] | None = None
+    up: tuple[Component, Component, Component] | None = None
     #: points outside these per-axis quantiles [q, 1 - q] do not size the
     #: blocks (the cameras' extent always does); far background points then
     #: cannot stretch the edge blocks over the whole capture
-    extent_quantile: float = Field(0.05, ge=0.0, lt=0.5)
+    extent_quantile: float = float_field(0.05, ge=0.0, lt=0.5)
+
+    @field_validator("up")
+    @classmethod
+    def _direction(cls, v: tuple[float, float, float] | None) -> tuple[float, float, float] | None:
+        if v is not None and not any(v):
+            raise ValueError("a direction, not (0, 0, 0)")
+        return v
 
     @model_validator(mode="after")
     def _one_target(self) -> PartitionParams:

@@ -18,42 +18,46 @@ from pathlib import Path
 from typing import Literal
 
 from fpgs_flow.engine import StageContext, StageError, StageParams, stage
+from fpgs_flow.params import MAX_STEPS, RGB, bool_field, float_field, int_field, seed_field
 
 
 class TrainingParams(StageParams):
     """The 3DGS training schedule, shared by the static and 4D reconstructions."""
 
-    iterations: int = 3000
-    seed: int = 0
-    sh_degree: int = 3
+    iterations: int = int_field(3000, ge=1, le=MAX_STEPS)
+    seed: int = seed_field()
+    sh_degree: int = int_field(3, ge=0, le=3)
     #: Image scale for training and evaluation (0.5 = half resolution).
-    resolution_scale: float = 1.0
+    resolution_scale: float = float_field(1.0, gt=0, le=4)
     #: Cap on initial points (random subset); random init uses this many.
-    max_init_points: int = 200_000
-    background: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    densify_from: int = 500
-    densify_until: int = 15000
-    densify_every: int = 100
-    densify_grad_threshold: float = 2e-4
-    opacity_reset_every: int = 3000
-    sh_increase_every: int = 1000
-    max_gaussians: int = 2_000_000
-    checkpoint_every: int = 500
-    time_budget_s: float = 0.0
+    max_init_points: int = int_field(200_000, ge=1, le=100_000_000)
+    background: RGB = (0.0, 0.0, 0.0)
+    densify_from: int = int_field(500, ge=0, le=MAX_STEPS)
+    densify_until: int = int_field(15000, ge=0, le=MAX_STEPS)
+    densify_every: int = int_field(100, ge=1, le=MAX_STEPS)
+    densify_grad_threshold: float = float_field(2e-4, gt=0)
+    #: 0: never
+    opacity_reset_every: int = int_field(3000, ge=0, le=MAX_STEPS)
+    sh_increase_every: int = int_field(1000, ge=0, le=MAX_STEPS)
+    max_gaussians: int = int_field(2_000_000, ge=1, le=1_000_000_000)
+    #: 0: only at the end
+    checkpoint_every: int = int_field(500, ge=0, le=MAX_STEPS)
+    #: 0: no limit
+    time_budget_s: float = float_field(0.0, ge=0)
 
 
 class ReconstructParams(TrainingParams):
     #: A block starts from the initial points in its expanded region only;
     #: False starts it from all points (it can then model what its cameras
     #: see beyond the block; the merge keeps only its core anyway).
-    crop_points_to_block: bool = True
+    crop_points_to_block: bool = bool_field(True)
     #: A block's loss skips the pixels whose nearest initial point lies
     #: outside its expanded region (foreign content it would otherwise fit
     #: with floaters); see fpgs_flow.blocks.ownership.
-    mask_foreign_pixels: bool = True
+    mask_foreign_pixels: bool = bool_field(True)
     init: Literal["points", "random"] = "points"
     #: Extra Gaussians on a far sphere around the scene for sky/background.
-    sky_points: int = 0
+    sky_points: int = int_field(0, ge=0, le=10_000_000)
 
 
 def read_blocks(path: Path, block_id: str) -> tuple[list[str], list[float] | None]:

@@ -12,22 +12,23 @@ from __future__ import annotations
 import json
 
 from fpgs_flow.engine import StageContext, StageError, stage
+from fpgs_flow.params import bool_field, float_field, int_field
 
 from .reconstruct import TrainingParams
 
 
 class Reconstruct4DParams(TrainingParams):
     #: random points per box when no LiDAR point lies inside it (VEGS: 8196)
-    random_points_per_box: int = 8196
-    learn_box_corrections: bool = False
+    random_points_per_box: int = int_field(8196, ge=1, le=10_000_000)
+    learn_box_corrections: bool = bool_field(False)
     #: views with large moving boxes enter an epoch up to 4 times (0: once)
-    dynamic_view_weight: float = 1.0
+    dynamic_view_weight: float = float_field(1.0, ge=0, le=100)
     #: instance means stay in the unit cube plus this margin (None: free)
-    cube_margin: float | None = 0.0
+    cube_margin: float | None = float_field(0.0, ge=0)
     #: instance Gaussians densify and move in world units (box sizes), not cube units
-    world_units: bool = True
+    world_units: bool = bool_field(True)
     #: instance Gaussians keep SH bands above DC (False: DC only, view-independent)
-    view_dependent_instances: bool = False
+    view_dependent_instances: bool = bool_field(False)
 
 
 @stage("reconstruct_4d", version="3", params=Reconstruct4DParams,

@@ -13,23 +13,22 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from pydantic import Field
-
 from fpgs_flow.engine import StageContext, StageError, StageParams, stage
+from fpgs_flow.params import RGB, bool_field, float_field, int_field
 
 
 class RenderFramesParams(StageParams):
     #: "all", "START:END[:STEP]" (inclusive, STEP may be fractional) or "4,5.5,9"
     frames: str = "all"
     camera: str = "00"
-    scale: float = Field(1.0, gt=0, le=4)
-    fps: float = Field(10.0, gt=0)
-    video: bool = True
+    scale: float = float_field(1.0, gt=0, le=4)
+    fps: float = float_field(10.0, gt=0, le=1000)
+    video: bool = bool_field(True)
     #: frame of the objects in scene.ply; null = the middle rendered frame
-    ply_frame: float | None = None
-    sh_degree: int | None = Field(None, ge=0)
-    background: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    depth: bool = False
+    ply_frame: float | None = float_field(None, ge=0)
+    sh_degree: int | None = int_field(None, ge=0, le=3)
+    background: RGB = (0.0, 0.0, 0.0)
+    depth: bool = bool_field(False)
 
 
 def _one(ctx: StageContext, name: str) -> Path:

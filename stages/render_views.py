@@ -7,27 +7,26 @@ import json
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field
-
 from fpgs_flow.engine import StageContext, StageError, StageParams, stage
+from fpgs_flow.params import RGB, bool_field, float_field, int_field
 
 
 class RenderParams(StageParams):
     split: Literal["test", "train", "all", "none"] = "test"
-    max_views: int | None = Field(None, ge=1)
+    max_views: int | None = int_field(None, ge=1)
     #: render resolution relative to the frames' (0.5 = half width and height)
-    scale: float = Field(1.0, gt=0, le=4)
+    scale: float = float_field(1.0, gt=0, le=4)
     #: runs of consecutive frames for the warp error (0: none)
-    trajectory_runs: int = Field(1, ge=0)
+    trajectory_runs: int = int_field(1, ge=0, le=10_000)
     #: rendered views per run; (i, i+5) needs 6
-    trajectory_length: int = Field(6, ge=2)
+    trajectory_length: int = int_field(6, ge=2, le=10_000)
     #: rendered poses per captured frame interval (>1 interpolates)
-    trajectory_substeps: int = Field(1, ge=1)
+    trajectory_substeps: int = int_field(1, ge=1, le=1000)
     #: SH degree cap; the paper evaluates consistency with degree 0
-    sh_degree: int | None = Field(None, ge=0)
-    background: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    sh_degree: int | None = int_field(None, ge=0, le=3)
+    background: RGB = (0.0, 0.0, 0.0)
     backend: Literal["auto", "cpu", "torch", "dense", "gsplat"] = "auto"
-    render_latents: bool = True
+    render_latents: bool = bool_field(True)
 
 
 @stage(

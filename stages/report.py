@@ -4,15 +4,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pydantic import Field
-
 from fpgs_flow.engine import StageContext, StageError, StageParams, stage
+from fpgs_flow.params import int_field
 
 
 class ReportParams(StageParams):
     title: str = "fpgs-flow: photorealistic style transfer of a Gaussian scene"
     #: test views shown per style (evenly spread)
-    max_views: int = Field(4, ge=1)
+    max_views: int = int_field(4, ge=1, le=10_000)
     #: explicit run record; default: the workspace's latest (the run that builds the report)
     run_record: str | None = None
 

@@ -7,17 +7,18 @@ from typing import Literal
 from pydantic import Field
 
 from fpgs_flow.engine import StageContext, StageError, StageParams, stage
+from fpgs_flow.params import bool_field, float_field, int_field, seed_field
 from fpgs_flow.semantics.encoders import EncoderConfig
 
 
 class StyleDictionaryParams(StageParams):
     #: Semantic encoder of the reference tokens; must match the scene's.
     encoder: EncoderConfig = Field(default_factory=EncoderConfig)
-    semantic: bool = True  # False: one global style code (the ablation)
-    clusters: int = Field(10, ge=1)
-    local_weight: float = Field(0.7, ge=0, le=1)
-    seed: int = 0
-    max_side: int | None = 1024
+    semantic: bool = bool_field(True)  # False: one global style code (the ablation)
+    clusters: int = int_field(10, ge=1, le=100_000)
+    local_weight: float = float_field(0.7, ge=0, le=1)
+    seed: int = seed_field()
+    max_side: int | None = int_field(1024, ge=1, le=16384)
     #: CNN VGG19 weights (AdaIN vgg_normalised or torchvision vgg19 layout);
     #: unset: FPGS_FLOW_WEIGHTS/vgg_normalised.pth, else the MLP VGGNet per pixel.
     cnn_vgg: str | None = None

@@ -6,41 +6,40 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field
-
 from fpgs_flow.engine import StageContext, StageError, StageParams, stage
+from fpgs_flow.params import bool_field, float_field, int_field
 
 
 class StyleSceneCacheParams(StageParams):
     #: PCA rank of the cached semantic features; null = exact (full 384-d).
-    rank: int | None = Field(32, ge=1)
+    rank: int | None = int_field(32, ge=1, le=4096)
     dtype: Literal["float16", "float32"] = "float16"
-    sample_rows: int = Field(262_144, ge=1)
-    opacity_threshold: float = 0.0
+    sample_rows: int = int_field(262_144, ge=1, le=1_000_000_000)
+    opacity_threshold: float = float_field(0.0, ge=0, lt=1)
     mlp_vgg: str | None = None
     decoder: str | None = None
     #: Also write the scene's own .ply once, so every style's .ply is written
     #: by replacing its colour columns (a sequential copy) instead of reading
     #: the whole stylised store back.
-    ply_template: bool = True
+    ply_template: bool = bool_field(True)
 
 
 class StylizeParams(StageParams):
-    iterations: int = Field(2, ge=1)
-    temperature: float = Field(100.0, gt=0)
+    iterations: int = int_field(2, ge=1, le=1000)
+    temperature: float = float_field(100.0, gt=0)
     attention: Literal["dot", "cosine"] = "dot"
-    eps: float = 0.01
-    opacity_threshold: float = 0.0
-    zero_sh_rest: bool = False
-    semantic: bool = True
+    eps: float = float_field(0.01, ge=0)
+    opacity_threshold: float = float_field(0.0, ge=0, lt=1)
+    zero_sh_rest: bool = bool_field(False)
+    semantic: bool = bool_field(True)
     #: AdaIN content statistics: global over the scene (official FPGS) or per
     #: matched dictionary row (see fpgs_flow.style.stylize)
     content_stats: Literal["global", "matched"] = "global"
     #: bfloat16 hidden layers: 10-30 % faster on CPUs with AMX or AVX512-BF16,
     #: colours within ~2e-3 on average (fpgs_flow.style.kernel)
     precision: Literal["float32", "bfloat16"] = "float32"
-    write_ply: bool = True
-    chunk_rows: int | None = None
+    write_ply: bool = bool_field(True)
+    chunk_rows: int | None = int_field(None, ge=1)
     mlp_vgg: str | None = None
     decoder: str | None = None
 

@@ -6,12 +6,13 @@ from __future__ import annotations
 from typing import Literal
 
 from fpgs_flow.engine import StageContext, StageError, StageParams, stage
+from fpgs_flow.params import seed_field
 
 
 class SynthParams(StageParams):
     kind: Literal["city", "drive"] = "city"
     size: Literal["tiny", "small", "medium"] = "small"
-    seed: int = 0
+    seed: int = seed_field()
 
 
 @stage("synth", version="1", params=SynthParams, outputs=["dataset"], partitioning="none")

@@ -17,7 +17,7 @@ from typing import Callable
 import numpy as np
 
 from .common import DEPTH_DIRS, IMAGE_EXTS, SEMANTIC_DIRS, ImageChecker, check_rigid, check_size, find_sidecar, split_for
-from .manifest import IngestResult
+from .manifest import IngestResult, non_finite_rows, require_finite
 
 SUPPORTED_MODELS = ("PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
 
@@ -47,15 +47,21 @@ def camera_params(model: str, params: np.ndarray, where: str) -> tuple[float, fl
 
 def _text_line_of_image(model_dir: Path, image_id: int) -> str:
     """'images.txt line N' for error messages on text models."""
-    f = model_dir / "images.txt"
+    return _text_line_of(model_dir, "images", image_id)
+
+
+def _text_line_of(model_dir: Path, table: str, item_id: int) -> str:
+    """'<table>.txt line N' of the row of ``item_id`` (its first field) in a
+    text model; '<table>.bin' with the id in a binary one."""
+    f = model_dir / f"{table}.txt"
     if not f.is_file():
-        return str(model_dir / "images.bin")
+        return f"{model_dir / table}.bin id {item_id}"
     with open(f) as fh:
         for n, line in enumerate(fh, 1):
             if line.startswith("#") or not line.strip():
                 continue
-            if line.split()[0] == str(image_id):
-                return f"{f} line {n}"
+            if line.split()[0] == str(item_id):
+                return f"{f} line {n} (id {item_id})"
     return str(f)
 
 
@@ -84,6 +90,25 @@ def precheck_text_images(path: Path) -> None:
             pose_line = not pose_line
 
 
+def precheck_text_table(path: Path, first: int, count: int | None, what: str) -> None:
+    """Check that the numbers ``[first:first + count]`` (to the end when
+    ``count`` is None) of each data line of a COLMAP text table are finite:
+    pycolmap refuses some non-finite text without naming the line and
+    accepts others."""
+    with open(path) as fh:
+        for n, line in enumerate(fh, 1):
+            if line.startswith("#") or not line.strip():
+                continue
+            parts = line.split()
+            fields = parts[first:] if count is None else parts[first:first + count]
+            try:
+                vals = [float(x) for x in fields]
+            except ValueError:
+                raise ValueError(f"{path} line {n} (id {parts[0]}): {what} must be numbers") from None
+            if not np.all(np.isfinite(vals)):
+                raise ValueError(f"{path} line {n} (id {parts[0]}): {what} contains NaN or infinite values")
+
+
 def _model_files(model_dir: Path) -> str:
     ext = ".txt" if (model_dir / "cameras.txt").is_file() else ".bin"
     return str(model_dir / f"cameras{ext}")
@@ -109,6 +134,10 @@ def read_colmap(
     model_dir = find_model_dir(root)
     if (model_dir / "images.txt").is_file():
         precheck_text_images(model_dir / "images.txt")
+    if (model_dir / "cameras.txt").is_file():  # CAMERA_ID MODEL WIDTH HEIGHT PARAMS[]
+        precheck_text_table(model_dir / "cameras.txt", 4, None, "camera intrinsics")
+    if (model_dir / "points3D.txt").is_file():  # POINT3D_ID X Y Z R G B ERROR TRACK[]
+        precheck_text_table(model_dir / "points3D.txt", 1, 3, "3D point")
     try:
         rec = pycolmap.Reconstruction(str(model_dir))
     except Exception as e:  # pycolmap raises plain RuntimeErrors with C++ text
@@ -119,6 +148,8 @@ def read_colmap(
     for cid, cam in rec.cameras.items():
         where = f"{_model_files(model_dir)} camera {cid}"
         cams[cid] = (cam.model_name, int(cam.width), int(cam.height)) + camera_params(cam.model_name, cam.params, where)
+        if not np.all(np.isfinite(cam.params)):
+            require_finite(cam.params, _text_line_of(model_dir, "cameras", cid), "camera intrinsics")
 
     images = sorted(rec.images.values(), key=lambda im: im.name)
     skipped = {"no_pose": 0}
@@ -185,6 +216,9 @@ def read_colmap(
     if rec.num_points3D():
         ids = sorted(rec.points3D.keys())
         xyz = np.array([rec.points3D[k].xyz for k in ids], dtype=np.float64).reshape(-1, 3)
+        bad = non_finite_rows(xyz)
+        if len(bad):
+            raise ValueError(f"{_text_line_of(model_dir, 'points3D', ids[bad[0]])}: 3D point contains NaN or infinite values")
         rgb = np.array([rec.points3D[k].color for k in ids], dtype=np.uint8).reshape(-1, 3)
         points = {"x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2], "r": rgb[:, 0], "g": rgb[:, 1], "b": rgb[:, 2], "sequence": [sequence] * len(ids)}
     return IngestResult(

@@ -23,7 +23,6 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Literal
 
-import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from .common import parse_frame_range
@@ -33,7 +32,7 @@ class SyntheticSpec(BaseModel):
     model_config = ConfigDict(extra="forbid")
     kind: Literal["city", "drive"]
     size: Literal["tiny", "small", "medium"] = "small"
-    seed: int = 0
+    seed: int = Field(0, ge=0, le=2**32 - 1, strict=True)
 
 
 class DatasetSpec(BaseModel):
@@ -44,7 +43,8 @@ class DatasetSpec(BaseModel):
     sequences: list[str] = Field(default_factory=list)
     frames: str | None = None
     cameras: list[str] | None = None
-    test_every: int = 8
+    #: every n-th frame is a test frame (0: none)
+    test_every: int = Field(8, ge=0, le=1_000_000, strict=True)
     references: dict[str, str | list[str]] = Field(default_factory=dict)
     synthetic: SyntheticSpec | None = None
     description: str | None = None
@@ -63,13 +63,6 @@ class DatasetSpec(BaseModel):
         return [str(c).zfill(2) if str(c).isdigit() else str(c) for c in v]
 
 
-def _line_of(text: str, key: str) -> int | None:
-    for n, line in enumerate(text.splitlines(), 1):
-        if line.lstrip().startswith(f"{key}:") and not line.startswith(" "):
-            return n
-    return None
-
-
 def load_dataset_spec(path: str | Path, *, generate_missing: bool = False) -> dict[str, Any]:
     """Read and validate a dataset manifest YAML.
 
@@ -80,13 +73,13 @@ def load_dataset_spec(path: str | Path, *, generate_missing: bool = False) -> di
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"{p}: dataset manifest not found")
-    text = p.read_text()
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as e:
-        mark = getattr(e, "problem_mark", None)
-        where = f"{p} line {mark.line + 1}" if mark is not None else str(p)
-        raise ValueError(f"{where}: invalid YAML ({getattr(e, 'problem', e)})") from None
+    from fpgs_flow.engine.config import YAMLSourceError, load_yaml_with_lines  # late: the engine imports this module
+
+    try:  # the pipeline's loader: UTF-8, no duplicate keys, no alias bombs
+        data, lines = load_yaml_with_lines(p)
+    except YAMLSourceError as e:
+        where = f"{p} line {e.line}" if e.line else str(p)
+        raise ValueError(f"{where}: {e.detail}") from None
     if not isinstance(data, dict):
         raise ValueError(f"{p}: a dataset manifest must be a YAML mapping")
     try:
@@ -94,7 +87,8 @@ def load_dataset_spec(path: str | Path, *, generate_missing: bool = False) -> di
     except ValidationError as e:
         err = e.errors()[0]
         field = ".".join(str(x) for x in err["loc"]) or "(top level)"
-        line = _line_of(text, str(err["loc"][0])) if err["loc"] else None
+        loc = tuple(err["loc"])
+        line = next((lines[loc[:i]] for i in range(len(loc), 0, -1) if loc[:i] in lines), None)
         where = f"{p} line {line}" if line else str(p)
         raise ValueError(f"{where}: field '{field}': {err['msg']}") from None
     root = (p.resolve().parent / spec.root).resolve()
@@ -106,7 +100,10 @@ def load_dataset_spec(path: str | Path, *, generate_missing: bool = False) -> di
             generate_synthetic(spec.synthetic, root)
         else:
             out["references"] = {}
-            out["pending"] = f"synthetic dataset not generated yet: run `fpgs-flow synth {spec.synthetic.kind} --size {spec.synthetic.size} --seed {spec.synthetic.seed} --out {root}`"
+            out["pending"] = (
+                f"synthetic dataset {root} is not generated yet: `fpgs-flow run` generates it"
+                f" (or `fpgs-flow synth {spec.synthetic.kind} --size {spec.synthetic.size} --seed {spec.synthetic.seed} --out {root}`)"
+            )
             return out
     out["references"] = {name: [str(root / g) for g in ([pat] if isinstance(pat, str) else pat)] for name, pat in spec.references.items()}
     return out

@@ -23,7 +23,7 @@ import numpy as np
 
 from . import labels as L
 from .common import ImageChecker, check_rigid, check_size, parse_frame_range, split_for
-from .manifest import IngestResult
+from .manifest import IngestResult, non_finite_rows
 
 CAMERAS = ("00", "01")
 
@@ -224,6 +224,9 @@ def _read_semantic_points(folder: Path, sequence: str, start: int | None, end: i
         if dynamic:
             part["instance_id"] = np.asarray(v["instance"], np.int64)
             part["timestamp"] = np.asarray(v["timestamp"], np.int64)
+        bad = non_finite_rows(part["x"], part["y"], part["z"])
+        if len(bad):
+            raise ValueError(f"{f}: vertex {int(bad[0])}: position contains NaN or infinite values")
         parts.append(part)
     if not parts:
         return None

@@ -130,6 +130,41 @@ class Manifest:
         return xyz, rgb
 
 
+def non_finite_rows(*columns: Any) -> np.ndarray:
+    """Indices of the rows where any of the (equal-length) numeric columns
+    is NaN or infinite."""
+    bad = np.zeros(len(columns[0]), dtype=bool)
+    for col in columns:
+        arr = np.asarray(col, dtype=np.float64)
+        bad |= ~np.isfinite(arr.reshape(len(arr), -1)).all(axis=1)
+    return np.flatnonzero(bad)
+
+
+def require_finite(values: Any, where: str, what: str) -> None:
+    """Raise ValueError naming ``where`` (file and row) when ``values`` hold NaN or infinity."""
+    if not np.all(np.isfinite(np.asarray(values, dtype=np.float64))):
+        raise ValueError(f"{where}: {what} contains NaN or infinite values")
+
+
+#: frame fields that must be finite numbers (None allowed where optional)
+_FINITE_FRAME_FIELDS = ("fx", "fy", "cx", "cy", "distortion", "cam_to_world", "timestamp")
+
+
+def check_finite(result: IngestResult) -> None:
+    """The last gate before writing: no NaN or infinity in any frame or
+    point, whichever reader produced them (readers name their own file and
+    line first; this names the frame or the point row)."""
+    for row in result.frames:
+        for key in _FINITE_FRAME_FIELDS:
+            if row.get(key) is not None:
+                require_finite(row[key], f"{result.root}: frame {row.get('frame_id')}", key)
+    for name, pts in (("points", result.points), ("dynamic points", result.dynamic_points)):
+        if pts is not None and len(pts["x"]):
+            bad = non_finite_rows(pts["x"], pts["y"], pts["z"])
+            if len(bad):
+                raise ValueError(f"{result.root}: {name} row {int(bad[0])} (of {len(pts['x'])}): position contains NaN or infinite values")
+
+
 @dataclass
 class IngestResult:
     """What a reader produced, before it is written."""
@@ -209,6 +244,7 @@ def write_manifest(result: IngestResult, out_dir: str | Path) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     if not result.frames:
         raise ValueError(f"no frames to write for dataset {result.root} (skipped: {result.skipped})")
+    check_finite(result)
     _atomic_write_table(frames_table(result.frames), out / "frames.parquet")
     for name, rows, build in (("objects.parquet", result.objects, objects_table),):
         if rows:

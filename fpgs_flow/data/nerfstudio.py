@@ -19,7 +19,7 @@ from typing import Callable
 import numpy as np
 
 from .common import ImageChecker, check_rigid, check_size, split_for
-from .manifest import IngestResult
+from .manifest import IngestResult, require_finite
 
 GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])
 SUPPORTED_MODELS = ("OPENCV", "PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL")
@@ -75,6 +75,9 @@ def read_nerfstudio(
             dist = []
         if dist and not any(dist):
             dist = []
+        require_finite([fx, fy, cx, cy, *dist], where, "intrinsics")
+        if fr.get("timestamp") is not None:
+            require_finite(float(fr["timestamp"]), where, "timestamp")
         m = np.asarray(fr["transform_matrix"], dtype=np.float64)
         c2w = check_rigid(m, where) @ GL_TO_CV
         rel_path = Path(fr["file_path"])

@@ -18,6 +18,8 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from fpgs_flow.params import bool_field, float_field, int_item
+
 from . import metrics as M
 from fpgs_flow.semantics.labels import read_label_map
 
@@ -27,16 +29,21 @@ from .warp import Correspondence, baseline_pairs, depth_correspondence, flow_cor
 ORIGINAL, FPGS, BASELINE = "original", "fpgs", "baseline2d"
 
 
+#: frame offsets of the consistency pairs (i, i + k)
+_Offset = int_item(ge=1, le=10_000)
+_LabelId = int_item(ge=0)
+
+
 class EvalOptions(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    alpha_min: float = Field(0.5, ge=0, le=1, description="pixels with lower original alpha are not evaluated")
-    depth_rel_tol: float = Field(0.05, gt=0, description="relative depth tolerance of the occlusion test")
-    short_offsets: list[int] = Field(default_factory=lambda: [1])
-    long_offsets: list[int] = Field(default_factory=lambda: [3, 5])
-    flow: bool = Field(True, description="also measure with DIS optical flow correspondences")
+    alpha_min: float = float_field(0.5, ge=0, le=1, description="pixels with lower original alpha are not evaluated")
+    depth_rel_tol: float = float_field(0.05, gt=0, le=10, description="relative depth tolerance of the occlusion test")
+    short_offsets: list[_Offset] = Field(default_factory=lambda: [1])
+    long_offsets: list[_Offset] = Field(default_factory=lambda: [3, 5])
+    flow: bool = bool_field(True, description="also measure with DIS optical flow correspondences")
     flow_preset: str = "medium"
-    ignore_label_ids: list[int] = Field(default_factory=list)
-    heatmaps: bool = True
+    ignore_label_ids: list[_LabelId] = Field(default_factory=list)
+    heatmaps: bool = bool_field(True)
 
 
 def palette_ground_truth(dataset_root: str | Path | None, style: str, image_path: str | None) -> Path | None:

@@ -13,7 +13,11 @@ from typing import Literal, Protocol
 import numpy as np
 from pydantic import BaseModel, ConfigDict
 
+from fpgs_flow.params import bool_field, int_field, int_item
+
 EncoderName = Literal["dino_vits8", "dinov2_vits14", "labels"]
+#: an input image side (pixels)
+_Side = int_item(ge=8, le=8192)
 
 
 class EncoderConfig(BaseModel):
@@ -24,11 +28,11 @@ class EncoderConfig(BaseModel):
     name: EncoderName = "dino_vits8"
     #: Weights file; when unset: $FPGS_FLOW_WEIGHTS/<official name>, then the cache, then the official URL.
     weights: str | None = None
-    allow_download: bool = False
+    allow_download: bool = bool_field(False)
     #: Patch-embedding stride (FPGS: 4 on ViT-S/8); None = patch size.
-    stride: int | None = 4
-    input_size: tuple[int, int] = (448, 448)
-    flip_average: bool = True
+    stride: int | None = int_field(4, ge=1, le=64)
+    input_size: tuple[_Side, _Side] = (448, 448)
+    flip_average: bool = bool_field(True)
 
 
 class SemanticEncoder(Protocol):
