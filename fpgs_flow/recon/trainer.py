@@ -26,6 +26,7 @@ the position learning rate stays in world units.
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -35,11 +36,12 @@ from typing import Any, Protocol
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel, ConfigDict, Field
 
 from ..gaussians.render import render
 from ..gaussians.render.projection import quat_to_rotmat
 from ..gaussians.store import GaussianStore, GaussianTensors
+from ..oserrors import torch_save, writing
 from .losses import photometric_loss, psnr
 from .views import View
 
@@ -56,40 +58,41 @@ def state_path_for(store_path: str | Path) -> Path:
 class TrainConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    iterations: int = 3000
-    seed: int = 0
-    sh_degree: int = 3
-    sh_increase_every: int = 1000
-    lambda_dssim: float = 0.2
+    # bounds only: library callers may pass numpy numbers (the stages' params are strict)
+    iterations: int = Field(3000, ge=1)
+    seed: int = Field(0, ge=0)
+    sh_degree: int = Field(3, ge=0, le=3)
+    sh_increase_every: int = Field(1000, ge=0)
+    lambda_dssim: float = Field(0.2, ge=0, le=1)
     background: tuple[float, float, float] = (0.0, 0.0, 0.0)
     # Learning rates (INRIA defaults); positions are scaled by the scene extent.
-    lr_means_init: float = 1.6e-4
-    lr_means_final: float = 1.6e-6
-    lr_sh_dc: float = 2.5e-3
-    lr_sh_rest: float = 2.5e-3 / 20
-    lr_opacity: float = 0.05
-    lr_scales: float = 5e-3
-    lr_quats: float = 1e-3
+    lr_means_init: float = Field(1.6e-4, gt=0)
+    lr_means_final: float = Field(1.6e-6, gt=0)
+    lr_sh_dc: float = Field(2.5e-3, ge=0)
+    lr_sh_rest: float = Field(2.5e-3 / 20, ge=0)
+    lr_opacity: float = Field(0.05, ge=0)
+    lr_scales: float = Field(5e-3, ge=0)
+    lr_quats: float = Field(1e-3, ge=0)
     # Densification (INRIA defaults, in iterations).
-    densify_from: int = 500
-    densify_until: int = 15000
-    densify_every: int = 100
-    densify_grad_threshold: float = 2e-4
-    percent_dense: float = 0.01
-    opacity_reset_every: int = 3000
-    min_opacity: float = 0.005
-    max_screen_size: float = 20.0
-    max_gaussians: int = 2_000_000
+    densify_from: int = Field(500, ge=0)
+    densify_until: int = Field(15000, ge=0)
+    densify_every: int = Field(100, ge=1)
+    densify_grad_threshold: float = Field(2e-4, gt=0)
+    percent_dense: float = Field(0.01, gt=0, le=1)
+    opacity_reset_every: int = Field(3000, ge=0)
+    min_opacity: float = Field(0.005, ge=0, le=1)
+    max_screen_size: float = Field(20.0, gt=0)
+    max_gaussians: int = Field(2_000_000, ge=1)
     # Checkpoints (0 = only at the end).
-    checkpoint_every: int = 500
+    checkpoint_every: int = Field(500, ge=0)
     # Stop early (with a checkpoint) after this many seconds; 0 = no limit.
-    time_budget_s: float = 0.0
+    time_budget_s: float = Field(0.0, ge=0)
     # Fine-tuning Gaussians trained elsewhere (a block from a global prior):
     # the iterations they already had, so the position learning rate carries
     # on the decay of one run of schedule_offset + iterations instead of
     # starting high again, and the SH degree they already reached.
-    schedule_offset: int = 0
-    initial_sh_degree: int = 0
+    schedule_offset: int = Field(0, ge=0)
+    initial_sh_degree: int = Field(0, ge=0, le=3)
 
 
 @dataclass
@@ -294,10 +297,15 @@ def save_checkpoint(model: GaussianModel, path: str | Path, iteration: int, gen:
     """Write the Gaussians as a store at ``path`` and the trainer state
     beside it (removed when ``complete``)."""
     g = model.gaussians().detach()
-    g.to_store(path, attrs={"iteration": iteration, "complete": complete,
-                            "active_sh_degree": sh_degree_at(iteration, model.cfg, model.max_degree),
-                            "trained_iterations": model.cfg.schedule_offset + iteration})
     state_path = state_path_for(path)
+    try:
+        with writing(path):  # zarr's write errors name no file
+            g.to_store(path, attrs={"iteration": iteration, "complete": complete,
+                                    "active_sh_degree": sh_degree_at(iteration, model.cfg, model.max_degree),
+                                    "trained_iterations": model.cfg.schedule_offset + iteration})
+    except BaseException:
+        _drop(state_path)  # an older state must not be resumed with a half-written store
+        raise
     if complete:
         state_path.unlink(missing_ok=True)
         return
@@ -306,10 +314,20 @@ def save_checkpoint(model: GaussianModel, path: str | Path, iteration: int, gen:
                         "step": model.opt.state[model.params[name]]["step"]}
                  for name in PARAM_NAMES if model.params[name] in model.opt.state}
     tmp = state_path.with_suffix(".tmp")
-    torch.save({"iteration": iteration, "opt": opt_state, "rng": gen.get_state(), "order": order,
-                "grad_accum": model.grad_accum, "denom": model.denom, "max_radii": model.max_radii,
-                "max_degree": model.max_degree, "hook": None if hook is None else hook.state_dict()}, tmp)
+    try:  # a full disk: OSError ENOSPC naming the file, no partial file left
+        torch_save({"iteration": iteration, "opt": opt_state, "rng": gen.get_state(), "order": order,
+                    "grad_accum": model.grad_accum, "denom": model.denom, "max_radii": model.max_radii,
+                    "max_degree": model.max_degree, "hook": None if hook is None else hook.state_dict()}, tmp)
+    except BaseException:
+        _drop(state_path)  # the older state does not match the store just written
+        raise
     tmp.replace(state_path)
+
+
+def _drop(path: Path) -> None:
+    """Remove a stale trainer state; failing to (a read-only disk) changes nothing."""
+    with contextlib.suppress(OSError):
+        path.unlink(missing_ok=True)
 
 
 def load_checkpoint(path: str | Path, cfg: TrainConfig, extent: float, gen: torch.Generator,

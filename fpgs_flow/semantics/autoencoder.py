@@ -30,6 +30,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..oserrors import torch_save
+
 FORMAT = "fpgs_flow.semantic_autoencoder"
 
 
@@ -77,8 +79,8 @@ class SemanticAutoencoder(nn.Module):
 
 def save_autoencoder(model: SemanticAutoencoder, path: str | Path, extra: dict | None = None) -> None:
     """Save config + weights (+ JSON-able facts such as the encoder used)."""
-    torch.save({"format": FORMAT, "format_version": 1, "config": model.config(),
-                "state_dict": model.state_dict(), "extra": dict(extra or {})}, str(path))
+    torch_save({"format": FORMAT, "format_version": 1, "config": model.config(),
+                "state_dict": model.state_dict(), "extra": dict(extra or {})}, path)  # full disk: ENOSPC
 
 
 def load_autoencoder(path: str | Path, device: str = "cpu") -> SemanticAutoencoder:

@@ -17,6 +17,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from ..oserrors import torch_save
 from .adain import adain_maps, mean_std_maps
 
 log = logging.getLogger(__name__)
@@ -58,7 +59,7 @@ def decoder_from_tcnn_params(params: Tensor, in_dim: int = 128, hidden: int = HI
 
 def save_decoder(dec: ColorDecoder, path: str | Path, **meta: object) -> None:
     Path(path).parent.mkdir(parents=True, exist_ok=True)
-    torch.save({"fpgs_flow_decoder": 1, "state_dict": dec.state_dict(), "in_dim": dec.hidden.in_features, "meta": dict(meta)}, path)
+    torch_save({"fpgs_flow_decoder": 1, "state_dict": dec.state_dict(), "in_dim": dec.hidden.in_features, "meta": dict(meta)}, path)
 
 
 def load_decoder(path: str | Path) -> ColorDecoder:

@@ -1,0 +1,115 @@
+"""The command line's one error boundary: the errors a user can cause or fix
+(bad input, configuration, a read-only / full / forbidden place) become one
+line ``error: ...`` on stderr and an exit code; ``--verbose`` (or
+``FPGS_FLOW_VERBOSE=1``) adds the traceback. Anything else is a bug and keeps
+its traceback."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import sys
+import traceback
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import NoReturn, TypeVar
+
+import typer
+
+from fpgs_flow.oserrors import with_path
+
+T = TypeVar("T")
+
+USAGE = 2  # usage or configuration error (a failed task exits with 1)
+VERBOSE_ENV = "FPGS_FLOW_VERBOSE"
+
+
+def user_errors() -> tuple[type[BaseException], ...]:
+    """What the boundary turns into one line (imported late: the CLI starts fast)."""
+    from fpgs_flow.engine.config import PipelineError
+    from fpgs_flow.engine.lock import WorkspaceLocked
+    from fpgs_flow.engine.stage import StageError
+
+    return (PipelineError, WorkspaceLocked, StageError, FileNotFoundError, ValueError, KeyError, OSError)
+
+
+def verbose_requested(argv: list[str] | None = None) -> bool:
+    """``--verbose`` / ``-v`` on the command line, or FPGS_FLOW_VERBOSE set."""
+    args = sys.argv[1:] if argv is None else argv
+    return "--verbose" in args or "-v" in args or os.environ.get(VERBOSE_ENV, "") not in ("", "0")
+
+
+def message_of(exc: BaseException) -> str:
+    """The one line shown for ``exc``."""
+    from fpgs_flow.engine.errors import plain_os_message
+
+    plain = plain_os_message(exc)
+    if plain is not None:
+        return plain
+    text = str(exc).strip()
+    if isinstance(exc, KeyError):
+        text = text.strip("'\"")  # str(KeyError) quotes its message
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
+def fail(message: str, code: int = USAGE) -> NoReturn:
+    """Print one clear line to stderr and exit."""
+    typer.echo(f"error: {message}", err=True)
+    raise typer.Exit(code)
+
+
+def report_error(exc: BaseException, *, verbose: bool | None = None, code: int = USAGE,
+                 path: str | Path | None = None) -> NoReturn:
+    """Show ``exc`` as one line (after its traceback when verbose) and exit;
+    ``path`` is named in a write error that names no file."""
+    if path is not None:
+        with_path(exc, path)
+        _hide_temporary(exc, Path(path))
+    if verbose_requested() if verbose is None else verbose:
+        traceback.print_exception(exc)
+    fail(message_of(exc), code)
+
+
+def _hide_temporary(exc: BaseException, path: Path) -> None:
+    """Outputs are written to a hidden sibling (``.NAME.tmp-*``) and swapped
+    in: an error there is shown as one writing ``path``, the user's name."""
+    if not isinstance(exc, OSError):
+        return
+    for attr in ("filename", "filename2"):
+        name = getattr(exc, attr)
+        if name is not None:
+            p = Path(os.fsdecode(name))
+            if p.parent == path.parent and p.name.startswith(f".{path.name}."):
+                setattr(exc, attr, str(path))
+
+
+@contextlib.contextmanager
+def guard(*catch: type[BaseException], code: int = USAGE, path: str | Path | None = None,
+          verbose: bool | None = None) -> Iterator[None]:
+    """The boundary as a ``with`` block: every OSError, and the exception
+    types in ``catch``, become one line; ``path`` is the place being written."""
+    kinds = (*catch, OSError)
+    try:
+        yield
+    except typer.Exit:
+        raise
+    except kinds as exc:
+        report_error(exc, verbose=verbose, code=code, path=path)
+
+
+def guarded(verbose: bool, fn: Callable[[], T], code: int = USAGE) -> T:
+    """Run ``fn``; turn user-facing errors into one line (traceback with -v)."""
+    with guard(*user_errors(), code=code, verbose=verbose):
+        return fn()
+    raise AssertionError("unreachable")  # guard either returned or exited
+
+
+def last_resort(exc: BaseException) -> int | None:
+    """For ``main``: the exit code after reporting an OSError that escaped a
+    command in one line, or None for anything else (a bug: let it show)."""
+    if not isinstance(exc, OSError):
+        return None
+    if verbose_requested():
+        traceback.print_exception(exc)
+    typer.echo(f"error: {message_of(exc)}", err=True)
+    return USAGE

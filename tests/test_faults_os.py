@@ -1,0 +1,365 @@
+"""Operating-system faults reach the user as one line naming the path and the
+cause (read-only file system, permission denied, no space left on device),
+never as a traceback; a full disk during a checkpoint says so and leaves no
+partial file. Read-only and full disks are real small tmpfs mounts (we run
+as root, so chmod would not stop a write); tests skip where mount fails."""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from fpgs_flow.engine.errors import WorkspaceNotWritable, describe_error
+from fpgs_flow.oserrors import torch_save, with_path
+
+from test_engine_pipeline import make_pipeline
+
+HERE = Path(__file__).parent
+FPGS = [sys.executable, "-m", "fpgs_flow.cli"]
+
+
+# -------------------------------------------------------------- tmpfs mounts
+def _mount(folder: Path, size: str) -> None:
+    folder.mkdir(parents=True, exist_ok=True)
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(folder)],
+                       capture_output=True, text=True)
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here (needs root): {r.stderr.strip()}")
+
+
+def _umount(folder: Path) -> None:
+    subprocess.run(["umount", "-l", str(folder)], capture_output=True)
+
+
+def _read_only(folder: Path) -> None:
+    r = subprocess.run(["mount", "-o", "remount,ro", str(folder)], capture_output=True, text=True)
+    if r.returncode != 0:
+        pytest.skip(f"cannot remount a tmpfs read-only: {r.stderr.strip()}")
+
+
+def _fill(folder: Path) -> None:
+    """Write until the file system has no space left."""
+    fd = os.open(folder / "filler", os.O_WRONLY | os.O_CREAT | os.O_APPEND)
+    try:
+        with contextlib.suppress(OSError):
+            while True:
+                os.write(fd, b"\0" * 4096)
+    finally:
+        os.close(fd)
+
+
+@pytest.fixture
+def tmpfs(tmp_path):
+    """``mount(name, size)`` -> a fresh tmpfs folder; unmounted after the test."""
+    mounted: list[Path] = []
+
+    def mount(name: str, size: str = "1m") -> Path:
+        folder = tmp_path / name
+        _mount(folder, size)
+        mounted.append(folder)
+        return folder
+
+    try:
+        yield mount
+    finally:
+        for folder in reversed(mounted):
+            _umount(folder)
+
+
+def _cli(*args: str, cwd: Path | None = None, **env: str) -> subprocess.CompletedProcess:
+    full_env = {k: v for k, v in os.environ.items() if k != "FPGS_FLOW_VERBOSE"}
+    full_env.update(PYTHONPATH=str(HERE.parent), **env)
+    return subprocess.run(FPGS + list(args), env=full_env, capture_output=True, text=True, cwd=cwd, timeout=120)
+
+
+def _one_error_line(out: subprocess.CompletedProcess, *needles: str, after_tasks: bool = False) -> str:
+    """The process failed with exactly one stderr line ``error: ...`` that
+    contains every needle, and no traceback. ``after_tasks``: the run's
+    per-task lines ("executed ...") may come before it."""
+    assert out.returncode != 0, out.stderr
+    assert "Traceback" not in out.stderr, out.stderr
+    lines = [ln for ln in out.stderr.splitlines() if ln.strip()]
+    errors = [ln for ln in lines if ln.startswith("error: ")]
+    assert len(errors) == 1 and lines[-1] == errors[0], out.stderr
+    if not after_tasks:
+        assert len(lines) == 1, out.stderr
+    for needle in needles:
+        assert needle in errors[0], errors[0]
+    return errors[0]
+
+
+def _store(folder: Path, n: int = 3000) -> tuple[Path, Path]:
+    """A Gaussian store and its .ply (about 0.7 MB for 3000 Gaussians)."""
+    from fpgs_flow.gaussians.ply import export_ply
+    from fpgs_flow.gaussians.synthetic import random_gaussians
+
+    store = random_gaussians(n, sh_degree=3, seed=0).to_store(folder / "store")
+    export_ply(store, folder / "in.ply")
+    return folder / "store", folder / "in.ply"
+
+
+# ------------------------------------------------------------ the wording
+@pytest.mark.parametrize("code, words", [
+    (errno.EROFS, "read-only file system: /x/y"),
+    (errno.EACCES, "permission denied: /x/y"),
+    (errno.EPERM, "permission denied: /x/y"),
+    (errno.ENOSPC, "no space left on device while writing /x/y"),
+    (errno.EDQUOT, "no space left on device while writing /x/y"),
+    (errno.EISDIR, "is a directory: /x/y"),
+])
+def test_os_errors_in_plain_words(code, words):
+    assert describe_error(OSError(code, os.strerror(code), "/x/y")) == words
+
+
+def test_other_errors_keep_their_message():
+    missing = FileNotFoundError(errno.ENOENT, os.strerror(errno.ENOENT), "/x/y")
+    assert describe_error(missing) == f"FileNotFoundError: {missing}"
+    assert describe_error(ValueError("bad")) == "ValueError: bad"
+    ws = WorkspaceNotWritable("/w", OSError(errno.EROFS, os.strerror(errno.EROFS), "/w"))
+    assert describe_error(ws) == "cannot write the workspace /w: read-only file system"
+    # symlink / rename fail on their destination: that is the path named
+    link = OSError(errno.EROFS, os.strerror(errno.EROFS), "../target", None, "/dest/link")
+    assert describe_error(link) == "read-only file system: /dest/link"
+
+
+def test_write_error_without_a_file_name_gets_one():
+    exc = OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))  # what f.write raises
+    assert describe_error(with_path(exc, "/ws/a")) == "no space left on device while writing /ws/a"
+    named = OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), "/kept")
+    assert with_path(named, "/other").filename == "/kept"
+
+
+# ----------------------------------------------------------------- the CLI
+def test_run_on_a_read_only_workspace(tmpfs):
+    folder = tmpfs("ro")
+    path = make_pipeline(folder)
+    _read_only(folder)
+    out = _cli("run", str(path), "--no-progress")
+    _one_error_line(out, f"cannot write the workspace {folder / 'ws'}: read-only file system")
+    assert out.returncode == 2
+
+
+def test_run_whose_workspace_disk_is_full(tmpfs):
+    folder = tmpfs("full", "64k")
+    path = make_pipeline(folder)
+    _fill(folder)
+    out = _cli("run", str(path), "--no-progress")
+    _one_error_line(out, f"cannot write the workspace {folder / 'ws'}: no space left on device")
+
+
+PLUGIN = '''\
+from fpgs_flow.engine import StageContext, StageParams, stage
+from fpgs_flow.oserrors import torch_save
+
+
+class Params(StageParams):
+    target: str
+
+
+@stage("t_checkpoint", version="1", params=Params, outputs=["done.txt"])
+def t_checkpoint(ctx: StageContext) -> None:
+    """Writes a 1 MB checkpoint to ``target``."""
+    import torch
+
+    torch_save({"w": torch.zeros(256 * 1024)}, ctx.params.target)
+    ctx.output("done.txt").write_text("ok")
+'''
+
+
+def test_task_failing_on_a_full_disk_says_so(tmp_path, tmpfs):
+    full = tmpfs("full", "64k")
+    _fill(full)
+    (tmp_path / "ckpt_stages.py").write_text(PLUGIN)
+    (tmp_path / "pipeline.yaml").write_text(textwrap.dedent(f"""\
+        workspace: ws
+        plugins: [ckpt_stages]
+        stages:
+          - name: train
+            uses: t_checkpoint
+            params: {{target: {full / 'ckpt.pt'}}}
+        """))
+    out = _cli("run", str(tmp_path / "pipeline.yaml"), "--no-progress")
+    assert out.returncode == 1, out.stderr
+    assert "Traceback" not in out.stderr
+    assert f"failed train[_]: no space left on device while writing {full / 'ckpt.pt'}" in out.stderr, out.stderr
+    assert not (full / "ckpt.pt").exists()
+
+
+def test_failed_publish_is_one_line(tmp_path, tmpfs):
+    path = make_pipeline(tmp_path)
+    with open(path, "a") as f:
+        f.write("publish:\n  out/total.json: merge.total.json\n")
+    dest = tmpfs("out")
+    _read_only(dest)
+    out = _cli("run", str(path), "--no-progress")
+    line = _one_error_line(out, "read-only file system: ", str(dest), after_tasks=True)
+    assert out.returncode == 2, line
+
+
+def test_export_to_a_read_only_place(tmp_path, tmpfs):
+    store, _ = _store(tmp_path, 50)
+    ro = tmpfs("ro")
+    _read_only(ro)
+    out = _cli("export", str(store), "--ply", str(ro / "x.ply"))
+    _one_error_line(out, f"read-only file system: {ro / 'x.ply'}")
+
+
+def test_import_ply_onto_a_full_disk(tmp_path, tmpfs):
+    _, ply = _store(tmp_path)
+    full = tmpfs("full", "64k")
+    out = _cli("import-ply", str(ply), "--out", str(full / "store"))
+    _one_error_line(out, "no space left on device while writing ", str(full))
+
+
+def test_verbose_still_shows_the_traceback(tmp_path, tmpfs):
+    store, _ = _store(tmp_path, 50)
+    ro = tmpfs("ro")
+    _read_only(ro)
+    out = _cli("export", str(store), "--ply", str(ro / "x.ply"), FPGS_FLOW_VERBOSE="1")
+    assert out.returncode != 0
+    assert "Traceback" in out.stderr and out.stderr.rstrip().splitlines()[-1].startswith("error: read-only")
+
+
+# ------------------------------------------------------------- checkpoints
+def test_torch_save_on_a_full_disk_is_enospc_without_a_partial_file(tmpfs):
+    import torch
+
+    full = tmpfs("full", "64k")
+    target = full / "ckpt.pt"
+    with pytest.raises(OSError) as info:
+        torch_save({"w": torch.zeros(256 * 1024)}, target)
+    assert info.value.errno == errno.ENOSPC
+    assert describe_error(info.value) == f"no space left on device while writing {target}"
+    assert not target.exists()
+
+
+def test_torch_save_into_a_read_only_folder_is_erofs(tmpfs):
+    import torch
+
+    ro = tmpfs("ro")
+    _read_only(ro)
+    with pytest.raises(OSError) as info:
+        torch_save({"w": torch.zeros(4)}, ro / "a.pt")
+    assert describe_error(info.value) == f"read-only file system: {ro / 'a.pt'}"
+
+
+def test_checkpoint_on_a_full_disk_leaves_no_state_to_resume(tmpfs):
+    import torch
+
+    from fpgs_flow.gaussians.synthetic import random_gaussians
+    from fpgs_flow.recon.trainer import GaussianModel, TrainConfig, save_checkpoint, state_path_for
+
+    disk = tmpfs("ckpt", "1m")
+    model = GaussianModel(random_gaussians(1000, sh_degree=1, seed=0), TrainConfig(sh_degree=1), 1.0)
+    gen = torch.Generator().manual_seed(0)
+    path = disk / "ckpt"
+    save_checkpoint(model, path, 10, gen, list(range(4)), complete=False)
+    state = state_path_for(path)
+    assert state.is_file()
+    _fill(disk)
+    # the store is rewritten in the space of the old one; the state then finds the disk full
+    with pytest.raises(OSError) as info:
+        save_checkpoint(model, path, 20, gen, list(range(4)), complete=False)
+    assert info.value.errno == errno.ENOSPC
+    assert describe_error(info.value) == f"no space left on device while writing {state.with_suffix('.tmp')}"
+    assert not state.exists() and not state.with_suffix(".tmp").exists()
+
+
+# ------------------------------------------------ zero tracebacks, any input
+# Each case: command-line arguments, formatted with the ``places`` below
+# ({tmp}, {store}, {ply}, {bad_pipeline}, {ro}, {full}). Add a case here when
+# you find an input that printed a traceback.
+BAD_INPUTS = [
+    ["run", "{tmp}/nope.yaml"],
+    ["run", "{bad_pipeline}"],
+    ["status", "{tmp}/nope.yaml"],
+    ["plan", "{bad_pipeline}"],
+    ["import-ply", "{tmp}/nope.ply", "--out", "{tmp}/x"],
+    ["import-ply", "{tmp}/junk.ply", "--out", "{tmp}/x"],
+    ["import-ply", "{ply}", "--out", "{full}/store"],
+    ["export", "{store}"],
+    ["export", "{tmp}/no-store", "--ply", "{tmp}/x.ply"],
+    ["export", "{store}", "--ply", "{ro}/x.ply"],
+    ["export", "{store}", "--splat", "{ro}/x.splat"],
+    ["ingest", "colmap", "{tmp}/no-root", "--out", "{tmp}/m1"],
+    ["ingest", "nerfstudio", "{tmp}", "--out", "{tmp}/m2"],
+    ["ingest", "colmap", "{tmp}", "--out", "{tmp}/m3", "--undistort", "bogus"],
+    ["features-info", "{tmp}/nope"],
+    ["render", "--scene", "{store}", "--manifest", "{tmp}/no-manifest", "--out", "{tmp}/r"],
+    ["stylize", "--scene", "{store}", "--style", "{tmp}/s.png", "--out", "{tmp}/o", "--semantic", "maybe"],
+    ["synth", "city", "--size", "tiny", "--out", "{ro}/city"],
+]
+
+
+@pytest.fixture(scope="module")
+def places(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("bad")
+    store, ply = _store(tmp)
+    (tmp / "junk.ply").write_bytes(b"hello")
+    bad = tmp / "bad" / "pipeline.yaml"
+    make_pipeline(bad.parent)
+    bad.write_text(bad.read_text().replace("{blocks: 3}", "{blocks: many}"))
+    ro, full = tmp / "ro", tmp / "full"
+    _mount(ro, "1m")
+    _mount(full, "64k")
+    try:
+        _read_only(ro)
+        yield {"tmp": tmp, "store": store, "ply": ply, "bad_pipeline": bad, "ro": ro, "full": full}
+    finally:
+        _umount(ro)
+        _umount(full)
+
+
+@pytest.mark.parametrize("args", BAD_INPUTS, ids=lambda a: " ".join(a))
+def test_no_traceback_without_verbose(args, places, monkeypatch, capsys):
+    """In this process through ``main()`` (as the console script), so the
+    last-resort handler counts too; an exception escaping it is a failure."""
+    from fpgs_flow.cli import main
+
+    monkeypatch.delenv("FPGS_FLOW_VERBOSE", raising=False)
+    monkeypatch.setattr(sys, "argv", ["fpgs-flow", *(a.format(**places) for a in args)])
+    with pytest.raises(SystemExit) as info:
+        main()
+    err = capsys.readouterr().err
+    assert info.value.code not in (0, None), err
+    assert "Traceback" not in err, err
+    assert err.strip().splitlines()[-1].startswith("error: "), err
+
+
+def _main(argv: list[str], monkeypatch) -> None:
+    from fpgs_flow.cli import main
+
+    monkeypatch.delenv("FPGS_FLOW_VERBOSE", raising=False)
+    monkeypatch.setattr(sys, "argv", ["fpgs-flow", *argv])
+    main()
+
+
+def test_an_os_error_escaping_a_command_is_one_line(monkeypatch, capsys):
+    import fpgs_flow.engine.discovery as discovery
+
+    def unreadable(*a, **k):
+        raise PermissionError(errno.EACCES, os.strerror(errno.EACCES), "/plugins/x.py")
+
+    monkeypatch.setattr(discovery, "load_stage_types", unreadable)  # `stages` has no boundary of its own
+    with pytest.raises(SystemExit) as info:
+        _main(["stages"], monkeypatch)
+    assert info.value.code == 2
+    assert capsys.readouterr().err == "error: permission denied: /plugins/x.py\n"
+
+
+def test_a_bug_keeps_its_traceback(monkeypatch):
+    import fpgs_flow.engine.discovery as discovery
+
+    def bug(*a, **k):
+        raise RuntimeError("a bug in fpgs-flow")
+
+    monkeypatch.setattr(discovery, "load_stage_types", bug)
+    with pytest.raises(RuntimeError, match="a bug in fpgs-flow"):  # not swallowed: Python prints it
+        _main(["stages"], monkeypatch)
