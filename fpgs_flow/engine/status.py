@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import shutil
 from dataclasses import asdict, dataclass
+from pathlib import Path
 from typing import Any
 
-from .config import Pipeline
+from .config import Pipeline, PipelineError
+from .lock import WORKSPACE_MARKER, has_workspace_marker
 from .plan import Planner
 from .runrecord import latest_record
 
@@ -27,8 +29,9 @@ class StatusRow:
 def pipeline_status(p: Pipeline) -> list[StatusRow]:
     """done: built by the latest run; cached: built earlier and still valid;
     failed: the latest run failed it (the error is the detail); missing:
-    never built, stale or skipped; waiting: partitions unknown yet."""
-    planner = Planner(p)
+    never built, stale or skipped; waiting: partitions unknown yet.
+    Writes nothing into the workspace."""
+    planner = Planner(p, read_only=True)
     last = latest_record(p.workspace) or {"tasks": {}}
     rows: list[StatusRow] = []
     for s in p.stages:
@@ -53,7 +56,12 @@ def pipeline_status(p: Pipeline) -> list[StatusRow]:
 def clean_workspace(p: Pipeline, everything: bool = False) -> int:
     """Delete artifacts the current pipeline does not use (older keys,
     removed stages, temporary folders); with ``everything``, all of them.
-    Returns the number of folders removed. Call under the workspace lock."""
+    Returns the number of folders removed. Call under the workspace lock.
+    Deletes only in a folder that carries the workspace marker (one that
+    fpgs-flow made or adopted); anything else is a PipelineError."""
+    if not p.workspace.is_dir():
+        return 0
+    require_marked_workspace(p.workspace)
     planner = Planner(p)
     root = planner.store.root
     if not root.is_dir():
@@ -83,3 +91,13 @@ def clean_workspace(p: Pipeline, everything: bool = False) -> int:
         if not any(stage_dir.iterdir()):
             stage_dir.rmdir()
     return removed
+
+
+def require_marked_workspace(workspace: Path) -> None:
+    """Refuse to delete in a folder fpgs-flow did not make: one without the
+    workspace marker (a workspace from before the marker gets it on its next run)."""
+    if not has_workspace_marker(workspace):
+        raise PipelineError(
+            f"workspace {workspace} has no {WORKSPACE_MARKER} marker, so clean deletes nothing there;"
+            " if it is this pipeline's workspace, run `fpgs-flow run` once (it adds the marker)"
+        )

@@ -85,6 +85,51 @@ def _store_url(path: str | Path) -> str:
     return s if "://" in s else str(Path(s))
 
 
+def is_gaussian_store(path: str | Path) -> bool:
+    """Whether ``path`` holds a store written by :meth:`GaussianStore.create`:
+    a zarr v3 group whose attributes carry ``sh_degree`` and ``format_version``."""
+    import json
+
+    url = _store_url(path)
+    try:
+        if "://" in url:
+            import fsspec
+
+            with fsspec.open(url.rstrip("/") + "/zarr.json", "r") as f:
+                meta = json.load(f)
+        else:
+            meta = json.loads((Path(url) / "zarr.json").read_text())
+    except (OSError, ValueError):
+        return False
+    attrs = meta.get("attributes") if isinstance(meta, dict) else None
+    return (meta.get("zarr_format") == 3 and meta.get("node_type") == "group" and isinstance(attrs, dict)
+            and "sh_degree" in attrs and "format_version" in attrs)
+
+
+def _is_empty_or_absent(url: str) -> bool:
+    if "://" in url:
+        import fsspec
+
+        fs, root = fsspec.core.url_to_fs(url)
+        return not fs.exists(root) or (fs.isdir(root) and not fs.ls(root))
+    p = Path(url)
+    if p.is_symlink() or p.is_file():
+        return False
+    return not p.exists() or not any(p.iterdir())
+
+
+def _check_replaceable(url: str, overwrite: bool, force: bool) -> None:
+    """Refuse to delete what is not a Gaussian store (zarr mode "w" removes
+    everything under the path) unless forced."""
+    if force or _is_empty_or_absent(url):
+        return
+    if is_gaussian_store(url):
+        if not overwrite:
+            raise FileExistsError(f"{url}: a Gaussian store already exists there (overwrite it explicitly)")
+        return
+    raise FileExistsError(f"{url}: exists and is not a Gaussian store; refusing to replace it")
+
+
 class GaussianStore:
     """A handle on a Gaussian zarr group. Create with :meth:`create`, open
     with :meth:`open`; rows are read and written in chunks."""
@@ -112,8 +157,14 @@ class GaussianStore:
         frame: str = "world",
         attrs: Mapping[str, Any] | None = None,
         overwrite: bool = True,
+        force: bool = False,
     ) -> GaussianStore:
-        """Create an empty store of ``n`` rows (all arrays sized up front)."""
+        """Create an empty store of ``n`` rows (all arrays sized up front).
+
+        ``path`` may be new or an empty folder. An existing Gaussian store
+        there is replaced when ``overwrite`` (the default); anything else
+        (user files, another zarr group) is replaced only with ``force``,
+        otherwise :class:`FileExistsError` is raised and nothing is deleted."""
         if n < 0:
             raise ValueError(f"n must be >= 0, got {n}")
         if chunk_rows <= 0:
@@ -126,19 +177,19 @@ class GaussianStore:
             raise ValueError(f"shard_rows ({shard_rows}) must be a multiple of chunk_rows ({chunk_rows})")
         shard_rows = int(min(shard_rows, max(chunk_rows, math.ceil(max(n, 1) / chunk_rows) * chunk_rows)))
         url = _store_url(path)
-        group = zarr.open_group(url, mode="w" if overwrite else "w-", zarr_format=3)
+        _check_replaceable(url, overwrite, force)
+        meta = {
+            **(dict(attrs) if attrs else {}),
+            "sh_degree": int(sh_degree),
+            "format_version": FORMAT_VERSION,
+            "frame": frame,
+            "chunk_rows": chunk_rows,
+            "shard_rows": shard_rows,
+        }
+        # attributes first: a create cut short still reads as a store, so it may be replaced
+        group = zarr.open_group(url, mode="w", zarr_format=3, attributes=meta)
         for name, (tail, dtype, fill) in _field_specs(sh_degree, latent_dim).items():
             _create_array(group, name, n, tail, dtype, fill, chunk_rows, shard_rows)
-        group.attrs.update(
-            {
-                **(dict(attrs) if attrs else {}),
-                "sh_degree": int(sh_degree),
-                "format_version": FORMAT_VERSION,
-                "frame": frame,
-                "chunk_rows": chunk_rows,
-                "shard_rows": shard_rows,
-            }
-        )
         return cls(group, url, "r+")
 
     @classmethod
