@@ -247,12 +247,12 @@ def test_remote_cluster_through_scheduler_address(tmp_path):
     bindir = Path(sys.executable).parent
     port = _free_port()
     procs = [subprocess.Popen([str(bindir / "dask"), "scheduler", "--host", "127.0.0.1", "--port", str(port),
-                               "--no-dashboard"], env=env, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
+                               "--no-dashboard", "--dashboard-address", "127.0.0.1:0"], env=env, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
     try:
         for _ in range(2):
             procs.append(subprocess.Popen(
                 [str(bindir / "dask"), "worker", f"tcp://127.0.0.1:{port}", "--nthreads", "1", "--no-dashboard",
-                 "--host", "127.0.0.1", "--no-nanny"],
+                 "--dashboard-address", "127.0.0.1:0", "--host", "127.0.0.1", "--no-nanny"],
                 env=env, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
             ))
         _wait_workers(f"tcp://127.0.0.1:{port}", 2)

@@ -176,6 +176,8 @@ def _numeric_items(annotation: object, metadata: list) -> list[tuple[object, lis
 def _all_param_models() -> dict[str, type[BaseModel]]:
     out = {}
     for name, st in load_stage_types([], REPO).items():
+        if not st.func.__module__.startswith(("stages.", "fpgs_flow.")):
+            continue  # test plugins registered by other tests in this process
         for m in _models(st.params_model):
             out[f"{name}:{m.__name__}"] = m
     return out

@@ -7,13 +7,12 @@ from __future__ import annotations
 import json
 import sys
 import time
-from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 import typer
 
 from . import data, gaussians, semantics, style
+from .errors import fail, guarded, last_resort
 
 app = typer.Typer(
     add_completion=False,
@@ -26,47 +25,27 @@ PIPELINE_ARG = typer.Argument(Path("pipeline.yaml"), help="the pipeline file")
 VERBOSE = typer.Option(False, "--verbose", "-v", help="show tracebacks")
 
 
-def fail(message: str, code: int = 2) -> None:
-    """Print one clear line to stderr and exit."""
-    typer.echo(f"error: {message}", err=True)
-    raise typer.Exit(code)
+# the one error boundary of the CLI lives in .errors; re-exported for old imports
+__all__ = ["app", "fail", "guarded", "main"]
 
 
-def guarded(verbose: bool, fn: Callable[[], Any]) -> Any:
-    """Run ``fn``; turn user-facing errors into one line (traceback with -v)."""
-    from fpgs_flow.engine.config import PipelineError
-    from fpgs_flow.engine.lock import WorkspaceLocked
-    from fpgs_flow.engine.stage import StageError
-
-    try:
-        return fn()
-    except typer.Exit:
-        raise
-    except (PipelineError, WorkspaceLocked, StageError, FileNotFoundError, ValueError, KeyError) as exc:
-        if verbose:
-            import traceback
-
-            traceback.print_exc()
-        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        fail(msg)
-
-
-def _load(pipeline: Path, styles: str | list[str] | None = None):
+def _load(pipeline: Path, styles: str | list[str] | None = None, generate_missing: bool = False):
     from fpgs_flow.engine.config import load_pipeline
 
-    return load_pipeline(pipeline, styles=styles)
+    return load_pipeline(pipeline, styles=styles, generate_missing=generate_missing)
 
 
 def _run(pipeline: Path, *, workers, scheduler, force, retries, dry_run, progress, verbose, mode, styles=None):
     from fpgs_flow.engine.execute import run_pipeline
+    from fpgs_flow.oserrors import writing  # a full disk's write errors name no file: name the workspace
 
     from .progress import RichReporter
 
     t0 = time.time()
 
     def go():
-        p = _load(pipeline, styles)
-        with RichReporter(enabled=progress, dry_run=dry_run) as rep:
+        p = _load(pipeline, styles, generate_missing=not dry_run)  # planning writes nothing
+        with RichReporter(enabled=progress, dry_run=dry_run) as rep, writing(p.workspace):
             res = run_pipeline(
                 p, workers=workers, address=scheduler, retries=retries, force=force,
                 dry_run=dry_run, reporter=rep, mode=mode,
@@ -84,8 +63,10 @@ def _run(pipeline: Path, *, workers, scheduler, force, retries, dry_run, progres
         return
     summary = ", ".join(f"{counts.get(k, 0)} {k}" for k in ("executed", "cached", "failed", "skipped"))
     typer.echo(f"run {res.run_id}: {summary} ({wall:.1f} s); record: {p.workspace / 'runs' / (res.run_id + '.json')}", err=True)
+    if res.aborted:  # the cluster was lost: one line, not one per unfinished task
+        typer.echo(f"  stopped: {res.aborted}", err=True)
     for task_id, err in res.errors.items():
-        if res.statuses.get(task_id) == "failed":
+        if res.statuses.get(task_id) == "failed" and err != res.aborted:
             typer.echo(f"  failed {task_id}: {err.splitlines()[0] if err else ''}", err=True)
     for stage_name, why in res.waiting.items():
         typer.echo(f"  not run {stage_name}[*]: {why}", err=True)
@@ -185,17 +166,43 @@ def status(
 
 
 @app.command()
+def verify(pipeline: Path = PIPELINE_ARG, verbose: bool = VERBOSE) -> None:
+    """Re-hash the pipeline's cached artifacts and compare with the digests
+    recorded when they were built; one line per corrupt artifact naming its
+    folder and the first file that differs. Exit code 1 when any is corrupt
+    (`fpgs-flow resume` rebuilds them). Writes nothing."""
+    from fpgs_flow.engine.verify import verify_pipeline
+
+    report = guarded(verbose, lambda: verify_pipeline(_load(pipeline)))
+    for c in report.corrupt:
+        typer.echo(f"corrupt {c.task_id}: {c.folder}: {c.problem}")
+    for stage_name in report.waiting:
+        typer.echo(f"  not checked {stage_name}[*]: its partitions are known once its upstream has run", err=True)
+    typer.echo(
+        f"verify: {report.checked} artifact(s) checked, {len(report.corrupt)} corrupt, {report.not_built} not built",
+        err=True,
+    )
+    if report.corrupt:
+        typer.echo("  `fpgs-flow resume` rebuilds the corrupt artifacts", err=True)
+        raise typer.Exit(1)
+
+
+@app.command()
 def clean(
     pipeline: Path = PIPELINE_ARG,
     all_: bool = typer.Option(False, "--all", help="delete every artifact, not only unused ones"),
     verbose: bool = VERBOSE,
 ) -> None:
-    """Delete artifacts the pipeline no longer uses (or all with --all)."""
+    """Delete artifacts the pipeline no longer uses (or all with --all); only
+    in a workspace that carries fpgs-flow's marker."""
     from fpgs_flow.engine.lock import WorkspaceLock
-    from fpgs_flow.engine.status import clean_workspace
+    from fpgs_flow.engine.status import clean_workspace, require_marked_workspace
 
     def go():
-        p = _load(pipeline)
+        p = _load(pipeline, generate_missing=True)
+        if not p.workspace.is_dir():
+            return 0
+        require_marked_workspace(p.workspace)  # before the lock: it writes .lock into the folder
         with WorkspaceLock(p.workspace):
             return clean_workspace(p, everything=all_)
 
@@ -223,3 +230,8 @@ def main() -> None:
     except KeyboardInterrupt:
         typer.echo("interrupted", err=True)
         sys.exit(130)
+    except OSError as exc:  # escaped a command's own boundary; other exceptions are bugs: traceback
+        code = last_resort(exc)
+        if code is None:
+            raise
+        sys.exit(code)

@@ -5,9 +5,13 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import Callable, Optional
+from typing import Callable, NoReturn, Optional
 
 import typer
+
+from .outputs import OVERWRITE, check_folder, has_json
+
+from .errors import report_error
 
 ingest_app = typer.Typer(no_args_is_help=True, help="Read a dataset into a parquet manifest folder.")
 synth_app = typer.Typer(no_args_is_help=True, help="Generate a synthetic dataset in a real on-disk format.")
@@ -15,9 +19,8 @@ synth_app = typer.Typer(no_args_is_help=True, help="Generate a synthetic dataset
 SIZE_HELP = "tiny (tests), small (demo / reconstruction), medium (benchmarks)"
 
 
-def _fail(e: Exception) -> None:
-    typer.echo(f"error: {str(e).splitlines()[0] if str(e) else type(e).__name__}", err=True)
-    raise typer.Exit(1)
+def _fail(e: Exception, path: Path | None = None) -> NoReturn:
+    report_error(e, code=1, path=path)  # the CLI's one boundary; `path` is the folder being written
 
 
 def _progress() -> tuple[Callable[[float, str], None], Callable[[], None]]:
@@ -44,9 +47,11 @@ def _summary(m, seconds: float) -> None:
     )
 
 
-def _run_ingest(reader: str, root: Path, out: Path, **opts) -> None:
+def _run_ingest(reader: str, root: Path, out: Path, overwrite: bool = False, **opts) -> None:
     from fpgs_flow.data.ingest import ingest, ingest_sequences
 
+    # an earlier manifest is updated in place; a folder of other files is not written into
+    check_folder(out, overwrite, has_json("dataset.json", "schema_version"), "an fpgs-flow manifest")
     update, stop = _progress()
     t0 = time.perf_counter()
     try:
@@ -56,8 +61,7 @@ def _run_ingest(reader: str, root: Path, out: Path, **opts) -> None:
             m = ingest(reader, root, out, progress=update, **opts)
     except (ValueError, FileNotFoundError, OSError) as e:
         stop()
-        _fail(e)
-        return
+        _fail(e, out)
     stop()
     _summary(m, time.perf_counter() - t0)
 
@@ -66,13 +70,14 @@ def _run_ingest(reader: str, root: Path, out: Path, **opts) -> None:
 def ingest_colmap(
     root: Path = typer.Argument(..., help="Dataset root holding images/ and sparse/0/ (or sparse/)."),
     out: Path = typer.Option(..., "--out", help="Manifest folder to write."),
-    test_every: int = typer.Option(8, help="Every N-th image (sorted by name) is a test image; 0 = none."),
+    test_every: int = typer.Option(8, min=0, help="Every N-th image (sorted by name) is a test image; 0 = none."),
     images: str = typer.Option("images", help="Image folder under ROOT."),
     undistort: str = typer.Option("carry", help="carry: keep distortion coefficients; opencv: undistort into --cache."),
     cache: Optional[Path] = typer.Option(None, help="Undistortion cache folder (default OUT/undistorted)."),
+    overwrite: bool = OVERWRITE,
 ) -> None:
     """COLMAP model (text or binary) + images."""
-    _run_ingest("colmap", root, out, test_every=test_every, images_dir=images, undistort=undistort, cache_dir=cache or out / "undistorted")
+    _run_ingest("colmap", root, out, overwrite, test_every=test_every, images_dir=images, undistort=undistort, cache_dir=cache or out / "undistorted")
 
 
 @ingest_app.command("kitti360")
@@ -82,25 +87,29 @@ def ingest_kitti360(
     out: Path = typer.Option(..., "--out", help="Manifest folder to write."),
     frames: Optional[str] = typer.Option(None, help="Frame range START:END (inclusive)."),
     cameras: str = typer.Option("00,01", help="Comma-separated perspective cameras."),
-    test_every: int = typer.Option(8, help="Every N-th posed frame is a test frame; 0 = none."),
+    test_every: int = typer.Option(8, min=0, help="Every N-th posed frame is a test frame; 0 = none."),
+    overwrite: bool = OVERWRITE,
 ) -> None:
     """KITTI-360 sequence(s), rectified perspective cameras."""
     cams = tuple(c.strip().zfill(2) for c in cameras.split(",") if c.strip())
-    _run_ingest("kitti360", root, out, sequences=list(sequence), frames=frames, cameras=cams, test_every=test_every)
+    _run_ingest("kitti360", root, out, overwrite, sequences=list(sequence), frames=frames, cameras=cams, test_every=test_every)
 
 
 @ingest_app.command("nerfstudio")
 def ingest_nerfstudio(
     root: Path = typer.Argument(..., help="Folder holding transforms.json."),
     out: Path = typer.Option(..., "--out", help="Manifest folder to write."),
-    test_every: int = typer.Option(8, help="Every N-th frame (sorted by file path) is a test frame; 0 = none."),
+    test_every: int = typer.Option(8, min=0, help="Every N-th frame (sorted by file path) is a test frame; 0 = none."),
     transforms: str = typer.Option("transforms.json", help="Name of the transforms file."),
+    overwrite: bool = OVERWRITE,
 ) -> None:
     """nerfstudio transforms.json capture."""
-    _run_ingest("nerfstudio", root, out, test_every=test_every, transforms=transforms)
+    _run_ingest("nerfstudio", root, out, overwrite, test_every=test_every, transforms=transforms)
 
 
-def _run_synth(kind: str, out: Path, size: str, seed: int) -> None:
+def _run_synth(kind: str, out: Path, size: str, seed: int, overwrite: bool = False) -> None:
+    facts = "scene.json" if kind == "city" else "drive.json"  # written last by the generator
+    check_folder(out, overwrite, has_json(facts, "generator"), f"a synthetic {kind} dataset")
     update, stop = _progress()
     t0 = time.perf_counter()
     try:
@@ -116,8 +125,7 @@ def _run_synth(kind: str, out: Path, size: str, seed: int) -> None:
             what = f"sequence {r.sequence}, {len(r.frames)} posed frames x {len(r.cameras)} cameras, {len(r.boxes)} box elements"
     except (ValueError, OSError) as e:
         stop()
-        _fail(e)
-        return
+        _fail(e, out)
     stop()
     typer.echo(f"{out}: synthetic {kind} ({size}, seed {seed}): {what}; {time.perf_counter() - t0:.1f} s")
 
@@ -126,20 +134,22 @@ def _run_synth(kind: str, out: Path, size: str, seed: int) -> None:
 def synth_city(
     out: Path = typer.Option(..., "--out", help="Dataset folder to write (COLMAP layout)."),
     size: str = typer.Option("small", help=SIZE_HELP),
-    seed: int = typer.Option(0, help="Random seed; same seed, same dataset."),
+    seed: int = typer.Option(0, min=0, max=2**32 - 1, help="Random seed; same seed, same dataset."),
+    overwrite: bool = OVERWRITE,
 ) -> None:
     """Procedural town as a COLMAP dataset with labels, depth and style references."""
-    _run_synth("city", out, size, seed)
+    _run_synth("city", out, size, seed, overwrite)
 
 
 @synth_app.command("drive")
 def synth_drive(
     out: Path = typer.Option(..., "--out", help="Dataset folder to write (KITTI-360 layout)."),
     size: str = typer.Option("small", help=SIZE_HELP),
-    seed: int = typer.Option(0, help="Random seed; same seed, same dataset."),
+    seed: int = typer.Option(0, min=0, max=2**32 - 1, help="Random seed; same seed, same dataset."),
+    overwrite: bool = OVERWRITE,
 ) -> None:
     """Stereo drive with moving cars in the KITTI-360 layout."""
-    _run_synth("drive", out, size, seed)
+    _run_synth("drive", out, size, seed, overwrite)
 
 
 def register(app: typer.Typer) -> None:

@@ -4,27 +4,34 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
+from typing import NoReturn, Optional
 
 import typer
 
+from .errors import fail, guard, report_error
 
-def _fail(msg: str) -> None:
-    typer.echo(f"error: {msg}", err=True)
-    raise typer.Exit(code=1)
+from .outputs import OVERWRITE, check_entries, check_files, check_folder, replace_with
+
+
+def _fail(msg: str) -> NoReturn:
+    fail(msg, code=1)
 
 
 def import_ply_cmd(
     ply: Path = typer.Argument(..., help="3DGS .ply file (INRIA / gsplat / splatfacto layout)"),
-    out: Path = typer.Option(..., "--out", help="Gaussian store (zarr folder) to create"),
+    out: Path = typer.Option(..., "--out", help="Gaussian store (zarr folder) to create; an existing store is replaced"),
+    overwrite: bool = OVERWRITE,
 ) -> None:
     """Import a 3DGS .ply into a Gaussian store."""
     from fpgs_flow.gaussians.ply import import_ply
+    from fpgs_flow.gaussians.store import GaussianStore, is_gaussian_store
 
-    try:
-        store = import_ply(ply, out)
-    except (FileNotFoundError, ValueError) as exc:
-        _fail(str(exc))
+    check_folder(out, overwrite, is_gaussian_store, "a Gaussian store")
+    try:  # written beside OUT and swapped in: a bad .ply leaves OUT as it was
+        replace_with(out, lambda tmp: import_ply(ply, tmp))
+        store = GaussianStore.open(out)
+    except (FileNotFoundError, ValueError, OSError) as exc:
+        report_error(exc, code=1, path=out)
     typer.echo(f"imported {store.n} Gaussians (SH degree {store.sh_degree}) into {out}")
 
 
@@ -33,6 +40,7 @@ def export_cmd(
     ply: Optional[Path] = typer.Option(None, "--ply", help="write an INRIA-layout .ply here"),
     splat: Optional[Path] = typer.Option(None, "--splat", help="write a .splat (antimatter15 / gsplat) here"),
     no_normals: bool = typer.Option(False, "--no-normals", help="omit nx ny nz (as gsplat's exporter)"),
+    overwrite: bool = OVERWRITE,
 ) -> None:
     """Export a Gaussian store as .ply and/or .splat."""
     from fpgs_flow.gaussians.ply import export_ply, export_splat
@@ -40,15 +48,18 @@ def export_cmd(
 
     if ply is None and splat is None:
         _fail("nothing to do: give --ply and/or --splat")
+    check_files([ply, splat], overwrite)
     try:
         s = GaussianStore.open(store)
-    except (FileNotFoundError, ValueError) as exc:
-        _fail(str(exc))
+    except (FileNotFoundError, ValueError, OSError) as exc:
+        report_error(exc, code=1)
     if ply is not None:
-        export_ply(s, ply, normals=not no_normals)
+        with guard(code=1, path=ply):
+            replace_with(ply, lambda tmp: export_ply(s, tmp, normals=not no_normals))
         typer.echo(f"wrote {s.n} Gaussians to {ply}")
     if splat is not None:
-        export_splat(s, splat)
+        with guard(code=1, path=splat):
+            replace_with(splat, lambda tmp: export_splat(s, tmp))
         typer.echo(f"wrote {s.n} Gaussians to {splat}")
 
 
@@ -57,18 +68,22 @@ def render_cmd(
     manifest: Path = typer.Option(..., "--manifest", help="ingest manifest folder (frames.parquet)"),
     frames: Optional[str] = typer.Option(None, "--frames", help="comma-separated frame ids, 'train', 'test' or 'all' (default test)"),
     out: Path = typer.Option(..., "--out", help="folder for the PNGs"),
-    scale: float = typer.Option(1.0, "--scale", help="resolution scale"),
+    scale: float = typer.Option(1.0, "--scale", min=1e-3, max=4.0, help="resolution scale"),
     backend: str = typer.Option("auto", "--backend", help="auto | cpu | torch | gsplat"),
     depth: bool = typer.Option(False, "--depth", help="also write 16-bit depth PNGs (millimetres)"),
     boxes: Optional[Path] = typer.Option(None, "--boxes", help="4D: boxes.json of reconstruct_4d; --frames are then frame indices (all | A:B[:STEP] | 4,5.5)"),
     times: Optional[str] = typer.Option(None, "--times", help="4D: capture times in seconds instead of --frames, e.g. 0.5,1.25"),
     camera: str = typer.Option("00", "--camera", help="4D: which camera of the sequence"),
     video: Optional[Path] = typer.Option(None, "--video", help="4D: also write an mp4 of the frames"),
-    fps: float = typer.Option(10.0, "--fps"),
+    fps: float = typer.Option(10.0, "--fps", min=1e-3, max=1000.0),
+    overwrite: bool = OVERWRITE,
 ) -> None:
     """Render a store from manifest cameras into PNG files; with --boxes, a
     4D scene at any frame index or timestamp (static + moving instances)."""
     if boxes is not None:
+        # the 4D renderer writes frame_* files (and the video): existing ones are replaced only when asked
+        check_files([video], overwrite)
+        check_entries(out, sorted(p.name for p in out.glob("frame_*")) if out.is_dir() else [], overwrite)
         _render_4d(scene, manifest, boxes, frames, times, camera, out, scale, backend, depth, video, fps)
         return
     import cv2
@@ -96,13 +111,16 @@ def render_cmd(
         rows = [by_id[f] for f in wanted]
     if not rows:
         _fail(f"no frames selected by --frames {sel}")
+    stems = [Path(str(r["frame_id"])).stem for r in rows]
+    check_entries(out, [f"{n}{suffix}" for n in stems for suffix in ((".png", "_depth.png") if depth else (".png",))], overwrite)
     try:
         g = GaussianTensors.from_store(scene)
-    except (FileNotFoundError, ValueError) as exc:
-        _fail(str(exc))
+    except (FileNotFoundError, ValueError, OSError) as exc:
+        report_error(exc, code=1)
     device = "cuda" if backend in ("auto", "gsplat") and torch.cuda.is_available() else "cpu"
     g = g.to(device)
-    out.mkdir(parents=True, exist_ok=True)
+    with guard(code=1, path=out):
+        out.mkdir(parents=True, exist_ok=True)
     with torch.no_grad():
         for i, r in enumerate(rows):
             cam = Camera.from_row(r)
@@ -111,11 +129,21 @@ def render_cmd(
             res = render(g, cam, backend=backend)
             rgb = (res.rgb.clamp(0, 1).cpu().numpy() * 255 + 0.5).astype(np.uint8)
             name = Path(str(r["frame_id"])).stem
-            cv2.imwrite(str(out / f"{name}.png"), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+            _imwrite(out / f"{name}.png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
             if depth:
                 d = np.clip(res.depth.cpu().numpy() * 1000.0, 0, 65535).astype(np.uint16)
-                cv2.imwrite(str(out / f"{name}_depth.png"), d)
+                _imwrite(out / f"{name}_depth.png", d)
             typer.echo(f"[{i + 1}/{len(rows)}] {out / (name + '.png')}")
+
+
+def _imwrite(path: Path, img) -> None:
+    """cv2.imwrite, which reports a failed write only by returning False."""
+    import cv2
+
+    from fpgs_flow.oserrors import unwritable_message
+
+    if not cv2.imwrite(str(path), img):
+        _fail(unwritable_message(path))
 
 
 def _render_4d(scene: Path, manifest: Path, boxes: Path, frames: Optional[str], times: Optional[str], camera: str,
@@ -142,8 +170,8 @@ def _render_4d(scene: Path, manifest: Path, boxes: Path, frames: Optional[str], 
         if video is not None:
             write_video(pngs, video, fps)
             typer.echo(f"wrote {video}")
-    except (FileNotFoundError, ValueError) as exc:
-        _fail(str(exc).splitlines()[0])
+    except (FileNotFoundError, ValueError, OSError) as exc:
+        report_error(exc, code=1, path=out)
 
 
 def register(app: typer.Typer) -> None:

@@ -5,14 +5,17 @@ picture and reference-patch similarity heatmap of a lifted scene)."""
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
+from typing import NoReturn, Optional
 
 import typer
 
+from .errors import fail, report_error
 
-def _fail(msg: str) -> None:
-    typer.echo(f"error: {msg}", err=True)
-    raise typer.Exit(code=1)
+from .outputs import OVERWRITE, check_entries
+
+
+def _fail(msg: str) -> NoReturn:
+    fail(msg, code=1)
 
 
 def features_info_cmd(path: Path = typer.Argument(..., help="feature store (features.zarr or its folder)")) -> None:
@@ -23,8 +26,8 @@ def features_info_cmd(path: Path = typer.Argument(..., help="feature store (feat
 
     try:
         fs = FeatureStore.open(path)
-    except (FileNotFoundError, ValueError) as exc:
-        _fail(str(exc))
+    except (FileNotFoundError, ValueError, OSError) as exc:
+        report_error(exc, code=1)
     splits = {s: fs.splits.count(s) for s in sorted(set(fs.splits))}
     typer.echo(json.dumps({"encoder": fs.encoder, "frames": len(fs), "splits": splits,
                            "height": fs.height, "width": fs.width, "dim": fs.dim, "guided": fs.attrs.get("guided")},
@@ -38,10 +41,11 @@ def semantic_view_cmd(
     frame: Optional[str] = typer.Option(None, "--frame", help="frame id to render from (default: first test frame)"),
     features: Optional[Path] = typer.Option(None, "--features", help="feature store to take the reference patch from"),
     query_frame: Optional[str] = typer.Option(None, "--query-frame", help="frame of --features holding the reference patch"),
-    x: float = typer.Option(0.5, "--x", help="reference patch position, fraction of the width"),
-    y: float = typer.Option(0.5, "--y", help="reference patch position, fraction of the height"),
-    scale: float = typer.Option(1.0, "--scale", help="render resolution scale"),
+    x: float = typer.Option(0.5, "--x", min=0.0, max=1.0, help="reference patch position, fraction of the width"),
+    y: float = typer.Option(0.5, "--y", min=0.0, max=1.0, help="reference patch position, fraction of the height"),
+    scale: float = typer.Option(1.0, "--scale", min=1e-3, max=4.0, help="render resolution scale"),
     out: Path = typer.Option(..., "--out", help="folder for rgb.png, pca.png (and similarity.png)"),
+    overwrite: bool = OVERWRITE,
 ) -> None:
     """Render the lifted semantic field: PCA colours, and a similarity heatmap to a reference patch."""
     import torch
@@ -52,6 +56,7 @@ def semantic_view_cmd(
     from fpgs_flow.semantics.autoencoder import load_autoencoder
     from fpgs_flow.semantics.features import FeatureStore, read_manifest_frames
 
+    check_entries(out, ["rgb.png", "pca.png", *(["similarity.png"] if features is not None else [])], overwrite)
     try:
         store = GaussianStore.open(scene)
         if "latents" not in store.fields:
@@ -60,8 +65,8 @@ def semantic_view_cmd(
         model = load_autoencoder(autoencoder)
         rows = [f.row for f in read_manifest_frames(manifest)]
         fs = FeatureStore.open(features) if features is not None else None
-    except (FileNotFoundError, ValueError, KeyError) as exc:
-        _fail(str(exc))
+    except (FileNotFoundError, ValueError, KeyError, OSError) as exc:
+        report_error(exc, code=1)
     pick = next((r for r in rows if r["frame_id"] == frame), None) if frame else \
         next((r for r in rows if r.get("split") == "test"), rows[0] if rows else None)
     if pick is None:
@@ -78,8 +83,8 @@ def semantic_view_cmd(
         qf = query_frame or str(pick["frame_id"])
         try:
             query = debug.reference_patch_feature(fs.read(fs.index_of(qf)), x, y)
-        except (KeyError, ValueError) as exc:
-            _fail(str(exc).strip("'\""))
+        except (KeyError, ValueError, OSError) as exc:
+            report_error(exc, code=1)
         sim = debug.gaussian_similarity(lat, model.decode, query)
         debug.write_png(out / "similarity.png", debug.render_similarity(g, sim, cam, rgb=rgb))
         typer.echo(f"wrote {out / 'similarity.png'} (reference patch of {qf} at x={x}, y={y})")

@@ -3,8 +3,25 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import NoReturn
 
 import typer
+
+from .errors import fail, report_error
+
+from .outputs import OVERWRITE, check_entries, check_files, check_folder, has_json
+
+#: what an earlier run of these commands left (replaced without --overwrite)
+_OUR_DICTIONARY = has_json("dictionary.json", "schema_version")
+_OUR_SCENE_CACHE = has_json("zarr.json", "zarr_format")
+
+
+def _check_style_out(out: Path, overwrite: bool, files: list[str]) -> None:
+    from fpgs_flow.gaussians.store import is_gaussian_store
+
+    check_entries(out, files, overwrite)
+    check_entries(out, ["store"], overwrite, is_gaussian_store)
+    check_entries(out, ["dictionary"], overwrite, _OUR_DICTIONARY)
 
 
 def register(app: typer.Typer) -> None:
@@ -14,26 +31,26 @@ def register(app: typer.Typer) -> None:
     app.command("scribble")(scribble_cmd)
 
 
-def _fail(msg: str) -> None:
-    typer.echo(f"error: {msg}", err=True)
-    raise typer.Exit(2)
+def _fail(msg: str) -> NoReturn:
+    fail(msg, code=2)
 
 
 def stylize_cmd(
     scene: Path = typer.Option(..., "--scene", help="Gaussian store (zarr folder)"),
     style: list[Path] = typer.Option(..., "--style", help="reference image; repeat for several references"),
     out: Path = typer.Option(..., "--out", help="output folder (store/, scene.ply, dictionary/, report.json)"),
-    iterations: int = typer.Option(2, "--iterations"),
-    temperature: float = typer.Option(100.0, "--temperature"),
-    clusters: int = typer.Option(10, "--clusters"),
+    iterations: int = typer.Option(2, "--iterations", min=1, max=1000),
+    temperature: float = typer.Option(100.0, "--temperature", min=1e-6),
+    clusters: int = typer.Option(10, "--clusters", min=1, max=100_000),
     semantic: str = typer.Option("on", "--semantic", help="on | off (global AdaIN ablation)"),
     autoencoder: Path | None = typer.Option(None, "--autoencoder", help="the scene's semantic AE (needed for semantic on)"),
     encoder: str = typer.Option("dino_vits8", "--encoder", help="semantic encoder of the references: dino_vits8 | dinov2_vits14 | labels"),
     cache: Path | None = typer.Option(None, "--cache", help="scene cache folder, reused when present (default OUT/scene_cache)"),
-    rank: int = typer.Option(32, "--rank", help="PCA rank of cached semantic features (0 = exact)"),
+    rank: int = typer.Option(32, "--rank", min=0, max=4096, help="PCA rank of cached semantic features (0 = exact)"),
     cnn_vgg: Path | None = typer.Option(None, "--cnn-vgg", help="CNN VGG19 weights for references (else MLP VGGNet per pixel)"),
     precision: str = typer.Option("float32", "--precision",
                                   help="float32 | bfloat16 (hidden layers; faster on CPUs with AMX / AVX512-BF16)"),
+    overwrite: bool = OVERWRITE,
 ) -> None:
     """Restyle a Gaussian scene feed-forward from reference photos."""
     import json
@@ -50,6 +67,9 @@ def stylize_cmd(
     use_sem = semantic == "on"
     if precision not in ("float32", "bfloat16"):
         _fail(f"--precision must be float32 or bfloat16, got {precision!r}")
+    _check_style_out(out, overwrite, ["scene.ply", "report.json"])
+    # a cache folder without zarr.json would be emptied and rebuilt
+    check_folder(cache or out / "scene_cache", overwrite, _OUR_SCENE_CACHE, "a scene cache")
     try:
         store = GaussianStore.open(scene, "r")
         nets, weights = load_style_nets()
@@ -78,9 +98,8 @@ def stylize_cmd(
                                       options=StylizeOptions(iterations=iterations, temperature=temperature, semantic=use_sem,
                                                              precision=precision),  # type: ignore[arg-type]
                                       ply_path=out / "scene.ply")
-    except (FileNotFoundError, ValueError, KeyError) as e:
-        _fail(str(e).strip("'\""))
-        return
+    except (FileNotFoundError, ValueError, KeyError, OSError) as e:
+        report_error(e, code=2, path=out)
     info = {**report.to_dict(), "style_encoder": ref_name, "cluster_seconds": [t["cluster_s"] for t in timings], **weights}
     (out / "report.json").write_text(json.dumps(info, indent=1))
     if report.warning:
@@ -92,15 +111,16 @@ def train_decoder_cmd(
     content: Path = typer.Option(..., "--content", help="folder of content images"),
     style: Path = typer.Option(..., "--style", help="folder of style images"),
     out: Path = typer.Option(..., "--out", help="decoder file to write"),
-    iterations: int = typer.Option(1000, "--iterations"),
-    lr: float = typer.Option(1e-4, "--lr"),
-    batch_size: int = typer.Option(8, "--batch-size"),
-    crop: int = typer.Option(128, "--crop"),
-    style_weight: float = typer.Option(10.0, "--style-weight"),
+    iterations: int = typer.Option(1000, "--iterations", min=1, max=10_000_000),
+    lr: float = typer.Option(1e-4, "--lr", min=1e-12, max=10.0),
+    batch_size: int = typer.Option(8, "--batch-size", min=1, max=4096),
+    crop: int = typer.Option(128, "--crop", min=16, max=8192),
+    style_weight: float = typer.Option(10.0, "--style-weight", min=0.0),
     encoder: str = typer.Option("auto", "--encoder", help="cnn | mlp | auto (cnn when VGG19 weights are found)"),
     cnn_vgg: Path | None = typer.Option(None, "--cnn-vgg"),
     mlp_vgg: Path | None = typer.Option(None, "--mlp-vgg"),
-    seed: int = typer.Option(0, "--seed"),
+    seed: int = typer.Option(0, "--seed", min=0, max=2**32 - 1),
+    overwrite: bool = OVERWRITE,
 ) -> None:
     """Train a colour decoder D_VGG with AdaIN content + style losses."""
     import torch
@@ -112,6 +132,7 @@ def train_decoder_cmd(
 
     if encoder not in ("cnn", "mlp", "auto"):
         _fail(f"--encoder must be cnn, mlp or auto, got {encoder!r}")
+    check_files([out], overwrite)
     try:
         to_t = lambda p: torch.from_numpy(read_rgb(p, 512)).permute(2, 0, 1).float() / 255.0  # noqa: E731
         c_imgs = [to_t(p) for p in list_images(content)]
@@ -132,9 +153,8 @@ def train_decoder_cmd(
             p_.requires_grad_(False)
         dec, hist = train_decoder(enc, c_imgs, s_imgs, iterations=iterations, lr=lr, batch_size=batch_size, crop=crop,
                                   style_weight=style_weight, seed=seed)
-    except (FileNotFoundError, ValueError) as e:
-        _fail(str(e))
-        return
+    except (FileNotFoundError, ValueError, OSError) as e:
+        report_error(e, code=2, path=out)
     save_decoder(dec, out, encoder=enc_name, iterations=iterations, final_loss=hist[-1])
     typer.echo(f"trained D_VGG ({enc_name} encoder) for {iterations} iterations: loss {hist[0]:.4f} -> {hist[-1]:.4f}; wrote {out}")
 
@@ -146,9 +166,10 @@ def scribble_cmd(
     autoencoder: Path = typer.Option(..., "--autoencoder", help="the scene's semantic autoencoder"),
     scribble: Path | None = typer.Option(None, "--scribble", help="the painted view; omit it to write the view to paint on"),
     out: Path = typer.Option(..., "--out", help="output folder"),
-    clusters: int = typer.Option(10, "--clusters"),
-    iterations: int = typer.Option(2, "--iterations"),
-    temperature: float = typer.Option(100.0, "--temperature"),
+    clusters: int = typer.Option(10, "--clusters", min=1, max=100_000),
+    iterations: int = typer.Option(2, "--iterations", min=1, max=1000),
+    temperature: float = typer.Option(100.0, "--temperature", min=1e-6),
+    overwrite: bool = OVERWRITE,
 ) -> None:
     """Stylise the scene with colours painted over one of its rendered views
     (FPGS appendix A). Without --scribble, writes OUT/view.png to paint on."""
@@ -164,6 +185,11 @@ def scribble_cmd(
     from fpgs_flow.style.scribble import load_camera, render_view_features, scribble_dictionary
     from fpgs_flow.style.stylize import StylizeOptions, build_scene_cache, stylize_store
 
+    if scribble is None:
+        check_entries(out, ["view.png"], overwrite)
+    else:  # the scene cache is rebuilt: only one an earlier run left is replaced
+        _check_style_out(out, overwrite, ["clusters.png", "scene.ply", "report.json"])
+        check_entries(out, ["scene_cache"], overwrite, _OUR_SCENE_CACHE)
     try:
         out.mkdir(parents=True, exist_ok=True)
         store = GaussianStore.open(scene, "r")
@@ -187,8 +213,7 @@ def scribble_cmd(
             _, report = stylize_store(store, out / "store", dictionary, nets, cache=cache,
                                       options=StylizeOptions(iterations=iterations, temperature=temperature),
                                       ply_path=out / "scene.ply")
-    except (FileNotFoundError, ValueError, KeyError) as e:
-        _fail(str(e).strip("\'\""))
-        return
+    except (FileNotFoundError, ValueError, KeyError, OSError) as e:
+        report_error(e, code=2, path=out)
     (out / "report.json").write_text(json.dumps({**report.to_dict(), "view": view, **weights}, indent=1))
     typer.echo(f"stylised {report.n} Gaussians from the scribble ({dictionary.size} regions) -> {out / 'scene.ply'}")

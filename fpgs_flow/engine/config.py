@@ -28,37 +28,94 @@ class PipelineError(ValueError):
 # ---------------------------------------------------------------------------
 # YAML with source positions
 
+#: Nodes a document may expand to through its aliases: a tiny "billion
+#: laughs" file would otherwise expand to billions in pydantic's validation.
+MAX_EXPANDED_NODES = 100_000
 
-def _load_yaml_with_lines(path: Path) -> tuple[Any, dict[tuple, int]]:
-    """Safe-load a YAML file and map every YAML path (tuple of keys/indices)
-    to its 1-based line number."""
-    text = path.read_text()
+_MERGE_TAG = "tag:yaml.org,2002:merge"
+
+
+class YAMLSourceError(PipelineError):
+    """A YAML file that cannot be read safely; ``line`` is 1-based or None and
+    ``detail`` is the message without the file and line (for callers that
+    format positions their own way)."""
+
+    def __init__(self, path: Path, line: int | None, detail: str) -> None:
+        self.path, self.line, self.detail = path, line, detail
+        super().__init__(f"{path}:{line}: {detail}" if line else f"{path}: {detail}")
+
+
+def read_utf8(path: Path) -> str:
+    """The text of ``path``; a file that is not UTF-8 is a one-line error naming it."""
+    raw = path.read_bytes()
     try:
-        node = yaml.compose(text, Loader=yaml.SafeLoader)
-        data = yaml.safe_load(text) if node is not None else None
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        line = f":{mark.line + 1}" if mark is not None else ""
-        problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
-        raise PipelineError(f"{path}{line}: invalid YAML: {problem}") from None
-    lines: dict[tuple, int] = {}
+        return raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise YAMLSourceError(path, None, f"not UTF-8 text (byte 0x{raw[exc.start]:02x} at offset {exc.start})") from None
 
-    def walk(n: yaml.Node | None, loc: tuple) -> None:
-        if n is None:
-            return
-        lines[loc] = n.start_mark.line + 1
+
+def _map_lines(path: Path, root: yaml.Node | None) -> dict[tuple, int]:
+    """Map every YAML path to its line, refusing duplicate keys and huge alias
+    expansions. Linear in the file: an alias is the node it names (the
+    composer shares it), so a node seen before is neither walked nor counted
+    again; its expanded size is memoised by identity."""
+    lines: dict[tuple, int] = {}
+    sizes: dict[int, int] = {}  # id(node) -> expanded size
+
+    def walk(n: yaml.Node, loc: tuple, line: int) -> int:
+        if id(n) in sizes:  # an alias: its line once, its size from the memo
+            lines.setdefault(loc, line)
+            return sizes[id(n)]
+        sizes[id(n)] = 1  # provisional: a recursive alias must not loop
+        lines[loc] = line
+        size = 1
         if isinstance(n, yaml.MappingNode):
+            seen: set[tuple[str, Any]] = set()
             for k, v in n.value:
                 key = k.value
-                lines[loc + (key,)] = k.start_mark.line + 1
-                walk(v, loc + (key,))
-                # keep the key's line for the field itself (errors point at the key)
-                lines[loc + (key,)] = k.start_mark.line + 1
+                ident = (k.tag, key if isinstance(key, str) else id(k))
+                if ident in seen and k.tag != _MERGE_TAG:
+                    raise YAMLSourceError(path, k.start_mark.line + 1, f"{_fmt_loc(loc)}: duplicate key {key!r}")
+                seen.add(ident)
+                # the field's line is its key's (errors point at the key)
+                size += walk(v, loc + (key,), k.start_mark.line + 1)
         elif isinstance(n, yaml.SequenceNode):
             for i, v in enumerate(n.value):
-                walk(v, loc + (i,))
+                # an alias item's own mark is its anchor's: the list's line is nearer
+                size += walk(v, loc + (i,), line if id(v) in sizes else v.start_mark.line + 1)
+        if size > MAX_EXPANDED_NODES:
+            raise YAMLSourceError(
+                path, line, f"{_fmt_loc(loc)}: aliases expand to more than {MAX_EXPANDED_NODES:,} values; write the data out or reuse less",
+            )
+        sizes[id(n)] = size
+        return size
 
-    walk(node, ())
+    if root is not None:
+        walk(root, (), root.start_mark.line + 1)
+    return lines
+
+
+def load_yaml_with_lines(path: Path) -> tuple[Any, dict[tuple, int]]:
+    """Safe-load a YAML file and map every YAML path (tuple of keys/indices)
+    to its 1-based line number. Raises :class:`YAMLSourceError`."""
+    text = read_utf8(path)
+    loader = yaml.SafeLoader(text)
+    try:
+        node = loader.get_single_node()
+        lines = _map_lines(path, node)  # before constructing: refuse bombs and duplicates first
+        data = loader.construct_document(node) if node is not None else None
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+        raise YAMLSourceError(path, mark.line + 1 if mark is not None else None, f"invalid YAML: {problem}") from None
+    except RecursionError:
+        raise YAMLSourceError(path, None, "invalid YAML: nested too deeply") from None
+    except ValueError as exc:  # PipelineError, or a constructor's (e.g. an integer of 5,000 digits)
+        if isinstance(exc, PipelineError):
+            raise
+        raise YAMLSourceError(path, None, f"invalid YAML: {str(exc).splitlines()[0]}") from None
+    finally:
+        loader.dispose()
     return data, lines
 
 
@@ -110,11 +167,13 @@ class SchedulerConfig(BaseModel):
     ``address`` connects to an existing dask.distributed scheduler."""
 
     model_config = ConfigDict(extra="forbid")
-    workers: int = Field(0, ge=0)
+    workers: int = Field(0, ge=0, le=1024, strict=True)
     address: str | None = None
-    retries: int = Field(0, ge=0)
+    retries: int = Field(0, ge=0, le=100, strict=True)
     #: torch threads per task; default: cores / workers.
-    threads_per_task: int | None = Field(None, ge=1)
+    threads_per_task: int | None = Field(None, ge=1, le=1024, strict=True)
+    #: seconds the scheduler may have no live worker before the run stops
+    no_workers_timeout: float = Field(60.0, gt=0)
 
 
 class StageConfig(BaseModel):
@@ -147,6 +206,9 @@ class PipelineConfig(BaseModel):
     #: stable paths for results: destination (relative to this file, with
     #: {dimension} fields) -> "stage.output"; linked after each run
     publish: dict[str, str] = Field(default_factory=dict)
+    #: allow publish destinations outside the pipeline's folder (absolute
+    #: paths, ``../``); off by default so a pipeline cannot write anywhere
+    publish_outside_project: bool = Field(False, strict=True)
 
 
 # ---------------------------------------------------------------------------
@@ -192,6 +254,7 @@ class Pipeline(BaseModel):
     stages: list[ResolvedStage]  # topologically ordered
     scheduler: SchedulerConfig
     publish: list[PublishRule] = []
+    publish_outside_project: bool = False
 
     def stage(self, name: str) -> ResolvedStage:
         for s in self.stages:
@@ -208,7 +271,7 @@ class Pipeline(BaseModel):
         return out
 
 
-def _load_dataset(ref: str, base: Path) -> tuple[Path, dict[str, Any]]:
+def _load_dataset(ref: str, base: Path, generate_missing: bool = False) -> tuple[Path, dict[str, Any]]:
     path = (base / ref).resolve()
     if not path.exists():
         raise FileNotFoundError(f"dataset manifest {path} does not exist")
@@ -219,8 +282,11 @@ def _load_dataset(ref: str, base: Path) -> tuple[Path, dict[str, Any]]:
     except ImportError:  # engine used without the data package
         load_dataset_spec = None
     if load_dataset_spec is not None:
-        # a synthetic sample whose root is absent is generated there first
-        spec = dict(load_dataset_spec(path, generate_missing=True))
+        # a synthetic sample whose root is absent is generated there first,
+        # by the commands that write (run, resume); plan and status only say so
+        spec = dict(load_dataset_spec(path, generate_missing=generate_missing))
+        if spec.get("pending"):
+            raise ValueError(spec["pending"])
     else:
         spec = yaml.safe_load(path.read_text()) or {}
         if not isinstance(spec, dict):
@@ -263,17 +329,76 @@ def _expand_styles(styles: Any, base: Path, cfg_path: Path, lines: Mapping[tuple
     return out
 
 
-def load_pipeline(path: str | Path, styles: str | list[str] | None = None) -> Pipeline:
+def _engine_layout(folder: Path) -> bool:
+    """A workspace written before the marker existed: artifacts/ and runs/ or cache/."""
+    return (folder / "artifacts").is_dir() and ((folder / "runs").is_dir() or (folder / "cache").is_dir())
+
+
+def workspace_problem(workspace: Path, base: Path) -> str | None:
+    """Why ``workspace`` (resolved) may not be the workspace of a pipeline in
+    ``base``, or None. ``clean --all`` deletes under it and runs write into
+    it, so it must not hold the project or a user's files."""
+    from .lock import WORKSPACE_MARKER, has_workspace_marker
+
+    try:
+        home: Path | None = Path.home().resolve()
+    except (RuntimeError, KeyError):  # no home folder known
+        home = None
+    where = f"{workspace}"
+    if workspace.parent == workspace:
+        return f"{where} is the file system root; use a folder of its own such as .fpgs"
+    if workspace == home:
+        return f"{where} is the home folder; use a folder of its own such as .fpgs"
+    if workspace == base:
+        return f"{where} is the pipeline's own folder; use a sub-folder such as .fpgs"
+    if base.is_relative_to(workspace):
+        return f"{where} holds the pipeline's folder {base}; use a folder of its own such as .fpgs"
+    try:
+        if workspace.exists():
+            if not workspace.is_dir():
+                return f"{where} exists and is not a folder"
+            if any(workspace.iterdir()) and not has_workspace_marker(workspace) and not _engine_layout(workspace):
+                return (f"{where} is a non-empty folder that is not an fpgs-flow workspace (no {WORKSPACE_MARKER} marker);"
+                        " choose a new or empty folder")
+    except OSError as exc:  # a name too long, a folder that cannot be listed...
+        return f"{where} cannot be used: {exc.strerror or exc}"
+    return None
+
+
+def publish_path(base: Path, dest: str, outside_ok: bool = False) -> Path:
+    """Where a (formatted) ``publish:`` destination lands: its parent folder
+    resolved (symlinks followed) and the link's name. Unless ``outside_ok``,
+    it must stay inside the pipeline's folder ``base``; raises ValueError."""
+    import os
+
+    target = base / dest
+    if not dest.strip() or target.name in ("", ".", ".."):
+        raise ValueError(f"destination {dest!r} must name a file inside the pipeline's folder")
+    path = target.parent.resolve() / target.name
+    if not outside_ok:
+        root = base.resolve()
+        lexical = Path(os.path.normpath(target))
+        for p in (lexical, path):
+            if p == root or not p.is_relative_to(root):
+                raise ValueError(f"{dest!r} resolves to {p}, outside the pipeline's folder {root};"
+                                 " set publish_outside_project: true to allow it")
+    return path
+
+
+def load_pipeline(path: str | Path, styles: str | list[str] | None = None, *, generate_missing: bool = False) -> Pipeline:
     """Read, validate and resolve a pipeline file. Raises PipelineError.
 
     ``styles`` replaces the file's ``styles:`` (a folder, or a list of image
-    paths/globs, each one style named by its file stem)."""
+    paths/globs, each one style named by its file stem). A synthetic dataset
+    that does not exist yet is generated only with ``generate_missing`` (the
+    commands that write: run, resume, batch-stylize); otherwise it is a
+    one-line error saying so."""
     from .discovery import load_stage_types  # late: imports the stages package
 
     cfg_path = Path(path)
     if not cfg_path.exists():
         raise PipelineError(f"{cfg_path}: pipeline file not found")
-    data, lines = _load_yaml_with_lines(cfg_path)
+    data, lines = load_yaml_with_lines(cfg_path)
     if not isinstance(data, dict):
         raise PipelineError(f"{cfg_path}: a pipeline must be a YAML mapping with a 'stages' list")
     try:
@@ -281,6 +406,10 @@ def load_pipeline(path: str | Path, styles: str | list[str] | None = None) -> Pi
     except ValidationError as exc:
         raise _pydantic_error(cfg_path, lines, exc) from None
     base = cfg_path.resolve().parent
+    workspace = (base / Path(cfg.workspace).expanduser()).resolve()
+    problem = workspace_problem(workspace, base)
+    if problem:
+        raise located_error(cfg_path, lines, ("workspace",), problem)
 
     try:
         types = load_stage_types(cfg.plugins, base)
@@ -290,7 +419,7 @@ def load_pipeline(path: str | Path, styles: str | list[str] | None = None) -> Pi
     dataset_path, dataset = None, None
     if cfg.dataset is not None:
         try:
-            dataset_path, dataset = _load_dataset(cfg.dataset, base)
+            dataset_path, dataset = _load_dataset(cfg.dataset, base, generate_missing)
         except (FileNotFoundError, ValueError) as exc:
             raise located_error(cfg_path, lines, ("dataset",), str(exc).splitlines()[0]) from None
 
@@ -387,10 +516,14 @@ def load_pipeline(path: str | Path, styles: str | list[str] | None = None) -> Pi
             raise located_error(cfg_path, lines, ploc, f"fields {sorted(fields - set(st.dims))} are not partition dimensions of {st_name!r} ({', '.join(st.dims) or 'none'})")
         if set(st.dims) - fields:
             raise located_error(cfg_path, lines, ploc, f"{st_name!r} is partitioned by {', '.join(st.dims)}: the destination needs a {{{sorted(set(st.dims) - fields)[0]}}} field")
+        try:  # partition values are plain names (no '/'): a placeholder stands for any of them
+            publish_path(base, dest.format(**{f: "x" for f in fields}), cfg.publish_outside_project)
+        except ValueError as exc:
+            raise located_error(cfg_path, lines, ploc, str(exc)) from None
         publish.append(PublishRule(destination=dest, source=InputRef(stage=st_name, output=out or None)))
     pipeline = Pipeline(
         path=cfg_path.resolve(),
-        workspace=(base / cfg.workspace).resolve(),
+        workspace=workspace,
         dataset_path=dataset_path,
         dataset=dataset,
         plugins=cfg.plugins,
@@ -398,6 +531,7 @@ def load_pipeline(path: str | Path, styles: str | list[str] | None = None) -> Pi
         stages=order,
         scheduler=cfg.scheduler,
         publish=publish,
+        publish_outside_project=cfg.publish_outside_project,
     )
     _check_dimensions(pipeline, cfg_path, lines)
     return pipeline

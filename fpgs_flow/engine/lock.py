@@ -9,7 +9,10 @@ import os
 import socket
 import sys
 import time
+import uuid
 from pathlib import Path
+
+from .errors import WorkspaceNotWritable
 
 
 class WorkspaceLocked(RuntimeError):
@@ -17,13 +20,20 @@ class WorkspaceLocked(RuntimeError):
 
 
 class WorkspaceLock:
+    """``token`` is a fencing token, fresh for each holding: a task of this
+    run commits only while the lock file still names it (see ``holds``)."""
+
     def __init__(self, workspace: Path):
         self.path = Path(workspace) / ".lock"
         self._fd: int | None = None
+        self.token = uuid.uuid4().hex
 
     def __enter__(self) -> "WorkspaceLock":
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as exc:  # read-only, no permission, full: say so in one line
+            raise WorkspaceNotWritable(self.path.parent, exc) from exc
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -34,10 +44,15 @@ class WorkspaceLock:
             "host": socket.gethostname(),
             "command": " ".join(Path(sys.argv[0]).name.split() + sys.argv[1:]),
             "since": time.strftime("%Y-%m-%d %H:%M:%S"),
+            "token": self.token,
         }
-        os.ftruncate(fd, 0)
-        os.write(fd, json.dumps(info).encode())
-        os.fsync(fd)
+        try:
+            os.ftruncate(fd, 0)
+            os.write(fd, json.dumps(info).encode())
+            os.fsync(fd)
+        except OSError as exc:  # a full disk
+            os.close(fd)
+            raise WorkspaceNotWritable(self.path.parent, exc) from exc
         self._fd = fd
         return self
 
@@ -54,3 +69,41 @@ class WorkspaceLock:
             fcntl.flock(self._fd, fcntl.LOCK_UN)
             os.close(self._fd)
             self._fd = None
+
+
+def holds(workspace: Path, token: str) -> bool:
+    """Whether the run with fencing ``token`` still holds ``workspace``: its
+    token is in the lock file. A released lock leaves the file empty, and an
+    unreadable file counts as not holding (a commit is refused, never forced)."""
+    try:
+        info = json.loads((Path(workspace) / ".lock").read_text() or "{}")
+    except (OSError, ValueError):
+        return False
+    return isinstance(info, dict) and info.get("token") == token
+
+
+#: The file that marks a folder as an fpgs-flow workspace (``clean`` deletes
+#: only in marked folders).
+WORKSPACE_MARKER = ".fpgs-flow-workspace"
+
+
+def has_workspace_marker(workspace: Path) -> bool:
+    """Whether ``workspace`` carries the marker written by :func:`mark_workspace`."""
+    try:
+        info = json.loads((Path(workspace) / WORKSPACE_MARKER).read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(info, dict) and info.get("tool") == "fpgs-flow"
+
+
+def mark_workspace(workspace: Path) -> None:
+    """Write the workspace marker (once; call under the lock). It says that
+    fpgs-flow made or adopted this folder, so its tools may delete in it."""
+    if has_workspace_marker(workspace):
+        return
+    from fpgs_flow import __version__
+
+    path = Path(workspace) / WORKSPACE_MARKER
+    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps({"tool": "fpgs-flow", "version": __version__, "created": time.strftime("%Y-%m-%d %H:%M:%S")}))
+    os.replace(tmp, path)

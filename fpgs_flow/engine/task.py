@@ -12,8 +12,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from fpgs_flow.oserrors import with_path
+
 from .artifacts import ArtifactStore, commit, write_meta_last
-from .hashing import tree_digest
+from .hashing import digest_of_files, file_digests
+from .lock import holds
 from .stage import StageContext, StageError
 
 PROGRESS_TOPIC = "fpgs-flow-progress"
@@ -40,6 +43,9 @@ class TaskSpec:
     num_threads: int = 1
     force: bool = False
     inject_failure: bool = False
+    #: the run's workspace-lock token: commit only while the run holds the
+    #: workspace (an orphan of a dead client must not write into a later run's)
+    fence: str | None = None
 
 
 def _emit_progress(task_id: str, fraction: float, message: str) -> None:
@@ -94,6 +100,7 @@ def execute_task(spec: TaskSpec, *upstream: Any) -> dict[str, Any]:
         missing = [o for o in st.outputs if not (tmp / o).exists()]
         if missing:
             raise StageError(f"stage {spec.stage!r} did not write its declared output(s): {', '.join(missing)}")
+        files = file_digests(tmp)  # per file, so `fpgs-flow verify` can name the one that changed
         meta = {
             "key": spec.key,
             "stage": spec.stage,
@@ -101,7 +108,8 @@ def execute_task(spec: TaskSpec, *upstream: Any) -> dict[str, Any]:
             "partition": spec.partition,
             "identity": spec.identity,
             "outputs": list(st.outputs),
-            "outputs_digest": tree_digest(tmp),
+            "outputs_digest": digest_of_files(files),
+            "outputs_files": files,
             "published": ctx._published,
             "record": ctx._extra_meta,
             "started": started,
@@ -111,8 +119,13 @@ def execute_task(spec: TaskSpec, *upstream: Any) -> dict[str, Any]:
             "pid": os.getpid(),
         }
         write_meta_last(tmp, meta)
+        if spec.fence is not None and not holds(store.workspace, spec.fence):
+            raise StageError(
+                f"run {spec.fence} no longer holds the workspace {store.workspace}; result discarded"
+            )
         commit(tmp, final, replace=spec.force)
-    except BaseException:
+    except BaseException as exc:
         shutil.rmtree(tmp, ignore_errors=True)
+        with_path(exc, final)  # a full disk's write errors name no file: name the artifact
         raise
     return {"task": spec.task_id, "status": "executed", "published": meta["published"], "seconds": meta["seconds"]}

@@ -70,7 +70,7 @@ class StylizeOptions(BaseModel):
     """Options of the transfer itself (shared by the stage, CLI and library)."""
 
     model_config = ConfigDict(extra="forbid")
-    iterations: int = Field(2, ge=1, description="iterative transfer passes (paper: 2)")
+    iterations: int = Field(2, ge=1, le=1000, description="iterative transfer passes (paper: 2)")
     temperature: float = Field(100.0, gt=0, description="softmax temperature of the style attention")
     attention: Literal["dot", "cosine"] = "dot"
     eps: float = Field(0.01, ge=0, description="added to sigma_c in AdaIN (official: 0.01)")
