@@ -248,6 +248,43 @@ def test_alias_bomb_in_dataset_manifest_is_refused(tmp_path):
     assert time.perf_counter() - t0 < 2.0
 
 
+def test_big_file_without_aliases_loads_in_linear_time(tmp_path, monkeypatch):
+    """More than MAX_EXPANDED_NODES values written out is a big but honest
+    file: it loads, and mapping its lines stays linear (about 0.1 s here)."""
+    import fpgs_flow.engine.config as config
+
+    n = 120_000
+    assert n > config.MAX_EXPANDED_NODES
+    f = tmp_path / "pipeline.yaml"
+    f.write_text("stages: []\nvalues:\n" + "".join(f"  - {i}\n" for i in range(n)))
+    mapping, real = [], config._map_lines
+
+    def timed(*args):
+        t0 = time.perf_counter()
+        out = real(*args)
+        mapping.append(time.perf_counter() - t0)
+        return out
+
+    monkeypatch.setattr(config, "_map_lines", timed)
+    t0 = time.perf_counter()
+    data, lines = config.load_yaml_with_lines(f)
+    assert time.perf_counter() - t0 < 30.0  # PyYAML's own parsing: a few seconds
+    assert mapping[0] < 2.0, mapping
+    assert data["values"][-1] == n - 1 and len(data["values"]) == n
+    assert lines[("values", n - 1)] == n + 2
+
+
+def test_aliases_that_make_a_file_large_are_still_refused(tmp_path):
+    """A list written once and reused through aliases until the document
+    expands to over MAX_EXPANDED_NODES (and several times what is written)."""
+    f = tmp_path / "pipeline.yaml"
+    f.write_text("stages: []\nbase: &b [" + ",".join(["1"] * 40_000) + "]\n"
+                 + "".join(f"copy{i}: *b\n" for i in range(4)))
+    with pytest.raises(PipelineError, match=r"aliases expand to more than 100,000 values") as info:
+        load_pipeline(f)
+    assert "\n" not in str(info.value)
+
+
 def test_anchor_alias_reuse_of_params_still_works(sample):
     f = sample / "pipeline.yaml"
     text = f.read_text()
@@ -410,3 +447,40 @@ def test_manifest_writer_refuses_non_finite_values_from_any_reader(tmp_path):
     with pytest.raises(ValueError, match=r"frame f0: fx contains NaN"):
         write_manifest(res, tmp_path / "m")
     assert not (tmp_path / "m" / "frames.parquet").exists()
+
+
+# ---------------------------------------------------------------------------
+# command-line counts: --workers / --retries
+
+
+@pytest.mark.parametrize("args, option", [
+    (["run", "--workers", "-3"], "--workers"),
+    (["run", "-w", "5000"], "--workers"),
+    (["run", "--retries", "-1"], "--retries"),
+    (["resume", "--workers", "-1"], "--workers"),
+    (["resume", "--retries", "101"], "--retries"),
+    (["batch-stylize", "--retries", "-2"], "--retries"),
+])
+def test_worker_and_retry_counts_are_bounded(tmp_path, args, option):
+    from fpgs_flow.cli.app import app
+    from test_engine_pipeline import make_pipeline
+
+    path = make_pipeline(tmp_path)
+    res = CliRunner().invoke(app, [args[0], str(path), *args[1:]])
+    assert res.exit_code == 2, res.output
+    assert isinstance(res.exception, SystemExit)  # no exception escaped
+    out = res.output.strip()
+    assert "Traceback" not in out and len(out.splitlines()) == 1, out
+    assert out == f"error: {option} must be a whole number from 0 to {1024 if option == '--workers' else 100}, got {args[-1]}", out
+    assert not (tmp_path / "ws").exists()  # refused before anything was written
+
+
+@pytest.mark.parametrize("kwargs", [{"workers": -3}, {"retries": -1}, {"workers": True}, {"retries": 1.5}])
+def test_run_pipeline_refuses_bad_counts(tmp_path, kwargs):
+    from fpgs_flow.engine.execute import run_pipeline
+    from test_engine_pipeline import make_pipeline
+
+    p = load_pipeline(make_pipeline(tmp_path))
+    with pytest.raises(ValueError, match=f"^--{next(iter(kwargs))} must be a whole number"):
+        run_pipeline(p, **kwargs)
+    assert not p.workspace.exists()

@@ -154,6 +154,35 @@ def test_run_whose_workspace_disk_is_full(tmpfs):
     _one_error_line(out, f"cannot write the workspace {folder / 'ws'}: no space left on device")
 
 
+def test_run_after_a_full_disk_adopts_the_workspace_it_began(tmpfs):
+    """The failed run made the folder and its lock file; once there is space
+    the next run takes that folder as its own (it is not a user's folder)."""
+    from fpgs_flow.engine.lock import has_workspace_marker
+
+    folder = tmpfs("full", "2m")  # room for the whole run once the filler is gone
+    path = make_pipeline(folder)
+    _fill(folder)
+    assert _cli("run", str(path), "--no-progress").returncode == 2
+    assert (folder / "ws").is_dir() and any((folder / "ws").iterdir())  # what the failed run left
+    (folder / "filler").unlink()
+    out = _cli("run", str(path), "--no-progress")
+    assert out.returncode == 0, out.stderr
+    assert has_workspace_marker(folder / "ws")
+
+
+def test_marker_that_cannot_be_written_leaves_no_temporary(tmp_path, monkeypatch):
+    import fpgs_flow.engine.lock as lock
+
+    def full(src, dst):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), src, None, dst)
+
+    monkeypatch.setattr(lock.os, "replace", full)
+    with pytest.raises(WorkspaceNotWritable) as info:
+        lock.mark_workspace(tmp_path)
+    assert describe_error(info.value) == f"cannot write the workspace {tmp_path}: no space left on device"
+    assert os.listdir(tmp_path) == []
+
+
 PLUGIN = '''\
 from fpgs_flow.engine import StageContext, StageParams, stage
 from fpgs_flow.oserrors import torch_save
@@ -199,8 +228,26 @@ def test_failed_publish_is_one_line(tmp_path, tmpfs):
     dest = tmpfs("out")
     _read_only(dest)
     out = _cli("run", str(path), "--no-progress")
-    line = _one_error_line(out, "read-only file system: ", str(dest), after_tasks=True)
+    # the destination the user wrote, not the hidden temporary link beside it
+    line = _one_error_line(out, f"read-only file system: {dest / 'total.json'}", after_tasks=True)
+    assert ".link-" not in line and line.endswith(str(dest / "total.json")), line
     assert out.returncode == 2, line
+
+
+def test_failed_publish_leaves_no_temporary_link(tmp_path, monkeypatch):
+    """The link is made beside the destination, then swapped in: when the swap
+    fails, the temporary is removed and the error names the destination."""
+    import fpgs_flow.engine.execute as execute
+
+    def full(src, dst):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), src, None, dst)
+
+    monkeypatch.setattr(execute.os, "replace", full)
+    dest = tmp_path / "total.json"
+    with pytest.raises(OSError) as info:
+        execute._link("ws/artifacts/x/total.json", dest)
+    assert describe_error(info.value) == f"no space left on device while writing {dest}"
+    assert os.listdir(tmp_path) == []
 
 
 def test_export_to_a_read_only_place(tmp_path, tmpfs):

@@ -135,6 +135,26 @@ def test_stylize_and_render_refuse_to_clobber(tmp_path):
 # ---------------------------------------------------------------- workspaces and clean
 
 
+def test_cli_errors_have_one_boundary():
+    """Every CLI module reports errors through fpgs_flow.cli.errors (fail,
+    report_error, guard): none prints its own "error: ..." line and exits."""
+    import re
+
+    import fpgs_flow.cli as cli
+
+    folder = Path(cli.__file__).parent
+    for src in sorted(folder.glob("*.py")):
+        if src.name == "errors.py":
+            continue
+        text = src.read_text()
+        assert not re.search(r"""["']error:""", text), f"{src.name} writes its own error line"
+        assert not re.search(r"typer\.Exit\(\s*2\s*\)", text), f"{src.name} exits with a usage error of its own"
+    # the output checks' refusal is the boundary's one line
+    from fpgs_flow.cli import errors, outputs
+
+    assert outputs.fail is errors.fail
+
+
 def test_run_marks_its_workspace_and_clean_needs_the_marker(tmp_path):
     path = make_pipeline(tmp_path / "proj")
     p = load_pipeline(path)
@@ -171,6 +191,29 @@ def test_user_folder_as_workspace_is_refused(tmp_path):
     (tmp_path / "empty").mkdir()
     path.write_text(path.read_text().replace(str(user), str(tmp_path / "empty")))
     assert run_pipeline(load_pipeline(path)).ok and has_workspace_marker(tmp_path / "empty")
+
+
+def test_folder_with_only_fpgs_flow_files_is_adopted(tmp_path):
+    """What a run that failed at once (a full disk) leaves in the workspace it
+    began: the lock file, perhaps a broken marker or its temporary. Any other
+    file makes it a user's folder."""
+    path = make_pipeline(tmp_path / "proj")
+    ws = tmp_path / "proj" / "ws"
+    ws.mkdir()
+    (ws / ".lock").write_text("")
+    (ws / WORKSPACE_MARKER).write_text("")  # not valid: has_workspace_marker is False
+    (ws / f"{WORKSPACE_MARKER}.tmp-123").write_text('{"to')
+    assert load_pipeline(path).workspace == ws
+    (ws / "notes.txt").write_text("mine")
+    with pytest.raises(PipelineError, match="not an fpgs-flow workspace"):
+        load_pipeline(path)
+    (ws / "notes.txt").unlink()
+    (ws / ".lock").unlink()
+    (ws / ".lock").mkdir()  # a folder of that name is not fpgs-flow's lock file
+    with pytest.raises(PipelineError, match="not an fpgs-flow workspace"):
+        load_pipeline(path)
+    (ws / ".lock").rmdir()
+    assert run_pipeline(load_pipeline(path)).ok and has_workspace_marker(ws)
 
 
 def test_engine_layout_without_marker_is_adopted_but_not_cleaned(tmp_path):

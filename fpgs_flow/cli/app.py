@@ -36,7 +36,7 @@ def _load(pipeline: Path, styles: str | list[str] | None = None, generate_missin
 
 
 def _run(pipeline: Path, *, workers, scheduler, force, retries, dry_run, progress, verbose, mode, styles=None):
-    from fpgs_flow.engine.execute import run_pipeline
+    from fpgs_flow.engine.execute import check_run_options, run_pipeline
     from fpgs_flow.oserrors import writing  # a full disk's write errors name no file: name the workspace
 
     from .progress import RichReporter
@@ -44,6 +44,7 @@ def _run(pipeline: Path, *, workers, scheduler, force, retries, dry_run, progres
     t0 = time.time()
 
     def go():
+        check_run_options(workers, retries)  # before loading: a synthetic dataset may be generated
         p = _load(pipeline, styles, generate_missing=not dry_run)  # planning writes nothing
         with RichReporter(enabled=progress, dry_run=dry_run) as rep, writing(p.workspace):
             res = run_pipeline(

@@ -9,16 +9,19 @@ import os
 import shutil
 from collections.abc import Callable, Iterable
 from pathlib import Path
+from typing import NoReturn
 
 import typer
+
+from .errors import USAGE, fail
 
 OVERWRITE = typer.Option(False, "--overwrite", help="replace existing output files/folders even if fpgs-flow did not write them")
 
 
-def refuse(message: str) -> None:
-    """One line on stderr, exit code 2 (a usage error: nothing was written)."""
-    typer.echo(f"error: {message}", err=True)
-    raise typer.Exit(2)
+def refuse(message: str) -> NoReturn:
+    """One line on stderr through the CLI's error boundary, exit code 2 (a
+    usage error: nothing was written)."""
+    fail(message, USAGE)
 
 
 def _empty_dir(path: Path) -> bool:

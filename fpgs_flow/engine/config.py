@@ -30,7 +30,11 @@ class PipelineError(ValueError):
 
 #: Nodes a document may expand to through its aliases: a tiny "billion
 #: laughs" file would otherwise expand to billions in pydantic's validation.
+#: A bigger document is refused only when aliases make most of it (it expands
+#: to more than ALIAS_GROWTH times the nodes written out), so that a long but
+#: honest file loads: its expansion stays linear in its size.
 MAX_EXPANDED_NODES = 100_000
+ALIAS_GROWTH = 2
 
 _MERGE_TAG = "tag:yaml.org,2002:merge"
 
@@ -56,9 +60,9 @@ def read_utf8(path: Path) -> str:
 
 def _map_lines(path: Path, root: yaml.Node | None) -> dict[tuple, int]:
     """Map every YAML path to its line, refusing duplicate keys and huge alias
-    expansions. Linear in the file: an alias is the node it names (the
-    composer shares it), so a node seen before is neither walked nor counted
-    again; its expanded size is memoised by identity."""
+    expansions (see MAX_EXPANDED_NODES). Linear in the file: an alias is the
+    node it names (the composer shares it), so a node seen before is neither
+    walked nor counted again; its expanded size is memoised by identity."""
     lines: dict[tuple, int] = {}
     sizes: dict[int, int] = {}  # id(node) -> expanded size
 
@@ -83,7 +87,8 @@ def _map_lines(path: Path, root: yaml.Node | None) -> dict[tuple, int]:
             for i, v in enumerate(n.value):
                 # an alias item's own mark is its anchor's: the list's line is nearer
                 size += walk(v, loc + (i,), line if id(v) in sizes else v.start_mark.line + 1)
-        if size > MAX_EXPANDED_NODES:
+        # len(sizes): the distinct nodes written out so far (each walked once)
+        if size > MAX_EXPANDED_NODES and size > ALIAS_GROWTH * len(sizes):
             raise YAMLSourceError(
                 path, line, f"{_fmt_loc(loc)}: aliases expand to more than {MAX_EXPANDED_NODES:,} values; write the data out or reuse less",
             )
@@ -161,15 +166,21 @@ def _pydantic_error(path: Path, lines: Mapping[tuple, int], exc: ValidationError
 # Schema
 
 
+#: The most worker processes and retries of a task (``scheduler:`` and the
+#: command line's --workers / --retries alike).
+MAX_WORKERS = 1024
+MAX_RETRIES = 100
+
+
 class SchedulerConfig(BaseModel):
     """How tasks are executed. ``workers: 0`` runs in this process; ``N``
     starts a dask LocalCluster of N single-threaded worker processes;
     ``address`` connects to an existing dask.distributed scheduler."""
 
     model_config = ConfigDict(extra="forbid")
-    workers: int = Field(0, ge=0, le=1024, strict=True)
+    workers: int = Field(0, ge=0, le=MAX_WORKERS, strict=True)
     address: str | None = None
-    retries: int = Field(0, ge=0, le=100, strict=True)
+    retries: int = Field(0, ge=0, le=MAX_RETRIES, strict=True)
     #: torch threads per task; default: cores / workers.
     threads_per_task: int | None = Field(None, ge=1, le=1024, strict=True)
     #: seconds the scheduler may have no live worker before the run stops
@@ -338,7 +349,7 @@ def workspace_problem(workspace: Path, base: Path) -> str | None:
     """Why ``workspace`` (resolved) may not be the workspace of a pipeline in
     ``base``, or None. ``clean --all`` deletes under it and runs write into
     it, so it must not hold the project or a user's files."""
-    from .lock import WORKSPACE_MARKER, has_workspace_marker
+    from .lock import WORKSPACE_MARKER, has_workspace_marker, only_own_files
 
     try:
         home: Path | None = Path.home().resolve()
@@ -357,7 +368,7 @@ def workspace_problem(workspace: Path, base: Path) -> str | None:
         if workspace.exists():
             if not workspace.is_dir():
                 return f"{where} exists and is not a folder"
-            if any(workspace.iterdir()) and not has_workspace_marker(workspace) and not _engine_layout(workspace):
+            if not (only_own_files(workspace) or has_workspace_marker(workspace) or _engine_layout(workspace)):
                 return (f"{where} is a non-empty folder that is not an fpgs-flow workspace (no {WORKSPACE_MARKER} marker);"
                         " choose a new or empty folder")
     except OSError as exc:  # a name too long, a folder that cannot be listed...

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
-from .config import Pipeline, ResolvedStage, publish_path, publisher_of
+from .config import MAX_RETRIES, MAX_WORKERS, Pipeline, ResolvedStage, publish_path, publisher_of
 from .errors import describe_error
 from .lock import WorkspaceLock, mark_workspace
 from .plan import Planner, Task
@@ -167,6 +167,16 @@ def dask_client(workers: int, address: str | None, threads: int):
                 cluster.close()
 
 
+def check_run_options(workers: int | None, retries: int | None) -> None:
+    """Refuse a worker or retry count out of range (None: the pipeline's);
+    the ValueError names the option, as the command line spells it."""
+    for option, value, most in (("--workers", workers, MAX_WORKERS), ("--retries", retries, MAX_RETRIES)):
+        if value is None:
+            continue
+        if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= most:
+            raise ValueError(f"{option} must be a whole number from 0 to {most}, got {value!r}")
+
+
 def run_pipeline(
     pipeline: Pipeline,
     *,
@@ -180,6 +190,7 @@ def run_pipeline(
 ) -> RunResult:
     """Run (or, with ``dry_run``, plan) a pipeline; cached tasks are not
     executed. Returns what happened to every task."""
+    check_run_options(workers, retries)
     rep = reporter or NullReporter()
     force = set(force)
     unknown = force - {s.name for s in pipeline.stages}
@@ -237,13 +248,25 @@ def publish_results(p: Pipeline, planner: Planner, result: RunResult) -> dict[st
             if dest.is_symlink() and not _made_by_publish(dest, p.workspace):
                 log.warning("publish: %s is a link that does not point into the workspace; left as it is", dest)
                 continue
-            tmp = dest.with_name(f".{dest.name}.link-{os.getpid()}")
-            with contextlib.suppress(FileNotFoundError):
-                tmp.unlink()
-            os.symlink(os.path.relpath(target, dest.parent), tmp)
-            os.replace(tmp, dest)
+            _link(os.path.relpath(target, dest.parent), dest)
             out[str(dest)] = target
     return out
+
+
+def _link(target: str, dest: Path) -> None:
+    """Make ``dest`` a symbolic link to ``target``, atomically through a hidden
+    sibling. A failure leaves no sibling behind and names ``dest`` (the path
+    the user wrote), not the sibling."""
+    tmp = dest.with_name(f".{dest.name}.link-{os.getpid()}")
+    try:
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()
+        os.symlink(target, tmp)
+        os.replace(tmp, dest)
+    except OSError as exc:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise OSError(exc.errno, exc.strerror, str(dest)) from exc
 
 
 def _made_by_publish(link: Path, workspace: Path) -> bool:

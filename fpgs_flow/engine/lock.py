@@ -3,6 +3,7 @@ holder dies (so a run killed with SIGKILL never leaves a stale lock)."""
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import json
 import os
@@ -87,6 +88,15 @@ def holds(workspace: Path, token: str) -> bool:
 WORKSPACE_MARKER = ".fpgs-flow-workspace"
 
 
+def only_own_files(folder: Path) -> bool:
+    """Whether ``folder`` holds nothing but what fpgs-flow writes first into a
+    new workspace: the lock file and the marker (or its temporary). A run that
+    failed there at once (a full disk) leaves them; the folder is still new."""
+    marker_tmp = f"{WORKSPACE_MARKER}.tmp-"
+    return all(p.is_file() and not p.is_symlink() and (p.name in (".lock", WORKSPACE_MARKER) or p.name.startswith(marker_tmp))
+               for p in Path(folder).iterdir())
+
+
 def has_workspace_marker(workspace: Path) -> bool:
     """Whether ``workspace`` carries the marker written by :func:`mark_workspace`."""
     try:
@@ -105,5 +115,10 @@ def mark_workspace(workspace: Path) -> None:
 
     path = Path(workspace) / WORKSPACE_MARKER
     tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps({"tool": "fpgs-flow", "version": __version__, "created": time.strftime("%Y-%m-%d %H:%M:%S")}))
-    os.replace(tmp, path)
+    try:
+        tmp.write_text(json.dumps({"tool": "fpgs-flow", "version": __version__, "created": time.strftime("%Y-%m-%d %H:%M:%S")}))
+        os.replace(tmp, path)
+    except OSError as exc:  # a full disk: leave no half-written marker behind
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise WorkspaceNotWritable(workspace, exc) from exc
