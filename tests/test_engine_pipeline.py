@@ -242,49 +242,17 @@ def test_local_cluster_two_workers(tmp_path):
 
 @pytest.mark.slow
 def test_remote_cluster_through_scheduler_address(tmp_path):
+    from dask_cluster import local_dask
+
     path = make_pipeline(tmp_path, blocks=4)
     env = dict(os.environ, PYTHONPATH=str(HERE.parent))
-    bindir = Path(sys.executable).parent
-    port = _free_port()
-    procs = [subprocess.Popen([str(bindir / "dask"), "scheduler", "--host", "127.0.0.1", "--port", str(port),
-                               "--no-dashboard", "--dashboard-address", "127.0.0.1:0"], env=env, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)]
-    try:
-        for _ in range(2):
-            procs.append(subprocess.Popen(
-                [str(bindir / "dask"), "worker", f"tcp://127.0.0.1:{port}", "--nthreads", "1", "--no-dashboard",
-                 "--dashboard-address", "127.0.0.1:0", "--host", "127.0.0.1", "--no-nanny"],
-                env=env, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-            ))
-        _wait_workers(f"tcp://127.0.0.1:{port}", 2)
-        out = subprocess.run(FPGS + ["run", str(path), "--scheduler", f"tcp://127.0.0.1:{port}", "--no-progress"],
+    with local_dask(tmp_path, env, n_workers=2) as cluster:
+        out = subprocess.run(FPGS + ["run", str(path), "--scheduler", cluster.address, "--no-progress"],
                              env=env, capture_output=True, text=True, timeout=120)
         assert out.returncode == 0, out.stderr
         assert "8 executed" in out.stderr
         pids = {json.loads(m.read_text())["pid"] for m in (tmp_path / "ws" / "artifacts").glob("*/*/*/_meta.json")}
-        assert pids <= {pr.pid for pr in procs[1:]}  # every task ran on the cluster's workers
-    finally:
-        for pr in procs:
-            pr.terminate()
-        for pr in procs:
-            try:
-                pr.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                pr.kill()
-
-
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _wait_workers(address: str, n: int) -> None:
-    from distributed import Client
-
-    with Client(address, timeout="30s") as c:
-        c.wait_for_workers(n, timeout=60)
+        assert pids <= {pr.pid for pr in cluster.workers}  # every task ran on the cluster's workers
 
 
 # -- validation --------------------------------------------------------------

@@ -26,7 +26,6 @@ from fpgs_flow.engine.task import TaskSpec, execute_task
 
 HERE = Path(__file__).parent
 FPGS = [sys.executable, "-m", "fpgs_flow.cli"]
-BIN = Path(sys.executable).parent
 
 PIPELINE = """\
 workspace: ws
@@ -101,40 +100,23 @@ def test_no_socket_listens_beyond_loopback(tmp_path, workers):
 # -- 2. a lost scheduler, a cluster without workers ----------------------------
 
 
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _env() -> dict[str, str]:
     return dict(os.environ, PYTHONPATH=str(HERE.parent))
 
 
 def _start_cluster(tmp_path: Path) -> tuple[str, subprocess.Popen, subprocess.Popen]:
-    port = _free_port()
-    address = f"tcp://127.0.0.1:{port}"
-    sched = subprocess.Popen([str(BIN / "dask"), "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard",
-                              "--dashboard-address", "127.0.0.1:0"],
-                             env=_env(), cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    worker = subprocess.Popen([str(BIN / "dask"), "worker", address, "--nthreads", "1", "--no-dashboard",
-                               "--host", "127.0.0.1", "--no-nanny", "--dashboard-address", "127.0.0.1:0"],
-                              env=_env(), cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    from distributed import Client
+    from dask_cluster import start_local_dask
 
+    cluster = start_local_dask(tmp_path, _env(), n_workers=1)
     try:
-        with Client(address, timeout="30s") as c:
-            c.wait_for_workers(1, timeout=60)
         # the flags docs/engine.md recommends keep an external cluster on the loopback
-        for pr in (sched, worker):
+        for pr in cluster.processes:
             ips = {c.laddr.ip for c in psutil.Process(pr.pid).net_connections(kind="inet") if c.status == psutil.CONN_LISTEN}
             assert ips == {"127.0.0.1"}, ips
     except BaseException:
-        _stop(sched, worker)
+        cluster.stop()
         raise
-    return address, sched, worker
+    return cluster.address, cluster.scheduler, cluster.workers[0]
 
 
 def _stop(*procs: subprocess.Popen) -> None:

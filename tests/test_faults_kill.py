@@ -202,52 +202,24 @@ def test_sigkill_of_local_cluster_workers_then_resume(tmp_path, expected):
     assert not list(ws.glob("artifacts/*/*/.tmp-*"))
 
 
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.mark.slow
 def test_sigkill_of_one_worker_of_a_dask_cluster(tmp_path, expected):
+    from dask_cluster import local_dask
+
     path = _project(tmp_path)
     ws = tmp_path / "ws"
-    bindir = Path(sys.executable).parent
-    port = _free_port()
-    address = f"tcp://127.0.0.1:{port}"
-    env = dict(_env(), PYTHONPATH=f"{ROOT}{os.pathsep}{tmp_path}")
-    procs = [subprocess.Popen([str(bindir / "dask"), "scheduler", "--host", "127.0.0.1", "--port", str(port),
-                               "--no-dashboard", "--dashboard-address", "127.0.0.1:0"], env=env, cwd=tmp_path, stdout=subprocess.DEVNULL,
-                              stderr=subprocess.DEVNULL)]
-    try:
-        for _ in range(2):
-            procs.append(subprocess.Popen(
-                [str(bindir / "dask"), "worker", address, "--nthreads", "1", "--no-dashboard", "--host", "127.0.0.1",
-                 "--no-nanny", "--dashboard-address", "127.0.0.1:0"], env=env, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
-        from distributed import Client
-
-        with Client(address, timeout="30s") as c:
-            c.wait_for_workers(2, timeout=60)
-        run = subprocess.Popen(FPGS + ["run", str(path), "--scheduler", address, "--no-progress"], env=env,
+    env = dict(_env(), PYTHONPATH=f"{ROOT}{os.pathsep}{tmp_path}")  # the workers import the plugin too
+    with local_dask(tmp_path, env, n_workers=2) as cluster:
+        run = subprocess.Popen(FPGS + ["run", str(path), "--scheduler", cluster.address, "--no-progress"], env=env,
                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         _wait(lambda: bool(list(ws.glob("artifacts/blocks/*/.tmp-*/step0.txt"))), run, "a block task")
-        procs[1].send_signal(signal.SIGKILL)
+        cluster.workers[0].send_signal(signal.SIGKILL)
         _, err = run.communicate(timeout=120)
         assert "Traceback" not in err
         if run.returncode != 0:  # the surviving worker can finish the work on resume
             assert run.returncode == 1, err
-            out = subprocess.run(FPGS + ["resume", str(path), "--scheduler", address, "--no-progress"], env=env,
-                                 capture_output=True, text=True, timeout=120)
+            out = subprocess.run(FPGS + ["resume", str(path), "--scheduler", cluster.address, "--no-progress"],
+                                 env=env, capture_output=True, text=True, timeout=120)
             assert out.returncode == 0, out.stderr
-        assert _digests(ws) == expected
-        assert not list(ws.glob("artifacts/*/*/.tmp-*"))
-    finally:
-        for pr in procs:
-            pr.terminate()
-        for pr in procs:
-            try:
-                pr.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                pr.kill()
+    assert _digests(ws) == expected
+    assert not list(ws.glob("artifacts/*/*/.tmp-*"))

@@ -1,0 +1,71 @@
+"""A real ``dask scheduler`` with ``dask worker`` processes on the loopback,
+for the tests that run pipelines on an external cluster (started with the
+flags docs/engine.md recommends, so nothing listens beyond 127.0.0.1)."""
+
+from __future__ import annotations
+
+import contextlib
+import socket
+import subprocess
+import sys
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+BIN = Path(sys.executable).parent
+LOOPBACK_ONLY = ["--host", "127.0.0.1", "--no-dashboard", "--dashboard-address", "127.0.0.1:0"]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass
+class LocalDask:
+    address: str
+    scheduler: subprocess.Popen
+    workers: list[subprocess.Popen] = field(default_factory=list)
+
+    @property
+    def processes(self) -> list[subprocess.Popen]:
+        return [self.scheduler, *self.workers]
+
+    def stop(self) -> None:
+        for pr in self.processes:
+            if pr.poll() is None:
+                pr.kill()
+        for pr in self.processes:
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                pr.wait(timeout=10)
+
+
+def start_local_dask(cwd: Path, env: dict[str, str], n_workers: int = 1) -> LocalDask:
+    """Start a scheduler and ``n_workers`` single-threaded workers without
+    nannies (so killing one kills it); returns once they are all connected."""
+    port = free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    quiet = {"env": env, "cwd": cwd, "stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
+    cluster = LocalDask(address, subprocess.Popen([str(BIN / "dask"), "scheduler", "--port", str(port), *LOOPBACK_ONLY], **quiet))
+    try:
+        for _ in range(n_workers):
+            cluster.workers.append(subprocess.Popen(
+                [str(BIN / "dask"), "worker", address, "--nthreads", "1", "--no-nanny", *LOOPBACK_ONLY], **quiet))
+        from distributed import Client
+
+        with Client(address, timeout="30s") as c:
+            c.wait_for_workers(n_workers, timeout=60)
+    except BaseException:
+        cluster.stop()
+        raise
+    return cluster
+
+
+@contextlib.contextmanager
+def local_dask(cwd: Path, env: dict[str, str], n_workers: int = 1) -> Iterator[LocalDask]:
+    cluster = start_local_dask(cwd, env, n_workers)
+    try:
+        yield cluster
+    finally:
+        cluster.stop()
