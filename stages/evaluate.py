@@ -5,7 +5,7 @@ at once when run unpartitioned)."""
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 from pydantic import Field
 
@@ -13,6 +13,9 @@ from fpgs_flow.engine import StageContext, StageError, StageParams, stage
 from fpgs_flow.params import float_field, int_field
 from fpgs_flow.evaluation.evaluate import EvalOptions
 from fpgs_flow.semantics.encoders import EncoderConfig
+
+if TYPE_CHECKING:
+    from fpgs_flow.semantics.autoencoder import SemanticAutoencoder
 
 
 
@@ -37,13 +40,15 @@ def _dictionary_folder(p: Path) -> Path:
     return p / "dictionary" if (p / "dictionary" / "dictionary.npz").is_file() else p
 
 
-def _autoencoder_file(p: Path) -> Path:
-    if p.is_file():
-        return p
-    cands = sorted(p.glob("*.pt")) + sorted(p.glob("*.pth")) + sorted(p.glob("*/*.pt"))
-    if not cands:
-        raise StageError(f"input 'autoencoder': no .pt/.pth file in {p}")
-    return cands[0]
+def _load_autoencoder(artifact: Path) -> SemanticAutoencoder:
+    """The scene's autoencoder from the ``autoencoder`` input, in eval mode."""
+    from fpgs_flow.errors import UserInputError
+    from fpgs_flow.semantics.autoencoder import load_autoencoder
+
+    try:
+        return load_autoencoder(artifact).eval()
+    except (UserInputError, FileNotFoundError) as e:
+        raise StageError(f"input 'autoencoder': {e}") from None
 
 
 @stage(
@@ -64,7 +69,7 @@ def baseline2d(ctx: StageContext) -> None:
     from fpgs_flow.evaluation.views import ViewSet, write_index, write_rgb_png
     from fpgs_flow.style.dictionary import StyleDictionary
     from fpgs_flow.style.networks import load_style_nets
-    from fpgs_flow.style.stylize import StylizeOptions
+    from fpgs_flow.style.options import StylizeOptions
 
     p: Baseline2DParams = ctx.params  # type: ignore[assignment]
     try:
@@ -82,10 +87,7 @@ def baseline2d(ctx: StageContext) -> None:
         if ae_in is None:
             raise StageError("baseline2d with semantics 'rendered' needs the scene's 'autoencoder' input "
                              "(or semantics: image / none)")
-        from fpgs_flow.semantics.autoencoder import load_autoencoder
-
-        ae = load_autoencoder(_autoencoder_file(ae_in)).eval()
-        decode = ae.decode
+        decode = _load_autoencoder(ae_in).decode
     elif semantic:
         from fpgs_flow.semantics.encoders import build_encoder
 
@@ -214,10 +216,9 @@ def evaluate(ctx: StageContext) -> None:
     if ae_in is not None and p.semantic_encoder == "labels":
         import torch
 
-        from fpgs_flow.semantics.autoencoder import load_autoencoder
         from fpgs_flow.semantics.labels import class_embedding_table
 
-        ae = load_autoencoder(_autoencoder_file(ae_in)).eval()
+        ae = _load_autoencoder(ae_in)
 
         def decode(z):
             with torch.no_grad():

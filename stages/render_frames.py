@@ -50,12 +50,11 @@ def render_frames(ctx: StageContext) -> None:
     from fpgs_flow.dynamic.render import render_sequence, write_video
     from fpgs_flow.dynamic.scene import world_gaussians_at
     from fpgs_flow.gaussians.ply import export_ply
-    from fpgs_flow.gaussians.store import GaussianTensors
+    from fpgs_flow.gaussians.store import GaussianTensors, store_folder
 
     p: RenderFramesParams = ctx.params  # type: ignore[assignment]
     try:
-        store = _one(ctx, "store")
-        store = store / "store" if (store / "store" / "zarr.json").is_file() else store
+        store = store_folder(_one(ctx, "store"))
         tracks = BoxTracks.load(_one(ctx, "boxes"))
         mpath = _one(ctx, "manifest")
         m = load_manifest(mpath)

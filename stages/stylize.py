@@ -4,10 +4,17 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 from fpgs_flow.engine import StageContext, StageError, StageParams, stage
+from fpgs_flow.errors import UserInputError
 from fpgs_flow.params import bool_field, float_field, int_field
+
+if TYPE_CHECKING:
+    from fpgs_flow.style.scene_cache import SceneCache
+
+#: outputs of ``style_scene_cache``, read back by ``stylize``
+CACHE_OUTPUT, TEMPLATE_OUTPUT = "cache", "template.ply"
 
 
 class StyleSceneCacheParams(StageParams):
@@ -33,7 +40,7 @@ class StylizeParams(StageParams):
     zero_sh_rest: bool = bool_field(False)
     semantic: bool = bool_field(True)
     #: AdaIN content statistics: global over the scene (official FPGS) or per
-    #: matched dictionary row (see fpgs_flow.style.stylize)
+    #: matched dictionary row (see fpgs_flow.style.dense)
     content_stats: Literal["global", "matched"] = "global"
     #: bfloat16 hidden layers: 10-30 % faster on CPUs with AMX or AVX512-BF16,
     #: colours within ~2e-3 on average (fpgs_flow.style.kernel)
@@ -44,21 +51,12 @@ class StylizeParams(StageParams):
     decoder: str | None = None
 
 
-def _autoencoder_file(p: Path) -> Path:
-    if p.is_file():
-        return p
-    cands = sorted(p.glob("*.pt")) + sorted(p.glob("*.pth"))
-    if not cands:
-        raise StageError(f"input 'autoencoder': no .pt/.pth file in {p}")
-    return cands[0]
-
-
 @stage(
     "style_scene_cache",
     version="2",
     params=StyleSceneCacheParams,
     inputs={"store": True, "autoencoder": False},
-    outputs=["cache", "template.ply"],
+    outputs=[CACHE_OUTPUT, TEMPLATE_OUTPUT],
     partitioning=("none", "sequence"),
 )
 def style_scene_cache(ctx: StageContext) -> None:
@@ -66,38 +64,49 @@ def style_scene_cache(ctx: StageContext) -> None:
     import torch
 
     from fpgs_flow.gaussians.store import GaussianStore, store_folder
+    from fpgs_flow.semantics.autoencoder import autoencoder_file, load_autoencoder
     from fpgs_flow.style.networks import load_style_nets
-    from fpgs_flow.style.stylize import build_scene_cache
+    from fpgs_flow.style.scene_cache import build_scene_cache
 
     p: StyleSceneCacheParams = ctx.params  # type: ignore[assignment]
-    try:
+    ae_in = ctx.single_input("autoencoder")
+    ae_decode, ae_info = None, None
+    try:  # what these loaders raise for a missing or unusable file
         store = GaussianStore.open(store_folder(ctx.single_input("store")), "r")
         nets, weights = load_style_nets(p.mlp_vgg, p.decoder)
-    except (FileNotFoundError, ValueError) as e:
+        if ae_in is not None:
+            ae_file = autoencoder_file(ae_in)
+            ae_decode, ae_info = load_autoencoder(ae_file).eval().decode, str(ae_file)
+    except (UserInputError, FileNotFoundError) as e:
         raise StageError(str(e)) from None
-    ae_decode, ae_info = None, None
-    ae_in = ctx.single_input("autoencoder")
     if ae_in is not None:
-        from fpgs_flow.semantics.autoencoder import load_autoencoder
-
-        ae_file = _autoencoder_file(ae_in)
-        ae = load_autoencoder(ae_file).eval()
-        ae_decode, ae_info = ae.decode, str(ae_file)
         if store.latent_dim is None:
             raise StageError(f"{store.path}: store has no 'latents' field; lift semantics first or stylise with semantic off")
     with torch.no_grad():
-        cache = build_scene_cache(store, ctx.output("cache"), nets=nets, ae_decode=ae_decode, rank=p.rank, dtype=p.dtype,
+        cache = build_scene_cache(store, ctx.output(CACHE_OUTPUT), nets=nets, ae_decode=ae_decode, rank=p.rank, dtype=p.dtype,
                                   sample_rows=p.sample_rows, opacity_threshold=p.opacity_threshold, progress=ctx.progress,
                                   info={"store": str(store.path), "autoencoder": ae_info})
     if p.ply_template:
         from fpgs_flow.gaussians.ply import export_ply
 
         ctx.progress(0.99, "scene .ply template")
-        export_ply(store, ctx.output("template.ply"))
+        export_ply(store, ctx.output(TEMPLATE_OUTPUT))
     else:
-        ctx.output("template.ply").write_bytes(b"")  # declared output; empty when disabled
+        ctx.output(TEMPLATE_OUTPUT).write_bytes(b"")  # declared output; empty when disabled
     ctx.record(semantic=cache.has_semantics, rank=cache.group.attrs.get("rank"),
                explained_variance=cache.group.attrs.get("explained_variance"), **weights)
+
+
+def _scene_cache(artifact: Path | None) -> tuple[SceneCache | None, Path | None]:
+    """The cache and the scene .ply template of a ``style_scene_cache``
+    artifact (or of a cache folder given directly); none without the input."""
+    from fpgs_flow.style.scene_cache import SceneCache
+
+    if artifact is None:
+        return None, None
+    folder = artifact / CACHE_OUTPUT if (artifact / CACHE_OUTPUT).is_dir() else artifact
+    template = artifact / TEMPLATE_OUTPUT
+    return SceneCache.open(folder), template if template.is_file() else None
 
 
 @stage(
@@ -115,18 +124,17 @@ def stylize(ctx: StageContext) -> None:
     from fpgs_flow.gaussians.store import GaussianStore, store_folder
     from fpgs_flow.style.dictionary import StyleDictionary
     from fpgs_flow.style.networks import load_style_nets
-    from fpgs_flow.style.stylize import SceneCache, StylizeOptions, stylize_store
+    from fpgs_flow.style.options import StylizeOptions
+    from fpgs_flow.style.transfer import stylize_store
 
     p: StylizeParams = ctx.params  # type: ignore[assignment]
+    # the library's errors for bad inputs (missing or unusable store, dictionary,
+    # cache or weights; a dictionary that does not fit the scene); anything
+    # else is a bug and keeps its traceback
     try:
         store = GaussianStore.open(store_folder(ctx.single_input("store")), "r")
-        d_in = ctx.single_input("dictionary")
-        dictionary = StyleDictionary.load(d_in / "dictionary" if (d_in / "dictionary").is_dir() else d_in)
-        cache_in = ctx.single_input("scene_cache")
-        cache, template = None, None
-        if cache_in is not None:
-            cache = SceneCache.open(cache_in / "cache" if (cache_in / "cache").is_dir() else cache_in)
-            template = cache_in / "template.ply" if (cache_in / "template.ply").is_file() else None
+        dictionary = StyleDictionary.load(ctx.single_input("dictionary"))
+        cache, template = _scene_cache(ctx.single_input("scene_cache"))
         nets, weights = load_style_nets(p.mlp_vgg, p.decoder)
         opts = StylizeOptions(iterations=p.iterations, temperature=p.temperature, attention=p.attention, eps=p.eps,
                               opacity_threshold=p.opacity_threshold, zero_sh_rest=p.zero_sh_rest, semantic=p.semantic,
@@ -134,7 +142,7 @@ def stylize(ctx: StageContext) -> None:
         _, report = stylize_store(store, ctx.output("store"), dictionary, nets, cache=cache, options=opts,
                                   chunk_rows=p.chunk_rows, ply_path=ctx.output("scene.ply") if p.write_ply else None,
                                   ply_template=template, progress=ctx.progress)
-    except (FileNotFoundError, ValueError) as e:
+    except (UserInputError, FileNotFoundError) as e:
         raise StageError(str(e)) from None
     if not p.write_ply:
         ctx.output("scene.ply").write_bytes(b"")  # declared output; empty when disabled

@@ -18,7 +18,7 @@ the image itself (``image``: a truly 2D method) or none (global AdaIN).
 
 :func:`stylize_image_2d` streams pixels in chunks (statistics merged exactly
 with :class:`fpgs_flow.style.adain.RunningMoments`); it equals
-:func:`fpgs_flow.style.stylize.stylize_dense` applied to the pixels as if
+:func:`fpgs_flow.style.dense.stylize_dense` applied to the pixels as if
 they were Gaussians (the tests check this).
 """
 
@@ -30,9 +30,10 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from fpgs_flow.style.adain import RunningMoments, local_adain, style_attention
-from fpgs_flow.style.dictionary import StyleDictionary
-from fpgs_flow.style.stylize import MatchedMoments, StyleNets, StylizeOptions, _global_code
+from fpgs_flow.style.adain import MatchedMoments, RunningMoments, local_adain, style_attention
+from fpgs_flow.style.dictionary import StyleDictionary, dictionary_global_code
+from fpgs_flow.style.networks import StyleNets
+from fpgs_flow.style.options import StylizeOptions
 
 #: (n, d) per-pixel semantic inputs -> (n, D) features comparable with the dictionary keys
 FeatureDecoder = Callable[[Tensor], Tensor]
@@ -76,7 +77,7 @@ def stylize_image_2d(
         if sem.shape[:2] != (h, w):
             raise ValueError(f"semantic inputs {sem.shape[:2]} do not match the image {h}x{w}")
         feats = torch.from_numpy(sem.reshape(h * w, -1).copy())
-    g_mean, g_std = _global_code(dictionary, opt)
+    g_mean, g_std = dictionary_global_code(dictionary)
     mu, sigma = dictionary.mu.float(), dictionary.sigma.float()
     keys = dictionary.keys.float()
     ranges = [(s, min(s + chunk_pixels, h * w)) for s in range(0, h * w, chunk_pixels)]

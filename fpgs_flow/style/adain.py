@@ -4,6 +4,8 @@
   chunks (each chunk reduced in its own dtype) and merges them with Chan et
   al.'s pairwise formula in float64, so chunked statistics equal a one-shot
   evaluation up to the rounding inside each chunk.
+* :class:`MatchedMoments` accumulates the attention-weighted content moments
+  per dictionary row (``content_stats: matched``), merged by addition.
 * :func:`style_attention` is softmax(F K^T / temperature) (the official code:
   raw dot products, temperature 100) or the same on unit vectors (cosine).
 * :func:`local_adain` is the paper's eq. for Gaussians:
@@ -77,6 +79,39 @@ class RunningMoments:
     @classmethod
     def from_dict(cls, d: dict) -> RunningMoments:
         return cls(float(d["n"]), np.asarray(d["mean"], dtype=np.float64), np.asarray(d["m2"], dtype=np.float64))
+
+
+@dataclass
+class MatchedMoments:
+    """Attention-weighted content moments per dictionary row (``content_stats:
+    matched``): sums of A_ik, A_ik f_i and A_ik f_i^2 in float64, merged across
+    chunks by addition."""
+
+    weight: Tensor  # (T,)
+    s1: Tensor  # (T, C)
+    s2: Tensor  # (T, C)
+
+    @classmethod
+    def empty(cls, rows: int, dim: int) -> MatchedMoments:
+        z = torch.zeros(rows, dim, dtype=torch.float64)
+        return cls(torch.zeros(rows, dtype=torch.float64), z, z.clone())
+
+    def add(self, attn: Tensor, f: Tensor) -> MatchedMoments:
+        """Accumulate rows (opaque Gaussians only): attention (n, T), features (n, C)."""
+        a, x = attn.double(), f.double()
+        return MatchedMoments(self.weight + a.sum(0), self.s1 + a.T @ x, self.s2 + a.T @ (x * x))
+
+    def finalize(self, fallback_mean: Tensor, fallback_std: Tensor) -> tuple[Tensor, Tensor]:
+        """(T, C) mean and std (weighted, with the n/(n-1) correction of an
+        unbiased std); rows that almost no Gaussian attends to take the global
+        statistics (their weight in any Gaussian's mix is negligible anyway)."""
+        w = self.weight[:, None]
+        mean = self.s1 / w.clamp_min(1e-12)
+        var = (self.s2 / w.clamp_min(1e-12) - mean * mean).clamp_min(0.0) * (w / (w - 1.0).clamp_min(1e-12))
+        used = self.weight > 1.0
+        mean = torch.where(used[:, None], mean, fallback_mean.double()[None])
+        std = torch.where(used[:, None], var.sqrt(), fallback_std.double()[None])
+        return mean.float(), std.float()
 
 
 def mean_std_maps(feat: Tensor, eps: float = 1e-5) -> tuple[Tensor, Tensor]:

@@ -17,6 +17,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from fpgs_flow.errors import UserInputError
+
 from ..oserrors import torch_save
 from .adain import adain_maps, mean_std_maps
 
@@ -49,7 +51,7 @@ def decoder_from_tcnn_params(params: Tensor, in_dim: int = 128, hidden: int = HI
     n_hidden = hidden * in_dim
     expected = n_hidden + _TCNN_OUT_ROWS * hidden
     if params.numel() != expected:
-        raise ValueError(f"tiny-cuda-nn decoder blob has {params.numel()} values, expected {expected} ({in_dim}->{hidden}->16)")
+        raise UserInputError(f"tiny-cuda-nn decoder blob has {params.numel()} values, expected {expected} ({in_dim}->{hidden}->16)")
     dec = ColorDecoder(in_dim, hidden)
     with torch.no_grad():
         dec.hidden.weight.copy_(params[:n_hidden].reshape(hidden, in_dim))
@@ -75,7 +77,7 @@ def load_decoder(path: str | Path) -> ColorDecoder:
         dec.load_state_dict(obj["state_dict"])
         return dec
     keys = list(obj)[:4] if isinstance(obj, dict) else type(obj).__name__
-    raise ValueError(f"{path}: not a D_VGG file (expected key 'color_net.params' or an fpgs-flow decoder file; got {keys})")
+    raise UserInputError(f"{path}: not a D_VGG file (expected key 'color_net.params' or an fpgs-flow decoder file; got {keys})")
 
 
 # --------------------------------------------------------------------------- training
@@ -109,13 +111,13 @@ def train_decoder(
     encoder is frozen. Returns the decoder and the loss history.
     """
     if not content or not style:
-        raise ValueError("train_decoder needs at least one content and one style image")
+        raise UserInputError("train_decoder needs at least one content and one style image")
     gen = torch.Generator().manual_seed(seed)
     dec = init if init is not None else ColorDecoder()
     with torch.no_grad():
         feat_dim = encoder(content[0][None, :, :crop, :crop])[-1].shape[1]
     if dec.hidden.in_features != feat_dim:
-        raise ValueError(f"encoder gives {feat_dim}-d relu2_1 features, decoder expects {dec.hidden.in_features}")
+        raise UserInputError(f"encoder gives {feat_dim}-d relu2_1 features, decoder expects {dec.hidden.in_features}")
     opt = torch.optim.Adam(dec.parameters(), lr=lr)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda it: 1.0 / (1.0 + lr_decay * it))
     history: list[float] = []

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import time
+import zipfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -26,6 +27,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor
+
+from fpgs_flow.errors import UserInputError
 
 from .kmeans import kmeans
 
@@ -69,18 +72,26 @@ class StyleDictionary:
 
     @classmethod
     def load(cls, folder: str | Path) -> StyleDictionary:
+        """Load from the folder :meth:`save` wrote, or from an artifact folder
+        that holds it as ``dictionary/`` (the ``style_dictionary`` stage's)."""
         folder = Path(folder)
+        if not (folder / "dictionary.npz").is_file() and (folder / "dictionary" / "dictionary.npz").is_file():
+            folder = folder / "dictionary"
         npz, js = folder / "dictionary.npz", folder / "dictionary.json"
         for p in (npz, js):
             if not p.is_file():
                 raise FileNotFoundError(f"style dictionary file missing: {p}")
-        info = json.loads(js.read_text())
-        with np.load(npz) as z:
-            return cls(
-                keys=torch.from_numpy(z["keys"]), mu=torch.from_numpy(z["mu"]), sigma=torch.from_numpy(z["sigma"]),
-                source_index=z["source_index"], cluster_id=z["cluster_id"], pixel_fraction=z["pixel_fraction"],
-                sources=list(info["sources"]), meta=dict(info.get("meta", {})),
-            )
+        try:
+            info = json.loads(js.read_text())
+            with np.load(npz) as z:
+                return cls(
+                    keys=torch.from_numpy(z["keys"]), mu=torch.from_numpy(z["mu"]), sigma=torch.from_numpy(z["sigma"]),
+                    source_index=z["source_index"], cluster_id=z["cluster_id"], pixel_fraction=z["pixel_fraction"],
+                    sources=list(info["sources"]), meta=dict(info.get("meta", {})),
+                )
+        except (KeyError, ValueError, zipfile.BadZipFile) as e:  # a missing array or key, bad JSON, not an .npz
+            raise UserInputError(f"{folder}: not a readable style dictionary ({type(e).__name__}: {e}); "
+                                 "rebuild it with the style_dictionary stage") from e
 
     @staticmethod
     def concat(parts: Sequence[StyleDictionary]) -> StyleDictionary:
@@ -182,7 +193,7 @@ def build_style_dictionary(
 ) -> tuple[StyleDictionary, list[np.ndarray], list[dict[str, float]]]:
     """Concatenated dictionary of several references (see module doc)."""
     if not images:
-        raise ValueError("a style dictionary needs at least one reference image")
+        raise UserInputError("a style dictionary needs at least one reference image")
     sources = list(sources) if sources is not None else [f"image{i}" for i in range(len(images))]
     label_maps = list(label_maps) if label_maps is not None else [None] * len(images)
     parts, maps, timings = [], [], []
@@ -223,3 +234,13 @@ def global_dictionary(images: Sequence[np.ndarray], style_encoder: StyleEncoder,
         keys=torch.zeros(1, 1), mu=mu[None], sigma=sigma[None], source_index=np.zeros(1, np.int64),
         cluster_id=np.full(1, -1, np.int64), pixel_fraction=np.ones(1), sources=srcs, meta={"global": True},
     )
+
+
+def dictionary_global_code(dictionary: StyleDictionary) -> tuple[Tensor, Tensor]:
+    """The style code (mu, sigma) used without semantics: the dictionary's
+    single row, or the pixel-weighted mean of its rows when it has several."""
+    if dictionary.size == 1:
+        return dictionary.mu[0].float(), dictionary.sigma[0].float()
+    w = torch.from_numpy(np.asarray(dictionary.pixel_fraction, dtype=np.float64)).float()
+    w = w / w.sum()
+    return w @ dictionary.mu.float(), w @ dictionary.sigma.float()

@@ -1,6 +1,6 @@
 """The per-chunk arithmetic of the streamed transfer, rearranged for speed.
 
-:func:`fpgs_flow.style.stylize.stylize_dense` evaluates the paper's equations
+:func:`fpgs_flow.style.dense.stylize_dense` evaluates the paper's equations
 with the plain modules (the reference); :class:`TransferKernel` computes the
 same thing on a chunk of rows with fewer passes over memory, and the tests
 compare the two. On CPUs the chunk's elementwise work costs as much as its
@@ -33,7 +33,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from fpgs_flow.errors import UserInputError
 from fpgs_flow.gaussians.store import SH_C0
+
+from .networks import StyleNets
 
 Precision = Literal["float32", "bfloat16"]
 
@@ -49,13 +52,12 @@ def bf16_matmul_supported() -> bool:
 class TransferKernel:
     """MLP VGGNet features and the AdaIN + decoder step for chunks of rows.
 
-    ``nets`` is a :class:`fpgs_flow.style.stylize.StyleNets`. Set the
-    statistics of a pass with :meth:`set_global` or :meth:`set_matched`,
+    Set the statistics of a pass with :meth:`set_global` or :meth:`set_matched`,
     then call :meth:`transfer` per chunk."""
 
-    def __init__(self, nets: object, precision: Precision = "float32") -> None:
+    def __init__(self, nets: StyleNets, precision: Precision = "float32") -> None:
         if precision not in ("float32", "bfloat16"):
-            raise ValueError(f"unknown precision {precision!r} (float32 or bfloat16)")
+            raise UserInputError(f"unknown precision {precision!r} (float32 or bfloat16)")
         self.dtype = torch.bfloat16 if precision == "bfloat16" else torch.float32
         m = nets.mlp_vgg.model
         w0, b0, w1, b1 = (t.detach().float() for t in (m[0].weight, m[0].bias, m[1].weight, m[1].bias))

@@ -3,21 +3,39 @@ stages and the CLI)."""
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
 import numpy as np
 from torch import Tensor
 
+from fpgs_flow.errors import UserInputError
+from fpgs_flow.imagefiles import IMAGE_SUFFIXES
 from fpgs_flow.semantics.labels import read_label_map
 
-from .decoder import load_decoder
-from .stylize import StyleNets
+from .decoder import ColorDecoder, load_decoder
 from .vgg import CNNVGGRelu21, MLPVGG, mlp_vgg_pixels
 from .weights import WeightsNotFoundError, resolve_weight
 
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
+
+@dataclass
+class StyleNets:
+    """The two fixed networks: MLP VGGNet (RGB -> relu2_1) and D_VGG."""
+
+    mlp_vgg: MLPVGG
+    decoder: ColorDecoder
+
+    def mlp_fingerprint(self) -> str:
+        """Hash of MLP VGGNet's weights: the scene cache's content statistics
+        are valid only for the network that computed them."""
+        h = hashlib.sha256()
+        for k, v in self.mlp_vgg.state_dict().items():
+            h.update(k.encode())
+            h.update(v.detach().float().cpu().numpy().tobytes())
+        return h.hexdigest()[:16]
 
 
 def load_style_nets(mlp_vgg: str | None = None, decoder: str | None = None, allow_download: bool = True) -> tuple[StyleNets, dict]:
@@ -106,7 +124,7 @@ def dictionary_from_files(
     from .dictionary import build_style_dictionary, global_dictionary
 
     if not paths:
-        raise ValueError("no reference images given")
+        raise UserInputError("no reference images given")
     images = [read_rgb(p, max_side) for p in paths]
     names = [Path(p).name for p in paths]
     if semantic_encoder is None:

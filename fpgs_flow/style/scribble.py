@@ -18,6 +18,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from fpgs_flow.errors import UserInputError
+
 from .dictionary import StyleDictionary, build_image_dictionary
 
 LatentDecoder = Callable[[Tensor], Tensor]
@@ -29,7 +31,7 @@ def render_view_features(gaussians, camera, ae_decode: LatentDecoder, alpha_min:
     from fpgs_flow.gaussians.render import render
 
     if gaussians.latents is None:
-        raise ValueError("the scene has no semantic latents (run the lift stage first)")
+        raise UserInputError("the scene has no semantic latents (run the lift stage first)")
     with torch.no_grad():
         r = render(gaussians, camera, features=gaussians.latents)
         lat = r.features / r.alpha.clamp_min(1e-6)[..., None]  # un-premultiply: a latent, not a blend with black
@@ -56,10 +58,10 @@ def scribble_dictionary(
     background) are given the nearest covered pixel's features so that they
     do not form clusters of their own."""
     if scribble.shape[:2] != view_features.shape[:2]:
-        raise ValueError(f"the scribble is {scribble.shape[1]}x{scribble.shape[0]} but the view renders "
+        raise UserInputError(f"the scribble is {scribble.shape[1]}x{scribble.shape[0]} but the view renders "
                          f"{view_features.shape[1]}x{view_features.shape[0]}: paint over the written view")
     if not mask.any():
-        raise ValueError("the chosen view shows none of the scene")
+        raise UserInputError("the chosen view shows none of the scene")
     feats = view_features.copy()
     if not mask.all():
         import cv2
@@ -95,4 +97,4 @@ def load_camera(manifest: str | Path, view: str):
             return Camera.from_row(r)
     if view.isdigit() and int(view) < len(rows):
         return Camera.from_row(rows[int(view)])
-    raise ValueError(f"{path}: no frame {view!r} (frame ids look like {rows[0]['frame_id']!r})")
+    raise UserInputError(f"{path}: no frame {view!r} (frame ids look like {rows[0]['frame_id']!r})")

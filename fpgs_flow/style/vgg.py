@@ -28,6 +28,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from fpgs_flow.errors import UserInputError
+
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 FEATURE_DIM = 128
@@ -64,7 +66,7 @@ class VGGRelu21Weights:
         if "0.weight" in sd:
             _check_keys(sd, ["0", "2", "5", "9"], "AdaIN vgg_normalised")
             if tuple(sd["0.weight"].shape) != (3, 3, 1, 1):
-                raise ValueError(f"AdaIN vgg_normalised: key 0.weight has shape {tuple(sd['0.weight'].shape)}, expected (3, 3, 1, 1)")
+                raise UserInputError(f"AdaIN vgg_normalised: key 0.weight has shape {tuple(sd['0.weight'].shape)}, expected (3, 3, 1, 1)")
             return VGGRelu21Weights(
                 pre_weight=sd["0.weight"][:, :, 0, 0],
                 pre_bias=sd["0.bias"],
@@ -73,7 +75,7 @@ class VGGRelu21Weights:
                 conv2_1=(sd["9.weight"], sd["9.bias"]),
                 padding="reflect",
             )
-        raise ValueError(
+        raise UserInputError(
             "VGG state dict has neither the AdaIN vgg_normalised layout (keys 0.weight, 2.weight, ...) "
             f"nor the torchvision vgg19 layout (features.0.weight, ...); first keys: {list(sd)[:4]}"
         )
@@ -83,7 +85,7 @@ def _check_keys(sd: dict[str, Tensor], prefixes: list[str], layout: str) -> None
     for p in prefixes:
         for suffix in ("weight", "bias"):
             if f"{p}.{suffix}" not in sd:
-                raise ValueError(f"{layout} state dict: missing key {p}.{suffix}")
+                raise UserInputError(f"{layout} state dict: missing key {p}.{suffix}")
 
 
 def load_vgg_state_dict(path: str | Path) -> dict[str, Tensor]:
@@ -94,7 +96,7 @@ def load_vgg_state_dict(path: str | Path) -> dict[str, Tensor]:
     if isinstance(sd, dict) and "state_dict" in sd:
         sd = sd["state_dict"]
     if not isinstance(sd, dict):
-        raise ValueError(f"{path}: expected a state dict, got {type(sd).__name__}")
+        raise UserInputError(f"{path}: expected a state dict, got {type(sd).__name__}")
     return sd
 
 
@@ -185,7 +187,7 @@ class MLPVGG(nn.Module):
             try:
                 mlp.load_state_dict({k: v.float() for k, v in sd.items()}, strict=True)
             except RuntimeError as e:
-                raise ValueError(f"{path}: not an MLP VGGNet state dict: {str(e).splitlines()[0]}") from None
+                raise UserInputError(f"{path}: not an MLP VGGNet state dict: {str(e).splitlines()[0]}") from None
             return mlp
         return cls.from_vgg(VGGRelu21Weights.from_state_dict(sd))
 

@@ -19,6 +19,8 @@ import urllib.request
 from dataclasses import dataclass
 from pathlib import Path
 
+from fpgs_flow.errors import UnknownNameError
+
 ENV_VAR = "FPGS_FLOW_WEIGHTS"
 
 
@@ -102,7 +104,7 @@ def resolve_weight(
     (it is never silently replaced by another source).
     """
     if name not in KNOWN_WEIGHTS:
-        raise KeyError(f"unknown weight {name!r}; known: {', '.join(KNOWN_WEIGHTS)}")
+        raise UnknownNameError(f"unknown weight {name!r}; known: {', '.join(KNOWN_WEIGHTS)}")
     spec = KNOWN_WEIGHTS[name]
     if configured is not None:
         p = Path(configured).expanduser()
