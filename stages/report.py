@@ -12,25 +12,19 @@ class ReportParams(StageParams):
     title: str = "fpgs-flow: photorealistic style transfer of a Gaussian scene"
     #: test views shown per style (evenly spread)
     max_views: int = int_field(4, ge=1, le=10_000)
-    #: explicit run record; default: the workspace's latest (the run that builds the report)
-    run_record: str | None = None
 
 
-def find_workspace(path: Path) -> Path | None:
-    """The engine workspace holding an artifact path (the parent of its ``artifacts`` folder)."""
-    for parent in Path(path).resolve().parents:
-        if parent.name == "artifacts" and (parent.parent / "runs").is_dir():
-            return parent.parent
-    return None
-
-
+# Timings and provenance come from the recorded facts of every task upstream
+# of the report (ctx.upstream_meta), which the engine puts into its key: a
+# cached report never shows stale ones, and it reads nothing undeclared.
 @stage(
     "report",
-    version="1",
+    version="2",
     params=ReportParams,
     inputs={"evaluation": True, "original": True, "stylized": True, "baseline": False, "heatmaps": False},
     outputs=["report"],
     partitioning=("none",),
+    reads_upstream_meta=True,
 )
 def report(ctx: StageContext) -> None:
     """Before/after grids, metrics tables, stage timings and provenance as one static page."""
@@ -38,9 +32,8 @@ def report(ctx: StageContext) -> None:
 
     import numpy as np
 
-    from fpgs_flow.engine.runrecord import latest_record
     from fpgs_flow.evaluation.evaluate import palette_ground_truth
-    from fpgs_flow.evaluation.report import StyleSection, ViewImages, build_report, load_run_record, provenance
+    from fpgs_flow.evaluation.report import StyleSection, ViewImages, build_report
     from fpgs_flow.evaluation.views import ViewSet
 
     p: ReportParams = ctx.params  # type: ignore[assignment]
@@ -89,26 +82,10 @@ def report(ctx: StageContext) -> None:
         if h is not None:
             heat += [(f.stem.replace("_", " "), f) for f in sorted(Path(h).rglob("*.png"))]
         sections.append(StyleSection(style, refs, views, heat, sm))
-    if p.run_record:
-        try:
-            record = load_run_record(p.run_record)
-        except (FileNotFoundError, ValueError) as e:
-            raise StageError(str(e)) from None
-        ws = Path(p.run_record).resolve().parent.parent
-        workspace = ws if (ws / "artifacts").is_dir() else None
-    else:
-        workspace = find_workspace(ctx.out_dir)
-        record = latest_record(workspace) if workspace is not None else None
-    prov = provenance(workspace, record)
     out = ctx.output("report")
-    import time
-
-    started = (record or {}).get("started")  # the run's time, not the clock: same inputs, same page
     try:
-        build_report(out, sections, title=p.title, run_record=record, provenance_rows=prov,
-                     semantic=metrics.get("semantic_accuracy"),
-                     generated=time.strftime("%Y-%m-%d %H:%M", time.localtime(started)) if started else "-")
+        build_report(out, sections, title=p.title, tasks=ctx.upstream_meta, semantic=metrics.get("semantic_accuracy"))
     except FileNotFoundError as e:
         raise StageError(str(e)) from None
     (out / "metrics.json").write_text(json.dumps(metrics, indent=1))
-    ctx.record(styles=sorted(stylized), run_id=(record or {}).get("run_id"))
+    ctx.record(styles=sorted(stylized), upstream_tasks=len(ctx.upstream_meta))

@@ -18,7 +18,9 @@ from fpgs_flow.gaussians.store import GaussianTensors
 from fpgs_flow.semantics.labels import class_keys
 from fpgs_flow.style.decoder import ColorDecoder, save_decoder
 from fpgs_flow.style.dictionary import global_dictionary
-from fpgs_flow.style.stylize import StyleNets, StylizeOptions, stylize_store
+from fpgs_flow.style.networks import StyleNets
+from fpgs_flow.style.options import StylizeOptions
+from fpgs_flow.style.transfer import stylize_store
 from fpgs_flow.style.vgg import MLPVGG
 from stages.evaluate import Baseline2DParams, EvaluateParams, baseline2d, evaluate
 from stages.render_views import RenderParams, render_views
@@ -175,16 +177,13 @@ def test_semantic_accuracy_of_rendered_latents(pipeline):
 
 
 def test_report_stage_writes_page_with_all_images(pipeline, scene, tmp_path):
-    ws = tmp_path / "ws"
-    (ws / "runs").mkdir(parents=True)
-    rec = {"run_id": "r1", "started": 0, "tasks": {"render[_]": {"status": "executed", "stage": "render", "seconds": 1.5},
-                                                    "evaluate[style=warm]": {"status": "cached", "stage": "evaluate", "seconds": 2.0}}}
-    (ws / "runs/r1.json").write_text(json.dumps(rec))
-    (ws / "runs/latest").write_text("r1")
-    out = ws / "artifacts/report/_/.tmp-abc"
-    report(ctx("report", ReportParams(), {"evaluation": {"style=warm": pipeline / "eval"}, "original": pipeline / "r_orig",
-                                          "stylized": {"style=warm": pipeline / "r_styl"},
-                                          "baseline": {"style=warm": pipeline / "b2d"}}, out))
+    out = tmp_path / "report_task"
+    c = ctx("report", ReportParams(), {"evaluation": {"style=warm": pipeline / "eval"}, "original": pipeline / "r_orig",
+                                       "stylized": {"style=warm": pipeline / "r_styl"},
+                                       "baseline": {"style=warm": pipeline / "b2d"}}, out)
+    c.upstream_meta = {"render[_]": {"stage": "render", "seconds": 1.5, "host": "h", "finished": 0.0},
+                       "evaluate[style=warm]": {"stage": "evaluate", "seconds": 2.0, "host": "h", "finished": 1.0}}
+    report(c)
     html = (out / "report/index.html").read_text()
     import re
 

@@ -35,13 +35,11 @@ def report_dir(tmp_path) -> Path:
                               "fpgs_closer_to_gt_than_original": {"views": 2, "closer": 2, "all": True}},
                "style_fidelity": {"per_region": False, "fpgs": {"swd_lab": 3.2, "meanstd_lab": 4.0}}}
     sec = StyleSection("sunset", [_img(src / "ref.png", 7)], views, [("warp error, fpgs", _img(src / "h.png", 8))], metrics)
-    record = {"run_id": "20260101-000000-abc", "tasks": {
-        "stylize[style=sunset]": {"stage": "stylize", "status": "executed", "seconds": 3.25},
-        "render[_]": {"stage": "render", "status": "cached", "seconds": 1.0}}}
+    tasks = {"stylize[style=sunset]": {"stage": "stylize", "seconds": 3.25, "host": "node-7", "finished": 1.7e9,
+                                       "record": {"mlp_vgg": "/w/mlp_vgg_relu2_1.pth", "n": 10}},
+             "render[_]": {"stage": "render", "seconds": 1.0, "host": "node-7", "finished": 1.6e9, "record": {}}}
     out = tmp_path / "report"
-    build_report(out, [sec], run_record=record, provenance_rows=[{"task": "stylize[style=sunset]",
-                                                                  "facts": {"mlp_vgg": "/w/mlp_vgg_relu2_1.pth"}}],
-                 generated="2026-01-01 00:00")
+    build_report(out, [sec], tasks=tasks, generated="2026-01-01 00:00")
     shutil.rmtree(src)  # the report must not depend on the source files
     return out
 
@@ -54,17 +52,18 @@ def test_report_content_and_relative_images(report_dir):
         assert not s.startswith("/") and "://" not in s
         assert (report_dir / s).is_file()
     assert "Style: sunset" in html and "0.4000" in html and "3.25" in html
-    assert "mlp_vgg_relu2_1.pth" in html and "20260101-000000-abc" in html
+    assert "mlp_vgg_relu2_1.pth" in html and "node-7" in html and "2 upstream tasks" in html
     assert "2 of 2 views" in html
 
 
 def test_stage_timings_aggregate():
-    rec = {"tasks": {"a[block=1]": {"stage": "a", "status": "executed", "seconds": 2.0},
-                     "a[block=2]": {"stage": "a", "status": "executed", "seconds": 3.0},
-                     "b[_]": {"stage": "b", "status": "failed"}}}
-    t = {e["stage"]: e for e in stage_timings(rec)}
+    facts = {"a[block=1]": {"stage": "a", "seconds": 2.0, "host": "h2", "finished": 10.0},
+             "a[block=2]": {"stage": "a", "seconds": 3.0, "host": "h1", "finished": 20.0},
+             "b[_]": {"stage": "b", "seconds": None}}
+    t = {e["stage"]: e for e in stage_timings(facts)}
     assert t["a"]["seconds"] == 5.0 and t["a"]["max_seconds"] == 3.0 and t["a"]["tasks"] == 2
-    assert t["b"]["statuses"] == {"failed": 1}
+    assert t["a"]["hosts"] == ["h1", "h2"] and t["a"]["finished"] == 20.0
+    assert t["b"]["seconds"] == 0.0 and t["b"]["finished"] is None
     assert stage_timings(None) == []
 
 

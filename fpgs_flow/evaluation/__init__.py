@@ -3,4 +3,4 @@ per-frame baseline and the static HTML report.
 
 Science code only: nothing here knows about dask or the engine (the stages in
 ``stages/render_views.py``, ``stages/evaluate.py`` and ``stages/report.py``
-adapt it)."""
+adapt it; the report gets the timings and provenance it shows as plain data)."""

@@ -4,15 +4,15 @@ folder that opens in a browser without a server (images by relative path).
 Per style: the reference images, a grid of test views (original render,
 FPGS stylisation, 2D per-frame baseline, palette ground truth when the
 dataset has it), similarity / warp-error heatmaps, and the metrics tables;
-then the stage timings of the run record and which encoders and weights
-every stage used. The page carries a small script that marks, in the DOM,
+then the stage timings and which encoders and weights every stage used, from
+the recorded facts of the tasks the report was built from (plain dicts: the
+caller reads them, nothing here knows where they are kept). The page carries a small script that marks, in the DOM,
 whether every image loaded (``<body data-images-ok=... data-images-failed=...>``),
 so that a headless browser can check it and a user sees a warning.
 """
 
 from __future__ import annotations
 
-import json
 import shutil
 import time
 from collections.abc import Mapping, Sequence
@@ -40,45 +40,54 @@ class StyleSection:
     metrics: dict[str, Any] = field(default_factory=dict)  # one style's summary from evaluate_style
 
 
-def stage_timings(run_record: Mapping[str, Any] | None) -> list[dict[str, Any]]:
-    """Per stage: tasks, statuses and seconds (sum and max over partitions) of a run record."""
-    if not run_record:
-        return []
+#: task id -> the facts recorded when the task's artifact was built:
+#: {"stage", "seconds", "started", "finished", "host", "record": {...}}
+TaskFacts = Mapping[str, Mapping[str, Any]]
+
+
+def _number(v: Any) -> float | None:
+    return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else None
+
+
+def stage_timings(tasks: TaskFacts | None) -> list[dict[str, Any]]:
+    """Per stage: tasks, seconds (sum and max over partitions), the hosts
+    that built them and when the newest finished (epoch seconds or None)."""
     acc: dict[str, dict[str, Any]] = {}
-    for tid, t in run_record.get("tasks", {}).items():
+    for tid, t in (tasks or {}).items():
         name = t.get("stage") or tid.split("[")[0]
-        e = acc.setdefault(name, {"stage": name, "tasks": 0, "statuses": {}, "seconds": 0.0, "max_seconds": 0.0})
+        e = acc.setdefault(name, {"stage": name, "tasks": 0, "seconds": 0.0, "max_seconds": 0.0, "hosts": [], "finished": None})
         e["tasks"] += 1
-        st = t.get("status", "?")
-        e["statuses"][st] = e["statuses"].get(st, 0) + 1
-        s = t.get("seconds")
-        if isinstance(s, (int, float)):
-            e["seconds"] += float(s)
-            e["max_seconds"] = max(e["max_seconds"], float(s))
-    return sorted(acc.values(), key=lambda e: -e["seconds"])
+        s = _number(t.get("seconds"))
+        if s is not None:
+            e["seconds"] += s
+            e["max_seconds"] = max(e["max_seconds"], s)
+        if t.get("host") and t["host"] not in e["hosts"]:
+            e["hosts"] = sorted([*e["hosts"], str(t["host"])])
+        f = _number(t.get("finished"))
+        if f is not None and (e["finished"] is None or f > e["finished"]):
+            e["finished"] = f
+    return sorted(acc.values(), key=lambda e: (-e["seconds"], e["stage"]))
 
 
-def provenance(workspace: Path | None, run_record: Mapping[str, Any] | None) -> list[dict[str, Any]]:
-    """Encoders and weights each task used: the facts its stage recorded in
-    the artifact's ``_meta.json`` whose names mention an encoder or weights."""
-    if workspace is None or not run_record:
-        return []
-    from fpgs_flow.engine.artifacts import ArtifactStore, partition_label
-
-    store = ArtifactStore(workspace)
+def provenance(tasks: TaskFacts | None) -> list[dict[str, Any]]:
+    """Encoders and weights each task used: the facts its stage recorded
+    whose names mention an encoder or weights."""
     out = []
-    for tid, t in sorted(run_record.get("tasks", {}).items()):
-        if not t.get("key") or not t.get("stage"):
-            continue
-        try:
-            label = partition_label(dict(t.get("partition") or {}))
-        except ValueError:
-            continue
-        meta = store.read_meta(store.path(t["stage"], label, t["key"])) or {}
-        facts = {k: v for k, v in (meta.get("record") or {}).items() if any(p in k for p in PROVENANCE_KEYS)}
+    for tid, t in sorted((tasks or {}).items()):
+        facts = {k: v for k, v in (t.get("record") or {}).items() if any(p in k for p in PROVENANCE_KEYS)}
         if facts:
             out.append({"task": tid, "facts": facts})
     return out
+
+
+def newest_finished(tasks: TaskFacts | None) -> float | None:
+    """When the newest of ``tasks`` finished (epoch seconds), or None."""
+    times = [f for t in (tasks or {}).values() if (f := _number(t.get("finished"))) is not None]
+    return max(times) if times else None
+
+
+def _when(epoch: float | None) -> str:
+    return time.strftime("%Y-%m-%d %H:%M", time.localtime(epoch)) if epoch is not None else "–"
 
 
 def _fmt(v: Any) -> str:
@@ -137,7 +146,7 @@ section{border-top:2px solid #eee;padding-top:8px;margin-top:18px}
 </style></head>
 <body>
 <h1>{{ title }}</h1>
-<p class="sub">generated {{ generated }}{% if run_id %} · run {{ run_id }}{% endif %}</p>
+<p class="sub">inputs as of {{ generated }} · {{ n_tasks }} upstream tasks</p>
 <div id="img-warning">Some images of this report did not load.</div>
 {% if headline %}<h2>Summary</h2><table><tr>{% for h in headline.head %}<th>{{ h }}</th>{% endfor %}</tr>
 {% for r in headline.rows %}<tr>{% for c in r %}<td>{{ c }}</td>{% endfor %}</tr>{% endfor %}</table>{% endif %}
@@ -155,9 +164,10 @@ section{border-top:2px solid #eee;padding-top:8px;margin-top:18px}
 </section>{% endfor %}
 {% if semantic %}<section><h2>Semantic accuracy (lifted field vs. label maps)</h2><table><tr><th>pixel accuracy</th><th>mean IoU</th><th>views</th></tr>
 <tr><td>{{ semantic.pixel_accuracy }}</td><td>{{ semantic.miou }}</td><td>{{ semantic.views }}</td></tr></table></section>{% endif %}
-<section><h2>Stage timings</h2>{% if timings %}<table><tr><th>stage</th><th>tasks</th><th>status</th><th>seconds (sum)</th><th>seconds (max task)</th></tr>
-{% for t in timings %}<tr><td>{{ t.stage }}</td><td>{{ t.tasks }}</td><td>{{ t.status }}</td><td>{{ t.seconds }}</td><td>{{ t.max_seconds }}</td></tr>{% endfor %}</table>
-{% else %}<p>No run record was available.</p>{% endif %}</section>
+<section><h2>Stage timings</h2>{% if timings %}<table><tr><th>stage</th><th>tasks</th><th>seconds (sum)</th><th>seconds (max task)</th><th>finished (newest)</th><th>host</th></tr>
+{% for t in timings %}<tr><td>{{ t.stage }}</td><td>{{ t.tasks }}</td><td>{{ t.seconds }}</td><td>{{ t.max_seconds }}</td><td>{{ t.finished }}</td><td>{{ t.hosts }}</td></tr>{% endfor %}</table>
+<p class="sub">Seconds each artifact took when it was built (a cached one keeps the time of the run that built it).</p>
+{% else %}<p>No task facts were available.</p>{% endif %}</section>
 <section><h2>Encoders and weights used</h2>{% if provenance %}<table><tr><th>task</th><th>facts</th></tr>
 {% for p in provenance %}<tr><td>{{ p.task }}</td><td style="text-align:left">{{ p.facts }}</td></tr>{% endfor %}</table>
 {% else %}<p>No encoder or weight facts were recorded.</p>{% endif %}</section>
@@ -193,13 +203,14 @@ def build_report(
     sections: Sequence[StyleSection],
     *,
     title: str = "fpgs-flow report",
-    run_record: Mapping[str, Any] | None = None,
-    provenance_rows: Sequence[Mapping[str, Any]] = (),
+    tasks: TaskFacts | None = None,
     semantic: Mapping[str, Any] | None = None,
     generated: str | None = None,
 ) -> Path:
     """Write ``out_dir/index.html`` and ``out_dir/images/`` (copies of every
-    image shown); returns the index path."""
+    image shown); returns the index path. ``tasks`` (task id -> recorded
+    facts) feed the timings and provenance tables; ``generated`` defaults to
+    when the newest of them finished, so the same inputs give the same page."""
     import jinja2
 
     root = Path(out_dir)
@@ -240,8 +251,8 @@ def build_report(
                            "rows": r, "note": "per semantic region: " + _fmt(m["style_fidelity"].get("per_region"))})
         styles.append({"style": s.style, "references": refs, "columns": cols, "views": views, "heatmaps": heat,
                        "tables": tables})
-    timings = [{**t, "status": _fmt(t["statuses"]), "seconds": f"{t['seconds']:.2f}", "max_seconds": f"{t['max_seconds']:.2f}"}
-               for t in stage_timings(run_record)]
+    timings = [{**t, "seconds": f"{t['seconds']:.2f}", "max_seconds": f"{t['max_seconds']:.2f}",
+                "finished": _when(t["finished"]), "hosts": ", ".join(t["hosts"]) or "–"} for t in stage_timings(tasks)]
     headline = {"head": ["style", "pairs", "RMSE FPGS", "RMSE 2D baseline", "FPGS / 2D"], "rows": head_rows} if head_rows else None
     sem = None
     if semantic and "skipped" not in semantic:
@@ -249,19 +260,9 @@ def build_report(
                "views": semantic.get("views")}
     env = jinja2.Environment(autoescape=jinja2.select_autoescape(default=True, default_for_string=True))
     html = env.from_string(TEMPLATE).render(
-        title=title, generated=generated or time.strftime("%Y-%m-%d %H:%M"), run_id=(run_record or {}).get("run_id"),
+        title=title, generated=generated or _when(newest_finished(tasks)), n_tasks=len(tasks or {}),
         styles=styles, timings=timings, headline=headline, semantic=sem,
-        provenance=[{"task": p["task"], "facts": _fmt(p["facts"])} for p in provenance_rows])
+        provenance=[{"task": p["task"], "facts": _fmt(p["facts"])} for p in provenance(tasks)])
     index = root / "index.html"
     index.write_text(html, encoding="utf-8")
     return index
-
-
-def load_run_record(path: str | Path) -> dict[str, Any]:
-    p = Path(path)
-    try:
-        return json.loads(p.read_text())
-    except FileNotFoundError:
-        raise FileNotFoundError(f"run record not found: {p}") from None
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{p}: invalid JSON at line {e.lineno}: {e.msg}") from None
