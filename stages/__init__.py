@@ -1,3 +1,6 @@
-"""Stage types, one module per stage type. Every module here is imported by
-the engine to register its stages, so keep module-level imports light (import
-torch, cv2 and zarr inside the stage function)."""
+"""Stage types, one module per stage type, plus ``_dimensions`` (the
+plan-time partition dimensions ``sequence`` and ``style`` and the dataset
+manifest reader). The package is registered in the ``fpgs_flow.stages``
+entry-point group (pyproject.toml), so the engine imports every module here
+to register its stages: keep module-level imports light (import torch, cv2
+and zarr inside the stage function)."""

@@ -1,9 +1,11 @@
 """The pipeline engine: configuration, cache, planning and dask execution.
 
-It knows nothing about Gaussians; stages plug in through :mod:`.stage`."""
+It knows no domain: stage types plug in through :mod:`.stage` (found via the
+``fpgs_flow.stages`` entry-point group, see :mod:`.discovery`), partition
+dimensions and the dataset reader through :mod:`.partitions`."""
 
+from .partitions import dataset_loader, dimension, partition_dims
 from .stage import (
-    PARTITIONINGS,
     NoParams,
     StageContext,
     StageError,
@@ -15,7 +17,9 @@ from .stage import (
 )
 
 __all__ = [
-    "PARTITIONINGS",
+    "dataset_loader",
+    "dimension",
+    "partition_dims",
     "NoParams",
     "StageContext",
     "StageError",

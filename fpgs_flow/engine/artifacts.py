@@ -15,6 +15,8 @@ import shutil
 from pathlib import Path
 from typing import Any
 
+from fpgs_flow.errors import UserInputError
+
 META_FILE = "_meta.json"
 
 
@@ -24,7 +26,7 @@ def partition_label(partition: dict[str, str]) -> str:
         return "_"
     for k, v in partition.items():
         if "/" in v or "\\" in v or v in ("", ".", ".."):
-            raise ValueError(f"partition value {v!r} of {k!r} cannot name a folder")
+            raise UserInputError(f"partition value {v!r} of {k!r} cannot name a folder")
     return ",".join(f"{k}={partition[k]}" for k in sorted(partition))
 
 

@@ -13,10 +13,12 @@ import time
 import uuid
 from pathlib import Path
 
+from fpgs_flow.errors import FpgsFlowError
+
 from .errors import WorkspaceNotWritable
 
 
-class WorkspaceLocked(RuntimeError):
+class WorkspaceLocked(FpgsFlowError, RuntimeError):
     pass
 
 

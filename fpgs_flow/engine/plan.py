@@ -17,9 +17,13 @@ from pathlib import Path
 from typing import Any
 
 from .artifacts import ArtifactStore, partition_label
-from .config import Pipeline, ResolvedStage, publisher_of
+from .model import Pipeline, ResolvedStage, publisher_of
 from .hashing import FingerprintCache, hash_obj
 from .verify import artifact_problem
+
+#: The recorded facts of an artifact's ``_meta.json`` that a stage declared
+#: with ``reads_upstream_meta`` gets of each upstream task (and is keyed by).
+UPSTREAM_FACTS = ("seconds", "started", "finished", "host", "record")
 
 
 @dataclass
@@ -58,22 +62,18 @@ class Planner:
         self.fingerprints = FingerprintCache(pipeline.workspace / "cache" / "fingerprints.json", persist=not read_only)
         self.force = set(force or ())
         self.verify = verify
+        self.read_only = read_only
         self.tasks: dict[str, list[Task]] = {}  # stage -> tasks, once expanded
         self.published: dict[str, dict[str, list[str]]] = {}  # task id -> published dims
-        # references feed the style dimension (hashed per style); where the
-        # files live is not part of a key (their content is, via the stages'
-        # external inputs), so a moved project keeps its cache
-        dataset = {k: v for k, v in (pipeline.dataset or {}).items() if k not in ("references", "root", "spec_path")}
-        self._dataset_hash = hash_obj(dataset)
+        # where the dataset's files live is not part of a key (their content
+        # is, via the stages' external inputs), so a moved project keeps its cache
+        self._dataset_hash = hash_obj(pipeline.dataset_keyed)
 
     # -- partition values ---------------------------------------------------
 
     def _dim_values(self, s: ResolvedStage, dim: str) -> list[str] | None:
-        if dim == "sequence":
-            seqs = (self.p.dataset or {}).get("sequences") or []
-            return [str(q["name"]) if isinstance(q, dict) else str(q) for q in seqs]
-        if dim == "style":
-            return list(self.p.styles)
+        if dim in self.p.partition_values:  # supplied at plan time
+            return list(self.p.partition_values[dim])
         pub = publisher_of(self.p, s.name, dim)
         assert pub is not None  # checked when the pipeline was loaded
         tasks = self.tasks.get(pub)
@@ -93,11 +93,16 @@ class Planner:
         """Stages whose completion this stage's expansion waits for."""
         out = [r.stage for r in s.inputs.values() if r.stage not in self.tasks]
         for d in s.dims:
-            if d not in ("sequence", "style"):
+            if d not in self.p.partition_values:
                 pub = publisher_of(self.p, s.name, d)
                 if pub in self.tasks and self._dim_values(s, d) is None:
                     out.append(pub)
-        return out
+        if s.type.reads_upstream_meta and not self.read_only:
+            # its key holds its upstream tasks' facts: known once they have
+            # finished (a read-only plan keys it by the facts there are now)
+            out += [r.stage for r in s.inputs.values()
+                    if r.stage in self.tasks and any(t.id not in self.published for t in self.tasks[r.stage])]
+        return list(dict.fromkeys(out))
 
     def can_expand(self, s: ResolvedStage) -> bool:
         return s.name not in self.tasks and not self.waiting_on(s)
@@ -127,8 +132,9 @@ class Planner:
             partition = dict(zip(dims, combo))
             label = partition_label(partition)
             files: dict[str, list[Path]] = {}
-            if "style" in partition:
-                files["style"] = list(self.p.styles[partition["style"]])
+            for d, v in partition.items():
+                if d in self.p.partition_values:
+                    files[d] = list(self.p.partition_values[d][v])
             inputs: dict[str, Path | dict[str, Path]] = {}
             upstream: dict[str, Any] = {}
             deps: list[str] = []
@@ -158,6 +164,8 @@ class Planner:
                 "external": self._external(s, partition, files),
                 "dataset": self._dataset_hash,
             }
+            if s.type.reads_upstream_meta:  # only then: other stages' keys stay as they were
+                identity["upstream_meta"] = self._upstream_facts(deps)
             key = hash_obj(identity)[:32]
             task = Task(
                 stage=s.name, partition=partition, label=label, key=key, identity=identity,
@@ -183,6 +191,23 @@ class Planner:
         self.tasks[s.name] = tasks
         self.fingerprints.save()
         return tasks
+
+    def _upstream_facts(self, deps: list[str]) -> dict[str, dict[str, Any]]:
+        """The recorded facts of every task upstream of ``deps`` (them
+        included), by task id, read from their ``_meta.json``; an artifact
+        not built yet (in a read-only plan) has None for each fact."""
+        by_id = {t.id: t for ts in self.tasks.values() for t in ts}
+        facts: dict[str, dict[str, Any]] = {}
+        todo = list(deps)
+        while todo:
+            tid = todo.pop()
+            if tid in facts:
+                continue
+            t = by_id[tid]
+            meta = t.cached_meta or self.store.valid(t.stage, t.label, t.key) or {}
+            facts[tid] = {"stage": t.stage, "partition": t.partition, **{f: meta.get(f) for f in UPSTREAM_FACTS}}
+            todo.extend(t.deps)
+        return dict(sorted(facts.items()))
 
     # -- why a task runs -------------------------------------------------------
 
@@ -216,4 +241,9 @@ class Planner:
                 v["ref"] for k, v in new["upstream"].items() if old.get("upstream", {}).get(k) != v
             )
             return "upstream changed (" + ", ".join(ups) + ")"
+        if old.get("upstream_meta") != new.get("upstream_meta"):
+            old_facts, new_facts = old.get("upstream_meta") or {}, new.get("upstream_meta") or {}
+            ids = sorted(k for k in set(old_facts) | set(new_facts) if old_facts.get(k) != new_facts.get(k))
+            shown = ", ".join(ids[:3]) + (" ..." if len(ids) > 3 else "")
+            return f"upstream facts changed ({shown})"
         return "artifact missing"

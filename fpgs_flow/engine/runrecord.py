@@ -13,7 +13,7 @@ import uuid
 from pathlib import Path
 from typing import Any
 
-STATUSES = ("executed", "cached", "failed", "skipped", "running", "pending")
+from .states import SUMMARY, TaskStatus
 
 
 class RunRecord:
@@ -34,10 +34,11 @@ class RunRecord:
         self.save()
         (self.dir / "latest").write_text(self.run_id)
 
-    def set(self, task_id: str, status: str, **info: Any) -> None:
-        assert status in STATUSES, status
+    def set(self, task_id: str, status: TaskStatus | str, **info: Any) -> None:
+        status = TaskStatus(status)  # refuses a status the engine does not know
+        assert status is not TaskStatus.WOULD_RUN, "a plan writes no run record"
         entry = self.data["tasks"].setdefault(task_id, {})
-        entry.update(info, status=status)
+        entry.update(info, status=status.value)
         self.save()
 
     def finish(self) -> None:
@@ -46,7 +47,7 @@ class RunRecord:
         self.save()
 
     def summary(self) -> dict[str, int]:
-        counts = {s: 0 for s in ("executed", "cached", "failed", "skipped")}
+        counts = {s.value: 0 for s in SUMMARY}
         for t in self.data["tasks"].values():
             if t["status"] in counts:
                 counts[t["status"]] += 1
@@ -71,4 +72,4 @@ def latest_record(workspace: Path) -> dict[str, Any] | None:
 def last_failures(workspace: Path) -> dict[str, dict[str, Any]]:
     """task id -> entry for tasks that failed in the latest run."""
     rec = latest_record(workspace) or {}
-    return {k: v for k, v in rec.get("tasks", {}).items() if v.get("status") == "failed"}
+    return {k: v for k, v in rec.get("tasks", {}).items() if v.get("status") == TaskStatus.FAILED}

@@ -22,17 +22,9 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict
 
-#: Partition dimensions the engine knows how to enumerate. ``sequence`` values
-#: come from the dataset manifest, ``style`` values from the pipeline's
-#: ``styles:`` section; any other dimension (``block``) must be published by an
-#: upstream stage through :meth:`StageContext.publish_partitions`.
-PARTITIONINGS: dict[str, tuple[str, ...]] = {
-    "none": (),
-    "block": ("block",),
-    "sequence": ("sequence",),
-    "style": ("style",),
-    "sequence_style": ("sequence", "style"),
-}
+from fpgs_flow.errors import FpgsFlowError
+
+from .partitions import partitioning_problem
 
 
 class NoParams(BaseModel):
@@ -47,15 +39,15 @@ class StageParams(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
 
-class StageError(RuntimeError):
+class StageError(FpgsFlowError, RuntimeError):
     """A stage failed for a reason the user can act on (bad input, missing
     weights). Its message is shown as the one-line error of the task."""
 
 
 @dataclass
 class StageContext:
-    """What a stage run may use. A stage reads only ``inputs``, ``dataset``
-    and ``partition_files`` and writes only under ``out_dir``."""
+    """What a stage run may use. A stage reads only ``inputs``, ``dataset``,
+    ``partition_files`` and ``upstream_meta`` and writes only under ``out_dir``."""
 
     stage_name: str
     params: BaseModel
@@ -72,6 +64,11 @@ class StageContext:
     #: Files attached to this partition's values, e.g. the reference images
     #: of a style: {"style": [Path, ...]}.
     partition_files: Mapping[str, list[Path]] = field(default_factory=dict)
+    #: Only for a stage declared with ``reads_upstream_meta=True``: the
+    #: recorded facts of every task upstream of this one, direct or not, by
+    #: task id: {"merge[_]": {"stage", "partition", "seconds", "started",
+    #: "finished", "host", "record"}}. They are part of this task's key.
+    upstream_meta: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
     #: Threads this task may use (torch.set_num_threads is already applied).
     num_threads: int = 1
     log: logging.Logger = field(default_factory=lambda: logging.getLogger("fpgs_flow.stage"))
@@ -143,6 +140,9 @@ class StageType:
     #: Partition dimensions this stage's artifacts define for downstream
     #: stages (through StageContext.publish_partitions).
     publishes: tuple[str, ...] = ()
+    #: The stage reads the recorded facts of its upstream tasks
+    #: (StageContext.upstream_meta); they become part of its key.
+    reads_upstream_meta: bool = False
     doc: str = ""
 
     @property
@@ -163,19 +163,27 @@ def stage(
     partitioning: str | Sequence[str] = "none",
     external_inputs: ExternalInputs | None = None,
     publishes: Sequence[str] = (),
+    reads_upstream_meta: bool = False,
 ) -> Callable[[Callable[[StageContext], None]], Callable[[StageContext], None]]:
     """Register a stage type.
 
     ``inputs`` is a list of required input names or a mapping name ->
     required. ``partitioning`` is one partitioning or a sequence of the
-    supported ones, the first being the default. ``publishes`` names the
+    supported ones, the first being the default; a partitioning is ``none``
+    or the dimensions it combines joined by ``_`` (``sequence_style``), each
+    supplied at plan time (:func:`fpgs_flow.engine.dimension`) or published
+    by an upstream stage. ``publishes`` names the
     partition dimensions (e.g. ``block``) that this stage defines for its
-    downstream stages.
+    downstream stages. ``reads_upstream_meta`` hands the stage the recorded
+    facts (timings, host, ``ctx.record`` facts) of every task upstream of it
+    as ``ctx.upstream_meta`` and makes them part of its key, so it is expanded
+    once those tasks have finished and runs again when their facts change.
     """
     parts = (partitioning,) if isinstance(partitioning, str) else tuple(partitioning)
     for p in parts:
-        if p not in PARTITIONINGS:
-            raise ValueError(f"stage {name!r}: unknown partitioning {p!r}; allowed: {', '.join(PARTITIONINGS)}")
+        problem = partitioning_problem(p)
+        if problem:
+            raise ValueError(f"stage {name!r}: {problem}")
     ins = {n: True for n in inputs} if not isinstance(inputs, Mapping) else dict(inputs)
 
     def register(func: Callable[[StageContext], None]) -> Callable[[StageContext], None]:
@@ -193,6 +201,7 @@ def stage(
             partitionings=parts,
             external_inputs=external_inputs,
             publishes=tuple(publishes),
+            reads_upstream_meta=bool(reads_upstream_meta),
             doc=(func.__doc__ or "").strip(),
         )
         return func

@@ -11,13 +11,14 @@ from .config import Pipeline, PipelineError
 from .lock import WORKSPACE_MARKER, has_workspace_marker
 from .plan import Planner
 from .runrecord import latest_record
+from .states import RowState, TaskStatus
 
 
 @dataclass
 class StatusRow:
     stage: str
     partition: str
-    state: str  # done | cached | failed | missing | waiting
+    state: RowState
     seconds: float | None = None
     key: str | None = None
     detail: str = ""
@@ -38,18 +39,19 @@ def pipeline_status(p: Pipeline) -> list[StatusRow]:
         if not planner.can_expand(s):
             entry = last["tasks"].get(f"{s.name}[*]", {})
             detail = entry.get("error") or "partitions known once " + ", ".join(planner.waiting_on(s)) + " has run"
-            rows.append(StatusRow(s.name, "*", "waiting", detail=detail))
+            rows.append(StatusRow(s.name, "*", RowState.WAITING, detail=detail))
             continue
         for t in planner.expand(s):
             entry = last["tasks"].get(t.id, {})
             if t.cached:
-                state = "done" if entry.get("status") == "executed" and entry.get("key") == t.key else "cached"
+                built_now = entry.get("status") == TaskStatus.EXECUTED and entry.get("key") == t.key
+                state = RowState.DONE if built_now else RowState.CACHED
                 rows.append(StatusRow(s.name, t.label, state, t.cached_meta.get("seconds"), t.key))
-            elif entry.get("status") == "failed" and entry.get("key") == t.key:
-                rows.append(StatusRow(s.name, t.label, "failed", None, t.key, entry.get("error", "")))
+            elif entry.get("status") == TaskStatus.FAILED and entry.get("key") == t.key:
+                rows.append(StatusRow(s.name, t.label, RowState.FAILED, None, t.key, entry.get("error", "")))
             else:
-                why = entry.get("error") if entry.get("status") == "skipped" else t.reason
-                rows.append(StatusRow(s.name, t.label, "missing", None, t.key, why or ""))
+                why = entry.get("error") if entry.get("status") == TaskStatus.SKIPPED else t.reason
+                rows.append(StatusRow(s.name, t.label, RowState.MISSING, None, t.key, why or ""))
     return rows
 
 

@@ -90,6 +90,8 @@ def execute_task(spec: TaskSpec, *upstream: Any) -> dict[str, Any]:
             partition=dict(spec.partition),
             dataset=spec.dataset,
             partition_files={k: [Path(p) for p in v] for k, v in spec.partition_files.items()},
+            # the facts are in the identity (so in the key) of a stage that reads them
+            upstream_meta=spec.identity.get("upstream_meta", {}),
             num_threads=spec.num_threads,
             log=logging.getLogger(f"fpgs_flow.stage.{spec.stage}"),
             _progress=lambda f, m: _emit_progress(spec.task_id, f, m),

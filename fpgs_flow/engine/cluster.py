@@ -1,0 +1,153 @@
+"""The dask side of a run: the client (local, a LocalCluster of worker
+processes, or a remote scheduler) and the watch that tells a lost cluster
+from a slow one."""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import time
+from typing import Any
+
+LOOPBACK = "127.0.0.1"
+#: seconds between checks that the scheduler is reachable and has workers
+HEALTH_EVERY = 1.0
+#: seconds one such check may take before the scheduler counts as lost
+HEALTH_TIMEOUT = 10.0
+
+
+class ClusterLost(RuntimeError):
+    """The dask scheduler, or every one of its workers, went away: the run
+    stops, recording its unfinished tasks as failed with this message."""
+
+
+class TorchThreads:
+    """dask worker plugin: give each worker its share of the cores so that
+    torch (and numba kernels) do not oversubscribe them."""
+
+    name = "fpgs-flow-torch-threads"
+
+    def __init__(self, n: int):
+        self.n = n
+
+    def setup(self, worker: Any) -> None:
+        import sys
+
+        os.environ["OMP_NUM_THREADS"] = str(self.n)
+        if "numba" in sys.modules:
+            import numba
+
+            numba.set_num_threads(min(self.n, numba.config.NUMBA_NUM_THREADS))
+        else:  # read when numba is first imported
+            os.environ["NUMBA_NUM_THREADS"] = str(self.n)
+        try:
+            import torch
+
+            torch.set_num_threads(self.n)
+        except ImportError:
+            pass
+
+
+@contextlib.contextmanager
+def dask_client(workers: int, address: str | None, threads: int):
+    """A distributed Client: remote (``address``), a LocalCluster of
+    ``workers`` processes, or in this process (``workers == 0``)."""
+    import distributed
+    from distributed.diagnostics.plugin import WorkerPlugin
+
+    plugin_cls = type("TorchThreadsPlugin", (TorchThreads, WorkerPlugin), {})
+    # task errors are reported by the engine, once, as one line each
+    logging.getLogger("distributed").setLevel(logging.CRITICAL)
+    # (dask's logging config gives the client its own level; a lost scheduler
+    # would otherwise print a traceback of the reconnection that close() ends)
+    logging.getLogger("distributed.client").setLevel(logging.CRITICAL)
+    cluster = None
+    # The scheduler and every worker start an HTTP server (health and
+    # metrics) even without a dashboard, on 0.0.0.0 by default in this
+    # process: bind it, and everything else we start, to the loopback only.
+    loopback = dict(
+        dashboard_address=None, worker_dashboard_address=f"{LOOPBACK}:0",
+        scheduler_kwargs={"dashboard_address": f"{LOOPBACK}:0"}, silence_logs=logging.CRITICAL,
+    )
+    if address:
+        client = distributed.Client(address, timeout="30s")
+    elif workers > 0:
+        cluster = distributed.LocalCluster(
+            n_workers=workers, threads_per_worker=1, processes=True, host=LOOPBACK, **loopback,
+        )
+        client = distributed.Client(cluster)
+    else:
+        client = distributed.Client(processes=False, n_workers=1, threads_per_worker=1, **loopback)
+    try:
+        client.register_plugin(plugin_cls(threads))
+        yield client
+    finally:
+        with contextlib.suppress(Exception):
+            client.close()
+        if cluster is not None:
+            with contextlib.suppress(Exception):
+                cluster.close()
+
+
+class ClusterWatch:
+    """Waits for finished futures with an eye on the cluster: every
+    HEALTH_EVERY s the scheduler must answer and, within
+    ``no_workers_timeout``, have had a live worker; else ClusterLost."""
+
+    def __init__(self, client: Any, no_workers_timeout: float):
+        self.client = client
+        self.address: str = client.scheduler.address
+        self.no_workers_timeout = no_workers_timeout
+        self._checked_at = 0.0  # monotonic time of the last health check
+        self._workers_seen = time.monotonic()  # ... and of the last one that found a worker
+
+    def lost_scheduler(self) -> ClusterLost:
+        return ClusterLost(f"the dask scheduler at {self.address} was lost")
+
+    def next_done(self, ac: Any) -> Any:
+        """The next finished future of ``ac`` (a distributed.as_completed);
+        raises ClusterLost rather than wait forever on a cluster that cannot
+        finish anything."""
+        while not ac.has_ready():
+            self.check()
+            with ac.thread_condition:
+                ac.thread_condition.wait(timeout=0.2)
+        return next(ac)
+
+    def check(self) -> None:
+        now = time.monotonic()
+        if now - self._checked_at < HEALTH_EVERY:
+            return
+        self._checked_at = now
+        if self.client.status != "running":
+            raise self.lost_scheduler()
+        try:
+            info = self.client.sync(self.client.scheduler.identity, n_workers=0, callback_timeout=HEALTH_TIMEOUT)
+        except Exception:
+            raise self.lost_scheduler() from None
+        if info.get("n_workers", 0) > 0:
+            self._workers_seen = now
+        elif now - self._workers_seen > self.no_workers_timeout:
+            raise ClusterLost(f"no live dask workers at {self.address} for {self.no_workers_timeout:g} s")
+
+    def result(self, fut: Any) -> Any:
+        """A finished future's result; the result lives on the cluster, so a
+        failure to fetch it with the client gone is a lost scheduler."""
+        try:
+            return fut.result(timeout=HEALTH_TIMEOUT)
+        except Exception:
+            if self.client.status != "running":
+                raise self.lost_scheduler() from None
+            raise
+
+    def cancel_reason(self, fut: Any) -> str:
+        """Why dask cancelled ``fut``: the engine never cancels, so a lost
+        connection to the scheduler is the usual cause."""
+        try:
+            fut.result(timeout=HEALTH_TIMEOUT)
+        except BaseException as exc:  # the cancellation is the answer
+            if getattr(exc, "reason", None) == "scheduler-connection-lost":
+                raise self.lost_scheduler() from None
+            return f"{type(exc).__name__}: {exc}"
+        return "cancelled"
