@@ -121,7 +121,8 @@ def bench_consistency(work: Path, n_frames: int = 12, style: str = "sunset") -> 
     from fpgs_flow.gaussians.store import GaussianTensors
     from fpgs_flow.style.dictionary import global_dictionary
     from fpgs_flow.style.networks import list_images, load_style_nets, read_rgb, reference_encoder
-    from fpgs_flow.style.stylize import StylizeOptions, stylize_dense
+    from fpgs_flow.style.dense import stylize_dense
+    from fpgs_flow.style.options import StylizeOptions
 
     root, man = _dataset(work, "small")
     g = GaussianTensors.from_store(work / "model_4d")

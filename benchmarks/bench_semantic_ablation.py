@@ -64,7 +64,8 @@ def main() -> None:
     from fpgs_flow.gaussians.store import GaussianStore, GaussianTensors
     from fpgs_flow.style.dictionary import StyleDictionary
     from fpgs_flow.style.networks import load_style_nets
-    from fpgs_flow.style.stylize import StylizeOptions, stylize_store
+    from fpgs_flow.style.options import StylizeOptions
+    from fpgs_flow.style.transfer import stylize_store
 
     torch.set_num_threads(1)  # the numba render kernels use the cores
     art = latest_run_artifacts(args.workspace)
@@ -93,7 +94,7 @@ def main() -> None:
                     acc[1] += int((lab == c).sum())
         return out
 
-    from fpgs_flow.style.stylize import SceneCache
+    from fpgs_flow.style.scene_cache import SceneCache
 
     cache = SceneCache.open(art("scene_cache", "_", "cache"))
     modes = {"semantic_global": StylizeOptions(content_stats="global"),

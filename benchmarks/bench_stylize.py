@@ -83,7 +83,7 @@ def rgb_difference(a: Path, b: Path) -> dict:
     """Mean, 99th percentile and max absolute difference of the rendered base
     colours (clamp(C0 dc + 0.5)) of two stylised stores, chunk by chunk."""
     from fpgs_flow.gaussians.store import GaussianStore
-    from fpgs_flow.style.stylize import SH_C0
+    from fpgs_flow.gaussians.store import SH_C0
 
     sa, sb = GaussianStore.open(a), GaussianStore.open(b)
     total, count, worst, p99 = 0.0, 0, 0.0, []
@@ -112,7 +112,9 @@ def main() -> None:
     from fpgs_flow.style.dictionary import build_image_dictionary
     from fpgs_flow.style.networks import load_style_nets
     from fpgs_flow.style.kernel import bf16_matmul_supported
-    from fpgs_flow.style.stylize import StylizeOptions, build_scene_cache, stylize_store
+    from fpgs_flow.style.options import StylizeOptions
+    from fpgs_flow.style.scene_cache import build_scene_cache
+    from fpgs_flow.style.transfer import stylize_store
     from fpgs_flow.style.vgg import mlp_vgg_pixels
 
     torch.set_num_threads(2)

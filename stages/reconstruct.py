@@ -1,7 +1,8 @@
 """Stage ``reconstruct``: 3DGS training per scene, sequence or block.
 
 Inputs: ``manifest`` (ingest output), optionally ``blocks`` (the
-large-scale partitioner's output, read by :func:`read_blocks`) and
+large-scale partitioner's output, read by
+:func:`fpgs_flow.blocks.manifest.read_block_cameras`) and
 optionally ``prior``: a Gaussian store of the whole scene to fine-tune
 instead of starting from points (CityGaussian's coarse global prior; a block
 takes the prior's Gaussians in its expanded region plus those beyond every
@@ -60,45 +61,6 @@ class ReconstructParams(TrainingParams):
     sky_points: int = int_field(0, ge=0, le=10_000_000)
 
 
-def read_blocks(path: Path, block_id: str) -> tuple[list[str], list[float] | None]:
-    """Frame ids and bounds of one block from ``blocks.parquet`` (columns
-    ``block_id`` str, ``frame_ids`` list<str> (the block's cameras),
-    ``bounds`` list<float64> of 6: xmin ymin zmin xmax ymax zmax, optional).
-    ``path`` is the file or the folder holding it."""
-    return _block_row(_block_rows(path), path, block_id)
-
-
-def _block_row(rows: dict[str, tuple[list[str], list[float] | None]], path: Path,
-               block_id: str) -> tuple[list[str], list[float] | None]:
-    if block_id not in rows:
-        raise StageError(f"{_blocks_file(path)}: no block {block_id!r}")
-    return rows[block_id]
-
-
-def _blocks_file(path: Path) -> Path:
-    return path / "blocks.parquet" if path.is_dir() else path
-
-
-def _block_rows(path: Path) -> dict[str, tuple[list[str], list[float] | None]]:
-    """Frame ids and bounds of every block, by block id (see read_blocks)."""
-    import pyarrow.parquet as pq
-
-    f = _blocks_file(path)
-    if not f.is_file():
-        raise StageError(f"{f}: blocks.parquet not found")
-    t = pq.read_table(f)
-    for col in ("block_id", "frame_ids"):
-        if col not in t.column_names:
-            raise StageError(f"{f}: missing column {col!r} (have {', '.join(t.column_names)})")
-    rows: dict[str, tuple[list[str], list[float] | None]] = {}
-    for row in t.to_pylist():
-        bid, bounds = str(row["block_id"]), row.get("bounds")
-        if bounds is not None and len(bounds) != 6:
-            raise StageError(f"{f}: block {bid}: bounds must have 6 values, got {len(bounds)}")
-        rows[bid] = [str(x) for x in row["frame_ids"]], None if bounds is None else [float(b) for b in bounds]
-    return rows
-
-
 @stage("reconstruct", version="2", params=ReconstructParams,
        inputs={"manifest": True, "blocks": False, "prior": False}, outputs=["store", "metrics.json"],
        partitioning=("none", "sequence", "block"))
@@ -107,10 +69,12 @@ def reconstruct(ctx: StageContext) -> None:
     import numpy as np
     import torch
 
-    from fpgs_flow.recon.init import gaussians_from_points, random_points
+    from fpgs_flow.blocks.manifest import read_block_cameras
+    from fpgs_flow.errors import UserInputError
+    from fpgs_flow.recon.init import add_sky_points, gaussians_from_points, random_points
     from fpgs_flow.recon.prior import in_box, load_prior
     from fpgs_flow.recon.trainer import TrainConfig, evaluate, train
-    from fpgs_flow.recon.views import load_points, load_views, scene_extent
+    from fpgs_flow.recon.views import load_points, load_views, mask_foreign_pixels, scene_extent
 
     p: ReconstructParams = ctx.params  # type: ignore[assignment]
     torch.manual_seed(p.seed)
@@ -129,9 +93,12 @@ def reconstruct(ctx: StageContext) -> None:
         blocks = ctx.inputs.get("blocks")
         if blocks is None or isinstance(blocks, dict):
             raise StageError("reconstruct: a block partition needs the 'blocks' input (one folder)")
-        rows = _block_rows(Path(blocks))  # every block's box: a prior's far Gaussians are those in none
-        frame_ids, bounds = _block_row(rows, Path(blocks), ctx.partition["block"])
-        all_bounds = [b for _, b in rows.values() if b is not None]
+        try:
+            table = read_block_cameras(Path(blocks))  # every block's box: a prior's far Gaussians are those in none
+            block = table.block(ctx.partition["block"])
+        except (FileNotFoundError, UserInputError) as exc:
+            raise StageError(str(exc)) from exc
+        frame_ids, bounds, all_bounds = block.frame_ids, block.bounds, table.all_bounds()
     prior = ctx.inputs.get("prior")
     if isinstance(prior, dict):
         raise StageError("reconstruct: 'prior' input must be one Gaussian store (an unpartitioned stage's store)")
@@ -140,7 +107,7 @@ def reconstruct(ctx: StageContext) -> None:
         train_views = load_views(manifest, "train", sequence, frame_ids, p.resolution_scale)
         test_views = load_views(manifest, "test", sequence, None if frame_ids is None else frame_ids,
                                 p.resolution_scale)
-    except (FileNotFoundError, ValueError) as exc:
+    except (FileNotFoundError, UserInputError) as exc:
         raise StageError(f"reconstruct: {exc}") from exc
     if not train_views:
         raise StageError(f"reconstruct: no train views in {manifest} for partition {dict(ctx.partition) or 'all'}")
@@ -151,14 +118,14 @@ def reconstruct(ctx: StageContext) -> None:
         in_block = in_box(pts[0], bounds)
         if p.mask_foreign_pixels:
             ctx.progress(0.01, "masking the pixels of other blocks")
-            foreign_share = round(_mask_foreign_pixels(train_views, pts[0], in_block), 4)
+            foreign_share = round(mask_foreign_pixels(train_views, pts[0], in_block), 4)
         if p.crop_points_to_block:
             pts = (pts[0][in_block], pts[1][in_block]) if in_block.any() else None
     cfg = TrainConfig(**{k: v for k, v in p.model_dump().items() if k in TrainConfig.model_fields})
     if prior is not None:
         try:
             loaded = load_prior(prior, bounds, all_bounds)
-        except ValueError as exc:
+        except UserInputError as exc:
             raise StageError(f"reconstruct: {exc}") from exc
         init = loaded.gaussians
         cfg = cfg.model_copy(update={"schedule_offset": loaded.trained_iterations,
@@ -176,7 +143,7 @@ def reconstruct(ctx: StageContext) -> None:
             pts = random_points(p.max_init_points, lo, hi, seed=p.seed)
         xyz, rgb = pts
         if p.sky_points > 0:
-            xyz, rgb = _add_sky_points(xyz, rgb, train_views, center, extent, p.sky_points, p.seed)
+            xyz, rgb = add_sky_points(xyz, rgb, train_views, center, extent, p.sky_points, p.seed)
         init = gaussians_from_points(xyz, rgb, sh_degree=p.sh_degree, max_points=p.max_init_points + p.sky_points,
                                      seed=p.seed)
     store_path = ctx.output("store")
@@ -208,36 +175,3 @@ def reconstruct(ctx: StageContext) -> None:
     ctx.output("metrics.json").write_text(json.dumps(metrics, indent=1))
     ctx.record(psnr_test=ev["psnr"], n_gaussians=result.n_gaussians, iterations=result.iterations)
     ctx.progress(1.0, f"done: {result.n_gaussians} Gaussians, held-out PSNR {ev['psnr']}")
-
-
-def _mask_foreign_pixels(views, xyz, own) -> float:  # type: ignore[no-untyped-def]
-    """Set every view's loss mask to the pixels that do not show another
-    block (nearest initial point not ``own``, i.e. outside the expanded
-    box); returns the masked share of all pixels."""
-    import numpy as np
-    import torch
-
-    from fpgs_flow.blocks.ownership import foreign_pixel_mask, point_spacing
-
-    radius = point_spacing(xyz)
-    total = masked = 0
-    for v in views:
-        foreign = foreign_pixel_mask(v.camera, xyz, own, radius)
-        v.loss_mask = torch.from_numpy((~foreign).astype(np.float32))
-        total += foreign.size
-        masked += int(foreign.sum())
-    return masked / max(total, 1)
-
-
-def _add_sky_points(xyz, rgb, views, center, extent, n, seed):  # type: ignore[no-untyped-def]
-    """Points on a sphere of 3x the scene extent, coloured by the mean image
-    colour, so distant background (sky) has Gaussians to fit it."""
-    import numpy as np
-
-    rng = np.random.default_rng(seed + 1)
-    d = rng.normal(size=(n, 3))
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    radius = 3.0 * extent + float(np.linalg.norm(xyz - center, axis=1).max()) if len(xyz) else 3.0 * extent
-    mean_rgb = np.mean([v.image.reshape(-1, 3).mean(0).numpy() for v in views], axis=0)
-    sky = np.repeat((np.clip(mean_rgb, 0, 1) * 255).astype(np.uint8)[None], n, axis=0)
-    return np.concatenate([xyz, center + radius * d]), np.concatenate([rgb, sky])

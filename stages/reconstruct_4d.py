@@ -43,9 +43,10 @@ def reconstruct_4d(ctx: StageContext) -> None:
     from fpgs_flow.dynamic.metrics import evaluate_4d
     from fpgs_flow.dynamic.scene import build_dynamic_init, load_dynamic_points
     from fpgs_flow.dynamic.train import train_4d
+    from fpgs_flow.errors import UserInputError
     from fpgs_flow.recon.init import random_points
     from fpgs_flow.recon.trainer import TrainConfig
-    from fpgs_flow.recon.views import load_points, load_views, scene_extent
+    from fpgs_flow.recon.views import load_point_instances, load_points, load_views, scene_extent
 
     p: Reconstruct4DParams = ctx.params  # type: ignore[assignment]
     torch.manual_seed(p.seed)
@@ -60,7 +61,7 @@ def reconstruct_4d(ctx: StageContext) -> None:
         raise StageError("reconstruct_4d: 'manifest' input must be one manifest folder")
     try:
         m = load_manifest(manifest)
-    except (FileNotFoundError, ValueError) as exc:
+    except (FileNotFoundError, UserInputError) as exc:
         raise StageError(f"reconstruct_4d: {exc}") from exc
     sequence = ctx.partition.get("sequence")
     if sequence is None:
@@ -73,7 +74,7 @@ def reconstruct_4d(ctx: StageContext) -> None:
         ctx.progress(0.0, "loading views")
         train_views = load_views(manifest, "train", sequence, None, p.resolution_scale)
         test_views = load_views(manifest, "test", sequence, None, p.resolution_scale)
-    except (FileNotFoundError, ValueError) as exc:
+    except (FileNotFoundError, UserInputError) as exc:
         raise StageError(f"reconstruct_4d: {exc}") from exc
     if not train_views:
         raise StageError(f"reconstruct_4d: no train views of sequence {sequence} in {manifest}")
@@ -84,7 +85,7 @@ def reconstruct_4d(ctx: StageContext) -> None:
         static = random_points(p.max_init_points, center - extent, center + extent, seed=p.seed)
     else:
         static = pts
-    init, sources = build_dynamic_init(static[0], static[1], tracks, point_instances=_point_instances(manifest, sequence)
+    init, sources = build_dynamic_init(static[0], static[1], tracks, point_instances=load_point_instances(manifest, sequence)
                                        if pts is not None else None, sh_degree=p.sh_degree,
                                        n_random=p.random_points_per_box, max_static_points=p.max_init_points,
                                        seed=p.seed, dynamic_points=load_dynamic_points(manifest, sequence))
@@ -117,17 +118,3 @@ def reconstruct_4d(ctx: StageContext) -> None:
                instances=len(tracks.tracks))
     ctx.progress(1.0, f"done: {result.n_gaussians} Gaussians, {len(tracks.tracks)} instances, PSNR {ev.get('psnr')}")
 
-
-def _point_instances(manifest, sequence):  # type: ignore[no-untyped-def]
-    """Per-point instance ids of points.parquet (same filter as load_points),
-    when it has an ``instance_id`` column (a dynamic LiDAR map); else None."""
-    from pathlib import Path
-
-    import pyarrow.parquet as pq
-
-    from fpgs_flow.data.manifest import sequence_rows
-
-    t = pq.read_table(Path(manifest) / "points.parquet")
-    if "instance_id" not in t.column_names:
-        return None
-    return sequence_rows(t, sequence).column("instance_id").to_numpy(zero_copy_only=False)

@@ -9,7 +9,9 @@ import torch
 from fpgs_flow.evaluation.baseline2d import normalize_rendered_features, stylize_image_2d
 from fpgs_flow.style.decoder import ColorDecoder
 from fpgs_flow.style.dictionary import StyleDictionary
-from fpgs_flow.style.stylize import StyleNets, StylizeOptions, rgb_to_dc, stylize_dense
+from fpgs_flow.style.dense import rgb_to_dc, stylize_dense
+from fpgs_flow.style.networks import StyleNets
+from fpgs_flow.style.options import StylizeOptions
 from fpgs_flow.style.vgg import MLPVGG
 
 

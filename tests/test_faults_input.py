@@ -62,7 +62,7 @@ def _with_param(folder: Path, stage: str, key: str, value: object) -> Path:
 def test_sample_pipeline_copy_loads(sample):
     p = load_pipeline(sample / "pipeline.yaml")
     assert p.stage("reconstruct").params.iterations == 800
-    assert list(p.styles) == ["sunset"]
+    assert list(p.partition_values["style"]) == ["sunset"]
 
 
 BAD_PARAMS = [
@@ -251,7 +251,7 @@ def test_alias_bomb_in_dataset_manifest_is_refused(tmp_path):
 def test_big_file_without_aliases_loads_in_linear_time(tmp_path, monkeypatch):
     """More than MAX_EXPANDED_NODES values written out is a big but honest
     file: it loads, and mapping its lines stays linear (about 0.1 s here)."""
-    import fpgs_flow.engine.config as config
+    import fpgs_flow.engine.yamlsource as config  # the YAML loader (re-exported by engine.config)
 
     n = 120_000
     assert n > config.MAX_EXPANDED_NODES

@@ -237,7 +237,7 @@ def test_failed_publish_is_one_line(tmp_path, tmpfs):
 def test_failed_publish_leaves_no_temporary_link(tmp_path, monkeypatch):
     """The link is made beside the destination, then swapped in: when the swap
     fails, the temporary is removed and the error names the destination."""
-    import fpgs_flow.engine.execute as execute
+    import fpgs_flow.engine.publish as execute  # publishing moved out of engine.execute
 
     def full(src, dst):
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), src, None, dst)

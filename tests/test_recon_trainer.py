@@ -10,6 +10,7 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
+from fpgs_flow.blocks.manifest import read_block_cameras
 from fpgs_flow.engine import StageContext, StageError
 from fpgs_flow.gaussians.store import GaussianStore, GaussianTensors
 from fpgs_flow.recon.init import gaussians_from_points, random_points
@@ -162,7 +163,7 @@ def test_reconstruct_stage_block_partition(toy, tmp_path):
     pq.write_table(pa.table({"block_id": ["b000", "b001"],
                              "frame_ids": [["v001", "v002", "v003", "v004"], ["v005"]],
                              "bounds": [[-3, -3, -3, 3, 3, 3], [0, 0, 0, 1, 1, 1]]}), tmp_path / "blocks.parquet")
-    assert rs.read_blocks(tmp_path, "b000")[0] == ["v001", "v002", "v003", "v004"]
+    assert read_block_cameras(tmp_path).block("b000").frame_ids == ["v001", "v002", "v003", "v004"]
     p = rs.ReconstructParams(iterations=5, sh_degree=0, densify_from=100, checkpoint_every=0)
     ctx = _ctx(p, {"manifest": toy, "blocks": tmp_path}, tmp_path / "out", {"block": "b000"})
     rs.reconstruct(ctx)

@@ -220,7 +220,8 @@ def test_mlp_vgg_pixels_shape() -> None:
 @pytest.mark.parametrize("mode", ["single_code", "global", "matched"])
 def test_transfer_kernel_equals_the_plain_modules(mode: str) -> None:
     from fpgs_flow.style.kernel import TransferKernel
-    from fpgs_flow.style.stylize import StyleNets, dc_to_rgb, rgb_to_dc
+    from fpgs_flow.style.dense import dc_to_rgb, rgb_to_dc
+    from fpgs_flow.style.networks import StyleNets
 
     torch.manual_seed(0)
     nets = StyleNets(MLPVGG.from_vgg(VGGRelu21Weights.from_state_dict(random_vgg_state_dict("adain", 0))), ColorDecoder())

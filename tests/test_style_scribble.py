@@ -70,7 +70,10 @@ def test_scribble_stylises_the_matching_gaussians(tmp_path, monkeypatch):
     from fpgs_flow.semantics.autoencoder import SemanticAutoencoder
     from fpgs_flow.style.networks import load_style_nets, reference_encoder
     from fpgs_flow.style.scribble import render_view_features, scribble_dictionary
-    from fpgs_flow.style.stylize import StylizeOptions, build_scene_cache, dc_to_rgb, stylize_store
+    from fpgs_flow.style.dense import dc_to_rgb
+    from fpgs_flow.style.options import StylizeOptions
+    from fpgs_flow.style.scene_cache import build_scene_cache
+    from fpgs_flow.style.transfer import stylize_store
 
     monkeypatch.setenv("FPGS_FLOW_WEIGHTS", str(WEIGHTS))  # found beside the checkout without the variable too
     torch.manual_seed(0)

@@ -11,8 +11,12 @@ import torch
 from fpgs_flow.gaussians.store import GaussianStore
 from fpgs_flow.style.decoder import ColorDecoder, load_decoder
 from fpgs_flow.style.dictionary import StyleDictionary, global_dictionary
-from fpgs_flow.style.stylize import (SH_C0, StyleNets, StylizeOptions, build_scene_cache, stylize_dense,
-                                     stylize_store)
+from fpgs_flow.gaussians.store import SH_C0
+from fpgs_flow.style.dense import stylize_dense
+from fpgs_flow.style.networks import StyleNets
+from fpgs_flow.style.options import StylizeOptions
+from fpgs_flow.style.scene_cache import build_scene_cache
+from fpgs_flow.style.transfer import stylize_store
 from fpgs_flow.style.vgg import MLPVGG, VGGRelu21Weights, mlp_vgg_pixels
 from fpgs_flow.style.weights import find_weights_folder
 
@@ -201,7 +205,7 @@ def test_own_render_as_reference_keeps_colours(tmp_path: Path) -> None:
 
 
 def test_matched_moments_are_the_per_part_statistics_under_hard_attention() -> None:
-    from fpgs_flow.style.stylize import MatchedMoments
+    from fpgs_flow.style.adain import MatchedMoments
 
     g = torch.Generator().manual_seed(0)
     part = torch.randint(0, 3, (500,), generator=g)

@@ -1,15 +1,23 @@
 """The blocks manifest: ``blocks.parquet`` (one row per block) plus
 ``blocks.json`` (the ground frame and the interior edges that make the cores
-tile the plane)."""
+tile the plane).
+
+Two readers: :func:`read_blocks`, the whole layout (for the merge), and
+:func:`read_block_cameras`, what a trainer needs of each block (its cameras
+and its world box), from ``blocks.parquet`` alone, so that blocks made by
+another tool can be trained too."""
 
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
+
+from fpgs_flow.errors import UnknownNameError, UserInputError
 
 from .partition import Block, BlockLayout, GroundFrame
 
@@ -67,7 +75,7 @@ def read_blocks(folder: Path) -> BlockLayout:
     except FileNotFoundError as exc:
         raise FileNotFoundError(f"{folder}: not a blocks manifest ({exc.filename} missing)") from None
     if meta.get("schema_version") != SCHEMA_VERSION:
-        raise ValueError(f"{folder / 'blocks.json'}: schema_version {meta.get('schema_version')} is not {SCHEMA_VERSION}")
+        raise UserInputError(f"{folder / 'blocks.json'}: schema_version {meta.get('schema_version')} is not {SCHEMA_VERSION}")
     blocks = [
         Block(
             block_id=r["block_id"], index=r["index"],
@@ -84,3 +92,58 @@ def read_blocks(folder: Path) -> BlockLayout:
         v_edges=[np.asarray(e, np.float64) for e in meta["v_edges"]],
         blocks=blocks,
     )
+
+
+@dataclass(frozen=True)
+class BlockCameras:
+    """One block as a trainer sees it."""
+
+    frame_ids: list[str]  # the block's cameras
+    #: world-axis box of the expanded region (xmin ymin zmin xmax ymax zmax); None: unbounded
+    bounds: list[float] | None
+
+
+@dataclass(frozen=True)
+class BlockCameraTable:
+    """``blocks.parquet`` as a trainer reads it (see :func:`read_block_cameras`)."""
+
+    file: Path
+    blocks: dict[str, BlockCameras]
+
+    def block(self, block_id: str) -> BlockCameras:
+        """One block's cameras and box; an unknown id is an error naming the file."""
+        if block_id not in self.blocks:
+            raise UnknownNameError(f"{self.file}: no block {block_id!r}")
+        return self.blocks[block_id]
+
+    def all_bounds(self) -> list[list[float]]:
+        """The boxes of the blocks that have one (beyond them all: the far background)."""
+        return [b.bounds for b in self.blocks.values() if b.bounds is not None]
+
+
+def blocks_file(path: Path) -> Path:
+    """``blocks.parquet`` in the folder ``path``, or ``path`` itself."""
+    path = Path(path)
+    return path / "blocks.parquet" if path.is_dir() else path
+
+
+def read_block_cameras(path: Path) -> BlockCameraTable:
+    """Every block's cameras and box from ``blocks.parquet`` (``path`` is the
+    file or the folder holding it). Needs the columns ``block_id`` str and
+    ``frame_ids`` list<str>; ``bounds`` (list<float64> of 6) is optional.
+    Raises FileNotFoundError or UserInputError naming the file."""
+    f = blocks_file(path)
+    if not f.is_file():
+        raise FileNotFoundError(f"{f}: blocks.parquet not found")
+    t = pq.read_table(f)
+    for col in ("block_id", "frame_ids"):
+        if col not in t.column_names:
+            raise UserInputError(f"{f}: missing column {col!r} (have {', '.join(t.column_names)})")
+    rows: dict[str, BlockCameras] = {}
+    for row in t.to_pylist():
+        bid, bounds = str(row["block_id"]), row.get("bounds")
+        if bounds is not None and len(bounds) != 6:
+            raise UserInputError(f"{f}: block {bid}: bounds must have 6 values, got {len(bounds)}")
+        rows[bid] = BlockCameras([str(x) for x in row["frame_ids"]],
+                                 None if bounds is None else [float(b) for b in bounds])
+    return BlockCameraTable(f, rows)

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fpgs_flow.errors import UserInputError
 from fpgs_flow.gaussians.store import GaussianStore, concat_stores
 
 from .partition import BlockLayout
@@ -26,7 +27,7 @@ def merge_block_stores(
     by_id = {b.block_id: b for b in layout.blocks}
     missing = sorted(set(by_id) - set(stores))
     if missing:
-        raise ValueError(f"no reconstruction for block(s) {', '.join(missing)}")
+        raise UserInputError(f"no reconstruction for block(s) {', '.join(missing)}")
     scratch = out.parent / (out.name + ".cropped")
     scratch.mkdir(parents=True, exist_ok=True)
     cropped, ids, stats = [], [], {}

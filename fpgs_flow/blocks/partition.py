@@ -19,6 +19,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from fpgs_flow.errors import UserInputError
+
 
 @dataclass(frozen=True)
 class GroundFrame:
@@ -52,7 +54,7 @@ def estimate_ground_frame(cam_to_world: np.ndarray, up: Sequence[float] | None =
         ups = -c2w[:, :3, 1]
         up_v = ups.mean(axis=0)
         if np.linalg.norm(up_v) < 1e-6:
-            raise ValueError("cannot estimate the up direction from the cameras; set `up` explicitly")
+            raise UserInputError("cannot estimate the up direction from the cameras; set `up` explicitly")
     else:
         up_v = np.asarray(up, np.float64)
     up_v = up_v / np.linalg.norm(up_v)
@@ -148,7 +150,7 @@ def partition_scene(
     outer cores)."""
     c2w = np.asarray(cam_to_world, np.float64).reshape(-1, 4, 4)
     if len(c2w) == 0:
-        raise ValueError("no cameras to partition")
+        raise UserInputError("no cameras to partition")
     frame = estimate_ground_frame(c2w, up)
     cams = frame.to_ground(c2w[:, :3, 3])
     pts = frame.to_ground(points) if points is not None and len(points) else np.zeros((0, 3))
@@ -165,7 +167,7 @@ def partition_scene(
         hi[:2] = np.maximum(np.quantile(pts[:, :2], 1.0 - q, axis=0), cams[:, :2].max(axis=0))
     ref = {"camera_quantiles": cams, "point_quantiles": pts if len(pts) else cams, "uniform": cams}.get(edges)
     if ref is None:
-        raise ValueError(f"unknown edges mode {edges!r}; use camera_quantiles, point_quantiles or uniform")
+        raise UserInputError(f"unknown edges mode {edges!r}; use camera_quantiles, point_quantiles or uniform")
     m, n = grid
     u_edges = _edges(ref[:, 0], m, lo[0], hi[0], edges)
     u_bounds = np.concatenate([[-np.inf], u_edges, [np.inf]])

@@ -12,7 +12,7 @@ from pathlib import Path
 import typer
 
 from . import data, gaussians, semantics, style
-from .errors import fail, guarded, last_resort
+from .errors import USER_ERRORS, fail, guarded, last_resort
 
 app = typer.Typer(
     add_completion=False,
@@ -32,7 +32,8 @@ __all__ = ["app", "fail", "guarded", "main"]
 def _load(pipeline: Path, styles: str | list[str] | None = None, generate_missing: bool = False):
     from fpgs_flow.engine.config import load_pipeline
 
-    return load_pipeline(pipeline, styles=styles, generate_missing=generate_missing)
+    overrides = {"style": styles} if styles is not None else None  # --styles replaces the style dimension
+    return load_pipeline(pipeline, overrides, generate_missing=generate_missing)
 
 
 def _run(pipeline: Path, *, workers, scheduler, force, retries, dry_run, progress, verbose, mode, styles=None):
@@ -102,7 +103,7 @@ def resume(
     progress: bool = typer.Option(True, "--progress/--no-progress"),
     verbose: bool = VERBOSE,
 ) -> None:
-    """Re-run only the failed, missing or stale partitions of the last run."""
+    """Build only what is failed, missing, stale or corrupt (every cached artifact is verified first)."""
     _run(pipeline, workers=workers, scheduler=scheduler, force=[], retries=retries, dry_run=False,
          progress=progress, verbose=verbose, mode="resume")
 
@@ -231,7 +232,7 @@ def main() -> None:
     except KeyboardInterrupt:
         typer.echo("interrupted", err=True)
         sys.exit(130)
-    except OSError as exc:  # escaped a command's own boundary; other exceptions are bugs: traceback
+    except USER_ERRORS as exc:  # escaped a command's own boundary; other exceptions are bugs: traceback
         code = last_resort(exc)
         if code is None:
             raise

@@ -11,7 +11,7 @@ import typer
 
 from .outputs import OVERWRITE, check_folder, has_json
 
-from .errors import report_error
+from .errors import USER_ERRORS, report_error
 
 ingest_app = typer.Typer(no_args_is_help=True, help="Read a dataset into a parquet manifest folder.")
 synth_app = typer.Typer(no_args_is_help=True, help="Generate a synthetic dataset in a real on-disk format.")
@@ -59,7 +59,7 @@ def _run_ingest(reader: str, root: Path, out: Path, overwrite: bool = False, **o
             m = ingest_sequences(root, opts.pop("sequences"), out, progress=update, **opts)
         else:
             m = ingest(reader, root, out, progress=update, **opts)
-    except (ValueError, FileNotFoundError, OSError) as e:
+    except USER_ERRORS as e:
         stop()
         _fail(e, out)
     stop()
@@ -123,7 +123,7 @@ def _run_synth(kind: str, out: Path, size: str, seed: int, overwrite: bool = Fal
 
             r = generate_drive(out, size, seed, progress=update)
             what = f"sequence {r.sequence}, {len(r.frames)} posed frames x {len(r.cameras)} cameras, {len(r.boxes)} box elements"
-    except (ValueError, OSError) as e:
+    except USER_ERRORS as e:
         stop()
         _fail(e, out)
     stop()

@@ -1,8 +1,10 @@
 """The command line's one error boundary: the errors a user can cause or fix
 (bad input, configuration, a read-only / full / forbidden place) become one
 line ``error: ...`` on stderr and an exit code; ``--verbose`` (or
-``FPGS_FLOW_VERBOSE=1``) adds the traceback. Anything else is a bug and keeps
-its traceback."""
+``FPGS_FLOW_VERBOSE=1``) adds the traceback. Those errors are the project's
+own types (:mod:`fpgs_flow.errors`: bad input, pipeline, stage and lock
+errors) and OSError; anything else, a ValueError or KeyError included, is a
+bug and keeps its traceback."""
 
 from __future__ import annotations
 
@@ -16,6 +18,7 @@ from typing import NoReturn, TypeVar
 
 import typer
 
+from fpgs_flow.errors import FpgsFlowError
 from fpgs_flow.oserrors import with_path
 
 T = TypeVar("T")
@@ -23,14 +26,15 @@ T = TypeVar("T")
 USAGE = 2  # usage or configuration error (a failed task exits with 1)
 VERBOSE_ENV = "FPGS_FLOW_VERBOSE"
 
+#: What the boundary turns into one line: the errors fpgs-flow raises for the
+#: user on purpose (PipelineError, StageError, WorkspaceLocked, UserInputError
+#: are FpgsFlowErrors) and the OS's (a missing file, a full disk).
+USER_ERRORS: tuple[type[BaseException], ...] = (FpgsFlowError, OSError)
+
 
 def user_errors() -> tuple[type[BaseException], ...]:
-    """What the boundary turns into one line (imported late: the CLI starts fast)."""
-    from fpgs_flow.engine.config import PipelineError
-    from fpgs_flow.engine.lock import WorkspaceLocked
-    from fpgs_flow.engine.stage import StageError
-
-    return (PipelineError, WorkspaceLocked, StageError, FileNotFoundError, ValueError, KeyError, OSError)
+    """What the boundary turns into one line (see USER_ERRORS)."""
+    return USER_ERRORS
 
 
 def verbose_requested(argv: list[str] | None = None) -> bool:
@@ -47,7 +51,7 @@ def message_of(exc: BaseException) -> str:
     if plain is not None:
         return plain
     text = str(exc).strip()
-    if isinstance(exc, KeyError):
+    if isinstance(exc, KeyError) and not isinstance(exc, FpgsFlowError):
         text = text.strip("'\"")  # str(KeyError) quotes its message
     return text.splitlines()[0] if text else type(exc).__name__
 
@@ -105,9 +109,10 @@ def guarded(verbose: bool, fn: Callable[[], T], code: int = USAGE) -> T:
 
 
 def last_resort(exc: BaseException) -> int | None:
-    """For ``main``: the exit code after reporting an OSError that escaped a
-    command in one line, or None for anything else (a bug: let it show)."""
-    if not isinstance(exc, OSError):
+    """For ``main``: the exit code after reporting a user error (USER_ERRORS)
+    that escaped a command in one line, or None for anything else (a bug: let
+    it show)."""
+    if not isinstance(exc, USER_ERRORS):
         return None
     if verbose_requested():
         traceback.print_exception(exc)

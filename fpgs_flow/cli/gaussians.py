@@ -8,7 +8,7 @@ from typing import NoReturn, Optional
 
 import typer
 
-from .errors import fail, guard, report_error
+from .errors import USER_ERRORS, fail, guard, report_error
 
 from .outputs import OVERWRITE, check_entries, check_files, check_folder, replace_with
 
@@ -30,7 +30,7 @@ def import_ply_cmd(
     try:  # written beside OUT and swapped in: a bad .ply leaves OUT as it was
         replace_with(out, lambda tmp: import_ply(ply, tmp))
         store = GaussianStore.open(out)
-    except (FileNotFoundError, ValueError, OSError) as exc:
+    except USER_ERRORS as exc:
         report_error(exc, code=1, path=out)
     typer.echo(f"imported {store.n} Gaussians (SH degree {store.sh_degree}) into {out}")
 
@@ -51,7 +51,7 @@ def export_cmd(
     check_files([ply, splat], overwrite)
     try:
         s = GaussianStore.open(store)
-    except (FileNotFoundError, ValueError, OSError) as exc:
+    except USER_ERRORS as exc:
         report_error(exc, code=1)
     if ply is not None:
         with guard(code=1, path=ply):
@@ -115,7 +115,7 @@ def render_cmd(
     check_entries(out, [f"{n}{suffix}" for n in stems for suffix in ((".png", "_depth.png") if depth else (".png",))], overwrite)
     try:
         g = GaussianTensors.from_store(scene)
-    except (FileNotFoundError, ValueError, OSError) as exc:
+    except USER_ERRORS as exc:
         report_error(exc, code=1)
     device = "cuda" if backend in ("auto", "gsplat") and torch.cuda.is_available() else "cpu"
     g = g.to(device)
@@ -161,7 +161,7 @@ def _render_4d(scene: Path, manifest: Path, boxes: Path, frames: Optional[str], 
         if not cam_frames:
             _fail(f"{manifest}: no frames of camera {camera!r} in sequence {tracks.sequence}")
         if times is not None:
-            sel = [tracks.frame_at_time(float(t)) for t in times.split(",") if t.strip()]
+            sel = [tracks.frame_at_time(_seconds(t)) for t in times.split(",") if t.strip()]
         else:
             sel = parse_frame_selection(frames or "all", cam_frames)
         g = GaussianTensors.from_store(scene)
@@ -170,8 +170,18 @@ def _render_4d(scene: Path, manifest: Path, boxes: Path, frames: Optional[str], 
         if video is not None:
             write_video(pngs, video, fps)
             typer.echo(f"wrote {video}")
-    except (FileNotFoundError, ValueError, OSError) as exc:
+    except USER_ERRORS as exc:
         report_error(exc, code=1, path=out)
+
+
+def _seconds(text: str) -> float:
+    """One value of --times."""
+    from fpgs_flow.errors import UserInputError
+
+    try:
+        return float(text)
+    except ValueError:
+        raise UserInputError(f"--times: {text.strip()!r} is not a time in seconds (e.g. 0.5,1.25)") from None
 
 
 def register(app: typer.Typer) -> None:

@@ -9,7 +9,7 @@ from typing import NoReturn, Optional
 
 import typer
 
-from .errors import fail, report_error
+from .errors import USER_ERRORS, fail, report_error
 
 from .outputs import OVERWRITE, check_entries
 
@@ -26,7 +26,7 @@ def features_info_cmd(path: Path = typer.Argument(..., help="feature store (feat
 
     try:
         fs = FeatureStore.open(path)
-    except (FileNotFoundError, ValueError, OSError) as exc:
+    except USER_ERRORS as exc:
         report_error(exc, code=1)
     splits = {s: fs.splits.count(s) for s in sorted(set(fs.splits))}
     typer.echo(json.dumps({"encoder": fs.encoder, "frames": len(fs), "splits": splits,
@@ -65,7 +65,7 @@ def semantic_view_cmd(
         model = load_autoencoder(autoencoder)
         rows = [f.row for f in read_manifest_frames(manifest)]
         fs = FeatureStore.open(features) if features is not None else None
-    except (FileNotFoundError, ValueError, KeyError, OSError) as exc:
+    except USER_ERRORS as exc:
         report_error(exc, code=1)
     pick = next((r for r in rows if r["frame_id"] == frame), None) if frame else \
         next((r for r in rows if r.get("split") == "test"), rows[0] if rows else None)
@@ -83,7 +83,7 @@ def semantic_view_cmd(
         qf = query_frame or str(pick["frame_id"])
         try:
             query = debug.reference_patch_feature(fs.read(fs.index_of(qf)), x, y)
-        except (KeyError, ValueError, OSError) as exc:
+        except USER_ERRORS as exc:
             report_error(exc, code=1)
         sim = debug.gaussian_similarity(lat, model.decode, query)
         debug.write_png(out / "similarity.png", debug.render_similarity(g, sim, cam, rgb=rgb))

@@ -7,7 +7,7 @@ from typing import NoReturn
 
 import typer
 
-from .errors import fail, report_error
+from .errors import USER_ERRORS, fail, report_error
 
 from .outputs import OVERWRITE, check_entries, check_files, check_folder, has_json
 
@@ -54,19 +54,25 @@ def stylize_cmd(
 ) -> None:
     """Restyle a Gaussian scene feed-forward from reference photos."""
     import json
+    import typing
 
     import torch
 
     from fpgs_flow.gaussians.store import GaussianStore
-    from fpgs_flow.semantics.encoders import EncoderConfig, build_encoder
+    from fpgs_flow.semantics.encoders import EncoderConfig, EncoderName, build_encoder
     from fpgs_flow.style.networks import dictionary_from_files, load_style_nets, reference_encoder
-    from fpgs_flow.style.stylize import SceneCache, StylizeOptions, build_scene_cache, stylize_store
+    from fpgs_flow.style.options import StylizeOptions
+    from fpgs_flow.style.scene_cache import SceneCache, build_scene_cache
+    from fpgs_flow.style.transfer import stylize_store
 
     if semantic not in ("on", "off"):
         _fail(f"--semantic must be on or off, got {semantic!r}")
     use_sem = semantic == "on"
     if precision not in ("float32", "bfloat16"):
         _fail(f"--precision must be float32 or bfloat16, got {precision!r}")
+    encoders = typing.get_args(EncoderName)  # checked here: the model's ValidationError is no user error
+    if use_sem and encoder not in encoders:
+        _fail(f"--encoder must be one of {', '.join(encoders)}, got {encoder!r}")
     _check_style_out(out, overwrite, ["scene.ply", "report.json"])
     # a cache folder without zarr.json would be emptied and rebuilt
     check_folder(cache or out / "scene_cache", overwrite, _OUR_SCENE_CACHE, "a scene cache")
@@ -98,7 +104,7 @@ def stylize_cmd(
                                       options=StylizeOptions(iterations=iterations, temperature=temperature, semantic=use_sem,
                                                              precision=precision),  # type: ignore[arg-type]
                                       ply_path=out / "scene.ply")
-    except (FileNotFoundError, ValueError, KeyError, OSError) as e:
+    except USER_ERRORS as e:
         report_error(e, code=2, path=out)
     info = {**report.to_dict(), "style_encoder": ref_name, "cluster_seconds": [t["cluster_s"] for t in timings], **weights}
     (out / "report.json").write_text(json.dumps(info, indent=1))
@@ -153,7 +159,7 @@ def train_decoder_cmd(
             p_.requires_grad_(False)
         dec, hist = train_decoder(enc, c_imgs, s_imgs, iterations=iterations, lr=lr, batch_size=batch_size, crop=crop,
                                   style_weight=style_weight, seed=seed)
-    except (FileNotFoundError, ValueError, OSError) as e:
+    except USER_ERRORS as e:
         report_error(e, code=2, path=out)
     save_decoder(dec, out, encoder=enc_name, iterations=iterations, final_loss=hist[-1])
     typer.echo(f"trained D_VGG ({enc_name} encoder) for {iterations} iterations: loss {hist[0]:.4f} -> {hist[-1]:.4f}; wrote {out}")
@@ -183,7 +189,9 @@ def scribble_cmd(
     from fpgs_flow.semantics.autoencoder import load_autoencoder
     from fpgs_flow.style.networks import load_style_nets, reference_encoder
     from fpgs_flow.style.scribble import load_camera, render_view_features, scribble_dictionary
-    from fpgs_flow.style.stylize import StylizeOptions, build_scene_cache, stylize_store
+    from fpgs_flow.style.options import StylizeOptions
+    from fpgs_flow.style.scene_cache import build_scene_cache
+    from fpgs_flow.style.transfer import stylize_store
 
     if scribble is None:
         check_entries(out, ["view.png"], overwrite)
@@ -213,7 +221,7 @@ def scribble_cmd(
             _, report = stylize_store(store, out / "store", dictionary, nets, cache=cache,
                                       options=StylizeOptions(iterations=iterations, temperature=temperature),
                                       ply_path=out / "scene.ply")
-    except (FileNotFoundError, ValueError, KeyError, OSError) as e:
+    except USER_ERRORS as e:
         report_error(e, code=2, path=out)
     (out / "report.json").write_text(json.dumps({**report.to_dict(), "view": view, **weights}, indent=1))
     typer.echo(f"stylised {report.n} Gaussians from the scribble ({dictionary.size} regions) -> {out / 'scene.ply'}")

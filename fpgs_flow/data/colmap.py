@@ -16,6 +16,8 @@ from typing import Callable
 
 import numpy as np
 
+from fpgs_flow.errors import UserInputError
+
 from .common import DEPTH_DIRS, IMAGE_EXTS, SEMANTIC_DIRS, ImageChecker, check_rigid, check_size, find_sidecar, split_for
 from .manifest import IngestResult, non_finite_rows, require_finite
 
@@ -42,7 +44,7 @@ def camera_params(model: str, params: np.ndarray, where: str) -> tuple[float, fl
         return p[0], p[0], p[1], p[2], [p[3], p[4], 0.0, 0.0]
     if model == "OPENCV":
         return p[0], p[1], p[2], p[3], p[4:8]
-    raise ValueError(f"{where}: camera model {model} is not supported (supported: {', '.join(SUPPORTED_MODELS)})")
+    raise UserInputError(f"{where}: camera model {model} is not supported (supported: {', '.join(SUPPORTED_MODELS)})")
 
 
 def _text_line_of_image(model_dir: Path, image_id: int) -> str:
@@ -77,16 +79,16 @@ def precheck_text_images(path: Path) -> None:
             if pose_line:
                 parts = line.split()
                 if len(parts) < 10:
-                    raise ValueError(f"{path} line {n}: expected 'IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME', got {len(parts)} fields")
+                    raise UserInputError(f"{path} line {n}: expected 'IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME', got {len(parts)} fields")
                 try:
                     int(parts[0]), int(parts[8])
                     vals = np.array([float(x) for x in parts[1:8]])
                 except ValueError:
-                    raise ValueError(f"{path} line {n}: pose fields must be numbers") from None
+                    raise UserInputError(f"{path} line {n}: pose fields must be numbers") from None
                 if not np.all(np.isfinite(vals)):
-                    raise ValueError(f"{path} line {n}: pose contains NaN or infinite values")
+                    raise UserInputError(f"{path} line {n}: pose contains NaN or infinite values")
                 if np.linalg.norm(vals[:4]) < 1e-8:
-                    raise ValueError(f"{path} line {n}: zero rotation quaternion")
+                    raise UserInputError(f"{path} line {n}: zero rotation quaternion")
             pose_line = not pose_line
 
 
@@ -104,9 +106,9 @@ def precheck_text_table(path: Path, first: int, count: int | None, what: str) ->
             try:
                 vals = [float(x) for x in fields]
             except ValueError:
-                raise ValueError(f"{path} line {n} (id {parts[0]}): {what} must be numbers") from None
+                raise UserInputError(f"{path} line {n} (id {parts[0]}): {what} must be numbers") from None
             if not np.all(np.isfinite(vals)):
-                raise ValueError(f"{path} line {n} (id {parts[0]}): {what} contains NaN or infinite values")
+                raise UserInputError(f"{path} line {n} (id {parts[0]}): {what} contains NaN or infinite values")
 
 
 def _model_files(model_dir: Path) -> str:
@@ -130,7 +132,7 @@ def read_colmap(
     if not root.is_dir():
         raise FileNotFoundError(f"{root}: dataset root not found")
     if undistort not in ("carry", "opencv"):
-        raise ValueError(f"undistort must be 'carry' or 'opencv', got {undistort!r}")
+        raise UserInputError(f"undistort must be 'carry' or 'opencv', got {undistort!r}")
     model_dir = find_model_dir(root)
     if (model_dir / "images.txt").is_file():
         precheck_text_images(model_dir / "images.txt")
@@ -141,7 +143,7 @@ def read_colmap(
     try:
         rec = pycolmap.Reconstruction(str(model_dir))
     except Exception as e:  # pycolmap raises plain RuntimeErrors with C++ text
-        raise ValueError(f"{model_dir}: cannot read COLMAP model: {str(e).strip().splitlines()[-1] if str(e).strip() else type(e).__name__}") from None
+        raise UserInputError(f"{model_dir}: cannot read COLMAP model: {str(e).strip().splitlines()[-1] if str(e).strip() else type(e).__name__}") from None
     report = progress or (lambda f, m: None)
     checker = checker or ImageChecker()
     cams: dict[int, tuple] = {}
@@ -218,7 +220,7 @@ def read_colmap(
         xyz = np.array([rec.points3D[k].xyz for k in ids], dtype=np.float64).reshape(-1, 3)
         bad = non_finite_rows(xyz)
         if len(bad):
-            raise ValueError(f"{_text_line_of(model_dir, 'points3D', ids[bad[0]])}: 3D point contains NaN or infinite values")
+            raise UserInputError(f"{_text_line_of(model_dir, 'points3D', ids[bad[0]])}: 3D point contains NaN or infinite values")
         rgb = np.array([rec.points3D[k].color for k in ids], dtype=np.uint8).reshape(-1, 3)
         points = {"x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2], "r": rgb[:, 0], "g": rgb[:, 1], "b": rgb[:, 2], "sequence": [sequence] * len(ids)}
     return IngestResult(
@@ -266,7 +268,7 @@ def _undistort_row(src_root: Path, dst_root: Path, row: dict) -> dict:
         else:
             img = cv2.imread(str(src), cv2.IMREAD_UNCHANGED)
             if img is None:
-                raise ValueError(f"{src}: image is unreadable or corrupt")
+                raise UserInputError(f"{src}: image is unreadable or corrupt")
             if not cv2.imwrite(str(dst), cv2.remap(img, maps[0], maps[1], interp)):
                 raise OSError(f"{dst}: cannot write undistorted image")
     out = dict(row)

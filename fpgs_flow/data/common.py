@@ -8,6 +8,8 @@ from pathlib import Path
 
 import numpy as np
 
+from fpgs_flow.errors import UserInputError
+
 IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 SEMANTIC_DIRS = ("semantics", "semantic")
 DEPTH_DIRS = ("depths", "depth")
@@ -20,15 +22,15 @@ def check_rigid(m: np.ndarray, where: str, tol: float = 1e-5) -> np.ndarray:
     if m.shape == (3, 4):
         m = np.vstack([m, [0.0, 0.0, 0.0, 1.0]])
     if m.shape != (4, 4):
-        raise ValueError(f"{where}: expected a 3x4 or 4x4 pose, got shape {m.shape}")
+        raise UserInputError(f"{where}: expected a 3x4 or 4x4 pose, got shape {m.shape}")
     if not np.all(np.isfinite(m)):
-        raise ValueError(f"{where}: pose contains NaN or infinite values")
+        raise UserInputError(f"{where}: pose contains NaN or infinite values")
     r = m[:3, :3]
     err = np.abs(r @ r.T - np.eye(3)).max()
     if err > tol or abs(np.linalg.det(r) - 1.0) > tol:
-        raise ValueError(f"{where}: pose rotation is not orthonormal (|R R^T - I| = {err:.2e}, det = {np.linalg.det(r):.4f})")
+        raise UserInputError(f"{where}: pose rotation is not orthonormal (|R R^T - I| = {err:.2e}, det = {np.linalg.det(r):.4f})")
     if np.abs(m[3] - [0.0, 0.0, 0.0, 1.0]).max() > tol:
-        raise ValueError(f"{where}: last pose row is {m[3].tolist()}, expected [0, 0, 0, 1]")
+        raise UserInputError(f"{where}: last pose row is {m[3].tolist()}, expected [0, 0, 0, 1]")
     return m
 
 
@@ -88,7 +90,7 @@ class ImageChecker:
 
         img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
         if img is None:
-            raise ValueError(f"{path}: image is unreadable or corrupt (listed in {listed_in})")
+            raise UserInputError(f"{path}: image is unreadable or corrupt (listed in {listed_in})")
         self.decoded += 1
         h, w = img.shape[:2]
         self.cache[key] = fp + [w, h]
@@ -105,7 +107,7 @@ class ImageChecker:
 
 def check_size(path: Path, got: tuple[int, int], want: tuple[int, int], source: str) -> None:
     if tuple(got) != tuple(want):
-        raise ValueError(f"{path}: image is {got[0]}x{got[1]} but {source} says {want[0]}x{want[1]}")
+        raise UserInputError(f"{path}: image is {got[0]}x{got[1]} but {source} says {want[0]}x{want[1]}")
 
 
 def parse_frame_range(text: str | None) -> tuple[int | None, int | None]:
@@ -113,13 +115,13 @@ def parse_frame_range(text: str | None) -> tuple[int | None, int | None]:
     if text is None or text == "":
         return None, None
     if ":" not in text:
-        raise ValueError(f"frame range {text!r} must look like START:END (e.g. 100:250)")
+        raise UserInputError(f"frame range {text!r} must look like START:END (e.g. 100:250)")
     a, b = text.split(":", 1)
     try:
         start = int(a) if a.strip() else None
         end = int(b) if b.strip() else None
     except ValueError:
-        raise ValueError(f"frame range {text!r}: START and END must be integers") from None
+        raise UserInputError(f"frame range {text!r}: START and END must be integers") from None
     if start is not None and end is not None and end < start:
-        raise ValueError(f"frame range {text!r}: END is before START")
+        raise UserInputError(f"frame range {text!r}: END is before START")
     return start, end

@@ -25,6 +25,8 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
+from fpgs_flow.errors import UserInputError
+
 from .common import parse_frame_range
 
 
@@ -79,9 +81,9 @@ def load_dataset_spec(path: str | Path, *, generate_missing: bool = False) -> di
         data, lines = load_yaml_with_lines(p)
     except YAMLSourceError as e:
         where = f"{p} line {e.line}" if e.line else str(p)
-        raise ValueError(f"{where}: {e.detail}") from None
+        raise UserInputError(f"{where}: {e.detail}") from None
     if not isinstance(data, dict):
-        raise ValueError(f"{p}: a dataset manifest must be a YAML mapping")
+        raise UserInputError(f"{p}: a dataset manifest must be a YAML mapping")
     try:
         spec = DatasetSpec.model_validate(data)
     except ValidationError as e:
@@ -90,7 +92,7 @@ def load_dataset_spec(path: str | Path, *, generate_missing: bool = False) -> di
         loc = tuple(err["loc"])
         line = next((lines[loc[:i]] for i in range(len(loc), 0, -1) if loc[:i] in lines), None)
         where = f"{p} line {line}" if line else str(p)
-        raise ValueError(f"{where}: field '{field}': {err['msg']}") from None
+        raise UserInputError(f"{where}: field '{field}': {err['msg']}") from None
     root = (p.resolve().parent / spec.root).resolve()
     out = spec.model_dump()
     out["root"] = str(root)

@@ -5,6 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Callable
 
+from fpgs_flow.errors import UserInputError
+
 from .common import ImageChecker
 from .manifest import IngestResult, Manifest, load_manifest, write_manifest
 
@@ -26,7 +28,7 @@ def read_dataset(reader: str, root: str | Path, *, checker: ImageChecker | None 
         from .nerfstudio import read_nerfstudio
 
         return read_nerfstudio(root, checker=checker, progress=progress, **options)
-    raise ValueError(f"unknown reader {reader!r}; choose one of {', '.join(READERS)}")
+    raise UserInputError(f"unknown reader {reader!r}; choose one of {', '.join(READERS)}")
 
 
 def ingest(reader: str, root: str | Path, out_dir: str | Path, *, progress: Callable[[float, str], None] | None = None, **options: Any) -> Manifest:
@@ -94,7 +96,7 @@ def detect_reader(root: str | Path) -> str:
         return "kitti360"
     if (r / "sparse").is_dir():
         return "colmap"
-    raise ValueError(f"{r}: cannot tell the dataset format (no transforms.json, calibration/perspective.txt or sparse/)")
+    raise UserInputError(f"{r}: cannot tell the dataset format (no transforms.json, calibration/perspective.txt or sparse/)")
 
 
 def dataset_files(reader: str, root: str | Path, *, sequence: str | None = None, images_dir: str = "images", transforms: str = "transforms.json") -> list[Path]:
@@ -145,5 +147,5 @@ def dataset_files(reader: str, root: str | Path, *, sequence: str | None = None,
             except (ValueError, AttributeError):
                 pass  # the ingest reports the malformed file
     else:
-        raise ValueError(f"unknown reader {reader!r}; choose one of {', '.join(READERS)}")
+        raise UserInputError(f"unknown reader {reader!r}; choose one of {', '.join(READERS)}")
     return files

@@ -21,6 +21,8 @@ from typing import Callable
 
 import numpy as np
 
+from fpgs_flow.errors import UserInputError
+
 from . import labels as L
 from .common import ImageChecker, check_rigid, check_size, parse_frame_range, split_for
 from .manifest import IngestResult, non_finite_rows
@@ -32,7 +34,7 @@ def _floats(text: str, where: str) -> np.ndarray:
     try:
         return np.array([float(x) for x in text.split()], dtype=np.float64)
     except ValueError:
-        raise ValueError(f"{where}: expected numbers, got {text.strip()[:60]!r}") from None
+        raise UserInputError(f"{where}: expected numbers, got {text.strip()[:60]!r}") from None
 
 
 def _key_values(path: Path) -> dict[str, tuple[np.ndarray, int]]:
@@ -44,7 +46,7 @@ def _key_values(path: Path) -> dict[str, tuple[np.ndarray, int]]:
     for n, line in enumerate(path.read_text().splitlines(), 1):
         if ":" not in line:
             if line.strip():
-                raise ValueError(f"{path} line {n}: expected 'KEY: values', got {line.strip()[:60]!r}")
+                raise UserInputError(f"{path} line {n}: expected 'KEY: values', got {line.strip()[:60]!r}")
             continue
         key, val = line.split(":", 1)
         key = key.strip()
@@ -56,12 +58,12 @@ def _key_values(path: Path) -> dict[str, tuple[np.ndarray, int]]:
 
 def _need(kv: dict, path: Path, key: str, count: int) -> np.ndarray:
     if key not in kv:
-        raise ValueError(f"{path}: missing entry {key}")
+        raise UserInputError(f"{path}: missing entry {key}")
     vals, line = kv[key]
     if len(vals) != count:
-        raise ValueError(f"{path} line {line}: {key} has {len(vals)} values, expected {count}")
+        raise UserInputError(f"{path} line {line}: {key} has {len(vals)} values, expected {count}")
     if not np.all(np.isfinite(vals)):
-        raise ValueError(f"{path} line {line}: {key} contains NaN or infinite values")
+        raise UserInputError(f"{path} line {line}: {key} contains NaN or infinite values")
     return vals
 
 
@@ -94,7 +96,7 @@ def read_poses(path: Path, values_per_line: int) -> dict[int, np.ndarray]:
             continue
         vals = _floats(line, f"{path} line {n}")
         if len(vals) != values_per_line + 1:
-            raise ValueError(f"{path} line {n}: expected a frame index and {values_per_line} numbers, got {len(vals)} values")
+            raise UserInputError(f"{path} line {n}: expected a frame index and {values_per_line} numbers, got {len(vals)} values")
         frame = int(vals[0])
         m = vals[1:].reshape(3, 4) if values_per_line == 12 else vals[1:].reshape(4, 4)
         poses[frame] = check_rigid(m, f"{path} line {n} (frame {frame})")
@@ -116,7 +118,7 @@ def read_timestamps(path: Path) -> list[float] | None:
             whole = datetime.strptime(day, "%Y-%m-%d %H:%M:%S")
             t = (whole, float("0." + frac) if frac else 0.0)
         except ValueError:
-            raise ValueError(f"{path} line {n}: bad timestamp {line.strip()!r}") from None
+            raise UserInputError(f"{path} line {n}: bad timestamp {line.strip()!r}") from None
         t0 = t if t0 is None else t0
         # Whole seconds and the fraction separately: no float epoch round-off.
         out.append((t[0] - t0[0]).total_seconds() + (t[1] - t0[1]))
@@ -129,7 +131,7 @@ def read_bboxes(path: Path, sequence: str, start: int | None = None, end: int | 
         tree = ET.parse(path)
     except ET.ParseError as e:
         line, col = e.position
-        raise ValueError(f"{path} line {line} column {col}: malformed XML ({e.msg if hasattr(e, 'msg') else e})") from None
+        raise UserInputError(f"{path} line {line} column {col}: malformed XML ({e.msg if hasattr(e, 'msg') else e})") from None
     rows = []
     for obj in tree.getroot():
         where = f"{path} <{obj.tag}>"
@@ -137,15 +139,15 @@ def read_bboxes(path: Path, sequence: str, start: int | None = None, end: int | 
         def text(tag: str) -> str:
             node = obj.find(tag)
             if node is None or node.text is None:
-                raise ValueError(f"{where}: missing <{tag}>")
+                raise UserInputError(f"{where}: missing <{tag}>")
             return node.text
 
         tr = obj.find("transform")
         if tr is None or tr.find("data") is None:
-            raise ValueError(f"{where}: missing <transform><data>")
+            raise UserInputError(f"{where}: missing <transform><data>")
         m = _floats(tr.find("data").text or "", f"{where} <transform>")
         if len(m) != 16 or not np.all(np.isfinite(m)):
-            raise ValueError(f"{where}: <transform> must hold 16 finite numbers, got {len(m)}")
+            raise UserInputError(f"{where}: <transform> must hold 16 finite numbers, got {len(m)}")
         try:
             kitti_id = int(text("semanticId"))
             label_id = L.kitti_id_to_label_id(kitti_id)
@@ -153,7 +155,7 @@ def read_bboxes(path: Path, sequence: str, start: int | None = None, end: int | 
             ts = int(text("timestamp"))
             s, e = int(text("start_frame")), int(text("end_frame"))
         except ValueError as err:
-            raise ValueError(f"{where}: {err}") from None
+            raise UserInputError(f"{where}: {err}") from None
         if ts >= 0:
             if (start is not None and ts < start) or (end is not None and ts > end):
                 continue
@@ -212,12 +214,12 @@ def _read_semantic_points(folder: Path, sequence: str, start: int | None, end: i
         try:
             v = PlyData.read(str(f))["vertex"]
         except Exception as e:
-            raise ValueError(f"{f}: cannot read PLY ({e})") from None
+            raise UserInputError(f"{f}: cannot read PLY ({e})") from None
         names = {p.name for p in v.properties}
         need = ["x", "y", "z", "red", "green", "blue"] + (["instance", "timestamp"] if dynamic else [])
         missing = [n for n in need if n not in names]
         if missing:
-            raise ValueError(f"{f}: PLY vertex lacks {', '.join(missing)}")
+            raise UserInputError(f"{f}: PLY vertex lacks {', '.join(missing)}")
         part = {"x": np.asarray(v["x"], np.float64), "y": np.asarray(v["y"], np.float64),
                 "z": np.asarray(v["z"], np.float64), "r": np.asarray(v["red"], np.uint8),
                 "g": np.asarray(v["green"], np.uint8), "b": np.asarray(v["blue"], np.uint8)}
@@ -226,7 +228,7 @@ def _read_semantic_points(folder: Path, sequence: str, start: int | None, end: i
             part["timestamp"] = np.asarray(v["timestamp"], np.int64)
         bad = non_finite_rows(part["x"], part["y"], part["z"])
         if len(bad):
-            raise ValueError(f"{f}: vertex {int(bad[0])}: position contains NaN or infinite values")
+            raise UserInputError(f"{f}: vertex {int(bad[0])}: position contains NaN or infinite values")
         parts.append(part)
     if not parts:
         return None
@@ -251,7 +253,7 @@ def read_kitti360(
     cameras = tuple(str(c).zfill(2) for c in cameras)
     for c in cameras:
         if c not in CAMERAS:
-            raise ValueError(f"camera {c!r} is not a perspective camera (choose from {', '.join(CAMERAS)})")
+            raise UserInputError(f"camera {c!r} is not a perspective camera (choose from {', '.join(CAMERAS)})")
     start, end = parse_frame_range(frames) if isinstance(frames, str) or frames is None else frames
     report = progress or (lambda f, m: None)
     checker = checker or ImageChecker()

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+from fpgs_flow.errors import UserInputError
+
 
 class Label(NamedTuple):
     name: str
@@ -80,4 +82,4 @@ def kitti_id_to_label_id(kitti_id: int) -> int:
     try:
         return BY_KITTI_ID[int(kitti_id)].id
     except KeyError:
-        raise ValueError(f"unknown KITTI-360 kittiId {kitti_id}") from None
+        raise UserInputError(f"unknown KITTI-360 kittiId {kitti_id}") from None

@@ -26,6 +26,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from fpgs_flow.errors import UserInputError
+
 SCHEMA_VERSION = 1
 
 FRAMES_SCHEMA = pa.schema(
@@ -143,7 +145,7 @@ def non_finite_rows(*columns: Any) -> np.ndarray:
 def require_finite(values: Any, where: str, what: str) -> None:
     """Raise ValueError naming ``where`` (file and row) when ``values`` hold NaN or infinity."""
     if not np.all(np.isfinite(np.asarray(values, dtype=np.float64))):
-        raise ValueError(f"{where}: {what} contains NaN or infinite values")
+        raise UserInputError(f"{where}: {what} contains NaN or infinite values")
 
 
 #: frame fields that must be finite numbers (None allowed where optional)
@@ -162,7 +164,7 @@ def check_finite(result: IngestResult) -> None:
         if pts is not None and len(pts["x"]):
             bad = non_finite_rows(pts["x"], pts["y"], pts["z"])
             if len(bad):
-                raise ValueError(f"{result.root}: {name} row {int(bad[0])} (of {len(pts['x'])}): position contains NaN or infinite values")
+                raise UserInputError(f"{result.root}: {name} row {int(bad[0])} (of {len(pts['x'])}): position contains NaN or infinite values")
 
 
 @dataclass
@@ -243,7 +245,7 @@ def write_manifest(result: IngestResult, out_dir: str | Path) -> Path:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     if not result.frames:
-        raise ValueError(f"no frames to write for dataset {result.root} (skipped: {result.skipped})")
+        raise UserInputError(f"no frames to write for dataset {result.root} (skipped: {result.skipped})")
     check_finite(result)
     _atomic_write_table(frames_table(result.frames), out / "frames.parquet")
     for name, rows, build in (("objects.parquet", result.objects, objects_table),):
@@ -289,14 +291,14 @@ def load_manifest(path: str | Path) -> Manifest:
     try:
         info = json.loads(info_file.read_text())
     except json.JSONDecodeError as e:
-        raise ValueError(f"{info_file}: invalid JSON at line {e.lineno}: {e.msg}") from None
+        raise UserInputError(f"{info_file}: invalid JSON at line {e.lineno}: {e.msg}") from None
     version = info.get("schema_version")
     if version != SCHEMA_VERSION:
-        raise ValueError(f"{info_file}: schema_version {version!r} is not supported (this code reads {SCHEMA_VERSION})")
+        raise UserInputError(f"{info_file}: schema_version {version!r} is not supported (this code reads {SCHEMA_VERSION})")
     frames = pq.read_table(frames_file)
     missing = [n for n in FRAMES_SCHEMA.names if n not in frames.column_names]
     if missing:
-        raise ValueError(f"{frames_file}: missing columns {', '.join(missing)}")
+        raise UserInputError(f"{frames_file}: missing columns {', '.join(missing)}")
     objects = pq.read_table(p / "objects.parquet") if (p / "objects.parquet").is_file() else None
     points = pq.read_table(p / "points.parquet") if (p / "points.parquet").is_file() else None
     dyn = pq.read_table(p / "dynamic_points.parquet") if (p / "dynamic_points.parquet").is_file() else None

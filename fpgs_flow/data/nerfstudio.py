@@ -18,6 +18,8 @@ from typing import Callable
 
 import numpy as np
 
+from fpgs_flow.errors import UserInputError
+
 from .common import ImageChecker, check_rigid, check_size, split_for
 from .manifest import IngestResult, require_finite
 
@@ -40,9 +42,9 @@ def read_nerfstudio(
     try:
         meta = json.loads(tf.read_text())
     except json.JSONDecodeError as e:
-        raise ValueError(f"{tf} line {e.lineno}: invalid JSON ({e.msg})") from None
+        raise UserInputError(f"{tf} line {e.lineno}: invalid JSON ({e.msg})") from None
     if not isinstance(meta, dict) or not isinstance(meta.get("frames"), list):
-        raise ValueError(f"{tf}: expected an object with a 'frames' list")
+        raise UserInputError(f"{tf}: expected an object with a 'frames' list")
     report = progress or (lambda f, m: None)
     checker = checker or ImageChecker()
     rows = []
@@ -56,20 +58,20 @@ def read_nerfstudio(
             return default if v is None else v
 
         if "file_path" not in fr:
-            raise ValueError(f"{where}: missing 'file_path'")
+            raise UserInputError(f"{where}: missing 'file_path'")
         if fr.get("transform_matrix") is None:
             skipped["no_pose"] += 1
             continue
         model = str(get("camera_model", "OPENCV"))
         if model not in SUPPORTED_MODELS:
-            raise ValueError(f"{where}: camera_model {model} is not supported (supported: {', '.join(SUPPORTED_MODELS)})")
+            raise UserInputError(f"{where}: camera_model {model} is not supported (supported: {', '.join(SUPPORTED_MODELS)})")
         try:
             fx = float(get("fl_x", get("fl_y")))
             fy = float(get("fl_y", fx))
             w, h = int(get("w")), int(get("h"))
             cx, cy = float(get("cx", w / 2.0)), float(get("cy", h / 2.0))
         except (TypeError, ValueError):
-            raise ValueError(f"{where}: intrinsics need fl_x (or fl_y), w and h") from None
+            raise UserInputError(f"{where}: intrinsics need fl_x (or fl_y), w and h") from None
         dist = [float(get(k, 0.0)) for k in ("k1", "k2", "p1", "p2")]
         if model in ("PINHOLE", "SIMPLE_PINHOLE"):
             dist = []

@@ -23,6 +23,8 @@ from typing import Any
 
 import numpy as np
 
+from fpgs_flow.errors import UserInputError
+
 #: KITTI-360 label ids of the dynamic classes (car, truck, bus, caravan, trailer).
 DYNAMIC_LABEL_IDS = (26, 27, 28, 29, 30)
 FORMAT_VERSION = 1
@@ -53,11 +55,11 @@ class InstanceTrack:
         self.frames = np.asarray(self.frames, np.int64)
         self.obj_to_world = np.asarray(self.obj_to_world, np.float64).reshape(-1, 4, 4)
         if len(self.frames) == 0 or len(self.frames) != len(self.obj_to_world):
-            raise ValueError(f"instance {self.instance_id}: {len(self.frames)} frames but {len(self.obj_to_world)} boxes")
+            raise UserInputError(f"instance {self.instance_id}: {len(self.frames)} frames but {len(self.obj_to_world)} boxes")
         order = np.argsort(self.frames, kind="stable")
         self.frames, self.obj_to_world = self.frames[order], self.obj_to_world[order]
         if np.any(np.diff(self.frames) == 0):
-            raise ValueError(f"instance {self.instance_id}: two boxes for one frame")
+            raise UserInputError(f"instance {self.instance_id}: two boxes for one frame")
 
     @property
     def span(self) -> tuple[int, int]:
@@ -116,7 +118,7 @@ class BoxTracks:
             if r.get("dynamic") is False:
                 continue
             if r.get("obj_to_world") is None or len(r["obj_to_world"]) != 16:
-                raise ValueError(f"objects.parquet: instance {r.get('instance_id')} frame {r.get('frame_index')}: "
+                raise UserInputError(f"objects.parquet: instance {r.get('instance_id')} frame {r.get('frame_index')}: "
                                  "obj_to_world must have 16 values")
             per.setdefault(int(r["instance_id"]), []).append(r)
         tracks = {}
@@ -150,11 +152,11 @@ class BoxTracks:
     def frame_at_time(self, t: float) -> float:
         """Fractional frame index at capture time ``t`` (seconds)."""
         if not self.frame_times:
-            raise ValueError(f"sequence {self.sequence}: no frame timestamps, give frame indices instead")
+            raise UserInputError(f"sequence {self.sequence}: no frame timestamps, give frame indices instead")
         f = np.array(sorted(self.frame_times), np.float64)
         ts = np.array([self.frame_times[int(x)] for x in f])
         if t < ts[0] - 1e-9 or t > ts[-1] + 1e-9:
-            raise ValueError(f"time {t} s is outside the sequence's {ts[0]:.3f}..{ts[-1]:.3f} s")
+            raise UserInputError(f"time {t} s is outside the sequence's {ts[0]:.3f}..{ts[-1]:.3f} s")
         return float(np.interp(t, ts, f))
 
     # ------------------------------------------------------------------ files
@@ -185,16 +187,16 @@ class BoxTracks:
         try:
             d = json.loads(p.read_text())
         except json.JSONDecodeError as e:
-            raise ValueError(f"{p}: malformed JSON (line {e.lineno})") from None
+            raise UserInputError(f"{p}: malformed JSON (line {e.lineno})") from None
         if d.get("format_version") != FORMAT_VERSION:
-            raise ValueError(f"{p}: format_version {d.get('format_version')!r} is not {FORMAT_VERSION}")
+            raise UserInputError(f"{p}: format_version {d.get('format_version')!r} is not {FORMAT_VERSION}")
         tracks = {}
         for i, e in enumerate(d.get("instances", [])):
             try:
                 t = InstanceTrack(int(e["instance_id"]), int(e["semantic_id"]), str(e.get("label", "")),
                                   np.asarray(e["frames"]), np.asarray(e["obj_to_world"], np.float64))
             except (KeyError, ValueError, TypeError) as exc:
-                raise ValueError(f"{p}: instances[{i}]: {exc}") from None
+                raise UserInputError(f"{p}: instances[{i}]: {exc}") from None
             tracks[t.instance_id] = t
         return cls(d.get("sequence"), tracks, {int(k): float(v) for k, v in d.get("frame_times", {}).items()})
 
@@ -215,17 +217,17 @@ def parse_frame_selection(spec: str, available: Sequence[int]) -> list[float]:
     if ":" in s:
         parts = s.split(":")
         if len(parts) not in (2, 3):
-            raise ValueError(f"frame range {spec!r}: use START:END or START:END:STEP")
+            raise UserInputError(f"frame range {spec!r}: use START:END or START:END:STEP")
         try:
             a, b = float(parts[0]), float(parts[1])
             step = float(parts[2]) if len(parts) == 3 else 1.0
         except ValueError:
-            raise ValueError(f"frame range {spec!r}: START, END and STEP must be numbers") from None
+            raise UserInputError(f"frame range {spec!r}: START, END and STEP must be numbers") from None
         if step <= 0 or b < a:
-            raise ValueError(f"frame range {spec!r}: need END >= START and STEP > 0")
+            raise UserInputError(f"frame range {spec!r}: need END >= START and STEP > 0")
         n = int(np.floor((b - a) / step + 1e-9)) + 1
         return [round(a + i * step, 9) for i in range(n)]
     try:
         return [float(x) for x in s.split(",") if x.strip()]
     except ValueError:
-        raise ValueError(f"frames {spec!r}: expected 'all', START:END[:STEP] or numbers separated by commas") from None
+        raise UserInputError(f"frames {spec!r}: expected 'all', START:END[:STEP] or numbers separated by commas") from None

@@ -15,6 +15,8 @@ from typing import Any
 
 import numpy as np
 
+from fpgs_flow.errors import UserInputError
+
 from .boxes import BoxTracks
 
 
@@ -26,15 +28,15 @@ def camera_at(rows: Sequence[Mapping[str, Any]], frame: float, camera: str | Non
 
     cams = sorted({str(r["camera"]) for r in rows})
     if not cams:
-        raise ValueError("no frames to take a camera from")
+        raise UserInputError("no frames to take a camera from")
     cam_name = camera if camera is not None else cams[0]
     sel = sorted((r for r in rows if str(r["camera"]) == cam_name), key=lambda r: int(r["frame_index"]))
     if not sel:
-        raise ValueError(f"no frames of camera {cam_name!r} (have {', '.join(cams)})")
+        raise UserInputError(f"no frames of camera {cam_name!r} (have {', '.join(cams)})")
     idx = np.array([int(r["frame_index"]) for r in sel], np.float64)
     f = float(frame)
     if f < idx[0] - 1e-9 or f > idx[-1] + 1e-9:
-        raise ValueError(f"frame {frame} is outside the posed frames {int(idx[0])}..{int(idx[-1])} of camera {cam_name}")
+        raise UserInputError(f"frame {frame} is outside the posed frames {int(idx[0])}..{int(idx[-1])} of camera {cam_name}")
     j = int(np.clip(np.searchsorted(idx, f + 1e-9, side="right") - 1, 0, len(sel) - 1))
     cam = Camera.from_row(sel[j])
     if abs(f - idx[j]) > 1e-9 and j + 1 < len(sel):
@@ -96,19 +98,19 @@ def write_video(images: Sequence[str | Path], path: str | Path, fps: float = 10.
     import cv2
 
     if not images:
-        raise ValueError(f"{path}: no frames to write")
+        raise UserInputError(f"{path}: no frames to write")
     first = cv2.imread(str(images[0]), cv2.IMREAD_COLOR)
     if first is None:
         raise FileNotFoundError(f"cannot read frame {images[0]}")
     h, w = first.shape[:2]
     writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), (w, h))
     if not writer.isOpened():
-        raise ValueError(f"{path}: OpenCV cannot open an mp4 writer")
+        raise UserInputError(f"{path}: OpenCV cannot open an mp4 writer")
     try:
         for p in images:
             img = cv2.imread(str(p), cv2.IMREAD_COLOR)
             if img is None or img.shape[:2] != (h, w):
-                raise ValueError(f"{p}: unreadable or not {w}x{h} like the first frame")
+                raise UserInputError(f"{p}: unreadable or not {w}x{h} like the first frame")
             writer.write(img)
     finally:
         writer.release()

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from fpgs_flow.errors import UserInputError
 from fpgs_flow.params import bool_field, float_field, int_item
 
 from . import metrics as M
@@ -76,7 +77,7 @@ def _resize(img: np.ndarray, hw: tuple[int, int], nearest: bool = False) -> np.n
 def _check_same_views(original: ViewSet, other: ViewSet, name: str) -> None:
     missing = sorted(set(original.ids) - set(other.ids))
     if missing:
-        raise ValueError(f"{name} renders {other.folder} lack views {', '.join(missing[:5])} of the original renders "
+        raise UserInputError(f"{name} renders {other.folder} lack views {', '.join(missing[:5])} of the original renders "
                          "(render both with the same render parameters)")
 
 

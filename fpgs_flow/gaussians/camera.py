@@ -13,6 +13,8 @@ from typing import Any
 
 import numpy as np
 
+from fpgs_flow.errors import UserInputError
+
 
 @dataclass
 class Camera:
@@ -33,23 +35,23 @@ class Camera:
         if m.shape == (16,):
             m = m.reshape(4, 4)
         if m.shape != (4, 4):
-            raise ValueError(f"cam_to_world must be 4x4 (or 16 values), got shape {m.shape}")
+            raise UserInputError(f"cam_to_world must be 4x4 (or 16 values), got shape {m.shape}")
         if not np.all(np.isfinite(m)):
-            raise ValueError("cam_to_world has non-finite values")
+            raise UserInputError("cam_to_world has non-finite values")
         self.cam_to_world = m
         self.width, self.height = int(self.width), int(self.height)
         if self.width <= 0 or self.height <= 0:
-            raise ValueError(f"camera size must be positive, got {self.width}x{self.height}")
+            raise UserInputError(f"camera size must be positive, got {self.width}x{self.height}")
 
     @classmethod
     def from_row(cls, row: Mapping[str, Any]) -> Camera:
         """Build from one frames.parquet row (a dict of its columns)."""
         missing = [k for k in ("width", "height", "fx", "fy", "cx", "cy", "cam_to_world") if row.get(k) is None]
         if missing:
-            raise ValueError(f"frame {row.get('frame_id', '?')}: missing camera field(s) {', '.join(missing)}")
+            raise UserInputError(f"frame {row.get('frame_id', '?')}: missing camera field(s) {', '.join(missing)}")
         c2w = np.asarray(list(row["cam_to_world"]), dtype=np.float64)
         if c2w.size != 16:
-            raise ValueError(f"frame {row.get('frame_id', '?')}: cam_to_world has {c2w.size} values, expected 16")
+            raise UserInputError(f"frame {row.get('frame_id', '?')}: cam_to_world has {c2w.size} values, expected 16")
         fi = row.get("frame_index")
         ts = row.get("timestamp")
         return cls(

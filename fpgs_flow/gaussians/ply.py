@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from fpgs_flow.errors import UserInputError
+
 from .store import DEFAULT_CHUNK_ROWS, SH_C0, GaussianStore, num_sh_rest
 
 _REQUIRED = ["x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1", "scale_2",
@@ -42,7 +44,7 @@ def _chunk_to_records(chunk: dict[str, np.ndarray], names: list[str]) -> np.ndar
               chunk["opacity_logits"].reshape(n, 1), chunk["log_scales"], chunk["quats"]]
     rows = np.concatenate(parts, axis=1).astype("<f4", copy=False)
     if rows.shape[1] != len(names):
-        raise ValueError(f"chunk gives {rows.shape[1]} properties, the header names {len(names)}")
+        raise UserInputError(f"chunk gives {rows.shape[1]} properties, the header names {len(names)}")
     return np.ascontiguousarray(rows)
 
 
@@ -68,27 +70,27 @@ def _read_ply_header(f) -> tuple[int, list[str]]:  # type: ignore[no-untyped-def
     the header. ValueError for any other layout."""
     first = f.readline()
     if first.strip() != b"ply":
-        raise ValueError("not a .ply file")
+        raise UserInputError("not a .ply file")
     n, names = None, []
     while True:
         line = f.readline()
         if not line:
-            raise ValueError("no end_header")
+            raise UserInputError("no end_header")
         words = line.decode("ascii", "replace").split()
         if words == ["end_header"]:
             break
         if words[:1] == ["format"] and words[1:2] != ["binary_little_endian"]:
-            raise ValueError(f"format {words[1:2]} is not binary_little_endian")
+            raise UserInputError(f"format {words[1:2]} is not binary_little_endian")
         if words[:1] == ["element"]:
             if words[1] != "vertex" or n is not None:
-                raise ValueError(f"element {words[1]!r}: only one vertex element is supported")
+                raise UserInputError(f"element {words[1]!r}: only one vertex element is supported")
             n = int(words[2])
         if words[:1] == ["property"]:
             if words[1] != "float":
-                raise ValueError(f"property {words[-1]} is {words[1]}, not float")
+                raise UserInputError(f"property {words[-1]} is {words[1]}, not float")
             names.append(words[2])
     if n is None:
-        raise ValueError("no vertex element")
+        raise UserInputError("no vertex element")
     return n, names
 
 
@@ -112,9 +114,9 @@ class TemplatePlyWriter:
         try:
             count, names = _read_ply_header(self._src)
             if count != n:
-                raise ValueError(f"{template}: {count} vertices, the store has {n}")
+                raise UserInputError(f"{template}: {count} vertices, the store has {n}")
             if names not in (ply_property_names(sh_degree, True), ply_property_names(sh_degree, False)):
-                raise ValueError(f"{template}: properties do not match an SH degree {sh_degree} 3DGS layout")
+                raise UserInputError(f"{template}: properties do not match an SH degree {sh_degree} 3DGS layout")
             header_bytes = self._src.tell()
             self._src.seek(0)
             self._dst = open(path, "wb")
@@ -137,10 +139,10 @@ class TemplatePlyWriter:
             self._buffer = np.empty(m * self._width, dtype="<f4")
         block = self._buffer[: m * self._width]
         if self._src.readinto(memoryview(block).cast("B")) != block.nbytes:
-            raise ValueError(f"{self.template}: truncated at vertex {self.written}")
+            raise UserInputError(f"{self.template}: truncated at vertex {self.written}")
         block = block.reshape(m, self._width)
         if not np.array_equal(block[:, :3], means):  # the template is of another scene
-            raise ValueError(f"{self.template}: positions differ from the store's from vertex {self.written} on")
+            raise UserInputError(f"{self.template}: positions differ from the store's from vertex {self.written} on")
         block[:, self._dc:self._dc + 3] = sh_dc
         if self._rest is not None:
             block[:, self._rest[0]:self._rest[1]] = 0.0
@@ -157,7 +159,7 @@ class TemplatePlyWriter:
     def __exit__(self, exc_type: object, *_: object) -> None:
         self.close()
         if exc_type is None and self.written != self.n:
-            raise ValueError(f"{self.template}: {self.written} of {self.n} rows written")
+            raise UserInputError(f"{self.template}: {self.written} of {self.n} rows written")
 
 
 def export_ply_from_template(template: str | Path, store: GaussianStore | str | Path, path: str | Path,
@@ -183,21 +185,21 @@ def import_ply(path: str | Path, out: str | Path, rows: int = DEFAULT_CHUNK_ROWS
     try:
         ply = PlyData.read(str(path), mmap="r")
     except Exception as exc:
-        raise ValueError(f"{path}: not a readable .ply file ({exc})") from exc
+        raise UserInputError(f"{path}: not a readable .ply file ({exc})") from exc
     if "vertex" not in [e.name for e in ply.elements]:
-        raise ValueError(f"{path}: no 'vertex' element")
+        raise UserInputError(f"{path}: no 'vertex' element")
     vert = ply["vertex"].data
     props = set(vert.dtype.names or ())
     missing = [p for p in _REQUIRED if p not in props]
     if missing:
-        raise ValueError(f"{path}: not a 3DGS .ply, missing vertex properties: {', '.join(missing)}")
+        raise UserInputError(f"{path}: not a 3DGS .ply, missing vertex properties: {', '.join(missing)}")
     n_rest = sum(1 for p in props if p.startswith("f_rest_"))
     degree = {0: 0, 9: 1, 24: 2, 45: 3}.get(n_rest)
     if degree is None:
-        raise ValueError(f"{path}: {n_rest} f_rest_* properties do not match an SH degree 0..3 (0, 9, 24 or 45)")
+        raise UserInputError(f"{path}: {n_rest} f_rest_* properties do not match an SH degree 0..3 (0, 9, 24 or 45)")
     missing_rest = [f"f_rest_{i}" for i in range(n_rest) if f"f_rest_{i}" not in props]
     if missing_rest:
-        raise ValueError(f"{path}: f_rest_* properties are not numbered 0..{n_rest - 1} (missing {missing_rest[0]})")
+        raise UserInputError(f"{path}: f_rest_* properties are not numbered 0..{n_rest - 1} (missing {missing_rest[0]})")
     k = num_sh_rest(degree)
     n = len(vert)
     store = GaussianStore.create(out, n, sh_degree=degree, chunk_rows=chunk_rows, attrs={"source": path.name})

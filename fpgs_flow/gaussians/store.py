@@ -38,6 +38,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import zarr
 
+from fpgs_flow.errors import UnknownNameError, UserInputError
+
 if TYPE_CHECKING:  # torch is only needed for GaussianTensors
     import torch
 
@@ -140,9 +142,9 @@ class GaussianStore:
         self.mode = mode
         attrs = dict(group.attrs)
         if "sh_degree" not in attrs or "means" not in set(group.array_keys()):
-            raise ValueError(f"{path}: not a Gaussian store (missing 'sh_degree' attribute or 'means' array)")
+            raise UserInputError(f"{path}: not a Gaussian store (missing 'sh_degree' attribute or 'means' array)")
         if int(attrs.get("format_version", 0)) > FORMAT_VERSION:
-            raise ValueError(f"{path}: store format_version {attrs['format_version']} is newer than supported {FORMAT_VERSION}")
+            raise UserInputError(f"{path}: store format_version {attrs['format_version']} is newer than supported {FORMAT_VERSION}")
 
     # ------------------------------------------------------------------ create / open
     @classmethod
@@ -203,7 +205,7 @@ class GaussianStore:
         try:
             group = zarr.open_group(url, mode=mode, zarr_format=3)
         except Exception as exc:  # zarr raises several types for "not a group"
-            raise ValueError(f"{url}: cannot open as a zarr v3 group ({exc})") from exc
+            raise UserInputError(f"{url}: cannot open as a zarr v3 group ({exc})") from exc
         return cls(group, url, mode)
 
     # ------------------------------------------------------------------ properties
@@ -242,7 +244,7 @@ class GaussianStore:
 
     def array(self, name: str) -> zarr.Array:
         if name not in self.fields:
-            raise KeyError(f"{self.path}: no field {name!r} (fields: {', '.join(self.fields)})")
+            raise UnknownNameError(f"{self.path}: no field {name!r} (fields: {', '.join(self.fields)})")
         return self._group[name]
 
     def field_spec(self, name: str) -> tuple[tuple[int, ...], np.dtype]:
@@ -315,6 +317,39 @@ class GaussianStore:
         by a full array or by a function (start, stop, chunk) -> rows; an
         override for a field not in the source adds it."""
         return _stream_copy(self, path, None, fields, overrides, rows)
+
+    def clone_for_rewrite(self, path: str | Path, rewritten: Iterable[str] = ()) -> GaussianStore:
+        """A copy at local ``path`` (replaced), open for writing, whose
+        ``rewritten`` arrays the caller then writes whole; this store is never
+        opened writable. For a local store the chunk files of the other arrays
+        are hard links (no bytes copied: restyling a 10M-Gaussian scene writes
+        only its colours), metadata files are copied since zarr rewrites them
+        in place, and the chunks of ``rewritten`` arrays are left out. Other
+        stores are streamed (:meth:`copy_to`)."""
+        import os
+        import shutil
+
+        dst, src = Path(path), Path(str(self.path))
+        if dst.exists():
+            shutil.rmtree(dst)
+        if "://" in str(self.path) or not src.is_dir():
+            self.copy_to(dst)
+            return GaussianStore.open(dst, mode="r+")
+        skip = set(rewritten)
+        for root, _, files in os.walk(src):
+            rel = Path(root).relative_to(src)
+            (dst / rel).mkdir(parents=True, exist_ok=True)
+            array = rel.parts[0] if rel.parts else None
+            for name in files:
+                s, d = Path(root) / name, dst / rel / name
+                if name == "zarr.json" or array is None:
+                    shutil.copy2(s, d)
+                elif array not in skip:
+                    try:
+                        os.link(s, d)
+                    except OSError:  # another file system: copy
+                        shutil.copy2(s, d)
+        return GaussianStore.open(dst, mode="r+")
 
     def filter_to(self, path: str | Path, keep: Callable[[dict[str, np.ndarray]], np.ndarray],
                   fields_for_mask: Sequence[str] = ("means",), rows: int | None = None) -> GaussianStore:

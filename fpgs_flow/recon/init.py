@@ -1,11 +1,18 @@
-"""Initial Gaussians from points (SfM, LiDAR) or random in a box."""
+"""Initial Gaussians from points (SfM, LiDAR) or random in a box, and
+sky points on a far sphere."""
 
 from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
 from ..gaussians.store import SH_C0, GaussianTensors, num_sh_rest
+
+if TYPE_CHECKING:
+    from .views import View
 
 
 def _inverse_sigmoid(p: float) -> float:
@@ -53,3 +60,17 @@ def random_points(n: int, lo: np.ndarray, hi: np.ndarray, seed: int = 0) -> tupl
     xyz = rng.uniform(np.asarray(lo, float), np.asarray(hi, float), size=(n, 3))
     rgb = rng.integers(0, 256, size=(n, 3), dtype=np.uint8)
     return xyz, rgb
+
+
+def add_sky_points(xyz: np.ndarray, rgb: np.ndarray, views: Sequence[View], center: np.ndarray, extent: float,
+                   n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """``xyz``/``rgb`` plus ``n`` points on a sphere of 3x the scene extent
+    (beyond the farthest point), coloured by the mean image colour, so that
+    distant background (sky) has Gaussians to fit it."""
+    rng = np.random.default_rng(seed + 1)
+    d = rng.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    radius = 3.0 * extent + float(np.linalg.norm(xyz - center, axis=1).max()) if len(xyz) else 3.0 * extent
+    mean_rgb = np.mean([v.image.reshape(-1, 3).mean(0).numpy() for v in views], axis=0)
+    sky = np.repeat((np.clip(mean_rgb, 0, 1) * 255).astype(np.uint8)[None], n, axis=0)
+    return np.concatenate([xyz, center + radius * d]), np.concatenate([rgb, sky])

@@ -9,6 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
+from fpgs_flow.errors import UserInputError
+
 from ..gaussians.store import GaussianStore, GaussianTensors
 
 
@@ -39,15 +41,15 @@ def load_prior(path: str | Path, box: Sequence[float] | None = None,
     try:
         store = GaussianStore.open(folder)
     except (FileNotFoundError, ValueError) as exc:
-        raise ValueError(f"prior {folder}: {exc}") from exc
+        raise UserInputError(f"prior {folder}: {exc}") from exc
     attrs = store.attrs
     if attrs.get("complete") is False:
-        raise ValueError(f"prior {folder}: an unfinished training checkpoint, not a trained scene")
+        raise UserInputError(f"prior {folder}: an unfinished training checkpoint, not a trained scene")
     fields = [f for f in ("means", "quats", "log_scales", "opacity_logits", "sh_dc", "sh_rest", "instance_id")
               if f in store.fields]
     data = store.read(fields)
     if "instance_id" in data and bool((data["instance_id"] >= 0).any()):
-        raise ValueError(f"prior {folder}: has dynamic instances; a prior must be a static scene")
+        raise UserInputError(f"prior {folder}: has dynamic instances; a prior must be a static scene")
     data.pop("instance_id", None)
     if box is not None:
         xyz = data["means"]
@@ -56,7 +58,7 @@ def load_prior(path: str | Path, box: Sequence[float] | None = None,
             elsewhere |= in_box(xyz, other)
         keep = in_box(xyz, box) | ~elsewhere
         if not keep.any():
-            raise ValueError(f"prior {folder}: no Gaussian lies in the block's box {list(box)}")
+            raise UserInputError(f"prior {folder}: no Gaussian lies in the block's box {list(box)}")
         data = {k: v[keep] for k, v in data.items()}
     return Prior(GaussianTensors.from_arrays(data), int(attrs.get("trained_iterations", attrs.get("iteration", 0))),
                  int(attrs.get("active_sh_degree", store.sh_degree)))

@@ -1,5 +1,6 @@
 """Training views: cameras and images from an ingest manifest, plus the
-initial points, optionally limited to one sequence or a list of frame ids."""
+initial points, optionally limited to one sequence or a list of frame ids;
+and a block's loss masks over its views."""
 
 from __future__ import annotations
 
@@ -79,6 +80,19 @@ def load_points(manifest_dir: str | Path, sequence: str | None = None) -> tuple[
     return xyz, rgb
 
 
+def load_point_instances(manifest_dir: str | Path, sequence: str | None = None) -> np.ndarray | None:
+    """Per-point instance ids of points.parquet (same rows as :func:`load_points`)
+    when it has an ``instance_id`` column (a dynamic LiDAR map); else None."""
+    import pyarrow.parquet as pq
+
+    from ..data.manifest import sequence_rows
+
+    t = pq.read_table(Path(manifest_dir) / "points.parquet")
+    if "instance_id" not in t.column_names:
+        return None
+    return sequence_rows(t, sequence).column("instance_id").to_numpy(zero_copy_only=False)
+
+
 def scene_extent(cameras: Sequence[Camera]) -> tuple[np.ndarray, float]:
     """INRIA's normalisation: camera-centre mean and 1.1 x the largest
     distance of a centre from it (never below 1e-3)."""
@@ -86,3 +100,20 @@ def scene_extent(cameras: Sequence[Camera]) -> tuple[np.ndarray, float]:
     mid = centers.mean(0)
     radius = float(np.linalg.norm(centers - mid, axis=1).max()) * 1.1 if len(centers) > 1 else 1.0
     return mid, max(radius, 1e-3)
+
+
+def mask_foreign_pixels(views: Sequence[View], xyz: np.ndarray, own: np.ndarray) -> float:
+    """Set every view's loss mask to the pixels that do not show another
+    block (nearest initial point not ``own``, i.e. outside the block's
+    expanded box; see :mod:`fpgs_flow.blocks.ownership`); returns the masked
+    share of all pixels."""
+    from ..blocks.ownership import foreign_pixel_mask, point_spacing
+
+    radius = point_spacing(xyz)
+    total = masked = 0
+    for v in views:
+        foreign = foreign_pixel_mask(v.camera, xyz, own, radius)
+        v.loss_mask = torch.from_numpy((~foreign).astype(np.float32))
+        total += foreign.size
+        masked += int(foreign.sum())
+    return masked / max(total, 1)

@@ -30,9 +30,14 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from fpgs_flow.errors import UserInputError
+from fpgs_flow.torchfiles import torch_load
+
 from ..oserrors import torch_save
 
 FORMAT = "fpgs_flow.semantic_autoencoder"
+#: the file the ``autoencoder`` stage writes into its artifact folder
+AUTOENCODER_FILE = "autoencoder.pt"
 
 
 def _mlp(dims: Sequence[int]) -> nn.Sequential:
@@ -83,15 +88,29 @@ def save_autoencoder(model: SemanticAutoencoder, path: str | Path, extra: dict |
                 "state_dict": model.state_dict(), "extra": dict(extra or {})}, path)  # full disk: ENOSPC
 
 
-def load_autoencoder(path: str | Path, device: str = "cpu") -> SemanticAutoencoder:
+def autoencoder_file(path: str | Path) -> Path:
+    """The autoencoder file that ``path`` names: the file itself, or in a
+    folder (the ``autoencoder`` stage's artifact) its ``autoencoder.pt``; a
+    folder without one gives its first .pt/.pth file, also one level down."""
     p = Path(path)
-    if p.is_dir():
-        p = p / "autoencoder.pt"
+    if not p.is_dir():
+        return p
+    if (p / AUTOENCODER_FILE).is_file():
+        return p / AUTOENCODER_FILE
+    found = sorted(p.glob("*.pt")) + sorted(p.glob("*.pth")) + sorted(p.glob("*/*.pt"))
+    if not found:
+        raise FileNotFoundError(f"{p}: no autoencoder file in this folder (expected {AUTOENCODER_FILE} or another .pt/.pth)")
+    return found[0]
+
+
+def load_autoencoder(path: str | Path, device: str = "cpu") -> SemanticAutoencoder:
+    """Load a saved autoencoder from a file or a folder (see :func:`autoencoder_file`)."""
+    p = autoencoder_file(path)
     if not p.is_file():
         raise FileNotFoundError(f"{p}: autoencoder file not found")
-    blob = torch.load(str(p), map_location=device, weights_only=True)
+    blob = torch_load(p, map_location=device)
     if not isinstance(blob, dict) or blob.get("format") != FORMAT:
-        raise ValueError(f"{p}: not a semantic autoencoder file (format={blob.get('format') if isinstance(blob, dict) else type(blob).__name__!r})")
+        raise UserInputError(f"{p}: not a semantic autoencoder file (format={blob.get('format') if isinstance(blob, dict) else type(blob).__name__!r})")
     model = SemanticAutoencoder(**blob["config"])
     model.load_state_dict(blob["state_dict"], strict=True)
     return model.to(device).eval()
@@ -99,9 +118,8 @@ def load_autoencoder(path: str | Path, device: str = "cpu") -> SemanticAutoencod
 
 def autoencoder_extra(path: str | Path) -> dict:
     """The facts saved with an autoencoder (e.g. which encoder fed it)."""
-    p = Path(path)
-    p = p / "autoencoder.pt" if p.is_dir() else p
-    return dict(torch.load(str(p), map_location="cpu", weights_only=True).get("extra") or {})
+    p = autoencoder_file(path)
+    return dict(torch_load(p).get("extra") or {})
 
 
 def autoencoder_loss(recon: torch.Tensor, target: torch.Tensor, cos_weight: float = 1.0) -> torch.Tensor:

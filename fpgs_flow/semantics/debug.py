@@ -15,6 +15,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from fpgs_flow.errors import UserInputError
+
 
 def pca_colors(latents: torch.Tensor, weights: torch.Tensor | None = None, max_rows: int = 200_000,
                seed: int = 0) -> torch.Tensor:
@@ -59,7 +61,7 @@ def reference_patch_feature(fmap: np.ndarray, x: float, y: float, radius: int = 
     """Mean feature of the (2r+1)^2 patch around fractional position (x, y) in [0, 1] of a feature map."""
     h, w, _ = fmap.shape
     if not (0 <= x <= 1 and 0 <= y <= 1):
-        raise ValueError(f"reference patch position ({x}, {y}) must be fractions in [0, 1]")
+        raise UserInputError(f"reference patch position ({x}, {y}) must be fractions in [0, 1]")
     cy, cx = min(h - 1, int(y * h)), min(w - 1, int(x * w))
     patch = fmap[max(0, cy - radius) : cy + radius + 1, max(0, cx - radius) : cx + radius + 1]
     return patch.reshape(-1, fmap.shape[2]).mean(0)

@@ -22,6 +22,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from fpgs_flow.errors import UserInputError
+from fpgs_flow.torchfiles import torch_load
+
 from .weights import ResolvedWeights, WeightsSpec, resolve_weights
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -185,14 +188,14 @@ def load_vit(path: str, cfg: ViTConfig = VITS8) -> VisionTransformer:
     """Build the backbone and load a state dict strictly (official key names)."""
     with torch.device("meta"):  # no wasted random init; tensors come from the file
         model = VisionTransformer(cfg)
-    state = torch.load(path, map_location="cpu", weights_only=True)
+    state = torch_load(path)
     if isinstance(state, dict) and "teacher" in state and "pos_embed" not in state:
-        raise ValueError(f"{path}: this is a full DINO training checkpoint; use the backbone-only *_pretrain.pth file")
+        raise UserInputError(f"{path}: this is a full DINO training checkpoint; use the backbone-only *_pretrain.pth file")
     try:
         model.load_state_dict(state, strict=True, assign=True)
     except RuntimeError as e:
         first = str(e).splitlines()[0:2]
-        raise ValueError(f"{path}: not a {cfg.patch_size}-patch ViT-S state dict with official key names ({' '.join(first)})") from None
+        raise UserInputError(f"{path}: not a {cfg.patch_size}-patch ViT-S state dict with official key names ({' '.join(first)})") from None
     return model.eval()
 
 
@@ -217,7 +220,7 @@ class DinoEncoder:
         elif name == "dinov2_vits14":
             spec, cfg = DINOV2_VITS14, VITS14
         else:
-            raise ValueError(f"unknown DINO encoder {name!r}; expected dino_vits8 or dinov2_vits14")
+            raise UserInputError(f"unknown DINO encoder {name!r}; expected dino_vits8 or dinov2_vits14")
         self.name = name
         self.dim = cfg.embed_dim
         self.resolved: ResolvedWeights = resolve_weights(spec, weights, allow_download=allow_download)

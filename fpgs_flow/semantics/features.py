@@ -25,6 +25,8 @@ from typing import Any
 
 import numpy as np
 
+from fpgs_flow.errors import UnknownNameError, UserInputError
+
 from .encoders import SemanticEncoder
 from .guided import guided_upsample, resize_features
 from .labels import read_label_map
@@ -63,13 +65,13 @@ def read_manifest_frames(manifest_dir: str | Path, *, splits: Sequence[str] | No
     try:
         root = Path(json.loads(dj.read_text())["root"])
     except (KeyError, json.JSONDecodeError) as e:
-        raise ValueError(f"{dj}: cannot read field 'root' ({e})") from None
+        raise UserInputError(f"{dj}: cannot read field 'root' ({e})") from None
     table = pq.read_table(fp).to_pylist()
     out = []
     for i, row in enumerate(table):
         for k in ("frame_id", "image_path", "width", "height", "fx", "fy", "cx", "cy", "cam_to_world"):
             if row.get(k) is None:
-                raise ValueError(f"{fp}: row {i} has no value for column {k!r}")
+                raise UserInputError(f"{fp}: row {i} has no value for column {k!r}")
         if splits is not None and row.get("split") not in splits:
             continue
         if sequence is not None and row.get("sequence") != sequence:
@@ -115,7 +117,7 @@ class FeatureStore:
         self.array = group["features"]
         a = dict(group.attrs)
         if a.get("format") != FORMAT:
-            raise ValueError(f"{path}: not a feature store (attrs.format={a.get('format')!r})")
+            raise UserInputError(f"{path}: not a feature store (attrs.format={a.get('format')!r})")
         self.attrs = a
         self.frame_ids: list[str] = list(a["frame_ids"])
         self.splits: list[str] = list(a["splits"])
@@ -162,7 +164,7 @@ class FeatureStore:
         try:
             return self._index[frame_id]
         except KeyError:
-            raise KeyError(f"{self.path}: frame {frame_id!r} has no features") from None
+            raise UnknownNameError(f"{self.path}: frame {frame_id!r} has no features") from None
 
     def read(self, i: int) -> np.ndarray:
         """(h, w, C) float32 feature map of frame i."""
@@ -182,7 +184,7 @@ def extract_frame(encoder: SemanticEncoder, frame: FrameRecord, size: tuple[int,
     if encoder.dense:
         lm = read_label_map(frame.semantic_path) if frame.semantic_path is not None else None
         if lm is None:
-            raise ValueError(f"frame {frame.frame_id}: the {encoder.name} encoder needs semantic_path in frames.parquet")
+            raise UserInputError(f"frame {frame.frame_id}: the {encoder.name} encoder needs semantic_path in frames.parquet")
         fmap = encoder.encode(None, lm, out_size=size)
         if guided:
             img = cv2.resize(read_image(frame.image_path), (size[1], size[0]), interpolation=cv2.INTER_AREA)
@@ -204,7 +206,7 @@ def extract_features(encoder: SemanticEncoder, frames: Sequence[FrameRecord], ou
     ``guided=None`` filters token-grid encoders (DINO) and leaves dense ones
     (``labels``, exact already) unfiltered."""
     if not frames:
-        raise ValueError("no frames to extract features from (check the split/sequence selection)")
+        raise UserInputError("no frames to extract features from (check the split/sequence selection)")
     first = frames[0].row
     size = storage_size(int(first["width"]), int(first["height"]), max_side)
     use_guided = (not encoder.dense) if guided is None else bool(guided)

@@ -21,6 +21,8 @@ from functools import lru_cache
 
 import numpy as np
 
+from fpgs_flow.errors import UserInputError
+
 NUM_IDS = 256
 DIM = 384
 #: Length of every class embedding (see the module docstring).
@@ -43,7 +45,7 @@ def class_keys(class_ids: np.ndarray | list[int]) -> np.ndarray:
     """(K, 384) embeddings of the given class ids."""
     ids = np.asarray(class_ids, dtype=np.int64)
     if ids.size and (ids.min() < 0 or ids.max() >= NUM_IDS):
-        raise ValueError(f"class ids must be in [0, {NUM_IDS - 1}], got {ids.min()}..{ids.max()}")
+        raise UserInputError(f"class ids must be in [0, {NUM_IDS - 1}], got {ids.min()}..{ids.max()}")
     return class_embedding_table()[ids]
 
 
@@ -80,12 +82,12 @@ class LabelsEncoder:
 
     def encode(self, image: np.ndarray | None, label_map: np.ndarray | None, out_size: tuple[int, int] | None = None) -> np.ndarray:
         if label_map is None:
-            raise ValueError("the labels encoder needs a semantic label map for every frame (frames.parquet semantic_path is empty)")
+            raise UserInputError("the labels encoder needs a semantic label map for every frame (frames.parquet semantic_path is empty)")
         lm = np.asarray(label_map)
         if lm.ndim == 3:  # some writers store ids in a 3-channel PNG
             lm = lm[..., 0]
         if lm.ndim != 2:
-            raise ValueError(f"label map must be (H,W) class ids, got shape {lm.shape}")
+            raise UserInputError(f"label map must be (H,W) class ids, got shape {lm.shape}")
         if out_size is not None:
             lm = resize_labels(lm, out_size)
         return class_embedding_table()[lm.astype(np.int64)]

@@ -15,6 +15,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from fpgs_flow.errors import UserInputError
+
 from .autoencoder import SemanticAutoencoder, encode_map
 from .features import FeatureStore, camera_at
 
@@ -75,7 +77,7 @@ def read_instance_transforms(manifest_dir: str | Path) -> dict[tuple[str, int], 
     for i, row in enumerate(pq.read_table(p).to_pylist()):
         m = np.asarray(row.get("obj_to_world") or [], dtype=np.float64)
         if m.size != 16:
-            raise ValueError(f"{p}: row {i} obj_to_world has {m.size} values, expected 16")
+            raise UserInputError(f"{p}: row {i} obj_to_world has {m.size} values, expected 16")
         key = (str(row.get("sequence") or ""), int(row["frame_index"]))
         out.setdefault(key, {})[int(row["instance_id"])] = m.reshape(4, 4)
     return out

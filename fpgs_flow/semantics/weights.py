@@ -15,6 +15,8 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
+from fpgs_flow.errors import UserInputError
+
 WEIGHTS_ENV = "FPGS_FLOW_WEIGHTS"
 CACHE_ENV = "FPGS_FLOW_CACHE"
 
@@ -59,7 +61,7 @@ def _how_to_provide(spec: WeightsSpec) -> str:
 def _checked(path: Path, spec: WeightsSpec, source: str) -> ResolvedWeights:
     digest = sha256_of(path)
     if spec.sha256 is not None and digest != spec.sha256:
-        raise ValueError(f"{path}: SHA-256 {digest} does not match the expected {spec.sha256} for {spec.file_name}")
+        raise UserInputError(f"{path}: SHA-256 {digest} does not match the expected {spec.sha256} for {spec.file_name}")
     return ResolvedWeights(path=path, sha256=digest, source=source)
 
 

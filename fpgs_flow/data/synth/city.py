@@ -26,6 +26,8 @@ from typing import Callable
 
 import numpy as np
 
+from fpgs_flow.errors import UserInputError
+
 from .. import labels as L
 from .palettes import DAY, STYLE_NAMES, get_palette
 from .raycast import WALL, World, WorldBuilder
@@ -284,7 +286,7 @@ def write_colmap_model(model_dir: Path, cameras: list[TrueCamera], tracks: Track
     import pycolmap
 
     if model_format not in ("bin", "txt"):
-        raise ValueError(f"model_format must be 'bin' or 'txt', got {model_format!r}")
+        raise UserInputError(f"model_format must be 'bin' or 'txt', got {model_format!r}")
     rec = pycolmap.Reconstruction()
     cam_ids: dict[tuple, int] = {}
     for cam in cameras:
@@ -352,7 +354,7 @@ def generate_city(
     ``out_dir`` (see the module docstring for the layout). Deterministic in
     (size, seed)."""
     if size not in SIZES:
-        raise ValueError(f"unknown city size {size!r}; choose one of {', '.join(SIZES)}")
+        raise UserInputError(f"unknown city size {size!r}; choose one of {', '.join(SIZES)}")
     spec = SIZES[size]
     root = Path(out_dir)
     root.mkdir(parents=True, exist_ok=True)

@@ -34,6 +34,8 @@ from typing import Callable
 
 import numpy as np
 
+from fpgs_flow.errors import UserInputError
+
 from .. import labels as L
 from .city import write_png
 from .palettes import DAY, STYLE_NAMES, get_palette
@@ -292,7 +294,7 @@ def generate_drive(
     ``test_every`` must match the ingest's split rule for the stylisation
     ground truth (``styles/<style>/test_views``) to cover the test frames."""
     if size not in SIZES:
-        raise ValueError(f"unknown drive size {size!r}; choose one of {', '.join(SIZES)}")
+        raise UserInputError(f"unknown drive size {size!r}; choose one of {', '.join(SIZES)}")
     spec = SIZES[size]
     root = Path(out_dir)
     root.mkdir(parents=True, exist_ok=True)

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from fpgs_flow.errors import UserInputError
+
 RGB = tuple[float, float, float]
 
 
@@ -134,4 +136,4 @@ def get_palette(name: str) -> Palette:
     try:
         return PALETTES[name]
     except KeyError:
-        raise ValueError(f"unknown palette {name!r}; known: {', '.join(PALETTES)}") from None
+        raise UserInputError(f"unknown palette {name!r}; known: {', '.join(PALETTES)}") from None

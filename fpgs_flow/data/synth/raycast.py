@@ -16,6 +16,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from fpgs_flow.errors import UserInputError
+
 from .. import labels as L
 from .palettes import Palette
 
@@ -222,7 +224,7 @@ def intersect(world: World, o: np.ndarray, d: np.ndarray, *, any_hit: bool = Fal
         )
         return Hits(t, kind, index)
     if backend != "numpy":
-        raise ValueError(f"unknown ray-cast backend {backend!r}")
+        raise UserInputError(f"unknown ray-cast backend {backend!r}")
     return _intersect_numpy(world, o, d, any_hit=any_hit)
 
 

@@ -22,6 +22,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from fpgs_flow.errors import UserInputError
+
 from ..camera import Camera
 from ..store import GaussianTensors
 from .projection import covariance_3d, project
@@ -51,13 +53,13 @@ def _numba_available() -> bool:
 
 def resolve_backend(backend: str, device: torch.device) -> str:
     if backend not in BACKENDS:
-        raise ValueError(f"unknown render backend {backend!r}; choose one of {', '.join(BACKENDS)}")
+        raise UserInputError(f"unknown render backend {backend!r}; choose one of {', '.join(BACKENDS)}")
     if backend == "auto":
         backend = "gsplat" if device.type == "cuda" else "cpu"
     if backend == "cpu":
         backend = "numba" if _numba_available() else "torch"
     if backend in ("numba", "torch", "dense") and device.type != "cpu":
-        raise ValueError(f"render backend {backend!r} needs CPU tensors (got {device}); use backend='gsplat' on CUDA")
+        raise UserInputError(f"render backend {backend!r} needs CPU tensors (got {device}); use backend='gsplat' on CUDA")
     return backend
 
 
