@@ -95,7 +95,8 @@ def adaptive_surfels(frames, levels=(8, 4, 2, 1), scale: float = 0.5, opacity: f
     import cv2
     from scipy.spatial.transform import Rotation
 
-    from fpgs_flow.gaussians.store import SH_C0, GaussianTensors
+    from fpgs_flow.gaussians.layout import SH_C0
+    from fpgs_flow.gaussians.tensors import GaussianTensors
 
     levels = sorted({int(s) for s in levels}, reverse=True)
     out = {k: [] for k in ("means", "scales", "quats", "cols", "labels", "boundary", "spacing")}

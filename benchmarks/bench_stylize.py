@@ -44,7 +44,8 @@ def rss_gb() -> float:
 
 
 def make_store(path: Path, n: int, sh_degree: int, seed: int = 0):
-    from fpgs_flow.gaussians.store import GaussianStore, num_sh_rest
+    from fpgs_flow.gaussians.layout import num_sh_rest
+    from fpgs_flow.gaussians.store import GaussianStore
 
     st = GaussianStore.create(path, n, sh_degree=sh_degree, latent_dim=16)
     rng = np.random.default_rng(seed)
@@ -83,7 +84,7 @@ def rgb_difference(a: Path, b: Path) -> dict:
     """Mean, 99th percentile and max absolute difference of the rendered base
     colours (clamp(C0 dc + 0.5)) of two stylised stores, chunk by chunk."""
     from fpgs_flow.gaussians.store import GaussianStore
-    from fpgs_flow.gaussians.store import SH_C0
+    from fpgs_flow.gaussians.layout import SH_C0
 
     sa, sb = GaussianStore.open(a), GaussianStore.open(b)
     total, count, worst, p99 = 0.0, 0, 0.0, []

@@ -9,8 +9,9 @@ from typing import Any
 from fpgs_flow.errors import UserInputError
 
 #: what torch.load raises for bytes it did not write: pickle and zip errors
-#: (a truncated, empty or foreign file), never for a sound torch file
-_NOT_A_TORCH_FILE = (pickle.UnpicklingError, EOFError, RuntimeError, KeyError)
+#: (a truncated, empty or foreign file; the weights-only unpickler also pops an
+#: empty stack or decodes text on foreign bytes), never for a sound torch file
+_NOT_A_TORCH_FILE = (pickle.UnpicklingError, EOFError, RuntimeError, KeyError, IndexError, UnicodeDecodeError)
 
 
 def torch_load(path: str | Path, **kwargs: Any) -> Any:

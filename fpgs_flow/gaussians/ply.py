@@ -17,7 +17,8 @@ import numpy as np
 
 from fpgs_flow.errors import UserInputError
 
-from .store import DEFAULT_CHUNK_ROWS, SH_C0, GaussianStore, num_sh_rest
+from .layout import DEFAULT_CHUNK_ROWS, SH_C0, num_sh_rest
+from .store import GaussianStore
 
 _REQUIRED = ["x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1", "scale_2",
              "rot_0", "rot_1", "rot_2", "rot_3"]

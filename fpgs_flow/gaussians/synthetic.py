@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from .store import GaussianTensors
+from .tensors import GaussianTensors
 
 
 def random_gaussians(n: int, sh_degree: int = 3, seed: int = 0, extent: float = 1.0,

@@ -18,6 +18,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from fpgs_flow.errors import UserInputError
+from fpgs_flow.torchfiles import torch_load
 
 from ..oserrors import torch_save
 from .adain import adain_maps, mean_std_maps
@@ -69,7 +70,7 @@ def load_decoder(path: str | Path) -> ColorDecoder:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"decoder weights not found: {path}")
-    obj = torch.load(path, map_location="cpu", weights_only=True)
+    obj = torch_load(path)
     if isinstance(obj, dict) and "color_net.params" in obj:
         return decoder_from_tcnn_params(obj["color_net.params"])
     if isinstance(obj, dict) and obj.get("fpgs_flow_decoder") == 1:

@@ -37,9 +37,11 @@ import numpy as np
 from fpgs_flow.errors import UserInputError
 
 from .. import labels as L
-from .city import write_png
+from .files import write_png
+from .kitti360_files import (collect_dynamic_points, collect_static_points, fmt_floats, write_bbox_xml,
+                             write_calibration, write_point_map)
 from .palettes import DAY, STYLE_NAMES, get_palette
-from .raycast import CAR_HEIGHT, CAR_LENGTH, CAR_WIDTH, WALL, World, WorldBuilder, car_parts, yaw_matrix
+from .world import CAR_HEIGHT, CAR_LENGTH, CAR_WIDTH, WALL, World, WorldBuilder, car_parts, yaw_matrix
 from .views import TrueCamera, render_view
 
 SEQUENCE = "2013_05_28_drive_0000_sync"
@@ -201,86 +203,6 @@ def _box_transform(center, yaw: float) -> np.ndarray:
     return m
 
 
-_UNIT_VERTICES = np.array([[x, y, z] for x in (0.5, -0.5) for y in (0.5, -0.5) for z in (0.5, -0.5)])
-_FACES = np.array([[0, 2, 1], [2, 3, 1], [4, 5, 6], [5, 7, 6], [0, 1, 4], [1, 5, 4], [2, 6, 3], [3, 6, 7], [0, 4, 2], [2, 4, 6], [1, 3, 5], [3, 7, 5]])
-
-
-def _fmt(values) -> str:
-    return " ".join(repr(float(v)) for v in np.asarray(values).reshape(-1))
-
-
-def write_bbox_xml(path: Path, objects: list[dict]) -> None:
-    """Write objects in the KITTI-360 ``data_3d_bboxes`` XML format."""
-    lines = ['<?xml version="1.0"?>', "<opencv_storage>"]
-    for i, o in enumerate(objects):
-        lines += [
-            f"<object{i + 1}>",
-            '  <transform type_id="opencv-matrix">',
-            "    <rows>4</rows>", "    <cols>4</cols>", "    <dt>d</dt>",
-            f"    <data>{_fmt(o['transform'])}</data></transform>",
-            '  <vertices type_id="opencv-matrix">',
-            "    <rows>8</rows>", "    <cols>3</cols>", "    <dt>f</dt>",
-            f"    <data>{_fmt(_UNIT_VERTICES)}</data></vertices>",
-            '  <faces type_id="opencv-matrix">',
-            "    <rows>12</rows>", "    <cols>3</cols>", "    <dt>u</dt>",
-            f"    <data>{' '.join(str(int(v)) for v in _FACES.reshape(-1))}</data></faces>",
-            f"  <index>{i}</index>",
-            f"  <label>{o['label']}</label>",
-            f"  <category>{L.BY_NAME[o['label']].category}</category>",
-            f"  <semanticId>{L.BY_NAME[o['label']].kitti_id}</semanticId>",
-            f"  <instanceId>{o['instance']}</instanceId>",
-            f"  <timestamp>{o['timestamp']}</timestamp>",
-            f"  <start_frame>{o['start_frame']}</start_frame>",
-            f"  <end_frame>{o['end_frame']}</end_frame>",
-            f"  <dynamic>{1 if o['timestamp'] >= 0 else 0}</dynamic>",
-            f"  <dynamicSeq>{o['instance'] if o['timestamp'] >= 0 else -1}</dynamicSeq>",
-            f"</object{i + 1}>",
-        ]
-    lines.append("</opencv_storage>")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("\n".join(lines) + "\n")
-
-
-def _write_calibration(root: Path, c2p: dict, r_rect: dict, k: np.ndarray, w: int, h: int) -> None:
-    cal = root / "calibration"
-    cal.mkdir(parents=True, exist_ok=True)
-    lines = ["calib_time: 09-Jan-2015 00:00:00", "corner_dist: 9.950000e-02"]
-    for cam in ("00", "01"):
-        p = np.zeros((3, 4))
-        p[:, :3] = k
-        if cam == "01":
-            p[0, 3] = -k[0, 0] * BASELINE
-        lines += [
-            f"S_{cam}: {w} {h}",
-            f"K_{cam}: {_fmt(k)}",
-            f"D_{cam}: 0.0 0.0 0.0 0.0 0.0",
-            f"R_{cam}: {_fmt(np.eye(3))}",
-            f"T_{cam}: 0.0 0.0 0.0",
-            f"S_rect_{cam}: {float(w)} {float(h)}",
-            f"R_rect_{cam}: {_fmt(r_rect[cam])}",
-            f"P_rect_{cam}: {_fmt(p)}",
-        ]
-    (cal / "perspective.txt").write_text("\n".join(lines) + "\n")
-    (cal / "calib_cam_to_pose.txt").write_text("".join(f"image_{c}: {_fmt(c2p[c][:3])}\n" for c in ("00", "01", "02", "03")))
-
-
-def _write_point_map(path: Path, xyz: np.ndarray, rgb: np.ndarray, sem: np.ndarray, inst: np.ndarray,
-                      timestamp: np.ndarray | None = None) -> None:
-    """A KITTI-360 semantic point map; with ``timestamp`` a dynamic one."""
-    from plyfile import PlyData, PlyElement
-
-    fields = [("x", "f4"), ("y", "f4"), ("z", "f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1"),
-              ("semantic", "i4"), ("instance", "i4"), ("visible", "u1")]
-    v = np.empty(len(xyz), dtype=fields + ([("timestamp", "i4")] if timestamp is not None else []))
-    v["x"], v["y"], v["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
-    v["red"], v["green"], v["blue"] = rgb[:, 0], rgb[:, 1], rgb[:, 2]
-    v["semantic"], v["instance"], v["visible"] = sem, inst, 1
-    if timestamp is not None:
-        v["timestamp"] = timestamp
-    path.parent.mkdir(parents=True, exist_ok=True)
-    PlyData([PlyElement.describe(v, "vertex")], byte_order="<").write(str(path))
-
-
 def generate_drive(
     out_dir: str | Path,
     size: str = "tiny",
@@ -320,7 +242,7 @@ def generate_drive(
     c2p, r_rect, _ = rig_calibration(seed)
     sx, sy = spec.width / KITTI_W, spec.height / KITTI_H
     k = np.array([[KITTI_F * sx, 0.0, KITTI_CX * sx], [0.0, KITTI_F * sy, KITTI_CY * sy], [0.0, 0.0, 1.0]])
-    _write_calibration(root, c2p, r_rect, k, spec.width, spec.height)
+    write_calibration(root, c2p, r_rect, k, spec.width, spec.height, BASELINE)
 
     def cam_to_world(frame: int, cam: str) -> np.ndarray:
         rr = _h(r_rect[cam])
@@ -328,8 +250,8 @@ def generate_drive(
 
     poses_dir = root / "data_poses" / seq
     poses_dir.mkdir(parents=True, exist_ok=True)
-    (poses_dir / "poses.txt").write_text("".join(f"{f} {_fmt(imu[f][:3])}\n" for f in frames))
-    (poses_dir / "cam0_to_world.txt").write_text("".join(f"{f} {_fmt(cam_to_world(f, '00'))}\n" for f in frames))
+    (poses_dir / "poses.txt").write_text("".join(f"{f} {fmt_floats(imu[f][:3])}\n" for f in frames))
+    (poses_dir / "cam0_to_world.txt").write_text("".join(f"{f} {fmt_floats(cam_to_world(f, '00'))}\n" for f in frames))
 
     cars = moving_cars(spec, seed, all_frames.astype(float), len(parked) + 1, ego_x)
     boxes: list[dict] = []
@@ -384,19 +306,19 @@ def generate_drive(
             if f >= first:
                 cams[cam].append(tc)
                 if cam == "00":
-                    _collect_static_points(tc, view, spec.static_points_per_frame, rng, pts_xyz, pts_rgb, pts_sem, pts_inst, cars)
+                    collect_static_points(tc, view, spec.static_points_per_frame, rng, pts_xyz, pts_rgb, pts_sem, pts_inst, cars)
                     if int(f) not in test_set:  # held-out frames give no points: their images are the test
-                        _collect_dynamic_points(tc, view, spec.static_points_per_frame // 5, dyn_rng, dyn, cars, int(f))
+                        collect_dynamic_points(tc, view, spec.static_points_per_frame // 5, dyn_rng, dyn, cars, int(f))
             done += 1
             report(done / n_total, f"rendered frame {int(f)} camera {cam}")
 
     if pts_xyz:
-        _write_point_map(
+        write_point_map(
             root / "data_3d_semantics" / "train" / seq / "static" / f"{int(frames[0]):010d}_{int(frames[-1]):010d}.ply",
             np.concatenate(pts_xyz), np.concatenate(pts_rgb), np.concatenate(pts_sem), np.concatenate(pts_inst),
         )
     if dyn["xyz"]:
-        _write_point_map(
+        write_point_map(
             root / "data_3d_semantics" / "train" / seq / "dynamic" / f"{int(frames[0]):010d}_{int(frames[-1]):010d}.ply",
             *(np.concatenate(dyn[k]) for k in ("xyz", "rgb", "sem", "inst")), timestamp=np.concatenate(dyn["ts"]),
         )
@@ -450,42 +372,3 @@ def generate_drive(
     }
     (root / "drive.json").write_text(json.dumps(facts, indent=1))
     return DriveResult(root, seq, [int(f) for f in frames], [int(f) for f in all_frames[:first]], cams, imu[frames], c2p, r_rect, boxes, test_frames, style_files)
-
-
-def _backproject(cam: TrueCamera, depth: np.ndarray, pixels: np.ndarray) -> np.ndarray:
-    """World points of the flat pixel indices ``pixels`` at their z-depth."""
-    v, u = np.divmod(pixels, cam.width)
-    z = depth.reshape(-1)[pixels].astype(np.float64)
-    pc = np.stack([(u + 0.5 - cam.cx) / cam.fx * z, (v + 0.5 - cam.cy) / cam.fy * z, z], axis=1)
-    return pc @ cam.cam_to_world[:3, :3].T + cam.cam_to_world[:3, 3]
-
-
-def _collect_dynamic_points(cam: TrueCamera, view, n: int, rng, out: dict[str, list], cars, frame: int) -> None:
-    """Back-project random moving-car pixels of one frame: a stand-in for the
-    dynamic LiDAR map (points with their instance id and frame)."""
-    moving = [L.CAR * 1000 + c["instance"] for c in cars]
-    ok = (view.depth.reshape(-1) > 0) & np.isin(view.instance.reshape(-1), moving)
-    idx = np.flatnonzero(ok)
-    if len(idx) == 0 or n <= 0:
-        return
-    pick = rng.choice(idx, size=min(n, len(idx)), replace=False)
-    out["xyz"].append(_backproject(cam, view.depth, pick))
-    out["rgb"].append(view.rgb.reshape(-1, 3)[pick])
-    out["sem"].append(view.label.reshape(-1)[pick].astype(np.int32))
-    out["inst"].append(view.instance.reshape(-1)[pick].astype(np.int32))
-    out["ts"].append(np.full(len(pick), frame, np.int32))
-
-
-def _collect_static_points(cam: TrueCamera, view, n: int, rng, xyz_out, rgb_out, sem_out, inst_out, cars) -> None:
-    """Back-project random static pixels: a stand-in for the static LiDAR map."""
-    moving = {L.CAR * 1000 + c["instance"] for c in cars}
-    ok = (view.depth.reshape(-1) > 0) & ~np.isin(view.instance.reshape(-1), list(moving)) & (view.depth.reshape(-1) < 60)
-    idx = np.flatnonzero(ok)
-    if len(idx) == 0:
-        return
-    pick = rng.choice(idx, size=min(n, len(idx)), replace=False)
-    xyz_out.append(_backproject(cam, view.depth, pick))
-    rgb_out.append(view.rgb.reshape(-1, 3)[pick])
-    sem_out.append(view.label.reshape(-1)[pick].astype(np.int32))
-    inst = view.instance.reshape(-1)[pick]
-    inst_out.append(np.where(inst >= 0, inst, view.label.reshape(-1)[pick].astype(np.int32) * 1000).astype(np.int32))

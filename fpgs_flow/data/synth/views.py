@@ -7,7 +7,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from .palettes import Palette
-from .raycast import World, shade
+from .shading import shade
+from .world import World
 
 
 @dataclass
@@ -111,7 +112,8 @@ def render_view(world: World, palette: Palette, cam: TrueCamera, ss: int = 2) ->
         rgb, _, _ = shade(world, palette, o, d)
         rgb_img = rgb.reshape(h, ss, w, ss, 3).mean(axis=(1, 3))
         o, d, zf = camera_rays(cam, 1)
-        from .raycast import intersect, surface
+        from .raycast import intersect
+        from .shading import surface
 
         hits = intersect(world, o, d)
         surf = surface(world, palette, o, d, hits)
