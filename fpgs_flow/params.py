@@ -12,9 +12,10 @@ Only validation changes: defaults and dumps stay as they were, so cache keys
 
 from __future__ import annotations
 
+import copy
 from typing import Annotated, Any
 
-from pydantic import Field
+from pydantic import BaseModel, Field
 
 #: iterations, steps and similar loop counts: more would not finish
 MAX_STEPS = 10_000_000
@@ -55,3 +56,13 @@ def float_item(**bounds: Any) -> Any:
 Channel = float_item(ge=0.0, le=1.0)
 #: an RGB colour
 RGB = tuple[Channel, Channel, Channel]
+
+
+def shared(config: type[BaseModel], name: str) -> Any:
+    """Field ``name`` of a library config, for a stage model that exposes
+    that knob: its type, default, bounds, strictness and description are
+    defined once, in the library (``x: int = shared(Config, "x")``).
+
+    A copy: pydantic merges annotation metadata into the FieldInfo it is
+    given, which must not touch the library's own field."""
+    return copy.deepcopy(config.model_fields[name])

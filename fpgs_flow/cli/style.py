@@ -7,8 +7,10 @@ from typing import NoReturn
 
 import typer
 
-from .errors import USER_ERRORS, fail, report_error
+from fpgs_flow.style.options import StylizeOptions
 
+from .errors import USER_ERRORS, fail, report_error
+from .modeloptions import model_option, validated
 from .outputs import OVERWRITE, check_entries, check_files, check_folder, has_json
 
 #: what an earlier run of these commands left (replaced without --overwrite)
@@ -39,8 +41,8 @@ def stylize_cmd(
     scene: Path = typer.Option(..., "--scene", help="Gaussian store (zarr folder)"),
     style: list[Path] = typer.Option(..., "--style", help="reference image; repeat for several references"),
     out: Path = typer.Option(..., "--out", help="output folder (store/, scene.ply, dictionary/, report.json)"),
-    iterations: int = typer.Option(2, "--iterations", min=1, max=1000),
-    temperature: float = typer.Option(100.0, "--temperature", min=1e-6),
+    iterations: int = model_option(StylizeOptions, "iterations"),
+    temperature: float = model_option(StylizeOptions, "temperature"),
     clusters: int = typer.Option(10, "--clusters", min=1, max=100_000),
     semantic: str = typer.Option("on", "--semantic", help="on | off (global AdaIN ablation)"),
     autoencoder: Path | None = typer.Option(None, "--autoencoder", help="the scene's semantic AE (needed for semantic on)"),
@@ -48,8 +50,7 @@ def stylize_cmd(
     cache: Path | None = typer.Option(None, "--cache", help="scene cache folder, reused when present (default OUT/scene_cache)"),
     rank: int = typer.Option(32, "--rank", min=0, max=4096, help="PCA rank of cached semantic features (0 = exact)"),
     cnn_vgg: Path | None = typer.Option(None, "--cnn-vgg", help="CNN VGG19 weights for references (else MLP VGGNet per pixel)"),
-    precision: str = typer.Option("float32", "--precision",
-                                  help="float32 | bfloat16 (hidden layers; faster on CPUs with AMX / AVX512-BF16)"),
+    precision: str = model_option(StylizeOptions, "precision"),
     overwrite: bool = OVERWRITE,
 ) -> None:
     """Restyle a Gaussian scene feed-forward from reference photos."""
@@ -61,15 +62,17 @@ def stylize_cmd(
     from fpgs_flow.gaussians.store import GaussianStore
     from fpgs_flow.semantics.encoders import EncoderConfig, EncoderName, build_encoder
     from fpgs_flow.style.networks import dictionary_from_files, load_style_nets, reference_encoder
-    from fpgs_flow.style.options import StylizeOptions
     from fpgs_flow.style.scene_cache import SceneCache, build_scene_cache
     from fpgs_flow.style.transfer import stylize_store
 
     if semantic not in ("on", "off"):
         _fail(f"--semantic must be on or off, got {semantic!r}")
     use_sem = semantic == "on"
-    if precision not in ("float32", "bfloat16"):
-        _fail(f"--precision must be float32 or bfloat16, got {precision!r}")
+    precisions = typing.get_args(StylizeOptions.model_fields["precision"].annotation)
+    if precision not in precisions:
+        _fail(f"--precision must be {' or '.join(precisions)}, got {precision!r}")
+    options = validated(StylizeOptions, iterations=iterations, temperature=temperature, semantic=use_sem,
+                        precision=precision)
     encoders = typing.get_args(EncoderName)  # checked here: the model's ValidationError is no user error
     if use_sem and encoder not in encoders:
         _fail(f"--encoder must be one of {', '.join(encoders)}, got {encoder!r}")
@@ -101,9 +104,7 @@ def stylize_cmd(
                     sc = build_scene_cache(store, cache_dir, nets=nets, ae_decode=ae.decode, rank=rank or None)
         with torch.no_grad():
             _, report = stylize_store(store, out / "store", dictionary, nets, cache=sc,
-                                      options=StylizeOptions(iterations=iterations, temperature=temperature, semantic=use_sem,
-                                                             precision=precision),  # type: ignore[arg-type]
-                                      ply_path=out / "scene.ply")
+                                      options=options, ply_path=out / "scene.ply")
     except USER_ERRORS as e:
         report_error(e, code=2, path=out)
     info = {**report.to_dict(), "style_encoder": ref_name, "cluster_seconds": [t["cluster_s"] for t in timings], **weights}
@@ -173,8 +174,8 @@ def scribble_cmd(
     scribble: Path | None = typer.Option(None, "--scribble", help="the painted view; omit it to write the view to paint on"),
     out: Path = typer.Option(..., "--out", help="output folder"),
     clusters: int = typer.Option(10, "--clusters", min=1, max=100_000),
-    iterations: int = typer.Option(2, "--iterations", min=1, max=1000),
-    temperature: float = typer.Option(100.0, "--temperature", min=1e-6),
+    iterations: int = model_option(StylizeOptions, "iterations"),
+    temperature: float = model_option(StylizeOptions, "temperature"),
     overwrite: bool = OVERWRITE,
 ) -> None:
     """Stylise the scene with colours painted over one of its rendered views
@@ -189,10 +190,10 @@ def scribble_cmd(
     from fpgs_flow.semantics.autoencoder import load_autoencoder
     from fpgs_flow.style.networks import load_style_nets, reference_encoder
     from fpgs_flow.style.scribble import load_camera, render_view_features, scribble_dictionary
-    from fpgs_flow.style.options import StylizeOptions
     from fpgs_flow.style.scene_cache import build_scene_cache
     from fpgs_flow.style.transfer import stylize_store
 
+    options = validated(StylizeOptions, iterations=iterations, temperature=temperature)
     if scribble is None:
         check_entries(out, ["view.png"], overwrite)
     else:  # the scene cache is rebuilt: only one an earlier run left is replaced
@@ -219,7 +220,7 @@ def scribble_cmd(
         with torch.no_grad():
             cache = build_scene_cache(store, out / "scene_cache", nets=nets, ae_decode=ae.decode, rank=None)
             _, report = stylize_store(store, out / "store", dictionary, nets, cache=cache,
-                                      options=StylizeOptions(iterations=iterations, temperature=temperature),
+                                      options=options,
                                       ply_path=out / "scene.ply")
     except USER_ERRORS as e:
         report_error(e, code=2, path=out)

@@ -9,7 +9,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 import torch
 
-from ..gaussians.store import SH_C0, GaussianTensors, num_sh_rest
+from ..gaussians.layout import SH_C0, num_sh_rest
+from ..gaussians.tensors import GaussianTensors
 
 if TYPE_CHECKING:
     from .views import View

@@ -1,5 +1,5 @@
-"""The trainable state of 3DGS training: the schedule (:class:`TrainConfig`)
-and :class:`GaussianModel`, the Gaussians as leaf tensors with their Adam
+"""The trainable state of 3DGS training: the schedule (:class:`TrainConfig`, in
+:mod:`.config`) and :class:`GaussianModel`, the Gaussians as leaf tensors with their Adam
 optimizer, densification (clone, split, prune) and opacity resets. The loop
 that drives them, checkpoints and evaluation are in :mod:`.trainer`."""
 
@@ -9,52 +9,12 @@ import math
 from collections.abc import Callable
 
 import torch
-from pydantic import BaseModel, ConfigDict, Field
 
 from ..gaussians.render.projection import quat_to_rotmat
 from ..gaussians.store import GaussianTensors
+from .config import TrainConfig
 
 PARAM_NAMES = ("means", "quats", "log_scales", "opacity_logits", "sh_dc", "sh_rest")
-
-
-class TrainConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-    # bounds only: library callers may pass numpy numbers (the stages' params are strict)
-    iterations: int = Field(3000, ge=1)
-    seed: int = Field(0, ge=0)
-    sh_degree: int = Field(3, ge=0, le=3)
-    sh_increase_every: int = Field(1000, ge=0)
-    lambda_dssim: float = Field(0.2, ge=0, le=1)
-    background: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    # Learning rates (INRIA defaults); positions are scaled by the scene extent.
-    lr_means_init: float = Field(1.6e-4, gt=0)
-    lr_means_final: float = Field(1.6e-6, gt=0)
-    lr_sh_dc: float = Field(2.5e-3, ge=0)
-    lr_sh_rest: float = Field(2.5e-3 / 20, ge=0)
-    lr_opacity: float = Field(0.05, ge=0)
-    lr_scales: float = Field(5e-3, ge=0)
-    lr_quats: float = Field(1e-3, ge=0)
-    # Densification (INRIA defaults, in iterations).
-    densify_from: int = Field(500, ge=0)
-    densify_until: int = Field(15000, ge=0)
-    densify_every: int = Field(100, ge=1)
-    densify_grad_threshold: float = Field(2e-4, gt=0)
-    percent_dense: float = Field(0.01, gt=0, le=1)
-    opacity_reset_every: int = Field(3000, ge=0)
-    min_opacity: float = Field(0.005, ge=0, le=1)
-    max_screen_size: float = Field(20.0, gt=0)
-    max_gaussians: int = Field(2_000_000, ge=1)
-    # Checkpoints (0 = only at the end).
-    checkpoint_every: int = Field(500, ge=0)
-    # Stop early (with a checkpoint) after this many seconds; 0 = no limit.
-    time_budget_s: float = Field(0.0, ge=0)
-    # Fine-tuning Gaussians trained elsewhere (a block from a global prior):
-    # the iterations they already had, so the position learning rate carries
-    # on the decay of one run of schedule_offset + iterations instead of
-    # starting high again, and the SH degree they already reached.
-    schedule_offset: int = Field(0, ge=0)
-    initial_sh_degree: int = Field(0, ge=0, le=3)
 
 
 def log_linear_lr(step: int, lr_init: float, lr_final: float, max_steps: int) -> float:

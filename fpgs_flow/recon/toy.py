@@ -12,7 +12,8 @@ import torch
 
 from ..gaussians.camera import Camera
 from ..gaussians.render import render
-from ..gaussians.store import SH_C0, GaussianTensors
+from ..gaussians.layout import SH_C0
+from ..gaussians.tensors import GaussianTensors
 
 
 def toy_scene(n: int = 400, seed: int = 0) -> GaussianTensors:

@@ -34,6 +34,7 @@ from fpgs_flow.errors import UserInputError
 from fpgs_flow.torchfiles import torch_load
 
 from ..oserrors import torch_save
+from .ae_config import AETrainConfig
 
 FORMAT = "fpgs_flow.semantic_autoencoder"
 #: the file the ``autoencoder`` stage writes into its artifact folder
@@ -125,24 +126,6 @@ def autoencoder_extra(path: str | Path) -> dict:
 def autoencoder_loss(recon: torch.Tensor, target: torch.Tensor, cos_weight: float = 1.0) -> torch.Tensor:
     """MSE + cos_weight * (1 - cosine similarity), both averaged over pixels."""
     return F.mse_loss(recon, target) + cos_weight * (1.0 - F.cosine_similarity(recon, target, dim=-1)).mean()
-
-
-@dataclass
-class AETrainConfig:
-    epochs: int = 5
-    lr: float = 1e-3
-    cos_weight: float = 1.0
-    #: Pixels drawn per frame per epoch, uniformly over the whole frame and
-    #: without replacement (not crops: see the module docstring).
-    pixels_per_frame: int = 8192
-    #: Frames whose pixels form one optimiser step.
-    frames_per_step: int = 1
-    #: Cap on pixels per step (random subset of the frames' pixels), bounds step time.
-    max_pixels_per_step: int = 8192
-    #: Small scenes have few frames: run extra epochs until at least this many steps.
-    min_steps: int = 300
-    latent_dim: int = 16
-    seed: int = 0
 
 
 @dataclass

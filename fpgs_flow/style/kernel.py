@@ -27,18 +27,15 @@ average (below one 8-bit step).
 
 from __future__ import annotations
 
-from typing import Literal
-
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
 from fpgs_flow.errors import UserInputError
-from fpgs_flow.gaussians.store import SH_C0
+from fpgs_flow.gaussians.layout import SH_C0
 
 from .networks import StyleNets
-
-Precision = Literal["float32", "bfloat16"]
+from .options import Precision
 
 
 def bf16_matmul_supported() -> bool:
