@@ -4,3 +4,5 @@ manifest reader). The package is registered in the ``fpgs_flow.stages``
 entry-point group (pyproject.toml), so the engine imports every module here
 to register its stages: keep module-level imports light (import torch, cv2
 and zarr inside the stage function)."""
+
+from . import _kinds  # noqa: F401  (the artifact kinds the stages declare; light)

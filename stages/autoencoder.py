@@ -4,21 +4,28 @@ trained by streaming the stored feature maps; reports held-out cosine."""
 from __future__ import annotations
 
 from fpgs_flow.engine import StageContext, StageError, StageParams, stage
-from fpgs_flow.params import MAX_STEPS, float_field, int_field, seed_field
+from fpgs_flow.params import int_field, shared
+from fpgs_flow.semantics.ae_config import AETrainConfig
 
 
 class AutoencoderParams(StageParams):
-    epochs: int = int_field(5, ge=1, le=100_000)
-    min_steps: int = int_field(300, ge=0, le=MAX_STEPS)
-    lr: float = float_field(1e-3, gt=0, le=10)
-    cos_weight: float = float_field(1.0, ge=0)
-    #: Pixels drawn per frame per epoch, uniformly over the frame.
-    pixels_per_frame: int = int_field(8192, ge=1, le=100_000_000)
-    max_pixels_per_step: int = int_field(8192, ge=1, le=100_000_000)
-    latent_dim: int = int_field(16, ge=1, le=4096)
+    """The knobs of :class:`~fpgs_flow.semantics.autoencoder.AETrainConfig`
+    (one definition) and the held-out frames."""
+
+    epochs: int = shared(AETrainConfig, "epochs")
+    min_steps: int = shared(AETrainConfig, "min_steps")
+    lr: float = shared(AETrainConfig, "lr")
+    cos_weight: float = shared(AETrainConfig, "cos_weight")
+    pixels_per_frame: int = shared(AETrainConfig, "pixels_per_frame")
+    max_pixels_per_step: int = shared(AETrainConfig, "max_pixels_per_step")
+    latent_dim: int = shared(AETrainConfig, "latent_dim")
     #: Held-out frames: the "test" split when the store has it, else every k-th frame.
     holdout_every: int = int_field(8, ge=0, le=1_000_000)
-    seed: int = seed_field()
+    seed: int = shared(AETrainConfig, "seed")
+
+    def train_config(self) -> AETrainConfig:
+        """The trainer's config: these values of its knobs, library defaults for the rest."""
+        return AETrainConfig(**self.model_dump(include=set(AETrainConfig.model_fields)))
 
 
 class _Frames:
@@ -37,23 +44,21 @@ class _Frames:
         return s.splits[i]
 
 
-@stage("autoencoder", version="2", params=AutoencoderParams, inputs={"features": True},
-       outputs=["autoencoder.pt", "report.json"], partitioning=("none", "sequence"))
+@stage("autoencoder", version="2", params=AutoencoderParams, inputs={"features": "features"},
+       outputs={"autoencoder.pt": "autoencoder", "report.json": "json"}, partitioning=("none", "sequence"))
 def autoencoder(ctx: StageContext) -> None:
     """Train the scene autoencoder on every stored frame map except the held-out ones."""
     import json
     import time
 
-    from fpgs_flow.semantics.autoencoder import AETrainConfig, evaluate_autoencoder, save_autoencoder, train_autoencoder
-    from fpgs_flow.semantics.features import FeatureStore
+    from fpgs_flow.semantics.autoencoder import evaluate_autoencoder, save_autoencoder, train_autoencoder
 
     p: AutoencoderParams = ctx.params  # type: ignore[assignment]
-    src = ctx.inputs["features"]
-    paths = list(src.values()) if isinstance(src, dict) else [src]
     try:
-        stores = [FeatureStore.open(x) for x in sorted(paths, key=str)]
+        loaded = ctx.load("features")  # one FeatureStore, or label -> FeatureStore over partitions
     except (FileNotFoundError, ValueError) as e:
         raise StageError(str(e)) from None
+    stores = sorted(loaded.values(), key=lambda s: str(s.path)) if isinstance(loaded, dict) else [loaded]
     encoders = {s.encoder.get("encoder") for s in stores}
     if len(encoders) != 1:
         raise StageError(f"autoencoder: feature stores come from different encoders {sorted(map(str, encoders))}")
@@ -66,9 +71,7 @@ def autoencoder(ctx: StageContext) -> None:
         train = [k for k in train if k not in set(test)]
     if not train or not test:
         raise StageError(f"autoencoder: need training and held-out frames, have {len(train)} train / {len(test)} held out")
-    cfg = AETrainConfig(epochs=p.epochs, lr=p.lr, cos_weight=p.cos_weight, pixels_per_frame=p.pixels_per_frame,
-                        max_pixels_per_step=p.max_pixels_per_step, min_steps=p.min_steps,
-                        latent_dim=p.latent_dim, seed=p.seed)
+    cfg = p.train_config()
     t0 = time.perf_counter()
     res = train_autoencoder(frames, train, cfg, progress=lambda f, m: ctx.progress(0.95 * f, m))
     train_s = time.perf_counter() - t0

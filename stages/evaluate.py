@@ -9,12 +9,14 @@ from typing import TYPE_CHECKING, Literal
 
 from pydantic import Field
 
-from fpgs_flow.engine import StageContext, StageError, StageParams, stage
-from fpgs_flow.params import float_field, int_field
+from fpgs_flow.engine import Input, StageContext, StageError, StageParams, stage
+from fpgs_flow.params import float_field, shared
 from fpgs_flow.evaluation.evaluate import EvalOptions
 from fpgs_flow.semantics.encoders import EncoderConfig
+from fpgs_flow.style.options import StylizeOptions
 
 if TYPE_CHECKING:
+    from fpgs_flow.evaluation.views import ViewSet
     from fpgs_flow.semantics.autoencoder import SemanticAutoencoder
 
 
@@ -24,29 +26,25 @@ class Baseline2DParams(StageParams):
     #: the semantic encoder run on each image, or none (global AdaIN)
     semantics: Literal["rendered", "image", "none"] = "rendered"
     encoder: EncoderConfig = Field(default_factory=EncoderConfig)
-    iterations: int = int_field(2, ge=1, le=1000)
-    temperature: float = float_field(100.0, gt=0)
-    attention: Literal["dot", "cosine"] = "dot"
-    eps: float = float_field(0.01, ge=0)
-    #: as the 3D stylisation's (set both the same for a fair comparison)
-    content_stats: Literal["global", "matched"] = "global"
+    #: the transfer's knobs, as the 3D stylisation's (set both the same for a fair comparison)
+    iterations: int = shared(StylizeOptions, "iterations")
+    temperature: float = shared(StylizeOptions, "temperature")
+    attention: Literal["dot", "cosine"] = shared(StylizeOptions, "attention")
+    eps: float = shared(StylizeOptions, "eps")
+    content_stats: Literal["global", "matched"] = shared(StylizeOptions, "content_stats")
     #: pixels with at least this alpha define a frame's content statistics
     alpha_min: float = float_field(0.5, ge=0, le=1)
     mlp_vgg: str | None = None
     decoder: str | None = None
 
 
-def _dictionary_folder(p: Path) -> Path:
-    return p / "dictionary" if (p / "dictionary" / "dictionary.npz").is_file() else p
-
-
-def _load_autoencoder(artifact: Path) -> SemanticAutoencoder:
-    """The scene's autoencoder from the ``autoencoder`` input, in eval mode."""
+def _autoencoder(ctx: StageContext) -> SemanticAutoencoder | None:
+    """The scene's autoencoder from the ``autoencoder`` input, in eval mode (None: not connected)."""
     from fpgs_flow.errors import UserInputError
-    from fpgs_flow.semantics.autoencoder import load_autoencoder
 
     try:
-        return load_autoencoder(artifact).eval()
+        ae = ctx.load_one("autoencoder")
+        return None if ae is None else ae.model()
     except (UserInputError, FileNotFoundError) as e:
         raise StageError(f"input 'autoencoder': {e}") from None
 
@@ -55,8 +53,8 @@ def _load_autoencoder(artifact: Path) -> SemanticAutoencoder:
     "baseline2d",
     version="1",
     params=Baseline2DParams,
-    inputs={"views": True, "dictionary": True, "autoencoder": False},
-    outputs=["views", "views.parquet"],
+    inputs={"views": "views", "dictionary": "style_dictionary", "autoencoder": Input("autoencoder", required=False)},
+    outputs={"views": "views", "views.parquet": "file"},
     partitioning=("style", "sequence_style"),
 )
 def baseline2d(ctx: StageContext) -> None:
@@ -66,15 +64,13 @@ def baseline2d(ctx: StageContext) -> None:
     import torch
 
     from fpgs_flow.evaluation.baseline2d import normalize_rendered_features, stylize_image_2d
-    from fpgs_flow.evaluation.views import ViewSet, write_index, write_rgb_png
-    from fpgs_flow.style.dictionary import StyleDictionary
+    from fpgs_flow.evaluation.views import write_index, write_rgb_png
     from fpgs_flow.style.networks import load_style_nets
-    from fpgs_flow.style.options import StylizeOptions
 
     p: Baseline2DParams = ctx.params  # type: ignore[assignment]
     try:
-        views = ViewSet.open(ctx.single_input("views"))
-        dictionary = StyleDictionary.load(_dictionary_folder(ctx.single_input("dictionary")))
+        views = ctx.load_one("views")
+        dictionary = ctx.load_one("dictionary")
         nets, weights = load_style_nets(p.mlp_vgg, p.decoder)
     except (FileNotFoundError, ValueError) as e:
         raise StageError(str(e)) from None
@@ -83,11 +79,11 @@ def baseline2d(ctx: StageContext) -> None:
                          semantic=semantic, content_stats=p.content_stats)
     decode, encoder = None, None
     if semantic and p.semantics == "rendered":
-        ae_in = ctx.single_input("autoencoder")
-        if ae_in is None:
+        ae = _autoencoder(ctx)
+        if ae is None:
             raise StageError("baseline2d with semantics 'rendered' needs the scene's 'autoencoder' input "
                              "(or semantics: image / none)")
-        decode = _load_autoencoder(ae_in).decode
+        decode = ae.decode
     elif semantic:
         from fpgs_flow.semantics.encoders import build_encoder
 
@@ -149,9 +145,9 @@ class EvaluateParams(EvalOptions):
     semantic_encoder: Literal["labels", "other"] = "labels"
 
 
-def _style_items(ctx: StageContext, name: str) -> dict[str, Path]:
-    """style name -> upstream path, from a style partition or a dict over styles."""
-    items = ctx.inputs_by(name, "style")
+def _style_items(ctx: StageContext, name: str) -> dict[str, ViewSet]:
+    """style name -> upstream views, from a style partition or a dict over styles."""
+    items = ctx.load_by(name, "style")
     if "" in items:
         raise StageError(f"input {name!r}: one artifact but no style partition; run evaluate per style or give "
                          "stylised renders of every style")
@@ -171,8 +167,9 @@ def _references(ctx: StageContext, style: str, root: str | None) -> list[Path]:
     "evaluate",
     version="1",
     params=EvaluateParams,
-    inputs={"original": True, "stylized": True, "baseline": False, "autoencoder": False},
-    outputs=["metrics.json", "metrics.parquet", "figures"],
+    inputs={"original": "views", "stylized": "views", "baseline": Input("views", required=False),
+            "autoencoder": Input("autoencoder", required=False)},
+    outputs={"metrics.json": "evaluation", "metrics.parquet": "file", "figures": "figures"},
     partitioning=("style", "none"),
 )
 def evaluate(ctx: StageContext) -> None:
@@ -184,14 +181,13 @@ def evaluate(ctx: StageContext) -> None:
     import pyarrow.parquet as pq
 
     from fpgs_flow.evaluation.evaluate import evaluate_style, semantic_accuracy_views
-    from fpgs_flow.evaluation.views import ViewSet
 
     p: EvaluateParams = ctx.params  # type: ignore[assignment]
     opt = EvalOptions(**{k: getattr(p, k) for k in EvalOptions.model_fields})
     try:
-        original = ViewSet.open(ctx.single_input("original"))
-        stylized = {s: ViewSet.open(v) for s, v in _style_items(ctx, "stylized").items()}
-        baseline = {s: ViewSet.open(v) for s, v in _style_items(ctx, "baseline").items()}
+        original = ctx.load_one("original")
+        stylized = _style_items(ctx, "stylized")
+        baseline = _style_items(ctx, "baseline")
     except (FileNotFoundError, ValueError) as e:
         raise StageError(str(e)) from None
     if not stylized:
@@ -212,13 +208,12 @@ def evaluate(ctx: StageContext) -> None:
             raise StageError(f"style {style!r}: {e}") from None
         result["styles"][style] = summary
         rows += style_rows
-    ae_in = ctx.single_input("autoencoder")
-    if ae_in is not None and p.semantic_encoder == "labels":
+    if ctx.inputs.get("autoencoder") is not None and p.semantic_encoder == "labels":
         import torch
 
         from fpgs_flow.semantics.labels import class_embedding_table
 
-        ae = _load_autoencoder(ae_in)
+        ae = _autoencoder(ctx)
 
         def decode(z):
             with torch.no_grad():

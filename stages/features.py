@@ -29,8 +29,8 @@ def _weights(params, dataset, partition) -> list[Path]:
     return [Path(w)] if w and Path(w).is_file() else []
 
 
-@stage("features", version="2", params=FeaturesParams, inputs={"manifest": True},
-       outputs=["features.zarr", "report.json"], partitioning=("none", "sequence"), external_inputs=_weights)
+@stage("features", version="2", params=FeaturesParams, inputs={"manifest": "manifest"},
+       outputs={"features.zarr": "features", "report.json": "json"}, partitioning=("none", "sequence"), external_inputs=_weights)
 def features(ctx: StageContext) -> None:
     """Encode every selected frame, guided-filter to image resolution, store float16 per frame."""
     import json
@@ -41,7 +41,7 @@ def features(ctx: StageContext) -> None:
 
     p: FeaturesParams = ctx.params  # type: ignore[assignment]
     try:
-        frames = read_manifest_frames(ctx.inputs["manifest"], splits=p.splits, sequence=ctx.partition.get("sequence"))
+        frames = read_manifest_frames(ctx.path("manifest"), splits=p.splits, sequence=ctx.partition.get("sequence"))
         enc = build_encoder(p.encoder)
     except (FileNotFoundError, ValueError) as e:
         raise StageError(str(e)) from None

@@ -12,7 +12,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Literal, Mapping
 
-from fpgs_flow.engine import StageContext, StageError, StageParams, stage
+from fpgs_flow.engine import Input, StageContext, StageError, StageParams, stage
 from fpgs_flow.params import int_field
 
 
@@ -68,8 +68,8 @@ def _external_inputs(params: IngestParams, dataset: Mapping[str, Any] | None, pa
     "ingest",
     version="1",
     params=IngestParams,
-    inputs={"dataset": False},
-    outputs=["manifest"],
+    inputs={"dataset": Input("dataset", required=False)},
+    outputs={"manifest": "manifest"},
     partitioning=("none", "sequence"),
     external_inputs=_external_inputs,
 )
@@ -79,7 +79,7 @@ def ingest(ctx: StageContext) -> None:
     from fpgs_flow.data.ingest import ingest_sequences
 
     p: IngestParams = ctx.params  # type: ignore[assignment]
-    given = ctx.inputs.get("dataset")
+    given = ctx.path("dataset")  # a synth artifact's dataset folder
     if isinstance(given, dict):
         raise StageError("ingest takes a single dataset input, not a partitioned one")
     opts = _resolve(p, ctx.dataset, ctx.partition, Path(given) if given is not None else None)

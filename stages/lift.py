@@ -38,8 +38,8 @@ class LiftParams(StageParams):
 
 
 @stage("lift", version="1", params=LiftParams,
-       inputs={"gaussians": True, "manifest": True, "features": True, "autoencoder": True},
-       outputs=["store", "report.json", "debug"], partitioning=("none", "block", "sequence"))
+       inputs={"gaussians": "gaussians", "manifest": "manifest", "features": "features", "autoencoder": "autoencoder"},
+       outputs={"store": "gaussians", "report.json": "json", "debug": "figures"}, partitioning=("none", "block", "sequence"))
 def lift(ctx: StageContext) -> None:
     """Encode each training view's features with the scene autoencoder, lift them onto the Gaussians."""
     import json
@@ -48,10 +48,9 @@ def lift(ctx: StageContext) -> None:
     import numpy as np
     import torch
 
-    from fpgs_flow.gaussians.store import GaussianStore, GaussianTensors, store_folder
+    from fpgs_flow.gaussians.store import GaussianStore, GaussianTensors
     from fpgs_flow.semantics import debug
-    from fpgs_flow.semantics.autoencoder import autoencoder_extra, load_autoencoder
-    from fpgs_flow.semantics.features import FeatureStore, camera_at, read_manifest_frames
+    from fpgs_flow.semantics.features import camera_at, read_manifest_frames
     from fpgs_flow.semantics.lifting import lift as run_lift
     from fpgs_flow.semantics.lifting import render_weight
     from fpgs_flow.semantics.views import EncodedViews, read_instance_transforms
@@ -61,12 +60,14 @@ def lift(ctx: StageContext) -> None:
         if isinstance(ctx.inputs[name], dict):
             raise StageError(f"lift: input {name!r} has several partitions; run lift per partition")
     try:
-        src = GaussianStore.open(store_folder(ctx.single_input("gaussians")))
-        feats = FeatureStore.open(ctx.inputs["features"])
-        model = load_autoencoder(ctx.inputs["autoencoder"])
-        ae_encoder = (autoencoder_extra(ctx.inputs["autoencoder"]).get("encoder") or {}).get("encoder")
-        rows = [f.row for f in read_manifest_frames(ctx.inputs["manifest"], splits=p.splits)]
-        transforms = read_instance_transforms(ctx.inputs["manifest"])
+        src = ctx.load_one("gaussians")
+        feats = ctx.load_one("features")
+        ae = ctx.load_one("autoencoder")
+        model = ae.model()
+        ae_encoder = (ae.extra().get("encoder") or {}).get("encoder")
+        manifest = ctx.path("manifest")  # the library's readers take the folder
+        rows = [f.row for f in read_manifest_frames(manifest, splits=p.splits)]
+        transforms = read_instance_transforms(manifest)
     except (FileNotFoundError, ValueError, KeyError) as e:
         raise StageError(str(e)) from None
     if ae_encoder is not None and ae_encoder != feats.encoder.get("encoder"):
@@ -100,7 +101,7 @@ def lift(ctx: StageContext) -> None:
     dbg.mkdir(parents=True, exist_ok=True)
     pictures = {}
     if p.debug:
-        all_rows = [f.row for f in read_manifest_frames(ctx.inputs["manifest"])]
+        all_rows = [f.row for f in read_manifest_frames(manifest)]
         pick = next((r for r in all_rows if str(r["frame_id"]) == p.debug_frame), None) if p.debug_frame else \
             next((r for r in all_rows if r.get("split") == "test"), all_rows[0])
         if pick is None:

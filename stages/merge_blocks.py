@@ -7,20 +7,20 @@ import json
 from fpgs_flow.engine import StageContext, StageError, stage
 
 
-@stage("merge", version="2", inputs=["blocks", "stores"], outputs=["store", "scene.ply", "merge.json"])
+@stage("merge", version="2", inputs={"blocks": "blocks", "stores": "gaussians"},
+       outputs={"store": "gaussians", "scene.ply": "ply", "merge.json": "json"})
 def merge(ctx: StageContext) -> None:
     """Crop every block to its core and concatenate (block id kept per Gaussian)."""
-    from fpgs_flow.blocks.manifest import read_blocks
     from fpgs_flow.blocks.merge import merge_block_stores
     from fpgs_flow.gaussians.ply import export_ply
 
-    stores = ctx.inputs["stores"]
+    stores = ctx.path("stores")  # label -> the store of each block
     if not isinstance(stores, dict):
         raise StageError("merge: `stores` must come from a stage partitioned per block")
     by_block = {label.split("=", 1)[1]: path for label, path in stores.items() if label.startswith("block=")}
     if len(by_block) != len(stores):
         raise StageError(f"merge: `stores` partitions are not blocks: {sorted(stores)}")
-    layout = read_blocks(ctx.inputs["blocks"])
+    layout = ctx.load("blocks").layout()
     stats = merge_block_stores(layout, by_block, ctx.output("store"), progress=ctx.progress)
     export_ply(ctx.output("store"), ctx.output("scene.ply"))  # for any 3DGS viewer
     ctx.output("merge.json").write_text(json.dumps(stats, indent=1))

@@ -56,37 +56,40 @@ def grid_for(count: int, per_block: int) -> tuple[int, int]:
     return cols, max(1, int(math.ceil(k / cols)))
 
 
-@stage("partition", version="2", params=PartitionParams, inputs=["manifest"], outputs=["blocks", "blocks.png"],
+@stage("partition", version="2", params=PartitionParams, inputs={"manifest": "manifest"},
+       outputs={"blocks": "blocks", "blocks.png": "image"},
        publishes=["block"])
 def partition(ctx: StageContext) -> None:
     """Blocks with core and expanded regions, cameras by location and visibility."""
     import numpy as np
-    import pyarrow.parquet as pq
 
     from fpgs_flow.blocks.manifest import write_blocks
     from fpgs_flow.blocks.partition import partition_scene
     from fpgs_flow.blocks.plot import draw_blocks
+    from fpgs_flow.data.manifest import manifest_table_file, read_manifest_table
 
     p: PartitionParams = ctx.params
-    mdir = ctx.inputs["manifest"]
-    frames_path = mdir / "frames.parquet"
-    if not frames_path.exists():
+    mdir = ctx.path("manifest")
+    frames_path = manifest_table_file(mdir, "frames")
+    table = read_manifest_table(mdir, "frames")
+    if table is None:
         raise StageError(f"{frames_path}: missing (is the input an ingest manifest?)")
-    frames = pq.read_table(frames_path).to_pydict()
+    frames = table.to_pydict()
     c2w = np.asarray(frames["cam_to_world"], np.float64).reshape(-1, 4, 4)
     if not np.all(np.isfinite(c2w)):
         raise StageError(f"{frames_path}: cam_to_world holds non-finite values")
     intr = np.stack([frames[k] for k in ("fx", "fy", "cx", "cy", "width", "height")], axis=1).astype(np.float64)
     points = None
-    if (mdir / "points.parquet").exists():
-        pt = pq.read_table(mdir / "points.parquet", columns=["x", "y", "z"]).to_pydict()
+    pt_table = read_manifest_table(mdir, "points", columns=["x", "y", "z"])
+    if pt_table is not None:
+        pt = pt_table.to_pydict()
         points = np.stack([pt["x"], pt["y"], pt["z"]], axis=1)
     grid = tuple(p.grid)
     if p.cameras_per_block:
         grid = grid_for(len(c2w), p.cameras_per_block)
     elif p.points_per_block:
         if points is None or len(points) == 0:
-            raise StageError(f"{mdir / 'points.parquet'}: points_per_block needs the manifest's points, found none")
+            raise StageError(f"{manifest_table_file(mdir, 'points')}: points_per_block needs the manifest's points, found none")
         grid = grid_for(len(points), p.points_per_block)
     layout = partition_scene(
         c2w, frames["frame_id"], intr, points, grid=grid, edges=p.edges, expand=p.expand,

@@ -15,36 +15,39 @@ that is re-run in the same output folder resumes from its last checkpoint.
 from __future__ import annotations
 
 import json
-from pathlib import Path
 from typing import Literal
 
-from fpgs_flow.engine import StageContext, StageError, StageParams, stage
-from fpgs_flow.params import MAX_STEPS, RGB, bool_field, float_field, int_field, seed_field
+from fpgs_flow.engine import Input, StageContext, StageError, StageParams, stage
+from fpgs_flow.params import RGB, bool_field, float_field, int_field, shared
+from fpgs_flow.recon.config import TrainConfig
 
 
 class TrainingParams(StageParams):
-    """The 3DGS training schedule, shared by the static and 4D reconstructions."""
+    """The 3DGS training schedule, shared by the static and 4D reconstructions.
+    The knobs of :class:`~fpgs_flow.recon.config.TrainConfig` are its fields
+    (one definition); :meth:`train_config` hands them over."""
 
-    iterations: int = int_field(3000, ge=1, le=MAX_STEPS)
-    seed: int = seed_field()
-    sh_degree: int = int_field(3, ge=0, le=3)
+    iterations: int = shared(TrainConfig, "iterations")
+    seed: int = shared(TrainConfig, "seed")
+    sh_degree: int = shared(TrainConfig, "sh_degree")
     #: Image scale for training and evaluation (0.5 = half resolution).
     resolution_scale: float = float_field(1.0, gt=0, le=4)
     #: Cap on initial points (random subset); random init uses this many.
     max_init_points: int = int_field(200_000, ge=1, le=100_000_000)
-    background: RGB = (0.0, 0.0, 0.0)
-    densify_from: int = int_field(500, ge=0, le=MAX_STEPS)
-    densify_until: int = int_field(15000, ge=0, le=MAX_STEPS)
-    densify_every: int = int_field(100, ge=1, le=MAX_STEPS)
-    densify_grad_threshold: float = float_field(2e-4, gt=0)
-    #: 0: never
-    opacity_reset_every: int = int_field(3000, ge=0, le=MAX_STEPS)
-    sh_increase_every: int = int_field(1000, ge=0, le=MAX_STEPS)
-    max_gaussians: int = int_field(2_000_000, ge=1, le=1_000_000_000)
-    #: 0: only at the end
-    checkpoint_every: int = int_field(500, ge=0, le=MAX_STEPS)
-    #: 0: no limit
-    time_budget_s: float = float_field(0.0, ge=0)
+    background: RGB = shared(TrainConfig, "background")
+    densify_from: int = shared(TrainConfig, "densify_from")
+    densify_until: int = shared(TrainConfig, "densify_until")
+    densify_every: int = shared(TrainConfig, "densify_every")
+    densify_grad_threshold: float = shared(TrainConfig, "densify_grad_threshold")
+    opacity_reset_every: int = shared(TrainConfig, "opacity_reset_every")
+    sh_increase_every: int = shared(TrainConfig, "sh_increase_every")
+    max_gaussians: int = shared(TrainConfig, "max_gaussians")
+    checkpoint_every: int = shared(TrainConfig, "checkpoint_every")
+    time_budget_s: float = shared(TrainConfig, "time_budget_s")
+
+    def train_config(self) -> TrainConfig:
+        """The trainer's config: these values of its knobs, library defaults for the rest."""
+        return TrainConfig(**self.model_dump(include=set(TrainConfig.model_fields)))
 
 
 class ReconstructParams(TrainingParams):
@@ -62,18 +65,19 @@ class ReconstructParams(TrainingParams):
 
 
 @stage("reconstruct", version="2", params=ReconstructParams,
-       inputs={"manifest": True, "blocks": False, "prior": False}, outputs=["store", "metrics.json"],
+       inputs={"manifest": "manifest", "blocks": Input("blocks", required=False),
+               "prior": Input("gaussians", required=False)},
+       outputs={"store": "gaussians", "metrics.json": "json"},
        partitioning=("none", "sequence", "block"))
 def reconstruct(ctx: StageContext) -> None:
     """Train 3D Gaussians on the manifest's train views; report held-out PSNR."""
     import numpy as np
     import torch
 
-    from fpgs_flow.blocks.manifest import read_block_cameras
     from fpgs_flow.errors import UserInputError
     from fpgs_flow.recon.init import add_sky_points, gaussians_from_points, random_points
     from fpgs_flow.recon.prior import in_box, load_prior
-    from fpgs_flow.recon.trainer import TrainConfig, evaluate, train
+    from fpgs_flow.recon.trainer import evaluate, train
     from fpgs_flow.recon.views import load_points, load_views, mask_foreign_pixels, scene_extent
 
     p: ReconstructParams = ctx.params  # type: ignore[assignment]
@@ -84,22 +88,22 @@ def reconstruct(ctx: StageContext) -> None:
         set_threads(ctx.num_threads)
     except ImportError:
         pass
-    manifest = ctx.inputs["manifest"]
+    manifest = ctx.path("manifest")  # the library's readers take the folder
     if isinstance(manifest, dict):
         raise StageError("reconstruct: 'manifest' input must be one manifest folder")
     sequence = ctx.partition.get("sequence")
     frame_ids, bounds, all_bounds = None, None, []
     if "block" in ctx.partition:
-        blocks = ctx.inputs.get("blocks")
+        blocks = ctx.path("blocks")
         if blocks is None or isinstance(blocks, dict):
             raise StageError("reconstruct: a block partition needs the 'blocks' input (one folder)")
         try:
-            table = read_block_cameras(Path(blocks))  # every block's box: a prior's far Gaussians are those in none
+            table = ctx.load("blocks").cameras()  # every block's box: a prior's far Gaussians are those in none
             block = table.block(ctx.partition["block"])
         except (FileNotFoundError, UserInputError) as exc:
             raise StageError(str(exc)) from exc
         frame_ids, bounds, all_bounds = block.frame_ids, block.bounds, table.all_bounds()
-    prior = ctx.inputs.get("prior")
+    prior = ctx.path("prior")
     if isinstance(prior, dict):
         raise StageError("reconstruct: 'prior' input must be one Gaussian store (an unpartitioned stage's store)")
     try:
@@ -121,7 +125,7 @@ def reconstruct(ctx: StageContext) -> None:
             foreign_share = round(mask_foreign_pixels(train_views, pts[0], in_block), 4)
         if p.crop_points_to_block:
             pts = (pts[0][in_block], pts[1][in_block]) if in_block.any() else None
-    cfg = TrainConfig(**{k: v for k, v in p.model_dump().items() if k in TrainConfig.model_fields})
+    cfg = p.train_config()
     if prior is not None:
         try:
             loaded = load_prior(prior, bounds, all_bounds)

@@ -32,20 +32,18 @@ class Reconstruct4DParams(TrainingParams):
 
 
 @stage("reconstruct_4d", version="3", params=Reconstruct4DParams,
-       inputs={"manifest": True}, outputs=["store", "metrics.json", "boxes.json"],
+       inputs={"manifest": "manifest"}, outputs={"store": "gaussians", "metrics.json": "json", "boxes.json": "boxes"},
        partitioning=("sequence", "none"))
 def reconstruct_4d(ctx: StageContext) -> None:
     """Train static + per-instance Gaussians moved by the sequence's 3D boxes."""
     import torch
 
-    from fpgs_flow.data.manifest import load_manifest
     from fpgs_flow.dynamic.boxes import BoxTracks
     from fpgs_flow.dynamic.metrics import evaluate_4d
     from fpgs_flow.dynamic.scene import build_dynamic_init, load_dynamic_points
     from fpgs_flow.dynamic.train import train_4d
     from fpgs_flow.errors import UserInputError
     from fpgs_flow.recon.init import random_points
-    from fpgs_flow.recon.trainer import TrainConfig
     from fpgs_flow.recon.views import load_point_instances, load_points, load_views, scene_extent
 
     p: Reconstruct4DParams = ctx.params  # type: ignore[assignment]
@@ -56,11 +54,11 @@ def reconstruct_4d(ctx: StageContext) -> None:
         set_threads(ctx.num_threads)
     except ImportError:
         pass
-    manifest = ctx.inputs["manifest"]
+    manifest = ctx.path("manifest")  # the library's readers take the folder
     if isinstance(manifest, dict):
         raise StageError("reconstruct_4d: 'manifest' input must be one manifest folder")
     try:
-        m = load_manifest(manifest)
+        m = ctx.load("manifest")
     except (FileNotFoundError, UserInputError) as exc:
         raise StageError(f"reconstruct_4d: {exc}") from exc
     sequence = ctx.partition.get("sequence")
@@ -89,7 +87,7 @@ def reconstruct_4d(ctx: StageContext) -> None:
                                        if pts is not None else None, sh_degree=p.sh_degree,
                                        n_random=p.random_points_per_box, max_static_points=p.max_init_points,
                                        seed=p.seed, dynamic_points=load_dynamic_points(manifest, sequence))
-    cfg = TrainConfig(**{k: v for k, v in p.model_dump().items() if k in TrainConfig.model_fields})
+    cfg = p.train_config()
     torch_threads = torch.get_num_threads()
     torch.set_num_threads(1)  # the raster kernels carry the parallel work (see stages/reconstruct.py)
     try:

@@ -11,7 +11,6 @@ boxes.json), ``manifest`` (cameras). Partitioned per sequence, or per
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 from fpgs_flow.engine import StageContext, StageError, StageParams, stage
 from fpgs_flow.params import RGB, bool_field, float_field, int_field
@@ -31,33 +30,24 @@ class RenderFramesParams(StageParams):
     depth: bool = bool_field(False)
 
 
-def _one(ctx: StageContext, name: str) -> Path:
-    v = ctx.inputs[name]
-    if isinstance(v, dict):
-        if len(v) != 1:
-            raise StageError(f"input {name!r}: expected one artifact, got partitions {sorted(v)}")
-        v = next(iter(v.values()))
-    return Path(v)
-
-
 @stage("render_frames", version="1", params=RenderFramesParams,
-       inputs={"store": True, "boxes": True, "manifest": True}, outputs=["frames", "video.mp4", "scene.ply"],
+       inputs={"store": "gaussians", "boxes": "boxes", "manifest": "manifest"},
+       outputs={"frames": "frames", "video.mp4": "video", "scene.ply": "ply"},
        partitioning=("sequence", "sequence_style", "none"))
 def render_frames(ctx: StageContext) -> None:
     """Render a 4D scene at frame indices to PNGs + mp4, and a .ply at one frame."""
-    from fpgs_flow.data.manifest import load_manifest
-    from fpgs_flow.dynamic.boxes import BoxTracks, parse_frame_selection
+    from fpgs_flow.dynamic.boxes import parse_frame_selection
     from fpgs_flow.dynamic.render import render_sequence, write_video
     from fpgs_flow.dynamic.scene import world_gaussians_at
     from fpgs_flow.gaussians.ply import export_ply
-    from fpgs_flow.gaussians.store import GaussianTensors, store_folder
+    from fpgs_flow.gaussians.store import GaussianTensors
 
     p: RenderFramesParams = ctx.params  # type: ignore[assignment]
     try:
-        store = store_folder(_one(ctx, "store"))
-        tracks = BoxTracks.load(_one(ctx, "boxes"))
-        mpath = _one(ctx, "manifest")
-        m = load_manifest(mpath)
+        store = ctx.load_one("store")
+        tracks = ctx.load_one("boxes")
+        m = ctx.load_one("manifest")
+        mpath = m.path
         seq = ctx.partition.get("sequence") or tracks.sequence
         rows = [r for r in m.frame_rows() if seq is None or r["sequence"] == seq]
         cam_rows = [r for r in rows if str(r["camera"]) == p.camera]
@@ -84,6 +74,6 @@ def render_frames(ctx: StageContext) -> None:
     except (FileNotFoundError, ValueError) as e:
         raise StageError(str(e).splitlines()[0]) from None
     (ctx.output("frames") / "_info.json").write_text(json.dumps(
-        {"sequence": seq, "camera": p.camera, "frames": frames, "ply_frame": ply_frame, "store": str(store),
+        {"sequence": seq, "camera": p.camera, "frames": frames, "ply_frame": ply_frame, "store": str(store.path),
          "partition": dict(ctx.partition)}, indent=1))
     ctx.record(frames=len(frames), ply_frame=ply_frame, n_gaussians=g.n, ply_gaussians=placed.n)

@@ -4,7 +4,6 @@ original scene, or one stylised scene per style partition)."""
 from __future__ import annotations
 
 import json
-from pathlib import Path
 from typing import Literal
 
 from fpgs_flow.engine import StageContext, StageError, StageParams, stage
@@ -33,21 +32,19 @@ class RenderParams(StageParams):
     "render",
     version="1",
     params=RenderParams,
-    inputs={"store": True, "manifest": True},
-    outputs=["views", "views.parquet"],
+    inputs={"store": "gaussians", "manifest": "manifest"},
+    outputs={"views": "views", "views.parquet": "file"},
     partitioning=("none", "style"),
 )
 def render_views(ctx: StageContext) -> None:
     """Render the test views and trajectory runs to PNG + depth/alpha .npy."""
-    from fpgs_flow.data.manifest import load_manifest
     from fpgs_flow.evaluation.views import instance_transforms_by_frame, render_view_set, select_views, write_index
-    from fpgs_flow.gaussians.store import GaussianStore, GaussianTensors, store_folder
+    from fpgs_flow.gaussians.store import GaussianTensors
 
     p: RenderParams = ctx.params  # type: ignore[assignment]
     try:
-        mpath = ctx.single_input("manifest")
-        manifest = load_manifest(mpath / "manifest" if (mpath / "manifest" / "dataset.json").is_file() else mpath)
-        store = GaussianStore.open(store_folder(ctx.single_input("store")), "r")
+        manifest = ctx.load_one("manifest")
+        store = ctx.load_one("store")
         views = select_views(manifest.frame_rows(), split=p.split, max_views=p.max_views, scale=p.scale,
                              trajectory_runs=p.trajectory_runs, trajectory_length=p.trajectory_length,
                              trajectory_substeps=p.trajectory_substeps)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from fpgs_flow.engine import StageContext, StageError, StageParams, stage
+from fpgs_flow.engine import Input, StageContext, StageError, StageParams, stage
 from fpgs_flow.params import int_field
 
 
@@ -21,8 +21,9 @@ class ReportParams(StageParams):
     "report",
     version="2",
     params=ReportParams,
-    inputs={"evaluation": True, "original": True, "stylized": True, "baseline": False, "heatmaps": False},
-    outputs=["report"],
+    inputs={"evaluation": "evaluation", "original": "views", "stylized": "views", "baseline": Input("views", required=False),
+            "heatmaps": Input("figures", required=False)},
+    outputs={"report": "folder"},
     partitioning=("none",),
     reads_upstream_meta=True,
 )
@@ -34,26 +35,27 @@ def report(ctx: StageContext) -> None:
 
     from fpgs_flow.evaluation.evaluate import palette_ground_truth
     from fpgs_flow.evaluation.report import StyleSection, ViewImages, build_report
-    from fpgs_flow.evaluation.views import ViewSet
 
     p: ReportParams = ctx.params  # type: ignore[assignment]
     metrics: dict = {"styles": {}}
-    for _, path in sorted(ctx.inputs_by("evaluation", "style").items()):
-        f = path / "metrics.json"
-        if not f.is_file():
-            raise StageError(f"input 'evaluation': {f} not found")
-        m = json.loads(f.read_text())
+    try:
+        evaluations = ctx.load_by("evaluation", "style")  # style -> metrics.json, parsed
+    except FileNotFoundError as e:
+        raise StageError(f"input 'evaluation': {e.filename} not found") from None
+    for _, m in sorted(evaluations.items(), key=lambda kv: kv[0]):
         metrics["styles"].update(m.get("styles", {}))
         for k in ("semantic_accuracy", "renders", "options"):
             metrics.setdefault(k, m.get(k))
     try:
-        original = ViewSet.open(next(iter(ctx.inputs_by("original", "style").values())))
-        stylized = {s: ViewSet.open(v) for s, v in ctx.inputs_by("stylized", "style").items()}
-        baseline = {s: ViewSet.open(v) for s, v in ctx.inputs_by("baseline", "style").items()}
+        original = next(iter(ctx.load_by("original", "style").values()))
+        stylized = ctx.load_by("stylized", "style")
+        baseline = ctx.load_by("baseline", "style")
     except (FileNotFoundError, ValueError, StopIteration) as e:
         raise StageError(f"report inputs: {e}") from None
-    evals = ctx.inputs_by("evaluation", "style")
-    heat_in = ctx.inputs_by("heatmaps", "style")
+    # style -> evaluate's figures folder (an evaluation input naming metrics.json alone has none)
+    figures = ctx.load_by("evaluation", "style", kind="figures") if ctx.provides("evaluation", "figures") or \
+        "evaluation" not in ctx.sources else {}
+    heat_in = ctx.load_by("heatmaps", "style")
     root = original.info.get("dataset_root")
     tests = original.of_kind("test")
     pick = [tests[i] for i in sorted(set(np.linspace(0, len(tests) - 1, min(p.max_views, len(tests))).round().astype(int)))] if tests else []
@@ -74,9 +76,9 @@ def report(ctx: StageContext) -> None:
         sm = metrics["styles"].get(style, {})
         refs = [Path(x) for x in (sm.get("style_fidelity") or {}).get("references", []) if Path(x).is_file()]
         heat = []
-        ev = evals.get(style) or evals.get("")
-        if ev is not None:
-            for f in sorted((ev / "figures" / style).glob("warp_error_*.png")):
+        fig = figures.get(style) or figures.get("")
+        if fig is not None:
+            for f in sorted((fig / style).glob("warp_error_*.png")):
                 heat.append((f"warp error |I_t - W(I_s)|, {f.stem.removeprefix('warp_error_')}", f))
         h = heat_in.get(style) or heat_in.get("")
         if h is not None:

@@ -32,7 +32,7 @@ class StyleDictionaryParams(StageParams):
     version="1",
     params=StyleDictionaryParams,
     inputs={},
-    outputs=["dictionary"],
+    outputs={"dictionary": "style_dictionary"},
     partitioning=("style",),
 )
 def style_dictionary(ctx: StageContext) -> None:

@@ -4,14 +4,12 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING, Literal
+from typing import Literal
 
-from fpgs_flow.engine import StageContext, StageError, StageParams, stage
+from fpgs_flow.engine import Input, StageContext, StageError, StageParams, stage
 from fpgs_flow.errors import UserInputError
-from fpgs_flow.params import bool_field, float_field, int_field
-
-if TYPE_CHECKING:
-    from fpgs_flow.style.scene_cache import SceneCache
+from fpgs_flow.params import bool_field, int_field, shared
+from fpgs_flow.style.options import StylizeOptions
 
 #: outputs of ``style_scene_cache``, read back by ``stylize``
 CACHE_OUTPUT, TEMPLATE_OUTPUT = "cache", "template.ply"
@@ -22,7 +20,8 @@ class StyleSceneCacheParams(StageParams):
     rank: int | None = int_field(32, ge=1, le=4096)
     dtype: Literal["float16", "float32"] = "float16"
     sample_rows: int = int_field(262_144, ge=1, le=1_000_000_000)
-    opacity_threshold: float = float_field(0.0, ge=0, lt=1)
+    #: the transfer's knob: cached statistics are reused only by a stylize with the same value
+    opacity_threshold: float = shared(StylizeOptions, "opacity_threshold")
     mlp_vgg: str | None = None
     decoder: str | None = None
     #: Also write the scene's own .ply once, so every style's .ply is written
@@ -31,20 +30,10 @@ class StyleSceneCacheParams(StageParams):
     ply_template: bool = bool_field(True)
 
 
-class StylizeParams(StageParams):
-    iterations: int = int_field(2, ge=1, le=1000)
-    temperature: float = float_field(100.0, gt=0)
-    attention: Literal["dot", "cosine"] = "dot"
-    eps: float = float_field(0.01, ge=0)
-    opacity_threshold: float = float_field(0.0, ge=0, lt=1)
-    zero_sh_rest: bool = bool_field(False)
-    semantic: bool = bool_field(True)
-    #: AdaIN content statistics: global over the scene (official FPGS) or per
-    #: matched dictionary row (see fpgs_flow.style.dense)
-    content_stats: Literal["global", "matched"] = "global"
-    #: bfloat16 hidden layers: 10-30 % faster on CPUs with AMX or AVX512-BF16,
-    #: colours within ~2e-3 on average (fpgs_flow.style.kernel)
-    precision: Literal["float32", "bfloat16"] = "float32"
+class StylizeParams(StylizeOptions, StageParams):
+    """The transfer's options (:class:`~fpgs_flow.style.options.StylizeOptions`,
+    one definition with the CLI and the library) and where it writes."""
+
     write_ply: bool = bool_field(True)
     chunk_rows: int | None = int_field(None, ge=1)
     mlp_vgg: str | None = None
@@ -55,31 +44,28 @@ class StylizeParams(StageParams):
     "style_scene_cache",
     version="2",
     params=StyleSceneCacheParams,
-    inputs={"store": True, "autoencoder": False},
-    outputs=[CACHE_OUTPUT, TEMPLATE_OUTPUT],
+    inputs={"store": "gaussians", "autoencoder": Input("autoencoder", required=False)},
+    outputs={CACHE_OUTPUT: "scene_cache", TEMPLATE_OUTPUT: "ply"},
     partitioning=("none", "sequence"),
 )
 def style_scene_cache(ctx: StageContext) -> None:
     """Decode and project the scene's semantic features once, for all styles."""
     import torch
 
-    from fpgs_flow.gaussians.store import GaussianStore, store_folder
-    from fpgs_flow.semantics.autoencoder import autoencoder_file, load_autoencoder
     from fpgs_flow.style.networks import load_style_nets
     from fpgs_flow.style.scene_cache import build_scene_cache
 
     p: StyleSceneCacheParams = ctx.params  # type: ignore[assignment]
-    ae_in = ctx.single_input("autoencoder")
+    ae = ctx.load_one("autoencoder")  # a handle: nothing read yet
     ae_decode, ae_info = None, None
     try:  # what these loaders raise for a missing or unusable file
-        store = GaussianStore.open(store_folder(ctx.single_input("store")), "r")
+        store = ctx.load_one("store")
         nets, weights = load_style_nets(p.mlp_vgg, p.decoder)
-        if ae_in is not None:
-            ae_file = autoencoder_file(ae_in)
-            ae_decode, ae_info = load_autoencoder(ae_file).eval().decode, str(ae_file)
+        if ae is not None:
+            ae_decode, ae_info = ae.model().decode, str(ae.file)
     except (UserInputError, FileNotFoundError) as e:
         raise StageError(str(e)) from None
-    if ae_in is not None:
+    if ae is not None:
         if store.latent_dim is None:
             raise StageError(f"{store.path}: store has no 'latents' field; lift semantics first or stylise with semantic off")
     with torch.no_grad():
@@ -97,34 +83,26 @@ def style_scene_cache(ctx: StageContext) -> None:
                explained_variance=cache.group.attrs.get("explained_variance"), **weights)
 
 
-def _scene_cache(artifact: Path | None) -> tuple[SceneCache | None, Path | None]:
-    """The cache and the scene .ply template of a ``style_scene_cache``
-    artifact (or of a cache folder given directly); none without the input."""
-    from fpgs_flow.style.scene_cache import SceneCache
-
-    if artifact is None:
-        return None, None
-    folder = artifact / CACHE_OUTPUT if (artifact / CACHE_OUTPUT).is_dir() else artifact
-    template = artifact / TEMPLATE_OUTPUT
-    return SceneCache.open(folder), template if template.is_file() else None
+def _template(ctx: StageContext) -> Path | None:
+    """The scene .ply template beside the scene cache, when the input is a
+    ``style_scene_cache`` artifact that has one."""
+    template = ctx.single_input("scene_cache", "ply") if ctx.provides("scene_cache", "ply") else None
+    return template if template is not None and template.is_file() else None
 
 
 @stage(
     "stylize",
     version="1",
     params=StylizeParams,
-    inputs={"store": True, "dictionary": True, "scene_cache": False},
-    outputs=["store", "scene.ply", "report.json"],
+    inputs={"store": "gaussians", "dictionary": "style_dictionary", "scene_cache": Input("scene_cache", required=False)},
+    outputs={"store": "gaussians", "scene.ply": "ply", "report.json": "json"},
     partitioning=("style", "sequence_style"),
 )
 def stylize(ctx: StageContext) -> None:
     """Restyle every Gaussian of the scene with one style dictionary."""
     import json
 
-    from fpgs_flow.gaussians.store import GaussianStore, store_folder
-    from fpgs_flow.style.dictionary import StyleDictionary
     from fpgs_flow.style.networks import load_style_nets
-    from fpgs_flow.style.options import StylizeOptions
     from fpgs_flow.style.transfer import stylize_store
 
     p: StylizeParams = ctx.params  # type: ignore[assignment]
@@ -132,13 +110,11 @@ def stylize(ctx: StageContext) -> None:
     # cache or weights; a dictionary that does not fit the scene); anything
     # else is a bug and keeps its traceback
     try:
-        store = GaussianStore.open(store_folder(ctx.single_input("store")), "r")
-        dictionary = StyleDictionary.load(ctx.single_input("dictionary"))
-        cache, template = _scene_cache(ctx.single_input("scene_cache"))
+        store = ctx.load_one("store")
+        dictionary = ctx.load_one("dictionary")
+        cache, template = ctx.load_one("scene_cache"), _template(ctx)
         nets, weights = load_style_nets(p.mlp_vgg, p.decoder)
-        opts = StylizeOptions(iterations=p.iterations, temperature=p.temperature, attention=p.attention, eps=p.eps,
-                              opacity_threshold=p.opacity_threshold, zero_sh_rest=p.zero_sh_rest, semantic=p.semantic,
-                              content_stats=p.content_stats, precision=p.precision)
+        opts = StylizeOptions(**p.model_dump(include=set(StylizeOptions.model_fields)))
         _, report = stylize_store(store, ctx.output("store"), dictionary, nets, cache=cache, options=opts,
                                   chunk_rows=p.chunk_rows, ply_path=ctx.output("scene.ply") if p.write_ply else None,
                                   ply_template=template, progress=ctx.progress)

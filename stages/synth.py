@@ -15,7 +15,7 @@ class SynthParams(StageParams):
     seed: int = seed_field()
 
 
-@stage("synth", version="1", params=SynthParams, outputs=["dataset"], partitioning="none")
+@stage("synth", version="1", params=SynthParams, outputs={"dataset": "dataset"}, partitioning="none")
 def synth(ctx: StageContext) -> None:
     """Generate the synthetic city or drive (see docs/datasets.md)."""
     p: SynthParams = ctx.params  # type: ignore[assignment]

@@ -14,7 +14,7 @@ from typer.testing import CliRunner
 from fpgs_flow.cli.app import app
 from fpgs_flow.engine import StageContext, StageError
 from fpgs_flow.gaussians.store import GaussianStore
-from fpgs_flow.gaussians.store import SH_C0
+from fpgs_flow.gaussians.layout import SH_C0
 from fpgs_flow.style.weights import find_weights_folder
 
 from test_style_transfer import make_store

@@ -11,7 +11,7 @@ import torch
 from fpgs_flow.gaussians.store import GaussianStore
 from fpgs_flow.style.decoder import ColorDecoder, load_decoder
 from fpgs_flow.style.dictionary import StyleDictionary, global_dictionary
-from fpgs_flow.gaussians.store import SH_C0
+from fpgs_flow.gaussians.layout import SH_C0
 from fpgs_flow.style.dense import stylize_dense
 from fpgs_flow.style.networks import StyleNets
 from fpgs_flow.style.options import StylizeOptions

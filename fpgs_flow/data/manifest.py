@@ -279,6 +279,18 @@ def write_manifest(result: IngestResult, out_dir: str | Path) -> Path:
     return out
 
 
+def manifest_table_file(manifest_dir: str | Path, table: str) -> Path:
+    """The file of one table ("frames", "points", "objects", "dynamic_points") of a manifest folder."""
+    return Path(manifest_dir) / f"{table}.parquet"
+
+
+def read_manifest_table(manifest_dir: str | Path, table: str, columns: list[str] | None = None) -> pa.Table | None:
+    """One table of a manifest folder (only ``columns``, when given), or None
+    when the folder has none; for readers that need less than :func:`load_manifest`."""
+    f = manifest_table_file(manifest_dir, table)
+    return pq.read_table(f, columns=columns) if f.is_file() else None
+
+
 def load_manifest(path: str | Path) -> Manifest:
     """Load a manifest folder written by the ingest stage."""
     p = Path(path)

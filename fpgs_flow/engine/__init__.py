@@ -5,7 +5,9 @@ It knows no domain: stage types plug in through :mod:`.stage` (found via the
 dimensions and the dataset reader through :mod:`.partitions`."""
 
 from .partitions import dataset_loader, dimension, partition_dims
+from .kinds import ArtifactKind, PathKind, artifact_kinds, get_kind, register_kind
 from .stage import (
+    Input,
     NoParams,
     StageContext,
     StageError,
@@ -17,6 +19,12 @@ from .stage import (
 )
 
 __all__ = [
+    "ArtifactKind",
+    "Input",
+    "PathKind",
+    "artifact_kinds",
+    "get_kind",
+    "register_kind",
     "dataset_loader",
     "dimension",
     "partition_dims",

@@ -24,6 +24,7 @@ from .partitions import (
     partitioning_problem, plan_dimensions,
 )
 from .paths import publish_path, workspace_problem
+from .kinds import UNTYPED, artifact_kinds, kind_mismatch
 from .stage import StageType
 from .yamlsource import MAX_EXPANDED_NODES, PipelineError, YAMLSourceError, load_yaml_with_lines, located_error, pydantic_error
 
@@ -250,11 +251,39 @@ def _inputs(sc: StageConfig, st: StageType, cfg: PipelineConfig, types: Mapping[
         if out and out not in up_type.outputs:
             allowed = ", ".join(up_type.outputs) or "none declared"
             raise located_error(cfg_path, lines, iloc, f"stage {up!r} has no output {out!r}; outputs: {allowed}")
+        problem = _kind_problem(st.input_kinds.get(in_name), up_type, ref, out or None)
+        if problem:
+            raise located_error(cfg_path, lines, iloc, problem)
         inputs[in_name] = InputRef(stage=up, output=out or None)
     for in_name, required in st.inputs.items():
         if required and in_name not in inputs:
             raise located_error(cfg_path, lines, loc + ("inputs",), f"missing required input {in_name!r} of stage type {st.name!r}")
     return inputs
+
+
+def _kind_problem(expected: str | None, up_type: StageType, ref: str, out: str | None) -> str | None:
+    """Why an upstream output cannot feed an input expecting ``expected``
+    (a whole-artifact reference needs one output of that kind), or None."""
+    unknown = sorted({k for k in (expected, *up_type.output_kinds.values()) if k is not None} - set(artifact_kinds()))
+    if unknown:
+        return f"artifact kind {unknown[0]!r} is not registered (by the stage modules or plugins)"
+    if expected is None or expected in UNTYPED:
+        return None
+    if out is not None:
+        actual = up_type.output_kinds.get(out, "file")
+        return f"expects {_a(expected)} artifact, {ref} is {actual}" if kind_mismatch(expected, actual) else None
+    kinds = up_type.output_kinds.values()
+    found = sum(k == expected for k in kinds)
+    if found == 1 or (found == 0 and any(k in UNTYPED for k in kinds)):
+        return None
+    listed = ", ".join(f"{o} ({k})" for o, k in up_type.output_kinds.items()) or "none"
+    if found == 0:
+        return f"expects {_a(expected)} artifact, {ref} has no {expected} output (outputs: {listed})"
+    return f"{ref} has {found} {expected} outputs ({listed}); name one as {ref}.OUTPUT"
+
+
+def _a(word: str) -> str:
+    return ("an " if word[:1] in "aeiou" else "a ") + word
 
 
 def _publish_rules(cfg: PipelineConfig, resolved: Mapping[str, ResolvedStage], base: Path, cfg_path: Path,

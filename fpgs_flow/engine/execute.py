@@ -258,6 +258,8 @@ class _Runner:
             dataset=self.p.dataset, partition_files={k: [str(x) for x in v] for k, v in t.partition_files.items()},
             num_threads=self.opts.threads, force=t.stage in self.opts.force,
             inject_failure=(t.id in inject or t.stage in inject), fence=self.fence,
+            sources={k: {"ref": str(r), "output": r.output, "outputs": dict(self.p.stage(r.stage).type.output_kinds)}
+                     for k, r in s.inputs.items()},
         )
 
     def _submit(self, t: Task, s: ResolvedStage) -> None:

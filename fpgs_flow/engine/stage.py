@@ -14,6 +14,7 @@ function, so that reading a pipeline and checking the cache stays fast.
 
 from __future__ import annotations
 
+import functools
 import logging
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -24,6 +25,7 @@ from pydantic import BaseModel, ConfigDict
 
 from fpgs_flow.errors import FpgsFlowError
 
+from .kinds import UNTYPED, get_kind, untyped_kind
 from .partitions import partitioning_problem
 
 
@@ -42,6 +44,27 @@ class StageParams(BaseModel):
 class StageError(FpgsFlowError, RuntimeError):
     """A stage failed for a reason the user can act on (bad input, missing
     weights). Its message is shown as the one-line error of the task."""
+
+
+@dataclass(frozen=True)
+class Input:
+    """An input declaration: the artifact kind it expects (None: any) and
+    whether it is required. ``inputs={"store": "gaussians"}`` is short for
+    ``Input("gaussians")``; ``Input("gaussians", required=False)`` is optional."""
+
+    kind: str | None = None
+    required: bool = True
+
+
+@dataclass(frozen=True)
+class InputSource:
+    """Where an input comes from, as the engine resolved it: the reference
+    as written, the upstream output it names (None: the whole artifact) and
+    the upstream stage type's outputs with their kinds."""
+
+    ref: str
+    output: str | None
+    outputs: Mapping[str, str]
 
 
 @dataclass
@@ -69,6 +92,12 @@ class StageContext:
     #: task id: {"merge[_]": {"stage", "partition", "seconds", "started",
     #: "finished", "host", "record"}}. They are part of this task's key.
     upstream_meta: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+    #: input name -> the artifact kind this stage type expects there (set
+    #: by the engine, or by calling the stage function directly)
+    input_kinds: Mapping[str, str | None] = field(default_factory=dict)
+    #: input name -> where the engine resolved it from; a context built by
+    #: hand has none and hands each given path to the kind's loader as it is
+    sources: Mapping[str, InputSource] = field(default_factory=dict)
     #: Threads this task may use (torch.set_num_threads is already applied).
     num_threads: int = 1
     log: logging.Logger = field(default_factory=lambda: logging.getLogger("fpgs_flow.stage"))
@@ -80,10 +109,11 @@ class StageContext:
         """Path of a declared output inside this task's directory."""
         return self.out_dir / name
 
-    def single_input(self, name: str) -> Path | None:
+    def single_input(self, name: str, kind: str | None = None) -> Path | None:
         """The one upstream path of an input (a one-entry partition dict is
-        unwrapped); None when the input is not connected."""
-        v = self.inputs.get(name)
+        unwrapped), resolved as :meth:`path` does; None when the input is not
+        connected."""
+        v = self.path(name, kind)
         if v is None:
             return None
         if isinstance(v, dict):
@@ -91,6 +121,103 @@ class StageContext:
                 raise StageError(f"input {name!r}: expected one artifact, got partitions {sorted(v)}")
             v = next(iter(v.values()))
         return Path(v)
+
+    def load_one(self, name: str, kind: str | None = None) -> Any:
+        """:meth:`load` of an input that must be one artifact (a one-entry
+        partition dict is unwrapped); None when the input is not connected."""
+        p = self.single_input(name, kind)
+        return None if p is None else get_kind(self.kind_of(name, kind)).load(p)
+
+    def path(self, name: str, kind: str | None = None) -> Path | dict[str, Path] | None:
+        """The path(s) of an input's output of ``kind`` (default: the kind the
+        input declares): for a reference to a whole upstream artifact
+        (``inputs: {x: stage}``) the engine picks that artifact's one output
+        of the kind. None when the input is not connected."""
+        v = self.inputs.get(name)
+        if v is None:
+            return None
+        if isinstance(v, dict):
+            return {k: self._resolve(name, Path(p), kind) for k, p in v.items()}
+        return self._resolve(name, Path(v), kind)
+
+    def load(self, name: str, kind: str | None = None) -> Any:
+        """An input loaded by its kind's handler (``ctx.load("dictionary")``
+        -> a StyleDictionary); a dict label -> object for an input merged
+        over partitions; None when the input is not connected. The kind is
+        the upstream output's declared one (the input's expected kind when
+        the output is untyped or the context was built by hand)."""
+        p = self.path(name, kind)
+        if p is None:
+            return None
+        handler = get_kind(self.kind_of(name, kind))
+        return {k: handler.load(x) for k, x in p.items()} if isinstance(p, dict) else handler.load(p)
+
+    def load_by(self, name: str, dimension: str, kind: str | None = None) -> dict[str, Any]:
+        """:meth:`load` keyed by one partition dimension's value (see :meth:`inputs_by`)."""
+        items = self.inputs_by(name, dimension)
+        if not items:
+            return {}
+        handler = get_kind(self.kind_of(name, kind))
+        return {v: handler.load(self._resolve(name, p, kind)) for v, p in items.items()}
+
+    def provides(self, name: str, kind: str) -> bool:
+        """Whether the engine connected ``name`` to an output of ``kind``
+        (e.g. the optional .ply template of a scene cache artifact)."""
+        src = self.sources.get(name)
+        if src is None or name not in self.inputs:
+            return False
+        if src.output is not None:
+            return src.outputs.get(src.output) == kind
+        given = Path("/")  # only which output is meant matters here
+        try:
+            return self._resolve(name, given, kind) != given
+        except StageError:  # several outputs of the kind
+            return False
+
+    def kind_of(self, name: str, kind: str | None = None) -> str:
+        """The kind ``name`` is loaded as."""
+        wanted = kind or self.input_kinds.get(name)
+        src = self.sources.get(name)
+        if src is not None and src.output is not None:
+            actual = src.outputs.get(src.output, "file")
+            if actual not in UNTYPED:
+                if kind is not None and kind != actual:
+                    raise StageError(f"input {name!r}: {src.ref} is {actual}, not {kind}")
+                return actual
+        if wanted is None:
+            raise StageError(f"input {name!r}: no artifact kind declared; declare it in @stage(inputs=...)")
+        return wanted
+
+    def _resolve(self, name: str, given: Path, kind: str | None) -> Path:
+        rel = self._output_of(name, kind)
+        if rel is not None:
+            return given / rel
+        src = self.sources.get(name)
+        wanted = kind or self.input_kinds.get(name)
+        if (src is not None and src.output is not None) or wanted is None or wanted in UNTYPED:
+            return given
+        # A whole artifact of untyped outputs (a plugin's list of names), or a
+        # folder given to a context built by hand (tests, tools): the one
+        # output named as some stage type names its outputs of this kind.
+        names = sorted({o for st in _REGISTRY.values() for o, k in st.output_kinds.items() if k == wanted})
+        found = [o for o in names if (o in src.outputs if src is not None else (given / o).exists())]
+        return given / found[0] if len(found) == 1 else given
+
+    def _output_of(self, name: str, kind: str | None) -> str | None:
+        """The output of a whole upstream artifact that ``name`` means (None:
+        the path as given: a named output, or a context built by hand)."""
+        src = self.sources.get(name)
+        if src is None or src.output is not None:
+            return None
+        wanted = kind or self.input_kinds.get(name)
+        if wanted is None or wanted in UNTYPED:
+            return None
+        found = [o for o, k in src.outputs.items() if k == wanted]
+        if len(found) == 1:
+            return found[0]
+        if any(k in UNTYPED for k in src.outputs.values()) and not found:
+            return None  # an untyped artifact: its folder as it is
+        raise StageError(f"input {name!r}: {src.ref} has {len(found)} outputs of kind {wanted}; name one as {src.ref}.OUTPUT")
 
     def inputs_by(self, name: str, dimension: str) -> dict[str, Path]:
         """An input keyed by one partition dimension's value, e.g. style name
@@ -144,6 +271,10 @@ class StageType:
     #: (StageContext.upstream_meta); they become part of its key.
     reads_upstream_meta: bool = False
     doc: str = ""
+    #: input name -> the artifact kind it expects (None: any)
+    input_kinds: Mapping[str, str | None] = field(default_factory=dict)
+    #: output name -> its artifact kind (see :mod:`.kinds`)
+    output_kinds: Mapping[str, str] = field(default_factory=dict)
 
     @property
     def default_partitioning(self) -> str:
@@ -158,8 +289,8 @@ def stage(
     *,
     version: str,
     params: type[BaseModel] = NoParams,
-    inputs: Mapping[str, bool] | Sequence[str] = (),
-    outputs: Sequence[str] = (),
+    inputs: Mapping[str, bool | str | Input] | Sequence[str] = (),
+    outputs: Mapping[str, str] | Sequence[str] = (),
     partitioning: str | Sequence[str] = "none",
     external_inputs: ExternalInputs | None = None,
     publishes: Sequence[str] = (),
@@ -167,8 +298,11 @@ def stage(
 ) -> Callable[[Callable[[StageContext], None]], Callable[[StageContext], None]]:
     """Register a stage type.
 
-    ``inputs`` is a list of required input names or a mapping name ->
-    required. ``partitioning`` is one partitioning or a sequence of the
+    ``inputs`` is a list of required input names or a mapping name -> the
+    artifact kind it expects (required), an :class:`Input`, or a bool
+    (required, any kind). ``outputs`` maps each output name to its artifact
+    kind (:mod:`.kinds`); a list of names declares untyped outputs (``file``
+    for a name with a suffix, else ``folder``). ``partitioning`` is one partitioning or a sequence of the
     supported ones, the first being the default; a partitioning is ``none``
     or the dimensions it combines joined by ``_`` (``sequence_style``), each
     supplied at plan time (:func:`fpgs_flow.engine.dimension`) or published
@@ -184,7 +318,9 @@ def stage(
         problem = partitioning_problem(p)
         if problem:
             raise ValueError(f"stage {name!r}: {problem}")
-    ins = {n: True for n in inputs} if not isinstance(inputs, Mapping) else dict(inputs)
+    decl = {n: Input() for n in inputs} if not isinstance(inputs, Mapping) else {
+        n: v if isinstance(v, Input) else Input(v) if isinstance(v, str) else Input(None, bool(v)) for n, v in inputs.items()}
+    outs = dict(outputs) if isinstance(outputs, Mapping) else {o: untyped_kind(o) for o in outputs}
 
     def register(func: Callable[[StageContext], None]) -> Callable[[StageContext], None]:
         if name in _REGISTRY and _REGISTRY[name].func is not func:
@@ -196,15 +332,25 @@ def stage(
             version=str(version),
             func=func,
             params_model=params,
-            inputs=ins,
-            outputs=tuple(outputs),
+            inputs={n: d.required for n, d in decl.items()},
+            outputs=tuple(outs),
             partitionings=parts,
             external_inputs=external_inputs,
             publishes=tuple(publishes),
             reads_upstream_meta=bool(reads_upstream_meta),
             doc=(func.__doc__ or "").strip(),
+            input_kinds={n: d.kind for n, d in decl.items()},
+            output_kinds=outs,
         )
-        return func
+
+        @functools.wraps(func)
+        def called_directly(ctx: StageContext) -> None:
+            # a context built by hand (tests, tools) learns the input kinds here
+            if not ctx.input_kinds:
+                ctx.input_kinds = {n: d.kind for n, d in decl.items()}
+            func(ctx)
+
+        return called_directly
 
     return register
 

@@ -17,7 +17,7 @@ from fpgs_flow.oserrors import with_path
 from .artifacts import ArtifactStore, commit, write_meta_last
 from .hashing import digest_of_files, file_digests
 from .lock import holds
-from .stage import StageContext, StageError
+from .stage import InputSource, StageContext, StageError
 
 PROGRESS_TOPIC = "fpgs-flow-progress"
 
@@ -46,6 +46,9 @@ class TaskSpec:
     #: the run's workspace-lock token: commit only while the run holds the
     #: workspace (an orphan of a dead client must not write into a later run's)
     fence: str | None = None
+    #: input name -> {"ref", "output", "outputs": {name: kind}} of its
+    #: upstream (how ctx.load resolves it; not part of the key)
+    sources: dict[str, dict[str, Any]] = field(default_factory=dict)
 
 
 def _emit_progress(task_id: str, fraction: float, message: str) -> None:
@@ -92,6 +95,8 @@ def execute_task(spec: TaskSpec, *upstream: Any) -> dict[str, Any]:
             partition_files={k: [Path(p) for p in v] for k, v in spec.partition_files.items()},
             # the facts are in the identity (so in the key) of a stage that reads them
             upstream_meta=spec.identity.get("upstream_meta", {}),
+            input_kinds=dict(st.input_kinds),
+            sources={k: InputSource(**v) for k, v in spec.sources.items()},
             num_threads=spec.num_threads,
             log=logging.getLogger(f"fpgs_flow.stage.{spec.stage}"),
             _progress=lambda f, m: _emit_progress(spec.task_id, f, m),

@@ -30,7 +30,7 @@ import torch
 from torch import Tensor
 
 from fpgs_flow.errors import UserInputError
-from fpgs_flow.gaussians.store import SH_C0
+from fpgs_flow.gaussians.layout import SH_C0
 
 from .adain import MatchedMoments, local_adain, style_attention
 from .dictionary import StyleDictionary, dictionary_global_code

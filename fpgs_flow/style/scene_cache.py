@@ -51,6 +51,8 @@ class SceneCache:
         import zarr
 
         path = Path(path)
+        if not (path / "zarr.json").is_file() and (path / "cache" / "zarr.json").is_file():
+            path = path / "cache"  # a style_scene_cache artifact folder, as other readers accept theirs
         if not (path / "zarr.json").is_file():
             raise FileNotFoundError(f"scene style cache not found: {path}")
         g = zarr.open_group(str(path), mode=mode, zarr_format=3)

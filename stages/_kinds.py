@@ -1,0 +1,149 @@
+"""The artifact kinds of the built-in stages: for each, what an output of it
+holds and how a consumer loads it (``ctx.load(name)``), through the
+library's own readers. The engine knows kinds only by these names.
+
+Handlers import their library inside ``load``, so that registering them
+(importing the stages package) stays light.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+from fpgs_flow.engine import PathKind, register_kind
+
+
+@dataclass(frozen=True)
+class Kind:
+    """A kind loaded by a library reader."""
+
+    what: str
+    reader: Callable[[Path], Any]
+    describer: Callable[[Path], str] | None = None
+
+    def load(self, path: Path) -> Any:
+        return self.reader(Path(path))
+
+    def describe(self, path: Path) -> str:
+        return self.describer(Path(path)) if self.describer else f"{self.what} at {path}"
+
+
+@dataclass(frozen=True)
+class BlocksArtifact:
+    """The block partitioner's ``blocks`` folder, read the way a consumer needs it."""
+
+    path: Path
+
+    def layout(self):
+        """The whole layout (fpgs_flow.blocks.partition.BlockLayout), for the merge."""
+        from fpgs_flow.blocks.manifest import read_blocks
+
+        return read_blocks(self.path)
+
+    def cameras(self):
+        """Every block's cameras and box (BlockCameraTable), for a trainer."""
+        from fpgs_flow.blocks.manifest import read_block_cameras
+
+        return read_block_cameras(self.path)
+
+
+@dataclass(frozen=True)
+class AutoencoderArtifact:
+    """A saved semantic autoencoder: the file, the model, the facts saved with it."""
+
+    path: Path
+
+    @property
+    def file(self) -> Path:
+        from fpgs_flow.semantics.autoencoder import autoencoder_file
+
+        return autoencoder_file(self.path)
+
+    def model(self):
+        """The SemanticAutoencoder, in eval mode."""
+        from fpgs_flow.semantics.autoencoder import load_autoencoder
+
+        return load_autoencoder(self.path).eval()
+
+    def extra(self) -> dict:
+        from fpgs_flow.semantics.autoencoder import autoencoder_extra
+
+        return autoencoder_extra(self.path)
+
+
+def _store(path: Path):
+    from fpgs_flow.gaussians.store import GaussianStore, store_folder
+
+    return GaussianStore.open(store_folder(path), "r")
+
+
+def _describe_store(path: Path) -> str:
+    s = _store(path)
+    return f"Gaussian store of {s.n} Gaussians (SH degree {s.sh_degree}) at {s.path}"
+
+
+def _manifest(path: Path):
+    from fpgs_flow.data.manifest import load_manifest
+
+    return load_manifest(path)
+
+
+def _features(path: Path):
+    from fpgs_flow.semantics.features import FeatureStore
+
+    return FeatureStore.open(path)
+
+
+def _dictionary(path: Path):
+    from fpgs_flow.style.dictionary import StyleDictionary
+
+    return StyleDictionary.load(path)
+
+
+def _scene_cache(path: Path):
+    from fpgs_flow.style.scene_cache import SceneCache
+
+    return SceneCache.open(path)
+
+
+def _views(path: Path):
+    from fpgs_flow.evaluation.views import ViewSet
+
+    return ViewSet.open(path)
+
+
+def _boxes(path: Path):
+    from fpgs_flow.dynamic.boxes import BoxTracks
+
+    return BoxTracks.load(path)
+
+
+def _json(path: Path) -> Any:
+    return json.loads(path.read_text())
+
+
+KINDS = {
+    "gaussians": Kind("a Gaussian store (GaussianStore, opened read-only)", _store, _describe_store),
+    "manifest": Kind("an ingest manifest (fpgs_flow.data.manifest.Manifest)", _manifest),
+    "blocks": Kind("a block layout (BlocksArtifact: .layout(), .cameras())", BlocksArtifact),
+    "features": Kind("a semantic feature store (FeatureStore)", _features),
+    "autoencoder": Kind("a semantic autoencoder (AutoencoderArtifact: .model(), .file, .extra())", AutoencoderArtifact),
+    "scene_cache": Kind("a scene style cache (SceneCache)", _scene_cache),
+    "style_dictionary": Kind("a style dictionary (StyleDictionary)", _dictionary),
+    "views": Kind("rendered views (ViewSet; views.parquet beside the folder)", _views),
+    "boxes": Kind("per-frame instance boxes (BoxTracks)", _boxes),
+    "json": Kind("a JSON document (its parsed value)", _json),
+    "evaluation": Kind("the evaluation metrics (metrics.json, parsed)", _json),
+    "figures": PathKind("a folder of PNG figures (its path)"),
+    "frames": PathKind("a folder of rendered PNG frames (its path)"),
+    "image": PathKind("a PNG image (its path)"),
+    "ply": PathKind("a 3DGS .ply file (its path)"),
+    "video": PathKind("an mp4 video (its path; empty when disabled)"),
+    "dataset": PathKind("a dataset folder: COLMAP, KITTI-360 or nerfstudio layout (its path)"),
+}
+
+for _name, _handler in KINDS.items():
+    register_kind(_name, _handler)
