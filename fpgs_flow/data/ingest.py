@@ -34,8 +34,8 @@ def read_dataset(reader: str, root: str | Path, *, checker: ImageChecker | None 
 def ingest(reader: str, root: str | Path, out_dir: str | Path, *, progress: Callable[[float, str], None] | None = None, **options: Any) -> Manifest:
     """Read ``root`` with ``reader`` and write the manifest into ``out_dir``.
 
-    Image checks are remembered in ``out_dir/ingest_cache.json`` (by file size
-    and mtime), so re-running into the same folder after fixing a dataset only
+    Image checks are remembered in ``out_dir/ingest_cache.json`` (by file size,
+    mtime, inode and ctime), so re-running into the same folder after fixing a dataset only
     re-reads the files that changed; the manifest files are replaced
     atomically and only once the whole dataset read succeeded.
     """
