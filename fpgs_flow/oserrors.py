@@ -80,14 +80,17 @@ def writing(path: str | Path) -> Iterator[None]:
         raise
 
 
+def _nearest_existing(path: Path) -> Path:
+    while not path.exists() and path != path.parent:
+        path = path.parent
+    return path
+
+
 def disk_full(path: str | Path) -> bool:
     """Whether the file system holding ``path`` (or its nearest existing
     parent) has next to no space left."""
-    p = Path(path)
-    while not p.exists() and p != p.parent:
-        p = p.parent
     try:
-        return shutil.disk_usage(p).free < LOW_SPACE_BYTES
+        return shutil.disk_usage(_nearest_existing(Path(path))).free < LOW_SPACE_BYTES
     except OSError:
         return False
 
@@ -95,9 +98,7 @@ def disk_full(path: str | Path) -> bool:
 def unwritable_message(path: str | Path) -> str:
     """Why writing ``path`` failed, for writers that only say that it did
     (cv2.imwrite returns False): read-only, forbidden or full."""
-    p = Path(path).parent
-    while not p.exists() and p != p.parent:
-        p = p.parent
+    p = _nearest_existing(Path(path).parent)
     with contextlib.suppress(OSError):
         if os.statvfs(p).f_flag & os.ST_RDONLY:
             return f"read-only file system: {path}"

@@ -13,7 +13,7 @@ Only validation changes: defaults and dumps stay as they were, so cache keys
 from __future__ import annotations
 
 import copy
-from typing import Annotated, Any
+from typing import Annotated, Any, TypeVar
 
 from pydantic import BaseModel, Field
 
@@ -66,3 +66,12 @@ def shared(config: type[BaseModel], name: str) -> Any:
     A copy: pydantic merges annotation metadata into the FieldInfo it is
     given, which must not touch the library's own field."""
     return copy.deepcopy(config.model_fields[name])
+
+
+C = TypeVar("C", bound=BaseModel)
+
+
+def config_from(params: BaseModel, config: type[C]) -> C:
+    """The library config ``config`` with the values of the knobs that
+    ``params`` exposes (see :func:`shared`); the rest keep their defaults."""
+    return config(**params.model_dump(include=set(config.model_fields)))

@@ -66,7 +66,7 @@ class AutoencoderArtifact:
         """The SemanticAutoencoder, in eval mode."""
         from fpgs_flow.semantics.autoencoder import load_autoencoder
 
-        return load_autoencoder(self.path).eval()
+        return load_autoencoder(self.path)  # already in eval mode
 
     def extra(self) -> dict:
         from fpgs_flow.semantics.autoencoder import autoencoder_extra

@@ -4,7 +4,7 @@ trained by streaming the stored feature maps; reports held-out cosine."""
 from __future__ import annotations
 
 from fpgs_flow.engine import StageContext, StageError, StageParams, stage
-from fpgs_flow.params import int_field, shared
+from fpgs_flow.params import config_from, int_field, shared
 from fpgs_flow.semantics.ae_config import AETrainConfig
 
 
@@ -25,7 +25,7 @@ class AutoencoderParams(StageParams):
 
     def train_config(self) -> AETrainConfig:
         """The trainer's config: these values of its knobs, library defaults for the rest."""
-        return AETrainConfig(**self.model_dump(include=set(AETrainConfig.model_fields)))
+        return config_from(self, AETrainConfig)
 
 
 class _Frames:

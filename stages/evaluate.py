@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING, Literal
 from pydantic import Field
 
 from fpgs_flow.engine import Input, StageContext, StageError, StageParams, stage
-from fpgs_flow.params import float_field, shared
+from fpgs_flow.params import config_from, float_field, shared
 from fpgs_flow.evaluation.evaluate import EvalOptions
 from fpgs_flow.semantics.encoders import EncoderConfig
 from fpgs_flow.style.options import StylizeOptions
@@ -183,7 +183,7 @@ def evaluate(ctx: StageContext) -> None:
     from fpgs_flow.evaluation.evaluate import evaluate_style, semantic_accuracy_views
 
     p: EvaluateParams = ctx.params  # type: ignore[assignment]
-    opt = EvalOptions(**{k: getattr(p, k) for k in EvalOptions.model_fields})
+    opt = config_from(p, EvalOptions)
     try:
         original = ctx.load_one("original")
         stylized = _style_items(ctx, "stylized")

@@ -18,7 +18,7 @@ import json
 from typing import Literal
 
 from fpgs_flow.engine import Input, StageContext, StageError, StageParams, stage
-from fpgs_flow.params import RGB, bool_field, float_field, int_field, shared
+from fpgs_flow.params import RGB, bool_field, config_from, float_field, int_field, shared
 from fpgs_flow.recon.config import TrainConfig
 
 
@@ -47,7 +47,7 @@ class TrainingParams(StageParams):
 
     def train_config(self) -> TrainConfig:
         """The trainer's config: these values of its knobs, library defaults for the rest."""
-        return TrainConfig(**self.model_dump(include=set(TrainConfig.model_fields)))
+        return config_from(self, TrainConfig)
 
 
 class ReconstructParams(TrainingParams):

@@ -8,7 +8,7 @@ from typing import Literal
 
 from fpgs_flow.engine import Input, StageContext, StageError, StageParams, stage
 from fpgs_flow.errors import UserInputError
-from fpgs_flow.params import bool_field, int_field, shared
+from fpgs_flow.params import bool_field, config_from, int_field, shared
 from fpgs_flow.style.options import StylizeOptions
 
 #: outputs of ``style_scene_cache``, read back by ``stylize``
@@ -114,7 +114,7 @@ def stylize(ctx: StageContext) -> None:
         dictionary = ctx.load_one("dictionary")
         cache, template = ctx.load_one("scene_cache"), _template(ctx)
         nets, weights = load_style_nets(p.mlp_vgg, p.decoder)
-        opts = StylizeOptions(**p.model_dump(include=set(StylizeOptions.model_fields)))
+        opts = config_from(p, StylizeOptions)
         _, report = stylize_store(store, ctx.output("store"), dictionary, nets, cache=cache, options=opts,
                                   chunk_rows=p.chunk_rows, ply_path=ctx.output("scene.ply") if p.write_ply else None,
                                   ply_template=template, progress=ctx.progress)

@@ -57,6 +57,15 @@ def make_pipeline(folder: Path, blocks: int = 3, scale: int = 2, steps: int = 1,
     return path
 
 
+def make_extended_pipeline(folder: Path, module: str, source: str, stages_yaml: str) -> Path:
+    """The tiny pipeline plus a plugin module of the caller's and its stages."""
+    path = make_pipeline(folder)
+    (folder / f"{module}.py").write_text(source)
+    text = path.read_text().replace("plugins: [engine_stages]", f"plugins: [engine_stages, {module}]")
+    path.write_text(text + stages_yaml)
+    return path
+
+
 def executed(res) -> list[str]:
     return sorted(res.ids("executed"))
 

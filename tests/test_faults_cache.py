@@ -11,7 +11,7 @@ import subprocess
 from pathlib import Path
 
 import pytest
-from test_engine_pipeline import executed, make_pipeline
+from test_engine_pipeline import executed, make_extended_pipeline, make_pipeline
 from typer.testing import CliRunner
 
 from fpgs_flow.cli.app import app
@@ -40,11 +40,7 @@ AFTER_STAGE = """  - name: after
 
 
 def make_long_pipeline(folder: Path) -> Path:
-    path = make_pipeline(folder)
-    (folder / "faults_cache_stages.py").write_text(AFTER_PLUGIN)
-    text = path.read_text().replace("plugins: [engine_stages]", "plugins: [engine_stages, faults_cache_stages]")
-    path.write_text(text + AFTER_STAGE)
-    return path
+    return make_extended_pipeline(folder, "faults_cache_stages", AFTER_PLUGIN, AFTER_STAGE)
 
 
 def same_size_edit(path: Path, new: bytes) -> None:

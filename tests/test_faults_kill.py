@@ -6,7 +6,6 @@ no temporary folders left, and only the missing tasks executed."""
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import subprocess
@@ -18,6 +17,7 @@ from pathlib import Path
 
 import psutil
 import pytest
+from test_engine_pipeline import artifact_digests
 
 FPGS = [sys.executable, "-m", "fpgs_flow.cli"]
 ROOT = Path(__file__).resolve().parents[1]
@@ -87,14 +87,6 @@ def _env() -> dict[str, str]:
     return dict(os.environ, PYTHONPATH=str(ROOT))
 
 
-def _digests(ws: Path) -> dict[str, tuple[str, str]]:
-    out = {}
-    for meta in sorted((ws / "artifacts").glob("*/*/*/_meta.json")):
-        m = json.loads(meta.read_text())
-        out[f"{m['stage']}[{meta.parent.parent.name}]"] = (m["key"], m["outputs_digest"])
-    return out
-
-
 def _cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
     return subprocess.run(FPGS + list(args) + ["--no-progress"], env=_env(), capture_output=True, text=True,
                           timeout=timeout)
@@ -106,7 +98,7 @@ def expected(tmp_path_factory) -> dict[str, tuple[str, str]]:
     folder = tmp_path_factory.mktemp("clean")
     out = _cli("run", str(_project(folder)))
     assert out.returncode == 0, out.stderr
-    return _digests(folder / "ws")
+    return artifact_digests(folder / "ws")
 
 
 def _committed(ws: Path) -> int:
@@ -131,7 +123,7 @@ def _resume_and_check(path: Path, ws: Path, expected: dict, committed_before: in
     assert "Traceback" not in out.stderr
     # only what the killed run had not committed is executed again
     assert f"{N_TASKS - committed_before} executed, {committed_before} cached" in out.stderr
-    assert _digests(ws) == expected
+    assert artifact_digests(ws) == expected
     assert not list(ws.glob("artifacts/*/*/.tmp-*"))
     again = _cli("run", str(path))
     assert f"0 executed, {N_TASKS} cached" in again.stderr
@@ -198,7 +190,7 @@ def test_sigkill_of_local_cluster_workers_then_resume(tmp_path, expected):
         assert proc.returncode == 1, err
         out = _cli("resume", str(path))
         assert out.returncode == 0, out.stderr
-    assert _digests(ws) == expected
+    assert artifact_digests(ws) == expected
     assert not list(ws.glob("artifacts/*/*/.tmp-*"))
 
 
@@ -221,5 +213,5 @@ def test_sigkill_of_one_worker_of_a_dask_cluster(tmp_path, expected):
             out = subprocess.run(FPGS + ["resume", str(path), "--scheduler", cluster.address, "--no-progress"],
                                  env=env, capture_output=True, text=True, timeout=120)
             assert out.returncode == 0, out.stderr
-    assert _digests(ws) == expected
+    assert artifact_digests(ws) == expected
     assert not list(ws.glob("artifacts/*/*/.tmp-*"))

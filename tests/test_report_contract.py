@@ -12,7 +12,7 @@ from pathlib import Path
 from fpgs_flow.engine.config import load_pipeline
 from fpgs_flow.engine.execute import run_pipeline
 from fpgs_flow.engine.status import pipeline_status
-from test_engine_pipeline import executed, make_pipeline
+from test_engine_pipeline import executed, make_extended_pipeline
 
 #: a plugin module beside the pipeline (stage names unique in the registry)
 PLUGIN = '''
@@ -86,11 +86,7 @@ stages:
 
 def _facts_pipeline(folder: Path) -> Path:
     """The engine tests' tiny pipeline plus a stage that reads its upstream facts."""
-    path = make_pipeline(folder)
-    (folder / "report_contract_stages.py").write_text(PLUGIN)
-    text = path.read_text().replace("plugins: [engine_stages]", "plugins: [engine_stages, report_contract_stages]")
-    path.write_text(text + FACTS_STAGE)
-    return path
+    return make_extended_pipeline(folder, "report_contract_stages", PLUGIN, FACTS_STAGE)
 
 
 def _meta_file(ws: Path, stage: str, label: str = "_") -> Path:

@@ -87,6 +87,18 @@ def test_clone_for_rewrite_links_unchanged_chunks_and_leaves_source_alone(tmp_pa
     assert np.array_equal(out.read(["means"])["means"], before["means"])
 
 
+def test_clone_for_rewrite_replaces_a_store_but_not_a_user_folder(tmp_path: Path) -> None:
+    src = make_store(tmp_path / "in", 300, chunk_rows=128)
+    src.clone_for_rewrite(tmp_path / "again", {"sh_dc"})
+    src.clone_for_rewrite(tmp_path / "again", {"sh_dc"})  # its own earlier output is replaced
+    user = tmp_path / "mine"
+    user.mkdir()
+    (user / "notes.txt").write_text("keep me")
+    with pytest.raises(FileExistsError, match="not a Gaussian store"):
+        src.clone_for_rewrite(user, {"sh_dc"})
+    assert (user / "notes.txt").read_text() == "keep me"
+
+
 def test_stylize_report_content_mean_is_one_number(tmp_path: Path) -> None:
     store = make_store(tmp_path / "in", 500, chunk_rows=128)
     _, report = stylize_store(store, tmp_path / "out", random_dictionary(1), random_nets(),

@@ -32,11 +32,6 @@ VERBOSE_ENV = "FPGS_FLOW_VERBOSE"
 USER_ERRORS: tuple[type[BaseException], ...] = (FpgsFlowError, OSError)
 
 
-def user_errors() -> tuple[type[BaseException], ...]:
-    """What the boundary turns into one line (see USER_ERRORS)."""
-    return USER_ERRORS
-
-
 def verbose_requested(argv: list[str] | None = None) -> bool:
     """``--verbose`` / ``-v`` on the command line, or FPGS_FLOW_VERBOSE set."""
     args = sys.argv[1:] if argv is None else argv
@@ -103,7 +98,7 @@ def guard(*catch: type[BaseException], code: int = USAGE, path: str | Path | Non
 
 def guarded(verbose: bool, fn: Callable[[], T], code: int = USAGE) -> T:
     """Run ``fn``; turn user-facing errors into one line (traceback with -v)."""
-    with guard(*user_errors(), code=code, verbose=verbose):
+    with guard(*USER_ERRORS, code=code, verbose=verbose):
         return fn()
     raise AssertionError("unreachable")  # guard either returned or exited
 

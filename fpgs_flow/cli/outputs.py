@@ -9,19 +9,12 @@ import os
 import shutil
 from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import NoReturn
 
 import typer
 
-from .errors import USAGE, fail
+from .errors import fail  # one line on stderr, exit code 2: nothing was written
 
 OVERWRITE = typer.Option(False, "--overwrite", help="replace existing output files/folders even if fpgs-flow did not write them")
-
-
-def refuse(message: str) -> NoReturn:
-    """One line on stderr through the CLI's error boundary, exit code 2 (a
-    usage error: nothing was written)."""
-    fail(message, USAGE)
 
 
 def _empty_dir(path: Path) -> bool:
@@ -34,7 +27,7 @@ def check_folder(out: Path, overwrite: bool, ours: Callable[[Path], bool], what:
     anything else is refused unless ``overwrite``."""
     if overwrite or not (out.exists() or out.is_symlink()) or _empty_dir(out) or (out.is_dir() and ours(out)):
         return
-    refuse(f"{out} exists and is not {what}; refusing to write over it (--overwrite forces it)")
+    fail(f"{out} exists and is not {what}; refusing to write over it (--overwrite forces it)")
 
 
 def check_files(paths: Iterable[Path | None], overwrite: bool) -> None:
@@ -44,9 +37,9 @@ def check_files(paths: Iterable[Path | None], overwrite: bool) -> None:
         if p is None:
             continue
         if p.is_dir() and not p.is_symlink():
-            refuse(f"{p} is a folder; give a file name")
+            fail(f"{p} is a folder; give a file name")
         if (p.exists() or p.is_symlink()) and not overwrite:
-            refuse(f"{p} already exists; refusing to replace it (--overwrite replaces it)")
+            fail(f"{p} already exists; refusing to replace it (--overwrite replaces it)")
 
 
 def check_entries(out: Path, names: Iterable[str], overwrite: bool,
@@ -59,7 +52,7 @@ def check_entries(out: Path, names: Iterable[str], overwrite: bool,
     for name in names:
         p = out / name
         if (p.exists() or p.is_symlink()) and not _empty_dir(p) and not ours(p):
-            refuse(f"{p} already exists; refusing to replace it (--overwrite replaces it)")
+            fail(f"{p} already exists; refusing to replace it (--overwrite replaces it)")
 
 
 def replace_with(out: Path, write: Callable[[Path], object]) -> object:

@@ -17,9 +17,10 @@ from typing import Callable
 import numpy as np
 
 from fpgs_flow.errors import UserInputError
+from fpgs_flow.imagefiles import IMAGE_SUFFIXES
 
-from .common import DEPTH_DIRS, IMAGE_EXTS, SEMANTIC_DIRS, ImageChecker, check_rigid, check_size, find_sidecar, split_for
-from .manifest import IngestResult, non_finite_rows, require_finite
+from .common import DEPTH_DIRS, SEMANTIC_DIRS, ImageChecker, check_rigid, check_size, find_sidecar, split_for
+from .manifest import IngestResult, require_finite, require_finite_rows
 
 SUPPORTED_MODELS = ("PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
 
@@ -45,11 +46,6 @@ def camera_params(model: str, params: np.ndarray, where: str) -> tuple[float, fl
     if model == "OPENCV":
         return p[0], p[1], p[2], p[3], p[4:8]
     raise UserInputError(f"{where}: camera model {model} is not supported (supported: {', '.join(SUPPORTED_MODELS)})")
-
-
-def _text_line_of_image(model_dir: Path, image_id: int) -> str:
-    """'images.txt line N' for error messages on text models."""
-    return _text_line_of(model_dir, "images", image_id)
 
 
 def _text_line_of(model_dir: Path, table: str, item_id: int) -> str:
@@ -85,8 +81,7 @@ def precheck_text_images(path: Path) -> None:
                     vals = np.array([float(x) for x in parts[1:8]])
                 except ValueError:
                     raise UserInputError(f"{path} line {n}: pose fields must be numbers") from None
-                if not np.all(np.isfinite(vals)):
-                    raise UserInputError(f"{path} line {n}: pose contains NaN or infinite values")
+                require_finite(vals, f"{path} line {n}", "pose")
                 if np.linalg.norm(vals[:4]) < 1e-8:
                     raise UserInputError(f"{path} line {n}: zero rotation quaternion")
             pose_line = not pose_line
@@ -107,8 +102,7 @@ def precheck_text_table(path: Path, first: int, count: int | None, what: str) ->
                 vals = [float(x) for x in fields]
             except ValueError:
                 raise UserInputError(f"{path} line {n} (id {parts[0]}): {what} must be numbers") from None
-            if not np.all(np.isfinite(vals)):
-                raise UserInputError(f"{path} line {n} (id {parts[0]}): {what} contains NaN or infinite values")
+            require_finite(vals, f"{path} line {n} (id {parts[0]})", what)
 
 
 def _model_files(model_dir: Path) -> str:
@@ -166,7 +160,7 @@ def read_colmap(
     if not img_root.is_dir():
         raise FileNotFoundError(f"{img_root}: images folder not found")
     named = {im.name for im in images}
-    on_disk = [p for p in img_root.rglob("*") if p.suffix.lower() in IMAGE_EXTS]
+    on_disk = [p for p in img_root.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES]
     skipped["no_pose"] += sum(1 for p in on_disk if p.relative_to(img_root).as_posix() not in named)
 
     undist_root = None
@@ -183,7 +177,7 @@ def read_colmap(
         size = checker.size(root / rel, listed)
         check_size(root / rel, size, (w, h), f"{_model_files(model_dir)} camera {im.camera_id}")
         w2c = np.vstack([im.cam_from_world().matrix(), [0.0, 0.0, 0.0, 1.0]])
-        where = _text_line_of_image(model_dir, im.image_id) if (model_dir / "images.txt").is_file() else f"{model_dir / 'images.bin'} image {im.image_id} ({im.name})"
+        where = _text_line_of(model_dir, "images", im.image_id) if (model_dir / "images.txt").is_file() else f"{model_dir / 'images.bin'} image {im.image_id} ({im.name})"
         w2c = check_rigid(w2c, where)
         c2w = np.linalg.inv(w2c)
         c2w[3] = (0.0, 0.0, 0.0, 1.0)
@@ -218,9 +212,7 @@ def read_colmap(
     if rec.num_points3D():
         ids = sorted(rec.points3D.keys())
         xyz = np.array([rec.points3D[k].xyz for k in ids], dtype=np.float64).reshape(-1, 3)
-        bad = non_finite_rows(xyz)
-        if len(bad):
-            raise UserInputError(f"{_text_line_of(model_dir, 'points3D', ids[bad[0]])}: 3D point contains NaN or infinite values")
+        require_finite_rows((xyz,), lambda i: _text_line_of(model_dir, "points3D", ids[i]), "3D point")
         rgb = np.array([rec.points3D[k].color for k in ids], dtype=np.uint8).reshape(-1, 3)
         points = {"x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2], "r": rgb[:, 0], "g": rgb[:, 1], "b": rgb[:, 2], "sequence": [sequence] * len(ids)}
     return IngestResult(

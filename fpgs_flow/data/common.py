@@ -10,7 +10,6 @@ import numpy as np
 
 from fpgs_flow.errors import UserInputError
 
-IMAGE_EXTS = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 SEMANTIC_DIRS = ("semantics", "semantic")
 DEPTH_DIRS = ("depths", "depth")
 

@@ -25,7 +25,7 @@ from fpgs_flow.errors import UserInputError
 
 from . import labels as L
 from .common import ImageChecker, check_rigid, check_size, parse_frame_range, split_for
-from .manifest import IngestResult, non_finite_rows
+from .manifest import IngestResult, require_finite, require_finite_rows
 
 CAMERAS = ("00", "01")
 
@@ -62,8 +62,7 @@ def _need(kv: dict, path: Path, key: str, count: int) -> np.ndarray:
     vals, line = kv[key]
     if len(vals) != count:
         raise UserInputError(f"{path} line {line}: {key} has {len(vals)} values, expected {count}")
-    if not np.all(np.isfinite(vals)):
-        raise UserInputError(f"{path} line {line}: {key} contains NaN or infinite values")
+    require_finite(vals, f"{path} line {line}", key)
     return vals
 
 
@@ -226,9 +225,7 @@ def _read_semantic_points(folder: Path, sequence: str, start: int | None, end: i
         if dynamic:
             part["instance_id"] = np.asarray(v["instance"], np.int64)
             part["timestamp"] = np.asarray(v["timestamp"], np.int64)
-        bad = non_finite_rows(part["x"], part["y"], part["z"])
-        if len(bad):
-            raise UserInputError(f"{f}: vertex {int(bad[0])}: position contains NaN or infinite values")
+        require_finite_rows((part["x"], part["y"], part["z"]), lambda i: f"{f}: vertex {i}", "position")
         parts.append(part)
     if not parts:
         return None

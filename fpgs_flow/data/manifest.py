@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -138,14 +139,22 @@ def non_finite_rows(*columns: Any) -> np.ndarray:
     bad = np.zeros(len(columns[0]), dtype=bool)
     for col in columns:
         arr = np.asarray(col, dtype=np.float64)
-        bad |= ~np.isfinite(arr.reshape(len(arr), -1)).all(axis=1)
+        bad |= ~np.isfinite(arr).all(axis=tuple(range(1, arr.ndim)))
     return np.flatnonzero(bad)
 
 
 def require_finite(values: Any, where: str, what: str) -> None:
-    """Raise ValueError naming ``where`` (file and row) when ``values`` hold NaN or infinity."""
+    """Raise UserInputError naming ``where`` (file and row) when ``values`` hold NaN or infinity."""
     if not np.all(np.isfinite(np.asarray(values, dtype=np.float64))):
         raise UserInputError(f"{where}: {what} contains NaN or infinite values")
+
+
+def require_finite_rows(columns: Sequence[Any], where: Callable[[int], str], what: str) -> None:
+    """:func:`require_finite` for the rows of equal-length ``columns``;
+    ``where(i)`` names the first bad row (called only when there is one)."""
+    bad = non_finite_rows(*columns)
+    if len(bad):
+        raise UserInputError(f"{where(int(bad[0]))}: {what} contains NaN or infinite values")
 
 
 #: frame fields that must be finite numbers (None allowed where optional)
@@ -161,10 +170,9 @@ def check_finite(result: IngestResult) -> None:
             if row.get(key) is not None:
                 require_finite(row[key], f"{result.root}: frame {row.get('frame_id')}", key)
     for name, pts in (("points", result.points), ("dynamic points", result.dynamic_points)):
-        if pts is not None and len(pts["x"]):
-            bad = non_finite_rows(pts["x"], pts["y"], pts["z"])
-            if len(bad):
-                raise UserInputError(f"{result.root}: {name} row {int(bad[0])} (of {len(pts['x'])}): position contains NaN or infinite values")
+        if pts is not None:
+            require_finite_rows((pts["x"], pts["y"], pts["z"]),
+                                lambda i: f"{result.root}: {name} row {i} (of {len(pts['x'])})", "position")
 
 
 @dataclass
@@ -295,7 +303,7 @@ def load_manifest(path: str | Path) -> Manifest:
     """Load a manifest folder written by the ingest stage."""
     p = Path(path)
     info_file = p / "dataset.json"
-    frames_file = p / "frames.parquet"
+    frames_file = manifest_table_file(p, "frames")
     if not info_file.is_file():
         raise FileNotFoundError(f"{info_file}: not found (is {p} an ingest manifest folder?)")
     if not frames_file.is_file():
@@ -311,8 +319,5 @@ def load_manifest(path: str | Path) -> Manifest:
     missing = [n for n in FRAMES_SCHEMA.names if n not in frames.column_names]
     if missing:
         raise UserInputError(f"{frames_file}: missing columns {', '.join(missing)}")
-    objects = pq.read_table(p / "objects.parquet") if (p / "objects.parquet").is_file() else None
-    points = pq.read_table(p / "points.parquet") if (p / "points.parquet").is_file() else None
-    dyn = pq.read_table(p / "dynamic_points.parquet") if (p / "dynamic_points.parquet").is_file() else None
-    return Manifest(path=p, root=Path(info["root"]), info=info, frames=frames, objects=objects, points=points,
-                    dynamic_points=dyn)
+    return Manifest(path=p, root=Path(info["root"]), info=info, frames=frames, objects=read_manifest_table(p, "objects"),
+                    points=read_manifest_table(p, "points"), dynamic_points=read_manifest_table(p, "dynamic_points"))

@@ -24,7 +24,7 @@ from .partitions import (
     partitioning_problem, plan_dimensions,
 )
 from .paths import publish_path, workspace_problem
-from .kinds import UNTYPED, artifact_kinds, kind_mismatch
+from .kinds import UNTYPED, artifact_kinds, kind_mismatch, outputs_meant
 from .stage import StageType
 from .yamlsource import MAX_EXPANDED_NODES, PipelineError, YAMLSourceError, load_yaml_with_lines, located_error, pydantic_error
 
@@ -272,14 +272,13 @@ def _kind_problem(expected: str | None, up_type: StageType, ref: str, out: str |
     if out is not None:
         actual = up_type.output_kinds.get(out, "file")
         return f"expects {_a(expected)} artifact, {ref} is {actual}" if kind_mismatch(expected, actual) else None
-    kinds = up_type.output_kinds.values()
-    found = sum(k == expected for k in kinds)
-    if found == 1 or (found == 0 and any(k in UNTYPED for k in kinds)):
+    found = outputs_meant(up_type.output_kinds, expected)
+    if found is None or len(found) == 1:
         return None
     listed = ", ".join(f"{o} ({k})" for o, k in up_type.output_kinds.items()) or "none"
-    if found == 0:
+    if not found:
         return f"expects {_a(expected)} artifact, {ref} has no {expected} output (outputs: {listed})"
-    return f"{ref} has {found} {expected} outputs ({listed}); name one as {ref}.OUTPUT"
+    return f"{ref} has {len(found)} {expected} outputs ({listed}); name one as {ref}.OUTPUT"
 
 
 def _a(word: str) -> str:
@@ -302,7 +301,7 @@ def _publish_rules(cfg: PipelineConfig, resolved: Mapping[str, ResolvedStage], b
             raise located_error(cfg_path, lines, ploc, f"fields {sorted(fields - set(st.dims))} are not partition dimensions of {st_name!r} ({', '.join(st.dims) or 'none'})")
         if set(st.dims) - fields:
             raise located_error(cfg_path, lines, ploc, f"{st_name!r} is partitioned by {', '.join(st.dims)}: the destination needs a {{{sorted(set(st.dims) - fields)[0]}}} field")
-        try:  # partition values are plain names (no '/'): a placeholder stands for any of them
+        try:  # partition values are plain names (no '/'), so checking with each {field} set to 'x' checks every value
             publish_path(base, dest.format(**{f: "x" for f in fields}), cfg.publish_outside_project)
         except ValueError as exc:
             raise located_error(cfg_path, lines, ploc, str(exc)) from None

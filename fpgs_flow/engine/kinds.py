@@ -71,6 +71,18 @@ def untyped_kind(output: str) -> str:
     return "file" if Path(output).suffix else "folder"
 
 
+def outputs_meant(outputs: Mapping[str, str], kind: str) -> list[str] | None:
+    """The outputs of ``kind`` that a reference to a whole artifact with these
+    ``outputs`` (name -> kind) may mean; it is valid when there is exactly one.
+    None when there is none but some output is untyped: the reference then
+    means the artifact's folder as it is. (The load-time check and the stage's
+    resolution of the path both follow this rule.)"""
+    found = [o for o, k in outputs.items() if k == kind]
+    if not found and any(k in UNTYPED for k in outputs.values()):
+        return None
+    return found
+
+
 def kind_mismatch(expected: str | None, actual: str) -> bool:
     """Whether an output of kind ``actual`` cannot feed an input expecting
     ``expected``; an untyped output or input matches anything."""

@@ -25,7 +25,7 @@ from pydantic import BaseModel, ConfigDict
 
 from fpgs_flow.errors import FpgsFlowError
 
-from .kinds import UNTYPED, get_kind, untyped_kind
+from .kinds import UNTYPED, get_kind, outputs_meant, untyped_kind
 from .partitions import partitioning_problem
 
 
@@ -212,11 +212,11 @@ class StageContext:
         wanted = kind or self.input_kinds.get(name)
         if wanted is None or wanted in UNTYPED:
             return None
-        found = [o for o, k in src.outputs.items() if k == wanted]
+        found = outputs_meant(src.outputs, wanted)
+        if found is None:
+            return None  # an untyped artifact: its folder as it is
         if len(found) == 1:
             return found[0]
-        if any(k in UNTYPED for k in src.outputs.values()) and not found:
-            return None  # an untyped artifact: its folder as it is
         raise StageError(f"input {name!r}: {src.ref} has {len(found)} outputs of kind {wanted}; name one as {src.ref}.OUTPUT")
 
     def inputs_by(self, name: str, dimension: str) -> dict[str, Path]:

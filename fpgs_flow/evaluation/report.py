@@ -80,12 +80,6 @@ def provenance(tasks: TaskFacts | None) -> list[dict[str, Any]]:
     return out
 
 
-def newest_finished(tasks: TaskFacts | None) -> float | None:
-    """When the newest of ``tasks`` finished (epoch seconds), or None."""
-    times = [f for t in (tasks or {}).values() if (f := _number(t.get("finished"))) is not None]
-    return max(times) if times else None
-
-
 def _when(epoch: float | None) -> str:
     return time.strftime("%Y-%m-%d %H:%M", time.localtime(epoch)) if epoch is not None else "–"
 
@@ -251,8 +245,10 @@ def build_report(
                            "rows": r, "note": "per semantic region: " + _fmt(m["style_fidelity"].get("per_region"))})
         styles.append({"style": s.style, "references": refs, "columns": cols, "views": views, "heatmaps": heat,
                        "tables": tables})
+    per_stage = stage_timings(tasks)
+    newest = max((t["finished"] for t in per_stage if t["finished"] is not None), default=None)
     timings = [{**t, "seconds": f"{t['seconds']:.2f}", "max_seconds": f"{t['max_seconds']:.2f}",
-                "finished": _when(t["finished"]), "hosts": ", ".join(t["hosts"]) or "–"} for t in stage_timings(tasks)]
+                "finished": _when(t["finished"]), "hosts": ", ".join(t["hosts"]) or "–"} for t in per_stage]
     headline = {"head": ["style", "pairs", "RMSE FPGS", "RMSE 2D baseline", "FPGS / 2D"], "rows": head_rows} if head_rows else None
     sem = None
     if semantic and "skipped" not in semantic:
@@ -260,7 +256,7 @@ def build_report(
                "views": semantic.get("views")}
     env = jinja2.Environment(autoescape=jinja2.select_autoescape(default=True, default_for_string=True))
     html = env.from_string(TEMPLATE).render(
-        title=title, generated=generated or _when(newest_finished(tasks)), n_tasks=len(tasks or {}),
+        title=title, generated=generated or _when(newest), n_tasks=len(tasks or {}),
         styles=styles, timings=timings, headline=headline, semantic=sem,
         provenance=[{"task": p["task"], "facts": _fmt(p["facts"])} for p in provenance(tasks)])
     index = root / "index.html"

@@ -232,6 +232,7 @@ class GaussianStore:
 
         dst, src = Path(path), Path(str(self.path))
         if dst.exists():
+            check_replaceable(store_url(dst), overwrite=True, force=False)  # only a store is replaced
             shutil.rmtree(dst)
         if "://" in str(self.path) or not src.is_dir():
             self.copy_to(dst)
