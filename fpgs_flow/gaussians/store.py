@@ -41,6 +41,9 @@ class GaussianStore:
         self._group = group
         self.path = path
         self.mode = mode
+        #: bytes of array data returned by :meth:`read` since opening (or
+        #: the last :meth:`reset_bytes_read`): what a view costs in I/O
+        self.bytes_read = 0
         attrs = dict(group.attrs)
         if "sh_degree" not in attrs or "means" not in set(group.array_keys()):
             raise UserInputError(f"{path}: not a Gaussian store (missing 'sh_degree' attribute or 'means' array)")
@@ -162,7 +165,48 @@ class GaussianStore:
         """Read rows [start, stop) of the given fields (all by default)."""
         stop = self.n if stop is None else min(int(stop), self.n)
         names = list(fields) if fields is not None else self.fields
-        return {name: np.asarray(self.array(name)[start:stop]) for name in names}
+        out = {name: np.asarray(self.array(name)[start:stop]) for name in names}
+        self.bytes_read += sum(v.nbytes for v in out.values())
+        return out
+
+    def reset_bytes_read(self) -> None:
+        self.bytes_read = 0
+
+    # ------------------------------------------------------------------ spatial index
+    @property
+    def row_bounds(self) -> dict[str, Any] | None:
+        """The recorded box per block of rows (:mod:`.spatial`), or None."""
+        from .spatial import INDEX_ATTR
+
+        return self._group.attrs.get(INDEX_ATTR)
+
+    def shard_bounds(self) -> list[tuple[list[float], list[float]]] | None:
+        """(lo, hi) of each shard, from the row bounds; None without an index."""
+        b = self.row_bounds
+        if b is None:
+            return None
+        per = max(1, self.shard_rows // int(b["rows"]))
+        lo, hi = np.asarray(b["lo"]), np.asarray(b["hi"])
+        return [(lo[i:i + per].min(axis=0).tolist(), hi[i:i + per].max(axis=0).tolist()) for i in range(0, len(lo), per)]
+
+    def rows_in_frustum(self, camera: Any, near: float = 0.01, far: float | None = None) -> list[tuple[int, int]]:
+        """Row ranges [start, stop) that may hold Gaussians the camera sees:
+        the blocks of rows whose recorded bounds meet its frustum (all rows
+        when the store has no spatial index). Cull per Gaussian after reading."""
+        from .spatial import ranges_in_frustum
+
+        b = self.row_bounds
+        if b is None:
+            return [(0, self.n)] if self.n else []
+        return ranges_in_frustum(b, self.n, camera, near, far)
+
+    def read_ranges(self, ranges: Sequence[tuple[int, int]], fields: Sequence[str] | None = None) -> dict[str, np.ndarray]:
+        """The rows of several ranges, concatenated per field."""
+        names = list(fields) if fields is not None else self.fields
+        parts = [self.read(names, a, b) for a, b in ranges]
+        if not parts:
+            return {name: np.zeros((0,) + self.field_spec(name)[0], self.field_spec(name)[1]) for name in names}
+        return {name: np.concatenate([p[name] for p in parts]) for name in names}
 
     def iter_chunks(
         self, fields: Sequence[str] | None = None, rows: int | None = None
@@ -182,6 +226,10 @@ class GaussianStore:
         """Write rows starting at ``start`` for each given field. Any range is
         safe from one process; concurrent writers need shard-aligned ranges."""
         self._check_writable()
+        if self.row_bounds is not None and ("means" in data or "log_scales" in data):
+            from .spatial import INDEX_ATTR
+
+            del self._group.attrs[INDEX_ATTR]  # the boxes no longer hold these rows
         for name, values in data.items():
             arr = self.array(name)
             values = np.asarray(values)

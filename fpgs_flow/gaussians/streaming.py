@@ -94,6 +94,11 @@ def stream_copy(src: GaussianStore, path: str | Path, masks: list[np.ndarray] | 
             out = {f: v[masks[i]] for f, v in out.items()}
         writer.append(out)
     writer.close()
+    # the source's spatial index still describes these rows if none moved
+    # and no geometry changed
+    bounds = src.row_bounds
+    if bounds is not None and masks is None and not ({"means", "log_scales"} & set(overrides)):
+        dst.update_attrs(row_bounds=bounds)
     return dst
 
 
