@@ -1,7 +1,11 @@
 """Check that the gsplat CUDA backend and the project's CPU backend render the
 same scene alike (PSNR >= 40 dB on RGB, plus alpha and depth), and that
-gradients agree in direction. Needs a CUDA GPU with gsplat installed
-(`pip install 'fpgs-flow[cuda]'`); elsewhere it says so and exits 0.
+gradients agree in direction. Both go through `render()`, so the CUDA run
+uses the same argument mapping (`gsplat_backend.gsplat_arguments`) that
+tests/test_gsplat_reference.py checks on CPU against gsplat's torch reference.
+Needs a CUDA GPU with gsplat installed (`pip install 'fpgs-flow[cuda]'`; gsplat
+compiles its kernels on the first call, which takes minutes); elsewhere it
+says so and exits 0.
 
     python tools/check_gsplat.py [--n 20000] [--width 256] [--height 192] [--min-psnr 40]
 
@@ -28,13 +32,16 @@ def main() -> int:
     import torch
 
     if not torch.cuda.is_available():
-        print(json.dumps({"check": "gsplat", "skipped": True, "reason": "CUDA is not available on this machine"}))
+        print(json.dumps({"check": "gsplat", "skipped": True, "reason": "CUDA is not available on this machine "
+                          "(tests/test_gsplat_reference.py checks the same gsplat arguments on CPU)"}))
         return 0
     try:
-        import gsplat  # noqa: F401
+        import gsplat
     except ImportError as exc:
         print(json.dumps({"check": "gsplat", "skipped": True, "reason": f"gsplat is not importable: {exc}"}))
         return 0
+
+    from dataclasses import replace
 
     from fpgs_flow.gaussians.camera import Camera
     from fpgs_flow.gaussians.render import render
@@ -42,7 +49,10 @@ def main() -> int:
 
     g_cpu = random_gaussians(a.n, sh_degree=3, seed=a.seed)
     cams = [Camera.look_at([0.0, 0.0, -2.5], [0, 0, 0], width=a.width, height=a.height, fov_x_deg=60),
-            Camera.look_at([1.5, -0.7, -2.0], [0, 0, 0], width=a.width + 1, height=a.height - 1, fov_x_deg=50)]
+            Camera.look_at([1.5, -0.7, -2.0], [0, 0, 0], width=a.width + 1, height=a.height - 1, fov_x_deg=50),
+            # anisotropic focal lengths and a principal point far off centre
+            replace(Camera.look_at([-1.2, 0.4, -2.2], [0, 0, 0], width=a.width, height=a.height),
+                    fx=0.9 * a.width, fy=1.1 * a.width, cx=0.35 * a.width, cy=0.6 * a.height)]
     feats = torch.randn(a.n, 3, generator=torch.Generator().manual_seed(1))
     ok = True
     views = []
@@ -70,7 +80,7 @@ def main() -> int:
                       "alpha_mae": alpha_mae, "features_mae": feat_mae, "grad_sh_dc_cosine": round(cos, 5),
                       "ok": view_ok})
     print(json.dumps({"check": "gsplat", "skipped": False, "n": a.n, "min_psnr": a.min_psnr, "views": views,
-                      "ok": ok, "gpu": torch.cuda.get_device_name(0)}))
+                      "ok": ok, "gpu": torch.cuda.get_device_name(0), "gsplat": gsplat.__version__}))
     return 0 if ok else 1
 
 
