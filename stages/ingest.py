@@ -23,7 +23,10 @@ class IngestParams(StageParams):
     cameras: list[str] | None = None
     #: every n-th frame is a test frame (0: none); None: the dataset manifest's
     test_every: int | None = int_field(None, ge=0, le=1_000_000)
-    undistort: Literal["carry", "opencv"] = "carry"
+    #: opencv: distorted COLMAP / nerfstudio cameras are undistorted to pinhole
+    #: (the pipeline's renderers are pinhole) into the artifact's undistorted/;
+    #: carry: keep the coefficients, for a distortion-aware renderer of your own
+    undistort: Literal["opencv", "carry"] = "opencv"
 
 
 def _resolve(params: IngestParams, dataset: Mapping[str, Any] | None, partition: Mapping[str, str], root: Path | None) -> dict[str, Any]:
@@ -94,7 +97,7 @@ def ingest(ctx: StageContext) -> None:
         elif opts["reader"] == "colmap":
             m = run_ingest("colmap", opts["root"], out, test_every=opts["test_every"], undistort=p.undistort, cache_dir=out / "undistorted", progress=ctx.progress)
         else:
-            m = run_ingest("nerfstudio", opts["root"], out, test_every=opts["test_every"], progress=ctx.progress)
+            m = run_ingest("nerfstudio", opts["root"], out, test_every=opts["test_every"], undistort=p.undistort, cache_dir=out / "undistorted", progress=ctx.progress)
     except (ValueError, FileNotFoundError, OSError) as e:
         raise StageError(str(e).splitlines()[0]) from None
     ctx.record(

@@ -46,7 +46,7 @@ def _model_dataset(root, model, params, fmt="bin"):
 def test_camera_models_carried(tmp_path, model):
     params, want = MODELS[model]
     root = _model_dataset(tmp_path / "ds", model, params, fmt="txt" if model == "RADIAL" else "bin")
-    m = ingest("colmap", root, tmp_path / "m")
+    m = ingest("colmap", root, tmp_path / "m", undistort="carry")
     r = m.frame_rows()[0]
     np.testing.assert_allclose([r["fx"], r["fy"], r["cx"], r["cy"]], want[:4])
     np.testing.assert_allclose(r["distortion"], want[4])

@@ -1,12 +1,15 @@
 """COLMAP reader (text or binary models through pycolmap) into a manifest.
 
 ROOT holds ``images/`` and a model in ``sparse/0/`` (or directly ``sparse/``).
-Camera models PINHOLE, SIMPLE_PINHOLE, SIMPLE_RADIAL, RADIAL and OPENCV are
-supported. Distortion is either carried (``camera_model = "OPENCV"`` with
-``distortion = [k1, k2, p1, p2]``) or, with ``undistort="opencv"``, removed
-with OpenCV into a cache folder that mirrors the dataset layout and becomes
-the manifest root (``dataset.json`` then says ``undistorted: true`` and keeps
-``source_root``).
+Camera models PINHOLE, SIMPLE_PINHOLE, SIMPLE_RADIAL, RADIAL, OPENCV and
+FULL_OPENCV are read; the distorted ones are undistorted to pinhole by
+default (``undistort="opencv"``, see :mod:`fpgs_flow.data.undistort`) into a
+cache folder that mirrors the dataset layout and becomes the manifest root
+(``dataset.json`` then says ``undistorted: true`` and keeps ``source_root``).
+``undistort="carry"`` keeps the distortion instead (``camera_model =
+"OPENCV"``, ``distortion`` in OpenCV's order: ``[k1, k2, p1, p2]``, or the 8
+rational coefficients of FULL_OPENCV) for a distortion-aware renderer.
+Fisheye and other models are refused.
 """
 
 from __future__ import annotations
@@ -21,8 +24,10 @@ from fpgs_flow.imagefiles import IMAGE_SUFFIXES
 
 from .common import DEPTH_DIRS, SEMANTIC_DIRS, ImageChecker, check_rigid, check_size, find_sidecar, split_for
 from .manifest import IngestResult, require_finite, require_finite_rows
+from .undistort import Undistorter, unsupported_model
 
-SUPPORTED_MODELS = ("PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV")
+SUPPORTED_MODELS = ("PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "FULL_OPENCV")
+UNDISTORT_MODES = ("opencv", "carry")
 
 
 def find_model_dir(root: Path) -> Path:
@@ -32,8 +37,9 @@ def find_model_dir(root: Path) -> Path:
     raise FileNotFoundError(f"{root}: no COLMAP model found (looked for sparse/0/cameras.bin|txt and sparse/cameras.bin|txt)")
 
 
-def camera_params(model: str, params: np.ndarray, where: str) -> tuple[float, float, float, float, list[float]]:
-    """(fx, fy, cx, cy, OpenCV [k1, k2, p1, p2]) of a COLMAP camera."""
+def camera_params(model: str, params: np.ndarray, where: str, advice: str | None = None) -> tuple[float, float, float, float, list[float]]:
+    """(fx, fy, cx, cy, OpenCV coefficients: [k1, k2, p1, p2], FULL_OPENCV's
+    [k1, k2, p1, p2, k3, k4, k5, k6], or [] for a pinhole) of a COLMAP camera."""
     p = [float(x) for x in params]
     if model == "PINHOLE":
         return p[0], p[1], p[2], p[3], []
@@ -45,7 +51,9 @@ def camera_params(model: str, params: np.ndarray, where: str) -> tuple[float, fl
         return p[0], p[0], p[1], p[2], [p[3], p[4], 0.0, 0.0]
     if model == "OPENCV":
         return p[0], p[1], p[2], p[3], p[4:8]
-    raise UserInputError(f"{where}: camera model {model} is not supported (supported: {', '.join(SUPPORTED_MODELS)})")
+    if model == "FULL_OPENCV":  # the same rational model and order as OpenCV's 8 coefficients
+        return p[0], p[1], p[2], p[3], p[4:12]
+    raise unsupported_model(where, model, SUPPORTED_MODELS, *([advice] if advice else []))
 
 
 def _text_line_of(model_dir: Path, table: str, item_id: int) -> str:
@@ -115,7 +123,7 @@ def read_colmap(
     *,
     images_dir: str = "images",
     test_every: int = 8,
-    undistort: str = "carry",
+    undistort: str = "opencv",
     cache_dir: str | Path | None = None,
     checker: ImageChecker | None = None,
     progress: Callable[[float, str], None] | None = None,
@@ -125,8 +133,8 @@ def read_colmap(
     root = Path(root).resolve()
     if not root.is_dir():
         raise FileNotFoundError(f"{root}: dataset root not found")
-    if undistort not in ("carry", "opencv"):
-        raise UserInputError(f"undistort must be 'carry' or 'opencv', got {undistort!r}")
+    if undistort not in UNDISTORT_MODES:
+        raise UserInputError(f"undistort must be 'opencv' (undistort to pinhole, the default) or 'carry' (keep the distortion), got {undistort!r}")
     model_dir = find_model_dir(root)
     if (model_dir / "images.txt").is_file():
         precheck_text_images(model_dir / "images.txt")
@@ -143,7 +151,8 @@ def read_colmap(
     cams: dict[int, tuple] = {}
     for cid, cam in rec.cameras.items():
         where = f"{_model_files(model_dir)} camera {cid}"
-        cams[cid] = (cam.model_name, int(cam.width), int(cam.height)) + camera_params(cam.model_name, cam.params, where)
+        advice = f"undistort the images first with COLMAP (colmap image_undistorter --image_path {root / images_dir} --input_path {model_dir} --output_path OUT) and ingest OUT"
+        cams[cid] = (cam.model_name, int(cam.width), int(cam.height)) + camera_params(cam.model_name, cam.params, where, advice)
         if not np.all(np.isfinite(cam.params)):
             require_finite(cam.params, _text_line_of(model_dir, "cameras", cid), "camera intrinsics")
 
@@ -164,49 +173,55 @@ def read_colmap(
     skipped["no_pose"] += sum(1 for p in on_disk if p.relative_to(img_root).as_posix() not in named)
 
     undist_root = None
-    if undistort == "opencv" and any(cams[im.camera_id][7] for im in posed):
+    if undistort == "opencv" and any(any(cams[im.camera_id][7]) for im in posed):
         undist_root = Path(cache_dir) if cache_dir is not None else root / ".fpgs_undistorted"
         undist_root = undist_root.resolve()
+    undistorter = Undistorter(root, undist_root) if undist_root is not None else None
 
     frames = []
     sequence = model_dir.name if model_dir.parent.name == "sparse" else "0"
-    for i, im in enumerate(posed):
-        model_name, w, h, fx, fy, cx, cy, dist = cams[im.camera_id]
-        rel = f"{images_dir}/{im.name}"
-        listed = f"{model_dir}/images (image {im.image_id})"
-        size = checker.size(root / rel, listed)
-        check_size(root / rel, size, (w, h), f"{_model_files(model_dir)} camera {im.camera_id}")
-        w2c = np.vstack([im.cam_from_world().matrix(), [0.0, 0.0, 0.0, 1.0]])
-        where = _text_line_of(model_dir, "images", im.image_id) if (model_dir / "images.txt").is_file() else f"{model_dir / 'images.bin'} image {im.image_id} ({im.name})"
-        w2c = check_rigid(w2c, where)
-        c2w = np.linalg.inv(w2c)
-        c2w[3] = (0.0, 0.0, 0.0, 1.0)
-        sem = find_sidecar(root, rel, SEMANTIC_DIRS, (".png",))
-        dep = find_sidecar(root, rel, DEPTH_DIRS, (".npy", ".png", ".exr"))
-        row = {
-            "frame_id": im.name,
-            "sequence": sequence,
-            "camera": str(im.camera_id),
-            "frame_index": i,
-            "timestamp": None,
-            "image_path": rel,
-            "width": w,
-            "height": h,
-            "camera_model": "OPENCV" if dist else "PINHOLE",
-            "fx": fx,
-            "fy": fy,
-            "cx": cx,
-            "cy": cy,
-            "distortion": list(dist),
-            "cam_to_world": c2w.reshape(-1).tolist(),
-            "split": split_for(i, test_every),
-            "semantic_path": sem,
-            "depth_path": dep,
-        }
-        if undist_root is not None:
-            row = _undistort_row(root, undist_root, row)
-        frames.append(row)
-        report((i + 1) / max(1, len(posed)), f"checked {im.name}")
+    try:
+        for i, im in enumerate(posed):
+            model_name, w, h, fx, fy, cx, cy, dist = cams[im.camera_id]
+            dist = list(dist) if any(dist) else []  # all-zero coefficients: a pinhole camera
+            rel = f"{images_dir}/{im.name}"
+            listed = f"{model_dir}/images (image {im.image_id})"
+            size = checker.size(root / rel, listed)
+            check_size(root / rel, size, (w, h), f"{_model_files(model_dir)} camera {im.camera_id}")
+            w2c = np.vstack([im.cam_from_world().matrix(), [0.0, 0.0, 0.0, 1.0]])
+            where = _text_line_of(model_dir, "images", im.image_id) if (model_dir / "images.txt").is_file() else f"{model_dir / 'images.bin'} image {im.image_id} ({im.name})"
+            w2c = check_rigid(w2c, where)
+            c2w = np.linalg.inv(w2c)
+            c2w[3] = (0.0, 0.0, 0.0, 1.0)
+            sem = find_sidecar(root, rel, SEMANTIC_DIRS, (".png",))
+            dep = find_sidecar(root, rel, DEPTH_DIRS, (".npy", ".png", ".exr"))
+            row = {
+                "frame_id": im.name,
+                "sequence": sequence,
+                "camera": str(im.camera_id),
+                "frame_index": i,
+                "timestamp": None,
+                "image_path": rel,
+                "width": w,
+                "height": h,
+                "camera_model": "OPENCV" if dist else "PINHOLE",
+                "fx": fx,
+                "fy": fy,
+                "cx": cx,
+                "cy": cy,
+                "distortion": list(dist),
+                "cam_to_world": c2w.reshape(-1).tolist(),
+                "split": split_for(i, test_every),
+                "semantic_path": sem,
+                "depth_path": dep,
+            }
+            if undistorter is not None:
+                row = undistorter.frame(row, f"{_model_files(model_dir)} camera {im.camera_id} ({model_name})")
+            frames.append(row)
+            report((i + 1) / max(1, len(posed)), f"checked {im.name}")
+    finally:
+        if undistorter is not None:
+            undistorter.save()  # keep what was undistorted, even when a later file failed
 
     points = None
     if rec.num_points3D():
@@ -224,58 +239,6 @@ def read_colmap(
         points=points,
         undistorted=undist_root is not None,
         skipped=skipped,
-        extra={"model_dir": str(model_dir), "test_every": test_every},
+        extra={"model_dir": str(model_dir), "test_every": test_every, **({"undistorted_files": undistorter.stats()} if undistorter is not None else {})},
     )
 
-
-def _undistort_row(src_root: Path, dst_root: Path, row: dict) -> dict:
-    """Undistort a frame's image (bilinear) and label/depth maps (nearest)
-    with OpenCV into ``dst_root``; the new intrinsics keep the image size
-    (alpha = 0: only valid pixels). Files already there and newer than their
-    source are reused."""
-    import cv2
-
-    if not row["distortion"]:
-        out = dict(row)
-        for key in ("image_path", "semantic_path", "depth_path"):
-            if out[key]:
-                _link_or_copy(src_root / out[key], dst_root / out[key])
-        return out
-    w, h = row["width"], row["height"]
-    k = np.array([[row["fx"], 0, row["cx"]], [0, row["fy"], row["cy"]], [0, 0, 1]], dtype=np.float64)
-    dist = np.array(row["distortion"], dtype=np.float64)
-    new_k, _ = cv2.getOptimalNewCameraMatrix(k, dist, (w, h), 0.0, (w, h))
-    maps = cv2.initUndistortRectifyMap(k, dist, None, new_k, (w, h), cv2.CV_32FC1)
-    for key, interp in (("image_path", cv2.INTER_LINEAR), ("semantic_path", cv2.INTER_NEAREST), ("depth_path", cv2.INTER_NEAREST)):
-        rel = row[key]
-        if not rel:
-            continue
-        src, dst = src_root / rel, dst_root / rel
-        if dst.is_file() and dst.stat().st_mtime_ns >= src.stat().st_mtime_ns:
-            continue
-        dst.parent.mkdir(parents=True, exist_ok=True)
-        if src.suffix == ".npy":
-            arr = np.load(src)
-            np.save(dst, cv2.remap(arr, maps[0], maps[1], interp))
-        else:
-            img = cv2.imread(str(src), cv2.IMREAD_UNCHANGED)
-            if img is None:
-                raise UserInputError(f"{src}: image is unreadable or corrupt")
-            if not cv2.imwrite(str(dst), cv2.remap(img, maps[0], maps[1], interp)):
-                raise OSError(f"{dst}: cannot write undistorted image")
-    out = dict(row)
-    out.update(camera_model="PINHOLE", distortion=[], fx=float(new_k[0, 0]), fy=float(new_k[1, 1]), cx=float(new_k[0, 2]), cy=float(new_k[1, 2]))
-    return out
-
-
-def _link_or_copy(src: Path, dst: Path) -> None:
-    import os
-    import shutil
-
-    if dst.exists():
-        return
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    try:
-        os.link(src, dst)
-    except OSError:
-        shutil.copy2(src, dst)

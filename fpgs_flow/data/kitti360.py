@@ -1,6 +1,7 @@
 """KITTI-360 reader (official layout) into a manifest.
 
-Rectified perspective cameras 00 and 01 only. Camera-to-world is
+Rectified perspective cameras 00 and 01 only (the fisheye cameras 02 and 03
+are refused: they cannot be undistorted to pinhole). Camera-to-world is
 ``pose @ cam_to_pose @ inv(R_rect)`` as in the official devkit, from
 ``data_poses/<seq>/poses.txt`` (IMU -> world); when only
 ``cam0_to_world.txt`` exists, camera 01 is placed through the calibrated rig.
@@ -28,6 +29,8 @@ from .common import ImageChecker, check_rigid, check_size, parse_frame_range, sp
 from .manifest import IngestResult, require_finite, require_finite_rows
 
 CAMERAS = ("00", "01")
+#: the side-looking fisheye cameras (MEI model, calibration/image_0x.yaml): not pinhole, refused
+FISHEYE_CAMERAS = ("02", "03")
 
 
 def _floats(text: str, where: str) -> np.ndarray:
@@ -249,8 +252,12 @@ def read_kitti360(
         raise FileNotFoundError(f"{root}: dataset root not found")
     cameras = tuple(str(c).zfill(2) for c in cameras)
     for c in cameras:
+        if c in FISHEYE_CAMERAS:
+            raise UserInputError(f"{root / 'calibration' / f'image_{c}.yaml'}: KITTI-360 camera {c} is a fisheye camera (MEI model), which "
+                                 f"the ingest cannot undistort to pinhole; ingest the perspective cameras {', '.join(CAMERAS)} "
+                                 f"(cameras: [{', '.join(CAMERAS)}]) or rectify its images to a perspective camera first")
         if c not in CAMERAS:
-            raise UserInputError(f"camera {c!r} is not a perspective camera (choose from {', '.join(CAMERAS)})")
+            raise UserInputError(f"camera {c!r} is not a KITTI-360 perspective camera (choose from {', '.join(CAMERAS)})")
     start, end = parse_frame_range(frames) if isinstance(frames, str) or frames is None else frames
     report = progress or (lambda f, m: None)
     checker = checker or ImageChecker()

@@ -1,8 +1,11 @@
 """nerfstudio ``transforms.json`` reader into a manifest.
 
-Intrinsics (fl_x, fl_y, cx, cy, w, h, k1, k2, p1, p2) may be global or per
-frame; ``camera_model`` OPENCV / PINHOLE (SIMPLE_PINHOLE, SIMPLE_RADIAL and
-RADIAL are mapped like the COLMAP reader). ``transform_matrix`` is
+Intrinsics (fl_x, fl_y, cx, cy, w, h, k1, k2, k3, p1, p2) may be global or
+per frame; ``camera_model`` OPENCV / PINHOLE (SIMPLE_PINHOLE, SIMPLE_RADIAL and
+RADIAL are mapped like the COLMAP reader). Distorted frames are undistorted
+to pinhole by default, as in the COLMAP reader (``undistort="carry"`` keeps
+the OpenCV coefficients ``[k1, k2, p1, p2(, k3)]``); OPENCV_FISHEYE,
+EQUIRECTANGULAR and the other models are refused. ``transform_matrix`` is
 camera-to-world in OpenGL axes (+X right, +Y up, +Z back); the manifest's
 OpenCV axes are obtained by flipping the camera's Y and Z axes
 (``c2w_cv = c2w_gl @ diag(1, -1, -1, 1)``). ``applied_transform`` (a
@@ -22,9 +25,12 @@ from fpgs_flow.errors import UserInputError
 
 from .common import ImageChecker, check_rigid, check_size, split_for
 from .manifest import IngestResult, require_finite
+from .undistort import Undistorter, unsupported_model
 
 GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])
 SUPPORTED_MODELS = ("OPENCV", "PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL")
+ADVICE = ("convert the capture to pinhole or OPENCV first (e.g. COLMAP's image_undistorter, "
+          "then ns-process-data or the colmap reader on its output)")
 
 
 def read_nerfstudio(
@@ -32,10 +38,14 @@ def read_nerfstudio(
     *,
     transforms: str = "transforms.json",
     test_every: int = 8,
+    undistort: str = "opencv",
+    cache_dir: str | Path | None = None,
     checker: ImageChecker | None = None,
     progress: Callable[[float, str], None] | None = None,
 ) -> IngestResult:
     root = Path(root).resolve()
+    if undistort not in ("opencv", "carry"):
+        raise UserInputError(f"undistort must be 'opencv' (undistort to pinhole, the default) or 'carry' (keep the distortion), got {undistort!r}")
     tf = root / transforms
     if not tf.is_file():
         raise FileNotFoundError(f"{tf}: not found")
@@ -64,7 +74,7 @@ def read_nerfstudio(
             continue
         model = str(get("camera_model", "OPENCV"))
         if model not in SUPPORTED_MODELS:
-            raise UserInputError(f"{where}: camera_model {model} is not supported (supported: {', '.join(SUPPORTED_MODELS)})")
+            raise unsupported_model(f"{where} camera {fr.get('camera', '0')}", model, SUPPORTED_MODELS, ADVICE)
         try:
             fx = float(get("fl_x", get("fl_y")))
             fy = float(get("fl_y", fx))
@@ -72,11 +82,7 @@ def read_nerfstudio(
             cx, cy = float(get("cx", w / 2.0)), float(get("cy", h / 2.0))
         except (TypeError, ValueError):
             raise UserInputError(f"{where}: intrinsics need fl_x (or fl_y), w and h") from None
-        dist = [float(get(k, 0.0)) for k in ("k1", "k2", "p1", "p2")]
-        if model in ("PINHOLE", "SIMPLE_PINHOLE"):
-            dist = []
-        if dist and not any(dist):
-            dist = []
+        dist = _distortion(get, model, where)
         require_finite([fx, fy, cx, cy, *dist], where, "intrinsics")
         if fr.get("timestamp") is not None:
             require_finite(float(fr["timestamp"]), where, "timestamp")
@@ -114,4 +120,40 @@ def read_nerfstudio(
         report((i + 1) / len(frames), f"checked {rel}")
     for j, r in enumerate(rows):
         r["split"] = split_for(j, test_every)
-    return IngestResult(reader="nerfstudio", root=root, frames=rows, sequences=["0"], skipped=skipped, extra={"test_every": test_every})
+    extra: dict = {"test_every": test_every}
+    src_root = root
+    if undistort == "opencv" and any(r["distortion"] for r in rows):
+        dst = Path(cache_dir).resolve() if cache_dir is not None else root / ".fpgs_undistorted"
+        undistorter = Undistorter(root, dst)
+        try:
+            rows = [undistorter.frame(r, f"{tf} camera {r['camera']} ({r['frame_id']})") for r in rows]
+        finally:
+            undistorter.save()
+        root, extra["undistorted_files"] = dst, undistorter.stats()
+    undistorted = root != src_root
+    return IngestResult(reader="nerfstudio", root=root, source_root=src_root if undistorted else None, frames=rows, sequences=["0"],
+                        undistorted=undistorted, skipped=skipped, extra=extra)
+
+
+def _distortion(get: Callable, model: str, where: str) -> list[float]:
+    """OpenCV coefficients of a frame: [k1, k2, p1, p2] (k3 appended when
+    set), [] for a pinhole. k4..k6 are refused: nerfstudio's own OPENCV
+    camera reads k4 as an r^8 term that OpenCV does not have, while its
+    FULL_OPENCV conversion writes the rational denominator there."""
+    if model in ("PINHOLE", "SIMPLE_PINHOLE"):
+        return []
+    try:
+        k1, k2, k3, p1, p2 = (float(get(k, 0.0)) for k in ("k1", "k2", "k3", "p1", "p2"))
+        extra = {k: float(get(k, 0.0)) for k in ("k4", "k5", "k6")}
+    except (TypeError, ValueError):
+        raise UserInputError(f"{where}: distortion coefficients k1 k2 k3 k4 p1 p2 must be numbers") from None
+    if model == "SIMPLE_RADIAL":
+        k2 = k3 = p1 = p2 = 0.0
+    elif model == "RADIAL":
+        k3 = p1 = p2 = 0.0
+    bad = [k for k, v in extra.items() if v != 0.0]
+    if bad:
+        raise UserInputError(f"{where}: {', '.join(bad)} = {', '.join(str(extra[k]) for k in bad)} cannot be read (nerfstudio gives them "
+                             f"no single meaning: an r^8 term or a rational denominator); {ADVICE}")
+    dist = [k1, k2, p1, p2] + ([k3] if k3 else [])
+    return dist if any(dist) else []
