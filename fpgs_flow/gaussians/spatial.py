@@ -17,7 +17,7 @@ Gaussian of sort keys.
 from __future__ import annotations
 
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -29,11 +29,17 @@ if TYPE_CHECKING:  # store.py imports this module
     from .store import GaussianStore
 
 INDEX_ATTR = "row_bounds"
+#: {block id: [start, stop]} of a block-sorted store
+BLOCK_ROWS_ATTR = "block_rows"
 #: bits per axis of a Morton code (3 x 21 = 63 bits of a uint64)
 MORTON_BITS = 21
-#: the bounds of a Gaussian reach this many sigmas of its largest axis
-#: (the rasterizers' footprint is 3 sigma at most)
-SIGMAS = 3.0
+#: the bounds of a Gaussian reach this many sigmas of its largest axis: the
+#: rasterizers skip alpha < 1/255, which an opacity-1 Gaussian reaches at
+#: sqrt(2 ln 255) = 3.33 sigma (gsplat's footprint is 3.33 sigma too)
+SIGMAS = 3.34
+#: image margin of the frustum test, in pixels: the screen-space low-pass
+#: (0.3 px^2 added to every 2D covariance) widens a footprint by < 2 px
+MARGIN_PX = 4.0
 
 
 def _spread_bits(v: np.ndarray) -> np.ndarray:
@@ -63,10 +69,17 @@ def gaussian_extent(means: np.ndarray, log_scales: np.ndarray) -> tuple[np.ndarr
 
 
 def compute_row_bounds(store: GaussianStore, rows: int | None = None) -> dict:
-    """One box per ``rows`` rows (the store's chunk by default), streamed."""
+    """One box per ``rows`` rows (the store's chunk by default), streamed.
+    A block holding a moving instance's Gaussians (``instance_id >= 0``, kept
+    in object coordinates) gets an unbounded box: every view reads it."""
     rows = int(rows or store.chunk_rows)
     lo, hi = [], []
-    for _, _, c in store.iter_chunks(["means", "log_scales"], rows):
+    big = float(np.finfo(np.float32).max)
+    for _, _, c in store.iter_chunks(["means", "log_scales", "instance_id"], rows):
+        if np.any(c["instance_id"] >= 0):
+            lo.append([-big] * 3)
+            hi.append([big] * 3)
+            continue
         a, b = gaussian_extent(c["means"], c["log_scales"])
         lo.append(a.min(axis=0).tolist())
         hi.append(b.max(axis=0).tolist())
@@ -80,9 +93,11 @@ def build_index(store: GaussianStore, rows: int | None = None) -> dict:
     return bounds
 
 
-def frustum_planes(camera: Camera, near: float = 0.01, far: float | None = None) -> np.ndarray:
-    """World-space planes (P, 4) with n . x + d >= 0 inside the view frustum."""
-    fx, fy, cx, cy, w, h = camera.fx, camera.fy, camera.cx, camera.cy, camera.width, camera.height
+def frustum_planes(camera: Camera, near: float = 0.01, far: float | None = None, margin_px: float = MARGIN_PX) -> np.ndarray:
+    """World-space planes (P, 4) with n . x + d >= 0 inside the view frustum
+    (the image widened by ``margin_px`` on every side)."""
+    fx, fy, w, h = camera.fx, camera.fy, camera.width + 2 * margin_px, camera.height + 2 * margin_px
+    cx, cy = camera.cx + margin_px, camera.cy + margin_px
     # camera space (OpenCV axes): u = fx x / z + cx in [0, w], likewise v, z >= near
     planes = [
         (fx, 0.0, cx, 0.0),            # u >= 0
@@ -129,35 +144,51 @@ def ranges_in_frustum(bounds: dict, n: int, camera: Camera, near: float = 0.01, 
     return merge_ranges([(i * rows, min((i + 1) * rows, n)) for i in np.flatnonzero(keep)])
 
 
-def spatial_order(store: GaussianStore, by_block: bool = True) -> np.ndarray:
-    """The row permutation that sorts a store by (block_id, Morton code of
-    the mean), computed from streamed means and block ids."""
+BlockOf = Callable[[np.ndarray], np.ndarray]
+
+
+def spatial_order(store: GaussianStore, by_block: bool = True, block_of: BlockOf | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(permutation, block ids in that order): the row order by (block id,
+    Morton code of the mean), from streamed means and block ids.
+    ``block_of(means) -> ids`` replaces the stored block ids."""
     means, blocks = [], []
     for _, _, c in store.iter_chunks(["means", "block_id"]):
         means.append(c["means"].astype(np.float32))
-        blocks.append(c["block_id"])
+        blocks.append(block_of(c["means"]).astype(np.int32) if block_of is not None else c["block_id"])
     if not means:
-        return np.zeros(0, np.int64)
+        return np.zeros(0, np.int64), np.zeros(0, np.int32)
     xyz = np.concatenate(means)
     lo, hi = np.nanmin(xyz, axis=0), np.nanmax(xyz, axis=0)
     codes = morton_codes(xyz, lo, hi)
     del xyz
-    if by_block:
-        return np.lexsort((codes, np.concatenate(blocks))).astype(np.int64)
-    return np.argsort(codes, kind="stable").astype(np.int64)
+    ids = np.concatenate(blocks)
+    perm = np.lexsort((codes, ids)) if by_block else np.argsort(codes, kind="stable")
+    return perm.astype(np.int64), ids[perm]
 
 
-def sort_spatially(src: GaussianStore, path: str | Path, by_block: bool = True,
+def block_row_ranges(sorted_ids: np.ndarray) -> dict[int, tuple[int, int]]:
+    """block id -> [start, stop) of its rows in a block-sorted store."""
+    values, starts, counts = np.unique(sorted_ids, return_index=True, return_counts=True)
+    return {int(v): (int(a), int(a + c)) for v, a, c in zip(values, starts, counts)}
+
+
+def sort_spatially(src: GaussianStore, path: str | Path, by_block: bool = True, block_of: BlockOf | None = None,
                    spill_dir: str | Path | None = None) -> GaussianStore:
     """A copy of ``src`` at ``path`` in (block, Morton) order with its row
-    bounds recorded; nothing but one shard of rows is held in memory."""
+    bounds and (when ``by_block``) each block's row range recorded
+    (``block_rows``: {block id: [start, stop]}). ``block_of(means) -> ids``
+    assigns the blocks. Nothing but one shard of rows is held in memory."""
     from .store import GaussianStore  # store.py imports this module
 
-    perm = spatial_order(src, by_block)
+    perm, sorted_ids = spatial_order(src, by_block, block_of)
+    ranges = block_row_ranges(sorted_ids) if by_block else {}
+    del sorted_ids
     rank = np.empty_like(perm)
     rank[perm] = np.arange(perm.size, dtype=np.int64)
     del perm
-    attrs = {k: v for k, v in src.attrs.items() if k not in ("chunk_rows", "shard_rows", INDEX_ATTR)}
+    attrs = {k: v for k, v in src.attrs.items() if k not in ("chunk_rows", "shard_rows", INDEX_ATTR, BLOCK_ROWS_ATTR)}
+    if by_block:
+        attrs[BLOCK_ROWS_ATTR] = {str(k): list(v) for k, v in ranges.items()}
     dst = GaussianStore.create(path, src.n, sh_degree=src.sh_degree, latent_dim=src.latent_dim,
                                chunk_rows=src.chunk_rows, shard_rows=src.shard_rows, attrs={**attrs, "order": "block_morton" if by_block else "morton"})
     for name in src.fields:
@@ -171,6 +202,8 @@ def sort_spatially(src: GaussianStore, path: str | Path, by_block: bool = True,
         spill = Path(tmp)
         # pass 2: every source chunk's rows go to the spill file of their shard
         for start, stop, chunk in src.iter_chunks(fields):
+            if block_of is not None:
+                chunk["block_id"] = block_of(chunk["means"]).astype(np.int32)
             r = rank[start:stop]
             dest = r // shard
             for s in np.unique(dest):

@@ -63,7 +63,8 @@ def stream_copy(src: GaussianStore, path: str | Path, masks: list[np.ndarray] | 
     latent_dim = src.latent_dim if "latents" in names else None
     dst = GaussianStore.create(path, n_out, sh_degree=src.sh_degree, latent_dim=latent_dim,
                                chunk_rows=src.chunk_rows if src.n else DEFAULT_CHUNK_ROWS,
-                               attrs={k: v for k, v in src.attrs.items() if k not in ("chunk_rows", "shard_rows")})
+                               attrs={k: v for k, v in src.attrs.items() if k not in ("chunk_rows", "shard_rows")
+                                      and not (masks is not None and k == "block_rows")})
     # Fields outside the standard set (and new override fields) are added.
     for name in names:
         if name not in dst.fields:
@@ -99,6 +100,45 @@ def stream_copy(src: GaussianStore, path: str | Path, masks: list[np.ndarray] | 
     bounds = src.row_bounds
     if bounds is not None and masks is None and not ({"means", "log_scales"} & set(overrides)):
         dst.update_attrs(row_bounds=bounds)
+    return dst
+
+
+def copy_row_range(src: GaussianStore, path: str | Path, start: int, stop: int,
+                   overrides: Mapping[str, np.ndarray] | None = None, rows: int | None = None) -> GaussianStore:
+    """Rows [start, stop) of ``src`` streamed to a new store (e.g. one block
+    of a block-sorted scene); ``overrides`` gives whole fields for those rows
+    (a new field is added). Reads nothing outside the range; the copy gets
+    its own spatial index when the source had one."""
+    from .spatial import build_index
+    from .store import GaussianStore  # store.py imports this module
+
+    overrides = {k: np.asarray(v) for k, v in (overrides or {}).items()}
+    n = stop - start
+    for name, v in overrides.items():
+        if v.shape[0] != n:
+            raise ValueError(f"override for {name!r} has {v.shape[0]} rows, the range {n}")
+    latent_dim = overrides["latents"].shape[1] if "latents" in overrides else src.latent_dim
+    drop = ("chunk_rows", "shard_rows", "row_bounds", "block_rows")
+    dst = GaussianStore.create(path, n, sh_degree=src.sh_degree, latent_dim=latent_dim, chunk_rows=src.chunk_rows,
+                               attrs={k: v for k, v in src.attrs.items() if k not in drop})
+    for name in src.fields:
+        if name not in dst.fields:
+            tail, dt = src.field_spec(name)
+            dst.add_field(name, tail, dt)
+    for name, v in overrides.items():
+        if name not in dst.fields:
+            dst.add_field(name, v.shape[1:], v.dtype)
+    read_fields = [f for f in dst.fields if f not in overrides]
+    writer = _RowWriter(dst, dst.fields)
+    step = int(rows or src.chunk_rows)
+    for a in range(start, stop, step):
+        b = min(a + step, stop)
+        chunk = src.read(read_fields, a, b)
+        chunk.update({k: v[a - start:b - start] for k, v in overrides.items()})
+        writer.append(chunk)
+    writer.close()
+    if src.row_bounds is not None:
+        build_index(dst)
     return dst
 
 

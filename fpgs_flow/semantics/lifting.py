@@ -108,6 +108,54 @@ def lift_average(gaussians, views: LatentViews, *, backend: str = "auto", min_we
                       views_used=len(views))
 
 
+def lift_average_store(store, views: LatentViews, *, rows: tuple[int, int] | None = None, backend: str = "auto",
+                       min_weight: float = 1e-8, progress: Callable[[float, str], None] | None = None) -> LiftResult:
+    """:func:`lift_average` out of core: each view reads from a spatially
+    indexed store only the Gaussians that can reach it
+    (:func:`fpgs_flow.gaussians.visible.read_view`) and the latents of rows
+    [start, stop) (all by default) are accumulated. A view that reads none of
+    those rows is not rendered. Equals :func:`lift_average` on the same rows:
+    the Gaussians left out of a view cannot reach its pixels."""
+    from fpgs_flow.gaussians.render import render
+    from fpgs_flow.gaussians.visible import read_view
+
+    a, b = rows if rows is not None else (0, store.n)
+    num: torch.Tensor | None = None
+    den = torch.zeros(b - a, dtype=torch.float64)
+    used = 0
+    for vi in range(len(views)):
+        cam, zmap = views[vi]
+        vg = read_view(store, cam)
+        mine = (vg.rows >= a) & (vg.rows < b)
+        if progress is not None:
+            progress((vi + 1) / len(views), f"average: view {vi + 1}/{len(views)} ({vg.gaussians.n} Gaussians read)")
+        if not mine.any():
+            continue
+        z = torch.as_tensor(np.ascontiguousarray(zmap), dtype=torch.float32)
+        d = z.shape[-1]
+        if num is None:
+            num = torch.zeros(b - a, d, dtype=torch.float64)
+        probe = torch.zeros(vg.gaussians.n, d + 1, dtype=torch.float32, requires_grad=True)
+        res = render(vg.gaussians, cam, features=probe, backend=backend, **_render_kwargs(views, vi))
+        target = torch.cat([z, torch.ones_like(z[..., :1])], dim=-1)
+        if res.features.shape != target.shape:
+            raise ValueError(f"view {vi}: rendered {tuple(res.features.shape)} but target map is {tuple(target.shape)}")
+        (grad,) = torch.autograd.grad((res.features * target).sum(), probe)
+        idx = torch.from_numpy(vg.rows[mine] - a)
+        sel = torch.from_numpy(mine)
+        num.index_add_(0, idx, grad[sel, :d].double())
+        den.index_add_(0, idx, grad[sel, d].double())
+        used += 1
+    if num is None:
+        d = int(views[0][1].shape[-1]) if len(views) else 0
+        num = torch.zeros(b - a, d, dtype=torch.float64)
+    seen = den > min_weight
+    lat = torch.zeros_like(num)
+    lat[seen] = num[seen] / den[seen, None]
+    return LiftResult(latents=lat.float(), weight=torch.where(seen, den, torch.zeros_like(den)), method="average",
+                      views_used=used)
+
+
 def render_weight(gaussians, views: LatentViews, *, backend: str = "auto") -> torch.Tensor:
     """Total render weight per Gaussian over the views (visibility), (N,) float64."""
     from fpgs_flow.gaussians.render import render
