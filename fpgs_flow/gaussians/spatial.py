@@ -158,7 +158,10 @@ def spatial_order(store: GaussianStore, by_block: bool = True, block_of: BlockOf
     if not means:
         return np.zeros(0, np.int64), np.zeros(0, np.int32)
     xyz = np.concatenate(means)
-    lo, hi = np.nanmin(xyz, axis=0), np.nanmax(xyz, axis=0)
+    # a cube, so that one unit of length weighs the same on every axis (a
+    # flat scene's thin axis would otherwise scramble the order)
+    lo = np.nanmin(xyz, axis=0)
+    hi = lo + float(np.max(np.nanmax(xyz, axis=0) - lo))
     codes = morton_codes(xyz, lo, hi)
     del xyz
     ids = np.concatenate(blocks)
