@@ -24,7 +24,7 @@ from fpgs_flow.imagefiles import IMAGE_SUFFIXES
 StylesConfig = dict[str, list[str] | str] | str | None
 
 
-@dataset_loader(unkeyed=("references", "root", "spec_path"))
+@dataset_loader(unkeyed=("references", "root", "spec_path", "scene.ply", "scene.transforms"))
 def read_dataset(path: Path, *, generate_missing: bool = False) -> dict[str, Any]:
     """A dataset manifest, validated, with ``root`` made absolute; a folder
     is a dataset root whose reader is detected at ingest."""

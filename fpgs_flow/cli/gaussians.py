@@ -4,13 +4,17 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import NoReturn, Optional
+from typing import TYPE_CHECKING, NoReturn, Optional
 
 import typer
 
 from .errors import USER_ERRORS, fail, guard, report_error
 
 from .outputs import OVERWRITE, check_entries, check_files, check_folder, replace_with
+
+if TYPE_CHECKING:
+    from fpgs_flow.gaussians.importers import ImportResult
+    from fpgs_flow.gaussians.registration import RegistrationResult
 
 
 def _fail(msg: str) -> NoReturn:
@@ -20,19 +24,54 @@ def _fail(msg: str) -> NoReturn:
 def import_ply_cmd(
     ply: Path = typer.Argument(..., help="3DGS .ply file (INRIA / gsplat / splatfacto layout)"),
     out: Path = typer.Option(..., "--out", help="Gaussian store (zarr folder) to create; an existing store is replaced"),
+    source: str = typer.Option("inria", "--from", help="who trained it: inria | gsplat | nerfstudio"),
+    transforms: Optional[Path] = typer.Option(None, "--transforms", help="nerfstudio: the dataparser_transforms.json of the run (maps its frame back to the dataset's)"),
+    applied: Optional[Path] = typer.Option(None, "--applied-transform", help="nerfstudio on a COLMAP dataset: the transforms.json whose applied_transform to undo too"),
+    manifest: Optional[Path] = typer.Option(None, "--manifest", help="ingest manifest folder: check that the scene lines up with its training views"),
+    views: int = typer.Option(4, "--registration-views", min=1, max=64, help="training views rendered for the check (with --manifest)"),
     overwrite: bool = OVERWRITE,
 ) -> None:
-    """Import a 3DGS .ply into a Gaussian store."""
-    from fpgs_flow.gaussians.ply import import_ply
-    from fpgs_flow.gaussians.store import GaussianStore, is_gaussian_store
+    """Import a 3DGS .ply trained elsewhere into a Gaussian store (in the dataset's frame)."""
+    from fpgs_flow.gaussians.importers import FORMATS
+    from fpgs_flow.gaussians.store import is_gaussian_store
 
+    if source not in FORMATS:
+        fail(f"--from: {source!r} is not one of {', '.join(FORMATS)}")
     check_folder(out, overwrite, is_gaussian_store, "a Gaussian store")
-    try:  # written beside OUT and swapped in: a bad .ply leaves OUT as it was
-        replace_with(out, lambda tmp: import_ply(ply, tmp))
-        store = GaussianStore.open(out)
+    try:  # written beside OUT and swapped in: a bad or refused .ply leaves OUT as it was
+        result, check = replace_with(out, lambda tmp: _import_checked(ply, tmp, source, transforms, applied, manifest, views))
     except USER_ERRORS as exc:
         report_error(exc, code=1, path=out)
-    typer.echo(f"imported {store.n} Gaussians (SH degree {store.sh_degree}) into {out}")
+    for w in result.warnings:
+        typer.echo(f"warning: {w}", err=True)
+    rotated = ", SH rotated" if result.sh_rotated else ""
+    typer.echo(f"imported {result.n} Gaussians (SH degree {result.sh_degree}{rotated}) into {out}")
+    if check is not None:
+        typer.echo(f"registration: PSNR {check.pooled_psnr:.2f} dB over {len(check.frames)} training views "
+                   f"(their flat mean colour: {check.pooled_flat_psnr:.2f} dB)")
+
+
+def _import_checked(ply: Path, out: Path, source: str, transforms: Optional[Path], applied: Optional[Path],
+                    manifest: Optional[Path], views: int) -> tuple[ImportResult, RegistrationResult | None]:
+    """Import into ``out``; with a manifest, refuse (UserInputError) a scene
+    that does not line up with its training views."""
+    from fpgs_flow.errors import UserInputError
+    from fpgs_flow.gaussians.importers import import_scene
+
+    result = import_scene(ply, out, source, transforms, applied)
+    if manifest is None:
+        return result, None
+    from fpgs_flow.data.manifest import load_manifest
+    from fpgs_flow.gaussians.registration import check_registration, refusal
+    from fpgs_flow.gaussians.store import GaussianTensors
+
+    check = check_registration(GaussianTensors.from_store(result.store), load_manifest(manifest), views)
+    if not check.ok:
+        import shutil
+
+        shutil.rmtree(out, ignore_errors=True)  # a refused scene is not left behind as a store
+        raise UserInputError(refusal(check, ply.name, source, transforms is not None))
+    return result, check
 
 
 def export_cmd(

@@ -12,10 +12,18 @@ Example::
     references:                         # style name -> images (globs, relative to root)
       sunset: styles/sunset/images/*.png
     synthetic: {kind: city, size: small, seed: 0}   # how to regenerate root
+    # (a city may add surfels: N, which also writes scene.ply, a surfel
+    # stand-in for a trained scene of N Gaussians, when it is missing)
+    scene:                              # a scene trained elsewhere (optional; stage import_scene)
+      ply: trained/point_cloud.ply      # relative to this YAML file
+      format: nerfstudio                # inria (default) | gsplat | nerfstudio
+      transforms: trained/dataparser_transforms.json   # nerfstudio's frame (optional)
 
 :func:`load_dataset_spec` validates the file (errors name the file, the
 field and its line) and returns a plain dict with ``root`` absolute and the
-reference patterns absolute.
+reference patterns absolute; a ``scene`` block's paths are made absolute
+too (the block is left out when the file has none, so the keys of
+manifests without one do not move).
 """
 
 from __future__ import annotations
@@ -23,7 +31,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from fpgs_flow.errors import UserInputError
 
@@ -33,8 +41,27 @@ from .common import parse_frame_range
 class SyntheticSpec(BaseModel):
     model_config = ConfigDict(extra="forbid")
     kind: Literal["city", "drive"]
-    size: Literal["tiny", "small", "medium"] = "small"
+    size: Literal["tiny", "small", "medium", "large"] = "small"
     seed: int = Field(0, ge=0, le=2**32 - 1, strict=True)
+    #: city only: also write the scene block's .ply, a surfel stand-in for a
+    #: trained scene of about this many Gaussians (fpgs-flow synth surfels)
+    surfels: int | None = Field(None, ge=1, le=10**9, strict=True)
+
+    @model_validator(mode="after")
+    def _city_only(self) -> SyntheticSpec:
+        if self.kind == "drive" and (self.size == "large" or self.surfels is not None):
+            raise ValueError("the synthetic drive has no size large and no surfels (city only)")
+        return self
+
+
+class SceneSpec(BaseModel):
+    """A scene trained elsewhere, imported by the ``import_scene`` stage."""
+
+    model_config = ConfigDict(extra="forbid")
+    ply: str
+    format: Literal["inria", "gsplat", "nerfstudio"] = "inria"
+    #: nerfstudio's dataparser_transforms.json (its training frame)
+    transforms: str | None = None
 
 
 class DatasetSpec(BaseModel):
@@ -49,7 +76,14 @@ class DatasetSpec(BaseModel):
     test_every: int = Field(8, ge=0, le=1_000_000, strict=True)
     references: dict[str, str | list[str]] = Field(default_factory=dict)
     synthetic: SyntheticSpec | None = None
+    scene: SceneSpec | None = None
     description: str | None = None
+
+    @model_validator(mode="after")
+    def _surfels_need_a_scene(self) -> DatasetSpec:
+        if self.synthetic is not None and self.synthetic.surfels is not None and self.scene is None:
+            raise ValueError("synthetic.surfels writes the scene block's ply: add scene: {ply: ...}")
+        return self
 
     @field_validator("frames")
     @classmethod
@@ -97,6 +131,15 @@ def load_dataset_spec(path: str | Path, *, generate_missing: bool = False) -> di
     out = spec.model_dump()
     out["root"] = str(root)
     out["spec_path"] = str(p.resolve())
+    if spec.synthetic is not None and spec.synthetic.surfels is None:
+        del out["synthetic"]["surfels"]  # absent, so the keys of manifests without it do not move
+    if spec.scene is None:
+        del out["scene"]
+    else:
+        here = p.resolve().parent
+        out["scene"]["ply"] = str((here / spec.scene.ply).resolve())
+        if spec.scene.transforms is not None:
+            out["scene"]["transforms"] = str((here / spec.scene.transforms).resolve())
     if spec.synthetic is not None and not root.exists():
         if generate_missing:
             generate_synthetic(spec.synthetic, root)
@@ -105,6 +148,17 @@ def load_dataset_spec(path: str | Path, *, generate_missing: bool = False) -> di
             out["pending"] = (
                 f"synthetic dataset {root} is not generated yet: `fpgs-flow run` generates it"
                 f" (or `fpgs-flow synth {spec.synthetic.kind} --size {spec.synthetic.size} --seed {spec.synthetic.seed} --out {root}`)"
+            )
+            return out
+    ply = Path(out["scene"]["ply"]) if spec.scene is not None else None
+    if spec.synthetic is not None and spec.synthetic.surfels is not None and ply is not None and not ply.exists():
+        if generate_missing:
+            generate_surfels(root, ply, spec.synthetic.surfels)
+        else:
+            out["references"] = {}
+            out["pending"] = (
+                f"surfel scene {ply} is not generated yet: `fpgs-flow run` generates it"
+                f" (or `fpgs-flow synth surfels --dataset {root} --gaussians {spec.synthetic.surfels} --out {ply}`)"
             )
             return out
     out["references"] = {name: [str(root / g) for g in ([pat] if isinstance(pat, str) else pat)] for name, pat in spec.references.items()}
@@ -121,3 +175,15 @@ def generate_synthetic(syn: SyntheticSpec, root: Path) -> Path:
 
         generate_drive(root, syn.size, syn.seed)
     return root
+
+
+def generate_surfels(root: Path, ply: Path, gaussians: int) -> Path:
+    """The surfel stand-in scene of a synthetic city, written atomically (a
+    killed run leaves no half .ply that the next run would take as done)."""
+    from .synth.surfel_scene import write_surfel_scene
+
+    ply.parent.mkdir(parents=True, exist_ok=True)
+    tmp = ply.with_name(f".{ply.stem}.partial{ply.suffix}")
+    write_surfel_scene(root, tmp, gaussians)
+    tmp.replace(ply)
+    return ply

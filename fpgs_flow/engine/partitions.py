@@ -142,6 +142,7 @@ class DatasetLoader:
     read: DatasetReader
     #: keys of the manifest that say where files are, not what they hold:
     #: left out of every task's key so that a moved project keeps its cache
+    #: ("block.key" leaves out one key of a mapping, e.g. "scene.ply")
     unkeyed: tuple[str, ...] = ()
 
 
@@ -182,4 +183,9 @@ def load_dataset(ref: str, base: Path, generate_missing: bool = False) -> tuple[
 def dataset_identity(dataset: Mapping[str, Any] | None) -> dict[str, Any]:
     """The facts of a dataset that go into every task's key."""
     unkeyed = current_dataset_loader().unkeyed
-    return {k: v for k, v in (dataset or {}).items() if k not in unkeyed}
+    out: dict[str, Any] = {}
+    for k, v in (dataset or {}).items():
+        inner = {u.split(".", 1)[1] for u in unkeyed if u.startswith(f"{k}.")}
+        if k not in unkeyed:
+            out[k] = {a: b for a, b in v.items() if a not in inner} if inner and isinstance(v, Mapping) else v
+    return out

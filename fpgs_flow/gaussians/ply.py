@@ -11,6 +11,7 @@ with any SH degree 0..3 are accepted; other properties are ignored.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -176,8 +177,11 @@ def export_ply_from_template(template: str | Path, store: GaussianStore | str | 
 
 
 def import_ply(path: str | Path, out: str | Path, rows: int = DEFAULT_CHUNK_ROWS,
-               chunk_rows: int = DEFAULT_CHUNK_ROWS) -> GaussianStore:
-    """Read a 3DGS .ply (memory-mapped when binary) into a new store."""
+               chunk_rows: int = DEFAULT_CHUNK_ROWS,
+               transform: Callable[[dict[str, np.ndarray]], dict[str, np.ndarray]] | None = None) -> GaussianStore:
+    """Read a 3DGS .ply (memory-mapped when binary) into a new store.
+    ``transform`` maps each block of rows (store fields) before it is
+    written, e.g. into another frame (:mod:`fpgs_flow.gaussians.importers`)."""
     from plyfile import PlyData
 
     path = Path(path)
@@ -192,6 +196,8 @@ def import_ply(path: str | Path, out: str | Path, rows: int = DEFAULT_CHUNK_ROWS
     vert = ply["vertex"].data
     props = set(vert.dtype.names or ())
     missing = [p for p in _REQUIRED if p not in props]
+    if missing and "packed_position" in props:
+        raise UserInputError(f"{path}: a compressed .ply (SuperSplat / gsplat ply_compressed); export an uncompressed 3DGS .ply")
     if missing:
         raise UserInputError(f"{path}: not a 3DGS .ply, missing vertex properties: {', '.join(missing)}")
     n_rest = sum(1 for p in props if p.startswith("f_rest_"))
@@ -213,14 +219,15 @@ def import_ply(path: str | Path, out: str | Path, rows: int = DEFAULT_CHUNK_ROWS
         block = vert[start:start + step]
         m = len(block)
         rest = col(block, [f"f_rest_{i}" for i in range(3 * k)]) if k else np.zeros((m, 0), np.float32)
-        store.write_rows(start, {
+        fields = {
             "means": col(block, ["x", "y", "z"]),
             "sh_dc": col(block, ["f_dc_0", "f_dc_1", "f_dc_2"]),
             "sh_rest": np.transpose(rest.reshape(m, 3, k), (0, 2, 1)),
             "opacity_logits": np.asarray(block["opacity"], dtype=np.float32),
             "log_scales": col(block, ["scale_0", "scale_1", "scale_2"]),
             "quats": col(block, ["rot_0", "rot_1", "rot_2", "rot_3"]),
-        })
+        }
+        store.write_rows(start, fields if transform is None else transform(fields))
     return store
 
 
