@@ -1,5 +1,5 @@
 """Command-line commands of the data area (registered on the main app):
-``fpgs-flow ingest colmap|kitti360|nerfstudio`` and ``fpgs-flow synth city|drive``."""
+``fpgs-flow ingest colmap|kitti360|nerfstudio`` and ``fpgs-flow synth city|drive|surfels``."""
 
 from __future__ import annotations
 
@@ -17,6 +17,7 @@ ingest_app = typer.Typer(no_args_is_help=True, help="Read a dataset into a parqu
 synth_app = typer.Typer(no_args_is_help=True, help="Generate a synthetic dataset in a real on-disk format.")
 
 SIZE_HELP = "tiny (tests), small (demo / reconstruction), medium (benchmarks)"
+CITY_SIZE_HELP = SIZE_HELP + ", large (city scale: 624 views, 248 m town)"
 
 
 def _fail(e: Exception, path: Path | None = None) -> NoReturn:
@@ -72,7 +73,7 @@ def ingest_colmap(
     out: Path = typer.Option(..., "--out", help="Manifest folder to write."),
     test_every: int = typer.Option(8, min=0, help="Every N-th image (sorted by name) is a test image; 0 = none."),
     images: str = typer.Option("images", help="Image folder under ROOT."),
-    undistort: str = typer.Option("carry", help="carry: keep distortion coefficients; opencv: undistort into --cache."),
+    undistort: str = typer.Option("opencv", help="opencv: undistort distorted cameras to pinhole into --cache; carry: keep the coefficients (for a distortion-aware renderer)."),
     cache: Optional[Path] = typer.Option(None, help="Undistortion cache folder (default OUT/undistorted)."),
     overwrite: bool = OVERWRITE,
 ) -> None:
@@ -101,10 +102,12 @@ def ingest_nerfstudio(
     out: Path = typer.Option(..., "--out", help="Manifest folder to write."),
     test_every: int = typer.Option(8, min=0, help="Every N-th frame (sorted by file path) is a test frame; 0 = none."),
     transforms: str = typer.Option("transforms.json", help="Name of the transforms file."),
+    undistort: str = typer.Option("opencv", help="opencv: undistort distorted cameras to pinhole into --cache; carry: keep the coefficients (for a distortion-aware renderer)."),
+    cache: Optional[Path] = typer.Option(None, help="Undistortion cache folder (default OUT/undistorted)."),
     overwrite: bool = OVERWRITE,
 ) -> None:
     """nerfstudio transforms.json capture."""
-    _run_ingest("nerfstudio", root, out, overwrite, test_every=test_every, transforms=transforms)
+    _run_ingest("nerfstudio", root, out, overwrite, test_every=test_every, transforms=transforms, undistort=undistort, cache_dir=cache or out / "undistorted")
 
 
 def _run_synth(kind: str, out: Path, size: str, seed: int, overwrite: bool = False) -> None:
@@ -133,7 +136,7 @@ def _run_synth(kind: str, out: Path, size: str, seed: int, overwrite: bool = Fal
 @synth_app.command("city")
 def synth_city(
     out: Path = typer.Option(..., "--out", help="Dataset folder to write (COLMAP layout)."),
-    size: str = typer.Option("small", help=SIZE_HELP),
+    size: str = typer.Option("small", help=CITY_SIZE_HELP),
     seed: int = typer.Option(0, min=0, max=2**32 - 1, help="Random seed; same seed, same dataset."),
     overwrite: bool = OVERWRITE,
 ) -> None:
@@ -150,6 +153,37 @@ def synth_drive(
 ) -> None:
     """Stereo drive with moving cars in the KITTI-360 layout."""
     _run_synth("drive", out, size, seed, overwrite)
+
+
+@synth_app.command("surfels")
+def synth_surfels(
+    dataset: Path = typer.Option(..., "--dataset", help="A synthetic city folder (`fpgs-flow synth city`)."),
+    out: Path = typer.Option(..., "--out", help="INRIA .ply file to write."),
+    gaussians: int = typer.Option(..., "--gaussians", min=1, max=10**9, help="Target Gaussian count (met within 10%)."),
+    max_views: Optional[int] = typer.Option(None, "--max-views", min=1, help="Use at most this many training views."),
+    psnr: bool = typer.Option(False, "--psnr", help="Also render the test views and report the held-out PSNR."),
+    overwrite: bool = OVERWRITE,
+) -> None:
+    """Surfel Gaussians from the city's true depth, colour and normals: a trained-scene stand-in."""
+    from .outputs import check_files, replace_with
+
+    check_files([out], overwrite)
+    update, stop = _progress()
+    try:
+        from fpgs_flow.data.synth.surfel_scene import heldout_psnr, write_surfel_scene
+
+        facts = replace_with(out, lambda p: write_surfel_scene(dataset, p, gaussians, max_views=max_views, progress=update))
+        score = heldout_psnr(out, dataset, progress=update) if psnr else None
+    except USER_ERRORS as e:
+        stop()
+        _fail(e, out)
+    stop()
+    typer.echo(f"{out}: {facts['gaussians']} surfels (target {gaussians}, off {100 * facts['count_error']:.1f}%) from "
+               f"{facts['views_used']}/{facts['train_views']} training views, spacings {facts['levels_px']} px, "
+               f"colour tolerance {facts['color_tol']:.3f}; {facts['seconds']:.1f} s")
+    if score is not None:
+        typer.echo(f"held-out PSNR {score['mean_psnr']:.2f} dB over {len(score['views'])} test views "
+                   f"(surface only {score['mean_surface_psnr']:.2f} dB); render {score['render_seconds']:.1f} s")
 
 
 def register(app: typer.Typer) -> None:

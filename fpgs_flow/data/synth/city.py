@@ -53,12 +53,24 @@ class CitySize:
     supersample: int
     points_per_image: int
     n_references: int
+    #: orbit rings per axis (an n x n grid of rings of radius orbit_radius);
+    #: 0: one ring, or one per quadrant (radius orbit_radius / 2.2) with several roads
+    ring_grid: int = 0
+
+    @property
+    def area(self) -> float:
+        """Ground area of the town in m^2 (its square of side 2 * half_extent)."""
+        return (2.0 * self.half_extent) ** 2
 
 
 SIZES: dict[str, CitySize] = {
     "tiny": CitySize("tiny", 22.0, (0.0,), 80, 60, 8, 2, 34.0, 20.0, 12.0, 1, 150, 1),
     "small": CitySize("small", 26.0, (0.0,), 192, 144, 24, 10, 38.0, 22.0, 16.0, 2, 400, 3),
     "medium": CitySize("medium", 60.0, (-34.0, 0.0, 34.0), 384, 288, 96, 16, 80.0, 40.0, 28.0, 1, 4000, 4),
+    # 248 m square (4.3x medium), 7 roads per axis; 3 x 3 orbit rings of 32 views
+    # + 28 street traversals (7 roads x 2 axes x 2 directions) of 12 views = 624 views
+    "large": CitySize("large", 124.0, (-102.0, -68.0, -34.0, 0.0, 34.0, 68.0, 102.0), 384, 288, 288, 12,
+                      44.0, 42.0, 28.0, 1, 2000, 4, ring_grid=3),
 }
 
 ROAD_HALF = 3.5
@@ -165,10 +177,8 @@ def city_cameras(size: CitySize, seed: int) -> list[TrueCamera]:
     rng = np.random.default_rng(seed + 1000)
     fx, fy, cx, cy = pinhole(size.width, size.height, HFOV_DEG)
     poses: list[np.ndarray] = []
-    # Several orbit rings for the medium town (around each quadrant centre).
-    centres = [(0.0, 0.0)] if len(size.road_positions) == 1 else [(x, y) for x in (-size.half_extent / 2, size.half_extent / 2) for y in (-size.half_extent / 2, size.half_extent / 2)]
+    centres, radius = orbit_rings(size)
     per_ring = size.n_orbit // len(centres)
-    radius = size.orbit_radius / (1 if len(centres) == 1 else 2.2)
     for ox, oy in centres:
         phase = float(rng.uniform(0, 2 * np.pi))
         for k in range(per_ring):
@@ -197,6 +207,19 @@ def city_cameras(size: CitySize, seed: int) -> list[TrueCamera]:
         TrueCamera(f"view_{i:04d}.png", size.width, size.height, fx, fy, cx, cy, m, frame_index=i)
         for i, m in enumerate(poses)
     ]
+
+
+def orbit_rings(size: CitySize) -> tuple[list[tuple[float, float]], float]:
+    """Centres (x, y) of the elevated orbit rings and their radius: one ring
+    for a one-road town, one per quadrant for the medium town, an n x n grid
+    of rings over the town for ``ring_grid`` n."""
+    h = size.half_extent
+    if size.ring_grid:
+        c = [-h + h * (2 * i + 1) / size.ring_grid for i in range(size.ring_grid)]
+        return [(x, y) for x in c for y in c], size.orbit_radius
+    if len(size.road_positions) == 1:
+        return [(0.0, 0.0)], size.orbit_radius
+    return [(x, y) for x in (-h / 2, h / 2) for y in (-h / 2, h / 2)], size.orbit_radius / 2.2
 
 
 def reference_cameras(size: CitySize, seed: int) -> list[TrueCamera]:
