@@ -90,7 +90,8 @@ stages:
 
   - name: report
     uses: report
-    inputs: {evaluation: evaluate, original: render_original, stylized: render_stylized, baseline: baseline2d, heatmaps: lift.debug}
+    inputs: {evaluation: evaluate, original: render_original, stylized: render_stylized, baseline: baseline2d, heatmaps: lift.debug,
+             scene: merge.store}  # scene: the still of the viewer's opening view
 
 publish:
   report: report.report

@@ -91,6 +91,24 @@ def _manifest(path: Path):
     return load_manifest(path)
 
 
+@dataclass(frozen=True)
+class ManifestKind(Kind):
+    """An ingest manifest, loaded in a task with the pipeline's current
+    dataset root as the fallback for a recorded root that is not there (a
+    project moved without its dataset, workers that mount it elsewhere)."""
+
+    def load_in(self, path: Path, ctx: Any) -> Any:
+        from fpgs_flow.data.manifest import load_manifest
+
+        return load_manifest(Path(path), dataset_root=context_dataset_root(ctx))
+
+
+def context_dataset_root(ctx: Any) -> str | None:
+    """The pipeline's dataset root as the engine resolved it for the task
+    (``ctx.dataset["root"]``), or None: the fallback of a manifest's root."""
+    return (getattr(ctx, "dataset", None) or {}).get("root")
+
+
 def _features(path: Path):
     from fpgs_flow.semantics.features import FeatureStore
 
@@ -127,7 +145,7 @@ def _json(path: Path) -> Any:
 
 KINDS = {
     "gaussians": Kind("a Gaussian store (GaussianStore, opened read-only)", _store, _describe_store),
-    "manifest": Kind("an ingest manifest (fpgs_flow.data.manifest.Manifest)", _manifest),
+    "manifest": ManifestKind("an ingest manifest (fpgs_flow.data.manifest.Manifest)", _manifest),
     "blocks": Kind("a block layout (BlocksArtifact: .layout(), .cameras())", BlocksArtifact),
     "features": Kind("a semantic feature store (FeatureStore)", _features),
     "autoencoder": Kind("a semantic autoencoder (AutoencoderArtifact: .model(), .file, .extra())", AutoencoderArtifact),

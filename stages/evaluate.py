@@ -4,6 +4,7 @@ at once when run unpartitioned)."""
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import TYPE_CHECKING, Literal
 
@@ -11,9 +12,12 @@ from pydantic import Field
 
 from fpgs_flow.engine import Input, StageContext, StageError, StageParams, stage
 from fpgs_flow.params import config_from, float_field, shared
+from fpgs_flow.portable import rebased, relative_path
 from fpgs_flow.evaluation.evaluate import EvalOptions
 from fpgs_flow.semantics.encoders import EncoderConfig
 from fpgs_flow.style.options import StylizeOptions
+
+from ._kinds import context_dataset_root
 
 if TYPE_CHECKING:
     from fpgs_flow.evaluation.views import ViewSet
@@ -93,7 +97,7 @@ def baseline2d(ctx: StageContext) -> None:
             raise StageError(str(e)) from None
     out = ctx.output("views")
     out.mkdir(parents=True)
-    root = views.info.get("dataset_root")
+    root = views.dataset_root(context_dataset_root(ctx))
     rows = []
     for i, r in enumerate(views.rows):
         img = views.image(r)
@@ -115,7 +119,7 @@ def baseline2d(ctx: StageContext) -> None:
                      "render_seconds": None})
         ctx.progress((i + 1) / len(views.rows), f"2D baseline {r['view_id']}")
     write_index(rows, ctx.output("views.parquet"))
-    (out / "_info.json").write_text(json.dumps({**views.info, "baseline2d": p.model_dump(mode="json"),
+    (out / "_info.json").write_text(json.dumps({**rebased_info(views, out), "baseline2d": p.model_dump(mode="json"),
                                                 "dictionary_rows": dictionary.size, **weights}, indent=1))
     ctx.record(views=len(rows), semantics=p.semantics if semantic else "none",
                style_encoder=dictionary.meta.get("style_encoder"), **weights)
@@ -192,11 +196,13 @@ def evaluate(ctx: StageContext) -> None:
         raise StageError(str(e)) from None
     if not stylized:
         raise StageError("input 'stylized': no stylised renders")
-    root = original.info.get("dataset_root") or (ctx.dataset or {}).get("root")
+    root = original.dataset_root(context_dataset_root(ctx))
     figures = ctx.output("figures")
     figures.mkdir(parents=True)
+    # the renders' recorded paths, relative to this artifact folder (metrics.json's)
     result: dict = {"schema_version": 1, "styles": {}, "options": opt.model_dump(mode="json"),
-                    "renders": {"original": original.info, "stylized": {s: v.info for s, v in stylized.items()}}}
+                    "renders": {"original": rebased_info(original, ctx.out_dir),
+                                "stylized": {s: rebased_info(v, ctx.out_dir) for s, v in stylized.items()}}}
     rows = []
     for i, (style, sv) in enumerate(sorted(stylized.items())):
         try:
@@ -206,6 +212,9 @@ def evaluate(ctx: StageContext) -> None:
                 progress=lambda f, m, i=i: ctx.progress((i + f) / (len(stylized) + 1), m))
         except (FileNotFoundError, ValueError) as e:
             raise StageError(f"style {style!r}: {e}") from None
+        fidelity = summary.get("style_fidelity") or {}
+        if "references" in fidelity:  # relative to metrics.json's folder, so a moved workspace keeps them
+            fidelity["references"] = [relative_path(f, ctx.out_dir) for f in fidelity["references"]]
         result["styles"][style] = summary
         rows += style_rows
     if ctx.inputs.get("autoencoder") is not None and p.semantic_encoder == "labels":
@@ -236,6 +245,33 @@ def evaluate(ctx: StageContext) -> None:
             if "ratio_fpgs_to_baseline" in c and not math.isnan(c["ratio_fpgs_to_baseline"]):
                 facts[f"{style}.{key}.ratio"] = round(c["ratio_fpgs_to_baseline"], 4)
     ctx.record(styles=sorted(result["styles"]), **facts)
+
+
+def rebased_info(views: ViewSet, folder: Path) -> dict:
+    """A views folder's ``_info.json`` facts with its recorded paths (dataset
+    root, store) re-expressed relative to ``folder``, where they are copied."""
+    info = dict(views.info)
+    for key in ("dataset_root", "store"):
+        if info.get(key):
+            info[key] = rebased(info[key], views.folder, folder)
+    return info
+
+
+def rebase_metrics(metrics: dict, old: Path, new: Path) -> dict:
+    """An evaluation's metrics with its recorded paths (the renders' dataset
+    root and store, the style references), relative to ``old`` (the folder
+    of its metrics.json), re-expressed relative to ``new`` (the report's)."""
+    out = json.loads(json.dumps(metrics))  # a deep copy of plain JSON
+    renders = out.get("renders") or {}
+    for info in [renders.get("original") or {}, *(renders.get("stylized") or {}).values()]:
+        for key in ("dataset_root", "store"):
+            if info.get(key):
+                info[key] = rebased(info[key], old, new)
+    for summary in (out.get("styles") or {}).values():
+        fidelity = summary.get("style_fidelity") or {}
+        if "references" in fidelity:
+            fidelity["references"] = [rebased(r, old, new) for r in fidelity["references"]]
+    return out
 
 
 def _finite(x):

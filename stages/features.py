@@ -9,6 +9,8 @@ from fpgs_flow.engine import StageContext, StageError, StageParams, stage
 from fpgs_flow.params import bool_field, float_field, int_field
 from fpgs_flow.semantics.encoders import EncoderConfig
 
+from ._kinds import context_dataset_root
+
 
 class FeaturesParams(StageParams):
     encoder: EncoderConfig = EncoderConfig()
@@ -41,7 +43,8 @@ def features(ctx: StageContext) -> None:
 
     p: FeaturesParams = ctx.params  # type: ignore[assignment]
     try:
-        frames = read_manifest_frames(ctx.path("manifest"), splits=p.splits, sequence=ctx.partition.get("sequence"))
+        frames = read_manifest_frames(ctx.path("manifest"), splits=p.splits, sequence=ctx.partition.get("sequence"),
+                                      dataset_root=context_dataset_root(ctx))
         enc = build_encoder(p.encoder)
     except (FileNotFoundError, ValueError) as e:
         raise StageError(str(e)) from None

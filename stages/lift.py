@@ -9,6 +9,8 @@ from typing import Literal
 from fpgs_flow.engine import StageContext, StageError, StageParams, stage
 from fpgs_flow.params import MAX_STEPS, bool_field, float_field, float_item, int_field, seed_field
 
+from ._kinds import context_dataset_root
+
 Fraction = float_item(ge=0.0, le=1.0)
 
 
@@ -49,9 +51,12 @@ def lift(ctx: StageContext) -> None:
     import torch
 
     from fpgs_flow.gaussians.store import GaussianStore, GaussianTensors
+    from fpgs_flow.gaussians.streaming import copy_row_range
+    from fpgs_flow.gaussians.visible import read_view
     from fpgs_flow.semantics import debug
     from fpgs_flow.semantics.features import camera_at, read_manifest_frames
     from fpgs_flow.semantics.lifting import lift as run_lift
+    from fpgs_flow.semantics.lifting import lift_average_store
     from fpgs_flow.semantics.lifting import render_weight
     from fpgs_flow.semantics.views import EncodedViews, read_instance_transforms
 
@@ -66,7 +71,7 @@ def lift(ctx: StageContext) -> None:
         model = ae.model()
         ae_encoder = (ae.extra().get("encoder") or {}).get("encoder")
         manifest = ctx.path("manifest")  # the library's readers take the folder
-        rows = [f.row for f in read_manifest_frames(manifest, splits=p.splits)]
+        rows = [f.row for f in read_manifest_frames(manifest, splits=p.splits, dataset_root=context_dataset_root(ctx))]
         transforms = read_instance_transforms(manifest)
     except (FileNotFoundError, ValueError, KeyError) as e:
         raise StageError(str(e)) from None
@@ -77,23 +82,37 @@ def lift(ctx: StageContext) -> None:
     rows = [r for r in rows if str(r["frame_id"]) in have]
     if not rows:
         raise StageError(f"lift: no frames of splits {p.splits} have features in {feats.path}")
-    g = GaussianTensors.from_store(src)
+    block_range = _block_range(src, ctx.partition)
+    # a spatially indexed scene is lifted view by view from what each view
+    # sees (out of core); otherwise the whole scene is held as tensors
+    streamed = p.method == "average" and src.row_bounds is not None
+    if block_range is not None and not streamed:
+        raise StageError("lift: lifting one block of a whole scene needs method 'average' and a spatially indexed "
+                         "store (put an index_scene stage before lift)")
     ctx.progress(0.0, f"encoding {len(rows)} views")
     cache = ctx.out_dir / "_latent_maps.npy"
     views = EncodedViews(feats, rows, model, cache_file=cache, instance_transforms=transforms,
                          progress=lambda f, m: ctx.progress(0.1 * f, m))
     t0 = time.perf_counter()
     kwargs = {"backend": p.backend, "progress": lambda f, m: ctx.progress(0.1 + 0.8 * f, m)}
-    if p.method == "distill":
-        kwargs.update(iterations=p.iterations, lr=p.lr, lr_final=p.lr_final, init=p.init, seed=p.seed,
-                      optimizer=p.optimizer)
-    res = run_lift(p.method, g, views, **kwargs)
+    if streamed:
+        res = lift_average_store(src, views, rows=block_range, **kwargs)
+    else:
+        g = GaussianTensors.from_store(src)
+        if p.method == "distill":
+            kwargs.update(iterations=p.iterations, lr=p.lr, lr_final=p.lr_final, init=p.init, seed=p.seed,
+                          optimizer=p.optimizer)
+        res = run_lift(p.method, g, views, **kwargs)
     lift_s = time.perf_counter() - t0
     latents = res.latents.numpy().astype(np.float32)
     # total render weight per Gaussian (0 = no training view sees it)
     weight_t = res.weight if p.method == "average" else render_weight(g, views, backend=p.backend)
     weight = weight_t.numpy().astype(np.float32)
-    src.copy_to(ctx.output("store"), overrides={"latents": latents, "semantic_weight": weight})
+    overrides = {"latents": latents, "semantic_weight": weight}
+    if block_range is not None:
+        copy_row_range(src, ctx.output("store"), *block_range, overrides=overrides)
+    else:
+        src.copy_to(ctx.output("store"), overrides=overrides)
     out = GaussianStore.open(ctx.output("store"), mode="r+")
     out.update_attrs(semantic={"method": p.method, "encoder": feats.encoder, "latent_dim": int(latents.shape[1])})
 
@@ -101,27 +120,47 @@ def lift(ctx: StageContext) -> None:
     dbg.mkdir(parents=True, exist_ok=True)
     pictures = {}
     if p.debug:
-        all_rows = [f.row for f in read_manifest_frames(manifest)]
+        all_rows = [f.row for f in read_manifest_frames(manifest, dataset_root=context_dataset_root(ctx))]
         pick = next((r for r in all_rows if str(r["frame_id"]) == p.debug_frame), None) if p.debug_frame else \
             next((r for r in all_rows if r.get("split") == "test"), all_rows[0])
         if pick is None:
             raise StageError(f"lift: debug_frame {p.debug_frame!r} is not in the manifest")
         cam = camera_at(pick, (feats.height, feats.width))
-        lat_t = torch.from_numpy(latents)
-        opac = torch.sigmoid(g.opacity_logits)
-        pictures["rgb"] = str(debug.write_png(dbg / "rgb.png", debug.render_rgb(g, cam, p.backend)).name)
-        pictures["pca"] = str(debug.write_png(dbg / "pca.png", debug.render_pca(g, lat_t, cam, opac, p.backend)).name)
-        qf = p.query_frame or str(pick["frame_id"])
-        if qf in have:
-            query = debug.reference_patch_feature(feats.read(feats.index_of(qf)), *p.query_xy)
-            sim = debug.gaussian_similarity(lat_t, model.decode, query)
-            heat = debug.render_similarity(g, sim, cam, rgb=debug.render_rgb(g, cam, p.backend), backend=p.backend)
-            pictures["similarity"] = str(debug.write_png(dbg / "similarity.png", heat).name)
-            pictures["query"] = {"frame": qf, "xy": list(p.query_xy)}
+        g = read_view(out, cam).gaussians  # the lifted Gaussians that view can see
+        if g.n == 0:  # one block's Gaussians, all outside the debug view
+            pictures["skipped"] = "the debug view sees none of these Gaussians"
+        else:
+            lat_t = g.latents
+            opac = torch.sigmoid(g.opacity_logits)
+            pictures["rgb"] = str(debug.write_png(dbg / "rgb.png", debug.render_rgb(g, cam, p.backend)).name)
+            pictures["pca"] = str(debug.write_png(dbg / "pca.png", debug.render_pca(g, lat_t, cam, opac, p.backend)).name)
+            qf = p.query_frame or str(pick["frame_id"])
+            if qf in have:
+                query = debug.reference_patch_feature(feats.read(feats.index_of(qf)), *p.query_xy)
+                sim = debug.gaussian_similarity(lat_t, model.decode, query)
+                heat = debug.render_similarity(g, sim, cam, rgb=debug.render_rgb(g, cam, p.backend), backend=p.backend)
+                pictures["similarity"] = str(debug.write_png(dbg / "similarity.png", heat).name)
+                pictures["query"] = {"frame": qf, "xy": list(p.query_xy)}
         pictures["view"] = str(pick["frame_id"])
     cache.unlink(missing_ok=True)
-    report = {"method": p.method, "encoder": feats.encoder, "gaussians": g.n, "views": len(views),
+    report = {"method": p.method, "encoder": feats.encoder, "gaussians": out.n, "views": len(views),
+              "views_used": res.views_used, "streamed": streamed,
+              "rows": list(block_range) if block_range is not None else None,
               "seen_fraction": float((weight_t > 0).double().mean()), "seconds": round(lift_s, 3),
               "iterations": res.iterations, "final_loss": res.final_loss, "debug": pictures}
     ctx.output("report.json").write_text(json.dumps(report, indent=2))
-    ctx.record(method=p.method, encoder=feats.encoder.get("encoder"), gaussians=g.n, lift_seconds=round(lift_s, 3))
+    ctx.record(method=p.method, encoder=feats.encoder.get("encoder"), gaussians=out.n, lift_seconds=round(lift_s, 3),
+               streamed=streamed)
+
+
+def _block_range(store, partition) -> tuple[int, int] | None:
+    """Rows of this task's block when a block-partitioned lift reads a whole
+    block-sorted scene (``block_rows`` of index_scene); None otherwise (a
+    per-block store, or no block partition)."""
+    rows = store.attrs.get("block_rows")
+    if "block" not in partition or not rows:
+        return None
+    if partition["block"] not in rows:
+        return (0, 0)  # a block that owns no Gaussians
+    a, b = rows[partition["block"]]
+    return int(a), int(b)

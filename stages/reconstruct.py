@@ -21,6 +21,8 @@ from fpgs_flow.engine import Input, StageContext, StageError, StageParams, stage
 from fpgs_flow.params import RGB, bool_field, config_from, float_field, int_field, shared
 from fpgs_flow.recon.config import TrainConfig
 
+from ._kinds import context_dataset_root
+
 
 class TrainingParams(StageParams):
     """The 3DGS training schedule, shared by the static and 4D reconstructions.
@@ -108,9 +110,10 @@ def reconstruct(ctx: StageContext) -> None:
         raise StageError("reconstruct: 'prior' input must be one Gaussian store (an unpartitioned stage's store)")
     try:
         ctx.progress(0.0, "loading views")
-        train_views = load_views(manifest, "train", sequence, frame_ids, p.resolution_scale)
+        root = context_dataset_root(ctx)  # the fallback of the manifest's recorded root
+        train_views = load_views(manifest, "train", sequence, frame_ids, p.resolution_scale, dataset_root=root)
         test_views = load_views(manifest, "test", sequence, None if frame_ids is None else frame_ids,
-                                p.resolution_scale)
+                                p.resolution_scale, dataset_root=root)
     except (FileNotFoundError, UserInputError) as exc:
         raise StageError(f"reconstruct: {exc}") from exc
     if not train_views:

@@ -15,6 +15,7 @@ from fpgs_flow.engine import StageContext, StageError, stage
 from fpgs_flow.params import bool_field, float_field, int_field
 
 from .reconstruct import TrainingParams
+from ._kinds import context_dataset_root
 
 
 class Reconstruct4DParams(TrainingParams):
@@ -70,8 +71,9 @@ def reconstruct_4d(ctx: StageContext) -> None:
     try:
         tracks = BoxTracks.from_objects(m.objects, sequence, m.frames)
         ctx.progress(0.0, "loading views")
-        train_views = load_views(manifest, "train", sequence, None, p.resolution_scale)
-        test_views = load_views(manifest, "test", sequence, None, p.resolution_scale)
+        root = context_dataset_root(ctx)  # the fallback of the manifest's recorded root
+        train_views = load_views(manifest, "train", sequence, None, p.resolution_scale, dataset_root=root)
+        test_views = load_views(manifest, "test", sequence, None, p.resolution_scale, dataset_root=root)
     except (FileNotFoundError, UserInputError) as exc:
         raise StageError(f"reconstruct_4d: {exc}") from exc
     if not train_views:

@@ -2,6 +2,11 @@
 run of frame indices of one camera into a PNG sequence and an mp4, plus a
 .ply of static and dynamic Gaussians placed at one chosen frame.
 
+With ``ply_frames: true`` it also writes ``frames_ply/frame_000000.ply``...:
+the composed scene at every rendered frame, numbered 0, 1, 2... in render
+order (the sequence splat editors import as an animation; the frame each
+file shows is in ``frames/_info.json``).
+
 Inputs: ``store`` (a Gaussian store with instance ids, e.g. ``reconstruct_4d``
 or ``stylize``), ``boxes`` (the ``reconstruct_4d`` artifact or its
 boxes.json), ``manifest`` (cameras). Partitioned per sequence, or per
@@ -11,6 +16,9 @@ boxes.json), ``manifest`` (cameras). Partitioned per sequence, or per
 from __future__ import annotations
 
 import json
+from typing import Any
+
+from pydantic import SerializationInfo, SerializerFunctionWrapHandler, model_serializer
 
 from fpgs_flow.engine import StageContext, StageError, StageParams, stage
 from fpgs_flow.params import RGB, bool_field, float_field, int_field
@@ -28,18 +36,29 @@ class RenderFramesParams(StageParams):
     sh_degree: int | None = int_field(None, ge=0, le=3)
     background: RGB = (0.0, 0.0, 0.0)
     depth: bool = bool_field(False)
+    #: also one .ply per rendered frame in frames_ply/ (a numbered sequence)
+    ply_frames: bool = bool_field(False)
+
+    @model_serializer(mode="wrap")
+    def _dump(self, handler: SerializerFunctionWrapHandler, info: SerializationInfo) -> dict[str, Any]:
+        # Left out of the dump (so of the key) while off: the artifacts of
+        # pipelines that do not ask for .ply frames keep their keys.
+        d = handler(self)
+        if not self.ply_frames:
+            d.pop("ply_frames", None)
+        return d
 
 
 @stage("render_frames", version="1", params=RenderFramesParams,
        inputs={"store": "gaussians", "boxes": "boxes", "manifest": "manifest"},
-       outputs={"frames": "frames", "video.mp4": "video", "scene.ply": "ply"},
+       outputs={"frames": "frames", "video.mp4": "video", "scene.ply": "ply", "frames_ply": "frames"},
        partitioning=("sequence", "sequence_style", "none"))
 def render_frames(ctx: StageContext) -> None:
     """Render a 4D scene at frame indices to PNGs + mp4, and a .ply at one frame."""
     from fpgs_flow.dynamic.boxes import parse_frame_selection
     from fpgs_flow.dynamic.render import render_sequence, write_video
+    from fpgs_flow.dynamic.ply_frames import write_ply_sequence, write_tensors_ply
     from fpgs_flow.dynamic.scene import world_gaussians_at
-    from fpgs_flow.gaussians.ply import export_ply
     from fpgs_flow.gaussians.store import GaussianTensors
 
     p: RenderFramesParams = ctx.params  # type: ignore[assignment]
@@ -58,22 +77,22 @@ def render_frames(ctx: StageContext) -> None:
         ctx.progress(0.0, f"rendering {len(frames)} frames")
         pngs = render_sequence(g, tracks, rows, frames, ctx.output("frames"), camera=p.camera, scale=p.scale,
                                depth=p.depth, sh_degree=p.sh_degree, background=p.background,
-                               progress=lambda f, msg: ctx.progress(0.9 * f, msg))
+                               progress=lambda f, msg: ctx.progress((0.45 if p.ply_frames else 0.9) * f, msg))
         if p.video:
             write_video(pngs, ctx.output("video.mp4"), p.fps)
         else:
             ctx.output("video.mp4").write_bytes(b"")  # declared output; empty when disabled
         ply_frame = p.ply_frame if p.ply_frame is not None else frames[len(frames) // 2]
         placed = world_gaussians_at(g, tracks.transforms_at(float(ply_frame)))
-        tmp_store = ctx.out_dir / ".ply_store"
-        placed.to_store(tmp_store)
-        export_ply(tmp_store, ctx.output("scene.ply"))
-        import shutil
-
-        shutil.rmtree(tmp_store)
+        ply_gaussians = write_tensors_ply(placed, ctx.output("scene.ply"))
+        del placed  # one placed copy of the scene at a time
+        plys = write_ply_sequence(g, tracks, frames if p.ply_frames else [], ctx.output("frames_ply"),
+                                  progress=lambda f, msg: ctx.progress(0.45 + 0.45 * f, msg))
     except (FileNotFoundError, ValueError) as e:
         raise StageError(str(e).splitlines()[0]) from None
     (ctx.output("frames") / "_info.json").write_text(json.dumps(
         {"sequence": seq, "camera": p.camera, "frames": frames, "ply_frame": ply_frame, "store": str(store.path),
-         "partition": dict(ctx.partition)}, indent=1))
-    ctx.record(frames=len(frames), ply_frame=ply_frame, n_gaussians=g.n, ply_gaussians=placed.n)
+         "partition": dict(ctx.partition),
+         **({"ply_frames": {pl.name: f for pl, f in zip(plys, frames)}} if plys else {})}, indent=1))
+    ctx.record(frames=len(frames), ply_frame=ply_frame, n_gaussians=g.n, ply_gaussians=ply_gaussians,
+               **({"ply_frames": len(plys)} if p.ply_frames else {}))

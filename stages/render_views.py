@@ -8,6 +8,7 @@ from typing import Literal
 
 from fpgs_flow.engine import StageContext, StageError, StageParams, stage
 from fpgs_flow.params import RGB, bool_field, float_field, int_field
+from fpgs_flow.portable import relative_path
 
 
 class RenderParams(StageParams):
@@ -52,17 +53,24 @@ def render_views(ctx: StageContext) -> None:
         raise StageError(str(e)) from None
     if not views:
         raise StageError(f"{manifest.path}: no views to render (split {p.split!r} is empty and no trajectory fits)")
-    gaussians = GaussianTensors.from_store(store)
+    # a spatially indexed store is read view by view (what each view sees);
+    # otherwise the whole scene is held as tensors
+    gaussians = store if store.row_bounds is not None else GaussianTensors.from_store(store)
     out = ctx.output("views")
     rows = render_view_set(gaussians, views, out, sh_degree=p.sh_degree, background=p.background, backend=p.backend,
                            render_latents=p.render_latents, instance_transforms=instance_transforms_by_frame(manifest.objects),
                            progress=ctx.progress)
     write_index(rows, ctx.output("views.parquet"))
-    info = {"dataset_root": str(manifest.root), "reader": manifest.info.get("reader"), "store": str(store.path),
+    # paths relative to this views folder (ViewSet.dataset_root resolves them): a moved workspace stays valid
+    info = {"dataset_root": relative_path(manifest.root, out), "reader": manifest.info.get("reader"),
+            "store": relative_path(store.path, out),
             "n_gaussians": store.n, "sh_degree": store.sh_degree, "stylized": store.attrs.get("stylized"),
             "partition": dict(ctx.partition), "params": p.model_dump(mode="json")}
     (out / "_info.json").write_text(json.dumps(info, indent=1))
     secs = [r["render_seconds"] for r in rows]
+    if store.row_bounds is not None:
+        ctx.record(bytes_read_per_view=int(sum(r["bytes_read"] for r in rows) / len(rows)),
+                   bytes_drawn_per_view=int(sum(r["bytes_drawn"] for r in rows) / len(rows)))
     ctx.record(views=len(rows), test_views=sum(r["kind"] == "test" for r in rows),
                trajectory_views=sum(r["kind"] == "trajectory" for r in rows),
                seconds_per_view=round(sum(secs) / len(secs), 4), n_gaussians=store.n)

@@ -1,17 +1,31 @@
-"""Stage ``report``: the static HTML report of a run (report/index.html)."""
+"""Stage ``report``: the static HTML report of a run (report/index.html).
+
+Its "View in 3D" section gives the exact ``fpgs-flow view`` command (with the
+pipeline file's name, which the engine hands it: ``reads_pipeline_file``) and,
+when the optional ``scene`` input (the original Gaussian store) is connected,
+a CPU render of the viewer's opening view
+(:mod:`fpgs_flow.evaluation.overview`, at most ``still_max_gaussians``).
+"""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 from fpgs_flow.engine import Input, StageContext, StageError, StageParams, stage
+from fpgs_flow.evaluation.overview import STILL_MAX_GAUSSIANS
 from fpgs_flow.params import int_field
+from fpgs_flow.portable import resolve_recorded
+
+from ._kinds import context_dataset_root
+from .evaluate import rebase_metrics
 
 
 class ReportParams(StageParams):
     title: str = "fpgs-flow: photorealistic style transfer of a Gaussian scene"
     #: test views shown per style (evenly spread)
     max_views: int = int_field(4, ge=1, le=10_000)
+    #: Gaussians the viewer still renders at most (the most opaque and largest, streamed)
+    still_max_gaussians: int = int_field(STILL_MAX_GAUSSIANS, ge=1, le=10_000_000)
 
 
 # Timings and provenance come from the recorded facts of every task upstream
@@ -19,17 +33,19 @@ class ReportParams(StageParams):
 # cached report never shows stale ones, and it reads nothing undeclared.
 @stage(
     "report",
-    version="2",
+    version="3",
     params=ReportParams,
     inputs={"evaluation": "evaluation", "original": "views", "stylized": "views", "baseline": Input("views", required=False),
-            "heatmaps": Input("figures", required=False)},
+            "heatmaps": Input("figures", required=False), "scene": Input("gaussians", required=False)},
     outputs={"report": "folder"},
     partitioning=("none",),
     reads_upstream_meta=True,
+    reads_pipeline_file=True,
 )
 def report(ctx: StageContext) -> None:
     """Before/after grids, metrics tables, stage timings and provenance as one static page."""
     import json
+    import tempfile
 
     import numpy as np
 
@@ -42,7 +58,11 @@ def report(ctx: StageContext) -> None:
         evaluations = ctx.load_by("evaluation", "style")  # style -> metrics.json, parsed
     except FileNotFoundError as e:
         raise StageError(f"input 'evaluation': {e.filename} not found") from None
-    for _, m in sorted(evaluations.items(), key=lambda kv: kv[0]):
+    out = ctx.output("report")
+    # each evaluation's recorded paths are relative to its own folder: make them the report's
+    eval_dirs = {s: (q if q.is_dir() else q.parent) for s, q in ctx.inputs_by("evaluation", "style").items()}
+    for s, m in sorted(evaluations.items(), key=lambda kv: kv[0]):
+        m = rebase_metrics(m, eval_dirs[s], out)
         metrics["styles"].update(m.get("styles", {}))
         for k in ("semantic_accuracy", "renders", "options"):
             metrics.setdefault(k, m.get(k))
@@ -56,7 +76,7 @@ def report(ctx: StageContext) -> None:
     figures = ctx.load_by("evaluation", "style", kind="figures") if ctx.provides("evaluation", "figures") or \
         "evaluation" not in ctx.sources else {}
     heat_in = ctx.load_by("heatmaps", "style")
-    root = original.info.get("dataset_root")
+    root = original.dataset_root(context_dataset_root(ctx))
     tests = original.of_kind("test")
     pick = [tests[i] for i in sorted(set(np.linspace(0, len(tests) - 1, min(p.max_views, len(tests))).round().astype(int)))] if tests else []
     sections = []
@@ -74,7 +94,7 @@ def report(ctx: StageContext) -> None:
                 cols["palette ground truth"] = gt
             views.append(ViewImages(r["view_id"], cols))
         sm = metrics["styles"].get(style, {})
-        refs = [Path(x) for x in (sm.get("style_fidelity") or {}).get("references", []) if Path(x).is_file()]
+        refs = [f for x in (sm.get("style_fidelity") or {}).get("references", []) if (f := resolve_recorded(x, out)).is_file()]
         heat = []
         fig = figures.get(style) or figures.get("")
         if fig is not None:
@@ -84,10 +104,38 @@ def report(ctx: StageContext) -> None:
         if h is not None:
             heat += [(f.stem.replace("_", " "), f) for f in sorted(Path(h).rglob("*.png"))]
         sections.append(StyleSection(style, refs, views, heat, sm))
-    out = ctx.output("report")
-    try:
-        build_report(out, sections, title=p.title, tasks=ctx.upstream_meta, semantic=metrics.get("semantic_accuracy"))
-    except FileNotFoundError as e:
-        raise StageError(str(e)) from None
+    with tempfile.TemporaryDirectory() as tmp:
+        viewer = _viewer_section(ctx, original, Path(tmp) / "still.png")
+        try:
+            build_report(out, sections, title=p.title, tasks=ctx.upstream_meta, semantic=metrics.get("semantic_accuracy"),
+                         viewer=viewer)
+        except FileNotFoundError as e:
+            raise StageError(str(e)) from None
     (out / "metrics.json").write_text(json.dumps(metrics, indent=1))
     ctx.record(styles=sorted(stylized), upstream_tasks=len(ctx.upstream_meta))
+
+
+def _viewer_section(ctx: StageContext, original, still: Path):
+    """The report's "View in 3D" section: the command with the pipeline
+    file's name (a placeholder in a context built by hand) and, with a
+    ``scene`` input, the still of the overview, rendered into ``still``."""
+    import shlex
+
+    from fpgs_flow.evaluation.overview import render_overview_still
+    from fpgs_flow.evaluation.report import ViewerSection
+
+    command = f"fpgs-flow view {shlex.quote(ctx.pipeline_file or 'PIPELINE.yaml')}"
+    scene = ctx.load_one("scene")
+    if scene is None:
+        return ViewerSection(command)
+    cams = [r["cam_to_world"] for r in original.rows if r.get("cam_to_world") is not None]
+    try:
+        info = render_overview_still(scene, still, max_gaussians=ctx.params.still_max_gaussians,  # type: ignore[attr-defined]
+                                     cam_to_worlds=cams or None)
+    except ValueError as e:
+        raise StageError(f"input 'scene': {e}") from None
+    ctx.record(viewer_still=info)
+    part = "all" if info["gaussians"] == info["static_gaussians"] else f"the {info['gaussians']:,} most opaque and largest"
+    return ViewerSection(command, still, f"The viewer's opening view (above and behind the scene, looking at its centre), "
+                                         f"rendered on CPU by fpgs-flow at SH degree 0 from {part} of the scene's "
+                                         f"{info['static_gaussians']:,} static Gaussians.")

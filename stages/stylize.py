@@ -9,6 +9,7 @@ from typing import Literal
 from fpgs_flow.engine import Input, StageContext, StageError, StageParams, stage
 from fpgs_flow.errors import UserInputError
 from fpgs_flow.params import bool_field, config_from, int_field, shared
+from fpgs_flow.portable import relative_path
 from fpgs_flow.style.options import StylizeOptions
 
 #: outputs of ``style_scene_cache``, read back by ``stylize``
@@ -61,8 +62,8 @@ def style_scene_cache(ctx: StageContext) -> None:
     try:  # what these loaders raise for a missing or unusable file
         store = ctx.load_one("store")
         nets, weights = load_style_nets(p.mlp_vgg, p.decoder)
-        if ae is not None:
-            ae_decode, ae_info = ae.model().decode, str(ae.file)
+        if ae is not None:  # recorded relative to the cache folder, like the store (portable workspaces)
+            ae_decode, ae_info = ae.model().decode, relative_path(ae.file, ctx.output(CACHE_OUTPUT))
     except (UserInputError, FileNotFoundError) as e:
         raise StageError(str(e)) from None
     if ae is not None:
@@ -71,7 +72,7 @@ def style_scene_cache(ctx: StageContext) -> None:
     with torch.no_grad():
         cache = build_scene_cache(store, ctx.output(CACHE_OUTPUT), nets=nets, ae_decode=ae_decode, rank=p.rank, dtype=p.dtype,
                                   sample_rows=p.sample_rows, opacity_threshold=p.opacity_threshold, progress=ctx.progress,
-                                  info={"store": str(store.path), "autoencoder": ae_info})
+                                  info={"store": relative_path(store.path, ctx.output(CACHE_OUTPUT)), "autoencoder": ae_info})
     if p.ply_template:
         from fpgs_flow.gaussians.ply import export_ply
 

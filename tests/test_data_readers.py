@@ -61,7 +61,8 @@ def test_opencv_undistortion_into_cache(tmp_path):
     cache = tmp_path / "cache"
     m = ingest("colmap", root, tmp_path / "m", undistort="opencv", cache_dir=cache)
     assert m.info["undistorted"] is True and m.root == cache.resolve()
-    assert m.info["source_root"] == str(root.resolve())
+    # recorded relative to the manifest folder (portable), resolved to the dataset
+    assert (m.path / m.info["source_root"]).resolve() == root.resolve()
     r = m.frame_rows()[0]
     assert r["camera_model"] == "PINHOLE" and r["distortion"] == []
     img = cv2.imread(str(m.root / r["image_path"]))

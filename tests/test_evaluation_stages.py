@@ -172,7 +172,7 @@ def test_semantic_accuracy_of_rendered_latents(pipeline):
     from fpgs_flow.semantics.labels import class_embedding_table
 
     res, rows = semantic_accuracy_views(vs, lambda z: z @ table, class_embedding_table(), EvalOptions(),
-                                        vs.info["dataset_root"])
+                                        vs.dataset_root())
     assert res["views"] == 2 and res["pixel_accuracy"] > 0.95 and len(rows) == 2
 
 

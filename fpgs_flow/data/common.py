@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from fpgs_flow.errors import UserInputError
+from fpgs_flow.portable import relative_path
 
 SEMANTIC_DIRS = ("semantics", "semantic")
 DEPTH_DIRS = ("depths", "depth")
@@ -78,7 +79,8 @@ class ImageChecker:
             st = path.stat()
         except FileNotFoundError:
             raise FileNotFoundError(f"{path}: image not found (listed in {listed_in})") from None
-        key = str(path.resolve())
+        # relative to the cache's folder: the ingest artifact holding it records no absolute path
+        key = relative_path(path, self.cache_file.parent) if self.cache_file is not None else str(path.resolve())
         fp = [st.st_size, st.st_mtime_ns, st.st_ino, st.st_ctime_ns]
         hit = self.cache.get(key)
         # [*fp, w, h]; entries of another shape (older caches kept [size, mtime, w, h]) are decoded again

@@ -9,8 +9,12 @@ Schema version 1 (documented in docs/datasets.md):
 - ``dynamic_points.parquet`` (optional): points of moving objects, each with
   its instance id and the frame index it was measured at (KITTI-360's
   dynamic LiDAR maps).
-- ``dataset.json``: schema_version, reader, root (absolute dataset root; image
-  paths are relative to it), sequences, undistorted, counts of skipped frames.
+- ``dataset.json``: schema_version, reader, root (the dataset root, relative
+  to the manifest folder, e.g. ``../../../../../datasets/city`` or, for an
+  undistorted copy kept in the ingest artifact, ``undistorted``; image paths
+  are relative to it), sequences, undistorted, counts of skipped frames. No
+  path in it is absolute (older manifests with an absolute root still load),
+  so a workspace moved with its project keeps working; see :func:`manifest_root`.
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from fpgs_flow.errors import UserInputError
+from fpgs_flow.portable import is_inside, relative_path, resolve_recorded
 
 SCHEMA_VERSION = 1
 
@@ -272,15 +277,16 @@ def write_manifest(result: IngestResult, out_dir: str | Path) -> Path:
     info = {
         "schema_version": SCHEMA_VERSION,
         "reader": result.reader,
-        "root": str(Path(result.root).resolve()),
+        "root": relative_path(result.root, out),
         "sequences": result.sequences,
         "undistorted": bool(result.undistorted),
         "n_frames": len(result.frames),
         "skipped": result.skipped,
     }
     if result.source_root is not None:
-        info["source_root"] = str(Path(result.source_root).resolve())
-    info.update(result.extra)
+        info["source_root"] = relative_path(result.source_root, out)
+    # a reader's extra paths (the COLMAP model folder...) are made relative too
+    info.update({k: _portable(v, out) for k, v in result.extra.items()})
     tmp = out / "dataset.json.tmp"
     tmp.write_text(json.dumps(info, indent=1))
     os.replace(tmp, out / "dataset.json")
@@ -299,8 +305,37 @@ def read_manifest_table(manifest_dir: str | Path, table: str, columns: list[str]
     return pq.read_table(f, columns=columns) if f.is_file() else None
 
 
-def load_manifest(path: str | Path) -> Manifest:
-    """Load a manifest folder written by the ingest stage."""
+def _portable(value: Any, out: Path) -> Any:
+    """An absolute path among a reader's extra facts, relative to ``out``."""
+    if isinstance(value, Path) or (isinstance(value, str) and os.path.isabs(value)):
+        return relative_path(value, out)
+    return value
+
+
+def manifest_root(manifest_dir: str | Path, recorded: str, dataset_root: str | Path | None = None) -> Path:
+    """The dataset root of a manifest folder whose dataset.json records
+    ``recorded`` (relative to the folder; absolute in older manifests).
+
+    When that root does not exist here (the dataset lives outside a project
+    that was moved, or cluster workers mount it elsewhere), the pipeline's
+    current dataset root ``dataset_root`` is used instead, unless the
+    recorded root is inside the manifest folder (an undistorted copy must be
+    there). Neither existing is a one-line UserInputError."""
+    found = resolve_recorded(recorded, manifest_dir)
+    if found.is_dir():
+        return found
+    if dataset_root is not None and not is_inside(recorded) and Path(dataset_root).is_dir():
+        return Path(dataset_root)
+    info = Path(manifest_dir) / "dataset.json"
+    also = f", nor does the pipeline's dataset root {dataset_root}" if dataset_root is not None else ""
+    raise UserInputError(
+        f"{info}: dataset root {recorded!r} ({found}) does not exist{also}; point the pipeline's dataset "
+        "manifest 'root' at the dataset, or re-run the ingest (`fpgs-flow run ... --force ingest`)")
+
+
+def load_manifest(path: str | Path, dataset_root: str | Path | None = None) -> Manifest:
+    """Load a manifest folder written by the ingest stage; its dataset root
+    is resolved by :func:`manifest_root` (``dataset_root``: the pipeline's)."""
     p = Path(path)
     info_file = p / "dataset.json"
     frames_file = manifest_table_file(p, "frames")
@@ -319,5 +354,8 @@ def load_manifest(path: str | Path) -> Manifest:
     missing = [n for n in FRAMES_SCHEMA.names if n not in frames.column_names]
     if missing:
         raise UserInputError(f"{frames_file}: missing columns {', '.join(missing)}")
-    return Manifest(path=p, root=Path(info["root"]), info=info, frames=frames, objects=read_manifest_table(p, "objects"),
+    if not isinstance(info.get("root"), str):
+        raise UserInputError(f"{info_file}: field 'root' is missing or not a path")
+    root = manifest_root(p, info["root"], dataset_root)
+    return Manifest(path=p, root=root, info=info, frames=frames, objects=read_manifest_table(p, "objects"),
                     points=read_manifest_table(p, "points"), dynamic_points=read_manifest_table(p, "dynamic_points"))

@@ -26,7 +26,9 @@ UNTYPED = ("file", "folder")
 class ArtifactKind(Protocol):
     """An IO handler of one kind of artifact. ``load`` may raise the library's
     own errors (FileNotFoundError, UserInputError...) for a bad artifact; a
-    handler may also define ``describe(path) -> str``."""
+    handler may also define ``describe(path) -> str``, and ``load_in(path,
+    ctx)``, which a stage's ``ctx.load`` calls instead of ``load`` when the
+    object depends on the task's context (the manifest's dataset root)."""
 
     #: what the kind is, for messages and the docs ("a Gaussian store")
     what: str

@@ -166,6 +166,8 @@ class Planner:
             }
             if s.type.reads_upstream_meta:  # only then: other stages' keys stay as they were
                 identity["upstream_meta"] = self._upstream_facts(deps)
+            if s.type.reads_pipeline_file:  # a name, not a path: a moved project keeps its keys
+                identity["pipeline_file"] = self.p.path.name
             key = hash_obj(identity)[:32]
             task = Task(
                 stage=s.name, partition=partition, label=label, key=key, identity=identity,
@@ -246,4 +248,6 @@ class Planner:
             ids = sorted(k for k in set(old_facts) | set(new_facts) if old_facts.get(k) != new_facts.get(k))
             shown = ", ".join(ids[:3]) + (" ..." if len(ids) > 3 else "")
             return f"upstream facts changed ({shown})"
+        if old.get("pipeline_file") != new.get("pipeline_file"):
+            return f"pipeline file renamed ({old.get('pipeline_file')} -> {new.get('pipeline_file')})"
         return "artifact missing"

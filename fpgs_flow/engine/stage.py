@@ -92,6 +92,10 @@ class StageContext:
     #: task id: {"merge[_]": {"stage", "partition", "seconds", "started",
     #: "finished", "host", "record"}}. They are part of this task's key.
     upstream_meta: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
+    #: Only for a stage declared with ``reads_pipeline_file=True``: the
+    #: pipeline file's name in its folder (``pipeline_drive.yaml``; never a
+    #: path), e.g. to show a command that opens its results. Part of the key.
+    pipeline_file: str | None = None
     #: input name -> the artifact kind this stage type expects there (set
     #: by the engine, or by calling the stage function directly)
     input_kinds: Mapping[str, str | None] = field(default_factory=dict)
@@ -126,7 +130,7 @@ class StageContext:
         """:meth:`load` of an input that must be one artifact (a one-entry
         partition dict is unwrapped); None when the input is not connected."""
         p = self.single_input(name, kind)
-        return None if p is None else get_kind(self.kind_of(name, kind)).load(p)
+        return None if p is None else self._load_with(get_kind(self.kind_of(name, kind)), p)
 
     def path(self, name: str, kind: str | None = None) -> Path | dict[str, Path] | None:
         """The path(s) of an input's output of ``kind`` (default: the kind the
@@ -150,7 +154,7 @@ class StageContext:
         if p is None:
             return None
         handler = get_kind(self.kind_of(name, kind))
-        return {k: handler.load(x) for k, x in p.items()} if isinstance(p, dict) else handler.load(p)
+        return {k: self._load_with(handler, x) for k, x in p.items()} if isinstance(p, dict) else self._load_with(handler, p)
 
     def load_by(self, name: str, dimension: str, kind: str | None = None) -> dict[str, Any]:
         """:meth:`load` keyed by one partition dimension's value (see :meth:`inputs_by`)."""
@@ -158,7 +162,14 @@ class StageContext:
         if not items:
             return {}
         handler = get_kind(self.kind_of(name, kind))
-        return {v: handler.load(self._resolve(name, p, kind)) for v, p in items.items()}
+        return {v: self._load_with(handler, self._resolve(name, p, kind)) for v, p in items.items()}
+
+    def _load_with(self, handler: Any, path: Path) -> Any:
+        """``handler.load(path)``, or ``handler.load_in(path, self)`` for a kind
+        whose loading depends on the task (a manifest falls back to the
+        pipeline's current dataset root, ``self.dataset``)."""
+        load_in = getattr(handler, "load_in", None)
+        return load_in(path, self) if load_in is not None else handler.load(path)
 
     def provides(self, name: str, kind: str) -> bool:
         """Whether the engine connected ``name`` to an output of ``kind``
@@ -270,6 +281,9 @@ class StageType:
     #: The stage reads the recorded facts of its upstream tasks
     #: (StageContext.upstream_meta); they become part of its key.
     reads_upstream_meta: bool = False
+    #: The stage is handed the pipeline file's name (StageContext.pipeline_file),
+    #: part of its key.
+    reads_pipeline_file: bool = False
     doc: str = ""
     #: input name -> the artifact kind it expects (None: any)
     input_kinds: Mapping[str, str | None] = field(default_factory=dict)
@@ -295,6 +309,7 @@ def stage(
     external_inputs: ExternalInputs | None = None,
     publishes: Sequence[str] = (),
     reads_upstream_meta: bool = False,
+    reads_pipeline_file: bool = False,
 ) -> Callable[[Callable[[StageContext], None]], Callable[[StageContext], None]]:
     """Register a stage type.
 
@@ -312,6 +327,8 @@ def stage(
     facts (timings, host, ``ctx.record`` facts) of every task upstream of it
     as ``ctx.upstream_meta`` and makes them part of its key, so it is expanded
     once those tasks have finished and runs again when their facts change.
+    ``reads_pipeline_file`` hands it the pipeline file's name as
+    ``ctx.pipeline_file`` (part of its key: renaming the file re-runs it).
     """
     parts = (partitioning,) if isinstance(partitioning, str) else tuple(partitioning)
     for p in parts:
@@ -338,6 +355,7 @@ def stage(
             external_inputs=external_inputs,
             publishes=tuple(publishes),
             reads_upstream_meta=bool(reads_upstream_meta),
+            reads_pipeline_file=bool(reads_pipeline_file),
             doc=(func.__doc__ or "").strip(),
             input_kinds={n: d.kind for n, d in decl.items()},
             output_kinds=outs,

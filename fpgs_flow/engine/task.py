@@ -64,7 +64,9 @@ def execute_task(spec: TaskSpec, *upstream: Any) -> dict[str, Any]:
     """Run one stage partition into a temporary folder, then rename it into
     place. ``upstream`` only orders the task after its dependencies."""
     from .discovery import load_stage_types
+    from .pathmap import localize
 
+    spec = localize(spec)  # a worker that mounts the workspace elsewhere
     types = load_stage_types(spec.plugins, Path(spec.base))
     st = types[spec.stage_type]
     final = Path(spec.artifact_dir)
@@ -95,6 +97,7 @@ def execute_task(spec: TaskSpec, *upstream: Any) -> dict[str, Any]:
             partition_files={k: [Path(p) for p in v] for k, v in spec.partition_files.items()},
             # the facts are in the identity (so in the key) of a stage that reads them
             upstream_meta=spec.identity.get("upstream_meta", {}),
+            pipeline_file=spec.identity.get("pipeline_file"),
             input_kinds=dict(st.input_kinds),
             sources={k: InputSource(**v) for k, v in spec.sources.items()},
             num_threads=spec.num_threads,

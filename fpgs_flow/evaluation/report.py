@@ -1,9 +1,11 @@
 """The static HTML report: ``index.html`` plus the images it shows, in one
 folder that opens in a browser without a server (images by relative path).
 
-Per style: the reference images, a grid of test views (original render,
-FPGS stylisation, 2D per-frame baseline, palette ground truth when the
-dataset has it), similarity / warp-error heatmaps, and the metrics tables;
+First how to open the scene in the interactive viewer (``fpgs-flow view``,
+the exact command) with a still of the viewer's opening view. Per style:
+the reference images, a grid of test views (original render, FPGS
+stylisation, 2D per-frame baseline, palette ground truth when the dataset
+has it), similarity / warp-error heatmaps, and the metrics tables;
 then the stage timings and which encoders and weights every stage used, from
 the recorded facts of the tasks the report was built from (plain dicts: the
 caller reads them, nothing here knows where they are kept). The page carries a small script that marks, in the DOM,
@@ -38,6 +40,15 @@ class StyleSection:
     views: list[ViewImages] = field(default_factory=list)
     heatmaps: list[tuple[str, Path]] = field(default_factory=list)  # (caption, file)
     metrics: dict[str, Any] = field(default_factory=dict)  # one style's summary from evaluate_style
+
+
+@dataclass
+class ViewerSection:
+    """How to open the results in ``fpgs-flow view``, and a still of its opening view."""
+
+    command: str  # exact, e.g. "fpgs-flow view pipeline.yaml"
+    still: Path | None = None  # an image of the opening view (None: no scene to render)
+    caption: str = ""
 
 
 #: task id -> the facts recorded when the task's artifact was built:
@@ -144,6 +155,12 @@ section{border-top:2px solid #eee;padding-top:8px;margin-top:18px}
 <div id="img-warning">Some images of this report did not load.</div>
 {% if headline %}<h2>Summary</h2><table><tr>{% for h in headline.head %}<th>{{ h }}</th>{% endfor %}</tr>
 {% for r in headline.rows %}<tr>{% for c in r %}<td>{{ c }}</td>{% endfor %}</tr>{% endfor %}</table>{% endif %}
+{% if viewer %}<section id="view-in-3d"><h2>View in 3D</h2>
+<p>Fly through the original and stylised scenes in the browser: from the project folder (the pipeline file's folder), run</p>
+<pre><code id="viewer-command">{{ viewer.command }}</code></pre>
+<p class="sub">It prints the address to open (127.0.0.1 unless told otherwise).</p>
+{% if viewer.still %}<figure style="margin:0"><img src="{{ viewer.still }}" alt="viewer opening view" style="max-width:960px;width:100%;border:1px solid #ddd"><figcaption>{{ viewer.caption }}</figcaption></figure>{% endif %}
+</section>{% endif %}
 {% for s in styles %}
 <section id="style-{{ s.style }}"><h2>Style: {{ s.style }}</h2>
 {% if s.references %}<h3>Reference images</h3><div class="refs">{% for r in s.references %}<img src="{{ r }}" alt="reference {{ loop.index }}">{% endfor %}</div>{% endif %}
@@ -200,11 +217,13 @@ def build_report(
     tasks: TaskFacts | None = None,
     semantic: Mapping[str, Any] | None = None,
     generated: str | None = None,
+    viewer: ViewerSection | None = None,
 ) -> Path:
     """Write ``out_dir/index.html`` and ``out_dir/images/`` (copies of every
     image shown); returns the index path. ``tasks`` (task id -> recorded
     facts) feed the timings and provenance tables; ``generated`` defaults to
-    when the newest of them finished, so the same inputs give the same page."""
+    when the newest of them finished, so the same inputs give the same page.
+    ``viewer`` adds the "View in 3D" section (its still copied in too)."""
     import jinja2
 
     root = Path(out_dir)
@@ -254,10 +273,14 @@ def build_report(
     if semantic and "skipped" not in semantic:
         sem = {"pixel_accuracy": _fmt(semantic.get("pixel_accuracy")), "miou": _fmt(semantic.get("miou")),
                "views": semantic.get("views")}
+    view = None
+    if viewer is not None:
+        still = _copy(viewer.still, root / "images", "viewer_still", root) if viewer.still is not None else None
+        view = {"command": viewer.command, "still": still, "caption": viewer.caption}
     env = jinja2.Environment(autoescape=jinja2.select_autoescape(default=True, default_for_string=True))
     html = env.from_string(TEMPLATE).render(
         title=title, generated=generated or _when(newest), n_tasks=len(tasks or {}),
-        styles=styles, timings=timings, headline=headline, semantic=sem,
+        styles=styles, timings=timings, headline=headline, semantic=sem, viewer=view,
         provenance=[{"task": p["task"], "facts": _fmt(p["facts"])} for p in provenance(tasks)])
     index = root / "index.html"
     index.write_text(html, encoding="utf-8")

@@ -191,17 +191,28 @@ def render_view_set(
 ) -> list[dict[str, Any]]:
     """Render every view of ``views`` into ``out_dir`` (see module doc) and
     return the index rows. ``gaussians`` is a
-    :class:`fpgs_flow.gaussians.store.GaussianTensors`."""
+    :class:`fpgs_flow.gaussians.store.GaussianTensors`, or a spatially
+    indexed :class:`~fpgs_flow.gaussians.store.GaussianStore` from which each
+    view reads only what it can see (its rows then record ``bytes_read`` and
+    ``bytes_drawn``)."""
     import torch
 
     from fpgs_flow.gaussians.render import render
+    from fpgs_flow.gaussians.store import GaussianStore
+    from fpgs_flow.gaussians.visible import read_view
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    latents = gaussians.latents if (render_latents and gaussians.latents is not None) else None
-    dynamic = gaussians.instance_ids is not None and bool((gaussians.instance_ids >= 0).any())
+    store = gaussians if isinstance(gaussians, GaussianStore) else None
     rows = []
     for i, v in enumerate(views):
+        io: dict[str, Any] = {}
+        if store is not None:
+            seen = read_view(store, v.camera)
+            gaussians = seen.gaussians
+            io = {"bytes_read": seen.bytes_read, "bytes_drawn": seen.bytes_drawn}
+        latents = gaussians.latents if (render_latents and gaussians.latents is not None) else None
+        dynamic = gaussians.instance_ids is not None and bool((gaussians.instance_ids >= 0).any())
         tf = None
         if dynamic and instance_transforms and v.frame_index is not None:
             tf = instance_transforms.get((v.sequence, int(v.frame_index)), {})
@@ -217,7 +228,7 @@ def render_view_set(
         if res.features is not None:
             files["latents"] = f"{v.view_id}.latents.npy"
             np.save(out / files["latents"], res.features.cpu().numpy().astype(np.float16))
-        rows.append(view_row(v, render_seconds=secs, **files))
+        rows.append(view_row(v, render_seconds=secs, **files, **io))
         if progress is not None:
             progress((i + 1) / len(views), f"rendered {v.view_id} ({i + 1}/{len(views)})")
     return rows
@@ -243,6 +254,20 @@ class ViewSet:
         info_file = folder / "_info.json"
         info = json.loads(info_file.read_text()) if info_file.is_file() else {}
         return cls(folder, pq.read_table(index).to_pylist(), info)
+
+    def dataset_root(self, fallback: str | Path | None = None) -> Path | None:
+        """The dataset root of the rendered frames: ``_info.json``'s
+        ``dataset_root`` (relative to this views folder; absolute in older
+        renders) when it exists here, else ``fallback`` (the pipeline's
+        current dataset root), else None."""
+        from fpgs_flow.portable import resolve_recorded
+
+        recorded = self.info.get("dataset_root")
+        if recorded:
+            found = resolve_recorded(recorded, self.folder)
+            if found.is_dir():
+                return found
+        return Path(fallback) if fallback is not None else None
 
     @property
     def ids(self) -> list[str]:

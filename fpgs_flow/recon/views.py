@@ -42,11 +42,13 @@ def load_image(path: Path, camera: Camera, distortion: Sequence[float] | None, s
 
 
 def load_views(manifest_dir: str | Path, split: str | None = "train", sequence: str | None = None,
-               frame_ids: Sequence[str] | None = None, scale: float = 1.0) -> list[View]:
-    """Views of one split (None = all), filtered by sequence / frame ids."""
+               frame_ids: Sequence[str] | None = None, scale: float = 1.0,
+               dataset_root: str | Path | None = None) -> list[View]:
+    """Views of one split (None = all), filtered by sequence / frame ids
+    (``dataset_root``: the pipeline's, the fallback of the manifest's root)."""
     from ..data.manifest import load_manifest
 
-    m = load_manifest(manifest_dir)
+    m = load_manifest(manifest_dir, dataset_root=dataset_root)
     rows = m.frame_rows(split)
     if sequence is not None:
         rows = [r for r in rows if r["sequence"] == sequence]

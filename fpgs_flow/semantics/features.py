@@ -50,9 +50,13 @@ class FrameRecord:
 
 
 def read_manifest_frames(manifest_dir: str | Path, *, splits: Sequence[str] | None = None,
-                         sequence: str | None = None) -> list[FrameRecord]:
-    """Frames of a manifest folder (frames.parquet + dataset.json), paths made absolute."""
+                         sequence: str | None = None, dataset_root: str | Path | None = None) -> list[FrameRecord]:
+    """Frames of a manifest folder (frames.parquet + dataset.json), paths made
+    absolute against its dataset root (``dataset_root``: the pipeline's, the
+    fallback when the recorded one is not there; see ``manifest_root``)."""
     import pyarrow.parquet as pq
+
+    from fpgs_flow.data.manifest import manifest_root
 
     d = Path(manifest_dir)
     if (d / "manifest" / "frames.parquet").is_file() and not (d / "frames.parquet").is_file():
@@ -63,8 +67,8 @@ def read_manifest_frames(manifest_dir: str | Path, *, splits: Sequence[str] | No
     if not dj.is_file():
         raise FileNotFoundError(f"{dj}: manifest has no dataset.json")
     try:
-        root = Path(json.loads(dj.read_text())["root"])
-    except (KeyError, json.JSONDecodeError) as e:
+        root = manifest_root(d, json.loads(dj.read_text())["root"], dataset_root)
+    except (KeyError, TypeError, json.JSONDecodeError) as e:
         raise UserInputError(f"{dj}: cannot read field 'root' ({e})") from None
     table = pq.read_table(fp).to_pylist()
     out = []

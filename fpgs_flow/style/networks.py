@@ -18,7 +18,7 @@ from fpgs_flow.semantics.labels import read_label_map
 
 from .decoder import ColorDecoder, load_decoder
 from .vgg import CNNVGGRelu21, MLPVGG, mlp_vgg_pixels
-from .weights import WeightsNotFoundError, resolve_weight
+from .weights import WeightsNotFoundError, resolve_weight, sha256_of
 
 
 @dataclass
@@ -43,7 +43,14 @@ def load_style_nets(mlp_vgg: str | None = None, decoder: str | None = None, allo
     p_mlp = resolve_weight("mlp_vgg", mlp_vgg, allow_download=allow_download)
     p_dec = resolve_weight("decoder", decoder, allow_download=allow_download)
     nets = StyleNets(MLPVGG.from_file(p_mlp).eval(), load_decoder(p_dec).eval())
-    return nets, {"mlp_vgg": str(p_mlp), "decoder": str(p_dec)}
+    return nets, {"mlp_vgg": weight_fact(p_mlp), "decoder": weight_fact(p_dec)}
+
+
+def weight_fact(path: str | Path) -> str:
+    """How a weight file is recorded in artifacts: its name and content digest
+    (``mlp_vgg_relu2_1.pth sha256:bbde1fb737ea5fe8``), never the folder it was
+    found in, which is a path of the machine that ran the task."""
+    return f"{Path(path).name} sha256:{sha256_of(Path(path))[:16]}"
 
 
 def reference_encoder(

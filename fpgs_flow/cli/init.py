@@ -1,0 +1,69 @@
+"""``fpgs-flow init``: write a data manifest and a pipeline for your own
+capture (see :mod:`fpgs_flow.data.init_project`)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from .errors import fail, guarded
+from .outputs import OVERWRITE, check_files
+
+
+def init_cmd(
+    colmap: Optional[Path] = typer.Option(None, "--colmap", help="a COLMAP dataset folder (images/, sparse/0)"),
+    kitti360: Optional[Path] = typer.Option(None, "--kitti360", help="a KITTI-360 root (calibration/, data_poses/, data_2d_raw/)"),
+    sequence: list[str] = typer.Option([], "--sequence", help="with --kitti360: a sequence (repeatable)"),
+    nerfstudio: Optional[Path] = typer.Option(None, "--nerfstudio", help="a nerfstudio dataset folder (transforms.json)"),
+    ply: Optional[Path] = typer.Option(None, "--ply", help="a scene trained elsewhere: import it instead of reconstructing"),
+    ply_format: str = typer.Option("inria", "--ply-format", help="the .ply's trainer: inria, gsplat or nerfstudio"),
+    transforms: Optional[Path] = typer.Option(None, "--transforms", help="with --ply: nerfstudio's dataparser_transforms.json"),
+    styles: Path = typer.Option(..., "--styles", help="a folder with one sub-folder of reference images (or one image) per style"),
+    out: Path = typer.Option(Path("pipeline.yaml"), "--out", help="the pipeline file to write (its data manifest goes to data_manifests/ beside it)"),
+    preset: str = typer.Option("full", "--preset", help="full: the libraries' training defaults; quick: a short first run that checks the setup end to end"),
+    overwrite: bool = OVERWRITE,
+    verbose: bool = typer.Option(False, "--verbose", "-v", help="show tracebacks"),
+) -> None:
+    """Write a data manifest and a pipeline for a dataset folder and a style
+    folder; the semantic encoder is picked from what is there."""
+    from fpgs_flow.data.init_project import Capture, init_project
+
+    given = [(r, p) for r, p in (("colmap", colmap), ("kitti360", kitti360), ("nerfstudio", nerfstudio)) if p is not None]
+    if len(given) != 1:
+        fail("give exactly one of --colmap ROOT, --kitti360 ROOT --sequence SEQ, --nerfstudio ROOT")
+    if ply_format not in ("inria", "gsplat", "nerfstudio"):
+        fail(f"--ply-format {ply_format!r}: choose inria, gsplat or nerfstudio")
+    if sequence and given[0][0] != "kitti360":
+        fail("--sequence goes with --kitti360")
+    if out.suffix not in (".yaml", ".yml"):
+        fail(f"--out {out}: give a .yaml file name for the pipeline")
+    reader, root = given[0]
+
+    def absolute(p: Path | None) -> Path | None:
+        return None if p is None else p.expanduser().resolve()
+
+    cap = Capture(reader=reader, root=absolute(root), styles=absolute(styles), sequences=list(sequence),  # type: ignore[arg-type]
+                  ply=absolute(ply), ply_format=ply_format, transforms=absolute(transforms))  # type: ignore[arg-type]
+    target = absolute(out)
+    result, texts = guarded(verbose, lambda: init_project(cap, target, preset))  # type: ignore[arg-type]
+    check_files(texts, overwrite)
+
+    def write() -> None:
+        for path, text in texts.items():
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(text)
+
+    guarded(verbose, write)
+    typer.echo(f"wrote {result.dataset} (the data manifest)")
+    typer.echo(f"wrote {result.pipeline}: {len(result.styles)} style(s) ({', '.join(result.styles)}), "
+               f"semantic encoder: {result.semantic}")
+    for w in result.warnings:
+        typer.echo(f"warning: {w}", err=True)
+    run = "batch-stylize" if reader == "kitti360" else "run"
+    typer.echo(f"next: fpgs-flow {run} {out}")
+
+
+def register(app: typer.Typer) -> None:
+    app.command("init")(init_cmd)
