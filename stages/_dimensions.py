@@ -5,6 +5,9 @@ of dataset manifests: the domain knowledge the engine does not have.
 - ``style``: the pipeline's ``styles:`` (or the command line's ``--styles``),
   else the dataset manifest's ``references``; each style stands for its
   reference images, which are fingerprinted into the keys of its tasks.
+- ``chunk``: the pipeline's ``view_chunks: N``: N parts of the views a
+  render selects (``c000of008`` ...), rendered as parallel tasks and joined
+  by ``collect_views``.
 """
 
 from __future__ import annotations
@@ -12,7 +15,9 @@ from __future__ import annotations
 import glob
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
+
+from pydantic import Field
 
 from fpgs_flow.engine import dataset_loader, dimension
 from fpgs_flow.engine.partitions import DimensionSource
@@ -60,6 +65,19 @@ def styles(src: DimensionSource) -> dict[str, list[Path]]:
         ref_base = src.dataset_path.parent if src.dataset_path else src.base
         out = expand_styles(refs, ref_base, src.dataset_path or src.path, {})
     return out
+
+
+#: ``view_chunks:``: into how many parallel tasks a chunked render splits its views
+ViewChunks = Annotated[int, Field(strict=True, ge=1, le=4096)] | None
+
+
+@dimension("chunk", key="view_chunks", schema=ViewChunks,
+           missing="the pipeline sets no view_chunks (view_chunks: N splits the rendered views into N tasks)")
+def view_chunks(src: DimensionSource) -> dict[str, list[Path]]:
+    from fpgs_flow.evaluation.views import chunk_label
+
+    n = src.value or 0
+    return {chunk_label(i, n): [] for i in range(n)}
 
 
 def styles_override(styles: str | list[str]) -> StylesConfig:

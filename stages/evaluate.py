@@ -59,7 +59,7 @@ def _autoencoder(ctx: StageContext) -> SemanticAutoencoder | None:
     params=Baseline2DParams,
     inputs={"views": "views", "dictionary": "style_dictionary", "autoencoder": Input("autoencoder", required=False)},
     outputs={"views": "views", "views.parquet": "file"},
-    partitioning=("style", "sequence_style"),
+    partitioning=("style", "sequence_style", "chunk_style"),
 )
 def baseline2d(ctx: StageContext) -> None:
     """Stylise every original render on its own (the 2D per-frame baseline)."""

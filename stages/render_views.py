@@ -35,11 +35,13 @@ class RenderParams(StageParams):
     params=RenderParams,
     inputs={"store": "gaussians", "manifest": "manifest"},
     outputs={"views": "views", "views.parquet": "file"},
-    partitioning=("none", "style"),
+    partitioning=("none", "style", "chunk", "chunk_style"),
 )
 def render_views(ctx: StageContext) -> None:
-    """Render the test views and trajectory runs to PNG + depth/alpha .npy."""
-    from fpgs_flow.evaluation.views import instance_transforms_by_frame, render_view_set, select_views, write_index
+    """Render the test views and trajectory runs to PNG + depth/alpha .npy
+    (partitioned by ``chunk``: one part of them; ``collect_views`` joins the parts)."""
+    from fpgs_flow.evaluation.views import (instance_transforms_by_frame, render_view_set, select_views, views_of_chunk,
+                                            write_index)
     from fpgs_flow.gaussians.store import GaussianTensors
 
     p: RenderParams = ctx.params  # type: ignore[assignment]
@@ -49,10 +51,12 @@ def render_views(ctx: StageContext) -> None:
         views = select_views(manifest.frame_rows(), split=p.split, max_views=p.max_views, scale=p.scale,
                              trajectory_runs=p.trajectory_runs, trajectory_length=p.trajectory_length,
                              trajectory_substeps=p.trajectory_substeps)
+        if not views:
+            raise StageError(f"{manifest.path}: no views to render (split {p.split!r} is empty and no trajectory fits)")
+        if "chunk" in ctx.partition:  # a chunk beyond the views renders none
+            views = views_of_chunk(views, ctx.partition["chunk"])
     except (FileNotFoundError, ValueError) as e:
         raise StageError(str(e)) from None
-    if not views:
-        raise StageError(f"{manifest.path}: no views to render (split {p.split!r} is empty and no trajectory fits)")
     # a spatially indexed store is read view by view (what each view sees);
     # otherwise the whole scene is held as tensors
     gaussians = store if store.row_bounds is not None else GaussianTensors.from_store(store)
@@ -67,8 +71,8 @@ def render_views(ctx: StageContext) -> None:
             "n_gaussians": store.n, "sh_degree": store.sh_degree, "stylized": store.attrs.get("stylized"),
             "partition": dict(ctx.partition), "params": p.model_dump(mode="json")}
     (out / "_info.json").write_text(json.dumps(info, indent=1))
-    secs = [r["render_seconds"] for r in rows]
-    if store.row_bounds is not None:
+    secs = [r["render_seconds"] for r in rows] or [0.0]
+    if store.row_bounds is not None and rows:
         ctx.record(bytes_read_per_view=int(sum(r["bytes_read"] for r in rows) / len(rows)),
                    bytes_drawn_per_view=int(sum(r["bytes_drawn"] for r in rows) / len(rows)))
     ctx.record(views=len(rows), test_views=sum(r["kind"] == "test" for r in rows),

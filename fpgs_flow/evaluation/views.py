@@ -20,6 +20,7 @@ alpha-weighted rendered latents), plus ``_info.json``; the index
 from __future__ import annotations
 
 import json
+import re
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -118,6 +119,23 @@ def select_views(
                                       a.get("semantic_path") if exact else None, run, k))
             run += 1
     return views
+
+
+def chunk_label(index: int, count: int) -> str:
+    """The ``chunk`` partition value of part ``index`` of ``count``."""
+    return f"c{index:03d}of{count:03d}"
+
+
+def views_of_chunk(views: Sequence[ViewSpec], label: str) -> list[ViewSpec]:
+    """The views of chunk ``label`` (``chunk_label``): the ``index``-th of
+    ``count`` contiguous, near-equal parts, so consecutive trajectory views
+    stay together; a part beyond the views is empty."""
+    m = re.fullmatch(r"c(\d+)of(\d+)", label)
+    if m is None or not int(m[1]) < int(m[2]):
+        raise ValueError(f"chunk {label!r} is not cIofN with I < N")
+    index, count = int(m[1]), int(m[2])
+    n = len(views)
+    return list(views[index * n // count:(index + 1) * n // count])
 
 
 def instance_transforms_by_frame(objects: Any | None) -> dict[tuple[str | None, int], dict[int, np.ndarray]]:

@@ -1,0 +1,73 @@
+"""Stage ``collect_views``: join the parts of a render partitioned by
+``chunk`` (``view_chunks: N`` in the pipeline) into one view set, as an
+unchunked render would have written it, for ``evaluate`` and ``report``."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+from fpgs_flow.engine import StageContext, StageError, stage
+
+#: the index columns that name files of the views folder
+FILE_COLUMNS = ("image", "depth", "alpha", "latents")
+
+
+def _link(src: Path, dst: Path) -> None:
+    """A hard link (no bytes copied; the parts stay in the cache), or a copy
+    where the file system has none."""
+    try:
+        os.link(src, dst)
+    except OSError:
+        shutil.copy2(src, dst)
+
+
+def _chunk_order(label: str) -> str:
+    """Sort key of an input's partition label: its chunk value (``c003of008``)."""
+    parts = dict(kv.split("=", 1) for kv in label.split(",") if "=" in kv)
+    return parts.get("chunk", label)
+
+
+@stage(
+    "collect_views",
+    version="1",
+    inputs={"views": "views"},
+    outputs={"views": "views", "views.parquet": "file"},
+    partitioning=("none", "style", "sequence_style"),
+)
+def collect_views(ctx: StageContext) -> None:
+    """The chunks' views in chunk order; files are hard-linked, not copied."""
+    from fpgs_flow.evaluation.views import write_index
+    from fpgs_flow.portable import rebased
+
+    try:
+        loaded = ctx.load("views")
+    except (FileNotFoundError, ValueError) as e:
+        raise StageError(str(e)) from None
+    parts = [loaded[k] for k in sorted(loaded, key=_chunk_order)] if isinstance(loaded, dict) else [loaded]
+    out = ctx.output("views")
+    out.mkdir(parents=True)
+    rows, seen, info = [], set(), None
+    for i, part in enumerate(parts):
+        for r in part.rows:
+            if r["view_id"] in seen:
+                raise StageError(f"{part.folder}: view {r['view_id']} is in two chunks (are the inputs one render's chunks?)")
+            seen.add(r["view_id"])
+            for col in FILE_COLUMNS:
+                if r.get(col):
+                    _link(part.folder / r[col], out / r[col])
+            rows.append(r)
+        if info is None and part.rows:  # the facts of the render, its recorded paths made this folder's
+            info = dict(part.info)
+            for key in ("dataset_root", "store"):
+                if info.get(key):
+                    info[key] = rebased(info[key], part.folder, out)
+            info["partition"] = dict(ctx.partition)
+        ctx.progress((i + 1) / len(parts), f"collected {len(rows)} views")
+    if not rows:
+        raise StageError("input 'views': the chunks hold no views")
+    write_index(rows, ctx.output("views.parquet"))
+    (out / "_info.json").write_text(json.dumps({**info, "chunks": len(parts)}, indent=1))
+    ctx.record(views=len(rows), chunks=len(parts))
