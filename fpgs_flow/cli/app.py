@@ -11,7 +11,7 @@ from pathlib import Path
 
 import typer
 
-from . import data, gaussians, init, semantics, style
+from . import data, gaussians, init, semantics, style, view
 from .errors import USER_ERRORS, fail, guarded, last_resort
 
 app = typer.Typer(
@@ -222,7 +222,7 @@ def list_stages() -> None:
         typer.echo(f"{name:22s} v{st.version:5s} [{', '.join(st.partitionings)}]  {first}")
 
 
-for _area in (data, gaussians, init, semantics, style):
+for _area in (data, gaussians, init, semantics, style, view):
     _area.register(app)
 
 
