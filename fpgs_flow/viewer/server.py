@@ -160,6 +160,15 @@ class SceneViewer:
         self._moving = self._send("/scene/moving", dynamic_splats(rows, self.tracks.transforms_at(frame), dc),
                                   self._moving)
 
+    def pick(self, name: str) -> None:
+        """Show ``name`` from the panel; B becomes the scene left when it was
+        ``name`` (so that A/B always swaps two different scenes)."""
+        with self._lock:
+            before = self.shown
+            self.show(name)
+            if self.b_control.value == name:
+                self.b_control.value = before
+
     def toggle_ab(self) -> None:
         """Swap the shown scene with the one chosen as B."""
         with self._lock:
@@ -194,7 +203,7 @@ class SceneViewer:
             ab = gui.add_button("A/B", hint="swap the shown scene with B")
             shown, total = self.rows.n, self.rows.total
             gui.add_markdown(f"{shown:,} of {total:,} Gaussians (budget {self.budget:,}); colours at SH degree 0")
-        self.style_control.on_update(lambda _: self.style_control.value != self.shown and self.show(self.style_control.value))
+        self.style_control.on_update(lambda _: self.style_control.value != self.shown and self.pick(self.style_control.value))
         ab.on_click(lambda _: self.toggle_ab())
         if self.cameras:
             with gui.add_folder("Cameras"):
