@@ -89,6 +89,8 @@ def lift(ctx: StageContext) -> None:
     if block_range is not None and not streamed:
         raise StageError("lift: lifting one block of a whole scene needs method 'average' and a spatially indexed "
                          "store (put an index_scene stage before lift)")
+    if block_range is not None:  # encode only the views that can see this block, not every view per block
+        rows = _views_meeting(src, rows, block_range, (feats.height, feats.width))
     ctx.progress(0.0, f"encoding {len(rows)} views")
     cache = ctx.out_dir / "_latent_maps.npy"
     views = EncodedViews(feats, rows, model, cache_file=cache, instance_transforms=transforms,
@@ -164,3 +166,30 @@ def _block_range(store, partition) -> tuple[int, int] | None:
         return (0, 0)  # a block that owns no Gaussians
     a, b = rows[partition["block"]]
     return int(a), int(b)
+
+
+def _views_meeting(store, rows: list[dict], block_range: tuple[int, int], size: tuple[int, int]) -> list[dict]:
+    """The frames whose frustum meets the box of one of rows [a, b) (its mean
+    +- 3 sigma: the test read_view applies per Gaussian, so no view that
+    would reach one of these rows is dropped; one box around the block would
+    not do, a block's sky discs make it kilometres wide). Keeps the first
+    frame when none does, so that an unseen block still gets latents of the
+    right width."""
+    from fpgs_flow.gaussians.spatial import boxes_in_frustum, frustum_planes, gaussian_extent
+    from fpgs_flow.semantics.features import camera_at
+
+    a, b = block_range
+    if b <= a or not rows:
+        return rows[:1]
+    d = store.read(["means", "log_scales"] + (["instance_id"] if "instance_id" in store.fields else []), a, b)
+    if "instance_id" in d and (d["instance_id"] >= 0).any():
+        return rows  # moving instances are drawn wherever their box puts them
+    lo, hi = gaussian_extent(d["means"], d["log_scales"])
+    step = 1 << 18  # rows per test: bounded memory for a block of millions
+
+    def sees(r: dict) -> bool:
+        planes = frustum_planes(camera_at(r, size))
+        return any(boxes_in_frustum(lo[i:i + step], hi[i:i + step], planes).any() for i in range(0, len(lo), step))
+
+    kept = [r for r in rows if sees(r)]
+    return kept or rows[:1]

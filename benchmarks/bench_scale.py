@@ -1,0 +1,304 @@
+"""City scale cost curves (issue 19): every stage of pipeline_city_large.yaml
+after reconstruction, on a synthetic town with a surfel scene of each
+Gaussian count, each stage run in a fresh process.
+
+For each count N: a surfel stand-in scene of N Gaussians is written (timed on
+its own: it replaces a GPU training run), then the pipeline's stages are run
+one prefix at a time (stages[:k+1]; the earlier ones are cached), each prefix
+as ``python -m fpgs_flow.cli run`` in a fresh subprocess, so its wall time and
+peak RSS (``os.wait4`` ru_maxrss, which covers the reaped descendants too;
+plus the peak RSS of the main process and of each dask worker, sampled with
+psutil) belong to that stage. The run record (``runs/*.json``) gives the
+seconds of each task, the render records the bytes read and drawn per view.
+Then a log-log fit of each stage's task seconds against N gives its growth
+exponent. One JSON file (printed too) and a PNG of time against N per stage.
+
+    python benchmarks/bench_scale.py --gaussians 1e5,3e5,1e6 --size medium --views 152 \\
+        --data /tmp/bench_scale --out bench_scale.json --plot bench_scale.png
+
+``--views`` keeps evenly spaced runs of 8 consecutive views (so that every
+kept test view is still one, with its style ground truth), by writing a COLMAP
+model without the other frames beside links to the town's files.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+REPO = Path(__file__).resolve().parents[1]
+TEST_EVERY = 8  # the synthetic city's test split (fpgs_flow.data.synth.city)
+
+
+def counts(text: str) -> list[int]:
+    return [int(float(x)) for x in text.split(",") if x.strip()]
+
+
+def timed(cmd: list[str], env: dict[str, str], log: Path, sample: bool = True) -> dict[str, Any]:
+    """Run ``cmd``; wall seconds, exit code, ru_maxrss of it and its reaped
+    descendants (MB), and psutil-sampled peak RSS of the main process and of
+    each descendant (dask nanny / worker processes)."""
+    import psutil
+
+    t0 = time.perf_counter()
+    # through a small shell that forks the command (it does not exec it: a
+    # command follows): a child forked straight from this process would start
+    # its ru_maxrss at this process's RSS, which exec keeps
+    with open(log, "ab") as out:
+        proc = subprocess.Popen(["/bin/sh", "-c", '"$@"; exit $?', "sh", *cmd], stdout=out, stderr=subprocess.STDOUT,
+                                env=env, cwd=str(log.parent))
+    peaks: dict[int, tuple[str, float]] = {}
+    main_pid: list[int] = []
+    stop = threading.Event()
+
+    def watch() -> None:
+        try:
+            shell = psutil.Process(proc.pid)
+        except psutil.Error:
+            return
+        while not stop.is_set():
+            try:
+                procs = shell.children(recursive=True)
+            except psutil.Error:
+                break
+            for p in procs:
+                try:
+                    rss = p.memory_info().rss / 2**20
+                    if not main_pid and p.ppid() == proc.pid:
+                        main_pid.append(p.pid)
+                    name = " ".join(p.cmdline()[-2:])[-60:]
+                except psutil.Error:
+                    continue
+                if rss > peaks.get(p.pid, ("", 0.0))[1]:
+                    peaks[p.pid] = (name, rss)
+            stop.wait(0.25)
+
+    thread = threading.Thread(target=watch, daemon=True)
+    if sample:
+        thread.start()
+    _, status, usage = os.wait4(proc.pid, 0)
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    stop.set()
+    if sample:
+        thread.join()
+    main = main_pid[0] if main_pid else -1
+    children = [v for k, v in peaks.items() if k != main]
+    return {"wall_s": round(time.perf_counter() - t0, 2), "rc": proc.returncode,
+            "ru_maxrss_mb": round(usage.ru_maxrss / 1024, 1),  # KiB on Linux
+            "main_peak_rss_mb": round(peaks.get(main, ("", 0.0))[1], 1),
+            "child_peak_rss_mb": round(max((v[1] for v in children), default=0.0), 1),
+            "children_sampled": len(children)}
+
+
+def ensure_town(data: Path, size: str, seed: int, env: dict[str, str]) -> tuple[Path, dict[str, Any] | None]:
+    """The synthetic town (generated and timed when absent)."""
+    town = data / f"city_{size}"
+    if (town / "scene.json").is_file():
+        return town, None
+    data.mkdir(parents=True, exist_ok=True)
+    cmd = [sys.executable, "-m", "fpgs_flow.cli", "synth", "city", "--size", size, "--seed", str(seed), "--out", str(town)]
+    return town, {"command": " ".join(cmd[2:]), **timed(cmd, env, data / f"gen_{size}.log")}
+
+
+def view_subset(town: Path, views: int | None, out: Path) -> tuple[Path, int]:
+    """``town`` itself, or a folder of links to its files with a COLMAP model
+    of evenly spaced runs of 8 consecutive views (about ``views`` in all)."""
+    import numpy as np
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(town / "sparse" / "0"))
+    names = sorted(im.name for im in rec.images.values())
+    if views is None or views >= len(names):
+        return town, len(names)
+    groups = len(names) // TEST_EVERY
+    take = max(1, round(views / TEST_EVERY))
+    keep_groups = np.unique(np.linspace(0, groups - 1, take).round().astype(int))
+    keep = {names[g * TEST_EVERY + j] for g in keep_groups for j in range(TEST_EVERY) if g * TEST_EVERY + j < len(names)}
+    root = out / f"{town.name}_{len(keep)}views"
+    if not (root / "sparse" / "0").is_dir():
+        root.mkdir(parents=True, exist_ok=True)
+        for entry in town.iterdir():
+            if entry.name != "sparse" and not (root / entry.name).exists():
+                (root / entry.name).symlink_to(entry.resolve())
+        by_id = {i: im.name for i, im in rec.images.items()}
+        for fid, frame in list(rec.frames.items()):
+            if not any(by_id.get(d.id) in keep for d in frame.data_ids):
+                rec.deregister_frame(fid)
+        tmp = root / "sparse" / ".0.partial"
+        tmp.mkdir(parents=True, exist_ok=True)
+        rec.write(str(tmp))
+        tmp.rename(root / "sparse" / "0")
+    return root, len(keep)
+
+
+def project(folder: Path, root: Path, ply: Path, workers: int, threads: int) -> tuple[dict, Path]:
+    """The pipeline file with its dataset pointed at ``root`` and ``ply``."""
+    pipe = yaml.safe_load((REPO / "pipeline_city_large.yaml").read_text())
+    data = yaml.safe_load((REPO / pipe["dataset"]).read_text())
+    data.update(name=f"bench_{root.name}", root=os.path.relpath(root, folder))
+    data.pop("synthetic", None)  # the town and the scene are given
+    data["scene"]["ply"] = os.path.relpath(ply, folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "city.yaml").write_text(yaml.safe_dump(data, sort_keys=False))
+    pipe.update(workspace="ws", dataset="city.yaml")
+    pipe["scheduler"].update(workers=workers, threads_per_task=threads)
+    return pipe, folder / "pipeline.yaml"
+
+
+def write_prefix(pipe: dict, path: Path, k: int) -> None:
+    """stages[:k+1] (the file lists them in dependency order), publishing what they make."""
+    prefix = dict(pipe, stages=pipe["stages"][: k + 1])
+    names = {s["name"] for s in prefix["stages"]}
+    prefix["publish"] = {d: s for d, s in (pipe.get("publish") or {}).items() if s.split(".", 1)[0] in names}
+    path.write_text(yaml.safe_dump(prefix, sort_keys=False))
+
+
+def latest_run(ws: Path) -> dict[str, Any]:
+    d = ws / "runs"
+    return json.loads((d / f"{(d / 'latest').read_text().strip()}.json").read_text())
+
+
+def artifact_metas(ws: Path, stage: str, tasks: dict[str, dict]) -> list[dict[str, Any]]:
+    """The _meta.json of the artifacts these run-record tasks used (by key)."""
+    out = []
+    for v in tasks.values():
+        for meta in (ws / "artifacts" / stage).glob(f"*/{v.get('key')}/_meta.json"):
+            out.append(json.loads(meta.read_text()))
+    return out
+
+
+def stage_facts(ws: Path, stage: str) -> dict[str, Any]:
+    """Seconds of the stage's tasks in the latest run (a cached task: those of
+    the run that built it), and what render recorded."""
+    tasks = {t: v for t, v in latest_run(ws)["tasks"].items() if t.split("[", 1)[0] == stage}
+    out: dict[str, Any] = {"tasks": len(tasks), "executed": sum(v["status"] == "executed" for v in tasks.values()),
+                           "task_seconds": round(sum(float(v.get("seconds") or 0) for v in tasks.values()), 2),
+                           "max_task_seconds": round(max((float(v.get("seconds") or 0) for v in tasks.values()), default=0), 2)}
+    bad = {t: v.get("error") for t, v in tasks.items() if v["status"] not in ("executed", "cached")}
+    if bad:
+        out["failed"] = bad
+    reads = []
+    for meta in artifact_metas(ws, stage, tasks):
+        rec = meta.get("record") or {}
+        if "bytes_read_per_view" in rec:
+            reads.append((rec["bytes_read_per_view"], rec["bytes_drawn_per_view"], rec.get("seconds_per_view")))
+    if reads:
+        out["bytes_read_per_view"] = int(sum(r[0] for r in reads) / len(reads))
+        out["bytes_drawn_per_view"] = int(sum(r[1] for r in reads) / len(reads))
+        out["read_over_drawn"] = round(out["bytes_read_per_view"] / max(1, out["bytes_drawn_per_view"]), 3)
+        out["seconds_per_view"] = round(sum(r[2] or 0 for r in reads) / len(reads), 4)
+    return out
+
+
+def fit_exponent(ns: list[int], ts: list[float]) -> float | None:
+    """Slope of log t against log N (least squares); None with < 2 usable points."""
+    pts = [(math.log(n), math.log(t)) for n, t in zip(ns, ts) if t and t > 0]
+    if len(pts) < 2:
+        return None
+    mx = sum(p[0] for p in pts) / len(pts)
+    my = sum(p[1] for p in pts) / len(pts)
+    sxx = sum((p[0] - mx) ** 2 for p in pts)
+    return round(sum((p[0] - mx) * (p[1] - my) for p in pts) / sxx, 3) if sxx > 0 else None
+
+
+def plot(result: dict[str, Any], path: Path) -> str:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return "matplotlib is not installed: no plot"
+    runs = [r for r in result["runs"] if "failed_at" not in r]
+    ns = [r.get("gaussians_exact", r["gaussians"]) for r in runs]
+    fig, ax = plt.subplots(figsize=(7, 5))
+    for i, (stage, fit) in enumerate(result["growth"].items()):
+        ts = [r["stages"][stage]["task_seconds"] for r in runs]
+        if any(t > 0 for t in ts):  # a line style per 10 stages: the colour cycle repeats
+            ax.plot(ns, ts, marker="o", linestyle=("-", "--", ":")[i // 10 % 3], label=f"{stage} (k={fit})")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("Gaussians (surfel scene)")
+    ax.set_ylabel("task seconds (sum over partitions)")
+    ax.set_title(f"pipeline_city_large stages, {result['views']} views ({result['size']} town)")
+    ax.legend(fontsize=7, ncol=2)
+    ax.grid(True, which="both", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    return str(path)
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--gaussians", default="1e5,3e5,1e6", help="comma-separated surfel counts")
+    ap.add_argument("--views", type=int, default=None, help="about this many views (runs of 8); default: all")
+    ap.add_argument("--size", default="medium", choices=["tiny", "small", "medium", "large"])
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--data", type=Path, default=REPO / "workspace" / "bench_scale", help="towns, scenes, projects")
+    ap.add_argument("--workers", type=int, default=0, help="dask workers (0: in the stage's process)")
+    ap.add_argument("--threads", type=int, default=1, help="threads per task")
+    ap.add_argument("--out", type=Path, default=Path("bench_scale.json"))
+    ap.add_argument("--plot", type=Path, default=Path("bench_scale.png"))
+    a = ap.parse_args(argv)
+    env = dict(os.environ)
+    env.setdefault("FPGS_FLOW_WEIGHTS", str(REPO.parent / "shared" / "weights"))
+    data = a.data.resolve()
+    town, generation = ensure_town(data, a.size, a.seed, env)
+    root, n_views = view_subset(town, a.views, data)
+    pipe_names = [s["name"] for s in yaml.safe_load((REPO / "pipeline_city_large.yaml").read_text())["stages"]]
+    result: dict[str, Any] = {"size": a.size, "views": n_views, "town": str(town), "dataset_root": str(root),
+                              "town_generation": generation, "workers": a.workers, "threads_per_task": a.threads,
+                              "cpus": os.cpu_count(), "load_average_start": os.getloadavg(), "runs": []}
+    for n in counts(a.gaussians):
+        ply = data / f"surfels_{town.name}_{n}.ply"
+        scene: dict[str, Any] = {"ply": str(ply)}
+        if not ply.is_file():
+            cmd = [sys.executable, "-m", "fpgs_flow.cli", "synth", "surfels", "--dataset", str(town),
+                   "--gaussians", str(n), "--out", str(ply)]
+            scene.update(command=" ".join(cmd[2:]), **timed(cmd, env, data / f"surfels_{n}.log"))
+        # one workspace for every count: what does not depend on the scene
+        # (ingest, features, autoencoder, dictionary) is built once, then cached
+        folder = data / f"project_{root.name}"
+        pipe, path = project(folder, root, ply, a.workers, a.threads)
+        run: dict[str, Any] = {"gaussians": n, "scene": scene, "stages": {}}
+        for k, stage in enumerate(pipe_names):
+            write_prefix(pipe, path, k)
+            cmd = [sys.executable, "-m", "fpgs_flow.cli", "run", str(path), "--no-progress"]
+            proc = timed(cmd, env, folder / "runs.log")
+            facts = {**proc, **stage_facts(folder / "ws", stage)}
+            run["stages"][stage] = facts
+            print(f"N={n:>9} {stage:<16} wall {facts['wall_s']:8.1f} s  tasks {facts['task_seconds']:8.1f} s  "
+                  f"rss {facts['ru_maxrss_mb']:7.0f} MB" + (f"  read/drawn {facts['read_over_drawn']}" if "read_over_drawn" in facts else ""),
+                  flush=True)
+            if proc["rc"] != 0:
+                run["failed_at"] = stage
+                break
+        imp = artifact_metas(folder / "ws", "import_scene",
+                             {t: v for t, v in latest_run(folder / "ws")["tasks"].items() if t.startswith("import_scene[")})
+        if imp:  # the imported scene's exact count
+            run["gaussians_exact"] = (imp[0].get("record") or {}).get("n_gaussians")
+        result["runs"].append(run)
+        a.out.write_text(json.dumps(result, indent=1))  # what is measured so far, should a later count not finish
+    done = [r for r in result["runs"] if "failed_at" not in r]
+    ns = [r.get("gaussians_exact", r["gaussians"]) for r in done]
+    result["growth"] = {s: fit_exponent(ns, [r["stages"][s]["task_seconds"] for r in done]) for s in pipe_names}
+    result["growth_wall"] = {s: fit_exponent(ns, [r["stages"][s]["wall_s"] for r in done]) for s in pipe_names}
+    result["load_average_end"] = os.getloadavg()
+    result["plot"] = plot(result, a.plot) if done else "no completed run: no plot"
+    a.out.write_text(json.dumps(result, indent=1))
+    print(json.dumps(result, indent=1))
+    return result
+
+
+if __name__ == "__main__":
+    main()

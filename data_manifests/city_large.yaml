@@ -1,0 +1,21 @@
+# City scale (issue 19): the large synthetic town, and a surfel stand-in for
+# a GPU-trained scene of it, imported by pipeline_city_large.yaml.
+# `fpgs-flow run pipeline_city_large.yaml` generates both on first use (the
+# town takes hours on 2 cores, the surfels minutes); by hand:
+#   fpgs-flow synth city --size large --seed 0 --out workspace/datasets/city_large
+#   fpgs-flow synth surfels --dataset workspace/datasets/city_large --gaussians 3000000 \
+#       --out workspace/datasets/city_large_surfels.ply [--psnr]
+name: city_large
+description: Synthetic procedural town, 248 m, 624 views at 384x288 (every 8th is a test view), label maps, depth; a 3M-surfel scene.
+reader: colmap
+root: ../workspace/datasets/city_large
+sequences: ["0"]
+test_every: 8
+references:
+  sunset: styles/sunset/images/*.png
+  winter: styles/winter/images/*.png
+  night: styles/night/images/*.png
+synthetic: {kind: city, size: large, seed: 0, surfels: 3000000}
+scene:
+  ply: ../workspace/datasets/city_large_surfels.ply
+  format: inria

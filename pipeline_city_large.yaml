@@ -1,0 +1,124 @@
+# City scale (issue 19): a scene trained elsewhere (here the surfel stand-in
+# of data_manifests/city_large.yaml: 3M Gaussians of the large synthetic
+# town, 624 views) imported without training, indexed in space, given a
+# semantic field block by block, restyled for sunset, winter and night,
+# rendered, evaluated against the 2D baseline and summarised in
+# report_city_large/index.html. No stage holds the whole scene as tensors
+# except import_scene's registration check.
+#
+#   FPGS_FLOW_WEIGHTS=../shared/weights fpgs-flow run pipeline_city_large.yaml
+workspace: workspace/city_large
+dataset: data_manifests/city_large.yaml
+# render and baseline2d split the views into this many parallel tasks
+view_chunks: 8
+
+stages:
+  - name: ingest
+    uses: ingest
+
+  # the trained scene (the manifest's scene: block) as a Gaussian store,
+  # checked against the training cameras
+  - name: import_scene
+    uses: import_scene
+    inputs: {manifest: ingest.manifest}
+
+  # blocks on the ground plane, edges at quantiles of the SfM points
+  - name: partition
+    uses: partition
+    inputs: {manifest: ingest.manifest}
+    params: {grid: [3, 3], edges: point_quantiles}
+
+  # rows sorted by (block, Morton code), with the bounds of every row block:
+  # a view or a block reads only the rows it needs
+  - name: index_scene
+    uses: index_scene
+    inputs: {store: import_scene.store, blocks: partition.blocks}
+
+  - name: features
+    uses: features
+    inputs: {manifest: ingest.manifest}
+    params: {encoder: {name: labels}}
+
+  - name: autoencoder
+    uses: autoencoder
+    inputs: {features: features}
+    params: {epochs: 2, min_steps: 120, max_pixels_per_step: 2048}
+
+  # one task per block: the block's rows lifted from the views that see them
+  - name: lift
+    uses: lift
+    partition: block
+    inputs: {gaussians: index_scene.store, manifest: ingest.manifest, features: features, autoencoder: autoencoder}
+    params: {method: average, debug: false}
+
+  # the lifted blocks as one store, re-indexed
+  - name: lift_merge
+    uses: merge
+    inputs: {blocks: partition.blocks, stores: lift.store}
+
+  - name: scene_cache
+    uses: style_scene_cache
+    inputs: {store: lift_merge.store, autoencoder: autoencoder}
+
+  - name: dictionary
+    uses: style_dictionary
+    partition: style
+    params: {encoder: {name: labels}, clusters: 10}
+
+  - name: stylize
+    uses: stylize
+    partition: style
+    inputs: {store: lift_merge.store, dictionary: dictionary, scene_cache: scene_cache}
+    params: {iterations: 2, temperature: 100, content_stats: matched}
+
+  # the 78 test views (and a trajectory run), read view by view through the
+  # spatial index, in view_chunks parallel tasks joined by collect_views
+  - name: render_original_chunks
+    uses: render
+    partition: chunk
+    inputs: {store: lift_merge.store, manifest: ingest.manifest}
+
+  - name: render_original
+    uses: collect_views
+    inputs: {views: render_original_chunks}
+
+  - name: render_stylized_chunks
+    uses: render
+    partition: chunk_style
+    inputs: {store: stylize.store, manifest: ingest.manifest}
+
+  - name: render_stylized
+    uses: collect_views
+    partition: style
+    inputs: {views: render_stylized_chunks}
+
+  - name: baseline2d_chunks
+    uses: baseline2d
+    partition: chunk_style
+    inputs: {views: render_original_chunks.views, dictionary: dictionary, autoencoder: autoencoder}
+    params: {content_stats: matched}
+
+  - name: baseline2d
+    uses: collect_views
+    partition: style
+    inputs: {views: baseline2d_chunks}
+
+  - name: evaluate
+    uses: evaluate
+    partition: style
+    inputs: {original: render_original, stylized: render_stylized, baseline: baseline2d, autoencoder: autoencoder}
+
+  - name: report
+    uses: report
+    inputs: {evaluation: evaluate, original: render_original, stylized: render_stylized, baseline: baseline2d,
+             scene: lift_merge.store}
+
+publish:
+  report_city_large: report.report
+  outputs/city_large_blocks.png: partition.blocks.png
+
+# two dask workers of one thread each: blocks lift and styles run two at a time
+scheduler:
+  workers: 2
+  threads_per_task: 1
+  retries: 0

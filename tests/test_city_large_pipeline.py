@@ -1,0 +1,123 @@
+"""pipeline_city_large.yaml end to end, shrunk: the same stage graph (ingest ->
+import_scene -> partition -> index_scene -> features -> autoencoder -> lift per
+block -> merge -> scene_cache -> dictionary -> stylize x 3 -> render and
+baseline2d in view chunks -> collect_views -> evaluate -> report) on the tiny town, whose surfel scene the
+dataset manifest generates on first run, as data_manifests/city_large.yaml
+does for the large town."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import yaml
+
+from fpgs_flow.data.dataset_spec import load_dataset_spec
+from fpgs_flow.errors import UserInputError
+
+REPO = Path(__file__).resolve().parents[1]
+SURFELS = 6000
+#: lower iterations and counts only; names, stage types, inputs and partitions stay the file's
+SHRINK = {
+    "partition": {"grid": [2, 2]},
+    "autoencoder": {"epochs": 1, "min_steps": 30, "pixels_per_frame": 1024, "max_pixels_per_step": 1024},
+    "dictionary": {"clusters": 4},
+    "stylize": {"iterations": 1},
+}
+
+
+def shrunk_project(folder: Path) -> Path:
+    """pipeline_city_large.yaml and its dataset manifest, pointed at a tiny town (generated on first run)."""
+    pipe = yaml.safe_load((REPO / "pipeline_city_large.yaml").read_text())
+    data = yaml.safe_load((REPO / pipe["dataset"]).read_text())
+    data.update(name="city_tiny", root="town")
+    data["synthetic"].update(size="tiny", surfels=SURFELS)
+    data["scene"]["ply"] = "town_surfels.ply"
+    (folder / "data").mkdir(parents=True)
+    (folder / "data" / "city.yaml").write_text(yaml.safe_dump(data, sort_keys=False))
+    pipe.update(workspace="ws", dataset="data/city.yaml", view_chunks=2)
+    pipe["scheduler"].update(workers=0)  # in this process: the test suite shares the cores
+    for s in pipe["stages"]:
+        s.setdefault("params", {}).update(SHRINK.get(s["name"], {}))
+    (folder / "pipeline.yaml").write_text(yaml.safe_dump(pipe, sort_keys=False))
+    return folder / "pipeline.yaml"
+
+
+def test_city_large_manifest_declares_the_large_town_and_its_surfel_scene():
+    spec = load_dataset_spec(REPO / "data_manifests" / "city_large.yaml")
+    assert spec["synthetic"] == {"kind": "city", "size": "large", "seed": 0, "surfels": 3_000_000}
+    assert spec["scene"]["ply"].endswith("city_large_surfels.ply") and spec["scene"]["format"] == "inria"
+    if spec.get("pending"):  # not generated here: plan and status say how
+        assert "fpgs-flow synth" in spec["pending"]
+
+
+def test_surfels_key_is_city_only_needs_a_scene_and_leaves_other_keys_alone(tmp_path):
+    base = "name: c\nreader: colmap\nroot: town\n"
+    (tmp_path / "a.yaml").write_text(base + "synthetic: {kind: city, size: tiny, seed: 0}\n")
+    assert load_dataset_spec(tmp_path / "a.yaml")["synthetic"] == {"kind": "city", "size": "tiny", "seed": 0}
+    (tmp_path / "b.yaml").write_text(base + "synthetic: {kind: city, size: tiny, surfels: 100}\n")
+    with pytest.raises(UserInputError, match="b.yaml: .*synthetic.surfels writes the scene block's ply"):
+        load_dataset_spec(tmp_path / "b.yaml")
+    # the town is there, its surfel scene not yet: plan says how to make it
+    (tmp_path / "town").mkdir()
+    (tmp_path / "d.yaml").write_text(base + "synthetic: {kind: city, size: tiny, surfels: 100}\nscene: {ply: s.ply}\n")
+    pending = load_dataset_spec(tmp_path / "d.yaml")["pending"]
+    assert f"fpgs-flow synth surfels --dataset {tmp_path / 'town'} --gaussians 100 --out {tmp_path / 's.ply'}" in pending
+    (tmp_path / "c.yaml").write_text(base + "synthetic: {kind: drive, size: large}\nscene: {ply: s.ply}\n")
+    with pytest.raises(UserInputError, match="c.yaml line 4: .*city only"):
+        load_dataset_spec(tmp_path / "c.yaml")
+
+
+@pytest.fixture(scope="module")
+def city_run(tmp_path_factory):
+    from fpgs_flow.engine.config import load_pipeline
+    from fpgs_flow.engine.execute import run_pipeline
+    from fpgs_flow.style.weights import find_weights_folder
+
+    weights = find_weights_folder()
+    if weights is None:
+        pytest.skip("published weights folder absent (stylize needs the style networks)")
+    folder = tmp_path_factory.mktemp("city_large")
+    pipeline = shrunk_project(folder)
+    assert "fpgs-flow synth city" in load_dataset_spec(folder / "data" / "city.yaml")["pending"]
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("FPGS_FLOW_WEIGHTS", str(weights))
+        res = run_pipeline(load_pipeline(pipeline, generate_missing=True))
+        again = run_pipeline(load_pipeline(pipeline, generate_missing=True))
+    return folder, res, again
+
+
+def meta(res, task: str) -> dict:
+    return json.loads((res.artifacts[task] / "_meta.json").read_text())
+
+
+def test_shrunk_city_large_pipeline_runs_to_the_report(city_run):
+    from fpgs_flow.gaussians.store import GaussianStore
+
+    folder, res, again = city_run
+    assert res.ok, res.errors
+    # the manifest generated the town and its surfel scene; import_scene took it and checked it
+    assert (folder / "data" / "town_surfels.ply").is_file()
+    imp = meta(res, "import_scene[_]")["record"]
+    assert abs(imp["n_gaussians"] - SURFELS) <= 0.1 * SURFELS
+    assert imp["registration_pooled_psnr"] >= imp["registration_flat_psnr"] + 0.5
+    # lift ran once per block on the indexed scene, and the merge put every row back
+    blocks = sorted(t for t in res.artifacts if t.startswith("lift[block="))
+    assert len(blocks) == 4
+    assert all(json.loads((res.artifacts[t] / "report.json").read_text())["streamed"] for t in blocks)
+    merged = GaussianStore.open(res.artifacts["lift_merge[_]"] / "store")
+    assert merged.n == imp["n_gaussians"] and merged.row_bounds is not None
+    assert merged.read(["latents"], 0, 10)["latents"].shape == (10, 16)
+    # renders read through the spatial index, within 3x of what they draw, in
+    # view chunks that collect_views joins
+    chunks = [meta(res, t)["record"] for t in sorted(res.artifacts) if t.startswith("render_original_chunks[chunk=")]
+    assert len(chunks) == 2 and all(0 < r["bytes_read_per_view"] <= 3 * r["bytes_drawn_per_view"] for r in chunks)
+    assert meta(res, "render_original[_]")["record"]["views"] == sum(r["views"] for r in chunks)
+    styles = sorted(t for t in res.artifacts if t.startswith("stylize[style="))
+    assert styles == ["stylize[style=night]", "stylize[style=sunset]", "stylize[style=winter]"]
+    assert all(f"evaluate[style={s}]" in res.artifacts for s in ("night", "sunset", "winter"))
+    index = folder / "report_city_large" / "index.html"
+    assert index.is_file() and "sunset" in index.read_text()
+    # an unchanged second run executes nothing
+    assert again.ok and not again.ids("executed") and len(again.ids("cached")) == len(res.statuses)
