@@ -93,7 +93,7 @@ def timed_run(pipeline: Path, workers: int, force: str) -> float:
     res = run_pipeline(load_pipeline(pipeline), workers=workers, force=[force])
     wall = time.perf_counter() - t0
     if not res.ok:
-        raise SystemExit(f"{force} with {workers} worker(s) failed: {res.reasons}")
+        raise SystemExit(f"{force} with {workers} worker(s) failed: {res.errors}")
     return wall
 
 
@@ -113,7 +113,7 @@ def main() -> None:
     t0 = time.perf_counter()
     first = run_pipeline(load_pipeline(pipeline), workers=1)
     if not first.ok:
-        raise SystemExit(f"pipeline failed: {first.reasons}")
+        raise SystemExit(f"pipeline failed: {first.errors}")
     setup_s = time.perf_counter() - t0
     walls: dict[str, dict[int, list[float]]] = {"lift": {1: [], 2: []}, "render_chunks": {1: [], 2: []}}
     for _ in range(a.repeats):

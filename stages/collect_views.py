@@ -24,12 +24,6 @@ def _link(src: Path, dst: Path) -> None:
         shutil.copy2(src, dst)
 
 
-def _chunk_order(label: str) -> str:
-    """Sort key of an input's partition label: its chunk value (``c003of008``)."""
-    parts = dict(kv.split("=", 1) for kv in label.split(",") if "=" in kv)
-    return parts.get("chunk", label)
-
-
 @stage(
     "collect_views",
     version="1",
@@ -40,13 +34,14 @@ def _chunk_order(label: str) -> str:
 def collect_views(ctx: StageContext) -> None:
     """The chunks' views in chunk order; files are hard-linked, not copied."""
     from fpgs_flow.evaluation.views import write_index
-    from fpgs_flow.portable import rebased
+
+    from .evaluate import rebased_info
 
     try:
-        loaded = ctx.load("views")
+        loaded = ctx.load_by("views", "chunk")  # chunk values (c000of008 ...) sort in chunk order
     except (FileNotFoundError, ValueError) as e:
         raise StageError(str(e)) from None
-    parts = [loaded[k] for k in sorted(loaded, key=_chunk_order)] if isinstance(loaded, dict) else [loaded]
+    parts = [loaded[k] for k in sorted(loaded)]
     out = ctx.output("views")
     out.mkdir(parents=True)
     rows, seen, info = [], set(), None
@@ -60,11 +55,7 @@ def collect_views(ctx: StageContext) -> None:
                     _link(part.folder / r[col], out / r[col])
             rows.append(r)
         if info is None and part.rows:  # the facts of the render, its recorded paths made this folder's
-            info = dict(part.info)
-            for key in ("dataset_root", "store"):
-                if info.get(key):
-                    info[key] = rebased(info[key], part.folder, out)
-            info["partition"] = dict(ctx.partition)
+            info = {**rebased_info(part, out), "partition": dict(ctx.partition)}
         ctx.progress((i + 1) / len(parts), f"collected {len(rows)} views")
     if not rows:
         raise StageError("input 'views': the chunks hold no views")

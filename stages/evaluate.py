@@ -247,14 +247,22 @@ def evaluate(ctx: StageContext) -> None:
     ctx.record(styles=sorted(result["styles"]), **facts)
 
 
+#: the paths a views folder's ``_info.json`` records, relative to that folder
+RECORDED_PATHS = ("dataset_root", "store")
+
+
+def _rebase_recorded(info: dict, old: Path, new: Path) -> dict:
+    """``info`` with its :data:`RECORDED_PATHS`, relative to ``old``, made relative to ``new`` (in place)."""
+    for key in RECORDED_PATHS:
+        if info.get(key):
+            info[key] = rebased(info[key], old, new)
+    return info
+
+
 def rebased_info(views: ViewSet, folder: Path) -> dict:
     """A views folder's ``_info.json`` facts with its recorded paths (dataset
     root, store) re-expressed relative to ``folder``, where they are copied."""
-    info = dict(views.info)
-    for key in ("dataset_root", "store"):
-        if info.get(key):
-            info[key] = rebased(info[key], views.folder, folder)
-    return info
+    return _rebase_recorded(dict(views.info), views.folder, folder)
 
 
 def rebase_metrics(metrics: dict, old: Path, new: Path) -> dict:
@@ -264,9 +272,7 @@ def rebase_metrics(metrics: dict, old: Path, new: Path) -> dict:
     out = json.loads(json.dumps(metrics))  # a deep copy of plain JSON
     renders = out.get("renders") or {}
     for info in [renders.get("original") or {}, *(renders.get("stylized") or {}).values()]:
-        for key in ("dataset_root", "store"):
-            if info.get(key):
-                info[key] = rebased(info[key], old, new)
+        _rebase_recorded(info, old, new)
     for summary in (out.get("styles") or {}).values():
         fidelity = summary.get("style_fidelity") or {}
         if "references" in fidelity:

@@ -117,7 +117,7 @@ def report(ctx: StageContext) -> None:
 
 def _viewer_section(ctx: StageContext, original, still: Path):
     """The report's "View in 3D" section: the command with the pipeline
-    file's name (a placeholder in a context built by hand) and, with a
+    file's name (``PIPELINE.yaml`` in a context built by hand) and, with a
     ``scene`` input, the still of the overview, rendered into ``still``."""
     import shlex
 

@@ -28,6 +28,8 @@ from fpgs_flow.errors import UserInputError
 from fpgs_flow.imagefiles import IMAGE_SUFFIXES
 from fpgs_flow.portable import relative_path
 
+from .common import SEMANTIC_DIRS
+
 Reader = Literal["colmap", "kitti360", "nerfstudio"]
 Semantic = Literal["labels", "dino_vits8", "off"]
 
@@ -96,7 +98,7 @@ def _has_images(folder: Path) -> bool:
 def has_label_maps(cap: Capture) -> bool:
     """Whether the capture has per-frame label maps (the readers' places for them)."""
     if cap.reader == "colmap":
-        return any(_has_images(cap.root / d) for d in ("semantics", "semantic"))
+        return any(_has_images(cap.root / d) for d in SEMANTIC_DIRS)
     if cap.reader == "kitti360":
         return bool(cap.sequences) and all(_has_images(cap.root / "data_2d_semantics" / "train" / s) for s in cap.sequences)
     try:

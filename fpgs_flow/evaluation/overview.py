@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from ..gaussians.camera import Camera
+from ..gaussians.layout import DEFAULT_CHUNK_ROWS
 
 #: Gaussians the report's still renders at most (about 12 MB of fields)
 STILL_MAX_GAUSSIANS = 200_000
@@ -83,17 +84,15 @@ def overview_camera(means_bounds: tuple[Sequence[float], Sequence[float]], width
 
 
 def important_gaussians(store, max_gaussians: int = STILL_MAX_GAUSSIANS,
-                        rows: int = 65_536) -> tuple[dict[str, np.ndarray], int]:
+                        rows: int = DEFAULT_CHUNK_ROWS) -> tuple[dict[str, np.ndarray], int]:
     """The ``max_gaussians`` static Gaussians of a store with the largest
     opacity x volume (their fields, in store order), streamed chunk by chunk;
     and how many static Gaussians there were. Instance Gaussians (4D) are
     left out: without their boxes they have no place in the world."""
-    fields = list(_FIELDS) + (["instance_id"] if "instance_id" in store.fields else [])
     kept: dict[str, np.ndarray] | None = None
     total = 0
-    for start, _stop, c in store.iter_chunks(fields, rows):
-        static = c.pop("instance_id", None)
-        sel = np.ones(len(c["means"]), bool) if static is None else static < 0
+    for start, _stop, c in store.iter_chunks([*_FIELDS, "instance_id"], rows):  # instance_id: a core field
+        sel = c.pop("instance_id") < 0
         c = {k: v[sel] for k, v in c.items()}
         total += int(sel.sum())
         c["_row"] = np.flatnonzero(sel) + start

@@ -16,14 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fpgs_flow.gaussians.camera import Camera
-
-
-def wxyz_of(rotation: np.ndarray) -> np.ndarray:
-    """The wxyz quaternion of a 3x3 rotation (scipy's xyzw reordered)."""
-    from scipy.spatial.transform import Rotation
-
-    x, y, z, w = Rotation.from_matrix(np.asarray(rotation, np.float64)).as_quat()
-    return np.array([w, x, y, z])
+from fpgs_flow.gaussians.importers import rotation_to_quat
 
 
 def rotation_of(wxyz) -> np.ndarray:
@@ -46,7 +39,7 @@ class ViewerPose:
     def of(cls, camera: Camera) -> ViewerPose:
         c2w = camera.cam_to_world
         fov = 2.0 * math.atan(0.5 * camera.height / camera.fy)
-        return cls(wxyz_of(c2w[:3, :3]), c2w[:3, 3].copy(), fov, camera.width / camera.height)
+        return cls(rotation_to_quat(c2w[:3, :3]), c2w[:3, 3].copy(), fov, camera.width / camera.height)
 
     def camera(self, width: int, height: int) -> Camera:
         """The pinhole camera viser renders at ``width`` x ``height``: this

@@ -83,13 +83,13 @@ class SceneViewer:
 
     # ------------------------------------------------------------------ scene
     def _build_scene(self) -> None:
-        from fpgs_flow.blocks.partition import estimate_ground_frame
+        from fpgs_flow.evaluation.overview import scene_axes
 
         scene = self.server.scene
-        if self.cameras:
-            c2w = np.stack([c.cam_to_world for c in self.cameras])
-            scene.set_up_direction(estimate_ground_frame(c2w).up)
-        scale = self._frustum_scale()
+        self._c2w = np.stack([c.cam_to_world for c in self.cameras]) if self.cameras else None
+        if self._c2w is not None:
+            scene.set_up_direction(scene_axes(self._c2w)[0])
+        self._frustum = scale = self._frustum_scale()
         self.poses = [ViewerPose.of(c) for c in self.cameras]
         self.frusta = []
         for i, (cam, pose) in enumerate(zip(self.cameras, self.poses)):
@@ -111,7 +111,7 @@ class SceneViewer:
     def _block_boxes(self):
         """(block, centre, wxyz, dimensions) of each block's core, in world
         space (outer sides, unbounded in the layout, end at the expanded region)."""
-        from .cameras import wxyz_of
+        from fpgs_flow.gaussians.importers import rotation_to_quat
 
         if self.layout is None:
             return []
@@ -124,7 +124,7 @@ class SceneViewer:
             h0, h1 = b.height_range
             mid = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, (h0 + h1) / 2])
             dims = (float(hi[0] - lo[0]), float(hi[1] - lo[1]), float(max(h1 - h0, 1e-3)))
-            out.append((b, f.origin + rot @ mid, wxyz_of(rot), dims))
+            out.append((b, f.origin + rot @ mid, rotation_to_quat(rot), dims))
         return out
 
     def _send(self, name: str, splats: SplatArrays, handle):
@@ -176,20 +176,22 @@ class SceneViewer:
             self.b_control.value = a
             self.show(b)
 
-    def frame_scene(self, client) -> None:
-        """Look at the bulk of the kept Gaussians (5..95 % of each axis) from
-        outside it, along the diagonal above the scene (a scene without cameras)."""
+    def open_view(self, client) -> None:
+        """Move ``client`` to the opening view: the overview camera of the
+        report's still (above and behind the kept Gaussians' centre, its axes
+        from the capture's cameras, :mod:`fpgs_flow.evaluation.overview`)."""
+        from fpgs_flow.evaluation.overview import means_bounds, overview_camera, scene_axes
+
         if self.rows.n == 0:
             return
-        lo, hi = np.percentile(self.rows.means, [5, 95], axis=0)
-        centre, size = (lo + hi) / 2, float(np.linalg.norm(hi - lo))
-        with client.atomic():
-            client.camera.look_at = centre
-            client.camera.position = centre + np.array([1.0, 1.0, 0.8]) / np.sqrt(2.64) * max(size, 1e-3) * 1.2
+        lo, hi = means_bounds(self.rows.means)
+        up, forward = scene_axes(self._c2w)
+        cam = overview_camera((lo, hi), 960, 540, up=up, forward=forward)
+        move_client(client, ViewerPose.of(cam), look_distance=float(np.linalg.norm(cam.center - (lo + hi) / 2)))
 
     def go_to(self, client, index: int) -> None:
         """Move ``client``'s view to dataset camera ``index`` (a bookmark)."""
-        move_client(client, self.poses[index], look_distance=max(self._frustum_scale() * 4, 1e-2))
+        move_client(client, self.poses[index], look_distance=max(self._frustum * 4, 1e-2))
 
     # ------------------------------------------------------------------ GUI
     def _build_gui(self) -> None:
@@ -221,9 +223,9 @@ class SceneViewer:
             with gui.add_folder("Time"):
                 self.frame_control = gui.add_slider("frame", lo, hi, 1, lo, hint="places the moving instances")
             self.frame_control.on_update(lambda _: self.frame_control.value != self.frame and self.set_frame(self.frame_control.value))
-        # a new tab starts at the first dataset camera, or framing the scene;
+        # a new tab starts at the opening view (the report's still);
         # viser's client sorts (and so draws) splats only once its camera moves
-        self.server.on_client_connect(lambda client: self.go_to(client, 0) if self.cameras else self.frame_scene(client))
+        self.server.on_client_connect(self.open_view)
 
     def _frame_range(self) -> tuple[int, int]:
         idx = [c.frame_index for c in self.cameras if c.frame_index is not None]
