@@ -164,8 +164,9 @@ def write_prefix(pipe: dict, path: Path, k: int) -> None:
 
 
 def latest_run(ws: Path) -> dict[str, Any]:
-    d = ws / "runs"
-    return json.loads((d / f"{(d / 'latest').read_text().strip()}.json").read_text())
+    from fpgs_flow.engine.runrecord import latest_record
+
+    return latest_record(ws) or {"tasks": {}}
 
 
 def artifact_metas(ws: Path, stage: str, tasks: dict[str, dict]) -> list[dict[str, Any]]:

@@ -56,6 +56,17 @@ def _semantic_field(gaussians: str, encoder: str, preset: dict[str, str], partit
 """
 
 
+def _dictionary_stage(encoder: str, on: bool) -> str:
+    """The per-style dictionary stage (semantic with ``encoder``, or one global row)."""
+    params = f"{{encoder: {encoder}, clusters: 10}}" if on else "{semantic: false}"
+    return f"""\
+  - name: dictionary
+    uses: style_dictionary
+    partition: style
+    params: {params}
+"""
+
+
 def scene_pipeline(semantic: str, encoder: str, preset: dict[str, str], *, imported: bool, title: str) -> str:
     """COLMAP / nerfstudio: one static scene, stylised per style, evaluated, reported."""
     make, scene = _scene_source(imported, preset)
@@ -65,18 +76,13 @@ def scene_pipeline(semantic: str, encoder: str, preset: dict[str, str], *, impor
     text = "stages:\n  - name: ingest\n    uses: ingest\n\n" + make + "\n"
     if on:
         text += _semantic_field(scene, encoder, preset) + "\n"
-    dictionary = f"{{encoder: {encoder}, clusters: 10}}" if on else "{semantic: false}"
     text += f"""\
   # what depends only on the scene, computed once for every style
   - name: scene_cache
     uses: style_scene_cache
     inputs: {{store: {store}{ae}}}
 
-  - name: dictionary
-    uses: style_dictionary
-    partition: style
-    params: {dictionary}
-
+{_dictionary_stage(encoder, on)}
   - name: stylize
     uses: stylize
     partition: style
@@ -139,18 +145,13 @@ stages:
 """
     if on:
         text += _semantic_field("reconstruct.store", encoder, preset, "sequence") + "\n"
-    dictionary = f"{{encoder: {encoder}, clusters: 10}}" if on else "{semantic: false}"
     text += f"""\
   - name: scene_cache
     uses: style_scene_cache
     partition: sequence
     inputs: {{store: {store}{", autoencoder: autoencoder" if on else ""}}}
 
-  - name: dictionary
-    uses: style_dictionary
-    partition: style
-    params: {dictionary}
-
+{_dictionary_stage(encoder, on)}
   - name: stylize
     uses: stylize
     partition: sequence_style

@@ -18,6 +18,8 @@ from functools import lru_cache
 
 import numpy as np
 
+from .layout import num_sh_rest
+
 #: directions the per-degree maps are fitted on (16 per coefficient of degree 3)
 _N_DIRECTIONS = 112
 
@@ -56,6 +58,14 @@ def sh_rotation_matrices(rotation: np.ndarray, degree: int) -> list[np.ndarray]:
     r = _check_rotation(rotation)
     if not 0 <= degree <= 3:
         raise ValueError(f"SH degree must be 0..3, got {degree}")
+    return [m.copy() for m in _fitted_maps(r.tobytes(), degree)]
+
+
+@lru_cache(maxsize=16)
+def _fitted_maps(rotation_bytes: bytes, degree: int) -> tuple[np.ndarray, ...]:
+    """The fit of :func:`sh_rotation_matrices`, once per rotation: an import
+    rotates every chunk of a scene by the same matrix."""
+    r = np.frombuffer(rotation_bytes, np.float64).reshape(3, 3)
     dirs = _directions()
     basis = _basis(dirs, degree)
     rotated = _basis(dirs @ r, degree)  # row i: Y(R^T d_i)
@@ -64,7 +74,7 @@ def sh_rotation_matrices(rotation: np.ndarray, degree: int) -> list[np.ndarray]:
         block = slice(l * l, (l + 1) ** 2)
         m, *_ = np.linalg.lstsq(basis[:, block], rotated[:, block], rcond=None)
         out.append(m)
-    return out
+    return tuple(out)
 
 
 def rotate_sh_rest(sh_rest: np.ndarray, rotation: np.ndarray) -> np.ndarray:
@@ -72,7 +82,7 @@ def rotate_sh_rest(sh_rest: np.ndarray, rotation: np.ndarray) -> np.ndarray:
     = (degree+1)^2 - 1 — by ``rotation``; returns a new float32 array."""
     rest = np.asarray(sh_rest)
     k = rest.shape[1]
-    degree = {0: 0, 3: 1, 8: 2, 15: 3}.get(k)
+    degree = {num_sh_rest(d): d for d in range(4)}.get(k)
     if rest.ndim != 3 or degree is None:
         raise ValueError(f"sh_rest must be (N, K, C) with K in 0, 3, 8, 15; got shape {rest.shape}")
     out = np.empty(rest.shape, np.float32)

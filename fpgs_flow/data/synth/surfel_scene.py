@@ -16,6 +16,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from fpgs_flow.data.labels import SKY
 from fpgs_flow.errors import UserInputError
 
 from .surfels import (SCENE_OPTIONS, TOL_GRID, SurfelFrame, SurfelOptions, _scene, count_curve, dataset_cameras,
@@ -114,7 +115,7 @@ class SurfelPlan:
     target: int
     n_train: int
     owners: Owners | None
-    sky_label: int = 23
+    sky_label: int = SKY
 
     @property
     def error(self) -> float:
@@ -159,7 +160,7 @@ def plan_surfels(root: str | Path, target: int, opts: SurfelOptions = SCENE_OPTI
     if target < 1:
         raise UserInputError(f"target Gaussian count {target}: give at least 1")
     root, report = Path(root), progress or (lambda f, m: None)
-    sky = int(_scene(root).get("sky_label", 23))
+    sky = int(_scene(root).get("sky_label", SKY))
     cams = dataset_cameras(root, "train")
     if not cams:
         raise UserInputError(f"{root}: no training views in scene.json")

@@ -36,6 +36,7 @@ from typing import Any
 
 import numpy as np
 
+from fpgs_flow.data.labels import SKY
 from fpgs_flow.errors import UserInputError
 
 #: Tolerances the planner chooses from (a colour range is at most 1: at 1
@@ -76,7 +77,7 @@ class SurfelFrame:
     cx: float
     cy: float
     cam_to_world: np.ndarray  # (4, 4)
-    sky_label: int = 23
+    sky_label: int = SKY
     owned: np.ndarray | None = None  # (h, w) bool: surface pixels that may get a disc (None: all)
 
 
@@ -127,7 +128,7 @@ def dataset_cameras(root: str | Path, split: str = "train") -> list[dict]:
     return [c for c in scene["cameras"] if (c["name"] in test) == (split == "test")]
 
 
-def dataset_frame(root: str | Path, cam: dict, sky_label: int = 23) -> SurfelFrame:
+def dataset_frame(root: str | Path, cam: dict, sky_label: int = SKY) -> SurfelFrame:
     root, stem = Path(root), Path(cam["name"]).stem
     return SurfelFrame(cam["name"], np.load(root / "depths" / f"{stem}.npy").astype(np.float64),
                        _read_label(root / "semantics" / f"{stem}.png"), _read_rgb(root / "images" / cam["name"]),
