@@ -22,13 +22,15 @@ def aabb_enter(ox, oy, oz, ix, iy, iz, lo, hi, g):
     return max(tn, 0.0)
 
 
-@numba.njit(cache=True)
+# Rays are independent: prange spreads them over the cores (results do not
+# depend on the thread count).
+@numba.njit(cache=True, parallel=True)
 def kernel(o, d, bc, bh, brt, sc, sr, gb_lo, gb_hi, gb_start, gb_idx, gs_lo, gs_hi, gs_start, gs_idx, any_hit):
     n = o.shape[0]
     t_out = np.full(n, np.inf)
     kind_out = np.full(n, -1, dtype=np.int64)
     idx_out = np.full(n, -1, dtype=np.int64)
-    for r in range(n):
+    for r in numba.prange(n):
         ox, oy, oz = o[r, 0], o[r, 1], o[r, 2]
         dx, dy, dz = d[r, 0], d[r, 1], d[r, 2]
         ix = 1.0 / dx if abs(dx) > 1e-12 else 1e12
@@ -46,14 +48,22 @@ def kernel(o, d, bc, bh, brt, sc, sr, gb_lo, gb_hi, gb_start, gb_idx, gs_lo, gs_
         found = False
         # Visit box groups front to back and stop at the first group that
         # starts beyond the closest hit so far.
+        # Only the groups the ray enters are sorted (most are missed; a
+        # member can only be hit inside its group's box).
         ng = gb_lo.shape[0]
         enter = np.empty(ng)
+        hit_g = np.empty(ng, dtype=np.int64)
+        nh = 0
         for g in range(ng):
-            enter[g] = aabb_enter(ox, oy, oz, ix, iy, iz, gb_lo, gb_hi, g)
-        order = np.argsort(enter)
-        for q in range(ng):
-            g = order[q]
-            if found or enter[g] > best * (1.0 + 1e-9) + 1e-9:
+            e = aabb_enter(ox, oy, oz, ix, iy, iz, gb_lo, gb_hi, g)
+            if e < np.inf:
+                enter[nh] = e
+                hit_g[nh] = g
+                nh += 1
+        order = np.argsort(enter[:nh])
+        for q in range(nh):
+            g = hit_g[order[q]]
+            if found or enter[order[q]] > best * (1.0 + 1e-9) + 1e-9:
                 break
             for j in range(gb_start[g], gb_start[g + 1]):
                 m = gb_idx[j]
@@ -83,12 +93,18 @@ def kernel(o, d, bc, bh, brt, sc, sr, gb_lo, gb_hi, gb_start, gb_idx, gs_lo, gs_
         if not found:
             ns = gs_lo.shape[0]
             enter_s = np.empty(ns)
+            hit_s = np.empty(ns, dtype=np.int64)
+            nh = 0
             for g in range(ns):
-                enter_s[g] = aabb_enter(ox, oy, oz, ix, iy, iz, gs_lo, gs_hi, g)
-            order_s = np.argsort(enter_s)
-            for q in range(ns):
-                g = order_s[q]
-                if found or enter_s[g] > best * (1.0 + 1e-9) + 1e-9:
+                e = aabb_enter(ox, oy, oz, ix, iy, iz, gs_lo, gs_hi, g)
+                if e < np.inf:
+                    enter_s[nh] = e
+                    hit_s[nh] = g
+                    nh += 1
+            order_s = np.argsort(enter_s[:nh])
+            for q in range(nh):
+                g = hit_s[order_s[q]]
+                if found or enter_s[order_s[q]] > best * (1.0 + 1e-9) + 1e-9:
                     break
                 for j in range(gs_start[g], gs_start[g + 1]):
                     s = gs_idx[j]
