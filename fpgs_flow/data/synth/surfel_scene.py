@@ -20,7 +20,7 @@ from fpgs_flow.data.labels import SKY
 from fpgs_flow.errors import UserInputError
 
 from .surfels import (SCENE_OPTIONS, TOL_GRID, SurfelFrame, SurfelOptions, _scene, count_curve, dataset_cameras,
-                      dataset_frame, frame_surfels, points_cam, robust_normals)
+                      dataset_frame, frame_surfels)
 
 #: A count within this relative error of the target is on target.
 COUNT_TOLERANCE = 0.10
@@ -38,9 +38,8 @@ def _pixel_keys(fr: SurfelFrame, opts: SurfelOptions) -> tuple[np.ndarray, np.nd
     """Surface pixels of a view: their flat indices, ownership keys (voxel of
     the world point x the dominant axis of its normal) and footprints (m per px
     along the surface)."""
-    p = points_cam(fr.depth, fr.fx, fr.fy, fr.cx, fr.cy)
     flat = np.flatnonzero(fr.depth.ravel() > 0)
-    pc, n = p.reshape(-1, 3)[flat], robust_normals(p).reshape(-1, 3)[flat]
+    pc, n = fr.points.reshape(-1, 3)[flat], fr.normals.reshape(-1, 3)[flat]
     cos = np.abs((n * pc).sum(1)) / np.linalg.norm(pc, axis=1)
     fp = pc[:, 2] / fr.fx / np.maximum(cos, opts.min_cos)
     r = fr.cam_to_world[:3, :3]

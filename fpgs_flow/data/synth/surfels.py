@@ -30,7 +30,8 @@ from __future__ import annotations
 
 import json
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
@@ -79,6 +80,21 @@ class SurfelFrame:
     cam_to_world: np.ndarray  # (4, 4)
     sky_label: int = SKY
     owned: np.ndarray | None = None  # (h, w) bool: surface pixels that may get a disc (None: all)
+    # window statistics per (spacing, options) key, shared by the candidate
+    # level sets of the planner (see :func:`_window_stats`)
+    _windows: dict = field(default_factory=dict, repr=False, compare=False)
+
+    # The ownership keys, the counting pass and the discs all need the point
+    # map and its normals: computed once per frame.
+    @cached_property
+    def points(self) -> np.ndarray:
+        """(h, w, 3) camera-space points."""
+        return points_cam(self.depth, self.fx, self.fy, self.cx, self.cy)
+
+    @cached_property
+    def normals(self) -> np.ndarray:
+        """(h, w, 3) camera-space unit normals of :attr:`points`."""
+        return robust_normals(self.points)
 
 
 # ------------------------------------------------------------------ frames
@@ -189,35 +205,53 @@ def _window_range(img: np.ndarray, k: np.ndarray) -> np.ndarray:
     return r.max(-1) if r.ndim == 3 else r
 
 
-def _levels(fr: SurfelFrame, opts: SurfelOptions, p: np.ndarray, normals: np.ndarray) -> list[_Level]:
+def _window_stats(fr: SurfelFrame, opts: SurfelOptions, s: int) -> dict[str, np.ndarray]:
+    """Per pixel, over the +-2 sigma window of spacing ``s``: label purity,
+    all surface, all sky, flatness (``plane_tol``) and colour range. The same
+    for every candidate level set, so cached on the frame."""
     import cv2
 
-    h, w = fr.depth.shape
-    lv = _check_levels(opts.levels)
+    key = (s, opts.scale, opts.max_depth, opts.sky_distance is not None, opts.plane_tol)
+    cached = fr._windows.get(key)
+    if cached is not None and cached["owned"] is fr.owned:  # stale once ``owned`` is set
+        return cached
     surf = (fr.depth > 0) & (fr.depth < (opts.max_depth or np.inf))
     if fr.owned is not None:
         surf &= fr.owned
-    sky = (fr.depth <= 0) & (fr.label == fr.sky_label) if opts.sky_distance else np.zeros((h, w), bool)
-    offset = (normals * p).sum(-1).astype(np.float32)  # of the pixel's plane from the camera (m)
+    sky = (fr.depth <= 0) & (fr.label == fr.sky_label) if opts.sky_distance else np.zeros(fr.depth.shape, bool)
+    r = max(1, int(np.ceil(2 * opts.scale * s)))  # +-2 sigma
+    k = np.ones((2 * r + 1, 2 * r + 1), np.uint8)
+    out = {"surf": surf, "sky": sky, "pure": cv2.erode(fr.label, k) == cv2.dilate(fr.label, k),
+           "all_surf": cv2.erode(surf.astype(np.uint8), k, borderType=cv2.BORDER_REPLICATE) > 0,
+           "all_sky": cv2.erode(sky.astype(np.uint8), k, borderType=cv2.BORDER_REPLICATE) > 0,
+           "k": k, "owned": fr.owned}
+    if opts.plane_tol is not None:
+        offset = (fr.normals * fr.points).sum(-1).astype(np.float32)  # of the pixel's plane from the camera (m)
+        out["flat"] = ((_window_range(fr.normals.astype(np.float32), k) <= opts.plane_tol)
+                       & (_window_range(offset, k) <= opts.plane_tol * fr.depth))
+    fr._windows[key] = out
+    return out
+
+
+def _levels(fr: SurfelFrame, opts: SurfelOptions) -> list[_Level]:
+    h, w = fr.depth.shape
+    lv = _check_levels(opts.levels)
     out: list[_Level] = []
     for s in lv:
-        r = max(1, int(np.ceil(2 * opts.scale * s)))  # +-2 sigma
-        k = np.ones((2 * r + 1, 2 * r + 1), np.uint8)
-        pure = cv2.erode(fr.label, k) == cv2.dilate(fr.label, k)
-        all_surf = cv2.erode(surf.astype(np.uint8), k, borderType=cv2.BORDER_REPLICATE) > 0
-        all_sky = cv2.erode(sky.astype(np.uint8), k, borderType=cv2.BORDER_REPLICATE) > 0
-        ok = pure & (all_surf | all_sky)
+        win = _window_stats(fr, opts, s)
+        surf, sky, pure = win["surf"], win["sky"], win["pure"]
+        ok = pure & (win["all_surf"] | win["all_sky"])
         if opts.plane_tol is not None and s != lv[-1]:
-            flat = ((_window_range(normals.astype(np.float32), k) <= opts.plane_tol)
-                    & (_window_range(offset, k) <= opts.plane_tol * fr.depth))
-            ok &= flat | all_sky
+            ok &= win["flat"] | win["all_sky"]
         nh, nw = -(-h // s), -(-w // s)
         ci, cj = np.mgrid[0:nh, 0:nw]
         cv_, cu_ = np.minimum(ci * s + s // 2, h - 1), np.minimum(cj * s + s // 2, w - 1)
         if s == lv[-1] and not opts.strict:
             need = np.where(surf | sky, 0.0, np.inf)[cv_, cu_]
         elif opts.color_tol is not None and s != lv[-1]:
-            need = np.where(ok, _window_range(fr.rgb, k), np.inf)[cv_, cu_]
+            if "crange" not in win:
+                win["crange"] = _window_range(fr.rgb, win["k"])
+            need = np.where(ok, win["crange"], np.inf)[cv_, cu_]
         else:
             need = np.where(ok, 0.0, np.inf)[cv_, cu_]
         if out:  # the smallest need over the coarser cells that hold this one
@@ -232,9 +266,8 @@ def _levels(fr: SurfelFrame, opts: SurfelOptions, p: np.ndarray, normals: np.nda
 
 def count_curve(fr: SurfelFrame, opts: SurfelOptions, tols: np.ndarray = TOL_GRID) -> np.ndarray:
     """Number of discs of one view at each colour tolerance of ``tols`` (ascending)."""
-    p = points_cam(fr.depth, fr.fx, fr.fy, fr.cx, fr.cy)
     total = np.zeros(len(tols), np.int64)
-    for lev in _levels(fr, opts, p, robust_normals(p)):
+    for lev in _levels(fr, opts):
         a, b = lev.need.ravel(), np.maximum(lev.need, lev.anc).ravel()  # taken iff a <= tol < b
         total += np.searchsorted(np.sort(a), tols, side="right") - np.searchsorted(np.sort(b), tols, side="right")
     return total
@@ -247,9 +280,8 @@ def frame_surfels(fr: SurfelFrame, opts: SurfelOptions, tol: float | None = None
     from scipy.spatial.transform import Rotation
 
     tol = (opts.color_tol or 0.0) if tol is None else tol
-    p = points_cam(fr.depth, fr.fx, fr.fy, fr.cx, fr.cy)
-    normals = robust_normals(p)
-    levels = _levels(fr, opts, p, normals)
+    p, normals = fr.points, fr.normals
+    levels = _levels(fr, opts)
     c2w = np.asarray(fr.cam_to_world, np.float64)
     parts: dict[str, list[np.ndarray]] = {k: [] for k in ("means", "scales", "quats", "normals", "rgb", "labels",
                                                            "boundary", "spacing")}
