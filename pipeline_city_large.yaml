@@ -9,7 +9,7 @@
 #   FPGS_FLOW_WEIGHTS=../shared/weights fpgs-flow run pipeline_city_large.yaml
 workspace: workspace/city_large
 dataset: data_manifests/city_large.yaml
-# render and baseline2d split the views into this many parallel tasks
+# lift_views, render and baseline2d split their views into this many parallel tasks
 view_chunks: 8
 
 stages:
@@ -44,11 +44,19 @@ stages:
     inputs: {features: features}
     params: {epochs: 2, min_steps: 120, max_pixels_per_step: 2048}
 
-  # one task per block: the block's rows lifted from the views that see them
+  # the training views in view_chunks parallel parts, each view encoded and
+  # rendered once: per Gaussian, its render-weighted latent sums
+  - name: lift_views
+    uses: lift_views
+    partition: chunk
+    inputs: {gaussians: index_scene.store, manifest: ingest.manifest, features: features, autoencoder: autoencoder}
+
+  # one task per block: the block's rows averaged from the sums of every part
   - name: lift
     uses: lift
     partition: block
-    inputs: {gaussians: index_scene.store, manifest: ingest.manifest, features: features, autoencoder: autoencoder}
+    inputs: {gaussians: index_scene.store, manifest: ingest.manifest, features: features, autoencoder: autoencoder,
+             sums: lift_views.sums}
     params: {method: average, debug: false}
 
   # the lifted blocks as one store, re-indexed

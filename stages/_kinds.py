@@ -139,6 +139,12 @@ def _boxes(path: Path):
     return BoxTracks.load(path)
 
 
+def _lift_sums(path: Path):
+    from fpgs_flow.semantics.lifting import LiftSums
+
+    return LiftSums.open(path)
+
+
 def _json(path: Path) -> Any:
     return json.loads(path.read_text())
 
@@ -153,6 +159,7 @@ KINDS = {
     "style_dictionary": Kind("a style dictionary (StyleDictionary)", _dictionary),
     "views": Kind("rendered views (ViewSet; views.parquet beside the folder)", _views),
     "boxes": Kind("per-frame instance boxes (BoxTracks)", _boxes),
+    "lift_sums": Kind("one view part's sums of an average lift (LiftSums)", _lift_sums),
     "json": Kind("a JSON document (its parsed value)", _json),
     "evaluation": Kind("the evaluation metrics (metrics.json, parsed)", _json),
     "figures": PathKind("a folder of PNG figures (its path)"),

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from fpgs_flow.engine import StageContext, StageError, StageParams, stage
+from fpgs_flow.engine import Input, StageContext, StageError, StageParams, stage
 from fpgs_flow.params import MAX_STEPS, bool_field, float_field, float_item, int_field, seed_field
 
 from ._kinds import context_dataset_root
@@ -40,10 +40,12 @@ class LiftParams(StageParams):
 
 
 @stage("lift", version="1", params=LiftParams,
-       inputs={"gaussians": "gaussians", "manifest": "manifest", "features": "features", "autoencoder": "autoencoder"},
+       inputs={"gaussians": "gaussians", "manifest": "manifest", "features": "features", "autoencoder": "autoencoder",
+               "sums": Input("lift_sums", required=False)},
        outputs={"store": "gaussians", "report.json": "json", "debug": "figures"}, partitioning=("none", "block", "sequence"))
 def lift(ctx: StageContext) -> None:
-    """Encode each training view's features with the scene autoencoder, lift them onto the Gaussians."""
+    """Encode each training view's features with the scene autoencoder, lift them onto the Gaussians
+    (with ``sums``: reduce this block's rows from the view parts of ``lift_views`` instead)."""
     import json
     import time
 
@@ -56,7 +58,7 @@ def lift(ctx: StageContext) -> None:
     from fpgs_flow.semantics import debug
     from fpgs_flow.semantics.features import camera_at, read_manifest_frames
     from fpgs_flow.semantics.lifting import lift as run_lift
-    from fpgs_flow.semantics.lifting import lift_average_store
+    from fpgs_flow.semantics.lifting import lift_average_store, lift_from_sums
     from fpgs_flow.semantics.lifting import render_weight
     from fpgs_flow.semantics.views import EncodedViews, read_instance_transforms
 
@@ -83,21 +85,27 @@ def lift(ctx: StageContext) -> None:
     if not rows:
         raise StageError(f"lift: no frames of splits {p.splits} have features in {feats.path}")
     block_range = _block_range(src, ctx.partition)
+    sums = _view_sums(ctx, src) if ctx.inputs.get("sums") is not None else None
+    if sums is not None and p.method != "average":
+        raise StageError(f"lift: input 'sums' holds the views' share of an average lift; method {p.method!r} cannot use it")
     # a spatially indexed scene is lifted view by view from what each view
     # sees (out of core); otherwise the whole scene is held as tensors
     streamed = p.method == "average" and src.row_bounds is not None
     if block_range is not None and not streamed:
         raise StageError("lift: lifting one block of a whole scene needs method 'average' and a spatially indexed "
                          "store (put an index_scene stage before lift)")
-    if block_range is not None:  # encode only the views that can see this block, not every view per block
+    if block_range is not None and sums is None:  # encode only the views that can see this block
         rows = _views_meeting(src, rows, block_range, (feats.height, feats.width))
-    ctx.progress(0.0, f"encoding {len(rows)} views")
     cache = ctx.out_dir / "_latent_maps.npy"
-    views = EncodedViews(feats, rows, model, cache_file=cache, instance_transforms=transforms,
-                         progress=lambda f, m: ctx.progress(0.1 * f, m))
+    if sums is None:
+        ctx.progress(0.0, f"encoding {len(rows)} views")
+        views = EncodedViews(feats, rows, model, cache_file=cache, instance_transforms=transforms,
+                             progress=lambda f, m: ctx.progress(0.1 * f, m))
     t0 = time.perf_counter()
     kwargs = {"backend": p.backend, "progress": lambda f, m: ctx.progress(0.1 + 0.8 * f, m)}
-    if streamed:
+    if sums is not None:
+        res = lift_from_sums(sums, block_range or (0, src.n))
+    elif streamed:
         res = lift_average_store(src, views, rows=block_range, **kwargs)
     else:
         g = GaussianTensors.from_store(src)
@@ -145,14 +153,29 @@ def lift(ctx: StageContext) -> None:
                 pictures["query"] = {"frame": qf, "xy": list(p.query_xy)}
         pictures["view"] = str(pick["frame_id"])
     cache.unlink(missing_ok=True)
-    report = {"method": p.method, "encoder": feats.encoder, "gaussians": out.n, "views": len(views),
-              "views_used": res.views_used, "streamed": streamed,
+    report = {"method": p.method, "encoder": feats.encoder, "gaussians": out.n,
+              "views": res.views_used if sums is not None else len(views),
+              "views_used": res.views_used, "streamed": streamed, "from_view_sums": sums is not None,
               "rows": list(block_range) if block_range is not None else None,
               "seen_fraction": float((weight_t > 0).double().mean()), "seconds": round(lift_s, 3),
               "iterations": res.iterations, "final_loss": res.final_loss, "debug": pictures}
     ctx.output("report.json").write_text(json.dumps(report, indent=2))
     ctx.record(method=p.method, encoder=feats.encoder.get("encoder"), gaussians=out.n, lift_seconds=round(lift_s, 3),
                streamed=streamed)
+
+
+def _view_sums(ctx: StageContext, store) -> list:
+    """The ``lift_views`` parts (one per view chunk), checked to be of this store."""
+    try:
+        loaded = ctx.load("sums")
+    except (FileNotFoundError, ValueError, KeyError) as e:
+        raise StageError(f"input 'sums': {e}") from None
+    parts = [loaded[k] for k in sorted(loaded)] if isinstance(loaded, dict) else [loaded]
+    for part in parts:
+        if part.n_rows != store.n:
+            raise StageError(f"input 'sums': sums over a store of {part.n_rows} rows, but {store.path} has {store.n} "
+                             f"(give lift_views the same gaussians input as lift)")
+    return parts
 
 
 def _block_range(store, partition) -> tuple[int, int] | None:

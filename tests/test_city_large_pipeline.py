@@ -1,6 +1,6 @@
 """pipeline_city_large.yaml end to end, shrunk: the same stage graph (ingest ->
-import_scene -> partition -> index_scene -> features -> autoencoder -> lift per
-block -> merge -> scene_cache -> dictionary -> stylize x 3 -> render and
+import_scene -> partition -> index_scene -> features -> autoencoder -> lift_views
+in view chunks -> lift per block -> merge -> scene_cache -> dictionary -> stylize x 3 -> render and
 baseline2d in view chunks -> collect_views -> evaluate -> report) on the tiny town, whose surfel scene the
 dataset manifest generates on first run, as data_manifests/city_large.yaml
 does for the large town."""
@@ -102,10 +102,15 @@ def test_shrunk_city_large_pipeline_runs_to_the_report(city_run):
     imp = meta(res, "import_scene[_]")["record"]
     assert abs(imp["n_gaussians"] - SURFELS) <= 0.1 * SURFELS
     assert imp["registration_pooled_psnr"] >= imp["registration_flat_psnr"] + 0.5
-    # lift ran once per block on the indexed scene, and the merge put every row back
+    # the training views were lifted in view chunks (each view once), lift
+    # reduced each block's rows from them, and the merge put every row back
+    parts = [json.loads((res.artifacts[t] / "report.json").read_text()) for t in sorted(res.artifacts)
+             if t.startswith("lift_views[chunk=")]
+    assert len(parts) == 2 and all(p["views_used"] > 0 for p in parts)
     blocks = sorted(t for t in res.artifacts if t.startswith("lift[block="))
     assert len(blocks) == 4
-    assert all(json.loads((res.artifacts[t] / "report.json").read_text())["streamed"] for t in blocks)
+    reps = [json.loads((res.artifacts[t] / "report.json").read_text()) for t in blocks]
+    assert all(r["from_view_sums"] and r["views_used"] == sum(p["views_used"] for p in parts) for r in reps)
     merged = GaussianStore.open(res.artifacts["lift_merge[_]"] / "store")
     assert merged.n == imp["n_gaussians"] and merged.row_bounds is not None
     assert merged.read(["latents"], 0, 10)["latents"].shape == (10, 16)

@@ -56,7 +56,9 @@ class GaussianTensors:
         def t(a: np.ndarray) -> torch.Tensor:
             return torch.as_tensor(np.ascontiguousarray(a), device=device, dtype=dtype)
 
-        sh = np.concatenate([np.asarray(data["sh_dc"])[:, None, :], np.asarray(data["sh_rest"])], axis=1)
+        dc = np.asarray(data["sh_dc"])[:, None, :]
+        # without ``sh_rest`` (a read that needs no view-dependent colour) the SH are of degree 0
+        sh = np.concatenate([dc, np.asarray(data["sh_rest"])], axis=1) if data.get("sh_rest") is not None else dc
         return cls(
             means=t(data["means"]),
             quats=t(data["quats"]),
