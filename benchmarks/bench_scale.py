@@ -16,6 +16,13 @@ exponent. One JSON file (printed too) and a PNG of time against N per stage.
     python benchmarks/bench_scale.py --gaussians 1e5,3e5,1e6 --size medium --views 152 \\
         --data /tmp/bench_scale --out bench_scale.json --plot bench_scale.png
 
+``--whole`` runs the whole file once per count instead (as users do; the
+stages' seconds from the run record, the peak RSS of the main process and of
+each dask worker), e.g. the large town at 3M with two workers:
+
+    python benchmarks/bench_scale.py --whole --size large --gaussians 3e6 --workers 2 \\
+        --data workspace/datasets --out bench_city_3m.json
+
 ``--views`` keeps evenly spaced runs of 8 consecutive views (so that every
 kept test view is still one, with its style ground truth), by writing a COLMAP
 model without the other frames beside links to the town's files.
@@ -248,6 +255,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--data", type=Path, default=REPO / "workspace" / "bench_scale", help="towns, scenes, projects")
     ap.add_argument("--workers", type=int, default=0, help="dask workers (0: in the stage's process)")
     ap.add_argument("--threads", type=int, default=1, help="threads per task")
+    ap.add_argument("--whole", action="store_true",
+                    help="one `fpgs-flow run` of the whole file per count (wall and peak RSS of the main process and "
+                         "of every dask worker; stage seconds from the run record) instead of one process per stage")
     ap.add_argument("--out", type=Path, default=Path("bench_scale.json"))
     ap.add_argument("--plot", type=Path, default=Path("bench_scale.png"))
     a = ap.parse_args(argv)
@@ -272,7 +282,17 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         folder = data / f"project_{root.name}"
         pipe, path = project(folder, root, ply, a.workers, a.threads)
         run: dict[str, Any] = {"gaussians": n, "scene": scene, "stages": {}}
-        for k, stage in enumerate(pipe_names):
+        if a.whole:  # the file as users run it: one process, its workers, every stage
+            path.write_text(yaml.safe_dump(pipe, sort_keys=False))
+            cmd = [sys.executable, "-m", "fpgs_flow.cli", "run", str(path), "--no-progress"]
+            run["whole_run"] = {"command": f"fpgs-flow run {path} --no-progress", **timed(cmd, env, folder / "runs.log")}
+            run["stages"] = {stage: stage_facts(folder / "ws", stage) for stage in pipe_names}
+            print(f"N={n:>9} whole run: wall {run['whole_run']['wall_s']:.1f} s, main rss "
+                  f"{run['whole_run']['main_peak_rss_mb']:.0f} MB, worker rss {run['whole_run']['child_peak_rss_mb']:.0f} MB",
+                  flush=True)
+            if run["whole_run"]["rc"] != 0:
+                run["failed_at"] = next((st for st, f in run["stages"].items() if "failed" in f), "?")
+        for k, stage in enumerate([] if a.whole else pipe_names):
             write_prefix(pipe, path, k)
             cmd = [sys.executable, "-m", "fpgs_flow.cli", "run", str(path), "--no-progress"]
             proc = timed(cmd, env, folder / "runs.log")
@@ -293,7 +313,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     done = [r for r in result["runs"] if "failed_at" not in r]
     ns = [r.get("gaussians_exact", r["gaussians"]) for r in done]
     result["growth"] = {s: fit_exponent(ns, [r["stages"][s]["task_seconds"] for r in done]) for s in pipe_names}
-    result["growth_wall"] = {s: fit_exponent(ns, [r["stages"][s]["wall_s"] for r in done]) for s in pipe_names}
+    if not a.whole:  # per-stage processes: their wall time too
+        result["growth_wall"] = {s: fit_exponent(ns, [r["stages"][s]["wall_s"] for r in done]) for s in pipe_names}
     result["load_average_end"] = os.getloadavg()
     result["plot"] = plot(result, a.plot) if done else "no completed run: no plot"
     a.out.write_text(json.dumps(result, indent=1))

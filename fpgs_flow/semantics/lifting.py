@@ -188,7 +188,7 @@ class LiftSums:
     (:func:`lift_from_sums`)."""
 
     rows: np.ndarray  # (M,) int64 ascending store rows
-    num: np.ndarray  # (M, D) float64
+    num: np.ndarray  # (M, D) float32
     den: np.ndarray  # (M,) float64
     n_rows: int  # rows of the store
     views_used: int
@@ -227,8 +227,10 @@ def lift_sums_store(store, views: LatentViews, *, backend: str = "auto", latent_
     d = num.shape[1] if num is not None else (latent_dim if latent_dim is not None else
                                               (int(views[0][1].shape[-1]) if len(views) else 0))
     touched = np.flatnonzero(den > 0)
-    return LiftSums(touched.astype(np.int64), num[touched] if num is not None else np.zeros((0, d)), den[touched],
-                    store.n, used)
+    # float32 latent sums halve what is kept and written (6e-8 relative, far
+    # inside the 1e-4 the merged lift is held to); the weights stay float64
+    part = num[touched].astype(np.float32) if num is not None else np.zeros((0, d), np.float32)
+    return LiftSums(touched.astype(np.int64), part, den[touched], store.n, used)
 
 
 def lift_from_sums(parts: Sequence[LiftSums], rows: tuple[int, int], *, min_weight: float = 1e-8) -> LiftResult:
