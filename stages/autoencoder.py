@@ -39,6 +39,14 @@ class _Frames:
         s, i = self.index[k]
         return s.read(i)
 
+    @property
+    def class_ids_coded(self) -> bool:
+        return all(s.class_ids_coded for s in self.stores)
+
+    def read_ids(self, k: int):
+        s, i = self.index[k]
+        return s.read_ids(i)
+
     def split(self, k: int) -> str:
         s, i = self.index[k]
         return s.splits[i]

@@ -31,7 +31,7 @@ def _weights(params, dataset, partition) -> list[Path]:
     return [Path(w)] if w and Path(w).is_file() else []
 
 
-@stage("features", version="2", params=FeaturesParams, inputs={"manifest": "manifest"},
+@stage("features", version="3", params=FeaturesParams, inputs={"manifest": "manifest"},
        outputs={"features.zarr": "features", "report.json": "json"}, partitioning=("none", "sequence"), external_inputs=_weights)
 def features(ctx: StageContext) -> None:
     """Encode every selected frame, guided-filter to image resolution, store float16 per frame."""

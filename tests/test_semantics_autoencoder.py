@@ -61,7 +61,8 @@ def test_extract_labels_features_to_zarr(tmp_path):
     frames = read_manifest_frames(man)
     store = extract_features(LabelsEncoder(), frames, tmp_path / "features.zarr", max_side=24)
     assert (store.height, store.width, store.dim) == (16, 24, 384)
-    assert store.array.dtype == np.float16 and store.array.chunks == (1, 16, 24, 384)
+    # the labels encoder's maps are held as their class ids, one chunk per frame
+    assert store.coding == "class_ids" and store.array.dtype == np.uint8 and store.array.chunks == (1, 16, 24)
     re = FeatureStore.open(tmp_path)  # a folder holding features.zarr works too
     assert re.frame_ids == [f.frame_id for f in frames] and re.splits[-1] == "test"
     assert re.encoder["encoder"] == "labels" and re.attrs["guided"] is None
@@ -167,3 +168,35 @@ def test_autoencoder_keeps_a_class_that_only_fills_the_frame_edge():
     assert sky.sum() == 64
     assert (pred[sky] == 4).float().mean() > 0.99
     assert (pred == truth).float().mean() > 0.99
+
+
+def test_class_id_store_gives_the_dense_store_maps_training_and_evaluation(tmp_path):
+    """A class-id feature store reads, trains and evaluates as the dense store
+    of the same maps (the float16 maps the labels encoder wrote before)."""
+    from fpgs_flow.semantics.ae_config import AETrainConfig
+    from fpgs_flow.semantics.autoencoder import evaluate_autoencoder, train_autoencoder
+    from fpgs_flow.semantics.views import EncodedViews
+
+    man = write_tiny_manifest(tmp_path / "ds")
+    frames = read_manifest_frames(man)
+    coded = extract_features(LabelsEncoder(), frames, tmp_path / "coded.zarr", max_side=24)
+    dense = FeatureStore.create(tmp_path / "dense.zarr", frames, (16, 24), 384, LabelsEncoder().info(), None)
+    for i, fr in enumerate(frames):
+        dense.write(i, LabelsEncoder().encode(None, cv2.imread(str(fr.semantic_path), cv2.IMREAD_UNCHANGED),
+                                              out_size=(16, 24)))
+    assert not dense.class_ids_coded and coded.class_ids_coded
+    for i in range(len(frames)):
+        np.testing.assert_array_equal(coded.read(i), dense.read(i))
+    cfg = AETrainConfig(epochs=1, min_steps=6, pixels_per_frame=100, max_pixels_per_step=128)
+    a, b = train_autoencoder(coded, [0, 1, 2, 3], cfg), train_autoencoder(dense, [0, 1, 2, 3], cfg)
+    np.testing.assert_allclose(a.losses, b.losses, rtol=1e-5)  # the same pixels drawn, the same steps
+    ea, eb = evaluate_autoencoder(a.model, coded, [4, 5]), evaluate_autoencoder(a.model, dense, [4, 5])
+    assert ea["pixels"] == eb["pixels"] == 2 * 16 * 24
+    for k in ("cosine_mean", "cosine_p05", "mse"):
+        assert abs(ea[k] - eb[k]) <= 1e-5 * max(1.0, abs(eb[k])), k
+    rows = [f.row for f in frames[:3]]
+    va, vb = EncodedViews(coded, rows, a.model), EncodedViews(dense, rows, a.model)
+    for k in range(3):
+        np.testing.assert_allclose(va[k][1], vb[k][1], atol=2e-3)  # float16 latent maps
+    with pytest.raises(ValueError, match="holds no class ids"):
+        dense.read_ids(0)

@@ -137,9 +137,28 @@ class AETrainResult:
 
 
 class FrameSource(Protocol):
-    """Anything with ``read(i) -> (h, w, C) float32``; a FeatureStore qualifies."""
+    """Anything with ``read(i) -> (h, w, C) float32``; a FeatureStore qualifies.
+    A source whose ``class_ids_coded`` is true also has ``read_ids(i) -> (h,
+    w)`` class ids, the maps being their rows of the labels encoder's table:
+    then pixels are drawn and evaluated per class id, with the same results."""
 
     def read(self, i: int) -> np.ndarray: ...
+
+
+def _coded(source: FrameSource) -> bool:
+    return bool(getattr(source, "class_ids_coded", False))
+
+
+def _frame_pixels(source: FrameSource, i: int, count: int, rng: np.random.Generator) -> np.ndarray:
+    """:func:`sample_pixels` of frame ``i`` (the same draws), without expanding a class-id map."""
+    if not _coded(source):
+        return sample_pixels(source.read(i), count, rng)
+    from .labels import class_embedding_table
+
+    ids = source.read_ids(i).reshape(-1)  # type: ignore[attr-defined]
+    if count < ids.size:
+        ids = ids[np.sort(rng.choice(ids.size, size=count, replace=False))]
+    return class_embedding_table()[ids]
 
 
 def train_autoencoder(source: FrameSource, frames: Sequence[int], cfg: AETrainConfig | None = None,
@@ -151,8 +170,8 @@ def train_autoencoder(source: FrameSource, frames: Sequence[int], cfg: AETrainCo
     gen = torch.Generator().manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
     torch.manual_seed(cfg.seed)  # layer init
-    first = source.read(frames[0])
-    model = SemanticAutoencoder(in_dim=first.shape[-1], latent_dim=cfg.latent_dim)
+    in_dim = _frame_pixels(source, frames[0], 1, np.random.default_rng(0)).shape[-1]
+    model = SemanticAutoencoder(in_dim=in_dim, latent_dim=cfg.latent_dim)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     result = AETrainResult(model=model)
     steps_per_epoch = -(-len(frames) // cfg.frames_per_step)
@@ -165,8 +184,7 @@ def train_autoencoder(source: FrameSource, frames: Sequence[int], cfg: AETrainCo
         for s in range(0, len(order), cfg.frames_per_step):
             batch = []
             for j in order[s : s + cfg.frames_per_step]:
-                fmap = source.read(frames[int(j)])
-                batch.append(sample_pixels(fmap, cfg.pixels_per_frame, rng))
+                batch.append(_frame_pixels(source, frames[int(j)], cfg.pixels_per_frame, rng))
                 done += 1
             x = torch.from_numpy(np.concatenate(batch))
             if x.shape[0] > cfg.max_pixels_per_step:
@@ -194,6 +212,32 @@ def sample_pixels(fmap: np.ndarray, count: int, rng: np.random.Generator) -> np.
 
 
 @torch.no_grad()
+def _evaluate_per_class(model: SemanticAutoencoder, source: FrameSource, frames: Sequence[int],
+                        rows_per_step: int) -> dict[str, float]:
+    """:func:`evaluate_autoencoder` of a class-id source: the same sums and
+    the same strided samples for the percentile, from one pass per class."""
+    from .labels import class_embedding_table
+
+    table = torch.from_numpy(class_embedding_table().copy())
+    rec = model(table)
+    cos_c = F.cosine_similarity(rec, table, dim=-1).double().numpy()
+    err_c = ((rec - table) ** 2).sum(-1).double().numpy()
+    total, count, sq = 0.0, 0, 0.0
+    lows = []
+    for i in frames:
+        ids = source.read_ids(i).reshape(-1).astype(np.int64)  # type: ignore[attr-defined]
+        hist = np.bincount(ids, minlength=len(cos_c))
+        total += float(hist @ cos_c)
+        sq += float(hist @ err_c)
+        count += ids.size
+        for s in range(0, ids.size, rows_per_step):
+            block = ids[s : s + rows_per_step]
+            lows.append(cos_c[block[:: max(1, block.size // 4096)]].astype(np.float32))
+    return {"cosine_mean": total / count, "cosine_p05": float(np.percentile(np.concatenate(lows), 5)),
+            "mse": sq / (count * model.in_dim), "pixels": count}
+
+
+@torch.no_grad()
 def evaluate_autoencoder(model: SemanticAutoencoder, source: FrameSource, frames: Sequence[int],
                          rows_per_step: int = 65536) -> dict[str, float]:
     """Mean (and 5th percentile) reconstruction cosine over every pixel of ``frames``."""
@@ -201,6 +245,8 @@ def evaluate_autoencoder(model: SemanticAutoencoder, source: FrameSource, frames
         raise ValueError("autoencoder evaluation: no held-out frames")
     total, count, sq = 0.0, 0, 0.0
     lows = []
+    if _coded(source):  # identical pixels give identical results: each class id once, weighted by its pixels
+        return _evaluate_per_class(model, source, frames, rows_per_step)
     for i in frames:
         x = torch.from_numpy(source.read(i).reshape(-1, model.in_dim))
         for s in range(0, x.shape[0], rows_per_step):

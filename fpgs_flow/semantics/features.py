@@ -3,11 +3,17 @@
 Layout of a feature store (a zarr v3 group, normally ``features.zarr``):
 
 - ``features``: (F, h, w, C) float16, one chunk per frame, so a frame is one
-  read and writers never share a chunk;
+  read and writers never share a chunk; or, for the ``labels`` encoder
+  without guided filtering (``coding`` = "class_ids"), ``class_ids``:
+  (F, h, w) uint8, the label ids whose fixed embeddings the features are
+  (:func:`~fpgs_flow.semantics.labels.class_embedding_table`): the same maps
+  on :meth:`FeatureStore.read`, at 1/768 of the bytes, and consumers can work
+  per class instead of per pixel (:meth:`FeatureStore.read_ids`);
 - attrs: ``format`` = "fpgs_flow.features", ``format_version``, ``encoder``
   (the encoder's info: name, weights hash...), ``frame_ids``, ``splits``,
   ``sequences``, ``image_sizes`` ([W, H] of each source image), ``height``,
-  ``width``, ``dim``, ``guided`` (filter parameters or null).
+  ``width``, ``dim``, ``guided`` (filter parameters or null), ``coding``
+  ("dense" or "class_ids"; absent in stores written before it: dense).
 
 All frames are stored at one common size (h, w): the first frame scaled so
 its longer side is ``max_side`` (448 as FPGS's DINO input). Frames of other
@@ -33,6 +39,8 @@ from .labels import read_label_map
 
 FORMAT = "fpgs_flow.features"
 FORMAT_VERSION = 1
+#: how a store holds its maps (see the module docstring)
+CODINGS = ("dense", "class_ids")
 
 
 # ---------------------------------------------------------------- manifest io
@@ -118,10 +126,13 @@ class FeatureStore:
     def __init__(self, group: Any, path: Path) -> None:
         self.group = group
         self.path = path
-        self.array = group["features"]
         a = dict(group.attrs)
         if a.get("format") != FORMAT:
             raise UserInputError(f"{path}: not a feature store (attrs.format={a.get('format')!r})")
+        self.coding = str(a.get("coding", "dense"))
+        if self.coding not in CODINGS:
+            raise UserInputError(f"{path}: unknown feature coding {self.coding!r} (expected one of {', '.join(CODINGS)})")
+        self.array = group["class_ids" if self.coding == "class_ids" else "features"]
         self.attrs = a
         self.frame_ids: list[str] = list(a["frame_ids"])
         self.splits: list[str] = list(a["splits"])
@@ -130,14 +141,24 @@ class FeatureStore:
 
     @classmethod
     def create(cls, path: str | Path, frames: Sequence[FrameRecord], size: tuple[int, int], dim: int,
-               encoder_info: dict, guided: dict | None) -> FeatureStore:
+               encoder_info: dict, guided: dict | None, coding: str = "dense") -> FeatureStore:
         import zarr
 
+        from .labels import DIM
+
+        if coding not in CODINGS:
+            raise ValueError(f"feature coding {coding!r}: expected one of {', '.join(CODINGS)}")
+        if coding == "class_ids" and (dim != DIM or guided is not None):
+            raise ValueError("class_ids coding holds the labels encoder's unfiltered maps only")
         p = Path(path)
         g = zarr.open_group(str(p), mode="w")
         h, w = size
-        g.create_array("features", shape=(len(frames), h, w, dim), chunks=(1, h, w, dim), dtype="float16", fill_value=0)
+        if coding == "class_ids":
+            g.create_array("class_ids", shape=(len(frames), h, w), chunks=(1, h, w), dtype="uint8", fill_value=0)
+        else:
+            g.create_array("features", shape=(len(frames), h, w, dim), chunks=(1, h, w, dim), dtype="float16", fill_value=0)
         g.attrs.update({
+            "coding": coding,
             "format": FORMAT, "format_version": FORMAT_VERSION, "encoder": encoder_info,
             "frame_ids": [f.frame_id for f in frames], "splits": [str(f.row.get("split") or "train") for f in frames],
             "sequences": [str(f.row.get("sequence") or "") for f in frames],
@@ -172,12 +193,35 @@ class FeatureStore:
 
     def read(self, i: int) -> np.ndarray:
         """(h, w, C) float32 feature map of frame i."""
+        if self.coding == "class_ids":
+            from .labels import class_embedding_table
+
+            return class_embedding_table()[self.read_ids(i)]
         return np.asarray(self.array[i], dtype=np.float32)
+
+    @property
+    def class_ids_coded(self) -> bool:
+        """Whether the maps are held as class ids (:meth:`read_ids`)."""
+        return self.coding == "class_ids"
+
+    def read_ids(self, i: int) -> np.ndarray:
+        """(h, w) uint8 class ids of frame i (a ``class_ids`` store): its
+        features are ``class_embedding_table()[ids]``."""
+        if self.coding != "class_ids":
+            raise ValueError(f"{self.path}: a {self.coding} feature store holds no class ids")
+        return np.asarray(self.array[i])
 
     def write(self, i: int, fmap: np.ndarray) -> None:
         if fmap.shape != (self.height, self.width, self.dim):
             raise ValueError(f"feature map {fmap.shape} != store frame shape {(self.height, self.width, self.dim)}")
+        if self.coding == "class_ids":
+            raise ValueError(f"{self.path}: a class_ids store is written with write_ids")
         self.array[i] = fmap.astype(np.float16)
+
+    def write_ids(self, i: int, ids: np.ndarray) -> None:
+        if ids.shape != (self.height, self.width):
+            raise ValueError(f"class id map {ids.shape} != store frame shape {(self.height, self.width)}")
+        self.array[i] = np.asarray(ids, dtype=np.uint8)
 
 
 def extract_frame(encoder: SemanticEncoder, frame: FrameRecord, size: tuple[int, int], *,
@@ -211,13 +255,27 @@ def extract_features(encoder: SemanticEncoder, frames: Sequence[FrameRecord], ou
     (``labels``, exact already) unfiltered."""
     if not frames:
         raise UserInputError("no frames to extract features from (check the split/sequence selection)")
+    from .labels import LabelsEncoder, resize_labels
+
     first = frames[0].row
     size = storage_size(int(first["width"]), int(first["height"]), max_side)
     use_guided = (not encoder.dense) if guided is None else bool(guided)
+    # the labels encoder's exact maps are their class ids (see the module docstring)
+    ids_only = isinstance(encoder, LabelsEncoder) and not use_guided
     store = FeatureStore.create(out_path, frames, size, encoder.dim, encoder.info(),
-                                {"radius": radius, "eps": eps} if use_guided else None)
+                                {"radius": radius, "eps": eps} if use_guided else None,
+                                coding="class_ids" if ids_only else "dense")
     for i, fr in enumerate(frames):
-        store.write(i, extract_frame(encoder, fr, size, guided=use_guided, radius=radius, eps=eps))
+        if ids_only:
+            if fr.semantic_path is None:
+                raise UserInputError(f"frame {fr.frame_id}: the {encoder.name} encoder needs semantic_path in frames.parquet")
+            try:
+                ids = encoder.class_ids(read_label_map(fr.semantic_path))
+            except UserInputError as e:
+                raise UserInputError(f"{fr.semantic_path}: {e}") from None
+            store.write_ids(i, resize_labels(ids, size))
+        else:
+            store.write(i, extract_frame(encoder, fr, size, guided=use_guided, radius=radius, eps=eps))
         if progress is not None:
             progress((i + 1) / len(frames), f"features {i + 1}/{len(frames)}")
     return store

@@ -80,7 +80,8 @@ class LabelsEncoder:
     def info(self) -> dict:
         return {"encoder": self.name, "embedding": "hadamard256", "norm": FEATURE_NORM, "dim": DIM}
 
-    def encode(self, image: np.ndarray | None, label_map: np.ndarray | None, out_size: tuple[int, int] | None = None) -> np.ndarray:
+    def class_ids(self, label_map: np.ndarray | None) -> np.ndarray:
+        """(H, W) uint8 class ids of a label map (checked), whose rows of the table are the features."""
         if label_map is None:
             raise UserInputError("the labels encoder needs a semantic label map for every frame (frames.parquet semantic_path is empty)")
         lm = np.asarray(label_map)
@@ -88,6 +89,12 @@ class LabelsEncoder:
             lm = lm[..., 0]
         if lm.ndim != 2:
             raise UserInputError(f"label map must be (H,W) class ids, got shape {lm.shape}")
+        if lm.size and (int(lm.min()) < 0 or int(lm.max()) >= NUM_IDS):
+            raise UserInputError(f"label map ids must be in [0, {NUM_IDS - 1}], got {int(lm.min())}..{int(lm.max())}")
+        return lm.astype(np.uint8)
+
+    def encode(self, image: np.ndarray | None, label_map: np.ndarray | None, out_size: tuple[int, int] | None = None) -> np.ndarray:
+        lm = self.class_ids(label_map)
         if out_size is not None:
             lm = resize_labels(lm, out_size)
         return class_embedding_table()[lm.astype(np.int64)]

@@ -41,9 +41,18 @@ class EncodedViews:
         else:
             self.maps = np.lib.format.open_memmap(str(cache_file), mode="w+", dtype=np.float16, shape=shape)
         model = model.eval()
+        coded = features.class_ids_coded
+        if coded:  # every pixel of a class has the same features: encode the 256 classes once
+            from .labels import class_embedding_table
+
+            with torch.no_grad():
+                per_class = encode_map(model, class_embedding_table()[None].copy()).reshape(-1, model.latent_dim)
         with torch.no_grad():
             for k, i in enumerate(self.indices):
-                self.maps[k] = encode_map(model, features.read(i)).astype(np.float16)
+                if coded:
+                    self.maps[k] = per_class[features.read_ids(i).astype(np.int64)].astype(np.float16)
+                else:
+                    self.maps[k] = encode_map(model, features.read(i)).astype(np.float16)
                 if progress is not None:
                     progress((k + 1) / len(self.indices), f"encoding view {k + 1}/{len(self.indices)}")
 
