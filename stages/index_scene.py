@@ -10,11 +10,21 @@ lifts each block's rows from the views that see them.
 
 from __future__ import annotations
 
-from fpgs_flow.engine import Input, StageContext, StageError, stage
+from fpgs_flow.engine import Input, StageContext, StageError, StageParams, stage
+from fpgs_flow.params import int_field
 
 
-@stage("index_scene", version="1", inputs={"store": "gaussians", "blocks": Input("blocks", required=False)},
-       outputs={"store": "gaussians"})
+class IndexSceneParams(StageParams):
+    #: rows per chunk of the indexed store, so per bounds box: a view reads
+    #: whole boxes. Of the large town's 3.2M surfels, six views read 1.5-2.9x
+    #: what they draw at 4,096 rows, 1.7-3.9x at 8,192 and 3.3-10x at the
+    #: store default of 65,536 (a run of Morton codes can straddle a coarse
+    #: cell and make a long box)
+    chunk_rows: int = int_field(4096, ge=256, le=1 << 22)
+
+
+@stage("index_scene", version="2", params=IndexSceneParams,
+       inputs={"store": "gaussians", "blocks": Input("blocks", required=False)}, outputs={"store": "gaussians"})
 def index_scene(ctx: StageContext) -> None:
     """Sort the scene by (block, Morton code) and record its spatial index."""
     from fpgs_flow.gaussians.spatial import BLOCK_ROWS_ATTR, sort_spatially
@@ -28,7 +38,9 @@ def index_scene(ctx: StageContext) -> None:
     if src.n == 0:
         raise StageError(f"index_scene: {src.path} holds no Gaussians")
     ctx.progress(0.0, f"sorting {src.n} Gaussians")
-    out = sort_spatially(src, ctx.output("store"), by_block=True, block_of=block_of, spill_dir=ctx.out_dir)
+    p: IndexSceneParams = ctx.params  # type: ignore[assignment]
+    out = sort_spatially(src, ctx.output("store"), by_block=True, block_of=block_of, spill_dir=ctx.out_dir,
+                         chunk_rows=p.chunk_rows)
     rows = out.attrs.get(BLOCK_ROWS_ATTR) or {}
     if labels:
         rows = {labels[int(k)]: v for k, v in rows.items()}

@@ -176,11 +176,13 @@ def block_row_ranges(sorted_ids: np.ndarray) -> dict[int, tuple[int, int]]:
 
 
 def sort_spatially(src: GaussianStore, path: str | Path, by_block: bool = True, block_of: BlockOf | None = None,
-                   spill_dir: str | Path | None = None) -> GaussianStore:
+                   spill_dir: str | Path | None = None, chunk_rows: int | None = None) -> GaussianStore:
     """A copy of ``src`` at ``path`` in (block, Morton) order with its row
     bounds and (when ``by_block``) each block's row range recorded
     (``block_rows``: {block id: [start, stop]}). ``block_of(means) -> ids``
-    assigns the blocks. Nothing but one shard of rows is held in memory."""
+    assigns the blocks. ``chunk_rows`` (default: the source's) is the row
+    chunk of the copy, so also the rows of each bounds box: what a view reads
+    at least. Nothing but one shard of rows is held in memory."""
     from .store import GaussianStore  # store.py imports this module
 
     perm, sorted_ids = spatial_order(src, by_block, block_of)
@@ -193,7 +195,8 @@ def sort_spatially(src: GaussianStore, path: str | Path, by_block: bool = True, 
     if by_block:
         attrs[BLOCK_ROWS_ATTR] = {str(k): list(v) for k, v in ranges.items()}
     dst = GaussianStore.create(path, src.n, sh_degree=src.sh_degree, latent_dim=src.latent_dim,
-                               chunk_rows=src.chunk_rows, shard_rows=src.shard_rows, attrs={**attrs, "order": "block_morton" if by_block else "morton"})
+                               chunk_rows=chunk_rows or src.chunk_rows, shard_rows=None if chunk_rows else src.shard_rows,
+                               attrs={**attrs, "order": "block_morton" if by_block else "morton"})
     for name in src.fields:
         if name not in dst.fields:
             tail, dt = src.field_spec(name)
