@@ -416,6 +416,24 @@ def test_torch_threads_are_set_per_worker(tmp_path):
     assert got == {"torch": share, "ctx": share}
 
 
+def test_shared_threads_give_a_lone_task_every_core(tmp_path):
+    """``threads_per_task: share``: a task alone on a LocalCluster of 2 takes
+    every core (cores // workers without it); in this process it is the default."""
+    from fpgs_flow.engine.cluster import busy_local_workers, share_of_cores
+
+    path = _threads_pipeline(tmp_path)
+    path.write_text(path.read_text() + "scheduler: {workers: 2, threads_per_task: share}\n")
+    p = load_pipeline(path)
+    assert run_pipeline(p).ok
+    got = json.loads(next(p.workspace.glob("artifacts/threads/*/*/threads.json")).read_text())
+    assert got == {"torch": os.cpu_count(), "ctx": os.cpu_count()}
+    assert busy_local_workers() == 1  # not on a worker
+    assert share_of_cores(2) == max(1, (os.cpu_count() or 1) // 2) and share_of_cores(10**6) == 1
+    path.write_text(path.read_text().replace("threads_per_task: share", "threads_per_task: half"))
+    with pytest.raises(PipelineError, match="threads_per_task"):
+        load_pipeline(path)
+
+
 def test_retries_cover_a_transient_failure(tmp_path):
     marker = tmp_path / "attempted"
     p = load_pipeline(_threads_pipeline(tmp_path, str(marker)))

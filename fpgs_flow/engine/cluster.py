@@ -28,8 +28,9 @@ class TorchThreads:
 
     name = "fpgs-flow-torch-threads"
 
-    def __init__(self, n: int):
+    def __init__(self, n: int, share: bool = False):
         self.n = n
+        self.share = share  # tasks set their own count at start (task.apply_threads): numba may use every core
 
     def setup(self, worker: Any) -> None:
         import sys
@@ -40,7 +41,7 @@ class TorchThreads:
 
             numba.set_num_threads(min(self.n, numba.config.NUMBA_NUM_THREADS))
         else:  # read when numba is first imported
-            os.environ["NUMBA_NUM_THREADS"] = str(self.n)
+            os.environ["NUMBA_NUM_THREADS"] = str(os.cpu_count() or 1) if self.share else str(self.n)
         try:
             import torch
 
@@ -50,7 +51,7 @@ class TorchThreads:
 
 
 @contextlib.contextmanager
-def dask_client(workers: int, address: str | None, threads: int):
+def dask_client(workers: int, address: str | None, threads: int, share_threads: bool = False):
     """A distributed Client: remote (``address``), a LocalCluster of
     ``workers`` processes, or in this process (``workers == 0``)."""
     import distributed
@@ -80,7 +81,7 @@ def dask_client(workers: int, address: str | None, threads: int):
     else:
         client = distributed.Client(processes=False, n_workers=1, threads_per_worker=1, **loopback)
     try:
-        client.register_plugin(plugin_cls(threads))
+        client.register_plugin(plugin_cls(threads, share_threads))
         yield client
     finally:
         with contextlib.suppress(Exception):
@@ -88,6 +89,24 @@ def dask_client(workers: int, address: str | None, threads: int):
         if cluster is not None:
             with contextlib.suppress(Exception):
                 cluster.close()
+
+
+def busy_local_workers() -> int:
+    """From inside a task: how many workers on this task's host have a task
+    (this one included), asked of the scheduler; 1 when it cannot be asked."""
+    try:
+        from distributed import get_client, get_worker
+
+        host = get_worker().address.rsplit(":", 1)[0]
+        processing = get_client().processing()
+    except Exception:  # not on a dask worker, or no scheduler to ask
+        return 1
+    return max(1, sum(1 for addr, keys in processing.items() if keys and addr.rsplit(":", 1)[0] == host))
+
+
+def share_of_cores(busy: int) -> int:
+    """Threads for a task that shares this host's cores with ``busy`` - 1 others."""
+    return max(1, (os.cpu_count() or 1) // max(1, busy))
 
 
 class ClusterWatch:

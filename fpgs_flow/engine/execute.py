@@ -93,6 +93,8 @@ class RunOptions:
     address: str | None = None  # an existing dask scheduler
     retries: int = 0
     threads: int = 1  # torch threads per task
+    #: a task takes the cores / the busy local workers at its start (see ``threads_per_task``)
+    share_threads: bool = False
     #: seconds the scheduler may have no live worker before the run stops
     no_workers_timeout: float = 60.0
     force: frozenset[str] = frozenset()  # stages recomputed although cached
@@ -113,6 +115,7 @@ class RunOptions:
         return cls(
             workers=n_workers, address=address or p.scheduler.address,
             retries=p.scheduler.retries if retries is None else retries, threads=_threads(p, n_workers),
+            share_threads=p.scheduler.threads_per_task == "share" and n_workers > 0 and not (address or p.scheduler.address),
             no_workers_timeout=p.scheduler.no_workers_timeout, force=force,
             inject=frozenset(_injected(os.environ.get(FAIL_ENV))), mode=mode,
         )
@@ -123,7 +126,7 @@ def _injected(spec: str | None) -> set[str]:
 
 
 def _threads(p: Pipeline, workers: int) -> int:
-    if p.scheduler.threads_per_task:
+    if isinstance(p.scheduler.threads_per_task, int):
         return p.scheduler.threads_per_task
     return max(1, (os.cpu_count() or 1) // max(1, workers))
 
@@ -199,7 +202,7 @@ class _Runner:
             return
         import distributed
 
-        self._client_cm = dask_client(self.opts.workers, self.opts.address, self.opts.threads)
+        self._client_cm = dask_client(self.opts.workers, self.opts.address, self.opts.threads, self.opts.share_threads)
         self.client = self._client_cm.__enter__()
         self.ac = distributed.as_completed()
         self.watch = ClusterWatch(self.client, self.opts.no_workers_timeout)
@@ -256,7 +259,7 @@ class _Runner:
             inputs={k: ({lk: str(lv) for lk, lv in v.items()} if isinstance(v, dict) else str(v)) for k, v in t.inputs.items()},
             key=t.key, identity=t.identity, artifact_dir=str(t.artifact_dir), outputs=list(s.type.outputs),
             dataset=self.p.dataset, partition_files={k: [str(x) for x in v] for k, v in t.partition_files.items()},
-            num_threads=self.opts.threads, force=t.stage in self.opts.force,
+            num_threads=self.opts.threads, share_threads=self.opts.share_threads, force=t.stage in self.opts.force,
             inject_failure=(t.id in inject or t.stage in inject), fence=self.fence,
             sources={k: {"ref": str(r), "output": r.output, "outputs": dict(self.p.stage(r.stage).type.output_kinds)}
                      for k, r in s.inputs.items()},

@@ -4,7 +4,7 @@ and inputs, and the questions the planner asks of it."""
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -26,8 +26,11 @@ class SchedulerConfig(BaseModel):
     workers: int = Field(0, ge=0, le=MAX_WORKERS, strict=True)
     address: str | None = None
     retries: int = Field(0, ge=0, le=MAX_RETRIES, strict=True)
-    #: torch threads per task; default: cores / workers.
-    threads_per_task: int | None = Field(None, ge=1, le=1024, strict=True)
+    #: torch (and numba) threads per task; default: cores / workers.
+    #: ``share``: on a LocalCluster (``workers`` > 0, no address) a task takes
+    #: the cores / the workers busy when it starts, so a task alone gets every
+    #: core (elsewhere as the default).
+    threads_per_task: Annotated[int, Field(ge=1, le=1024, strict=True)] | Literal["share"] | None = None
     #: seconds the scheduler may have no live worker before the run stops
     no_workers_timeout: float = Field(60.0, gt=0)
 

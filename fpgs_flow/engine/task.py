@@ -41,6 +41,8 @@ class TaskSpec:
     dataset: dict[str, Any] | None
     partition_files: dict[str, list[str]] = field(default_factory=dict)
     num_threads: int = 1
+    #: take the cores / the busy local workers at start instead (RunOptions.share_threads)
+    share_threads: bool = False
     force: bool = False
     inject_failure: bool = False
     #: the run's workspace-lock token: commit only while the run holds the
@@ -58,6 +60,23 @@ def _emit_progress(task_id: str, fraction: float, message: str) -> None:
         get_worker().log_event(PROGRESS_TOPIC, {"task": task_id, "fraction": fraction, "message": message})
     except (ImportError, ValueError):  # not on a dask worker
         pass
+
+
+def apply_threads(n: int, numba_too: bool) -> None:
+    """torch's threads (process-wide) and, with ``numba_too``, numba's for
+    this executor thread (numba's count is per calling thread)."""
+    try:
+        import torch
+
+        torch.set_num_threads(n)
+    except ImportError:
+        pass
+    if numba_too:
+        try:
+            import numba
+        except ImportError:
+            return
+        numba.set_num_threads(min(n, numba.config.NUMBA_NUM_THREADS))
 
 
 def execute_task(spec: TaskSpec, *upstream: Any) -> dict[str, Any]:
@@ -79,6 +98,12 @@ def execute_task(spec: TaskSpec, *upstream: Any) -> dict[str, Any]:
     if spec.inject_failure:
         raise StageError(f"injected failure in {spec.task_id} (FPGS_FLOW_FAIL)")
 
+    threads = spec.num_threads
+    if spec.share_threads:  # a task alone on the machine gets every core, two share them
+        from .cluster import busy_local_workers, share_of_cores
+
+        threads = share_of_cores(busy_local_workers())
+        apply_threads(threads, numba_too=True)
     tmp = final.parent / f".tmp-{spec.key[:12]}-{uuid.uuid4().hex[:8]}"
     tmp.mkdir(parents=True)
     try:
@@ -100,7 +125,7 @@ def execute_task(spec: TaskSpec, *upstream: Any) -> dict[str, Any]:
             pipeline_file=spec.identity.get("pipeline_file"),
             input_kinds=dict(st.input_kinds),
             sources={k: InputSource(**v) for k, v in spec.sources.items()},
-            num_threads=spec.num_threads,
+            num_threads=threads,
             log=logging.getLogger(f"fpgs_flow.stage.{spec.stage}"),
             _progress=lambda f, m: _emit_progress(spec.task_id, f, m),
         )
