@@ -118,3 +118,31 @@ def test_frustum_planes_and_ranges_helpers():
     lo = np.array([[-1, -1, -1], [-1, -1, -30], [30, 30, 30]], float)
     assert boxes_in_frustum(lo, lo + 2, planes).tolist() == [True, False, False]
     assert merge_ranges([(0, 5), (5, 9), (12, 20), (15, 22)]) == [(0, 9), (12, 22)]
+
+
+def test_boxes_in_frustum_is_the_far_corner_test():
+    """The box test is the plane test of each box's corner furthest along the
+    plane normal (written as centre and half-size products)."""
+    rng = np.random.default_rng(5)
+    cam = Camera.look_at([0.0, 0.0, 0.0], [0.0, 0.0, 10.0], width=64, height=48, fov_x_deg=60)
+    planes = frustum_planes(cam, 0.1)
+    lo = rng.uniform(-30, 30, (20000, 3))
+    hi = lo + rng.uniform(0, 5, (20000, 3))
+    corner = np.where(planes[None, :, :3] >= 0, hi[:, None, :], lo[:, None, :])
+    dist = np.einsum("bpk,pk->bp", corner, planes[:, :3]) + planes[None, :, 3]
+    want = np.all(dist >= 0, axis=1)
+    got = boxes_in_frustum(lo, hi, planes)
+    clear = np.abs(dist).min(axis=1) > 1e-9  # rounding may only decide boxes touching a plane
+    assert 0 < want.sum() < len(want) and np.array_equal(got[clear], want[clear])
+
+
+def test_store_caches_handles_and_sees_added_fields(tmp_path):
+    from test_lift_blocks import long_wall
+
+    g, _ = long_wall()
+    g.to_store(tmp_path / "s", chunk_rows=64)
+    st = GaussianStore.open(tmp_path / "s", "r+")
+    assert st.array("means") is st.array("means")  # opened once
+    assert "extra" not in st.fields
+    st.add_field("extra", (2,), "float32")
+    assert "extra" in st.fields and st.read(["extra"], 0, 3)["extra"].shape == (3, 2)

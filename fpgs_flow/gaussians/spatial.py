@@ -121,9 +121,10 @@ def boxes_in_frustum(lo: np.ndarray, hi: np.ndarray, planes: np.ndarray) -> np.n
     a box near a frustum corner may be kept although it misses)."""
     lo, hi = np.asarray(lo, np.float64).reshape(-1, 3), np.asarray(hi, np.float64).reshape(-1, 3)
     n = planes[:, :3]
-    # the box corner furthest along each plane's normal
-    corner = np.where(n[None] >= 0, hi[:, None, :], lo[:, None, :])
-    return np.all(np.einsum("bpk,pk->bp", corner, n) + planes[None, :, 3] >= 0, axis=1)
+    # the box corner furthest along each plane's normal, n . corner = n . centre + |n| . half-size
+    # (two small matrix products instead of a per-box, per-plane corner array)
+    reach = (lo + hi) @ (0.5 * n.T) + (hi - lo) @ (0.5 * np.abs(n).T)
+    return np.all(reach + planes[None, :, 3] >= 0, axis=1)
 
 
 def merge_ranges(ranges: Sequence[tuple[int, int]]) -> list[tuple[int, int]]:

@@ -44,6 +44,11 @@ class GaussianStore:
         #: bytes of array data returned by :meth:`read` since opening (or
         #: the last :meth:`reset_bytes_read`): what a view costs in I/O
         self.bytes_read = 0
+        # array handles and field names, looked up once: opening an array
+        # reads its metadata from disk, and a view reads several fields from
+        # tens of row ranges
+        self._arrays: dict[str, zarr.Array] = {}
+        self._fields: list[str] | None = None
         attrs = dict(group.attrs)
         if "sh_degree" not in attrs or "means" not in set(group.array_keys()):
             raise UserInputError(f"{path}: not a Gaussian store (missing 'sh_degree' attribute or 'means' array)")
@@ -115,7 +120,7 @@ class GaussianStore:
     # ------------------------------------------------------------------ properties
     @property
     def n(self) -> int:
-        return int(self._group["means"].shape[0])
+        return int(self.array("means").shape[0])
 
     @property
     def sh_degree(self) -> int:
@@ -131,25 +136,30 @@ class GaussianStore:
 
     @property
     def fields(self) -> list[str]:
-        return sorted(self._group.array_keys())
+        if self._fields is None:
+            self._fields = sorted(self._group.array_keys())
+        return list(self._fields)
 
     @property
     def chunk_rows(self) -> int:
-        return int(self._group["means"].chunks[0])
+        return int(self.array("means").chunks[0])
 
     @property
     def shard_rows(self) -> int:
-        shards = self._group["means"].shards
+        shards = self.array("means").shards
         return int(shards[0]) if shards else self.chunk_rows
 
     @property
     def latent_dim(self) -> int | None:
-        return int(self._group["latents"].shape[1]) if "latents" in self.fields else None
+        return int(self.array("latents").shape[1]) if "latents" in self.fields else None
 
     def array(self, name: str) -> zarr.Array:
-        if name not in self.fields:
-            raise UnknownNameError(f"{self.path}: no field {name!r} (fields: {', '.join(self.fields)})")
-        return self._group[name]
+        a = self._arrays.get(name)
+        if a is None:
+            if name not in self.fields:
+                raise UnknownNameError(f"{self.path}: no field {name!r} (fields: {', '.join(self.fields)})")
+            a = self._arrays[name] = self._group[name]
+        return a
 
     def field_spec(self, name: str) -> tuple[tuple[int, ...], np.dtype]:
         a = self.array(name)
@@ -248,6 +258,7 @@ class GaussianStore:
             raise ValueError(f"{self.path}: field {name!r} already exists")
         create_array(self._group, name, self.n, tuple(int(s) for s in shape_tail), np.dtype(dtype).name, fill_value,
                       self.chunk_rows, self.shard_rows)
+        self._fields = None
 
     def _check_writable(self) -> None:
         if self.mode == "r":
