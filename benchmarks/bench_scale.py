@@ -148,7 +148,7 @@ def view_subset(town: Path, views: int | None, out: Path) -> tuple[Path, int]:
     return root, len(keep)
 
 
-def project(folder: Path, root: Path, ply: Path, workers: int, threads: int) -> tuple[dict, Path]:
+def project(folder: Path, root: Path, ply: Path, workers: int, threads: int | str) -> tuple[dict, Path]:
     """The pipeline file with its dataset pointed at ``root`` and ``ply``."""
     pipe = yaml.safe_load((REPO / "pipeline_city_large.yaml").read_text())
     data = yaml.safe_load((REPO / pipe["dataset"]).read_text())
@@ -208,6 +208,56 @@ def stage_facts(ws: Path, stage: str) -> dict[str, Any]:
     return out
 
 
+def artifact_dirs(ws: Path, stage: str) -> dict[str, Path]:
+    """task id -> artifact folder of the stage's tasks in the latest run."""
+    tasks = {t: v for t, v in latest_run(ws)["tasks"].items() if t.split("[", 1)[0] == stage}
+    out = {}
+    for t, v in tasks.items():
+        for meta in (ws / "artifacts" / stage).glob(f"*/{v.get('key')}/_meta.json"):
+            out[t] = meta.parent
+    return out
+
+
+def quality(ws: Path, town: Path, report: Path) -> dict[str, Any]:
+    """What the run's results say of the scene: held-out PSNR of its test
+    renders against the town's images, semantic accuracy of the lifted
+    latents (evaluate), and whether the report's every image loads in
+    headless Chromium (its own ``data-images-ok`` check)."""
+    import re
+    import shutil
+
+    import numpy as np
+
+    from fpgs_flow.evaluation.metrics import psnr
+    from fpgs_flow.evaluation.views import ViewSet, read_rgb_float
+
+    out: dict[str, Any] = {}
+    renders = artifact_dirs(ws, "render_original")
+    if renders:
+        views = ViewSet.open(next(iter(renders.values())))
+        tests = views.of_kind("test")
+        scores = [psnr(views.image(r), read_rgb_float(town / r["image_path"])) for r in tests]
+        out["heldout_psnr_db"] = round(float(np.mean(scores)), 3) if scores else None
+        out["heldout_psnr_min_db"] = round(float(np.min(scores)), 3) if scores else None
+        out["heldout_views"] = len(scores)
+    for meta_dir in artifact_dirs(ws, "evaluate").values():
+        sem = json.loads((meta_dir / "metrics.json").read_text()).get("semantic_accuracy") or {}
+        if "pixel_accuracy" in sem:
+            out["semantic_pixel_accuracy"] = round(sem["pixel_accuracy"], 4)
+            out["semantic_miou"] = round(sem.get("miou", float("nan")), 4)
+            break
+    chromium = next((shutil.which(n) for n in ("chromium", "chromium-browser", "google-chrome") if shutil.which(n)), None)
+    index = report / "index.html"
+    if chromium and index.is_file():
+        cmd = [chromium, "--headless", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
+               "--allow-file-access-from-files", "--virtual-time-budget=20000", "--dump-dom", index.resolve().as_uri()]
+        dom = subprocess.run(cmd, capture_output=True, text=True, timeout=300).stdout
+        m = re.search(r'<body[^>]*data-images-ok="(\d+)"[^>]*data-images-failed="([^"]*)"', dom)
+        out["report_images_ok"] = int(m.group(1)) if m else None
+        out["report_images_failed"] = m.group(2) if m else "the page's image check did not run"
+    return out
+
+
 def fit_exponent(ns: list[int], ts: list[float]) -> float | None:
     """Slope of log t against log N (least squares); None with < 2 usable points."""
     pts = [(math.log(n), math.log(t)) for n, t in zip(ns, ts) if t and t > 0]
@@ -254,7 +304,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--data", type=Path, default=REPO / "workspace" / "bench_scale", help="towns, scenes, projects")
     ap.add_argument("--workers", type=int, default=0, help="dask workers (0: in the stage's process)")
-    ap.add_argument("--threads", type=int, default=1, help="threads per task")
+    ap.add_argument("--threads", type=lambda v: v if v == "share" else int(v), default=1,
+                    help="threads per task, or 'share' (a task takes the cores / the busy workers)")
     ap.add_argument("--whole", action="store_true",
                     help="one `fpgs-flow run` of the whole file per count (wall and peak RSS of the main process and "
                          "of every dask worker; stage seconds from the run record) instead of one process per stage")
@@ -287,6 +338,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             cmd = [sys.executable, "-m", "fpgs_flow.cli", "run", str(path), "--no-progress"]
             run["whole_run"] = {"command": f"fpgs-flow run {path} --no-progress", **timed(cmd, env, folder / "runs.log")}
             run["stages"] = {stage: stage_facts(folder / "ws", stage) for stage in pipe_names}
+            if run["whole_run"]["rc"] == 0:
+                run["quality"] = quality(folder / "ws", root, folder / "report_city_large")
             print(f"N={n:>9} whole run: wall {run['whole_run']['wall_s']:.1f} s, main rss "
                   f"{run['whole_run']['main_peak_rss_mb']:.0f} MB, worker rss {run['whole_run']['child_peak_rss_mb']:.0f} MB",
                   flush=True)

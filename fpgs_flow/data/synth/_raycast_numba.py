@@ -22,6 +22,24 @@ def aabb_enter(ox, oy, oz, ix, iy, iz, lo, hi, g):
     return max(tn, 0.0)
 
 
+@numba.njit(cache=True, inline="always")
+def entered_groups(ox, oy, oz, ix, iy, iz, lo, hi):
+    """(entry distances, group ids, order front to back) of the groups the
+    ray enters: only those are sorted (most are missed, and a member can
+    only be hit inside its group's box)."""
+    ng = lo.shape[0]
+    enter = np.empty(ng)
+    hit = np.empty(ng, dtype=np.int64)
+    nh = 0
+    for g in range(ng):
+        e = aabb_enter(ox, oy, oz, ix, iy, iz, lo, hi, g)
+        if e < np.inf:
+            enter[nh] = e
+            hit[nh] = g
+            nh += 1
+    return enter[:nh], hit[:nh], np.argsort(enter[:nh])
+
+
 # Rays are independent: prange spreads them over the cores (results do not
 # depend on the thread count).
 @numba.njit(cache=True, parallel=True)
@@ -48,20 +66,8 @@ def kernel(o, d, bc, bh, brt, sc, sr, gb_lo, gb_hi, gb_start, gb_idx, gs_lo, gs_
         found = False
         # Visit box groups front to back and stop at the first group that
         # starts beyond the closest hit so far.
-        # Only the groups the ray enters are sorted (most are missed; a
-        # member can only be hit inside its group's box).
-        ng = gb_lo.shape[0]
-        enter = np.empty(ng)
-        hit_g = np.empty(ng, dtype=np.int64)
-        nh = 0
-        for g in range(ng):
-            e = aabb_enter(ox, oy, oz, ix, iy, iz, gb_lo, gb_hi, g)
-            if e < np.inf:
-                enter[nh] = e
-                hit_g[nh] = g
-                nh += 1
-        order = np.argsort(enter[:nh])
-        for q in range(nh):
+        enter, hit_g, order = entered_groups(ox, oy, oz, ix, iy, iz, gb_lo, gb_hi)
+        for q in range(order.shape[0]):
             g = hit_g[order[q]]
             if found or enter[order[q]] > best * (1.0 + 1e-9) + 1e-9:
                 break
@@ -91,18 +97,8 @@ def kernel(o, d, bc, bh, brt, sc, sr, gb_lo, gb_hi, gb_start, gb_idx, gs_lo, gs_
                         found = True
                         break
         if not found:
-            ns = gs_lo.shape[0]
-            enter_s = np.empty(ns)
-            hit_s = np.empty(ns, dtype=np.int64)
-            nh = 0
-            for g in range(ns):
-                e = aabb_enter(ox, oy, oz, ix, iy, iz, gs_lo, gs_hi, g)
-                if e < np.inf:
-                    enter_s[nh] = e
-                    hit_s[nh] = g
-                    nh += 1
-            order_s = np.argsort(enter_s[:nh])
-            for q in range(nh):
+            enter_s, hit_s, order_s = entered_groups(ox, oy, oz, ix, iy, iz, gs_lo, gs_hi)
+            for q in range(order_s.shape[0]):
                 g = hit_s[order_s[q]]
                 if found or enter_s[order_s[q]] > best * (1.0 + 1e-9) + 1e-9:
                     break
