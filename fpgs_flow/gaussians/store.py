@@ -26,7 +26,7 @@ from fpgs_flow.errors import UnknownNameError, UserInputError
 
 from .layout import (DEFAULT_CHUNK_ROWS, DEFAULT_CHUNKS_PER_SHARD, FORMAT_VERSION, check_replaceable, create_array,
                      field_specs, is_gaussian_store, store_folder, store_url)
-from .streaming import concat_stores, stream_copy
+from .streaming import concat_stores, copy_rows, stream_copy
 from .tensors import GaussianTensors
 
 # Re-exported: callers import the main public names from this module.
@@ -316,6 +316,7 @@ class GaussianStore:
                   fields_for_mask: Sequence[str] = ("means",), rows: int | None = None) -> GaussianStore:
         """Stream the rows where ``keep(chunk) -> bool mask`` is True to a new
         store (delete / crop without loading all rows)."""
+        rows = copy_rows(self, rows)  # the masks are per read of stream_copy
         masks = [np.asarray(keep(chunk), dtype=bool) for _, _, chunk in self.iter_chunks(fields_for_mask, rows)]
         return stream_copy(self, path, masks, None, None, rows)
 

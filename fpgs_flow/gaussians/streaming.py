@@ -52,12 +52,19 @@ class _RowWriter:
         self._flush(final=True)
 
 
+def copy_rows(src: GaussianStore, rows: int | None = None) -> int:
+    """Rows per read of a streamed copy: ``rows``, else at least
+    DEFAULT_CHUNK_ROWS (a finely chunked store is not copied chunk by chunk)."""
+    return int(rows or max(src.chunk_rows, DEFAULT_CHUNK_ROWS))
+
+
 def stream_copy(src: GaussianStore, path: str | Path, masks: list[np.ndarray] | None,
                  fields: Sequence[str] | None, overrides: Mapping[str, Any] | None,
                  rows: int | None) -> GaussianStore:
     from .store import GaussianStore  # store.py imports this module
 
     overrides = dict(overrides or {})
+    rows = copy_rows(src, rows)
     names = [f for f in src.fields if f in CORE_FIELDS or fields is None or f in fields]
     n_out = src.n if masks is None else int(sum(int(m.sum()) for m in masks))
     latent_dim = src.latent_dim if "latents" in names else None
@@ -145,7 +152,9 @@ def copy_row_range(src: GaussianStore, path: str | Path, start: int, stop: int,
 def concat_stores(sources: Sequence[GaussianStore], path: str | Path, block_ids: Sequence[int] | None = None,
                   rows: int | None = None) -> GaussianStore:
     """Stream several stores into one (e.g. merging blocks). Fields present in
-    every source are kept; ``block_ids`` overwrites each source's block_id."""
+    every source are kept; ``block_ids`` overwrites each source's block_id.
+    The copy keeps the sources' row chunk when they share one (a spatially
+    indexed scene's fine chunks are what keep its views' reads small)."""
     from .store import GaussianStore  # store.py imports this module
 
     if not sources:
@@ -156,7 +165,9 @@ def concat_stores(sources: Sequence[GaussianStore], path: str | Path, block_ids:
         common &= set(s.fields)
     latent_dim = sources[0].latent_dim if "latents" in common else None
     n = sum(s.n for s in sources)
+    chunks = {s.chunk_rows for s in sources if s.n}
     dst = GaussianStore.create(path, n, sh_degree=degree, latent_dim=latent_dim,
+                               chunk_rows=chunks.pop() if len(chunks) == 1 else DEFAULT_CHUNK_ROWS,
                                attrs={"frame": sources[0].attrs.get("frame", "world")})
     for name in sorted(common - set(dst.fields)):
         tail, dt = sources[0].field_spec(name)
@@ -165,7 +176,7 @@ def concat_stores(sources: Sequence[GaussianStore], path: str | Path, block_ids:
     writer = _RowWriter(dst, dst.fields)
     k_out = num_sh_rest(degree)
     for si, src in enumerate(sources):
-        for _, _, chunk in src.iter_chunks(fields, rows):
+        for _, _, chunk in src.iter_chunks(fields, copy_rows(src, rows)):
             if chunk["sh_rest"].shape[1] < k_out:  # lower-degree source: pad with zeros
                 pad = np.zeros((chunk["sh_rest"].shape[0], k_out - chunk["sh_rest"].shape[1], 3), np.float32)
                 chunk["sh_rest"] = np.concatenate([chunk["sh_rest"], pad], axis=1)
