@@ -97,7 +97,7 @@ def test_concat_pads_sh_and_sets_block_ids(tmp_path):
     d, _ = _filled(tmp_path / "d", n=100, deg=1, chunk=64, shard=128)
     from fpgs_flow.gaussians.layout import DEFAULT_CHUNK_ROWS
 
-    assert concat_stores([a, d], tmp_path / "e").chunk_rows == DEFAULT_CHUNK_ROWS
+    assert concat_stores([a, d], tmp_path / "e").chunk_rows == min(DEFAULT_CHUNK_ROWS, 400)  # small stores: one chunk
     # a crop of a finely chunked store keeps its chunk and every kept row
     f = d.filter_to(tmp_path / "f", lambda ch: ch["means"][:, 0] > 0)
     assert f.chunk_rows == 64 and f.n == int((d.read(["means"])["means"][:, 0] > 0).sum())
