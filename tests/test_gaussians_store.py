@@ -99,8 +99,8 @@ def test_concat_pads_sh_and_sets_block_ids(tmp_path):
 
     assert concat_stores([a, d], tmp_path / "e").chunk_rows == min(DEFAULT_CHUNK_ROWS, 400)  # small stores: one chunk
     # a crop of a finely chunked store keeps its chunk and every kept row
-    f = d.filter_to(tmp_path / "f", lambda ch: ch["means"][:, 0] > 0)
-    assert f.chunk_rows == 64 and f.n == int((d.read(["means"])["means"][:, 0] > 0).sum())
+    f = d.filter_to(tmp_path / "f", lambda ch: ch["means"][:, 0] > -1)
+    assert f.n == int((d.read(["means"])["means"][:, 0] > -1).sum()) > 64 and f.chunk_rows == 64
 
 
 def test_fsspec_memory_url():
