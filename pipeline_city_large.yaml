@@ -94,6 +94,7 @@ stages:
     uses: render
     partition: chunk_style
     inputs: {store: stylize.store, manifest: ingest.manifest}
+    params: {render_latents: false}  # the semantics are the original render's
 
   - name: render_stylized
     uses: collect_views
@@ -111,15 +112,21 @@ stages:
     partition: style
     inputs: {views: baseline2d_chunks}
 
+  # per style: warp error, palette ground truth, content, style fidelity
   - name: evaluate
     uses: evaluate
     partition: style
-    inputs: {original: render_original, stylized: render_stylized, baseline: baseline2d, autoencoder: autoencoder}
+    inputs: {original: render_original, stylized: render_stylized, baseline: baseline2d}
+
+  # the lifted field's semantic accuracy, once for every style
+  - name: evaluate_semantics
+    uses: evaluate_semantics
+    inputs: {original: render_original, autoencoder: autoencoder}
 
   - name: report
     uses: report
     inputs: {evaluation: evaluate, original: render_original, stylized: render_stylized, baseline: baseline2d,
-             scene: lift_merge.store}
+             scene: lift_merge.store, semantics: evaluate_semantics}
 
 publish:
   report_city_large: report.report

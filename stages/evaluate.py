@@ -181,10 +181,7 @@ def evaluate(ctx: StageContext) -> None:
     import json
     import math
 
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
-    from fpgs_flow.evaluation.evaluate import evaluate_style, semantic_accuracy_views
+    from fpgs_flow.evaluation.evaluate import evaluate_style
 
     p: EvaluateParams = ctx.params  # type: ignore[assignment]
     opt = config_from(p, EvalOptions)
@@ -217,34 +214,75 @@ def evaluate(ctx: StageContext) -> None:
             fidelity["references"] = [relative_path(f, ctx.out_dir) for f in fidelity["references"]]
         result["styles"][style] = summary
         rows += style_rows
-    if ctx.inputs.get("autoencoder") is not None and p.semantic_encoder == "labels":
-        import torch
-
-        from fpgs_flow.semantics.labels import class_embedding_table
-
-        ae = _autoencoder(ctx)
-
-        def decode(z):
-            with torch.no_grad():
-                return ae.decode(torch.from_numpy(z)).numpy()
-
-        sem, sem_rows = semantic_accuracy_views(original, decode, class_embedding_table(), opt, root)
-        result["semantic_accuracy"] = sem
-        rows += [{"style": None, **r} for r in sem_rows]
-    else:
-        result["semantic_accuracy"] = {"skipped": "needs the scene autoencoder and the labels encoder"}
+    result["semantic_accuracy"], sem_rows = _semantic_accuracy(ctx, original, p, root)
+    rows += sem_rows
     ctx.output("metrics.json").write_text(json.dumps(_finite(result), indent=1))
-    table = pa.Table.from_pylist(
-        [{k: r.get(k) for k in ("style", "method", "metric", "view_id", "pair")} | {"value": float(r["value"])} for r in rows],
-        schema=pa.schema([("style", pa.string()), ("method", pa.string()), ("metric", pa.string()),
-                          ("view_id", pa.string()), ("pair", pa.string()), ("value", pa.float64())]))
-    pq.write_table(table, ctx.output("metrics.parquet"))
+    _write_rows(rows, ctx.output("metrics.parquet"))
     facts = {}
     for style, s in result["styles"].items():
         for key, c in s["consistency"].items():
             if "ratio_fpgs_to_baseline" in c and not math.isnan(c["ratio_fpgs_to_baseline"]):
                 facts[f"{style}.{key}.ratio"] = round(c["ratio_fpgs_to_baseline"], 4)
     ctx.record(styles=sorted(result["styles"]), **facts)
+
+
+def _semantic_accuracy(ctx: StageContext, original: ViewSet, p: EvaluateParams, root) -> tuple[dict, list[dict]]:
+    """Semantic accuracy of the original render's decoded latents (skipped
+    without the autoencoder input or the labels encoder's class keys)."""
+    if ctx.inputs.get("autoencoder") is None or p.semantic_encoder != "labels":
+        return {"skipped": "needs the scene autoencoder and the labels encoder"}, []
+    import torch
+
+    from fpgs_flow.evaluation.evaluate import semantic_accuracy_views
+    from fpgs_flow.semantics.labels import class_embedding_table
+
+    ae = _autoencoder(ctx)
+
+    def decode(z):
+        with torch.no_grad():
+            return ae.decode(torch.from_numpy(z)).numpy()
+
+    sem, rows = semantic_accuracy_views(original, decode, class_embedding_table(), config_from(p, EvalOptions), root,
+                                        progress=ctx.progress)
+    return sem, [{"style": None, **r} for r in rows]
+
+
+def _write_rows(rows: list[dict], path: Path) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    table = pa.Table.from_pylist(
+        [{k: r.get(k) for k in ("style", "method", "metric", "view_id", "pair")} | {"value": float(r["value"])} for r in rows],
+        schema=pa.schema([("style", pa.string()), ("method", pa.string()), ("metric", pa.string()),
+                          ("view_id", pa.string()), ("pair", pa.string()), ("value", pa.float64())]))
+    pq.write_table(table, path)
+
+
+@stage(
+    "evaluate_semantics",
+    version="1",
+    params=EvaluateParams,
+    inputs={"original": "views", "autoencoder": "autoencoder"},
+    outputs={"metrics.json": "evaluation", "metrics.parquet": "file"},
+    partitioning=("none",),
+)
+def evaluate_semantics(ctx: StageContext) -> None:
+    """The semantic accuracy of the lifted field alone: it depends on the
+    original render, not on a style, so a pipeline of many styles computes it
+    once here (the report's ``semantics`` input) instead of in every style's
+    evaluate (leave evaluate's ``autoencoder`` unconnected)."""
+    p: EvaluateParams = ctx.params  # type: ignore[assignment]
+    try:
+        original = ctx.load_one("original")
+    except (FileNotFoundError, ValueError) as e:
+        raise StageError(str(e)) from None
+    root = original.dataset_root(context_dataset_root(ctx))
+    sem, rows = _semantic_accuracy(ctx, original, p, root)
+    result = {"schema_version": 1, "styles": {}, "semantic_accuracy": sem,
+              "options": config_from(p, EvalOptions).model_dump(mode="json")}
+    ctx.output("metrics.json").write_text(json.dumps(_finite(result), indent=1))
+    _write_rows(rows, ctx.output("metrics.parquet"))
+    ctx.record(**{k: round(v, 4) for k, v in sem.items() if k in ("pixel_accuracy", "miou") and isinstance(v, float)})
 
 
 #: the paths a views folder's ``_info.json`` records, relative to that folder

@@ -36,7 +36,8 @@ class ReportParams(StageParams):
     version="3",
     params=ReportParams,
     inputs={"evaluation": "evaluation", "original": "views", "stylized": "views", "baseline": Input("views", required=False),
-            "heatmaps": Input("figures", required=False), "scene": Input("gaussians", required=False)},
+            "heatmaps": Input("figures", required=False), "scene": Input("gaussians", required=False),
+            "semantics": Input("evaluation", required=False)},
     outputs={"report": "folder"},
     partitioning=("none",),
     reads_upstream_meta=True,
@@ -66,6 +67,11 @@ def report(ctx: StageContext) -> None:
         metrics["styles"].update(m.get("styles", {}))
         for k in ("semantic_accuracy", "renders", "options"):
             metrics.setdefault(k, m.get(k))
+    if ctx.inputs.get("semantics") is not None:  # computed once for every style (evaluate_semantics)
+        try:
+            metrics["semantic_accuracy"] = ctx.load_one("semantics").get("semantic_accuracy")
+        except FileNotFoundError as e:
+            raise StageError(f"input 'semantics': {e.filename} not found") from None
     try:
         original = next(iter(ctx.load_by("original", "style").values()))
         stylized = ctx.load_by("stylized", "style")

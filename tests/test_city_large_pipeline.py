@@ -122,6 +122,11 @@ def test_shrunk_city_large_pipeline_runs_to_the_report(city_run):
     styles = sorted(t for t in res.artifacts if t.startswith("stylize[style="))
     assert styles == ["stylize[style=night]", "stylize[style=sunset]", "stylize[style=winter]"]
     assert all(f"evaluate[style={s}]" in res.artifacts for s in ("night", "sunset", "winter"))
+    # the semantic accuracy is computed once, not per style, and the report shows it
+    sem = meta(res, "evaluate_semantics[_]")["record"]
+    assert 0 < sem["pixel_accuracy"] <= 1
+    shown = json.loads((folder / "report_city_large" / "metrics.json").read_text())["semantic_accuracy"]
+    assert shown["pixel_accuracy"] == pytest.approx(sem["pixel_accuracy"], abs=1e-4)
     index = folder / "report_city_large" / "index.html"
     assert index.is_file() and "sunset" in index.read_text()
     # an unchanged second run executes nothing

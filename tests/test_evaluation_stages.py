@@ -198,3 +198,30 @@ def test_missing_views_are_a_clear_error(pipeline, tmp_path):
     with pytest.raises(StageError, match="no views.parquet"):
         evaluate(ctx("evaluate", EvaluateParams(), {"original": tmp_path, "stylized": pipeline / "r_styl"},
                      tmp_path / "e", {"style": "warm"}))
+
+
+def test_semantics_evaluated_once_reach_the_report(pipeline, tmp_path):
+    """evaluate_semantics computes the semantic accuracy evaluate would (it
+    does not depend on a style) and the report takes it from its
+    ``semantics`` input, not from a style's evaluate."""
+    from fpgs_flow.semantics.autoencoder import SemanticAutoencoder, load_autoencoder, save_autoencoder
+    from fpgs_flow.semantics.labels import class_embedding_table
+    from stages.evaluate import evaluate_semantics
+
+    torch.manual_seed(3)
+    save_autoencoder(SemanticAutoencoder(), tmp_path / "ae.pt", extra={"encoder": {"encoder": "labels"}})
+    evaluate_semantics(ctx("evaluate_semantics", EvaluateParams(), {"original": pipeline / "r_orig",
+                                                                    "autoencoder": tmp_path / "ae.pt"}, tmp_path / "sem"))
+    got = json.loads((tmp_path / "sem/metrics.json").read_text())["semantic_accuracy"]
+    model = load_autoencoder(tmp_path / "ae.pt")
+    vs = ViewSet.open(pipeline / "r_orig")
+    with torch.no_grad():
+        want, _ = semantic_accuracy_views(vs, lambda z: model.decode(torch.from_numpy(z)).numpy(),
+                                          class_embedding_table(), EvalOptions(), vs.dataset_root())
+    assert got["views"] == 2 and abs(got["pixel_accuracy"] - want["pixel_accuracy"]) < 1e-12
+    out = tmp_path / "report_task"
+    report(ctx("report", ReportParams(), {"evaluation": {"style=warm": pipeline / "eval"}, "original": pipeline / "r_orig",
+                                          "stylized": {"style=warm": pipeline / "r_styl"},
+                                          "semantics": tmp_path / "sem"}, out))
+    shown = json.loads((out / "report/metrics.json").read_text())["semantic_accuracy"]
+    assert shown["pixel_accuracy"] == got["pixel_accuracy"]  # the style's evaluate had none ("skipped")

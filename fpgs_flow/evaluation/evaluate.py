@@ -258,6 +258,7 @@ def semantic_accuracy_views(
     class_keys: np.ndarray,
     opt: EvalOptions,
     dataset_root: str | Path | None,
+    progress: Callable[[float, str], None] | None = None,
 ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """Accuracy of the lifted semantic field: rendered latents of the test
     views, decoded (``decode``: (P, d) -> (P, D)), classified by the nearest
@@ -283,6 +284,8 @@ def semantic_accuracy_views(
         preds.append(pred)
         gts.append(gt)
         valids.append(valid)
+        if progress is not None:
+            progress(len(preds) / len(tests), f"semantic accuracy: view {len(preds)}/{len(tests)}")
     total = M.semantic_accuracy(np.concatenate([p.ravel() for p in preds]), np.concatenate([g.ravel() for g in gts]),
                                 np.concatenate([v.ravel() for v in valids]), opt.ignore_label_ids)
     total["views"] = len(tests)

@@ -217,8 +217,10 @@ def render_view_set(
 
     from fpgs_flow.gaussians.render import render
     from fpgs_flow.gaussians.store import GaussianStore
-    from fpgs_flow.gaussians.visible import read_view
+    from fpgs_flow.gaussians.visible import RENDER_FIELDS, read_view
 
+    # without rendered latents a view need not read them (half the bytes of a surfel scene's rows)
+    fields = RENDER_FIELDS if render_latents else tuple(f for f in RENDER_FIELDS if f != "latents")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     store = gaussians if isinstance(gaussians, GaussianStore) else None
@@ -226,7 +228,7 @@ def render_view_set(
     for i, v in enumerate(views):
         io: dict[str, Any] = {}
         if store is not None:
-            seen = read_view(store, v.camera)
+            seen = read_view(store, v.camera, fields=fields)
             gaussians = seen.gaussians
             io = {"bytes_read": seen.bytes_read, "bytes_drawn": seen.bytes_drawn}
         latents = gaussians.latents if (render_latents and gaussians.latents is not None) else None
