@@ -132,8 +132,9 @@ publish:
   report_city_large: report.report
   outputs/city_large_blocks.png: partition.blocks.png
 
-# two dask workers of one thread each: blocks lift and styles run two at a time
+# two dask workers: view chunks, blocks and styles run two at a time, and a
+# task alone (the autoencoder, the merge) takes both cores
 scheduler:
   workers: 2
-  threads_per_task: 1
+  threads_per_task: share
   retries: 0
