@@ -517,3 +517,12 @@ def test_publish_links_stable_paths_to_artifacts(tmp_path):
     path.write_text(bad)
     with pytest.raises(PipelineError, match=r"publish.results/total.json: 'styled' is partitioned by style"):
         load_pipeline(path)
+
+
+def test_local_cluster_gives_a_task_to_a_free_worker_only():
+    """A LocalCluster's scheduler saturates a worker at one task per thread:
+    a ready task is not queued behind a long one while another worker is free."""
+    from fpgs_flow.engine.cluster import dask_client
+
+    with dask_client(2, None, 1) as client:
+        assert client.run_on_scheduler(lambda dask_scheduler: dask_scheduler.WORKER_SATURATION) == 1.0

@@ -74,9 +74,17 @@ def dask_client(workers: int, address: str | None, threads: int, share_threads: 
     if address:
         client = distributed.Client(address, timeout="30s")
     elif workers > 0:
-        cluster = distributed.LocalCluster(
-            n_workers=workers, threads_per_worker=1, processes=True, host=LOOPBACK, **loopback,
-        )
+        import dask
+
+        # Tasks here run for minutes: dask's default saturation (1.1) hands a
+        # single-threaded worker a second task while its first still runs,
+        # and that one then waits although another worker is free (on the
+        # city run a 4 s task waited 5 min behind the autoencoder). At 1.0 a
+        # task goes to the first worker that is free.
+        with dask.config.set({"distributed.scheduler.worker-saturation": 1.0}):
+            cluster = distributed.LocalCluster(
+                n_workers=workers, threads_per_worker=1, processes=True, host=LOOPBACK, **loopback,
+            )
         client = distributed.Client(cluster)
     else:
         client = distributed.Client(processes=False, n_workers=1, threads_per_worker=1, **loopback)
