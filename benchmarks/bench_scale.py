@@ -240,7 +240,7 @@ def quality(ws: Path, town: Path, report: Path) -> dict[str, Any]:
         out["heldout_psnr_db"] = round(float(np.mean(scores)), 3) if scores else None
         out["heldout_psnr_min_db"] = round(float(np.min(scores)), 3) if scores else None
         out["heldout_views"] = len(scores)
-    for meta_dir in artifact_dirs(ws, "evaluate").values():
+    for meta_dir in [*artifact_dirs(ws, "evaluate_semantics").values(), *artifact_dirs(ws, "evaluate").values()]:
         sem = json.loads((meta_dir / "metrics.json").read_text()).get("semantic_accuracy") or {}
         if "pixel_accuracy" in sem:
             out["semantic_pixel_accuracy"] = round(sem["pixel_accuracy"], 4)
