@@ -31,7 +31,8 @@ FORBIDDEN = (
 )
 #: the dask worker plugin sets the thread count of whichever of these a
 #: worker has (it imports them only there, on the worker)
-THREAD_SETTERS = {("cluster.py", "TorchThreads.setup"): {"torch", "numba"}}
+THREAD_SETTERS = {("cluster.py", "TorchThreads.setup"): {"torch", "numba"},
+                  ("cluster.py", "TorchThreads.set_threads"): {"torch", "numba"}}
 
 
 def _imports(tree: ast.Module) -> list[tuple[str, str]]:

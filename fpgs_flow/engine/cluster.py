@@ -32,6 +32,24 @@ class TorchThreads:
         self.n = n
         self.share = share  # tasks set their own count at start (task.apply_threads): numba may use every core
 
+    @staticmethod
+    def set_threads(n: int, numba_too: bool) -> None:
+        """torch's threads (process-wide) and, with ``numba_too``, numba's
+        for the calling thread (numba's count is per thread: a task sets it
+        in its executor thread)."""
+        try:
+            import torch
+
+            torch.set_num_threads(n)
+        except ImportError:
+            pass
+        if numba_too:
+            try:
+                import numba
+            except ImportError:
+                return
+            numba.set_num_threads(min(n, numba.config.NUMBA_NUM_THREADS))
+
     def setup(self, worker: Any) -> None:
         import sys
 

@@ -62,23 +62,6 @@ def _emit_progress(task_id: str, fraction: float, message: str) -> None:
         pass
 
 
-def apply_threads(n: int, numba_too: bool) -> None:
-    """torch's threads (process-wide) and, with ``numba_too``, numba's for
-    this executor thread (numba's count is per calling thread)."""
-    try:
-        import torch
-
-        torch.set_num_threads(n)
-    except ImportError:
-        pass
-    if numba_too:
-        try:
-            import numba
-        except ImportError:
-            return
-        numba.set_num_threads(min(n, numba.config.NUMBA_NUM_THREADS))
-
-
 def execute_task(spec: TaskSpec, *upstream: Any) -> dict[str, Any]:
     """Run one stage partition into a temporary folder, then rename it into
     place. ``upstream`` only orders the task after its dependencies."""
@@ -100,10 +83,10 @@ def execute_task(spec: TaskSpec, *upstream: Any) -> dict[str, Any]:
 
     threads = spec.num_threads
     if spec.share_threads:  # a task alone on the machine gets every core, two share them
-        from .cluster import busy_local_workers, share_of_cores
+        from .cluster import TorchThreads, busy_local_workers, share_of_cores
 
         threads = share_of_cores(busy_local_workers())
-        apply_threads(threads, numba_too=True)
+        TorchThreads.set_threads(threads, numba_too=True)
     tmp = final.parent / f".tmp-{spec.key[:12]}-{uuid.uuid4().hex[:8]}"
     tmp.mkdir(parents=True)
     try:
