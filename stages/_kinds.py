@@ -140,7 +140,7 @@ def _boxes(path: Path):
 
 
 def _lift_sums(path: Path):
-    from fpgs_flow.semantics.lifting import LiftSums
+    from fpgs_flow.semantics.lift_store import LiftSums
 
     return LiftSums.open(path)
 

@@ -58,7 +58,7 @@ def lift(ctx: StageContext) -> None:
     from fpgs_flow.semantics import debug
     from fpgs_flow.semantics.features import camera_at, read_manifest_frames
     from fpgs_flow.semantics.lifting import lift as run_lift
-    from fpgs_flow.semantics.lifting import lift_average_store, lift_from_sums
+    from fpgs_flow.semantics.lift_store import lift_average_store, lift_from_sums
     from fpgs_flow.semantics.lifting import render_weight
     from fpgs_flow.semantics.views import EncodedViews, read_instance_transforms
 

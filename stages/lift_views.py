@@ -28,7 +28,7 @@ def lift_views(ctx: StageContext) -> None:
 
     from fpgs_flow.evaluation.views import views_of_chunk
     from fpgs_flow.semantics.features import read_manifest_frames
-    from fpgs_flow.semantics.lifting import lift_sums_store
+    from fpgs_flow.semantics.lift_store import lift_sums_store
     from fpgs_flow.semantics.views import EncodedViews, read_instance_transforms
 
     p: LiftViewsParams = ctx.params  # type: ignore[assignment]

@@ -12,7 +12,8 @@ import pytest
 from fpgs_flow.engine import StageError
 from fpgs_flow.gaussians.spatial import sort_spatially
 from fpgs_flow.gaussians.store import GaussianStore
-from fpgs_flow.semantics.lifting import ListViews, LiftSums, lift_average_store, lift_from_sums, lift_sums_store
+from fpgs_flow.semantics.lift_store import LiftSums, lift_average_store, lift_from_sums, lift_sums_store
+from fpgs_flow.semantics.lifting import ListViews
 from stages.lift import LiftParams, lift
 from stages.lift_views import LiftViewsParams, lift_views
 from test_lift_blocks import long_wall, wall_cameras, wall_chain  # noqa: F401  (fixture)
