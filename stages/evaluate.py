@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from collections.abc import Callable
 from typing import TYPE_CHECKING, Literal
 
 from pydantic import Field
@@ -214,7 +215,8 @@ def evaluate(ctx: StageContext) -> None:
             fidelity["references"] = [relative_path(f, ctx.out_dir) for f in fidelity["references"]]
         result["styles"][style] = summary
         rows += style_rows
-    result["semantic_accuracy"], sem_rows = _semantic_accuracy(ctx, original, p, root)
+    result["semantic_accuracy"], sem_rows = _semantic_accuracy(
+        ctx, original, p, root, lambda f, m: ctx.progress((len(stylized) + f) / (len(stylized) + 1), m))
     rows += sem_rows
     ctx.output("metrics.json").write_text(json.dumps(_finite(result), indent=1))
     _write_rows(rows, ctx.output("metrics.parquet"))
@@ -226,7 +228,8 @@ def evaluate(ctx: StageContext) -> None:
     ctx.record(styles=sorted(result["styles"]), **facts)
 
 
-def _semantic_accuracy(ctx: StageContext, original: ViewSet, p: EvaluateParams, root) -> tuple[dict, list[dict]]:
+def _semantic_accuracy(ctx: StageContext, original: ViewSet, p: EvaluateParams, root,
+                       progress: Callable[[float, str], None]) -> tuple[dict, list[dict]]:
     """Semantic accuracy of the original render's decoded latents (skipped
     without the autoencoder input or the labels encoder's class keys)."""
     if ctx.inputs.get("autoencoder") is None or p.semantic_encoder != "labels":
@@ -243,7 +246,7 @@ def _semantic_accuracy(ctx: StageContext, original: ViewSet, p: EvaluateParams, 
             return ae.decode(torch.from_numpy(z)).numpy()
 
     sem, rows = semantic_accuracy_views(original, decode, class_embedding_table(), config_from(p, EvalOptions), root,
-                                        progress=ctx.progress)
+                                        progress=progress)
     return sem, [{"style": None, **r} for r in rows]
 
 
@@ -277,7 +280,7 @@ def evaluate_semantics(ctx: StageContext) -> None:
     except (FileNotFoundError, ValueError) as e:
         raise StageError(str(e)) from None
     root = original.dataset_root(context_dataset_root(ctx))
-    sem, rows = _semantic_accuracy(ctx, original, p, root)
+    sem, rows = _semantic_accuracy(ctx, original, p, root, ctx.progress)
     result = {"schema_version": 1, "styles": {}, "semantic_accuracy": sem,
               "options": config_from(p, EvalOptions).model_dump(mode="json")}
     ctx.output("metrics.json").write_text(json.dumps(_finite(result), indent=1))

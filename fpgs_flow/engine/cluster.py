@@ -30,7 +30,7 @@ class TorchThreads:
 
     def __init__(self, n: int, share: bool = False):
         self.n = n
-        self.share = share  # tasks set their own count at start (task.apply_threads): numba may use every core
+        self.share = share  # tasks set their own count at start (set_threads): numba may use every core
 
     @staticmethod
     def set_threads(n: int, numba_too: bool) -> None:
@@ -54,18 +54,9 @@ class TorchThreads:
         import sys
 
         os.environ["OMP_NUM_THREADS"] = str(self.n)
-        if "numba" in sys.modules:
-            import numba
-
-            numba.set_num_threads(min(self.n, numba.config.NUMBA_NUM_THREADS))
-        else:  # read when numba is first imported
+        if "numba" not in sys.modules:  # read when numba is first imported
             os.environ["NUMBA_NUM_THREADS"] = str(os.cpu_count() or 1) if self.share else str(self.n)
-        try:
-            import torch
-
-            torch.set_num_threads(self.n)
-        except ImportError:
-            pass
+        self.set_threads(self.n, numba_too="numba" in sys.modules)
 
 
 @contextlib.contextmanager

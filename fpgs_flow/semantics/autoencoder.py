@@ -156,9 +156,8 @@ def _frame_pixels(source: FrameSource, i: int, count: int, rng: np.random.Genera
     from .labels import class_embedding_table
 
     ids = source.read_ids(i).reshape(-1)  # type: ignore[attr-defined]
-    if count < ids.size:
-        ids = ids[np.sort(rng.choice(ids.size, size=count, replace=False))]
-    return class_embedding_table()[ids]
+    idx = _pixel_draw(ids.size, count, rng)
+    return class_embedding_table()[ids if idx is None else ids[idx]]
 
 
 def train_autoencoder(source: FrameSource, frames: Sequence[int], cfg: AETrainConfig | None = None,
@@ -205,10 +204,13 @@ def sample_pixels(fmap: np.ndarray, count: int, rng: np.random.Generator) -> np.
     """``count`` feature vectors of an (h, w, C) map, every pixel equally likely (no repeats)."""
     h, w, c = fmap.shape
     flat = fmap.reshape(-1, c)
-    if count >= flat.shape[0]:
-        return flat.astype(np.float32, copy=False)
-    idx = np.sort(rng.choice(flat.shape[0], size=count, replace=False))
-    return flat[idx].astype(np.float32, copy=False)
+    idx = _pixel_draw(flat.shape[0], count, rng)
+    return (flat if idx is None else flat[idx]).astype(np.float32, copy=False)
+
+
+def _pixel_draw(n: int, count: int, rng: np.random.Generator) -> np.ndarray | None:
+    """Sorted indices of ``count`` of ``n`` pixels without repeats (None: take all)."""
+    return None if count >= n else np.sort(rng.choice(n, size=count, replace=False))
 
 
 @torch.no_grad()
@@ -233,8 +235,12 @@ def _evaluate_per_class(model: SemanticAutoencoder, source: FrameSource, frames:
         for s in range(0, ids.size, rows_per_step):
             block = ids[s : s + rows_per_step]
             lows.append(cos_c[block[:: max(1, block.size // 4096)]].astype(np.float32))
+    return _cosine_summary(total, count, sq, lows, model.in_dim)
+
+
+def _cosine_summary(total: float, count: int, sq: float, lows: list[np.ndarray], in_dim: int) -> dict[str, float]:
     return {"cosine_mean": total / count, "cosine_p05": float(np.percentile(np.concatenate(lows), 5)),
-            "mse": sq / (count * model.in_dim), "pixels": count}
+            "mse": sq / (count * in_dim), "pixels": count}
 
 
 @torch.no_grad()
@@ -243,10 +249,10 @@ def evaluate_autoencoder(model: SemanticAutoencoder, source: FrameSource, frames
     """Mean (and 5th percentile) reconstruction cosine over every pixel of ``frames``."""
     if not frames:
         raise ValueError("autoencoder evaluation: no held-out frames")
-    total, count, sq = 0.0, 0, 0.0
-    lows = []
     if _coded(source):  # identical pixels give identical results: each class id once, weighted by its pixels
         return _evaluate_per_class(model, source, frames, rows_per_step)
+    total, count, sq = 0.0, 0, 0.0
+    lows = []
     for i in frames:
         x = torch.from_numpy(source.read(i).reshape(-1, model.in_dim))
         for s in range(0, x.shape[0], rows_per_step):
@@ -257,8 +263,7 @@ def evaluate_autoencoder(model: SemanticAutoencoder, source: FrameSource, frames
             count += cos.numel()
             sq += float(((rec - xb) ** 2).sum())
             lows.append(cos[:: max(1, cos.numel() // 4096)].numpy())
-    return {"cosine_mean": total / count, "cosine_p05": float(np.percentile(np.concatenate(lows), 5)),
-            "mse": sq / (count * model.in_dim), "pixels": count}
+    return _cosine_summary(total, count, sq, lows, model.in_dim)
 
 
 @torch.no_grad()

@@ -224,16 +224,20 @@ class FeatureStore:
         self.array[i] = np.asarray(ids, dtype=np.uint8)
 
 
+def _frame_label_map(encoder: SemanticEncoder, frame: FrameRecord) -> np.ndarray:
+    """The label map a dense (label) encoder reads for ``frame``."""
+    if frame.semantic_path is None:
+        raise UserInputError(f"frame {frame.frame_id}: the {encoder.name} encoder needs semantic_path in frames.parquet")
+    return read_label_map(frame.semantic_path)
+
+
 def extract_frame(encoder: SemanticEncoder, frame: FrameRecord, size: tuple[int, int], *,
                   guided: bool, radius: int = 30, eps: float = 1e-3) -> np.ndarray:
     """One frame's (h, w, C) float32 feature map at storage ``size``."""
     import cv2
 
     if encoder.dense:
-        lm = read_label_map(frame.semantic_path) if frame.semantic_path is not None else None
-        if lm is None:
-            raise UserInputError(f"frame {frame.frame_id}: the {encoder.name} encoder needs semantic_path in frames.parquet")
-        fmap = encoder.encode(None, lm, out_size=size)
+        fmap = encoder.encode(None, _frame_label_map(encoder, frame), out_size=size)
         if guided:
             img = cv2.resize(read_image(frame.image_path), (size[1], size[0]), interpolation=cv2.INTER_AREA)
             fmap = guided_upsample(fmap, img, radius, eps)
@@ -267,10 +271,9 @@ def extract_features(encoder: SemanticEncoder, frames: Sequence[FrameRecord], ou
                                 coding="class_ids" if ids_only else "dense")
     for i, fr in enumerate(frames):
         if ids_only:
-            if fr.semantic_path is None:
-                raise UserInputError(f"frame {fr.frame_id}: the {encoder.name} encoder needs semantic_path in frames.parquet")
+            lm = _frame_label_map(encoder, fr)
             try:
-                ids = encoder.class_ids(read_label_map(fr.semantic_path))
+                ids = encoder.class_ids(lm)
             except UserInputError as e:
                 raise UserInputError(f"{fr.semantic_path}: {e}") from None
             store.write_ids(i, resize_labels(ids, size))

@@ -13,17 +13,21 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .lifting import LatentViews, LiftResult, _render_kwargs
+from .lifting import LatentViews, LiftResult, _render_kwargs, average_from_sums
 
+#: what a lifting render reads of a view's Gaussians (no SH rest, no latents:
+#: the probe features replace the colours)
 LIFT_FIELDS = ("means", "quats", "log_scales", "opacity_logits", "sh_dc", "instance_id")
 
 
 def _accumulate_store(store, views: LatentViews, a: int, b: int, backend: str,
-                      progress: Callable[[float, str], None] | None) -> tuple[np.ndarray | None, np.ndarray, int]:
+                      progress: Callable[[float, str], None] | None,
+                      latent_dim: int | None = None) -> tuple[np.ndarray, np.ndarray, int]:
     """Sums over the views of render weight x latent (``num``, (b-a, D)) and
     of render weight (``den``) for store rows [a, b), each view reading only
     the Gaussians that can reach it; views reading none of those rows are not
-    rendered. Returns (num or None when no view did, den, views used)."""
+    rendered. Returns (num, den, views used); when no view reaches a row, num
+    is zeros of width ``latent_dim`` (default: the first map's)."""
     from fpgs_flow.gaussians.render import render
     from fpgs_flow.gaussians.visible import read_view
 
@@ -54,17 +58,10 @@ def _accumulate_store(store, views: LatentViews, a: int, b: int, backend: str,
         num[idx] += g[:, :d]  # a view's rows are distinct: plain fancy-index addition is exact
         den[idx] += g[:, d]
         used += 1
+    if num is None:
+        width = latent_dim if latent_dim is not None else (int(views[0][1].shape[-1]) if len(views) else 0)
+        num = np.zeros((b - a, width), dtype=np.float64)
     return num, den, used
-
-
-def _average(num: np.ndarray | None, den: np.ndarray, d: int, min_weight: float, used: int) -> LiftResult:
-    n = len(den)
-    num = np.zeros((n, d)) if num is None else num
-    seen = den > min_weight
-    lat = np.zeros_like(num)
-    lat[seen] = num[seen] / den[seen, None]
-    return LiftResult(latents=torch.from_numpy(lat).float(), weight=torch.from_numpy(np.where(seen, den, 0.0)),
-                      method="average", views_used=used)
 
 
 def lift_average_store(store, views: LatentViews, *, rows: tuple[int, int] | None = None, backend: str = "auto",
@@ -77,8 +74,7 @@ def lift_average_store(store, views: LatentViews, *, rows: tuple[int, int] | Non
     the Gaussians left out of a view cannot reach its pixels."""
     a, b = rows if rows is not None else (0, store.n)
     num, den, used = _accumulate_store(store, views, a, b, backend, progress)
-    d = num.shape[1] if num is not None else (int(views[0][1].shape[-1]) if len(views) else 0)
-    return _average(num, den, d, min_weight, used)
+    return average_from_sums(num, den, min_weight, used)
 
 
 @dataclass
@@ -126,14 +122,11 @@ def lift_sums_store(store, views: LatentViews, *, backend: str = "auto", latent_
     view rendered once from what it can see. Memory: dense sums over the
     store's rows (8 * (D + 1) bytes each) plus one view. ``latent_dim``: the
     width of sums that no view reaches (default: that of the first map)."""
-    num, den, used = _accumulate_store(store, views, 0, store.n, backend, progress)
-    d = num.shape[1] if num is not None else (latent_dim if latent_dim is not None else
-                                              (int(views[0][1].shape[-1]) if len(views) else 0))
+    num, den, used = _accumulate_store(store, views, 0, store.n, backend, progress, latent_dim)
     touched = np.flatnonzero(den > 0)
     # float32 latent sums halve what is kept and written (6e-8 relative, far
     # inside the 1e-4 the merged lift is held to); the weights stay float64
-    part = num[touched].astype(np.float32) if num is not None else np.zeros((0, d), np.float32)
-    return LiftSums(touched.astype(np.int64), part, den[touched], store.n, used)
+    return LiftSums(touched.astype(np.int64), num[touched].astype(np.float32), den[touched], store.n, used)
 
 
 def lift_from_sums(parts: Sequence[LiftSums], rows: tuple[int, int], *, min_weight: float = 1e-8) -> LiftResult:
@@ -155,4 +148,4 @@ def lift_from_sums(parts: Sequence[LiftSums], rows: tuple[int, int], *, min_weig
         idx, pn, pd = p.in_range(a, b)
         num[idx] += pn
         den[idx] += pd
-    return _average(num, den, num.shape[1], min_weight, sum(p.views_used for p in parts))
+    return average_from_sums(num, den, min_weight, sum(p.views_used for p in parts))

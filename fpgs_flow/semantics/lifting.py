@@ -101,15 +101,19 @@ def lift_average(gaussians, views: LatentViews, *, backend: str = "auto", min_we
             progress((vi + 1) / len(views), f"average: view {vi + 1}/{len(views)}")
     if num is None:
         raise ValueError("lift_average: no views")
+    return average_from_sums(num.numpy(), den.numpy(), min_weight, len(views))
+
+
+def average_from_sums(num: np.ndarray, den: np.ndarray, min_weight: float, views_used: int) -> LiftResult:
+    """The ``average`` lift from per-row sums of weight x latent (``num``) and
+    weight (``den``): rows weighed at most ``min_weight`` keep a zero latent."""
     seen = den > min_weight
-    lat = torch.zeros_like(num)
+    lat = np.zeros_like(num)
     lat[seen] = num[seen] / den[seen, None]
-    return LiftResult(latents=lat.float(), weight=torch.where(seen, den, torch.zeros_like(den)), method="average",
-                      views_used=len(views))
+    return LiftResult(latents=torch.from_numpy(lat).float(), weight=torch.from_numpy(np.where(seen, den, 0.0)),
+                      method="average", views_used=views_used)
 
 
-#: what a lifting render reads of a view's Gaussians (no SH rest, no latents:
-#: the probe features replace the colours)
 def render_weight(gaussians, views: LatentViews, *, backend: str = "auto") -> torch.Tensor:
     """Total render weight per Gaussian over the views (visibility), (N,) float64."""
     from fpgs_flow.gaussians.render import render
