@@ -1,13 +1,16 @@
-"""Scale-out benchmark: the block-partitioned lift and the chunked render on
-one and on two dask workers (one thread per task), same pipeline, same
-workspace, one benchmark run (issue 19: >= 1.6x with two workers).
+"""Scale-out benchmark: the lift (view chunks of ``lift_views``, then one
+reduction per block) and the chunked render on one and on two dask workers
+(one thread per task), same pipeline, same workspace, one benchmark run
+(issue 19: >= 1.6x with two workers).
 
 A synthetic town and a surfel scene of it (``fpgs-flow synth city`` and
 ``synth surfels``: no training) enter the pipeline ingest -> import_scene ->
-partition (2x2 blocks) -> index_scene -> features -> autoencoder -> lift
-(per block) -> render (``view_chunks`` chunks of the views) -> collect_views.
-Everything up to the autoencoder runs once; then ``lift`` and
-``render_chunks`` are re-executed (``force``) alternately with 1 and 2
+partition (2x2 blocks) -> index_scene -> features -> autoencoder ->
+lift_views (``view_chunks`` parts) -> lift (per block, from the parts' sums)
+-> render (``view_chunks`` chunks of the views) -> collect_views, as in
+pipeline_city_large.yaml. Everything up to the autoencoder runs once; then
+the lift (``lift_views`` and ``lift``) and ``render_chunks`` are re-executed
+(``force``) alternately with 1 and 2
 workers, ``--repeats`` times each, and the wall clock of each forced run
 (cluster start included: both counts pay it) is reported with the ratio of
 the medians.
@@ -51,10 +54,15 @@ stages:
     uses: autoencoder
     inputs: {{features: features}}
     params: {{epochs: 1, min_steps: 60}}
+  - name: lift_views
+    uses: lift_views
+    partition: chunk
+    inputs: {{gaussians: index_scene.store, manifest: ingest.manifest, features: features, autoencoder: autoencoder}}
   - name: lift
     uses: lift
     partition: block
-    inputs: {{gaussians: index_scene.store, manifest: ingest.manifest, features: features, autoencoder: autoencoder}}
+    inputs: {{gaussians: index_scene.store, manifest: ingest.manifest, features: features, autoencoder: autoencoder,
+             sums: lift_views.sums}}
     params: {{method: average, debug: false}}
   - name: render_chunks
     uses: render
@@ -85,12 +93,16 @@ def prepare(out: Path, size: str, gaussians: int, chunks: int) -> Path:
     return project / "pipeline.yaml"
 
 
-def timed_run(pipeline: Path, workers: int, force: str) -> float:
+#: The stages each measured part re-executes.
+PARTS = {"lift": ["lift_views", "lift"], "render_chunks": ["render_chunks"]}
+
+
+def timed_run(pipeline: Path, workers: int, force: list[str]) -> float:
     from fpgs_flow.engine.config import load_pipeline
     from fpgs_flow.engine.execute import run_pipeline
 
     t0 = time.perf_counter()
-    res = run_pipeline(load_pipeline(pipeline), workers=workers, force=[force])
+    res = run_pipeline(load_pipeline(pipeline), workers=workers, force=force)
     wall = time.perf_counter() - t0
     if not res.ok:
         raise SystemExit(f"{force} with {workers} worker(s) failed: {res.errors}")
@@ -115,15 +127,15 @@ def main() -> None:
     if not first.ok:
         raise SystemExit(f"pipeline failed: {first.errors}")
     setup_s = time.perf_counter() - t0
-    walls: dict[str, dict[int, list[float]]] = {"lift": {1: [], 2: []}, "render_chunks": {1: [], 2: []}}
+    walls: dict[str, dict[int, list[float]]] = {part: {1: [], 2: []} for part in PARTS}
     for _ in range(a.repeats):
-        for stage_name in walls:
+        for part, stages in PARTS.items():
             for w in (1, 2):
-                walls[stage_name][w].append(round(timed_run(pipeline, w, stage_name), 2))
+                walls[part][w].append(round(timed_run(pipeline, w, stages), 2))
     result = {
         "size": a.size, "gaussians": a.gaussians, "view_chunks": a.chunks, "blocks": 4, "repeats": a.repeats,
         "cpu_count": os.cpu_count(), "first_run_seconds": round(setup_s, 1),
-        "stages": {s: {"workers_1_seconds": v[1], "workers_2_seconds": v[2],
+        "stages": {s: {"re_executed": PARTS[s], "workers_1_seconds": v[1], "workers_2_seconds": v[2],
                        "speedup": round(statistics.median(v[1]) / statistics.median(v[2]), 3)}
                    for s, v in walls.items()},
     }

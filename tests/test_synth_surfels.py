@@ -9,7 +9,9 @@ from plyfile import PlyData
 from scipy.spatial.transform import Rotation
 
 from fpgs_flow.data.synth.city import SIZES, TEST_EVERY, city_cameras, generate_city, orbit_rings
-from fpgs_flow.data.synth.surfel_scene import COUNT_TOLERANCE, heldout_psnr, plan_surfels, write_surfel_scene
+from fpgs_flow.data.synth.surfel_scene import (COUNT_TOLERANCE, _pixel_keys, heldout_psnr, owner_table, plan_surfels,
+                                               write_surfel_scene)
+from fpgs_flow.data.synth.surfels import SCENE_OPTIONS, dataset_cameras, dataset_frame
 from fpgs_flow.errors import UserInputError
 from fpgs_flow.gaussians.layout import SH_C0
 from fpgs_flow.gaussians.ply import import_ply, ply_property_names
@@ -66,6 +68,25 @@ def test_each_disc_is_flat_along_its_normal(scene):
     axis = rot[np.arange(len(v)), :, thin]
     assert np.all(np.abs((axis * normals).sum(1)) > 0.999)
     assert np.all(scales.min(1) <= 0.1001 * np.sort(scales, 1)[:, 1])  # 10x thinner than wide (float32 rounding)
+    # stretched at most 1 / min_cos along the foreshortened axis: a longer petal smears every other view
+    assert np.all(np.sort(scales, 1)[:, 2] <= 1.0001 / SCENE_OPTIONS.min_cos * np.sort(scales, 1)[:, 1])
+
+
+def test_each_surface_patch_gets_discs_from_one_view(town):
+    # overlapping discs of several views on one surface fight in the compositing (the front-most
+    # wins whatever its sampling): an ownership cell is kept by one training view only
+    cams = dataset_cameras(town, "train")
+    frames = lambda i: dataset_frame(town, cams[i])  # noqa: E731
+    owners = owner_table(frames, len(cams), SCENE_OPTIONS)
+    kept: dict[int, int] = {}
+    shared = 0
+    for i in range(len(cams)):
+        fr = frames(i)
+        flat, keys, _ = _pixel_keys(fr, SCENE_OPTIONS)
+        mine = np.unique(keys[owners.owned(fr, i, SCENE_OPTIONS).ravel()[flat]])
+        shared += sum(kept.get(int(k), i) != i for k in mine)
+        kept.update((int(k), i) for k in mine)
+    assert len(kept) > 1000 and shared == 0
 
 
 def test_surfel_scene_renders_a_held_out_view(town, scene):

@@ -29,9 +29,14 @@ Progress = Callable[[float, str], None]
 
 
 #: Ownership cells (m) and the footprint share within which a view keeps a
-#: pixel that a finer view also sees (a little overlap closes seams).
-OWNER_VOXEL = 0.25
-OWNER_SHARE = 1.25
+#: pixel that a finer view also sees. One owner per cell (share 1.0): where
+#: several views' discs overlap on one surface, the front-most wins the
+#: compositing whatever its sampling, which cost more than the seams it
+#: closed; cells of 0.5 m (a few pixels of most views) keep ownership
+#: borders from splitting the quadtree into 1 px discs. Measured in
+#: docs/benchmarks.md (City scale: the surfel scene).
+OWNER_VOXEL = 0.5
+OWNER_SHARE = 1.0
 
 
 def _pixel_keys(fr: SurfelFrame, opts: SurfelOptions) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -41,7 +46,7 @@ def _pixel_keys(fr: SurfelFrame, opts: SurfelOptions) -> tuple[np.ndarray, np.nd
     flat = np.flatnonzero(fr.depth.ravel() > 0)
     pc, n = fr.points.reshape(-1, 3)[flat], fr.normals.reshape(-1, 3)[flat]
     cos = np.abs((n * pc).sum(1)) / np.linalg.norm(pc, axis=1)
-    fp = pc[:, 2] / fr.fx / np.maximum(cos, opts.min_cos)
+    fp = pc[:, 2] / fr.fx / np.maximum(cos, 1e-3)  # the true footprint: a grazing view must not own a patch
     r = fr.cam_to_world[:3, :3]
     q = np.floor((pc @ r.T + fr.cam_to_world[:3, 3]) / OWNER_VOXEL).astype(np.int64) + (1 << 19)
     nw = n @ r.T

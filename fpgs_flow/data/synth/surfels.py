@@ -60,9 +60,12 @@ class SurfelOptions:
 
 
 #: Options for a scene to render: no holes at label boundaries, sky discs,
-#: discs refined where colour or geometry changes.
+#: discs refined where colour or geometry changes. A disc stretches at most
+#: 2x along its foreshortened axis: one that a grazing view stretched
+#: further shows as a long petal from every other view (streets of the large
+#: town: 20.3 -> 21.1 dB held out, docs/benchmarks.md).
 SCENE_OPTIONS = SurfelOptions(levels=(32, 16, 8, 4, 2, 1), max_depth=None, strict=False, color_tol=0.1,
-                              plane_tol=0.02, sky_distance=20_000.0)
+                              plane_tol=0.02, sky_distance=20_000.0, min_cos=0.5)
 
 
 @dataclass
