@@ -26,14 +26,15 @@ def _link(src: Path, dst: Path) -> None:
 
 @stage(
     "collect_views",
-    version="1",
+    version="2",
     inputs={"views": "views"},
     outputs={"views": "views", "views.parquet": "file"},
     partitioning=("none", "style", "sequence_style"),
 )
 def collect_views(ctx: StageContext) -> None:
-    """The chunks' views in chunk order; files are hard-linked, not copied."""
-    from fpgs_flow.evaluation.views import write_index
+    """The chunks' views in the order of the unchunked render; files are
+    hard-linked, not copied."""
+    from fpgs_flow.evaluation.views import join_chunks, write_index
 
     from .evaluate import rebased_info
 
@@ -44,8 +45,9 @@ def collect_views(ctx: StageContext) -> None:
     parts = [loaded[k] for k in sorted(loaded)]
     out = ctx.output("views")
     out.mkdir(parents=True)
-    rows, seen, info = [], set(), None
+    part_rows, seen, info = [], set(), None
     for i, part in enumerate(parts):
+        part_rows.append(part.rows)
         for r in part.rows:
             if r["view_id"] in seen:
                 raise StageError(f"{part.folder}: view {r['view_id']} is in two chunks (are the inputs one render's chunks?)")
@@ -53,10 +55,13 @@ def collect_views(ctx: StageContext) -> None:
             for col in FILE_COLUMNS:
                 if r.get(col):
                     _link(part.folder / r[col], out / r[col])
-            rows.append(r)
         if info is None and part.rows:  # the facts of the render, its recorded paths made this folder's
             info = {**rebased_info(part, out), "partition": dict(ctx.partition)}
-        ctx.progress((i + 1) / len(parts), f"collected {len(rows)} views")
+        ctx.progress((i + 1) / len(parts), f"collected {len(seen)} views")
+    try:
+        rows = join_chunks(part_rows)
+    except ValueError as e:
+        raise StageError(f"input 'views': {e} (are the inputs one render's chunks?)") from None
     if not rows:
         raise StageError("input 'views': the chunks hold no views")
     write_index(rows, ctx.output("views.parquet"))

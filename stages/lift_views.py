@@ -18,7 +18,7 @@ class LiftViewsParams(StageParams):
     backend: str = "auto"
 
 
-@stage("lift_views", version="1", params=LiftViewsParams,
+@stage("lift_views", version="2", params=LiftViewsParams,
        inputs={"gaussians": "gaussians", "manifest": "manifest", "features": "features", "autoencoder": "autoencoder"},
        outputs={"sums": "lift_sums", "report.json": "json"}, partitioning=("none", "chunk"))
 def lift_views(ctx: StageContext) -> None:

@@ -31,7 +31,7 @@ class RenderParams(StageParams):
 
 @stage(
     "render",
-    version="1",
+    version="2",
     params=RenderParams,
     inputs={"store": "gaussians", "manifest": "manifest"},
     outputs={"views": "views", "views.parquet": "file"},

@@ -17,7 +17,10 @@ from fpgs_flow.data.dataset_spec import load_dataset_spec
 from fpgs_flow.errors import UserInputError
 
 REPO = Path(__file__).resolve().parents[1]
-SURFELS = 6000
+# every training view's discs, 2 px finest (test_synth_surfels' count knob): fewer views' coarse
+# discs (6,000) render the tiny town's training views barely better than their mean colour, the
+# margin import_scene's registration check asks of any scene
+SURFELS = 12_000
 #: lower iterations and counts only; names, stage types, inputs and partitions stay the file's
 SHRINK = {
     "partition": {"grid": [2, 2]},

@@ -11,7 +11,7 @@ import pytest
 
 from fpgs_flow.engine.config import PipelineError, load_pipeline
 from fpgs_flow.engine.execute import run_pipeline
-from fpgs_flow.evaluation.views import ViewSpec, chunk_label, views_of_chunk
+from fpgs_flow.evaluation.views import ViewSpec, chunk_label, join_chunks, views_of_chunk
 
 PLUGIN = '''
 from fpgs_flow.engine import StageContext, stage
@@ -61,11 +61,17 @@ def _rows(artifact: Path) -> list[dict]:
     return [{k: v for k, v in r.items() if k != "render_seconds"} for r in pq.read_table(artifact / "views.parquet").to_pylist()]
 
 
-def test_chunks_are_contiguous_near_equal_and_cover_every_view():
+def test_chunks_are_strided_near_equal_and_join_back_in_order():
     views = [ViewSpec(f"v{i}", "test", None) for i in range(10)]
     parts = [views_of_chunk(views, chunk_label(i, 4)) for i in range(4)]
-    assert [len(p) for p in parts] == [2, 3, 2, 3] and sum(parts, []) == views
-    assert sum((views_of_chunk(views[:2], chunk_label(i, 5)) for i in range(5)), []) == views[:2]
+    assert [len(p) for p in parts] == [3, 3, 2, 2] and sorted(sum(parts, []), key=views.index) == views
+    # strided: each part spans the capture (its cost per view changes along it), not one stretch of it
+    assert [v.view_id for v in parts[1]] == ["v1", "v5", "v9"]
+    assert join_chunks(parts) == views
+    tiny = [views_of_chunk(views[:2], chunk_label(i, 5)) for i in range(5)]  # more parts than views
+    assert join_chunks(tiny) == views[:2] and [len(p) for p in tiny] == [1, 1, 0, 0, 0]
+    with pytest.raises(ValueError, match="strided split"):
+        join_chunks([parts[2], parts[0]])  # not the parts of one split, in chunk order
     for bad in ("c4of4", "x", "c1of"):
         with pytest.raises(ValueError, match="cIofN"):
             views_of_chunk(views, bad)

@@ -126,16 +126,27 @@ def chunk_label(index: int, count: int) -> str:
     return f"c{index:03d}of{count:03d}"
 
 
-def views_of_chunk(views: Sequence[ViewSpec], label: str) -> list[ViewSpec]:
-    """The views of chunk ``label`` (``chunk_label``): the ``index``-th of
-    ``count`` contiguous, near-equal parts, so consecutive trajectory views
-    stay together; a part beyond the views is empty."""
+def views_of_chunk(views: Sequence[Any], label: str) -> list[Any]:
+    """The views of chunk ``label`` (``chunk_label``): every ``count``-th
+    view from the ``index``-th. Strided, not contiguous: a capture's cost per
+    view changes along it (orbit views see the whole town, street views a
+    street), so contiguous parts were up to 4x apart in time and two workers
+    waited on the slowest; a part beyond the views is empty.
+    :func:`join_chunks` restores the order."""
     m = re.fullmatch(r"c(\d+)of(\d+)", label)
     if m is None or not int(m[1]) < int(m[2]):
         raise ValueError(f"chunk {label!r} is not cIofN with I < N")
     index, count = int(m[1]), int(m[2])
-    n = len(views)
-    return list(views[index * n // count:(index + 1) * n // count])
+    return list(views[index::count])
+
+
+def join_chunks(parts: Sequence[Sequence[Any]]) -> list[Any]:
+    """The items of all ``count`` chunks (in chunk order, each as
+    :func:`views_of_chunk` cut it) in their original order."""
+    count = len(parts)
+    if any(len(parts[i]) < len(parts[i + 1]) or len(parts[0]) - len(parts[i]) > 1 for i in range(count - 1)):
+        raise ValueError(f"chunk sizes {[len(p) for p in parts]} are not those of one strided split")
+    return [parts[j % count][j // count] for j in range(sum(len(p) for p in parts))]
 
 
 def instance_transforms_by_frame(objects: Any | None) -> dict[tuple[str | None, int], dict[int, np.ndarray]]:

@@ -1,0 +1,133 @@
+"""Fidelity of the surfel stand-in on a stretch of a synthetic town's views.
+
+The views ``--views A:B`` of the town (e.g. one orbit ring, or one road's
+street runs) are taken alone: their training views place discs with the
+scene's options (``surfels.SCENE_OPTIONS``, overridden by the flags) and
+one owner per surface cell (``surfel_scene.owner_table``), without the
+planner's count search, at one colour tolerance. The test views among them
+are rendered; per view the PSNR, the PSNR on the pixels its next view also
+sees, and, as the ceiling of any placement from that view, the PSNR of the
+next view warped bilinearly into it through the true depth on those pixels.
+``--own`` renders the training views instead (what a view's own discs give).
+Prints one JSON object.
+
+    python benchmarks/bench_surfels.py --dataset workspace/datasets/city_large --views 128:160
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+
+def neighbour_warp(root: Path, test: dict, nxt: dict) -> tuple[np.ndarray, np.ndarray]:
+    """The next view's image warped into ``test`` (bilinear, through the test
+    view's true depth) and the mask of test pixels the next view sees."""
+    import cv2
+
+    from fpgs_flow.data.synth.surfels import dataset_frame
+
+    t, a = dataset_frame(root, test), dataset_frame(root, nxt)
+    pw = t.points.reshape(-1, 3) @ t.cam_to_world[:3, :3].T + t.cam_to_world[:3, 3]
+    w2c = np.linalg.inv(a.cam_to_world)
+    pc = pw @ w2c[:3, :3].T + w2c[:3, 3]
+    z = np.maximum(pc[:, 2], 1e-6)
+    u = (pc[:, 0] / z * a.fx + a.cx - 0.5).reshape(t.depth.shape).astype(np.float32)
+    v = (pc[:, 1] / z * a.fy + a.cy - 0.5).reshape(t.depth.shape).astype(np.float32)
+    warped = cv2.remap(a.rgb, u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+    seen = cv2.remap(a.depth.astype(np.float32), u, v, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT)
+    zt = pc[:, 2].reshape(t.depth.shape)
+    return warped, (t.depth > 0) & (zt > 0) & (np.abs(seen - zt) < 0.02 * seen)
+
+
+def build(root: Path, train: list[dict], opts, tol: float):
+    """GaussianTensors of the training views' discs, one owner per surface cell."""
+    import torch
+
+    from fpgs_flow.data.synth.surfel_scene import owner_table
+    from fpgs_flow.data.synth.surfels import dataset_frame, frame_surfels
+    from fpgs_flow.gaussians.layout import SH_C0
+    from fpgs_flow.gaussians.tensors import GaussianTensors
+
+    frames = lambda i: dataset_frame(root, train[i])  # noqa: E731
+    owners = owner_table(frames, len(train), opts)
+    parts = []
+    for i in range(len(train)):
+        fr = frames(i)
+        fr.owned = owners.owned(fr, i, opts)
+        parts.append(frame_surfels(fr, opts, tol))
+    d = {k: np.concatenate([p[k] for p in parts]) for k in ("means", "quats", "scales", "rgb", "spacing")}
+    n = len(d["means"])
+    g = GaussianTensors(
+        means=torch.from_numpy(d["means"].astype(np.float32)), quats=torch.from_numpy(d["quats"].astype(np.float32)),
+        log_scales=torch.from_numpy(np.log(d["scales"]).astype(np.float32)),
+        opacity_logits=torch.full((n,), float(np.log(opts.opacity / (1 - opts.opacity)))),
+        sh=torch.from_numpy(((d["rgb"] - 0.5) / SH_C0).astype(np.float32))[:, None, :])
+    return g, {int(s): int(c) for s, c in zip(*np.unique(d["spacing"], return_counts=True))}
+
+
+def main(argv: list[str] | None = None) -> dict:
+    import torch
+
+    from fpgs_flow.data.synth import surfel_scene
+    from fpgs_flow.data.synth.surfels import SCENE_OPTIONS, _read_rgb, _scene
+    from fpgs_flow.evaluation.metrics import psnr
+    from fpgs_flow.gaussians.camera import Camera
+    from fpgs_flow.gaussians.render import render
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--dataset", type=Path, required=True, help="a folder written by `fpgs-flow synth city`")
+    ap.add_argument("--views", default="128:160", help="A:B, the camera indices taken (scene.json order)")
+    ap.add_argument("--tol", type=float, default=0.1, help="colour tolerance of the coarse discs")
+    ap.add_argument("--levels", default=None, help="spacings in px, coarse to fine (default: the scene's)")
+    ap.add_argument("--min-cos", type=float, default=None)
+    ap.add_argument("--scale", type=float, default=None)
+    ap.add_argument("--owner-voxel", type=float, default=surfel_scene.OWNER_VOXEL)
+    ap.add_argument("--owner-share", type=float, default=surfel_scene.OWNER_SHARE)
+    ap.add_argument("--own", action="store_true", help="render the training views, not the test views")
+    a = ap.parse_args(argv)
+    surfel_scene.OWNER_VOXEL, surfel_scene.OWNER_SHARE = a.owner_voxel, a.owner_share
+    changes = {k: v for k, v in {"min_cos": a.min_cos, "scale": a.scale}.items() if v is not None}
+    if a.levels:
+        changes["levels"] = tuple(int(x) for x in a.levels.split(","))
+    opts = replace(SCENE_OPTIONS, **changes)
+    scene = _scene(a.dataset)
+    lo, hi = (int(x) for x in a.views.split(":"))
+    cams, tests = scene["cameras"], set(scene["test_images"])
+    train = [c for c in cams[lo:hi] if c["name"] not in tests]
+    shown = train[:4] if a.own else [c for c in cams[lo:hi] if c["name"] in tests]
+    t0 = time.perf_counter()
+    g, per_spacing = build(a.dataset, train, opts, a.tol)
+    views = {}
+    for c in shown:
+        cam = Camera(c["width"], c["height"], c["fx"], c["fy"], c["cx"], c["cy"], np.asarray(c["cam_to_world"]))
+        with torch.no_grad():
+            rgb = render(g, cam).rgb.clamp(0, 1).numpy()
+        gt = _read_rgb(a.dataset / "images" / c["name"])
+        rec = {"psnr": round(psnr(rgb, gt), 3)}
+        k = int(Path(c["name"]).stem.split("_")[-1])
+        if not a.own and k + 1 < len(cams):
+            warped, seen = neighbour_warp(a.dataset, c, cams[k + 1])
+            rec.update(seen_by_next=round(float(seen.mean()), 3), psnr_seen=round(psnr(rgb, gt, seen), 3),
+                       psnr_unseen=round(psnr(rgb, gt, ~seen), 3), warp_ceiling_seen=round(psnr(warped, gt, seen), 3))
+        views[c["name"]] = rec
+    def mean(key: str) -> float | None:
+        vals = [v[key] for v in views.values() if key in v]
+        return round(float(np.mean(vals)), 3) if vals else None
+
+    out = {"views": a.views, "train_views": len(train), "discs": g.n, "per_spacing_px": per_spacing,
+           "options": {"tol": a.tol, "levels": list(opts.levels), "min_cos": opts.min_cos, "scale": opts.scale,
+                       "owner_voxel": a.owner_voxel, "owner_share": a.owner_share, "rendered": "train" if a.own else "test"},
+           "mean_psnr": mean("psnr"), "mean_psnr_seen": mean("psnr_seen"), "mean_warp_ceiling_seen": mean("warp_ceiling_seen"),
+           "per_view": views, "seconds": round(time.perf_counter() - t0, 1)}
+    print(json.dumps(out, indent=1))
+    return out
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,46 @@
+"""benchmarks/bench_surfels.py on the tiny town: the neighbour-warp ceiling is a
+real warp (a wrong camera convention would score like noise) and the discs'
+options reach the build."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+from fpgs_flow.data.synth.city import generate_city
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _bench():
+    spec = importlib.util.spec_from_file_location("bench_surfels", ROOT / "benchmarks" / "bench_surfels.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def town(tmp_path_factory):
+    return generate_city(tmp_path_factory.mktemp("tiny_town"), "tiny", seed=0, styles=()).root
+
+
+def test_held_out_views_against_the_neighbour_warp(town, capsys):
+    out = _bench().main(["--dataset", str(town), "--views", "0:16"])
+    assert set(out["per_view"]) == {"view_0000.png", "view_0008.png"} and out["train_views"] == 14
+    assert sum(out["per_spacing_px"].values()) == out["discs"] > 10_000
+    # measured 32.1 dB: the next view, warped through the true depth, matches where it sees
+    assert out["mean_warp_ceiling_seen"] > 27.0
+    for v in out["per_view"].values():
+        assert 0.05 < v["seen_by_next"] < 1.0 and v["psnr_seen"] > v["psnr_unseen"]
+    assert '"discs"' in capsys.readouterr().out  # one JSON object on stdout
+
+
+def test_options_reach_the_build(town):
+    bench = _bench()
+    fine = bench.main(["--dataset", str(town), "--views", "0:4", "--own"])
+    coarse = bench.main(["--dataset", str(town), "--views", "0:4", "--own", "--levels", "8,4"])
+    assert max(map(int, coarse["per_spacing_px"])) <= 8 and min(map(int, coarse["per_spacing_px"])) == 4
+    assert coarse["discs"] < fine["discs"] and fine["options"]["rendered"] == "train"
+    assert fine["mean_psnr"] > coarse["mean_psnr"]  # a view's own finer discs render it better
