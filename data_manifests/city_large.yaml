@@ -1,7 +1,7 @@
 # City scale (issue 19): the large synthetic town, and a surfel stand-in for
 # a GPU-trained scene of it, imported by pipeline_city_large.yaml.
 # `fpgs-flow run pipeline_city_large.yaml` generates both on first use (the
-# town takes hours on 2 cores, the surfels minutes); by hand:
+# town takes 5-8 min on 2 cores, the 3M surfels about 3 min); by hand:
 #   fpgs-flow synth city --size large --seed 0 --out workspace/datasets/city_large
 #   fpgs-flow synth surfels --dataset workspace/datasets/city_large --gaussians 3000000 \
 #       --out workspace/datasets/city_large_surfels.ply [--psnr]
