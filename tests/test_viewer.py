@@ -358,7 +358,9 @@ def test_cli_prints_the_url_and_stops_on_ctrl_c(project):
         conn.request("GET", "/")
         assert conn.getresponse().status == 200
         proc.send_signal(signal.SIGINT)
-        assert proc.wait(timeout=20) == 0
+        # a behaviour check, not a speed one: Ctrl-C lands between bytecodes of the main thread, which
+        # may still be in a first numba compile of a fresh venv (it took > 20 s in a full CI run)
+        assert proc.wait(timeout=120) == 0
         assert "viewer stopped" in proc.stderr.read()
         with pytest.raises(OSError):
             http.client.HTTPConnection("127.0.0.1", port, timeout=2).request("GET", "/")
