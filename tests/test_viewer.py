@@ -344,8 +344,11 @@ def test_http_serves_no_file_outside_the_client(browser_viewer):
 
 def test_cli_prints_the_url_and_stops_on_ctrl_c(project):
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    # Ctrl-C as a terminal sends it: a runner started in the background of a shell without job control
+    # (nohup cmd &) ignores SIGINT, the child inherits that and Python then never raises KeyboardInterrupt
     proc = subprocess.Popen([sys.executable, "-m", "fpgs_flow.cli", "view", str(project), "--port", "0"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     first: list[str] = []
     reader = threading.Thread(target=lambda: first.append(proc.stdout.readline()), daemon=True)
     reader.start()
@@ -358,9 +361,7 @@ def test_cli_prints_the_url_and_stops_on_ctrl_c(project):
         conn.request("GET", "/")
         assert conn.getresponse().status == 200
         proc.send_signal(signal.SIGINT)
-        # a behaviour check, not a speed one: Ctrl-C lands between bytecodes of the main thread, which
-        # may still be in a first numba compile of a fresh venv (it took > 20 s in a full CI run)
-        assert proc.wait(timeout=120) == 0
+        assert proc.wait(timeout=20) == 0
         assert "viewer stopped" in proc.stderr.read()
         with pytest.raises(OSError):
             http.client.HTTPConnection("127.0.0.1", port, timeout=2).request("GET", "/")
