@@ -46,29 +46,24 @@ def neighbour_warp(root: Path, test: dict, nxt: dict) -> tuple[np.ndarray, np.nd
 
 
 def build(root: Path, train: list[dict], opts, tol: float):
-    """GaussianTensors of the training views' discs, one owner per surface cell."""
-    import torch
+    """GaussianTensors of the training views' discs, one owner per surface cell,
+    and the disc count per spacing (px)."""
+    from dataclasses import asdict
 
     from fpgs_flow.data.synth.surfel_scene import owner_table
-    from fpgs_flow.data.synth.surfels import dataset_frame, frame_surfels
-    from fpgs_flow.gaussians.layout import SH_C0
-    from fpgs_flow.gaussians.tensors import GaussianTensors
+    from fpgs_flow.data.synth.surfels import adaptive_surfels, dataset_frame
 
     frames = lambda i: dataset_frame(root, train[i])  # noqa: E731
     owners = owner_table(frames, len(train), opts)
-    parts = []
-    for i in range(len(train)):
-        fr = frames(i)
-        fr.owned = owners.owned(fr, i, opts)
-        parts.append(frame_surfels(fr, opts, tol))
-    d = {k: np.concatenate([p[k] for p in parts]) for k in ("means", "quats", "scales", "rgb", "spacing")}
-    n = len(d["means"])
-    g = GaussianTensors(
-        means=torch.from_numpy(d["means"].astype(np.float32)), quats=torch.from_numpy(d["quats"].astype(np.float32)),
-        log_scales=torch.from_numpy(np.log(d["scales"]).astype(np.float32)),
-        opacity_logits=torch.full((n,), float(np.log(opts.opacity / (1 - opts.opacity)))),
-        sh=torch.from_numpy(((d["rgb"] - 0.5) / SH_C0).astype(np.float32))[:, None, :])
-    return g, {int(s): int(c) for s, c in zip(*np.unique(d["spacing"], return_counts=True))}
+
+    def owned_frames():
+        for i in range(len(train)):
+            fr = frames(i)
+            fr.owned = owners.owned(fr, i, opts)
+            yield fr
+
+    g, _, _, spacing = adaptive_surfels(owned_frames(), **asdict(replace(opts, color_tol=tol)))
+    return g, {int(s): int(c) for s, c in zip(*np.unique(spacing, return_counts=True))}
 
 
 def main(argv: list[str] | None = None) -> dict:
