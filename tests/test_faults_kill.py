@@ -101,8 +101,11 @@ def expected(tmp_path_factory) -> dict[str, tuple[str, str]]:
     return artifact_digests(folder / "ws")
 
 
-def _committed(ws: Path) -> int:
-    return len(list(ws.glob("artifacts/*/*/*/_meta.json")))
+def _committed(ws: Path, stage: str = "*") -> int:
+    """Committed artifacts: a ``_meta.json`` in a final folder. A task writes its
+    ``_meta.json`` inside its ``.tmp-*`` folder just before the rename (and
+    pathlib's ``*`` matches dot names), so those are not counted."""
+    return sum(1 for m in ws.glob(f"artifacts/{stage}/*/*/_meta.json") if not m.parent.name.startswith("."))
 
 
 def _wait(cond: Callable[[], bool], proc: subprocess.Popen, what: str, timeout: float = 60) -> None:
@@ -135,7 +138,7 @@ CLIENT_POINTS = {
     "right after the first commit": lambda ws: _committed(ws) >= 1,
     "inside a block task, after its first partial file": lambda ws: bool(list(ws.glob("artifacts/blocks/*/.tmp-*/step0.txt"))),
     "inside a block task, after its last partial file": lambda ws: bool(list(ws.glob("artifacts/blocks/*/.tmp-*/step2.txt"))),
-    "after two blocks were committed": lambda ws: len(list(ws.glob("artifacts/blocks/*/*/_meta.json"))) >= 2,
+    "after two blocks were committed": lambda ws: _committed(ws, "blocks") >= 2,
     "in the merge": lambda ws: bool(list(ws.glob("artifacts/merge/*/.tmp-*"))),
     "in the last task": lambda ws: bool(list(ws.glob("artifacts/final/*/.tmp-*"))),
 }
