@@ -21,6 +21,7 @@ REPO = Path(__file__).resolve().parents[1]
 # discs (6,000) render the tiny town's training views barely better than their mean colour, the
 # margin import_scene's registration check asks of any scene
 SURFELS = 12_000
+FIT_EPOCHS = 1  # the manifest's fit, shortened
 #: lower iterations and counts only; names, stage types, inputs and partitions stay the file's
 SHRINK = {
     "partition": {"grid": [2, 2]},
@@ -35,7 +36,7 @@ def shrunk_project(folder: Path) -> Path:
     pipe = yaml.safe_load((REPO / "pipeline_city_large.yaml").read_text())
     data = yaml.safe_load((REPO / pipe["dataset"]).read_text())
     data.update(name="city_tiny", root="town")
-    data["synthetic"].update(size="tiny", surfels=SURFELS)
+    data["synthetic"].update(size="tiny", surfels=SURFELS, surfel_fit_epochs=FIT_EPOCHS)
     data["scene"]["ply"] = "town_surfels.ply"
     (folder / "data").mkdir(parents=True)
     (folder / "data" / "city.yaml").write_text(yaml.safe_dump(data, sort_keys=False))
@@ -49,7 +50,8 @@ def shrunk_project(folder: Path) -> Path:
 
 def test_city_large_manifest_declares_the_large_town_and_its_surfel_scene():
     spec = load_dataset_spec(REPO / "data_manifests" / "city_large.yaml")
-    assert spec["synthetic"] == {"kind": "city", "size": "large", "seed": 0, "surfels": 3_000_000}
+    assert spec["synthetic"] == {"kind": "city", "size": "large", "seed": 0, "surfels": 3_000_000,
+                                 "surfel_fit_epochs": 10}
     assert spec["scene"]["ply"].endswith("city_large_surfels.ply") and spec["scene"]["format"] == "inria"
     if spec.get("pending"):  # not generated here: plan and status say how
         assert "fpgs-flow synth" in spec["pending"]
@@ -67,6 +69,12 @@ def test_surfels_key_is_city_only_needs_a_scene_and_leaves_other_keys_alone(tmp_
     (tmp_path / "d.yaml").write_text(base + "synthetic: {kind: city, size: tiny, surfels: 100}\nscene: {ply: s.ply}\n")
     pending = load_dataset_spec(tmp_path / "d.yaml")["pending"]
     assert f"fpgs-flow synth surfels --dataset {tmp_path / 'town'} --gaussians 100 --out {tmp_path / 's.ply'}" in pending
+    (tmp_path / "f.yaml").write_text(base + "synthetic: {kind: city, size: tiny, surfels: 100, surfel_fit_epochs: 4}\n"
+                                     "scene: {ply: s.ply}\n")
+    assert "--gaussians 100 --fit-epochs 4 --out" in load_dataset_spec(tmp_path / "f.yaml")["pending"]
+    (tmp_path / "e.yaml").write_text(base + "synthetic: {kind: city, size: tiny, surfel_fit_epochs: 4}\n")
+    with pytest.raises(UserInputError, match="e.yaml.*surfel_fit_epochs fits the surfels: give surfels too"):
+        load_dataset_spec(tmp_path / "e.yaml")
     (tmp_path / "c.yaml").write_text(base + "synthetic: {kind: drive, size: large}\nscene: {ply: s.ply}\n")
     with pytest.raises(UserInputError, match="c.yaml line 4: .*city only"):
         load_dataset_spec(tmp_path / "c.yaml")

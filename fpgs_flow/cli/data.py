@@ -161,6 +161,8 @@ def synth_surfels(
     out: Path = typer.Option(..., "--out", help="INRIA .ply file to write."),
     gaussians: int = typer.Option(..., "--gaussians", min=1, max=10**9, help="Target Gaussian count (met within 10%)."),
     max_views: Optional[int] = typer.Option(None, "--max-views", min=1, help="Use at most this many training views."),
+    fit_epochs: int = typer.Option(0, "--fit-epochs", min=0, max=1000,
+                                   help="Then fit the discs to every training view for this many epochs (0: placed only)."),
     psnr: bool = typer.Option(False, "--psnr", help="Also render the test views and report the held-out PSNR."),
     overwrite: bool = OVERWRITE,
 ) -> None:
@@ -170,9 +172,12 @@ def synth_surfels(
     check_files([out], overwrite)
     update, stop = _progress()
     try:
+        from fpgs_flow.data.synth.surfel_fit import SurfelFit
         from fpgs_flow.data.synth.surfel_scene import heldout_psnr, write_surfel_scene
 
-        facts = replace_with(out, lambda p: write_surfel_scene(dataset, p, gaussians, max_views=max_views, progress=update))
+        fit = SurfelFit(epochs=fit_epochs)
+        facts = replace_with(out, lambda p: write_surfel_scene(dataset, p, gaussians, max_views=max_views,
+                                                               progress=update, fit=fit))
         score = heldout_psnr(out, dataset, progress=update) if psnr else None
     except USER_ERRORS as e:
         stop()
@@ -181,6 +186,10 @@ def synth_surfels(
     typer.echo(f"{out}: {facts['gaussians']} surfels (target {gaussians}, off {100 * facts['count_error']:.1f}%) from "
                f"{facts['views_used']}/{facts['train_views']} training views, spacings {facts['levels_px']} px, "
                f"colour tolerance {facts['color_tol']:.3f}; {facts['seconds']:.1f} s")
+    if "fit" in facts:
+        f = facts["fit"]
+        typer.echo(f"fitted to the training views: {f['epochs']} epochs, {f['iterations']} steps in {f['seconds']:.1f} s; "
+                   f"training PSNR per epoch {', '.join(f'{x:.2f}' for x in f['train_psnr_per_epoch'])} dB")
     if score is not None:
         typer.echo(f"held-out PSNR {score['mean_psnr']:.2f} dB over {len(score['views'])} test views "
                    f"(surface only {score['mean_surface_psnr']:.2f} dB); render {score['render_seconds']:.1f} s")

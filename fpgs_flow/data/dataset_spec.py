@@ -46,9 +46,14 @@ class SyntheticSpec(BaseModel):
     #: city only: also write the scene block's .ply, a surfel stand-in for a
     #: trained scene of about this many Gaussians (fpgs-flow synth surfels)
     surfels: int | None = Field(None, ge=1, le=10**9, strict=True)
+    #: then fit those surfels to every training view for this many epochs
+    #: (fpgs-flow synth surfels --fit-epochs)
+    surfel_fit_epochs: int = Field(0, ge=0, le=1000, strict=True)
 
     @model_validator(mode="after")
     def _city_only(self) -> SyntheticSpec:
+        if self.surfel_fit_epochs and self.surfels is None:
+            raise ValueError("surfel_fit_epochs fits the surfels: give surfels too")
         if self.kind == "drive" and (self.size == "large" or self.surfels is not None):
             raise ValueError("the synthetic drive has no size large and no surfels (city only)")
         return self
@@ -133,6 +138,8 @@ def load_dataset_spec(path: str | Path, *, generate_missing: bool = False) -> di
     out["spec_path"] = str(p.resolve())
     if spec.synthetic is not None and spec.synthetic.surfels is None:
         del out["synthetic"]["surfels"]  # absent, so the keys of manifests without it do not move
+    if spec.synthetic is not None and not spec.synthetic.surfel_fit_epochs:
+        del out["synthetic"]["surfel_fit_epochs"]
     if spec.scene is None:
         del out["scene"]
     else:
@@ -153,12 +160,13 @@ def load_dataset_spec(path: str | Path, *, generate_missing: bool = False) -> di
     ply = Path(out["scene"]["ply"]) if spec.scene is not None else None
     if spec.synthetic is not None and spec.synthetic.surfels is not None and ply is not None and not ply.exists():
         if generate_missing:
-            generate_surfels(root, ply, spec.synthetic.surfels)
+            generate_surfels(root, ply, spec.synthetic.surfels, spec.synthetic.surfel_fit_epochs)
         else:
+            fit = f" --fit-epochs {spec.synthetic.surfel_fit_epochs}" if spec.synthetic.surfel_fit_epochs else ""
             out["references"] = {}
             out["pending"] = (
                 f"surfel scene {ply} is not generated yet: `fpgs-flow run` generates it"
-                f" (or `fpgs-flow synth surfels --dataset {root} --gaussians {spec.synthetic.surfels} --out {ply}`)"
+                f" (or `fpgs-flow synth surfels --dataset {root} --gaussians {spec.synthetic.surfels}{fit} --out {ply}`)"
             )
             return out
     out["references"] = {name: [str(root / g) for g in ([pat] if isinstance(pat, str) else pat)] for name, pat in spec.references.items()}
@@ -177,13 +185,15 @@ def generate_synthetic(syn: SyntheticSpec, root: Path) -> Path:
     return root
 
 
-def generate_surfels(root: Path, ply: Path, gaussians: int) -> Path:
-    """The surfel stand-in scene of a synthetic city, written atomically (a
-    killed run leaves no half .ply that the next run would take as done)."""
+def generate_surfels(root: Path, ply: Path, gaussians: int, fit_epochs: int = 0) -> Path:
+    """The surfel stand-in scene of a synthetic city (fitted to the training
+    views for ``fit_epochs``), written atomically (a killed run leaves no
+    half .ply that the next run would take as done)."""
+    from .synth.surfel_fit import SurfelFit
     from .synth.surfel_scene import write_surfel_scene
 
     ply.parent.mkdir(parents=True, exist_ok=True)
     tmp = ply.with_name(f".{ply.stem}.partial{ply.suffix}")
-    write_surfel_scene(root, tmp, gaussians)
+    write_surfel_scene(root, tmp, gaussians, fit=SurfelFit(epochs=fit_epochs))
     tmp.replace(ply)
     return ply

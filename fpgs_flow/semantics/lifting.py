@@ -27,6 +27,7 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
+from fpgs_flow.recon.sparse_adam import SparseAdam  # noqa: F401  (re-exported)
 
 class LatentViews(Protocol):
     """Random access to (camera at the map's resolution, (h, w, D) target latent map)."""
@@ -127,49 +128,6 @@ def render_weight(gaussians, views: LatentViews, *, backend: str = "auto") -> to
         (grad,) = torch.autograd.grad(res.features.sum(), probe)
         den += grad[:, 0].double().cpu()
     return den
-
-
-class SparseAdam:
-    """Adam that updates only the rows with a non-zero gradient in this step,
-    with per-row step counts for the bias correction (as gsplat's
-    ``SelectiveAdam`` / 3DGS's sparse Adam for Gaussians outside the view).
-
-    Plain Adam keeps moving a row for ~1/(1-beta1) = 10 steps after its last
-    non-zero gradient (the first moment decays, the second barely does), so a
-    Gaussian that one view in fifty sees moves ~10 x lr per visit in the
-    direction of that visit, whatever the other views say."""
-
-    def __init__(self, param: torch.Tensor, lr: float, betas: tuple[float, float] = (0.9, 0.999),
-                 eps: float = 1e-8) -> None:
-        self.param, self.betas, self.eps = param, betas, eps
-        self.param_groups = [{"lr": lr}]  # as torch optimizers, for learning-rate schedules
-        self.m = torch.zeros_like(param)
-        self.v = torch.zeros_like(param)
-        self.t = torch.zeros(param.shape[0], dtype=torch.float64, device=param.device)
-
-    @torch.no_grad()
-    def step(self) -> int:
-        """One step; returns the number of rows updated."""
-        grad = self.param.grad
-        if grad is None:
-            return 0
-        rows = torch.nonzero((grad != 0).any(-1), as_tuple=False)[:, 0]
-        if rows.numel() == 0:
-            return 0
-        b1, b2 = self.betas
-        gr = grad[rows]
-        self.t[rows] += 1
-        t = self.t[rows, None]
-        m = self.m[rows].mul_(b1).add_(gr, alpha=1 - b1)
-        v = self.v[rows].mul_(b2).addcmul_(gr, gr, value=1 - b2)
-        self.m[rows], self.v[rows] = m, v
-        mhat = m / (1 - b1 ** t).to(m.dtype)
-        vhat = v / (1 - b2 ** t).to(v.dtype)
-        self.param[rows] -= self.param_groups[0]["lr"] * mhat / (vhat.sqrt() + self.eps)
-        return int(rows.numel())
-
-    def zero_grad(self) -> None:
-        self.param.grad = None
 
 
 def lift_distill(gaussians, views: LatentViews, *, iterations: int = 3000, lr: float = 0.0025,

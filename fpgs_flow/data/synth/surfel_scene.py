@@ -4,7 +4,9 @@ to an INRIA .ply, and its held-out PSNR (see :mod:`.surfels` for the discs).
 ``write_surfel_scene(root, out, target)``: one counting pass over the
 training views (:func:`plan_surfels`), then one writing pass that places the
 discs view by view and appends them to the file, so memory is bounded by one
-view (its maps and its discs, ~25 MB at 384x288) and not by the count.
+view (its maps and its discs, ~25 MB at 384x288) and not by the count. With
+``fit`` the placed scene is then fitted to the training views
+(:mod:`.surfel_fit`; the whole scene in memory, ~170 bytes a Gaussian).
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import numpy as np
 from fpgs_flow.data.labels import SKY
 from fpgs_flow.errors import UserInputError
 
+from .surfel_fit import SurfelFit, dataset_fit_views, fit_surfels
 from .surfels import (SCENE_OPTIONS, TOL_GRID, SurfelFrame, SurfelOptions, _scene, count_curve, dataset_cameras,
                       dataset_frame, frame_surfels)
 
@@ -238,14 +241,49 @@ def write_surfel_ply(root: str | Path, out: str | Path, plan: SurfelPlan, progre
             "per_spacing_px": dict(sorted(per_spacing.items())), "sky": n_sky}
 
 
+def write_tensors_ply(g: Any, out: str | Path, rows: int = 1 << 20) -> int:
+    """Write GaussianTensors of SH degree 0 as a binary INRIA .ply, the disc
+    normals (each Gaussian's third axis) as ``nx ny nz``; returns the count."""
+    import torch
+
+    from fpgs_flow.gaussians.ply import ply_property_names
+    from fpgs_flow.gaussians.render.projection import quat_to_rotmat
+
+    if g.sh_degree != 0:
+        raise ValueError(f"write_tensors_ply writes SH degree 0, got {g.sh_degree}")
+    names = ply_property_names(0, normals=True)
+    header = ["ply", "format binary_little_endian 1.0", f"element vertex {g.n}"]
+    header += [f"property float {nm}" for nm in names] + ["end_header"]
+    with open(out, "wb") as f, torch.no_grad():
+        f.write(("\n".join(header) + "\n").encode("ascii"))
+        for a in range(0, g.n, rows):
+            b = min(g.n, a + rows)
+            quats = g.quats[a:b]
+            normals = quat_to_rotmat(quats)[:, :, 2]
+            cols = [g.means[a:b], normals, g.sh[a:b, 0], g.opacity_logits[a:b, None], g.log_scales[a:b], quats]
+            f.write(np.ascontiguousarray(torch.cat(cols, 1).cpu().numpy(), dtype="<f4").tobytes())
+    return g.n
+
+
 def write_surfel_scene(root: str | Path, out: str | Path, target: int, opts: SurfelOptions = SCENE_OPTIONS,
                        max_views: int | None = None, dedupe: bool = True, progress: Progress | None = None,
-                       ) -> dict[str, Any]:
-    """Plan and write a surfel scene of about ``target`` Gaussians (see the module docstring)."""
+                       fit: SurfelFit | None = None) -> dict[str, Any]:
+    """Plan and write a surfel scene of about ``target`` Gaussians (see the
+    module docstring); with ``fit`` of one epoch or more, the placed discs
+    are then fitted to every training view (:mod:`.surfel_fit`) and the
+    fitted ones written in their place."""
     report = progress or (lambda f, m: None)
+    fitting = fit is not None and fit.epochs > 0
+    share = 0.3 if fitting else 1.0  # of the progress bar: the fit is the long part
     t0 = time.perf_counter()
-    plan = plan_surfels(root, target, opts, max_views, dedupe, lambda f, m: report(0.6 * f, m))
-    facts = write_surfel_ply(root, out, plan, lambda f, m: report(0.6 + 0.4 * f, m))
+    plan = plan_surfels(root, target, opts, max_views, dedupe, lambda f, m: report(share * 0.6 * f, m))
+    facts = write_surfel_ply(root, out, plan, lambda f, m: report(share * (0.6 + 0.4 * f), m))
+    facts["place_seconds"] = round(time.perf_counter() - t0, 2)
+    if fitting:
+        fitted, fit_facts = fit_surfels(load_scene(out), dataset_fit_views(root), fit,
+                                        lambda f, m: report(share + (1 - share) * f, m))
+        write_tensors_ply(fitted, out)
+        facts["fit"] = fit_facts
     return {**facts, "seconds": round(time.perf_counter() - t0, 2)}
 
 
