@@ -69,7 +69,6 @@ def build(root: Path, train: list[dict], opts, tol: float):
 def main(argv: list[str] | None = None) -> dict:
     import torch
 
-    from fpgs_flow.data.synth import surfel_scene
     from fpgs_flow.data.synth.surfels import SCENE_OPTIONS, _read_rgb, _scene
     from fpgs_flow.evaluation.metrics import psnr
     from fpgs_flow.gaussians.camera import Camera
@@ -82,12 +81,12 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--levels", default=None, help="spacings in px, coarse to fine (default: the scene's)")
     ap.add_argument("--min-cos", type=float, default=None)
     ap.add_argument("--scale", type=float, default=None)
-    ap.add_argument("--owner-voxel", type=float, default=surfel_scene.OWNER_VOXEL)
-    ap.add_argument("--owner-share", type=float, default=surfel_scene.OWNER_SHARE)
+    ap.add_argument("--owner-voxel", type=float, default=SCENE_OPTIONS.owner_voxel)
+    ap.add_argument("--owner-share", type=float, default=SCENE_OPTIONS.owner_share)
     ap.add_argument("--own", action="store_true", help="render the training views, not the test views")
     a = ap.parse_args(argv)
-    surfel_scene.OWNER_VOXEL, surfel_scene.OWNER_SHARE = a.owner_voxel, a.owner_share
     changes = {k: v for k, v in {"min_cos": a.min_cos, "scale": a.scale}.items() if v is not None}
+    changes.update(owner_voxel=a.owner_voxel, owner_share=a.owner_share)
     if a.levels:
         changes["levels"] = tuple(int(x) for x in a.levels.split(","))
     opts = replace(SCENE_OPTIONS, **changes)

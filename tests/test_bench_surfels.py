@@ -44,3 +44,13 @@ def test_options_reach_the_build(town):
     assert max(map(int, coarse["per_spacing_px"])) <= 8 and min(map(int, coarse["per_spacing_px"])) == 4
     assert coarse["discs"] < fine["discs"] and fine["options"]["rendered"] == "train"
     assert fine["mean_psnr"] > coarse["mean_psnr"]  # a view's own finer discs render it better
+
+
+def test_ownership_options_reach_the_build(town):
+    bench = _bench()
+    one = bench.main(["--dataset", str(town), "--views", "0:8", "--own"])
+    shared = bench.main(["--dataset", str(town), "--views", "0:8", "--own", "--owner-share", "1.5"])
+    # a view keeps the pixels of the cells a finer view owns when within 1.5x of it: more discs
+    assert shared["discs"] > one["discs"] and shared["options"]["owner_share"] == 1.5
+    coarse = bench.main(["--dataset", str(town), "--views", "0:8", "--own", "--owner-voxel", "2.0"])
+    assert coarse["discs"] != one["discs"] and coarse["options"]["owner_voxel"] == 2.0

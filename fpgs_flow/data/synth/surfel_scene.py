@@ -31,17 +31,6 @@ COUNT_TOLERANCE = 0.10
 Progress = Callable[[float, str], None]
 
 
-#: Ownership cells (m) and the footprint share within which a view keeps a
-#: pixel that a finer view also sees. One owner per cell (share 1.0): where
-#: several views' discs overlap on one surface, the front-most wins the
-#: compositing whatever its sampling, which cost more than the seams it
-#: closed; cells of 0.5 m (a few pixels of most views) keep ownership
-#: borders from splitting the quadtree into 1 px discs. Measured in
-#: docs/benchmarks.md (City scale: the surfel scene).
-OWNER_VOXEL = 0.5
-OWNER_SHARE = 1.0
-
-
 def _pixel_keys(fr: SurfelFrame, opts: SurfelOptions) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Surface pixels of a view: their flat indices, ownership keys (voxel of
     the world point x the dominant axis of its normal) and footprints (m per px
@@ -51,7 +40,7 @@ def _pixel_keys(fr: SurfelFrame, opts: SurfelOptions) -> tuple[np.ndarray, np.nd
     cos = np.abs((n * pc).sum(1)) / np.linalg.norm(pc, axis=1)
     fp = pc[:, 2] / fr.fx / np.maximum(cos, 1e-3)  # the true footprint: a grazing view must not own a patch
     r = fr.cam_to_world[:3, :3]
-    q = np.floor((pc @ r.T + fr.cam_to_world[:3, 3]) / OWNER_VOXEL).astype(np.int64) + (1 << 19)
+    q = np.floor((pc @ r.T + fr.cam_to_world[:3, 3]) / opts.owner_voxel).astype(np.int64) + (1 << 19)
     nw = n @ r.T
     axis = np.abs(nw).argmax(1)
     q = np.clip(q, 0, (1 << 20) - 1)
@@ -78,11 +67,11 @@ class Owners:
 
     def owned(self, fr: SurfelFrame, index: int, opts: SurfelOptions) -> np.ndarray:
         """(h, w) bool: surface pixels of view ``index`` that no view sees
-        more than OWNER_SHARE times finer."""
+        more than ``opts.owner_share`` times finer."""
         flat, keys, fp = _pixel_keys(fr, opts)
         at = np.clip(np.searchsorted(self.keys, keys), 0, max(0, len(self.keys) - 1))
         hit = self.keys[at] == keys
-        keep = ~hit | (self.view[at] == index) | (fp <= self.fp[at] * OWNER_SHARE)
+        keep = ~hit | (self.view[at] == index) | (fp <= self.fp[at] * opts.owner_share)
         out = np.zeros(fr.depth.size, bool)
         out[flat[keep]] = True
         return out.reshape(fr.depth.shape)
@@ -91,7 +80,7 @@ class Owners:
 def owner_table(frames: Callable[[int], SurfelFrame], n: int, opts: SurfelOptions,
                 progress: Progress | None = None) -> Owners:
     """One pass over the ``n`` views (``frames(i)``): per surface patch
-    (OWNER_VOXEL cell x normal axis) the finest footprint and its view, so
+    (``opts.owner_voxel`` cell x normal axis) the finest footprint and its view, so
     that each patch gets its discs from the view that sees it best and not
     from every view that sees it. Memory: ~16 bytes per patch."""
     report = progress or (lambda f, m: None)

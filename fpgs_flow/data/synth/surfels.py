@@ -57,6 +57,15 @@ class SurfelOptions:
     color_tol: float | None = None  # max colour range of a coarse disc's window
     plane_tol: float | None = None  # max normal range, and plane-offset range / depth, of a window
     sky_distance: float | None = None  # metres along the ray of sky discs (None: no sky)
+    # Ownership (surfel_scene.owner_table): cells of this size (m) x normal
+    # axis, and the footprint share within which a view keeps a pixel that a
+    # finer view also sees. One owner per cell (share 1.0): where several
+    # views' discs overlap on one surface, the front-most wins the compositing
+    # whatever its sampling, which cost more than the seams it closed; cells
+    # of 0.5 m (a few pixels of most views) keep ownership borders from
+    # splitting the quadtree into 1 px discs (docs/benchmarks.md, City scale).
+    owner_voxel: float = 0.5
+    owner_share: float = 1.0
 
 
 #: Options for a scene to render: no holes at label boundaries, sky discs,
