@@ -8,8 +8,9 @@ planner's count search, at one colour tolerance. The test views among them
 are rendered; per view the PSNR, the PSNR on the pixels its next view also
 sees, and, as the ceiling of any placement from that view, the PSNR of the
 next view warped bilinearly into it through the true depth on those pixels.
-``--own`` renders the training views instead (what a view's own discs give).
-Prints one JSON object.
+``--own`` renders the training views instead (what a view's own discs give);
+``--fit-epochs N`` fits the discs to the stretch's training views first
+(:mod:`fpgs_flow.data.synth.surfel_fit`). Prints one JSON object.
 
     python benchmarks/bench_surfels.py --dataset workspace/datasets/city_large --views 128:160
 """
@@ -84,6 +85,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--owner-voxel", type=float, default=SCENE_OPTIONS.owner_voxel)
     ap.add_argument("--owner-share", type=float, default=SCENE_OPTIONS.owner_share)
     ap.add_argument("--own", action="store_true", help="render the training views, not the test views")
+    ap.add_argument("--fit-epochs", type=int, default=0,
+                    help="then fit the discs to the stretch's training views (surfel_fit) for this many epochs")
     a = ap.parse_args(argv)
     changes = {k: v for k, v in {"min_cos": a.min_cos, "scale": a.scale}.items() if v is not None}
     changes.update(owner_voxel=a.owner_voxel, owner_share=a.owner_share)
@@ -97,6 +100,13 @@ def main(argv: list[str] | None = None) -> dict:
     shown = train[:4] if a.own else [c for c in cams[lo:hi] if c["name"] in tests]
     t0 = time.perf_counter()
     g, per_spacing = build(a.dataset, train, opts, a.tol)
+    fit_facts = None
+    if a.fit_epochs:
+        from fpgs_flow.data.synth.surfel_fit import SurfelFit, dataset_fit_views, fit_surfels
+
+        names = {c["name"] for c in train}
+        g, fit_facts = fit_surfels(g, [v for v in dataset_fit_views(a.dataset) if v.name in names],
+                                   SurfelFit(epochs=a.fit_epochs))
     views = {}
     for c in shown:
         cam = Camera(c["width"], c["height"], c["fx"], c["fy"], c["cx"], c["cy"], np.asarray(c["cam_to_world"]))
@@ -118,7 +128,7 @@ def main(argv: list[str] | None = None) -> dict:
            "options": {"tol": a.tol, "levels": list(opts.levels), "min_cos": opts.min_cos, "scale": opts.scale,
                        "owner_voxel": a.owner_voxel, "owner_share": a.owner_share, "rendered": "train" if a.own else "test"},
            "mean_psnr": mean("psnr"), "mean_psnr_seen": mean("psnr_seen"), "mean_warp_ceiling_seen": mean("warp_ceiling_seen"),
-           "per_view": views, "seconds": round(time.perf_counter() - t0, 1)}
+           "fit": fit_facts, "per_view": views, "seconds": round(time.perf_counter() - t0, 1)}
     print(json.dumps(out, indent=1))
     return out
 

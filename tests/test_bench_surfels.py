@@ -54,3 +54,11 @@ def test_ownership_options_reach_the_build(town):
     assert shared["discs"] > one["discs"] and shared["options"]["owner_share"] == 1.5
     coarse = bench.main(["--dataset", str(town), "--views", "0:8", "--own", "--owner-voxel", "2.0"])
     assert coarse["discs"] != one["discs"] and coarse["options"]["owner_voxel"] == 2.0
+
+
+def test_fit_epochs_reach_the_build(town):
+    bench = _bench()
+    placed = bench.main(["--dataset", str(town), "--views", "0:8", "--own"])
+    fitted = bench.main(["--dataset", str(town), "--views", "0:8", "--own", "--fit-epochs", "2"])
+    assert placed["fit"] is None and fitted["fit"]["iterations"] == 2 * fitted["train_views"]
+    assert fitted["discs"] == placed["discs"] and fitted["mean_psnr"] > placed["mean_psnr"]
