@@ -134,3 +134,37 @@ def test_synth_surfels_fits_on_request(town, tmp_path):
     r = CliRunner().invoke(app, ["synth", "surfels", "--dataset", str(town), "--gaussians", str(TARGET),
                                  "--fit-epochs", "-1", "--out", str(tmp_path / "x.ply")])
     assert r.exit_code != 0 and "--fit-epochs" in r.output and not (tmp_path / "x.ply").exists()
+
+
+def test_synth_surfels_fits_a_scene_further(town, placed, tmp_path):
+    out = tmp_path / "further.ply"
+    r = CliRunner().invoke(app, ["synth", "surfels", "--dataset", str(town), "--from", str(placed),
+                                 "--fit-epochs", "1", "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    assert f"surfels of {placed}" in r.output and "1 epochs, 14 steps" in r.output
+    g0, g1 = load_scene(placed), load_scene(out)
+    assert g1.n == g0.n and not torch.equal(g1.sh, g0.sh)
+    for args, hint in [(["--from", str(placed)], "--from"),  # nothing to fit
+                       (["--from", str(placed), "--fit-epochs", "1", "--gaussians", "100"], "--from"),
+                       ([], "--gaussians")]:
+        r = CliRunner().invoke(app, ["synth", "surfels", "--dataset", str(town), "--out", str(tmp_path / "x.ply"), *args])
+        assert r.exit_code != 0 and hint in r.output, args
+    r = CliRunner().invoke(app, ["synth", "surfels", "--dataset", str(town), "--from", str(tmp_path / "none.ply"),
+                                 "--fit-epochs", "1", "--out", str(tmp_path / "x.ply")])
+    assert r.exit_code == 1 and "none.ply" in r.output and "Traceback" not in r.output
+    assert not (tmp_path / "x.ply").exists()
+
+
+def test_a_failed_fit_leaves_no_scene_and_no_placed_file(town, tmp_path, monkeypatch):
+    import fpgs_flow.data.synth.surfel_scene as surfel_scene
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("the fit broke")
+
+    monkeypatch.setattr(surfel_scene, "fit_surfels", broken)
+    out = tmp_path / "scene.ply"
+    with pytest.raises(RuntimeError, match="the fit broke"):
+        write_surfel_scene(town, out, TARGET, fit=SurfelFit(epochs=1))
+    assert list(tmp_path.iterdir()) == []  # neither a placed scene under the fitted one's name nor a sibling
+    write_surfel_scene(town, out, TARGET)  # without a fit, the placed scene is the result
+    assert [p.name for p in tmp_path.iterdir()] == ["scene.ply"] and load_scene(out).n > 0.9 * TARGET

@@ -159,33 +159,47 @@ def synth_drive(
 def synth_surfels(
     dataset: Path = typer.Option(..., "--dataset", help="A synthetic city folder (`fpgs-flow synth city`)."),
     out: Path = typer.Option(..., "--out", help="INRIA .ply file to write."),
-    gaussians: int = typer.Option(..., "--gaussians", min=1, max=10**9, help="Target Gaussian count (met within 10%)."),
+    gaussians: Optional[int] = typer.Option(None, "--gaussians", min=1, max=10**9,
+                                            help="Target Gaussian count (met within 10%)."),
     max_views: Optional[int] = typer.Option(None, "--max-views", min=1, help="Use at most this many training views."),
     fit_epochs: int = typer.Option(0, "--fit-epochs", min=0, max=1000,
                                    help="Then fit the discs to every training view for this many epochs (0: placed only)."),
+    start: Optional[Path] = typer.Option(None, "--from", help="Fit this surfel .ply further instead of placing discs "
+                                                              "(with --fit-epochs, without --gaussians)."),
     psnr: bool = typer.Option(False, "--psnr", help="Also render the test views and report the held-out PSNR."),
     overwrite: bool = OVERWRITE,
 ) -> None:
     """Surfel Gaussians from the city's true depth, colour and normals: a trained-scene stand-in."""
     from .outputs import check_files, replace_with
 
+    if start is None and gaussians is None:
+        raise typer.BadParameter("give the target count (or --from a scene to fit further)", param_hint="--gaussians")
+    if start is not None and (gaussians is not None or max_views is not None or fit_epochs < 1):
+        raise typer.BadParameter("fits a scene further: give --fit-epochs 1 or more, and no --gaussians or --max-views",
+                                 param_hint="--from")
     check_files([out], overwrite)
     update, stop = _progress()
     try:
         from fpgs_flow.data.synth.surfel_fit import SurfelFit
-        from fpgs_flow.data.synth.surfel_scene import heldout_psnr, write_surfel_scene
+        from fpgs_flow.data.synth.surfel_scene import fit_surfel_scene, heldout_psnr, write_surfel_scene
 
         fit = SurfelFit(epochs=fit_epochs)
-        facts = replace_with(out, lambda p: write_surfel_scene(dataset, p, gaussians, max_views=max_views,
-                                                               progress=update, fit=fit))
+        if start is not None:
+            facts = replace_with(out, lambda p: fit_surfel_scene(dataset, start, p, fit, progress=update))
+        else:
+            facts = replace_with(out, lambda p: write_surfel_scene(dataset, p, gaussians, max_views=max_views,
+                                                                   progress=update, fit=fit))
         score = heldout_psnr(out, dataset, progress=update) if psnr else None
     except USER_ERRORS as e:
         stop()
         _fail(e, out)
     stop()
-    typer.echo(f"{out}: {facts['gaussians']} surfels (target {gaussians}, off {100 * facts['count_error']:.1f}%) from "
-               f"{facts['views_used']}/{facts['train_views']} training views, spacings {facts['levels_px']} px, "
-               f"colour tolerance {facts['color_tol']:.3f}; {facts['seconds']:.1f} s")
+    if start is None:
+        typer.echo(f"{out}: {facts['gaussians']} surfels (target {gaussians}, off {100 * facts['count_error']:.1f}%) from "
+                   f"{facts['views_used']}/{facts['train_views']} training views, spacings {facts['levels_px']} px, "
+                   f"colour tolerance {facts['color_tol']:.3f}; {facts['seconds']:.1f} s")
+    else:
+        typer.echo(f"{out}: {facts['gaussians']} surfels of {start}; {facts['seconds']:.1f} s")
     if "fit" in facts:
         f = facts["fit"]
         typer.echo(f"fitted to the training views: {f['epochs']} epochs, {f['iterations']} steps in {f['seconds']:.1f} s; "

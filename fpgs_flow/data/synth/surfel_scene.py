@@ -11,6 +11,7 @@ view (its maps and its discs, ~25 MB at 384x288) and not by the count. With
 
 from __future__ import annotations
 
+import os
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -260,20 +261,40 @@ def write_surfel_scene(root: str | Path, out: str | Path, target: int, opts: Sur
     """Plan and write a surfel scene of about ``target`` Gaussians (see the
     module docstring); with ``fit`` of one epoch or more, the placed discs
     are then fitted to every training view (:mod:`.surfel_fit`) and the
-    fitted ones written in their place."""
+    fitted ones written. ``out`` appears only when it is complete (a placed
+    scene is written beside it first, and removed once fitted)."""
     report = progress or (lambda f, m: None)
     fitting = fit is not None and fit.epochs > 0
     share = 0.3 if fitting else 1.0  # of the progress bar: the fit is the long part
     t0 = time.perf_counter()
-    plan = plan_surfels(root, target, opts, max_views, dedupe, lambda f, m: report(share * 0.6 * f, m))
-    facts = write_surfel_ply(root, out, plan, lambda f, m: report(share * (0.6 + 0.4 * f), m))
-    facts["place_seconds"] = round(time.perf_counter() - t0, 2)
-    if fitting:
-        fitted, fit_facts = fit_surfels(load_scene(out), dataset_fit_views(root), fit,
-                                        lambda f, m: report(share + (1 - share) * f, m))
-        write_tensors_ply(fitted, out)
-        facts["fit"] = fit_facts
+    out = Path(out)
+    placed = out.with_name(f".{out.stem}.placed-{os.getpid()}.ply")
+    try:
+        plan = plan_surfels(root, target, opts, max_views, dedupe, lambda f, m: report(share * 0.6 * f, m))
+        facts = write_surfel_ply(root, placed, plan, lambda f, m: report(share * (0.6 + 0.4 * f), m))
+        facts["place_seconds"] = round(time.perf_counter() - t0, 2)
+        if fitting:
+            done = fit_surfel_scene(root, placed, out, fit, lambda f, m: report(share + (1 - share) * f, m))
+            facts["fit"] = done["fit"]
+        else:
+            os.replace(placed, out)
+    finally:
+        placed.unlink(missing_ok=True)
     return {**facts, "seconds": round(time.perf_counter() - t0, 2)}
+
+
+def fit_surfel_scene(root: str | Path, scene: Any, out: str | Path, fit: SurfelFit,
+                     progress: Progress | None = None) -> dict[str, Any]:
+    """Fit ``scene`` (see :func:`load_scene`; SH degree 0, as a surfel scene
+    is) to the synthetic city's training views and write it to ``out`` (an
+    INRIA .ply); returns its count and the fit's facts."""
+    t0 = time.perf_counter()
+    g = load_scene(scene)
+    if g.sh_degree != 0:
+        raise UserInputError(f"{scene}: SH degree {g.sh_degree}; the surfel fit takes scenes of degree 0")
+    fitted, facts = fit_surfels(g, dataset_fit_views(root), fit, progress)
+    write_tensors_ply(fitted, out)
+    return {"gaussians": fitted.n, "fit": facts, "seconds": round(time.perf_counter() - t0, 2)}
 
 
 def load_scene(scene: Any):
