@@ -9,7 +9,6 @@ from pathlib import Path
 
 import pytest
 
-from fpgs_flow.data.synth.city import generate_city
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -22,8 +21,8 @@ def _bench():
 
 
 @pytest.fixture(scope="module")
-def town(tmp_path_factory):
-    return generate_city(tmp_path_factory.mktemp("tiny_town"), "tiny", seed=0, styles=()).root
+def town(tiny_city):
+    return tiny_city  # conftest's, generated once per session; read only here
 
 
 def test_held_out_views_against_the_neighbour_warp(town, capsys):

@@ -11,7 +11,6 @@ from plyfile import PlyData
 from typer.testing import CliRunner
 
 from fpgs_flow.cli.app import app
-from fpgs_flow.data.synth.city import generate_city
 from fpgs_flow.data.synth.surfel_fit import SurfelFit, dataset_fit_views, fit_surfels, visible_rows
 from fpgs_flow.data.synth.surfel_scene import heldout_psnr, load_scene, write_surfel_scene, write_tensors_ply
 from fpgs_flow.errors import UserInputError
@@ -22,39 +21,35 @@ from fpgs_flow.gaussians.render.projection import quat_to_rotmat
 from fpgs_flow.gaussians.tensors import GaussianTensors
 from fpgs_flow.recon.sparse_adam import SparseAdam
 
+# tiny_city: conftest's tiny town, generated once per session; read only here
 TARGET = 12_000  # every training view's discs at 2 px finest (test_synth_surfels' count knob)
 
 
 @pytest.fixture(scope="module")
-def town(tmp_path_factory):
-    return generate_city(tmp_path_factory.mktemp("tiny_town"), "tiny", seed=0, styles=()).root
-
-
-@pytest.fixture(scope="module")
-def placed(town, tmp_path_factory):
+def placed(tiny_city, tmp_path_factory):
     out = tmp_path_factory.mktemp("placed") / "scene.ply"
-    write_surfel_scene(town, out, TARGET)
+    write_surfel_scene(tiny_city, out, TARGET)
     return out
 
 
 @pytest.fixture(scope="module")
-def fitted(town, placed):
-    return fit_surfels(load_scene(placed), dataset_fit_views(town), SurfelFit(epochs=3))
+def fitted(tiny_city, placed):
+    return fit_surfels(load_scene(placed), dataset_fit_views(tiny_city), SurfelFit(epochs=3))
 
 
-def test_fit_raises_the_held_out_psnr(town, placed, fitted):
+def test_fit_raises_the_held_out_psnr(tiny_city, placed, fitted):
     g0 = load_scene(placed)
     g1, facts = fitted
     assert g1.n == g0.n  # no densification or pruning: the count stays the planner's
-    assert facts["iterations"] == 3 * len(dataset_fit_views(town))
+    assert facts["iterations"] == 3 * len(dataset_fit_views(tiny_city))
     per_epoch = facts["train_psnr_per_epoch"]
     assert len(per_epoch) == 3 and per_epoch[0] < per_epoch[1] < per_epoch[2]
     # measured on the tiny town, 3 epochs: training views 20.38 -> 20.91 dB; held out 13.73 -> 13.73 dB
     # (its 14 training views lie 45 degrees apart, so a held-out view shows mostly what no training
     # view saw; the large town's ring gains 3 dB held out, docs/benchmarks.md)
     own = ["view_0001.png", "view_0005.png"]
-    assert heldout_psnr(g1, town, names=own)["mean_psnr"] > heldout_psnr(g0, town, names=own)["mean_psnr"] + 0.3
-    assert heldout_psnr(g1, town)["mean_psnr"] > heldout_psnr(g0, town)["mean_psnr"] - 0.05
+    assert heldout_psnr(g1, tiny_city, names=own)["mean_psnr"] > heldout_psnr(g0, tiny_city, names=own)["mean_psnr"] + 0.3
+    assert heldout_psnr(g1, tiny_city)["mean_psnr"] > heldout_psnr(g0, tiny_city)["mean_psnr"] - 0.05
     # every parameter moved, and the input scene was left as it was
     for name in ("means", "quats", "log_scales", "opacity_logits", "sh"):
         assert not torch.equal(getattr(g1, name), getattr(g0, name)), name
@@ -115,30 +110,30 @@ def test_fitted_scene_writes_a_standard_ply_that_reads_back(fitted, tmp_path):
     assert np.allclose(normals, quat_to_rotmat(g.quats)[:, :, 2].numpy(), atol=1e-5)
 
 
-def test_fit_options_are_checked(town, placed):
+def test_fit_options_are_checked(tiny_city, placed):
     with pytest.raises(UserInputError, match="epochs -1"):
-        fit_surfels(load_scene(placed), dataset_fit_views(town), SurfelFit(epochs=-1))
+        fit_surfels(load_scene(placed), dataset_fit_views(tiny_city), SurfelFit(epochs=-1))
     with pytest.raises(UserInputError, match="no training views"):
         fit_surfels(load_scene(placed), [], SurfelFit(epochs=1))
     g, facts = fit_surfels(load_scene(placed), [], SurfelFit(epochs=0))  # no fit asked, nothing to fit to
     assert facts["iterations"] == 0 and g.n == load_scene(placed).n
 
 
-def test_synth_surfels_fits_on_request(town, tmp_path):
+def test_synth_surfels_fits_on_request(tiny_city, tmp_path):
     out = tmp_path / "fitted.ply"
-    r = CliRunner().invoke(app, ["synth", "surfels", "--dataset", str(town), "--gaussians", str(TARGET),
+    r = CliRunner().invoke(app, ["synth", "surfels", "--dataset", str(tiny_city), "--gaussians", str(TARGET),
                                  "--fit-epochs", "1", "--out", str(out)])
     assert r.exit_code == 0, r.output
     assert "fitted to the training views: 1 epochs, 14 steps" in r.output
     assert abs(load_scene(out).n - TARGET) <= 0.1 * TARGET
-    r = CliRunner().invoke(app, ["synth", "surfels", "--dataset", str(town), "--gaussians", str(TARGET),
+    r = CliRunner().invoke(app, ["synth", "surfels", "--dataset", str(tiny_city), "--gaussians", str(TARGET),
                                  "--fit-epochs", "-1", "--out", str(tmp_path / "x.ply")])
     assert r.exit_code != 0 and "--fit-epochs" in r.output and not (tmp_path / "x.ply").exists()
 
 
-def test_synth_surfels_fits_a_scene_further(town, placed, tmp_path):
+def test_synth_surfels_fits_a_scene_further(tiny_city, placed, tmp_path):
     out = tmp_path / "further.ply"
-    r = CliRunner().invoke(app, ["synth", "surfels", "--dataset", str(town), "--from", str(placed),
+    r = CliRunner().invoke(app, ["synth", "surfels", "--dataset", str(tiny_city), "--from", str(placed),
                                  "--fit-epochs", "1", "--out", str(out)])
     assert r.exit_code == 0, r.output
     assert f"surfels of {placed}" in r.output and "1 epochs, 14 steps" in r.output
@@ -147,15 +142,15 @@ def test_synth_surfels_fits_a_scene_further(town, placed, tmp_path):
     for args, hint in [(["--from", str(placed)], "--from"),  # nothing to fit
                        (["--from", str(placed), "--fit-epochs", "1", "--gaussians", "100"], "--from"),
                        ([], "--gaussians")]:
-        r = CliRunner().invoke(app, ["synth", "surfels", "--dataset", str(town), "--out", str(tmp_path / "x.ply"), *args])
+        r = CliRunner().invoke(app, ["synth", "surfels", "--dataset", str(tiny_city), "--out", str(tmp_path / "x.ply"), *args])
         assert r.exit_code != 0 and hint in r.output, args
-    r = CliRunner().invoke(app, ["synth", "surfels", "--dataset", str(town), "--from", str(tmp_path / "none.ply"),
+    r = CliRunner().invoke(app, ["synth", "surfels", "--dataset", str(tiny_city), "--from", str(tmp_path / "none.ply"),
                                  "--fit-epochs", "1", "--out", str(tmp_path / "x.ply")])
     assert r.exit_code == 1 and "none.ply" in r.output and "Traceback" not in r.output
     assert not (tmp_path / "x.ply").exists()
 
 
-def test_a_failed_fit_leaves_no_scene_and_no_placed_file(town, tmp_path, monkeypatch):
+def test_a_failed_fit_leaves_no_scene_and_no_placed_file(tiny_city, tmp_path, monkeypatch):
     import fpgs_flow.data.synth.surfel_scene as surfel_scene
 
     def broken(*args, **kwargs):
@@ -164,7 +159,7 @@ def test_a_failed_fit_leaves_no_scene_and_no_placed_file(town, tmp_path, monkeyp
     monkeypatch.setattr(surfel_scene, "fit_surfels", broken)
     out = tmp_path / "scene.ply"
     with pytest.raises(RuntimeError, match="the fit broke"):
-        write_surfel_scene(town, out, TARGET, fit=SurfelFit(epochs=1))
+        write_surfel_scene(tiny_city, out, TARGET, fit=SurfelFit(epochs=1))
     assert list(tmp_path.iterdir()) == []  # neither a placed scene under the fitted one's name nor a sibling
-    write_surfel_scene(town, out, TARGET)  # without a fit, the placed scene is the result
+    write_surfel_scene(tiny_city, out, TARGET)  # without a fit, the placed scene is the result
     assert [p.name for p in tmp_path.iterdir()] == ["scene.ply"] and load_scene(out).n > 0.9 * TARGET

@@ -8,7 +8,7 @@ import pytest
 from plyfile import PlyData
 from scipy.spatial.transform import Rotation
 
-from fpgs_flow.data.synth.city import SIZES, TEST_EVERY, city_cameras, generate_city, orbit_rings
+from fpgs_flow.data.synth.city import SIZES, TEST_EVERY, city_cameras, orbit_rings
 from fpgs_flow.data.synth.surfel_scene import (COUNT_TOLERANCE, _pixel_keys, heldout_psnr, owner_table, plan_surfels,
                                                write_surfel_scene)
 from fpgs_flow.data.synth.surfels import SCENE_OPTIONS, dataset_cameras, dataset_frame
@@ -18,8 +18,8 @@ from fpgs_flow.gaussians.ply import import_ply, ply_property_names
 
 
 @pytest.fixture(scope="module")
-def town(tmp_path_factory):
-    return generate_city(tmp_path_factory.mktemp("tiny_town"), "tiny", seed=0, styles=()).root
+def town(tiny_city):
+    return tiny_city  # conftest's, generated once per session; read only here
 
 
 @pytest.fixture(scope="module")
