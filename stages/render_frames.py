@@ -57,7 +57,8 @@ def render_frames(ctx: StageContext) -> None:
     """Render a 4D scene at frame indices to PNGs + mp4, and a .ply at one frame."""
     from fpgs_flow.dynamic.boxes import parse_frame_selection
     from fpgs_flow.dynamic.render import render_sequence, write_video
-    from fpgs_flow.dynamic.ply_frames import write_ply_sequence, write_tensors_ply
+    from fpgs_flow.dynamic.ply_frames import write_ply_sequence
+    from fpgs_flow.gaussians.ply import write_tensors_ply
     from fpgs_flow.dynamic.scene import world_gaussians_at
     from fpgs_flow.gaussians.store import GaussianTensors
 

@@ -111,7 +111,7 @@ def test_off_by_default_and_the_key_is_unchanged(scene, tmp_path):
 
 
 def test_tensor_writer_writes_the_bytes_export_ply_writes(scene, tmp_path):
-    from fpgs_flow.dynamic.ply_frames import write_tensors_ply
+    from fpgs_flow.gaussians.ply import write_tensors_ply
     from fpgs_flow.gaussians.ply import export_ply
 
     _, _, g = scene

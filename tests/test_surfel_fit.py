@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 
 from fpgs_flow.cli.app import app
 from fpgs_flow.data.synth.surfel_fit import SurfelFit, dataset_fit_views, fit_surfels, visible_rows
-from fpgs_flow.data.synth.surfel_scene import heldout_psnr, load_scene, write_surfel_scene, write_tensors_ply
+from fpgs_flow.data.synth.surfel_scene import heldout_psnr, load_scene, write_disc_ply, write_surfel_scene
 from fpgs_flow.errors import UserInputError
 from fpgs_flow.gaussians.camera import Camera
 from fpgs_flow.gaussians.ply import import_ply
@@ -100,7 +100,7 @@ def test_step_rows_is_the_step_of_the_rows_with_a_gradient():
 def test_fitted_scene_writes_a_standard_ply_that_reads_back(fitted, tmp_path):
     g, _ = fitted
     path = tmp_path / "fitted.ply"
-    assert write_tensors_ply(g, path, rows=1000) == g.n  # several chunks
+    assert write_disc_ply(g, path, rows=1000) == g.n  # several chunks
     back = load_scene(path)
     for name in ("means", "quats", "log_scales", "opacity_logits", "sh"):
         assert torch.allclose(getattr(back, name), getattr(g, name), atol=1e-6), name

@@ -17,10 +17,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
 
-import numpy as np
-
-from ..gaussians.layout import DEFAULT_CHUNK_ROWS
-from ..gaussians.ply import _chunk_to_records, ply_property_names
+from ..gaussians.ply import write_tensors_ply
 from .boxes import BoxTracks
 from .scene import world_gaussians_at
 
@@ -48,29 +45,6 @@ def gaussians_at_frame(gaussians, tracks: BoxTracks, frame: float):
         hidden = torch.where(hide, torch.full_like(placed.opacity_logits, HIDDEN_OPACITY_LOGIT), placed.opacity_logits)
         placed = replace(placed, opacity_logits=hidden)  # a copy: the caller's tensors stay as they were
     return placed
-
-
-def write_tensors_ply(gaussians, path: str | Path, rows: int = DEFAULT_CHUNK_ROWS) -> int:
-    """Write Gaussian tensors as a binary INRIA .ply (the bytes
-    :func:`~fpgs_flow.gaussians.ply.export_ply` writes for the same rows),
-    converted ``rows`` at a time; returns the number of rows."""
-    g = gaussians
-    names = ply_property_names(g.sh_degree, True)
-    header = ["ply", "format binary_little_endian 1.0", f"element vertex {g.n}"]
-    header += [f"property float {name}" for name in names] + ["end_header"]
-
-    def a(x, start: int, stop: int) -> np.ndarray:
-        return x[start:stop].detach().cpu().float().numpy()
-
-    with open(path, "wb") as f:
-        f.write(("\n".join(header) + "\n").encode("ascii"))
-        for start in range(0, g.n, rows):
-            stop = min(start + rows, g.n)
-            chunk = {"means": a(g.means, start, stop), "sh_dc": a(g.sh[:, 0, :], start, stop),
-                     "sh_rest": a(g.sh[:, 1:, :], start, stop), "opacity_logits": a(g.opacity_logits, start, stop),
-                     "log_scales": a(g.log_scales, start, stop), "quats": a(g.quats, start, stop)}
-            f.write(_chunk_to_records(chunk, names).tobytes())
-    return g.n
 
 
 def ply_frame_name(i: int) -> str:

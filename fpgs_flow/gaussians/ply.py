@@ -40,8 +40,8 @@ def _chunk_to_records(chunk: dict[str, np.ndarray], names: list[str]) -> np.ndar
     n = chunk["means"].shape[0]
     rest = chunk["sh_rest"]  # (n, K, 3) -> channel-major (n, 3K)
     parts = [chunk["means"]]
-    if "nx" in names:
-        parts.append(np.zeros((n, 3), np.float32))
+    if "nx" in names:  # the chunk's normals where it has them (surfel discs), else zeros as INRIA's
+        parts.append(chunk["normals"] if chunk.get("normals") is not None else np.zeros((n, 3), np.float32))
     parts += [chunk["sh_dc"], np.transpose(rest, (0, 2, 1)).reshape(n, -1),
               chunk["opacity_logits"].reshape(n, 1), chunk["log_scales"], chunk["quats"]]
     rows = np.concatenate(parts, axis=1).astype("<f4", copy=False)
@@ -50,20 +50,48 @@ def _chunk_to_records(chunk: dict[str, np.ndarray], names: list[str]) -> np.ndar
     return np.ascontiguousarray(rows)
 
 
+def ply_header(n: int, names: list[str]) -> bytes:
+    """The header of a binary little-endian .ply of ``n`` all-float32 vertices."""
+    lines = ["ply", "format binary_little_endian 1.0", f"element vertex {n}"]
+    lines += [f"property float {name}" for name in names] + ["end_header"]
+    return ("\n".join(lines) + "\n").encode("ascii")
+
+
 def export_ply(store: GaussianStore | str | Path, path: str | Path, normals: bool = True,
                rows: int = DEFAULT_CHUNK_ROWS) -> int:
     """Stream a store to a binary INRIA .ply; returns the number of rows."""
     if not isinstance(store, GaussianStore):
         store = GaussianStore.open(store)
     names = ply_property_names(store.sh_degree, normals)
-    header = ["ply", "format binary_little_endian 1.0", f"element vertex {store.n}"]
-    header += [f"property float {name}" for name in names] + ["end_header"]
     fields = ["means", "sh_dc", "sh_rest", "opacity_logits", "log_scales", "quats"]
     with open(path, "wb") as f:
-        f.write(("\n".join(header) + "\n").encode("ascii"))
+        f.write(ply_header(store.n, names))
         for _, _, chunk in store.iter_chunks(fields, rows):
             f.write(_chunk_to_records(chunk, names).tobytes())
     return store.n
+
+
+def write_tensors_ply(gaussians, path: str | Path, rows: int = DEFAULT_CHUNK_ROWS, normals=None) -> int:
+    """Write Gaussian tensors as a binary INRIA .ply (the bytes
+    :func:`export_ply` writes for the same rows), converted ``rows`` at a
+    time; ``normals`` (N, 3) fill ``nx ny nz`` (zeros without). Returns the
+    number of rows."""
+    g = gaussians
+    names = ply_property_names(g.sh_degree, True)
+
+    def a(x, start: int, stop: int) -> np.ndarray:
+        return x[start:stop].detach().cpu().float().numpy()
+
+    with open(path, "wb") as f:
+        f.write(ply_header(g.n, names))
+        for start in range(0, g.n, rows):
+            stop = min(start + rows, g.n)
+            chunk = {"means": a(g.means, start, stop), "sh_dc": a(g.sh[:, 0, :], start, stop),
+                     "sh_rest": a(g.sh[:, 1:, :], start, stop), "opacity_logits": a(g.opacity_logits, start, stop),
+                     "log_scales": a(g.log_scales, start, stop), "quats": a(g.quats, start, stop),
+                     "normals": None if normals is None else a(normals, start, stop)}
+            f.write(_chunk_to_records(chunk, names).tobytes())
+    return g.n
 
 
 def _read_ply_header(f) -> tuple[int, list[str]]:  # type: ignore[no-untyped-def]

@@ -27,7 +27,8 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
-from fpgs_flow.recon.sparse_adam import SparseAdam  # noqa: F401  (re-exported)
+from fpgs_flow.recon.sparse_adam import SparseAdam
+
 
 class LatentViews(Protocol):
     """Random access to (camera at the map's resolution, (h, w, D) target latent map)."""

@@ -76,26 +76,22 @@ def dataset_fit_views(root: str | Path) -> list[FitView]:
     return out
 
 
-def visible_rows(means, log_scales, camera, near: float = 0.01, dilation: float = 0.3):
-    """Rows whose 3-sigma footprint meets the image of ``camera``: the only
-    ones a render of it can draw. The footprint is bounded from above: the
-    largest axis as a sphere, stretched by the projection off the axis
-    (sqrt(1 + u^2 + v^2) in normalised coordinates), the renderer's
-    ``dilation`` (px^2) and a pixel more."""
+def visible_rows(means, log_scales, camera, near: float = 0.01):
+    """Rows that may reach the image of ``camera``: the only ones a render of
+    it can draw. The rule of the store's reads (:func:`~fpgs_flow.gaussians.visible.read_view`):
+    each Gaussian's box (:func:`~fpgs_flow.gaussians.spatial.gaussian_extent`)
+    against the widened frustum (:func:`~fpgs_flow.gaussians.spatial.frustum_planes`),
+    here on the tensors themselves (in float32 torch: 5x faster than that
+    float64 numpy path at 3M rows, and a fit step culls every row)."""
     import torch
 
-    w2c = torch.as_tensor(camera.world_to_cam, dtype=means.dtype, device=means.device)
-    pc = means @ w2c[:3, :3].T + w2c[:3, 3]
-    z = pc[:, 2]
-    zc = z.clamp_min(near)
-    u, v = pc[:, 0] / zc, pc[:, 1] / zc  # normalised image coordinates
-    f = min(camera.fx, camera.fy)
-    sigma2 = (2 * log_scales.max(-1).values).exp() / zc ** 2 * (1 + u * u + v * v) + dilation / f ** 2
-    r = 3.0 * sigma2.sqrt() + 1.0 / f
-    u0, u1 = -camera.cx / camera.fx, (camera.width - camera.cx) / camera.fx
-    v0, v1 = -camera.cy / camera.fy, (camera.height - camera.cy) / camera.fy
-    ok = (z > near) & (u + r > u0) & (u - r < u1) & (v + r > v0) & (v - r < v1)
-    return torch.nonzero(ok, as_tuple=False)[:, 0]
+    from fpgs_flow.gaussians.spatial import SIGMAS, frustum_planes
+
+    planes = torch.as_tensor(frustum_planes(camera, near), dtype=means.dtype, device=means.device)
+    radius = SIGMAS * log_scales.max(-1, keepdim=True).values.exp()
+    # the corner of a cube of half-size ``radius`` furthest along each plane's normal
+    reach = means @ planes[:, :3].T + radius * planes[:, :3].abs().sum(-1) + planes[:, 3]
+    return torch.nonzero((reach >= 0).all(-1), as_tuple=False)[:, 0]
 
 
 def fit_surfels(g, views: Sequence[FitView], fit: SurfelFit, progress: Progress | None = None):

@@ -206,15 +206,12 @@ def _records(d: dict[str, np.ndarray], opacity: float) -> np.ndarray:
 def write_surfel_ply(root: str | Path, out: str | Path, plan: SurfelPlan, progress: Progress | None = None) -> dict[str, Any]:
     """Stream the plan's discs into a binary little-endian INRIA .ply (SH
     degree 0, with the disc normals as ``nx ny nz``); returns facts about them."""
-    from fpgs_flow.gaussians.ply import ply_property_names
+    from fpgs_flow.gaussians.ply import ply_header, ply_property_names
 
     report = progress or (lambda f, m: None)
-    names = ply_property_names(0, normals=True)
-    header = ["ply", "format binary_little_endian 1.0", f"element vertex {plan.count}"]
-    header += [f"property float {nm}" for nm in names] + ["end_header"]
     written, per_spacing, n_sky = 0, {}, 0
     with open(out, "wb") as f:
-        f.write(("\n".join(header) + "\n").encode("ascii"))
+        f.write(ply_header(plan.count, ply_property_names(0, normals=True)))
         for i, cam in enumerate(plan.cameras):
             d = frame_surfels(plan.frame(root, i), plan.opts, plan.color_tol)
             f.write(_records(d, plan.opts.opacity).tobytes())
@@ -231,28 +228,13 @@ def write_surfel_ply(root: str | Path, out: str | Path, plan: SurfelPlan, progre
             "per_spacing_px": dict(sorted(per_spacing.items())), "sky": n_sky}
 
 
-def write_tensors_ply(g: Any, out: str | Path, rows: int = 1 << 20) -> int:
-    """Write GaussianTensors of SH degree 0 as a binary INRIA .ply, the disc
-    normals (each Gaussian's third axis) as ``nx ny nz``; returns the count."""
-    import torch
-
-    from fpgs_flow.gaussians.ply import ply_property_names
+def write_disc_ply(g: Any, out: str | Path, rows: int = 1 << 20) -> int:
+    """Write surfel GaussianTensors as a binary INRIA .ply with each disc's
+    normal (its third axis) as ``nx ny nz``; returns the count."""
+    from fpgs_flow.gaussians.ply import write_tensors_ply
     from fpgs_flow.gaussians.render.projection import quat_to_rotmat
 
-    if g.sh_degree != 0:
-        raise ValueError(f"write_tensors_ply writes SH degree 0, got {g.sh_degree}")
-    names = ply_property_names(0, normals=True)
-    header = ["ply", "format binary_little_endian 1.0", f"element vertex {g.n}"]
-    header += [f"property float {nm}" for nm in names] + ["end_header"]
-    with open(out, "wb") as f, torch.no_grad():
-        f.write(("\n".join(header) + "\n").encode("ascii"))
-        for a in range(0, g.n, rows):
-            b = min(g.n, a + rows)
-            quats = g.quats[a:b]
-            normals = quat_to_rotmat(quats)[:, :, 2]
-            cols = [g.means[a:b], normals, g.sh[a:b, 0], g.opacity_logits[a:b, None], g.log_scales[a:b], quats]
-            f.write(np.ascontiguousarray(torch.cat(cols, 1).cpu().numpy(), dtype="<f4").tobytes())
-    return g.n
+    return write_tensors_ply(g, out, rows, normals=quat_to_rotmat(g.quats.detach())[:, :, 2])
 
 
 def write_surfel_scene(root: str | Path, out: str | Path, target: int, opts: SurfelOptions = SCENE_OPTIONS,
@@ -293,7 +275,7 @@ def fit_surfel_scene(root: str | Path, scene: Any, out: str | Path, fit: SurfelF
     if g.sh_degree != 0:
         raise UserInputError(f"{scene}: SH degree {g.sh_degree}; the surfel fit takes scenes of degree 0")
     fitted, facts = fit_surfels(g, dataset_fit_views(root), fit, progress)
-    write_tensors_ply(fitted, out)
+    write_disc_ply(fitted, out)
     return {"gaussians": fitted.n, "fit": facts, "seconds": round(time.perf_counter() - t0, 2)}
 
 
