@@ -9,7 +9,7 @@
 #   FPGS_FLOW_WEIGHTS=../shared/weights fpgs-flow run pipeline_city_large.yaml
 workspace: workspace/city_large
 dataset: data_manifests/city_large.yaml
-# lift_views, render and baseline2d split their views into this many parallel tasks
+# lift_views, render, baseline2d and evaluate_semantics split their views into this many parallel tasks
 view_chunks: 8
 
 stages:
@@ -118,10 +118,16 @@ stages:
     partition: style
     inputs: {original: render_original, stylized: render_stylized, baseline: baseline2d}
 
-  # the lifted field's semantic accuracy, once for every style
-  - name: evaluate_semantics
+  # the lifted field's semantic accuracy, once for every style: the class
+  # confusions of the original render's chunks, added up
+  - name: evaluate_semantics_chunks
     uses: evaluate_semantics
-    inputs: {original: render_original, autoencoder: autoencoder}
+    partition: chunk
+    inputs: {original: render_original_chunks, autoencoder: autoencoder}
+
+  - name: evaluate_semantics
+    uses: collect_semantics
+    inputs: {parts: evaluate_semantics_chunks}
 
   - name: report
     uses: report

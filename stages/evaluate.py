@@ -228,15 +228,16 @@ def evaluate(ctx: StageContext) -> None:
     ctx.record(styles=sorted(result["styles"]), **facts)
 
 
-def _semantic_accuracy(ctx: StageContext, original: ViewSet, p: EvaluateParams, root,
-                       progress: Callable[[float, str], None]) -> tuple[dict, list[dict]]:
-    """Semantic accuracy of the original render's decoded latents (skipped
-    without the autoencoder input or the labels encoder's class keys)."""
+def _semantic_confusion(ctx: StageContext, original: ViewSet, p: EvaluateParams, root,
+                        progress: Callable[[float, str], None]):
+    """The class confusion of the original render's decoded latents over its
+    test views, their rows and count (None without the autoencoder input or
+    the labels encoder's class keys)."""
     if ctx.inputs.get("autoencoder") is None or p.semantic_encoder != "labels":
-        return {"skipped": "needs the scene autoencoder and the labels encoder"}, []
+        return None
     import torch
 
-    from fpgs_flow.evaluation.evaluate import semantic_accuracy_views
+    from fpgs_flow.evaluation.evaluate import semantic_confusion_views
     from fpgs_flow.semantics.labels import class_embedding_table
 
     ae = _autoencoder(ctx)
@@ -245,9 +246,25 @@ def _semantic_accuracy(ctx: StageContext, original: ViewSet, p: EvaluateParams, 
         with torch.no_grad():
             return ae.decode(torch.from_numpy(z)).numpy()
 
-    sem, rows = semantic_accuracy_views(original, decode, class_embedding_table(), config_from(p, EvalOptions), root,
-                                        progress=progress)
-    return sem, [{"style": None, **r} for r in rows]
+    try:
+        confusion, rows, views = semantic_confusion_views(original, decode, class_embedding_table(),
+                                                          config_from(p, EvalOptions), root, progress=progress)
+    except ValueError as e:
+        raise StageError(str(e)) from None
+    return confusion, [{"style": None, **r} for r in rows], views
+
+
+def _semantic_accuracy(ctx: StageContext, original: ViewSet, p: EvaluateParams, root,
+                       progress: Callable[[float, str], None]) -> tuple[dict, list[dict]]:
+    """Semantic accuracy of the original render's decoded latents (skipped
+    without the autoencoder input or the labels encoder's class keys)."""
+    from fpgs_flow.evaluation.evaluate import semantic_scores
+
+    got = _semantic_confusion(ctx, original, p, root, progress)
+    if got is None:
+        return {"skipped": "needs the scene autoencoder and the labels encoder"}, []
+    confusion, rows, views = got
+    return semantic_scores(confusion, views), rows
 
 
 def _write_rows(rows: list[dict], path: Path) -> None:
@@ -263,29 +280,82 @@ def _write_rows(rows: list[dict], path: Path) -> None:
 
 @stage(
     "evaluate_semantics",
-    version="1",
+    version="2",
     params=EvaluateParams,
     inputs={"original": "views", "autoencoder": "autoencoder"},
-    outputs={"metrics.json": "evaluation", "metrics.parquet": "file"},
-    partitioning=("none",),
+    outputs={"metrics.json": "evaluation", "metrics.parquet": "file", "confusion.npy": "file"},
+    partitioning=("none", "chunk"),
 )
 def evaluate_semantics(ctx: StageContext) -> None:
     """The semantic accuracy of the lifted field alone: it depends on the
     original render, not on a style, so a pipeline of many styles computes it
     once here (the report's ``semantics`` input) instead of in every style's
-    evaluate (leave evaluate's ``autoencoder`` unconnected)."""
+    evaluate (leave evaluate's ``autoencoder`` unconnected). Partitioned by
+    ``chunk`` (on a render's chunks), the parts run in parallel and
+    ``collect_semantics`` adds up their class confusions."""
     p: EvaluateParams = ctx.params  # type: ignore[assignment]
     try:
         original = ctx.load_one("original")
     except (FileNotFoundError, ValueError) as e:
         raise StageError(str(e)) from None
+    if p.semantic_encoder != "labels":
+        raise StageError("evaluate_semantics needs the labels encoder's class keys (semantic_encoder: labels)")
     root = original.dataset_root(context_dataset_root(ctx))
-    sem, rows = _semantic_accuracy(ctx, original, p, root, ctx.progress)
-    result = {"schema_version": 1, "styles": {}, "semantic_accuracy": sem,
-              "options": config_from(p, EvalOptions).model_dump(mode="json")}
+    confusion, rows, views = _semantic_confusion(ctx, original, p, root, ctx.progress)
+    _write_semantics(ctx, config_from(p, EvalOptions).model_dump(mode="json"), confusion, rows, views)
+
+
+def _write_semantics(ctx: StageContext, options: dict, confusion, rows: list[dict], views: int) -> None:
+    import numpy as np
+
+    from fpgs_flow.evaluation.evaluate import semantic_scores
+
+    sem = semantic_scores(confusion, views)
+    result = {"schema_version": 1, "styles": {}, "semantic_accuracy": sem, "options": options}
     ctx.output("metrics.json").write_text(json.dumps(_finite(result), indent=1))
     _write_rows(rows, ctx.output("metrics.parquet"))
-    ctx.record(**{k: round(v, 4) for k, v in sem.items() if k in ("pixel_accuracy", "miou") and isinstance(v, float)})
+    np.save(ctx.output("confusion.npy"), confusion)
+    ctx.record(views=views, **{k: round(v, 4) for k, v in sem.items()
+                               if k in ("pixel_accuracy", "miou") and isinstance(v, float)})
+
+
+@stage(
+    "collect_semantics",
+    version="1",
+    inputs={"parts": "evaluation"},
+    outputs={"metrics.json": "evaluation", "metrics.parquet": "file", "confusion.npy": "file"},
+    partitioning=("none",),
+)
+def collect_semantics(ctx: StageContext) -> None:
+    """The semantic accuracy of every part of a chunked ``evaluate_semantics``
+    at once: their class confusions added up (exactly the unchunked numbers),
+    their rows joined in chunk order (the parts' options must agree)."""
+    import numpy as np
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    parts = ctx.inputs_by("parts", "chunk")
+    if not parts:
+        raise StageError("input 'parts': no evaluate_semantics parts")
+    confusion, tables, views, options = None, [], 0, None
+    for key in sorted(parts):  # chunk values (c000of008 ...) sort in chunk order
+        folder = parts[key] if parts[key].is_dir() else parts[key].parent
+        try:
+            part = np.load(folder / "confusion.npy")
+            tables.append(pq.read_table(folder / "metrics.parquet"))
+            metrics = json.loads((folder / "metrics.json").read_text())
+            sem, part_options = metrics["semantic_accuracy"], metrics["options"]
+        except (OSError, ValueError, KeyError) as e:
+            raise StageError(f"input 'parts': {folder}: not an evaluate_semantics result ({e})") from None
+        if options is not None and part_options != options:
+            raise StageError(f"input 'parts': {folder} was evaluated with other options than the parts before it")
+        options = part_options
+        if confusion is not None and part.shape != confusion.shape:
+            raise StageError(f"input 'parts': {folder}/confusion.npy is {part.shape}, the others {confusion.shape}")
+        confusion = part if confusion is None else confusion + part
+        views += int(sem.get("views", 0))
+    rows = pa.concat_tables(tables).to_pylist()
+    _write_semantics(ctx, options, confusion, rows, views)
 
 
 #: the paths a views folder's ``_info.json`` records, relative to that folder

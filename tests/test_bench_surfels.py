@@ -61,3 +61,52 @@ def test_fit_epochs_reach_the_build(town):
     fitted = bench.main(["--dataset", str(town), "--views", "0:8", "--own", "--fit-epochs", "2"])
     assert placed["fit"] is None and fitted["fit"]["iterations"] == 2 * fitted["train_views"]
     assert fitted["discs"] == placed["discs"] and fitted["mean_psnr"] > placed["mean_psnr"]
+
+
+def test_validate_holds_training_views_out_of_placement_and_fit(town):
+    out = _bench().main(["--dataset", str(town), "--views", "0:16", "--validate", "--fit-epochs", "1",
+                         "--lr-scale", "2"])
+    # 14 training views in 0:16 (0 and 8 are test views): every 8th from the 5th is held out
+    assert out["train_views"] == 12 and set(out["per_view"]) == {"view_0005.png", "view_0014.png"}
+    assert out["fit"]["iterations"] == 12 and out["options"]["rendered"] == "held-out training views"
+    assert out["options"]["lr_scale"] == 2.0
+
+
+def _errors():
+    spec = importlib.util.spec_from_file_location("heldout_errors", ROOT / "benchmarks" / "heldout_errors.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_heldout_errors_put_the_error_where_it_is(town, tmp_path):
+    """A 'render' that is the town's own test image except for a block where
+    alpha is 0.3 and the colour is off: all the error is in that block's alpha
+    group and in its classes, none in the covered pixels."""
+    import json
+
+    import cv2
+    import numpy as np
+
+    from fpgs_flow.evaluation.views import write_index, write_rgb_png
+
+    scene = json.loads((town / "scene.json").read_text())
+    name = scene["test_images"][0]
+    img = cv2.imread(str(town / "images" / name))[..., ::-1].astype(np.float32) / 255.0
+    alpha = np.ones(img.shape[:2], np.float32)
+    img[:10, :20] = np.clip(img[:10, :20] + 0.2, 0, 1)
+    alpha[:10, :20] = 0.3
+    (tmp_path / "views").mkdir()
+    write_rgb_png(tmp_path / "views" / "t.png", img)
+    np.save(tmp_path / "views" / "t_alpha.npy", alpha)
+    write_index([{"view_id": "t", "kind": "test", "image_path": f"images/{name}", "semantic_path": f"semantics/{name}",
+                  "image": "t.png", "alpha": "t_alpha.npy"}], tmp_path / "views.parquet")
+    out = _errors().main(["--render", str(tmp_path), "--dataset", str(town)])
+    g = out["groups"]
+    assert out["test_views"] == 1 and g["all"]["pixel_share"] == 1.0
+    low = sum(v["error_share"] for k, v in g.items() if k.endswith("alpha 0-0.5"))
+    covered = sum(v["error_share"] for k, v in g.items() if k.endswith("alpha 0.95-1"))
+    assert low == pytest.approx(1.0, abs=1e-3) and covered < 1e-3
+    assert sum(v["pixel_share"] for k, v in g.items() if k.endswith("alpha 0-0.5")) == pytest.approx(200 / alpha.size, abs=1e-4)
+    part = {k: v for k, v in g.items() if k.startswith("class ") and k.endswith("alpha < 0.95")}
+    assert sum(v["error_share"] for v in part.values()) == pytest.approx(1.0, abs=1e-3)

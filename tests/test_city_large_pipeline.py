@@ -133,9 +133,13 @@ def test_shrunk_city_large_pipeline_runs_to_the_report(city_run):
     styles = sorted(t for t in res.artifacts if t.startswith("stylize[style="))
     assert styles == ["stylize[style=night]", "stylize[style=sunset]", "stylize[style=winter]"]
     assert all(f"evaluate[style={s}]" in res.artifacts for s in ("night", "sunset", "winter"))
-    # the semantic accuracy is computed once, not per style, and the report shows it
+    # the semantic accuracy is computed once, not per style, in view chunks
+    # added up, and the report shows it
     sem = meta(res, "evaluate_semantics[_]")["record"]
     assert 0 < sem["pixel_accuracy"] <= 1
+    sem_parts = [meta(res, t)["record"] for t in sorted(res.artifacts) if t.startswith("evaluate_semantics_chunks[chunk=")]
+    assert len(sem_parts) == 2 and all(r["views"] > 0 for r in sem_parts)
+    assert sem["views"] == sum(r["views"] for r in sem_parts) == sum(r["test_views"] for r in chunks)
     shown = json.loads((folder / "report_city_large" / "metrics.json").read_text())["semantic_accuracy"]
     assert shown["pixel_accuracy"] == pytest.approx(sem["pixel_accuracy"], abs=1e-4)
     index = folder / "report_city_large" / "index.html"

@@ -109,6 +109,34 @@ def test_semantic_accuracy():
     assert r["miou"] == pytest.approx(0.75)
 
 
+def _accuracy_by_class_masks(pred, gt, keep):
+    """Pixel accuracy and IoU straight from class masks (the reference)."""
+    p, g = pred[keep], gt[keep]
+    ious = {int(c): np.count_nonzero((p == c) & (g == c)) / np.count_nonzero((p == c) | (g == c)) for c in np.unique(g)}
+    return (p == g).mean(), ious
+
+
+def test_semantic_confusion_counts_add_up_over_parts():
+    """Accuracy and IoU from summed confusion counts of view parts equal the
+    class-mask computation over all pixels at once (what a chunked
+    evaluate_semantics relies on), for 8-bit and 16-bit ids."""
+    rng = np.random.default_rng(0)
+    gt = rng.integers(0, 12, (3, 20, 30))
+    pred = np.where(rng.random(gt.shape) < 0.7, gt, rng.integers(0, 14, gt.shape))
+    gt[0, :2] = 255
+    valid = rng.random(gt.shape) < 0.9
+    parts = [M.label_confusion(pred[i], gt[i], valid[i], ignore_ids=[255]) for i in range(3)]
+    got = M.scores_from_confusion(sum(parts))
+    acc, ious = _accuracy_by_class_masks(pred, gt, valid & (gt != 255))
+    assert got["pixel_accuracy"] == pytest.approx(acc) and got["pixels"] == np.count_nonzero(valid & (gt != 255))
+    assert got["iou"].keys() == ious.keys() and all(got["iou"][k] == pytest.approx(v) for k, v in ious.items())
+    wide = gt * 1000  # 16-bit label maps: ids are numbered densely
+    r = M.semantic_accuracy(pred * 1000, wide, valid, ignore_ids=[255_000])
+    assert r["pixel_accuracy"] == pytest.approx(acc) and set(r["iou"]) == {k * 1000 for k in ious}
+    with pytest.raises(ValueError, match=r"ground truth label ids must lie in \[0, 256\)"):
+        M.label_confusion(pred[0], wide[0])
+
+
 def test_bad_inputs_are_clear():
     with pytest.raises(ValueError, match="shapes differ"):
         M.psnr(np.zeros((4, 4, 3)), np.zeros((4, 5, 3)))

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from fpgs_flow.data.manifest import IngestResult, write_manifest
-from fpgs_flow.engine import StageContext, StageError
+from fpgs_flow.engine import NoParams, StageContext, StageError
 from fpgs_flow.evaluation.evaluate import semantic_accuracy_views, EvalOptions
 from fpgs_flow.evaluation.views import ViewSet, write_rgb_png
 from fpgs_flow.gaussians.camera import Camera
@@ -192,6 +192,59 @@ def test_report_stage_writes_page_with_all_images(pipeline, scene, tmp_path):
     assert all((out / "report" / s).is_file() for s in srcs)
     assert "evaluate" in html and "render" in html and "1.50" in html  # stage timings
     assert "depth_long3" in html
+
+
+def test_semantics_of_view_chunks_add_up_to_the_unchunked(pipeline, tmp_path):
+    """evaluate_semantics on each part of a render (one test view each), then
+    collect_semantics, gives the unchunked evaluate_semantics' numbers
+    exactly: the parts' class confusions add up; parts evaluated with other
+    options, or one that is not an evaluate_semantics result, are a one-line
+    error naming its folder."""
+    import shutil
+
+    import pyarrow.parquet as pq
+
+    from fpgs_flow.evaluation.views import write_index
+    from fpgs_flow.semantics.autoencoder import SemanticAutoencoder, save_autoencoder
+    from stages.evaluate import collect_semantics, evaluate_semantics
+
+    torch.manual_seed(3)
+    ae = tmp_path / "ae.pt"
+    save_autoencoder(SemanticAutoencoder(), ae, extra={"encoder": {"encoder": "labels"}})
+    evaluate_semantics(ctx("evaluate_semantics", EvaluateParams(), {"original": pipeline / "r_orig", "autoencoder": ae},
+                           tmp_path / "whole"))
+    vs = ViewSet.open(pipeline / "r_orig")
+    tests = vs.of_kind("test")
+    assert len(tests) == 2
+    parts = {}
+    for i, r in enumerate(tests):  # beside r_orig, so its recorded dataset root still resolves
+        render = pipeline / f"r_orig_part{i}"
+        if not render.exists():
+            shutil.copytree(pipeline / "r_orig" / "views", render / "views")
+            write_index([r], render / "views.parquet")
+        chunk = f"c{i:03d}of002"
+        evaluate_semantics(ctx("evaluate_semantics", EvaluateParams(), {"original": render, "autoencoder": ae},
+                               tmp_path / chunk, {"chunk": chunk}))
+        parts[f"chunk={chunk}"] = tmp_path / chunk / "metrics.json"
+    part_acc = [json.loads(f.read_text())["semantic_accuracy"] for f in parts.values()]
+    counts = [np.load(tmp_path / f"c{i:03d}of002" / "confusion.npy") for i in range(2)]
+    assert [a["views"] for a in part_acc] == [1, 1] and all(c.sum() > 0 for c in counts)
+    assert not np.array_equal(counts[0], counts[1])  # two different views' pixels
+    collect_semantics(ctx("collect_semantics", NoParams(), {"parts": parts}, tmp_path / "joined"))
+    whole = json.loads((tmp_path / "whole/metrics.json").read_text())["semantic_accuracy"]
+    joined = json.loads((tmp_path / "joined/metrics.json").read_text())["semantic_accuracy"]
+    assert joined == whole and whole["views"] == 2
+    assert np.array_equal(np.load(tmp_path / "joined/confusion.npy"), np.load(tmp_path / "whole/confusion.npy"))
+    rows = lambda d: pq.read_table(tmp_path / d / "metrics.parquet").to_pylist()
+    assert rows("joined") == rows("whole") and len(rows("whole")) == 2
+    other = json.loads(parts["chunk=c001of002"].read_text())
+    other["options"]["alpha_min"] = 0.9
+    parts["chunk=c001of002"].write_text(json.dumps(other))
+    with pytest.raises(StageError, match=r"c001of002 was evaluated with other options"):
+        collect_semantics(ctx("collect_semantics", NoParams(), {"parts": parts}, tmp_path / "mixed"))
+    (tmp_path / "c001of002" / "confusion.npy").unlink()
+    with pytest.raises(StageError, match=r"c001of002: not an evaluate_semantics result"):
+        collect_semantics(ctx("collect_semantics", NoParams(), {"parts": parts}, tmp_path / "broken"))
 
 
 def test_missing_views_are_a_clear_error(pipeline, tmp_path):

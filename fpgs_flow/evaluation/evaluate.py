@@ -252,6 +252,59 @@ def style_fidelity_metrics(
     return summary, rows
 
 
+def semantic_confusion_views(
+    original: ViewSet,
+    decode: Callable[[np.ndarray], np.ndarray],
+    class_keys: np.ndarray,
+    opt: EvalOptions,
+    dataset_root: str | Path | None,
+    progress: Callable[[float, str], None] | None = None,
+) -> tuple[np.ndarray, list[dict[str, Any]], int]:
+    """The lifted semantic field's class confusion over the test views:
+    rendered latents, decoded (``decode``: (P, d) -> (P, D)), classified by
+    the nearest class key (dot product with ``class_keys`` (K, D), the
+    ``labels`` encoder's embeddings), counted against the frames' label maps
+    (:func:`~fpgs_flow.evaluation.metrics.label_confusion`, K ids). Returns
+    (counts, one accuracy row per view, views counted); counts of view parts
+    add up to those of the whole set, one view held at a time."""
+    from .baseline2d import normalize_rendered_features
+
+    tests = [r for r in original.of_kind("test") if r.get("latents") and r.get("semantic_path")]
+    n_ids = len(class_keys)
+    total = np.zeros((n_ids, n_ids), np.int64)
+    if dataset_root is None:
+        return total, [], 0
+    rows = []
+    for i, r in enumerate(tests):
+        alpha = original.alpha(r)
+        lat = normalize_rendered_features(original.latents(r), alpha)
+        h, w = alpha.shape
+        feats = decode(lat.reshape(h * w, -1))
+        pred = np.argmax(feats @ class_keys.T, axis=1).reshape(h, w)
+        label_path = Path(dataset_root) / r["semantic_path"]
+        gt = _resize(read_label_map(label_path), (h, w), nearest=True)
+        try:
+            conf = M.label_confusion(pred, gt, alpha >= opt.alpha_min, opt.ignore_label_ids, n_ids)
+        except ValueError as e:
+            raise ValueError(f"{label_path}: {e}") from None
+        total += conf
+        rows.append({"method": FPGS, "metric": "semantic_pixel_accuracy", "view_id": r["view_id"], "pair": None,
+                     "value": M.scores_from_confusion(conf)["pixel_accuracy"]})
+        if progress is not None:
+            progress((i + 1) / len(tests), f"semantic accuracy: view {i + 1}/{len(tests)}")
+    return total, rows, len(tests)
+
+
+def semantic_scores(confusion: np.ndarray, views: int) -> dict[str, Any]:
+    """The JSON summary of a semantic confusion (pixel accuracy, mIoU, IoU per class id)."""
+    if views == 0:
+        return {"skipped": "no test views with rendered latents and label maps"}
+    total = M.scores_from_confusion(confusion)
+    total["views"] = views
+    total["iou"] = {str(k): v for k, v in total["iou"].items()}
+    return total
+
+
 def semantic_accuracy_views(
     original: ViewSet,
     decode: Callable[[np.ndarray], np.ndarray],
@@ -260,37 +313,10 @@ def semantic_accuracy_views(
     dataset_root: str | Path | None,
     progress: Callable[[float, str], None] | None = None,
 ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
-    """Accuracy of the lifted semantic field: rendered latents of the test
-    views, decoded (``decode``: (P, d) -> (P, D)), classified by the nearest
-    class key (dot product with ``class_keys`` (256, D), the ``labels``
-    encoder's embeddings), against the frames' label maps."""
-    tests = [r for r in original.of_kind("test") if r.get("latents") and r.get("semantic_path")]
-    if dataset_root is None or not tests:
-        return {"skipped": "no test views with rendered latents and label maps"}, []
-    from .baseline2d import normalize_rendered_features
-
-    preds, gts, valids, rows = [], [], [], []
-    for r in tests:
-        alpha = original.alpha(r)
-        lat = normalize_rendered_features(original.latents(r), alpha)
-        h, w = alpha.shape
-        feats = decode(lat.reshape(h * w, -1))
-        pred = np.argmax(feats @ class_keys.T, axis=1).reshape(h, w)
-        gt = _resize(read_label_map(Path(dataset_root) / r["semantic_path"]), (h, w), nearest=True)
-        valid = alpha >= opt.alpha_min
-        acc = M.semantic_accuracy(pred, gt, valid, opt.ignore_label_ids)
-        rows.append({"method": FPGS, "metric": "semantic_pixel_accuracy", "view_id": r["view_id"], "pair": None,
-                     "value": acc["pixel_accuracy"]})
-        preds.append(pred)
-        gts.append(gt)
-        valids.append(valid)
-        if progress is not None:
-            progress(len(preds) / len(tests), f"semantic accuracy: view {len(preds)}/{len(tests)}")
-    total = M.semantic_accuracy(np.concatenate([p.ravel() for p in preds]), np.concatenate([g.ravel() for g in gts]),
-                                np.concatenate([v.ravel() for v in valids]), opt.ignore_label_ids)
-    total["views"] = len(tests)
-    total["iou"] = {str(k): v for k, v in total["iou"].items()}
-    return total, rows
+    """Accuracy of the lifted semantic field over the test views
+    (:func:`semantic_confusion_views`): the summary and one row per view."""
+    confusion, rows, views = semantic_confusion_views(original, decode, class_keys, opt, dataset_root, progress)
+    return semantic_scores(confusion, views), rows
 
 
 def evaluate_style(

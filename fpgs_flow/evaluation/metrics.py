@@ -17,6 +17,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from fpgs_flow.semantics.labels import NUM_IDS
+
 SSIM_SIGMA = 1.5
 SSIM_RADIUS = 5  # int(3.5 * sigma + 0.5): scikit-image's truncation
 
@@ -275,24 +277,53 @@ def style_fidelity(
 
 
 # -------------------------------------------------------------------- semantics
-def semantic_accuracy(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray | None = None,
-                      ignore_ids: Sequence[int] = ()) -> dict:
-    """Pixel accuracy and mean IoU (over the classes present in the ground
-    truth) of a predicted label map; pixels with ``ignore_ids`` in the ground
-    truth or outside ``valid`` are not counted."""
+def label_confusion(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray | None = None,
+                    ignore_ids: Sequence[int] = (), n_ids: int = NUM_IDS) -> np.ndarray:
+    """(n_ids, n_ids) pixel counts of ground-truth class (row) against
+    predicted class (column); pixels with ``ignore_ids`` in the ground truth or
+    outside ``valid`` are not counted. Counts of view sets add up, so a
+    metric over many views can be computed in parts."""
     p, g = np.asarray(pred).reshape(-1), np.asarray(gt).reshape(-1)
     if p.shape != g.shape:
         raise ValueError(f"label maps differ in size: {np.asarray(pred).shape} vs {np.asarray(gt).shape}")
     keep = ~np.isin(g, np.asarray(list(ignore_ids), dtype=g.dtype)) if ignore_ids else np.ones_like(g, bool)
     if valid is not None:
         keep &= np.asarray(valid, bool).reshape(-1)
-    p, g = p[keep], g[keep]
-    if len(g) == 0:
+    p, g = p[keep].astype(np.int64), g[keep].astype(np.int64)
+    for name, ids in (("ground truth", g), ("prediction", p)):
+        if len(ids) and (ids.min() < 0 or ids.max() >= n_ids):
+            raise ValueError(f"{name} label ids must lie in [0, {n_ids}); found {ids.min()}..{ids.max()}")
+    return np.bincount(g * n_ids + p, minlength=n_ids * n_ids).reshape(n_ids, n_ids)
+
+
+def scores_from_confusion(confusion: np.ndarray, ids: np.ndarray | None = None) -> dict:
+    """Pixel accuracy and mean IoU (over the classes present in the ground
+    truth) of a :func:`label_confusion` count matrix (``ids``: the class id of
+    each row, default the row index)."""
+    c = np.asarray(confusion, dtype=np.int64)
+    ids = np.arange(len(c)) if ids is None else np.asarray(ids)
+    total = int(c.sum())
+    if total == 0:
         return {"pixel_accuracy": float("nan"), "miou": float("nan"), "iou": {}, "pixels": 0}
-    ious = {}
-    for c in np.unique(g):
-        inter = np.count_nonzero((p == c) & (g == c))
-        union = np.count_nonzero((p == c) | (g == c))
-        ious[int(c)] = inter / union
-    return {"pixel_accuracy": float((p == g).mean()), "miou": float(np.mean(list(ious.values()))),
-            "iou": ious, "pixels": int(len(g))}
+    hit, in_gt, in_pred = np.diag(c), c.sum(1), c.sum(0)
+    ious = {int(ids[k]): float(hit[k] / (in_gt[k] + in_pred[k] - hit[k])) for k in np.flatnonzero(in_gt)}
+    return {"pixel_accuracy": float(hit.sum() / total), "miou": float(np.mean(list(ious.values()))),
+            "iou": ious, "pixels": total}
+
+
+def semantic_accuracy(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray | None = None,
+                      ignore_ids: Sequence[int] = ()) -> dict:
+    """Pixel accuracy and mean IoU (over the classes present in the ground
+    truth) of a predicted label map; pixels with ``ignore_ids`` in the ground
+    truth or outside ``valid`` are not counted. Any integer ids (16-bit maps
+    too): they are numbered densely first."""
+    p, g = np.asarray(pred), np.asarray(gt)
+    if p.shape != g.shape:
+        raise ValueError(f"label maps differ in size: {p.shape} vs {g.shape}")
+    ids, dense = np.unique(np.concatenate([p.reshape(-1), g.reshape(-1)]), return_inverse=True)
+    keep = ~np.isin(g.reshape(-1), np.asarray(list(ignore_ids), dtype=g.dtype)) if ignore_ids else None
+    if valid is not None:
+        v = np.asarray(valid, bool).reshape(-1)
+        keep = v if keep is None else keep & v
+    conf = label_confusion(dense[:p.size], dense[p.size:], keep, (), n_ids=max(len(ids), 1))
+    return scores_from_confusion(conf, ids)
