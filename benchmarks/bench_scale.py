@@ -23,6 +23,14 @@ each dask worker), e.g. the large town at 3M with two workers:
     python benchmarks/bench_scale.py --whole --size large --gaussians 3e6 --workers 2 \\
         --data workspace/datasets --out bench_city_3m.json
 
+``--only S1,S2`` times just those stages, each re-executed alone (``fpgs-flow
+run --force``) in a run of its prefix whose earlier stages come from the
+cache (of a ``--whole`` run before, with the same ``--data``): the growth of
+a stage without the tasks a whole run schedules beside it, e.g.
+
+    python benchmarks/bench_scale.py --size large --gaussians 1e6,3e6,1e7 --workers 2 --threads 1 \
+        --only stylize,render_original_chunks --data workspace/datasets --out bench_city_isolated.json
+
 ``--views`` keeps evenly spaced runs of 8 consecutive views (so that every
 kept test view is still one, with its style ground truth), by writing a COLMAP
 model without the other frames beside links to the town's files.
@@ -309,16 +317,25 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--whole", action="store_true",
                     help="one `fpgs-flow run` of the whole file per count (wall and peak RSS of the main process and "
                          "of every dask worker; stage seconds from the run record) instead of one process per stage")
+    ap.add_argument("--only", default=None,
+                    help="comma-separated stages: time just these, each re-executed alone (earlier stages cached)")
     ap.add_argument("--out", type=Path, default=Path("bench_scale.json"))
     ap.add_argument("--plot", type=Path, default=Path("bench_scale.png"))
     a = ap.parse_args(argv)
+    if a.only and a.whole:
+        ap.error("--only times single stages: not with --whole")
     env = dict(os.environ)
     env.setdefault("FPGS_FLOW_WEIGHTS", str(REPO.parent / "shared" / "weights"))
     data = a.data.resolve()
     town, generation = ensure_town(data, a.size, a.seed, env)
     root, n_views = view_subset(town, a.views, data)
     pipe_names = [s["name"] for s in yaml.safe_load((REPO / "pipeline_city_large.yaml").read_text())["stages"]]
-    result: dict[str, Any] = {"size": a.size, "views": n_views, "town": str(town), "dataset_root": str(root),
+    only = [x.strip() for x in a.only.split(",") if x.strip()] if a.only else None
+    unknown = sorted(set(only or []) - set(pipe_names))
+    if unknown:
+        ap.error(f"--only: no such stage in pipeline_city_large.yaml: {', '.join(unknown)}")
+    timed_names = only or pipe_names
+    result: dict[str, Any] = {"size": a.size, "views": n_views, "town": str(town), "dataset_root": str(root), "only": only,
                               "town_generation": generation, "workers": a.workers, "threads_per_task": a.threads,
                               "cpus": os.cpu_count(), "load_average_start": os.getloadavg(), "runs": []}
     for n in counts(a.gaussians):
@@ -345,9 +362,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                   flush=True)
             if run["whole_run"]["rc"] != 0:
                 run["failed_at"] = next((st for st, f in run["stages"].items() if "failed" in f), "?")
-        for k, stage in enumerate([] if a.whole else pipe_names):
-            write_prefix(pipe, path, k)
+        for stage in [] if a.whole else timed_names:
+            write_prefix(pipe, path, pipe_names.index(stage))
             cmd = [sys.executable, "-m", "fpgs_flow.cli", "run", str(path), "--no-progress"]
+            if only:
+                cmd += ["--force", stage]
             proc = timed(cmd, env, folder / "runs.log")
             facts = {**proc, **stage_facts(folder / "ws", stage)}
             run["stages"][stage] = facts
@@ -365,9 +384,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         a.out.write_text(json.dumps(result, indent=1))  # what is measured so far, should a later count not finish
     done = [r for r in result["runs"] if "failed_at" not in r]
     ns = [r.get("gaussians_exact", r["gaussians"]) for r in done]
-    result["growth"] = {s: fit_exponent(ns, [r["stages"][s]["task_seconds"] for r in done]) for s in pipe_names}
+    result["growth"] = {s: fit_exponent(ns, [r["stages"][s]["task_seconds"] for r in done]) for s in timed_names}
     if not a.whole:  # per-stage processes: their wall time too
-        result["growth_wall"] = {s: fit_exponent(ns, [r["stages"][s]["wall_s"] for r in done]) for s in pipe_names}
+        result["growth_wall"] = {s: fit_exponent(ns, [r["stages"][s]["wall_s"] for r in done]) for s in timed_names}
     result["load_average_end"] = os.getloadavg()
     result["plot"] = plot(result, a.plot) if done else "no completed run: no plot"
     a.out.write_text(json.dumps(result, indent=1))
