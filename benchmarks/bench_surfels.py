@@ -10,7 +10,10 @@ sees, and, as the ceiling of any placement from that view, the PSNR of the
 next view warped bilinearly into it through the true depth on those pixels.
 ``--own`` renders the training views instead (what a view's own discs give);
 ``--fit-epochs N`` fits the discs to the stretch's training views first
-(:mod:`fpgs_flow.data.synth.surfel_fit`). Prints one JSON object.
+(:mod:`fpgs_flow.data.synth.surfel_fit`), ``--lr-scale k`` with every
+learning rate times k. ``--validate`` holds every 8th training view out of
+the placement and the fit and renders those instead of the test views: a
+choice made on them leaves the test views unseen. Prints one JSON object.
 
     python benchmarks/bench_surfels.py --dataset workspace/datasets/city_large --views 128:160
 """
@@ -87,6 +90,9 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--own", action="store_true", help="render the training views, not the test views")
     ap.add_argument("--fit-epochs", type=int, default=0,
                     help="then fit the discs to the stretch's training views (surfel_fit) for this many epochs")
+    ap.add_argument("--lr-scale", type=float, default=1.0, help="every fit learning rate times this")
+    ap.add_argument("--validate", action="store_true",
+                    help="hold every 8th training view out of placement and fit, and render those (not the test views)")
     a = ap.parse_args(argv)
     changes = {k: v for k, v in {"min_cos": a.min_cos, "scale": a.scale}.items() if v is not None}
     changes.update(owner_voxel=a.owner_voxel, owner_share=a.owner_share)
@@ -97,7 +103,9 @@ def main(argv: list[str] | None = None) -> dict:
     lo, hi = (int(x) for x in a.views.split(":"))
     cams, tests = scene["cameras"], set(scene["test_images"])
     train = [c for c in cams[lo:hi] if c["name"] not in tests]
-    shown = train[:4] if a.own else [c for c in cams[lo:hi] if c["name"] in tests]
+    held = train[4::8] if a.validate else []
+    train = [c for c in train if c not in held]
+    shown = held or (train[:4] if a.own else [c for c in cams[lo:hi] if c["name"] in tests])
     t0 = time.perf_counter()
     g, per_spacing = build(a.dataset, train, opts, a.tol)
     fit_facts = None
@@ -105,8 +113,9 @@ def main(argv: list[str] | None = None) -> dict:
         from fpgs_flow.data.synth.surfel_fit import SurfelFit, dataset_fit_views, fit_surfels
 
         names = {c["name"] for c in train}
-        g, fit_facts = fit_surfels(g, [v for v in dataset_fit_views(a.dataset) if v.name in names],
-                                   SurfelFit(epochs=a.fit_epochs))
+        base = SurfelFit(epochs=a.fit_epochs)
+        fit = replace(base, **{f: getattr(base, f) * a.lr_scale for f in ("lr_sh", "lr_opacity", "lr_means", "lr_scales", "lr_quats")})
+        g, fit_facts = fit_surfels(g, [v for v in dataset_fit_views(a.dataset) if v.name in names], fit)
     views = {}
     for c in shown:
         cam = Camera(c["width"], c["height"], c["fx"], c["fy"], c["cx"], c["cy"], np.asarray(c["cam_to_world"]))
@@ -126,7 +135,8 @@ def main(argv: list[str] | None = None) -> dict:
 
     out = {"views": a.views, "train_views": len(train), "discs": g.n, "per_spacing_px": per_spacing,
            "options": {"tol": a.tol, "levels": list(opts.levels), "min_cos": opts.min_cos, "scale": opts.scale,
-                       "owner_voxel": a.owner_voxel, "owner_share": a.owner_share, "rendered": "train" if a.own else "test"},
+                       "owner_voxel": a.owner_voxel, "owner_share": a.owner_share, "lr_scale": a.lr_scale,
+                       "rendered": "held-out training views" if held else "train" if a.own else "test"},
            "mean_psnr": mean("psnr"), "mean_psnr_seen": mean("psnr_seen"), "mean_warp_ceiling_seen": mean("warp_ceiling_seen"),
            "fit": fit_facts, "per_view": views, "seconds": round(time.perf_counter() - t0, 1)}
     print(json.dumps(out, indent=1))
