@@ -11,7 +11,7 @@ import torch
 
 from fpgs_flow.data.manifest import IngestResult, write_manifest
 from fpgs_flow.engine import NoParams, StageContext, StageError
-from fpgs_flow.evaluation.evaluate import semantic_accuracy_views, EvalOptions
+from fpgs_flow.evaluation.evaluate import EvalOptions, semantic_confusion_views, semantic_scores
 from fpgs_flow.evaluation.views import ViewSet, write_rgb_png
 from fpgs_flow.gaussians.camera import Camera
 from fpgs_flow.gaussians.store import GaussianTensors
@@ -171,8 +171,9 @@ def test_semantic_accuracy_of_rendered_latents(pipeline):
     vs = ViewSet.open(pipeline / "r_orig")
     from fpgs_flow.semantics.labels import class_embedding_table
 
-    res, rows = semantic_accuracy_views(vs, lambda z: z @ table, class_embedding_table(), EvalOptions(),
-                                        vs.dataset_root())
+    counts, rows, views = semantic_confusion_views(vs, lambda z: z @ table, class_embedding_table(), EvalOptions(),
+                                                   vs.dataset_root())
+    res = semantic_scores(counts, views)
     assert res["views"] == 2 and res["pixel_accuracy"] > 0.95 and len(rows) == 2
 
 
@@ -269,8 +270,9 @@ def test_semantics_evaluated_once_reach_the_report(pipeline, tmp_path):
     model = load_autoencoder(tmp_path / "ae.pt")
     vs = ViewSet.open(pipeline / "r_orig")
     with torch.no_grad():
-        want, _ = semantic_accuracy_views(vs, lambda z: model.decode(torch.from_numpy(z)).numpy(),
-                                          class_embedding_table(), EvalOptions(), vs.dataset_root())
+        counts, _, views = semantic_confusion_views(vs, lambda z: model.decode(torch.from_numpy(z)).numpy(),
+                                                    class_embedding_table(), EvalOptions(), vs.dataset_root())
+    want = semantic_scores(counts, views)
     assert got["views"] == 2 and abs(got["pixel_accuracy"] - want["pixel_accuracy"]) < 1e-12
     out = tmp_path / "report_task"
     report(ctx("report", ReportParams(), {"evaluation": {"style=warm": pipeline / "eval"}, "original": pipeline / "r_orig",

@@ -296,27 +296,15 @@ def semantic_confusion_views(
 
 
 def semantic_scores(confusion: np.ndarray, views: int) -> dict[str, Any]:
-    """The JSON summary of a semantic confusion (pixel accuracy, mIoU, IoU per class id)."""
+    """The JSON summary of a semantic confusion (pixel accuracy, mIoU, IoU per
+    class id) of ``views`` views, e.g. :func:`semantic_confusion_views`' or
+    the sum of those of a view set's parts."""
     if views == 0:
         return {"skipped": "no test views with rendered latents and label maps"}
     total = M.scores_from_confusion(confusion)
     total["views"] = views
     total["iou"] = {str(k): v for k, v in total["iou"].items()}
     return total
-
-
-def semantic_accuracy_views(
-    original: ViewSet,
-    decode: Callable[[np.ndarray], np.ndarray],
-    class_keys: np.ndarray,
-    opt: EvalOptions,
-    dataset_root: str | Path | None,
-    progress: Callable[[float, str], None] | None = None,
-) -> tuple[dict[str, Any], list[dict[str, Any]]]:
-    """Accuracy of the lifted semantic field over the test views
-    (:func:`semantic_confusion_views`): the summary and one row per view."""
-    confusion, rows, views = semantic_confusion_views(original, decode, class_keys, opt, dataset_root, progress)
-    return semantic_scores(confusion, views), rows
 
 
 def evaluate_style(
