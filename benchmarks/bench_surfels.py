@@ -113,8 +113,7 @@ def main(argv: list[str] | None = None) -> dict:
         from fpgs_flow.data.synth.surfel_fit import SurfelFit, dataset_fit_views, fit_surfels
 
         names = {c["name"] for c in train}
-        base = SurfelFit(epochs=a.fit_epochs)
-        fit = replace(base, **{f: getattr(base, f) * a.lr_scale for f in ("lr_sh", "lr_opacity", "lr_means", "lr_scales", "lr_quats")})
+        fit = SurfelFit(epochs=a.fit_epochs, lr_scale=a.lr_scale)
         g, fit_facts = fit_surfels(g, [v for v in dataset_fit_views(a.dataset) if v.name in names], fit)
     views = {}
     for c in shown:

@@ -115,8 +115,25 @@ def test_fit_options_are_checked(tiny_city, placed):
         fit_surfels(load_scene(placed), dataset_fit_views(tiny_city), SurfelFit(epochs=-1))
     with pytest.raises(UserInputError, match="no training views"):
         fit_surfels(load_scene(placed), [], SurfelFit(epochs=1))
+    with pytest.raises(UserInputError, match="lr_scale 0"):
+        fit_surfels(load_scene(placed), dataset_fit_views(tiny_city), SurfelFit(epochs=1, lr_scale=0))
     g, facts = fit_surfels(load_scene(placed), [], SurfelFit(epochs=0))  # no fit asked, nothing to fit to
     assert facts["iterations"] == 0 and g.n == load_scene(placed).n
+
+
+def test_lr_scale_scales_every_rate(tiny_city, placed):
+    from fpgs_flow.data.synth.surfel_fit import FITTED
+
+    base, double = SurfelFit(epochs=1), SurfelFit(epochs=1, lr_scale=2.0)
+    assert all(double.lr(k) == pytest.approx(2 * base.lr(k)) for k in FITTED)
+    views = dataset_fit_views(tiny_city)[:3]
+    g0 = load_scene(placed)
+    a, _ = fit_surfels(g0, views, base)
+    b, _ = fit_surfels(g0, views, double)
+    # Adam's first step moves each seen row by about its rate: twice as far
+    step_a, step_b = (a.means - g0.means).abs(), (b.means - g0.means).abs()
+    moved = step_a.max(-1).values > 0
+    assert moved.any() and step_b[moved].mean() == pytest.approx(2 * step_a[moved].mean(), rel=0.25)
 
 
 def test_synth_surfels_fits_on_request(tiny_city, tmp_path):

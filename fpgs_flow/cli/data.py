@@ -164,6 +164,8 @@ def synth_surfels(
     max_views: Optional[int] = typer.Option(None, "--max-views", min=1, help="Use at most this many training views."),
     fit_epochs: int = typer.Option(0, "--fit-epochs", min=0, max=1000,
                                    help="Then fit the discs to every training view for this many epochs (0: placed only)."),
+    fit_lr_scale: float = typer.Option(1.0, "--fit-lr-scale", min=0.01, max=100.0,
+                                       help="Every learning rate of the fit times this (default: 3DGS's rates)."),
     start: Optional[Path] = typer.Option(None, "--from", help="Fit this surfel .ply further instead of placing discs "
                                                               "(with --fit-epochs, without --gaussians)."),
     psnr: bool = typer.Option(False, "--psnr", help="Also render the test views and report the held-out PSNR."),
@@ -183,7 +185,7 @@ def synth_surfels(
         from fpgs_flow.data.synth.surfel_fit import SurfelFit
         from fpgs_flow.data.synth.surfel_scene import fit_surfel_scene, heldout_psnr, write_surfel_scene
 
-        fit = SurfelFit(epochs=fit_epochs)
+        fit = SurfelFit(epochs=fit_epochs, lr_scale=fit_lr_scale)
         if start is not None:
             facts = replace_with(out, lambda p: fit_surfel_scene(dataset, start, p, fit, progress=update))
         else:

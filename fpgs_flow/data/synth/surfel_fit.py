@@ -44,13 +44,17 @@ class SurfelFit:
     lr_means: float = 0.001  # m
     lr_scales: float = 0.005
     lr_quats: float = 0.001
+    #: every rate times this: a fit of ~10 epochs, against 3DGS's ~100, may
+    #: need larger steps for what few views see (choose it on held-out
+    #: training views: benchmarks/bench_surfels.py --validate --lr-scale)
+    lr_scale: float = 1.0
     lambda_dssim: float = 0.2
     seed: int = 0  # view order
     backend: str = "cpu"
 
     def lr(self, name: str) -> float:
-        return {"sh": self.lr_sh, "opacity_logits": self.lr_opacity, "means": self.lr_means,
-                "log_scales": self.lr_scales, "quats": self.lr_quats}[name]
+        return self.lr_scale * {"sh": self.lr_sh, "opacity_logits": self.lr_opacity, "means": self.lr_means,
+                                "log_scales": self.lr_scales, "quats": self.lr_quats}[name]
 
 
 @dataclass
@@ -109,6 +113,8 @@ def fit_surfels(g, views: Sequence[FitView], fit: SurfelFit, progress: Progress 
     report = progress or (lambda f, m: None)
     if fit.epochs < 0:
         raise UserInputError(f"surfel fit epochs {fit.epochs}: give 0 or more")
+    if not fit.lr_scale > 0:
+        raise UserInputError(f"surfel fit lr_scale {fit.lr_scale}: give a positive factor")
     if not views and fit.epochs:
         raise UserInputError("no training views to fit the surfels to")
     params = {"means": g.means, "quats": g.quats, "log_scales": g.log_scales,
