@@ -72,6 +72,14 @@ def test_surfels_key_is_city_only_needs_a_scene_and_leaves_other_keys_alone(tmp_
     (tmp_path / "f.yaml").write_text(base + "synthetic: {kind: city, size: tiny, surfels: 100, surfel_fit_epochs: 4}\n"
                                      "scene: {ply: s.ply}\n")
     assert "--gaussians 100 --fit-epochs 4 --out" in load_dataset_spec(tmp_path / "f.yaml")["pending"]
+    (tmp_path / "g.yaml").write_text(base + "synthetic: {kind: city, size: tiny, surfels: 100, surfel_fit_epochs: 4, "
+                                     "surfel_fit_lr_scale: 2}\nscene: {ply: s.ply}\n")
+    g = load_dataset_spec(tmp_path / "g.yaml")
+    assert g["synthetic"]["surfel_fit_lr_scale"] == 2.0 and "--fit-epochs 4 --fit-lr-scale 2 --out" in g["pending"]
+    (tmp_path / "h.yaml").write_text(base + "synthetic: {kind: city, size: tiny, surfels: 100, surfel_fit_lr_scale: 2}\n"
+                                     "scene: {ply: s.ply}\n")
+    with pytest.raises(UserInputError, match="h.yaml.*surfel_fit_lr_scale scales the surfel fit: give surfel_fit_epochs"):
+        load_dataset_spec(tmp_path / "h.yaml")
     (tmp_path / "e.yaml").write_text(base + "synthetic: {kind: city, size: tiny, surfel_fit_epochs: 4}\n")
     with pytest.raises(UserInputError, match="e.yaml.*surfel_fit_epochs fits the surfels: give surfels too"):
         load_dataset_spec(tmp_path / "e.yaml")

@@ -49,11 +49,15 @@ class SyntheticSpec(BaseModel):
     #: then fit those surfels to every training view for this many epochs
     #: (fpgs-flow synth surfels --fit-epochs)
     surfel_fit_epochs: int = Field(0, ge=0, le=1000, strict=True)
+    #: every rate of that fit times this (fpgs-flow synth surfels --fit-lr-scale)
+    surfel_fit_lr_scale: float = Field(1.0, ge=0.01, le=100.0)
 
     @model_validator(mode="after")
     def _city_only(self) -> SyntheticSpec:
         if self.surfel_fit_epochs and self.surfels is None:
             raise ValueError("surfel_fit_epochs fits the surfels: give surfels too")
+        if self.surfel_fit_lr_scale != 1.0 and not self.surfel_fit_epochs:
+            raise ValueError("surfel_fit_lr_scale scales the surfel fit: give surfel_fit_epochs too")
         if self.kind == "drive" and (self.size == "large" or self.surfels is not None):
             raise ValueError("the synthetic drive has no size large and no surfels (city only)")
         return self
@@ -140,6 +144,8 @@ def load_dataset_spec(path: str | Path, *, generate_missing: bool = False) -> di
         del out["synthetic"]["surfels"]  # absent, so the keys of manifests without it do not move
     if spec.synthetic is not None and not spec.synthetic.surfel_fit_epochs:
         del out["synthetic"]["surfel_fit_epochs"]
+    if spec.synthetic is not None and spec.synthetic.surfel_fit_lr_scale == 1.0:
+        del out["synthetic"]["surfel_fit_lr_scale"]
     if spec.scene is None:
         del out["scene"]
     else:
@@ -160,9 +166,12 @@ def load_dataset_spec(path: str | Path, *, generate_missing: bool = False) -> di
     ply = Path(out["scene"]["ply"]) if spec.scene is not None else None
     if spec.synthetic is not None and spec.synthetic.surfels is not None and ply is not None and not ply.exists():
         if generate_missing:
-            generate_surfels(root, ply, spec.synthetic.surfels, spec.synthetic.surfel_fit_epochs)
+            generate_surfels(root, ply, spec.synthetic.surfels, spec.synthetic.surfel_fit_epochs,
+                             spec.synthetic.surfel_fit_lr_scale)
         else:
             fit = f" --fit-epochs {spec.synthetic.surfel_fit_epochs}" if spec.synthetic.surfel_fit_epochs else ""
+            if spec.synthetic.surfel_fit_lr_scale != 1.0:
+                fit += f" --fit-lr-scale {spec.synthetic.surfel_fit_lr_scale:g}"
             out["references"] = {}
             out["pending"] = (
                 f"surfel scene {ply} is not generated yet: `fpgs-flow run` generates it"
@@ -185,15 +194,16 @@ def generate_synthetic(syn: SyntheticSpec, root: Path) -> Path:
     return root
 
 
-def generate_surfels(root: Path, ply: Path, gaussians: int, fit_epochs: int = 0) -> Path:
+def generate_surfels(root: Path, ply: Path, gaussians: int, fit_epochs: int = 0, fit_lr_scale: float = 1.0) -> Path:
     """The surfel stand-in scene of a synthetic city (fitted to the training
-    views for ``fit_epochs``), written atomically (a killed run leaves no
-    half .ply that the next run would take as done)."""
+    views for ``fit_epochs``, rates times ``fit_lr_scale``), written
+    atomically (a killed run leaves no half .ply that the next run would
+    take as done)."""
     from .synth.surfel_fit import SurfelFit
     from .synth.surfel_scene import write_surfel_scene
 
     ply.parent.mkdir(parents=True, exist_ok=True)
     tmp = ply.with_name(f".{ply.stem}.partial{ply.suffix}")
-    write_surfel_scene(root, tmp, gaussians, fit=SurfelFit(epochs=fit_epochs))
+    write_surfel_scene(root, tmp, gaussians, fit=SurfelFit(epochs=fit_epochs, lr_scale=fit_lr_scale))
     tmp.replace(ply)
     return ply
