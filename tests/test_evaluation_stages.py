@@ -207,7 +207,7 @@ def test_semantics_of_view_chunks_add_up_to_the_unchunked(pipeline, tmp_path):
 
     from fpgs_flow.evaluation.views import write_index
     from fpgs_flow.semantics.autoencoder import SemanticAutoencoder, save_autoencoder
-    from stages.evaluate import collect_semantics, evaluate_semantics
+    from stages.evaluate_semantics import collect_semantics, evaluate_semantics
 
     torch.manual_seed(3)
     ae = tmp_path / "ae.pt"
@@ -260,7 +260,7 @@ def test_semantics_evaluated_once_reach_the_report(pipeline, tmp_path):
     ``semantics`` input, not from a style's evaluate."""
     from fpgs_flow.semantics.autoencoder import SemanticAutoencoder, load_autoencoder, save_autoencoder
     from fpgs_flow.semantics.labels import class_embedding_table
-    from stages.evaluate import evaluate_semantics
+    from stages.evaluate_semantics import evaluate_semantics
 
     torch.manual_seed(3)
     save_autoencoder(SemanticAutoencoder(), tmp_path / "ae.pt", extra={"encoder": {"encoder": "labels"}})
