@@ -321,9 +321,6 @@ def semantic_accuracy(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray | None
     if p.shape != g.shape:
         raise ValueError(f"label maps differ in size: {p.shape} vs {g.shape}")
     ids, dense = np.unique(np.concatenate([p.reshape(-1), g.reshape(-1)]), return_inverse=True)
-    keep = ~np.isin(g.reshape(-1), np.asarray(list(ignore_ids), dtype=g.dtype)) if ignore_ids else None
-    if valid is not None:
-        v = np.asarray(valid, bool).reshape(-1)
-        keep = v if keep is None else keep & v
-    conf = label_confusion(dense[:p.size], dense[p.size:], keep, (), n_ids=max(len(ids), 1))
+    ignore = np.searchsorted(ids, [i for i in ignore_ids if np.any(ids == i)]).tolist()  # in the dense numbering
+    conf = label_confusion(dense[:p.size], dense[p.size:], valid, ignore, n_ids=max(len(ids), 1))
     return scores_from_confusion(conf, ids)
