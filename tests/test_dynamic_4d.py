@@ -234,7 +234,7 @@ def test_batch_stylize_adds_only_the_new_style(tiny_drive, tmp_path, monkeypatch
     second = run_pipeline(load_pipeline(tmp_path / "pipeline.yaml"))
     executed = sorted(k for k, v in second.statuses.items() if v == "executed")
     assert executed == [f"dictionary[style=dusk]", f"frames[sequence={SEQ},style=dusk]", f"stylize[sequence={SEQ},style=dusk]"]
-    record = json.loads(sorted((tmp_path / "ws" / "runs").glob("*.json"))[-1].read_text())
+    record = json.loads((tmp_path / "ws" / "runs" / f"{second.run_id}.json").read_text())
     assert sum(1 for t in record["tasks"].values() if t["status"] == "executed") == 3
 
 

@@ -18,7 +18,7 @@ import pytest
 from fpgs_flow.engine.config import PipelineError, load_pipeline
 from fpgs_flow.engine.execute import run_pipeline
 from fpgs_flow.engine.lock import WorkspaceLock, WorkspaceLocked
-from fpgs_flow.engine.runrecord import latest_record
+from fpgs_flow.engine.runrecord import latest_record, new_run_id
 from fpgs_flow.engine.status import clean_workspace, pipeline_status
 
 HERE = Path(__file__).parent
@@ -526,3 +526,12 @@ def test_local_cluster_gives_a_task_to_a_free_worker_only():
 
     with dask_client(2, None, 1) as client:
         assert client.run_on_scheduler(lambda dask_scheduler: dask_scheduler.WORKER_SATURATION) == 1.0
+
+
+def test_run_ids_of_one_second_sort_in_start_order():
+    # Several runs can start within one second (tests, batch scripts); a
+    # listing of runs/ sorted by name must still put them in start order.
+    t0 = 1_800_000_000.25
+    ids = [new_run_id(t0 + k * 1e-3) for k in range(20)]
+    assert sorted(ids) == ids
+    assert len(set(new_run_id(t0) for _ in range(50))) == 50

@@ -20,7 +20,7 @@ class RunRecord:
     def __init__(self, workspace: Path, pipeline_path: Path, mode: str):
         self.dir = Path(workspace) / "runs"
         self.dir.mkdir(parents=True, exist_ok=True)
-        self.run_id = time.strftime("%Y%m%d-%H%M%S") + "-" + uuid.uuid4().hex[:6]
+        self.run_id = new_run_id()
         self.data: dict[str, Any] = {
             "run_id": self.run_id,
             "pipeline": str(pipeline_path),
@@ -58,6 +58,15 @@ class RunRecord:
         tmp = path.with_suffix(".part")
         tmp.write_text(json.dumps(self.data, indent=1, default=str))
         os.replace(tmp, path)
+
+
+def new_run_id(now: float | None = None) -> str:
+    """Run ids sort in start order (microseconds: two runs of one second, as
+    tests and batch scripts make, used to sort by their random suffix); the
+    suffix keeps runs started on two hosts at once apart."""
+    now = time.time() if now is None else now
+    stamp = time.strftime("%Y%m%d-%H%M%S", time.localtime(now)) + f".{int(now % 1 * 1e6):06d}"
+    return stamp + "-" + uuid.uuid4().hex[:6]
 
 
 def latest_record(workspace: Path) -> dict[str, Any] | None:
