@@ -25,9 +25,18 @@ def _fail(e: Exception, path: Path | None = None) -> NoReturn:
 
 
 def _progress() -> tuple[Callable[[float, str], None], Callable[[], None]]:
+    """A live bar on a terminal; timed plain lines on stderr otherwise (a log)."""
+    from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-    prog = Progress(BarColumn(), TextColumn("{task.percentage:>3.0f}%"), TimeElapsedColumn(), TextColumn("{task.description}"), transient=True)
+    from .progress import ProgressLines
+
+    console = Console(stderr=True)
+    if not console.is_terminal:
+        lines = ProgressLines(lambda text: typer.echo(text, err=True))
+        return (lambda f, msg: lines.update("", f, msg)), (lambda: None)
+    prog = Progress(BarColumn(), TextColumn("{task.percentage:>3.0f}%"), TimeElapsedColumn(), TextColumn("{task.description}"),
+                    transient=True, console=console)
     task = prog.add_task("", total=1.0)
     prog.start()
 

@@ -6,11 +6,36 @@ same in-process, on a LocalCluster and on a remote cluster."""
 from __future__ import annotations
 
 import threading
-from typing import Any
+import time
+from typing import Any, Callable
 
 from rich.console import Console
 from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+#: seconds between two progress lines of one task when the output is not a
+#: terminal (a log file, a batch job): a live bar draws nothing there
+LINE_INTERVAL_S = 30.0
+
+
+class ProgressLines:
+    """Progress as plain lines, at most one per key every ``interval``
+    seconds (and always the first and the finished one), for output that is
+    not a terminal, where rich's live bars print nothing until they stop."""
+
+    def __init__(self, emit: Callable[[str], None], interval: float = LINE_INTERVAL_S,
+                 clock: Callable[[], float] = time.monotonic):
+        self.emit, self.interval, self.clock = emit, interval, clock
+        self._last: dict[str, float] = {}
+
+    def update(self, key: str, fraction: float, message: str) -> None:
+        now = self.clock()
+        last = self._last.get(key)
+        if last is not None and fraction < 1.0 and now - last < self.interval:
+            return
+        self._last[key] = now
+        self.emit(f"{key + ' ' if key else ''}{fraction * 100:3.0f}% {message}".rstrip())
+
 
 STATUS_STYLE = {"executed": "green", "cached": "cyan", "failed": "bold red", "skipped": "yellow"}
 
@@ -24,6 +49,7 @@ class RichReporter:
         self._bars: dict[str, Any] = {}
         self._stage_of: dict[str, str] = {}
         self._lock = threading.Lock()
+        self._lines = None if self.console.is_terminal else ProgressLines(lambda t: self.console.print(escape(t), highlight=False))
 
     def __enter__(self) -> "RichReporter":
         if self.enabled and not self.dry_run:
@@ -77,6 +103,8 @@ class RichReporter:
             if self._progress is not None and bar is not None:
                 label = task_id.split("[", 1)[-1].rstrip("]")
                 self._progress.update(bar, description=escape(f"{label} {fraction * 100:3.0f}% {message}"))
+            if self.enabled and not self.dry_run and self._lines is not None:
+                self._lines.update(task_id, fraction, message)
 
     def stage_skipped(self, stage: str, reason: str) -> None:
         with self._lock:
