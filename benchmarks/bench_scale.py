@@ -33,7 +33,14 @@ a stage without the tasks a whole run schedules beside it, e.g.
 
 ``--views`` keeps evenly spaced runs of 8 consecutive views (so that every
 kept test view is still one, with its style ground truth), by writing a COLMAP
-model without the other frames beside links to the town's files.
+model without the other frames beside links to the town's files; several
+counts (``--views 150,300,all``) give a series in views at each N, and the
+fitted exponent of each stage's time in the view count. ``--scene PLY``
+runs a given scene (say the manifest's fitted one) instead of placed
+surfels of each count, e.g. the view series at 3M:
+
+    python benchmarks/bench_scale.py --whole --size large --views 150,300 --workers 2 \
+        --scene workspace/datasets/city_large_surfels.ply --data workspace/datasets --out bench_city_views.json
 """
 
 from __future__ import annotations
@@ -57,6 +64,33 @@ TEST_EVERY = 8  # the synthetic city's test split (fpgs_flow.data.synth.city)
 
 def counts(text: str) -> list[int]:
     return [int(float(x)) for x in text.split(",") if x.strip()]
+
+
+def view_counts(text: str | None) -> list[int | None]:
+    """``--views``: comma-separated counts, ``all`` (or nothing) for every view."""
+    if not text:
+        return [None]
+    out: list[int | None] = []
+    for x in (x.strip() for x in text.split(",")):
+        if x == "all":
+            out.append(None)
+        elif x.isdigit() and int(x) > 0:
+            out.append(int(x))
+        elif x:
+            raise ValueError(f"--views: {x!r} is not a positive view count or 'all'")
+    return out or [None]
+
+
+def ply_count(ply: Path) -> int:
+    """The vertex count of a .ply's header."""
+    with open(ply, "rb") as f:
+        for _ in range(64):
+            line = f.readline()
+            if line.startswith(b"element vertex "):
+                return int(line.split()[2])
+            if not line or line.strip() == b"end_header":
+                break
+    raise ValueError(f"{ply}: no 'element vertex' line in its header")
 
 
 def timed(cmd: list[str], env: dict[str, str], log: Path, sample: bool = True) -> dict[str, Any]:
@@ -286,17 +320,19 @@ def plot(result: dict[str, Any], path: Path) -> str:
     except ImportError:
         return "matplotlib is not installed: no plot"
     runs = [r for r in result["runs"] if "failed_at" not in r]
-    ns = [r.get("gaussians_exact", r["gaussians"]) for r in runs]
+    in_views = "growth_in_views" in result
+    ns = [r["views"] if in_views else r.get("gaussians_exact", r["gaussians"]) for r in runs]
     fig, ax = plt.subplots(figsize=(7, 5))
-    for i, (stage, fit) in enumerate(result["growth"].items()):
+    for i, (stage, fit) in enumerate(result["growth_in_views" if in_views else "growth"].items()):
         ts = [r["stages"][stage]["task_seconds"] for r in runs]
         if any(t > 0 for t in ts):  # a line style per 10 stages: the colour cycle repeats
             ax.plot(ns, ts, marker="o", linestyle=("-", "--", ":")[i // 10 % 3], label=f"{stage} (k={fit})")
     ax.set_xscale("log")
     ax.set_yscale("log")
-    ax.set_xlabel("Gaussians (surfel scene)")
+    ax.set_xlabel("views" if in_views else "Gaussians (surfel scene)")
     ax.set_ylabel("task seconds (sum over partitions)")
-    ax.set_title(f"pipeline_city_large stages, {result['views']} views ({result['size']} town)")
+    fixed = f"{runs[0]['gaussians']:,} Gaussians" if in_views else f"{result['views']} views"
+    ax.set_title(f"pipeline_city_large stages, {fixed} ({result['size']} town)")
     ax.legend(fontsize=7, ncol=2)
     ax.grid(True, which="both", alpha=0.3)
     fig.tight_layout()
@@ -306,8 +342,11 @@ def plot(result: dict[str, Any], path: Path) -> str:
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--gaussians", default="1e5,3e5,1e6", help="comma-separated surfel counts")
-    ap.add_argument("--views", type=int, default=None, help="about this many views (runs of 8); default: all")
+    ap.add_argument("--gaussians", default=None, help="comma-separated surfel counts (default 1e5,3e5,1e6)")
+    ap.add_argument("--views", default=None,
+                    help="about this many views (runs of 8), or several (150,300,all): a series in views; default: all")
+    ap.add_argument("--scene", type=Path, default=None,
+                    help="this scene (.ply) for every run instead of placed surfels of each --gaussians count")
     ap.add_argument("--size", default="medium", choices=["tiny", "small", "medium", "large"])
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--data", type=Path, default=REPO / "workspace" / "bench_scale", help="towns, scenes, projects")
@@ -327,19 +366,32 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     env = dict(os.environ)
     env.setdefault("FPGS_FLOW_WEIGHTS", str(REPO.parent / "shared" / "weights"))
     data = a.data.resolve()
+    if a.scene and a.gaussians:
+        ap.error("--scene runs that scene: not with --gaussians")
+    try:
+        view_list = view_counts(a.views)
+        given = ply_count(a.scene) if a.scene else None
+    except (OSError, ValueError) as e:
+        ap.error(str(e))
+    n_list = [given] if given else counts(a.gaussians or "1e5,3e5,1e6")
+    if len(view_list) > 1 and len(n_list) > 1:
+        ap.error("a series in views takes one scene: one --gaussians count, or --scene")
     town, generation = ensure_town(data, a.size, a.seed, env)
-    root, n_views = view_subset(town, a.views, data)
+    subsets = [view_subset(town, v, data) for v in view_list]
     pipe_names = [s["name"] for s in yaml.safe_load((REPO / "pipeline_city_large.yaml").read_text())["stages"]]
     only = [x.strip() for x in a.only.split(",") if x.strip()] if a.only else None
     unknown = sorted(set(only or []) - set(pipe_names))
     if unknown:
         ap.error(f"--only: no such stage in pipeline_city_large.yaml: {', '.join(unknown)}")
     timed_names = only or pipe_names
-    result: dict[str, Any] = {"size": a.size, "views": n_views, "town": str(town), "dataset_root": str(root), "only": only,
+    series = [n for _, n in subsets]
+    result: dict[str, Any] = {"size": a.size, "views": series[0] if len(series) == 1 else series, "town": str(town),
+                              "dataset_roots": [str(r) for r, _ in subsets], "only": only,
                               "town_generation": generation, "workers": a.workers, "threads_per_task": a.threads,
                               "cpus": os.cpu_count(), "load_average_start": os.getloadavg(), "runs": []}
-    for n in counts(a.gaussians):
-        ply = data / f"surfels_{town.name}_{n}.ply"
+    runs = [(root, n_views, n) for root, n_views in subsets for n in n_list]
+    for root, n_views, n in runs:
+        ply = a.scene.resolve() if a.scene else data / f"surfels_{town.name}_{n}.ply"
         scene: dict[str, Any] = {"ply": str(ply)}
         if not ply.is_file():
             cmd = [sys.executable, "-m", "fpgs_flow.cli", "synth", "surfels", "--dataset", str(town),
@@ -347,9 +399,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             scene.update(command=" ".join(cmd[2:]), **timed(cmd, env, data / f"surfels_{n}.log"))
         # one workspace for every count: what does not depend on the scene
         # (ingest, features, autoencoder, dictionary) is built once, then cached
-        folder = data / f"project_{root.name}"
+        folder = data / (f"project_{root.name}_{ply.stem}" if a.scene else f"project_{root.name}")
         pipe, path = project(folder, root, ply, a.workers, a.threads)
-        run: dict[str, Any] = {"gaussians": n, "scene": scene, "stages": {}}
+        run: dict[str, Any] = {"gaussians": n, "views": n_views, "scene": scene, "stages": {}}
         if a.whole:  # the file as users run it: one process, its workers, every stage
             path.write_text(yaml.safe_dump(pipe, sort_keys=False))
             cmd = [sys.executable, "-m", "fpgs_flow.cli", "run", str(path), "--no-progress"]
@@ -357,7 +409,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             run["stages"] = {stage: stage_facts(folder / "ws", stage) for stage in pipe_names}
             if run["whole_run"]["rc"] == 0:
                 run["quality"] = quality(folder / "ws", root, folder / "report_city_large")
-            print(f"N={n:>9} whole run: wall {run['whole_run']['wall_s']:.1f} s, main rss "
+            print(f"N={n:>9} views={n_views} whole run: wall {run['whole_run']['wall_s']:.1f} s, main rss "
                   f"{run['whole_run']['main_peak_rss_mb']:.0f} MB, worker rss {run['whole_run']['child_peak_rss_mb']:.0f} MB",
                   flush=True)
             if run["whole_run"]["rc"] != 0:
@@ -383,10 +435,15 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         result["runs"].append(run)
         a.out.write_text(json.dumps(result, indent=1))  # what is measured so far, should a later count not finish
     done = [r for r in result["runs"] if "failed_at" not in r]
-    ns = [r.get("gaussians_exact", r["gaussians"]) for r in done]
-    result["growth"] = {s: fit_exponent(ns, [r["stages"][s]["task_seconds"] for r in done]) for s in timed_names}
+    if len(series) == 1:  # growth in N at fixed views
+        xs = [r.get("gaussians_exact", r["gaussians"]) for r in done]
+        result["growth"] = {s: fit_exponent(xs, [r["stages"][s]["task_seconds"] for r in done]) for s in timed_names}
+    else:  # a series in views: growth in the view count, one N
+        xs = [r["views"] for r in done]
+        result["growth_in_views"] = {s: fit_exponent(xs, [r["stages"][s]["task_seconds"] for r in done])
+                                     for s in timed_names}
     if not a.whole:  # per-stage processes: their wall time too
-        result["growth_wall"] = {s: fit_exponent(ns, [r["stages"][s]["wall_s"] for r in done]) for s in timed_names}
+        result["growth_wall"] = {s: fit_exponent(xs, [r["stages"][s]["wall_s"] for r in done]) for s in timed_names}
     result["load_average_end"] = os.getloadavg()
     result["plot"] = plot(result, a.plot) if done else "no completed run: no plot"
     a.out.write_text(json.dumps(result, indent=1))
