@@ -8,7 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from fpgs_flow.cli.progress import ProgressLines
+from fpgs_flow.cli.progress import ProgressLines, RichReporter
 
 from test_engine_pipeline import make_pipeline
 
@@ -46,3 +46,19 @@ def test_a_data_command_logged_to_a_file_shows_progress(tmp_path):
     assert out.returncode == 0, out.stderr
     lines = [ln for ln in out.stderr.splitlines() if "%" in ln]
     assert lines and lines[-1].startswith("100%"), out.stderr
+
+
+def test_logged_progress_and_task_lines_are_not_wrapped(monkeypatch):
+    import io
+
+    from types import SimpleNamespace
+
+    err = io.StringIO()
+    monkeypatch.setattr(sys, "stderr", err)
+    rep = RichReporter(enabled=True)
+    task_id = "render_stylized_chunks[chunk=c000of008,style=sunset]"
+    rep.task_progress(task_id, 0.09, "rendered test_0000 (1/11) " + "x" * 80)
+    rep.task_finished(SimpleNamespace(id=task_id, stage="render_stylized_chunks", reason="new"), "executed",
+                      {"seconds": 12.5})
+    lines = err.getvalue().splitlines()
+    assert len(lines) == 2 and lines[0].startswith(task_id + "   9% rendered") and lines[1].endswith("12.5 s (new)")

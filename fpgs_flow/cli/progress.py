@@ -49,7 +49,10 @@ class RichReporter:
         self._bars: dict[str, Any] = {}
         self._stage_of: dict[str, str] = {}
         self._lock = threading.Lock()
-        self._lines = None if self.console.is_terminal else ProgressLines(lambda t: self.console.print(escape(t), highlight=False))
+        self._lines = None
+        if not self.console.is_terminal:  # a log: whole lines, not wrapped at rich's default 80 columns
+            self.console.soft_wrap = True
+            self._lines = ProgressLines(lambda t: self.console.print(escape(t), highlight=False))
 
     def __enter__(self) -> "RichReporter":
         if self.enabled and not self.dry_run:
