@@ -181,4 +181,5 @@ def reconstruct(ctx: StageContext) -> None:
     }
     ctx.output("metrics.json").write_text(json.dumps(metrics, indent=1))
     ctx.record(psnr_test=ev["psnr"], n_gaussians=result.n_gaussians, iterations=result.iterations)
-    ctx.progress(1.0, f"done: {result.n_gaussians} Gaussians, held-out PSNR {ev['psnr']}")
+    held_out = f"{ev['psnr']:.2f} dB" if isinstance(ev.get("psnr"), (int, float)) else "not measured"
+    ctx.progress(1.0, f"done: {result.n_gaussians} Gaussians, held-out PSNR {held_out}")
