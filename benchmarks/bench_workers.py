@@ -118,7 +118,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("/tmp/bench_workers"))
     a = ap.parse_args()
     os.environ.setdefault("FPGS_FLOW_WEIGHTS", str(Path(__file__).resolve().parents[2] / "shared" / "weights"))
-    pipeline = prepare(a.out, a.size, a.gaussians, a.chunks)
+    pipeline = prepare(a.out.resolve(), a.size, a.gaussians, a.chunks)  # city.yaml's paths are read from its folder
     from fpgs_flow.engine.config import load_pipeline
     from fpgs_flow.engine.execute import run_pipeline
 
