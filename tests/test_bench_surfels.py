@@ -4,20 +4,18 @@ options reach the build."""
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import pytest
+
+from script_modules import load_script
 
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def _bench():
-    spec = importlib.util.spec_from_file_location("bench_surfels", ROOT / "benchmarks" / "bench_surfels.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("benchmarks/bench_surfels.py")
 
 
 @pytest.fixture(scope="module")
@@ -73,10 +71,7 @@ def test_validate_holds_training_views_out_of_placement_and_fit(town):
 
 
 def _errors():
-    spec = importlib.util.spec_from_file_location("heldout_errors", ROOT / "benchmarks" / "heldout_errors.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("benchmarks/heldout_errors.py")
 
 
 def test_heldout_errors_put_the_error_where_it_is(town, tmp_path):

@@ -144,15 +144,13 @@ def test_sh_degree_cap_changes_colour_only_with_rest_coefficients():
 
 
 def test_check_gsplat_tool_exits_cleanly_without_cuda(capsys, monkeypatch):
-    import importlib.util
     import json
-    from pathlib import Path
 
     if torch.cuda.is_available():
         pytest.skip("CUDA present: run tools/check_gsplat.py itself")
-    spec = importlib.util.spec_from_file_location("check_gsplat", Path(__file__).parents[1] / "tools" / "check_gsplat.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    from script_modules import load_script
+
+    mod = load_script("tools/check_gsplat.py")
     monkeypatch.setattr("sys.argv", ["check_gsplat.py"])
     assert mod.main() == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])

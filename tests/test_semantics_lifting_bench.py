@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 
 import cv2
@@ -10,16 +9,14 @@ import numpy as np
 import torch
 
 from fpgs_flow.semantics.features import FrameRecord
+from script_modules import load_script
 
 ROOT = Path(__file__).resolve().parents[1]
 SKY = 23
 
 
 def _bench():
-    spec = importlib.util.spec_from_file_location("bench_lifting", ROOT / "benchmarks" / "bench_lifting.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("benchmarks/bench_lifting.py")
 
 
 def _frame(tmp_path, w=48, h=32):
