@@ -28,8 +28,7 @@ def _psnr(se: float, n: int) -> float | None:
 
 def breakdown(render: Path, dataset: Path) -> dict:
     from fpgs_flow.data.labels import SKY
-    from fpgs_flow.data.synth.surfels import _read_rgb
-    from fpgs_flow.evaluation.views import ViewSet
+    from fpgs_flow.evaluation.views import ViewSet, read_rgb_float
     from fpgs_flow.semantics.labels import read_label_map
 
     vs = ViewSet.open(render)
@@ -44,7 +43,7 @@ def breakdown(render: Path, dataset: Path) -> dict:
         g[1] += int(mask.sum())
 
     for r in tests:
-        se = ((vs.image(r) - _read_rgb(dataset / r["image_path"])) ** 2).mean(-1)
+        se = ((vs.image(r) - read_rgb_float(dataset / r["image_path"])) ** 2).mean(-1)
         alpha = vs.alpha(r)
         labels = read_label_map(dataset / r["semantic_path"])
         if labels.shape != alpha.shape:

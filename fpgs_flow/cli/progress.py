@@ -52,7 +52,8 @@ class RichReporter:
         self._lines = None
         if not self.console.is_terminal:  # a log: whole lines, not wrapped at rich's default 80 columns
             self.console.soft_wrap = True
-            self._lines = ProgressLines(lambda t: self.console.print(escape(t), highlight=False))
+            if enabled and not dry_run:
+                self._lines = ProgressLines(lambda t: self.console.print(escape(t), highlight=False))
 
     def __enter__(self) -> "RichReporter":
         if self.enabled and not self.dry_run:
@@ -106,7 +107,7 @@ class RichReporter:
             if self._progress is not None and bar is not None:
                 label = task_id.split("[", 1)[-1].rstrip("]")
                 self._progress.update(bar, description=escape(f"{label} {fraction * 100:3.0f}% {message}"))
-            if self.enabled and not self.dry_run and self._lines is not None:
+            if self._lines is not None:
                 self._lines.update(task_id, fraction, message)
 
     def stage_skipped(self, stage: str, reason: str) -> None:
