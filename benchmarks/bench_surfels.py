@@ -7,7 +7,12 @@ one owner per surface cell (``surfel_scene.owner_table``), without the
 planner's count search, at one colour tolerance. The test views among them
 are rendered; per view the PSNR, the PSNR on the pixels its next view also
 sees, and, as the ceiling of any placement from that view, the PSNR of the
-next view warped bilinearly into it through the true depth on those pixels.
+next view warped bilinearly into it through the true depth on those pixels;
+and the PSNR on the pixels some training view of the stretch sees
+(``psnr_trained``: a stretch alone leaves the rest of the town unseen, so
+this is the score a choice is made on), with the share of those pixels the
+discs leave partly uncovered (``thin_cover_trained``, alpha < 0.95: gaps
+no training view sees, so no fit closes them).
 ``--own`` renders the training views instead (what a view's own discs give);
 ``--fit-epochs N`` fits the discs to the stretch's training views first
 (:mod:`fpgs_flow.data.synth.surfel_fit`), ``--lr-scale k`` with every
@@ -29,6 +34,23 @@ from pathlib import Path
 import numpy as np
 
 
+def _into(t, a) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where the true surface of frame ``t``'s pixels falls in frame ``a``: pixel
+    coordinates (u, v) of ``a`` (for cv2.remap) and the mask of ``t``'s pixels
+    that ``a`` sees (in front of it, inside it, not hidden)."""
+    import cv2
+
+    pw = t.points.reshape(-1, 3) @ t.cam_to_world[:3, :3].T + t.cam_to_world[:3, 3]
+    w2c = np.linalg.inv(a.cam_to_world)
+    pc = pw @ w2c[:3, :3].T + w2c[:3, 3]
+    z = np.maximum(pc[:, 2], 1e-6)
+    u = (pc[:, 0] / z * a.fx + a.cx - 0.5).reshape(t.depth.shape).astype(np.float32)
+    v = (pc[:, 1] / z * a.fy + a.cy - 0.5).reshape(t.depth.shape).astype(np.float32)
+    seen = cv2.remap(a.depth.astype(np.float32), u, v, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT)
+    zt = pc[:, 2].reshape(t.depth.shape)
+    return u, v, (t.depth > 0) & (zt > 0) & (np.abs(seen - zt) < 0.02 * seen)
+
+
 def neighbour_warp(root: Path, test: dict, nxt: dict) -> tuple[np.ndarray, np.ndarray]:
     """The next view's image warped into ``test`` (bilinear, through the test
     view's true depth) and the mask of test pixels the next view sees."""
@@ -37,16 +59,21 @@ def neighbour_warp(root: Path, test: dict, nxt: dict) -> tuple[np.ndarray, np.nd
     from fpgs_flow.data.synth.surfels import dataset_frame
 
     t, a = dataset_frame(root, test), dataset_frame(root, nxt)
-    pw = t.points.reshape(-1, 3) @ t.cam_to_world[:3, :3].T + t.cam_to_world[:3, 3]
-    w2c = np.linalg.inv(a.cam_to_world)
-    pc = pw @ w2c[:3, :3].T + w2c[:3, 3]
-    z = np.maximum(pc[:, 2], 1e-6)
-    u = (pc[:, 0] / z * a.fx + a.cx - 0.5).reshape(t.depth.shape).astype(np.float32)
-    v = (pc[:, 1] / z * a.fy + a.cy - 0.5).reshape(t.depth.shape).astype(np.float32)
-    warped = cv2.remap(a.rgb, u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-    seen = cv2.remap(a.depth.astype(np.float32), u, v, cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT)
-    zt = pc[:, 2].reshape(t.depth.shape)
-    return warped, (t.depth > 0) & (zt > 0) & (np.abs(seen - zt) < 0.02 * seen)
+    u, v, seen = _into(t, a)
+    return cv2.remap(a.rgb, u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT), seen
+
+
+def seen_by_any(root: Path, test: dict, others: list[dict]) -> np.ndarray:
+    """The mask of ``test``'s surface pixels that at least one of ``others`` sees:
+    what a placement from those views can show at all (a stretch taken alone
+    leaves the rest of the town unseen)."""
+    from fpgs_flow.data.synth.surfels import dataset_frame
+
+    t = dataset_frame(root, test)
+    mask = np.zeros(t.depth.shape, bool)
+    for o in others:
+        mask |= _into(t, dataset_frame(root, o))[2]
+    return mask
 
 
 def build(root: Path, train: list[dict], opts, tol: float):
@@ -73,7 +100,7 @@ def build(root: Path, train: list[dict], opts, tol: float):
 def main(argv: list[str] | None = None) -> dict:
     import torch
 
-    from fpgs_flow.data.synth.surfels import SCENE_OPTIONS, _read_rgb, _scene
+    from fpgs_flow.data.synth.surfels import SCENE_OPTIONS, _read_rgb, _scene, dataset_frame
     from fpgs_flow.evaluation.metrics import psnr
     from fpgs_flow.gaussians.camera import Camera
     from fpgs_flow.gaussians.render import render
@@ -119,9 +146,15 @@ def main(argv: list[str] | None = None) -> dict:
     for c in shown:
         cam = Camera(c["width"], c["height"], c["fx"], c["fy"], c["cx"], c["cy"], np.asarray(c["cam_to_world"]))
         with torch.no_grad():
-            rgb = render(g, cam).rgb.clamp(0, 1).numpy()
+            out = render(g, cam)
+        rgb, alpha = out.rgb.clamp(0, 1).numpy(), out.alpha.numpy()
         gt = _read_rgb(a.dataset / "images" / c["name"])
-        rec = {"psnr": round(psnr(rgb, gt), 3)}
+        surface = dataset_frame(a.dataset, c).depth > 0
+        # surface pixels the discs leave partly uncovered (gaps a training view cannot see)
+        rec = {"psnr": round(psnr(rgb, gt), 3), "thin_cover": round(float((alpha[surface] < 0.95).mean()), 4)}
+        trained = seen_by_any(a.dataset, c, train)
+        rec.update(trained_share=round(float(trained.mean()), 3), psnr_trained=round(psnr(rgb, gt, trained), 3),
+                   thin_cover_trained=round(float((alpha[trained] < 0.95).mean()), 4))
         k = int(Path(c["name"]).stem.split("_")[-1])
         if not a.own and k + 1 < len(cams):
             warped, seen = neighbour_warp(a.dataset, c, cams[k + 1])
@@ -129,14 +162,15 @@ def main(argv: list[str] | None = None) -> dict:
                        psnr_unseen=round(psnr(rgb, gt, ~seen), 3), warp_ceiling_seen=round(psnr(warped, gt, seen), 3))
         views[c["name"]] = rec
     def mean(key: str) -> float | None:
-        vals = [v[key] for v in views.values() if key in v]
+        vals = [v[key] for v in views.values() if key in v and np.isfinite(v[key])]  # nan: an empty mask
         return round(float(np.mean(vals)), 3) if vals else None
 
     out = {"views": a.views, "train_views": len(train), "discs": g.n, "per_spacing_px": per_spacing,
            "options": {"tol": a.tol, "levels": list(opts.levels), "min_cos": opts.min_cos, "scale": opts.scale,
                        "owner_voxel": a.owner_voxel, "owner_share": a.owner_share, "lr_scale": a.lr_scale,
                        "rendered": "held-out training views" if held else "train" if a.own else "test"},
-           "mean_psnr": mean("psnr"), "mean_psnr_seen": mean("psnr_seen"), "mean_warp_ceiling_seen": mean("warp_ceiling_seen"),
+           "mean_psnr": mean("psnr"), "mean_thin_cover": mean("thin_cover"),
+           "mean_psnr_trained": mean("psnr_trained"), "mean_thin_cover_trained": mean("thin_cover_trained"), "mean_psnr_seen": mean("psnr_seen"), "mean_warp_ceiling_seen": mean("warp_ceiling_seen"),
            "fit": fit_facts, "per_view": views, "seconds": round(time.perf_counter() - t0, 1)}
     print(json.dumps(out, indent=1))
     return out

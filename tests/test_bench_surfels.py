@@ -31,6 +31,9 @@ def test_held_out_views_against_the_neighbour_warp(town, capsys):
     assert out["mean_warp_ceiling_seen"] > 27.0
     for v in out["per_view"].values():
         assert 0.05 < v["seen_by_next"] < 1.0 and v["psnr_seen"] > v["psnr_unseen"]
+        # the next view is a training view: what any training view sees holds what it sees
+        assert v["seen_by_next"] <= v["trained_share"] <= 1.0 and v["psnr_trained"] > v["psnr"]
+        assert 0.0 <= v["thin_cover_trained"] <= v["thin_cover"] + 0.05
     assert '"discs"' in capsys.readouterr().out  # one JSON object on stdout
 
 
