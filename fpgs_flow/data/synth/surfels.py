@@ -69,12 +69,14 @@ class SurfelOptions:
 
 
 #: Options for a scene to render: no holes at label boundaries, sky discs,
-#: discs refined where colour or geometry changes. A disc stretches at most
-#: 2x along its foreshortened axis: one that a grazing view stretched
-#: further shows as a long petal from every other view (streets of the large
-#: town: 20.3 -> 21.1 dB held out, docs/benchmarks.md).
+#: discs refined where colour or geometry changes. A disc stretches up to 5x
+#: along its foreshortened axis (``min_cos`` 0.2): a shorter stretch leaves
+#: rows of discs with gaps between them on ground seen grazing, which no
+#: training view sees and so no fit closes, while the petals of a longer
+#: one are seen and fitted away (held-out training views of a street
+#: stretch: 19.6 dB at a 2x stretch, 23.4 dB at 5x; docs/benchmarks.md).
 SCENE_OPTIONS = SurfelOptions(levels=(32, 16, 8, 4, 2, 1), max_depth=None, strict=False, color_tol=0.1,
-                              plane_tol=0.02, sky_distance=20_000.0, min_cos=0.5)
+                              plane_tol=0.02, sky_distance=20_000.0, min_cos=0.2)
 
 
 @dataclass
