@@ -63,13 +63,12 @@ def neighbour_warp(root: Path, test: dict, nxt: dict) -> tuple[np.ndarray, np.nd
     return cv2.remap(a.rgb, u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT), seen
 
 
-def seen_by_any(root: Path, test: dict, others: list[dict]) -> np.ndarray:
-    """The mask of ``test``'s surface pixels that at least one of ``others`` sees:
-    what a placement from those views can show at all (a stretch taken alone
-    leaves the rest of the town unseen)."""
+def seen_by_any(root: Path, t, others: list[dict]) -> np.ndarray:
+    """The mask of frame ``t``'s surface pixels that at least one of the views
+    ``others`` sees: what a placement from those views can show at all (a
+    stretch taken alone leaves the rest of the town unseen)."""
     from fpgs_flow.data.synth.surfels import dataset_frame
 
-    t = dataset_frame(root, test)
     mask = np.zeros(t.depth.shape, bool)
     for o in others:
         mask |= _into(t, dataset_frame(root, o))[2]
@@ -149,10 +148,10 @@ def main(argv: list[str] | None = None) -> dict:
             out = render(g, cam)
         rgb, alpha = out.rgb.clamp(0, 1).numpy(), out.alpha.numpy()
         gt = _read_rgb(a.dataset / "images" / c["name"])
-        surface = dataset_frame(a.dataset, c).depth > 0
+        frame = dataset_frame(a.dataset, c)
         # surface pixels the discs leave partly uncovered (gaps a training view cannot see)
-        rec = {"psnr": round(psnr(rgb, gt), 3), "thin_cover": round(float((alpha[surface] < 0.95).mean()), 4)}
-        trained = seen_by_any(a.dataset, c, train)
+        rec = {"psnr": round(psnr(rgb, gt), 3), "thin_cover": round(float((alpha[frame.depth > 0] < 0.95).mean()), 4)}
+        trained = seen_by_any(a.dataset, frame, train)
         rec.update(trained_share=round(float(trained.mean()), 3), psnr_trained=round(psnr(rgb, gt, trained), 3),
                    thin_cover_trained=round(float((alpha[trained] < 0.95).mean()), 4))
         k = int(Path(c["name"]).stem.split("_")[-1])
@@ -170,7 +169,8 @@ def main(argv: list[str] | None = None) -> dict:
                        "owner_voxel": a.owner_voxel, "owner_share": a.owner_share, "lr_scale": a.lr_scale,
                        "rendered": "held-out training views" if held else "train" if a.own else "test"},
            "mean_psnr": mean("psnr"), "mean_thin_cover": mean("thin_cover"),
-           "mean_psnr_trained": mean("psnr_trained"), "mean_thin_cover_trained": mean("thin_cover_trained"), "mean_psnr_seen": mean("psnr_seen"), "mean_warp_ceiling_seen": mean("warp_ceiling_seen"),
+           "mean_psnr_trained": mean("psnr_trained"), "mean_thin_cover_trained": mean("thin_cover_trained"),
+           "mean_psnr_seen": mean("psnr_seen"), "mean_warp_ceiling_seen": mean("warp_ceiling_seen"),
            "fit": fit_facts, "per_view": views, "seconds": round(time.perf_counter() - t0, 1)}
     print(json.dumps(out, indent=1))
     return out
