@@ -51,28 +51,31 @@ def _into(t, a) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return u, v, (t.depth > 0) & (zt > 0) & (np.abs(seen - zt) < 0.02 * seen)
 
 
-def neighbour_warp(root: Path, test: dict, nxt: dict) -> tuple[np.ndarray, np.ndarray]:
-    """The next view's image warped into ``test`` (bilinear, through the test
-    view's true depth) and the mask of test pixels the next view sees."""
+def neighbour_warp(root: Path, t, nxt: dict) -> tuple[np.ndarray, np.ndarray]:
+    """The next view's image warped into the scored frame ``t`` (bilinear,
+    through its true depth) and the mask of its pixels the next view sees."""
     import cv2
 
     from fpgs_flow.data.synth.surfels import dataset_frame
 
-    t, a = dataset_frame(root, test), dataset_frame(root, nxt)
+    a = dataset_frame(root, nxt)
     u, v, seen = _into(t, a)
     return cv2.remap(a.rgb, u, v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT), seen
 
 
-def seen_by_any(root: Path, t, others: list[dict]) -> np.ndarray:
-    """The mask of frame ``t``'s surface pixels that at least one of the views
-    ``others`` sees: what a placement from those views can show at all (a
-    stretch taken alone leaves the rest of the town unseen)."""
+def seen_by_any(root: Path, frames: list, others: list[dict]) -> list[np.ndarray]:
+    """Per frame of ``frames``, the mask of its surface pixels that at least one
+    of the views ``others`` sees: what a placement from those views can show
+    at all (a stretch taken alone leaves the rest of the town unseen). Each
+    of ``others`` is read once."""
     from fpgs_flow.data.synth.surfels import dataset_frame
 
-    mask = np.zeros(t.depth.shape, bool)
+    masks = [np.zeros(t.depth.shape, bool) for t in frames]
     for o in others:
-        mask |= _into(t, dataset_frame(root, o))[2]
-    return mask
+        a = dataset_frame(root, o)
+        for mask, t in zip(masks, frames):
+            mask |= _into(t, a)[2]
+    return masks
 
 
 def build(root: Path, train: list[dict], opts, tol: float):
@@ -99,7 +102,7 @@ def build(root: Path, train: list[dict], opts, tol: float):
 def main(argv: list[str] | None = None) -> dict:
     import torch
 
-    from fpgs_flow.data.synth.surfels import SCENE_OPTIONS, _read_rgb, _scene, dataset_frame
+    from fpgs_flow.data.synth.surfels import SCENE_OPTIONS, _scene, dataset_frame
     from fpgs_flow.evaluation.metrics import psnr
     from fpgs_flow.gaussians.camera import Camera
     from fpgs_flow.gaussians.render import render
@@ -142,21 +145,19 @@ def main(argv: list[str] | None = None) -> dict:
         fit = SurfelFit(epochs=a.fit_epochs, lr_scale=a.lr_scale)
         g, fit_facts = fit_surfels(g, [v for v in dataset_fit_views(a.dataset) if v.name in names], fit)
     views = {}
-    for c in shown:
+    frames = [dataset_frame(a.dataset, c) for c in shown]
+    for c, frame, trained in zip(shown, frames, seen_by_any(a.dataset, frames, train)):
         cam = Camera(c["width"], c["height"], c["fx"], c["fy"], c["cx"], c["cy"], np.asarray(c["cam_to_world"]))
         with torch.no_grad():
             out = render(g, cam)
-        rgb, alpha = out.rgb.clamp(0, 1).numpy(), out.alpha.numpy()
-        gt = _read_rgb(a.dataset / "images" / c["name"])
-        frame = dataset_frame(a.dataset, c)
+        rgb, alpha, gt = out.rgb.clamp(0, 1).numpy(), out.alpha.numpy(), frame.rgb
         # surface pixels the discs leave partly uncovered (gaps a training view cannot see)
         rec = {"psnr": round(psnr(rgb, gt), 3), "thin_cover": round(float((alpha[frame.depth > 0] < 0.95).mean()), 4)}
-        trained = seen_by_any(a.dataset, frame, train)
         rec.update(trained_share=round(float(trained.mean()), 3), psnr_trained=round(psnr(rgb, gt, trained), 3),
                    thin_cover_trained=round(float((alpha[trained] < 0.95).mean()), 4))
         k = int(Path(c["name"]).stem.split("_")[-1])
         if not a.own and k + 1 < len(cams):
-            warped, seen = neighbour_warp(a.dataset, c, cams[k + 1])
+            warped, seen = neighbour_warp(a.dataset, frame, cams[k + 1])
             rec.update(seen_by_next=round(float(seen.mean()), 3), psnr_seen=round(psnr(rgb, gt, seen), 3),
                        psnr_unseen=round(psnr(rgb, gt, ~seen), 3), warp_ceiling_seen=round(psnr(warped, gt, seen), 3))
         views[c["name"]] = rec

@@ -3,13 +3,9 @@ options, the view subsets it writes, the scene count and the exponent fit."""
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import pytest
 
 from script_modules import load_script
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def _bench():

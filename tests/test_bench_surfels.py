@@ -4,14 +4,9 @@ options reach the build."""
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import pytest
 
 from script_modules import load_script
-
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def _bench():

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import cv2
 import numpy as np
 import torch
@@ -11,7 +9,6 @@ import torch
 from fpgs_flow.semantics.features import FrameRecord
 from script_modules import load_script
 
-ROOT = Path(__file__).resolve().parents[1]
 SKY = 23
 
 
