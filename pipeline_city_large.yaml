@@ -9,7 +9,7 @@
 #   FPGS_FLOW_WEIGHTS=../shared/weights fpgs-flow run pipeline_city_large.yaml
 workspace: workspace/city_large
 dataset: data_manifests/city_large.yaml
-# lift_views, render, baseline2d and evaluate_semantics split their views into this many parallel tasks
+# lift_views, render, baseline2d, evaluate and evaluate_semantics split their views into this many parallel tasks
 view_chunks: 8
 
 stages:
@@ -112,11 +112,18 @@ stages:
     partition: style
     inputs: {views: baseline2d_chunks}
 
-  # per style: warp error, palette ground truth, content, style fidelity
-  - name: evaluate
-    uses: evaluate
-    partition: style
+  # per style and view chunk: the warp errors of every N-th pair, palette
+  # ground truth and content of every N-th test view, their pooled colours;
+  # per style, the chunks summed up into the metrics (style fidelity too)
+  - name: evaluate_chunks
+    uses: evaluate_views
+    partition: chunk_style
     inputs: {original: render_original, stylized: render_stylized, baseline: baseline2d}
+
+  - name: evaluate
+    uses: collect_evaluation
+    partition: style
+    inputs: {parts: evaluate_chunks, original: render_original, stylized: render_stylized}
 
   # the lifted field's semantic accuracy, once for every style: the class
   # confusions of the original render's chunks, added up

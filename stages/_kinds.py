@@ -162,6 +162,7 @@ KINDS = {
     "lift_sums": Kind("one view part's sums of an average lift (LiftSums)", _lift_sums),
     "json": Kind("a JSON document (its parsed value)", _json),
     "evaluation": Kind("the evaluation metrics (metrics.json, parsed)", _json),
+    "evaluation_part": Kind("one view part's evaluation sums of a style (part.json, parsed)", _json),
     "figures": PathKind("a folder of PNG figures (its path)"),
     "frames": PathKind("a folder of rendered PNG frames (its path)"),
     "image": PathKind("a PNG image (its path)"),

@@ -150,7 +150,7 @@ class EvaluateParams(EvalOptions):
     semantic_encoder: Literal["labels", "other"] = "labels"
 
 
-def _style_items(ctx: StageContext, name: str) -> dict[str, ViewSet]:
+def style_items(ctx: StageContext, name: str) -> dict[str, ViewSet]:
     """style name -> upstream views, from a style partition or a dict over styles."""
     items = ctx.load_by(name, "style")
     if "" in items:
@@ -159,7 +159,8 @@ def _style_items(ctx: StageContext, name: str) -> dict[str, ViewSet]:
     return items
 
 
-def _references(ctx: StageContext, style: str, root: str | None) -> list[Path]:
+def style_references(ctx: StageContext, style: str, root: str | None) -> list[Path]:
+    """The reference images of ``style``: its partition's files, else the synthetic dataset's ``styles/<style>/images``."""
     files = list(ctx.partition_files.get("style", [])) if ctx.partition.get("style") == style else []
     if not files and root is not None:
         folder = Path(root) / "styles" / style / "images"
@@ -170,7 +171,7 @@ def _references(ctx: StageContext, style: str, root: str | None) -> list[Path]:
 
 @stage(
     "evaluate",
-    version="1",
+    version="2",
     params=EvaluateParams,
     inputs={"original": "views", "stylized": "views", "baseline": Input("views", required=False),
             "autoencoder": Input("autoencoder", required=False)},
@@ -179,17 +180,14 @@ def _references(ctx: StageContext, style: str, root: str | None) -> list[Path]:
 )
 def evaluate(ctx: StageContext) -> None:
     """Warp error (3D vs 2D baseline), palette ground truth, content, style fidelity, semantics."""
-    import json
-    import math
-
     from fpgs_flow.evaluation.evaluate import evaluate_style
 
     p: EvaluateParams = ctx.params  # type: ignore[assignment]
     opt = config_from(p, EvalOptions)
     try:
         original = ctx.load_one("original")
-        stylized = _style_items(ctx, "stylized")
-        baseline = _style_items(ctx, "baseline")
+        stylized = style_items(ctx, "stylized")
+        baseline = style_items(ctx, "baseline")
     except (FileNotFoundError, ValueError) as e:
         raise StageError(str(e)) from None
     if not stylized:
@@ -197,27 +195,37 @@ def evaluate(ctx: StageContext) -> None:
     root = original.dataset_root(context_dataset_root(ctx))
     figures = ctx.output("figures")
     figures.mkdir(parents=True)
+    summaries, rows = {}, []
+    for i, (style, sv) in enumerate(sorted(stylized.items())):
+        try:
+            summaries[style], style_rows = evaluate_style(
+                style, original, sv, baseline.get(style), references=style_references(ctx, style, root),
+                dataset_root=root, options=opt, figures=figures / style,
+                progress=lambda f, m, i=i: ctx.progress((i + f) / (len(stylized) + 1), m))
+        except (FileNotFoundError, ValueError) as e:
+            raise StageError(f"style {style!r}: {e}") from None
+        rows += style_rows
+    semantic, sem_rows = _semantic_accuracy(
+        ctx, original, p, root, lambda f, m: ctx.progress((len(stylized) + f) / (len(stylized) + 1), m))
+    write_evaluation(ctx, opt, original, stylized, summaries, rows + sem_rows, semantic)
+
+
+def write_evaluation(ctx: StageContext, opt: EvalOptions, original: ViewSet, stylized: dict[str, ViewSet],
+                     summaries: dict[str, dict], rows: list[dict], semantic: dict) -> None:
+    """metrics.json (every style's summary, the options, the renders' facts,
+    the semantic accuracy) and metrics.parquet (the rows) of an evaluation."""
+    import math
+
     # the renders' recorded paths, relative to this artifact folder (metrics.json's)
     result: dict = {"schema_version": 1, "styles": {}, "options": opt.model_dump(mode="json"),
                     "renders": {"original": rebased_info(original, ctx.out_dir),
                                 "stylized": {s: rebased_info(v, ctx.out_dir) for s, v in stylized.items()}}}
-    rows = []
-    for i, (style, sv) in enumerate(sorted(stylized.items())):
-        try:
-            summary, style_rows = evaluate_style(
-                style, original, sv, baseline.get(style), references=_references(ctx, style, root), dataset_root=root,
-                options=opt, figures=figures / style,
-                progress=lambda f, m, i=i: ctx.progress((i + f) / (len(stylized) + 1), m))
-        except (FileNotFoundError, ValueError) as e:
-            raise StageError(f"style {style!r}: {e}") from None
+    for style, summary in summaries.items():
         fidelity = summary.get("style_fidelity") or {}
         if "references" in fidelity:  # relative to metrics.json's folder, so a moved workspace keeps them
             fidelity["references"] = [relative_path(f, ctx.out_dir) for f in fidelity["references"]]
         result["styles"][style] = summary
-        rows += style_rows
-    result["semantic_accuracy"], sem_rows = _semantic_accuracy(
-        ctx, original, p, root, lambda f, m: ctx.progress((len(stylized) + f) / (len(stylized) + 1), m))
-    rows += sem_rows
+    result["semantic_accuracy"] = semantic
     ctx.output("metrics.json").write_text(json.dumps(_finite(result), indent=1))
     _write_rows(rows, ctx.output("metrics.parquet"))
     facts = {}

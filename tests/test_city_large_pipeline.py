@@ -1,7 +1,7 @@
 """pipeline_city_large.yaml end to end, shrunk: the same stage graph (ingest ->
 import_scene -> partition -> index_scene -> features -> autoencoder -> lift_views
 in view chunks -> lift per block -> merge -> scene_cache -> dictionary -> stylize x 3 -> render and
-baseline2d in view chunks -> collect_views -> evaluate -> report) on the tiny town, whose surfel scene the
+baseline2d in view chunks -> collect_views -> evaluate in view chunks -> report) on the tiny town, whose surfel scene the
 dataset manifest generates on first run, as data_manifests/city_large.yaml
 does for the large town."""
 
@@ -148,6 +148,12 @@ def test_shrunk_city_large_pipeline_runs_to_the_report(city_run):
     sem_parts = [meta(res, t)["record"] for t in sorted(res.artifacts) if t.startswith("evaluate_semantics_chunks[chunk=")]
     assert len(sem_parts) == 2 and all(r["views"] > 0 for r in sem_parts)
     assert sem["views"] == sum(r["views"] for r in sem_parts) == sum(r["test_views"] for r in chunks)
+    # every style is evaluated in view chunks too, summed up per style
+    ev_parts = [meta(res, t)["record"] for t in sorted(res.artifacts) if t.startswith("evaluate_chunks[")]
+    assert len(ev_parts) == 2 * 3 and all(r["pairs"] > 0 and r["test_views"] > 0 for r in ev_parts)
+    night = json.loads((res.artifacts["evaluate[style=night]"] / "metrics.json").read_text())["styles"]["night"]
+    assert night["test_views"]["views"] == sem["views"] and night["style_fidelity"]["fpgs"]["swd_lab"] > 0
+    assert sum(r["pairs"] for r in ev_parts) == 3 * sum(c["pairs"] for c in night["consistency"].values())
     shown = json.loads((folder / "report_city_large" / "metrics.json").read_text())["semantic_accuracy"]
     assert shown["pixel_accuracy"] == pytest.approx(sem["pixel_accuracy"], abs=1e-4)
     index = folder / "report_city_large" / "index.html"

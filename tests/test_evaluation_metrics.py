@@ -100,6 +100,62 @@ def test_style_fidelity_regions():
     assert M.style_fidelity([good], [ref])["meanstd_lab"] < 1.0
 
 
+def test_lab_pools_of_parts_merge_into_the_pool_of_the_whole():
+    """Pooled Lab pixels: exact moments (numpy's mean and population std of
+    every pixel) and a capped, reproducible sample; pools of parts of an
+    image set, merged in any order, give the whole set's moments, sample and
+    style distances."""
+    rng = np.random.default_rng(1)
+    images = [rng.random((12, 10, 3)).astype(np.float32) for _ in range(4)]
+    masks = [rng.random((12, 10)) > 0.3 for _ in images]
+    labels = [np.where(rng.random((12, 10)) > 0.5, 7, 8).astype(np.uint8) for _ in images]
+    ref = rng.random((12, 12, 3)).astype(np.float32)
+    ref_labels = np.where(np.arange(144).reshape(12, 12) % 2, 7, 8).astype(np.uint8)
+
+    def pool(ix, cap=None):
+        out = M.LabPool()
+        for i in ix:
+            out.add(images[i], masks[i], labels[i], cap=cap, seed=[0, i])
+        return out
+
+    whole = pool(range(4))
+    lab = np.concatenate([M.rgb_to_lab(im)[m] for im, m in zip(images, masks)]).astype(np.float64)
+    n, mean, std = whole.statistics()
+    assert n == len(lab) == sum(int(m.sum()) for m in masks)
+    np.testing.assert_allclose(mean, lab.mean(0), rtol=1e-10)
+    np.testing.assert_allclose(std, lab.std(0), rtol=1e-8)
+    ids = np.concatenate([lb[m] for lb, m in zip(labels, masks)])
+    assert whole.statistics(7)[0] == int((ids == 7).sum())
+    np.testing.assert_allclose(whole.statistics(8)[1], lab[ids == 8].mean(0), rtol=1e-10)
+    assert len(whole.sample()) == n  # no cap: every pixel
+    merged = M.LabPool.merged([pool([3, 1]), M.LabPool(), pool([0, 2])])
+    back = M.LabPool.from_arrays(merged.to_arrays())
+    refs = M.LabPool()
+    refs.add(ref, None, ref_labels)
+    want = M.style_fidelity_of_pools(whole, refs)
+    for other in (merged, back):
+        assert other.count == n and np.array_equal(other.sample(), whole.sample())
+        got = M.style_fidelity_of_pools(other, refs)
+        assert got["swd_lab"] == want["swd_lab"] and set(got["regions"]) == {7, 8}
+        assert got["meanstd_lab"] == pytest.approx(want["meanstd_lab"], rel=1e-9)
+        assert got["region_swd_lab"] == pytest.approx(want["region_swd_lab"], rel=1e-12)
+    # the list form is the pools' distance
+    direct = M.style_fidelity(images, [ref], stylized_masks=masks, stylized_labels=labels, reference_labels=[ref_labels])
+    assert direct["swd_lab"] == want["swd_lab"] and direct["regions"] == want["regions"]
+    # a cap samples that many pixels of each image, the same ones whatever the split; moments stay exact
+    capped = pool(range(4), cap=20)
+    assert len(capped.sample()) == 4 * 20 and capped.statistics()[0] == n
+    assert np.array_equal(M.LabPool.merged([pool([2, 3], cap=20), pool([0, 1], cap=20)]).sample(), capped.sample())
+    assert not np.array_equal(pool([0], cap=20).sample(), pool([0], cap=21).sample()[:20])
+    unlabelled = M.LabPool()
+    unlabelled.add(images[0])
+    assert not unlabelled.labelled and "regions" not in M.style_fidelity_of_pools(unlabelled, refs)
+    with pytest.raises(ValueError, match="same size"):
+        unlabelled.add(images[0], None, labels[0][:5])
+    with pytest.raises(ValueError, match="at least one stylised render"):
+        M.style_fidelity_of_pools(M.LabPool(), refs)
+
+
 def test_semantic_accuracy():
     gt = np.array([[0, 0, 1, 1], [2, 2, 1, 255]])
     pred = np.array([[0, 1, 1, 1], [2, 2, 1, 0]])

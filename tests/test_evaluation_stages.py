@@ -280,3 +280,74 @@ def test_semantics_evaluated_once_reach_the_report(pipeline, tmp_path):
                                           "semantics": tmp_path / "sem"}, out))
     shown = json.loads((out / "report/metrics.json").read_text())["semantic_accuracy"]
     assert shown["pixel_accuracy"] == got["pixel_accuracy"]  # the style's evaluate had none ("skipped")
+
+
+def _close(a, b, path=""):
+    """Nested JSON values equal, floats to 1e-9 (sums added in another order)."""
+    if isinstance(a, dict):
+        assert isinstance(b, dict) and set(a) == set(b), path
+        for k in a:
+            _close(a[k], b[k], f"{path}.{k}")
+    elif isinstance(a, list):
+        assert isinstance(b, list) and len(a) == len(b), path
+        for i, (x, y) in enumerate(zip(a, b)):
+            _close(x, y, f"{path}[{i}]")
+    elif isinstance(a, float) and isinstance(b, float):
+        assert a == pytest.approx(b, rel=1e-9, abs=1e-12), path
+    else:
+        assert a == b, path
+
+
+@pytest.mark.parametrize("sample_pixels", [1_000_000, 300])
+def test_evaluation_of_view_chunks_adds_up_to_the_unchunked(pipeline, scene, tmp_path, sample_pixels):
+    """evaluate_views on each chunk of a style's views (every other pair and
+    test view), then collect_evaluation, gives evaluate's metrics of the
+    whole set: the same summary (sums added up, the same pooled pixels
+    whether the test views' colours are all kept or sampled), rows and heat
+    maps; parts of another style or other options, or a folder that is not
+    a part, are a one-line error naming it."""
+    import pyarrow.parquet as pq
+
+    from stages.evaluate_views import EvaluateViewsParams, collect_evaluation, evaluate_views
+
+    refs = {"style": [scene["ds"] / "styles/warm/images/ref_00.png"]}
+    views = {"original": pipeline / "r_orig", "stylized": pipeline / "r_styl", "baseline": pipeline / "b2d"}
+    evaluate(ctx("evaluate", EvaluateParams(style_sample_pixels=sample_pixels), views, tmp_path / "whole",
+                 {"style": "warm"}, refs))
+    parts = {}
+    for i in range(2):
+        chunk = f"c{i:03d}of002"
+        evaluate_views(ctx("evaluate_views", EvaluateViewsParams(style_sample_pixels=sample_pixels), views,
+                           tmp_path / chunk, {"chunk": chunk, "style": "warm"}))
+        parts[f"chunk={chunk},style=warm"] = tmp_path / chunk / "part.json"
+    shares = [json.loads(f.read_text()) for f in parts.values()]
+    assert [s["consistency"]["depth_short1"]["pairs"] for s in shares] == [3, 2]  # 5 pairs, every other one
+    assert [s["test_views"]["views"] for s in shares] == [1, 1]
+    joined_inputs = {"parts": parts, "original": pipeline / "r_orig", "stylized": pipeline / "r_styl"}
+    collect_evaluation(ctx("collect_evaluation", NoParams(), joined_inputs, tmp_path / "joined", {"style": "warm"}, refs))
+    whole = json.loads((tmp_path / "whole/metrics.json").read_text())
+    joined = json.loads((tmp_path / "joined/metrics.json").read_text())
+    _close(joined["styles"], whole["styles"])
+    assert joined["options"] == whole["options"] and joined["renders"] == whole["renders"]
+    fidelity = whole["styles"]["warm"]["style_fidelity"]
+    assert fidelity["fpgs"]["swd_lab"] > 0  # (the reference has no label map: no regions)
+    assert fidelity["fpgs"]["meanstd_lab"] == pytest.approx(
+        json.loads((pipeline / "eval/metrics.json").read_text())["styles"]["warm"]["style_fidelity"]["fpgs"]["meanstd_lab"])
+    key = lambda r: (r["method"], r["metric"], r["view_id"] or "", r["pair"] or "")  # noqa: E731
+    rows = {d: sorted(pq.read_table(tmp_path / d / "metrics.parquet").to_pylist(), key=key) for d in ("whole", "joined")}
+    assert len(rows["whole"]) > 50 and [key(r) for r in rows["joined"]] == [key(r) for r in rows["whole"]]
+    assert all(a["value"] == pytest.approx(b["value"], rel=1e-12, nan_ok=True) for a, b in zip(rows["joined"], rows["whole"]))
+    assert sorted(f.name for f in (tmp_path / "joined/figures/warm").iterdir()) == \
+        sorted(f.name for f in (tmp_path / "whole/figures/warm").iterdir()) != []
+    if sample_pixels != 300:
+        return
+    other = json.loads(parts["chunk=c001of002,style=warm"].read_text())
+    other["options"]["alpha_min"] = 0.9
+    parts["chunk=c001of002,style=warm"].write_text(json.dumps(other))
+    with pytest.raises(StageError, match=r"c001of002 was evaluated with other options"):
+        collect_evaluation(ctx("collect_evaluation", NoParams(), joined_inputs, tmp_path / "mixed", {"style": "warm"}, refs))
+    with pytest.raises(StageError, match=r"c000of002 evaluates style 'warm', not 'cold'"):
+        collect_evaluation(ctx("collect_evaluation", NoParams(), joined_inputs, tmp_path / "cold", {"style": "cold"}, refs))
+    (tmp_path / "c001of002" / "pools.npz").unlink()
+    with pytest.raises(StageError, match=r"c001of002: not an evaluate_views result"):
+        collect_evaluation(ctx("collect_evaluation", NoParams(), joined_inputs, tmp_path / "broken", {"style": "warm"}, refs))

@@ -7,11 +7,18 @@ with the same view ids: the original scene (its depth, alpha and images
 define every correspondence), the stylised scene and optionally the 2D
 baseline. Results: a nested summary dict and long-format rows
 (style, method, metric, view, value) for a parquet table.
+
+A style's views can be evaluated in parts (every count-th consistency pair
+and test view, :class:`StylePart`): the parts hold sums and pooled pixels
+that add up, so :func:`summarize_style` of the parts gives the numbers of
+the whole set, and no part holds more than its own views.
 """
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -45,6 +52,10 @@ class EvalOptions(BaseModel):
     flow_preset: str = "medium"
     ignore_label_ids: list[_LabelId] = Field(default_factory=list)
     heatmaps: bool = bool_field(True)
+    style_sample_pixels: int = Field(1_000_000, ge=1, le=100_000_000, strict=True,
+                                     description="pixels of each method's test renders kept, spread evenly over the "
+                                                 "views, for the sliced Wasserstein distances of style fidelity "
+                                                 "(the mean/std distances use every pixel)")
 
 
 def palette_ground_truth(dataset_root: str | Path | None, style: str, image_path: str | None) -> Path | None:
@@ -81,11 +92,39 @@ def _check_same_views(original: ViewSet, other: ViewSet, name: str) -> None:
                          "(render both with the same render parameters)")
 
 
+Part = tuple[int, int]
+#: the whole set as one part
+WHOLE: Part = (0, 1)
+
+
+def of_part(items: Sequence[Any], part: Part) -> list[Any]:
+    """Part ``(index, count)`` of ``items``: every count-th from the index-th
+    (as the renders' view chunks are cut)."""
+    index, count = part
+    if not 0 <= index < count:
+        raise ValueError(f"part {index} of {count}: give 0 <= index < count")
+    return list(items[index::count])
+
+
+def _sum(values: Sequence[float]) -> list[float]:
+    """[sum, count] of the finite values (the parts of a NaN-skipping mean)."""
+    f = [float(x) for x in values if np.isfinite(x)]
+    return [float(np.sum(f)) if f else 0.0, len(f)]
+
+
+def _mean_of(parts: Sequence[Sequence[float]]) -> float:
+    total, n = np.sum([p[0] for p in parts]), sum(int(p[1]) for p in parts)
+    return float(total / n) if n else float("nan")
+
+
 def consistency(
-    original: ViewSet, methods: Mapping[str, ViewSet], opt: EvalOptions, figures: Path | None = None
+    original: ViewSet, methods: Mapping[str, ViewSet], opt: EvalOptions, figures: Path | None = None,
+    part: Part = WHOLE,
 ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """Warp error of every method on pairs of trajectory views (falling back
-    to consecutive test views), per correspondence kind and baseline."""
+    to consecutive test views), per correspondence kind and baseline: for
+    part ``(index, count)`` of each baseline's pairs, as sums that add up
+    over the parts (:func:`consistency_summary`), and one row per pair."""
     views = original.of_kind("trajectory")
     groups = [r["trajectory"] for r in views]
     if not views:
@@ -109,11 +148,11 @@ def consistency(
             images[m][i] = methods[m].image(by_id[m][views[i]["view_id"]])
         return images[m][i]
 
-    summary: dict[str, Any] = {}
+    sums: dict[str, Any] = {}
     rows: list[dict[str, Any]] = []
     heat_done = False
     for kind, k in offsets:
-        pairs = baseline_pairs(len(views), k, groups)
+        pairs = of_part(baseline_pairs(len(views), k, groups), part)
         for ck in correspondences:
             errs: dict[str, list[float]] = {m: [] for m in methods}
             valid = []
@@ -132,20 +171,27 @@ def consistency(
                     errs[m].append(e)
                     rows.append({"method": m, "metric": f"warp_{ck}_{kind}{k}", "view_id": views[t]["view_id"],
                                  "pair": f"{views[t]['view_id']}->{views[s]['view_id']}", "value": e})
+                # the first long depth pair of the whole set is part 0's first
                 if figures is not None and opt.heatmaps and not heat_done and kind == "long" and ck == "depth":
                     _warp_heatmaps(figures, {m: (img(m, t), img(m, s)) for m in methods}, corr)
                     heat_done = True
-            key = f"{ck}_{kind}{k}"
-            summary[key] = {"pairs": len(pairs), "valid_fraction": float(np.mean(valid)) if valid else 0.0,
-                            **{m: _nanmean(v) for m, v in errs.items()}}
-            if FPGS in errs and BASELINE in errs:
-                summary[key]["ratio_fpgs_to_baseline"] = _ratio(summary[key][FPGS], summary[key][BASELINE])
-    return summary, rows
+            sums[f"{ck}_{kind}{k}"] = {"pairs": len(pairs), "valid": float(np.sum(valid)),
+                                       "methods": {m: _sum(v) for m, v in errs.items()}}
+    return sums, rows
 
 
-def _nanmean(v: Sequence[float]) -> float:
-    f = [x for x in v if np.isfinite(x)]
-    return float(np.mean(f)) if f else float("nan")
+def consistency_summary(parts: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """The warp-error summary of the parts' :func:`consistency` sums: per
+    key, the pairs, their mean valid fraction, each method's mean error."""
+    summary: dict[str, Any] = {}
+    for key in (parts[0] if parts else {}):
+        pairs = sum(p[key]["pairs"] for p in parts)
+        methods = parts[0][key]["methods"]
+        summary[key] = {"pairs": pairs, "valid_fraction": float(sum(p[key]["valid"] for p in parts) / pairs) if pairs else 0.0,
+                        **{m: _mean_of([p[key]["methods"][m] for p in parts]) for m in methods}}
+        if FPGS in methods and BASELINE in methods:
+            summary[key]["ratio_fpgs_to_baseline"] = _ratio(summary[key][FPGS], summary[key][BASELINE])
+    return summary
 
 
 def _ratio(a: float, b: float) -> float:
@@ -172,14 +218,17 @@ def ground_truth_metrics(
     style: str,
     opt: EvalOptions,
     dataset_root: str | Path | None,
+    part: Part = WHOLE,
 ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """Palette ground-truth PSNR / SSIM and content preservation (edge SSIM
-    against the original render) of every test view and method."""
+    against the original render) of every test view of part ``(index,
+    count)`` and method: sums over the views (:func:`ground_truth_summary`)
+    and one row per view and metric."""
     rows: list[dict[str, Any]] = []
     per: dict[str, dict[str, list[float]]] = {m: {} for m in methods}
     closer = []
     by_id = {m: vs.by_id() for m, vs in methods.items()}
-    tests = original.of_kind("test")
+    tests = of_part(original.of_kind("test"), part)
     n_gt = 0
     for r in tests:
         o = original.image(r)
@@ -202,49 +251,79 @@ def ground_truth_metrics(
                 rows.append({"method": m, "metric": name, "view_id": r["view_id"], "pair": None, "value": x})
         if gt is not None and FPGS in vals and ORIGINAL in vals:
             closer.append(bool(vals[FPGS]["psnr_gt"] > vals[ORIGINAL]["psnr_gt"]))
-    summary = {m: {k: _nanmean(v) for k, v in d.items()} for m, d in per.items()}
-    summary["views"] = len(tests)
-    summary["views_with_ground_truth"] = n_gt
-    if closer:
-        summary["fpgs_closer_to_gt_than_original"] = {"views": len(closer), "closer": int(sum(closer)),
-                                                      "all": bool(all(closer))}
-    return summary, rows
+    sums = {"methods": {m: {k: _sum(v) for k, v in d.items()} for m, d in per.items()}, "views": len(tests),
+            "views_with_ground_truth": n_gt, "closer": [len(closer), int(sum(closer))]}
+    return sums, rows
 
 
-def style_fidelity_metrics(
+def ground_truth_summary(parts: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """The test-view summary of the parts' :func:`ground_truth_metrics` sums."""
+    summary: dict[str, Any] = {}
+    for m in (parts[0]["methods"] if parts else {}):
+        names = list(dict.fromkeys(k for p in parts for k in p["methods"][m]))
+        summary[m] = {k: _mean_of([p["methods"][m][k] for p in parts if k in p["methods"][m]]) for k in names}
+    summary["views"] = sum(p["views"] for p in parts)
+    summary["views_with_ground_truth"] = sum(p["views_with_ground_truth"] for p in parts)
+    views, closer = sum(p["closer"][0] for p in parts), sum(p["closer"][1] for p in parts)
+    if views:
+        summary["fpgs_closer_to_gt_than_original"] = {"views": views, "closer": closer, "all": closer == views}
+    return summary
+
+
+def style_fidelity_pools(
     original: ViewSet,
     methods: Mapping[str, ViewSet],
-    references: Sequence[Path],
     opt: EvalOptions,
     dataset_root: str | Path | None,
+    part: Part = WHOLE,
+) -> dict[str, M.LabPool]:
+    """Each method's Lab pixels (covered pixels, with the frames' label maps
+    where every test view has one) of the test views of part ``(index,
+    count)``: exact moments, and ``opt.style_sample_pixels`` pixels of the
+    whole set spread evenly over its views (each view's sample seeded by its
+    id, so any split into parts pools the same pixels)."""
+    import zlib
+
+    everyone = original.of_kind("test")
+    cap = -(-opt.style_sample_pixels // max(1, len(everyone)))
+    labelled = dataset_root is not None and bool(everyone) and all(r.get("semantic_path") for r in everyone)
+    by_id = {m: vs.by_id() for m, vs in methods.items()}
+    pools = {m: M.LabPool() for m in methods}
+    for r in of_part(everyone, part):
+        mask = original.alpha(r) >= opt.alpha_min
+        labels = None
+        if labelled:
+            try:
+                labels = _resize(read_label_map(Path(dataset_root) / r["semantic_path"]), mask.shape, nearest=True)
+            except FileNotFoundError:
+                labels = None
+        seed = [0, zlib.crc32(str(r["view_id"]).encode())]
+        for m, vs in methods.items():
+            pools[m].add(vs.image(by_id[m][r["view_id"]]), mask, labels, cap=cap, seed=seed)
+    return pools
+
+
+def style_fidelity_summary(
+    pools: Mapping[str, M.LabPool], references: Sequence[Path]
 ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
-    """Colour-statistics distances in Lab between each method's test renders
-    (covered pixels) and the reference images, per semantic region when the
-    test frames and the references have label maps."""
+    """Colour-statistics distances in Lab between each method's pooled test
+    renders (:func:`style_fidelity_pools`, merged over the parts) and the
+    reference images, per semantic region when the test frames and the
+    references have label maps."""
     if not references:
         return {"skipped": "no reference images"}, []
-    refs = [read_rgb_float(p) for p in references]
-    ref_label_paths = [reference_label_map(Path(p)) for p in references]
-    ref_labels = None
-    if all(lp is not None for lp in ref_label_paths):
-        ref_labels = [_resize(read_label_map(lp), im.shape[:2], nearest=True) for lp, im in zip(ref_label_paths, refs)]
-    tests = original.of_kind("test")
-    masks = [original.alpha(r) >= opt.alpha_min for r in tests]
-    labels = None
-    if dataset_root is not None and tests and all(r.get("semantic_path") for r in tests):
-        try:
-            labels = [_resize(read_label_map(Path(dataset_root) / r["semantic_path"]), m.shape, nearest=True)
-                      for r, m in zip(tests, masks)]
-        except FileNotFoundError:
-            labels = None
-    by_id = {m: vs.by_id() for m, vs in methods.items()}
-    summary: dict[str, Any] = {"references": [str(p) for p in references], "per_region": labels is not None and ref_labels is not None}
+    ref_pool = M.LabPool()
+    for p in references:
+        im = read_rgb_float(p)
+        lp = reference_label_map(Path(p))
+        ref_pool.add(im, None, None if lp is None else _resize(read_label_map(lp), im.shape[:2], nearest=True))
+    summary: dict[str, Any] = {"references": [str(p) for p in references],
+                               "per_region": ref_pool.labelled and any(p.labelled and not p.empty for p in pools.values())}
     rows = []
-    for m, vs in methods.items():
-        ims = [vs.image(by_id[m][r["view_id"]]) for r in tests]
-        if not ims:
+    for m, pool in pools.items():
+        if pool.empty:
             continue
-        res = M.style_fidelity(ims, refs, stylized_masks=masks, stylized_labels=labels, reference_labels=ref_labels)
+        res = M.style_fidelity_of_pools(pool, ref_pool)
         summary[m] = res
         for name in ("swd_lab", "meanstd_lab", "region_swd_lab"):
             if name in res:
@@ -307,6 +386,83 @@ def semantic_scores(confusion: np.ndarray, views: int) -> dict[str, Any]:
     return total
 
 
+def _methods(original: ViewSet, stylized: ViewSet, baseline: ViewSet | None) -> dict[str, ViewSet]:
+    _check_same_views(original, stylized, "stylised")
+    methods: dict[str, ViewSet] = {ORIGINAL: original, FPGS: stylized}
+    if baseline is not None:
+        _check_same_views(original, baseline, "2D baseline")
+        methods[BASELINE] = baseline
+    return methods
+
+
+@dataclass
+class StylePart:
+    """One part of a style's evaluation (every count-th pair and test view):
+    sums and pools that add up over the parts, and the part's rows."""
+
+    style: str
+    consistency: dict[str, Any]
+    test_views: dict[str, Any]
+    pools: dict[str, M.LabPool]
+    rows: list[dict[str, Any]]
+
+    def save(self, json_path: Path, pools_path: Path, options: dict[str, Any]) -> None:
+        """The sums and the ``options`` they were made with as JSON, the pools
+        as one ``.npz`` (``method/array``); the rows are the caller's (a table)."""
+        json_path.write_text(json.dumps({"schema_version": 1, "style": self.style, "options": options,
+                                         "consistency": self.consistency, "test_views": self.test_views,
+                                         "methods": list(self.pools)}, indent=1))
+        with open(pools_path, "wb") as f:
+            np.savez(f, **{f"{m}/{k}": v for m, p in self.pools.items() for k, v in p.to_arrays().items()})
+
+    @classmethod
+    def load(cls, json_path: Path, pools_path: Path, rows: list[dict[str, Any]]) -> tuple[StylePart, dict[str, Any]]:
+        """A part :meth:`save` wrote, with its rows, and its options."""
+        d = json.loads(Path(json_path).read_text())
+        with np.load(pools_path) as z:
+            pools = {m: M.LabPool.from_arrays({k.split("/", 1)[1]: z[k] for k in z.files if k.split("/", 1)[0] == m})
+                     for m in d["methods"]}
+        return cls(d["style"], d["consistency"], d["test_views"], pools, rows), d["options"]
+
+
+def evaluate_style_part(
+    style: str,
+    original: ViewSet,
+    stylized: ViewSet,
+    baseline: ViewSet | None = None,
+    *,
+    part: Part = WHOLE,
+    dataset_root: str | Path | None = None,
+    options: EvalOptions | None = None,
+    figures: Path | None = None,
+    progress: Callable[[float, str], None] | None = None,
+) -> StylePart:
+    """Part ``(index, count)`` of one style's metrics (see module doc):
+    :func:`summarize_style` of all parts is the whole set's evaluation."""
+    opt = options or EvalOptions()
+    report = progress or (lambda f, m: None)
+    methods = _methods(original, stylized, baseline)
+    report(0.05, f"{style}: warp error")
+    cons, rows_c = consistency(original, methods, opt, figures, part)
+    report(0.6, f"{style}: test views")
+    tv, rows_t = ground_truth_metrics(original, methods, style, opt, dataset_root, part)
+    report(0.8, f"{style}: style fidelity")
+    pools = style_fidelity_pools(original, methods, opt, dataset_root, part)
+    return StylePart(style, cons, tv, pools, [{"style": style, **r} for r in rows_c + rows_t])
+
+
+def summarize_style(parts: Sequence[StylePart], references: Sequence[Path] = ()) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+    """The summary and rows of one style from all its parts."""
+    if not parts or len({p.style for p in parts}) != 1:
+        raise ValueError("summarize_style needs the parts of one style")
+    style = parts[0].style
+    pools = {m: M.LabPool.merged([p.pools[m] for p in parts]) for m in parts[0].pools}
+    sf, rows_s = style_fidelity_summary(pools, references)
+    summary = {"style": style, "consistency": consistency_summary([p.consistency for p in parts]),
+               "test_views": ground_truth_summary([p.test_views for p in parts]), "style_fidelity": sf}
+    return summary, [r for p in parts for r in p.rows] + [{"style": style, **r} for r in rows_s]
+
+
 def evaluate_style(
     style: str,
     original: ViewSet,
@@ -319,20 +475,7 @@ def evaluate_style(
     figures: Path | None = None,
     progress: Callable[[float, str], None] | None = None,
 ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
-    """Every metric of one style (see module doc)."""
-    opt = options or EvalOptions()
-    report = progress or (lambda f, m: None)
-    _check_same_views(original, stylized, "stylised")
-    methods: dict[str, ViewSet] = {ORIGINAL: original, FPGS: stylized}
-    if baseline is not None:
-        _check_same_views(original, baseline, "2D baseline")
-        methods[BASELINE] = baseline
-    report(0.05, f"{style}: warp error")
-    cons, rows_c = consistency(original, methods, opt, figures)
-    report(0.6, f"{style}: test views")
-    tv, rows_t = ground_truth_metrics(original, methods, style, opt, dataset_root)
-    report(0.8, f"{style}: style fidelity")
-    sf, rows_s = style_fidelity_metrics(original, methods, references, opt, dataset_root)
-    summary = {"style": style, "consistency": cons, "test_views": tv, "style_fidelity": sf}
-    rows = [{"style": style, **r} for r in rows_c + rows_t + rows_s]
-    return summary, rows
+    """Every metric of one style (see module doc), the views as one part."""
+    part = evaluate_style_part(style, original, stylized, baseline, dataset_root=dataset_root, options=options,
+                               figures=figures, progress=progress)
+    return summarize_style([part], references)

@@ -154,29 +154,6 @@ def _normalized_edges(img: np.ndarray) -> np.ndarray:
     return np.clip(e / scale, 0.0, 1.0) if scale > 1e-6 else np.zeros_like(e)
 
 
-def _pixels(img: np.ndarray, mask: np.ndarray | None) -> np.ndarray:
-    lab = rgb_to_lab(img).reshape(-1, 3)
-    m = _check_mask(mask, np.asarray(img).shape)
-    return lab if m is None else lab[m.reshape(-1)]
-
-
-def lab_pixels(images: Sequence[np.ndarray], masks: Sequence[np.ndarray | None] | None = None) -> np.ndarray:
-    """All (masked) pixels of several images in Lab, (P, 3) float64."""
-    masks = list(masks) if masks is not None else [None] * len(images)
-    if len(masks) != len(images):
-        raise ValueError(f"{len(images)} images but {len(masks)} masks")
-    parts = [_pixels(im, m) for im, m in zip(images, masks)]
-    return np.concatenate(parts).astype(np.float64) if parts else np.zeros((0, 3))
-
-
-def mean_std_distance(x: np.ndarray, y: np.ndarray) -> float:
-    """Euclidean distance between the per-channel (mean, std) of two pixel sets (P, C)."""
-    if len(x) == 0 or len(y) == 0:
-        return float("nan")
-    d = np.concatenate([x.mean(0) - y.mean(0), x.std(0) - y.std(0)])
-    return float(np.sqrt((d**2).sum()))
-
-
 def _subsample(x: np.ndarray, max_samples: int, rng: np.random.Generator) -> np.ndarray:
     return x if len(x) <= max_samples else x[rng.choice(len(x), max_samples, replace=False)]
 
@@ -216,11 +193,144 @@ def wasserstein_1d(x: np.ndarray, y: np.ndarray, quantiles: int = 1024) -> float
     return float(np.abs(_quantiles(a, quantiles) - _quantiles(b, quantiles)).mean())
 
 
-def color_statistics(pixels: np.ndarray) -> dict[str, list[float]]:
-    """Per-channel mean and std of (P, 3) Lab pixels."""
-    if len(pixels) == 0:
-        return {"mean": [float("nan")] * 3, "std": [float("nan")] * 3}
-    return {"mean": [float(v) for v in pixels.mean(0)], "std": [float(v) for v in pixels.std(0)]}
+#: label id of the pixels of an image without a label map
+NO_LABEL = -1
+
+
+class LabPool:
+    """The CIE Lab pixels of several images, pooled: exact moments (count,
+    sums, sums of squares) per label id, and a sample of the pixels with
+    their labels (all of them unless :meth:`add` is given a cap). Pools of
+    parts of an image set merge (:meth:`merged`) into the pool of the whole,
+    so a colour distance over many views never holds all their pixels."""
+
+    def __init__(self) -> None:
+        self.moments: dict[int, np.ndarray] = {}  # id -> [count, sum L a b, sum of squares L a b]
+        self.labelled = True  # every image added came with its label map
+        self.empty = True
+        self._lab: list[np.ndarray] = []
+        self._ids: list[np.ndarray] = []
+
+    def add(self, image: np.ndarray, mask: np.ndarray | None = None, labels: np.ndarray | None = None,
+            cap: int | None = None, seed: int | Sequence[int] = 0) -> None:
+        """Pool the (masked) pixels of ``image``; ``labels`` (H, W) ids or
+        None; at most ``cap`` of them sampled (uniformly, reproducibly in
+        ``seed``), the moments always of all."""
+        lab = rgb_to_lab(image).reshape(-1, 3)
+        m = _check_mask(mask, np.asarray(image).shape)
+        if labels is not None and np.asarray(labels).shape[:2] != np.asarray(image).shape[:2]:
+            raise ValueError("label maps must have the same size as their images")
+        ids = np.full(len(lab), NO_LABEL, np.int32) if labels is None else np.asarray(labels).reshape(-1).astype(np.int32)
+        if m is not None:
+            keep = m.reshape(-1)
+            lab, ids = lab[keep], ids[keep]
+        self.labelled &= labels is not None
+        self.empty = False
+        lab64 = lab.astype(np.float64)
+        for c in np.unique(ids):
+            x = lab64[ids == c]
+            row = np.concatenate([[len(x)], x.sum(0), (x * x).sum(0)])
+            self.moments[int(c)] = self.moments[int(c)] + row if int(c) in self.moments else row
+        if cap is not None and len(lab) > cap:
+            pick = np.sort(np.random.default_rng(seed).choice(len(lab), cap, replace=False))
+            lab, ids = lab[pick], ids[pick]
+        self._lab.append(lab.astype(np.float32))
+        self._ids.append(ids)
+
+    @property
+    def count(self) -> int:
+        return int(sum(m[0] for m in self.moments.values()))
+
+    def sample(self, label: int | None = None) -> np.ndarray:
+        """The sampled pixels (P, 3) float64, of one label id or of all, in
+        a canonical (sorted) order: pools merged in any order give the same
+        sample, and so the same subsample in :func:`sliced_wasserstein`."""
+        lab = np.concatenate(self._lab) if self._lab else np.zeros((0, 3), np.float32)
+        if label is not None:
+            lab = lab[np.concatenate(self._ids) == label]
+        return lab[np.lexsort(lab.T[::-1])].astype(np.float64)
+
+    def statistics(self, label: int | None = None) -> tuple[int, np.ndarray, np.ndarray]:
+        """(count, per-channel mean, per-channel std) of all pooled pixels, or of one label id's."""
+        rows = [self.moments[label]] if label is not None else list(self.moments.values())
+        tot = np.sum(rows, axis=0) if rows else np.zeros(7)
+        n = int(tot[0])
+        if n == 0:
+            return 0, np.full(3, np.nan), np.full(3, np.nan)
+        mean = tot[1:4] / n
+        return n, mean, np.sqrt(np.maximum(tot[4:7] / n - mean * mean, 0.0))
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """The pool as plain arrays (for ``np.savez``); :meth:`from_arrays` reads them back."""
+        ids = sorted(self.moments)
+        return {"ids": np.asarray(ids, np.int32), "moments": np.asarray([self.moments[i] for i in ids]).reshape(-1, 7),
+                "sample_lab": np.concatenate(self._lab) if self._lab else np.zeros((0, 3), np.float32),
+                "sample_ids": np.concatenate(self._ids) if self._ids else np.zeros(0, np.int32),
+                "flags": np.asarray([self.labelled, self.empty])}
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray]) -> LabPool:
+        pool = cls()
+        pool.moments = {int(i): np.asarray(m, np.float64) for i, m in zip(arrays["ids"], arrays["moments"])}
+        pool._lab, pool._ids = [np.asarray(arrays["sample_lab"], np.float32)], [np.asarray(arrays["sample_ids"], np.int32)]
+        pool.labelled, pool.empty = (bool(f) for f in arrays["flags"])
+        return pool
+
+    @classmethod
+    def merged(cls, pools: Sequence[LabPool]) -> LabPool:
+        """The pool of the union of the pools' images (samples in the pools' order)."""
+        out = cls()
+        for p in pools:
+            if p.empty:
+                continue
+            for c, m in p.moments.items():
+                out.moments[c] = out.moments[c] + m if c in out.moments else m.copy()
+            out._lab += p._lab
+            out._ids += p._ids
+            out.labelled &= p.labelled
+            out.empty = False
+        return out
+
+
+def _statistics_distance(a: tuple[int, np.ndarray, np.ndarray], b: tuple[int, np.ndarray, np.ndarray]) -> float:
+    if a[0] == 0 or b[0] == 0:
+        return float("nan")
+    return float(np.sqrt(((a[1] - b[1]) ** 2).sum() + ((a[2] - b[2]) ** 2).sum()))
+
+
+def _statistics_json(st: tuple[int, np.ndarray, np.ndarray]) -> dict[str, list[float]]:
+    return {"mean": [float(v) for v in st[1]], "std": [float(v) for v in st[2]]}
+
+
+def style_fidelity_of_pools(stylized: LabPool, references: LabPool, *, min_region_pixels: int = 64,
+                            seed: int = 0) -> dict:
+    """:func:`style_fidelity` of pooled pixels: the distances of the pools'
+    samples (sliced Wasserstein) and of their exact moments (mean/std)."""
+    if stylized.empty or references.empty:
+        raise ValueError("style fidelity needs at least one stylised render and one reference image")
+    s_all, r_all = stylized.statistics(), references.statistics()
+    out: dict = {
+        "swd_lab": sliced_wasserstein(stylized.sample(), references.sample(), seed=seed),
+        "meanstd_lab": _statistics_distance(s_all, r_all),
+        "stylized_stats": _statistics_json(s_all),
+        "reference_stats": _statistics_json(r_all),
+    }
+    if not (stylized.labelled and references.labelled):
+        return out
+    regions = {}
+    total = 0
+    for c in sorted(set(stylized.moments) & set(references.moments)):
+        a, b = stylized.statistics(c), references.statistics(c)
+        if a[0] < min_region_pixels or b[0] < min_region_pixels:
+            continue
+        regions[int(c)] = {"pixels": a[0], "swd_lab": sliced_wasserstein(stylized.sample(c), references.sample(c), seed=seed),
+                           "meanstd_lab": _statistics_distance(a, b)}
+        total += a[0]
+    out["regions"] = regions
+    out["region_swd_lab"] = (float(sum(r["swd_lab"] * r["pixels"] for r in regions.values()) / total)
+                             if total else float("nan"))
+    out["region_coverage"] = float(total / max(1, s_all[0]))
+    return out
 
 
 def style_fidelity(
@@ -239,41 +349,17 @@ def style_fidelity(
     for both sides, per semantic region (classes with at least
     ``min_region_pixels`` on both sides), aggregated weighted by the region's
     share of the stylised pixels (``region_swd_lab``)."""
-    if not stylized or not references:
-        raise ValueError("style fidelity needs at least one stylised render and one reference image")
-    sx = lab_pixels(stylized, stylized_masks)
-    ry = lab_pixels(references)
-    out: dict = {
-        "swd_lab": sliced_wasserstein(sx, ry, seed=seed),
-        "meanstd_lab": mean_std_distance(sx, ry),
-        "stylized_stats": color_statistics(sx),
-        "reference_stats": color_statistics(ry),
-    }
-    if stylized_labels is None or reference_labels is None or any(r is None for r in reference_labels):
-        return out
     masks = list(stylized_masks) if stylized_masks is not None else [None] * len(stylized)
-    s_lab = np.concatenate([rgb_to_lab(im).reshape(-1, 3)[(np.ones(im.shape[:2], bool) if m is None else np.asarray(m, bool)).reshape(-1)]
-                            for im, m in zip(stylized, masks)])
-    s_ids = np.concatenate([np.asarray(lb).reshape(-1)[(np.ones(lb.shape[:2], bool) if m is None else np.asarray(m, bool)).reshape(-1)]
-                            for lb, m in zip(stylized_labels, masks)])
-    r_lab = lab_pixels(references)
-    r_ids = np.concatenate([np.asarray(lb).reshape(-1) for lb in reference_labels])
-    if len(r_ids) != len(r_lab) or len(s_ids) != len(s_lab):
-        raise ValueError("label maps must have the same size as their images")
-    regions = {}
-    total = 0
-    for c in np.intersect1d(np.unique(s_ids), np.unique(r_ids)):
-        a, b = s_lab[s_ids == c], r_lab[r_ids == c]
-        if len(a) < min_region_pixels or len(b) < min_region_pixels:
-            continue
-        regions[int(c)] = {"pixels": int(len(a)), "swd_lab": sliced_wasserstein(a, b, seed=seed),
-                           "meanstd_lab": mean_std_distance(a, b)}
-        total += len(a)
-    out["regions"] = regions
-    out["region_swd_lab"] = (float(sum(r["swd_lab"] * r["pixels"] for r in regions.values()) / total)
-                             if total else float("nan"))
-    out["region_coverage"] = float(total / max(1, len(s_lab)))
-    return out
+    if len(masks) != len(stylized):
+        raise ValueError(f"{len(stylized)} images but {len(masks)} masks")
+    s_labels = list(stylized_labels) if stylized_labels is not None else [None] * len(stylized)
+    r_labels = list(reference_labels) if reference_labels is not None else [None] * len(references)
+    s, r = LabPool(), LabPool()
+    for im, m, lb in zip(stylized, masks, s_labels):
+        s.add(im, m, lb)
+    for im, lb in zip(references, r_labels):
+        r.add(im, None, lb)
+    return style_fidelity_of_pools(s, r, min_region_pixels=min_region_pixels, seed=seed)
 
 
 # -------------------------------------------------------------------- semantics

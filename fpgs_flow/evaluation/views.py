@@ -133,11 +133,16 @@ def views_of_chunk(views: Sequence[Any], label: str) -> list[Any]:
     street), so contiguous parts were up to 4x apart in time and two workers
     waited on the slowest; a part beyond the views is empty.
     :func:`join_chunks` restores the order."""
+    index, count = chunk_part(label)
+    return list(views[index::count])
+
+
+def chunk_part(label: str) -> tuple[int, int]:
+    """(index, count) of a chunk label ``cIofN``."""
     m = re.fullmatch(r"c(\d+)of(\d+)", label)
     if m is None or not int(m[1]) < int(m[2]):
         raise ValueError(f"chunk {label!r} is not cIofN with I < N")
-    index, count = int(m[1]), int(m[2])
-    return list(views[index::count])
+    return int(m[1]), int(m[2])
 
 
 def join_chunks(parts: Sequence[Sequence[Any]]) -> list[Any]:
