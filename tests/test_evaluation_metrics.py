@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from fpgs_flow.evaluation import colour as C
 from fpgs_flow.evaluation import metrics as M
 
 
@@ -67,13 +68,13 @@ def test_sliced_wasserstein_against_scipy_and_properties():
     x = rng.normal(0, 1, (1024, 1))
     y = rng.normal(0.7, 2.0, (1024, 1))
     # 1D: every projection is +-1, so SWD equals the exact W1 for equal sizes
-    assert M.sliced_wasserstein(x, y, quantiles=1024) == pytest.approx(wasserstein_distance(x[:, 0], y[:, 0]), rel=1e-9)
+    assert C.sliced_wasserstein(x, y, quantiles=1024) == pytest.approx(wasserstein_distance(x[:, 0], y[:, 0]), rel=1e-9)
     x3 = rng.normal(0, 1, (3000, 3))
-    assert M.sliced_wasserstein(x3, x3) == 0.0
-    near = M.sliced_wasserstein(x3, x3 + [0.1, 0, 0])
-    far = M.sliced_wasserstein(x3, x3 + [2.0, 0, 0])
+    assert C.sliced_wasserstein(x3, x3) == 0.0
+    near = C.sliced_wasserstein(x3, x3 + [0.1, 0, 0])
+    far = C.sliced_wasserstein(x3, x3 + [2.0, 0, 0])
     assert 0 < near < far
-    assert M.sliced_wasserstein(x3, y.repeat(3, 1), seed=5) == M.sliced_wasserstein(x3, y.repeat(3, 1), seed=5)
+    assert C.sliced_wasserstein(x3, y.repeat(3, 1), seed=5) == C.sliced_wasserstein(x3, y.repeat(3, 1), seed=5)
 
 
 def test_lab_conversion_known_values():
@@ -91,13 +92,13 @@ def test_style_fidelity_regions():
     ref[labels == 7] = [0.2, 0.3, 0.8]
     good = ref + rng.normal(0, 0.01, ref.shape).astype(np.float32)
     swapped = good[:, ::-1].copy()  # same colours overall, wrong regions
-    r_good = M.style_fidelity([good], [ref], stylized_labels=[labels], reference_labels=[labels])
-    r_swap = M.style_fidelity([swapped], [ref], stylized_labels=[labels], reference_labels=[labels])
+    r_good = C.style_fidelity([good], [ref], stylized_labels=[labels], reference_labels=[labels])
+    r_swap = C.style_fidelity([swapped], [ref], stylized_labels=[labels], reference_labels=[labels])
     # global statistics cannot tell them apart, the per-region distance can
     assert r_swap["swd_lab"] == pytest.approx(r_good["swd_lab"], rel=0.3, abs=0.5)
     assert r_swap["region_swd_lab"] > 10 * r_good["region_swd_lab"]
     assert set(r_good["regions"]) == {0, 7}
-    assert M.style_fidelity([good], [ref])["meanstd_lab"] < 1.0
+    assert C.style_fidelity([good], [ref])["meanstd_lab"] < 1.0
 
 
 def test_lab_pools_of_parts_merge_into_the_pool_of_the_whole():
@@ -113,7 +114,7 @@ def test_lab_pools_of_parts_merge_into_the_pool_of_the_whole():
     ref_labels = np.where(np.arange(144).reshape(12, 12) % 2, 7, 8).astype(np.uint8)
 
     def pool(ix, cap=None):
-        out = M.LabPool()
+        out = C.LabPool()
         for i in ix:
             out.add(images[i], masks[i], labels[i], cap=cap, seed=[0, i])
         return out
@@ -128,32 +129,32 @@ def test_lab_pools_of_parts_merge_into_the_pool_of_the_whole():
     assert whole.statistics(7)[0] == int((ids == 7).sum())
     np.testing.assert_allclose(whole.statistics(8)[1], lab[ids == 8].mean(0), rtol=1e-10)
     assert len(whole.sample()) == n  # no cap: every pixel
-    merged = M.LabPool.merged([pool([3, 1]), M.LabPool(), pool([0, 2])])
-    back = M.LabPool.from_arrays(merged.to_arrays())
-    refs = M.LabPool()
+    merged = C.LabPool.merged([pool([3, 1]), C.LabPool(), pool([0, 2])])
+    back = C.LabPool.from_arrays(merged.to_arrays())
+    refs = C.LabPool()
     refs.add(ref, None, ref_labels)
-    want = M.style_fidelity_of_pools(whole, refs)
+    want = C.style_fidelity_of_pools(whole, refs)
     for other in (merged, back):
         assert other.count == n and np.array_equal(other.sample(), whole.sample())
-        got = M.style_fidelity_of_pools(other, refs)
+        got = C.style_fidelity_of_pools(other, refs)
         assert got["swd_lab"] == want["swd_lab"] and set(got["regions"]) == {7, 8}
         assert got["meanstd_lab"] == pytest.approx(want["meanstd_lab"], rel=1e-9)
         assert got["region_swd_lab"] == pytest.approx(want["region_swd_lab"], rel=1e-12)
     # the list form is the pools' distance
-    direct = M.style_fidelity(images, [ref], stylized_masks=masks, stylized_labels=labels, reference_labels=[ref_labels])
+    direct = C.style_fidelity(images, [ref], stylized_masks=masks, stylized_labels=labels, reference_labels=[ref_labels])
     assert direct["swd_lab"] == want["swd_lab"] and direct["regions"] == want["regions"]
     # a cap samples that many pixels of each image, the same ones whatever the split; moments stay exact
     capped = pool(range(4), cap=20)
     assert len(capped.sample()) == 4 * 20 and capped.statistics()[0] == n
-    assert np.array_equal(M.LabPool.merged([pool([2, 3], cap=20), pool([0, 1], cap=20)]).sample(), capped.sample())
+    assert np.array_equal(C.LabPool.merged([pool([2, 3], cap=20), pool([0, 1], cap=20)]).sample(), capped.sample())
     assert not np.array_equal(pool([0], cap=20).sample(), pool([0], cap=21).sample()[:20])
-    unlabelled = M.LabPool()
+    unlabelled = C.LabPool()
     unlabelled.add(images[0])
-    assert not unlabelled.labelled and "regions" not in M.style_fidelity_of_pools(unlabelled, refs)
+    assert not unlabelled.labelled and "regions" not in C.style_fidelity_of_pools(unlabelled, refs)
     with pytest.raises(ValueError, match="same size"):
         unlabelled.add(images[0], None, labels[0][:5])
     with pytest.raises(ValueError, match="at least one stylised render"):
-        M.style_fidelity_of_pools(M.LabPool(), refs)
+        C.style_fidelity_of_pools(C.LabPool(), refs)
 
 
 def test_semantic_accuracy():

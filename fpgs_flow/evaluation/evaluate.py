@@ -28,14 +28,13 @@ from pydantic import BaseModel, ConfigDict, Field
 from fpgs_flow.errors import UserInputError
 from fpgs_flow.params import bool_field, float_field, int_item
 
+from . import colour as C
 from . import metrics as M
 from fpgs_flow.semantics.labels import read_label_map
 
 from .views import ViewSet, read_rgb_float
-from .warp import Correspondence, baseline_pairs, depth_correspondence, flow_correspondence, warp_image, warp_error
-
-ORIGINAL, FPGS, BASELINE = "original", "fpgs", "baseline2d"
-
+from .consistency import consistency, consistency_summary
+from .parts import BASELINE, FPGS, ORIGINAL, WHOLE, Part, finite_sum, mean_of_sums, of_part
 
 #: frame offsets of the consistency pairs (i, i + k)
 _Offset = int_item(ge=1, le=10_000)
@@ -92,126 +91,6 @@ def _check_same_views(original: ViewSet, other: ViewSet, name: str) -> None:
                          "(render both with the same render parameters)")
 
 
-Part = tuple[int, int]
-#: the whole set as one part
-WHOLE: Part = (0, 1)
-
-
-def of_part(items: Sequence[Any], part: Part) -> list[Any]:
-    """Part ``(index, count)`` of ``items``: every count-th from the index-th
-    (as the renders' view chunks are cut)."""
-    index, count = part
-    if not 0 <= index < count:
-        raise ValueError(f"part {index} of {count}: give 0 <= index < count")
-    return list(items[index::count])
-
-
-def _sum(values: Sequence[float]) -> list[float]:
-    """[sum, count] of the finite values (the parts of a NaN-skipping mean)."""
-    f = [float(x) for x in values if np.isfinite(x)]
-    return [float(np.sum(f)) if f else 0.0, len(f)]
-
-
-def _mean_of(parts: Sequence[Sequence[float]]) -> float:
-    total, n = np.sum([p[0] for p in parts]), sum(int(p[1]) for p in parts)
-    return float(total / n) if n else float("nan")
-
-
-def consistency(
-    original: ViewSet, methods: Mapping[str, ViewSet], opt: EvalOptions, figures: Path | None = None,
-    part: Part = WHOLE,
-) -> tuple[dict[str, Any], list[dict[str, Any]]]:
-    """Warp error of every method on pairs of trajectory views (falling back
-    to consecutive test views), per correspondence kind and baseline: for
-    part ``(index, count)`` of each baseline's pairs, as sums that add up
-    over the parts (:func:`consistency_summary`), and one row per pair."""
-    views = original.of_kind("trajectory")
-    groups = [r["trajectory"] for r in views]
-    if not views:
-        views = original.of_kind("test")
-        groups = [0] * len(views)
-    correspondences = ["depth"] + (["flow"] if opt.flow else [])
-    offsets = [("short", k) for k in opt.short_offsets] + [("long", k) for k in opt.long_offsets]
-    cache: dict[int, dict[str, np.ndarray]] = {}
-
-    def orig(i: int) -> dict[str, np.ndarray]:
-        if i not in cache:
-            r = views[i]
-            cache[i] = {"image": original.image(r), "depth": original.depth(r), "alpha": original.alpha(r)}
-        return cache[i]
-
-    images = {m: {} for m in methods}
-    by_id = {m: vs.by_id() for m, vs in methods.items()}
-
-    def img(m: str, i: int) -> np.ndarray:
-        if i not in images[m]:
-            images[m][i] = methods[m].image(by_id[m][views[i]["view_id"]])
-        return images[m][i]
-
-    sums: dict[str, Any] = {}
-    rows: list[dict[str, Any]] = []
-    heat_done = False
-    for kind, k in offsets:
-        pairs = of_part(baseline_pairs(len(views), k, groups), part)
-        for ck in correspondences:
-            errs: dict[str, list[float]] = {m: [] for m in methods}
-            valid = []
-            for t, s in pairs:
-                a, b = orig(t), orig(s)
-                if ck == "depth":
-                    corr = depth_correspondence(original.camera(views[t]), a["depth"], original.camera(views[s]), b["depth"],
-                                                alpha_t=a["alpha"], alpha_s=b["alpha"], alpha_min=opt.alpha_min,
-                                                rel_tol=opt.depth_rel_tol)
-                else:
-                    corr = flow_correspondence(a["image"], b["image"], alpha_t=a["alpha"], alpha_s=b["alpha"],
-                                               alpha_min=opt.alpha_min, preset=opt.flow_preset)
-                valid.append(corr.valid_fraction)
-                for m in methods:
-                    e = warp_error(img(m, t), img(m, s), corr)
-                    errs[m].append(e)
-                    rows.append({"method": m, "metric": f"warp_{ck}_{kind}{k}", "view_id": views[t]["view_id"],
-                                 "pair": f"{views[t]['view_id']}->{views[s]['view_id']}", "value": e})
-                # the first long depth pair of the whole set is part 0's first
-                if figures is not None and opt.heatmaps and not heat_done and kind == "long" and ck == "depth":
-                    _warp_heatmaps(figures, {m: (img(m, t), img(m, s)) for m in methods}, corr)
-                    heat_done = True
-            sums[f"{ck}_{kind}{k}"] = {"pairs": len(pairs), "valid": float(np.sum(valid)),
-                                       "methods": {m: _sum(v) for m, v in errs.items()}}
-    return sums, rows
-
-
-def consistency_summary(parts: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
-    """The warp-error summary of the parts' :func:`consistency` sums: per
-    key, the pairs, their mean valid fraction, each method's mean error."""
-    summary: dict[str, Any] = {}
-    for key in (parts[0] if parts else {}):
-        pairs = sum(p[key]["pairs"] for p in parts)
-        methods = parts[0][key]["methods"]
-        summary[key] = {"pairs": pairs, "valid_fraction": float(sum(p[key]["valid"] for p in parts) / pairs) if pairs else 0.0,
-                        **{m: _mean_of([p[key]["methods"][m] for p in parts]) for m in methods}}
-        if FPGS in methods and BASELINE in methods:
-            summary[key]["ratio_fpgs_to_baseline"] = _ratio(summary[key][FPGS], summary[key][BASELINE])
-    return summary
-
-
-def _ratio(a: float, b: float) -> float:
-    return float(a / b) if np.isfinite(a) and np.isfinite(b) and b > 0 else float("nan")
-
-
-def _warp_heatmaps(folder: Path, pairs: Mapping[str, tuple[np.ndarray, np.ndarray]], corr: Correspondence) -> None:
-    """Per-pixel |I_t - W(I_s)| of one long-baseline pair, per method (JET, 0..0.25)."""
-    import cv2
-
-    from .views import write_rgb_png
-
-    folder.mkdir(parents=True, exist_ok=True)
-    for m, (t, s) in pairs.items():
-        err = np.abs(t - warp_image(s, corr)).mean(-1)
-        heat = cv2.applyColorMap((np.clip(err / 0.25, 0, 1) * 255).astype(np.uint8), cv2.COLORMAP_JET)[..., ::-1]
-        heat = np.where(corr.valid[..., None], heat, 40).astype(np.float32) / 255.0
-        write_rgb_png(folder / f"warp_error_{m}.png", heat)
-
-
 def ground_truth_metrics(
     original: ViewSet,
     methods: Mapping[str, ViewSet],
@@ -251,7 +130,7 @@ def ground_truth_metrics(
                 rows.append({"method": m, "metric": name, "view_id": r["view_id"], "pair": None, "value": x})
         if gt is not None and FPGS in vals and ORIGINAL in vals:
             closer.append(bool(vals[FPGS]["psnr_gt"] > vals[ORIGINAL]["psnr_gt"]))
-    sums = {"methods": {m: {k: _sum(v) for k, v in d.items()} for m, d in per.items()}, "views": len(tests),
+    sums = {"methods": {m: {k: finite_sum(v) for k, v in d.items()} for m, d in per.items()}, "views": len(tests),
             "views_with_ground_truth": n_gt, "closer": [len(closer), int(sum(closer))]}
     return sums, rows
 
@@ -261,7 +140,7 @@ def ground_truth_summary(parts: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     summary: dict[str, Any] = {}
     for m in (parts[0]["methods"] if parts else {}):
         names = list(dict.fromkeys(k for p in parts for k in p["methods"][m]))
-        summary[m] = {k: _mean_of([p["methods"][m][k] for p in parts if k in p["methods"][m]]) for k in names}
+        summary[m] = {k: mean_of_sums([p["methods"][m][k] for p in parts if k in p["methods"][m]]) for k in names}
     summary["views"] = sum(p["views"] for p in parts)
     summary["views_with_ground_truth"] = sum(p["views_with_ground_truth"] for p in parts)
     views, closer = sum(p["closer"][0] for p in parts), sum(p["closer"][1] for p in parts)
@@ -276,7 +155,7 @@ def style_fidelity_pools(
     opt: EvalOptions,
     dataset_root: str | Path | None,
     part: Part = WHOLE,
-) -> dict[str, M.LabPool]:
+) -> dict[str, C.LabPool]:
     """Each method's Lab pixels (covered pixels, with the frames' label maps
     where every test view has one) of the test views of part ``(index,
     count)``: exact moments, and ``opt.style_sample_pixels`` pixels of the
@@ -288,7 +167,7 @@ def style_fidelity_pools(
     cap = -(-opt.style_sample_pixels // max(1, len(everyone)))
     labelled = dataset_root is not None and bool(everyone) and all(r.get("semantic_path") for r in everyone)
     by_id = {m: vs.by_id() for m, vs in methods.items()}
-    pools = {m: M.LabPool() for m in methods}
+    pools = {m: C.LabPool() for m in methods}
     for r in of_part(everyone, part):
         mask = original.alpha(r) >= opt.alpha_min
         labels = None
@@ -304,7 +183,7 @@ def style_fidelity_pools(
 
 
 def style_fidelity_summary(
-    pools: Mapping[str, M.LabPool], references: Sequence[Path]
+    pools: Mapping[str, C.LabPool], references: Sequence[Path]
 ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """Colour-statistics distances in Lab between each method's pooled test
     renders (:func:`style_fidelity_pools`, merged over the parts) and the
@@ -312,7 +191,7 @@ def style_fidelity_summary(
     references have label maps."""
     if not references:
         return {"skipped": "no reference images"}, []
-    ref_pool = M.LabPool()
+    ref_pool = C.LabPool()
     for p in references:
         im = read_rgb_float(p)
         lp = reference_label_map(Path(p))
@@ -323,7 +202,7 @@ def style_fidelity_summary(
     for m, pool in pools.items():
         if pool.empty:
             continue
-        res = M.style_fidelity_of_pools(pool, ref_pool)
+        res = C.style_fidelity_of_pools(pool, ref_pool)
         summary[m] = res
         for name in ("swd_lab", "meanstd_lab", "region_swd_lab"):
             if name in res:
@@ -403,7 +282,7 @@ class StylePart:
     style: str
     consistency: dict[str, Any]
     test_views: dict[str, Any]
-    pools: dict[str, M.LabPool]
+    pools: dict[str, C.LabPool]
     rows: list[dict[str, Any]]
 
     def save(self, json_path: Path, pools_path: Path, options: dict[str, Any]) -> None:
@@ -420,7 +299,7 @@ class StylePart:
         """A part :meth:`save` wrote, with its rows, and its options."""
         d = json.loads(Path(json_path).read_text())
         with np.load(pools_path) as z:
-            pools = {m: M.LabPool.from_arrays({k.split("/", 1)[1]: z[k] for k in z.files if k.split("/", 1)[0] == m})
+            pools = {m: C.LabPool.from_arrays({k.split("/", 1)[1]: z[k] for k in z.files if k.split("/", 1)[0] == m})
                      for m in d["methods"]}
         return cls(d["style"], d["consistency"], d["test_views"], pools, rows), d["options"]
 
@@ -456,7 +335,7 @@ def summarize_style(parts: Sequence[StylePart], references: Sequence[Path] = ())
     if not parts or len({p.style for p in parts}) != 1:
         raise ValueError("summarize_style needs the parts of one style")
     style = parts[0].style
-    pools = {m: M.LabPool.merged([p.pools[m] for p in parts]) for m in parts[0].pools}
+    pools = {m: C.LabPool.merged([p.pools[m] for p in parts]) for m in parts[0].pools}
     sf, rows_s = style_fidelity_summary(pools, references)
     summary = {"style": style, "consistency": consistency_summary([p.consistency for p in parts]),
                "test_views": ground_truth_summary([p.test_views for p in parts]), "style_fidelity": sf}

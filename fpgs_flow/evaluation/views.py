@@ -133,8 +133,9 @@ def views_of_chunk(views: Sequence[Any], label: str) -> list[Any]:
     street), so contiguous parts were up to 4x apart in time and two workers
     waited on the slowest; a part beyond the views is empty.
     :func:`join_chunks` restores the order."""
-    index, count = chunk_part(label)
-    return list(views[index::count])
+    from .parts import of_part
+
+    return of_part(views, chunk_part(label))
 
 
 def chunk_part(label: str) -> tuple[int, int]:
