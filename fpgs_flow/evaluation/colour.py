@@ -101,13 +101,19 @@ class LabPool:
     def count(self) -> int:
         return int(sum(m[0] for m in self.moments.values()))
 
+    def _stacked(self) -> tuple[np.ndarray, np.ndarray]:
+        """The sampled pixels (P, 3) float32 and their label ids (P,), in the order added."""
+        if not self._lab:
+            return np.zeros((0, 3), np.float32), np.zeros(0, np.int32)
+        return np.concatenate(self._lab), np.concatenate(self._ids)
+
     def sample(self, label: int | None = None) -> np.ndarray:
         """The sampled pixels (P, 3) float64, of one label id or of all, in
         a canonical (sorted) order: pools merged in any order give the same
         sample, and so the same subsample in :func:`sliced_wasserstein`."""
-        lab = np.concatenate(self._lab) if self._lab else np.zeros((0, 3), np.float32)
+        lab, ids = self._stacked()
         if label is not None:
-            lab = lab[np.concatenate(self._ids) == label]
+            lab = lab[ids == label]
         return lab[np.lexsort(lab.T[::-1])].astype(np.float64)
 
     def statistics(self, label: int | None = None) -> tuple[int, np.ndarray, np.ndarray]:
@@ -123,10 +129,9 @@ class LabPool:
     def to_arrays(self) -> dict[str, np.ndarray]:
         """The pool as plain arrays (for ``np.savez``); :meth:`from_arrays` reads them back."""
         ids = sorted(self.moments)
+        lab, sample_ids = self._stacked()
         return {"ids": np.asarray(ids, np.int32), "moments": np.asarray([self.moments[i] for i in ids]).reshape(-1, 7),
-                "sample_lab": np.concatenate(self._lab) if self._lab else np.zeros((0, 3), np.float32),
-                "sample_ids": np.concatenate(self._ids) if self._ids else np.zeros(0, np.int32),
-                "flags": np.asarray([self.labelled, self.empty])}
+                "sample_lab": lab, "sample_ids": sample_ids, "flags": np.asarray([self.labelled, self.empty])}
 
     @classmethod
     def from_arrays(cls, arrays: dict[str, np.ndarray]) -> LabPool:
