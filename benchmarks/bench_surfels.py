@@ -16,7 +16,8 @@ no training view sees, so no fit closes them).
 ``--own`` renders the training views instead (what a view's own discs give);
 ``--fit-epochs N`` fits the discs to the stretch's training views first
 (:mod:`fpgs_flow.data.synth.surfel_fit`), ``--lr-scale k`` with every
-learning rate times k. ``--validate`` holds every 8th training view out of
+learning rate times k, ``--anneal-epochs M --anneal-lr-scale a`` the last M
+of the N at a instead. ``--validate`` holds every 8th training view out of
 the placement and the fit and renders those instead of the test views: a
 choice made on them leaves the test views unseen. Prints one JSON object.
 
@@ -120,6 +121,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--fit-epochs", type=int, default=0,
                     help="then fit the discs to the stretch's training views (surfel_fit) for this many epochs")
     ap.add_argument("--lr-scale", type=float, default=1.0, help="every fit learning rate times this")
+    ap.add_argument("--anneal-epochs", type=int, default=0, help="the last this many fit epochs at --anneal-lr-scale")
+    ap.add_argument("--anneal-lr-scale", type=float, default=1.0, help="every rate of the anneal epochs times this")
     ap.add_argument("--validate", action="store_true",
                     help="hold every 8th training view out of placement and fit, and render those (not the test views)")
     a = ap.parse_args(argv)
@@ -142,7 +145,8 @@ def main(argv: list[str] | None = None) -> dict:
         from fpgs_flow.data.synth.surfel_fit import SurfelFit, dataset_fit_views, fit_surfels
 
         names = {c["name"] for c in train}
-        fit = SurfelFit(epochs=a.fit_epochs, lr_scale=a.lr_scale)
+        fit = SurfelFit(epochs=a.fit_epochs, lr_scale=a.lr_scale, anneal_epochs=a.anneal_epochs,
+                        anneal_lr_scale=a.anneal_lr_scale)
         g, fit_facts = fit_surfels(g, [v for v in dataset_fit_views(a.dataset) if v.name in names], fit)
     views = {}
     frames = [dataset_frame(a.dataset, c) for c in shown]
@@ -168,6 +172,7 @@ def main(argv: list[str] | None = None) -> dict:
     out = {"views": a.views, "train_views": len(train), "discs": g.n, "per_spacing_px": per_spacing,
            "options": {"tol": a.tol, "levels": list(opts.levels), "min_cos": opts.min_cos, "scale": opts.scale,
                        "owner_voxel": a.owner_voxel, "owner_share": a.owner_share, "lr_scale": a.lr_scale,
+                       "anneal_epochs": a.anneal_epochs, "anneal_lr_scale": a.anneal_lr_scale,
                        "rendered": "held-out training views" if held else "train" if a.own else "test"},
            "mean_psnr": mean("psnr"), "mean_thin_cover": mean("thin_cover"),
            "mean_psnr_trained": mean("psnr_trained"), "mean_thin_cover_trained": mean("thin_cover_trained"),

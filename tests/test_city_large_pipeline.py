@@ -76,6 +76,18 @@ def test_surfels_key_is_city_only_needs_a_scene_and_leaves_other_keys_alone(tmp_
                                      "surfel_fit_lr_scale: 2}\nscene: {ply: s.ply}\n")
     g = load_dataset_spec(tmp_path / "g.yaml")
     assert g["synthetic"]["surfel_fit_lr_scale"] == 2.0 and "--fit-epochs 4 --fit-lr-scale 2 --out" in g["pending"]
+    (tmp_path / "i.yaml").write_text(base + "synthetic: {kind: city, size: tiny, surfels: 100, surfel_fit_epochs: 4, "
+                                     "surfel_fit_anneal_epochs: 1, surfel_fit_anneal_lr_scale: 0.5}\nscene: {ply: s.ply}\n")
+    i = load_dataset_spec(tmp_path / "i.yaml")
+    assert i["synthetic"]["surfel_fit_anneal_epochs"] == 1 and "surfel_fit_lr_scale" not in i["synthetic"]
+    assert "--fit-epochs 4 --fit-anneal-epochs 1 --fit-anneal-lr-scale 0.5 --out" in i["pending"]
+    for knobs, error in [("surfel_fit_epochs: 2, surfel_fit_anneal_epochs: 3", "anneal_epochs 3 are the last of the "
+                                                                              "surfel_fit_epochs: give at most 2"),
+                         ("surfel_fit_epochs: 2, surfel_fit_anneal_lr_scale: 0.5", "give surfel_fit_anneal_epochs too")]:
+        (tmp_path / "j.yaml").write_text(base + f"synthetic: {{kind: city, size: tiny, surfels: 100, {knobs}}}\n"
+                                         "scene: {ply: s.ply}\n")
+        with pytest.raises(UserInputError, match=f"j.yaml.*{error}"):
+            load_dataset_spec(tmp_path / "j.yaml")
     (tmp_path / "h.yaml").write_text(base + "synthetic: {kind: city, size: tiny, surfels: 100, surfel_fit_lr_scale: 2}\n"
                                      "scene: {ply: s.ply}\n")
     with pytest.raises(UserInputError, match="h.yaml.*surfel_fit_lr_scale scales the surfel fit: give surfel_fit_epochs"):

@@ -11,7 +11,7 @@ from plyfile import PlyData
 from typer.testing import CliRunner
 
 from fpgs_flow.cli.app import app
-from fpgs_flow.data.synth.surfel_fit import SurfelFit, dataset_fit_views, fit_surfels, visible_rows
+from fpgs_flow.data.synth.surfel_fit import SurfelFit, check_fit, dataset_fit_views, fit_surfels, visible_rows
 from fpgs_flow.data.synth.surfel_scene import heldout_psnr, load_scene, write_disc_ply, write_surfel_scene
 from fpgs_flow.errors import UserInputError
 from fpgs_flow.gaussians.camera import Camera
@@ -117,6 +117,14 @@ def test_fit_options_are_checked(tiny_city, placed):
         fit_surfels(load_scene(placed), [], SurfelFit(epochs=1))
     with pytest.raises(UserInputError, match="lr_scale 0"):
         fit_surfels(load_scene(placed), dataset_fit_views(tiny_city), SurfelFit(epochs=1, lr_scale=0))
+    with pytest.raises(UserInputError, match="anneal_lr_scale -1"):
+        check_fit(SurfelFit(epochs=2, anneal_epochs=1, anneal_lr_scale=-1))
+    with pytest.raises(UserInputError, match="anneal epochs 3: give 0 to the fit's 2"):
+        check_fit(SurfelFit(epochs=2, anneal_epochs=3))
+    with pytest.raises(UserInputError, match="resumes at epoch 1: only at 0 or 3"):
+        check_fit(SurfelFit(epochs=4, anneal_epochs=1), start_epoch=1)
+    with pytest.raises(UserInputError, match="resumes at epoch 2: only at 0 "):
+        check_fit(SurfelFit(epochs=4), start_epoch=2)
     g, facts = fit_surfels(load_scene(placed), [], SurfelFit(epochs=0))  # no fit asked, nothing to fit to
     assert facts["iterations"] == 0 and g.n == load_scene(placed).n
 
@@ -134,6 +142,26 @@ def test_lr_scale_scales_every_rate(tiny_city, placed):
     step_a, step_b = (a.means - g0.means).abs(), (b.means - g0.means).abs()
     moved = step_a.max(-1).values > 0
     assert moved.any() and step_b[moved].mean() == pytest.approx(2 * step_a[moved].mean(), rel=0.25)
+
+
+def test_a_fit_resumed_at_its_anneal_takes_the_steps_of_the_whole_fit(tiny_city, placed, tmp_path):
+    views = dataset_fit_views(tiny_city)[:4]
+    g0 = load_scene(placed)
+    fit = SurfelFit(epochs=3, lr_scale=2.0, anneal_epochs=1, anneal_lr_scale=0.5)
+    assert fit.phases() == [(0, 2, 2.0), (2, 1, 0.5)]
+    whole, facts = fit_surfels(g0, views, fit)
+    assert facts["iterations"] == 12 and len(facts["train_psnr_per_epoch"]) == 3
+    first, _ = fit_surfels(g0, views, SurfelFit(epochs=2, lr_scale=2.0))  # the same first phase
+    write_disc_ply(first, tmp_path / "first.ply")  # resumed from its .ply, as `synth surfels --from` does
+    resumed, facts = fit_surfels(load_scene(tmp_path / "first.ply"), views, fit, start_epoch=2)
+    assert facts["iterations"] == 4 and facts["start_epoch"] == 2 and len(facts["train_psnr_per_epoch"]) == 1
+    for name in ("means", "quats", "log_scales", "opacity_logits", "sh"):
+        assert torch.allclose(getattr(resumed, name), getattr(whole, name), atol=1e-5), name
+    # the anneal epoch takes steps of its own rate: a fresh Adam's first steps move a row by about it
+    plain, _ = fit_surfels(first, views, SurfelFit(epochs=3, lr_scale=2.0, anneal_epochs=1), start_epoch=2)
+    step_anneal, step_plain = (resumed.means - first.means).abs(), (plain.means - first.means).abs()
+    moved = step_plain.max(-1).values > 0
+    assert float(step_anneal[moved].mean()) == pytest.approx(0.5 * float(step_plain[moved].mean()), rel=0.3)
 
 
 def test_synth_surfels_fits_on_request(tiny_city, tmp_path):
@@ -156,7 +184,13 @@ def test_synth_surfels_fits_a_scene_further(tiny_city, placed, tmp_path):
     assert f"surfels of {placed}" in r.output and "1 epochs, 14 steps" in r.output
     g0, g1 = load_scene(placed), load_scene(out)
     assert g1.n == g0.n and not torch.equal(g1.sh, g0.sh)
+    r = CliRunner().invoke(app, ["synth", "surfels", "--dataset", str(tiny_city), "--from", str(out),
+                                 "--fit-epochs", "2", "--fit-anneal-epochs", "1", "--fit-anneal-lr-scale", "0.5",
+                                 "--fit-start-epoch", "1", "--out", str(tmp_path / "annealed.ply")])
+    assert r.exit_code == 0, r.output
+    assert "2 epochs (resumed after 1), 14 steps" in r.output and load_scene(tmp_path / "annealed.ply").n == g0.n
     for args, hint in [(["--from", str(placed)], "--from"),  # nothing to fit
+                       (["--gaussians", "100", "--fit-epochs", "2", "--fit-start-epoch", "1"], "--fit-start-epoch"),
                        (["--from", str(placed), "--fit-epochs", "1", "--gaussians", "100"], "--from"),
                        ([], "--gaussians")]:
         r = CliRunner().invoke(app, ["synth", "surfels", "--dataset", str(tiny_city), "--out", str(tmp_path / "x.ply"), *args])
@@ -164,6 +198,9 @@ def test_synth_surfels_fits_a_scene_further(tiny_city, placed, tmp_path):
     r = CliRunner().invoke(app, ["synth", "surfels", "--dataset", str(tiny_city), "--from", str(tmp_path / "none.ply"),
                                  "--fit-epochs", "1", "--out", str(tmp_path / "x.ply")])
     assert r.exit_code == 1 and "none.ply" in r.output and "Traceback" not in r.output
+    r = CliRunner().invoke(app, ["synth", "surfels", "--dataset", str(tiny_city), "--from", str(placed),
+                                 "--fit-epochs", "3", "--fit-start-epoch", "1", "--out", str(tmp_path / "x.ply")])
+    assert r.exit_code == 1 and "resumes at epoch 1: only at 0" in r.output and "Traceback" not in r.output
     assert not (tmp_path / "x.ply").exists()
 
 

@@ -175,6 +175,13 @@ def synth_surfels(
                                    help="Then fit the discs to every training view for this many epochs (0: placed only)."),
     fit_lr_scale: float = typer.Option(1.0, "--fit-lr-scale", min=0.01, max=100.0,
                                        help="Every learning rate of the fit times this (default: 3DGS's rates)."),
+    anneal_epochs: int = typer.Option(0, "--fit-anneal-epochs", min=0, max=1000,
+                                      help="The last this many of the --fit-epochs at the --fit-anneal-lr-scale."),
+    anneal_lr_scale: float = typer.Option(1.0, "--fit-anneal-lr-scale", min=0.01, max=100.0,
+                                          help="Every learning rate of the anneal epochs times this."),
+    start_epoch: int = typer.Option(0, "--fit-start-epoch", min=0, max=1000,
+                                    help="With --from: that scene is this fit after this many epochs (0, or the "
+                                         "start of the anneal); the fit resumes there."),
     start: Optional[Path] = typer.Option(None, "--from", help="Fit this surfel .ply further instead of placing discs "
                                                               "(with --fit-epochs, without --gaussians)."),
     psnr: bool = typer.Option(False, "--psnr", help="Also render the test views and report the held-out PSNR."),
@@ -188,15 +195,19 @@ def synth_surfels(
     if start is not None and (gaussians is not None or max_views is not None or fit_epochs < 1):
         raise typer.BadParameter("fits a scene further: give --fit-epochs 1 or more, and no --gaussians or --max-views",
                                  param_hint="--from")
+    if start is None and start_epoch:
+        raise typer.BadParameter("resumes a fit: give --from the scene it resumes from", param_hint="--fit-start-epoch")
     check_files([out], overwrite)
     update, stop = _progress()
     try:
-        from fpgs_flow.data.synth.surfel_fit import SurfelFit
+        from fpgs_flow.data.synth.surfel_fit import SurfelFit, check_fit
         from fpgs_flow.data.synth.surfel_scene import fit_surfel_scene, heldout_psnr, write_surfel_scene
 
-        fit = SurfelFit(epochs=fit_epochs, lr_scale=fit_lr_scale)
+        fit = SurfelFit(epochs=fit_epochs, lr_scale=fit_lr_scale, anneal_epochs=anneal_epochs,
+                        anneal_lr_scale=anneal_lr_scale)
+        check_fit(fit, start_epoch)  # before minutes of placing
         if start is not None:
-            facts = replace_with(out, lambda p: fit_surfel_scene(dataset, start, p, fit, progress=update))
+            facts = replace_with(out, lambda p: fit_surfel_scene(dataset, start, p, fit, update, start_epoch))
         else:
             facts = replace_with(out, lambda p: write_surfel_scene(dataset, p, gaussians, max_views=max_views,
                                                                    progress=update, fit=fit))
@@ -213,7 +224,8 @@ def synth_surfels(
         typer.echo(f"{out}: {facts['gaussians']} surfels of {start}; {facts['seconds']:.1f} s")
     if "fit" in facts:
         f = facts["fit"]
-        typer.echo(f"fitted to the training views: {f['epochs']} epochs, {f['iterations']} steps in {f['seconds']:.1f} s; "
+        done = f"{f['epochs']} epochs" + (f" (resumed after {f['start_epoch']})" if f["start_epoch"] else "")
+        typer.echo(f"fitted to the training views: {done}, {f['iterations']} steps in {f['seconds']:.1f} s; "
                    f"training PSNR per epoch {', '.join(f'{x:.2f}' for x in f['train_psnr_per_epoch'])} dB")
     if score is not None:
         typer.echo(f"held-out PSNR {score['mean_psnr']:.2f} dB over {len(score['views'])} test views "

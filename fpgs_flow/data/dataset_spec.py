@@ -51,6 +51,10 @@ class SyntheticSpec(BaseModel):
     surfel_fit_epochs: int = Field(0, ge=0, le=1000, strict=True)
     #: every rate of that fit times this (fpgs-flow synth surfels --fit-lr-scale)
     surfel_fit_lr_scale: float = Field(1.0, ge=0.01, le=100.0)
+    #: the last this many of those epochs at surfel_fit_anneal_lr_scale
+    #: (fpgs-flow synth surfels --fit-anneal-epochs, --fit-anneal-lr-scale)
+    surfel_fit_anneal_epochs: int = Field(0, ge=0, le=1000, strict=True)
+    surfel_fit_anneal_lr_scale: float = Field(1.0, ge=0.01, le=100.0)
 
     @model_validator(mode="after")
     def _city_only(self) -> SyntheticSpec:
@@ -58,6 +62,11 @@ class SyntheticSpec(BaseModel):
             raise ValueError("surfel_fit_epochs fits the surfels: give surfels too")
         if self.surfel_fit_lr_scale != 1.0 and not self.surfel_fit_epochs:
             raise ValueError("surfel_fit_lr_scale scales the surfel fit: give surfel_fit_epochs too")
+        if self.surfel_fit_anneal_epochs > self.surfel_fit_epochs:
+            raise ValueError(f"surfel_fit_anneal_epochs {self.surfel_fit_anneal_epochs} are the last of the "
+                             f"surfel_fit_epochs: give at most {self.surfel_fit_epochs}")
+        if self.surfel_fit_anneal_lr_scale != 1.0 and not self.surfel_fit_anneal_epochs:
+            raise ValueError("surfel_fit_anneal_lr_scale scales the anneal epochs: give surfel_fit_anneal_epochs too")
         if self.kind == "drive" and (self.size == "large" or self.surfels is not None):
             raise ValueError("the synthetic drive has no size large and no surfels (city only)")
         return self
@@ -142,10 +151,10 @@ def load_dataset_spec(path: str | Path, *, generate_missing: bool = False) -> di
     out["spec_path"] = str(p.resolve())
     if spec.synthetic is not None and spec.synthetic.surfels is None:
         del out["synthetic"]["surfels"]  # absent, so the keys of manifests without it do not move
-    if spec.synthetic is not None and not spec.synthetic.surfel_fit_epochs:
-        del out["synthetic"]["surfel_fit_epochs"]
-    if spec.synthetic is not None and spec.synthetic.surfel_fit_lr_scale == 1.0:
-        del out["synthetic"]["surfel_fit_lr_scale"]
+    if spec.synthetic is not None:  # knobs at their defaults are absent, so older manifests' keys do not move
+        for knob, default in SURFEL_FIT_DEFAULTS.items():
+            if out["synthetic"][knob] == default:
+                del out["synthetic"][knob]
     if spec.scene is None:
         del out["scene"]
     else:
@@ -166,12 +175,10 @@ def load_dataset_spec(path: str | Path, *, generate_missing: bool = False) -> di
     ply = Path(out["scene"]["ply"]) if spec.scene is not None else None
     if spec.synthetic is not None and spec.synthetic.surfels is not None and ply is not None and not ply.exists():
         if generate_missing:
-            generate_surfels(root, ply, spec.synthetic.surfels, spec.synthetic.surfel_fit_epochs,
-                             spec.synthetic.surfel_fit_lr_scale)
+            generate_surfels(root, ply, spec.synthetic.surfels, surfel_fit(spec.synthetic))
         else:
-            fit = f" --fit-epochs {spec.synthetic.surfel_fit_epochs}" if spec.synthetic.surfel_fit_epochs else ""
-            if spec.synthetic.surfel_fit_lr_scale != 1.0:
-                fit += f" --fit-lr-scale {spec.synthetic.surfel_fit_lr_scale:g}"
+            fit = "".join(f" --{knob[len('surfel_'):].replace('_', '-')} {getattr(spec.synthetic, knob):g}"
+                          for knob, default in SURFEL_FIT_DEFAULTS.items() if getattr(spec.synthetic, knob) != default)
             out["references"] = {}
             out["pending"] = (
                 f"surfel scene {ply} is not generated yet: `fpgs-flow run` generates it"
@@ -194,16 +201,26 @@ def generate_synthetic(syn: SyntheticSpec, root: Path) -> Path:
     return root
 
 
-def generate_surfels(root: Path, ply: Path, gaussians: int, fit_epochs: int = 0, fit_lr_scale: float = 1.0) -> Path:
-    """The surfel stand-in scene of a synthetic city (fitted to the training
-    views for ``fit_epochs``, rates times ``fit_lr_scale``), written
-    atomically (a killed run leaves no half .ply that the next run would
-    take as done)."""
+#: the manifest's surfel fit knobs (each one of :class:`~.synth.surfel_fit.SurfelFit`'s, prefixed) and their defaults
+SURFEL_FIT_DEFAULTS = {"surfel_fit_epochs": 0, "surfel_fit_lr_scale": 1.0, "surfel_fit_anneal_epochs": 0,
+                       "surfel_fit_anneal_lr_scale": 1.0}
+
+
+def surfel_fit(syn: SyntheticSpec):
+    """The :class:`~.synth.surfel_fit.SurfelFit` a manifest's surfel knobs ask for."""
     from .synth.surfel_fit import SurfelFit
+
+    return SurfelFit(**{knob[len("surfel_fit_"):]: getattr(syn, knob) for knob in SURFEL_FIT_DEFAULTS})
+
+
+def generate_surfels(root: Path, ply: Path, gaussians: int, fit: Any = None) -> Path:
+    """The surfel stand-in scene of a synthetic city (then fitted to the
+    training views as ``fit``, a SurfelFit, asks), written atomically (a
+    killed run leaves no half .ply that the next run would take as done)."""
     from .synth.surfel_scene import write_surfel_scene
 
     ply.parent.mkdir(parents=True, exist_ok=True)
     tmp = ply.with_name(f".{ply.stem}.partial{ply.suffix}")
-    write_surfel_scene(root, tmp, gaussians, fit=SurfelFit(epochs=fit_epochs, lr_scale=fit_lr_scale))
+    write_surfel_scene(root, tmp, gaussians, fit=fit)
     tmp.replace(ply)
     return ply

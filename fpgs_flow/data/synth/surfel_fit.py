@@ -48,12 +48,26 @@ class SurfelFit:
     #: need larger steps for what few views see (choose it on held-out
     #: training views: benchmarks/bench_surfels.py --validate --lr-scale)
     lr_scale: float = 1.0
+    #: the last ``anneal_epochs`` of the ``epochs`` take every rate times
+    #: ``anneal_lr_scale`` instead, with Adam's moments restarted: a descent at
+    #: a constant rate ends in its own step noise, and smaller last steps
+    #: settle it (3DGS decays its rates over 30k steps; a fit of tens of
+    #: epochs does it in one step, chosen on held-out training views as
+    #: ``lr_scale`` is)
+    anneal_epochs: int = 0
+    anneal_lr_scale: float = 1.0
     lambda_dssim: float = 0.2
     seed: int = 0  # view order
     backend: str = "cpu"
 
-    def lr(self, name: str) -> float:
-        return self.lr_scale * {"sh": self.lr_sh, "opacity_logits": self.lr_opacity, "means": self.lr_means,
+    def phases(self) -> list[tuple[int, int, float]]:
+        """(first epoch, epochs, rate factor) of each run of constant rates."""
+        main = self.epochs - self.anneal_epochs
+        return [(a, n, k) for a, n, k in ((0, main, self.lr_scale), (main, self.anneal_epochs, self.anneal_lr_scale))
+                if n > 0]
+
+    def lr(self, name: str, scale: float | None = None) -> float:
+        return (self.lr_scale if scale is None else scale) * {"sh": self.lr_sh, "opacity_logits": self.lr_opacity, "means": self.lr_means,
                                 "log_scales": self.lr_scales, "quats": self.lr_quats}[name]
 
 
@@ -98,55 +112,91 @@ def visible_rows(means, log_scales, camera, near: float = 0.01):
     return torch.nonzero((reach >= 0).all(-1), as_tuple=False)[:, 0]
 
 
-def fit_surfels(g, views: Sequence[FitView], fit: SurfelFit, progress: Progress | None = None):
+def check_fit(fit: SurfelFit, start_epoch: int = 0) -> None:
+    """A one-line error for a fit that cannot run (or resume at ``start_epoch``)."""
+    from fpgs_flow.errors import UserInputError
+
+    if fit.epochs < 0:
+        raise UserInputError(f"surfel fit epochs {fit.epochs}: give 0 or more")
+    for name in ("lr_scale", "anneal_lr_scale"):
+        if not getattr(fit, name) > 0:
+            raise UserInputError(f"surfel fit {name} {getattr(fit, name)}: give a positive factor")
+    if not 0 <= fit.anneal_epochs <= fit.epochs:
+        raise UserInputError(f"surfel fit anneal epochs {fit.anneal_epochs}: give 0 to the fit's {fit.epochs} epochs")
+    starts = [a for a, _, _ in fit.phases()] or [0]
+    if start_epoch not in starts:
+        raise UserInputError(f"a surfel fit resumes at epoch {start_epoch}: only at {' or '.join(map(str, starts))} "
+                             "(where Adam's moments restart; they are not kept in the .ply)")
+
+
+def fit_surfels(g, views: Sequence[FitView], fit: SurfelFit, progress: Progress | None = None,
+                start_epoch: int = 0):
     """``g`` (GaussianTensors, not changed) fitted to ``views`` for
-    ``fit.epochs`` epochs. Returns (fitted GaussianTensors, facts: iterations,
-    seconds, mean training PSNR of each epoch's renders before their step)."""
+    ``fit.epochs`` epochs, or, with ``start_epoch``, for those after it:
+    ``g`` is then this fit's result of its first ``start_epoch`` epochs (the
+    start of a phase, :func:`check_fit`), and the steps taken are those of
+    the whole fit (the view order of the epochs before is drawn and skipped).
+    Returns (fitted GaussianTensors, facts: iterations, seconds, mean
+    training PSNR of each epoch's renders before their step)."""
     import torch
 
     from fpgs_flow.errors import UserInputError
-    from fpgs_flow.gaussians.render import render
     from fpgs_flow.gaussians.tensors import GaussianTensors
-    from fpgs_flow.recon.losses import photometric_loss, psnr
     from fpgs_flow.recon.sparse_adam import SparseAdam
 
     report = progress or (lambda f, m: None)
-    if fit.epochs < 0:
-        raise UserInputError(f"surfel fit epochs {fit.epochs}: give 0 or more")
-    if not fit.lr_scale > 0:
-        raise UserInputError(f"surfel fit lr_scale {fit.lr_scale}: give a positive factor")
-    if not views and fit.epochs:
+    check_fit(fit, start_epoch)
+    if not views and fit.epochs > start_epoch:
         raise UserInputError("no training views to fit the surfels to")
     params = {"means": g.means, "quats": g.quats, "log_scales": g.log_scales,
               "opacity_logits": g.opacity_logits[:, None], "sh": g.sh}
     params = {k: v.detach().clone().float().contiguous() for k, v in params.items()}
-    opts = {k: SparseAdam(params[k], fit.lr(k)) for k in FITTED}
     gen = torch.Generator().manual_seed(fit.seed)
-    t0, steps, per_epoch = time.perf_counter(), fit.epochs * len(views), []
-    for epoch in range(fit.epochs):
-        scores = []
-        for j, i in enumerate(torch.randperm(len(views), generator=gen).tolist()):
-            view = views[i]
-            rows = visible_rows(params["means"], params["log_scales"], view.camera)
-            sub = {k: params[k][rows].requires_grad_(True) for k in FITTED}
-            part = GaussianTensors(means=sub["means"], quats=sub["quats"], log_scales=sub["log_scales"],
-                                   opacity_logits=sub["opacity_logits"][:, 0], sh=sub["sh"])
-            target = torch.from_numpy(view.image())
-            out = render(part, view.camera, backend=fit.backend)
-            photometric_loss(out.rgb, target, fit.lambda_dssim).backward()
-            scores.append(psnr(out.rgb.detach(), target))
-            for k in FITTED:
-                grad = sub[k].grad
-                hit = (grad.reshape(len(rows), -1) != 0).any(-1)
-                opts[k].step_rows(rows[hit], grad[hit])
-            done = epoch * len(views) + j + 1
-            report(done / steps, f"fitting surfels: epoch {epoch + 1}/{fit.epochs}, view {j + 1}/{len(views)}, "
-                                 f"{len(rows)} visible, {np.mean(scores):.2f} dB")
-        per_epoch.append(round(float(np.mean(scores)), 3))
-    with torch.no_grad():
-        q = params["quats"]
-        q /= q.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    for _ in range(start_epoch):
+        torch.randperm(len(views), generator=gen)
+    t0, steps, per_epoch = time.perf_counter(), (fit.epochs - start_epoch) * len(views), []
+    for first, count, scale in fit.phases():
+        if first < start_epoch:
+            continue
+        opts = {k: SparseAdam(params[k], fit.lr(k, scale)) for k in FITTED}
+        for epoch in range(first, first + count):
+            scores = []
+            for j, i in enumerate(torch.randperm(len(views), generator=gen).tolist()):
+                score, visible = _step(params, opts, views[i], fit)
+                scores.append(score)
+                done = (epoch - start_epoch) * len(views) + j + 1
+                report(done / steps, f"fitting surfels: epoch {epoch + 1}/{fit.epochs}, view {j + 1}/{len(views)}, "
+                                     f"{visible} visible, {np.mean(scores):.2f} dB")
+            per_epoch.append(round(float(np.mean(scores)), 3))
+        with torch.no_grad():  # unit quaternions at each phase's end, as in the .ply a fit resumes from
+            q = params["quats"]
+            q /= q.norm(dim=-1, keepdim=True).clamp_min(1e-12)
     fitted = GaussianTensors(means=params["means"], quats=params["quats"], log_scales=params["log_scales"],
                              opacity_logits=params["opacity_logits"][:, 0], sh=params["sh"])
-    return fitted, {"epochs": fit.epochs, "iterations": steps, "seconds": round(time.perf_counter() - t0, 2),
+    return fitted, {"epochs": fit.epochs, "anneal_epochs": fit.anneal_epochs, "start_epoch": start_epoch,
+                    "iterations": steps, "seconds": round(time.perf_counter() - t0, 2),
                     "train_psnr_per_epoch": per_epoch}
+
+
+def _step(params: dict, opts: dict, view: FitView, fit: SurfelFit) -> tuple[float, int]:
+    """One descent step on ``view``: render the rows that may reach it, and
+    update those the loss reaches. Returns the render's PSNR before the step
+    and the rows rendered."""
+    import torch
+
+    from fpgs_flow.gaussians.render import render
+    from fpgs_flow.gaussians.tensors import GaussianTensors
+    from fpgs_flow.recon.losses import photometric_loss, psnr
+
+    rows = visible_rows(params["means"], params["log_scales"], view.camera)
+    sub = {k: params[k][rows].requires_grad_(True) for k in FITTED}
+    part = GaussianTensors(means=sub["means"], quats=sub["quats"], log_scales=sub["log_scales"],
+                           opacity_logits=sub["opacity_logits"][:, 0], sh=sub["sh"])
+    target = torch.from_numpy(view.image())
+    out = render(part, view.camera, backend=fit.backend)
+    photometric_loss(out.rgb, target, fit.lambda_dssim).backward()
+    for k in FITTED:
+        grad = sub[k].grad
+        hit = (grad.reshape(len(rows), -1) != 0).any(-1)
+        opts[k].step_rows(rows[hit], grad[hit])
+    return psnr(out.rgb.detach(), target), len(rows)

@@ -22,7 +22,7 @@ import numpy as np
 from fpgs_flow.data.labels import SKY
 from fpgs_flow.errors import UserInputError
 
-from .surfel_fit import SurfelFit, dataset_fit_views, fit_surfels
+from .surfel_fit import SurfelFit, check_fit, dataset_fit_views, fit_surfels
 from .surfels import (SCENE_OPTIONS, TOL_GRID, SurfelFrame, SurfelOptions, _scene, count_curve, dataset_cameras,
                       dataset_frame, frame_surfels)
 
@@ -266,15 +266,18 @@ def write_surfel_scene(root: str | Path, out: str | Path, target: int, opts: Sur
 
 
 def fit_surfel_scene(root: str | Path, scene: Any, out: str | Path, fit: SurfelFit,
-                     progress: Progress | None = None) -> dict[str, Any]:
+                     progress: Progress | None = None, start_epoch: int = 0) -> dict[str, Any]:
     """Fit ``scene`` (see :func:`load_scene`; SH degree 0, as a surfel scene
     is) to the synthetic city's training views and write it to ``out`` (an
-    INRIA .ply); returns its count and the fit's facts."""
+    INRIA .ply); returns its count and the fit's facts. ``start_epoch``:
+    ``scene`` is ``fit``'s result of its first epochs, and the fit resumes
+    there (:func:`~.surfel_fit.fit_surfels`)."""
     t0 = time.perf_counter()
+    check_fit(fit, start_epoch)  # before the load: a 3M scene takes a while
     g = load_scene(scene)
     if g.sh_degree != 0:
         raise UserInputError(f"{scene}: SH degree {g.sh_degree}; the surfel fit takes scenes of degree 0")
-    fitted, facts = fit_surfels(g, dataset_fit_views(root), fit, progress)
+    fitted, facts = fit_surfels(g, dataset_fit_views(root), fit, progress, start_epoch)
     write_disc_ply(fitted, out)
     return {"gaussians": fitted.n, "fit": facts, "seconds": round(time.perf_counter() - t0, 2)}
 
