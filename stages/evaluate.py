@@ -236,11 +236,11 @@ def write_evaluation(ctx: StageContext, opt: EvalOptions, original: ViewSet, sty
     ctx.record(styles=sorted(result["styles"]), **facts)
 
 
-def _semantic_confusion(ctx: StageContext, original: ViewSet, p: EvaluateParams, root,
+def _semantic_confusion(ctx: StageContext, original: ViewSet, p: StageParams, root,
                         progress: Callable[[float, str], None]):
     """The class confusion of the original render's decoded latents over its
     test views, their rows and count (None without the autoencoder input or
-    the labels encoder's class keys)."""
+    the labels encoder's class keys). ``p``: EvaluateParams or evaluate_semantics' own."""
     if ctx.inputs.get("autoencoder") is None or p.semantic_encoder != "labels":
         return None
     import torch

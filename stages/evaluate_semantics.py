@@ -7,18 +7,29 @@ from __future__ import annotations
 
 import json
 
-from fpgs_flow.engine import StageContext, StageError, stage
-from fpgs_flow.evaluation.evaluate import EvalOptions
-from fpgs_flow.params import config_from
+from typing import Literal
+
+from fpgs_flow.engine import StageContext, StageError, StageParams, stage
+from fpgs_flow.evaluation.evaluate import EvalOptions, LabelId
+from fpgs_flow.params import shared
 
 from ._kinds import context_dataset_root
 from .evaluate import EvaluateParams, _finite, _semantic_confusion, _write_rows
 
 
+class SemanticsParams(StageParams):
+    """The knobs the semantic accuracy depends on (evaluate's others would
+    only move this stage's cache key)."""
+
+    alpha_min: float = shared(EvalOptions, "alpha_min")
+    ignore_label_ids: list[LabelId] = shared(EvalOptions, "ignore_label_ids")
+    semantic_encoder: Literal["labels", "other"] = shared(EvaluateParams, "semantic_encoder")
+
+
 @stage(
     "evaluate_semantics",
-    version="2",
-    params=EvaluateParams,
+    version="3",
+    params=SemanticsParams,
     inputs={"original": "views", "autoencoder": "autoencoder"},
     outputs={"metrics.json": "evaluation", "metrics.parquet": "file", "confusion.npy": "file"},
     partitioning=("none", "chunk"),
@@ -30,7 +41,7 @@ def evaluate_semantics(ctx: StageContext) -> None:
     evaluate (leave evaluate's ``autoencoder`` unconnected). Partitioned by
     ``chunk`` (on a render's chunks), the parts run in parallel and
     ``collect_semantics`` adds up their class confusions."""
-    p: EvaluateParams = ctx.params  # type: ignore[assignment]
+    p: SemanticsParams = ctx.params  # type: ignore[assignment]
     try:
         original = ctx.load_one("original")
     except (FileNotFoundError, ValueError) as e:
@@ -39,7 +50,7 @@ def evaluate_semantics(ctx: StageContext) -> None:
         raise StageError("evaluate_semantics needs the labels encoder's class keys (semantic_encoder: labels)")
     root = original.dataset_root(context_dataset_root(ctx))
     confusion, rows, views = _semantic_confusion(ctx, original, p, root, ctx.progress)
-    _write_semantics(ctx, config_from(p, EvalOptions).model_dump(mode="json"), confusion, rows, views)
+    _write_semantics(ctx, p.model_dump(mode="json"), confusion, rows, views)
 
 
 def _write_semantics(ctx: StageContext, options: dict, confusion, rows: list[dict], views: int) -> None:

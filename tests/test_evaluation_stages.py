@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from pydantic import ValidationError
 
 from fpgs_flow.data.manifest import IngestResult, write_manifest
 from fpgs_flow.engine import NoParams, StageContext, StageError
@@ -207,12 +208,12 @@ def test_semantics_of_view_chunks_add_up_to_the_unchunked(pipeline, tmp_path):
 
     from fpgs_flow.evaluation.views import write_index
     from fpgs_flow.semantics.autoencoder import SemanticAutoencoder, save_autoencoder
-    from stages.evaluate_semantics import collect_semantics, evaluate_semantics
+    from stages.evaluate_semantics import SemanticsParams, collect_semantics, evaluate_semantics
 
     torch.manual_seed(3)
     ae = tmp_path / "ae.pt"
     save_autoencoder(SemanticAutoencoder(), ae, extra={"encoder": {"encoder": "labels"}})
-    evaluate_semantics(ctx("evaluate_semantics", EvaluateParams(), {"original": pipeline / "r_orig", "autoencoder": ae},
+    evaluate_semantics(ctx("evaluate_semantics", SemanticsParams(), {"original": pipeline / "r_orig", "autoencoder": ae},
                            tmp_path / "whole"))
     vs = ViewSet.open(pipeline / "r_orig")
     tests = vs.of_kind("test")
@@ -224,7 +225,7 @@ def test_semantics_of_view_chunks_add_up_to_the_unchunked(pipeline, tmp_path):
             shutil.copytree(pipeline / "r_orig" / "views", render / "views")
             write_index([r], render / "views.parquet")
         chunk = f"c{i:03d}of002"
-        evaluate_semantics(ctx("evaluate_semantics", EvaluateParams(), {"original": render, "autoencoder": ae},
+        evaluate_semantics(ctx("evaluate_semantics", SemanticsParams(), {"original": render, "autoencoder": ae},
                                tmp_path / chunk, {"chunk": chunk}))
         parts[f"chunk={chunk}"] = tmp_path / chunk / "metrics.json"
     part_acc = [json.loads(f.read_text())["semantic_accuracy"] for f in parts.values()]
@@ -239,6 +240,9 @@ def test_semantics_of_view_chunks_add_up_to_the_unchunked(pipeline, tmp_path):
     rows = lambda d: pq.read_table(tmp_path / d / "metrics.parquet").to_pylist()
     assert rows("joined") == rows("whole") and len(rows("whole")) == 2
     other = json.loads(parts["chunk=c001of002"].read_text())
+    assert other["options"] == {"alpha_min": 0.5, "ignore_label_ids": [], "semantic_encoder": "labels"}
+    with pytest.raises(ValidationError, match="heatmaps"):  # evaluate's other knobs are not this stage's
+        SemanticsParams(heatmaps=False)
     other["options"]["alpha_min"] = 0.9
     parts["chunk=c001of002"].write_text(json.dumps(other))
     with pytest.raises(StageError, match=r"c001of002 was evaluated with other options"):
@@ -260,11 +264,11 @@ def test_semantics_evaluated_once_reach_the_report(pipeline, tmp_path):
     ``semantics`` input, not from a style's evaluate."""
     from fpgs_flow.semantics.autoencoder import SemanticAutoencoder, load_autoencoder, save_autoencoder
     from fpgs_flow.semantics.labels import class_embedding_table
-    from stages.evaluate_semantics import evaluate_semantics
+    from stages.evaluate_semantics import SemanticsParams, evaluate_semantics
 
     torch.manual_seed(3)
     save_autoencoder(SemanticAutoencoder(), tmp_path / "ae.pt", extra={"encoder": {"encoder": "labels"}})
-    evaluate_semantics(ctx("evaluate_semantics", EvaluateParams(), {"original": pipeline / "r_orig",
+    evaluate_semantics(ctx("evaluate_semantics", SemanticsParams(), {"original": pipeline / "r_orig",
                                                                     "autoencoder": tmp_path / "ae.pt"}, tmp_path / "sem"))
     got = json.loads((tmp_path / "sem/metrics.json").read_text())["semantic_accuracy"]
     model = load_autoencoder(tmp_path / "ae.pt")

@@ -38,7 +38,8 @@ from .parts import BASELINE, FPGS, ORIGINAL, WHOLE, Part, finite_sum, mean_of_su
 
 #: frame offsets of the consistency pairs (i, i + k)
 _Offset = int_item(ge=1, le=10_000)
-_LabelId = int_item(ge=0)
+#: a label id (of the label maps); public for stage models that expose ``ignore_label_ids``
+LabelId = int_item(ge=0)
 
 
 class EvalOptions(BaseModel):
@@ -49,7 +50,7 @@ class EvalOptions(BaseModel):
     long_offsets: list[_Offset] = Field(default_factory=lambda: [3, 5])
     flow: bool = bool_field(True, description="also measure with DIS optical flow correspondences")
     flow_preset: str = "medium"
-    ignore_label_ids: list[_LabelId] = Field(default_factory=list)
+    ignore_label_ids: list[LabelId] = Field(default_factory=list)
     heatmaps: bool = bool_field(True)
     style_sample_pixels: int = Field(1_000_000, ge=1, le=100_000_000, strict=True,
                                      description="pixels of each method's test renders kept, spread evenly over the "
