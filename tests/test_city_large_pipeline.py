@@ -51,7 +51,7 @@ def shrunk_project(folder: Path) -> Path:
 def test_city_large_manifest_declares_the_large_town_and_its_surfel_scene():
     spec = load_dataset_spec(REPO / "data_manifests" / "city_large.yaml")
     assert spec["synthetic"] == {"kind": "city", "size": "large", "seed": 0, "surfels": 3_000_000,
-                                 "surfel_fit_epochs": 10, "surfel_fit_lr_scale": 2.0}
+                                 "surfel_fit_epochs": 20, "surfel_fit_lr_scale": 4.0, "surfel_fit_anneal_epochs": 2}
     assert spec["scene"]["ply"].endswith("city_large_surfels.ply") and spec["scene"]["format"] == "inria"
     if spec.get("pending"):  # not generated here: plan and status say how
         assert "fpgs-flow synth" in spec["pending"]
