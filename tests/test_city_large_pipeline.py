@@ -21,7 +21,7 @@ REPO = Path(__file__).resolve().parents[1]
 # discs (6,000) render the tiny town's training views barely better than their mean colour, the
 # margin import_scene's registration check asks of any scene
 SURFELS = 12_000
-FIT_EPOCHS = 1  # the manifest's fit, shortened
+FIT_EPOCHS, ANNEAL_EPOCHS = 2, 1  # the manifest's fit, shortened: one epoch at its rate, one annealed
 #: lower iterations and counts only; names, stage types, inputs and partitions stay the file's
 SHRINK = {
     "partition": {"grid": [2, 2]},
@@ -36,7 +36,8 @@ def shrunk_project(folder: Path) -> Path:
     pipe = yaml.safe_load((REPO / "pipeline_city_large.yaml").read_text())
     data = yaml.safe_load((REPO / pipe["dataset"]).read_text())
     data.update(name="city_tiny", root="town")
-    data["synthetic"].update(size="tiny", surfels=SURFELS, surfel_fit_epochs=FIT_EPOCHS)
+    data["synthetic"].update(size="tiny", surfels=SURFELS, surfel_fit_epochs=FIT_EPOCHS,
+                             surfel_fit_anneal_epochs=ANNEAL_EPOCHS)
     data["scene"]["ply"] = "town_surfels.ply"
     (folder / "data").mkdir(parents=True)
     (folder / "data" / "city.yaml").write_text(yaml.safe_dump(data, sort_keys=False))

@@ -67,8 +67,10 @@ class SurfelFit:
                 if n > 0]
 
     def lr(self, name: str, scale: float | None = None) -> float:
-        return (self.lr_scale if scale is None else scale) * {"sh": self.lr_sh, "opacity_logits": self.lr_opacity, "means": self.lr_means,
-                                "log_scales": self.lr_scales, "quats": self.lr_quats}[name]
+        """Parameter ``name``'s rate times ``scale`` (default: ``lr_scale``)."""
+        base = {"sh": self.lr_sh, "opacity_logits": self.lr_opacity, "means": self.lr_means,
+                "log_scales": self.lr_scales, "quats": self.lr_quats}[name]
+        return (self.lr_scale if scale is None else scale) * base
 
 
 @dataclass
