@@ -200,12 +200,11 @@ def synth_surfels(
     check_files([out], overwrite)
     update, stop = _progress()
     try:
-        from fpgs_flow.data.synth.surfel_fit import SurfelFit, check_fit
+        from fpgs_flow.data.synth.surfel_fit import SurfelFit
         from fpgs_flow.data.synth.surfel_scene import fit_surfel_scene, heldout_psnr, write_surfel_scene
 
         fit = SurfelFit(epochs=fit_epochs, lr_scale=fit_lr_scale, anneal_epochs=anneal_epochs,
                         anneal_lr_scale=anneal_lr_scale)
-        check_fit(fit, start_epoch)  # before minutes of placing
         if start is not None:
             facts = replace_with(out, lambda p: fit_surfel_scene(dataset, start, p, fit, update, start_epoch))
         else:

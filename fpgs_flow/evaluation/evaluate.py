@@ -92,23 +92,34 @@ def _check_same_views(original: ViewSet, other: ViewSet, name: str) -> None:
                          "(render both with the same render parameters)")
 
 
-def ground_truth_metrics(
+def evaluate_test_views(
     original: ViewSet,
     methods: Mapping[str, ViewSet],
     style: str,
     opt: EvalOptions,
     dataset_root: str | Path | None,
     part: Part = WHOLE,
-) -> tuple[dict[str, Any], list[dict[str, Any]]]:
-    """Palette ground-truth PSNR / SSIM and content preservation (edge SSIM
-    against the original render) of every test view of part ``(index,
-    count)`` and method: sums over the views (:func:`ground_truth_summary`)
-    and one row per view and metric."""
+) -> tuple[dict[str, Any], list[dict[str, Any]], dict[str, C.LabPool]]:
+    """What the test views of part ``(index, count)`` give, each view's
+    images read once: palette ground-truth PSNR / SSIM and content
+    preservation (edge SSIM against the original render) of every method, as
+    sums over the views (:func:`ground_truth_summary`) and one row per view
+    and metric; and each method's Lab pixels for style fidelity (covered
+    pixels, with the frames' label maps where every test view has one):
+    exact moments, and ``opt.style_sample_pixels`` pixels of the whole set
+    spread evenly over its views (each view's sample seeded by its id, so
+    any split into parts pools the same pixels)."""
+    import zlib
+
     rows: list[dict[str, Any]] = []
     per: dict[str, dict[str, list[float]]] = {m: {} for m in methods}
     closer = []
     by_id = {m: vs.by_id() for m, vs in methods.items()}
-    tests = of_part(original.of_kind("test"), part)
+    everyone = original.of_kind("test")
+    tests = of_part(everyone, part)
+    cap = -(-opt.style_sample_pixels // max(1, len(everyone)))
+    labelled = dataset_root is not None and bool(everyone) and all(r.get("semantic_path") for r in everyone)
+    pools = {m: C.LabPool() for m in methods}
     n_gt = 0
     for r in tests:
         o = original.image(r)
@@ -116,6 +127,8 @@ def ground_truth_metrics(
         gt_path = palette_ground_truth(dataset_root, style, r.get("image_path"))
         gt = _resize(read_rgb_float(gt_path), o.shape[:2]) if gt_path is not None else None
         n_gt += gt is not None
+        labels = _test_labels(dataset_root, r, mask.shape) if labelled else None
+        seed = [0, zlib.crc32(str(r["view_id"]).encode())]
         vals: dict[str, dict[str, float]] = {}
         for m in methods:
             im = methods[m].image(by_id[m][r["view_id"]]) if m != ORIGINAL else o
@@ -129,15 +142,24 @@ def ground_truth_metrics(
             for name, x in v.items():
                 per[m].setdefault(name, []).append(x)
                 rows.append({"method": m, "metric": name, "view_id": r["view_id"], "pair": None, "value": x})
+            pools[m].add(im, mask, labels, cap=cap, seed=seed)
         if gt is not None and FPGS in vals and ORIGINAL in vals:
             closer.append(bool(vals[FPGS]["psnr_gt"] > vals[ORIGINAL]["psnr_gt"]))
     sums = {"methods": {m: {k: finite_sum(v) for k, v in d.items()} for m, d in per.items()}, "views": len(tests),
             "views_with_ground_truth": n_gt, "closer": [len(closer), int(sum(closer))]}
-    return sums, rows
+    return sums, rows, pools
+
+
+def _test_labels(dataset_root: str | Path, r: Mapping[str, Any], shape: tuple[int, int]) -> np.ndarray | None:
+    """A test view's label map at the render's size (None where its file is missing)."""
+    try:
+        return _resize(read_label_map(Path(dataset_root) / r["semantic_path"]), shape, nearest=True)
+    except FileNotFoundError:
+        return None
 
 
 def ground_truth_summary(parts: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
-    """The test-view summary of the parts' :func:`ground_truth_metrics` sums."""
+    """The test-view summary of the parts' :func:`evaluate_test_views` sums."""
     summary: dict[str, Any] = {}
     for m in (parts[0]["methods"] if parts else {}):
         names = list(dict.fromkeys(k for p in parts for k in p["methods"][m]))
@@ -150,44 +172,11 @@ def ground_truth_summary(parts: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     return summary
 
 
-def style_fidelity_pools(
-    original: ViewSet,
-    methods: Mapping[str, ViewSet],
-    opt: EvalOptions,
-    dataset_root: str | Path | None,
-    part: Part = WHOLE,
-) -> dict[str, C.LabPool]:
-    """Each method's Lab pixels (covered pixels, with the frames' label maps
-    where every test view has one) of the test views of part ``(index,
-    count)``: exact moments, and ``opt.style_sample_pixels`` pixels of the
-    whole set spread evenly over its views (each view's sample seeded by its
-    id, so any split into parts pools the same pixels)."""
-    import zlib
-
-    everyone = original.of_kind("test")
-    cap = -(-opt.style_sample_pixels // max(1, len(everyone)))
-    labelled = dataset_root is not None and bool(everyone) and all(r.get("semantic_path") for r in everyone)
-    by_id = {m: vs.by_id() for m, vs in methods.items()}
-    pools = {m: C.LabPool() for m in methods}
-    for r in of_part(everyone, part):
-        mask = original.alpha(r) >= opt.alpha_min
-        labels = None
-        if labelled:
-            try:
-                labels = _resize(read_label_map(Path(dataset_root) / r["semantic_path"]), mask.shape, nearest=True)
-            except FileNotFoundError:
-                labels = None
-        seed = [0, zlib.crc32(str(r["view_id"]).encode())]
-        for m, vs in methods.items():
-            pools[m].add(vs.image(by_id[m][r["view_id"]]), mask, labels, cap=cap, seed=seed)
-    return pools
-
-
 def style_fidelity_summary(
     pools: Mapping[str, C.LabPool], references: Sequence[Path]
 ) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """Colour-statistics distances in Lab between each method's pooled test
-    renders (:func:`style_fidelity_pools`, merged over the parts) and the
+    renders (:func:`evaluate_test_views`' pools, merged over the parts) and the
     reference images, per semantic region when the test frames and the
     references have label maps."""
     if not references:
@@ -325,9 +314,7 @@ def evaluate_style_part(
     report(0.05, f"{style}: warp error")
     cons, rows_c = consistency(original, methods, opt, figures, part)
     report(0.6, f"{style}: test views")
-    tv, rows_t = ground_truth_metrics(original, methods, style, opt, dataset_root, part)
-    report(0.8, f"{style}: style fidelity")
-    pools = style_fidelity_pools(original, methods, opt, dataset_root, part)
+    tv, rows_t, pools = evaluate_test_views(original, methods, style, opt, dataset_root, part)
     return StylePart(style, cons, tv, pools, [{"style": style, **r} for r in rows_c + rows_t])
 
 

@@ -29,6 +29,8 @@ from typing import Any
 
 import numpy as np
 
+from .parts import of_part
+
 VIEW_COLUMNS = ("view_id", "kind", "trajectory", "step", "frame_id", "sequence", "frame_index", "image_path",
                 "semantic_path", "width", "height", "fx", "fy", "cx", "cy", "cam_to_world", "image", "depth",
                 "alpha", "latents", "render_seconds")
@@ -133,8 +135,6 @@ def views_of_chunk(views: Sequence[Any], label: str) -> list[Any]:
     street), so contiguous parts were up to 4x apart in time and two workers
     waited on the slowest; a part beyond the views is empty.
     :func:`join_chunks` restores the order."""
-    from .parts import of_part
-
     return of_part(views, chunk_part(label))
 
 

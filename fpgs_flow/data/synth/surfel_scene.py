@@ -246,6 +246,8 @@ def write_surfel_scene(root: str | Path, out: str | Path, target: int, opts: Sur
     fitted ones written. ``out`` appears only when it is complete (a placed
     scene is written beside it first, and removed once fitted)."""
     report = progress or (lambda f, m: None)
+    if fit is not None:
+        check_fit(fit)  # before minutes of placing
     fitting = fit is not None and fit.epochs > 0
     share = 0.3 if fitting else 1.0  # of the progress bar: the fit is the long part
     t0 = time.perf_counter()
