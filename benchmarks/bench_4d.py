@@ -31,9 +31,9 @@ SEQ = "2013_05_28_drive_0000_sync"
 
 def _dataset(work: Path, size: str) -> tuple[Path, Path]:
     from fpgs_flow.data.ingest import ingest_sequences
-    from fpgs_flow.data.synth.drive import generate_drive
+    from fpgs_flow.samples.drive import generate_drive
 
-    from fpgs_flow.data.synth.drive import FORMAT_VERSION
+    from fpgs_flow.samples.drive import FORMAT_VERSION
 
     root, man = work / f"drive_{size}", work / f"drive_{size}_manifest"
     facts = root / "drive.json"
@@ -183,7 +183,7 @@ def two_sequence_drive(work: Path) -> Path:
     """The tiny drive with its sequence also copied under a second name (the
     synthetic generator writes one sequence; the copy is a second, identical
     sequence for the batch bookkeeping)."""
-    from fpgs_flow.data.synth.drive import generate_drive
+    from fpgs_flow.samples.drive import generate_drive
 
     root = work / "drive2"
     if (root / "drive.json").is_file():

@@ -206,7 +206,7 @@ def main() -> None:
     args = ap.parse_args()
 
     from fpgs_flow.blocks.manifest import read_blocks
-    from fpgs_flow.data.synth.city import generate_city
+    from fpgs_flow.samples.city import generate_city
     params = json.loads(args.params)
     prior = json.loads(args.prior_params) if args.prior_params else None
     single_params = json.loads(args.single_params) if args.single_params else scaled_schedule(params, args.iterations, 4)

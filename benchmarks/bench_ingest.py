@@ -69,8 +69,8 @@ def main() -> None:
 
     import os
 
-    from fpgs_flow.data.synth.city import generate_city
-    from fpgs_flow.data.synth.drive import SEQUENCE, generate_drive
+    from fpgs_flow.samples.city import generate_city
+    from fpgs_flow.samples.drive import SEQUENCE, generate_drive
 
     tmp = None
     data = args.data

@@ -52,9 +52,9 @@ import torch
 
 
 # ------------------------------------------------------------------ surfels
-# The adaptive surfels are library code (fpgs_flow/data/synth/surfels.py).
-from fpgs_flow.data.synth.surfels import adaptive_surfels  # noqa: E402
-from fpgs_flow.data.synth.surfels import load_frame as _load_frame  # noqa: E402
+# The adaptive surfels are library code (fpgs_flow/samples/surfels.py).
+from fpgs_flow.samples.surfels import adaptive_surfels  # noqa: E402
+from fpgs_flow.samples.surfels import load_frame as _load_frame  # noqa: E402
 
 
 # ------------------------------------------------- truth of reconstructed Gaussians
@@ -284,7 +284,7 @@ def main() -> None:
     work = args.workdir or Path(tempfile.mkdtemp(prefix="bench_lifting_"))
     work.mkdir(parents=True, exist_ok=True)
     if not args.city.exists():
-        from fpgs_flow.data.synth.city import generate_city
+        from fpgs_flow.samples.city import generate_city
 
         generate_city(args.city, size=args.size, seed=0)
     if not (args.manifest / "frames.parquet").exists():

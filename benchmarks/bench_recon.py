@@ -5,7 +5,7 @@ held-out PSNR and wall time of the ``reconstruct`` stage. Prints JSON.
         [--out /tmp/bench_recon] [--budget 570] [--params '{"iterations": 1000}']
 
 Without ``--manifest`` the city is generated (and ingested) first with
-``fpgs_flow.data.synth.city.generate_city(size="small", seed=0)``. The
+``fpgs_flow.samples.city.generate_city(size="small", seed=0)``. The
 reference printed beside it is the PSNR of the initial Gaussians (before
 training) on the same held-out views.
 """
@@ -46,7 +46,7 @@ def main() -> None:
 
     if a.manifest is None:
         from fpgs_flow.data.ingest import ingest
-        from fpgs_flow.data.synth.city import generate_city
+        from fpgs_flow.samples.city import generate_city
 
         root = a.out / "city_small"
         generate_city(root, size="small", seed=0)

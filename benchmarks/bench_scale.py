@@ -59,7 +59,7 @@ from typing import Any
 import yaml
 
 REPO = Path(__file__).resolve().parents[1]
-TEST_EVERY = 8  # the synthetic city's test split (fpgs_flow.data.synth.city)
+TEST_EVERY = 8  # the synthetic city's test split (fpgs_flow.samples.city)
 
 
 def counts(text: str) -> list[int]:

@@ -15,7 +15,7 @@ discs leave partly uncovered (``thin_cover_trained``, alpha < 0.95: gaps
 no training view sees, so no fit closes them).
 ``--own`` renders the training views instead (what a view's own discs give);
 ``--fit-epochs N`` fits the discs to the stretch's training views first
-(:mod:`fpgs_flow.data.synth.surfel_fit`), ``--lr-scale k`` with every
+(:mod:`fpgs_flow.samples.surfel_fit`), ``--lr-scale k`` with every
 learning rate times k, ``--anneal-epochs M --anneal-lr-scale a`` the last M
 of the N at a instead. ``--validate`` holds every 8th training view out of
 the placement and the fit and renders those instead of the test views: a
@@ -57,7 +57,7 @@ def neighbour_warp(root: Path, t, nxt: dict) -> tuple[np.ndarray, np.ndarray]:
     through its true depth) and the mask of its pixels the next view sees."""
     import cv2
 
-    from fpgs_flow.data.synth.surfels import dataset_frame
+    from fpgs_flow.samples.surfels import dataset_frame
 
     a = dataset_frame(root, nxt)
     u, v, seen = _into(t, a)
@@ -69,7 +69,7 @@ def seen_by_any(root: Path, frames: list, others: list[dict]) -> list[np.ndarray
     of the views ``others`` sees: what a placement from those views can show
     at all (a stretch taken alone leaves the rest of the town unseen). Each
     of ``others`` is read once."""
-    from fpgs_flow.data.synth.surfels import dataset_frame
+    from fpgs_flow.samples.surfels import dataset_frame
 
     masks = [np.zeros(t.depth.shape, bool) for t in frames]
     for o in others:
@@ -84,8 +84,8 @@ def build(root: Path, train: list[dict], opts, tol: float):
     and the disc count per spacing (px)."""
     from dataclasses import asdict
 
-    from fpgs_flow.data.synth.surfel_scene import owner_table
-    from fpgs_flow.data.synth.surfels import adaptive_surfels, dataset_frame
+    from fpgs_flow.samples.surfel_scene import owner_table
+    from fpgs_flow.samples.surfels import adaptive_surfels, dataset_frame
 
     frames = lambda i: dataset_frame(root, train[i])  # noqa: E731
     owners = owner_table(frames, len(train), opts)
@@ -103,7 +103,7 @@ def build(root: Path, train: list[dict], opts, tol: float):
 def main(argv: list[str] | None = None) -> dict:
     import torch
 
-    from fpgs_flow.data.synth.surfels import SCENE_OPTIONS, _scene, dataset_frame
+    from fpgs_flow.samples.surfels import SCENE_OPTIONS, _scene, dataset_frame
     from fpgs_flow.evaluation.metrics import psnr
     from fpgs_flow.gaussians.camera import Camera
     from fpgs_flow.gaussians.render import render
@@ -142,7 +142,7 @@ def main(argv: list[str] | None = None) -> dict:
     g, per_spacing = build(a.dataset, train, opts, a.tol)
     fit_facts = None
     if a.fit_epochs:
-        from fpgs_flow.data.synth.surfel_fit import SurfelFit, dataset_fit_views, fit_surfels
+        from fpgs_flow.samples.surfel_fit import SurfelFit, dataset_fit_views, fit_surfels
 
         names = {c["name"] for c in train}
         fit = SurfelFit(epochs=a.fit_epochs, lr_scale=a.lr_scale, anneal_epochs=a.anneal_epochs,

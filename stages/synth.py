@@ -22,12 +22,12 @@ def synth(ctx: StageContext) -> None:
     out = ctx.output("dataset")
     try:
         if p.kind == "city":
-            from fpgs_flow.data.synth.city import generate_city
+            from fpgs_flow.samples.city import generate_city
 
             r = generate_city(out, p.size, p.seed, progress=ctx.progress)
             ctx.record(kind="city", views=len(r.cameras), test_views=len(r.test_names), points3D=int(len(r.points_xyz)))
         else:
-            from fpgs_flow.data.synth.drive import generate_drive
+            from fpgs_flow.samples.drive import generate_drive
 
             r = generate_drive(out, p.size, p.seed, progress=ctx.progress)
             ctx.record(kind="drive", sequence=r.sequence, frames=len(r.frames), cameras=sorted(r.cameras))

@@ -8,7 +8,7 @@ import pytest
 @pytest.fixture(scope="session")
 def tiny_city(tmp_path_factory):
     """Root of the synthetic city, size tiny (COLMAP layout), seed 0."""
-    from fpgs_flow.data.synth.city import generate_city
+    from fpgs_flow.samples.city import generate_city
 
     root = tmp_path_factory.mktemp("datasets") / "tiny_city"
     generate_city(root, "tiny", 0)
@@ -18,7 +18,7 @@ def tiny_city(tmp_path_factory):
 @pytest.fixture(scope="session")
 def tiny_drive(tmp_path_factory):
     """Root of the synthetic drive, size tiny (KITTI-360 layout), seed 0."""
-    from fpgs_flow.data.synth.drive import generate_drive
+    from fpgs_flow.samples.drive import generate_drive
 
     root = tmp_path_factory.mktemp("datasets") / "tiny_drive"
     generate_drive(root, "tiny", 0)

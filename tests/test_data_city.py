@@ -11,7 +11,7 @@ import pytest
 from fpgs_flow.data import labels as L
 from fpgs_flow.data.ingest import ingest
 from fpgs_flow.data.manifest import load_manifest
-from fpgs_flow.data.synth.city import SIZES, TEST_EVERY, generate_city
+from fpgs_flow.samples.city import SIZES, TEST_EVERY, generate_city
 
 
 @pytest.fixture(scope="module")

@@ -10,7 +10,7 @@ import pytest
 from fpgs_flow.data import labels as L
 from fpgs_flow.data.ingest import ingest, ingest_sequences
 from fpgs_flow.data.kitti360 import read_bboxes
-from fpgs_flow.data.synth.drive import SEQUENCE, generate_drive
+from fpgs_flow.samples.drive import SEQUENCE, generate_drive
 
 
 @pytest.fixture(scope="module")

@@ -11,8 +11,8 @@ import pytest
 
 from fpgs_flow.data.ingest import ingest
 from fpgs_flow.data.manifest import load_manifest
-from fpgs_flow.data.synth.city import generate_city
-from fpgs_flow.data.synth.drive import SEQUENCE, generate_drive
+from fpgs_flow.samples.city import generate_city
+from fpgs_flow.samples.drive import SEQUENCE, generate_drive
 
 
 @pytest.fixture(scope="module")

@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 
 from fpgs_flow.data import labels as L
-from fpgs_flow.data.synth.city import SIZES, build_city_world, city_cameras
-from fpgs_flow.data.synth.palettes import DAY
-from fpgs_flow.data.synth.raycast import intersect
-from fpgs_flow.data.synth.shading import shade
-from fpgs_flow.data.synth.views import camera_rays
-from fpgs_flow.data.synth.world import WALL, WorldBuilder
+from fpgs_flow.samples.city import SIZES, build_city_world, city_cameras
+from fpgs_flow.samples.palettes import DAY
+from fpgs_flow.samples.raycast import intersect
+from fpgs_flow.samples.shading import shade
+from fpgs_flow.samples.views import camera_rays
+from fpgs_flow.samples.world import WALL, WorldBuilder
 
 numba = pytest.importorskip("numba")
 

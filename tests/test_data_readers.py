@@ -11,7 +11,7 @@ import pytest
 
 from fpgs_flow.data.colmap import camera_params
 from fpgs_flow.data.ingest import detect_reader, ingest
-from fpgs_flow.data.synth.city import generate_city
+from fpgs_flow.samples.city import generate_city
 
 MODELS = {
     "PINHOLE": ([50.0, 52.0, 31.5, 23.5], (50.0, 52.0, 31.5, 23.5, [])),

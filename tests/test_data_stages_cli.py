@@ -118,7 +118,7 @@ def test_cli_synth_and_ingest(tmp_path):
 
 def test_manifest_matches_city_truth_via_cli(tmp_path):
     from fpgs_flow.cli.app import app
-    from fpgs_flow.data.synth.city import city_cameras, SIZES
+    from fpgs_flow.samples.city import city_cameras, SIZES
 
     runner = CliRunner()
     assert runner.invoke(app, ["synth", "city", "--size", "tiny", "--seed", "3", "--out", str(tmp_path / "c")]).exit_code == 0

@@ -20,7 +20,7 @@ from typer.testing import CliRunner
 from fpgs_flow.data.dataset_spec import load_dataset_spec
 from fpgs_flow.data.ingest import ingest
 from fpgs_flow.data.manifest import IngestResult, write_manifest
-from fpgs_flow.data.synth.city import generate_city
+from fpgs_flow.samples.city import generate_city
 from fpgs_flow.engine.config import PipelineError, load_pipeline
 from fpgs_flow.engine.discovery import load_stage_types
 

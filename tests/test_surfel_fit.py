@@ -1,4 +1,4 @@
-"""Fitting a placed surfel scene to its training views (fpgs_flow.data.synth.surfel_fit):
+"""Fitting a placed surfel scene to its training views (fpgs_flow.samples.surfel_fit):
 it raises the held-out PSNR of the tiny town, renders only what a view can see,
 updates only the rows a view saw, and writes a standard .ply that reads back."""
 
@@ -11,8 +11,8 @@ from plyfile import PlyData
 from typer.testing import CliRunner
 
 from fpgs_flow.cli.app import app
-from fpgs_flow.data.synth.surfel_fit import SurfelFit, check_fit, dataset_fit_views, fit_surfels, visible_rows
-from fpgs_flow.data.synth.surfel_scene import heldout_psnr, load_scene, write_disc_ply, write_surfel_scene
+from fpgs_flow.samples.surfel_fit import SurfelFit, check_fit, dataset_fit_views, fit_surfels, visible_rows
+from fpgs_flow.samples.surfel_scene import heldout_psnr, load_scene, write_disc_ply, write_surfel_scene
 from fpgs_flow.errors import UserInputError
 from fpgs_flow.gaussians.camera import Camera
 from fpgs_flow.gaussians.ply import import_ply
@@ -130,7 +130,7 @@ def test_fit_options_are_checked(tiny_city, placed):
 
 
 def test_lr_scale_scales_every_rate(tiny_city, placed):
-    from fpgs_flow.data.synth.surfel_fit import FITTED
+    from fpgs_flow.samples.surfel_fit import FITTED
 
     base, double = SurfelFit(epochs=1), SurfelFit(epochs=1, lr_scale=2.0)
     assert all(double.lr(k) == pytest.approx(2 * base.lr(k)) for k in FITTED)
@@ -205,7 +205,7 @@ def test_synth_surfels_fits_a_scene_further(tiny_city, placed, tmp_path):
 
 
 def test_a_failed_fit_leaves_no_scene_and_no_placed_file(tiny_city, tmp_path, monkeypatch):
-    import fpgs_flow.data.synth.surfel_scene as surfel_scene
+    import fpgs_flow.samples.surfel_scene as surfel_scene
 
     def broken(*args, **kwargs):
         raise RuntimeError("the fit broke")

@@ -1,4 +1,4 @@
-"""Surfel Gaussians from the synthetic city's ground truth (fpgs_flow/data/synth/surfels.py,
+"""Surfel Gaussians from the synthetic city's ground truth (fpgs_flow/samples/surfels.py,
 surfel_scene.py) and the spec of the large town (checked without rendering it)."""
 
 from __future__ import annotations
@@ -8,10 +8,10 @@ import pytest
 from plyfile import PlyData
 from scipy.spatial.transform import Rotation
 
-from fpgs_flow.data.synth.city import SIZES, TEST_EVERY, city_cameras, orbit_rings
-from fpgs_flow.data.synth.surfel_scene import (COUNT_TOLERANCE, _pixel_keys, heldout_psnr, owner_table, plan_surfels,
+from fpgs_flow.samples.city import SIZES, TEST_EVERY, city_cameras, orbit_rings
+from fpgs_flow.samples.surfel_scene import (COUNT_TOLERANCE, _pixel_keys, heldout_psnr, owner_table, plan_surfels,
                                                write_surfel_scene)
-from fpgs_flow.data.synth.surfels import SCENE_OPTIONS, dataset_cameras, dataset_frame
+from fpgs_flow.samples.surfels import SCENE_OPTIONS, dataset_cameras, dataset_frame
 from fpgs_flow.errors import UserInputError
 from fpgs_flow.gaussians.layout import SH_C0
 from fpgs_flow.gaussians.ply import import_ply, ply_property_names

@@ -126,12 +126,12 @@ def _run_synth(kind: str, out: Path, size: str, seed: int, overwrite: bool = Fal
     t0 = time.perf_counter()
     try:
         if kind == "city":
-            from fpgs_flow.data.synth.city import generate_city
+            from fpgs_flow.samples.city import generate_city
 
             r = generate_city(out, size, seed, progress=update)
             what = f"{len(r.cameras)} views ({len(r.test_names)} test), {len(r.points_xyz)} points3D, styles {', '.join(r.styles)}"
         else:
-            from fpgs_flow.data.synth.drive import generate_drive
+            from fpgs_flow.samples.drive import generate_drive
 
             r = generate_drive(out, size, seed, progress=update)
             what = f"sequence {r.sequence}, {len(r.frames)} posed frames x {len(r.cameras)} cameras, {len(r.boxes)} box elements"
@@ -200,8 +200,8 @@ def synth_surfels(
     check_files([out], overwrite)
     update, stop = _progress()
     try:
-        from fpgs_flow.data.synth.surfel_fit import SurfelFit
-        from fpgs_flow.data.synth.surfel_scene import fit_surfel_scene, heldout_psnr, write_surfel_scene
+        from fpgs_flow.samples.surfel_fit import SurfelFit
+        from fpgs_flow.samples.surfel_scene import fit_surfel_scene, heldout_psnr, write_surfel_scene
 
         fit = SurfelFit(epochs=fit_epochs, lr_scale=fit_lr_scale, anneal_epochs=anneal_epochs,
                         anneal_lr_scale=anneal_lr_scale)

@@ -1,5 +1,5 @@
 """Datasets: readers of COLMAP, KITTI-360 and nerfstudio data into parquet
 manifests (:mod:`.manifest`, :mod:`.ingest`), dataset manifests YAML
 (:mod:`.dataset_spec`) and synthetic datasets written in those formats
-(:mod:`.synth`). Submodules import their heavy dependencies themselves, so
+(:mod:`fpgs_flow.samples`). Submodules import their heavy dependencies themselves, so
 importing this package stays cheap."""

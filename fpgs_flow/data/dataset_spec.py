@@ -191,11 +191,11 @@ def load_dataset_spec(path: str | Path, *, generate_missing: bool = False) -> di
 
 def generate_synthetic(syn: SyntheticSpec, root: Path) -> Path:
     if syn.kind == "city":
-        from .synth.city import generate_city
+        from fpgs_flow.samples.city import generate_city
 
         generate_city(root, syn.size, syn.seed)
     else:
-        from .synth.drive import generate_drive
+        from fpgs_flow.samples.drive import generate_drive
 
         generate_drive(root, syn.size, syn.seed)
     return root
@@ -208,7 +208,7 @@ SURFEL_FIT_DEFAULTS = {"surfel_fit_epochs": 0, "surfel_fit_lr_scale": 1.0, "surf
 
 def surfel_fit(syn: SyntheticSpec):
     """The :class:`~.synth.surfel_fit.SurfelFit` a manifest's surfel knobs ask for."""
-    from .synth.surfel_fit import SurfelFit
+    from fpgs_flow.samples.surfel_fit import SurfelFit
 
     return SurfelFit(**{knob[len("surfel_fit_"):]: getattr(syn, knob) for knob in SURFEL_FIT_DEFAULTS})
 
@@ -217,7 +217,7 @@ def generate_surfels(root: Path, ply: Path, gaussians: int, fit: Any = None) -> 
     """The surfel stand-in scene of a synthetic city (then fitted to the
     training views as ``fit``, a SurfelFit, asks), written atomically (a
     killed run leaves no half .ply that the next run would take as done)."""
-    from .synth.surfel_scene import write_surfel_scene
+    from fpgs_flow.samples.surfel_scene import write_surfel_scene
 
     ply.parent.mkdir(parents=True, exist_ok=True)
     tmp = ply.with_name(f".{ply.stem}.partial{ply.suffix}")

@@ -28,7 +28,7 @@ import numpy as np
 
 from fpgs_flow.errors import UserInputError
 
-from .. import labels as L
+from fpgs_flow.data import labels as L
 from .files import sample_tracks, write_colmap_model, write_view
 from .palettes import DAY, STYLE_NAMES, get_palette
 from .views import TrueCamera, look_at, pinhole, render_view
@@ -304,7 +304,7 @@ def generate_city(
     h = spec.half_extent
     bounds = (-h, -h, h, h)
     scene = {
-        "generator": "fpgs_flow.data.synth.city",
+        "generator": "fpgs_flow.samples.city",
         "format_version": SCENE_FORMAT_VERSION,
         "kind": "city",
         "size": size,

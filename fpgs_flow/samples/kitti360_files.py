@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import labels as L
+from fpgs_flow.data import labels as L
 from .views import TrueCamera
 
 _UNIT_VERTICES = np.array([[x, y, z] for x in (0.5, -0.5) for y in (0.5, -0.5) for z in (0.5, -0.5)])

@@ -10,7 +10,7 @@ import numpy as np
 
 from fpgs_flow.errors import UserInputError
 
-from .. import labels as L
+from fpgs_flow.data import labels as L
 from .views import RenderedView, TrueCamera
 
 

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .. import labels as L
+from fpgs_flow.data import labels as L
 from .palettes import Palette
 from .raycast import HIT_BOX, HIT_GROUND, HIT_SPHERE, Hits, intersect
 from .world import CAR_BODY, GLASS, POLE, TRUNK, WALL, World

@@ -36,7 +36,7 @@ import numpy as np
 
 from fpgs_flow.errors import UserInputError
 
-from .. import labels as L
+from fpgs_flow.data import labels as L
 from .files import write_png
 from .kitti360_files import (collect_dynamic_points, collect_static_points, fmt_floats, write_bbox_xml,
                              write_calibration, write_point_map)
@@ -354,7 +354,7 @@ def generate_drive(
         style_files[style] = files
 
     facts = {
-        "generator": "fpgs_flow.data.synth.drive",
+        "generator": "fpgs_flow.samples.drive",
         "format_version": FORMAT_VERSION,
         "kind": "drive",
         "size": size,

@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .. import labels as L
+from fpgs_flow.data import labels as L
 
 # Box / sphere materials.
 WALL, CAR_BODY, GLASS, TRUNK, CANOPY, POLE = 0, 1, 2, 3, 4, 5
