@@ -14,6 +14,8 @@ import typer
 from . import data, gaussians, init, semantics, style, view
 from .errors import USER_ERRORS, fail, guarded, last_resort
 
+# A command's docstring is its help: one line per paragraph, since typer's command list keeps a
+# docstring's own line breaks and rich would show them mid-sentence (tests/test_cli_help.py).
 app = typer.Typer(
     add_completion=False,
     no_args_is_help=True,
@@ -64,7 +66,11 @@ def _run(pipeline: Path, *, workers, scheduler, force, retries, dry_run, progres
             typer.echo(f"  {stage_name}[*]: {why}", err=True)
         return
     summary = ", ".join(f"{counts.get(k, 0)} {k}" for k in ("executed", "cached", "failed", "skipped"))
-    typer.echo(f"run {res.run_id}: {summary} ({wall:.1f} s); record: {p.workspace / 'runs' / (res.run_id + '.json')}", err=True)
+    record = p.workspace / "runs" / f"{res.run_id}.json"
+    if res.record_error:  # a full disk: the run ended all the same; readers count its unfinished tasks as failed
+        typer.echo(f"run {res.run_id}: {summary} ({wall:.1f} s); record not saved: {res.record_error}", err=True)
+    else:
+        typer.echo(f"run {res.run_id}: {summary} ({wall:.1f} s); record: {record}", err=True)
     if res.aborted:  # the cluster was lost: one line, not one per unfinished task
         typer.echo(f"  stopped: {res.aborted}", err=True)
     for task_id, err in res.errors.items():
@@ -110,8 +116,7 @@ def resume(
 
 @app.command()
 def plan(pipeline: Path = PIPELINE_ARG, verbose: bool = VERBOSE) -> None:
-    """What `run` would execute and why (new, params changed, input changed,
-    code version changed, upstream changed)."""
+    """What `run` would execute and why (new, params changed, input changed, code version changed, upstream changed)."""
     _run(pipeline, workers=None, scheduler=None, force=[], retries=None, dry_run=True,
          progress=True, verbose=verbose, mode="plan")
 
@@ -126,8 +131,7 @@ def batch_stylize(
     progress: bool = typer.Option(True, "--progress/--no-progress"),
     verbose: bool = VERBOSE,
 ) -> None:
-    """Every sequence x every style: stylised stores, .ply files and renders,
-    each cached per (sequence, style); a new style runs only its own tasks."""
+    """Every sequence x every style: stylised stores, .ply files and renders, each cached per (sequence, style); a new style runs only its own tasks."""
     override: str | list[str] | None = None
     if len(styles) == 1 and Path(styles[0]).is_dir():
         override = str(Path(styles[0]).resolve())
@@ -169,10 +173,7 @@ def status(
 
 @app.command()
 def verify(pipeline: Path = PIPELINE_ARG, verbose: bool = VERBOSE) -> None:
-    """Re-hash the pipeline's cached artifacts and compare with the digests
-    recorded when they were built; one line per corrupt artifact naming its
-    folder and the first file that differs. Exit code 1 when any is corrupt
-    (`fpgs-flow resume` rebuilds them). Writes nothing."""
+    """Re-hash the pipeline's cached artifacts and compare with the digests recorded when they were built; one line per corrupt artifact naming its folder and the first file that differs. Exit code 1 when any is corrupt (`fpgs-flow resume` rebuilds them). Writes nothing."""
     from fpgs_flow.engine.verify import verify_pipeline
 
     report = guarded(verbose, lambda: verify_pipeline(_load(pipeline)))
@@ -195,8 +196,7 @@ def clean(
     all_: bool = typer.Option(False, "--all", help="delete every artifact, not only unused ones"),
     verbose: bool = VERBOSE,
 ) -> None:
-    """Delete artifacts the pipeline no longer uses (or all with --all); only
-    in a workspace that carries fpgs-flow's marker."""
+    """Delete artifacts the pipeline no longer uses (or all with --all); only in a workspace that carries fpgs-flow's marker."""
     from fpgs_flow.engine.lock import WorkspaceLock
     from fpgs_flow.engine.status import clean_workspace, require_marked_workspace
 

@@ -117,8 +117,7 @@ def render_cmd(
     fps: float = typer.Option(10.0, "--fps", min=1e-3, max=1000.0),
     overwrite: bool = OVERWRITE,
 ) -> None:
-    """Render a store from manifest cameras into PNG files; with --boxes, a
-    4D scene at any frame index or timestamp (static + moving instances)."""
+    """Render a store from manifest cameras into PNG files; with --boxes, a 4D scene at any frame index or timestamp (static + moving instances)."""
     if boxes is not None:
         # the 4D renderer writes frame_* files (and the video): existing ones are replaced only when asked
         check_files([video], overwrite)

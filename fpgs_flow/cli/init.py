@@ -26,8 +26,7 @@ def init_cmd(
     overwrite: bool = OVERWRITE,
     verbose: bool = typer.Option(False, "--verbose", "-v", help="show tracebacks"),
 ) -> None:
-    """Write a data manifest and a pipeline for a dataset folder and a style
-    folder; the semantic encoder is picked from what is there."""
+    """Write a data manifest and a pipeline for a dataset folder and a style folder; the semantic encoder is picked from what is there."""
     from fpgs_flow.data.init_project import Capture, init_project
 
     given = [(r, p) for r, p in (("colmap", colmap), ("kitti360", kitti360), ("nerfstudio", nerfstudio)) if p is not None]

@@ -178,8 +178,7 @@ def scribble_cmd(
     temperature: float = model_option(StylizeOptions, "temperature"),
     overwrite: bool = OVERWRITE,
 ) -> None:
-    """Stylise the scene with colours painted over one of its rendered views
-    (FPGS appendix A). Without --scribble, writes OUT/view.png to paint on."""
+    """Stylise the scene with colours painted over one of its rendered views (FPGS appendix A). Without --scribble, writes OUT/view.png to paint on."""
     import json
 
     import cv2

@@ -25,8 +25,7 @@ def view_cmd(
                                help="most Gaussians sent to the browser (the most important by opacity x projected size)"),
     verbose: bool = typer.Option(False, "--verbose", "-v", help="show tracebacks"),
 ) -> None:
-    """Open the original and stylised scenes in the browser: style switch and
-    A/B, dataset cameras as bookmarks, block boxes, a time slider for 4D."""
+    """Open the original and stylised scenes in the browser: style switch and A/B, dataset cameras as bookmarks, block boxes, a time slider for 4D."""
     from fpgs_flow.viewer.discover import find_content
     from fpgs_flow.viewer.server import SceneViewer, local_content
 
