@@ -397,3 +397,35 @@ def test_cli_import_ply_from_nerfstudio_checks_registration(project, tmp_path):
     np.testing.assert_allclose(GaussianStore.open(tmp_path / "good").read(["means"])["means"],
                                original.read(["means"])["means"], atol=2e-3)
     assert runner.invoke(app, ["import-ply", "--from", "splat", str(ply), "--out", str(tmp_path / "x")]).exit_code == 2
+
+
+@pytest.mark.parametrize("source", ["inria", "gsplat", "nerfstudio"])
+@pytest.mark.parametrize("check", [False, True], ids=["no-manifest", "manifest"])
+def test_cli_import_ply_gives_the_transforms_hint_whichever_options(city_scene, tmp_path, source, check):
+    """A scene in nerfstudio's normalised frame imported without its dataparser_transforms.json: the
+    hint to give it is printed with or without --manifest, and whichever format was named (an
+    inria or gsplat import of a nerfstudio export misfits the same way). Without a check, only a
+    nerfstudio import knows that something may be missing."""
+    from typer.testing import CliRunner
+
+    from fpgs_flow.cli.app import app
+
+    _, manifest, original = city_scene
+    ply, tf = _write_nerfstudio(original, tmp_path / "trained", *_similarity())
+    argv = ["import-ply", "--from", source, str(ply), "--out", str(tmp_path / "out")]
+    r = CliRunner().invoke(app, argv + (["--manifest", str(manifest)] if check else []))
+    hinted = "give format nerfstudio and its dataparser_transforms.json" if source != "nerfstudio" \
+        else "give its dataparser_transforms.json"
+    if check:  # refused, in one line that ends with the hint
+        lines = r.output.strip().splitlines()
+        assert r.exit_code == 1 and len(lines) == 1 and lines[0].startswith("error: splat.ply does not line up"), r.output
+        assert lines[0].endswith(hinted) and "wrong scale" in lines[0], r.output
+        assert not (tmp_path / "out").exists()
+    elif source == "nerfstudio":
+        assert r.exit_code == 0 and hinted in r.output and r.output.startswith("warning: splat.ply: "), r.output
+    else:  # nothing checked and nothing known to be missing: imported as asked
+        assert r.exit_code == 0 and "dataparser" not in r.output and "warning" not in r.output, r.output
+    if source == "nerfstudio" and check:  # a transforms file of another export: its own hint
+        tf.write_text(json.dumps({"transform": np.eye(4)[:3].tolist(), "scale": 1.0}))
+        r = CliRunner().invoke(app, argv + ["--transforms", str(tf), "--manifest", str(manifest)])
+        assert r.exit_code == 1 and "check that the dataparser_transforms.json belongs to this export" in r.output, r.output

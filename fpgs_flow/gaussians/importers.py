@@ -174,7 +174,8 @@ def import_scene(ply: str | Path, out: str | Path, fmt: str = "inria", transform
     warnings = []
     if fmt == "nerfstudio" and frame is None:
         warnings.append(f"{Path(ply).name}: no dataparser_transforms.json given; taking the nerfstudio export "
-                        "as already in the dataset frame")
+                        "as already in the dataset frame (if it is in nerfstudio's normalised frame, give its "
+                        "dataparser_transforms.json)")
     mapper: Callable[[dict[str, np.ndarray]], dict[str, np.ndarray]] | None = None if frame is None else frame.apply
     from .ply import import_ply
 

@@ -166,8 +166,9 @@ def likely_cause(result: RegistrationResult, fmt: str, has_transforms: bool) -> 
     elif fmt == "nerfstudio":
         hint = ("check that the dataparser_transforms.json belongs to this export (a dataset ingested from COLMAP "
                 "also needs transforms.json's applied_transform)")
-    else:
-        hint = "was the scene trained on these images, in this dataset's frame?"
+    else:  # a nerfstudio export imported as another format lands in its normalised frame, misfit the same way
+        hint = ("was the scene trained on these images, in this dataset's frame? If it is a nerfstudio export, "
+                "give format nerfstudio and its dataparser_transforms.json")
     return f"{what}; {hint}"
 
 
