@@ -11,7 +11,7 @@
 #      data_3d_bboxes/train_full/<sequence>.xml (or train/)         (optional: moving objects, 4D)
 # 2. Set root below (relative to this file, or absolute), then write a
 #    pipeline for it:
-#      fpgs-flow init --kitti360 /data/KITTI-360 --sequence 2013_05_28_drive_0000_sync \
+#      fpgs-flow init --kitti360 datasets/KITTI-360 --sequence 2013_05_28_drive_0000_sync \
 #          --sequence 2013_05_28_drive_0003_sync --styles my_styles/ --out kitti.yaml
 #    or point pipeline_drive.yaml's `dataset:` at this file.
 # 3. fpgs-flow batch-stylize kitti.yaml [--styles other_styles/]
