@@ -233,7 +233,7 @@ def test_clean_removes_stale_artifacts(tmp_path):
     p = load_pipeline(path)
     n_before = len(list((p.workspace / "artifacts").glob("*/*/*")))
     with WorkspaceLock(p.workspace):
-        removed = clean_workspace(p)
+        removed = clean_workspace(p).removed
     assert removed == 6  # old blocks x3, merge, styled x2
     assert len(list((p.workspace / "artifacts").glob("*/*/*"))) == n_before - 6
     assert executed(run_pipeline(load_pipeline(path))) == []

@@ -152,8 +152,23 @@ def _record(tmp_path: Path) -> dict:
     return json.loads((runs / f"{(runs / 'latest').read_text().strip()}.json").read_text())
 
 
+def _settled_lines(stderr: str) -> dict[str, list[str]]:
+    """task id -> the lines that reported it failed or skipped (the live
+    per-task lines and the closing ``  failed ID: ...`` list)."""
+    import re
+
+    out: dict[str, list[str]] = {}
+    for ln in stderr.splitlines():
+        m = re.match(r"^\s*(failed|skipped)\s+(\S+?):? ", ln)
+        if m:
+            out.setdefault(m.group(2).rstrip(":"), []).append(m.group(1))
+    return out
+
+
 def test_lost_scheduler_ends_the_run_with_one_line(tmp_path):
     path = make_pipeline(tmp_path, blocks=2, steps=40, sleep=0.25)
+    with open(path, "a") as f:  # a task below the blocks: out on the cluster too when it is lost
+        f.write("  - name: merge\n    uses: t_merge\n    inputs: {blocks: blocks}\n")
     address, sched, worker = _start_cluster(tmp_path)
     try:
         out, after_kill = _run_and_kill(tmp_path, path, address, sched)
@@ -173,6 +188,15 @@ def test_lost_scheduler_ends_the_run_with_one_line(tmp_path):
     assert "failed" in block_states and block_states <= {"failed", "skipped"}
     assert all(v["error"] in (rec["aborted"], "an upstream task failed")
                for k, v in rec["tasks"].items() if k.startswith("blocks["))
+    # each unfinished task is reported once, as the summary counts it (a block
+    # that was out failed; the merge below it skipped, not also failed)
+    assert statuses["merge[_]"] == "skipped" and rec["tasks"]["merge[_]"]["error"] == "an upstream task failed"
+    reported = _settled_lines(out.stderr)
+    bad = {k: v for k, v in statuses.items() if v in ("failed", "skipped")}
+    assert {k: len(v) for k, v in reported.items()} == {k: 1 for k in bad}, out.stderr
+    assert {k: v[0] for k, v in reported.items()} == bad, out.stderr
+    n_failed = sum(v == "failed" for v in bad.values())
+    assert f"{n_failed} failed, {len(bad) - n_failed} skipped" in out.stderr, out.stderr
 
 
 def test_no_live_workers_ends_the_run(tmp_path):

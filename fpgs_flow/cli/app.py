@@ -198,18 +198,23 @@ def clean(
 ) -> None:
     """Delete artifacts the pipeline no longer uses (or all with --all); only in a workspace that carries fpgs-flow's marker."""
     from fpgs_flow.engine.lock import WorkspaceLock
-    from fpgs_flow.engine.status import clean_workspace, require_marked_workspace
+    from fpgs_flow.engine.status import CleanResult, clean_workspace, require_marked_workspace
 
     def go():
         p = _load(pipeline, generate_missing=True)
         if not p.workspace.is_dir():
-            return 0
+            return CleanResult()
         require_marked_workspace(p.workspace)  # before the lock: it writes .lock into the folder
         with WorkspaceLock(p.workspace):
             return clean_workspace(p, everything=all_)
 
-    n = guarded(verbose, go)
-    typer.echo(f"removed {n} artifact folder(s)", err=True)
+    res = guarded(verbose, go)
+    typer.echo(f"removed {res.removed} artifact folder(s)", err=True)
+    shown = 20  # a user's tree under artifacts/ may be large: its first entries are enough to find it
+    for path, why in res.kept[:shown]:
+        typer.echo(f"  kept {path}: {why}", err=True)
+    if len(res.kept) > shown:
+        typer.echo(f"  kept {len(res.kept) - shown} more entries that fpgs-flow did not write", err=True)
 
 
 @app.command("stages")

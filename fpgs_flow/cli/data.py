@@ -9,7 +9,7 @@ from typing import Callable, NoReturn, Optional
 
 import typer
 
-from .outputs import OVERWRITE, check_folder, has_json
+from .outputs import OVERWRITE, check_folder, has_json, replace_with
 
 from .errors import USER_ERRORS, report_error
 
@@ -128,12 +128,13 @@ def _run_synth(kind: str, out: Path, size: str, seed: int, overwrite: bool = Fal
         if kind == "city":
             from fpgs_flow.samples.city import generate_city
 
-            r = generate_city(out, size, seed, progress=update)
+            # written beside OUT and renamed at the end: a failure (a full disk) leaves no partial dataset
+            r = replace_with(out, lambda tmp: generate_city(tmp, size, seed, progress=update))
             what = f"{len(r.cameras)} views ({len(r.test_names)} test), {len(r.points_xyz)} points3D, styles {', '.join(r.styles)}"
         else:
             from fpgs_flow.samples.drive import generate_drive
 
-            r = generate_drive(out, size, seed, progress=update)
+            r = replace_with(out, lambda tmp: generate_drive(tmp, size, seed, progress=update))
             what = f"sequence {r.sequence}, {len(r.frames)} posed frames x {len(r.cameras)} cameras, {len(r.boxes)} box elements"
     except USER_ERRORS as e:
         stop()
@@ -188,7 +189,7 @@ def synth_surfels(
     overwrite: bool = OVERWRITE,
 ) -> None:
     """Surfel Gaussians from the city's true depth, colour and normals: a trained-scene stand-in."""
-    from .outputs import check_files, replace_with
+    from .outputs import check_files
 
     if start is None and gaussians is None:
         raise typer.BadParameter("give the target count (or --from a scene to fit further)", param_hint="--gaussians")

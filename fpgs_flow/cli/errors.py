@@ -76,10 +76,13 @@ def _hide_temporary(exc: BaseException, path: Path) -> None:
         return
     for attr in ("filename", "filename2"):
         name = getattr(exc, attr)
-        if name is not None:
-            p = Path(os.fsdecode(name))
-            if p.parent == path.parent and p.name.startswith(f".{path.name}."):
-                setattr(exc, attr, str(path))
+        if name is None:
+            continue
+        p = Path(os.fsdecode(name))
+        for above in (p, *p.parents):  # the sibling itself, or a file inside the sibling folder
+            if above.parent == path.parent and above.name.startswith(f".{path.name}."):
+                setattr(exc, attr, str(path / p.relative_to(above)) if above != p else str(path))
+                break
 
 
 @contextlib.contextmanager

@@ -10,7 +10,7 @@ import typer
 
 from .errors import USER_ERRORS, fail, guard, report_error
 
-from .outputs import OVERWRITE, check_entries, check_files, check_folder, replace_with
+from .outputs import OVERWRITE, check_entries, check_files, check_folder, foreign_zarr_file, replace_with
 
 if TYPE_CHECKING:
     from fpgs_flow.gaussians.importers import ImportResult
@@ -38,6 +38,9 @@ def import_ply_cmd(
     if source not in FORMATS:
         fail(f"--from: {source!r} is not one of {', '.join(FORMATS)}")
     check_folder(out, overwrite, is_gaussian_store, "a Gaussian store")
+    foreign = None if overwrite or not out.is_dir() else foreign_zarr_file(out)
+    if foreign is not None:  # replacing the store would delete it
+        fail(f"{out} holds {foreign}, which fpgs-flow did not write; refusing to replace the store (--overwrite forces it)")
     try:  # written beside OUT and swapped in: a bad or refused .ply leaves OUT as it was
         result, check = replace_with(out, lambda tmp: _import_checked(ply, tmp, source, transforms, applied, manifest, views))
     except USER_ERRORS as exc:

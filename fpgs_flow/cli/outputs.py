@@ -4,6 +4,7 @@ so a mistyped ``--out`` never deletes or clobbers a user's files."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -56,21 +57,37 @@ def check_entries(out: Path, names: Iterable[str], overwrite: bool,
 
 
 def replace_with(out: Path, write: Callable[[Path], object]) -> object:
-    """Write ``out`` with ``write(path)``. When ``out`` already holds
-    something, write a fresh sibling and swap it into place, so that a
-    failed write leaves the old ``out`` untouched."""
-    if not (out.exists() or out.is_symlink()) or _empty_dir(out):
-        return write(out)  # nothing to keep: errors then name the real path
-    tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
+    """Write ``out`` with ``write(path)`` into a fresh hidden sibling and
+    rename that into place once it is complete, so that a failed write (a
+    full disk, an error, Ctrl-C) leaves neither a truncated ``out`` nor a
+    partial folder, and an ``out`` that was there stays untouched. The
+    sibling is removed on failure; its name in an error is shown as ``out``
+    (see ``errors.report_error``)."""
+    tmp = temp_sibling(out)
     _remove(tmp)
     try:
         result = write(tmp)
+        if out.is_dir() and not out.is_symlink():  # os.replace cannot put a folder over a non-empty folder
+            old = out.with_name(f".{out.name}.old-{os.getpid()}")
+            os.replace(out, old)
+            try:
+                os.replace(tmp, out)
+            except BaseException:
+                os.replace(old, out)  # the old folder back in its place
+                raise
+            _remove(old)
+        else:
+            os.replace(tmp, out)
     except BaseException:
-        _remove(tmp)
+        with contextlib.suppress(OSError):
+            _remove(tmp)
         raise
-    _remove(out)
-    os.replace(tmp, out)
     return result
+
+
+def temp_sibling(out: Path) -> Path:
+    """The hidden name ``replace_with`` writes ``out`` under first."""
+    return out.with_name(f".{out.name}.tmp-{os.getpid()}")
 
 
 def _remove(p: Path) -> None:
@@ -78,6 +95,43 @@ def _remove(p: Path) -> None:
         shutil.rmtree(p)
     elif p.exists() or p.is_symlink():
         p.unlink()
+
+
+def foreign_zarr_file(store: Path) -> Path | None:
+    """The first file in the zarr v3 folder ``store`` that zarr did not
+    write, or None. A store holds its nodes' ``zarr.json`` and, under each
+    array's ``c/``, chunk files named by whole numbers; anything else (a
+    user's notes, a copied image) would be lost if the store were replaced."""
+    nodes: set[Path] = set()
+    files: list[Path] = []
+    for dirpath, dirs, names in os.walk(store):
+        dirs.sort()
+        here = Path(dirpath)
+        if "zarr.json" in names:
+            nodes.add(here)
+        files.extend(here / n for n in sorted(names))
+    for f in files:
+        rel = f.relative_to(store)
+        if f.is_symlink():
+            return rel
+        if f.name == "zarr.json" and all(parent in nodes for parent in _between(store, f.parent)):
+            continue
+        parts = rel.parts
+        # a chunk: NODE/c/<int>/.../<int>, NODE an array (it has zarr.json)
+        if any(parts[i] == "c" and store.joinpath(*parts[:i]) in nodes and all(x.isdigit() for x in parts[i + 1:])
+               and len(parts) > i + 1 for i in range(len(parts))):
+            continue
+        return rel
+    return None
+
+
+def _between(top: Path, folder: Path) -> list[Path]:
+    """``folder`` and its parents up to and including ``top``."""
+    out = [folder]
+    while folder != top and folder != folder.parent:
+        folder = folder.parent
+        out.append(folder)
+    return out
 
 
 def has_json(name: str, key: str) -> Callable[[Path], bool]:

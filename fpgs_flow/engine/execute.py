@@ -67,6 +67,7 @@ class RunResult:
     artifacts: dict[str, Path] = field(default_factory=dict)  # task id -> artifact folder
     published: dict[str, Path] = field(default_factory=dict)  # destination -> artifact output
     aborted: str | None = None  # why the run stopped early (the cluster was lost)
+    record_error: str | None = None  # why the run record could not be saved (a full disk)
 
     def ids(self, status: TaskStatus | str) -> list[str]:
         return [k for k, v in self.statuses.items() if v == status]
@@ -164,7 +165,7 @@ def run_pipeline(
         # resume also re-hashes cached artifacts and rebuilds corrupt ones; run does not (it would read every artifact)
         planner = Planner(pipeline, set(opts.force), verify=(opts.mode == "resume"))
         planner.store.remove_incomplete()
-        record = RunRecord(pipeline.workspace, pipeline.path, opts.mode)
+        record = RunRecord(pipeline.workspace, pipeline.path, opts.mode, token=lock.token)
         result = RunResult(run_id=record.run_id)
         runner = _Runner(pipeline, planner, record, result, rep, opts, fence=lock.token)
         try:
@@ -175,7 +176,8 @@ def run_pipeline(
                 # killed worker's partial output (its task ran again elsewhere)
                 planner.store.remove_incomplete()
         finally:
-            record.finish()
+            record.finish()  # never raises: a record it cannot save is settled by its readers
+            result.record_error = record.save_error
     return result
 
 
@@ -314,13 +316,18 @@ class _Runner:
             self._collect_one()
 
     def _abort(self, reason: str, pending: list[ResolvedStage]) -> None:
-        """The cluster is gone: every task still out is failed with ``reason``
-        (``_classify`` then skips those whose upstream is among them); what
-        was committed stays committed."""
+        """The cluster is gone: a task still out is failed with ``reason``,
+        or skipped when its upstream is among those; what was committed stays
+        committed. Each task is settled (and reported) once: the futures are
+        in submission order, so a task's upstream is settled before it."""
         self.result.aborted = reason
         self.record.data["aborted"] = reason
         for task_id in list(self.futures):  # the reason is told once, by the caller
-            self._set(self.by_id[task_id], TaskStatus.FAILED, shown={"error": "not finished"}, error=reason)
+            t = self.by_id[task_id]
+            if any(self._bad(d) for d in t.deps):
+                self._set(t, TaskStatus.SKIPPED, error="an upstream task failed")
+            else:
+                self._set(t, TaskStatus.FAILED, shown={"error": "not finished"}, error=reason)
         self.futures.clear()
         for s in pending:
             self.result.waiting[s.name] = "the run stopped first"

@@ -111,8 +111,15 @@ class FingerprintCache:
     def save(self) -> None:
         if not self._dirty or not self.persist:
             return
-        self.path.parent.mkdir(parents=True, exist_ok=True)
         tmp = self.path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(self._data))
-        os.replace(tmp, self.path)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            tmp.write_text(json.dumps(self._data))
+            os.replace(tmp, self.path)
+        except OSError:  # a full disk: the memo only saves re-hashing, so the run goes on (a later save retries)
+            try:
+                tmp.unlink()
+            except OSError:
+                pass
+            return
         self._dirty = False

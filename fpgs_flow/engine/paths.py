@@ -7,9 +7,58 @@ import os
 from pathlib import Path
 
 
-def _engine_layout(folder: Path) -> bool:
-    """A workspace written before the marker existed: artifacts/ and runs/ or cache/."""
-    return (folder / "artifacts").is_dir() and ((folder / "runs").is_dir() or (folder / "cache").is_dir())
+#: what fpgs-flow writes at the top of a workspace, and in its runs/ and cache/ folders
+_TOP = ("artifacts", "runs", "cache")
+_CACHE = ("fingerprints.json", "fingerprints.tmp")
+
+
+def _foreign_entry(folder: Path) -> Path | None:
+    """The first entry of ``folder`` that fpgs-flow did not write, or None:
+    a workspace from before the marker is adopted only when every entry is
+    one of its own (artifacts/, runs/, cache/, the lock and the marker),
+    every artifact folder carries the ``_meta.json`` naming its key (or is a
+    run's ``.tmp-`` / ``.old-`` folder), runs/ holds run records and cache/
+    the digest memo. A user folder that happens to hold ``artifacts/`` and
+    ``cache/`` is not adopted (``clean`` would delete in it)."""
+    from .artifacts import ArtifactStore
+    from .lock import WORKSPACE_MARKER
+
+    for entry in sorted(folder.iterdir()):
+        name = entry.name
+        if name in (".lock", WORKSPACE_MARKER) or name.startswith(f"{WORKSPACE_MARKER}.tmp-"):
+            if entry.is_file() and not entry.is_symlink():
+                continue
+            return entry
+        if name not in _TOP or entry.is_symlink() or not entry.is_dir():
+            return entry
+        if name == "runs":
+            bad = next((f for f in entry.iterdir() if not (f.is_file() and not f.is_symlink() and (
+                f.name == "latest" or f.suffix in (".json", ".part") or ".part-" in f.name))), None)
+        elif name == "cache":
+            bad = next((f for f in entry.iterdir() if not (f.is_file() and f.name in _CACHE)), None)
+        else:
+            bad = _foreign_artifact(entry, ArtifactStore.read_meta)
+        if bad is not None:
+            return bad
+    return None
+
+
+def _foreign_artifact(root: Path, read_meta) -> Path | None:
+    """The first entry under ``artifacts/`` that is not STAGE/PART/KEY with
+    its ``_meta.json`` (or a run's temporary folder)."""
+    for stage_dir in sorted(root.iterdir()):
+        if stage_dir.is_symlink() or not stage_dir.is_dir():
+            return stage_dir
+        for part in sorted(stage_dir.iterdir()):
+            if part.is_symlink() or not part.is_dir():
+                return part
+            for art in sorted(part.iterdir()):
+                if art.name.startswith((".tmp-", ".old-")) and art.is_dir() and not art.is_symlink():
+                    continue
+                meta = read_meta(art) if art.is_dir() and not art.is_symlink() else None
+                if not isinstance(meta, dict) or meta.get("key") != art.name:
+                    return art
+    return None
 
 
 def workspace_problem(workspace: Path, base: Path) -> str | None:
@@ -35,9 +84,12 @@ def workspace_problem(workspace: Path, base: Path) -> str | None:
         if workspace.exists():
             if not workspace.is_dir():
                 return f"{where} exists and is not a folder"
-            if not (only_own_files(workspace) or has_workspace_marker(workspace) or _engine_layout(workspace)):
-                return (f"{where} is a non-empty folder that is not an fpgs-flow workspace (no {WORKSPACE_MARKER} marker);"
-                        " choose a new or empty folder")
+            if has_workspace_marker(workspace) or only_own_files(workspace):
+                return None
+            foreign = _foreign_entry(workspace)
+            if foreign is not None:
+                return (f"{where} is a non-empty folder that is not an fpgs-flow workspace (no {WORKSPACE_MARKER} marker,"
+                        f" and fpgs-flow did not write {foreign.relative_to(workspace)}); choose a new or empty folder")
     except OSError as exc:  # a name too long, a folder that cannot be listed...
         return f"{where} cannot be used: {exc.strerror or exc}"
     return None

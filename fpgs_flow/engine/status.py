@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
+import os
 import shutil
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from .artifacts import META_FILE, ArtifactStore
 from .config import Pipeline, PipelineError
 from .lock import WORKSPACE_MARKER, has_workspace_marker
 from .plan import Planner
@@ -55,44 +58,89 @@ def pipeline_status(p: Pipeline) -> list[StatusRow]:
     return rows
 
 
-def clean_workspace(p: Pipeline, everything: bool = False) -> int:
+@dataclass
+class CleanResult:
+    """What ``clean`` did: folders removed, and entries it left because
+    fpgs-flow did not write them (path, why), which it only reports."""
+
+    removed: int = 0
+    kept: list[tuple[Path, str]] = field(default_factory=list)
+
+
+def clean_workspace(p: Pipeline, everything: bool = False) -> CleanResult:
     """Delete artifacts the current pipeline does not use (older keys,
     removed stages, temporary folders); with ``everything``, all of them.
-    Returns the number of folders removed. Call under the workspace lock.
-    Deletes only in a folder that carries the workspace marker (one that
-    fpgs-flow made or adopted); anything else is a PipelineError."""
+    Call under the workspace lock. Deletes only in a folder that carries the
+    workspace marker (one that fpgs-flow made or adopted; anything else is a
+    PipelineError), and there only what fpgs-flow wrote: an artifact folder
+    whose ``_meta.json`` names its key and that holds no file its meta does
+    not list, or a run's ``.tmp-`` / ``.old-`` folder. Anything else under
+    ``artifacts/`` is kept and reported."""
+    res = CleanResult()
     if not p.workspace.is_dir():
-        return 0
+        return res
     require_marked_workspace(p.workspace)
     planner = Planner(p)
     root = planner.store.root
     if not root.is_dir():
-        return 0
-    if everything:
-        n = sum(1 for _ in root.glob("*/*/*"))
-        shutil.rmtree(root)
-        return n
-    removed = planner.store.remove_incomplete()
+        return res
+    res.removed = planner.store.remove_incomplete()
     keep: dict[str, set[str]] = {}
     unknown_stages: set[str] = set()
-    for s in p.stages:
-        if planner.can_expand(s):
-            keep[s.name] = {str(t.artifact_dir) for t in planner.expand(s)}
-        else:
-            unknown_stages.add(s.name)  # partitions unknown: keep what is there
-    for stage_dir in root.iterdir():
-        if stage_dir.name in unknown_stages:
+    if not everything:
+        for s in p.stages:
+            if planner.can_expand(s):
+                keep[s.name] = {str(t.artifact_dir) for t in planner.expand(s)}
+            else:
+                unknown_stages.add(s.name)  # partitions unknown: keep what is there
+    for stage_dir in sorted(root.iterdir()):
+        if stage_dir.name in unknown_stages and stage_dir.is_dir():
             continue
-        for art in stage_dir.glob("*/*"):
-            if str(art) not in keep.get(stage_dir.name, set()):
+        if stage_dir.is_symlink() or not stage_dir.is_dir():
+            res.kept.append((stage_dir, "not a stage folder of fpgs-flow's"))
+            continue
+        for part in sorted(stage_dir.iterdir()):
+            if part.is_symlink() or not part.is_dir():
+                res.kept.append((part, "not a partition folder of fpgs-flow's"))
+                continue
+            for art in sorted(part.iterdir()):
+                if str(art) in keep.get(stage_dir.name, ()):
+                    continue
+                why = _not_an_artifact(art)
+                if why:
+                    res.kept.append((art, why))
+                    continue
                 shutil.rmtree(art, ignore_errors=True)
-                removed += 1
-        for part in stage_dir.iterdir():
-            if part.is_dir() and not any(part.iterdir()):
-                part.rmdir()
-        if not any(stage_dir.iterdir()):
-            stage_dir.rmdir()
-    return removed
+                res.removed += 1
+            _remove_if_empty(part)
+        _remove_if_empty(stage_dir)
+    if everything:
+        _remove_if_empty(root)
+    return res
+
+
+def _not_an_artifact(art: Path) -> str | None:
+    """Why ``art`` is not an artifact folder fpgs-flow wrote (so ``clean``
+    keeps it), or None."""
+    if art.is_symlink() or not art.is_dir():
+        return "not an artifact folder"
+    meta = ArtifactStore.read_meta(art)
+    if not isinstance(meta, dict) or meta.get("key") != art.name:
+        return f"no {META_FILE} of fpgs-flow's naming it"
+    listed = meta.get("outputs_files")
+    if isinstance(listed, dict):  # artifacts from before per-file digests list none
+        for dirpath, _dirs, files in os.walk(art):
+            for fn in sorted(files):
+                rel = (Path(dirpath) / fn).relative_to(art).as_posix()
+                if rel != META_FILE and rel not in listed:
+                    return f"holds {rel}, which fpgs-flow did not write"
+    return None
+
+
+def _remove_if_empty(folder: Path) -> None:
+    with contextlib.suppress(OSError):
+        if folder.is_dir() and not folder.is_symlink() and not any(folder.iterdir()):
+            folder.rmdir()
 
 
 def require_marked_workspace(workspace: Path) -> None:

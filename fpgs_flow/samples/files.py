@@ -126,8 +126,15 @@ def write_png(path: Path, img: np.ndarray) -> None:
 
     path.parent.mkdir(parents=True, exist_ok=True)
     arr = img[..., ::-1] if img.ndim == 3 else img
-    if not cv2.imwrite(str(path), np.ascontiguousarray(arr)):
-        raise OSError(f"could not write {path}")
+    # encoded in memory, written by Python: a failed write is an OSError with its errno (a full disk
+    # says so, naming the file), where cv2.imwrite only returns False after libpng prints to stderr
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(arr))
+    if not ok:
+        raise ValueError(f"{path}: cannot encode an image of shape {img.shape} as PNG")
+    from fpgs_flow.oserrors import writing
+
+    with writing(path), open(path, "wb") as f:
+        f.write(buf.tobytes())
 
 
 def write_view(root: Path, rel_image: str, rel_semantic: str | None, view: RenderedView, rel_depth: str | None = None) -> None:
