@@ -96,7 +96,7 @@ def export_cmd(
     except USER_ERRORS as exc:
         report_error(exc, code=1)
     if ply is not None:
-        with guard(code=1, path=ply):
+        with guard(*USER_ERRORS, code=1, path=ply):  # a store with NaN rows is refused as the importer would
             replace_with(ply, lambda tmp: export_ply(s, tmp, normals=not no_normals))
         typer.echo(f"wrote {s.n} Gaussians to {ply}")
     if splat is not None:

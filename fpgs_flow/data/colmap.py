@@ -23,7 +23,8 @@ from fpgs_flow.errors import UserInputError
 from fpgs_flow.imagefiles import IMAGE_SUFFIXES
 
 from .common import DEPTH_DIRS, SEMANTIC_DIRS, ImageChecker, check_rigid, check_size, find_sidecar, split_for
-from .manifest import IngestResult, require_finite, require_finite_rows
+from .colmap_model import check_model_files, pose_source
+from .manifest import IngestResult, require_finite_rows
 from .undistort import Undistorter, unsupported_model
 
 SUPPORTED_MODELS = ("PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "FULL_OPENCV")
@@ -71,46 +72,17 @@ def _text_line_of(model_dir: Path, table: str, item_id: int) -> str:
     return str(f)
 
 
-def precheck_text_images(path: Path) -> None:
-    """Check the pose lines of a text ``images.txt`` before pycolmap reads it,
-    so that malformed numbers and NaN poses are reported with their line
-    (pycolmap's own parse errors name no line)."""
-    pose_line = True
-    with open(path) as fh:
-        for n, line in enumerate(fh, 1):
-            if line.startswith("#") or (pose_line and not line.strip()):
-                continue
-            if pose_line:
-                parts = line.split()
-                if len(parts) < 10:
-                    raise UserInputError(f"{path} line {n}: expected 'IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME', got {len(parts)} fields")
-                try:
-                    int(parts[0]), int(parts[8])
-                    vals = np.array([float(x) for x in parts[1:8]])
-                except ValueError:
-                    raise UserInputError(f"{path} line {n}: pose fields must be numbers") from None
-                require_finite(vals, f"{path} line {n}", "pose")
-                if np.linalg.norm(vals[:4]) < 1e-8:
-                    raise UserInputError(f"{path} line {n}: zero rotation quaternion")
-            pose_line = not pose_line
-
-
-def precheck_text_table(path: Path, first: int, count: int | None, what: str) -> None:
-    """Check that the numbers ``[first:first + count]`` (to the end when
-    ``count`` is None) of each data line of a COLMAP text table are finite:
-    pycolmap refuses some non-finite text without naming the line and
-    accepts others."""
-    with open(path) as fh:
-        for n, line in enumerate(fh, 1):
-            if line.startswith("#") or not line.strip():
-                continue
-            parts = line.split()
-            fields = parts[first:] if count is None else parts[first:first + count]
-            try:
-                vals = [float(x) for x in fields]
-            except ValueError:
-                raise UserInputError(f"{path} line {n} (id {parts[0]}): {what} must be numbers") from None
-            require_finite(vals, f"{path} line {n} (id {parts[0]})", what)
+def _pose_where(model_dir: Path, im) -> str:  # type: ignore[no-untyped-def]
+    """The record that holds an image's pose: its frame's (COLMAP 3.12 on:
+    ``frames.bin|txt``, rig_from_world) or its own line in ``images``."""
+    text = (model_dir / "cameras.txt").is_file()
+    if pose_source(model_dir) == "frames":
+        if text:
+            return f"{_text_line_of(model_dir, 'frames', im.frame_id)} (image {im.image_id}, {im.name})"
+        return f"{model_dir / 'frames.bin'} frame {im.frame_id} (image {im.image_id}, {im.name})"
+    if text:
+        return _text_line_of(model_dir, "images", im.image_id)
+    return f"{model_dir / 'images.bin'} image {im.image_id} ({im.name})"
 
 
 def _model_files(model_dir: Path) -> str:
@@ -136,12 +108,9 @@ def read_colmap(
     if undistort not in UNDISTORT_MODES:
         raise UserInputError(f"undistort must be 'opencv' (undistort to pinhole, the default) or 'carry' (keep the distortion), got {undistort!r}")
     model_dir = find_model_dir(root)
-    if (model_dir / "images.txt").is_file():
-        precheck_text_images(model_dir / "images.txt")
-    if (model_dir / "cameras.txt").is_file():  # CAMERA_ID MODEL WIDTH HEIGHT PARAMS[]
-        precheck_text_table(model_dir / "cameras.txt", 4, None, "camera intrinsics")
-    if (model_dir / "points3D.txt").is_file():  # POINT3D_ID X Y Z R G B ERROR TRACK[]
-        precheck_text_table(model_dir / "points3D.txt", 1, 3, "3D point")
+    # sizes, counts and values first, naming the file: pycolmap trusts a binary
+    # file's counts (a truncated one allocates until bad_alloc) and names no line
+    check_model_files(model_dir)
     try:
         rec = pycolmap.Reconstruction(str(model_dir))
     except Exception as e:  # pycolmap raises plain RuntimeErrors with C++ text
@@ -153,8 +122,6 @@ def read_colmap(
         where = f"{_model_files(model_dir)} camera {cid}"
         advice = f"undistort the images first with COLMAP (colmap image_undistorter --image_path {root / images_dir} --input_path {model_dir} --output_path OUT) and ingest OUT"
         cams[cid] = (cam.model_name, int(cam.width), int(cam.height)) + camera_params(cam.model_name, cam.params, where, advice)
-        if not np.all(np.isfinite(cam.params)):
-            require_finite(cam.params, _text_line_of(model_dir, "cameras", cid), "camera intrinsics")
 
     images = sorted(rec.images.values(), key=lambda im: im.name)
     skipped = {"no_pose": 0}
@@ -189,8 +156,7 @@ def read_colmap(
             size = checker.size(root / rel, listed)
             check_size(root / rel, size, (w, h), f"{_model_files(model_dir)} camera {im.camera_id}")
             w2c = np.vstack([im.cam_from_world().matrix(), [0.0, 0.0, 0.0, 1.0]])
-            where = _text_line_of(model_dir, "images", im.image_id) if (model_dir / "images.txt").is_file() else f"{model_dir / 'images.bin'} image {im.image_id} ({im.name})"
-            w2c = check_rigid(w2c, where)
+            w2c = check_rigid(w2c, _pose_where(model_dir, im))
             c2w = np.linalg.inv(w2c)
             c2w[3] = (0.0, 0.0, 0.0, 1.0)
             sem = find_sidecar(root, rel, SEMANTIC_DIRS, (".png",))

@@ -34,6 +34,24 @@ def check_rigid(m: np.ndarray, where: str, tol: float = 1e-5) -> np.ndarray:
     return m
 
 
+#: the largest image side accepted (pixels): a negative size written into an
+#: unsigned 64-bit field (COLMAP's cameras.bin) reads as about 1.8e19
+MAX_IMAGE_SIDE = 1 << 20
+
+
+def check_intrinsics(where: str, sizes: dict[str, float], focals: dict[str, float], centres: dict[str, float]) -> None:
+    """Refuse an image size, focal length or principal point that is not a
+    finite number above 0 (a negative focal length mirrors every view, a zero
+    one divides by 0), naming ``where`` and the field as the file names it."""
+    for field, value in sizes.items():
+        if not (1 <= value <= MAX_IMAGE_SIDE):  # False for NaN too
+            raise UserInputError(f"{where}: image {field} is {value:g}; it must be a whole number from 1 to {MAX_IMAGE_SIDE}")
+    for kind, values in (("focal length", focals), ("principal point", centres)):
+        for field, value in values.items():
+            if not (0 < value < float("inf")):
+                raise UserInputError(f"{where}: {kind} {field} is {value:g}; it must be a finite number above 0")
+
+
 def split_for(index: int, test_every: int) -> str:
     """LLFF/3DGS rule: every ``test_every``-th frame (index % n == 0) is a
     test frame; ``test_every <= 0`` puts every frame in train."""

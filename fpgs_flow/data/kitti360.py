@@ -25,7 +25,7 @@ import numpy as np
 from fpgs_flow.errors import UserInputError
 
 from . import labels as L
-from .common import ImageChecker, check_rigid, check_size, parse_frame_range, split_for
+from .common import ImageChecker, check_intrinsics, check_rigid, check_size, parse_frame_range, split_for
 from .manifest import IngestResult, require_finite, require_finite_rows
 
 CAMERAS = ("00", "01")
@@ -82,6 +82,9 @@ def read_calibration(root: Path, cameras=CAMERAS) -> dict[str, dict]:
         r[:3, :3] = _need(kv, persp, f"R_rect_{cam}", 9).reshape(3, 3)
         r = check_rigid(r, f"{persp} line {kv[f'R_rect_{cam}'][1]} (R_rect_{cam})")
         size = _need(kv, persp, f"S_rect_{cam}", 2)
+        check_intrinsics(f"{persp} line {kv[f'S_rect_{cam}'][1]} (S_rect_{cam})", {"width": size[0], "height": size[1]}, {}, {})
+        check_intrinsics(f"{persp} line {kv[f'P_rect_{cam}'][1]} (P_rect_{cam})", {},
+                         {"fx": p[0, 0], "fy": p[1, 1]}, {"cx": p[0, 2], "cy": p[1, 2]})
         m = check_rigid(_need(c2p, c2p_file, f"image_{cam}", 12).reshape(3, 4), f"{c2p_file} line {c2p[f'image_{cam}'][1]} (image_{cam})")
         out[cam] = {"K": p[:, :3], "size": (int(size[0]), int(size[1])), "R_rect": r, "cam_to_pose": m}
     return out

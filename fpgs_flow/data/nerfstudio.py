@@ -23,7 +23,7 @@ import numpy as np
 
 from fpgs_flow.errors import UserInputError
 
-from .common import ImageChecker, check_rigid, check_size, split_for
+from .common import ImageChecker, check_intrinsics, check_rigid, check_size, split_for
 from .manifest import IngestResult, require_finite
 from .undistort import Undistorter, unsupported_model
 
@@ -84,6 +84,7 @@ def read_nerfstudio(
             raise UserInputError(f"{where}: intrinsics need fl_x (or fl_y), w and h") from None
         dist = _distortion(get, model, where)
         require_finite([fx, fy, cx, cy, *dist], where, "intrinsics")
+        check_intrinsics(where, {"w": w, "h": h}, {"fl_x": fx, "fl_y": fy}, {"cx": cx, "cy": cy})
         if fr.get("timestamp") is not None:
             require_finite(float(fr["timestamp"]), where, "timestamp")
         m = np.asarray(fr["transform_matrix"], dtype=np.float64)

@@ -19,6 +19,7 @@ import numpy as np
 from fpgs_flow.errors import UserInputError
 
 from .layout import DEFAULT_CHUNK_ROWS, SH_C0, num_sh_rest
+from .ply_checks import ValueScan, check_body_size, check_values, store_columns
 from .store import GaussianStore
 
 _REQUIRED = ["x", "y", "z", "f_dc_0", "f_dc_1", "f_dc_2", "opacity", "scale_0", "scale_1", "scale_2",
@@ -64,10 +65,16 @@ def export_ply(store: GaussianStore | str | Path, path: str | Path, normals: boo
         store = GaussianStore.open(store)
     names = ply_property_names(store.sh_degree, normals)
     fields = ["means", "sh_dc", "sh_rest", "opacity_logits", "log_scales", "quats"]
+    scan = ValueScan()
     with open(path, "wb") as f:
         f.write(ply_header(store.n, names))
         for _, _, chunk in store.iter_chunks(fields, rows):
-            f.write(_chunk_to_records(chunk, names).tobytes())
+            scan.add(store_columns(chunk))
+            if scan.ok:  # past a bad row only counting goes on, to name them all
+                f.write(_chunk_to_records(chunk, names).tobytes())
+    if not scan.ok:
+        Path(path).unlink()  # what this call wrote, a .ply fpgs-flow could not import again
+        raise UserInputError(scan.message(f"{store.path}: not exported as a .ply"))
     return store.n
 
 
@@ -82,6 +89,7 @@ def write_tensors_ply(gaussians, path: str | Path, rows: int = DEFAULT_CHUNK_ROW
     def a(x, start: int, stop: int) -> np.ndarray:
         return x[start:stop].detach().cpu().float().numpy()
 
+    scan = ValueScan()
     with open(path, "wb") as f:
         f.write(ply_header(g.n, names))
         for start in range(0, g.n, rows):
@@ -90,7 +98,12 @@ def write_tensors_ply(gaussians, path: str | Path, rows: int = DEFAULT_CHUNK_ROW
                      "sh_rest": a(g.sh[:, 1:, :], start, stop), "opacity_logits": a(g.opacity_logits, start, stop),
                      "log_scales": a(g.log_scales, start, stop), "quats": a(g.quats, start, stop),
                      "normals": None if normals is None else a(normals, start, stop)}
-            f.write(_chunk_to_records(chunk, names).tobytes())
+            scan.add(store_columns(chunk))
+            if scan.ok:
+                f.write(_chunk_to_records(chunk, names).tobytes())
+    if not scan.ok:
+        Path(path).unlink()
+        raise UserInputError(scan.message(f"cannot write {path}"))
     return g.n
 
 
@@ -165,6 +178,10 @@ class TemplatePlyWriter:
         """The next rows: their new SH DC (m, 3) and, to check the template
         against, their positions (m, 3)."""
         m = sh_dc.shape[0]
+        scan = ValueScan()
+        scan.add({"sh_dc": sh_dc})
+        if not scan.ok:
+            raise UserInputError(scan.message(f"new colours for {self.template.name} from row {self.written}"))
         if self._buffer.size < m * self._width:
             self._buffer = np.empty(m * self._width, dtype="<f4")
         block = self._buffer[: m * self._width]
@@ -237,6 +254,9 @@ def import_ply(path: str | Path, out: str | Path, rows: int = DEFAULT_CHUNK_ROWS
         raise UserInputError(f"{path}: f_rest_* properties are not numbered 0..{n_rest - 1} (missing {missing_rest[0]})")
     k = num_sh_rest(degree)
     n = len(vert)
+    check_body_size(path, ply)
+    used = _REQUIRED + [f"f_rest_{i}" for i in range(n_rest)]
+    check_values(path, ply, vert, used, max(rows, 1))  # before anything is written
     store = GaussianStore.create(out, n, sh_degree=degree, chunk_rows=chunk_rows, attrs={"source": path.name})
 
     def col(block: np.ndarray, names: list[str]) -> np.ndarray:
