@@ -76,7 +76,7 @@ def bench_recon(work: Path, iterations: int, reuse_4d: bool = False, dynamic_vie
                                 "world_units": world_units, "view_dependent_instances": view_dependent_instances}}
     t0 = time.perf_counter()
     if reuse_4d and (work / "model_4d").is_dir():  # evaluate the saved 4D model of an earlier run
-        from fpgs_flow.gaussians.store import GaussianTensors
+        from fpgs_flow.gaussians.tensors import GaussianTensors
 
         g4, tracks_out = GaussianTensors.from_store(work / "model_4d"), BoxTracks.load(work / "model_4d_boxes.json")
         ev = evaluate_4d(g4, tracks_out, te)
@@ -118,7 +118,7 @@ def bench_consistency(work: Path, n_frames: int = 12, style: str = "sunset") -> 
     from fpgs_flow.dynamic.warp import dynamic_depth_correspondence, instance_map
     from fpgs_flow.evaluation.baseline2d import stylize_image_2d
     from fpgs_flow.evaluation.warp import warp_error
-    from fpgs_flow.gaussians.store import GaussianTensors
+    from fpgs_flow.gaussians.tensors import GaussianTensors
     from fpgs_flow.style.dictionary import global_dictionary
     from fpgs_flow.style.networks import list_images, load_style_nets, read_rgb, reference_encoder
     from fpgs_flow.style.dense import stylize_dense

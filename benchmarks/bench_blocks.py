@@ -107,7 +107,7 @@ def view_psnrs(store: Path, manifest: Path, layout, inside_share: float) -> list
     import torch
 
     from fpgs_flow.gaussians.render import render
-    from fpgs_flow.gaussians.store import GaussianTensors
+    from fpgs_flow.gaussians.tensors import GaussianTensors
     from fpgs_flow.recon.losses import psnr
     from fpgs_flow.recon.views import load_views
 
@@ -139,7 +139,7 @@ def seam_figure(path: Path, arts: dict[str, Path], manifest: Path, layout, merge
     import torch
 
     from fpgs_flow.gaussians.render import render
-    from fpgs_flow.gaussians.store import GaussianTensors
+    from fpgs_flow.gaussians.tensors import GaussianTensors
     from fpgs_flow.recon.losses import psnr
     from fpgs_flow.recon.views import load_views
 

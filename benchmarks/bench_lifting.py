@@ -358,7 +358,8 @@ def main() -> None:
         out["surfels"] = res
 
     if "recon" in scenes:
-        from fpgs_flow.gaussians.store import GaussianStore, GaussianTensors
+        from fpgs_flow.gaussians.store import GaussianStore
+        from fpgs_flow.gaussians.tensors import GaussianTensors
 
         store_path = args.recon_store
         if store_path is None:

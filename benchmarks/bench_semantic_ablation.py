@@ -61,7 +61,8 @@ def main() -> None:
 
     from fpgs_flow.gaussians.camera import Camera
     from fpgs_flow.gaussians.render import render
-    from fpgs_flow.gaussians.store import GaussianStore, GaussianTensors
+    from fpgs_flow.gaussians.store import GaussianStore
+    from fpgs_flow.gaussians.tensors import GaussianTensors
     from fpgs_flow.style.dictionary import StyleDictionary
     from fpgs_flow.style.networks import load_style_nets
     from fpgs_flow.style.options import StylizeOptions

@@ -13,11 +13,21 @@ import os
 from pathlib import Path
 
 
+def logical_path(path: str | Path) -> Path:
+    """``path`` made absolute and normalised without following symbolic links:
+    a dataset root published as a link into a workspace keeps the name it is
+    known by (its files, keys and recorded paths do not depend on where the
+    link points)."""
+    return Path(os.path.normpath(os.path.abspath(path)))
+
+
 def relative_path(path: str | Path, base: str | Path) -> str:
-    """``path`` relative to the folder ``base`` (both resolved, symbolic links
-    followed), in POSIX form (``../datasets/city``, ``undistorted``). A path on
-    another drive, which has no relative form, stays absolute."""
-    target, start = Path(path).resolve(), Path(base).resolve()
+    """``path`` relative to the folder ``base``, in POSIX form
+    (``../datasets/city``, ``undistorted``). ``base`` is resolved (a ``..``
+    from a resolved folder is its real parent, so the result always leads to
+    ``path``); ``path`` keeps its symbolic links (:func:`logical_path`). A path
+    on another drive, which has no relative form, stays absolute."""
+    target, start = logical_path(path), Path(base).resolve()
     try:
         return Path(os.path.relpath(target, start)).as_posix()
     except ValueError:  # Windows: another drive

@@ -20,9 +20,10 @@ from typing import Annotated, Any
 from pydantic import Field
 
 from fpgs_flow.engine import dataset_loader, dimension
-from fpgs_flow.engine.partitions import DimensionSource
+from fpgs_flow.engine.partitions import DatasetNotReady, DimensionSource
 from fpgs_flow.engine.yamlsource import PipelineError, located_error
 from fpgs_flow.imagefiles import IMAGE_SUFFIXES
+from fpgs_flow.portable import logical_path
 
 #: what ``styles:`` may hold: style name -> image paths/globs, or one folder
 #: (each image or sub-folder of images is one style)
@@ -30,21 +31,24 @@ StylesConfig = dict[str, list[str] | str] | str | None
 
 
 @dataset_loader(unkeyed=("references", "root", "spec_path", "scene.ply", "scene.transforms"))
-def read_dataset(path: Path, *, generate_missing: bool = False) -> dict[str, Any]:
+def read_dataset(path: Path) -> dict[str, Any]:
     """A dataset manifest, validated, with ``root`` made absolute; a folder
-    is a dataset root whose reader is detected at ingest."""
+    is a dataset root whose reader is detected at ingest. A synthetic
+    manifest whose data is missing names the pipeline that makes it."""
     if path.is_dir():
         return {"name": path.name, "root": str(path)}
     from fpgs_flow.data.dataset_spec import load_dataset_spec
 
-    # a synthetic sample whose root is absent is generated there first, by
-    # the commands that write (run, resume); plan and status only say so
-    spec = dict(load_dataset_spec(path, generate_missing=generate_missing))
+    spec = dict(load_dataset_spec(path))
     if spec.get("pending"):
-        raise ValueError(spec["pending"])
+        from fpgs_flow.samples.recipe import dataset_recipe, recipe_header
+
+        recipe_path, recipe = dataset_recipe(spec)
+        raise DatasetNotReady(f"{spec['pending']}; its stages: {recipe_path}", recipe_path, recipe,
+                              recipe_header(spec))
     root = spec.get("root")
     if root is not None and not Path(str(root)).is_absolute():
-        spec["root"] = str((path.parent / str(root)).resolve())
+        spec["root"] = str(logical_path(path.parent / str(root)))
     return spec
 
 
@@ -113,7 +117,7 @@ def expand_styles(styles: StylesConfig, base: Path, cfg_path: Path, lines: Mappi
             matches = sorted(Path(p) for p in glob.glob(str(base / pat)))
             if not matches:
                 raise located_error(cfg_path, lines, ("styles", name), f"no file matches {pat!r}")
-            files.extend(m.resolve() for m in matches)
+            files.extend(logical_path(m) for m in matches)
         out[str(name)] = files
     return out
 

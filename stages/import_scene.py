@@ -98,7 +98,7 @@ def _check(ctx: StageContext, p: ImportSceneParams, store: Any) -> Any:
 
     from fpgs_flow.errors import UserInputError
     from fpgs_flow.gaussians.registration import check_registration
-    from fpgs_flow.gaussians.store import GaussianTensors
+    from fpgs_flow.gaussians.tensors import GaussianTensors
 
     try:
         manifest = ctx.load_one("manifest")

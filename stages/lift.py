@@ -52,7 +52,9 @@ def lift(ctx: StageContext) -> None:
     import numpy as np
     import torch
 
-    from fpgs_flow.gaussians.store import GaussianStore, GaussianTensors
+    from fpgs_flow.gaussians.store import GaussianStore
+
+    from fpgs_flow.gaussians.tensors import GaussianTensors
     from fpgs_flow.gaussians.streaming import copy_row_range
     from fpgs_flow.gaussians.visible import read_view
     from fpgs_flow.semantics import debug
@@ -157,7 +159,7 @@ def lift(ctx: StageContext) -> None:
               "views": res.views_used if sums is not None else len(views),
               "views_used": res.views_used, "streamed": streamed, "from_view_sums": sums is not None,
               "rows": list(block_range) if block_range is not None else None,
-              "seen_fraction": float((weight_t > 0).double().mean()), "seconds": round(lift_s, 3),
+              "seen_fraction": float((weight_t > 0).double().mean()),
               "iterations": res.iterations, "final_loss": res.final_loss, "debug": pictures}
     ctx.output("report.json").write_text(json.dumps(report, indent=2))
     ctx.record(method=p.method, encoder=feats.encoder.get("encoder"), gaussians=out.n, lift_seconds=round(lift_s, 3),

@@ -60,7 +60,7 @@ def render_frames(ctx: StageContext) -> None:
     from fpgs_flow.dynamic.ply_frames import write_ply_sequence
     from fpgs_flow.gaussians.ply import write_tensors_ply
     from fpgs_flow.dynamic.scene import world_gaussians_at
-    from fpgs_flow.gaussians.store import GaussianTensors
+    from fpgs_flow.gaussians.tensors import GaussianTensors
 
     p: RenderFramesParams = ctx.params  # type: ignore[assignment]
     try:

@@ -42,7 +42,7 @@ def render_views(ctx: StageContext) -> None:
     (partitioned by ``chunk``: one part of them; ``collect_views`` joins the parts)."""
     from fpgs_flow.evaluation.views import (instance_transforms_by_frame, render_view_set, select_views, views_of_chunk,
                                             write_index)
-    from fpgs_flow.gaussians.store import GaussianTensors
+    from fpgs_flow.gaussians.tensors import GaussianTensors
 
     p: RenderParams = ctx.params  # type: ignore[assignment]
     try:
@@ -64,6 +64,9 @@ def render_views(ctx: StageContext) -> None:
     rows = render_view_set(gaussians, views, out, sh_degree=p.sh_degree, background=p.background, backend=p.backend,
                            render_latents=p.render_latents, instance_transforms=instance_transforms_by_frame(manifest.objects),
                            progress=ctx.progress)
+    secs = [r["render_seconds"] for r in rows] or [0.0]
+    # timings go to the run's record (_meta.json), never into the artifact: two builds of one key match byte for byte
+    rows = [{**r, "render_seconds": None} for r in rows]
     write_index(rows, ctx.output("views.parquet"))
     # paths relative to this views folder (ViewSet.dataset_root resolves them): a moved workspace stays valid
     info = {"dataset_root": relative_path(manifest.root, out), "reader": manifest.info.get("reader"),
@@ -71,7 +74,6 @@ def render_views(ctx: StageContext) -> None:
             "n_gaussians": store.n, "sh_degree": store.sh_degree, "stylized": store.attrs.get("stylized"),
             "partition": dict(ctx.partition), "params": p.model_dump(mode="json")}
     (out / "_info.json").write_text(json.dumps(info, indent=1))
-    secs = [r["render_seconds"] for r in rows] or [0.0]
     if store.row_bounds is not None and rows:
         ctx.record(bytes_read_per_view=int(sum(r["bytes_read"] for r in rows) / len(rows)),
                    bytes_drawn_per_view=int(sum(r["bytes_drawn"] for r in rows) / len(rows)))

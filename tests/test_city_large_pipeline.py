@@ -82,6 +82,18 @@ def test_surfels_key_is_city_only_needs_a_scene_and_leaves_other_keys_alone(tmp_
     i = load_dataset_spec(tmp_path / "i.yaml")
     assert i["synthetic"]["surfel_fit_anneal_epochs"] == 1 and "surfel_fit_lr_scale" not in i["synthetic"]
     assert "--fit-epochs 4 --fit-anneal-epochs 1 --fit-anneal-lr-scale 0.5 --out" in i["pending"]
+    # the pipeline that `run` runs first: the town is a folder made by hand, so only its surfels
+    from fpgs_flow.samples.recipe import dataset_recipe
+
+    path, recipe = dataset_recipe(i)
+    assert path == tmp_path / ".fpgs-flow-samples" / "town" / "pipeline.yaml" and recipe["dataset"] == "../../town"
+    assert recipe["stages"] == [{"name": "surfels", "uses": "synth_surfels", "params": {
+        "gaussians": 100, "fit": {"epochs": 4, "anneal_epochs": 1, "anneal_lr_scale": 0.5}}}]
+    assert recipe["publish"] == {"../../s.ply": "surfels.scene.ply"}
+    (tmp_path / "town").rmdir()  # no town either: synth makes it, and the surfels take it as their input
+    _, recipe = dataset_recipe(load_dataset_spec(tmp_path / "i.yaml"))
+    assert [(s["uses"], s.get("inputs")) for s in recipe["stages"]] == [("synth", None), ("synth_surfels", {"dataset": "synth.dataset"})]
+    assert recipe["publish"] == {"../../town": "synth.dataset", "../../s.ply": "surfels.scene.ply"}
     for knobs, error in [("surfel_fit_epochs: 2, surfel_fit_anneal_epochs: 3", "anneal_epochs 3 are the last of the "
                                                                               "surfel_fit_epochs: give at most 2"),
                          ("surfel_fit_epochs: 2, surfel_fit_anneal_lr_scale: 0.5", "give surfel_fit_anneal_epochs too")]:
@@ -103,8 +115,8 @@ def test_surfels_key_is_city_only_needs_a_scene_and_leaves_other_keys_alone(tmp_
 
 @pytest.fixture(scope="module")
 def city_run(tmp_path_factory):
-    from fpgs_flow.engine.config import load_pipeline
     from fpgs_flow.engine.execute import run_pipeline
+    from fpgs_flow.engine.prepare import load_prepared
     from fpgs_flow.style.weights import find_weights_folder
 
     weights = find_weights_folder()
@@ -115,8 +127,8 @@ def city_run(tmp_path_factory):
     assert "fpgs-flow synth city" in load_dataset_spec(folder / "data" / "city.yaml")["pending"]
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("FPGS_FLOW_WEIGHTS", str(weights))
-        res = run_pipeline(load_pipeline(pipeline, generate_missing=True))
-        again = run_pipeline(load_pipeline(pipeline, generate_missing=True))
+        res = run_pipeline(load_prepared(pipeline))  # makes the town and its surfels first, as `run` does
+        again = run_pipeline(load_prepared(pipeline))
     return folder, res, again
 
 

@@ -52,8 +52,18 @@ def test_synthetic_spec_pending_then_generated(tmp_path):
     f.write_text("name: c\nreader: colmap\nroot: ds\nreferences:\n  night: styles/night/images/*.png\nsynthetic: {kind: city, size: tiny, seed: 0}\n")
     spec = load_dataset_spec(f)
     assert spec["references"] == {} and "fpgs-flow synth city --size tiny" in spec["pending"]
-    spec = load_dataset_spec(f, generate_missing=True)
+    assert not (tmp_path / "ds").exists() and not (tmp_path / ".fpgs-flow-samples").exists()  # reading writes nothing
+    from fpgs_flow.engine.execute import run_pipeline
+    from fpgs_flow.engine.config import load_pipeline
+    from fpgs_flow.engine.prepare import write_recipe
+    from fpgs_flow.samples.recipe import dataset_recipe
+
+    path, recipe = dataset_recipe(spec)
+    assert [s["uses"] for s in recipe["stages"]] == ["synth"]
+    assert recipe["stages"][0]["params"] == {"kind": "city", "size": "tiny", "seed": 0}
+    assert run_pipeline(load_pipeline(write_recipe(path, recipe))).ok
     assert (tmp_path / "ds/sparse/0/cameras.bin").is_file()
+    spec = load_dataset_spec(f)
     assert spec["references"] == {"night": [str(tmp_path / "ds/styles/night/images/*.png")]}
 
 

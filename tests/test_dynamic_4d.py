@@ -264,7 +264,8 @@ def test_semantic_stylisation_of_a_4d_scene(tiny_drive, tmp_path, monkeypatch):
 
     from fpgs_flow.engine.config import load_pipeline
     from fpgs_flow.engine.execute import run_pipeline
-    from fpgs_flow.gaussians.store import GaussianStore, GaussianTensors
+    from fpgs_flow.gaussians.store import GaussianStore
+    from fpgs_flow.gaussians.tensors import GaussianTensors
 
     monkeypatch.setenv("FPGS_FLOW_WEIGHTS", str(WEIGHTS))
     shutil.copytree(tiny_drive / "styles" / "sunset", tmp_path / "styles" / "sunset")

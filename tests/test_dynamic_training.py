@@ -38,7 +38,7 @@ def _view(frame: int, w: int = 16, h: int = 12, f: float = 12.0):
 def _scene(n_static: int = 4, n_inst: int = 4, inst_scale: float = 0.05):
     """Static Gaussians near z=12 and instance Gaussians inside the box
     (box centre z=8 in the world, local coordinates in the unit cube)."""
-    from fpgs_flow.gaussians.store import GaussianTensors
+    from fpgs_flow.gaussians.tensors import GaussianTensors
 
     rng = np.random.default_rng(0)
     n = n_static + n_inst

@@ -1,10 +1,9 @@
-"""The engine knows no domain (issue 18, item 3): it imports nothing of the
-data side, the stages or the science packages; partition dimensions are
+"""The engine knows no domain (issue 18, item 3): importing it loads nothing
+of the data side, the stages or the science packages; partition dimensions are
 declared by stages and plugins; stage types come through an entry-point group."""
 
 from __future__ import annotations
 
-import ast
 import json
 import subprocess
 import sys
@@ -29,40 +28,9 @@ FORBIDDEN = (
     "fpgs_flow.recon", "fpgs_flow.blocks", "fpgs_flow.dynamic", "fpgs_flow.evaluation", "fpgs_flow.imagefiles",
     "torch", "zarr", "numpy", "cv2", "numba", "scipy", "pycolmap", "gsplat", "plyfile",
 )
-#: the dask worker plugin sets the thread count of whichever of these a
-#: worker has (it imports them only there, on the worker)
-THREAD_SETTERS = {("cluster.py", "TorchThreads.setup"): {"torch", "numba"},
-                  ("cluster.py", "TorchThreads.set_threads"): {"torch", "numba"}}
-
-
-def _imports(tree: ast.Module) -> list[tuple[str, str]]:
-    """(qualified name of the enclosing function or class, imported module)."""
-    out: list[tuple[str, str]] = []
-
-    def walk(node: ast.AST, scope: str) -> None:
-        for child in ast.iter_child_nodes(node):
-            if isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
-                walk(child, f"{scope}.{child.name}".lstrip("."))
-                continue
-            if isinstance(child, ast.Import):
-                out.extend((scope, a.name) for a in child.names)
-            elif isinstance(child, ast.ImportFrom) and child.level == 0 and child.module:
-                out.append((scope, child.module))
-            walk(child, scope)
-
-    walk(tree, "")
-    return out
-
-
-def test_engine_source_imports_nothing_of_the_domain():
-    found = []
-    for path in sorted(ENGINE.glob("*.py")):
-        for scope, module in _imports(ast.parse(path.read_text())):
-            allowed = THREAD_SETTERS.get((path.name, scope), set())
-            if any(module == f or module.startswith(f + ".") for f in FORBIDDEN) and module not in allowed:
-                found.append(f"{path.name}:{scope or '<module>'} imports {module}")
-    assert found == []
-    assert len(list(ENGINE.glob("*.py"))) > 10  # the glob saw the engine
+# What the engine's modules import is the import-linter contract "the engine
+# knows no domain" (pyproject.toml, tests/test_layers.py); here: importing
+# them loads none of those packages, not even through a library.
 
 
 def test_importing_every_engine_module_loads_no_domain_package():

@@ -15,7 +15,7 @@ from fpgs_flow.engine import NoParams, StageContext, StageError
 from fpgs_flow.evaluation.evaluate import EvalOptions, semantic_confusion_views, semantic_scores
 from fpgs_flow.evaluation.views import ViewSet, write_rgb_png
 from fpgs_flow.gaussians.camera import Camera
-from fpgs_flow.gaussians.store import GaussianTensors
+from fpgs_flow.gaussians.tensors import GaussianTensors
 from fpgs_flow.semantics.labels import class_keys
 from fpgs_flow.style.decoder import ColorDecoder, save_decoder
 from fpgs_flow.style.dictionary import global_dictionary

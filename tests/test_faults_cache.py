@@ -292,5 +292,8 @@ def test_plan_and_status_do_not_generate_a_missing_synthetic_dataset(tmp_path):
         assert "\n" not in msg and "Traceback" not in msg
         assert "pipeline.yaml:2: dataset:" in msg and "is not generated yet" in msg and "`fpgs-flow run` generates it" in msg
     assert not (tmp_path / "ds").exists() and not (tmp_path / "ws").exists()
-    p = load_pipeline(path, generate_missing=True)  # what run / resume / batch-stylize do
-    assert (tmp_path / "ds" / "sparse").is_dir() and p.dataset["root"] == str((tmp_path / "ds").resolve())
+    from fpgs_flow.engine.prepare import load_prepared
+
+    p = load_prepared(path)  # what run / resume / batch-stylize do: the synth stage makes the dataset first
+    assert (tmp_path / "ds" / "sparse").is_dir() and p.dataset["root"] == str(tmp_path / "ds")  # the name it is known by
+    assert (tmp_path / "ds").is_symlink()  # published from the synth stage's artifact: committed whole

@@ -5,7 +5,8 @@ import pytest
 import torch
 
 from fpgs_flow.gaussians.camera import Camera
-from fpgs_flow.gaussians.store import GaussianStore, GaussianTensors, concat_stores
+from fpgs_flow.gaussians.store import GaussianStore, concat_stores
+from fpgs_flow.gaussians.tensors import GaussianTensors
 from fpgs_flow.gaussians.synthetic import random_gaussians
 
 

@@ -22,7 +22,8 @@ from fpgs_flow.gaussians.ply import export_ply
 from fpgs_flow.gaussians.render import render
 from fpgs_flow.gaussians.render.sh import eval_sh
 from fpgs_flow.gaussians.sh_rotation import rotate_sh_rest
-from fpgs_flow.gaussians.store import GaussianStore, GaussianTensors
+from fpgs_flow.gaussians.store import GaussianStore
+from fpgs_flow.gaussians.tensors import GaussianTensors
 from fpgs_flow.gaussians.synthetic import random_gaussians
 
 FIELDS = ["means", "log_scales", "quats", "opacity_logits", "sh_dc", "sh_rest"]

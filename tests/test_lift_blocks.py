@@ -12,7 +12,8 @@ import torch
 
 from fpgs_flow.gaussians.camera import Camera
 from fpgs_flow.gaussians.spatial import sort_spatially
-from fpgs_flow.gaussians.store import GaussianStore, GaussianTensors
+from fpgs_flow.gaussians.store import GaussianStore
+from fpgs_flow.gaussians.tensors import GaussianTensors
 from fpgs_flow.gaussians.visible import read_view
 from fpgs_flow.semantics.lift_store import lift_average_store
 from fpgs_flow.semantics.lifting import ListViews, lift_average

@@ -12,7 +12,8 @@ from typer.testing import CliRunner
 
 from fpgs_flow.blocks.manifest import read_block_cameras
 from fpgs_flow.engine import StageContext, StageError
-from fpgs_flow.gaussians.store import GaussianStore, GaussianTensors
+from fpgs_flow.gaussians.store import GaussianStore
+from fpgs_flow.gaussians.tensors import GaussianTensors
 from fpgs_flow.recon.init import gaussians_from_points, random_points
 from fpgs_flow.recon.losses import photometric_loss, psnr, ssim
 from fpgs_flow.recon.toy import write_toy_manifest

@@ -6,7 +6,7 @@ import torch
 
 from fpgs_flow.gaussians.camera import Camera
 from fpgs_flow.gaussians.render import render, resolve_backend
-from fpgs_flow.gaussians.store import GaussianTensors
+from fpgs_flow.gaussians.tensors import GaussianTensors
 from fpgs_flow.gaussians.synthetic import random_gaussians
 
 BACKENDS = ["cpu", "torch"]

@@ -15,7 +15,8 @@ import pytest
 
 from fpgs_flow.engine.config import load_pipeline
 from fpgs_flow.engine.execute import run_pipeline
-from fpgs_flow.evaluation.overview import important_gaussians, means_bounds, overview_camera, scene_axes
+from fpgs_flow.evaluation.overview import (framing_points, important_gaussians, opening_view,
+                                           overview_camera, scene_axes)
 from test_engine_pipeline import executed
 from test_report_contract import PLUGIN, REPORT_PIPELINE
 from test_report_html import CHROMIUM, _chromium
@@ -101,7 +102,8 @@ def test_the_still_is_the_cpu_render_of_the_overview_camera(built):
 
     from fpgs_flow.evaluation.views import read_rgb_float
     from fpgs_flow.gaussians.render import render
-    from fpgs_flow.gaussians.store import GaussianStore, GaussianTensors
+    from fpgs_flow.gaussians.store import GaussianStore
+    from fpgs_flow.gaussians.tensors import GaussianTensors
 
     _, path, report = built
     ws = load_pipeline(path).workspace
@@ -110,12 +112,14 @@ def test_the_still_is_the_cpu_render_of_the_overview_camera(built):
     static = d["instance_id"] < 0
     t = lambda a: torch.as_tensor(a[static])  # noqa: E731
     g = GaussianTensors(t(d["means"]), t(d["quats"]), t(d["log_scales"]), t(d["opacity_logits"]), t(d["sh_dc"])[:, None])
-    cam = overview_camera(means_bounds(d["means"][static]), 960, 540)  # the plugin's views carry no cameras: +Z up
-    want = render(g, cam, sh_degree=0).rgb.clamp(0, 1).numpy()
+    cam, _ = opening_view(framing_points(store), None, 960, 540)  # the plugin's views carry no cameras: +Z up
+    want = render(g, cam, sh_degree=0).rgb.clamp(0, 1).numpy()  # every static Gaussian, in view or not
     got = read_rgb_float(report / "images" / "viewer_still.png")
     assert np.abs(got - want).max() < 1.5 / 255  # the same render, up to 8-bit rounding
     meta = json.loads(next(report.parent.glob("_meta.json")).read_text())
-    assert meta["record"]["viewer_still"]["gaussians"] == 4100 == meta["record"]["viewer_still"]["static_gaussians"]
+    still = meta["record"]["viewer_still"]
+    assert still["static_gaussians"] == 4100 and 4000 <= still["gaussians"] < 4100  # the slab, not all the far shell
+    assert still["eye"] == pytest.approx(cam.center.tolist(), abs=1e-3)
 
 
 def test_renaming_the_pipeline_file_reruns_only_the_report(built, tmp_path):

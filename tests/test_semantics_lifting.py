@@ -8,7 +8,7 @@ import torch
 
 from fpgs_flow.gaussians.camera import Camera
 from fpgs_flow.gaussians.render import render
-from fpgs_flow.gaussians.store import GaussianTensors
+from fpgs_flow.gaussians.tensors import GaussianTensors
 from fpgs_flow.semantics import debug
 from fpgs_flow.semantics.lifting import ListViews, class_accuracy, classify, lift, lift_average, lift_distill
 

@@ -17,7 +17,7 @@ needs_weights = pytest.mark.skipif(not (WEIGHTS / "mlp_vgg_relu2_1.pth").is_file
 def two_region_scene(n_side: int = 24):
     """A wall of grey Gaussians at z = 3: the left half has semantic latent A,
     the right half latent B."""
-    from fpgs_flow.gaussians.store import GaussianTensors
+    from fpgs_flow.gaussians.tensors import GaussianTensors
 
     xs, ys = np.meshgrid(np.linspace(-1.6, 1.6, n_side), np.linspace(-1.2, 1.2, n_side))
     n = xs.size

@@ -134,7 +134,7 @@ def project(tmp_path_factory) -> Path:
 def cpu_render(store_path: Path, camera, frame: float, boxes: Path) -> np.ndarray:
     from fpgs_flow.dynamic.boxes import BoxTracks
     from fpgs_flow.gaussians.render import render
-    from fpgs_flow.gaussians.store import GaussianTensors
+    from fpgs_flow.gaussians.tensors import GaussianTensors
 
     tf = BoxTracks.load(boxes).transforms_at(frame)
     res = render(GaussianTensors.from_store(store_path), camera, sh_degree=0, instance_transforms=tf, background=(0, 0, 0))

@@ -61,7 +61,7 @@ def main() -> int:
         leaves_gpu = [t.detach().cuda().requires_grad_(True) for t in leaves_cpu]
         out = {}
         for name, (m, o, sh), dev in (("cpu", leaves_cpu, "cpu"), ("gsplat", leaves_gpu, "cuda")):
-            from fpgs_flow.gaussians.store import GaussianTensors
+            from fpgs_flow.gaussians.tensors import GaussianTensors
 
             g = GaussianTensors(m, g_cpu.quats.to(dev), g_cpu.log_scales.to(dev), o, sh)
             r = render(g, cam, features=feats.to(dev), background=(0.2, 0.3, 0.4))

@@ -31,11 +31,14 @@ VERBOSE = typer.Option(False, "--verbose", "-v", help="show tracebacks")
 __all__ = ["app", "fail", "guarded", "main"]
 
 
-def _load(pipeline: Path, styles: str | list[str] | None = None, generate_missing: bool = False):
+def _load(pipeline: Path, styles: str | list[str] | None = None, prepare: bool = False, reporter=None):
+    """The pipeline; with ``prepare`` (the commands that write), a dataset
+    that must be made first is made, by its own cached stages."""
     from fpgs_flow.engine.config import load_pipeline
+    from fpgs_flow.engine.prepare import load_prepared
 
     overrides = {"style": styles} if styles is not None else None  # --styles replaces the style dimension
-    return load_pipeline(pipeline, overrides, generate_missing=generate_missing)
+    return load_prepared(pipeline, overrides, reporter=reporter) if prepare else load_pipeline(pipeline, overrides)
 
 
 def _run(pipeline: Path, *, workers, scheduler, force, retries, dry_run, progress, verbose, mode, styles=None):
@@ -48,7 +51,11 @@ def _run(pipeline: Path, *, workers, scheduler, force, retries, dry_run, progres
 
     def go():
         check_run_options(workers, retries)  # before loading: a synthetic dataset may be generated
-        p = _load(pipeline, styles, generate_missing=not dry_run)  # planning writes nothing
+        if dry_run:  # planning writes nothing
+            p = _load(pipeline, styles)
+        else:  # a dataset that must be made first: its own stages run first, with their own bars
+            with RichReporter(enabled=progress, dry_run=False) as rep:
+                p = _load(pipeline, styles, prepare=True, reporter=rep)
         with RichReporter(enabled=progress, dry_run=dry_run) as rep, writing(p.workspace):
             res = run_pipeline(
                 p, workers=workers, address=scheduler, retries=retries, force=force,
@@ -201,7 +208,7 @@ def clean(
     from fpgs_flow.engine.status import CleanResult, clean_workspace, require_marked_workspace
 
     def go():
-        p = _load(pipeline, generate_missing=True)
+        p = _load(pipeline)
         if not p.workspace.is_dir():
             return CleanResult()
         require_marked_workspace(p.workspace)  # before the lock: it writes .lock into the folder

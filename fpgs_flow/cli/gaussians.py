@@ -15,6 +15,8 @@ from .outputs import OVERWRITE, check_entries, check_files, check_folder, foreig
 if TYPE_CHECKING:
     from fpgs_flow.gaussians.importers import ImportResult
     from fpgs_flow.gaussians.registration import RegistrationResult
+    from fpgs_flow.gaussians.spz import SpzExport
+    from fpgs_flow.gaussians.store import GaussianStore
 
 
 def _fail(msg: str) -> NoReturn:
@@ -66,7 +68,7 @@ def _import_checked(ply: Path, out: Path, source: str, transforms: Optional[Path
         return result, None
     from fpgs_flow.data.manifest import load_manifest
     from fpgs_flow.gaussians.registration import check_registration, refusal
-    from fpgs_flow.gaussians.store import GaussianTensors
+    from fpgs_flow.gaussians.tensors import GaussianTensors
 
     check = check_registration(GaussianTensors.from_store(result.store), load_manifest(manifest), views)
     if not check.ok:
@@ -81,16 +83,18 @@ def export_cmd(
     store: Path = typer.Argument(..., help="Gaussian store (zarr folder)"),
     ply: Optional[Path] = typer.Option(None, "--ply", help="write an INRIA-layout .ply here"),
     splat: Optional[Path] = typer.Option(None, "--splat", help="write a .splat (antimatter15 / gsplat) here"),
+    spz: Optional[Path] = typer.Option(None, "--spz", help="write a Niantic .spz here: about 10x smaller than the .ply and keeps the SH"),
+    spz_version: int = typer.Option(3, "--spz-version", min=2, max=3, help="spz version to write: 3 keeps rotations finer than 2"),
     no_normals: bool = typer.Option(False, "--no-normals", help="omit nx ny nz (as gsplat's exporter)"),
     overwrite: bool = OVERWRITE,
 ) -> None:
-    """Export a Gaussian store as .ply and/or .splat."""
+    """Export a Gaussian store as .ply, .splat and/or .spz."""
     from fpgs_flow.gaussians.ply import export_ply, export_splat
     from fpgs_flow.gaussians.store import GaussianStore
 
-    if ply is None and splat is None:
-        _fail("nothing to do: give --ply and/or --splat")
-    check_files([ply, splat], overwrite)
+    if ply is None and splat is None and spz is None:
+        _fail("nothing to do: give --ply, --splat and/or --spz")
+    check_files([ply, splat, spz], overwrite)
     try:
         s = GaussianStore.open(store)
     except USER_ERRORS as exc:
@@ -103,6 +107,25 @@ def export_cmd(
         with guard(code=1, path=splat):
             replace_with(splat, lambda tmp: export_splat(s, tmp))
         typer.echo(f"wrote {s.n} Gaussians to {splat}")
+    if spz is not None:
+        with guard(*USER_ERRORS, code=1, path=spz):
+            result = replace_with(spz, lambda tmp: _export_spz(s, tmp, spz_version))
+        for name, rows in result.clamped.items():
+            typer.echo(f"warning: {spz}: {name} of {rows} Gaussians clamped to the range a .spz holds", err=True)
+        typer.echo(f"wrote {s.n} Gaussians to {spz} (version {result.version}, SH degree {result.sh_degree}, "
+                   f"{result.fractional_bits} fractional bits)")
+
+
+def _export_spz(store: GaussianStore, path: Path, version: int) -> SpzExport:
+    """:func:`export_spz`, removing what it had written when it fails (a
+    refused store leaves no half file behind)."""
+    from fpgs_flow.gaussians.spz import export_spz
+
+    try:
+        return export_spz(store, path, version=version)
+    except BaseException:
+        path.unlink(missing_ok=True)
+        raise
 
 
 def render_cmd(
@@ -134,7 +157,7 @@ def render_cmd(
 
     from fpgs_flow.gaussians.camera import Camera
     from fpgs_flow.gaussians.render import render
-    from fpgs_flow.gaussians.store import GaussianTensors
+    from fpgs_flow.gaussians.tensors import GaussianTensors
 
     frames_file = manifest / "frames.parquet"
     if not frames_file.is_file():
@@ -192,7 +215,7 @@ def _render_4d(scene: Path, manifest: Path, boxes: Path, frames: Optional[str], 
     from fpgs_flow.data.manifest import load_manifest
     from fpgs_flow.dynamic.boxes import BoxTracks, parse_frame_selection
     from fpgs_flow.dynamic.render import render_sequence, write_video
-    from fpgs_flow.gaussians.store import GaussianTensors
+    from fpgs_flow.gaussians.tensors import GaussianTensors
 
     try:
         tracks = BoxTracks.load(boxes)

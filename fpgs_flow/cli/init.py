@@ -1,5 +1,5 @@
 """``fpgs-flow init``: write a data manifest and a pipeline for your own
-capture (see :mod:`fpgs_flow.data.init_project`)."""
+capture (see :mod:`fpgs_flow.scaffold.project`)."""
 
 from __future__ import annotations
 
@@ -27,7 +27,7 @@ def init_cmd(
     verbose: bool = typer.Option(False, "--verbose", "-v", help="show tracebacks"),
 ) -> None:
     """Write a data manifest and a pipeline for a dataset folder and a style folder; the semantic encoder is picked from what is there."""
-    from fpgs_flow.data.init_project import Capture, init_project
+    from fpgs_flow.scaffold.project import Capture, init_project
 
     given = [(r, p) for r, p in (("colmap", colmap), ("kitti360", kitti360), ("nerfstudio", nerfstudio)) if p is not None]
     if len(given) != 1:

@@ -51,7 +51,8 @@ def semantic_view_cmd(
     import torch
 
     from fpgs_flow.gaussians.camera import Camera
-    from fpgs_flow.gaussians.store import GaussianStore, GaussianTensors
+    from fpgs_flow.gaussians.store import GaussianStore
+    from fpgs_flow.gaussians.tensors import GaussianTensors
     from fpgs_flow.semantics import debug
     from fpgs_flow.semantics.autoencoder import load_autoencoder
     from fpgs_flow.semantics.features import FeatureStore, read_manifest_frames

@@ -185,7 +185,9 @@ def scribble_cmd(
     import numpy as np
     import torch
 
-    from fpgs_flow.gaussians.store import GaussianStore, GaussianTensors
+    from fpgs_flow.gaussians.store import GaussianStore
+
+    from fpgs_flow.gaussians.tensors import GaussianTensors
     from fpgs_flow.semantics.autoencoder import load_autoencoder
     from fpgs_flow.style.networks import load_style_nets, reference_encoder
     from fpgs_flow.style.scribble import load_camera, render_view_features, scribble_dictionary

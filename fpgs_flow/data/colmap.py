@@ -25,10 +25,10 @@ from fpgs_flow.imagefiles import IMAGE_SUFFIXES
 from .common import DEPTH_DIRS, SEMANTIC_DIRS, ImageChecker, check_rigid, check_size, find_sidecar, split_for
 from .colmap_model import check_model_files, pose_source
 from .manifest import IngestResult, require_finite_rows
-from .undistort import Undistorter, unsupported_model
+from .readers import DatasetReader, ReadContext, UndistortOptions, dataset_root, has_images, option, register_reader, tree
+from .undistort import Undistorter, check_undistort_mode, unsupported_model
 
 SUPPORTED_MODELS = ("PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL", "OPENCV", "FULL_OPENCV")
-UNDISTORT_MODES = ("opencv", "carry")
 
 
 def find_model_dir(root: Path) -> Path:
@@ -102,11 +102,8 @@ def read_colmap(
 ) -> IngestResult:
     import pycolmap
 
-    root = Path(root).resolve()
-    if not root.is_dir():
-        raise FileNotFoundError(f"{root}: dataset root not found")
-    if undistort not in UNDISTORT_MODES:
-        raise UserInputError(f"undistort must be 'opencv' (undistort to pinhole, the default) or 'carry' (keep the distortion), got {undistort!r}")
+    root = dataset_root(root)
+    check_undistort_mode(undistort)
     model_dir = find_model_dir(root)
     # sizes, counts and values first, naming the file: pycolmap trusts a binary
     # file's counts (a truncated one allocates until bad_alloc) and names no line
@@ -208,3 +205,30 @@ def read_colmap(
         extra={"model_dir": str(model_dir), "test_every": test_every, **({"undistorted_files": undistorter.stats()} if undistorter is not None else {})},
     )
 
+
+class ColmapOptions(UndistortOptions):
+    test_every: int = option(8, "Every N-th image (sorted by name) is a test image; 0 = none.", ge=0, le=1_000_000)
+    images_dir: str = option("images", "Image folder under ROOT.", flag="--images")
+
+
+@register_reader
+class ColmapReader(DatasetReader):
+    name = "colmap"
+    summary = "COLMAP model (text or binary) + images."
+    layout = "sparse/"
+    root_help = "Dataset root holding images/ and sparse/0/ (or sparse/)."
+    options = ColmapOptions
+
+    def detect(self, root: Path) -> bool:
+        return (root / "sparse").is_dir()
+
+    def read(self, root: Path, options: ColmapOptions, ctx: ReadContext) -> IngestResult:
+        return read_colmap(root, images_dir=options.images_dir, test_every=options.test_every, undistort=options.undistort,
+                           cache_dir=options.cache_dir, checker=ctx.checker, progress=ctx.progress)
+
+    def files(self, root: Path, options: ColmapOptions) -> list[Path]:
+        dirs = ("sparse", options.images_dir, *SEMANTIC_DIRS, *DEPTH_DIRS)
+        return [f for d in dirs for f in tree(root / d)]
+
+    def has_label_maps(self, root: Path, sequences: list[str]) -> bool:
+        return any(has_images(root / d) for d in SEMANTIC_DIRS)

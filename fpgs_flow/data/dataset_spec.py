@@ -33,7 +33,9 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from fpgs_flow.engine.yamlsource import YAMLSourceError, load_yaml_with_lines
 from fpgs_flow.errors import UserInputError
+from fpgs_flow.portable import logical_path
 
 from .common import parse_frame_range
 
@@ -70,6 +72,12 @@ class SyntheticSpec(BaseModel):
         if self.kind == "drive" and (self.size == "large" or self.surfels is not None):
             raise ValueError("the synthetic drive has no size large and no surfels (city only)")
         return self
+
+
+#: the manifest's surfel fit knobs and their defaults (each one of
+#: :class:`fpgs_flow.samples.surfel_fit.SurfelFit`'s, prefixed ``surfel_fit_``)
+SURFEL_FIT_DEFAULTS = {"surfel_fit_epochs": 0, "surfel_fit_lr_scale": 1.0, "surfel_fit_anneal_epochs": 0,
+                       "surfel_fit_anneal_lr_scale": 1.0}
 
 
 class SceneSpec(BaseModel):
@@ -117,17 +125,17 @@ class DatasetSpec(BaseModel):
         return [str(c).zfill(2) if str(c).isdigit() else str(c) for c in v]
 
 
-def load_dataset_spec(path: str | Path, *, generate_missing: bool = False) -> dict[str, Any]:
-    """Read and validate a dataset manifest YAML.
+def load_dataset_spec(path: str | Path) -> dict[str, Any]:
+    """Read and validate a dataset manifest YAML; reading writes nothing.
 
-    A ``synthetic`` dataset whose root does not exist yet is generated there
-    when ``generate_missing`` is true; otherwise its ``references`` are left
-    out (they cannot match yet) and ``pending`` says how to create it.
+    While what a ``synthetic`` block makes (the root, a surfel scene) is
+    missing, the ``references`` are left out (they cannot match yet) and
+    ``pending`` says so: :mod:`fpgs_flow.samples.recipe` gives the pipeline
+    that makes it.
     """
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"{p}: dataset manifest not found")
-    from fpgs_flow.engine.config import YAMLSourceError, load_yaml_with_lines  # late: the engine imports this module
 
     try:  # the pipeline's loader: UTF-8, no duplicate keys, no alias bombs
         data, lines = load_yaml_with_lines(p)
@@ -145,7 +153,7 @@ def load_dataset_spec(path: str | Path, *, generate_missing: bool = False) -> di
         line = next((lines[loc[:i]] for i in range(len(loc), 0, -1) if loc[:i] in lines), None)
         where = f"{p} line {line}" if line else str(p)
         raise UserInputError(f"{where}: field '{field}': {err['msg']}") from None
-    root = (p.resolve().parent / spec.root).resolve()
+    root = logical_path(p.resolve().parent / spec.root)  # a published link keeps its name
     out = spec.model_dump()
     out["root"] = str(root)
     out["spec_path"] = str(p.resolve())
@@ -159,68 +167,24 @@ def load_dataset_spec(path: str | Path, *, generate_missing: bool = False) -> di
         del out["scene"]
     else:
         here = p.resolve().parent
-        out["scene"]["ply"] = str((here / spec.scene.ply).resolve())
+        out["scene"]["ply"] = str(logical_path(here / spec.scene.ply))
         if spec.scene.transforms is not None:
-            out["scene"]["transforms"] = str((here / spec.scene.transforms).resolve())
-    if spec.synthetic is not None and not root.exists():
-        if generate_missing:
-            generate_synthetic(spec.synthetic, root)
-        else:
-            out["references"] = {}
-            out["pending"] = (
-                f"synthetic dataset {root} is not generated yet: `fpgs-flow run` generates it"
-                f" (or `fpgs-flow synth {spec.synthetic.kind} --size {spec.synthetic.size} --seed {spec.synthetic.seed} --out {root}`)"
-            )
-            return out
+            out["scene"]["transforms"] = str(logical_path(here / spec.scene.transforms))
     ply = Path(out["scene"]["ply"]) if spec.scene is not None else None
-    if spec.synthetic is not None and spec.synthetic.surfels is not None and ply is not None and not ply.exists():
-        if generate_missing:
-            generate_surfels(root, ply, spec.synthetic.surfels, surfel_fit(spec.synthetic))
-        else:
-            fit = "".join(f" --{knob[len('surfel_'):].replace('_', '-')} {getattr(spec.synthetic, knob):g}"
-                          for knob, default in SURFEL_FIT_DEFAULTS.items() if getattr(spec.synthetic, knob) != default)
-            out["references"] = {}
-            out["pending"] = (
-                f"surfel scene {ply} is not generated yet: `fpgs-flow run` generates it"
-                f" (or `fpgs-flow synth surfels --dataset {root} --gaussians {spec.synthetic.surfels}{fit} --out {ply}`)"
-            )
-            return out
+    missing, by_hand = [], []  # what the manifest's synthetic block has yet to make, and the commands that make it
+    syn = spec.synthetic
+    if syn is not None and not root.exists():
+        missing.append(f"synthetic dataset {root}")
+        by_hand.append(f"fpgs-flow synth {syn.kind} --size {syn.size} --seed {syn.seed} --out {root}")
+    if syn is not None and syn.surfels is not None and ply is not None and not ply.exists():
+        missing.append(f"surfel scene {ply}")
+        fit = "".join(f" --{knob[len('surfel_'):].replace('_', '-')} {getattr(syn, knob):g}"
+                      for knob, default in SURFEL_FIT_DEFAULTS.items() if getattr(syn, knob) != default)
+        by_hand.append(f"fpgs-flow synth surfels --dataset {root} --gaussians {syn.surfels}{fit} --out {ply}")
+    if missing:
+        out["references"] = {}  # they cannot match yet
+        out["pending"] = (f"{' and '.join(missing)} {'is' if len(missing) == 1 else 'are'} not generated yet:"
+                          f" `fpgs-flow run` generates it (by hand: {'; '.join(by_hand)})")
+        return out
     out["references"] = {name: [str(root / g) for g in ([pat] if isinstance(pat, str) else pat)] for name, pat in spec.references.items()}
     return out
-
-
-def generate_synthetic(syn: SyntheticSpec, root: Path) -> Path:
-    if syn.kind == "city":
-        from fpgs_flow.samples.city import generate_city
-
-        generate_city(root, syn.size, syn.seed)
-    else:
-        from fpgs_flow.samples.drive import generate_drive
-
-        generate_drive(root, syn.size, syn.seed)
-    return root
-
-
-#: the manifest's surfel fit knobs (each one of :class:`~.synth.surfel_fit.SurfelFit`'s, prefixed) and their defaults
-SURFEL_FIT_DEFAULTS = {"surfel_fit_epochs": 0, "surfel_fit_lr_scale": 1.0, "surfel_fit_anneal_epochs": 0,
-                       "surfel_fit_anneal_lr_scale": 1.0}
-
-
-def surfel_fit(syn: SyntheticSpec):
-    """The :class:`~.synth.surfel_fit.SurfelFit` a manifest's surfel knobs ask for."""
-    from fpgs_flow.samples.surfel_fit import SurfelFit
-
-    return SurfelFit(**{knob[len("surfel_fit_"):]: getattr(syn, knob) for knob in SURFEL_FIT_DEFAULTS})
-
-
-def generate_surfels(root: Path, ply: Path, gaussians: int, fit: Any = None) -> Path:
-    """The surfel stand-in scene of a synthetic city (then fitted to the
-    training views as ``fit``, a SurfelFit, asks), written atomically (a
-    killed run leaves no half .ply that the next run would take as done)."""
-    from fpgs_flow.samples.surfel_scene import write_surfel_scene
-
-    ply.parent.mkdir(parents=True, exist_ok=True)
-    tmp = ply.with_name(f".{ply.stem}.partial{ply.suffix}")
-    write_surfel_scene(root, tmp, gaussians, fit=fit)
-    tmp.replace(ply)
-    return ply

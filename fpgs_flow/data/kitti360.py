@@ -18,15 +18,17 @@ from __future__ import annotations
 import xml.etree.ElementTree as ET
 from datetime import datetime
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
+from pydantic import field_validator
 
 from fpgs_flow.errors import UserInputError
 
 from . import labels as L
 from .common import ImageChecker, check_intrinsics, check_rigid, check_size, parse_frame_range, split_for
 from .manifest import IngestResult, require_finite, require_finite_rows
+from .readers import DatasetReader, ReadContext, ReaderOptions, dataset_root, has_images, option, register_reader, tree
 
 CAMERAS = ("00", "01")
 #: the side-looking fisheye cameras (MEI model, calibration/image_0x.yaml): not pinhole, refused
@@ -250,9 +252,7 @@ def read_kitti360(
     checker: ImageChecker | None = None,
     progress: Callable[[float, str], None] | None = None,
 ) -> IngestResult:
-    root = Path(root).resolve()
-    if not root.is_dir():
-        raise FileNotFoundError(f"{root}: dataset root not found")
+    root = dataset_root(root)
     cameras = tuple(str(c).zfill(2) for c in cameras)
     for c in cameras:
         if c in FISHEYE_CAMERAS:
@@ -351,3 +351,59 @@ def read_kitti360(
         skipped=skipped,
         extra={"pose_source": pose_source, "cameras": list(cameras), "frame_range": [start, end], "test_every": test_every},
     )
+
+
+class Kitti360Options(ReaderOptions):
+    test_every: int = option(8, "Every N-th posed frame is a test frame; 0 = none.", ge=0, le=1_000_000)
+    #: None: every sequence of data_poses/ (the file list); an ingest needs one
+    sequence: str | None = option(None, "Sequence name, e.g. 2013_05_28_drive_0000_sync (repeatable).")
+    frames: str | None = option(None, "Frame range START:END (inclusive).")
+    cameras: tuple[str, ...] = option(CAMERAS, "Comma-separated perspective cameras.")
+
+    @field_validator("frames")
+    @classmethod
+    def _frames(cls, v: str | None) -> str | None:
+        parse_frame_range(v)
+        return v
+
+    @field_validator("cameras", mode="before")
+    @classmethod
+    def _cameras(cls, v: Any) -> Any:
+        items = v.split(",") if isinstance(v, str) else v  # the CLI's "00,01"
+        return tuple(str(c).strip().zfill(2) for c in items if str(c).strip()) if isinstance(items, (list, tuple)) else v
+
+
+@register_reader
+class Kitti360Reader(DatasetReader):
+    name = "kitti360"
+    summary = "KITTI-360 sequence(s), rectified perspective cameras."
+    layout = "calibration/perspective.txt"
+    root_help = "KITTI-360 root (calibration/, data_poses/, data_2d_raw/ ...)."
+    options = Kitti360Options
+    per_sequence = True
+    init_lines = ('# frames: "0:199"        # START:END (inclusive) of every sequence; all frames when unset',
+                  'cameras: ["00", "01"]   # the perspective cameras (02/03 are fisheye)')
+
+    def detect(self, root: Path) -> bool:
+        return (root / "calibration" / "perspective.txt").is_file()
+
+    def read(self, root: Path, options: Kitti360Options, ctx: ReadContext) -> IngestResult:
+        if options.sequence is None:
+            raise UserInputError(f"{root}: kitti360 ingest needs a sequence (one of {', '.join(self.sequences(root)) or 'none found'})")
+        return read_kitti360(root, options.sequence, frames=options.frames, cameras=options.cameras,
+                             test_every=options.test_every, checker=ctx.checker, progress=ctx.progress)
+
+    def sequences(self, root: Path) -> list[str]:
+        return sorted(p.name for p in (root / "data_poses").glob("*") if p.is_dir())
+
+    def files(self, root: Path, options: Kitti360Options) -> list[Path]:
+        files = tree(root / "calibration")
+        for s in [options.sequence] if options.sequence else self.sequences(root):
+            for d in (f"data_poses/{s}", f"data_2d_raw/{s}", f"data_2d_semantics/train/{s}",
+                      f"data_3d_semantics/train/{s}/static", f"depths/{s}"):
+                files += tree(root / d)
+            files += [f for split in ("train", "train_full") if (f := root / "data_3d_bboxes" / split / f"{s}.xml").is_file()]
+        return files
+
+    def has_label_maps(self, root: Path, sequences: list[str]) -> bool:
+        return bool(sequences) and all(has_images(root / "data_2d_semantics" / "train" / s) for s in sequences)

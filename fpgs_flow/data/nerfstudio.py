@@ -25,7 +25,8 @@ from fpgs_flow.errors import UserInputError
 
 from .common import ImageChecker, check_intrinsics, check_rigid, check_size, split_for
 from .manifest import IngestResult, require_finite
-from .undistort import Undistorter, unsupported_model
+from .readers import DatasetReader, ReadContext, UndistortOptions, dataset_root, option, register_reader
+from .undistort import Undistorter, check_undistort_mode, unsupported_model
 
 GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])
 SUPPORTED_MODELS = ("OPENCV", "PINHOLE", "SIMPLE_PINHOLE", "SIMPLE_RADIAL", "RADIAL")
@@ -43,9 +44,8 @@ def read_nerfstudio(
     checker: ImageChecker | None = None,
     progress: Callable[[float, str], None] | None = None,
 ) -> IngestResult:
-    root = Path(root).resolve()
-    if undistort not in ("opencv", "carry"):
-        raise UserInputError(f"undistort must be 'opencv' (undistort to pinhole, the default) or 'carry' (keep the distortion), got {undistort!r}")
+    root = dataset_root(root)
+    check_undistort_mode(undistort)
     tf = root / transforms
     if not tf.is_file():
         raise FileNotFoundError(f"{tf}: not found")
@@ -158,3 +158,45 @@ def _distortion(get: Callable, model: str, where: str) -> list[float]:
                              f"no single meaning: an r^8 term or a rational denominator); {ADVICE}")
     dist = [k1, k2, p1, p2] + ([k3] if k3 else [])
     return dist if any(dist) else []
+
+
+class NerfstudioOptions(UndistortOptions):
+    test_every: int = option(8, "Every N-th frame (sorted by file path) is a test frame; 0 = none.", ge=0, le=1_000_000)
+    transforms: str = option("transforms.json", "Name of the transforms file.")
+
+
+def _frames_of(tf: Path) -> list:
+    """The frames list of a transforms file; [] when it cannot be read (the ingest reports why)."""
+    try:
+        frames = json.loads(tf.read_text()).get("frames", [])
+    except (OSError, ValueError, AttributeError):
+        return []
+    return frames if isinstance(frames, list) else []
+
+
+@register_reader
+class NerfstudioReader(DatasetReader):
+    name = "nerfstudio"
+    summary = "nerfstudio transforms.json capture."
+    layout = "transforms.json"
+    root_help = "Folder holding transforms.json."
+    options = NerfstudioOptions
+
+    def detect(self, root: Path) -> bool:
+        return (root / "transforms.json").is_file()
+
+    def read(self, root: Path, options: NerfstudioOptions, ctx: ReadContext) -> IngestResult:
+        return read_nerfstudio(root, transforms=options.transforms, test_every=options.test_every, undistort=options.undistort,
+                               cache_dir=options.cache_dir, checker=ctx.checker, progress=ctx.progress)
+
+    def files(self, root: Path, options: NerfstudioOptions) -> list[Path]:
+        tf = root / options.transforms
+        if not tf.is_file():
+            return []
+        listed = [root / fr[key] for fr in _frames_of(tf) if isinstance(fr, dict)
+                  for key in ("file_path", "depth_file_path", "semantic_file_path") if isinstance(fr.get(key), str) and fr[key]]
+        return [tf] + [p for p in listed if p.is_file()]
+
+    def has_label_maps(self, root: Path, sequences: list[str]) -> bool:
+        frames = _frames_of(root / "transforms.json")
+        return bool(frames) and all(isinstance(f, dict) and f.get("semantic_file_path") for f in frames)

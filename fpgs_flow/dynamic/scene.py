@@ -136,7 +136,7 @@ def build_dynamic_init(static_xyz: np.ndarray, static_rgb: np.ndarray, tracks: B
     (gaussians, {instance id: "lidar"|"random"})."""
     import torch
 
-    from ..gaussians.store import GaussianTensors
+    from ..gaussians.tensors import GaussianTensors
     from ..recon.init import gaussians_from_points
 
     inst_pts, source, used = instance_init_points(tracks, static_xyz, static_rgb, point_instances,
@@ -165,7 +165,7 @@ def world_gaussians_at(gaussians, transforms: Mapping[int, np.ndarray]):
     import torch
 
     from ..gaussians.render import apply_instance_transforms
-    from ..gaussians.store import GaussianTensors
+    from ..gaussians.tensors import GaussianTensors
 
     g = gaussians
     if g.instance_ids is None or not bool((g.instance_ids >= 0).any()):

@@ -11,7 +11,7 @@ field, and says what is allowed, e.g.::
 
 from __future__ import annotations
 
-import string
+import re
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -20,13 +20,15 @@ from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError,
 
 from .model import MAX_RETRIES, MAX_WORKERS, InputRef, Pipeline, PublishRule, ResolvedStage, SchedulerConfig, ancestors, publisher_of
 from .partitions import (
+    DatasetNotReady,
     DimensionSource, PlanDimension, dataset_identity, load_dataset, partition_dims, partition_spelling,
     partitioning_problem, plan_dimensions,
 )
-from .paths import publish_path, workspace_problem
+from .paths import partition_value_problem, path_problem, publish_path, resolve_workspace, workspace_problem
+from .publish import publish_rules
 from .kinds import UNTYPED, artifact_kinds, kind_mismatch, outputs_meant
 from .stage import StageType
-from .yamlsource import MAX_EXPANDED_NODES, PipelineError, YAMLSourceError, load_yaml_with_lines, located_error, pydantic_error
+from .yamlsource import MAX_EXPANDED_NODES, PipelineError, YAMLSourceError, load_yaml_with_lines, located_error, pydantic_error, shown
 
 #: names other modules import from here (the pipeline's resolved model lives in .model)
 __all__ = [
@@ -39,10 +41,16 @@ __all__ = [
 # ---------------------------------------------------------------------------
 # Schema
 
+#: Stages a pipeline may have: the largest of the project has 23; the bound
+#: keeps a hostile file's graph checks and error lines small.
+MAX_STAGES = 500
+#: a plugin: an importable module name (a relative or empty one is not)
+_MODULE = re.compile(r"[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*")
+
 
 class StageConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    name: str = Field(pattern=r"^[A-Za-z_][A-Za-z0-9_\-]*$")
+    name: str = Field(pattern=r"^[A-Za-z_][A-Za-z0-9_\-]*$", max_length=100)  # it names artifact folders
     uses: str
     params: dict[str, Any] = Field(default_factory=dict)
     #: input name -> "stage" or "stage.output"
@@ -62,7 +70,7 @@ class StageConfig(BaseModel):
         if v is None:
             return None
         v = partition_spelling(v)
-        problem = partitioning_problem(v)
+        problem = partitioning_problem(v) if len(v) <= 100 else f"{shown(v)} is not a partitioning"
         if problem:
             raise ValueError(problem)
         return v
@@ -98,15 +106,14 @@ def pipeline_schema(dims: Mapping[str, PlanDimension]) -> type[PipelineConfig]:
 # Resolution, step by step
 
 
-def load_pipeline(path: str | Path, overrides: Mapping[str, Any] | None = None, *,
-                  generate_missing: bool = False) -> Pipeline:
+def load_pipeline(path: str | Path, overrides: Mapping[str, Any] | None = None) -> Pipeline:
     """Read, validate and resolve a pipeline file. Raises PipelineError.
 
     ``overrides`` maps a plan-time dimension to a replacement its provider
-    understands (the command line's ``--styles`` is ``{"style": ...}``). A
-    dataset the loader would have to generate is generated only with
-    ``generate_missing`` (the commands that write: run, resume,
-    batch-stylize); otherwise it is a one-line error saying so."""
+    understands (the command line's ``--styles`` is ``{"style": ...}``).
+    Loading writes nothing: a dataset that must be made first raises
+    :class:`~.partitions.DatasetNotReady` (:func:`.prepare.load_prepared`
+    makes it, as run, resume and batch-stylize do)."""
     cfg_path = Path(path)
     data, lines = _read(cfg_path)
     base = cfg_path.resolve().parent
@@ -116,11 +123,14 @@ def load_pipeline(path: str | Path, overrides: Mapping[str, Any] | None = None, 
         cfg = pipeline_schema(dims).model_validate(data)
     except ValidationError as exc:
         raise pydantic_error(cfg_path, lines, exc) from None
-    workspace = (base / Path(cfg.workspace).expanduser()).resolve()
+    try:
+        workspace = resolve_workspace(cfg.workspace, base)
+    except ValueError as exc:
+        raise located_error(cfg_path, lines, ("workspace",), str(exc)) from None
     problem = workspace_problem(workspace, base)
     if problem:
         raise located_error(cfg_path, lines, ("workspace",), problem)
-    dataset_path, dataset = _dataset(cfg, base, cfg_path, lines, generate_missing)
+    dataset_path, dataset = _dataset(cfg, base, cfg_path, lines)
     values = _partition_values(cfg, dims, dict(overrides or {}), cfg_path, lines, dataset, dataset_path)
     resolved = _resolve_stages(cfg, types, values, cfg_path, lines)
     pipeline = Pipeline(
@@ -133,7 +143,7 @@ def load_pipeline(path: str | Path, overrides: Mapping[str, Any] | None = None, 
         partition_values=values,
         stages=_topological_order(resolved, cfg_path, lines),
         scheduler=cfg.scheduler,
-        publish=_publish_rules(cfg, resolved, base, cfg_path, lines),
+        publish=publish_rules(cfg.publish, cfg.publish_outside_project, resolved, base, cfg_path, lines),
         publish_outside_project=cfg.publish_outside_project,
     )
     _check_published_dimensions(pipeline, cfg_path, lines)
@@ -146,6 +156,9 @@ def _read(cfg_path: Path) -> tuple[dict[str, Any], dict[tuple, int]]:
     data, lines = load_yaml_with_lines(cfg_path)
     if not isinstance(data, dict):
         raise PipelineError(f"{cfg_path}: a pipeline must be a YAML mapping with a 'stages' list")
+    stages = data.get("stages")
+    if isinstance(stages, list) and len(stages) > MAX_STAGES:
+        raise located_error(cfg_path, lines, ("stages",), f"{len(stages):,} stages; a pipeline may have at most {MAX_STAGES}")
     return data, lines
 
 
@@ -157,20 +170,35 @@ def _stage_types(data: Mapping[str, Any], base: Path, cfg_path: Path, lines: Map
         plugins = TypeAdapter(list[str]).validate_python(data.get("plugins") or [])
     except ValidationError as exc:
         raise pydantic_error(cfg_path, lines, exc, ("plugins",)) from None
+    for i, name in enumerate(plugins):
+        if not _MODULE.fullmatch(name):
+            raise located_error(cfg_path, lines, ("plugins", i),
+                                f"{shown(name)} is not a module name (dotted Python names, e.g. my_stages or lab.stages)")
     try:
         return load_stage_types(plugins, base)
     except ImportError as exc:
         raise located_error(cfg_path, lines, ("plugins",), f"cannot import plugin: {exc}") from None
+    except SyntaxError as exc:  # the user's own module: where, not a traceback
+        raise located_error(cfg_path, lines, ("plugins",),
+                            f"cannot import plugin: {exc.msg} ({exc.filename}:{exc.lineno})") from None
 
 
 def _dataset(cfg: PipelineConfig, base: Path, cfg_path: Path, lines: Mapping[tuple, int],
-             generate_missing: bool) -> tuple[Path | None, dict[str, Any] | None]:
+             ) -> tuple[Path | None, dict[str, Any] | None]:
     if cfg.dataset is None:
         return None, None
+    problem = path_problem(cfg.dataset)
+    if problem:
+        raise located_error(cfg_path, lines, ("dataset",), problem)
     try:
-        return load_dataset(cfg.dataset, base, generate_missing)
+        return load_dataset(cfg.dataset, base)
+    except DatasetNotReady as exc:
+        line = lines.get(("dataset",))
+        raise exc.located(f"{cfg_path}:{line}: dataset" if line else f"{cfg_path}: dataset") from None
     except (FileNotFoundError, ValueError) as exc:
         raise located_error(cfg_path, lines, ("dataset",), str(exc).splitlines()[0]) from None
+    except (RuntimeError, OSError) as exc:  # a symbolic link loop, a name too long...
+        raise located_error(cfg_path, lines, ("dataset",), f"{shown(cfg.dataset)} cannot be read: {exc}") from None
 
 
 def _partition_values(cfg: PipelineConfig, dims: Mapping[str, PlanDimension], overrides: dict[str, Any],
@@ -188,7 +216,30 @@ def _partition_values(cfg: PipelineConfig, dims: Mapping[str, PlanDimension], ov
             path=cfg_path, lines=lines, dataset=dataset, dataset_path=dataset_path,
         )
         out[name] = {str(v): [Path(f) for f in files] for v, files in dim.provider(source).items()}
+        for value in out[name]:
+            problem = partition_value_problem(value)
+            if problem:
+                raise _value_error(name, dim, value, problem, cfg, name in overrides, cfg_path, lines, dataset_path)
     return out
+
+
+def _value_error(name: str, dim: PlanDimension, value: str, problem: str, cfg: PipelineConfig, overridden: bool,
+                 cfg_path: Path, lines: Mapping[tuple, int], dataset_path: Path | None) -> PipelineError:
+    """A partition value that cannot name a folder, located where it came
+    from: the dimension's pipeline key (the key that is the value), the
+    command line, or the dataset manifest."""
+    what = f"{name} value {shown(value)} {problem}"
+    if overridden:
+        return PipelineError(f"{cfg_path}: the command line's {name} values: {what}")
+    written = getattr(cfg, dim.key) if dim.key else None
+    if isinstance(written, Mapping):
+        key = next((k for k in written if str(k) == value), None)
+        return located_error(cfg_path, lines, (dim.key,) if key is None else (dim.key, key), what)
+    if written is not None:
+        return located_error(cfg_path, lines, (dim.key,), what)
+    if dataset_path is not None:
+        return located_error(cfg_path, lines, ("dataset",), f"{dataset_path}: {what}")
+    return PipelineError(f"{cfg_path}: {what}")
 
 
 def _resolve_stages(cfg: PipelineConfig, types: Mapping[str, StageType], values: Mapping[str, dict[str, list[Path]]],
@@ -197,7 +248,7 @@ def _resolve_stages(cfg: PipelineConfig, types: Mapping[str, StageType], values:
     seen: set[str] = set()
     for i, name in enumerate(names):
         if name in seen:
-            raise located_error(cfg_path, lines, ("stages", i, "name"), f"duplicate stage name {name!r}")
+            raise located_error(cfg_path, lines, ("stages", i, "name"), f"duplicate stage name {shown(name)}")
         seen.add(name)
     resolved: dict[str, ResolvedStage] = {}
     for i, sc in enumerate(cfg.stages):
@@ -205,7 +256,7 @@ def _resolve_stages(cfg: PipelineConfig, types: Mapping[str, StageType], values:
         st = types.get(sc.uses)
         if st is None:
             known = ", ".join(sorted(types)) or "none registered"
-            raise located_error(cfg_path, lines, loc + ("uses",), f"unknown stage type {sc.uses!r}; known: {known}")
+            raise located_error(cfg_path, lines, loc + ("uses",), f"unknown stage type {shown(sc.uses)}; known: {known}")
         try:
             params = st.params_model.model_validate(sc.params)
         except ValidationError as exc:
@@ -224,7 +275,7 @@ def _partitioning(sc: StageConfig, st: StageType, values: Mapping[str, dict[str,
     if part not in st.partitionings:
         raise located_error(
             cfg_path, lines, loc + ("partition",),
-            f"stage type {st.name!r} does not support partition {part!r}; allowed: {', '.join(st.partitionings)}",
+            f"stage type {st.name!r} does not support partition {shown(part)}; allowed: {', '.join(st.partitionings)}",
         )
     dims = plan_dimensions()
     for d in partition_dims(part):
@@ -241,16 +292,16 @@ def _inputs(sc: StageConfig, st: StageType, cfg: PipelineConfig, types: Mapping[
         iloc = loc + ("inputs", in_name)
         if in_name not in st.inputs:
             allowed = ", ".join(st.inputs) or "none"
-            raise located_error(cfg_path, lines, iloc, f"stage type {st.name!r} has no input {in_name!r}; allowed: {allowed}")
+            raise located_error(cfg_path, lines, iloc, f"stage type {st.name!r} has no input {shown(in_name)}; allowed: {allowed}")
         up, _, out = ref.partition(".")
         if up not in names:
-            raise located_error(cfg_path, lines, iloc, f"refers to unknown stage {up!r}; stages: {', '.join(names)}")
+            raise located_error(cfg_path, lines, iloc, f"refers to unknown stage {shown(up)}; stages: {_listed(names)}")
         if up == sc.name:
             raise located_error(cfg_path, lines, iloc, "a stage cannot consume its own output")
         up_type = types[cfg.stages[names.index(up)].uses]
         if out and out not in up_type.outputs:
             allowed = ", ".join(up_type.outputs) or "none declared"
-            raise located_error(cfg_path, lines, iloc, f"stage {up!r} has no output {out!r}; outputs: {allowed}")
+            raise located_error(cfg_path, lines, iloc, f"stage {up!r} has no output {shown(out)}; outputs: {allowed}")
         problem = _kind_problem(st.input_kinds.get(in_name), up_type, ref, out or None)
         if problem:
             raise located_error(cfg_path, lines, iloc, problem)
@@ -281,56 +332,43 @@ def _kind_problem(expected: str | None, up_type: StageType, ref: str, out: str |
     return f"{ref} has {len(found)} {expected} outputs ({listed}); name one as {ref}.OUTPUT"
 
 
+def _listed(names: list[str], most: int = 20) -> str:
+    """``names`` joined for an error line, the first ``most`` of them."""
+    return ", ".join(names[:most]) + (f" ... ({len(names)} in all)" if len(names) > most else "")
+
+
 def _a(word: str) -> str:
     return ("an " if word[:1] in "aeiou" else "a ") + word
 
 
-def _publish_rules(cfg: PipelineConfig, resolved: Mapping[str, ResolvedStage], base: Path, cfg_path: Path,
-                   lines: Mapping[tuple, int]) -> list[PublishRule]:
-    publish: list[PublishRule] = []
-    for dest, ref in cfg.publish.items():
-        ploc = ("publish", dest)
-        st_name, _, out = ref.partition(".")
-        if st_name not in resolved:
-            raise located_error(cfg_path, lines, ploc, f"refers to unknown stage {st_name!r}")
-        st = resolved[st_name]
-        if out and out not in st.type.outputs:
-            raise located_error(cfg_path, lines, ploc, f"stage {st_name!r} has no output {out!r}; outputs: {', '.join(st.type.outputs)}")
-        fields = {f for _, f, _, _ in string.Formatter().parse(dest) if f}
-        if not fields <= set(st.dims):
-            raise located_error(cfg_path, lines, ploc, f"fields {sorted(fields - set(st.dims))} are not partition dimensions of {st_name!r} ({', '.join(st.dims) or 'none'})")
-        if set(st.dims) - fields:
-            raise located_error(cfg_path, lines, ploc, f"{st_name!r} is partitioned by {', '.join(st.dims)}: the destination needs a {{{sorted(set(st.dims) - fields)[0]}}} field")
-        try:  # partition values are plain names (no '/'), so checking with each {field} set to 'x' checks every value
-            publish_path(base, dest.format(**{f: "x" for f in fields}), cfg.publish_outside_project)
-        except ValueError as exc:
-            raise located_error(cfg_path, lines, ploc, str(exc)) from None
-        publish.append(PublishRule(destination=dest, source=InputRef(stage=st_name, output=out or None)))
-    return publish
-
-
 def _topological_order(stages: dict[str, ResolvedStage], cfg_path: Path, lines: Mapping[tuple, int]) -> list[ResolvedStage]:
-    state: dict[str, int] = {}  # 1 visiting, 2 done
+    """The stages, each after its inputs (depth first, in file order); a
+    cycle is an error naming it. Iterative: a chain of stages as long as
+    MAX_STAGES must not reach Python's recursion limit."""
+    state: dict[str, int] = {}  # 1 visiting (on the path), 2 done
     order: list[ResolvedStage] = []
-    stack: list[str] = []
-
-    def visit(name: str) -> None:
-        if state.get(name) == 2:
-            return
-        if state.get(name) == 1:
-            cycle = stack[stack.index(name):] + [name]
-            first = stages[cycle[0]]
-            raise located_error(cfg_path, lines, ("stages", first.index, "inputs"), f"cycle: {' -> '.join(cycle)}")
-        state[name] = 1
-        stack.append(name)
-        for ref in stages[name].inputs.values():
-            visit(ref.stage)
-        stack.pop()
-        state[name] = 2
-        order.append(stages[name])
-
-    for name in sorted(stages, key=lambda n: stages[n].index):
-        visit(name)
+    for root in sorted(stages, key=lambda n: stages[n].index):
+        if state.get(root) == 2:
+            continue
+        state[root] = 1
+        path: list[str] = [root]  # the stages being visited, each with the inputs it has yet to visit
+        pending = [iter([r.stage for r in stages[root].inputs.values()])]
+        while pending:
+            up = next(pending[-1], None)
+            if up is None:
+                done = path.pop()
+                pending.pop()
+                state[done] = 2
+                order.append(stages[done])
+            elif state.get(up) == 1:
+                cycle = path[path.index(up):] + [up]
+                first = stages[cycle[0]]
+                shown_cycle = " -> ".join(cycle if len(cycle) <= 12 else cycle[:6] + [f"... ({len(cycle) - 1} stages)"] + cycle[-2:])
+                raise located_error(cfg_path, lines, ("stages", first.index, "inputs"), f"cycle: {shown_cycle}")
+            elif state.get(up) is None:
+                state[up] = 1
+                path.append(up)
+                pending.append(iter([r.stage for r in stages[up].inputs.values()]))
     return order
 
 

@@ -25,9 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import yaml
-
-from .yamlsource import PipelineError, located_error
+from .yamlsource import PipelineError, load_yaml_with_lines, located_error
 
 NONE = "none"
 _DIM_NAME = re.compile(r"^[a-z][a-z0-9]*$")
@@ -133,8 +131,25 @@ def plan_dimensions() -> Mapping[str, PlanDimension]:
 # ---------------------------------------------------------------------------
 # the dataset manifest
 
-#: path, generate_missing -> the manifest's facts
-DatasetReader = Callable[..., dict[str, Any]]
+#: path -> the manifest's facts
+DatasetReader = Callable[[Path], dict[str, Any]]
+
+
+class DatasetNotReady(PipelineError):
+    """The dataset a manifest names must first be made by another pipeline
+    (``recipe``, a pipeline mapping to be written at ``recipe_path`` and run):
+    loading only says so, and the commands that write run it (see
+    :mod:`.prepare`). Generation is then a cached, recorded stage like any
+    other, and a killed generation leaves no half dataset behind."""
+
+    def __init__(self, message: str, recipe_path: Path, recipe: Mapping[str, Any], comment: str = ""):
+        super().__init__(message)
+        self.recipe_path = Path(recipe_path)
+        self.recipe = dict(recipe)
+        self.comment = comment  # the recipe file's leading comment lines
+
+    def located(self, where: str) -> DatasetNotReady:
+        return DatasetNotReady(f"{where}: {self}", self.recipe_path, self.recipe, self.comment)
 
 
 @dataclass(frozen=True)
@@ -150,9 +165,10 @@ _DATASET_LOADER: list[DatasetLoader] = []
 
 
 def dataset_loader(*, unkeyed: tuple[str, ...] = ()) -> Callable[[DatasetReader], DatasetReader]:
-    """Register the reader of dataset manifests: ``read(path, *,
-    generate_missing)`` returns the manifest as a dict or raises ValueError
-    (a one-line message). The last registration wins."""
+    """Register the reader of dataset manifests: ``read(path)`` returns the
+    manifest as a dict or raises ValueError (a one-line message), or
+    :class:`DatasetNotReady` when the dataset must be made first. Reading
+    writes nothing. The last registration wins."""
 
     def register(func: DatasetReader) -> DatasetReader:
         _DATASET_LOADER[:] = [DatasetLoader(func, tuple(unkeyed))]
@@ -161,8 +177,8 @@ def dataset_loader(*, unkeyed: tuple[str, ...] = ()) -> Callable[[DatasetReader]
     return register
 
 
-def _plain_yaml(path: Path, *, generate_missing: bool = False) -> dict[str, Any]:
-    spec = yaml.safe_load(path.read_text()) or {}
+def _plain_yaml(path: Path) -> dict[str, Any]:
+    spec = load_yaml_with_lines(path)[0] or {}  # the pipeline's loader and its bounds
     if not isinstance(spec, dict):
         raise PipelineError(f"{path}: a dataset manifest must be a mapping")
     return spec
@@ -172,12 +188,12 @@ def current_dataset_loader() -> DatasetLoader:
     return _DATASET_LOADER[0] if _DATASET_LOADER else DatasetLoader(_plain_yaml)
 
 
-def load_dataset(ref: str, base: Path, generate_missing: bool = False) -> tuple[Path, dict[str, Any]]:
+def load_dataset(ref: str, base: Path) -> tuple[Path, dict[str, Any]]:
     """The manifest ``ref`` (relative to ``base``): its resolved path and facts."""
     path = (base / ref).resolve()
     if not path.exists():
         raise FileNotFoundError(f"dataset manifest {path} does not exist")
-    return path, dict(current_dataset_loader().read(path, generate_missing=generate_missing))
+    return path, dict(current_dataset_loader().read(path))
 
 
 def dataset_identity(dataset: Mapping[str, Any] | None) -> dict[str, Any]:

@@ -12,18 +12,25 @@ from __future__ import annotations
 
 import itertools
 import os
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from fpgs_flow.portable import relative_path
+
 from .artifacts import ArtifactStore, partition_label
 from .model import Pipeline, ResolvedStage, publisher_of
 from .hashing import FingerprintCache, hash_obj
-from .verify import artifact_problem
+from .integrity import artifact_problem
 
 #: The recorded facts of an artifact's ``_meta.json`` that a stage declared
 #: with ``reads_upstream_meta`` gets of each upstream task (and is keyed by).
 UPSTREAM_FACTS = ("seconds", "started", "finished", "host", "record")
+
+#: prefix of an external input keyed by the name its stage gave it (a
+#: weights file found through FPGS_FLOW_WEIGHTS), not by its place
+NAMED_EXTERNAL = "@"
 
 
 @dataclass
@@ -111,14 +118,24 @@ class Planner:
 
     def _external(self, s: ResolvedStage, partition: dict[str, str], files: dict[str, list[Path]]) -> dict[str, str]:
         paths: list[Path] = []
+        named: dict[str, Path | None] = {}
         if s.type.external_inputs is not None:
-            paths.extend(s.type.external_inputs(s.params, self.p.dataset, partition))
+            got = s.type.external_inputs(s.params, self.p.dataset, partition)
+            if isinstance(got, Mapping):  # files outside the project (weights): keyed by name, not place
+                named = dict(got)
+            else:
+                paths.extend(got)
         for group in files.values():
             paths.extend(group)
+            if s.type.companions is not None:  # read from beside them (a reference's label map)
+                paths.extend(c for f in group for c in s.type.companions(Path(f)))
         # named relative to the pipeline's folder: a project moved or copied
         # elsewhere keeps its keys (the content digest is what matters)
         base = self.p.path.parent
-        return {os.path.relpath(Path(q).resolve(), base): self.fingerprints.digest(Path(q)) for q in paths}
+        out = {relative_path(q, base): self.fingerprints.digest(Path(q)) for q in paths}
+        for name, q in sorted(named.items()):
+            out[NAMED_EXTERNAL + name] = "missing" if q is None else self.fingerprints.digest(Path(q))
+        return out
 
     def expand(self, s: ResolvedStage) -> list[Task]:
         dims = s.dims

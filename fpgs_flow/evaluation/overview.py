@@ -1,15 +1,27 @@
-"""The overview viewpoint of a scene (the view ``fpgs-flow view`` opens on)
-and a CPU still of it for the report.
+"""The opening view of a scene (the view ``fpgs-flow view`` opens on) and a
+CPU still of it for the report.
 
-The overview camera stands above and behind the scene's centre, looking at
-it, far enough back that the scene's bounding sphere fits the horizontal
-field of view (seen from above, a street or a town is wider than it is
-high on screen). "Up" and "behind" come from the capture's cameras when there are
-some (their mean up axis and mean viewing direction), else world +Z.
+The opening camera stands above and behind the centre of the scene's ground
+content, looking at it from 30 degrees above the horizon, as near as it can
+while the content's box is in the frame (which the box then fills). The ground content is chosen by geometry
+alone (a scene imported from elsewhere has no labels): the Gaussians within
+the capture's size (the diagonal of its cameras' box) of the nearest camera,
+between robust quantiles, together with the camera paths themselves. A sky
+shell or far background placed well beyond the cameras (sky discs kilometres
+away, a sphere of sky points around the scene) is left out, so the camera
+stays inside it and above the capture's own camera paths. "Up" and "behind"
+come from the capture's cameras when there are some (their mean up axis and
+mean viewing direction), else world +Z; without cameras the bounds are the
+5-95 % quantiles of every Gaussian.
+
+The viewer and the report compute the camera from the same points, the
+static Gaussians of the scene that are not nearly transparent (a fixed
+stride of them in a big scene), so a new viewer tab opens at the still.
 
 The still never loads a whole large store: it streams the store in chunks
-and keeps the ``max_gaussians`` most important Gaussians (opacity times
-volume, the order ``.splat`` files are written in), rendered at SH degree 0.
+and keeps the ``max_gaussians`` Gaussians in view that look largest from the
+camera (opacity times projected area, as the viewer's budget), rendered at
+SH degree 0; those out of view cannot reach a pixel.
 """
 
 from __future__ import annotations
@@ -26,9 +38,15 @@ from ..gaussians.layout import DEFAULT_CHUNK_ROWS
 #: Gaussians the report's still renders at most (about 12 MB of fields)
 STILL_MAX_GAUSSIANS = 200_000
 #: the overview camera's look-down angle above the horizon, degrees
-OVERVIEW_ELEVATION_DEG = 30.0
+OVERVIEW_ELEVATION_DEG = 40.0
 #: and its horizontal field of view
 OVERVIEW_FOV_X_DEG = 60.0
+#: points the framing looks at at most (a fixed stride of a bigger scene)
+FRAMING_MAX_POINTS = 1_000_000
+#: Gaussians more transparent than this do not count for the framing
+FRAMING_MIN_OPACITY = 0.1
+#: the ground content's bounds: these quantiles of its positions per axis
+GROUND_QUANTILE = 0.1
 _FIELDS = ("means", "quats", "log_scales", "opacity_logits", "sh_dc")
 
 
@@ -65,38 +83,122 @@ def scene_axes(cam_to_worlds: Sequence[np.ndarray] | np.ndarray | None) -> tuple
 
 def overview_camera(means_bounds: tuple[Sequence[float], Sequence[float]], width: int, height: int, *,
                     up: Sequence[float] = (0.0, 0.0, 1.0), forward: Sequence[float] | None = None,
-                    fov_x_deg: float = OVERVIEW_FOV_X_DEG, elevation_deg: float = OVERVIEW_ELEVATION_DEG) -> Camera:
+                    fov_x_deg: float = OVERVIEW_FOV_X_DEG, elevation_deg: float = OVERVIEW_ELEVATION_DEG,
+                    margin: float = 0.04) -> Camera:
     """The camera above and behind the centre of ``means_bounds`` (low, high
     corners), looking at it along ``forward`` (default: the world axis most
-    perpendicular to ``up``) tilted ``elevation_deg`` down, at the distance
-    where the bounds' sphere fits the horizontal field of view."""
+    perpendicular to ``up``) tilted ``elevation_deg`` down, at the nearest
+    distance where the bounds' eight corners are in the image, ``margin`` of
+    its half-width and half-height inside its edges (the box fills the frame,
+    no wider border of what lies beyond it)."""
     lo, hi = (np.asarray(b, np.float64).reshape(3) for b in means_bounds)
-    centre, radius = (lo + hi) / 2, max(float(np.linalg.norm(hi - lo)) / 2, 1e-3)
+    centre = (lo + hi) / 2
     u = np.asarray(up, np.float64) / np.linalg.norm(up)
     if forward is None:
         forward = np.eye(3)[int(np.argmin(np.abs(u)))]
     f = np.asarray(forward, np.float64) - u * (np.asarray(forward, np.float64) @ u)
     f /= np.linalg.norm(f)
-    dist = radius / np.sin(np.deg2rad(fov_x_deg) / 2)
     e = np.deg2rad(elevation_deg)
-    eye = centre + dist * (-np.cos(e) * f + np.sin(e) * u)
-    return Camera.look_at(eye, centre, up=u, width=width, height=height, fov_x_deg=fov_x_deg)
+    back = -np.cos(e) * f + np.sin(e) * u  # from the centre towards the eye
+    probe = Camera.look_at(centre + back, centre, up=u, width=width, height=height, fov_x_deg=fov_x_deg)
+    rot = probe.cam_to_world[:3, :3]  # its axes do not depend on the distance
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]) - centre
+    cx, cy, cz = (corners @ rot).T  # camera axes of each corner, relative to the centre
+    tan_x = (1 - margin) * probe.cx / probe.fx
+    tan_y = (1 - margin) * probe.cy / probe.fy
+    # a corner is in the image when its depth (cz + dist) >= |cx| / tan_x and >= |cy| / tan_y
+    dist = max(float(np.max(np.maximum(np.abs(cx) / tan_x, np.abs(cy) / tan_y) - cz)), 1e-3)
+    return Camera.look_at(centre + dist * back, centre, up=u, width=width, height=height, fov_x_deg=fov_x_deg)
 
 
-def important_gaussians(store, max_gaussians: int = STILL_MAX_GAUSSIANS,
-                        rows: int = DEFAULT_CHUNK_ROWS) -> tuple[dict[str, np.ndarray], int]:
-    """The ``max_gaussians`` static Gaussians of a store with the largest
-    opacity x volume (their fields, in store order), streamed chunk by chunk;
-    and how many static Gaussians there were. Instance Gaussians (4D) are
-    left out: without their boxes they have no place in the world."""
+def framing_points(source, rows: int = DEFAULT_CHUNK_ROWS, max_points: int = FRAMING_MAX_POINTS) -> np.ndarray:
+    """Positions (float64) of the static Gaussians of ``source`` (a Gaussian
+    store or the viewer's .ply source: anything with ``n`` and ``iter_chunks``)
+    at least :data:`FRAMING_MIN_OPACITY` opaque, streamed; of a scene with more
+    than ``max_points`` rows, about one in k, picked by a hash of the position
+    (the same Gaussians whatever their order in the store)."""
+    stride = max(1, -(-int(source.n) // max_points))
+    min_logit = float(np.log(FRAMING_MIN_OPACITY / (1 - FRAMING_MIN_OPACITY)))
+    out = []
+    for _start, _stop, c in source.iter_chunks(["means", "opacity_logits", "instance_id"], rows):
+        means = np.ascontiguousarray(c["means"], np.float32).reshape(-1, 3)
+        keep = (np.asarray(c["instance_id"]).reshape(-1) < 0) & (np.asarray(c["opacity_logits"]).reshape(-1) >= min_logit)
+        if stride > 1:
+            keep &= _position_hash(means) % np.uint64(stride) == 0
+        out.append(means[keep].astype(np.float64))
+    return np.concatenate(out) if out else np.zeros((0, 3))
+
+
+def _position_hash(means: np.ndarray) -> np.ndarray:
+    """A 64-bit mix of the float32 bits of each position (multiply-xorshift)."""
+    bits = means.view(np.uint32).astype(np.uint64)
+    h = bits[:, 0] * np.uint64(0x9E3779B97F4A7C15) ^ bits[:, 1] * np.uint64(0xC2B2AE3D27D4EB4F) \
+        ^ bits[:, 2] * np.uint64(0x165667B19E3779F9)
+    h ^= h >> np.uint64(29)
+    h *= np.uint64(0xBF58476D1CE4E5B9)
+    return h ^ (h >> np.uint64(32))
+
+
+def ground_bounds(points: np.ndarray, camera_centres: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """Per-axis (low, high) of a scene's ground content (see the module
+    docstring): the :data:`GROUND_QUANTILE` quantiles of the points within
+    the capture's size of their nearest camera, widened to hold the cameras.
+    The capture's size is at least 4x the distance to the nearest 5 % of the
+    points (one camera, or a tight cluster of them). Without cameras, or
+    with almost nothing near them, the 5-95 % quantiles of all points."""
+    from scipy.spatial import cKDTree
+
+    pts = np.asarray(points, np.float64).reshape(-1, 3)
+    cams = np.zeros((0, 3)) if camera_centres is None else np.asarray(camera_centres, np.float64).reshape(-1, 3)
+    if len(pts) == 0:
+        return (cams.min(0), cams.max(0)) if len(cams) else means_bounds(pts)
+    if len(cams) == 0:
+        return means_bounds(pts)
+    dist = cKDTree(cams).query(pts)[0]
+    reach = max(float(np.linalg.norm(cams.max(0) - cams.min(0))), 4.0 * float(np.quantile(dist, 0.05)), 1e-6)
+    near = pts[dist <= reach]
+    if len(near) < max(16, 0.01 * len(pts)):  # the content is not where the cameras are: frame all of it
+        return means_bounds(pts)
+    lo, hi = np.quantile(near, GROUND_QUANTILE, axis=0), np.quantile(near, 1.0 - GROUND_QUANTILE, axis=0)
+    return np.minimum(lo, cams.min(0)), np.maximum(hi, cams.max(0))
+
+
+def opening_view(points: np.ndarray, cam_to_worlds: Sequence[np.ndarray] | np.ndarray | None, width: int,
+                 height: int) -> tuple[Camera, np.ndarray]:
+    """The opening view of a scene, from :func:`framing_points` of it and the
+    capture's OpenCV camera-to-world matrices (None: no cameras): the
+    :func:`overview_camera` of its :func:`ground_bounds`, axes from
+    :func:`scene_axes`; and the point it looks at (the centre of those
+    bounds, which the viewer orbits about). The viewer and the still use it."""
+    mats = None if cam_to_worlds is None else np.asarray(cam_to_worlds, np.float64).reshape(-1, 4, 4)
+    centres = None if mats is None or len(mats) == 0 else mats[:, :3, 3]
+    up, forward = scene_axes(mats)
+    lo, hi = ground_bounds(points, centres)
+    return overview_camera((lo, hi), width, height, up=up, forward=forward), (lo + hi) / 2
+
+
+def important_gaussians(store, max_gaussians: int = STILL_MAX_GAUSSIANS, rows: int = DEFAULT_CHUNK_ROWS,
+                        camera: Camera | None = None) -> tuple[dict[str, np.ndarray], int]:
+    """The ``max_gaussians`` most important static Gaussians of a store (their
+    fields, in store order), streamed chunk by chunk; and how many static
+    Gaussians there were. Without ``camera``: opacity x volume. With it: only
+    those that may reach its image (their 3-sigma box meets its frustum),
+    ranked by opacity x projected area from it (the viewer budget's measure).
+    Instance Gaussians (4D) are left out: without their boxes they have no
+    place in the world."""
+    from ..gaussians.spatial import boxes_in_frustum, frustum_planes, gaussian_extent
+
+    planes = None if camera is None else frustum_planes(camera)
     kept: dict[str, np.ndarray] | None = None
     total = 0
     for start, _stop, c in store.iter_chunks([*_FIELDS, "instance_id"], rows):  # instance_id: a core field
         sel = c.pop("instance_id") < 0
-        c = {k: v[sel] for k, v in c.items()}
         total += int(sel.sum())
+        if planes is not None:
+            sel &= boxes_in_frustum(*gaussian_extent(c["means"], c["log_scales"]), planes)
+        c = {k: v[sel] for k, v in c.items()}
         c["_row"] = np.flatnonzero(sel) + start
-        c["_score"] = np.exp(c["log_scales"].astype(np.float64).sum(1)) / (1 + np.exp(-c["opacity_logits"].astype(np.float64)))
+        c["_score"] = _importance(c, camera)
         kept = c if kept is None else {k: np.concatenate([kept[k], c[k]]) for k in kept}
         if len(kept["_score"]) > max_gaussians:
             top = np.argpartition(-kept["_score"], max_gaussians - 1)[:max_gaussians]
@@ -107,23 +209,32 @@ def important_gaussians(store, max_gaussians: int = STILL_MAX_GAUSSIANS,
     return {k: kept[k][order] for k in _FIELDS}, total
 
 
+def _importance(c: dict[str, np.ndarray], camera: Camera | None) -> np.ndarray:
+    log_s = c["log_scales"].astype(np.float64)
+    alpha = 1 / (1 + np.exp(-c["opacity_logits"].astype(np.float64).reshape(-1)))
+    if camera is None:
+        return np.exp(log_s.sum(1)) * alpha
+    two_largest = np.sort(log_s, axis=1)[:, 1:].sum(1)
+    d2 = ((c["means"].astype(np.float64) - camera.center) ** 2).sum(1)
+    return np.exp(two_largest) / np.maximum(d2, 1e-12) * alpha
+
+
 def render_overview_still(store, path: str | Path, *, width: int = 960, height: int = 540,
                           max_gaussians: int = STILL_MAX_GAUSSIANS,
                           cam_to_worlds: Sequence[np.ndarray] | np.ndarray | None = None) -> dict[str, Any]:
-    """Render the overview of a Gaussian store (``GaussianStore``) on CPU at
-    SH degree 0 into the PNG ``path``; the capture's cameras give up and
-    forward (see :func:`scene_axes`). Returns what was rendered."""
+    """Render the opening view (:func:`opening_view`) of a Gaussian store
+    (``GaussianStore``) on CPU at SH degree 0 into the PNG ``path``; the
+    capture's cameras give its framing and axes. Returns what was rendered."""
     import torch
 
     from ..gaussians.render import render
-    from ..gaussians.store import GaussianTensors
+    from ..gaussians.tensors import GaussianTensors
     from .views import write_rgb_png
 
-    data, total = important_gaussians(store, max_gaussians)
-    if len(data["means"]) == 0:
+    cam, _ = opening_view(framing_points(store), cam_to_worlds, width, height)
+    data, total = important_gaussians(store, max_gaussians, camera=cam)
+    if total == 0:
         raise ValueError(f"{store.path}: no static Gaussians to render an overview of")
-    up, forward = scene_axes(cam_to_worlds)
-    cam = overview_camera(means_bounds(data["means"]), width, height, up=up, forward=forward)
     t = lambda a: torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float32)  # noqa: E731
     g = GaussianTensors(t(data["means"]), t(data["quats"]), t(data["log_scales"]), t(data["opacity_logits"]),
                         t(data["sh_dc"])[:, None, :])

@@ -111,7 +111,7 @@ def check_registration(gaussians: Any, manifest: Any, views: int = 4, *, min_gai
     with the images, at most ``max_side`` pixels on the longer side."""
     import torch
 
-    from fpgs_flow.recon.views import load_image
+    from .images import load_image
 
     from .camera import Camera
     from .render import render

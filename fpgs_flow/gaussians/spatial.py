@@ -25,7 +25,7 @@ import numpy as np
 
 from .camera import Camera
 
-if TYPE_CHECKING:  # store.py imports this module
+if TYPE_CHECKING:  # store.py imports this module; a sorted copy is made by type(src).create
     from .store import GaussianStore
 
 INDEX_ATTR = "row_bounds"
@@ -184,8 +184,6 @@ def sort_spatially(src: GaussianStore, path: str | Path, by_block: bool = True, 
     assigns the blocks. ``chunk_rows`` (default: the source's) is the row
     chunk of the copy, so also the rows of each bounds box: what a view reads
     at least. Nothing but one shard of rows is held in memory."""
-    from .store import GaussianStore  # store.py imports this module
-
     perm, sorted_ids = spatial_order(src, by_block, block_of)
     ranges = block_row_ranges(sorted_ids) if by_block else {}
     del sorted_ids
@@ -195,7 +193,7 @@ def sort_spatially(src: GaussianStore, path: str | Path, by_block: bool = True, 
     attrs = {k: v for k, v in src.attrs.items() if k not in ("chunk_rows", "shard_rows", INDEX_ATTR, BLOCK_ROWS_ATTR)}
     if by_block:
         attrs[BLOCK_ROWS_ATTR] = {str(k): list(v) for k, v in ranges.items()}
-    dst = GaussianStore.create(path, src.n, sh_degree=src.sh_degree, latent_dim=src.latent_dim,
+    dst = type(src).create(path, src.n, sh_degree=src.sh_degree, latent_dim=src.latent_dim,
                                chunk_rows=chunk_rows or src.chunk_rows, shard_rows=None if chunk_rows else src.shard_rows,
                                attrs={**attrs, "order": "block_morton" if by_block else "morton"})
     for name in src.fields:

@@ -26,11 +26,11 @@ from fpgs_flow.errors import UnknownNameError, UserInputError
 
 from .layout import (DEFAULT_CHUNK_ROWS, DEFAULT_CHUNKS_PER_SHARD, FORMAT_VERSION, check_replaceable, create_array,
                      field_specs, is_gaussian_store, store_folder, store_url)
+from .spatial import INDEX_ATTR, ranges_in_frustum
 from .streaming import concat_stores, copy_rows, stream_copy
-from .tensors import GaussianTensors
 
 # Re-exported: callers import the main public names from this module.
-__all__ = ["GaussianStore", "GaussianTensors", "concat_stores", "is_gaussian_store", "store_folder"]
+__all__ = ["GaussianStore", "concat_stores", "is_gaussian_store", "store_folder"]
 
 
 class GaussianStore:
@@ -186,8 +186,6 @@ class GaussianStore:
     @property
     def row_bounds(self) -> dict[str, Any] | None:
         """The recorded box per block of rows (:mod:`.spatial`), or None."""
-        from .spatial import INDEX_ATTR
-
         return self._group.attrs.get(INDEX_ATTR)
 
     def shard_bounds(self) -> list[tuple[list[float], list[float]]] | None:
@@ -203,8 +201,6 @@ class GaussianStore:
         """Row ranges [start, stop) that may hold Gaussians the camera sees:
         the blocks of rows whose recorded bounds meet its frustum (all rows
         when the store has no spatial index). Cull per Gaussian after reading."""
-        from .spatial import ranges_in_frustum
-
         b = self.row_bounds
         if b is None:
             return [(0, self.n)] if self.n else []
@@ -237,9 +233,7 @@ class GaussianStore:
         safe from one process; concurrent writers need shard-aligned ranges."""
         self._check_writable()
         if self.row_bounds is not None and ("means" in data or "log_scales" in data):
-            from .spatial import INDEX_ATTR
-
-            del self._group.attrs[INDEX_ATTR]  # the boxes no longer hold these rows
+                del self._group.attrs[INDEX_ATTR]  # the boxes no longer hold these rows
         for name, values in data.items():
             arr = self.array(name)
             values = np.asarray(values)

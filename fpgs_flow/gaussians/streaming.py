@@ -13,7 +13,9 @@ import numpy as np
 
 from .layout import CORE_FIELDS, DEFAULT_CHUNK_ROWS, num_sh_rest
 
-if TYPE_CHECKING:  # store.py imports this module
+# new stores are made by the source's own class (type(src).create): store.py
+# imports this module, and nothing here imports it back
+if TYPE_CHECKING:
     from .store import GaussianStore
 
 
@@ -61,14 +63,12 @@ def copy_rows(src: GaussianStore, rows: int | None = None) -> int:
 def stream_copy(src: GaussianStore, path: str | Path, masks: list[np.ndarray] | None,
                  fields: Sequence[str] | None, overrides: Mapping[str, Any] | None,
                  rows: int | None) -> GaussianStore:
-    from .store import GaussianStore  # store.py imports this module
-
     overrides = dict(overrides or {})
     rows = copy_rows(src, rows)
     names = [f for f in src.fields if f in CORE_FIELDS or fields is None or f in fields]
     n_out = src.n if masks is None else int(sum(int(m.sum()) for m in masks))
     latent_dim = src.latent_dim if "latents" in names else None
-    dst = GaussianStore.create(path, n_out, sh_degree=src.sh_degree, latent_dim=latent_dim,
+    dst = type(src).create(path, n_out, sh_degree=src.sh_degree, latent_dim=latent_dim,
                                chunk_rows=src.chunk_rows if src.n else DEFAULT_CHUNK_ROWS,
                                attrs={k: v for k, v in src.attrs.items() if k not in ("chunk_rows", "shard_rows")
                                       and not (masks is not None and k == "block_rows")})
@@ -117,8 +117,6 @@ def copy_row_range(src: GaussianStore, path: str | Path, start: int, stop: int,
     (a new field is added). Reads nothing outside the range; the copy gets
     its own spatial index when the source had one."""
     from .spatial import build_index
-    from .store import GaussianStore  # store.py imports this module
-
     overrides = {k: np.asarray(v) for k, v in (overrides or {}).items()}
     n = stop - start
     for name, v in overrides.items():
@@ -126,7 +124,7 @@ def copy_row_range(src: GaussianStore, path: str | Path, start: int, stop: int,
             raise ValueError(f"override for {name!r} has {v.shape[0]} rows, the range {n}")
     latent_dim = overrides["latents"].shape[1] if "latents" in overrides else src.latent_dim
     drop = ("chunk_rows", "shard_rows", "row_bounds", "block_rows")
-    dst = GaussianStore.create(path, n, sh_degree=src.sh_degree, latent_dim=latent_dim, chunk_rows=src.chunk_rows,
+    dst = type(src).create(path, n, sh_degree=src.sh_degree, latent_dim=latent_dim, chunk_rows=src.chunk_rows,
                                attrs={k: v for k, v in src.attrs.items() if k not in drop})
     for name in src.fields:
         if name not in dst.fields:
@@ -155,8 +153,6 @@ def concat_stores(sources: Sequence[GaussianStore], path: str | Path, block_ids:
     every source are kept; ``block_ids`` overwrites each source's block_id.
     The copy keeps the sources' row chunk when they share one (a spatially
     indexed scene's fine chunks are what keep its views' reads small)."""
-    from .store import GaussianStore  # store.py imports this module
-
     if not sources:
         raise ValueError("concat_stores needs at least one source store")
     degree = max(s.sh_degree for s in sources)
@@ -166,7 +162,7 @@ def concat_stores(sources: Sequence[GaussianStore], path: str | Path, block_ids:
     latent_dim = sources[0].latent_dim if "latents" in common else None
     n = sum(s.n for s in sources)
     chunks = {s.chunk_rows for s in sources if s.n}
-    dst = GaussianStore.create(path, n, sh_degree=degree, latent_dim=latent_dim,
+    dst = type(sources[0]).create(path, n, sh_degree=degree, latent_dim=latent_dim,
                                chunk_rows=chunks.pop() if len(chunks) == 1 else DEFAULT_CHUNK_ROWS,
                                attrs={"frame": sources[0].attrs.get("frame", "world")})
     for name in sorted(common - set(dst.fields)):

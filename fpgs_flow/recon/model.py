@@ -11,7 +11,7 @@ from collections.abc import Callable
 import torch
 
 from ..gaussians.render.projection import quat_to_rotmat
-from ..gaussians.store import GaussianTensors
+from ..gaussians.tensors import GaussianTensors
 from .config import TrainConfig
 
 PARAM_NAMES = ("means", "quats", "log_scales", "opacity_logits", "sh_dc", "sh_rest")

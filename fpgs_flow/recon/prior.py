@@ -11,7 +11,9 @@ import numpy as np
 
 from fpgs_flow.errors import UserInputError
 
-from ..gaussians.store import GaussianStore, GaussianTensors
+from ..gaussians.store import GaussianStore
+
+from ..gaussians.tensors import GaussianTensors
 
 
 def in_box(xyz: np.ndarray, box: Sequence[float]) -> np.ndarray:

@@ -25,7 +25,7 @@ import torch
 from fpgs_flow.errors import UserInputError
 
 from ..camera import Camera
-from ..store import GaussianTensors
+from ..tensors import GaussianTensors
 from .projection import covariance_3d, project
 from .sh import eval_sh
 

@@ -28,7 +28,7 @@ from fpgs_flow.errors import UserInputError
 from fpgs_flow.imagefiles import IMAGE_SUFFIXES
 from fpgs_flow.portable import relative_path
 
-from .common import SEMANTIC_DIRS
+from fpgs_flow.data.common import SEMANTIC_DIRS
 
 Reader = Literal["colmap", "kitti360", "nerfstudio"]
 Semantic = Literal["labels", "dino_vits8", "off"]
@@ -171,7 +171,7 @@ def _encoder(semantic: Semantic) -> str:
 
 def pipeline_text(cap: Capture, name: str, dataset_rel: str, styles_rel: str, semantic: Semantic, preset: str) -> str:
     """The pipeline for ``cap`` (see the module docstring)."""
-    from .init_templates import drive_pipeline, scene_pipeline
+    from .templates import drive_pipeline, scene_pipeline
 
     title = f"fpgs-flow: {name}" + (" (semantic matching off: no label maps or DINO weights were found)"
                                     if semantic == "off" else "")
