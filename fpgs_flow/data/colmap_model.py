@@ -187,7 +187,8 @@ def check_images_bin(path: Path) -> dict[int, int]:
 def check_points3d_bin(path: Path, points2d: dict[int, int] | None) -> None:
     """Walks the variable-length tracks (one Python step per point, about
     0.3 s per million), then checks every track element at once against
-    ``points2d`` (image id -> number of 2D points; None: not checked)."""
+    ``points2d`` (image id -> number of 2D points; None: not checked): about
+    1 s in all for a million points of 4-element tracks."""
     c = _Cursor(path)
     n = c.count("3D points", _POINT3D_HEAD)
     buf, size, pos = c.buf, len(c.buf), c.pos
