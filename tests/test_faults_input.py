@@ -249,12 +249,12 @@ def test_alias_bomb_in_dataset_manifest_is_refused(tmp_path):
 
 
 def test_big_file_without_aliases_loads_in_linear_time(tmp_path, monkeypatch):
-    """More than MAX_EXPANDED_NODES values written out is a big but honest
-    file: it loads, and mapping its lines stays linear (about 0.1 s here)."""
+    """A file just under MAX_NODES values written out is big but honest: it
+    loads, and mapping its lines stays linear (about 0.1 s here). One more
+    value is refused (tests/test_faults_pipeline_files.py)."""
     import fpgs_flow.engine.yamlsource as config  # the YAML loader (re-exported by engine.config)
 
-    n = 120_000
-    assert n > config.MAX_EXPANDED_NODES
+    n = config.MAX_NODES - 10
     f = tmp_path / "pipeline.yaml"
     f.write_text("stages: []\nvalues:\n" + "".join(f"  - {i}\n" for i in range(n)))
     mapping, real = [], config._map_lines

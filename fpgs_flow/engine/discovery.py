@@ -49,5 +49,7 @@ def load_stage_types(plugins: Sequence[str] = (), base: Path | None = None) -> M
     if base is not None and plugins and str(base) not in sys.path:
         sys.path.insert(0, str(base))
     for name in plugins:
+        if not name or name.startswith("."):  # import_module's ValueError / TypeError: say what is wrong
+            raise ImportError(f"{name!r} is not an absolute module name")
         importlib.import_module(name)
     return registry()

@@ -32,7 +32,8 @@ class SchedulerConfig(BaseModel):
     #: core (elsewhere as the default).
     threads_per_task: Annotated[int, Field(ge=1, le=1024, strict=True)] | Literal["share"] | None = None
     #: seconds the scheduler may have no live worker before the run stops
-    no_workers_timeout: float = Field(60.0, gt=0)
+    #: (finite: ``.inf`` would wait for ever on a lost cluster)
+    no_workers_timeout: float = Field(60.0, gt=0, le=1_000_000, allow_inf_nan=False)
 
 
 class InputRef(BaseModel):

@@ -3,8 +3,67 @@ and its ``publish:`` destinations."""
 
 from __future__ import annotations
 
+import errno
 import os
 from pathlib import Path
+
+from .yamlsource import shown
+
+#: bounds on a path a pipeline writes (workspace, dataset, publish:): the
+#: OS's own (PATH_MAX, NAME_MAX) and a depth no project has, checked before
+#: the path is resolved, whose cost grows with the square of its depth
+MAX_PATH_CHARS = 4096
+MAX_NAME_BYTES = 255
+MAX_PATH_DEPTH = 128
+#: a partition value names artifact folders (``block=b000,style=x``): one
+#: folder name of a few values, and each a part of an error line
+MAX_PARTITION_VALUE_BYTES = 100
+
+
+def path_problem(text: str) -> str | None:
+    """Why ``text`` (a path as written in a pipeline) cannot be a path, or None."""
+    if "\0" in text:
+        return f"{shown(text)} holds a NUL character"
+    if len(text) > MAX_PATH_CHARS:
+        return f"a path of {len(text):,} characters ({shown(text)}); at most {MAX_PATH_CHARS:,}"
+    parts = [p for p in text.replace("\\", "/").split("/") if p]
+    if len(parts) > MAX_PATH_DEPTH:
+        return f"a path {len(parts):,} folders deep ({shown(text)}); at most {MAX_PATH_DEPTH}"
+    long = next((p for p in parts if len(os.fsencode(p)) > MAX_NAME_BYTES), None)
+    if long is not None:  # also where a folder above it is missing, so that plan says so too
+        return f"{shown(text)} cannot be used: {os.strerror(errno.ENAMETOOLONG)} ({shown(long, 24)} is longer than {MAX_NAME_BYTES} bytes)"
+    return None
+
+
+def resolve_workspace(written: str, base: Path) -> Path:
+    """The workspace folder ``written`` in a pipeline in ``base``, ``~``
+    expanded, as an absolute path; raises ValueError saying why it cannot be."""
+    problem = path_problem(written)
+    if problem:
+        raise ValueError(problem)
+    try:
+        return (base / Path(written).expanduser()).resolve()
+    except RuntimeError:  # ~user of no known user, or a symbolic link loop
+        first = written.split("/", 1)[0]
+        raise ValueError(f"{shown(first)} is no user's home folder" if first.startswith("~")
+                         else f"{shown(written)} cannot be resolved (a symbolic link loop?)") from None
+    except OSError as exc:
+        raise ValueError(f"{shown(written)} cannot be resolved: {exc.strerror or exc}") from None
+
+
+def partition_value_problem(value: str) -> str | None:
+    """Why ``value`` cannot be a partition value (a style or sequence name,
+    a block id...), or None. It becomes part of a folder name and of the
+    ``dimension=value,...`` label that names the artifact, so it is one
+    printable path component without the label's separators."""
+    if value in ("", ".", ".."):
+        return "is not a folder name"
+    bad = next((c for c in value if c in "/\\,=" or not c.isprintable()), None)
+    if bad is not None:
+        return f"holds {shown(bad)}, which a partition value cannot (it names a folder: no '/', '\\', ',', '=' or control characters)"
+    if len(value.encode("utf-8", "surrogatepass")) > MAX_PARTITION_VALUE_BYTES:
+        return f"is longer than {MAX_PARTITION_VALUE_BYTES} bytes"
+    return None
 
 
 #: what fpgs-flow writes at the top of a workspace, and in its runs/ and cache/ folders

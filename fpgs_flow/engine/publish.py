@@ -5,18 +5,86 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
+import re
+import string
+from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from .paths import publish_path
+from .model import InputRef, PublishRule
+from .paths import path_problem, publish_path
 from .states import TaskStatus
+from .yamlsource import located_error, shown
 
 if TYPE_CHECKING:
     from .execute import RunResult
-    from .model import Pipeline
+    from .model import Pipeline, ResolvedStage
     from .plan import Planner
 
 log = logging.getLogger("fpgs_flow.engine")
+
+_FIELD = re.compile(r"[a-z][a-z0-9]*")  # a dimension's name (see partitions)
+
+
+def template_fields(destination: str) -> list[str]:
+    """The ``{dimension}`` fields of a ``publish:`` destination, in order.
+    A field is a bare dimension name: a format spec, conversion, index or
+    attribute (``{style:>9999999999}``, ``{style!r}``, ``{0}``) or an unpaired
+    brace is a ValueError, so filling a destination never does more than
+    put a name in."""
+    try:
+        parsed = list(string.Formatter().parse(destination))
+    except ValueError as exc:
+        raise ValueError(f"{exc} (a literal brace is written {{{{ or }}}})") from None
+    fields: list[str] = []
+    for _, name, spec, conversion in parsed:
+        if name is None:
+            continue
+        if not _FIELD.fullmatch(name) or spec or conversion:
+            written = "{" + name + (f"!{conversion}" if conversion else "") + (f":{spec}" if spec else "") + "}"
+            raise ValueError(f"field {shown(written)} must be a bare"
+                             " partition dimension such as {style}, without a format")
+        fields.append(name)
+    return fields
+
+
+def publish_rules(written: Mapping[str, str], outside_ok: bool, resolved: Mapping[str, ResolvedStage], base: Path,
+                  cfg_path: Path, lines: Mapping[tuple, int]) -> list[PublishRule]:
+    """The pipeline's ``publish:`` (destination -> "stage.output") checked
+    against its resolved stages; a problem is one line at its destination."""
+    rules: list[PublishRule] = []
+    for dest, ref in written.items():
+        try:
+            rules.append(_rule(dest, ref, outside_ok, resolved, base))
+        except ValueError as exc:
+            raise located_error(cfg_path, lines, ("publish", dest), str(exc)) from None
+    return rules
+
+
+def _rule(dest: str, ref: str, outside_ok: bool, resolved: Mapping[str, ResolvedStage], base: Path) -> PublishRule:
+    st_name, _, out = ref.partition(".")
+    if st_name not in resolved:
+        raise ValueError(f"refers to unknown stage {shown(st_name)}")
+    st = resolved[st_name]
+    if out and out not in st.type.outputs:
+        raise ValueError(f"stage {st_name!r} has no output {shown(out)}; outputs: {', '.join(st.type.outputs)}")
+    fields = set(template_fields(dest))  # bare {dimension} fields only: a format spec could ask for gigabytes
+    problem = path_problem(dest)
+    if problem:
+        raise ValueError(problem)
+    if not fields <= set(st.dims):
+        raise ValueError(f"fields {sorted(fields - set(st.dims))} are not partition dimensions of {st_name!r} ({', '.join(st.dims) or 'none'})")
+    if set(st.dims) - fields:
+        raise ValueError(f"{st_name!r} is partitioned by {', '.join(st.dims)}: the destination needs a {{{sorted(set(st.dims) - fields)[0]}}} field")
+    # partition values are one folder name each (checked at load): each {field} set to 'x' checks every value
+    publish_path(base, dest.format(**{f: "x" for f in fields}), outside_ok)
+    return PublishRule(destination=dest, source=InputRef(stage=st_name, output=out or None))
+
+
+def fill_template(destination: str, partition: Mapping[str, str]) -> str:
+    """``destination`` with each ``{dimension}`` field set to its value in
+    ``partition`` (checked by :func:`template_fields`)."""
+    return destination.format(**{f: partition[f] for f in template_fields(destination)})
 
 
 def publish_results(p: Pipeline, planner: Planner, result: RunResult) -> dict[str, Path]:
@@ -31,8 +99,8 @@ def publish_results(p: Pipeline, planner: Planner, result: RunResult) -> dict[st
                 continue
             target = t.artifact_dir / rule.source.output if rule.source.output else t.artifact_dir
             try:  # checked at load too; here with the real partition values
-                dest = publish_path(base, rule.destination.format(**t.partition), p.publish_outside_project)
-            except ValueError as exc:
+                dest = publish_path(base, fill_template(rule.destination, t.partition), p.publish_outside_project)
+            except (ValueError, KeyError) as exc:
                 log.warning("publish: %s; not published", exc)
                 continue
             dest.parent.mkdir(parents=True, exist_ok=True)

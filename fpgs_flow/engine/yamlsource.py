@@ -1,16 +1,27 @@
 """YAML files read safely, with the line of every value.
 
-Duplicate keys, alias bombs and non-UTF-8 text are one-line errors naming
+Duplicate keys, alias bombs, non-UTF-8 text and files past the bounds below
+(size, values, nesting, the length of one value) are one-line errors naming
 the file and the line; :func:`located_error` formats the errors of the
-schema checks that follow the same way."""
+schema checks that follow the same way.
+
+Plain scalars resolve as in YAML 1.2's core schema, not PyYAML's YAML 1.1:
+``1:30`` (sexagesimal 90), ``010`` (octal 8), ``yes``/``no``/``on``/``off``
+(booleans), ``2024-01-01`` (a date) and ``=`` stay strings, so a typo is
+refused by the schema instead of silently becoming another number; a
+boolean is ``true`` or ``false``."""
 
 from __future__ import annotations
 
+import re
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import yaml
+from yaml.composer import Composer
+from yaml.constructor import SafeConstructor
+from yaml.resolver import BaseResolver
 from pydantic import ValidationError
 
 from fpgs_flow.errors import UserInputError
@@ -25,11 +36,20 @@ class PipelineError(UserInputError):
 
 #: Nodes a document may expand to through its aliases: a tiny "billion
 #: laughs" file would otherwise expand to billions in pydantic's validation.
-#: A bigger document is refused only when aliases make most of it (it expands
-#: to more than ALIAS_GROWTH times the nodes written out), so that a long but
-#: honest file loads: its expansion stays linear in its size.
 MAX_EXPANDED_NODES = 100_000
-ALIAS_GROWTH = 2
+
+#: Bounds on any file read here, each checked while it is read so that a
+#: hostile file is refused in a fraction of a second: the largest pipeline
+#: of the project is 10 KB of about 600 values, 6 levels deep.
+MAX_FILE_BYTES = 1 << 20  # bytes of the file (1 MiB)
+MAX_NODES = 50_000  # values, lists and mappings written out
+MAX_DEPTH = 64  # lists and mappings nested in each other
+MAX_SCALAR_CHARS = 10_000  # characters of one key or value
+#: characters a value may not hold (YAML's escapes can write them): C0 and C1
+#: controls but tab, newline and carriage return; NUL would reach the OS as a path
+_CONTROL = re.compile(r"[\x00-\x08\x0b\x0c\x0e-\x1f\x7f-\x9f]")
+#: how much of a long user value an error line quotes
+SHOWN_CHARS = 80
 
 _MERGE_TAG = "tag:yaml.org,2002:merge"
 
@@ -44,13 +64,100 @@ class YAMLSourceError(PipelineError):
         super().__init__(f"{path}:{line}: {detail}" if line else f"{path}: {detail}")
 
 
+def shown(value: object, limit: int = SHOWN_CHARS) -> str:
+    """``repr(value)`` for an error line, cut after ``limit`` characters."""
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit] + "..."
+
+
 def read_utf8(path: Path) -> str:
-    """The text of ``path``; a file that is not UTF-8 is a one-line error naming it."""
-    raw = path.read_bytes()
+    """The text of ``path``; a file that is not UTF-8 or is larger than
+    MAX_FILE_BYTES is a one-line error naming it."""
+    with open(path, "rb") as f:  # at most one byte past the bound: a device or FIFO never ends
+        raw = f.read(MAX_FILE_BYTES + 1)
+    if len(raw) > MAX_FILE_BYTES:
+        try:
+            size = path.stat().st_size
+        except OSError:
+            size = 0
+        what = f"{size:,} bytes" if size > MAX_FILE_BYTES else f"more than {MAX_FILE_BYTES:,} bytes"  # a device, a FIFO
+        raise YAMLSourceError(path, None, f"{what}: a pipeline or manifest may be at most {MAX_FILE_BYTES:,} bytes")
     try:
         return raw.decode("utf-8")
     except UnicodeDecodeError as exc:
         raise YAMLSourceError(path, None, f"not UTF-8 text (byte 0x{raw[exc.start]:02x} at offset {exc.start})") from None
+
+
+class _Core12Resolver(BaseResolver):
+    """PyYAML's implicit types less YAML 1.1's surprises (see the module doc)."""
+
+
+for _tag, _pattern, _first in (
+    ("bool", r"^(?:true|True|TRUE|false|False|FALSE)$", "tTfF"),
+    ("float", r"""^(?:[-+]?[0-9][0-9_]*\.[0-9_]*(?:[eE][-+][0-9]+)?
+                 |\.[0-9][0-9_]*(?:[eE][-+][0-9]+)?
+                 |[-+]?\.(?:inf|Inf|INF)
+                 |\.(?:nan|NaN|NAN))$""", "-+0123456789."),
+    ("int", r"^(?:[-+]?0b[01_]+|[-+]?(?:0|[1-9][0-9_]*)|[-+]?0x[0-9a-fA-F_]+)$", "-+0123456789"),
+    ("merge", r"^(?:<<)$", "<"),
+    ("null", r"^(?:~|null|Null|NULL|)$", ["~", "n", "N", ""]),
+):
+    _Core12Resolver.add_implicit_resolver(f"tag:yaml.org,2002:{_tag}", re.compile(_pattern, re.X), list(_first))
+
+#: libyaml's parser when PyYAML has it (scanning a 1 MB file in C, not Python);
+#: the composer stays PyYAML's Python one, whose recursion ends in a
+#: RecursionError where libyaml's would overflow the C stack
+try:
+    from yaml.cyaml import CParser
+
+    _PARSER: tuple[type, ...] = (CParser,)
+except ImportError:  # PyYAML built without libyaml
+    _PARSER = (yaml.reader.Reader, yaml.scanner.Scanner, yaml.parser.Parser)
+
+
+class _BoundedLoader(Composer, *_PARSER, SafeConstructor, _Core12Resolver):  # type: ignore[misc]
+    """A safe loader that refuses, as it composes, more than MAX_NODES
+    values, nesting deeper than MAX_DEPTH, a key or value longer than
+    MAX_SCALAR_CHARS characters and control characters in a value."""
+
+    def __init__(self, text: str, path: Path) -> None:
+        if _PARSER[0] is yaml.reader.Reader:
+            yaml.reader.Reader.__init__(self, text)
+            yaml.scanner.Scanner.__init__(self)
+            yaml.parser.Parser.__init__(self)
+        else:
+            _PARSER[0].__init__(self, text)
+        Composer.__init__(self)
+        SafeConstructor.__init__(self)
+        _Core12Resolver.__init__(self)
+        self._path, self._nodes = path, 0
+        self._loc: list[Any] = []  # the YAML path being composed (None: a key)
+
+    def _refuse(self, detail: str) -> YAMLSourceError:
+        where = _fmt_loc(tuple(p for p in self._loc if p is not None))
+        return YAMLSourceError(self._path, self.peek_event().start_mark.line + 1, f"{where}: {detail}")
+
+    def compose_node(self, parent: yaml.Node | None, index: Any) -> yaml.Node:
+        # index: a mapping value's key node, a list item's position, None for a key
+        self._loc.append(index.value if isinstance(index, yaml.Node) else index)
+        self._nodes += 1
+        try:
+            if self._nodes > MAX_NODES:
+                raise self._refuse(f"more than {MAX_NODES:,} values; a pipeline or manifest is not a data file")
+            if len(self._loc) > MAX_DEPTH:
+                raise self._refuse(f"invalid YAML: nested too deeply (more than {MAX_DEPTH} levels)")
+            return super().compose_node(parent, index)
+        finally:
+            self._loc.pop()
+
+    def compose_scalar_node(self, anchor: str | None) -> yaml.ScalarNode:
+        value = self.peek_event().value
+        if len(value) > MAX_SCALAR_CHARS:
+            raise self._refuse(f"a value of {len(value):,} characters ({shown(value)}); at most {MAX_SCALAR_CHARS:,}")
+        bad = _CONTROL.search(value)
+        if bad:
+            raise self._refuse(f"{shown(value)} holds the control character U+{ord(bad.group()):04X}")
+        return super().compose_scalar_node(anchor)
 
 
 def _map_lines(path: Path, root: yaml.Node | None) -> dict[tuple, int]:
@@ -82,8 +189,8 @@ def _map_lines(path: Path, root: yaml.Node | None) -> dict[tuple, int]:
             for i, v in enumerate(n.value):
                 # an alias item's own mark is its anchor's: the list's line is nearer
                 size += walk(v, loc + (i,), line if id(v) in sizes else v.start_mark.line + 1)
-        # len(sizes): the distinct nodes written out so far (each walked once)
-        if size > MAX_EXPANDED_NODES and size > ALIAS_GROWTH * len(sizes):
+        # (at most MAX_NODES are written out: more than this is made by aliases)
+        if size > MAX_EXPANDED_NODES:
             raise YAMLSourceError(
                 path, line, f"{_fmt_loc(loc)}: aliases expand to more than {MAX_EXPANDED_NODES:,} values; write the data out or reuse less",
             )
@@ -99,7 +206,7 @@ def load_yaml_with_lines(path: Path) -> tuple[Any, dict[tuple, int]]:
     """Safe-load a YAML file and map every YAML path (tuple of keys/indices)
     to its 1-based line number. Raises :class:`YAMLSourceError`."""
     text = read_utf8(path)
-    loader = yaml.SafeLoader(text)
+    loader = _BoundedLoader(text, path)
     try:
         node = loader.get_single_node()
         lines = _map_lines(path, node)  # before constructing: refuse bombs and duplicates first
@@ -125,7 +232,8 @@ def _fmt_loc(loc: tuple) -> str:
         if isinstance(part, int):
             out += f"[{part}]"
         else:
-            out += ("." if out else "") + str(part)
+            text = str(part)  # a user's key: quoted when long or not printable (a newline)
+            out += ("." if out else "") + (text if text.isprintable() and len(text) <= SHOWN_CHARS else shown(text))
     return out or "<top>"
 
 
