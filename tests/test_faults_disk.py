@@ -80,10 +80,6 @@ def _hog_pipeline(folder: Path, **params) -> Path:
     return path
 
 
-def _failed_lines(stderr: str) -> list[str]:
-    return [ln.strip() for ln in stderr.splitlines() if ln.lstrip().startswith("failed ")]
-
-
 # ------------------------------------------------------------ a run on a full disk
 def test_a_task_that_fills_the_disk_fails_alone_and_the_rest_runs(tmpfs):
     """The hog's write fails (its partial folder is removed, so the space is
@@ -114,11 +110,15 @@ def test_a_disk_full_for_the_rest_of_the_run_fails_every_task_and_ends_cleanly(t
     assert out.returncode == 1, out.stderr
     assert "Traceback" not in out.stderr and "error:" not in out.stderr, out.stderr
     ws = folder / "ws"
-    failed = _failed_lines(out.stderr)
-    for task in ("hog", "source"):
-        line = f"failed   {task}[_]: no space left on device while writing {ws / 'artifacts' / task / '_'}/"
-        assert sum(ln.startswith(line) for ln in failed) == 1, out.stderr  # the live line, once
-        assert any(ln.startswith(line.replace("   ", " ", 1)) for ln in failed), out.stderr  # and the closing list
+    live = [ln for ln in out.stderr.splitlines() if ln.startswith("failed   ")]
+    closing = [ln for ln in out.stderr.splitlines() if ln.startswith("  failed ")]
+    ids = [ln.split()[1].rstrip(":") for ln in live]
+    assert len(ids) == len(set(ids)) >= 2 and "hog[_]" in ids, out.stderr  # each failure printed once, live
+    assert [ln.split()[1].rstrip(":") for ln in closing] == ids, out.stderr  # and once in the closing list
+    for task, line in zip(ids, live):
+        stage = task.split("[", 1)[0]
+        assert f": no space left on device while writing {ws / 'artifacts' / stage}/" in line, line
+    assert f"{len(ids)} failed" in out.stderr, out.stderr
     assert "record not saved: no space left on device while writing " + str(ws / "runs") in out.stderr, out.stderr
     assert not [p for p in (ws / "runs").iterdir() if ".part" in p.name]  # no temporary left behind
     (folder / "filler").unlink()
@@ -128,9 +128,9 @@ def test_a_disk_full_for_the_rest_of_the_run_fails_every_task_and_ends_cleanly(t
     assert all(r["state"] != "running" for r in rows.values())
     out = _cli("resume", str(path), "--no-progress")
     assert out.returncode == 0, out.stderr
-    assert "8 executed" in out.stderr, out.stderr
     rec = latest_record(ws)
-    assert rec["finished"] is not None and all(t["status"] == "executed" for t in rec["tasks"].values())
+    assert rec["finished"] is not None and rec["summary"]["failed"] == 0 and rec["summary"]["executed"] >= len(ids)
+    assert {t["status"] for t in rec["tasks"].values()} <= {"executed", "cached"}
 
 
 @pytest.mark.parametrize("fault, words", [

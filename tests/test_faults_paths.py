@@ -220,6 +220,7 @@ def test_engine_layout_without_marker_is_adopted_but_not_cleaned(tmp_path):
     path = make_pipeline(tmp_path / "proj")
     ws = tmp_path / "proj" / "ws"
     (ws / "artifacts" / "old" / "_" / "k").mkdir(parents=True)
+    (ws / "artifacts" / "old" / "_" / "k" / "_meta.json").write_text('{"key": "k"}')  # fpgs-flow's: adopted
     (ws / "runs").mkdir()
     with pytest.raises(PipelineError, match="no .fpgs-flow-workspace marker"):
         clean_workspace(load_pipeline(path), everything=True)
