@@ -15,8 +15,6 @@ from .outputs import OVERWRITE, check_entries, check_files, check_folder, foreig
 if TYPE_CHECKING:
     from fpgs_flow.gaussians.importers import ImportResult
     from fpgs_flow.gaussians.registration import RegistrationResult
-    from fpgs_flow.gaussians.spz import SpzExport
-    from fpgs_flow.gaussians.store import GaussianStore
 
 
 def _fail(msg: str) -> NoReturn:
@@ -90,6 +88,7 @@ def export_cmd(
 ) -> None:
     """Export a Gaussian store as .ply, .splat and/or .spz."""
     from fpgs_flow.gaussians.ply import export_ply, export_splat
+    from fpgs_flow.gaussians.spz import export_spz
     from fpgs_flow.gaussians.store import GaussianStore
 
     if ply is None and splat is None and spz is None:
@@ -109,23 +108,11 @@ def export_cmd(
         typer.echo(f"wrote {s.n} Gaussians to {splat}")
     if spz is not None:
         with guard(*USER_ERRORS, code=1, path=spz):
-            result = replace_with(spz, lambda tmp: _export_spz(s, tmp, spz_version))
+            result = replace_with(spz, lambda tmp: export_spz(s, tmp, version=spz_version))
         for name, rows in result.clamped.items():
             typer.echo(f"warning: {spz}: {name} of {rows} Gaussians clamped to the range a .spz holds", err=True)
         typer.echo(f"wrote {s.n} Gaussians to {spz} (version {result.version}, SH degree {result.sh_degree}, "
                    f"{result.fractional_bits} fractional bits)")
-
-
-def _export_spz(store: GaussianStore, path: Path, version: int) -> SpzExport:
-    """:func:`export_spz`, removing what it had written when it fails (a
-    refused store leaves no half file behind)."""
-    from fpgs_flow.gaussians.spz import export_spz
-
-    try:
-        return export_spz(store, path, version=version)
-    except BaseException:
-        path.unlink(missing_ok=True)
-        raise
 
 
 def render_cmd(
