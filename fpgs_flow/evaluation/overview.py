@@ -2,26 +2,28 @@
 CPU still of it for the report.
 
 The opening camera stands above and behind the centre of the scene's ground
-content, looking at it from 30 degrees above the horizon, as near as it can
-while the content's box is in the frame (which the box then fills). The ground content is chosen by geometry
-alone (a scene imported from elsewhere has no labels): the Gaussians within
-the capture's size (the diagonal of its cameras' box) of the nearest camera,
-between robust quantiles, together with the camera paths themselves. A sky
-shell or far background placed well beyond the cameras (sky discs kilometres
-away, a sphere of sky points around the scene) is left out, so the camera
-stays inside it and above the capture's own camera paths. "Up" and "behind"
-come from the capture's cameras when there are some (their mean up axis and
-mean viewing direction), else world +Z; without cameras the bounds are the
-5-95 % quantiles of every Gaussian.
+content, looking down at it (:data:`OVERVIEW_ELEVATION_DEG`), as near as it
+can while the content's box is in the frame. The ground content is chosen by
+geometry alone (a scene imported from elsewhere has no labels): the
+Gaussians within the capture's size (the diagonal of its cameras' box) of
+their nearest camera, between robust quantiles, and the camera paths
+themselves. A sky shell or far background placed well beyond the cameras
+(the surfel scene's sky discs 20 km away, reconstruct's sphere of sky points
+around the scene) is left out, so the camera stands inside it, above the
+capture's own camera paths, and the still shows the scene, not the sky.
+"Up" and "behind" come from the capture's cameras when there are some (the
+normal of their level right axes, their mean heading), else world +Z;
+without cameras the bounds are the 5-95 % quantiles of every Gaussian.
 
-The viewer and the report compute the camera from the same points, the
-static Gaussians of the scene that are not nearly transparent (a fixed
-stride of them in a big scene), so a new viewer tab opens at the still.
+The viewer and the report frame from the same points, the static Gaussians
+of the scene that are not nearly transparent (about one in k of a big scene,
+picked by position, so the same whatever the store's row order), and the
+same cameras (the dataset manifest's), so a new viewer tab opens at the still.
 
 The still never loads a whole large store: it streams the store in chunks
 and keeps the ``max_gaussians`` Gaussians in view that look largest from the
-camera (opacity times projected area, as the viewer's budget), rendered at
-SH degree 0; those out of view cannot reach a pixel.
+camera (opacity times projected area, the viewer budget's measure), rendered
+at SH degree 0; those out of view cannot reach a pixel.
 """
 
 from __future__ import annotations
@@ -41,7 +43,7 @@ STILL_MAX_GAUSSIANS = 200_000
 OVERVIEW_ELEVATION_DEG = 40.0
 #: and its horizontal field of view
 OVERVIEW_FOV_X_DEG = 60.0
-#: points the framing looks at at most (a fixed stride of a bigger scene)
+#: points the framing looks at, at most (about one in k of a bigger scene)
 FRAMING_MAX_POINTS = 1_000_000
 #: Gaussians more transparent than this do not count for the framing
 FRAMING_MIN_OPACITY = 0.1
@@ -52,9 +54,9 @@ _FIELDS = ("means", "quats", "log_scales", "opacity_logits", "sh_dc")
 
 def means_bounds(means: np.ndarray, quantile: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
     """Per-axis (low, high) of the positions between the ``quantile`` and
-    1 - ``quantile`` quantiles: the far Gaussians of a sky sphere or
-    floaters (a few percent of a scene) do not push the view back, and the
-    overview camera stays inside the sky."""
+    1 - ``quantile`` quantiles: a few percent of far Gaussians (floaters) do
+    not push the view back. (A sky shell can be far more than that: with
+    cameras, :func:`ground_bounds` leaves it out.)"""
     xyz = np.asarray(means, np.float64).reshape(-1, 3)
     if len(xyz) == 0:
         return np.zeros(3), np.zeros(3)

@@ -177,17 +177,19 @@ class SceneViewer:
             self.show(b)
 
     def open_view(self, client) -> None:
-        """Move ``client`` to the opening view: the overview camera of the
-        report's still (above and behind the kept Gaussians' centre, its axes
-        from the capture's cameras, :mod:`fpgs_flow.evaluation.overview`)."""
-        from fpgs_flow.evaluation.overview import means_bounds, overview_camera, scene_axes
+        """Move ``client`` to the opening view, the camera of the report's still
+        (framed on the scene's ground content, above the capture's camera
+        paths: :func:`fpgs_flow.evaluation.overview.opening_view`), computed
+        once from the whole original scene, as the still is."""
+        from fpgs_flow.evaluation.overview import framing_points, opening_view
 
         if self.rows.n == 0:
             return
-        lo, hi = means_bounds(self.rows.means)
-        up, forward = scene_axes(self._c2w)
-        cam = overview_camera((lo, hi), 960, 540, up=up, forward=forward)
-        move_client(client, ViewerPose.of(cam), look_distance=float(np.linalg.norm(cam.center - (lo + hi) / 2)))
+        if getattr(self, "_opening", None) is None:
+            points = framing_points(open_scene(self.content.original))
+            self._opening = opening_view(points if len(points) else self.rows.means, self._c2w, 960, 540)
+        cam, target = self._opening
+        move_client(client, ViewerPose.of(cam), look_distance=float(np.linalg.norm(cam.center - target)))
 
     def go_to(self, client, index: int) -> None:
         """Move ``client``'s view to dataset camera ``index`` (a bookmark)."""
