@@ -91,7 +91,7 @@ stages:
   - name: report
     uses: report
     inputs: {evaluation: evaluate, original: render_original, stylized: render_stylized, baseline: baseline2d, heatmaps: lift.debug,
-             scene: merge.store}  # scene: the still of the viewer's opening view
+             scene: merge.store, manifest: ingest.manifest}  # the still of the viewer's opening view, framed by the cameras
 
 publish:
   report: report.report

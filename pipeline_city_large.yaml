@@ -139,7 +139,7 @@ stages:
   - name: report
     uses: report
     inputs: {evaluation: evaluate, original: render_original, stylized: render_stylized, baseline: baseline2d,
-             scene: lift_merge.store, semantics: evaluate_semantics}
+             scene: lift_merge.store, manifest: ingest.manifest, semantics: evaluate_semantics}
 
 publish:
   report_city_large: report.report

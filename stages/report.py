@@ -37,7 +37,8 @@ class ReportParams(StageParams):
     params=ReportParams,
     inputs={"evaluation": "evaluation", "original": "views", "stylized": "views", "baseline": Input("views", required=False),
             "heatmaps": Input("figures", required=False), "scene": Input("gaussians", required=False),
-            "semantics": Input("evaluation", required=False)},
+            "semantics": Input("evaluation", required=False),
+            "manifest": Input("manifest", required=False)},  # the capture's cameras frame the still as the viewer's first view
     outputs={"report": "folder"},
     partitioning=("none",),
     reads_upstream_meta=True,
@@ -124,8 +125,12 @@ def report(ctx: StageContext) -> None:
 def _viewer_section(ctx: StageContext, original, still: Path):
     """The report's "View in 3D" section: the command with the pipeline
     file's name (``PIPELINE.yaml`` in a context built by hand) and, with a
-    ``scene`` input, the still of the overview, rendered into ``still``."""
+    ``scene`` input, the still of the opening view, rendered into ``still``:
+    framed by the capture's cameras, the ``manifest`` input's (those the
+    viewer opens with), else the rendered views'."""
     import shlex
+
+    import numpy as np
 
     from fpgs_flow.evaluation.overview import render_overview_still
     from fpgs_flow.evaluation.report import ViewerSection
@@ -134,14 +139,16 @@ def _viewer_section(ctx: StageContext, original, still: Path):
     scene = ctx.load_one("scene")
     if scene is None:
         return ViewerSection(command)
-    cams = [r["cam_to_world"] for r in original.rows if r.get("cam_to_world") is not None]
+    manifest = ctx.load_one("manifest")
+    rows = manifest.frame_rows() if manifest is not None else original.rows
+    cams = [np.asarray(list(r["cam_to_world"]), np.float64).reshape(4, 4) for r in rows if r.get("cam_to_world") is not None]
     try:
         info = render_overview_still(scene, still, max_gaussians=ctx.params.still_max_gaussians,  # type: ignore[attr-defined]
                                      cam_to_worlds=cams or None)
     except ValueError as e:
         raise StageError(f"input 'scene': {e}") from None
     ctx.record(viewer_still=info)
-    part = "all" if info["gaussians"] == info["static_gaussians"] else f"the {info['gaussians']:,} most opaque and largest"
-    return ViewerSection(command, still, f"The viewer's opening view (above and behind the scene, looking at its centre), "
-                                         f"rendered on CPU by fpgs-flow at SH degree 0 from {part} of the scene's "
-                                         f"{info['static_gaussians']:,} static Gaussians.")
+    part = "all" if info["gaussians"] == info["static_gaussians"] else f"{info['gaussians']:,} (those in view that look largest)"
+    return ViewerSection(command, still, f"The viewer's opening view (framed on the scene's content near the capture's "
+                                         f"cameras, from above their paths), rendered on CPU by fpgs-flow at SH degree 0 "
+                                         f"from {part} of the scene's {info['static_gaussians']:,} static Gaussians.")
