@@ -278,8 +278,8 @@ def test_aliases_that_make_a_file_large_are_still_refused(tmp_path):
     """A list written once and reused through aliases until the document
     expands to over MAX_EXPANDED_NODES (and several times what is written)."""
     f = tmp_path / "pipeline.yaml"
-    f.write_text("stages: []\nbase: &b [" + ",".join(["1"] * 40_000) + "]\n"
-                 + "".join(f"copy{i}: *b\n" for i in range(4)))
+    f.write_text("stages: []\nbase: &b [" + ",".join(["1"] * 15_000) + "]\n"
+                 + "".join(f"copy{i}: *b\n" for i in range(7)))
     with pytest.raises(PipelineError, match=r"aliases expand to more than 100,000 values") as info:
         load_pipeline(f)
     assert "\n" not in str(info.value)

@@ -143,13 +143,19 @@ def _chain(n: int, *, cycle: bool = False, reverse: bool = False) -> str:
     return "workspace: ws\nstages:\n" + "".join(reversed(rows) if reverse else rows)
 
 
-@pytest.mark.parametrize("n", [1000, 3000])
+@pytest.mark.parametrize("n", [1000, 1500])
 @pytest.mark.parametrize("cycle", [False, True])
 def test_thousands_of_stages_are_one_line(tmp_path, n, cycle):
     f = tmp_path / "pipeline.yaml"
     f.write_text(_chain(n, cycle=cycle, reverse=True))
     out = _one_line(f, "stages", f"{n:,} stages; a pipeline may have at most {MAX_STAGES}")
     assert _line_of(out) == 2
+
+
+def test_more_stages_than_a_file_may_hold_values_are_refused_as_it_is_read(tmp_path):
+    f = tmp_path / "pipeline.yaml"
+    f.write_text(_chain(3000, cycle=True))  # 10 values a stage
+    _one_line(f, "stages[", f"more than {yamlsource.MAX_NODES:,} values")
 
 
 def test_cycle_and_chain_at_the_bound_need_no_recursion(tmp_path):

@@ -42,7 +42,7 @@ MAX_EXPANDED_NODES = 100_000
 #: hostile file is refused in a fraction of a second: the largest pipeline
 #: of the project is 10 KB of about 600 values, 6 levels deep.
 MAX_FILE_BYTES = 1 << 20  # bytes of the file (1 MiB)
-MAX_NODES = 50_000  # values, lists and mappings written out
+MAX_NODES = 20_000  # values, lists and mappings written out (about 0.2 s to read)
 MAX_DEPTH = 64  # lists and mappings nested in each other
 MAX_SCALAR_CHARS = 10_000  # characters of one key or value
 #: characters a value may not hold (YAML's escapes can write them): C0 and C1
