@@ -335,3 +335,14 @@ def test_our_reader_reads_splat_transforms_spz(store, tmp_path, splat_transform,
         diff = a.astype(int) - b.astype(int)
         # float32 against float64 arithmetic may put a value on the other side of a tie
         assert np.abs(diff).max() <= 1 and np.count_nonzero(diff) <= a.size // 1000
+
+
+def test_our_reader_reads_a_degree_0_version_4_file(tmp_path, splat_transform):
+    """Version 4 leaves out the empty SH stream of a degree-0 scene."""
+    dc_only = _scene(400, degree=0, seed=6).to_store(tmp_path / "dc.zarr")
+    export_ply(dc_only, tmp_path / "dc.ply")
+    _convert(splat_transform, tmp_path / "dc.ply", tmp_path / "dc.spz")
+    back = read_spz(tmp_path / "dc.spz")
+    assert (back.version, back.n, back.sh_degree) == (4, 400, 0)
+    keep = lambda fields: {k: v[1:] for k, v in fields.items()}  # noqa: E731  (row 0: the zero quaternion)
+    assert_within_quantisation(keep(back.fields), keep(dc_only.read()), back.fractional_bits, 4)
