@@ -26,7 +26,7 @@ class SurfelFitParams(BaseModel):
 
 
 class SynthSurfelsParams(StageParams):
-    gaussians: int = Field(..., ge=1, le=10**9, strict=True)
+    gaussians: int = Field(1_000_000, ge=1, le=10**9, strict=True)  # the README example's count; a recipe sets the manifest's
     fit: SurfelFitParams = Field(default_factory=SurfelFitParams)
 
 

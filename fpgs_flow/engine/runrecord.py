@@ -218,9 +218,3 @@ def close_dead_record(workspace: Path) -> None:
     if isinstance(rec, dict) and rec.get("finished") is None and path is not None:
         with contextlib.suppress(OSError):
             _write_atomic(path, json.dumps(settle(rec, alive=False), separators=(",", ":"), default=str))
-
-
-def last_failures(workspace: Path) -> dict[str, dict[str, Any]]:
-    """task id -> entry for tasks that failed in the latest run."""
-    rec = latest_record(workspace) or {}
-    return {k: v for k, v in rec.get("tasks", {}).items() if v.get("status") == TaskStatus.FAILED}

@@ -47,12 +47,6 @@ def _quantiles(v: np.ndarray, quantiles: int) -> np.ndarray:
     return np.sort(v, axis=0)[idx]
 
 
-def wasserstein_1d(x: np.ndarray, y: np.ndarray, quantiles: int = 1024) -> float:
-    """W1 between two 1D samples from their quantile functions."""
-    a, b = np.asarray(x, np.float64).reshape(-1, 1), np.asarray(y, np.float64).reshape(-1, 1)
-    return float(np.abs(_quantiles(a, quantiles) - _quantiles(b, quantiles)).mean())
-
-
 #: label id of the pixels of an image without a label map
 NO_LABEL = -1
 

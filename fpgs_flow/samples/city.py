@@ -94,10 +94,6 @@ class CityResult:
     styles: dict[str, dict[str, list[str]]] = field(default_factory=dict)
     bounds: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
 
-    @property
-    def camera_by_name(self) -> dict[str, TrueCamera]:
-        return {c.name: c for c in self.cameras}
-
 
 # --------------------------------------------------------------------------
 # World layout.
