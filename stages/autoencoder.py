@@ -87,7 +87,7 @@ def autoencoder(ctx: StageContext) -> None:
     encoder = stores[0].encoder
     save_autoencoder(res.model, ctx.output("autoencoder.pt"), extra={"encoder": encoder})
     report = {"encoder": encoder, "train_frames": len(train), "heldout_frames": len(test), "steps": res.steps,
-              "epochs": res.epochs, "final_loss": res.losses[-1], "heldout": ev, "train_seconds": round(train_s, 3)}
+              "epochs": res.epochs, "heldout": ev}
     # A class the autoencoder collapses onto another shows as a low 5th
     # percentile long before it moves the mean (the sky is ~5 % of a view).
     if ev["cosine_p05"] < 0.5:
@@ -97,4 +97,7 @@ def autoencoder(ctx: StageContext) -> None:
     ctx.progress(1.0, f"held-out cosine {ev['cosine_mean']:.4f} (5th percentile {ev['cosine_p05']:.4f})"
                  + (f"; WARNING: {report['warning']}" if "warning" in report else ""))
     ctx.record(encoder=encoder.get("encoder"), heldout_cosine=ev["cosine_mean"], heldout_cosine_p05=ev["cosine_p05"],
-               steps=res.steps)
+               steps=res.steps, train_seconds=round(train_s, 3),
+               # a mean over the batch, summed in a thread-count dependent order (the weights are not):
+               # a fact of this run, not of the key, so not in report.json
+               final_loss=res.losses[-1])

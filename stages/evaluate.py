@@ -19,6 +19,7 @@ from fpgs_flow.semantics.encoders import EncoderConfig
 from fpgs_flow.style.options import StylizeOptions
 
 from ._kinds import context_dataset_root
+from ._weights import style_net_weights
 
 if TYPE_CHECKING:
     from fpgs_flow.evaluation.views import ViewSet
@@ -61,6 +62,7 @@ def _autoencoder(ctx: StageContext) -> SemanticAutoencoder | None:
     inputs={"views": "views", "dictionary": "style_dictionary", "autoencoder": Input("autoencoder", required=False)},
     outputs={"views": "views", "views.parquet": "file"},
     partitioning=("style", "sequence_style", "chunk_style"),
+    external_inputs=style_net_weights,
 )
 def baseline2d(ctx: StageContext) -> None:
     """Stylise every original render on its own (the 2D per-frame baseline)."""
@@ -169,6 +171,34 @@ def style_references(ctx: StageContext, style: str, root: str | None) -> list[Pa
     return [Path(f) for f in files if not str(f).endswith(".labels.png")]
 
 
+def style_dataset_files(dataset, partition, *, references: bool = False) -> dict[str, Path | None]:
+    """The files of the dataset's ``styles/`` folder an evaluation reads, by
+    their place in the dataset (``dataset:styles/sunset/test_views/x.png``):
+    the palette ground truth of the partition's style (of every style without
+    one) and, with ``references`` and no style partition, the references
+    :func:`style_references` falls back to and their label maps. Part of the
+    key: a replaced ground truth evaluates again."""
+    root = (dataset or {}).get("root")
+    folder = Path(root) / "styles" if root else None
+    if folder is None or not folder.is_dir():
+        return {}
+    styles = [partition["style"]] if "style" in partition else sorted(d.name for d in folder.iterdir() if d.is_dir())
+    subdirs = ["test_views"] + (["images", "semantics"] if references and "style" not in partition else [])
+    files = sorted(f for s in styles for d in subdirs if (folder / s / d).is_dir() for f in (folder / s / d).iterdir()
+                   if f.is_file())
+    return {f"dataset:{f.relative_to(root).as_posix()}": f for f in files}
+
+
+def reference_label_maps(image: Path) -> list[Path]:
+    """Where an evaluation looks for a reference's label map
+    (fpgs_flow.evaluation.evaluate.reference_label_map), present or not."""
+    return [image.with_name(image.stem + ".labels.png"), image.parent.parent / "semantics" / image.name]
+
+
+def _evaluate_files(params: StageParams, dataset, partition) -> dict[str, Path | None]:
+    return style_dataset_files(dataset, partition, references=True)
+
+
 @stage(
     "evaluate",
     version="2",
@@ -177,6 +207,8 @@ def style_references(ctx: StageContext, style: str, root: str | None) -> list[Pa
             "autoencoder": Input("autoencoder", required=False)},
     outputs={"metrics.json": "evaluation", "metrics.parquet": "file", "figures": "figures"},
     partitioning=("style", "none"),
+    external_inputs=_evaluate_files,
+    companions=reference_label_maps,
 )
 def evaluate(ctx: StageContext) -> None:
     """Warp error (3D vs 2D baseline), palette ground truth, content, style fidelity, semantics."""

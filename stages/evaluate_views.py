@@ -19,7 +19,7 @@ from fpgs_flow.evaluation.evaluate import EvalOptions
 from fpgs_flow.params import config_from
 
 from ._kinds import context_dataset_root
-from .evaluate import style_references, write_evaluation
+from .evaluate import reference_label_maps, style_dataset_files, style_references, write_evaluation
 
 #: the files of an evaluate_views part, beside its metrics.parquet
 PART_JSON, PART_POOLS = "part.json", "pools.npz"
@@ -36,6 +36,7 @@ class EvaluateViewsParams(EvalOptions):
     inputs={"original": "views", "stylized": "views", "baseline": Input("views", required=False)},
     outputs={PART_JSON: "evaluation_part", PART_POOLS: "file", "metrics.parquet": "file", "figures": "figures"},
     partitioning=("chunk_style",),
+    external_inputs=lambda params, dataset, partition: style_dataset_files(dataset, partition),  # the palette ground truth
 )
 def evaluate_views(ctx: StageContext) -> None:
     """The warp errors of this chunk's share of the consistency pairs, the
@@ -74,6 +75,7 @@ def evaluate_views(ctx: StageContext) -> None:
     inputs={"parts": "evaluation_part", "original": "views", "stylized": "views"},
     outputs={"metrics.json": "evaluation", "metrics.parquet": "file", "figures": "figures"},
     partitioning=("style",),
+    companions=reference_label_maps,  # the style fidelity reads the references' label maps
 )
 def collect_evaluation(ctx: StageContext) -> None:
     """One style's metrics from its ``evaluate_views`` chunks (their options

@@ -10,6 +10,7 @@ from fpgs_flow.params import bool_field, float_field, int_field
 from fpgs_flow.semantics.encoders import EncoderConfig
 
 from ._kinds import context_dataset_root
+from ._weights import encoder_weights
 
 
 class FeaturesParams(StageParams):
@@ -24,11 +25,8 @@ class FeaturesParams(StageParams):
     guided_eps: float = float_field(1e-3, gt=0)
 
 
-def _weights(params, dataset, partition) -> list[Path]:
-    from fpgs_flow.semantics.encoders import weights_file_for
-
-    w = weights_file_for(params.encoder)
-    return [Path(w)] if w and Path(w).is_file() else []
+def _weights(params, dataset, partition) -> dict[str, Path | None]:
+    return encoder_weights(params)
 
 
 @stage("features", version="3", params=FeaturesParams, inputs={"manifest": "manifest"},
@@ -57,6 +55,7 @@ def features(ctx: StageContext) -> None:
     except (FileNotFoundError, ValueError) as e:
         raise StageError(str(e)) from None
     report = {"encoder": enc.info(), "frames": len(store), "height": store.height, "width": store.width,
-              "dim": store.dim, "guided": store.attrs["guided"], "seconds": round(time.perf_counter() - t0, 3)}
+              "dim": store.dim, "guided": store.attrs["guided"]}
     ctx.output("report.json").write_text(json.dumps(report, indent=2))
-    ctx.record(encoder=enc.info()["encoder"], weights_sha256=enc.info().get("weights_sha256"), frames=len(store))
+    ctx.record(encoder=enc.info()["encoder"], weights_sha256=enc.info().get("weights_sha256"), frames=len(store),
+               seconds=round(time.perf_counter() - t0, 3))

@@ -66,7 +66,7 @@ def lift_views(ctx: StageContext) -> None:
     del views
     cache.unlink(missing_ok=True)
     report = {"views": len(rows), "views_used": sums.views_used, "gaussians": src.n, "touched": len(sums.rows),
-              "bytes_read": int(src.bytes_read - before), "seconds": round(seconds, 3),
+              "bytes_read": int(src.bytes_read - before),
               "partition": dict(ctx.partition)}
     ctx.output("report.json").write_text(json.dumps(report, indent=2))
     ctx.record(views=len(rows), touched=len(sums.rows), lift_seconds=round(seconds, 3))

@@ -172,7 +172,7 @@ def reconstruct(ctx: StageContext) -> None:
     metrics = {
         "psnr_test": ev["psnr"], "psnr_test_per_view": ev["psnr_per_view"],
         "n_train_views": len(train_views), "n_test_views": len(test_views),
-        "iterations": result.iterations, "train_seconds": round(result.seconds, 2),
+        "iterations": result.iterations,
         "resumed_from": result.resumed_from, "n_gaussians": result.n_gaussians,
         "partition": dict(ctx.partition), "extent": extent,
         "foreign_pixel_share": foreign_share,
@@ -180,6 +180,7 @@ def reconstruct(ctx: StageContext) -> None:
         "prior_iterations": cfg.schedule_offset if prior is not None else None,
     }
     ctx.output("metrics.json").write_text(json.dumps(metrics, indent=1))
-    ctx.record(psnr_test=ev["psnr"], n_gaussians=result.n_gaussians, iterations=result.iterations)
+    ctx.record(psnr_test=ev["psnr"], n_gaussians=result.n_gaussians, iterations=result.iterations,
+               train_seconds=round(result.seconds, 2))
     held_out = f"{ev['psnr']:.2f} dB" if isinstance(ev.get("psnr"), (int, float)) else "not measured"
     ctx.progress(1.0, f"done: {result.n_gaussians} Gaussians, held-out PSNR {held_out}")

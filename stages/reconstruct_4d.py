@@ -107,7 +107,7 @@ def reconstruct_4d(ctx: StageContext) -> None:
         "sequence": sequence, "psnr_test": ev.get("psnr"), "psnr_test_per_view": ev.get("psnr_per_view", []),
         "psnr_dynamic_boxes": ev.get("psnr_dynamic"), "dynamic_pixel_fraction": ev.get("dynamic_fraction"),
         "n_train_views": len(train_views), "n_test_views": len(test_views), "iterations": result.iterations,
-        "train_seconds": round(result.seconds, 2), "resumed_from": result.resumed_from,
+        "resumed_from": result.resumed_from,
         "n_gaussians": result.n_gaussians,
         "n_dynamic_gaussians": int((result.gaussians.instance_ids >= 0).sum()) if result.gaussians.instance_ids is not None else 0,
         "instances": {str(k): v for k, v in sources.items()}, "box_corrections": hook.correction_magnitudes(),
@@ -115,6 +115,6 @@ def reconstruct_4d(ctx: StageContext) -> None:
     }
     ctx.output("metrics.json").write_text(json.dumps(metrics, indent=1))
     ctx.record(psnr_test=ev.get("psnr"), psnr_dynamic_boxes=ev.get("psnr_dynamic"), n_gaussians=result.n_gaussians,
-               instances=len(tracks.tracks))
+               instances=len(tracks.tracks), train_seconds=round(result.seconds, 2))
     ctx.progress(1.0, f"done: {result.n_gaussians} Gaussians, {len(tracks.tracks)} instances, PSNR {ev.get('psnr')}")
 

@@ -6,6 +6,8 @@ from __future__ import annotations
 import json
 from typing import Literal
 
+from pydantic import field_validator
+
 from fpgs_flow.engine import StageContext, StageError, StageParams, stage
 from fpgs_flow.params import RGB, bool_field, float_field, int_field
 from fpgs_flow.portable import relative_path
@@ -25,8 +27,18 @@ class RenderParams(StageParams):
     #: SH degree cap; the paper evaluates consistency with degree 0
     sh_degree: int | None = int_field(None, ge=0, le=3)
     background: RGB = (0.0, 0.0, 0.0)
-    backend: Literal["auto", "cpu", "torch", "dense", "gsplat"] = "auto"
+    #: auto, cpu, numba, torch, dense, gsplat or a plugin's registered backend
+    backend: str = "auto"
     render_latents: bool = bool_field(True)
+
+    @field_validator("backend")
+    @classmethod
+    def _backend(cls, v: str) -> str:
+        if v in ("auto", "cpu", "numba", "torch", "dense", "gsplat"):
+            return v  # the built-ins: loading a pipeline imports no torch
+        from fpgs_flow.gaussians.render.backends import check_backend_name
+
+        return check_backend_name(v)
 
 
 @stage(

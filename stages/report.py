@@ -17,7 +17,7 @@ from fpgs_flow.params import int_field
 from fpgs_flow.portable import resolve_recorded
 
 from ._kinds import context_dataset_root
-from .evaluate import rebase_metrics
+from .evaluate import rebase_metrics, style_dataset_files
 
 
 class ReportParams(StageParams):
@@ -41,6 +41,8 @@ class ReportParams(StageParams):
             "manifest": Input("manifest", required=False)},  # the capture's cameras frame the still as the viewer's first view
     outputs={"report": "folder"},
     partitioning=("none",),
+    # the palette ground truth shown beside each view
+    external_inputs=lambda params, dataset, partition: style_dataset_files(dataset, partition),
     reads_upstream_meta=True,
     reads_pipeline_file=True,
 )

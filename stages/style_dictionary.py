@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Literal
 
 from pydantic import Field
@@ -9,6 +10,14 @@ from pydantic import Field
 from fpgs_flow.engine import StageContext, StageError, StageParams, stage
 from fpgs_flow.params import bool_field, float_field, int_field, seed_field
 from fpgs_flow.semantics.encoders import EncoderConfig
+
+from ._weights import dictionary_weights
+
+
+def _label_maps(image: Path) -> list[Path]:
+    """Where the dictionary looks for a reference's label map
+    (fpgs_flow.style.networks.label_map_for), present or not: each is in the key."""
+    return [image.with_name(image.stem + ".labels.png"), image.parent.parent / "semantics" / (image.stem + ".png")]
 
 
 class StyleDictionaryParams(StageParams):
@@ -34,6 +43,8 @@ class StyleDictionaryParams(StageParams):
     inputs={},
     outputs={"dictionary": "style_dictionary"},
     partitioning=("style",),
+    external_inputs=dictionary_weights,
+    companions=_label_maps,
 )
 def style_dictionary(ctx: StageContext) -> None:
     """Cluster each reference's semantic tokens and store per-cluster style codes."""

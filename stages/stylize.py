@@ -12,8 +12,12 @@ from fpgs_flow.params import bool_field, config_from, int_field, shared
 from fpgs_flow.portable import relative_path
 from fpgs_flow.style.options import StylizeOptions
 
+from ._weights import style_net_weights
+
 #: outputs of ``style_scene_cache``, read back by ``stylize``
 CACHE_OUTPUT, TEMPLATE_OUTPUT = "cache", "template.ply"
+#: the stylise report's timings: recorded in _meta.json, left out of report.json
+TIMINGS = ("seconds", "pass_seconds", "gaussians_per_s")
 
 
 class StyleSceneCacheParams(StageParams):
@@ -48,6 +52,7 @@ class StylizeParams(StylizeOptions, StageParams):
     inputs={"store": "gaussians", "autoencoder": Input("autoencoder", required=False)},
     outputs={CACHE_OUTPUT: "scene_cache", TEMPLATE_OUTPUT: "ply"},
     partitioning=("none", "sequence"),
+    external_inputs=style_net_weights,
 )
 def style_scene_cache(ctx: StageContext) -> None:
     """Decode and project the scene's semantic features once, for all styles."""
@@ -98,6 +103,7 @@ def _template(ctx: StageContext) -> Path | None:
     inputs={"store": "gaussians", "dictionary": "style_dictionary", "scene_cache": Input("scene_cache", required=False)},
     outputs={"store": "gaussians", "scene.ply": "ply", "report.json": "json"},
     partitioning=("style", "sequence_style"),
+    external_inputs=style_net_weights,
 )
 def stylize(ctx: StageContext) -> None:
     """Restyle every Gaussian of the scene with one style dictionary."""
@@ -124,9 +130,10 @@ def stylize(ctx: StageContext) -> None:
     if not p.write_ply:
         ctx.output("scene.ply").write_bytes(b"")  # declared output; empty when disabled
     info = {**report.to_dict(), "style_encoder": dictionary.meta.get("style_encoder"), **weights}
-    ctx.output("report.json").write_text(json.dumps(info, indent=1))
+    # the timings are the record's (_meta.json): the artifact holds only what its key determines
+    ctx.output("report.json").write_text(json.dumps({k: v for k, v in info.items() if k not in TIMINGS}, indent=1))
     if report.warning:
         ctx.progress(1.0, f"warning: {report.warning}")
-    ctx.record(**{k: info[k] for k in ("n", "semantic", "dictionary_rows", "seconds", "gaussians_per_s", "used_cached_stats",
-                                       "precision", "warning")},
+    ctx.record(**{k: info[k] for k in ("n", "semantic", "dictionary_rows", "seconds", "pass_seconds", "gaussians_per_s",
+                                       "used_cached_stats", "precision", "warning")},
                style_encoder=info["style_encoder"])

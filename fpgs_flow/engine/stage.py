@@ -261,8 +261,16 @@ class StageContext:
         self._extra_meta.update(info)
 
 
-#: Returns the external files a task depends on (fingerprinted into its key).
-ExternalInputs = Callable[[BaseModel, "Mapping[str, Any] | None", Mapping[str, str]], list[Path]]
+#: Returns the external files a task reads (fingerprinted into its key): a
+#: list of paths (dataset files, keyed by their place relative to the
+#: pipeline's folder), or a mapping name -> path, None for a file looked for
+#: and absent (files found outside the project, e.g. weights: keyed by name).
+ExternalInputs = Callable[[BaseModel, "Mapping[str, Any] | None", Mapping[str, str]],
+                          "list[Path] | Mapping[str, Path | None]"]
+#: The files a stage reads from beside one of its partition files (a
+#: reference image's label map): fingerprinted into its key too, absent ones
+#: included (a label map added later changes what the stage computes).
+Companions = Callable[[Path], list[Path]]
 
 
 @dataclass(frozen=True)
@@ -275,6 +283,7 @@ class StageType:
     outputs: tuple[str, ...]
     partitionings: tuple[str, ...]
     external_inputs: ExternalInputs | None = None
+    companions: Companions | None = None
     #: Partition dimensions this stage's artifacts define for downstream
     #: stages (through StageContext.publish_partitions).
     publishes: tuple[str, ...] = ()
@@ -307,6 +316,7 @@ def stage(
     outputs: Mapping[str, str] | Sequence[str] = (),
     partitioning: str | Sequence[str] = "none",
     external_inputs: ExternalInputs | None = None,
+    companions: Companions | None = None,
     publishes: Sequence[str] = (),
     reads_upstream_meta: bool = False,
     reads_pipeline_file: bool = False,
@@ -327,7 +337,10 @@ def stage(
     facts (timings, host, ``ctx.record`` facts) of every task upstream of it
     as ``ctx.upstream_meta`` and makes them part of its key, so it is expanded
     once those tasks have finished and runs again when their facts change.
-    ``reads_pipeline_file`` hands it the pipeline file's name as
+    ``external_inputs`` names the files outside the pipeline's artifacts it
+    reads (see :data:`ExternalInputs`), ``companions`` those it reads beside
+    each partition file (see :data:`Companions`): every file a stage reads is
+    part of its key. ``reads_pipeline_file`` hands it the pipeline file's name as
     ``ctx.pipeline_file`` (part of its key: renaming the file re-runs it).
     """
     parts = (partitioning,) if isinstance(partitioning, str) else tuple(partitioning)
@@ -353,6 +366,7 @@ def stage(
             outputs=tuple(outs),
             partitionings=parts,
             external_inputs=external_inputs,
+            companions=companions,
             publishes=tuple(publishes),
             reads_upstream_meta=bool(reads_upstream_meta),
             reads_pipeline_file=bool(reads_pipeline_file),

@@ -14,8 +14,9 @@ from typing import Any
 
 from fpgs_flow.oserrors import with_path
 
-from .artifacts import ArtifactStore, commit, write_meta_last
-from .hashing import digest_of_files, file_digests
+from . import readtrace
+from .artifacts import META_FILE, ArtifactStore, commit, write_meta_last
+from .hashing import digest_of_files, file_digests, file_identity, file_sha256
 from .lock import holds
 from .stage import InputSource, StageContext, StageError
 
@@ -62,6 +63,66 @@ def _emit_progress(task_id: str, fraction: float, message: str) -> None:
         pass
 
 
+def _artifact_of(path: Path, root: Path) -> Path | None:
+    """The artifact folder (``<root>/<stage>/<partition>/<key>``) holding
+    ``path``, or None for a path outside the store."""
+    try:
+        parts = path.relative_to(root).parts
+    except ValueError:
+        return None
+    return root.joinpath(*parts[:3]) if len(parts) >= 3 else None
+
+
+def input_problem(artifact: Path) -> str | None:
+    """Whether an input artifact's files still are the ones its ``_meta.json``
+    recorded, as a phrase naming the first that is not; None when they are.
+    A file whose (size, mtime, inode, ctime) are as recorded is taken as
+    unchanged (the memo of docs/reliability.md 'Cache validity'); any other
+    is hashed. An artifact that recorded no per-file digests passes."""
+    meta = ArtifactStore.read_meta(artifact)
+    files = (meta or {}).get("outputs_files")
+    if not isinstance(files, dict):
+        return None
+    stats = meta.get("outputs_stat") or {}
+    present = set()
+    for dirpath, _dirs, names in os.walk(artifact):
+        for fn in names:
+            rel = (Path(dirpath) / fn).relative_to(artifact).as_posix()
+            if rel != META_FILE:
+                present.add(rel)
+    for rel in sorted(present | set(files)):
+        if rel not in files:
+            return f"{artifact / rel} is not one of its files (added after it was built)"
+        if rel not in present:
+            return f"{artifact / rel} is missing"
+        try:
+            st = (artifact / rel).stat()
+            if stats.get(rel) == file_identity(st):
+                continue
+            if file_sha256(artifact / rel) != files[rel]:
+                return f"{artifact / rel} no longer matches its recorded digest"
+        except OSError as exc:
+            return f"{artifact / rel} is unreadable ({exc.strerror or exc})"
+    return None
+
+
+def check_inputs(spec: TaskSpec, root: Path) -> None:
+    """Refuse to consume an input artifact whose files changed since it was
+    built (a result computed from it would be stored under a key that names
+    the intact input): a StageError naming the file, so that ``resume``
+    (which re-hashes cached artifacts) rebuilds the input, then this task."""
+    seen: set[Path] = set()
+    for name, v in sorted(spec.inputs.items()):
+        for p in (v.values() if isinstance(v, dict) else [v]):
+            artifact = _artifact_of(Path(p), root)
+            if artifact is None or artifact in seen:
+                continue
+            seen.add(artifact)
+            problem = input_problem(artifact)
+            if problem is not None:
+                raise StageError(f"input {name!r}: {problem}; `fpgs-flow resume` rebuilds it")
+
+
 def execute_task(spec: TaskSpec, *upstream: Any) -> dict[str, Any]:
     """Run one stage partition into a temporary folder, then rename it into
     place. ``upstream`` only orders the task after its dependencies."""
@@ -80,6 +141,7 @@ def execute_task(spec: TaskSpec, *upstream: Any) -> dict[str, Any]:
 
     if spec.inject_failure:
         raise StageError(f"injected failure in {spec.task_id} (FPGS_FLOW_FAIL)")
+    check_inputs(spec, store.root)
 
     threads = spec.num_threads
     if spec.share_threads:  # a task alone on the machine gets every core, two share them
@@ -113,12 +175,19 @@ def execute_task(spec: TaskSpec, *upstream: Any) -> dict[str, Any]:
             _progress=lambda f, m: _emit_progress(spec.task_id, f, m),
         )
         started = time.time()
-        st.func(ctx)
+        if readtrace.ENABLED:  # the input-closure check of the tests (--workers 0)
+            with readtrace.tracing(spec, tmp):
+                st.func(ctx)
+        else:
+            st.func(ctx)
         finished = time.time()
         missing = [o for o in st.outputs if not (tmp / o).exists()]
         if missing:
             raise StageError(f"stage {spec.stage!r} did not write its declared output(s): {', '.join(missing)}")
         files = file_digests(tmp)  # per file, so `fpgs-flow verify` can name the one that changed
+        # what each file's stat was when hashed: a consumer checks its inputs
+        # against these without re-reading them (see input_problem)
+        stats = {rel: file_identity((tmp / rel).stat()) for rel in files}
         meta = {
             "key": spec.key,
             "stage": spec.stage,
@@ -128,6 +197,7 @@ def execute_task(spec: TaskSpec, *upstream: Any) -> dict[str, Any]:
             "outputs": list(st.outputs),
             "outputs_digest": digest_of_files(files),
             "outputs_files": files,
+            "outputs_stat": stats,
             "published": ctx._published,
             "record": ctx._extra_meta,
             "started": started,

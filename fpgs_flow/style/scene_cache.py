@@ -13,7 +13,6 @@ content statistics. Each extra style then costs only the style-dependent work
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 from typing import Any, Literal
 
@@ -123,7 +122,15 @@ def build_scene_cache(
             basis, explained, dtype = torch.eye(dim, dtype=torch.float64), 1.0, "float32"
         else:
             cov = (s2 - torch.outer(s1, s1) / count) / max(1, count - 1)
-            evals, evecs = torch.linalg.eigh(cov)
+            # LAPACK's threaded eigensolver gives last-bit different results
+            # for another thread count (--workers 0 vs 2): one thread for this
+            # small (dim x dim) problem, so one key gives one basis
+            threads = torch.get_num_threads()
+            torch.set_num_threads(1)
+            try:
+                evals, evecs = torch.linalg.eigh(cov)
+            finally:
+                torch.set_num_threads(threads)
             order = torch.argsort(evals, descending=True)
             evals, evecs = evals[order].clamp_min(0), evecs[:, order]
             basis = evecs[:, :rank]
@@ -138,7 +145,6 @@ def build_scene_cache(
         attrs.update({"rank": int(r), "feature_dim": int(dim), "explained_variance": explained, "dtype": dtype})
     moments = RunningMoments.empty(128)
     fields = ["sh_dc", "opacity_logits"] + (["latents"] if semantic else [])
-    t0 = time.perf_counter()
     for i, (s, e) in enumerate(ranges):
         chunk = store.read(fields, s, e)
         if semantic:
@@ -153,6 +159,5 @@ def build_scene_cache(
     if nets is not None:
         attrs["content_moments"] = {nets.mlp_fingerprint(): moments.to_dict()}
         attrs["opacity_threshold"] = opacity_threshold
-    attrs["build_seconds"] = time.perf_counter() - t0
     g.attrs.update(attrs)
     return SceneCache(g, out)
