@@ -1,13 +1,16 @@
 """Command-line commands of the data area (registered on the main app):
-``fpgs-flow ingest colmap|kitti360|nerfstudio`` and ``fpgs-flow synth city|drive|surfels``."""
+``fpgs-flow ingest READER`` (one command per registered reader:
+colmap, kitti360, nerfstudio and plugins') and ``fpgs-flow synth city|drive|surfels``."""
 
 from __future__ import annotations
 
+import inspect
 import time
 from pathlib import Path
-from typing import Callable, NoReturn, Optional
+from typing import Any, Callable, NoReturn, Optional, get_args, get_origin
 
 import typer
+from pydantic.fields import FieldInfo
 
 from .outputs import OVERWRITE, check_folder, has_json, replace_with
 
@@ -57,18 +60,15 @@ def _summary(m, seconds: float) -> None:
     )
 
 
-def _run_ingest(reader: str, root: Path, out: Path, overwrite: bool = False, **opts) -> None:
-    from fpgs_flow.data.ingest import ingest, ingest_sequences
+def _run_ingest(reader: str, root: Path, out: Path, overwrite: bool = False, **opts: Any) -> None:
+    from fpgs_flow.data.ingest import ingest
 
     # an earlier manifest is updated in place; a folder of other files is not written into
     check_folder(out, overwrite, has_json("dataset.json", "schema_version"), "an fpgs-flow manifest")
     update, stop = _progress()
     t0 = time.perf_counter()
     try:
-        if reader == "kitti360":
-            m = ingest_sequences(root, opts.pop("sequences"), out, progress=update, **opts)
-        else:
-            m = ingest(reader, root, out, progress=update, **opts)
+        m = ingest(reader, root, out, progress=update, **opts)
     except USER_ERRORS as e:
         stop()
         _fail(e, out)
@@ -76,47 +76,70 @@ def _run_ingest(reader: str, root: Path, out: Path, overwrite: bool = False, **o
     _summary(m, time.perf_counter() - t0)
 
 
-@ingest_app.command("colmap")
-def ingest_colmap(
-    root: Path = typer.Argument(..., help="Dataset root holding images/ and sparse/0/ (or sparse/)."),
-    out: Path = typer.Option(..., "--out", help="Manifest folder to write."),
-    test_every: int = typer.Option(8, min=0, help="Every N-th image (sorted by name) is a test image; 0 = none."),
-    images: str = typer.Option("images", help="Image folder under ROOT."),
-    undistort: str = typer.Option("opencv", help="opencv: undistort distorted cameras to pinhole into --cache; carry: keep the coefficients (for a distortion-aware renderer)."),
-    cache: Optional[Path] = typer.Option(None, help="Undistortion cache folder (default OUT/undistorted)."),
-    overwrite: bool = OVERWRITE,
-) -> None:
-    """COLMAP model (text or binary) + images."""
-    _run_ingest("colmap", root, out, overwrite, test_every=test_every, images_dir=images, undistort=undistort, cache_dir=cache or out / "undistorted")
+def _cli_option(name: str, info: FieldInfo, required: bool) -> tuple[Any, Any]:
+    """(annotation, typer option) of a reader option field: ``--field-name``
+    (or the field's ``flag``), its description as help; lists are given
+    comma-separated, and the reader's options model parses every value."""
+    from .modeloptions import field_help, option_name
+
+    flag = (info.json_schema_extra or {}).get("flag") if isinstance(info.json_schema_extra, dict) else None
+    flag = str(flag or option_name(name))
+    default = info.get_default(call_default_factory=True)
+    if required:  # a per-sequence reader's --sequence, repeatable
+        return list[str], typer.Option(..., flag, help=info.description)
+    kinds = [a for a in (get_args(info.annotation) or (info.annotation,)) if a is not type(None)]
+    kind = kinds[0] if len(kinds) == 1 else str
+    bounds: dict[str, Any] = {}
+    if kind in (int, float):
+        for meta in info.metadata:
+            bounds.update({k: v for k, v in (("min", getattr(meta, "ge", None)), ("max", getattr(meta, "le", None))) if v is not None})
+    elif kind is bool:
+        return bool, typer.Option(default, f"{flag}/--no-{flag[2:]}", help=info.description)
+    elif get_origin(kind) in (list, tuple):
+        kind, default = str, ",".join(str(x) for x in default) if default is not None else None
+    elif kind is not Path:
+        kind = str
+    return Optional[kind], typer.Option(default, flag, help=field_help(info) if not bounds else info.description, **bounds)
 
 
-@ingest_app.command("kitti360")
-def ingest_kitti360(
-    root: Path = typer.Argument(..., help="KITTI-360 root (calibration/, data_poses/, data_2d_raw/ ...)."),
-    sequence: list[str] = typer.Option(..., "--sequence", help="Sequence name, e.g. 2013_05_28_drive_0000_sync (repeatable)."),
-    out: Path = typer.Option(..., "--out", help="Manifest folder to write."),
-    frames: Optional[str] = typer.Option(None, help="Frame range START:END (inclusive)."),
-    cameras: str = typer.Option("00,01", help="Comma-separated perspective cameras."),
-    test_every: int = typer.Option(8, min=0, help="Every N-th posed frame is a test frame; 0 = none."),
-    overwrite: bool = OVERWRITE,
-) -> None:
-    """KITTI-360 sequence(s), rectified perspective cameras."""
-    cams = tuple(c.strip().zfill(2) for c in cameras.split(",") if c.strip())
-    _run_ingest("kitti360", root, out, overwrite, sequences=list(sequence), frames=frames, cameras=cams, test_every=test_every)
+def ingest_command(reader: Any) -> Callable[..., None]:
+    """The ``fpgs-flow ingest NAME ROOT --out DIR`` command of a registered
+    reader, with one option per field of its options model."""
+    from fpgs_flow.data.readers import CACHE_OPTION
+
+    fields = reader.options.model_fields
+    kw = inspect.Parameter.KEYWORD_ONLY
+    params = [inspect.Parameter("root", kw, annotation=Path, default=typer.Argument(..., help=reader.root_help)),
+              inspect.Parameter("out", kw, annotation=Path, default=typer.Option(..., "--out", help="Manifest folder to write."))]
+    for name, info in fields.items():
+        annotation, default = _cli_option(name, info, reader.per_sequence and name == "sequence")
+        params.append(inspect.Parameter(f"option_{name}", kw, annotation=annotation, default=default))
+    params.append(inspect.Parameter("overwrite", kw, annotation=bool, default=OVERWRITE))
+
+    def command(**given: Any) -> None:
+        root, out, overwrite = given.pop("root"), given.pop("out"), given.pop("overwrite")
+        values = {name: given[f"option_{name}"] for name in fields if given[f"option_{name}"] is not None}
+        if reader.per_sequence:
+            values["sequences"] = list(values.pop("sequence"))
+        if CACHE_OPTION in fields and CACHE_OPTION not in values:
+            values[CACHE_OPTION] = out / "undistorted"  # inside the manifest folder, not beside the dataset
+        _run_ingest(reader.name, root, out, overwrite, **values)
+
+    setattr(command, "__signature__", inspect.Signature(params))  # what typer reads the options from
+    command.__name__ = f"ingest_{reader.name}"
+    command.__doc__ = reader.summary
+    return command
 
 
-@ingest_app.command("nerfstudio")
-def ingest_nerfstudio(
-    root: Path = typer.Argument(..., help="Folder holding transforms.json."),
-    out: Path = typer.Option(..., "--out", help="Manifest folder to write."),
-    test_every: int = typer.Option(8, min=0, help="Every N-th frame (sorted by file path) is a test frame; 0 = none."),
-    transforms: str = typer.Option("transforms.json", help="Name of the transforms file."),
-    undistort: str = typer.Option("opencv", help="opencv: undistort distorted cameras to pinhole into --cache; carry: keep the coefficients (for a distortion-aware renderer)."),
-    cache: Optional[Path] = typer.Option(None, help="Undistortion cache folder (default OUT/undistorted)."),
-    overwrite: bool = OVERWRITE,
-) -> None:
-    """nerfstudio transforms.json capture."""
-    _run_ingest("nerfstudio", root, out, overwrite, test_every=test_every, transforms=transforms, undistort=undistort, cache_dir=cache or out / "undistorted")
+def _add_ingest_commands() -> None:
+    """One ``ingest`` subcommand per registered reader (the built-ins, then
+    the ``fpgs_flow.readers`` entry points')."""
+    from fpgs_flow.data.readers import load_readers
+
+    have = {c.name for c in ingest_app.registered_commands}
+    for name, reader in sorted(load_readers().items()):
+        if name not in have:
+            ingest_app.command(name, help=reader.summary)(ingest_command(reader))
 
 
 def _run_synth(kind: str, out: Path, size: str, seed: int, overwrite: bool = False) -> None:
@@ -234,5 +257,6 @@ def synth_surfels(
 
 def register(app: typer.Typer) -> None:
     """Add this area's commands to the main `fpgs-flow` app."""
+    _add_ingest_commands()
     app.add_typer(ingest_app, name="ingest")
     app.add_typer(synth_app, name="synth")

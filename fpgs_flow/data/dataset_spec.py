@@ -3,7 +3,7 @@
 Example::
 
     name: sample_city
-    reader: colmap                      # colmap | kitti360 | nerfstudio
+    reader: colmap                      # colmap | kitti360 | nerfstudio | a plugin's
     root: ../workspace/datasets/sample_city   # relative to this YAML file
     sequences: ["0"]
     frames: "0:63"                      # START:END, inclusive (optional)
@@ -93,7 +93,9 @@ class SceneSpec(BaseModel):
 class DatasetSpec(BaseModel):
     model_config = ConfigDict(extra="forbid")
     name: str
-    reader: Literal["colmap", "kitti360", "nerfstudio"]
+    #: a registered reader (:mod:`fpgs_flow.data.readers`; a pipeline's
+    #: plugins are imported before its dataset manifest is read)
+    reader: str
     root: str
     sequences: list[str] = Field(default_factory=list)
     frames: str | None = None
@@ -110,6 +112,13 @@ class DatasetSpec(BaseModel):
         if self.synthetic is not None and self.synthetic.surfels is not None and self.scene is None:
             raise ValueError("synthetic.surfels writes the scene block's ply: add scene: {ply: ...}")
         return self
+
+    @field_validator("reader")
+    @classmethod
+    def _reader(cls, v: str) -> str:
+        from .readers import check_reader_name  # late: loads the reader modules and plugins
+
+        return check_reader_name(v)
 
     @field_validator("frames")
     @classmethod

@@ -45,6 +45,18 @@ def unsupported_model(where: str, model: str, supported: tuple[str, ...], advice
                           f"camera (it reads {', '.join(supported)}); {advice}")
 
 
+#: ``undistort=`` of the readers whose cameras may be distorted
+UNDISTORT_MODES = ("opencv", "carry")
+
+
+def check_undistort_mode(mode: str) -> str:
+    """``mode`` when it is one of :data:`UNDISTORT_MODES`; the one message otherwise."""
+    if mode not in UNDISTORT_MODES:
+        raise UserInputError(f"undistort must be 'opencv' (undistort to pinhole, the default) or 'carry' (keep the "
+                             f"distortion), got {mode!r}")
+    return mode
+
+
 def _criteria() -> tuple[int, int, float]:
     import cv2
 

@@ -1,14 +1,16 @@
 """``fpgs-flow init``: a data manifest and a pipeline for a user's own capture.
 
-From a dataset folder (COLMAP, KITTI-360 or nerfstudio layout), an optional
+From a dataset folder (any registered reader's layout: COLMAP, KITTI-360,
+nerfstudio or a plugin's, see :mod:`fpgs_flow.data.readers`), an optional
 scene trained elsewhere (.ply) and a folder of style references, write
 
 - ``data_manifests/<name>.yaml`` beside the pipeline: the reader, the root,
   the sequences and the ``scene:`` block, every path relative to that file;
 - ``<name>.yaml``: the pipeline, modelled on the repository's
-  ``pipeline.yaml`` (COLMAP / nerfstudio: reconstruct or import, semantic
-  field, stylise, render, evaluate, report) or ``pipeline_drive.yaml``
-  (KITTI-360: per-sequence 4D reconstruction, ``batch-stylize``).
+  ``pipeline.yaml`` (a reader of one scene, COLMAP / nerfstudio: reconstruct
+  or import, semantic field, stylise, render, evaluate, report) or
+  ``pipeline_drive.yaml`` (a per-sequence reader, KITTI-360: per-sequence 4D
+  reconstruction, ``batch-stylize``).
 
 The semantic encoder is picked from what is there: label maps -> ``labels``
 (exact, offline); DINO weights found -> ``dino_vits8``; else the pipeline
@@ -24,13 +26,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
+from fpgs_flow.data.readers import DatasetReader, get_reader
 from fpgs_flow.errors import UserInputError
 from fpgs_flow.imagefiles import IMAGE_SUFFIXES
 from fpgs_flow.portable import relative_path
 
-from fpgs_flow.data.common import SEMANTIC_DIRS
-
-Reader = Literal["colmap", "kitti360", "nerfstudio"]
+#: a registered reader's name
+Reader = str
 Semantic = Literal["labels", "dino_vits8", "off"]
 
 #: reconstruct / autoencoder knobs per preset: ``full`` is the libraries'
@@ -91,21 +93,13 @@ def style_names(folder: Path) -> list[str]:
     return names
 
 
-def _has_images(folder: Path) -> bool:
-    return folder.is_dir() and any(p.suffix.lower() in IMAGE_SUFFIXES for p in folder.rglob("*"))
+def _reader(cap: Capture) -> DatasetReader:
+    return get_reader(cap.reader)
 
 
 def has_label_maps(cap: Capture) -> bool:
-    """Whether the capture has per-frame label maps (the readers' places for them)."""
-    if cap.reader == "colmap":
-        return any(_has_images(cap.root / d) for d in SEMANTIC_DIRS)
-    if cap.reader == "kitti360":
-        return bool(cap.sequences) and all(_has_images(cap.root / "data_2d_semantics" / "train" / s) for s in cap.sequences)
-    try:
-        frames = json.loads((cap.root / "transforms.json").read_text()).get("frames", [])
-    except (OSError, ValueError, AttributeError):
-        return False
-    return bool(frames) and all(isinstance(f, dict) and f.get("semantic_file_path") for f in frames)
+    """Whether the capture has per-frame label maps (where its reader looks for them)."""
+    return _reader(cap).has_label_maps(cap.root, cap.sequences)
 
 
 def dino_weights_found() -> bool:
@@ -127,19 +121,24 @@ def pick_semantic(cap: Capture) -> Semantic:
 
 def check_capture(cap: Capture) -> None:
     """One-line errors for a folder that does not hold what its option says."""
+    reader = _reader(cap)
     if not cap.root.is_dir():
         raise UserInputError(f"--{cap.reader} {cap.root}: not a folder")
-    needs = {"colmap": "sparse", "kitti360": "calibration/perspective.txt", "nerfstudio": "transforms.json"}[cap.reader]
-    if not (cap.root / needs).exists():
-        raise UserInputError(f"--{cap.reader} {cap.root}: no {needs} there; is it a {cap.reader} dataset folder?")
-    if cap.reader == "kitti360":
+    if not reader.detect(cap.root):
+        raise UserInputError(f"--{cap.reader} {cap.root}: no {reader.layout} there; is it a {cap.reader} dataset folder?")
+    if reader.per_sequence:
         if not cap.sequences:
-            raise UserInputError("--kitti360 needs at least one --sequence (e.g. 2013_05_28_drive_0000_sync)")
+            raise UserInputError(f"--{cap.reader} needs at least one --sequence (it has "
+                                 f"{', '.join(reader.sequences(cap.root)) or 'none'})")
         for s in cap.sequences:
-            if not (cap.root / "data_poses" / s).is_dir():
-                raise UserInputError(f"--sequence {s}: {cap.root / 'data_poses' / s} does not exist")
+            if s not in reader.sequences(cap.root):
+                raise UserInputError(f"--sequence {s}: not a sequence of {cap.root} (it has "
+                                     f"{', '.join(reader.sequences(cap.root)) or 'none'})")
         if cap.ply is not None:
-            raise UserInputError("--ply goes with --colmap or --nerfstudio (KITTI-360 sequences are reconstructed in 4D)")
+            raise UserInputError(f"--ply goes with a reader of one scene, not {cap.reader} (its sequences are "
+                                 f"reconstructed in 4D)")
+    elif cap.sequences:
+        raise UserInputError(f"--sequence goes with a per-sequence reader, not {cap.reader}")
     for opt, p in (("--ply", cap.ply), ("--transforms", cap.transforms)):
         if p is not None and not p.is_file():
             raise UserInputError(f"{opt} {p}: file not found")
@@ -152,10 +151,9 @@ def dataset_text(cap: Capture, name: str, at: Path) -> str:
     base = at.parent
     lines = [f"# written by `fpgs-flow init` for {name}; paths are relative to this file",
              f"name: {name}", f"reader: {cap.reader}", f"root: {relative_path(cap.root, base)}"]
-    if cap.reader == "kitti360":
-        lines += [f"sequences: {json.dumps(cap.sequences)}",
-                  '# frames: "0:199"        # START:END (inclusive) of every sequence; all frames when unset',
-                  'cameras: ["00", "01"]   # the perspective cameras (02/03 are fisheye)']
+    reader = _reader(cap)
+    if reader.per_sequence:
+        lines += [f"sequences: {json.dumps(cap.sequences)}", *reader.init_lines]
     else:
         lines.append('sequences: ["0"]')
     lines.append("test_every: 8            # every 8th frame is a test view (0: none)")
@@ -179,7 +177,7 @@ def pipeline_text(cap: Capture, name: str, dataset_rel: str, styles_rel: str, se
             f"#   fpgs-flow run {name}.yaml\n"
             f"workspace: workspace/{name}\ndataset: {dataset_rel}\n"
             f"# one style per sub-folder (or image) of this folder\nstyles: {styles_rel}\n\n")
-    if cap.reader == "kitti360":
+    if _reader(cap).per_sequence:
         return head + drive_pipeline(semantic, _encoder(semantic), PRESETS[preset])
     return head + scene_pipeline(semantic, _encoder(semantic), PRESETS[preset], imported=cap.ply is not None,
                                  title=json.dumps(title))

@@ -3,14 +3,16 @@
 ``render(gaussians, camera)`` returns RGB, expected depth, alpha and optional
 extra feature channels. The pipeline is the same on every backend: rigid
 per-instance transforms (4D) -> world covariances -> SH colours -> raster.
-Backends (``backend=``):
+Backends (``backend=``) are registered in :mod:`.backends`:
 
-- ``"auto"``: ``"gsplat"`` when the means are on CUDA, else ``"cpu"``.
-- ``"cpu"``: fused numba tile kernels (:mod:`.tiles_numba`), falling back to
-  ``"torch"`` when numba is not installed.
+- ``"auto"``: the best available backend for the tensors' device:
+  ``"gsplat"`` on CUDA, else as ``"cpu"``.
+- ``"cpu"``: ``"numba"``, fused numba tile kernels (:mod:`.tiles_numba`),
+  falling back to ``"torch"`` when numba is not installed.
 - ``"torch"``: plain-torch sparse pixel/Gaussian pairs (:mod:`.pairs`).
 - ``"dense"``: brute-force reference (:mod:`.dense`), tiny scenes only.
 - ``"gsplat"``: gsplat's CUDA ``rasterization``, imported lazily.
+- a plugin's (``@render_backend``; docs/gaussians.md, "Adding a render backend").
 """
 
 from __future__ import annotations
@@ -22,14 +24,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from fpgs_flow.errors import UserInputError
-
 from ..camera import Camera
 from ..tensors import GaussianTensors
-from .projection import covariance_3d, project
+from .backends import RenderBackend, Splats, backend_names, check_backend_name, rasterize, render_backend, resolve_backend
+from .projection import covariance_3d
 from .sh import eval_sh
-
-BACKENDS = ("auto", "cpu", "torch", "dense", "gsplat")
 
 
 @dataclass
@@ -41,26 +40,6 @@ class RenderResult:
     #: means2d (N, 2) screen positions (retain_grad() works on it), radii
     #: (N,) footprint in pixels, visible (N,) bool; used by densification.
     meta: dict[str, Any] = field(default_factory=dict)
-
-
-def _numba_available() -> bool:
-    try:
-        import numba  # noqa: F401
-    except ImportError:
-        return False
-    return True
-
-
-def resolve_backend(backend: str, device: torch.device) -> str:
-    if backend not in BACKENDS:
-        raise UserInputError(f"unknown render backend {backend!r}; choose one of {', '.join(BACKENDS)}")
-    if backend == "auto":
-        backend = "gsplat" if device.type == "cuda" else "cpu"
-    if backend == "cpu":
-        backend = "numba" if _numba_available() else "torch"
-    if backend in ("numba", "torch", "dense") and device.type != "cpu":
-        raise UserInputError(f"render backend {backend!r} needs CPU tensors (got {device}); use backend='gsplat' on CUDA")
-    return backend
 
 
 def apply_instance_transforms(gaussians: GaussianTensors, transforms: Mapping[int, Any] | None,
@@ -144,31 +123,7 @@ def render(
     depth_cam = (means @ w2c[:3, :3].T + w2c[:3, 3])[:, 2:3]
     channels = [colors, depth_cam] + ([features.to(dt)] if features is not None else [])
     values = torch.cat(channels, dim=1)
-    h, w = camera.height, camera.width
-
-    if be == "gsplat":
-        from .gsplat_backend import rasterize_gsplat
-
-        image, alpha, meta = rasterize_gsplat(means, covars, opacities, values,
-                                              camera, bg_all, near=near)
-    else:
-        proj = project(means, covars, opacities, camera, near=near)
-        visible = proj.visible
-        idx = torch.nonzero(visible, as_tuple=False)[:, 0]
-        args = (proj.means2d[idx], proj.conics[idx], opacities[idx], values[idx], proj.depths[idx])
-        if be == "dense":
-            from .dense import rasterize_dense
-
-            image, alpha = rasterize_dense(*args, w, h, bg_all)
-        elif be == "torch":
-            from .pairs import rasterize_pairs
-
-            image, alpha = rasterize_pairs(*args, proj.bbox[idx], w, h, bg_all)
-        else:
-            from .tiles_numba import rasterize_tiles
-
-            image, alpha = rasterize_tiles(*args, proj.bbox[idx], w, h, bg_all)
-        meta = {"means2d": proj.means2d, "radii": proj.radii, "visible": visible}
+    image, alpha, meta = rasterize(be, Splats(means, covars, opacities, values, bg_all, camera, near))
     rgb = image[..., :3]
     acc_depth = image[..., 3]
     depth = torch.where(alpha > 1e-6, acc_depth / alpha.clamp_min(1e-6), torch.zeros_like(acc_depth))
@@ -176,4 +131,5 @@ def render(
     return RenderResult(rgb=rgb, depth=depth, alpha=alpha, features=feats, meta=meta)
 
 
-__all__ = ["BACKENDS", "RenderResult", "apply_instance_transforms", "render", "resolve_backend"]
+__all__ = ["RenderBackend", "RenderResult", "Splats", "apply_instance_transforms", "backend_names", "check_backend_name",
+           "render", "render_backend", "resolve_backend"]
