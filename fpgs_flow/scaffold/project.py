@@ -65,6 +65,8 @@ class Capture:
     ply: Path | None = None
     ply_format: Literal["inria", "gsplat", "nerfstudio"] = "inria"
     transforms: Path | None = None
+    #: the option that named the folder, for messages (default ``--<reader>``)
+    flag: str | None = None
 
 
 @dataclass
@@ -122,13 +124,14 @@ def pick_semantic(cap: Capture) -> Semantic:
 def check_capture(cap: Capture) -> None:
     """One-line errors for a folder that does not hold what its option says."""
     reader = _reader(cap)
+    flag = cap.flag or f"--{cap.reader}"
     if not cap.root.is_dir():
-        raise UserInputError(f"--{cap.reader} {cap.root}: not a folder")
+        raise UserInputError(f"{flag} {cap.root}: not a folder")
     if not reader.detect(cap.root):
-        raise UserInputError(f"--{cap.reader} {cap.root}: no {reader.layout} there; is it a {cap.reader} dataset folder?")
+        raise UserInputError(f"{flag} {cap.root}: no {reader.layout} there; is it a {cap.reader} dataset folder?")
     if reader.per_sequence:
         if not cap.sequences:
-            raise UserInputError(f"--{cap.reader} needs at least one --sequence (it has "
+            raise UserInputError(f"{flag} needs at least one --sequence (it has "
                                  f"{', '.join(reader.sequences(cap.root)) or 'none'})")
         for s in cap.sequences:
             if s not in reader.sequences(cap.root):
