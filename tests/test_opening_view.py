@@ -157,3 +157,15 @@ def test_the_viewer_opens_a_new_tab_at_the_still(tmp_path):
     assert np.allclose(camera.up_direction, -want.cam_to_world[:3, 1], atol=1e-6)
     assert camera.fov == pytest.approx(2 * np.arctan(0.5 * 540 / want.fy))
     assert np.allclose(camera.look_at, target, atol=1e-6)  # the client orbits about the framed content's centre
+
+
+def test_the_camera_stands_above_the_highest_camera_on_the_same_line():
+    from fpgs_flow.evaluation.overview import box_camera
+
+    corners = np.array([[x, y, z] for x in (-5, 5) for y in (-5, 5) for z in (0, 2)], float)
+    near = box_camera(corners, 320, 180, forward=(1, 0, 0))
+    high = box_camera(corners, 320, 180, forward=(1, 0, 0), above=80.0)  # a drone pass far above the box
+    assert near.center[2] < 80 <= high.center[2]
+    assert np.allclose(near.cam_to_world[:3, :3], high.cam_to_world[:3, :3])  # the same view, from farther back
+    centre = corners.mean(0)
+    assert np.allclose(np.cross(near.center - centre, high.center - centre), 0, atol=1e-6)

@@ -48,7 +48,7 @@ FRAMING_MAX_POINTS = 1_000_000
 #: Gaussians more transparent than this do not count for the framing
 FRAMING_MIN_OPACITY = 0.1
 #: the ground content's bounds: these quantiles of its positions per axis
-GROUND_QUANTILE = 0.1
+GROUND_QUANTILE = 0.02
 _FIELDS = ("means", "quats", "log_scales", "opacity_logits", "sh_dc")
 
 
@@ -56,7 +56,7 @@ def means_bounds(means: np.ndarray, quantile: float = 0.05) -> tuple[np.ndarray,
     """Per-axis (low, high) of the positions between the ``quantile`` and
     1 - ``quantile`` quantiles: a few percent of far Gaussians (floaters) do
     not push the view back. (A sky shell can be far more than that: with
-    cameras, :func:`ground_bounds` leaves it out.)"""
+    cameras, :func:`ground_box` leaves it out.)"""
     xyz = np.asarray(means, np.float64).reshape(-1, 3)
     if len(xyz) == 0:
         return np.zeros(3), np.zeros(3)
@@ -85,16 +85,26 @@ def scene_axes(cam_to_worlds: Sequence[np.ndarray] | np.ndarray | None) -> tuple
 
 def overview_camera(means_bounds: tuple[Sequence[float], Sequence[float]], width: int, height: int, *,
                     up: Sequence[float] = (0.0, 0.0, 1.0), forward: Sequence[float] | None = None,
-                    fov_x_deg: float = OVERVIEW_FOV_X_DEG, elevation_deg: float = OVERVIEW_ELEVATION_DEG,
-                    margin: float = 0.04) -> Camera:
-    """The camera above and behind the centre of ``means_bounds`` (low, high
-    corners), looking at it along ``forward`` (default: the world axis most
-    perpendicular to ``up``) tilted ``elevation_deg`` down, at the nearest
-    distance where the bounds' eight corners are in the image, ``margin`` of
-    its half-width and half-height inside its edges (the box fills the frame,
-    no wider border of what lies beyond it)."""
+                    fov_x_deg: float = OVERVIEW_FOV_X_DEG, elevation_deg: float = OVERVIEW_ELEVATION_DEG) -> Camera:
+    """:func:`box_camera` of the axis-aligned box ``means_bounds`` (low, high corners)."""
     lo, hi = (np.asarray(b, np.float64).reshape(3) for b in means_bounds)
-    centre = (lo + hi) / 2
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    return box_camera(corners, width, height, up=up, forward=forward, fov_x_deg=fov_x_deg, elevation_deg=elevation_deg)
+
+
+def box_camera(corners: np.ndarray, width: int, height: int, *, up: Sequence[float] = (0.0, 0.0, 1.0),
+               forward: Sequence[float] | None = None, fov_x_deg: float = OVERVIEW_FOV_X_DEG,
+               elevation_deg: float = OVERVIEW_ELEVATION_DEG, margin: float = 0.04,
+               above: float | None = None) -> Camera:
+    """The camera above and behind the centre of a box (its eight ``corners``),
+    looking at it along ``forward`` (default: the world axis most
+    perpendicular to ``up``) tilted ``elevation_deg`` down, at the nearest
+    distance where the corners are in the image, ``margin`` of its half-width
+    and half-height inside its edges (the box fills the frame), and farther
+    back along the same line where needed to stand ``above`` that height
+    (along ``up``: the capture's highest camera)."""
+    corners = np.asarray(corners, np.float64).reshape(-1, 3)
+    centre = corners.mean(0)
     u = np.asarray(up, np.float64) / np.linalg.norm(up)
     if forward is None:
         forward = np.eye(3)[int(np.argmin(np.abs(u)))]
@@ -104,12 +114,13 @@ def overview_camera(means_bounds: tuple[Sequence[float], Sequence[float]], width
     back = -np.cos(e) * f + np.sin(e) * u  # from the centre towards the eye
     probe = Camera.look_at(centre + back, centre, up=u, width=width, height=height, fov_x_deg=fov_x_deg)
     rot = probe.cam_to_world[:3, :3]  # its axes do not depend on the distance
-    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]) - centre
-    cx, cy, cz = (corners @ rot).T  # camera axes of each corner, relative to the centre
+    cx, cy, cz = ((corners - centre) @ rot).T  # camera axes of each corner, relative to the centre
     tan_x = (1 - margin) * probe.cx / probe.fx
     tan_y = (1 - margin) * probe.cy / probe.fy
     # a corner is in the image when its depth (cz + dist) >= |cx| / tan_x and >= |cy| / tan_y
     dist = max(float(np.max(np.maximum(np.abs(cx) / tan_x, np.abs(cy) / tan_y) - cz)), 1e-3)
+    if above is not None and elevation_deg > 0:
+        dist = max(dist, 1.05 * (above - centre @ u) / np.sin(e))
     return Camera.look_at(centre + dist * back, centre, up=u, width=width, height=height, fov_x_deg=fov_x_deg)
 
 
@@ -141,42 +152,58 @@ def _position_hash(means: np.ndarray) -> np.ndarray:
     return h ^ (h >> np.uint64(32))
 
 
-def ground_bounds(points: np.ndarray, camera_centres: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-    """Per-axis (low, high) of a scene's ground content (see the module
-    docstring): the :data:`GROUND_QUANTILE` quantiles of the points within
-    the capture's size of their nearest camera, widened to hold the cameras.
-    The capture's size is at least 4x the distance to the nearest 5 % of the
-    points (one camera, or a tight cluster of them). Without cameras, or
-    with almost nothing near them, the 5-95 % quantiles of all points."""
+def ground_box(points: np.ndarray, camera_centres: np.ndarray, up: Sequence[float]) -> np.ndarray:
+    """The eight corners of a scene's ground content (see the module
+    docstring), a box level with ``up``: the points within the capture's
+    size (its cameras' diagonal, at least 4x the distance holding the nearest
+    5 % of the points) of their nearest camera, and over the cameras' region
+    on the ground (their box widened by a tenth of the capture's size, at
+    least twice that nearest-5 % distance); their :data:`GROUND_QUANTILE`
+    quantiles along the ground axes and up. With almost nothing there, those
+    of the points near the cameras; with nothing near them, their own box."""
     from scipy.spatial import cKDTree
 
     pts = np.asarray(points, np.float64).reshape(-1, 3)
-    cams = np.zeros((0, 3)) if camera_centres is None else np.asarray(camera_centres, np.float64).reshape(-1, 3)
-    if len(pts) == 0:
-        return (cams.min(0), cams.max(0)) if len(cams) else means_bounds(pts)
-    if len(cams) == 0:
-        return means_bounds(pts)
-    dist = cKDTree(cams).query(pts)[0]
-    reach = max(float(np.linalg.norm(cams.max(0) - cams.min(0))), 4.0 * float(np.quantile(dist, 0.05)), 1e-6)
-    near = pts[dist <= reach]
-    if len(near) < max(16, 0.01 * len(pts)):  # the content is not where the cameras are: frame all of it
-        return means_bounds(pts)
-    lo, hi = np.quantile(near, GROUND_QUANTILE, axis=0), np.quantile(near, 1.0 - GROUND_QUANTILE, axis=0)
-    return np.minimum(lo, cams.min(0)), np.maximum(hi, cams.max(0))
+    cams = np.asarray(camera_centres, np.float64).reshape(-1, 3)
+    u = np.asarray(up, np.float64) / np.linalg.norm(up)
+    e1 = np.cross(u, np.eye(3)[int(np.argmin(np.abs(u)))])
+    e1 /= np.linalg.norm(e1)
+    axes = np.stack([e1, np.cross(u, e1), u], axis=1)  # columns: two ground axes and up
+    local, cams_local = pts @ axes, cams @ axes
+    size = float(np.linalg.norm(cams.max(0) - cams.min(0)))
+    dist = cKDTree(cams).query(pts)[0] if len(pts) else np.zeros(0)
+    nearest = float(np.quantile(dist, 0.05)) if len(pts) else 0.0
+    near = dist <= max(size, 4.0 * nearest, 1e-6)
+    widen = max(0.1 * size, 2.0 * nearest)
+    lo_c, hi_c = cams_local.min(0), cams_local.max(0)
+    over = near & np.all((local[:, :2] >= lo_c[:2] - widen) & (local[:, :2] <= hi_c[:2] + widen), axis=1)
+    for sel in (over, near):
+        if sel.sum() >= max(16, 0.001 * len(pts)):
+            lo, hi = np.quantile(local[sel], GROUND_QUANTILE, axis=0), np.quantile(local[sel], 1.0 - GROUND_QUANTILE, axis=0)
+            break
+    else:  # nothing near the cameras: their own box
+        lo, hi = lo_c, hi_c
+    box = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    return box @ axes.T
 
 
 def opening_view(points: np.ndarray, cam_to_worlds: Sequence[np.ndarray] | np.ndarray | None, width: int,
                  height: int) -> tuple[Camera, np.ndarray]:
     """The opening view of a scene, from :func:`framing_points` of it and the
     capture's OpenCV camera-to-world matrices (None: no cameras): the
-    :func:`overview_camera` of its :func:`ground_bounds`, axes from
-    :func:`scene_axes`; and the point it looks at (the centre of those
-    bounds, which the viewer orbits about). The viewer and the still use it."""
+    :func:`box_camera` of its :func:`ground_box` (without cameras, of the
+    :func:`means_bounds` of the points), axes from :func:`scene_axes`; and
+    the point it looks at (the box's centre, which the viewer orbits about).
+    The viewer and the report's still both use it."""
     mats = None if cam_to_worlds is None else np.asarray(cam_to_worlds, np.float64).reshape(-1, 4, 4)
-    centres = None if mats is None or len(mats) == 0 else mats[:, :3, 3]
     up, forward = scene_axes(mats)
-    lo, hi = ground_bounds(points, centres)
-    return overview_camera((lo, hi), width, height, up=up, forward=forward), (lo + hi) / 2
+    if mats is None or len(mats) == 0:
+        lo, hi = means_bounds(points)
+        corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    else:
+        corners = ground_box(points, mats[:, :3, 3], up)
+    above = None if mats is None or len(mats) == 0 else float(np.max(mats[:, :3, 3] @ up))
+    return box_camera(corners, width, height, up=up, forward=forward, above=above), corners.mean(0)
 
 
 def important_gaussians(store, max_gaussians: int = STILL_MAX_GAUSSIANS, rows: int = DEFAULT_CHUNK_ROWS,
