@@ -152,3 +152,33 @@ def test_a_pipeline_picks_the_docs_backend_by_name(dense_rows, tiny_city):
     (folder / "pipeline.yaml").write_text(PIPELINE.replace("backend: dense_rows", "backend: dense_rowz"))
     with pytest.raises(PipelineError, match="unknown render backend 'dense_rowz'"):
         load_pipeline(folder / "pipeline.yaml")
+
+
+def _site(folder: Path, module: str, code: str) -> Path:
+    """An installed plugin as importlib.metadata sees one: the module and a
+    dist-info folder naming it in the fpgs_flow.render_backends group."""
+    folder.mkdir(parents=True)
+    (folder / f"{module}.py").write_text(code)
+    info = folder / f"{module}_plugin-0.1.dist-info"
+    info.mkdir()
+    (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: {module}-plugin\nVersion: 0.1\n")
+    (info / "entry_points.txt").write_text(f"[fpgs_flow.render_backends]\n{module} = {module}\n")
+    return folder
+
+
+def test_an_entry_point_registers_the_docs_backend_and_a_broken_one_is_named(tmp_path):
+    import os
+    import subprocess
+
+    good = _site(tmp_path / "good", "dense_rows", doc_example("dense_rows.py"))
+    bad = _site(tmp_path / "bad", "broken_backend", "import not_a_module_anywhere\n")
+    code = ("import torch\nfrom fpgs_flow.gaussians.render import resolve_backend\n"
+            "print(resolve_backend('dense_rows', torch.device('cpu')))\n"
+            "try:\n    resolve_backend('broken_backend', torch.device('cpu'))\nexcept ValueError as e:\n    print(e)\n")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(good), str(bad)])}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    first, second = out.stdout.strip().splitlines()
+    assert first == "dense_rows"
+    assert "unknown render backend 'broken_backend'" in second
+    assert "broken_backend = broken_backend failed to import (ModuleNotFoundError" in second

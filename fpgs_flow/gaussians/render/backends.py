@@ -76,6 +76,8 @@ class RenderBackend:
 
 _BACKENDS: dict[str, RenderBackend] = {}
 _plugins_loaded = False
+#: entry point -> why it could not be imported (named when an unknown backend is asked for)
+_FAILED: dict[str, str] = {}
 
 
 def render_backend(name: str, *, description: str, devices: tuple[str, ...] | None = ("cpu",),
@@ -97,12 +99,17 @@ def render_backend(name: str, *, description: str, devices: tuple[str, ...] | No
 
 
 def backends() -> Mapping[str, RenderBackend]:
-    """The registry: the built-in backends and those of the entry-point group."""
+    """The registry: the built-in backends and those of the entry-point group
+    (a plugin that fails to import is left out, and named when a backend
+    that is missing is asked for: the others keep working)."""
     global _plugins_loaded
     if not _plugins_loaded:
         _plugins_loaded = True
         for ep in sorted(entry_points(group=ENTRY_POINT_GROUP), key=lambda e: e.name):
-            importlib.import_module(ep.value.split(":")[0].strip())
+            try:
+                importlib.import_module(ep.value.split(":")[0].strip())
+            except Exception as e:  # a plugin's own bug or missing dependency
+                _FAILED[f"{ep.name} = {ep.value}"] = f"{type(e).__name__}: {e}".splitlines()[0]
     return _BACKENDS
 
 
@@ -114,7 +121,8 @@ def backend_names() -> list[str]:
 def check_backend_name(name: str) -> str:
     """``name`` when ``backend=`` accepts it; ValueError otherwise (validators)."""
     if name not in backend_names():
-        raise UserInputError(f"unknown render backend {name!r}; choose one of {', '.join(backend_names())}")
+        failed = "".join(f"; the {ENTRY_POINT_GROUP} entry point {ep} failed to import ({why})" for ep, why in _FAILED.items())
+        raise UserInputError(f"unknown render backend {name!r}; choose one of {', '.join(backend_names())}{failed}")
     return name
 
 
