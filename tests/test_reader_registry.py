@@ -289,3 +289,19 @@ def test_a_broken_plugin_is_named_and_leaves_the_others_working(tmp_path, tiny_c
     env = {**os.environ, "PYTHONPATH": str(site)}
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300).stdout
     assert "broken_reader = broken_reader failed to import (ModuleNotFoundError: No module named 'not_a_module_anywhere')" in out, out
+
+
+def test_the_stage_refuses_a_param_its_reader_does_not_take(tmp_path, tiny_city):
+    from fpgs_flow.engine.config import load_pipeline
+    from fpgs_flow.engine.execute import run_pipeline
+
+    # the dataset manifest's fields serve every reader: a frames window is KITTI-360's, dropped for COLMAP
+    (tmp_path / "city.yaml").write_text(f"name: city\nreader: colmap\nroot: {tiny_city}\nsequences: ['0']\nframes: '0:3'\n")
+    stage = "workspace: ws\ndataset: city.yaml\nstages:\n  - name: ingest\n    uses: ingest\n"
+    (tmp_path / "pipeline.yaml").write_text(stage + "    params: {frames: '0:3'}\n")
+    assert not run_pipeline(load_pipeline(tmp_path / "pipeline.yaml")).ok
+    record = json.loads(max((tmp_path / "ws" / "runs").glob("*.json")).read_text())
+    assert record["tasks"]["ingest[_]"]["error"] == ("StageError: ingest: reader colmap takes no frames "
+                                                      "(its options: test_every, undistort, cache_dir, images_dir)")
+    (tmp_path / "pipeline.yaml").write_text(stage)
+    assert run_pipeline(load_pipeline(tmp_path / "pipeline.yaml")).ok

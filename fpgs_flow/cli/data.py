@@ -7,7 +7,8 @@ from __future__ import annotations
 import inspect
 import time
 from pathlib import Path
-from typing import Any, Callable, NoReturn, Optional, get_args, get_origin
+from types import UnionType
+from typing import Any, Callable, NoReturn, Optional, Union, get_args, get_origin
 
 import typer
 from pydantic.fields import FieldInfo
@@ -87,8 +88,10 @@ def _cli_option(name: str, info: FieldInfo, required: bool) -> tuple[Any, Any]:
     default = info.get_default(call_default_factory=True)
     if required:  # a per-sequence reader's --sequence, repeatable
         return list[str], typer.Option(..., flag, help=info.description)
-    kinds = [a for a in (get_args(info.annotation) or (info.annotation,)) if a is not type(None)]
-    kind = kinds[0] if len(kinds) == 1 else str
+    kind = info.annotation
+    if get_origin(kind) in (Union, UnionType):  # X | None: X
+        kinds = [a for a in get_args(kind) if a is not type(None)]
+        kind = kinds[0] if len(kinds) == 1 else str
     bounds: dict[str, Any] = {}
     if kind in (int, float):
         for meta in info.metadata:
