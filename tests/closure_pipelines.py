@@ -171,6 +171,14 @@ scheduler: {{workers: 0}}
 """
 
 
+def c_readers() -> list[tuple[object, str]]:
+    """The readers in C++ the stages call, for readtrace.enable (they raise no audit event themselves)."""
+    import cv2
+    import pyarrow.parquet as pq
+
+    return [(cv2, "imread")] + [(pq, name) for name in ("read_table", "read_metadata", "read_schema")]
+
+
 def city_project(folder: Path, city: Path, workspace: str = "ws", threads: int = 1) -> Path:
     """``folder`` with a copy of the tiny city and CITY as pipeline.yaml."""
     if not (folder / "ds").exists():

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import pytest
 
-from closure_pipelines import CITY, DRIVE, DRIVE_SEQUENCE, SCENE, WEIGHTS, city_project
+from closure_pipelines import DRIVE, DRIVE_SEQUENCE, SCENE, WEIGHTS, c_readers, city_project
 from fpgs_flow.engine import readtrace, registry
 from fpgs_flow.engine.config import load_pipeline
 from fpgs_flow.engine.execute import run_pipeline
@@ -34,7 +34,7 @@ needs_weights = pytest.mark.skipif(not WEIGHTS.is_dir(), reason="needs ../shared
 
 @pytest.fixture
 def tracer():
-    readtrace.enable()
+    readtrace.enable(c_readers())
     readtrace.violations.clear()
     readtrace.traced.clear()
     try:
@@ -57,7 +57,7 @@ def traced_runs(tmp_path_factory, tiny_city):
     folder = tmp_path_factory.mktemp("closure")
     mp = pytest.MonkeyPatch()
     mp.setenv("FPGS_FLOW_WEIGHTS", str(WEIGHTS))
-    readtrace.enable()
+    readtrace.enable(c_readers())
     readtrace.violations.clear()
     readtrace.traced.clear()
     try:

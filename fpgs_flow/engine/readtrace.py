@@ -11,8 +11,8 @@ process: audit hooks cannot be removed) that, while a task runs inside
 
 Disabled (the default) it costs a task one attribute check: nothing is
 installed, and :func:`tracing` is not entered. Reads done by C++ code
-(OpenCV's ``imread``, Arrow's parquet reader) raise no audit event, so
-:func:`enable` also wraps those entry points to raise one.
+(OpenCV's ``imread``, Arrow's parquet reader) raise no audit event:
+:func:`enable` wraps the entry points it is given to raise one.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ import site
 import sys
 import sysconfig
 import threading
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -215,26 +215,20 @@ def _audited(func: Any, event: str = "open") -> Any:
 _installed = False
 
 
-def enable() -> None:
-    """Install the audit hook (once per process) and the wrappers of C++
-    readers; tasks run in this process are traced from now on."""
+def enable(readers: Iterable[tuple[Any, str]] = ()) -> None:
+    """Install the audit hook (once per process); tasks run in this process
+    are traced from now on. ``readers``: (module, function name) of readers
+    in C++ whose reads raise no audit event (``(cv2, "imread")``), wrapped to
+    raise one until :func:`disable` (the engine imports no such library)."""
     global ENABLED, _installed
     if ENABLED:
         return
     if not _installed:
         sys.addaudithook(_hook)
         _installed = True
-    with contextlib.suppress(ImportError):
-        import cv2
-
-        _wrapped.append((cv2, "imread", cv2.imread))
-        cv2.imread = _audited(cv2.imread)
-    with contextlib.suppress(ImportError):
-        import pyarrow.parquet as pq
-
-        for name in ("read_table", "read_metadata", "read_schema"):
-            _wrapped.append((pq, name, getattr(pq, name)))
-            setattr(pq, name, _audited(getattr(pq, name)))
+    for module, name in readers:
+        _wrapped.append((module, name, getattr(module, name)))
+        setattr(module, name, _audited(getattr(module, name)))
     ENABLED = True
 
 
