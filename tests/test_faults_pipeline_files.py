@@ -227,6 +227,16 @@ def test_bad_name_from_the_command_line(sample):
         load_pipeline(sample, {"style": [str(ref)]})
 
 
+def test_values_a_stage_publishes_follow_the_same_rule():
+    from fpgs_flow.engine.artifacts import partition_label
+    from fpgs_flow.errors import UserInputError
+
+    assert partition_label({"style": "x", "block": "b000"}) == "block=b000,style=x"
+    for bad, message in [("b,1", "holds ','"), ("a=b", "holds '='"), ("..", "is not a folder name"), ("a\nb", "holds '\\n'")]:
+        with pytest.raises(UserInputError, match=re.escape(message)):
+            partition_label({"block": bad})
+
+
 def test_good_names_still_load(sample):
     _edit(sample, "\nstages:\n", "\nstyles: {sunset-2: ds/refs/sunset.png, 'été 1': ds/refs/sunset.png}\nstages:\n")
     assert sorted(load_pipeline(sample).partition_values["style"]) == ["sunset-2", "été 1"]

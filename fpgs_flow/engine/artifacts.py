@@ -17,6 +17,9 @@ from typing import Any
 
 from fpgs_flow.errors import UserInputError
 
+from .paths import partition_value_problem
+from .yamlsource import shown
+
 META_FILE = "_meta.json"
 
 
@@ -24,9 +27,10 @@ def partition_label(partition: dict[str, str]) -> str:
     """Folder-safe label of a partition: ``_`` or ``block=b000,style=x``."""
     if not partition:
         return "_"
-    for k, v in partition.items():
-        if "/" in v or "\\" in v or v in ("", ".", ".."):
-            raise UserInputError(f"partition value {v!r} of {k!r} cannot name a folder")
+    for k, v in partition.items():  # the rule of plan-time values (checked at load), for published ones too
+        problem = partition_value_problem(v)
+        if problem:
+            raise UserInputError(f"partition value {shown(v)} of {k!r} {problem}")
     return ",".join(f"{k}={partition[k]}" for k in sorted(partition))
 
 
