@@ -117,11 +117,10 @@ def test_the_opening_camera_ignores_row_order_and_transparent_gaussians(tmp_path
     arrays = {k: v[perm] for k, v in g.to_arrays().items()}
     b = GaussianTensors.from_arrays(arrays).to_store(tmp_path / "b", chunk_rows=5000)
     pa, pb = framing_points(a, max_points=20_000), framing_points(b, max_points=20_000)
-    assert 10_000 < len(pa) < 30_000 and len(pa) == len(pb)  # a third of the 42k rows, the same third
+    assert 10_000 < len(pa) < 30_000 and len(pa) == len(pb)  # a third of the 46k rows, the same third
     ca, cb = opening_view(pa, cams, 320, 180)[0], opening_view(pb, cams, 320, 180)[0]
     assert np.allclose(ca.cam_to_world, cb.cam_to_world)
-    faint = GaussianStore.open(tmp_path / "a")
-    n_before = len(framing_points(faint))
+    n_before = len(framing_points(GaussianStore.open(tmp_path / "a")))  # every row: under the cap
     arrays["opacity_logits"] = arrays["opacity_logits"].copy()
     arrays["opacity_logits"][: g.n // 2] = -6.0  # nearly transparent: not counted
     c = GaussianTensors.from_arrays(arrays).to_store(tmp_path / "c")

@@ -152,9 +152,11 @@ def _position_hash(means: np.ndarray) -> np.ndarray:
     return h ^ (h >> np.uint64(32))
 
 
-def ground_box(points: np.ndarray, camera_centres: np.ndarray, up: Sequence[float]) -> np.ndarray:
+def ground_box(points: np.ndarray, camera_centres: np.ndarray, up: Sequence[float],
+               forward: Sequence[float] | None = None) -> np.ndarray:
     """The eight corners of a scene's ground content (see the module
-    docstring), a box level with ``up``: the points within the capture's
+    docstring), a box level with ``up`` (square to ``forward`` when given,
+    the direction it will be seen along): the points within the capture's
     size (its cameras' diagonal, at least 4x the distance holding the nearest
     5 % of the points) of their nearest camera, and over the cameras' region
     on the ground (their box widened by a tenth of the capture's size, at
@@ -166,7 +168,8 @@ def ground_box(points: np.ndarray, camera_centres: np.ndarray, up: Sequence[floa
     pts = np.asarray(points, np.float64).reshape(-1, 3)
     cams = np.asarray(camera_centres, np.float64).reshape(-1, 3)
     u = np.asarray(up, np.float64) / np.linalg.norm(up)
-    e1 = np.cross(u, np.eye(3)[int(np.argmin(np.abs(u)))])
+    e1 = np.cross(u, np.eye(3)[int(np.argmin(np.abs(u)))]) if forward is None else np.asarray(forward, np.float64)
+    e1 = e1 - u * (e1 @ u)
     e1 /= np.linalg.norm(e1)
     axes = np.stack([e1, np.cross(u, e1), u], axis=1)  # columns: two ground axes and up
     local, cams_local = pts @ axes, cams @ axes
@@ -201,7 +204,7 @@ def opening_view(points: np.ndarray, cam_to_worlds: Sequence[np.ndarray] | np.nd
         lo, hi = means_bounds(points)
         corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
     else:
-        corners = ground_box(points, mats[:, :3, 3], up)
+        corners = ground_box(points, mats[:, :3, 3], up, forward)
     above = None if mats is None or len(mats) == 0 else float(np.max(mats[:, :3, 3] @ up))
     return box_camera(corners, width, height, up=up, forward=forward, above=above), corners.mean(0)
 
