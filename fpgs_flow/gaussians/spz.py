@@ -33,6 +33,8 @@ from __future__ import annotations
 import gzip
 import math
 import struct
+import zlib
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO
@@ -141,6 +143,41 @@ def _pack_sh(sh_rest: np.ndarray, sh1_bits: int, rest_bits: int) -> tuple[np.nda
     return _u8(q)[0].reshape(n, 3 * k), clamped
 
 
+class _BackgroundGzip:
+    """One gzip stream, compressed and written by a worker thread while the
+    caller packs the next block (zlib lets go of the GIL); one block in
+    flight, so the order is kept and memory stays at two blocks."""
+
+    def __init__(self, raw: IO[bytes], level: int) -> None:
+        self._raw = raw
+        self._z = zlib.compressobj(level, zlib.DEFLATED, 31)  # wbits 31: a gzip header, time stamp 0
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="spz-gzip")
+        self._pending: Future[None] | None = None
+
+    def _compress(self, data: bytes) -> None:
+        self._raw.write(self._z.compress(data))
+
+    def _wait(self) -> None:
+        if self._pending is not None:
+            pending, self._pending = self._pending, None
+            pending.result()  # a write error surfaces here
+
+    def write(self, data: bytes) -> None:
+        self._wait()
+        self._pending = self._pool.submit(self._compress, data)
+
+    def __enter__(self) -> _BackgroundGzip:
+        return self
+
+    def __exit__(self, exc_type: object, *_: object) -> None:
+        try:
+            self._wait()
+            if exc_type is None:
+                self._raw.write(self._z.flush())
+        finally:
+            self._pool.shutdown(wait=True)
+
+
 def _check_finite(values: np.ndarray, name: str, start: int, store: GaussianStore) -> None:
     bad = ~np.isfinite(values.reshape(len(values), -1)).all(axis=1)
     if bad.any():
@@ -180,8 +217,7 @@ def export_spz(store: GaussianStore | str | Path, path: str | Path, version: int
         if k:
             clamped[name] = clamped.get(name, 0) + k
 
-    with open(path, "wb") as raw, gzip.GzipFile(filename="", fileobj=raw, mode="wb", compresslevel=compresslevel,
-                                                mtime=0) as f:
+    with open(path, "wb") as raw, _BackgroundGzip(raw, compresslevel) as f:
         f.write(_HEADER.pack(SPZ_MAGIC, version, store.n, store.sh_degree, fractional_bits, 0, 0))
         for start, _, c in store.iter_chunks(["means"], rows):
             f.write(_pack_positions(c["means"], fractional_bits).tobytes())
