@@ -9,10 +9,20 @@ packages). :func:`enable` installs a ``sys.addaudithook`` hook (once per
 process: audit hooks cannot be removed) that, while a task runs inside
 :func:`tracing`, records every read outside that set as a :class:`Violation`.
 
-Disabled (the default) it costs a task one attribute check: nothing is
-installed, and :func:`tracing` is not entered. Reads done by C++ code
-(OpenCV's ``imread``, Arrow's parquet reader) raise no audit event:
+Also allowed: the system's folders (/usr, /etc, /dev, /proc, /sys), the
+libraries' caches and settings in ~/.cache and ~/.config (but fpgs-flow's own
+weights cache, ~/.cache/fpgs_flow), any .py/.pyc/.so file and installed
+package metadata (code), the folders of ``sys.path`` listed by the import
+system, the folders holding a declared file (a listing reads no content),
+and what the task wrote or made itself (a temporary folder, a scratch file).
+Not seen: events of the main thread (the run's client: planning and cache
+checks; dask runs a task in a worker thread), paths relative to a directory
+descriptor (shutil.rmtree's walk), and reads by C++ code: OpenCV's
+``imread`` and Arrow's parquet reader raise no audit event, so
 :func:`enable` wraps the entry points it is given to raise one.
+
+Disabled (the default) it costs a task one attribute check: nothing is
+installed, and :func:`tracing` is not entered.
 """
 
 from __future__ import annotations
@@ -150,9 +160,15 @@ CODE_SUFFIXES = (".py", ".pyc", ".so")
 METADATA = re.compile(r"\.(egg|dist)-info(/|$)")
 
 
+#: where fpgs-flow downloads weights: not a library cache (a stage names the weights it reads)
+OWN_CACHE = str(Path.home() / ".cache" / "fpgs_flow") + "/"
+
+
 def _allowed(path: str, act: _Active) -> bool:
     if path in act.files or path.endswith(CODE_SUFFIXES) or METADATA.search(path):
         return True
+    if path.startswith(OWN_CACHE):
+        return False
     return any(path == r or path.startswith(r.rstrip("/") + "/") for r in act.roots)
 
 
