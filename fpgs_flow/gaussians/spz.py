@@ -30,6 +30,7 @@ own tools with RDF) undo exactly that.
 
 from __future__ import annotations
 
+import contextlib
 import gzip
 import math
 import struct
@@ -171,9 +172,12 @@ class _BackgroundGzip:
 
     def __exit__(self, exc_type: object, *_: object) -> None:
         try:
-            self._wait()
             if exc_type is None:
+                self._wait()
                 self._raw.write(self._z.flush())
+            else:  # the caller's error is the one to report
+                with contextlib.suppress(Exception):
+                    self._wait()
         finally:
             self._pool.shutdown(wait=True)
 
