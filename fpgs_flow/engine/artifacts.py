@@ -17,8 +17,27 @@ from typing import Any
 
 from fpgs_flow.errors import UserInputError
 
-from .paths import partition_value_problem
 from .yamlsource import shown
+
+#: a partition value names artifact folders (``block=b000,style=x``): one
+#: folder name of a few values, and each a part of an error line
+MAX_PARTITION_VALUE_BYTES = 100
+
+
+def partition_value_problem(value: str) -> str | None:
+    """Why ``value`` cannot be a partition value (a style or sequence name,
+    a block id...), or None. It becomes part of a folder name and of the
+    ``dimension=value,...`` label that names the artifact, so it is one
+    printable path component without the label's separators."""
+    if value in ("", ".", ".."):
+        return "is not a folder name"
+    bad = next((c for c in value if c in "/\\,=" or not c.isprintable()), None)
+    if bad is not None:
+        return f"holds {shown(bad)}, which a partition value cannot (it names a folder: no '/', '\\', ',', '=' or control characters)"
+    if len(value.encode("utf-8", "surrogatepass")) > MAX_PARTITION_VALUE_BYTES:
+        return f"is longer than {MAX_PARTITION_VALUE_BYTES} bytes"
+    return None
+
 
 META_FILE = "_meta.json"
 

@@ -24,7 +24,8 @@ from .partitions import (
     DimensionSource, PlanDimension, dataset_identity, load_dataset, partition_dims, partition_spelling,
     partitioning_problem, plan_dimensions,
 )
-from .paths import partition_value_problem, path_problem, publish_path, resolve_workspace, workspace_problem
+from .artifacts import partition_value_problem
+from .paths import path_problem, publish_path, resolve_workspace, workspace_problem
 from .publish import publish_rules
 from .kinds import UNTYPED, artifact_kinds, kind_mismatch, outputs_meant
 from .stage import StageType

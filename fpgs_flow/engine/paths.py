@@ -15,9 +15,6 @@ from .yamlsource import shown
 MAX_PATH_CHARS = 4096
 MAX_NAME_BYTES = 255
 MAX_PATH_DEPTH = 128
-#: a partition value names artifact folders (``block=b000,style=x``): one
-#: folder name of a few values, and each a part of an error line
-MAX_PARTITION_VALUE_BYTES = 100
 
 
 def path_problem(text: str) -> str | None:
@@ -49,21 +46,6 @@ def resolve_workspace(written: str, base: Path) -> Path:
                          else f"{shown(written)} cannot be resolved (a symbolic link loop?)") from None
     except OSError as exc:
         raise ValueError(f"{shown(written)} cannot be resolved: {exc.strerror or exc}") from None
-
-
-def partition_value_problem(value: str) -> str | None:
-    """Why ``value`` cannot be a partition value (a style or sequence name,
-    a block id...), or None. It becomes part of a folder name and of the
-    ``dimension=value,...`` label that names the artifact, so it is one
-    printable path component without the label's separators."""
-    if value in ("", ".", ".."):
-        return "is not a folder name"
-    bad = next((c for c in value if c in "/\\,=" or not c.isprintable()), None)
-    if bad is not None:
-        return f"holds {shown(bad)}, which a partition value cannot (it names a folder: no '/', '\\', ',', '=' or control characters)"
-    if len(value.encode("utf-8", "surrogatepass")) > MAX_PARTITION_VALUE_BYTES:
-        return f"is longer than {MAX_PARTITION_VALUE_BYTES} bytes"
-    return None
 
 
 #: what fpgs-flow writes at the top of a workspace, and in its runs/ and cache/ folders
