@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+from fault_injection import with_fault_injection
 
 from fpgs_flow.engine.config import load_pipeline
 from fpgs_flow.engine.execute import run_pipeline
@@ -45,7 +46,7 @@ def test_failed_block_is_resumed_alone_and_merge_is_seamless(tmp_path, tiny_city
     from fpgs_flow.blocks.manifest import read_blocks
     from fpgs_flow.gaussians.store import GaussianStore
 
-    path = write_pipeline(tmp_path, tiny_city)
+    path = with_fault_injection(write_pipeline(tmp_path, tiny_city))
     import os
 
     os.environ["FPGS_FLOW_FAIL"] = "reconstruct[block=b002]"
@@ -104,6 +105,7 @@ def test_blocks_fine_tune_a_global_prior(tmp_path, tiny_city):
 
     path = write_pipeline(tmp_path, tiny_city)
     path.write_text(PRIOR_PIPELINE)
+    with_fault_injection(path)
     os.environ["FPGS_FLOW_FAIL"] = "reconstruct[block=b001]"
     try:
         res = run_pipeline(load_pipeline(path))

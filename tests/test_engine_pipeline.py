@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 
 import pytest
+from fault_injection import with_fault_injection
 
 from fpgs_flow.engine.config import PipelineError, load_pipeline
 from fpgs_flow.engine.execute import run_pipeline
@@ -117,7 +118,7 @@ def test_style_file_change_reruns_that_style_only(tmp_path):
 
 
 def test_failure_is_isolated_and_resume_reruns_only_it(tmp_path, monkeypatch):
-    path = make_pipeline(tmp_path)
+    path = with_fault_injection(make_pipeline(tmp_path))
     monkeypatch.setenv("FPGS_FLOW_FAIL", "blocks[block=b001]")
     res = run_pipeline(load_pipeline(path))
     assert res.statuses["blocks[block=b001]"] == "failed"
@@ -141,7 +142,7 @@ def test_failure_is_isolated_and_resume_reruns_only_it(tmp_path, monkeypatch):
 
 
 def test_failed_publisher_skips_its_partitioned_downstream(tmp_path, monkeypatch):
-    path = make_pipeline(tmp_path)
+    path = with_fault_injection(make_pipeline(tmp_path))
     monkeypatch.setenv("FPGS_FLOW_FAIL", "source")
     res = run_pipeline(load_pipeline(path))
     assert res.statuses["source[_]"] == "failed"
@@ -205,7 +206,7 @@ def test_cli_second_run_is_fast_and_executes_nothing(tmp_path):
 
 
 def test_cli_failure_exit_code_and_one_line(tmp_path):
-    path = make_pipeline(tmp_path)
+    path = with_fault_injection(make_pipeline(tmp_path))
     env = dict(os.environ, PYTHONPATH=str(HERE.parent), FPGS_FLOW_FAIL="blocks[block=b002]")
     out = subprocess.run(FPGS + ["run", str(path), "--no-progress"], env=env, capture_output=True, text=True)
     assert out.returncode == 1

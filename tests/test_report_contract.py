@@ -12,6 +12,7 @@ from pathlib import Path
 from fpgs_flow.engine.config import load_pipeline
 from fpgs_flow.engine.execute import run_pipeline
 from fpgs_flow.engine.status import pipeline_status
+from fault_injection import with_fault_injection
 from test_engine_pipeline import executed, make_extended_pipeline
 
 #: a plugin module beside the pipeline (stage names unique in the registry)
@@ -154,7 +155,7 @@ def test_a_forced_upstream_rerun_refreshes_the_reader_only(tmp_path):
 
 
 def test_failed_upstream_leaves_the_reader_waiting_and_resume_builds_it(tmp_path, monkeypatch):
-    path = _facts_pipeline(tmp_path)
+    path = with_fault_injection(_facts_pipeline(tmp_path))
     monkeypatch.setenv("FPGS_FLOW_FAIL", "merge")
     res = run_pipeline(load_pipeline(path))
     assert res.statuses["merge[_]"] == "failed" and "facts" in res.waiting and not res.ok

@@ -31,9 +31,7 @@ from .task import PROGRESS_TOPIC, TaskSpec, execute_task
 
 log = logging.getLogger("fpgs_flow.engine")
 
-FAIL_ENV = "FPGS_FLOW_FAIL"
-
-__all__ = ["FAIL_ENV", "Reporter", "RunOptions", "RunResult", "check_run_options", "publish_results", "run_pipeline"]
+__all__ = ["Reporter", "RunOptions", "RunResult", "check_run_options", "publish_results", "run_pipeline"]
 
 
 class Reporter(Protocol):
@@ -99,7 +97,6 @@ class RunOptions:
     #: seconds the scheduler may have no live worker before the run stops
     no_workers_timeout: float = 60.0
     force: frozenset[str] = frozenset()  # stages recomputed although cached
-    inject: frozenset[str] = frozenset()  # task ids or stages that fail on purpose (FPGS_FLOW_FAIL)
     mode: str = "run"  # run | resume (recorded; resume verifies cached artifacts)
 
     @classmethod
@@ -117,13 +114,8 @@ class RunOptions:
             workers=n_workers, address=address or p.scheduler.address,
             retries=p.scheduler.retries if retries is None else retries, threads=_threads(p, n_workers),
             share_threads=p.scheduler.threads_per_task == "share" and n_workers > 0 and not (address or p.scheduler.address),
-            no_workers_timeout=p.scheduler.no_workers_timeout, force=force,
-            inject=frozenset(_injected(os.environ.get(FAIL_ENV))), mode=mode,
+            no_workers_timeout=p.scheduler.no_workers_timeout, force=force, mode=mode,
         )
-
-
-def _injected(spec: str | None) -> set[str]:
-    return {s.strip() for s in (spec or "").split(",") if s.strip()}
 
 
 def _threads(p: Pipeline, workers: int) -> int:
@@ -254,7 +246,6 @@ class _Runner:
         return None
 
     def _spec(self, t: Task, s: ResolvedStage) -> TaskSpec:
-        inject = self.opts.inject
         return TaskSpec(
             task_id=t.id, stage=t.stage, stage_type=s.type.name, plugins=list(self.p.plugins),
             base=str(self.p.path.parent), params=s.params.model_dump(mode="python"), partition=t.partition,
@@ -262,7 +253,7 @@ class _Runner:
             key=t.key, identity=t.identity, artifact_dir=str(t.artifact_dir), outputs=list(s.type.outputs),
             dataset=self.p.dataset, partition_files={k: [str(x) for x in v] for k, v in t.partition_files.items()},
             num_threads=self.opts.threads, share_threads=self.opts.share_threads, force=t.stage in self.opts.force,
-            inject_failure=(t.id in inject or t.stage in inject), fence=self.fence,
+            fence=self.fence,
             sources={k: {"ref": str(r), "output": r.output, "outputs": dict(self.p.stage(r.stage).type.output_kinds)}
                      for k, r in s.inputs.items()},
         )

@@ -17,6 +17,7 @@ from fpgs_flow.oserrors import with_path
 from . import readtrace
 from .artifacts import META_FILE, ArtifactStore, commit, write_meta_last
 from .hashing import digest_of_files, file_digests, file_identity, file_sha256
+from .hooks import run_before_task
 from .lock import holds
 from .stage import InputSource, StageContext, StageError
 
@@ -45,7 +46,6 @@ class TaskSpec:
     #: take the cores / the busy local workers at start instead (RunOptions.share_threads)
     share_threads: bool = False
     force: bool = False
-    inject_failure: bool = False
     #: the run's workspace-lock token: commit only while the run holds the
     #: workspace (an orphan of a dead client must not write into a later run's)
     fence: str | None = None
@@ -139,8 +139,7 @@ def execute_task(spec: TaskSpec, *upstream: Any) -> dict[str, Any]:
         if meta is not None:  # done meanwhile (a retried or duplicated task)
             return {"task": spec.task_id, "status": "cached", "published": meta.get("published", {}), "seconds": 0.0}
 
-    if spec.inject_failure:
-        raise StageError(f"injected failure in {spec.task_id} (FPGS_FLOW_FAIL)")
+    run_before_task(spec)  # a plugin's task hooks (docs/engine.md 'Task hooks')
     check_inputs(spec, store.root)
 
     threads = spec.num_threads
