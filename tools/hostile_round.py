@@ -1662,6 +1662,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--jobs", type=int, default=3, help="cases run at the same time (each in its own folders)")
     ap.add_argument("--keep", action="store_true", help="keep every case's folder (by default only failing ones)")
     ap.add_argument("--list", action="store_true", help="list the cases and exit")
+    ap.add_argument("--commit", default="", help="the code under test, for the summary (default: git HEAD of this checkout)")
     args = ap.parse_args(argv)
     cases = [c for c in CASES if not args.quick or c.quick]
     if args.only:
@@ -1684,8 +1685,8 @@ def main(argv: list[str] | None = None) -> int:
     r = Round(scratch, args.timeout, args.quick, args.keep)
     t0 = time.monotonic()
     git = lambda *a: subprocess.run(["git", *a], cwd=ROOT, capture_output=True, text=True).stdout.strip()  # noqa: E731
-    commit = git("rev-parse", "--short", "HEAD")
-    dirty = bool(git("status", "--porcelain", "--untracked-files=no"))
+    commit = args.commit or git("rev-parse", "--short", "HEAD") or "unknown"
+    dirty = not args.commit and bool(git("status", "--porcelain", "--untracked-files=no"))
     build_references(r, cases)
     # the long cases first, so that the jobs end together
     order = sorted(cases, key=lambda c: c.hostile_file or c.cls in ("pipeline-file", "knob", "manifest-file"))
