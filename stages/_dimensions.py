@@ -23,7 +23,7 @@ from fpgs_flow.engine import dataset_loader, dimension
 from fpgs_flow.engine.partitions import DatasetNotReady, DimensionSource
 from fpgs_flow.engine.yamlsource import PipelineError, located_error
 from fpgs_flow.imagefiles import IMAGE_SUFFIXES
-from fpgs_flow.portable import logical_path
+from fpgs_flow.recorded_paths import logical_path
 
 #: what ``styles:`` may hold: style name -> image paths/globs, or one folder
 #: (each image or sub-folder of images is one style)

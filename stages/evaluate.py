@@ -13,7 +13,7 @@ from pydantic import Field
 
 from fpgs_flow.engine import Input, StageContext, StageError, StageParams, stage
 from fpgs_flow.params import config_from, float_field, shared
-from fpgs_flow.portable import rebased, relative_path
+from fpgs_flow.recorded_paths import rebased, relative_path
 from fpgs_flow.evaluation.evaluate import EvalOptions
 from fpgs_flow.semantics.encoders import EncoderConfig
 from fpgs_flow.style.options import StylizeOptions

@@ -10,7 +10,7 @@ from pydantic import field_validator
 
 from fpgs_flow.engine import StageContext, StageError, StageParams, stage
 from fpgs_flow.params import RGB, bool_field, float_field, int_field
-from fpgs_flow.portable import relative_path
+from fpgs_flow.recorded_paths import relative_path
 
 
 class RenderParams(StageParams):

@@ -14,7 +14,7 @@ from pathlib import Path
 from fpgs_flow.engine import Input, StageContext, StageError, StageParams, stage
 from fpgs_flow.evaluation.overview import STILL_MAX_GAUSSIANS
 from fpgs_flow.params import int_field
-from fpgs_flow.portable import resolve_recorded
+from fpgs_flow.recorded_paths import resolve_recorded
 
 from ._kinds import context_dataset_root
 from .evaluate import rebase_metrics, style_dataset_files

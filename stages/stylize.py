@@ -9,7 +9,7 @@ from typing import Literal
 from fpgs_flow.engine import Input, StageContext, StageError, StageParams, stage
 from fpgs_flow.errors import UserInputError
 from fpgs_flow.params import bool_field, config_from, int_field, shared
-from fpgs_flow.portable import relative_path
+from fpgs_flow.recorded_paths import relative_path
 from fpgs_flow.style.options import StylizeOptions
 
 from ._weights import style_net_weights

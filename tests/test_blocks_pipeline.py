@@ -11,7 +11,7 @@ from fault_injection import with_fault_injection
 
 from fpgs_flow.engine.config import load_pipeline
 from fpgs_flow.engine.execute import run_pipeline
-from fpgs_flow.engine.status import pipeline_status
+from fpgs_flow.engine.workspace_contents import pipeline_status
 
 PIPELINE = """\
 workspace: ws

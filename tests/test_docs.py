@@ -31,7 +31,7 @@ SHARED = re.compile(r"\.\./shared/(?!weights\b)")
 #: (file, exact text) that may stay, each an example whose point is an absolute path.
 ALLOWED = {
     ("docs/engine.md", "FPGS_FLOW_PATH_MAP=/home/me/proj=/mnt/shared/proj"),  # the path map maps absolute prefixes
-    ("fpgs_flow/engine/pathmap.py", "/home/me/city=/mnt/city"),  # its docstring's example of the same
+    ("fpgs_flow/engine/worker_paths.py", "/home/me/city=/mnt/city"),  # its docstring's example of the same
     ("docs/reliability.md", "`/tmp/abs.ply`"),  # a hostile publish destination that is refused
 }
 THIS_FILE = Path(__file__).resolve().relative_to(ROOT).as_posix()  # quotes ALLOWED above

@@ -17,7 +17,7 @@ from fpgs_flow.engine import discovery
 from fpgs_flow.engine.config import PipelineError, load_pipeline
 from fpgs_flow.engine.execute import run_pipeline
 from fpgs_flow.engine.runrecord import latest_record
-from fpgs_flow.engine.states import TaskStatus
+from fpgs_flow.engine.task_states import TaskStatus
 
 ENGINE = Path(__file__).resolve().parents[1] / "fpgs_flow" / "engine"
 

@@ -20,7 +20,7 @@ from fpgs_flow.engine.config import PipelineError, load_pipeline
 from fpgs_flow.engine.execute import run_pipeline
 from fpgs_flow.engine.lock import WorkspaceLock, WorkspaceLocked
 from fpgs_flow.engine.runrecord import latest_record, new_run_id
-from fpgs_flow.engine.status import clean_workspace, pipeline_status
+from fpgs_flow.engine.workspace_contents import clean_workspace, pipeline_status
 
 HERE = Path(__file__).parent
 FPGS = [sys.executable, "-m", "fpgs_flow.cli"]

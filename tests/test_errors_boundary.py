@@ -88,7 +88,7 @@ def test_a_library_bug_keeps_its_traceback(bug, monkeypatch, tmp_path):
 
 
 def test_guarded_commands_show_a_bug_and_one_line_for_a_user_error(monkeypatch, capsys, tmp_path):
-    import fpgs_flow.engine.status as status
+    import fpgs_flow.engine.workspace_contents as status
 
     path = make_pipeline(tmp_path / "proj")
     monkeypatch.setattr(status, "pipeline_status", _raise(KeyError("block")))
@@ -131,7 +131,7 @@ def test_a_file_torch_cannot_read_is_a_user_error(tmp_path):
 
 
 def test_verbose_adds_the_traceback_to_a_user_error(monkeypatch, capsys, tmp_path):
-    import fpgs_flow.engine.status as status
+    import fpgs_flow.engine.workspace_contents as status
 
     path = make_pipeline(tmp_path / "proj")
     monkeypatch.setattr(status, "pipeline_status", _raise(UserInputError("bad value")))

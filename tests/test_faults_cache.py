@@ -266,7 +266,7 @@ def test_planner_read_only_never_calls_a_write(tmp_path, monkeypatch):
     monkeypatch.setattr(Path, "write_text", refuse)
     monkeypatch.setattr(Path, "mkdir", refuse)
     assert run_pipeline(load_pipeline(path), dry_run=True).counts == {"cached": 7}
-    from fpgs_flow.engine.status import pipeline_status
+    from fpgs_flow.engine.workspace_contents import pipeline_status
 
     assert {r.state for r in pipeline_status(load_pipeline(path))} == {"done"}
     assert verify_pipeline(load_pipeline(path)).ok

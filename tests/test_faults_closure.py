@@ -25,7 +25,7 @@ from closure_pipelines import DRIVE, DRIVE_SEQUENCE, SCENE, WEIGHTS, c_readers, 
 from fpgs_flow.engine import readtrace, registry
 from fpgs_flow.engine.config import load_pipeline
 from fpgs_flow.engine.execute import run_pipeline
-from fpgs_flow.engine.states import TaskStatus
+from fpgs_flow.engine.task_states import TaskStatus
 from fpgs_flow.engine.verify import verify_pipeline
 
 HERE = Path(__file__).resolve().parent

@@ -29,7 +29,7 @@ from fpgs_flow.engine.config import PipelineError, load_pipeline
 from fpgs_flow.engine.execute import run_pipeline
 from fpgs_flow.engine.lock import WORKSPACE_MARKER, WorkspaceLock, has_workspace_marker
 from fpgs_flow.engine.runrecord import UNFINISHED, RunRecord, latest_record
-from fpgs_flow.engine.status import clean_workspace, pipeline_status
+from fpgs_flow.engine.workspace_contents import clean_workspace, pipeline_status
 from test_engine_pipeline import executed, make_extended_pipeline, make_pipeline
 from test_faults_os import _cli, _fill, _one_error_line, _store, tmpfs  # noqa: F401  (a fixture)
 

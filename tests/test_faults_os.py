@@ -16,8 +16,8 @@ from pathlib import Path
 
 import pytest
 
-from fpgs_flow.engine.errors import WorkspaceNotWritable, describe_error
-from fpgs_flow.oserrors import torch_save, with_path
+from fpgs_flow.os_failures import WorkspaceNotWritable, describe_error
+from fpgs_flow.os_failures import torch_save, with_path
 
 from test_engine_pipeline import make_pipeline
 
@@ -185,7 +185,7 @@ def test_marker_that_cannot_be_written_leaves_no_temporary(tmp_path, monkeypatch
 
 PLUGIN = '''\
 from fpgs_flow.engine import StageContext, StageParams, stage
-from fpgs_flow.oserrors import torch_save
+from fpgs_flow.os_failures import torch_save
 
 
 class Params(StageParams):

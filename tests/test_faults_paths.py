@@ -16,7 +16,7 @@ from fpgs_flow.cli.app import app
 from fpgs_flow.engine.config import PipelineError, load_pipeline
 from fpgs_flow.engine.execute import publish_results, run_pipeline
 from fpgs_flow.engine.lock import WORKSPACE_MARKER, has_workspace_marker
-from fpgs_flow.engine.status import clean_workspace
+from fpgs_flow.engine.workspace_contents import clean_workspace
 from fpgs_flow.gaussians.ply import export_ply
 from fpgs_flow.gaussians.store import GaussianStore, is_gaussian_store
 from fpgs_flow.gaussians.synthetic import random_gaussians
@@ -136,7 +136,7 @@ def test_stylize_and_render_refuse_to_clobber(tmp_path):
 
 
 def test_cli_errors_have_one_boundary():
-    """Every CLI module reports errors through fpgs_flow.cli.errors (fail,
+    """Every CLI module reports errors through fpgs_flow.cli.error_boundary (fail,
     report_error, guard): none prints its own "error: ..." line and exits."""
     import re
 
@@ -144,15 +144,15 @@ def test_cli_errors_have_one_boundary():
 
     folder = Path(cli.__file__).parent
     for src in sorted(folder.glob("*.py")):
-        if src.name == "errors.py":
+        if src.name == "error_boundary.py":
             continue
         text = src.read_text()
         assert not re.search(r"""["']error:""", text), f"{src.name} writes its own error line"
         assert not re.search(r"typer\.Exit\(\s*2\s*\)", text), f"{src.name} exits with a usage error of its own"
     # the output checks' refusal is the boundary's one line
-    from fpgs_flow.cli import errors, outputs
+    from fpgs_flow.cli import error_boundary, outputs
 
-    assert outputs.fail is errors.fail
+    assert outputs.fail is error_boundary.fail
 
 
 def test_run_marks_its_workspace_and_clean_needs_the_marker(tmp_path):

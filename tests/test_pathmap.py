@@ -11,7 +11,7 @@ import pytest
 
 from fpgs_flow.engine.config import load_pipeline
 from fpgs_flow.engine.execute import run_pipeline
-from fpgs_flow.engine.pathmap import ENV, map_path, parse_path_map
+from fpgs_flow.engine.worker_paths import ENV, map_path, parse_path_map
 
 PLUGIN = '''
 import json

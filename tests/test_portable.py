@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 
 from fpgs_flow.data.manifest import IngestResult, load_manifest, write_manifest
 from fpgs_flow.errors import UserInputError
-from fpgs_flow.portable import rebased, relative_path, resolve_recorded
+from fpgs_flow.recorded_paths import rebased, relative_path, resolve_recorded
 
 WEIGHTS = Path(__file__).resolve().parents[2] / "shared" / "weights"
 

@@ -12,7 +12,7 @@ from pathlib import Path
 import typer
 
 from . import data, gaussians, init, semantics, style, view
-from .errors import USER_ERRORS, fail, guarded, last_resort
+from .error_boundary import USER_ERRORS, fail, guarded, last_resort
 
 # A command's docstring is its help: one line per paragraph, since typer's command list keeps a
 # docstring's own line breaks and rich would show them mid-sentence (tests/test_cli_help.py).
@@ -43,7 +43,7 @@ def _load(pipeline: Path, styles: str | list[str] | None = None, prepare: bool =
 
 def _run(pipeline: Path, *, workers, scheduler, force, retries, dry_run, progress, verbose, mode, styles=None):
     from fpgs_flow.engine.execute import check_run_options, run_pipeline
-    from fpgs_flow.oserrors import writing  # a full disk's write errors name no file: name the workspace
+    from fpgs_flow.os_failures import writing  # a full disk's write errors name no file: name the workspace
 
     from .progress import RichReporter
 
@@ -159,7 +159,7 @@ def status(
     verbose: bool = VERBOSE,
 ) -> None:
     """Stage x partition table: done / cached / failed / missing, with timings."""
-    from fpgs_flow.engine.status import pipeline_status
+    from fpgs_flow.engine.workspace_contents import pipeline_status
 
     rows = guarded(verbose, lambda: pipeline_status(_load(pipeline)))
     if as_json:
@@ -205,7 +205,7 @@ def clean(
 ) -> None:
     """Delete artifacts the pipeline no longer uses (or all with --all); only in a workspace that carries fpgs-flow's marker."""
     from fpgs_flow.engine.lock import WorkspaceLock
-    from fpgs_flow.engine.status import CleanResult, clean_workspace, require_marked_workspace
+    from fpgs_flow.engine.workspace_contents import CleanResult, clean_workspace, require_marked_workspace
 
     def go():
         p = _load(pipeline)

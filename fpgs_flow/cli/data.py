@@ -15,7 +15,7 @@ from pydantic.fields import FieldInfo
 
 from .outputs import OVERWRITE, check_folder, has_json, replace_with
 
-from .errors import USER_ERRORS, report_error
+from .error_boundary import USER_ERRORS, report_error
 
 ingest_app = typer.Typer(no_args_is_help=True, help="Read a dataset into a parquet manifest folder.")
 synth_app = typer.Typer(no_args_is_help=True, help="Generate a synthetic dataset in a real on-disk format.")

@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING, NoReturn, Optional
 
 import typer
 
-from .errors import USER_ERRORS, fail, guard, report_error
+from .error_boundary import USER_ERRORS, fail, guard, report_error
 
 from .outputs import OVERWRITE, check_entries, check_files, check_folder, foreign_zarr_file, replace_with
 
@@ -191,7 +191,7 @@ def _imwrite(path: Path, img) -> None:
     """cv2.imwrite, which reports a failed write only by returning False."""
     import cv2
 
-    from fpgs_flow.oserrors import unwritable_message
+    from fpgs_flow.os_failures import unwritable_message
 
     if not cv2.imwrite(str(path), img):
         _fail(unwritable_message(path))

@@ -8,7 +8,7 @@ from typing import Optional
 
 import typer
 
-from .errors import fail, guarded
+from .error_boundary import fail, guarded
 from .outputs import OVERWRITE, check_files
 
 

@@ -12,7 +12,7 @@ import typer
 from pydantic import BaseModel, ValidationError
 from pydantic.fields import FieldInfo
 
-from .errors import fail
+from .error_boundary import fail
 
 def option_name(field: str) -> str:
     return "--" + field.replace("_", "-")

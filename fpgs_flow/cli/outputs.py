@@ -13,7 +13,7 @@ from pathlib import Path
 
 import typer
 
-from .errors import fail  # one line on stderr, exit code 2: nothing was written
+from .error_boundary import fail  # one line on stderr, exit code 2: nothing was written
 
 OVERWRITE = typer.Option(False, "--overwrite", help="replace existing output files/folders even if fpgs-flow did not write them")
 

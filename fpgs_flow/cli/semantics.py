@@ -9,7 +9,7 @@ from typing import NoReturn, Optional
 
 import typer
 
-from .errors import USER_ERRORS, fail, report_error
+from .error_boundary import USER_ERRORS, fail, report_error
 
 from .outputs import OVERWRITE, check_entries
 

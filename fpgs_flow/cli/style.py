@@ -9,7 +9,7 @@ import typer
 
 from fpgs_flow.style.options import StylizeOptions
 
-from .errors import USER_ERRORS, fail, report_error
+from .error_boundary import USER_ERRORS, fail, report_error
 from .modeloptions import model_option, validated
 from .outputs import OVERWRITE, check_entries, check_files, check_folder, has_json
 

@@ -11,7 +11,7 @@ import typer
 
 from fpgs_flow.viewer.budget import DEFAULT_BUDGET, MAX_BUDGET, MIN_BUDGET
 
-from .errors import fail, guarded
+from .error_boundary import fail, guarded
 
 
 def view_cmd(

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from fpgs_flow.errors import UserInputError
-from fpgs_flow.portable import relative_path
+from fpgs_flow.recorded_paths import relative_path
 
 SEMANTIC_DIRS = ("semantics", "semantic")
 DEPTH_DIRS = ("depths", "depth")

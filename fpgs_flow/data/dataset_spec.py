@@ -35,7 +35,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from fpgs_flow.engine.yamlsource import YAMLSourceError, load_yaml_with_lines
 from fpgs_flow.errors import UserInputError
-from fpgs_flow.portable import logical_path
+from fpgs_flow.recorded_paths import logical_path
 
 from .common import parse_frame_range
 

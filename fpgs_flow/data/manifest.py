@@ -32,7 +32,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from fpgs_flow.errors import UserInputError
-from fpgs_flow.portable import is_inside, relative_path, resolve_recorded
+from fpgs_flow.recorded_paths import is_inside, relative_path, resolve_recorded
 
 SCHEMA_VERSION = 1
 

@@ -37,7 +37,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from fpgs_flow.errors import UserInputError
 from fpgs_flow.imagefiles import IMAGE_SUFFIXES
-from fpgs_flow.portable import logical_path
+from fpgs_flow.recorded_paths import logical_path
 
 from .common import ImageChecker
 from .manifest import IngestResult

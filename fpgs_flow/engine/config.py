@@ -18,14 +18,14 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationError, create_model, field_validator
 
-from .model import MAX_RETRIES, MAX_WORKERS, InputRef, Pipeline, PublishRule, ResolvedStage, SchedulerConfig, ancestors, publisher_of
+from .pipeline_model import MAX_RETRIES, MAX_WORKERS, InputRef, Pipeline, PublishRule, ResolvedStage, SchedulerConfig, ancestors, publisher_of
 from .partitions import (
     DatasetNotReady,
     DimensionSource, PlanDimension, dataset_identity, load_dataset, partition_dims, partition_spelling,
     partitioning_problem, plan_dimensions,
 )
 from .artifacts import partition_value_problem
-from .paths import path_problem, publish_path, resolve_workspace, workspace_problem
+from .write_paths import path_problem, publish_path, resolve_workspace, workspace_problem
 from .publish import publish_rules
 from .kinds import UNTYPED, artifact_kinds, kind_mismatch, outputs_meant
 from .stage import StageType

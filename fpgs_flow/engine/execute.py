@@ -20,13 +20,13 @@ from typing import Any, Protocol
 from fpgs_flow.errors import UserInputError
 
 from .cluster import ClusterLost, ClusterWatch, dask_client
-from .errors import describe_error
+from fpgs_flow.os_failures import describe_error
 from .lock import WorkspaceLock, mark_workspace
-from .model import MAX_RETRIES, MAX_WORKERS, Pipeline, ResolvedStage, publisher_of
+from .pipeline_model import MAX_RETRIES, MAX_WORKERS, Pipeline, ResolvedStage, publisher_of
 from .plan import Planner, Task
 from .publish import publish_results
 from .runrecord import RunRecord
-from .states import TaskStatus
+from .task_states import TaskStatus
 from .task import PROGRESS_TOPIC, TaskSpec, execute_task
 
 log = logging.getLogger("fpgs_flow.engine")

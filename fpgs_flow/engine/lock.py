@@ -15,7 +15,7 @@ from pathlib import Path
 
 from fpgs_flow.errors import FpgsFlowError
 
-from .errors import WorkspaceNotWritable
+from fpgs_flow.os_failures import WorkspaceNotWritable
 
 
 class WorkspaceLocked(FpgsFlowError, RuntimeError):

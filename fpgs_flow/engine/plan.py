@@ -17,10 +17,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from fpgs_flow.portable import relative_path
+from fpgs_flow.recorded_paths import relative_path
 
 from .artifacts import ArtifactStore, partition_label
-from .model import Pipeline, ResolvedStage, publisher_of
+from .pipeline_model import Pipeline, ResolvedStage, publisher_of
 from .hashing import FingerprintCache, hash_obj
 from .integrity import artifact_problem
 

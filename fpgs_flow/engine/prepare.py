@@ -17,7 +17,7 @@ from typing import Any
 import yaml
 
 from .config import load_pipeline
-from .model import Pipeline
+from .pipeline_model import Pipeline
 from .partitions import DatasetNotReady
 from .yamlsource import PipelineError
 

@@ -11,14 +11,14 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from .model import InputRef, PublishRule
-from .paths import path_problem, publish_path
-from .states import TaskStatus
+from .pipeline_model import InputRef, PublishRule
+from .write_paths import path_problem, publish_path
+from .task_states import TaskStatus
 from .yamlsource import located_error, shown
 
 if TYPE_CHECKING:
     from .execute import RunResult
-    from .model import Pipeline, ResolvedStage
+    from .pipeline_model import Pipeline, ResolvedStage
     from .plan import Planner
 
 log = logging.getLogger("fpgs_flow.engine")

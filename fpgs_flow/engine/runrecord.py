@@ -20,10 +20,10 @@ import uuid
 from pathlib import Path
 from typing import Any
 
-from fpgs_flow.oserrors import with_path
+from fpgs_flow.os_failures import with_path
 
-from .errors import describe_error
-from .states import SUMMARY, TaskStatus
+from fpgs_flow.os_failures import describe_error
+from .task_states import SUMMARY, TaskStatus
 
 #: the error of a task that was out when its run ended without recording its end
 UNFINISHED = "the run ended before this task finished (it was killed, or its record could not be saved)"

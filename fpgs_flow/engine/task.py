@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from fpgs_flow.oserrors import with_path
+from fpgs_flow.os_failures import with_path
 
 from . import readtrace
 from .artifacts import META_FILE, ArtifactStore, commit, write_meta_last
@@ -127,7 +127,7 @@ def execute_task(spec: TaskSpec, *upstream: Any) -> dict[str, Any]:
     """Run one stage partition into a temporary folder, then rename it into
     place. ``upstream`` only orders the task after its dependencies."""
     from .discovery import load_stage_types
-    from .pathmap import localize
+    from .worker_paths import localize
 
     spec = localize(spec)  # a worker that mounts the workspace elsewhere
     types = load_stage_types(spec.plugins, Path(spec.base))

@@ -297,7 +297,7 @@ class ViewSet:
         ``dataset_root`` (relative to this views folder; absolute in older
         renders) when it exists here, else ``fallback`` (the pipeline's
         current dataset root), else None."""
-        from fpgs_flow.portable import resolve_recorded
+        from fpgs_flow.recorded_paths import resolve_recorded
 
         recorded = self.info.get("dataset_root")
         if recorded:

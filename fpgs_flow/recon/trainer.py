@@ -41,7 +41,7 @@ import torch
 from ..gaussians.render import render
 from ..gaussians.store import GaussianStore
 from ..gaussians.tensors import GaussianTensors
-from ..oserrors import torch_save, writing
+from ..os_failures import torch_save, writing
 from .losses import photometric_loss, psnr
 from .model import PARAM_NAMES, GaussianModel, TrainConfig, log_linear_lr, sh_degree_at
 from .views import View

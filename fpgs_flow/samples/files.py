@@ -131,7 +131,7 @@ def write_png(path: Path, img: np.ndarray) -> None:
     ok, buf = cv2.imencode(".png", np.ascontiguousarray(arr))
     if not ok:
         raise ValueError(f"{path}: cannot encode an image of shape {img.shape} as PNG")
-    from fpgs_flow.oserrors import writing
+    from fpgs_flow.os_failures import writing
 
     with writing(path), open(path, "wb") as f:
         f.write(buf.tobytes())

@@ -29,7 +29,7 @@ from typing import Literal
 from fpgs_flow.data.readers import DatasetReader, get_reader
 from fpgs_flow.errors import UserInputError
 from fpgs_flow.imagefiles import IMAGE_SUFFIXES
-from fpgs_flow.portable import relative_path
+from fpgs_flow.recorded_paths import relative_path
 
 #: a registered reader's name
 Reader = str

@@ -33,7 +33,7 @@ from torch import nn
 from fpgs_flow.errors import UserInputError
 from fpgs_flow.torchfiles import torch_load
 
-from ..oserrors import torch_save
+from ..os_failures import torch_save
 from .ae_config import AETrainConfig
 
 FORMAT = "fpgs_flow.semantic_autoencoder"

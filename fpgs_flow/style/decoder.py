@@ -20,7 +20,7 @@ from torch import Tensor, nn
 from fpgs_flow.errors import UserInputError
 from fpgs_flow.torchfiles import torch_load
 
-from ..oserrors import torch_save
+from ..os_failures import torch_save
 from .adain import adain_maps, mean_std_maps
 
 log = logging.getLogger(__name__)

@@ -14,7 +14,7 @@ from .config import Pipeline, PipelineError
 from .lock import WORKSPACE_MARKER, has_workspace_marker
 from .plan import Planner
 from .runrecord import latest_record
-from .states import RowState, TaskStatus
+from .task_states import RowState, TaskStatus
 
 
 @dataclass

@@ -19,7 +19,7 @@ from typing import NoReturn, TypeVar
 import typer
 
 from fpgs_flow.errors import FpgsFlowError
-from fpgs_flow.oserrors import with_path
+from fpgs_flow.os_failures import with_path
 
 T = TypeVar("T")
 
@@ -40,7 +40,7 @@ def verbose_requested(argv: list[str] | None = None) -> bool:
 
 def message_of(exc: BaseException) -> str:
     """The one line shown for ``exc``."""
-    from fpgs_flow.engine.errors import plain_os_message
+    from fpgs_flow.os_failures import plain_os_message
 
     plain = plain_os_message(exc)
     if plain is not None:
