@@ -1,5 +1,5 @@
 """The stage lists that ``fpgs-flow init`` writes (see
-:mod:`fpgs_flow.data.init_project`): the repository's ``pipeline.yaml`` and
+:mod:`fpgs_flow.scaffold.project`): the repository's ``pipeline.yaml`` and
 ``pipeline_drive.yaml`` with the semantic field on or off and the scene
 reconstructed or imported."""
 
