@@ -1688,6 +1688,8 @@ def main(argv: list[str] | None = None) -> int:
     commit = args.commit or git("rev-parse", "--short", "HEAD") or "unknown"
     dirty = not args.commit and bool(git("status", "--porcelain", "--untracked-files=no"))
     build_references(r, cases)
+    # what a refusal costs at the least: the start-up of the CLI (a missing file), for the reader of the CPU times
+    startup = sorted(run_cmd([*CLI, "plan", "no-such-file.yaml"], scratch, r.timeout, r.env).cpu for _ in range(3))[1]
     # the long cases first, so that the jobs end together
     order = sorted(cases, key=lambda c: c.hostile_file or c.cls in ("pipeline-file", "knob", "manifest-file"))
     records = []
@@ -1710,7 +1712,7 @@ def main(argv: list[str] | None = None) -> int:
                "hostile_files_over_2s": counts["slow"], "hangs": counts["hang"], "multi_line_errors": counts["multi_line"],
                "running_left": counts["running_left"], "wrote_on_refusal": counts["wrote_on_refusal"],
                "expectations": counts["expectation"], "hostile_files": len(hostile),
-               "max_hostile_cpu_s": round(max(hostile, default=0.0), 2),
+               "max_hostile_cpu_s": round(max(hostile, default=0.0), 2), "startup_cpu_s": round(startup, 2),
                "irreproducible_keys": sorted("/".join(k) for k in r.irreproducible),
                "seconds": round(time.monotonic() - t0, 1), "failing": failing}
     print(json.dumps(summary), flush=True)
