@@ -275,87 +275,53 @@ def _write(tmp_path: Path, text: str) -> Path:
     return p
 
 
-def test_unknown_key_names_path_and_line(tmp_path):
-    p = _write(tmp_path, """\
-        plugins: [engine_stages]
-        stages:
+#: (the stages: list of a pipeline with the engine's test plugin, the error it
+#: must give): each names the file, the line and the field at fault
+REFUSED = {
+    "unknown_key": ("""\
           - name: source
             uses: t_source
             params:
               blocks: 2
               colour: red
-        """)
-    with pytest.raises(PipelineError, match=r"pipeline.yaml:7: stages\[0\]\.params\.colour: unknown key"):
-        load_pipeline(p)
-
-
-def test_wrong_type_names_field(tmp_path):
-    p = _write(tmp_path, """\
-        plugins: [engine_stages]
-        stages:
+        """, r"pipeline.yaml:7: stages\[0\]\.params\.colour: unknown key"),
+    "wrong_type": ("""\
           - name: source
             uses: t_source
             params: {blocks: many}
-        """)
-    with pytest.raises(PipelineError, match=r"pipeline.yaml:5: stages\[0\]\.params\.blocks: Input should be a valid integer"):
-        load_pipeline(p)
-
-
-def test_missing_input_and_unknown_reference(tmp_path):
-    p = _write(tmp_path, """\
-        plugins: [engine_stages]
-        stages:
-          - name: blocks
-            uses: t_block
-        """)
-    with pytest.raises(PipelineError, match=r"stages\[0\]\.inputs: missing required input 'source'"):
-        load_pipeline(p)
-    p = _write(tmp_path, """\
-        plugins: [engine_stages]
-        stages:
+        """, r"pipeline.yaml:5: stages\[0\]\.params\.blocks: Input should be a valid integer"),
+    "missing_input": ("""\
+          - {name: blocks, uses: t_block}
+        """, r"stages\[0\]\.inputs: missing required input 'source'"),
+    "unknown_reference": ("""\
           - name: blocks
             uses: t_block
             partition: none
             inputs: {source: nowhere}
-        """)
-    with pytest.raises(PipelineError, match=r"pipeline.yaml:6: stages\[0\]\.inputs\.source: refers to unknown stage 'nowhere'"):
-        load_pipeline(p)
-
-
-def test_cycle_is_reported(tmp_path):
-    p = _write(tmp_path, """\
-        plugins: [engine_stages]
-        stages:
-          - name: a
-            uses: t_block
-            partition: none
-            inputs: {source: b}
-          - name: b
-            uses: t_block
-            partition: none
-            inputs: {source: a}
-        """)
-    with pytest.raises(PipelineError, match=r"cycle: a -> b -> a"):
-        load_pipeline(p)
-
-
-def test_unknown_stage_type_and_partition(tmp_path):
-    p = _write(tmp_path, """\
-        plugins: [engine_stages]
-        stages:
+        """, r"pipeline.yaml:6: stages\[0\]\.inputs\.source: refers to unknown stage 'nowhere'"),
+    "cycle": ("""\
+          - {name: a, uses: t_block, partition: none, inputs: {source: b}}
+          - {name: b, uses: t_block, partition: none, inputs: {source: a}}
+        """, r"cycle: a -> b -> a"),
+    "unknown_stage_type": ("""\
           - name: a
             uses: t_nothing
-        """)
-    with pytest.raises(PipelineError, match=r"pipeline.yaml:4: stages\[0\]\.uses: unknown stage type 't_nothing'; known: .*t_source"):
-        load_pipeline(p)
-    p = _write(tmp_path, """\
-        plugins: [engine_stages]
-        stages:
-          - name: a
-            uses: t_source
-            partition: block
-        """)
-    with pytest.raises(PipelineError, match=r"does not support partition 'block'; allowed: none"):
+        """, r"pipeline.yaml:4: stages\[0\]\.uses: unknown stage type 't_nothing'; known: .*t_source"),
+    "unknown_partition": ("""\
+          - {name: a, uses: t_source, partition: block}
+        """, r"does not support partition 'block'; allowed: none"),
+    "unsafe_yaml": ("""\
+          - name: source
+            uses: !!python/object/apply:os.system ["echo pwned"]
+        """, "invalid YAML|could not determine a constructor"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(REFUSED))
+def test_invalid_pipeline_is_refused_naming_line_and_field(tmp_path, case):
+    stages, match = REFUSED[case]
+    p = _write(tmp_path, "        plugins: [engine_stages]\n        stages:\n" + stages)
+    with pytest.raises(PipelineError, match=match):
         load_pipeline(p)
 
 
@@ -369,17 +335,6 @@ def test_top_level_typo_and_bad_yaml(tmp_path):
     p = tmp_path / "bad.yaml"
     p.write_text("stages: [\n  - name: a\n")
     with pytest.raises(PipelineError, match=r"bad.yaml:\d+: invalid YAML"):
-        load_pipeline(p)
-
-
-def test_yaml_is_loaded_safely(tmp_path):
-    p = _write(tmp_path, """\
-        plugins: [engine_stages]
-        stages:
-          - name: source
-            uses: !!python/object/apply:os.system ["echo pwned"]
-        """)
-    with pytest.raises(PipelineError, match="invalid YAML|could not determine a constructor"):
         load_pipeline(p)
 
 

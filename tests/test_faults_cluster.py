@@ -147,6 +147,19 @@ def _run_and_kill(tmp_path: Path, path: Path, address: str, victim: subprocess.P
             cli.wait()
 
 
+def _run_losing(tmp_path: Path, path: Path, lost: str) -> tuple[subprocess.CompletedProcess, float, str]:
+    """Run ``path`` on a fresh scheduler and worker and SIGKILL the ``lost``
+    one (``"scheduler"`` or ``"worker"``) mid-run; the run must fail (exit 1).
+    Returns the CLI's outcome, seconds from kill to exit, and the address."""
+    address, sched, worker = _start_cluster(tmp_path)
+    try:
+        out, after_kill = _run_and_kill(tmp_path, path, address, sched if lost == "scheduler" else worker)
+    finally:
+        _stop(sched, worker)
+    assert out.returncode == 1, out.stderr
+    return out, after_kill, address
+
+
 def _record(tmp_path: Path) -> dict:
     runs = tmp_path / "ws" / "runs"
     return json.loads((runs / f"{(runs / 'latest').read_text().strip()}.json").read_text())
@@ -169,12 +182,7 @@ def test_lost_scheduler_ends_the_run_with_one_line(tmp_path):
     path = make_pipeline(tmp_path, blocks=2, steps=40, sleep=0.25)
     with open(path, "a") as f:  # a task below the blocks: out on the cluster too when it is lost
         f.write("  - name: merge\n    uses: t_merge\n    inputs: {blocks: blocks}\n")
-    address, sched, worker = _start_cluster(tmp_path)
-    try:
-        out, after_kill = _run_and_kill(tmp_path, path, address, sched)
-    finally:
-        _stop(sched, worker)
-    assert out.returncode == 1, out.stderr
+    out, after_kill, address = _run_losing(tmp_path, path, "scheduler")
     assert after_kill < 30, f"took {after_kill:.1f} s after the scheduler died"
     lines = [ln for ln in out.stderr.splitlines() if "dask scheduler" in ln]
     assert lines == [f"  stopped: the dask scheduler at {address} was lost"], out.stderr
@@ -201,12 +209,7 @@ def test_lost_scheduler_ends_the_run_with_one_line(tmp_path):
 
 def test_no_live_workers_ends_the_run(tmp_path):
     path = make_pipeline(tmp_path, blocks=2, steps=40, sleep=0.25, scheduler="scheduler: {no_workers_timeout: 2}\n")
-    address, sched, worker = _start_cluster(tmp_path)
-    try:
-        out, after_kill = _run_and_kill(tmp_path, path, address, worker)
-    finally:
-        _stop(sched, worker)
-    assert out.returncode == 1, out.stderr
+    out, after_kill, address = _run_losing(tmp_path, path, "worker")
     assert after_kill < 20, f"took {after_kill:.1f} s after the last worker died"
     lines = [ln for ln in out.stderr.splitlines() if "dask worker" in ln]
     assert lines == [f"  stopped: no live dask workers at {address} for 2 s"], out.stderr

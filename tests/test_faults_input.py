@@ -23,6 +23,7 @@ from fpgs_flow.data.manifest import IngestResult, write_manifest
 from fpgs_flow.samples.city import generate_city
 from fpgs_flow.engine.config import PipelineError, load_pipeline
 from fpgs_flow.engine.discovery import load_stage_types
+from model_fields import leaf_types, nested_models
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -130,29 +131,6 @@ def test_plan_reports_bad_param_in_one_line(sample):
 # every registered stage's params: bounded numbers, strict bools
 
 
-def _models(model: type[BaseModel], seen: set | None = None) -> list[type[BaseModel]]:
-    """``model`` and the models nested in its fields."""
-    seen = set() if seen is None else seen
-    if model in seen:
-        return []
-    seen.add(model)
-    out = [model]
-    for f in model.model_fields.values():
-        for t in _leaf_types(f.annotation):
-            if isinstance(t, type) and issubclass(t, BaseModel):
-                out += _models(t, seen)
-    return out
-
-
-def _leaf_types(annotation: object) -> list[object]:
-    args = typing.get_args(annotation)
-    if typing.get_origin(annotation) is typing.Annotated:
-        return _leaf_types(args[0])
-    if args:
-        return [t for a in args for t in _leaf_types(a)]
-    return [annotation]
-
-
 def _has_bound(metadata: list) -> bool:
     return any(any(getattr(m, b, None) is not None for b in ("ge", "gt", "le", "lt")) for m in metadata)
 
@@ -178,7 +156,7 @@ def _all_param_models() -> dict[str, type[BaseModel]]:
     for name, st in load_stage_types([], REPO).items():
         if not st.func.__module__.startswith(("stages.", "fpgs_flow.")):
             continue  # test plugins registered by other tests in this process
-        for m in _models(st.params_model):
+        for m in nested_models(st.params_model):
             out[f"{name}:{m.__name__}"] = m
     return out
 
@@ -193,13 +171,13 @@ def test_every_numeric_param_of_every_stage_is_bounded_and_strict():
             for t, meta in _numeric_items(f.annotation, list(f.metadata)):
                 if not _has_bound(meta):
                     unbounded.append(f"{where}.{fname}")
-            if bool in _leaf_types(f.annotation):
+            if bool in leaf_types(f.annotation):
                 try:
                     model.model_validate({**defaults, fname: 1})
                     lax_bools.append(f"{where}.{fname}")
                 except ValueError:
                     pass
-            if f.annotation in (int, int | None) or (int in _leaf_types(f.annotation) and bool not in _leaf_types(f.annotation)
+            if f.annotation in (int, int | None) or (int in leaf_types(f.annotation) and bool not in leaf_types(f.annotation)
                                                      and typing.get_origin(f.annotation) not in (tuple, list)):
                 try:
                     model.model_validate({**defaults, fname: True})

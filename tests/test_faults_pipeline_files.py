@@ -9,17 +9,16 @@ import math
 import re
 import sys
 import time
-import typing
 from pathlib import Path
 
 import pytest
-from pydantic import BaseModel
 from typer.testing import CliRunner
 
 from fpgs_flow.engine import config, yamlsource
 from fpgs_flow.engine.config import MAX_STAGES, PipelineError, load_pipeline
 from fpgs_flow.engine.discovery import load_stage_types
 from fpgs_flow.engine.partitions import plan_dimensions
+from model_fields import leaf_types, nested_models
 
 REPO = Path(__file__).resolve().parents[1]
 #: generous for a noisy shared machine; the checks themselves take milliseconds
@@ -252,31 +251,10 @@ def test_no_workers_timeout_must_be_finite(sample, value):
     _one_line(f, "scheduler.no_workers_timeout", "finite number")
 
 
-def _float_fields(model: type[BaseModel], seen: set) -> list[tuple[type[BaseModel], str]]:
-    out = []
-    if model in seen:
-        return out
-    seen.add(model)
-    for name, field in model.model_fields.items():
-        for leaf in _leaves(field.annotation):
-            if leaf is float:
-                out.append((model, name))
-            elif isinstance(leaf, type) and issubclass(leaf, BaseModel):
-                out += _float_fields(leaf, seen)
-    return out
-
-
-def _leaves(annotation: object) -> list[object]:
-    args = typing.get_args(annotation)
-    if typing.get_origin(annotation) is typing.Annotated:
-        return _leaves(args[0])
-    return [leaf for a in args for leaf in _leaves(a)] if args else [annotation]
-
-
 def test_every_float_of_the_pipeline_schema_refuses_non_finite_values():
     load_stage_types()
     schema = config.pipeline_schema(plan_dimensions())
-    floats = _float_fields(schema, set())
+    floats = [(m, name) for m in nested_models(schema) for name, f in m.model_fields.items() if float in leaf_types(f.annotation)]
     assert (config.SchedulerConfig, "no_workers_timeout") in floats
     for model, name in floats:
         for bad in (math.inf, -math.inf, math.nan):

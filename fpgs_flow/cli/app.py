@@ -25,6 +25,11 @@ app = typer.Typer(
 
 PIPELINE_ARG = typer.Argument(Path("pipeline.yaml"), help="the pipeline file")
 VERBOSE = typer.Option(False, "--verbose", "-v", help="show tracebacks")
+# the execution options run, resume and batch-stylize share
+WORKERS = typer.Option(None, "--workers", "-w", help="start a dask LocalCluster of N worker processes (0: in this process)")
+SCHEDULER = typer.Option(None, "--scheduler", help="address of an existing dask.distributed scheduler, e.g. tcp://HOST:8786")
+RETRIES = typer.Option(None, "--retries", help="retries of a failed task")
+PROGRESS = typer.Option(True, "--progress/--no-progress")
 
 
 # the one error boundary of the CLI lives in .errors; re-exported for old imports
@@ -94,12 +99,12 @@ def _run(pipeline: Path, *, workers, scheduler, force, retries, dry_run, progres
 @app.command()
 def run(
     pipeline: Path = PIPELINE_ARG,
-    workers: int = typer.Option(None, "--workers", "-w", help="start a dask LocalCluster of N worker processes (0: in this process)"),
-    scheduler: str = typer.Option(None, "--scheduler", help="address of an existing dask.distributed scheduler, e.g. tcp://HOST:8786"),
+    workers: int = WORKERS,
+    scheduler: str = SCHEDULER,
     force: list[str] = typer.Option([], "--force", help="re-execute this stage even when cached (repeatable)"),
-    retries: int = typer.Option(None, "--retries", help="retries of a failed task"),
+    retries: int = RETRIES,
     dry_run: bool = typer.Option(False, "--dry-run", help="show what would run and why, run nothing"),
-    progress: bool = typer.Option(True, "--progress/--no-progress"),
+    progress: bool = PROGRESS,
     verbose: bool = VERBOSE,
 ) -> None:
     """Run a pipeline; cached stage partitions are not executed again."""
@@ -110,10 +115,10 @@ def run(
 @app.command()
 def resume(
     pipeline: Path = PIPELINE_ARG,
-    workers: int = typer.Option(None, "--workers", "-w"),
-    scheduler: str = typer.Option(None, "--scheduler"),
-    retries: int = typer.Option(None, "--retries"),
-    progress: bool = typer.Option(True, "--progress/--no-progress"),
+    workers: int = WORKERS,
+    scheduler: str = SCHEDULER,
+    retries: int = RETRIES,
+    progress: bool = PROGRESS,
     verbose: bool = VERBOSE,
 ) -> None:
     """Build only what is failed, missing, stale or corrupt (every cached artifact is verified first)."""
@@ -132,10 +137,10 @@ def plan(pipeline: Path = PIPELINE_ARG, verbose: bool = VERBOSE) -> None:
 def batch_stylize(
     pipeline: Path = PIPELINE_ARG,
     styles: list[str] = typer.Option([], "--styles", help="a styles folder, or reference images/globs (one style each); default: the pipeline's styles"),
-    workers: int = typer.Option(None, "--workers", "-w"),
-    scheduler: str = typer.Option(None, "--scheduler"),
-    retries: int = typer.Option(None, "--retries"),
-    progress: bool = typer.Option(True, "--progress/--no-progress"),
+    workers: int = WORKERS,
+    scheduler: str = SCHEDULER,
+    retries: int = RETRIES,
+    progress: bool = PROGRESS,
     verbose: bool = VERBOSE,
 ) -> None:
     """Every sequence x every style: stylised stores, .ply files and renders, each cached per (sequence, style); a new style runs only its own tasks."""

@@ -21,6 +21,7 @@ ingest_app = typer.Typer(no_args_is_help=True, help="Read a dataset into a parqu
 synth_app = typer.Typer(no_args_is_help=True, help="Generate a synthetic dataset in a real on-disk format.")
 
 SIZE_HELP = "tiny (tests), small (demo / reconstruction), medium (benchmarks)"
+SEED = typer.Option(0, min=0, max=2**32 - 1, help="Random seed; same seed, same dataset.")
 CITY_SIZE_HELP = SIZE_HELP + ", large (city scale: 624 views, 248 m town)"
 
 
@@ -173,7 +174,7 @@ def _run_synth(kind: str, out: Path, size: str, seed: int, overwrite: bool = Fal
 def synth_city(
     out: Path = typer.Option(..., "--out", help="Dataset folder to write (COLMAP layout)."),
     size: str = typer.Option("small", help=CITY_SIZE_HELP),
-    seed: int = typer.Option(0, min=0, max=2**32 - 1, help="Random seed; same seed, same dataset."),
+    seed: int = SEED,
     overwrite: bool = OVERWRITE,
 ) -> None:
     """Procedural town as a COLMAP dataset with labels, depth and style references."""
@@ -184,7 +185,7 @@ def synth_city(
 def synth_drive(
     out: Path = typer.Option(..., "--out", help="Dataset folder to write (KITTI-360 layout)."),
     size: str = typer.Option("small", help=SIZE_HELP),
-    seed: int = typer.Option(0, min=0, max=2**32 - 1, help="Random seed; same seed, same dataset."),
+    seed: int = SEED,
     overwrite: bool = OVERWRITE,
 ) -> None:
     """Stereo drive with moving cars in the KITTI-360 layout."""

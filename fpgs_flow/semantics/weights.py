@@ -10,11 +10,11 @@ returned so that stages can record it.
 
 from __future__ import annotations
 
-import hashlib
 import os
 from dataclasses import dataclass
 from pathlib import Path
 
+from fpgs_flow.engine.hashing import file_sha256
 from fpgs_flow.errors import UserInputError
 
 WEIGHTS_ENV = "FPGS_FLOW_WEIGHTS"
@@ -38,12 +38,9 @@ class ResolvedWeights:
     source: str  # "path" | "env" | "cache" | "download"
 
 
-def sha256_of(path: Path, block: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while chunk := f.read(block):
-            h.update(chunk)
-    return h.hexdigest()
+def sha256_of(path: Path) -> str:
+    """A weight file's sha256 (the digest the engine gives any file)."""
+    return file_sha256(path)
 
 
 def cache_dir() -> Path:

@@ -13,12 +13,12 @@ The weights themselves are never part of the repository.
 
 from __future__ import annotations
 
-import hashlib
 import os
 import urllib.request
 from dataclasses import dataclass
 from pathlib import Path
 
+from fpgs_flow.engine.hashing import file_sha256
 from fpgs_flow.errors import UnknownNameError
 
 ENV_VAR = "FPGS_FLOW_WEIGHTS"
@@ -65,11 +65,8 @@ class WeightsNotFoundError(FileNotFoundError):
 
 
 def sha256_of(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
+    """A weight file's sha256 (the digest the engine gives any file)."""
+    return file_sha256(path)
 
 
 def _cache_dir() -> Path:
