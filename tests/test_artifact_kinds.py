@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import ast
 import json
-import re
 from pathlib import Path
 
 import pytest
@@ -14,16 +13,14 @@ import pytest
 from fpgs_flow.engine import Input, StageContext, get_kind, registry
 from fpgs_flow.engine.config import PipelineError, load_pipeline
 from fpgs_flow.engine.execute import run_pipeline
+from doc_examples import example_in
 
 ROOT = Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "engine.md"
 
 
 def doc_example(name: str) -> str:
-    """The code block that follows ``<!-- example: NAME -->`` in docs/engine.md."""
-    m = re.search(rf"<!-- example: {re.escape(name)} -->\n```\w+\n(.*?)\n```", DOC.read_text(), re.S)
-    assert m, f"docs/engine.md has no example {name}"
-    return m.group(1) + "\n"
+    return example_in(DOC, name)
 
 
 def example_project(folder: Path, counts_ref: str | None = None) -> Path:

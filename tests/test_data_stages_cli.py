@@ -33,18 +33,15 @@ def test_shipped_manifests_validate():
 
 def test_spec_errors_name_file_field_and_line(tmp_path):
     f = tmp_path / "bad.yaml"
-    f.write_text("name: x\nreader: colmop\nroot: data\n")
-    with pytest.raises(ValueError, match=r"bad\.yaml line 2: field 'reader'"):
-        load_dataset_spec(f)
-    f.write_text("name: x\nreader: colmap\nroot: data\nframes: 10-20\n")
-    with pytest.raises(ValueError, match=r"bad\.yaml line 4: field 'frames'.*START:END"):
-        load_dataset_spec(f)
-    f.write_text("name: x\nreader: colmap\nroot: data\nbogus: 1\n")
-    with pytest.raises(ValueError, match=r"line 4: field 'bogus'"):
-        load_dataset_spec(f)
-    f.write_text("name: [x\n")
-    with pytest.raises(ValueError, match=r"bad\.yaml line \d+: invalid YAML"):
-        load_dataset_spec(f)
+    for text, match in [
+        ("name: x\nreader: colmop\nroot: data\n", r"bad\.yaml line 2: field 'reader'"),
+        ("name: x\nreader: colmap\nroot: data\nframes: 10-20\n", r"bad\.yaml line 4: field 'frames'.*START:END"),
+        ("name: x\nreader: colmap\nroot: data\nbogus: 1\n", r"line 4: field 'bogus'"),
+        ("name: [x\n", r"bad\.yaml line \d+: invalid YAML"),
+    ]:
+        f.write_text(text)
+        with pytest.raises(ValueError, match=match):
+            load_dataset_spec(f)
 
 
 def test_synthetic_spec_pending_then_generated(tmp_path):

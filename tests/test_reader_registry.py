@@ -10,7 +10,6 @@ import ast
 import csv
 import json
 import os
-import re
 import shutil
 import subprocess
 import sys
@@ -22,6 +21,7 @@ import pytest
 from fpgs_flow.data.ingest import dataset_files, ingest
 from fpgs_flow.data.manifest import load_manifest
 from fpgs_flow.data.readers import (DatasetReader, ReaderOptions, detect_reader, get_reader, load_readers, reader_names,
+from doc_examples import example_in
                                     register_reader)
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -30,10 +30,7 @@ MATRIX = [f"m{r}{c}" for r in range(3) for c in range(4)]
 
 
 def doc_example(name: str) -> str:
-    """The code block that follows ``<!-- example: NAME -->`` in docs/datasets.md."""
-    m = re.search(rf"<!-- example: {re.escape(name)} -->\n```\w+\n(.*?)\n```", DOC.read_text(), re.S)
-    assert m, f"docs/datasets.md has no example {name}"
-    return m.group(1) + "\n"
+    return example_in(DOC, name)
 
 
 def _cli(*args: str, cwd: Path, pythonpath: Path | None = None) -> subprocess.CompletedProcess:

@@ -7,7 +7,6 @@ stage), never by auto."""
 from __future__ import annotations
 
 import importlib
-import re
 import sys
 from pathlib import Path
 
@@ -20,15 +19,14 @@ from fpgs_flow.gaussians.render import backend_names, render, render_backend, re
 from fpgs_flow.gaussians.render import backends as registry
 from fpgs_flow.gaussians.synthetic import random_gaussians
 from fpgs_flow.gaussians.tensors import GaussianTensors
+from doc_examples import example_in
 
 ROOT = Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "gaussians.md"
 
 
 def doc_example(name: str) -> str:
-    m = re.search(rf"<!-- example: {re.escape(name)} -->\n```\w+\n(.*?)\n```", DOC.read_text(), re.S)
-    assert m, f"docs/gaussians.md has no example {name}"
-    return m.group(1) + "\n"
+    return example_in(DOC, name)
 
 
 @pytest.fixture()
