@@ -18,14 +18,21 @@ from fpgs_flow.engine import PathKind, register_kind
 
 @dataclass(frozen=True)
 class Kind:
-    """A kind loaded by a library reader."""
+    """A kind loaded by a library reader (and, with a ``writer``, saved by
+    ``ctx.save``)."""
 
     what: str
     reader: Callable[[Path], Any]
     describer: Callable[[Path], str] | None = None
+    writer: Callable[..., None] | None = None
 
     def load(self, path: Path) -> Any:
         return self.reader(Path(path))
+
+    def save(self, path: Path, value: Any, **options: Any) -> None:
+        if self.writer is None:
+            raise TypeError(f"{self.what}: this kind is written by its library, not saved by ctx.save")
+        self.writer(Path(path), value, **options)
 
     def describe(self, path: Path) -> str:
         return self.describer(Path(path)) if self.describer else f"{self.what} at {path}"
@@ -149,6 +156,12 @@ def _json(path: Path) -> Any:
     return json.loads(path.read_text())
 
 
+def write_json(path: Path, value: Any, indent: int = 1) -> None:
+    """A JSON document as the stages have always written theirs (keys in
+    their order, ``indent`` spaces), so artifacts stay byte-identical."""
+    Path(path).write_text(json.dumps(value, indent=indent))
+
+
 KINDS = {
     "gaussians": Kind("a Gaussian store (GaussianStore, opened read-only)", _store, _describe_store),
     "manifest": ManifestKind("an ingest manifest (fpgs_flow.data.manifest.Manifest)", _manifest),
@@ -160,9 +173,9 @@ KINDS = {
     "views": Kind("rendered views (ViewSet; views.parquet beside the folder)", _views),
     "boxes": Kind("per-frame instance boxes (BoxTracks)", _boxes),
     "lift_sums": Kind("one view part's sums of an average lift (LiftSums)", _lift_sums),
-    "json": Kind("a JSON document (its parsed value)", _json),
-    "evaluation": Kind("the evaluation metrics (metrics.json, parsed)", _json),
-    "evaluation_part": Kind("one view part's evaluation sums of a style (part.json, parsed)", _json),
+    "json": Kind("a JSON document (its parsed value)", _json, writer=write_json),
+    "evaluation": Kind("the evaluation metrics (metrics.json, parsed)", _json, writer=write_json),
+    "evaluation_part": Kind("one view part's evaluation sums of a style (part.json, parsed)", _json, writer=write_json),
     "figures": PathKind("a folder of PNG figures (its path)"),
     "frames": PathKind("a folder of rendered PNG frames (its path)"),
     "image": PathKind("a PNG image (its path)"),

@@ -54,31 +54,20 @@ class _Frames:
 
 @stage("autoencoder", version="2", params=AutoencoderParams, inputs={"features": "features"},
        outputs={"autoencoder.pt": "autoencoder", "report.json": "json"}, partitioning=("none", "sequence"))
-def autoencoder(ctx: StageContext) -> None:
+def autoencoder(ctx: StageContext[AutoencoderParams]) -> None:
     """Train the scene autoencoder on every stored frame map except the held-out ones."""
-    import json
     import time
 
     from fpgs_flow.semantics.autoencoder import evaluate_autoencoder, save_autoencoder, train_autoencoder
 
-    p: AutoencoderParams = ctx.params  # type: ignore[assignment]
-    try:
-        loaded = ctx.load("features")  # one FeatureStore, or label -> FeatureStore over partitions
-    except (FileNotFoundError, ValueError) as e:
-        raise StageError(str(e)) from None
+    p = ctx.params
+    loaded = ctx.load("features")  # one FeatureStore, or label -> FeatureStore over partitions
     stores = sorted(loaded.values(), key=lambda s: str(s.path)) if isinstance(loaded, dict) else [loaded]
     encoders = {s.encoder.get("encoder") for s in stores}
     if len(encoders) != 1:
         raise StageError(f"autoencoder: feature stores come from different encoders {sorted(map(str, encoders))}")
     frames = _Frames(stores)
-    n = len(frames.index)
-    test = [k for k in range(n) if frames.split(k) == "test"]
-    train = [k for k in range(n) if frames.split(k) == "train"]
-    if not test:
-        test = train[:: max(1, p.holdout_every)]
-        train = [k for k in train if k not in set(test)]
-    if not train or not test:
-        raise StageError(f"autoencoder: need training and held-out frames, have {len(train)} train / {len(test)} held out")
+    train, test = _split(frames, p.holdout_every)
     cfg = p.train_config()
     t0 = time.perf_counter()
     res = train_autoencoder(frames, train, cfg, progress=lambda f, m: ctx.progress(0.95 * f, m))
@@ -93,7 +82,7 @@ def autoencoder(ctx: StageContext) -> None:
     if ev["cosine_p05"] < 0.5:
         report["warning"] = (f"5% of held-out pixels reconstruct with cosine < {ev['cosine_p05']:.2f}: "
                              "a semantic class is probably lost; train longer (min_steps) or on more pixels")
-    ctx.output("report.json").write_text(json.dumps(report, indent=2))
+    ctx.save("report.json", report, indent=2)
     ctx.progress(1.0, f"held-out cosine {ev['cosine_mean']:.4f} (5th percentile {ev['cosine_p05']:.4f})"
                  + (f"; WARNING: {report['warning']}" if "warning" in report else ""))
     ctx.record(encoder=encoder.get("encoder"), heldout_cosine=ev["cosine_mean"], heldout_cosine_p05=ev["cosine_p05"],
@@ -101,3 +90,17 @@ def autoencoder(ctx: StageContext) -> None:
                # a mean over the batch, summed in a thread-count dependent order (the weights are not):
                # a fact of this run, not of the key, so not in report.json
                final_loss=res.losses[-1])
+
+
+def _split(frames: _Frames, holdout_every: int) -> tuple[list[int], list[int]]:
+    """(train, held-out) frame indices: the test split, else every
+    ``holdout_every``-th training frame."""
+    n = len(frames.index)
+    test = [k for k in range(n) if frames.split(k) == "test"]
+    train = [k for k in range(n) if frames.split(k) == "train"]
+    if not test:
+        test = train[:: max(1, holdout_every)]
+        train = [k for k in train if k not in set(test)]
+    if not train or not test:
+        raise StageError(f"autoencoder: need training and held-out frames, have {len(train)} train / {len(test)} held out")
+    return train, test

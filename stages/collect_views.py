@@ -4,7 +4,6 @@ unchunked render would have written it, for ``evaluate`` and ``report``."""
 
 from __future__ import annotations
 
-import json
 import os
 import shutil
 from pathlib import Path
@@ -38,10 +37,7 @@ def collect_views(ctx: StageContext) -> None:
 
     from .evaluate import rebased_info
 
-    try:
-        loaded = ctx.load_by("views", "chunk")  # chunk values (c000of008 ...) sort in chunk order
-    except (FileNotFoundError, ValueError) as e:
-        raise StageError(str(e)) from None
+    loaded = ctx.load_by("views", "chunk")  # chunk values (c000of008 ...) sort in chunk order
     parts = [loaded[k] for k in sorted(loaded)]
     out = ctx.output("views")
     out.mkdir(parents=True)
@@ -65,5 +61,5 @@ def collect_views(ctx: StageContext) -> None:
     if not rows:
         raise StageError("input 'views': the chunks hold no views")
     write_index(rows, ctx.output("views.parquet"))
-    (out / "_info.json").write_text(json.dumps({**info, "chunks": len(parts)}, indent=1))
+    write_json(out / "_info.json", {**info, "chunks": len(parts)})
     ctx.record(views=len(rows), chunks=len(parts))

@@ -1,6 +1,6 @@
-"""Stages ``baseline2d`` (the 2D per-frame stylisation of the original
-renders, per style) and ``evaluate`` (every metric; per style, or all styles
-at once when run unpartitioned)."""
+"""Stage ``evaluate``: every metric, per style, or all styles at once when
+run unpartitioned; and the helpers the stages reading its renders share
+(``style_items``, ``rebased_info``, ``scene_autoencoder``)."""
 
 from __future__ import annotations
 
@@ -9,17 +9,12 @@ from pathlib import Path
 from collections.abc import Callable
 from typing import TYPE_CHECKING, Literal
 
-from pydantic import Field
-
 from fpgs_flow.engine import Input, StageContext, StageError, StageParams, stage
-from fpgs_flow.params import config_from, float_field, shared
+from fpgs_flow.params import config_from
 from fpgs_flow.recorded_paths import rebased, relative_path
 from fpgs_flow.evaluation.evaluate import EvalOptions
-from fpgs_flow.semantics.encoders import EncoderConfig
-from fpgs_flow.style.options import StylizeOptions
 
 from ._kinds import context_dataset_root
-from ._weights import style_net_weights
 
 if TYPE_CHECKING:
     from fpgs_flow.evaluation.views import ViewSet
@@ -27,24 +22,7 @@ if TYPE_CHECKING:
 
 
 
-class Baseline2DParams(StageParams):
-    #: per-pixel semantics: rendered AE-decoded latents of the original scene,
-    #: the semantic encoder run on each image, or none (global AdaIN)
-    semantics: Literal["rendered", "image", "none"] = "rendered"
-    encoder: EncoderConfig = Field(default_factory=EncoderConfig)
-    #: the transfer's knobs, as the 3D stylisation's (set both the same for a fair comparison)
-    iterations: int = shared(StylizeOptions, "iterations")
-    temperature: float = shared(StylizeOptions, "temperature")
-    attention: Literal["dot", "cosine"] = shared(StylizeOptions, "attention")
-    eps: float = shared(StylizeOptions, "eps")
-    content_stats: Literal["global", "matched"] = shared(StylizeOptions, "content_stats")
-    #: pixels with at least this alpha define a frame's content statistics
-    alpha_min: float = float_field(0.5, ge=0, le=1)
-    mlp_vgg: str | None = None
-    decoder: str | None = None
-
-
-def _autoencoder(ctx: StageContext) -> SemanticAutoencoder | None:
+def scene_autoencoder(ctx: StageContext) -> SemanticAutoencoder | None:
     """The scene's autoencoder from the ``autoencoder`` input, in eval mode (None: not connected)."""
     from fpgs_flow.errors import UserInputError
 
@@ -53,97 +31,6 @@ def _autoencoder(ctx: StageContext) -> SemanticAutoencoder | None:
         return None if ae is None else ae.model()
     except (UserInputError, FileNotFoundError) as e:
         raise StageError(f"input 'autoencoder': {e}") from None
-
-
-@stage(
-    "baseline2d",
-    version="1",
-    params=Baseline2DParams,
-    inputs={"views": "views", "dictionary": "style_dictionary", "autoencoder": Input("autoencoder", required=False)},
-    outputs={"views": "views", "views.parquet": "file"},
-    partitioning=("style", "sequence_style", "chunk_style"),
-    external_inputs=style_net_weights,
-)
-def baseline2d(ctx: StageContext) -> None:
-    """Stylise every original render on its own (the 2D per-frame baseline)."""
-    import json
-
-    import torch
-
-    from fpgs_flow.evaluation.baseline2d import normalize_rendered_features, stylize_image_2d
-    from fpgs_flow.evaluation.views import write_index, write_rgb_png
-    from fpgs_flow.style.networks import load_style_nets
-
-    p: Baseline2DParams = ctx.params  # type: ignore[assignment]
-    try:
-        views = ctx.load_one("views")
-        dictionary = ctx.load_one("dictionary")
-        nets, weights = load_style_nets(p.mlp_vgg, p.decoder)
-    except (FileNotFoundError, ValueError) as e:
-        raise StageError(str(e)) from None
-    semantic = p.semantics != "none" and dictionary.size > 1
-    opt = StylizeOptions(iterations=p.iterations, temperature=p.temperature, attention=p.attention, eps=p.eps,
-                         semantic=semantic, content_stats=p.content_stats)
-    decode, encoder = None, None
-    if semantic and p.semantics == "rendered":
-        ae = _autoencoder(ctx)
-        if ae is None:
-            raise StageError("baseline2d with semantics 'rendered' needs the scene's 'autoencoder' input "
-                             "(or semantics: image / none)")
-        decode = ae.decode
-    elif semantic:
-        from fpgs_flow.semantics.encoders import build_encoder
-
-        try:
-            encoder = build_encoder(p.encoder)
-        except (FileNotFoundError, ValueError) as e:
-            raise StageError(str(e)) from None
-    out = ctx.output("views")
-    out.mkdir(parents=True)
-    root = views.dataset_root(context_dataset_root(ctx))
-    rows = []
-    for i, r in enumerate(views.rows):
-        img = views.image(r)
-        alpha = views.alpha(r)
-        sem = None
-        if semantic and decode is not None:
-            lat = views.latents(r)
-            if lat is None:
-                raise StageError(f"{views.folder}: view {r['view_id']} has no rendered latents (render a store with "
-                                 "semantic latents, or use semantics: image / none)")
-            sem = normalize_rendered_features(lat, alpha)
-        elif semantic:
-            sem = _image_semantics(encoder, img, r, root)
-        with torch.no_grad():
-            styl = stylize_image_2d(img, dictionary, nets, semantic_inputs=sem, decode=decode, mask=alpha >= p.alpha_min,
-                                    options=opt)
-        write_rgb_png(out / f"{r['view_id']}.png", styl)
-        rows.append({**r, "image": f"{r['view_id']}.png", "depth": None, "alpha": None, "latents": None,
-                     "render_seconds": None})
-        ctx.progress((i + 1) / len(views.rows), f"2D baseline {r['view_id']}")
-    write_index(rows, ctx.output("views.parquet"))
-    (out / "_info.json").write_text(json.dumps({**rebased_info(views, out), "baseline2d": p.model_dump(mode="json"),
-                                                "dictionary_rows": dictionary.size, **weights}, indent=1))
-    ctx.record(views=len(rows), semantics=p.semantics if semantic else "none",
-               style_encoder=dictionary.meta.get("style_encoder"), **weights)
-
-
-def _image_semantics(encoder, img, row, root):
-    """The semantic encoder on one image (dense ``labels`` encoders read the frame's label map)."""
-    import numpy as np
-
-    from fpgs_flow.semantics.labels import read_label_map
-
-    h, w = img.shape[:2]
-    if getattr(encoder, "dense", False):
-        if not row.get("semantic_path") or root is None:
-            raise StageError(f"view {row['view_id']}: the {encoder.name} encoder needs a label map, but the view has "
-                             "no captured frame label (interpolated trajectory view?); use semantics: rendered")
-        return encoder.encode(None, read_label_map(Path(root) / row["semantic_path"]), out_size=(h, w))
-    from fpgs_flow.semantics.guided import guided_upsample
-
-    u8 = (np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8)
-    return guided_upsample(encoder.encode(u8, None), u8)
 
 
 class EvaluateParams(EvalOptions):
@@ -210,18 +97,15 @@ def _evaluate_files(params: StageParams, dataset, partition) -> dict[str, Path |
     external_inputs=_evaluate_files,
     companions=reference_label_maps,
 )
-def evaluate(ctx: StageContext) -> None:
+def evaluate(ctx: StageContext[EvaluateParams]) -> None:
     """Warp error (3D vs 2D baseline), palette ground truth, content, style fidelity, semantics."""
     from fpgs_flow.evaluation.evaluate import evaluate_style
 
-    p: EvaluateParams = ctx.params  # type: ignore[assignment]
+    p = ctx.params
     opt = config_from(p, EvalOptions)
-    try:
-        original = ctx.load_one("original")
-        stylized = style_items(ctx, "stylized")
-        baseline = style_items(ctx, "baseline")
-    except (FileNotFoundError, ValueError) as e:
-        raise StageError(str(e)) from None
+    original = ctx.load_one("original")
+    stylized = style_items(ctx, "stylized")
+    baseline = style_items(ctx, "baseline")
     if not stylized:
         raise StageError("input 'stylized': no stylised renders")
     root = original.dataset_root(context_dataset_root(ctx))
@@ -258,7 +142,7 @@ def write_evaluation(ctx: StageContext, opt: EvalOptions, original: ViewSet, sty
             fidelity["references"] = [relative_path(f, ctx.out_dir) for f in fidelity["references"]]
         result["styles"][style] = summary
     result["semantic_accuracy"] = semantic
-    ctx.output("metrics.json").write_text(json.dumps(_finite(result), indent=1))
+    ctx.save("metrics.json", _finite(result))
     _write_rows(rows, ctx.output("metrics.parquet"))
     facts = {}
     for style, s in result["styles"].items():
@@ -280,17 +164,14 @@ def _semantic_confusion(ctx: StageContext, original: ViewSet, p: StageParams, ro
     from fpgs_flow.evaluation.evaluate import semantic_confusion_views
     from fpgs_flow.semantics.labels import class_embedding_table
 
-    ae = _autoencoder(ctx)
+    ae = scene_autoencoder(ctx)
 
     def decode(z):
         with torch.no_grad():
             return ae.decode(torch.from_numpy(z)).numpy()
 
-    try:
-        confusion, rows, views = semantic_confusion_views(original, decode, class_embedding_table(),
-                                                          config_from(p, EvalOptions), root, progress=progress)
-    except ValueError as e:
-        raise StageError(str(e)) from None
+    confusion, rows, views = semantic_confusion_views(original, decode, class_embedding_table(),
+                                                      config_from(p, EvalOptions), root, progress=progress)
     return confusion, [{"style": None, **r} for r in rows], views
 
 

@@ -34,18 +34,15 @@ class SemanticsParams(StageParams):
     outputs={"metrics.json": "evaluation", "metrics.parquet": "file", "confusion.npy": "file"},
     partitioning=("none", "chunk"),
 )
-def evaluate_semantics(ctx: StageContext) -> None:
+def evaluate_semantics(ctx: StageContext[SemanticsParams]) -> None:
     """The semantic accuracy of the lifted field alone: it depends on the
     original render, not on a style, so a pipeline of many styles computes it
     once here (the report's ``semantics`` input) instead of in every style's
     evaluate (leave evaluate's ``autoencoder`` unconnected). Partitioned by
     ``chunk`` (on a render's chunks), the parts run in parallel and
     ``collect_semantics`` adds up their class confusions."""
-    p: SemanticsParams = ctx.params  # type: ignore[assignment]
-    try:
-        original = ctx.load_one("original")
-    except (FileNotFoundError, ValueError) as e:
-        raise StageError(str(e)) from None
+    p = ctx.params
+    original = ctx.load_one("original")
     if p.semantic_encoder != "labels":
         raise StageError("evaluate_semantics needs the labels encoder's class keys (semantic_encoder: labels)")
     root = original.dataset_root(context_dataset_root(ctx))
@@ -60,7 +57,7 @@ def _write_semantics(ctx: StageContext, options: dict, confusion, rows: list[dic
 
     sem = semantic_scores(confusion, views)
     result = {"schema_version": 1, "styles": {}, "semantic_accuracy": sem, "options": options}
-    ctx.output("metrics.json").write_text(json.dumps(_finite(result), indent=1))
+    ctx.save("metrics.json", _finite(result))
     _write_rows(rows, ctx.output("metrics.parquet"))
     np.save(ctx.output("confusion.npy"), confusion)
     ctx.record(views=views, **{k: round(v, 4) for k, v in sem.items()

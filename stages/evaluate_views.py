@@ -13,6 +13,7 @@ over the parts, so no task holds all views.
 from __future__ import annotations
 
 import shutil
+from pathlib import Path
 
 from fpgs_flow.engine import Input, StageContext, StageError, stage
 from fpgs_flow.evaluation.evaluate import EvalOptions
@@ -49,13 +50,10 @@ def evaluate_views(ctx: StageContext) -> None:
 
     opt = config_from(ctx.params, EvalOptions)
     style = ctx.partition["style"]
-    try:
-        part = chunk_part(ctx.partition["chunk"])
-        original = ctx.load_one("original")
-        stylized = ctx.load_one("stylized")
-        baseline = ctx.load_one("baseline")
-    except (FileNotFoundError, ValueError) as e:
-        raise StageError(str(e)) from None
+    part = chunk_part(ctx.partition["chunk"])
+    original = ctx.load_one("original")
+    stylized = ctx.load_one("stylized")
+    baseline = ctx.load_one("baseline")
     figures = ctx.output("figures")
     figures.mkdir(parents=True)
     try:
@@ -81,19 +79,36 @@ def collect_evaluation(ctx: StageContext) -> None:
     """One style's metrics from its ``evaluate_views`` chunks (their options
     must agree), written as ``evaluate`` writes them; the warp-error heat
     maps are the first chunk's (the whole set's first long pair)."""
-    import pyarrow.parquet as pq
-
-    from fpgs_flow.evaluation.evaluate import StylePart, summarize_style
+    from fpgs_flow.evaluation.evaluate import summarize_style
 
     style = ctx.partition["style"]
     paths = ctx.inputs_by("parts", "chunk")
     if not paths:
         raise StageError("input 'parts': no evaluate_views parts")
+    original = ctx.load_one("original")
+    stylized = ctx.load_one("stylized")
+    parts, options, heat = _load_parts(ctx, paths, style)
+    root = original.dataset_root(context_dataset_root(ctx))
     try:
-        original = ctx.load_one("original")
-        stylized = ctx.load_one("stylized")
+        summary, rows = summarize_style(parts, style_references(ctx, style, root))
     except (FileNotFoundError, ValueError) as e:
-        raise StageError(str(e)) from None
+        raise StageError(f"style {style!r}: {e}") from None
+    figures = ctx.output("figures") / style  # where evaluate puts a style's figures
+    figures.mkdir(parents=True)
+    for f in sorted(heat.glob("*.png")) if heat is not None else []:
+        shutil.copy2(f, figures / f.name)
+    semantic = {"skipped": "evaluated in view parts: the semantic accuracy is evaluate_semantics'"}
+    write_evaluation(ctx, EvalOptions.model_validate(options), original, {style: stylized}, {style: summary}, rows,
+                     semantic)
+
+
+def _load_parts(ctx: StageContext, paths: dict[str, Path], style: str) -> tuple[list, dict | None, Path | None]:
+    """The chunks' parts in chunk order, their (agreeing) options and the
+    first chunk's heat-map folder that has any."""
+    import pyarrow.parquet as pq
+
+    from fpgs_flow.evaluation.evaluate import StylePart
+
     parts, options, heat = [], None, None
     for key in sorted(paths):  # chunk values (c000of008 ...) sort in chunk order
         folder = paths[key] if paths[key].is_dir() else paths[key].parent
@@ -111,15 +126,4 @@ def collect_evaluation(ctx: StageContext) -> None:
         if heat is None and any((folder / "figures").glob("*.png")):
             heat = folder / "figures"
         ctx.progress(len(parts) / (len(paths) + 1), f"{style}: collected {len(parts)} parts")
-    root = original.dataset_root(context_dataset_root(ctx))
-    try:
-        summary, rows = summarize_style(parts, style_references(ctx, style, root))
-    except (FileNotFoundError, ValueError) as e:
-        raise StageError(f"style {style!r}: {e}") from None
-    figures = ctx.output("figures") / style  # where evaluate puts a style's figures
-    figures.mkdir(parents=True)
-    for f in sorted(heat.glob("*.png")) if heat is not None else []:
-        shutil.copy2(f, figures / f.name)
-    semantic = {"skipped": "evaluated in view parts: the semantic accuracy is evaluate_semantics'"}
-    write_evaluation(ctx, EvalOptions.model_validate(options), original, {style: stylized}, {style: summary}, rows,
-                     semantic)
+    return parts, options, heat

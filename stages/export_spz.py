@@ -16,7 +16,7 @@ stylisation.
 
 from __future__ import annotations
 
-from fpgs_flow.engine import StageContext, StageError, StageParams, stage
+from fpgs_flow.engine import StageContext, StageParams, stage
 from fpgs_flow.params import int_field
 
 
@@ -27,17 +27,13 @@ class ExportSpzParams(StageParams):
 
 @stage("export_spz", version="1", params=ExportSpzParams, inputs={"store": "gaussians"},
        outputs={"scene.spz": "file"}, partitioning=("none", "style", "sequence", "sequence_style"))
-def export_spz(ctx: StageContext) -> None:
+def export_spz(ctx: StageContext[ExportSpzParams]) -> None:
     """Write the input store as ``scene.spz`` (its SH degree as stored)."""
-    from fpgs_flow.errors import UserInputError
     from fpgs_flow.gaussians.spz import export_spz as write
 
-    p: ExportSpzParams = ctx.params  # type: ignore[assignment]
-    try:
-        store = ctx.load_one("store")
-        result = write(store, ctx.output("scene.spz"), version=p.version)
-    except (UserInputError, FileNotFoundError) as e:
-        raise StageError(str(e)) from None
+    p = ctx.params
+    store = ctx.load_one("store")
+    result = write(store, ctx.output("scene.spz"), version=p.version)
     for name, rows in result.clamped.items():
         ctx.progress(1.0, f"warning: {name} of {rows} Gaussians clamped to the range a .spz holds")
     ctx.record(gaussians=result.n, sh_degree=result.sh_degree, spz_version=result.version,

@@ -31,31 +31,24 @@ def _weights(params, dataset, partition) -> dict[str, Path | None]:
 
 @stage("features", version="3", params=FeaturesParams, inputs={"manifest": "manifest"},
        outputs={"features.zarr": "features", "report.json": "json"}, partitioning=("none", "sequence"), external_inputs=_weights)
-def features(ctx: StageContext) -> None:
+def features(ctx: StageContext[FeaturesParams]) -> None:
     """Encode every selected frame, guided-filter to image resolution, store float16 per frame."""
-    import json
     import time
 
     from fpgs_flow.semantics.encoders import build_encoder
     from fpgs_flow.semantics.features import extract_features, read_manifest_frames
 
-    p: FeaturesParams = ctx.params  # type: ignore[assignment]
-    try:
-        frames = read_manifest_frames(ctx.path("manifest"), splits=p.splits, sequence=ctx.partition.get("sequence"),
-                                      dataset_root=context_dataset_root(ctx))
-        enc = build_encoder(p.encoder)
-    except (FileNotFoundError, ValueError) as e:
-        raise StageError(str(e)) from None
+    p = ctx.params
+    frames = read_manifest_frames(ctx.path("manifest"), splits=p.splits, sequence=ctx.partition.get("sequence"),
+                                  dataset_root=context_dataset_root(ctx))
+    enc = build_encoder(p.encoder)
     if not frames:
         raise StageError(f"features: no frames in splits {p.splits} (partition {dict(ctx.partition) or 'none'})")
     t0 = time.perf_counter()
-    try:
-        store = extract_features(enc, frames, ctx.output("features.zarr"), max_side=p.max_side, guided=p.guided,
-                                 radius=p.guided_radius, eps=p.guided_eps, progress=ctx.progress)
-    except (FileNotFoundError, ValueError) as e:
-        raise StageError(str(e)) from None
+    store = extract_features(enc, frames, ctx.output("features.zarr"), max_side=p.max_side, guided=p.guided,
+                             radius=p.guided_radius, eps=p.guided_eps, progress=ctx.progress)
     report = {"encoder": enc.info(), "frames": len(store), "height": store.height, "width": store.width,
               "dim": store.dim, "guided": store.attrs["guided"]}
-    ctx.output("report.json").write_text(json.dumps(report, indent=2))
+    ctx.save("report.json", report, indent=2)
     ctx.record(encoder=enc.info()["encoder"], weights_sha256=enc.info().get("weights_sha256"), frames=len(store),
                seconds=round(time.perf_counter() - t0, 3))

@@ -10,7 +10,6 @@ file are external inputs (content-hashed into the key).
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any, Literal, Mapping
 
@@ -51,12 +50,12 @@ def _scene_files(params: ImportSceneParams, dataset: Mapping[str, Any] | None,
 
 @stage("import_scene", version="1", params=ImportSceneParams, inputs={"manifest": "manifest"},
        outputs={"store": "gaussians", "registration.json": "json"}, external_inputs=_scene_files)
-def import_scene(ctx: StageContext) -> None:
+def import_scene(ctx: StageContext[ImportSceneParams]) -> None:
     """Import the dataset's trained scene, map it into the dataset frame, check it lines up."""
     from fpgs_flow.errors import UserInputError
     from fpgs_flow.gaussians.importers import import_scene as run_import
 
-    p: ImportSceneParams = ctx.params  # type: ignore[assignment]
+    p = ctx.params
     scene = _scene(ctx.dataset)
     if scene is None:
         where = (ctx.dataset or {}).get("spec_path", "the pipeline's dataset")
@@ -79,7 +78,7 @@ def import_scene(ctx: StageContext) -> None:
         ctx.progress(0.5, f"checking the registration on {p.registration_views} training views")
         check = _check(ctx, p, result.store)
         report["registration"] = check.to_dict()
-    ctx.output("registration.json").write_text(json.dumps(report, indent=1))
+    ctx.save("registration.json", report)
     reg = report["registration"] or {}
     ctx.record(format=fmt, source=ply.name, transforms=report["transforms"], n_gaussians=result.n,
                sh_degree=result.sh_degree, sh_rotated=result.sh_rotated,

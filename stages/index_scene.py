@@ -25,7 +25,7 @@ class IndexSceneParams(StageParams):
 
 @stage("index_scene", version="2", params=IndexSceneParams,
        inputs={"store": "gaussians", "blocks": Input("blocks", required=False)}, outputs={"store": "gaussians"})
-def index_scene(ctx: StageContext) -> None:
+def index_scene(ctx: StageContext[IndexSceneParams]) -> None:
     """Sort the scene by (block, Morton code) and record its spatial index."""
     from fpgs_flow.gaussians.spatial import BLOCK_ROWS_ATTR, sort_spatially
 
@@ -38,7 +38,7 @@ def index_scene(ctx: StageContext) -> None:
     if src.n == 0:
         raise StageError(f"index_scene: {src.path} holds no Gaussians")
     ctx.progress(0.0, f"sorting {src.n} Gaussians")
-    p: IndexSceneParams = ctx.params  # type: ignore[assignment]
+    p = ctx.params
     out = sort_spatially(src, ctx.output("store"), by_block=True, block_of=block_of, spill_dir=ctx.out_dir,
                          chunk_rows=p.chunk_rows)
     rows = out.attrs.get(BLOCK_ROWS_ATTR) or {}

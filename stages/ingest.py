@@ -113,28 +113,25 @@ def _external_inputs(params: IngestParams, dataset: Mapping[str, Any] | None, pa
     partitioning=("none", "sequence"),
     external_inputs=_external_inputs,
 )
-def ingest(ctx: StageContext) -> None:
+def ingest(ctx: StageContext[IngestParams]) -> None:
     """Write frames.parquet (+ objects/points) for the dataset."""
     from fpgs_flow.data.ingest import ingest as run_ingest
     from fpgs_flow.data.readers import CACHE_OPTION
 
-    p: IngestParams = ctx.params  # type: ignore[assignment]
+    p = ctx.params
     given = ctx.path("dataset")  # a synth artifact's dataset folder
     if isinstance(given, dict):
         raise StageError("ingest takes a single dataset input, not a partitioned one")
     out = ctx.output("manifest")
-    try:
-        opts = _resolve(p, ctx.dataset, ctx.partition, Path(given) if given is not None else None)
-        reader = opts["reader"]
-        if reader.per_sequence and not opts["sequences"]:
-            raise StageError(f"{opts['root']}: {reader.name} ingest needs a sequence (dataset 'sequences' or param 'sequences')")
-        options = dict(opts["options"])
-        if CACHE_OPTION in reader.options.model_fields:
-            options.setdefault(CACHE_OPTION, out / "undistorted")  # derived images belong to the artifact
-        # an artifact holds no stat memo (machine facts): see fpgs_flow.data.ingest
-        m = run_ingest(reader.name, opts["root"], out, sequences=opts["sequences"], progress=ctx.progress, memo=False, **options)
-    except (ValueError, FileNotFoundError, OSError) as e:
-        raise StageError(str(e).splitlines()[0]) from None
+    opts = _resolve(p, ctx.dataset, ctx.partition, Path(given) if given is not None else None)
+    reader = opts["reader"]
+    if reader.per_sequence and not opts["sequences"]:
+        raise StageError(f"{opts['root']}: {reader.name} ingest needs a sequence (dataset 'sequences' or param 'sequences')")
+    options = dict(opts["options"])
+    if CACHE_OPTION in reader.options.model_fields:
+        options.setdefault(CACHE_OPTION, out / "undistorted")  # derived images belong to the artifact
+    # an artifact holds no stat memo (machine facts): see fpgs_flow.data.ingest
+    m = run_ingest(reader.name, opts["root"], out, sequences=opts["sequences"], progress=ctx.progress, memo=False, **options)
     ctx.record(
         reader=reader.name,
         frames=m.n_frames,

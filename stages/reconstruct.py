@@ -14,42 +14,25 @@ that is re-run in the same output folder resumes from its last checkpoint.
 
 from __future__ import annotations
 
-import json
 from typing import Literal
 
 from fpgs_flow.engine import Input, StageContext, StageError, StageParams, stage
-from fpgs_flow.params import RGB, bool_field, config_from, float_field, int_field, shared
-from fpgs_flow.recon.config import TrainConfig
+from fpgs_flow.params import bool_field, float_field, int_field
+from fpgs_flow.recon.config import TrainSchedule
 
 from ._kinds import context_dataset_root
 
 
-class TrainingParams(StageParams):
-    """The 3DGS training schedule, shared by the static and 4D reconstructions.
-    The knobs of :class:`~fpgs_flow.recon.config.TrainConfig` are its fields
-    (one definition); :meth:`train_config` hands them over."""
+class TrainingParams(StageParams, TrainSchedule):
+    """The 3DGS training schedule, shared by the static and 4D reconstructions:
+    the knobs of :class:`~fpgs_flow.recon.config.TrainSchedule` (one
+    definition, flat in the pipeline; ``train_config()`` hands them to the
+    trainer) and how the training starts."""
 
-    iterations: int = shared(TrainConfig, "iterations")
-    seed: int = shared(TrainConfig, "seed")
-    sh_degree: int = shared(TrainConfig, "sh_degree")
     #: Image scale for training and evaluation (0.5 = half resolution).
     resolution_scale: float = float_field(1.0, gt=0, le=4)
     #: Cap on initial points (random subset); random init uses this many.
     max_init_points: int = int_field(200_000, ge=1, le=100_000_000)
-    background: RGB = shared(TrainConfig, "background")
-    densify_from: int = shared(TrainConfig, "densify_from")
-    densify_until: int = shared(TrainConfig, "densify_until")
-    densify_every: int = shared(TrainConfig, "densify_every")
-    densify_grad_threshold: float = shared(TrainConfig, "densify_grad_threshold")
-    opacity_reset_every: int = shared(TrainConfig, "opacity_reset_every")
-    sh_increase_every: int = shared(TrainConfig, "sh_increase_every")
-    max_gaussians: int = shared(TrainConfig, "max_gaussians")
-    checkpoint_every: int = shared(TrainConfig, "checkpoint_every")
-    time_budget_s: float = shared(TrainConfig, "time_budget_s")
-
-    def train_config(self) -> TrainConfig:
-        """The trainer's config: these values of its knobs, library defaults for the rest."""
-        return config_from(self, TrainConfig)
 
 
 class ReconstructParams(TrainingParams):
@@ -71,43 +54,73 @@ class ReconstructParams(TrainingParams):
                "prior": Input("gaussians", required=False)},
        outputs={"store": "gaussians", "metrics.json": "json"},
        partitioning=("none", "sequence", "block"))
-def reconstruct(ctx: StageContext) -> None:
+def reconstruct(ctx: StageContext[ReconstructParams]) -> None:
     """Train 3D Gaussians on the manifest's train views; report held-out PSNR."""
-    import numpy as np
     import torch
 
-    from fpgs_flow.errors import UserInputError
-    from fpgs_flow.recon.init import add_sky_points, gaussians_from_points, random_points
-    from fpgs_flow.recon.prior import in_box, load_prior
     from fpgs_flow.recon.trainer import evaluate, train
-    from fpgs_flow.recon.views import load_points, load_views, mask_foreign_pixels, scene_extent
+    from fpgs_flow.recon.views import scene_extent
 
-    p: ReconstructParams = ctx.params  # type: ignore[assignment]
+    p = ctx.params
     torch.manual_seed(p.seed)
-    try:  # the raster kernels use this task's thread allowance
-        from fpgs_flow.gaussians.render.tiles_numba import set_threads
-
-        set_threads(ctx.num_threads)
-    except ImportError:
-        pass
+    use_task_threads(ctx.num_threads)
     manifest = ctx.path("manifest")  # the library's readers take the folder
     if isinstance(manifest, dict):
         raise StageError("reconstruct: 'manifest' input must be one manifest folder")
-    sequence = ctx.partition.get("sequence")
-    frame_ids, bounds, all_bounds = None, None, []
-    if "block" in ctx.partition:
-        blocks = ctx.path("blocks")
-        if blocks is None or isinstance(blocks, dict):
-            raise StageError("reconstruct: a block partition needs the 'blocks' input (one folder)")
-        try:
-            table = ctx.load("blocks").cameras()  # every block's box: a prior's far Gaussians are those in none
-            block = table.block(ctx.partition["block"])
-        except (FileNotFoundError, UserInputError) as exc:
-            raise StageError(str(exc)) from exc
-        frame_ids, bounds, all_bounds = block.frame_ids, block.bounds, table.all_bounds()
+    frame_ids, bounds, all_bounds = _block(ctx)
     prior = ctx.path("prior")
     if isinstance(prior, dict):
         raise StageError("reconstruct: 'prior' input must be one Gaussian store (an unpartitioned stage's store)")
+    train_views, test_views = _views(ctx, manifest, frame_ids)
+    center, extent = scene_extent([v.camera for v in train_views])
+    init, cfg, foreign_share = _start(ctx, manifest, prior, bounds, all_bounds, train_views, center, extent)
+
+    def progress(frac: float, msg: str) -> None:
+        ctx.progress(0.02 + 0.93 * frac, msg)
+
+    # The raster kernels carry the parallel work; torch's own ops here are small
+    # per-Gaussian ones, and a multi-threaded torch pool beside the kernel
+    # threads was 3-8x slower on 2 shared cores (benchmarks/bench_render.py).
+    torch_threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        result = train(train_views, init, cfg, extent, checkpoint_path=ctx.output("store"), progress=progress)
+    finally:
+        torch.set_num_threads(torch_threads)
+    ctx.progress(0.96, "evaluating held-out views")
+    ev = evaluate(result.gaussians, test_views, p.background) if test_views else {"psnr": None, "psnr_per_view": []}
+    _done(ctx, ev, result, len(train_views), len(test_views), extent, foreign_share, init.n,
+          cfg.schedule_offset if prior is not None else None)
+
+
+def use_task_threads(n: int) -> None:
+    """The raster kernels use this task's thread allowance (when numba is there)."""
+    try:
+        from fpgs_flow.gaussians.render.tiles_numba import set_threads
+
+        set_threads(n)
+    except ImportError:
+        pass
+
+
+def _block(ctx: StageContext[ReconstructParams]) -> tuple[list | None, list | None, list]:
+    """(frame ids, box, every block's box) of this task's block; (None, None, []) without one."""
+    if "block" not in ctx.partition:
+        return None, None, []
+    blocks = ctx.path("blocks")
+    if blocks is None or isinstance(blocks, dict):
+        raise StageError("reconstruct: a block partition needs the 'blocks' input (one folder)")
+    table = ctx.load("blocks").cameras()  # every block's box: a prior's far Gaussians are those in none
+    block = table.block(ctx.partition["block"])
+    return block.frame_ids, block.bounds, table.all_bounds()
+
+
+def _views(ctx: StageContext[ReconstructParams], manifest, frame_ids) -> tuple[list, list]:
+    """The train and held-out views of this task's partition."""
+    from fpgs_flow.errors import UserInputError
+    from fpgs_flow.recon.views import load_views
+
+    p, sequence = ctx.params, ctx.partition.get("sequence")
     try:
         ctx.progress(0.0, "loading views")
         root = context_dataset_root(ctx)  # the fallback of the manifest's recorded root
@@ -118,8 +131,22 @@ def reconstruct(ctx: StageContext) -> None:
         raise StageError(f"reconstruct: {exc}") from exc
     if not train_views:
         raise StageError(f"reconstruct: no train views in {manifest} for partition {dict(ctx.partition) or 'all'}")
-    center, extent = scene_extent([v.camera for v in train_views])
-    pts = load_points(manifest, sequence) if p.init == "points" or prior is not None else None
+    return train_views, test_views
+
+
+def _start(ctx: StageContext[ReconstructParams], manifest, prior, bounds, all_bounds, train_views, center, extent):
+    """(initial Gaussians, trainer config, share of foreign pixels masked):
+    the prior's Gaussians to fine-tune, else the manifest's points (cropped
+    to the block) or random ones, plus sky points."""
+    import numpy as np
+
+    from fpgs_flow.errors import UserInputError
+    from fpgs_flow.recon.init import add_sky_points, gaussians_from_points, random_points
+    from fpgs_flow.recon.prior import in_box, load_prior
+    from fpgs_flow.recon.views import load_points, mask_foreign_pixels
+
+    p = ctx.params
+    pts = load_points(manifest, ctx.partition.get("sequence")) if p.init == "points" or prior is not None else None
     foreign_share = None
     if pts is not None and bounds is not None:
         in_block = in_box(pts[0], bounds)
@@ -134,52 +161,40 @@ def reconstruct(ctx: StageContext) -> None:
             loaded = load_prior(prior, bounds, all_bounds)
         except UserInputError as exc:
             raise StageError(f"reconstruct: {exc}") from exc
-        init = loaded.gaussians
         cfg = cfg.model_copy(update={"schedule_offset": loaded.trained_iterations,
                                      "initial_sh_degree": loaded.sh_degree})
-        ctx.log.info(f"reconstruct: fine-tuning {init.n} Gaussians of the prior "
+        ctx.log.info(f"reconstruct: fine-tuning {loaded.gaussians.n} Gaussians of the prior "
                      f"(trained {loaded.trained_iterations} iterations)")
         if p.sky_points > 0 or p.init != "points":
             ctx.log.warning("reconstruct: sky_points and init do not apply when fine-tuning a prior; ignored")
-    else:
-        if pts is None:
-            if p.init == "points":
-                ctx.log.warning("reconstruct: no initial points; using random points in the camera bounds")
-            lo = np.asarray(bounds[:3]) if bounds else center - extent
-            hi = np.asarray(bounds[3:]) if bounds else center + extent
-            pts = random_points(p.max_init_points, lo, hi, seed=p.seed)
-        xyz, rgb = pts
-        if p.sky_points > 0:
-            xyz, rgb = add_sky_points(xyz, rgb, train_views, center, extent, p.sky_points, p.seed)
-        init = gaussians_from_points(xyz, rgb, sh_degree=p.sh_degree, max_points=p.max_init_points + p.sky_points,
-                                     seed=p.seed)
-    store_path = ctx.output("store")
+        return loaded.gaussians, cfg, foreign_share
+    if pts is None:
+        if p.init == "points":
+            ctx.log.warning("reconstruct: no initial points; using random points in the camera bounds")
+        lo = np.asarray(bounds[:3]) if bounds else center - extent
+        hi = np.asarray(bounds[3:]) if bounds else center + extent
+        pts = random_points(p.max_init_points, lo, hi, seed=p.seed)
+    xyz, rgb = pts
+    if p.sky_points > 0:
+        xyz, rgb = add_sky_points(xyz, rgb, train_views, center, extent, p.sky_points, p.seed)
+    init = gaussians_from_points(xyz, rgb, sh_degree=p.sh_degree, max_points=p.max_init_points + p.sky_points,
+                                 seed=p.seed)
+    return init, cfg, foreign_share
 
-    def progress(frac: float, msg: str) -> None:
-        ctx.progress(0.02 + 0.93 * frac, msg)
 
-    # The raster kernels carry the parallel work; torch's own ops here are small
-    # per-Gaussian ones, and a multi-threaded torch pool beside the kernel
-    # threads was 3-8x slower on 2 shared cores (benchmarks/bench_render.py).
-    torch_threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        result = train(train_views, init, cfg, extent, checkpoint_path=store_path, progress=progress)
-    finally:
-        torch.set_num_threads(torch_threads)
-    ctx.progress(0.96, "evaluating held-out views")
-    ev = evaluate(result.gaussians, test_views, p.background) if test_views else {"psnr": None, "psnr_per_view": []}
-    metrics = {
+def _done(ctx: StageContext[ReconstructParams], ev: dict, result, n_train: int, n_test: int, extent: float,
+          foreign_share: float | None, initial: int, prior_iterations: int | None) -> None:
+    """metrics.json, the record and the last progress line."""
+    ctx.save("metrics.json", {
         "psnr_test": ev["psnr"], "psnr_test_per_view": ev["psnr_per_view"],
-        "n_train_views": len(train_views), "n_test_views": len(test_views),
+        "n_train_views": n_train, "n_test_views": n_test,
         "iterations": result.iterations,
         "resumed_from": result.resumed_from, "n_gaussians": result.n_gaussians,
         "partition": dict(ctx.partition), "extent": extent,
         "foreign_pixel_share": foreign_share,
-        "initial_gaussians": init.n,
-        "prior_iterations": cfg.schedule_offset if prior is not None else None,
-    }
-    ctx.output("metrics.json").write_text(json.dumps(metrics, indent=1))
+        "initial_gaussians": initial,
+        "prior_iterations": prior_iterations,
+    })
     ctx.record(psnr_test=ev["psnr"], n_gaussians=result.n_gaussians, iterations=result.iterations,
                train_seconds=round(result.seconds, 2))
     held_out = f"{ev['psnr']:.2f} dB" if isinstance(ev.get("psnr"), (int, float)) else "not measured"

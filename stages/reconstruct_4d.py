@@ -9,13 +9,13 @@ counts) and ``boxes.json`` (the per-frame instance transforms, corrected when
 
 from __future__ import annotations
 
-import json
+from typing import Any
 
 from fpgs_flow.engine import StageContext, StageError, stage
 from fpgs_flow.params import bool_field, float_field, int_field
 
-from .reconstruct import TrainingParams
 from ._kinds import context_dataset_root
+from .reconstruct import TrainingParams, use_task_threads
 
 
 class Reconstruct4DParams(TrainingParams):
@@ -35,29 +35,68 @@ class Reconstruct4DParams(TrainingParams):
 @stage("reconstruct_4d", version="3", params=Reconstruct4DParams,
        inputs={"manifest": "manifest"}, outputs={"store": "gaussians", "metrics.json": "json", "boxes.json": "boxes"},
        partitioning=("sequence", "none"))
-def reconstruct_4d(ctx: StageContext) -> None:
+def reconstruct_4d(ctx: StageContext[Reconstruct4DParams]) -> None:
     """Train static + per-instance Gaussians moved by the sequence's 3D boxes."""
     import torch
 
-    from fpgs_flow.dynamic.boxes import BoxTracks
     from fpgs_flow.dynamic.metrics import evaluate_4d
-    from fpgs_flow.dynamic.scene import build_dynamic_init, load_dynamic_points
-    from fpgs_flow.dynamic.train import train_4d
-    from fpgs_flow.errors import UserInputError
-    from fpgs_flow.recon.init import random_points
-    from fpgs_flow.recon.views import load_point_instances, load_points, load_views, scene_extent
+    from fpgs_flow.recon.views import scene_extent
 
-    p: Reconstruct4DParams = ctx.params  # type: ignore[assignment]
+    p = ctx.params
     torch.manual_seed(p.seed)
-    try:
-        from fpgs_flow.gaussians.render.tiles_numba import set_threads
-
-        set_threads(ctx.num_threads)
-    except ImportError:
-        pass
+    use_task_threads(ctx.num_threads)
     manifest = ctx.path("manifest")  # the library's readers take the folder
     if isinstance(manifest, dict):
         raise StageError("reconstruct_4d: 'manifest' input must be one manifest folder")
+    sequence, tracks, train_views, test_views = _sequence(ctx, manifest)
+    center, extent = scene_extent([v.camera for v in train_views])
+    init, sources = _init(ctx, manifest, sequence, tracks, center, extent)
+    result, tracks_out, hook = _train(ctx, train_views, init, tracks, extent)
+    tracks_out.save(ctx.output("boxes.json"))
+    ctx.progress(0.95, "evaluating held-out frames")
+    ev = evaluate_4d(result.gaussians, tracks_out, test_views, background=p.background) if test_views else {}
+    ctx.save("metrics.json", {
+        "sequence": sequence, "psnr_test": ev.get("psnr"), "psnr_test_per_view": ev.get("psnr_per_view", []),
+        "psnr_dynamic_boxes": ev.get("psnr_dynamic"), "dynamic_pixel_fraction": ev.get("dynamic_fraction"),
+        "n_train_views": len(train_views), "n_test_views": len(test_views), "iterations": result.iterations,
+        "resumed_from": result.resumed_from,
+        "n_gaussians": result.n_gaussians,
+        "n_dynamic_gaussians": int((result.gaussians.instance_ids >= 0).sum()) if result.gaussians.instance_ids is not None else 0,
+        "instances": {str(k): v for k, v in sources.items()}, "box_corrections": hook.correction_magnitudes(),
+        "extent": extent,
+    })
+    ctx.record(psnr_test=ev.get("psnr"), psnr_dynamic_boxes=ev.get("psnr_dynamic"), n_gaussians=result.n_gaussians,
+               instances=len(tracks.tracks), train_seconds=round(result.seconds, 2))
+    ctx.progress(1.0, f"done: {result.n_gaussians} Gaussians, {len(tracks.tracks)} instances, PSNR {ev.get('psnr')}")
+
+
+def _train(ctx: StageContext[Reconstruct4DParams], train_views, init, tracks, extent):
+    """train_4d with torch on one thread: the raster kernels carry the
+    parallel work (see stages/reconstruct.py)."""
+    import torch
+
+    from fpgs_flow.dynamic.train import train_4d
+
+    p = ctx.params
+    torch_threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return train_4d(
+            train_views, init, tracks, p.train_config(), extent, learn_corrections=p.learn_box_corrections,
+            checkpoint_path=ctx.output("store"), progress=lambda f, msg: ctx.progress(0.02 + 0.9 * f, msg),
+            world_units=p.world_units, cube_margin=p.cube_margin, dynamic_view_weight=p.dynamic_view_weight,
+            view_dependent_instances=p.view_dependent_instances)
+    finally:
+        torch.set_num_threads(torch_threads)
+
+
+def _sequence(ctx: StageContext[Reconstruct4DParams], manifest) -> tuple[str, Any, list, list]:
+    """(sequence, its box tracks, train views, held-out views) of this task."""
+    from fpgs_flow.dynamic.boxes import BoxTracks
+    from fpgs_flow.errors import UserInputError
+    from fpgs_flow.recon.views import load_views
+
+    p = ctx.params
     try:
         m = ctx.load("manifest")
     except (FileNotFoundError, UserInputError) as exc:
@@ -78,43 +117,23 @@ def reconstruct_4d(ctx: StageContext) -> None:
         raise StageError(f"reconstruct_4d: {exc}") from exc
     if not train_views:
         raise StageError(f"reconstruct_4d: no train views of sequence {sequence} in {manifest}")
-    center, extent = scene_extent([v.camera for v in train_views])
+    return sequence, tracks, train_views, test_views
+
+
+def _init(ctx: StageContext[Reconstruct4DParams], manifest, sequence: str, tracks, center, extent):
+    """(initial static + instance Gaussians, each instance's point source)."""
+    from fpgs_flow.dynamic.scene import build_dynamic_init, load_dynamic_points
+    from fpgs_flow.recon.init import random_points
+    from fpgs_flow.recon.views import load_point_instances, load_points
+
+    p = ctx.params
     pts = load_points(manifest, sequence)
     if pts is None:
         ctx.log.warning("reconstruct_4d: no points.parquet; random static points in the camera bounds")
         static = random_points(p.max_init_points, center - extent, center + extent, seed=p.seed)
     else:
         static = pts
-    init, sources = build_dynamic_init(static[0], static[1], tracks, point_instances=load_point_instances(manifest, sequence)
-                                       if pts is not None else None, sh_degree=p.sh_degree,
-                                       n_random=p.random_points_per_box, max_static_points=p.max_init_points,
-                                       seed=p.seed, dynamic_points=load_dynamic_points(manifest, sequence))
-    cfg = p.train_config()
-    torch_threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # the raster kernels carry the parallel work (see stages/reconstruct.py)
-    try:
-        result, tracks_out, hook = train_4d(
-            train_views, init, tracks, cfg, extent, learn_corrections=p.learn_box_corrections,
-            checkpoint_path=ctx.output("store"), progress=lambda f, msg: ctx.progress(0.02 + 0.9 * f, msg),
-            world_units=p.world_units, cube_margin=p.cube_margin, dynamic_view_weight=p.dynamic_view_weight,
-            view_dependent_instances=p.view_dependent_instances)
-    finally:
-        torch.set_num_threads(torch_threads)
-    tracks_out.save(ctx.output("boxes.json"))
-    ctx.progress(0.95, "evaluating held-out frames")
-    ev = evaluate_4d(result.gaussians, tracks_out, test_views, background=p.background) if test_views else {}
-    metrics = {
-        "sequence": sequence, "psnr_test": ev.get("psnr"), "psnr_test_per_view": ev.get("psnr_per_view", []),
-        "psnr_dynamic_boxes": ev.get("psnr_dynamic"), "dynamic_pixel_fraction": ev.get("dynamic_fraction"),
-        "n_train_views": len(train_views), "n_test_views": len(test_views), "iterations": result.iterations,
-        "resumed_from": result.resumed_from,
-        "n_gaussians": result.n_gaussians,
-        "n_dynamic_gaussians": int((result.gaussians.instance_ids >= 0).sum()) if result.gaussians.instance_ids is not None else 0,
-        "instances": {str(k): v for k, v in sources.items()}, "box_corrections": hook.correction_magnitudes(),
-        "extent": extent,
-    }
-    ctx.output("metrics.json").write_text(json.dumps(metrics, indent=1))
-    ctx.record(psnr_test=ev.get("psnr"), psnr_dynamic_boxes=ev.get("psnr_dynamic"), n_gaussians=result.n_gaussians,
-               instances=len(tracks.tracks), train_seconds=round(result.seconds, 2))
-    ctx.progress(1.0, f"done: {result.n_gaussians} Gaussians, {len(tracks.tracks)} instances, PSNR {ev.get('psnr')}")
-
+    return build_dynamic_init(static[0], static[1], tracks, point_instances=load_point_instances(manifest, sequence)
+                              if pts is not None else None, sh_degree=p.sh_degree,
+                              n_random=p.random_points_per_box, max_static_points=p.max_init_points,
+                              seed=p.seed, dynamic_points=load_dynamic_points(manifest, sequence))

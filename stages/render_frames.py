@@ -15,12 +15,11 @@ boxes.json), ``manifest`` (cameras). Partitioned per sequence, or per
 
 from __future__ import annotations
 
-import json
 from typing import Any
 
 from pydantic import SerializationInfo, SerializerFunctionWrapHandler, model_serializer
 
-from fpgs_flow.engine import StageContext, StageError, StageParams, stage
+from fpgs_flow.engine import Output, StageContext, StageError, StageParams, stage
 from fpgs_flow.params import RGB, bool_field, float_field, int_field
 
 
@@ -49,11 +48,13 @@ class RenderFramesParams(StageParams):
         return d
 
 
-@stage("render_frames", version="1", params=RenderFramesParams,
+# version 2: no empty video.mp4 when video is off (an optional output)
+@stage("render_frames", version="2", params=RenderFramesParams,
        inputs={"store": "gaussians", "boxes": "boxes", "manifest": "manifest"},
-       outputs={"frames": "frames", "video.mp4": "video", "scene.ply": "ply", "frames_ply": "frames"},
+       outputs={"frames": "frames", "video.mp4": Output("video", optional=True), "scene.ply": "ply",
+                "frames_ply": "frames"},
        partitioning=("sequence", "sequence_style", "none"))
-def render_frames(ctx: StageContext) -> None:
+def render_frames(ctx: StageContext[RenderFramesParams]) -> None:
     """Render a 4D scene at frame indices to PNGs + mp4, and a .ply at one frame."""
     from fpgs_flow.dynamic.boxes import parse_frame_selection
     from fpgs_flow.dynamic.render import render_sequence, write_video
@@ -62,38 +63,33 @@ def render_frames(ctx: StageContext) -> None:
     from fpgs_flow.dynamic.scene import world_gaussians_at
     from fpgs_flow.gaussians.tensors import GaussianTensors
 
-    p: RenderFramesParams = ctx.params  # type: ignore[assignment]
-    try:
-        store = ctx.load_one("store")
-        tracks = ctx.load_one("boxes")
-        m = ctx.load_one("manifest")
-        mpath = m.path
-        seq = ctx.partition.get("sequence") or tracks.sequence
-        rows = [r for r in m.frame_rows() if seq is None or r["sequence"] == seq]
-        cam_rows = [r for r in rows if str(r["camera"]) == p.camera]
-        if not cam_rows:
-            raise StageError(f"{mpath}: no frames of camera {p.camera!r} in sequence {seq}")
-        frames = parse_frame_selection(p.frames, [int(r["frame_index"]) for r in cam_rows])
-        g = GaussianTensors.from_store(store)
-        ctx.progress(0.0, f"rendering {len(frames)} frames")
-        pngs = render_sequence(g, tracks, rows, frames, ctx.output("frames"), camera=p.camera, scale=p.scale,
-                               depth=p.depth, sh_degree=p.sh_degree, background=p.background,
-                               progress=lambda f, msg: ctx.progress((0.45 if p.ply_frames else 0.9) * f, msg))
-        if p.video:
-            write_video(pngs, ctx.output("video.mp4"), p.fps)
-        else:
-            ctx.output("video.mp4").write_bytes(b"")  # declared output; empty when disabled
-        ply_frame = p.ply_frame if p.ply_frame is not None else frames[len(frames) // 2]
-        placed = world_gaussians_at(g, tracks.transforms_at(float(ply_frame)))
-        ply_gaussians = write_tensors_ply(placed, ctx.output("scene.ply"))
-        del placed  # one placed copy of the scene at a time
-        plys = write_ply_sequence(g, tracks, frames if p.ply_frames else [], ctx.output("frames_ply"),
-                                  progress=lambda f, msg: ctx.progress(0.45 + 0.45 * f, msg))
-    except (FileNotFoundError, ValueError) as e:
-        raise StageError(str(e).splitlines()[0]) from None
-    (ctx.output("frames") / "_info.json").write_text(json.dumps(
-        {"sequence": seq, "camera": p.camera, "frames": frames, "ply_frame": ply_frame, "store": str(store.path),
-         "partition": dict(ctx.partition),
-         **({"ply_frames": {pl.name: f for pl, f in zip(plys, frames)}} if plys else {})}, indent=1))
+    p = ctx.params
+    store = ctx.load_one("store")
+    tracks = ctx.load_one("boxes")
+    m = ctx.load_one("manifest")
+    mpath = m.path
+    seq = ctx.partition.get("sequence") or tracks.sequence
+    rows = [r for r in m.frame_rows() if seq is None or r["sequence"] == seq]
+    cam_rows = [r for r in rows if str(r["camera"]) == p.camera]
+    if not cam_rows:
+        raise StageError(f"{mpath}: no frames of camera {p.camera!r} in sequence {seq}")
+    frames = parse_frame_selection(p.frames, [int(r["frame_index"]) for r in cam_rows])
+    g = GaussianTensors.from_store(store)
+    ctx.progress(0.0, f"rendering {len(frames)} frames")
+    pngs = render_sequence(g, tracks, rows, frames, ctx.output("frames"), camera=p.camera, scale=p.scale,
+                           depth=p.depth, sh_degree=p.sh_degree, background=p.background,
+                           progress=lambda f, msg: ctx.progress((0.45 if p.ply_frames else 0.9) * f, msg))
+    if p.video:  # an optional output: absent when disabled
+        write_video(pngs, ctx.output("video.mp4"), p.fps)
+    ply_frame = p.ply_frame if p.ply_frame is not None else frames[len(frames) // 2]
+    placed = world_gaussians_at(g, tracks.transforms_at(float(ply_frame)))
+    ply_gaussians = write_tensors_ply(placed, ctx.output("scene.ply"))
+    del placed  # one placed copy of the scene at a time
+    plys = write_ply_sequence(g, tracks, frames if p.ply_frames else [], ctx.output("frames_ply"),
+                              progress=lambda f, msg: ctx.progress(0.45 + 0.45 * f, msg))
+    write_json(ctx.output("frames") / "_info.json",
+               {"sequence": seq, "camera": p.camera, "frames": frames, "ply_frame": ply_frame, "store": str(store.path),
+                "partition": dict(ctx.partition),
+                **({"ply_frames": {pl.name: f for pl, f in zip(plys, frames)}} if plys else {})})
     ctx.record(frames=len(frames), ply_frame=ply_frame, n_gaussians=g.n, ply_gaussians=ply_gaussians,
                **({"ply_frames": len(plys)} if p.ply_frames else {}))

@@ -16,7 +16,7 @@ from fpgs_flow.evaluation.overview import STILL_MAX_GAUSSIANS
 from fpgs_flow.params import int_field
 from fpgs_flow.recorded_paths import resolve_recorded
 
-from ._kinds import context_dataset_root
+from ._kinds import context_dataset_root, write_json
 from .evaluate import rebase_metrics, style_dataset_files
 
 
@@ -46,23 +46,40 @@ class ReportParams(StageParams):
     reads_upstream_meta=True,
     reads_pipeline_file=True,
 )
-def report(ctx: StageContext) -> None:
+def report(ctx: StageContext[ReportParams]) -> None:
     """Before/after grids, metrics tables, stage timings and provenance as one static page."""
-    import json
     import tempfile
 
-    import numpy as np
+    from fpgs_flow.evaluation.report import build_report
 
-    from fpgs_flow.evaluation.evaluate import palette_ground_truth
-    from fpgs_flow.evaluation.report import StyleSection, ViewImages, build_report
+    p = ctx.params
+    out = ctx.output("report")
+    metrics = _metrics(ctx, out)
+    try:
+        original = next(iter(ctx.load_by("original", "style").values()))
+        stylized = ctx.load_by("stylized", "style")
+        baseline = ctx.load_by("baseline", "style")
+    except (FileNotFoundError, ValueError, StopIteration) as e:
+        raise StageError(f"report inputs: {e}") from None
+    # style -> evaluate's figures folder (an evaluation input naming metrics.json alone has none)
+    figures = ctx.load_by("evaluation", "style", kind="figures") if ctx.provides("evaluation", "figures") or \
+        "evaluation" not in ctx.sources else {}
+    sections = _sections(ctx, metrics, original, stylized, baseline, figures, out)
+    with tempfile.TemporaryDirectory() as tmp:
+        viewer = _viewer_section(ctx, original, Path(tmp) / "still.png")
+        build_report(out, sections, title=p.title, tasks=ctx.upstream_meta, semantic=metrics.get("semantic_accuracy"),
+                     viewer=viewer)
+    write_json(out / "metrics.json", metrics)
+    ctx.record(styles=sorted(stylized), upstream_tasks=len(ctx.upstream_meta))
 
-    p: ReportParams = ctx.params  # type: ignore[assignment]
+
+def _metrics(ctx: StageContext[ReportParams], out: Path) -> dict:
+    """Every style's evaluation metrics, their recorded paths made the report's."""
     metrics: dict = {"styles": {}}
     try:
         evaluations = ctx.load_by("evaluation", "style")  # style -> metrics.json, parsed
     except FileNotFoundError as e:
         raise StageError(f"input 'evaluation': {e.filename} not found") from None
-    out = ctx.output("report")
     # each evaluation's recorded paths are relative to its own folder: make them the report's
     eval_dirs = {s: (q if q.is_dir() else q.parent) for s, q in ctx.inputs_by("evaluation", "style").items()}
     for s, m in sorted(evaluations.items(), key=lambda kv: kv[0]):
@@ -75,19 +92,22 @@ def report(ctx: StageContext) -> None:
             metrics["semantic_accuracy"] = ctx.load_one("semantics").get("semantic_accuracy")
         except FileNotFoundError as e:
             raise StageError(f"input 'semantics': {e.filename} not found") from None
-    try:
-        original = next(iter(ctx.load_by("original", "style").values()))
-        stylized = ctx.load_by("stylized", "style")
-        baseline = ctx.load_by("baseline", "style")
-    except (FileNotFoundError, ValueError, StopIteration) as e:
-        raise StageError(f"report inputs: {e}") from None
-    # style -> evaluate's figures folder (an evaluation input naming metrics.json alone has none)
-    figures = ctx.load_by("evaluation", "style", kind="figures") if ctx.provides("evaluation", "figures") or \
-        "evaluation" not in ctx.sources else {}
+    return metrics
+
+
+def _sections(ctx: StageContext[ReportParams], metrics: dict, original, stylized: dict, baseline: dict,
+              figures: dict, out: Path) -> list:
+    """One section per style: its picked test views side by side, references, heat maps, metrics."""
+    import numpy as np
+
+    from fpgs_flow.evaluation.evaluate import palette_ground_truth
+    from fpgs_flow.evaluation.report import StyleSection, ViewImages
+
     heat_in = ctx.load_by("heatmaps", "style")
     root = original.dataset_root(context_dataset_root(ctx))
     tests = original.of_kind("test")
-    pick = [tests[i] for i in sorted(set(np.linspace(0, len(tests) - 1, min(p.max_views, len(tests))).round().astype(int)))] if tests else []
+    n = min(ctx.params.max_views, len(tests))
+    pick = [tests[i] for i in sorted(set(np.linspace(0, len(tests) - 1, n).round().astype(int)))] if tests else []
     sections = []
     for style in sorted(stylized):
         sv, bv = stylized[style], baseline.get(style)
@@ -113,18 +133,10 @@ def report(ctx: StageContext) -> None:
         if h is not None:
             heat += [(f.stem.replace("_", " "), f) for f in sorted(Path(h).rglob("*.png"))]
         sections.append(StyleSection(style, refs, views, heat, sm))
-    with tempfile.TemporaryDirectory() as tmp:
-        viewer = _viewer_section(ctx, original, Path(tmp) / "still.png")
-        try:
-            build_report(out, sections, title=p.title, tasks=ctx.upstream_meta, semantic=metrics.get("semantic_accuracy"),
-                         viewer=viewer)
-        except FileNotFoundError as e:
-            raise StageError(str(e)) from None
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=1))
-    ctx.record(styles=sorted(stylized), upstream_tasks=len(ctx.upstream_meta))
+    return sections
 
 
-def _viewer_section(ctx: StageContext, original, still: Path):
+def _viewer_section(ctx: StageContext[ReportParams], original, still: Path):
     """The report's "View in 3D" section: the command with the pipeline
     file's name (``PIPELINE.yaml`` in a context built by hand) and, with a
     ``scene`` input, the still of the opening view, rendered into ``still``:
@@ -145,7 +157,7 @@ def _viewer_section(ctx: StageContext, original, still: Path):
     rows = manifest.frame_rows() if manifest is not None else original.rows
     cams = [np.asarray(list(r["cam_to_world"]), np.float64).reshape(4, 4) for r in rows if r.get("cam_to_world") is not None]
     try:
-        info = render_overview_still(scene, still, max_gaussians=ctx.params.still_max_gaussians,  # type: ignore[attr-defined]
+        info = render_overview_still(scene, still, max_gaussians=ctx.params.still_max_gaussians,
                                      cam_to_worlds=cams or None)
     except ValueError as e:
         raise StageError(f"input 'scene': {e}") from None

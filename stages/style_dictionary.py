@@ -46,25 +46,22 @@ class StyleDictionaryParams(StageParams):
     external_inputs=dictionary_weights,
     companions=_label_maps,
 )
-def style_dictionary(ctx: StageContext) -> None:
+def style_dictionary(ctx: StageContext[StyleDictionaryParams]) -> None:
     """Cluster each reference's semantic tokens and store per-cluster style codes."""
     from fpgs_flow.semantics.encoders import build_encoder
     from fpgs_flow.style.networks import dictionary_from_files, load_style_nets, reference_encoder
 
-    p: StyleDictionaryParams = ctx.params  # type: ignore[assignment]
+    p = ctx.params
     files = list(ctx.partition_files.get("style", []))
     if not files:
         raise StageError(f"style partition {dict(ctx.partition)} has no reference images")
-    try:
-        nets, weights = load_style_nets(p.mlp_vgg, p.decoder)
-        style_enc, style_enc_name = reference_encoder(nets, p.cnn_vgg, p.pooling)
-        sem = build_encoder(p.encoder) if p.semantic else None
-        d, cmaps, timings = dictionary_from_files(
-            files, sem, style_enc, clusters=p.clusters, local_weight=p.local_weight, seed=p.seed,
-            max_side=p.max_side, progress=ctx.progress,
-        )
-    except (FileNotFoundError, ValueError) as e:
-        raise StageError(str(e)) from None
+    nets, weights = load_style_nets(p.mlp_vgg, p.decoder)
+    style_enc, style_enc_name = reference_encoder(nets, p.cnn_vgg, p.pooling)
+    sem = build_encoder(p.encoder) if p.semantic else None
+    d, cmaps, timings = dictionary_from_files(
+        files, sem, style_enc, clusters=p.clusters, local_weight=p.local_weight, seed=p.seed,
+        max_side=p.max_side, progress=ctx.progress,
+    )
     d.meta.update({"style_encoder": style_enc_name, "semantic_encoder": sem.info() if sem is not None else None,
                    "clusters": p.clusters, "local_weight": p.local_weight, **weights})
     out = ctx.output("dictionary")

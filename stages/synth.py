@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from fpgs_flow.engine import StageContext, StageError, StageParams, stage
+from fpgs_flow.engine import StageContext, StageParams, stage
 from fpgs_flow.params import seed_field
 
 
@@ -16,20 +16,17 @@ class SynthParams(StageParams):
 
 
 @stage("synth", version="1", params=SynthParams, outputs={"dataset": "dataset"}, partitioning="none")
-def synth(ctx: StageContext) -> None:
+def synth(ctx: StageContext[SynthParams]) -> None:
     """Generate the synthetic city or drive (see docs/datasets.md)."""
-    p: SynthParams = ctx.params  # type: ignore[assignment]
+    p = ctx.params
     out = ctx.output("dataset")
-    try:
-        if p.kind == "city":
-            from fpgs_flow.samples.city import generate_city
+    if p.kind == "city":
+        from fpgs_flow.samples.city import generate_city
 
-            r = generate_city(out, p.size, p.seed, progress=ctx.progress)
-            ctx.record(kind="city", views=len(r.cameras), test_views=len(r.test_names), points3D=int(len(r.points_xyz)))
-        else:
-            from fpgs_flow.samples.drive import generate_drive
+        r = generate_city(out, p.size, p.seed, progress=ctx.progress)
+        ctx.record(kind="city", views=len(r.cameras), test_views=len(r.test_names), points3D=int(len(r.points_xyz)))
+    else:
+        from fpgs_flow.samples.drive import generate_drive
 
-            r = generate_drive(out, p.size, p.seed, progress=ctx.progress)
-            ctx.record(kind="drive", sequence=r.sequence, frames=len(r.frames), cameras=sorted(r.cameras))
-    except (ValueError, OSError) as e:
-        raise StageError(str(e)) from None
+        r = generate_drive(out, p.size, p.seed, progress=ctx.progress)
+        ctx.record(kind="drive", sequence=r.sequence, frames=len(r.frames), cameras=sorted(r.cameras))

@@ -45,19 +45,16 @@ def _external_inputs(params: SynthSurfelsParams, dataset: Mapping[str, Any] | No
 @stage("synth_surfels", version="1", params=SynthSurfelsParams,
        inputs={"dataset": Input("dataset", required=False)}, outputs={"scene.ply": "ply"},
        partitioning="none", external_inputs=_external_inputs)
-def synth_surfels(ctx: StageContext) -> None:
+def synth_surfels(ctx: StageContext[SynthSurfelsParams]) -> None:
     """Place (and fit) about ``gaussians`` surfels of the synthetic city."""
     from fpgs_flow.samples.surfel_fit import SurfelFit
     from fpgs_flow.samples.surfel_scene import write_surfel_scene
 
-    p: SynthSurfelsParams = ctx.params  # type: ignore[assignment]
+    p = ctx.params
     given = ctx.single_input("dataset")
     root = _root(ctx.dataset, Path(given) if given is not None else None)
     if root is None:
         raise StageError("synth_surfels needs a 'dataset' input or a pipeline dataset with a root")
-    try:
-        facts = write_surfel_scene(root, ctx.output("scene.ply"), p.gaussians, progress=ctx.progress,
-                                   fit=SurfelFit(**p.fit.model_dump()))
-    except (ValueError, OSError) as e:
-        raise StageError(str(e).splitlines()[0]) from None
+    facts = write_surfel_scene(root, ctx.output("scene.ply"), p.gaussians, progress=ctx.progress,
+                               fit=SurfelFit(**p.fit.model_dump()))
     ctx.record(**{k: v for k, v in facts.items() if isinstance(v, (int, float, str))})

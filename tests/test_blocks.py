@@ -192,7 +192,7 @@ def write_frames(tmp_path, c2w):
 
 
 def test_partition_stage_writes_manifest_picture_and_publishes(tmp_path):
-    from stages.partition_blocks import PartitionParams, partition
+    from stages.partition import PartitionParams, partition
 
     rng = np.random.default_rng(4)
     c2w = street_cameras(rng, n=24)
@@ -217,7 +217,7 @@ def test_partition_grid_from_a_target_of_cameras_or_points_per_block(tmp_path):
     from pydantic import ValidationError
 
     from fpgs_flow.engine import StageError
-    from stages.partition_blocks import PartitionParams, grid_for, partition
+    from stages.partition import PartitionParams, grid_for, partition
 
     assert grid_for(400, 100) == (2, 2) and grid_for(600, 100) == (2, 3) and grid_for(10, 100) == (1, 1)
     rng = np.random.default_rng(5)

@@ -23,8 +23,9 @@ from fpgs_flow.style.networks import StyleNets
 from fpgs_flow.style.options import StylizeOptions
 from fpgs_flow.style.transfer import stylize_store
 from fpgs_flow.style.vgg import MLPVGG
-from stages.evaluate import Baseline2DParams, EvaluateParams, baseline2d, evaluate
-from stages.render_views import RenderParams, render_views
+from stages.baseline2d import Baseline2DParams, baseline2d
+from stages.evaluate import EvaluateParams, evaluate
+from stages.render import RenderParams, render_views
 from stages.report import ReportParams, report
 
 SH_C0 = 0.28209479177387814

@@ -21,7 +21,8 @@ from fpgs_flow.recon.config import TrainConfig
 from fpgs_flow.semantics.ae_config import AETrainConfig
 from fpgs_flow.style.options import StylizeOptions
 from stages.autoencoder import AutoencoderParams
-from stages.evaluate import Baseline2DParams, EvaluateParams
+from stages.baseline2d import Baseline2DParams
+from stages.evaluate import EvaluateParams
 from stages.reconstruct import ReconstructParams, TrainingParams
 from stages.reconstruct_4d import Reconstruct4DParams
 from stages.stylize import StyleSceneCacheParams, StylizeParams
@@ -113,7 +114,7 @@ def test_a_bad_cli_value_gets_the_message_a_bad_pipeline_value_gets(sample: Path
 def test_the_shared_configs_keep_stage_and_cli_imports_free_of_torch() -> None:
     # the engine imports every stage module and the CLI builds its options at start-up
     code = ("import sys; import stages.reconstruct, stages.reconstruct_4d, stages.autoencoder, stages.stylize, "
-            "stages.evaluate, fpgs_flow.cli.app; print('torch' in sys.modules)")
+            "stages.evaluate, stages.baseline2d, fpgs_flow.cli.app; print('torch' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                          cwd=Path(__file__).resolve().parents[1])
     assert out.stdout.strip() == "False", out.stderr

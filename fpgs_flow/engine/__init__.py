@@ -9,6 +9,7 @@ from .kinds import ArtifactKind, PathKind, artifact_kinds, get_kind, register_ki
 from .stage import (
     Input,
     NoParams,
+    Output,
     StageContext,
     StageError,
     StageParams,
@@ -29,6 +30,7 @@ __all__ = [
     "dimension",
     "partition_dims",
     "NoParams",
+    "Output",
     "StageContext",
     "StageError",
     "StageParams",

@@ -254,7 +254,8 @@ class _Runner:
             dataset=self.p.dataset, partition_files={k: [str(x) for x in v] for k, v in t.partition_files.items()},
             num_threads=self.opts.threads, share_threads=self.opts.share_threads, force=t.stage in self.opts.force,
             fence=self.fence,
-            sources={k: {"ref": str(r), "output": r.output, "outputs": dict(self.p.stage(r.stage).type.output_kinds)}
+            sources={k: {"ref": str(r), "output": r.output, "outputs": dict(self.p.stage(r.stage).type.output_kinds),
+                         "optional": list(self.p.stage(r.stage).type.optional_outputs)}
                      for k, r in s.inputs.items()},
         )
 

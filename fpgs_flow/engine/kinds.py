@@ -6,7 +6,9 @@ The engine knows kinds only by name: the library side registers a handler
 per kind (the project's in ``stages/_kinds.py``) whose ``load(path)`` turns
 an output's path into a typed object or handle (a Gaussian store, a style
 dictionary, a dict for JSON) and whose optional ``describe(path)`` says in
-one line what is there. ``file`` and ``folder`` are the untyped kinds: their
+one line what is there, and whose optional ``save(path, value, **options)``
+writes a value as an output of the kind (``ctx.save(name, value)``).
+``file`` and ``folder`` are the untyped kinds: their
 ``load`` returns the path, and they are what a plugin's list of output
 names gets. Kinds are not part of any cache key.
 """
@@ -26,7 +28,8 @@ UNTYPED = ("file", "folder")
 class ArtifactKind(Protocol):
     """An IO handler of one kind of artifact. ``load`` may raise the library's
     own errors (FileNotFoundError, UserInputError...) for a bad artifact; a
-    handler may also define ``describe(path) -> str``, and ``load_in(path,
+    handler may also define ``describe(path) -> str``, ``save(path, value,
+    **options)`` (what ``ctx.save`` calls), and ``load_in(path,
     ctx)``, which a stage's ``ctx.load`` calls instead of ``load`` when the
     object depends on the task's context (the manifest's dataset root)."""
 

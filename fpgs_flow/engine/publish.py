@@ -103,6 +103,10 @@ def publish_results(p: Pipeline, planner: Planner, result: RunResult) -> dict[st
             except (ValueError, KeyError) as exc:
                 log.warning("publish: %s; not published", exc)
                 continue
+            if not os.path.lexists(target):  # an optional output the task left out (a disabled video)
+                if dest.is_symlink() and _made_by_publish(dest, p.workspace):
+                    dest.unlink()  # not left pointing at an older run's
+                continue
             dest.parent.mkdir(parents=True, exist_ok=True)
             if dest.exists() and not dest.is_symlink():
                 log.warning("publish: %s exists and is not a link; left as it is", dest)

@@ -19,13 +19,15 @@ import logging
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Generic, TypeVar
 
 from pydantic import BaseModel, ConfigDict
 
 from fpgs_flow.errors import FpgsFlowError
 
 from .kinds import UNTYPED, get_kind, outputs_meant, untyped_kind
+
+P = TypeVar("P", bound=BaseModel)
 from .partitions import partitioning_problem
 
 
@@ -57,6 +59,33 @@ class Input:
 
 
 @dataclass(frozen=True)
+class Output:
+    """An output declaration: its artifact kind and whether the stage must
+    write it. ``outputs={"video.mp4": Output("video", optional=True)}``
+    declares an output a stage may leave out (a disabled video): the engine
+    does not require it, and a consumer's ``ctx.path``/``ctx.load`` of it
+    gives None when it is absent."""
+
+    kind: str
+    optional: bool = False
+
+
+def run_stage(func: Callable[[StageContext[Any]], None], ctx: StageContext[Any]) -> None:
+    """Call a stage function; a project error raised inside it becomes the
+    task's one-line failure (a :class:`StageError` with the error's first
+    line), as does a missing file (its message names it). Other OS errors
+    keep their type (the engine words them, naming the path) and anything
+    else is a bug that keeps its traceback."""
+    try:
+        func(ctx)
+    except StageError:
+        raise
+    except (FpgsFlowError, FileNotFoundError) as exc:
+        text = str(exc).strip()
+        raise StageError(text.splitlines()[0] if text else type(exc).__name__) from exc
+
+
+@dataclass(frozen=True)
 class InputSource:
     """Where an input comes from, as the engine resolved it: the reference
     as written, the upstream output it names (None: the whole artifact) and
@@ -65,15 +94,19 @@ class InputSource:
     ref: str
     output: str | None
     outputs: Mapping[str, str]
+    #: the upstream outputs declared optional (absent when not written)
+    optional: tuple[str, ...] = ()
 
 
 @dataclass
-class StageContext:
+class StageContext(Generic[P]):
     """What a stage run may use. A stage reads only ``inputs``, ``dataset``,
-    ``partition_files`` and ``upstream_meta`` and writes only under ``out_dir``."""
+    ``partition_files`` and ``upstream_meta`` and writes only under ``out_dir``.
+    It is generic in the stage's parameter model, so that a stage declared
+    as ``def ingest(ctx: StageContext[IngestParams])`` reads typed params."""
 
     stage_name: str
-    params: BaseModel
+    params: P
     #: input name -> path of the upstream output. When the upstream stage has
     #: several partitions that feed this one (a merge over blocks), the value
     #: is a dict partition label -> path, e.g. {"block=b000": Path(...)}.
@@ -102,6 +135,9 @@ class StageContext:
     #: input name -> where the engine resolved it from; a context built by
     #: hand has none and hands each given path to the kind's loader as it is
     sources: Mapping[str, InputSource] = field(default_factory=dict)
+    #: output name -> its artifact kind (what :meth:`save` writes it as; set
+    #: by the engine, or by calling the stage function directly)
+    output_kinds: Mapping[str, str] = field(default_factory=dict)
     #: Threads this task may use (torch.set_num_threads is already applied).
     num_threads: int = 1
     log: logging.Logger = field(default_factory=lambda: logging.getLogger("fpgs_flow.stage"))
@@ -112,6 +148,21 @@ class StageContext:
     def output(self, name: str) -> Path:
         """Path of a declared output inside this task's directory."""
         return self.out_dir / name
+
+    def save(self, name: str, value: Any, **options: Any) -> Path:
+        """Write a declared output through its kind's handler (``ctx.save(
+        "metrics.json", metrics)`` for a ``json`` output; ``options`` are the
+        handler's, e.g. ``indent=2``); returns the output's path."""
+        kind = self.output_kinds.get(name)
+        if kind is None:
+            raise StageError(f"stage {self.stage_name!r}: {name!r} is not a declared output")
+        handler = get_kind(kind)
+        saver = getattr(handler, "save", None)
+        if saver is None:
+            raise TypeError(f"artifact kind {kind!r} has no save(path, value); write {name!r} under ctx.output()")
+        path = self.output(name)
+        saver(path, value, **options)
+        return path
 
     def single_input(self, name: str, kind: str | None = None) -> Path | None:
         """The one upstream path of an input (a one-entry partition dict is
@@ -141,8 +192,15 @@ class StageContext:
         if v is None:
             return None
         if isinstance(v, dict):
-            return {k: self._resolve(name, Path(p), kind) for k, p in v.items()}
-        return self._resolve(name, Path(v), kind)
+            found = {k: self._resolve(name, Path(p), kind) for k, p in v.items()}
+            return {k: p for k, p in found.items() if p.exists() or not self._optional(name)}
+        p = self._resolve(name, Path(v), kind)
+        return None if self._optional(name) and not p.exists() else p
+
+    def _optional(self, name: str) -> bool:
+        """Whether ``name`` is connected to an output its stage may leave out."""
+        src = self.sources.get(name)
+        return src is not None and src.output is not None and src.output in src.optional
 
     def load(self, name: str, kind: str | None = None) -> Any:
         """An input loaded by its kind's handler (``ctx.load("dictionary")``
@@ -298,6 +356,8 @@ class StageType:
     input_kinds: Mapping[str, str | None] = field(default_factory=dict)
     #: output name -> its artifact kind (see :mod:`.kinds`)
     output_kinds: Mapping[str, str] = field(default_factory=dict)
+    #: the outputs the stage may leave out (declared with Output(optional=True))
+    optional_outputs: tuple[str, ...] = ()
 
     @property
     def default_partitioning(self) -> str:
@@ -313,7 +373,7 @@ def stage(
     version: str,
     params: type[BaseModel] = NoParams,
     inputs: Mapping[str, bool | str | Input] | Sequence[str] = (),
-    outputs: Mapping[str, str] | Sequence[str] = (),
+    outputs: Mapping[str, str | Output] | Sequence[str] = (),
     partitioning: str | Sequence[str] = "none",
     external_inputs: ExternalInputs | None = None,
     companions: Companions | None = None,
@@ -326,8 +386,9 @@ def stage(
     ``inputs`` is a list of required input names or a mapping name -> the
     artifact kind it expects (required), an :class:`Input`, or a bool
     (required, any kind). ``outputs`` maps each output name to its artifact
-    kind (:mod:`.kinds`); a list of names declares untyped outputs (``file``
-    for a name with a suffix, else ``folder``). ``partitioning`` is one partitioning or a sequence of the
+    kind (:mod:`.kinds`) or to an :class:`Output` (``Output("video",
+    optional=True)``: one the stage may leave out); a list of names declares
+    untyped outputs (``file`` for a name with a suffix, else ``folder``). ``partitioning`` is one partitioning or a sequence of the
     supported ones, the first being the default; a partitioning is ``none``
     or the dimensions it combines joined by ``_`` (``sequence_style``), each
     supplied at plan time (:func:`fpgs_flow.engine.dimension`) or published
@@ -350,7 +411,10 @@ def stage(
             raise ValueError(f"stage {name!r}: {problem}")
     decl = {n: Input() for n in inputs} if not isinstance(inputs, Mapping) else {
         n: v if isinstance(v, Input) else Input(v) if isinstance(v, str) else Input(None, bool(v)) for n, v in inputs.items()}
-    outs = dict(outputs) if isinstance(outputs, Mapping) else {o: untyped_kind(o) for o in outputs}
+    out_decl = ({o: v if isinstance(v, Output) else Output(v) for o, v in outputs.items()}
+                if isinstance(outputs, Mapping) else {o: Output(untyped_kind(o)) for o in outputs})
+    outs = {o: d.kind for o, d in out_decl.items()}
+    optional_outs = tuple(o for o, d in out_decl.items() if d.optional)
 
     def register(func: Callable[[StageContext], None]) -> Callable[[StageContext], None]:
         if name in _REGISTRY and _REGISTRY[name].func is not func:
@@ -373,6 +437,7 @@ def stage(
             doc=(func.__doc__ or "").strip(),
             input_kinds={n: d.kind for n, d in decl.items()},
             output_kinds=outs,
+            optional_outputs=optional_outs,
         )
 
         @functools.wraps(func)
@@ -380,7 +445,9 @@ def stage(
             # a context built by hand (tests, tools) learns the input kinds here
             if not ctx.input_kinds:
                 ctx.input_kinds = {n: d.kind for n, d in decl.items()}
-            func(ctx)
+            if not ctx.output_kinds:
+                ctx.output_kinds = dict(outs)
+            run_stage(func, ctx)
 
         return called_directly
 

@@ -19,7 +19,7 @@ from .artifacts import META_FILE, ArtifactStore, commit, write_meta_last
 from .hashing import digest_of_files, file_digests, file_identity, file_sha256
 from .hooks import run_before_task
 from .lock import holds
-from .stage import InputSource, StageContext, StageError
+from .stage import InputSource, StageContext, StageError, run_stage
 
 PROGRESS_TOPIC = "fpgs-flow-progress"
 
@@ -168,7 +168,8 @@ def execute_task(spec: TaskSpec, *upstream: Any) -> dict[str, Any]:
             upstream_meta=spec.identity.get("upstream_meta", {}),
             pipeline_file=spec.identity.get("pipeline_file"),
             input_kinds=dict(st.input_kinds),
-            sources={k: InputSource(**v) for k, v in spec.sources.items()},
+            sources={k: InputSource(**{**v, "optional": tuple(v.get("optional", ()))}) for k, v in spec.sources.items()},
+            output_kinds=dict(st.output_kinds),
             num_threads=threads,
             log=logging.getLogger(f"fpgs_flow.stage.{spec.stage}"),
             _progress=lambda f, m: _emit_progress(spec.task_id, f, m),
@@ -176,11 +177,11 @@ def execute_task(spec: TaskSpec, *upstream: Any) -> dict[str, Any]:
         started = time.time()
         if readtrace.ENABLED:  # the input-closure check of the tests (--workers 0)
             with readtrace.tracing(spec, tmp):
-                st.func(ctx)
+                run_stage(st.func, ctx)
         else:
-            st.func(ctx)
+            run_stage(st.func, ctx)
         finished = time.time()
-        missing = [o for o in st.outputs if not (tmp / o).exists()]
+        missing = [o for o in st.outputs if o not in st.optional_outputs and not (tmp / o).exists()]
         if missing:
             raise StageError(f"stage {spec.stage!r} did not write its declared output(s): {', '.join(missing)}")
         files = file_digests(tmp)  # per file, so `fpgs-flow verify` can name the one that changed

@@ -2,5 +2,5 @@
 per-frame baseline and the static HTML report.
 
 Science code only: nothing here knows about dask or the engine (the stages in
-``stages/render_views.py``, ``stages/evaluate.py`` and ``stages/report.py``
+``stages/render.py``, ``stages/baseline2d.py``, ``stages/evaluate.py`` and ``stages/report.py``
 adapt it; the report gets the timings and provenance it shows as plain data)."""

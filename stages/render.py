@@ -3,7 +3,6 @@ original scene, or one stylised scene per style partition)."""
 
 from __future__ import annotations
 
-import json
 from typing import Literal
 
 from pydantic import field_validator
@@ -49,26 +48,23 @@ class RenderParams(StageParams):
     outputs={"views": "views", "views.parquet": "file"},
     partitioning=("none", "style", "chunk", "chunk_style"),
 )
-def render_views(ctx: StageContext) -> None:
+def render_views(ctx: StageContext[RenderParams]) -> None:
     """Render the test views and trajectory runs to PNG + depth/alpha .npy
     (partitioned by ``chunk``: one part of them; ``collect_views`` joins the parts)."""
     from fpgs_flow.evaluation.views import (instance_transforms_by_frame, render_view_set, select_views, views_of_chunk,
                                             write_index)
     from fpgs_flow.gaussians.tensors import GaussianTensors
 
-    p: RenderParams = ctx.params  # type: ignore[assignment]
-    try:
-        manifest = ctx.load_one("manifest")
-        store = ctx.load_one("store")
-        views = select_views(manifest.frame_rows(), split=p.split, max_views=p.max_views, scale=p.scale,
-                             trajectory_runs=p.trajectory_runs, trajectory_length=p.trajectory_length,
-                             trajectory_substeps=p.trajectory_substeps)
-        if not views:
-            raise StageError(f"{manifest.path}: no views to render (split {p.split!r} is empty and no trajectory fits)")
-        if "chunk" in ctx.partition:  # a chunk beyond the views renders none
-            views = views_of_chunk(views, ctx.partition["chunk"])
-    except (FileNotFoundError, ValueError) as e:
-        raise StageError(str(e)) from None
+    p = ctx.params
+    manifest = ctx.load_one("manifest")
+    store = ctx.load_one("store")
+    views = select_views(manifest.frame_rows(), split=p.split, max_views=p.max_views, scale=p.scale,
+                         trajectory_runs=p.trajectory_runs, trajectory_length=p.trajectory_length,
+                         trajectory_substeps=p.trajectory_substeps)
+    if not views:
+        raise StageError(f"{manifest.path}: no views to render (split {p.split!r} is empty and no trajectory fits)")
+    if "chunk" in ctx.partition:  # a chunk beyond the views renders none
+        views = views_of_chunk(views, ctx.partition["chunk"])
     # a spatially indexed store is read view by view (what each view sees);
     # otherwise the whole scene is held as tensors
     gaussians = store if store.row_bounds is not None else GaussianTensors.from_store(store)
@@ -85,7 +81,7 @@ def render_views(ctx: StageContext) -> None:
             "store": relative_path(store.path, out),
             "n_gaussians": store.n, "sh_degree": store.sh_degree, "stylized": store.attrs.get("stylized"),
             "partition": dict(ctx.partition), "params": p.model_dump(mode="json")}
-    (out / "_info.json").write_text(json.dumps(info, indent=1))
+    write_json(out / "_info.json", info)
     if store.row_bounds is not None and rows:
         ctx.record(bytes_read_per_view=int(sum(r["bytes_read"] for r in rows) / len(rows)),
                    bytes_drawn_per_view=int(sum(r["bytes_drawn"] for r in rows) / len(rows)))

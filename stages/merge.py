@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 
 from fpgs_flow.engine import StageContext, StageError, stage
 
@@ -27,5 +26,5 @@ def merge(ctx: StageContext) -> None:
     stats = merge_block_stores(layout, by_block, ctx.output("store"), progress=ctx.progress)
     build_index(GaussianStore.open(ctx.output("store"), "r+"))
     export_ply(ctx.output("store"), ctx.output("scene.ply"))  # for any 3DGS viewer
-    ctx.output("merge.json").write_text(json.dumps(stats, indent=1))
+    ctx.save("merge.json", stats)
     ctx.record(gaussians={k: v["kept"] for k, v in stats.items()})

@@ -59,31 +59,16 @@ def grid_for(count: int, per_block: int) -> tuple[int, int]:
 @stage("partition", version="2", params=PartitionParams, inputs={"manifest": "manifest"},
        outputs={"blocks": "blocks", "blocks.png": "image"},
        publishes=["block"])
-def partition(ctx: StageContext) -> None:
+def partition(ctx: StageContext[PartitionParams]) -> None:
     """Blocks with core and expanded regions, cameras by location and visibility."""
-    import numpy as np
-
     from fpgs_flow.blocks.manifest import write_blocks
     from fpgs_flow.blocks.partition import partition_scene
     from fpgs_flow.blocks.plot import draw_blocks
-    from fpgs_flow.data.manifest import manifest_table_file, read_manifest_table
+    from fpgs_flow.data.manifest import manifest_table_file
 
-    p: PartitionParams = ctx.params
+    p = ctx.params
     mdir = ctx.path("manifest")
-    frames_path = manifest_table_file(mdir, "frames")
-    table = read_manifest_table(mdir, "frames")
-    if table is None:
-        raise StageError(f"{frames_path}: missing (is the input an ingest manifest?)")
-    frames = table.to_pydict()
-    c2w = np.asarray(frames["cam_to_world"], np.float64).reshape(-1, 4, 4)
-    if not np.all(np.isfinite(c2w)):
-        raise StageError(f"{frames_path}: cam_to_world holds non-finite values")
-    intr = np.stack([frames[k] for k in ("fx", "fy", "cx", "cy", "width", "height")], axis=1).astype(np.float64)
-    points = None
-    pt_table = read_manifest_table(mdir, "points", columns=["x", "y", "z"])
-    if pt_table is not None:
-        pt = pt_table.to_pydict()
-        points = np.stack([pt["x"], pt["y"], pt["z"]], axis=1)
+    frames, c2w, intr, points = _cameras(mdir)
     grid = tuple(p.grid)
     if p.cameras_per_block:
         grid = grid_for(len(c2w), p.cameras_per_block)
@@ -101,3 +86,26 @@ def partition(ctx: StageContext) -> None:
     ctx.record(blocks={b.block_id: {"cameras": len(b.frame_ids), "by_visibility": b.by_visibility, "points": b.n_points}
                        for b in layout.blocks})
     ctx.log.info("partition: %s", json.dumps({b.block_id: len(b.frame_ids) for b in layout.blocks}))
+
+
+def _cameras(mdir):
+    """The manifest's frames table, its cameras (cam_to_world, intrinsics) and its points (None: none)."""
+    import numpy as np
+
+    from fpgs_flow.data.manifest import manifest_table_file, read_manifest_table
+
+    frames_path = manifest_table_file(mdir, "frames")
+    table = read_manifest_table(mdir, "frames")
+    if table is None:
+        raise StageError(f"{frames_path}: missing (is the input an ingest manifest?)")
+    frames = table.to_pydict()
+    c2w = np.asarray(frames["cam_to_world"], np.float64).reshape(-1, 4, 4)
+    if not np.all(np.isfinite(c2w)):
+        raise StageError(f"{frames_path}: cam_to_world holds non-finite values")
+    intr = np.stack([frames[k] for k in ("fx", "fy", "cx", "cy", "width", "height")], axis=1).astype(np.float64)
+    points = None
+    pt_table = read_manifest_table(mdir, "points", columns=["x", "y", "z"])
+    if pt_table is not None:
+        pt = pt_table.to_pydict()
+        points = np.stack([pt["x"], pt["y"], pt["z"]], axis=1)
+    return frames, c2w, intr, points
