@@ -271,9 +271,10 @@ PROBLEM_KINDS = ("traceback", "crash", "hang", "unrecoverable", "stale", "delete
 
 
 class Round:
-    def __init__(self, scratch: Path, timeout: float, quick: bool, keep: bool) -> None:
+    def __init__(self, scratch: Path, timeout: float, quick: bool, keep: bool, run_timeout: float = 300.0) -> None:
         self.scratch = scratch
         self.timeout = timeout
+        self.run_timeout = run_timeout
         self.quick = quick
         self.keep = keep
         self.env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
@@ -315,7 +316,9 @@ class Round:
 
     def fpgs(self, *args: str, cwd: Path, timeout: float | None = None, env: dict[str, str] | None = None,
              record: bool = True) -> Call:
-        call = run_cmd([*CLI, *args], cwd, timeout or self.timeout, env or self.env)
+        # a command that executes tasks may rebuild the whole tiny pipeline (about 100 s on 2 busy cores)
+        limit = timeout or (self.run_timeout if args and args[0] in ("run", "resume") else self.timeout)
+        call = run_cmd([*CLI, *args], cwd, limit, env or self.env)
         if self.case is not None and record:
             self.case.calls.append(call)
             if call.traceback:
@@ -323,7 +326,7 @@ class Round:
             if call.crashed:
                 self.case.problem("crash", f"{cmd_text(call.args)}: signal {-call.rc}")
             if call.hang:
-                self.case.problem("hang", f"{cmd_text(call.args)}: still running after {self.timeout:.0f} s")
+                self.case.problem("hang", f"{cmd_text(call.args)}: still running after {limit:.0f} s")
         return call
 
     def background(self, *args: str, cwd: Path) -> subprocess.Popen:
@@ -457,7 +460,10 @@ class Round:
         if summary is not None:
             # a failure is said as it happens and again in the closing list: count tasks, not lines
             failed, skipped = task_lines(call.err, "failed"), task_lines(call.err, "skipped|not run")
+            # beside the failed tasks, at most the one line that says why the run stopped
             others = [ln for ln in call.error_lines() if not re.match(r"\s*failed\s", ln)]
+            if len(others) == 1 and re.match(r"\s*stopped:", others[0]):
+                others = []
             if len(failed) != summary[2] or others or failed & skipped:
                 self.case.problem("multi_line", f"{what or cmd_text(call.args)}: {len(failed)} tasks said failed for a "
                                   f"summary of {summary[2]} failed, {len(failed & skipped)} said failed and skipped, "
@@ -853,7 +859,7 @@ def lock_case(r: Round, c: Case, args: list[str], writes: bool) -> None:
             r.expect(call.rc == 0, f"a reader on a busy workspace: exit {call.rc}: {call.first()}")
     r.one_line(call)
     try:
-        _, err = holder.communicate(timeout=r.timeout * 3)
+        _, err = holder.communicate(timeout=r.run_timeout)
     except subprocess.TimeoutExpired:
         os.killpg(holder.pid, signal.SIGKILL)
         _, err = holder.communicate()
@@ -1079,7 +1085,7 @@ def lost_scheduler(r: Round, c: Case) -> None:
             time.sleep(0.05)
         os.killpg(sched.pid, signal.SIGKILL)
         try:
-            _, err = proc.communicate(timeout=r.timeout)
+            _, err = proc.communicate(timeout=r.run_timeout)
         except subprocess.TimeoutExpired:
             os.killpg(proc.pid, signal.SIGKILL)
             _, err = proc.communicate()
@@ -1659,6 +1665,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="only the cases marked quick, for CI (about a minute)")
     ap.add_argument("--only", default="", help="comma-separated classes (or substrings of case names) to run")
     ap.add_argument("--timeout", type=float, default=60.0, help="seconds a command may take before it counts as a hang")
+    ap.add_argument("--run-timeout", type=float, default=300.0, help="the same for run and resume, which execute tasks")
     ap.add_argument("--jobs", type=int, default=3, help="cases run at the same time (each in its own folders)")
     ap.add_argument("--keep", action="store_true", help="keep every case's folder (by default only failing ones)")
     ap.add_argument("--list", action="store_true", help="list the cases and exit")
@@ -1682,7 +1689,7 @@ def main(argv: list[str] | None = None) -> int:
             shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
     scratch.mkdir(parents=True, exist_ok=True)
     (scratch / ".hostile-round").write_text("made by tools/hostile_round.py\n")
-    r = Round(scratch, args.timeout, args.quick, args.keep)
+    r = Round(scratch, args.timeout, args.quick, args.keep, args.run_timeout)
     t0 = time.monotonic()
     git = lambda *a: subprocess.run(["git", *a], cwd=ROOT, capture_output=True, text=True).stdout.strip()  # noqa: E731
     commit = args.commit or git("rev-parse", "--short", "HEAD") or "unknown"
