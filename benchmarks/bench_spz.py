@@ -54,6 +54,27 @@ def _scene_store(a: argparse.Namespace, data: Path, town: Path, facts: dict[str,
     return import_ply(ply, data / f"store_{ply.stem}")
 
 
+def _splat_transform_scene(path: Path):  # type: ignore[no-untyped-def]
+    """GaussianTensors of splat-transform's .ply, read by property name.
+    Niantic's decoder turns an alpha of 0 or 255 into an infinite logit
+    (which import-ply refuses); here it is put half a step inside, as
+    read_spz does."""
+    from plyfile import PlyData
+
+    from fpgs_flow.gaussians.tensors import GaussianTensors
+
+    v = PlyData.read(str(path))["vertex"].data
+    cols = lambda names: np.stack([np.asarray(v[nm], np.float32) for nm in names], axis=1)  # noqa: E731
+    k = sum(1 for nm in v.dtype.names if nm.startswith("f_rest_")) // 3
+    rest = cols([f"f_rest_{i}" for i in range(3 * k)]) if k else np.zeros((len(v), 0), np.float32)
+    edge = float(np.log(254.5 / 0.5))
+    return GaussianTensors.from_arrays({
+        "means": cols("xyz"), "quats": cols([f"rot_{i}" for i in range(4)]),
+        "log_scales": cols([f"scale_{i}" for i in range(3)]),
+        "opacity_logits": np.clip(np.asarray(v["opacity"], np.float32), -edge, edge),
+        "sh_dc": cols([f"f_dc_{i}" for i in range(3)]), "sh_rest": rest.reshape(len(v), 3, k).transpose(0, 2, 1)})
+
+
 def _render_all(g, cams: list[dict], backend: str) -> list[np.ndarray]:  # type: ignore[no-untyped-def]
     import torch
 
@@ -89,7 +110,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=None)
     a = ap.parse_args()
 
-    from fpgs_flow.gaussians.ply import export_ply, import_ply
+    from fpgs_flow.gaussians.ply import export_ply
     from fpgs_flow.gaussians.spz import export_spz, read_spz
     from fpgs_flow.gaussians.tensors import GaussianTensors
     from fpgs_flow.samples.surfels import _read_rgb, dataset_cameras
@@ -141,8 +162,7 @@ def main() -> None:
         subprocess.run(["node", str(a.splat_transform), "-w", str(spz), str(st_ply)], check=True,
                        stdout=subprocess.DEVNULL)
         facts["splat_transform_seconds"] = _seconds(t1)
-        st = import_ply(st_ply, data / "store_splat_transform")
-        facts["splat_transform_vs_store"] = _against(_render_all(GaussianTensors.from_store(st), cams, a.backend), stored)
+        facts["splat_transform_vs_store"] = _against(_render_all(_splat_transform_scene(st_ply), cams, a.backend), stored)
     facts["render_seconds"] = _seconds(t0)
     text = json.dumps(facts, indent=1)
     print(text)
