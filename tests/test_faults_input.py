@@ -24,6 +24,7 @@ from fpgs_flow.samples.city import generate_city
 from fpgs_flow.engine.config import PipelineError, load_pipeline
 from fpgs_flow.engine.discovery import load_stage_types
 from model_fields import leaf_types, nested_models
+from sample_projects import sample_pipeline
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -34,16 +35,8 @@ REPO = Path(__file__).resolve().parents[1]
 
 @pytest.fixture
 def sample(tmp_path: Path) -> Path:
-    """A copy of /pipeline.yaml whose dataset is a manifest with one style
-    reference (nothing is generated); returns the folder."""
-    ds = tmp_path / "ds"
-    (ds / "refs").mkdir(parents=True)
-    (ds / "refs" / "sunset.png").write_bytes(b"not read at load time")
-    (tmp_path / "manifest.yaml").write_text(
-        "name: t\nreader: colmap\nroot: ds\nsequences: ['0']\nreferences:\n  sunset: refs/sunset.png\n")
-    text = (REPO / "pipeline.yaml").read_text()
-    assert "dataset: data_manifests/sample_city.yaml\n" in text
-    (tmp_path / "pipeline.yaml").write_text(text.replace("dataset: data_manifests/sample_city.yaml\n", "dataset: manifest.yaml\n"))
+    """The repository's pipeline on a tiny manifest; returns the folder."""
+    sample_pipeline(tmp_path)
     return tmp_path
 
 

@@ -19,26 +19,16 @@ from fpgs_flow.engine.config import MAX_STAGES, PipelineError, load_pipeline
 from fpgs_flow.engine.discovery import load_stage_types
 from fpgs_flow.engine.partitions import plan_dimensions
 from model_fields import leaf_types, nested_models
+from sample_projects import sample_pipeline
 
-REPO = Path(__file__).resolve().parents[1]
 #: generous for a noisy shared machine; the checks themselves take milliseconds
 FAST_S = 5.0
 
 
 @pytest.fixture
 def sample(tmp_path: Path) -> Path:
-    """A copy of /pipeline.yaml on a tiny manifest with one style reference
-    (nothing is generated); returns the pipeline file."""
-    ds = tmp_path / "ds"
-    (ds / "refs").mkdir(parents=True)
-    (ds / "refs" / "sunset.png").write_bytes(b"not read at load time")
-    (tmp_path / "manifest.yaml").write_text(
-        "name: t\nreader: colmap\nroot: ds\nsequences: ['0']\nreferences:\n  sunset: refs/sunset.png\n")
-    text = (REPO / "pipeline.yaml").read_text()
-    assert "dataset: data_manifests/sample_city.yaml\n" in text
-    f = tmp_path / "pipeline.yaml"
-    f.write_text(text.replace("dataset: data_manifests/sample_city.yaml\n", "dataset: manifest.yaml\n"))
-    return f
+    """The repository's pipeline on a tiny manifest; returns the pipeline file."""
+    return sample_pipeline(tmp_path)
 
 
 def _edit(f: Path, old: str, new: str) -> Path:

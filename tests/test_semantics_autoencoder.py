@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 
 import cv2
 import numpy as np
@@ -20,15 +19,13 @@ from fpgs_flow.semantics.autoencoder import (
 )
 from fpgs_flow.semantics.features import FeatureStore, extract_features, read_manifest_frames
 from fpgs_flow.semantics.labels import LabelsEncoder, class_keys
+from sample_projects import pinhole_row, write_frames_manifest
 
 CLASSES = [7, 8, 11, 17, 21, 23, 26]
 
 
 def write_tiny_manifest(root, n_frames=6, w=48, h=32):
     """Dataset root with images and label maps + a manifest folder (frames.parquet, dataset.json)."""
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
     (root / "images").mkdir(parents=True)
     (root / "semantic").mkdir()
     rows = []
@@ -42,18 +39,8 @@ def write_tiny_manifest(root, n_frames=6, w=48, h=32):
         cv2.imwrite(str(root / "semantic" / f"{i:03d}.png"), lm)
         c2w = np.eye(4)
         c2w[0, 3] = 0.1 * i
-        rows.append({"frame_id": f"s/cam0/{i:03d}", "sequence": "s", "camera": "cam0", "frame_index": i,
-                     "timestamp": None, "image_path": f"images/{i:03d}.png", "width": w, "height": h,
-                     "camera_model": "PINHOLE", "fx": 40.0, "fy": 40.0, "cx": w / 2, "cy": h / 2,
-                     "distortion": [], "cam_to_world": c2w.flatten().tolist(),
-                     "split": "test" if i == n_frames - 1 else "train",
-                     "semantic_path": f"semantic/{i:03d}.png", "depth_path": None})
-    man = root / "manifest"
-    man.mkdir()
-    pq.write_table(pa.Table.from_pylist(rows), man / "frames.parquet")
-    (man / "dataset.json").write_text(json.dumps({"schema_version": 1, "reader": "colmap", "root": str(root),
-                                                  "sequences": ["s"], "undistorted": True}))
-    return man
+        rows.append(pinhole_row(i, n_frames, f"s/cam0/{i:03d}", "cam0", w, h, 40.0, 40.0, w / 2, h / 2, c2w))
+    return write_frames_manifest(root, rows)
 
 
 def test_extract_labels_features_to_zarr(tmp_path):

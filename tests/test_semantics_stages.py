@@ -19,14 +19,12 @@ from stages.autoencoder import AutoencoderParams, autoencoder
 from stages.features import FeaturesParams, features
 from stages.lift import LiftParams, lift
 from test_semantics_lifting import cameras, wall_scene
+from sample_projects import pinhole_row, write_frames_manifest
 
 CLASS_IDS = [11, 21, 26]  # building, vegetation, car
 
 
 def write_scene_dataset(root, g, cls, cams):
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
     (root / "images").mkdir(parents=True)
     (root / "semantic").mkdir()
     onehot = torch.nn.functional.one_hot(cls, 3).float()
@@ -40,18 +38,9 @@ def write_scene_dataset(root, g, cls, cams):
         rgb = (np.clip(r.features[..., 3:].numpy(), 0, 1) * 255).astype(np.uint8)
         cv2.imwrite(str(root / "images" / f"{i:03d}.png"), rgb[..., ::-1])
         cv2.imwrite(str(root / "semantic" / f"{i:03d}.png"), lab)
-        rows.append({"frame_id": f"f{i:03d}", "sequence": "s", "camera": "c", "frame_index": i, "timestamp": None,
-                     "image_path": f"images/{i:03d}.png", "width": cam.width, "height": cam.height,
-                     "camera_model": "PINHOLE", "fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy,
-                     "distortion": [], "cam_to_world": cam.cam_to_world.flatten().tolist(),
-                     "split": "test" if i == len(cams) - 1 else "train",
-                     "semantic_path": f"semantic/{i:03d}.png", "depth_path": None})
-    man = root / "manifest"
-    man.mkdir()
-    pq.write_table(pa.Table.from_pylist(rows), man / "frames.parquet")
-    (man / "dataset.json").write_text(json.dumps({"schema_version": 1, "reader": "colmap", "root": str(root),
-                                                  "sequences": ["s"], "undistorted": True}))
-    return man
+        rows.append(pinhole_row(i, len(cams), f"f{i:03d}", "c", cam.width, cam.height,
+                                cam.fx, cam.fy, cam.cx, cam.cy, cam.cam_to_world))
+    return write_frames_manifest(root, rows)
 
 
 def ctx_for(name, params, inputs, out):

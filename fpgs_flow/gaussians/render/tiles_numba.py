@@ -61,14 +61,20 @@ def _bin_tiles(bbox: np.ndarray, order: np.ndarray, tiles_x: int, n_tiles: int, 
     return counts, pairs
 
 
+@njit(cache=True, inline="always")
+def _tile_bounds(t, tiles_x, tile, width, height):
+    """Pixel bounds [x_lo, x_hi) x [y_lo, y_hi) of tile ``t`` (clipped at the image edge)."""
+    x_lo, y_lo = (t % tiles_x) * tile, (t // tiles_x) * tile
+    return x_lo, y_lo, min(x_lo + tile, width), min(y_lo + tile, height)
+
+
 @njit(parallel=True, cache=True, error_model="numpy")
 def _forward(means2d, conics, opac, colors, bbox, tile_start, pairs, width, height, tiles_x, tile, background,
              out, t_final, n_contrib):
     n_tiles = tile_start.shape[0] - 1
     n_ch = colors.shape[1]
     for t in prange(n_tiles):
-        x_lo, y_lo = (t % tiles_x) * tile, (t // tiles_x) * tile
-        x_hi, y_hi = min(x_lo + tile, width), min(y_lo + tile, height)
+        x_lo, y_lo, x_hi, y_hi = _tile_bounds(t, tiles_x, tile, width, height)
         tw = x_hi - x_lo
         n_px = tw * (y_hi - y_lo)
         trans = np.ones(n_px, np.float64)
@@ -123,8 +129,7 @@ def _backward(means2d, conics, opac, colors, bbox, tile_start, pairs, width, hei
     n_tiles = tile_start.shape[0] - 1
     n_ch = colors.shape[1]
     for t in prange(n_tiles):
-        x_lo, y_lo = (t % tiles_x) * tile, (t // tiles_x) * tile
-        x_hi, y_hi = min(x_lo + tile, width), min(y_lo + tile, height)
+        x_lo, y_lo, x_hi, y_hi = _tile_bounds(t, tiles_x, tile, width, height)
         tw = x_hi - x_lo
         n_px = tw * (y_hi - y_lo)
         trans = np.empty(n_px, np.float64)
