@@ -10,6 +10,8 @@ from pathlib import Path
 
 from fpgs_flow.engine import StageContext, StageError, stage
 
+from ._kinds import write_json
+
 #: the index columns that name files of the views folder
 FILE_COLUMNS = ("image", "depth", "alpha", "latents")
 

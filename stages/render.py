@@ -11,6 +11,8 @@ from fpgs_flow.engine import StageContext, StageError, StageParams, stage
 from fpgs_flow.params import RGB, bool_field, float_field, int_field
 from fpgs_flow.recorded_paths import relative_path
 
+from ._kinds import write_json
+
 
 class RenderParams(StageParams):
     split: Literal["test", "train", "all", "none"] = "test"

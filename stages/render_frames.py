@@ -22,6 +22,8 @@ from pydantic import SerializationInfo, SerializerFunctionWrapHandler, model_ser
 from fpgs_flow.engine import Output, StageContext, StageError, StageParams, stage
 from fpgs_flow.params import RGB, bool_field, float_field, int_field
 
+from ._kinds import write_json
+
 
 class RenderFramesParams(StageParams):
     #: "all", "START:END[:STEP]" (inclusive, STEP may be fractional) or "4,5.5,9"

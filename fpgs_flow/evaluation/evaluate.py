@@ -234,7 +234,7 @@ def semantic_confusion_views(
         try:
             conf = M.label_confusion(pred, gt, alpha >= opt.alpha_min, opt.ignore_label_ids, n_ids)
         except ValueError as e:
-            raise ValueError(f"{label_path}: {e}") from None
+            raise UserInputError(f"{label_path}: {e}") from None
         total += conf
         rows.append({"method": FPGS, "metric": "semantic_pixel_accuracy", "view_id": r["view_id"], "pair": None,
                      "value": M.scores_from_confusion(conf)["pixel_accuracy"]})

@@ -29,6 +29,8 @@ from typing import Any
 
 import numpy as np
 
+from fpgs_flow.errors import UserInputError
+
 from .parts import of_part
 
 VIEW_COLUMNS = ("view_id", "kind", "trajectory", "step", "frame_id", "sequence", "frame_index", "image_path",
@@ -84,7 +86,7 @@ def select_views(
     is ``test``, ``train``, ``all`` or ``none``; trajectory runs are spread
     evenly over each sequence's frames."""
     if split not in ("test", "train", "all", "none"):
-        raise ValueError(f"split must be test, train, all or none, got {split!r}")
+        raise UserInputError(f"split must be test, train, all or none, got {split!r}")
     views: list[ViewSpec] = []
     if split != "none":
         rows = [r for r in frames if split == "all" or r.get("split") == split]
@@ -142,7 +144,7 @@ def chunk_part(label: str) -> tuple[int, int]:
     """(index, count) of a chunk label ``cIofN``."""
     m = re.fullmatch(r"c(\d+)of(\d+)", label)
     if m is None or not int(m[1]) < int(m[2]):
-        raise ValueError(f"chunk {label!r} is not cIofN with I < N")
+        raise UserInputError(f"chunk {label!r} is not cIofN with I < N")
     return int(m[1]), int(m[2])
 
 
@@ -151,7 +153,7 @@ def join_chunks(parts: Sequence[Sequence[Any]]) -> list[Any]:
     :func:`views_of_chunk` cut it) in their original order."""
     count = len(parts)
     if any(len(parts[i]) < len(parts[i + 1]) or len(parts[0]) - len(parts[i]) > 1 for i in range(count - 1)):
-        raise ValueError(f"chunk sizes {[len(p) for p in parts]} are not those of one strided split")
+        raise UserInputError(f"chunk sizes {[len(p) for p in parts]} are not those of one strided split")
     return [parts[j % count][j // count] for j in range(sum(len(p) for p in parts))]
 
 

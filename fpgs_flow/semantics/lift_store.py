@@ -13,6 +13,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from fpgs_flow.errors import UserInputError
+
 from .lifting import LatentViews, LiftResult, _render_kwargs, average_from_sums
 
 #: what a lifting render reads of a view's Gaussians (no SH rest, no latents:
@@ -137,10 +139,10 @@ def lift_from_sums(parts: Sequence[LiftSums], rows: tuple[int, int], *, min_weig
         raise ValueError("lift_from_sums: no sums")
     sizes = {p.n_rows for p in parts}
     if len(sizes) != 1:
-        raise ValueError(f"lift_from_sums: the sums are of stores of {sorted(sizes)} rows; they must be of one store")
+        raise UserInputError(f"lift_from_sums: the sums are of stores of {sorted(sizes)} rows; they must be of one store")
     d = {p.num.shape[1] for p in parts if len(p.rows)} or {parts[0].num.shape[1]}
     if len(d) != 1:
-        raise ValueError(f"lift_from_sums: latent widths {sorted(d)} differ")
+        raise UserInputError(f"lift_from_sums: latent widths {sorted(d)} differ")
     a, b = rows
     num = np.zeros((b - a, d.pop()), dtype=np.float64)
     den = np.zeros(b - a, dtype=np.float64)

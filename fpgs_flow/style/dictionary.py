@@ -152,7 +152,7 @@ def build_image_dictionary(
     """Dictionary rows of one reference; also returns its token cluster map
     (h, w) and timings (seconds: tokens, clustering, style codes)."""
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
-        raise ValueError(f"{source}: expected an (H,W,3) uint8 RGB image, got {image.dtype} {image.shape}")
+        raise UserInputError(f"{source}: expected an (H,W,3) uint8 RGB image, got {image.dtype} {image.shape}")
     t0 = time.perf_counter()
     tokens = np.asarray(semantic_features(image, label_map), dtype=np.float32)
     if tokens.ndim != 3:
