@@ -57,10 +57,6 @@ stages:
     partition: style
     inputs: {{store: lift.store, dictionary: dictionary, scene_cache: scene_cache}}
     params: {{iterations: 1}}
-  - name: stylized_spz
-    uses: export_spz
-    partition: style
-    inputs: {{store: stylize.store}}
   - {{name: spz, uses: export_spz, partition: style, inputs: {{store: stylize.store}}}}
   - {{name: surfels, uses: synth_surfels, params: {{gaussians: 500}}}}
   - name: render_original
