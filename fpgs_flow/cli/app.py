@@ -55,7 +55,7 @@ def _run(pipeline: Path, *, workers, scheduler, force, retries, dry_run, progres
     t0 = time.time()
 
     def go():
-        check_run_options(workers, retries)  # before loading: a synthetic dataset may be generated
+        check_run_options(workers, retries, scheduler)  # before loading: a synthetic dataset may be generated
         if dry_run:  # planning writes nothing
             p = _load(pipeline, styles)
         else:  # a dataset that must be made first: its own stages run first, with their own bars

@@ -5,6 +5,7 @@ colmap, kitti360, nerfstudio and plugins') and ``fpgs-flow synth city|drive|surf
 from __future__ import annotations
 
 import inspect
+import shutil
 import time
 from pathlib import Path
 from types import UnionType
@@ -67,13 +68,18 @@ def _run_ingest(reader: str, root: Path, out: Path, overwrite: bool = False, **o
 
     # an earlier manifest is updated in place; a folder of other files is not written into
     check_folder(out, overwrite, has_json("dataset.json", "schema_version"), "an fpgs-flow manifest")
+    made = not out.exists()  # a refused ingest removes what it began, so the corrected command may write there
     update, stop = _progress()
     t0 = time.perf_counter()
     try:
         m = ingest(reader, root, out, progress=update, **opts)
-    except USER_ERRORS as e:
+    except BaseException as e:
         stop()
-        _fail(e, out)
+        if made:
+            shutil.rmtree(out, ignore_errors=True)
+        if isinstance(e, USER_ERRORS):
+            _fail(e, out)
+        raise
     stop()
     _summary(m, time.perf_counter() - t0)
 

@@ -10,6 +10,8 @@ import os
 import time
 from typing import Any
 
+from fpgs_flow.errors import UserInputError
+
 LOOPBACK = "127.0.0.1"
 #: seconds between checks that the scheduler is reachable and has workers
 HEALTH_EVERY = 1.0
@@ -59,6 +61,20 @@ class TorchThreads:
         self.set_threads(self.n, numba_too="numba" in sys.modules)
 
 
+def check_address(address: str) -> None:
+    """Refuse a scheduler address dask cannot parse, in one line naming it
+    (dask's own ValueError surfaces from deep inside the connection)."""
+    from distributed.comm import parse_address, parse_host_port
+
+    try:
+        scheme, location = parse_address(address)
+        if scheme in ("tcp", "tls"):
+            parse_host_port(location)
+    except ValueError as exc:
+        raise UserInputError(f"--scheduler / scheduler.address {address!r} is not a dask scheduler address"
+                             f" (tcp://HOST:PORT): {exc}") from None
+
+
 @contextlib.contextmanager
 def dask_client(workers: int, address: str | None, threads: int, share_threads: bool = False):
     """A distributed Client: remote (``address``), a LocalCluster of
@@ -81,6 +97,7 @@ def dask_client(workers: int, address: str | None, threads: int, share_threads: 
         scheduler_kwargs={"dashboard_address": f"{LOOPBACK}:0"}, silence_logs=logging.CRITICAL,
     )
     if address:
+        check_address(address)
         client = distributed.Client(address, timeout="30s")
     elif workers > 0:
         import dask

@@ -51,5 +51,10 @@ def load_stage_types(plugins: Sequence[str] = (), base: Path | None = None) -> M
     for name in plugins:
         if not name or name.startswith("."):  # import_module's ValueError / TypeError: say what is wrong
             raise ImportError(f"{name!r} is not an absolute module name")
-        importlib.import_module(name)
+        try:
+            importlib.import_module(name)
+        except (ImportError, SyntaxError):
+            raise
+        except Exception as exc:  # the plugin's own code failed as it was imported: its error, in one line
+            raise ImportError(f"{name}: {type(exc).__name__}: {exc} (raised while importing it)") from exc
     return registry()

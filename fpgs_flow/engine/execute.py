@@ -124,9 +124,14 @@ def _threads(p: Pipeline, workers: int) -> int:
     return max(1, (os.cpu_count() or 1) // max(1, workers))
 
 
-def check_run_options(workers: int | None, retries: int | None) -> None:
-    """Refuse a worker or retry count out of range (None: the pipeline's);
-    the ValueError names the option, as the command line spells it."""
+def check_run_options(workers: int | None, retries: int | None, address: str | None = None) -> None:
+    """Refuse a worker or retry count out of range (None: the pipeline's), or
+    a scheduler address dask cannot parse; the ValueError names the option,
+    as the command line spells it."""
+    if address:
+        from .cluster import check_address
+
+        check_address(address)
     for option, value, most in (("--workers", workers, MAX_WORKERS), ("--retries", retries, MAX_RETRIES)):
         if value is None:
             continue

@@ -110,7 +110,15 @@ def clean_workspace(p: Pipeline, everything: bool = False) -> CleanResult:
                 if why:
                     res.kept.append((art, why))
                     continue
-                shutil.rmtree(art, ignore_errors=True)
+                # out of sight whole first: a folder that cannot be renamed away
+                # (permissions, an immutable parent) is kept intact, never half deleted
+                gone = art.with_name(f".old-clean-{os.getpid()}-{art.name}")
+                try:
+                    os.replace(art, gone)
+                except OSError as exc:
+                    res.kept.append((art, f"could not be removed: {exc.strerror or exc}"))
+                    continue
+                shutil.rmtree(gone, ignore_errors=True)  # what is left is an .old- folder: removed by the next run
                 res.removed += 1
             _remove_if_empty(part)
         _remove_if_empty(stage_dir)

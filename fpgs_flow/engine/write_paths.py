@@ -21,6 +21,9 @@ def path_problem(text: str) -> str | None:
     """Why ``text`` (a path as written in a pipeline) cannot be a path, or None."""
     if "\0" in text:
         return f"{shown(text)} holds a NUL character"
+    bad = next((c for c in text if not c.isprintable()), None)
+    if bad is not None:  # a newline or tab in a folder name is a typo, and breaks every line that names it
+        return f"{shown(text)} holds the control character {bad!r}"
     if len(text) > MAX_PATH_CHARS:
         return f"a path of {len(text):,} characters ({shown(text)}); at most {MAX_PATH_CHARS:,}"
     parts = [p for p in text.replace("\\", "/").split("/") if p]
