@@ -21,81 +21,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Generic, TypeVar
 
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel
 
-from fpgs_flow.errors import FpgsFlowError
-
+from .declarations import Input, InputSource, NoParams, Output, StageError, StageParams, run_stage
 from .kinds import UNTYPED, get_kind, outputs_meant, untyped_kind
-
-P = TypeVar("P", bound=BaseModel)
 from .partitions import partitioning_problem
 
-
-class NoParams(BaseModel):
-    """Parameter model of a stage that takes none."""
-
-    model_config = ConfigDict(extra="forbid")
-
-
-class StageParams(BaseModel):
-    """Base class for stage parameter models: unknown keys are errors."""
-
-    model_config = ConfigDict(extra="forbid")
-
-
-class StageError(FpgsFlowError, RuntimeError):
-    """A stage failed for a reason the user can act on (bad input, missing
-    weights). Its message is shown as the one-line error of the task."""
-
-
-@dataclass(frozen=True)
-class Input:
-    """An input declaration: the artifact kind it expects (None: any) and
-    whether it is required. ``inputs={"store": "gaussians"}`` is short for
-    ``Input("gaussians")``; ``Input("gaussians", required=False)`` is optional."""
-
-    kind: str | None = None
-    required: bool = True
-
-
-@dataclass(frozen=True)
-class Output:
-    """An output declaration: its artifact kind and whether the stage must
-    write it. ``outputs={"video.mp4": Output("video", optional=True)}``
-    declares an output a stage may leave out (a disabled video): the engine
-    does not require it, and a consumer's ``ctx.path``/``ctx.load`` of it
-    gives None when it is absent."""
-
-    kind: str
-    optional: bool = False
-
-
-def run_stage(func: Callable[[StageContext[Any]], None], ctx: StageContext[Any]) -> None:
-    """Call a stage function; a project error raised inside it becomes the
-    task's one-line failure (a :class:`StageError` with the error's first
-    line), as does a missing file (its message names it). Other OS errors
-    keep their type (the engine words them, naming the path) and anything
-    else is a bug that keeps its traceback."""
-    try:
-        func(ctx)
-    except StageError:
-        raise
-    except (FpgsFlowError, FileNotFoundError) as exc:
-        text = str(exc).strip()
-        raise StageError(text.splitlines()[0] if text else type(exc).__name__) from exc
-
-
-@dataclass(frozen=True)
-class InputSource:
-    """Where an input comes from, as the engine resolved it: the reference
-    as written, the upstream output it names (None: the whole artifact) and
-    the upstream stage type's outputs with their kinds."""
-
-    ref: str
-    output: str | None
-    outputs: Mapping[str, str]
-    #: the upstream outputs declared optional (absent when not written)
-    optional: tuple[str, ...] = ()
+P = TypeVar("P", bound=BaseModel)
+__all__ = ["Input", "InputSource", "NoParams", "Output", "StageContext", "StageError", "StageParams", "StageType",
+           "get_stage_type", "registry", "run_stage", "stage"]
 
 
 @dataclass
