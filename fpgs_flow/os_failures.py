@@ -39,6 +39,14 @@ def plain_cause(code: int | None) -> str:
     return text[:1].lower() + text[1:]
 
 
+#: the text of numpy's OSError for a short write (ndarray.tofile), which has no errno
+_SHORT_WRITE = re.compile(r"^(\d+) requested and (\d+) written$")
+
+
+def _short_write(exc: OSError) -> re.Match | None:
+    return _SHORT_WRITE.match(str(exc.args[0])) if exc.args else None
+
+
 def _where(exc: OSError) -> str | None:
     # two-path calls (symlink, rename) fail on their destination: name that one
     path = exc.filename2 if exc.filename2 is not None else exc.filename
@@ -50,9 +58,13 @@ def os_error_message(exc: OSError) -> str | None:
     own text is the message (no errno, or a missing file: those already say
     what is missing)."""
     code = exc.errno
+    where = _where(exc)
+    short = _short_write(exc) if code is None else None
+    if short:  # numpy's tofile on a full disk: no errno, only the counts
+        return (f"no space left on device? only {short[2]} of {short[1]} items were written"
+                + (f" while writing {where}" if where else ""))
     if code is None or code == errno.ENOENT:
         return None
-    where = _where(exc)
     if code in FULL_ERRNOS:
         return "no space left on device" + (f" while writing {where}" if where else "")
     if code in _PLAIN:
@@ -94,7 +106,7 @@ def describe_error(exc: BaseException) -> str:
 def with_path(exc: BaseException, path: str | Path) -> BaseException:
     """Name ``path`` in a write error that names no file (``f.write`` on a
     full disk, zarr's stores) so that the user learns where it happened."""
-    if isinstance(exc, OSError) and exc.filename is None and exc.errno in WRITE_ERRNOS:
+    if isinstance(exc, OSError) and exc.filename is None and (exc.errno in WRITE_ERRNOS or _short_write(exc)):
         exc.filename = str(path)
     return exc
 

@@ -90,3 +90,12 @@ def test_a_refused_ingest_leaves_no_folder_and_the_corrected_command_writes(tmp_
     r = runner.invoke(app, ["ingest", "colmap", str(ds), "--out", str(out)])
     assert r.exit_code == 0, r.output
     assert (out / "dataset.json").is_file()
+
+
+def test_a_short_write_without_errno_says_the_disk_is_probably_full():
+    # numpy's ndarray.tofile on a full disk raises OSError("N requested and M written"), no errno
+    from fpgs_flow.os_failures import describe_error, with_path
+
+    exc = with_path(OSError("4800 requested and 992 written"), "city/depths/0000.npy")
+    assert describe_error(exc) == "no space left on device? only 992 of 4800 items were written while writing city/depths/0000.npy"
+    assert describe_error(OSError("something else")) == "OSError: something else"
