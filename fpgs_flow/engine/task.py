@@ -139,7 +139,7 @@ def execute_task(spec: TaskSpec, *upstream: Any) -> dict[str, Any]:
         if meta is not None:  # done meanwhile (a retried or duplicated task)
             return {"task": spec.task_id, "status": "cached", "published": meta.get("published", {}), "seconds": 0.0}
 
-    run_before_task(spec)  # a plugin's task hooks (docs/engine.md 'Task hooks')
+    run_before_task(spec)  # a plugin's task hooks (engine/hooks.py)
     check_inputs(spec, store.root)
 
     threads = spec.num_threads
