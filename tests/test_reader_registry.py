@@ -21,8 +21,8 @@ import pytest
 from fpgs_flow.data.ingest import dataset_files, ingest
 from fpgs_flow.data.manifest import load_manifest
 from fpgs_flow.data.readers import (DatasetReader, ReaderOptions, detect_reader, get_reader, load_readers, reader_names,
-from doc_examples import example_in
                                     register_reader)
+from doc_examples import example_in
 
 ROOT = Path(__file__).resolve().parents[1]
 DOC = ROOT / "docs" / "datasets.md"
