@@ -16,7 +16,6 @@ dynamic ones (``dynamic/*.ply``, with instance ids and timestamps)
 from __future__ import annotations
 
 import xml.etree.ElementTree as ET
-from datetime import datetime
 from pathlib import Path
 from typing import Any, Callable
 
@@ -26,110 +25,14 @@ from pydantic import field_validator
 from fpgs_flow.errors import UserInputError
 
 from . import labels as L
-from .common import ImageChecker, check_intrinsics, check_rigid, check_size, parse_frame_range, split_for
-from .manifest import IngestResult, require_finite, require_finite_rows
+from .common import ImageChecker, check_size, parse_frame_range, split_for
+from .manifest import IngestResult, require_finite_rows
 from .readers import DatasetReader, ReadContext, ReaderOptions, dataset_root, has_images, option, register_reader, tree
 
-CAMERAS = ("00", "01")
+from .kitti360_files import CAMERAS, parse_floats, read_calibration, read_poses, read_timestamps  # noqa: F401  (the reader's API)
+
 #: the side-looking fisheye cameras (MEI model, calibration/image_0x.yaml): not pinhole, refused
 FISHEYE_CAMERAS = ("02", "03")
-
-
-def _floats(text: str, where: str) -> np.ndarray:
-    try:
-        return np.array([float(x) for x in text.split()], dtype=np.float64)
-    except ValueError:
-        raise UserInputError(f"{where}: expected numbers, got {text.strip()[:60]!r}") from None
-
-
-def _key_values(path: Path) -> dict[str, tuple[np.ndarray, int]]:
-    """'KEY: v v v' lines -> {KEY: (values, line number)}; non-numeric
-    entries (calib_time) are skipped."""
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: calibration file not found")
-    out: dict[str, tuple[np.ndarray, int]] = {}
-    for n, line in enumerate(path.read_text().splitlines(), 1):
-        if ":" not in line:
-            if line.strip():
-                raise UserInputError(f"{path} line {n}: expected 'KEY: values', got {line.strip()[:60]!r}")
-            continue
-        key, val = line.split(":", 1)
-        key = key.strip()
-        if key == "calib_time":
-            continue
-        out[key] = (_floats(val, f"{path} line {n} ({key})"), n)
-    return out
-
-
-def _need(kv: dict, path: Path, key: str, count: int) -> np.ndarray:
-    if key not in kv:
-        raise UserInputError(f"{path}: missing entry {key}")
-    vals, line = kv[key]
-    if len(vals) != count:
-        raise UserInputError(f"{path} line {line}: {key} has {len(vals)} values, expected {count}")
-    require_finite(vals, f"{path} line {line}", key)
-    return vals
-
-
-def read_calibration(root: Path, cameras=CAMERAS) -> dict[str, dict]:
-    """Per camera: K (3x3), size (w, h), R_rect (4x4), cam_to_pose (4x4)."""
-    persp = root / "calibration" / "perspective.txt"
-    c2p_file = root / "calibration" / "calib_cam_to_pose.txt"
-    kv = _key_values(persp)
-    c2p = _key_values(c2p_file)
-    out = {}
-    for cam in cameras:
-        p = _need(kv, persp, f"P_rect_{cam}", 12).reshape(3, 4)
-        r = np.eye(4)
-        r[:3, :3] = _need(kv, persp, f"R_rect_{cam}", 9).reshape(3, 3)
-        r = check_rigid(r, f"{persp} line {kv[f'R_rect_{cam}'][1]} (R_rect_{cam})")
-        size = _need(kv, persp, f"S_rect_{cam}", 2)
-        check_intrinsics(f"{persp} line {kv[f'S_rect_{cam}'][1]} (S_rect_{cam})", {"width": size[0], "height": size[1]}, {}, {})
-        check_intrinsics(f"{persp} line {kv[f'P_rect_{cam}'][1]} (P_rect_{cam})", {},
-                         {"fx": p[0, 0], "fy": p[1, 1]}, {"cx": p[0, 2], "cy": p[1, 2]})
-        m = check_rigid(_need(c2p, c2p_file, f"image_{cam}", 12).reshape(3, 4), f"{c2p_file} line {c2p[f'image_{cam}'][1]} (image_{cam})")
-        out[cam] = {"K": p[:, :3], "size": (int(size[0]), int(size[1])), "R_rect": r, "cam_to_pose": m}
-    return out
-
-
-def read_poses(path: Path, values_per_line: int) -> dict[int, np.ndarray]:
-    """'frame v...' lines (12 -> 3x4, 16 -> 4x4) -> {frame: 4x4}; NaN or
-    non-rigid poses raise ValueError with the line number."""
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: pose file not found")
-    poses: dict[int, np.ndarray] = {}
-    for n, line in enumerate(path.read_text().splitlines(), 1):
-        if not line.strip():
-            continue
-        vals = _floats(line, f"{path} line {n}")
-        if len(vals) != values_per_line + 1:
-            raise UserInputError(f"{path} line {n}: expected a frame index and {values_per_line} numbers, got {len(vals)} values")
-        frame = int(vals[0])
-        m = vals[1:].reshape(3, 4) if values_per_line == 12 else vals[1:].reshape(4, 4)
-        poses[frame] = check_rigid(m, f"{path} line {n} (frame {frame})")
-    return poses
-
-
-def read_timestamps(path: Path) -> list[float] | None:
-    """data_2d_raw timestamps.txt ('YYYY-mm-dd HH:MM:SS.fffffffff' per frame)
-    -> seconds since the first line, or None when absent."""
-    if not path.is_file():
-        return None
-    out: list[float] = []
-    t0 = None
-    for n, line in enumerate(path.read_text().splitlines(), 1):
-        if not line.strip():
-            continue
-        day, _, frac = line.strip().partition(".")
-        try:
-            whole = datetime.strptime(day, "%Y-%m-%d %H:%M:%S")
-            t = (whole, float("0." + frac) if frac else 0.0)
-        except ValueError:
-            raise UserInputError(f"{path} line {n}: bad timestamp {line.strip()!r}") from None
-        t0 = t if t0 is None else t0
-        # Whole seconds and the fraction separately: no float epoch round-off.
-        out.append((t[0] - t0[0]).total_seconds() + (t[1] - t0[1]))
-    return out
 
 
 def read_bboxes(path: Path, sequence: str, start: int | None = None, end: int | None = None) -> list[dict]:
@@ -152,7 +55,7 @@ def read_bboxes(path: Path, sequence: str, start: int | None = None, end: int | 
         tr = obj.find("transform")
         if tr is None or tr.find("data") is None:
             raise UserInputError(f"{where}: missing <transform><data>")
-        m = _floats(tr.find("data").text or "", f"{where} <transform>")
+        m = parse_floats(tr.find("data").text or "", f"{where} <transform>")
         if len(m) != 16 or not np.all(np.isfinite(m)):
             raise UserInputError(f"{where}: <transform> must hold 16 finite numbers, got {len(m)}")
         try:
