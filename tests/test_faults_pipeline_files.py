@@ -298,7 +298,9 @@ def test_long_values_are_quoted_short_in_errors(sample):
 
 def test_deep_nesting_is_refused_at_its_line(sample):
     f = _edit(sample, "\nstages:\n", "\njunk: " + "[" * 100_000 + "]" * 100_000 + "\nstages:\n")
-    _one_line(f, "junk[0]", "nested too deeply")
+    # our bound names the field; PyYAML >= 6.0.5 refuses first, at the line only
+    line = _one_line(f, "", "nested too deeply")
+    assert "junk[0]" in line or re.search(r":\d+: invalid YAML: nested too deeply", line)
 
 
 def test_control_characters_anywhere_are_refused(sample):

@@ -214,6 +214,8 @@ def load_yaml_with_lines(path: Path) -> tuple[Any, dict[tuple, int]]:
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+        if "nesting depth" in problem:  # PyYAML >= 6.0.5 bounds nesting itself, before our own check
+            problem = f"nested too deeply (more than {MAX_DEPTH} levels)"
         raise YAMLSourceError(path, mark.line + 1 if mark is not None else None, f"invalid YAML: {problem}") from None
     except RecursionError:
         raise YAMLSourceError(path, None, "invalid YAML: nested too deeply") from None
