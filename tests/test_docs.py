@@ -32,7 +32,6 @@ SHARED = re.compile(r"\.\./shared/(?!weights\b)")
 ALLOWED = {
     ("docs/engine.md", "FPGS_FLOW_PATH_MAP=/home/me/proj=/mnt/shared/proj"),  # the path map maps absolute prefixes
     ("fpgs_flow/engine/worker_paths.py", "/home/me/city=/mnt/city"),  # its docstring's example of the same
-    ("docs/reliability.md", "`/tmp/abs.ply`"),  # a hostile publish destination that is refused
 }
 THIS_FILE = Path(__file__).resolve().relative_to(ROOT).as_posix()  # quotes ALLOWED above
 

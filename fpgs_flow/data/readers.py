@@ -26,6 +26,7 @@ checked). docs/datasets.md ("Adding a dataset reader") walks through one.
 from __future__ import annotations
 
 import importlib
+from abc import ABC, abstractmethod
 import re
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -92,7 +93,7 @@ class ReadContext:
     progress: Callable[[float, str], None]
 
 
-class DatasetReader:
+class DatasetReader(ABC):
     """One dataset format. Subclass it, set the class attributes, write
     ``detect`` and ``read`` (``files`` lists the whole root unless a reader
     knows better) and decorate the class with :func:`register_reader`."""
@@ -113,13 +114,13 @@ class DatasetReader:
     #: commented lines ``fpgs-flow init`` adds to the data manifest it writes
     init_lines: ClassVar[tuple[str, ...]] = ()
 
+    @abstractmethod
     def detect(self, root: Path) -> bool:
         """Whether ``root`` looks like this reader's format (cheap: no decoding)."""
-        raise NotImplementedError
 
+    @abstractmethod
     def read(self, root: Path, options: Any, ctx: ReadContext) -> IngestResult:
         """Read the dataset at ``root`` (an existing folder) into an IngestResult."""
-        raise NotImplementedError
 
     def files(self, root: Path, options: Any) -> list[Path]:
         """The files an ingest of ``root`` reads (sorted; missing folders give none)."""
