@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import pytest
 
+# fixtures shared across the test packages (tests/support/ is on the path)
+pytest_plugins = ["support.walls", "support.sample_pipeline", "support.os_faults"]
+
 
 @pytest.fixture(scope="session")
 def tiny_city(tmp_path_factory):

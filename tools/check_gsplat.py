@@ -2,7 +2,7 @@
 same scene alike (PSNR >= 40 dB on RGB, plus alpha and depth), and that
 gradients agree in direction. Both go through `render()`, so the CUDA run
 uses the same argument mapping (`gsplat_backend.gsplat_arguments`) that
-tests/test_gsplat_reference.py checks on CPU against gsplat's torch reference.
+tests/gaussians/test_gsplat_reference.py checks on CPU against gsplat's torch reference.
 Needs a CUDA GPU with gsplat installed (`pip install 'fpgs-flow[cuda]'`; gsplat
 compiles its kernels on the first call, which takes minutes); elsewhere it
 says so and exits 0.
@@ -33,7 +33,7 @@ def main() -> int:
 
     if not torch.cuda.is_available():
         print(json.dumps({"check": "gsplat", "skipped": True, "reason": "CUDA is not available on this machine "
-                          "(tests/test_gsplat_reference.py checks the same gsplat arguments on CPU)"}))
+                          "(tests/gaussians/test_gsplat_reference.py checks the same gsplat arguments on CPU)"}))
         return 0
     try:
         import gsplat

@@ -12,11 +12,12 @@ from pathlib import Path
 import typer
 
 from . import data, gaussians, init, semantics, style, view
-from .error_boundary import USER_ERRORS, fail, guarded, last_resort
+from .error_boundary import USER_ERRORS, OneLineUsageGroup, fail, guarded, last_resort
 
 # A command's docstring is its help: one line per paragraph, since typer's command list keeps a
-# docstring's own line breaks and rich would show them mid-sentence (tests/test_cli_help.py).
+# docstring's own line breaks and rich would show them mid-sentence (tests/cli/test_cli_help.py).
 app = typer.Typer(
+    cls=OneLineUsageGroup,  # a bad option value is one line, not typer's usage box
     add_completion=False,
     no_args_is_help=True,
     pretty_exceptions_enable=False,

@@ -204,7 +204,7 @@ def synth_surfels(
     out: Path = typer.Option(..., "--out", help="INRIA .ply file to write."),
     gaussians: Optional[int] = typer.Option(None, "--gaussians", min=1, max=10**9,
                                             help="Target Gaussian count (met within 10%)."),
-    max_views: Optional[int] = typer.Option(None, "--max-views", min=1, help="Use at most this many training views."),
+    max_views: Optional[int] = typer.Option(None, "--max-views", min=1, max=1_000_000, help="Use at most this many training views."),
     fit_epochs: int = typer.Option(0, "--fit-epochs", min=0, max=1000,
                                    help="Then fit the discs to every training view for this many epochs (0: placed only)."),
     fit_lr_scale: float = typer.Option(1.0, "--fit-lr-scale", min=0.01, max=100.0,

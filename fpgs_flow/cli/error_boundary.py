@@ -14,9 +14,10 @@ import sys
 import traceback
 from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import NoReturn, TypeVar
+from typing import Any, NoReturn, TypeVar
 
 import typer
+from typer.core import TyperGroup
 
 from fpgs_flow.errors import FpgsFlowError
 from fpgs_flow.os_failures import with_path
@@ -116,3 +117,46 @@ def last_resort(exc: BaseException) -> int | None:
         traceback.print_exception(exc)
     typer.echo(f"error: {message_of(exc)}", err=True)
     return USAGE
+
+
+def _usage_error_type() -> type[Exception]:
+    # typer 0.2x carries its own copy of click; older releases use click itself
+    try:
+        from typer._click.exceptions import UsageError
+    except ImportError:
+        from click.exceptions import UsageError
+    return UsageError
+
+
+@contextlib.contextmanager
+def one_line_usage() -> Iterator[None]:
+    """A usage error (an option value that does not parse or is out of its
+    range, a missing option, an unknown command) as one line naming the
+    command and the option, where typer would draw a usage box."""
+    try:
+        yield
+    except _usage_error_type() as exc:
+        if type(exc).__name__ == "NoArgsIsHelpError":  # a bare command: its help, as typer shows it
+            raise
+        ctx = getattr(exc, "ctx", None)
+        names = []
+        while ctx is not None and ctx.parent is not None:  # the root's name is the program's
+            names.insert(0, ctx.info_name or "")
+            ctx = ctx.parent
+        text = " ".join(exc.format_message().split())  # typer wraps long messages
+        where = " ".join(n for n in names if n)
+        fail(f"{where}: {text}" if where else text)
+
+
+class OneLineUsageGroup(TyperGroup):
+    """The app's group: every usage error below it is one line (see
+    :func:`one_line_usage`). Parsing is left to typer (standalone mode, so
+    ``typer.Exit`` codes still reach the shell)."""
+
+    def make_context(self, *args: Any, **kwargs: Any) -> Any:
+        with one_line_usage():
+            return super().make_context(*args, **kwargs)
+
+    def invoke(self, ctx: Any) -> Any:
+        with one_line_usage():  # a subcommand's options are parsed inside its group's invoke
+            return super().invoke(ctx)

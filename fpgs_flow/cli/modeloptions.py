@@ -6,10 +6,10 @@ pipeline.yaml gets."""
 
 from __future__ import annotations
 
-from typing import Any, NoReturn
+from typing import Annotated, Any, NoReturn
 
 import typer
-from pydantic import BaseModel, ValidationError
+from pydantic import BaseModel, TypeAdapter, ValidationError
 from pydantic.fields import FieldInfo
 
 from .error_boundary import fail
@@ -42,9 +42,20 @@ def field_help(info: FieldInfo) -> str:
 
 def model_option(model: type[BaseModel], field: str) -> Any:
     """A typer option ``--field-name`` for ``model``'s field: its default and
-    help; the bounds are checked by :func:`validated`, not by click."""
+    help. Its value is checked by the field as the option is parsed (so a bad
+    value is named before a missing option or any work), and by
+    :func:`validated` with the others."""
     info = model.model_fields[field]
-    return typer.Option(info.get_default(call_default_factory=True), option_name(field), help=field_help(info))
+    check = TypeAdapter(Annotated[info.annotation, info])
+
+    def _check(value: Any) -> Any:
+        try:
+            return check.validate_python(value)
+        except ValidationError as exc:
+            raise typer.BadParameter(exc.errors()[0]["msg"]) from None
+
+    return typer.Option(info.get_default(call_default_factory=True), option_name(field), help=field_help(info),
+                        callback=_check)
 
 
 def validated(model: type[BaseModel], **values: Any) -> BaseModel:

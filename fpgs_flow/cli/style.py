@@ -122,7 +122,7 @@ def train_decoder_cmd(
     lr: float = typer.Option(1e-4, "--lr", min=1e-12, max=10.0),
     batch_size: int = typer.Option(8, "--batch-size", min=1, max=4096),
     crop: int = typer.Option(128, "--crop", min=16, max=8192),
-    style_weight: float = typer.Option(10.0, "--style-weight", min=0.0),
+    style_weight: float = typer.Option(10.0, "--style-weight", min=0.0, max=1e6),
     encoder: str = typer.Option("auto", "--encoder", help="cnn | mlp | auto (cnn when VGG19 weights are found)"),
     cnn_vgg: Path | None = typer.Option(None, "--cnn-vgg"),
     mlp_vgg: Path | None = typer.Option(None, "--mlp-vgg"),

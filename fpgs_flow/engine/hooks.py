@@ -5,7 +5,7 @@ A hook sees the task's spec and may raise (a ``StageError`` fails that task
 the way a failing stage would, so its dependents are skipped and ``resume``
 re-runs it). The engine defines no hook itself; a pipeline gets one by
 naming the module that registers it in ``plugins:`` (the test suite's
-fault injection, ``tests/fault_injection.py``, is one).
+fault injection, ``tests/support/fault_injection.py``, is one).
 """
 
 from __future__ import annotations

@@ -21,6 +21,10 @@ one oncoming, more for larger sizes) are annotated per frame in
     styles/<style>/test_views/image_0x/%010d.png   palette-swapped test frames
     drive.json                           generator facts: true cameras, boxes, frames
 
+Sizes with a ``route`` (``long``, ``long_tiny``) drive a curved route of
+:mod:`.drive_route` instead: legs joined by arcs, a four-lane road and cars
+that overtake, come towards and pull away from the ego car.
+
 The first ``unposed`` frames have images but no pose (as in the real data,
 where poses start later than images); readers skip and count them.
 """
@@ -38,6 +42,7 @@ from fpgs_flow.errors import UserInputError
 
 from fpgs_flow.data import labels as L
 from .files import write_png
+from .drive_route import ROUTES, Route, build_route_static, ego_imu_poses, route_cars, turn_total_deg
 from .kitti360_files import (collect_dynamic_points, collect_static_points, fmt_floats, write_bbox_xml,
                              write_calibration, write_point_map)
 from .palettes import DAY, STYLE_NAMES, get_palette
@@ -66,12 +71,15 @@ class DriveSize:
     supersample: int
     static_points_per_frame: int
     n_references: int = 2
+    route: str = ""  # a drive_route.ROUTES name: a curved route instead of the straight street
 
 
 SIZES: dict[str, DriveSize] = {
     "tiny": DriveSize("tiny", 176, 48, 6, 2, 1.2, 2, 1, 300, 1),
     "small": DriveSize("small", 352, 94, 40, 4, 1.0, 2, 2, 1500),
     "medium": DriveSize("medium", 704, 188, 120, 4, 0.9, 4, 2, 4000),
+    "long": DriveSize("long", 704, 188, 1000, 4, 1.25, sum(ROUTES["long"].cars), 1, 2000, route="long"),
+    "long_tiny": DriveSize("long_tiny", 176, 48, 40, 2, 1.5, sum(ROUTES["long_tiny"].cars), 1, 300, 1, route="long_tiny"),
 }
 
 
@@ -228,16 +236,20 @@ def generate_drive(
     first = spec.unposed
     frames = np.arange(first, first + spec.n_frames)
     all_frames = np.arange(0, first + spec.n_frames)
-    length = spec.speed * (len(all_frames) - 1)
-    world, parked = build_drive_static(spec, seed, length)
-
-    # Ego IMU poses: forward along +X in the right lane, gentle weave and bumps.
-    imu_h = 0.9
-    ego_x = spec.speed * all_frames.astype(float)
-    ego_y = -LANE + 0.25 * np.sin(all_frames / 7.0)
-    yaw = np.arctan2(np.gradient(ego_y), np.gradient(ego_x))
-    pitch = 0.004 * np.sin(all_frames * 1.3 + float(rng.uniform(0, 6)))
-    imu = np.stack([_h(yaw_matrix(float(a)) @ _ry(float(p)), (x, y, imu_h)) for a, p, x, y in zip(yaw, pitch, ego_x, ego_y)])
+    if spec.route:
+        route = Route(ROUTES[spec.route])
+        ego_s, pos, yaw, pitch = ego_imu_poses(route, spec.speed, len(all_frames), rng)
+        world, parked = build_route_static(route, seed, float(ego_s[-1]))
+    else:
+        length = spec.speed * (len(all_frames) - 1)
+        world, parked = build_drive_static(spec, seed, length)
+        # Ego IMU poses: forward along +X in the right lane, gentle weave and bumps.
+        ego_x = spec.speed * all_frames.astype(float)
+        ego_y = -LANE + 0.25 * np.sin(all_frames / 7.0)
+        yaw = np.arctan2(np.gradient(ego_y), np.gradient(ego_x))
+        pitch = 0.004 * np.sin(all_frames * 1.3 + float(rng.uniform(0, 6)))
+        pos = np.column_stack([ego_x, ego_y, np.full(len(all_frames), 0.9)])
+    imu = np.stack([_h(yaw_matrix(float(a)) @ _ry(float(p)), tuple(q)) for a, p, q in zip(yaw, pitch, pos)])
 
     c2p, r_rect, _ = rig_calibration(seed)
     sx, sy = spec.width / KITTI_W, spec.height / KITTI_H
@@ -253,7 +265,8 @@ def generate_drive(
     (poses_dir / "poses.txt").write_text("".join(f"{f} {fmt_floats(imu[f][:3])}\n" for f in frames))
     (poses_dir / "cam0_to_world.txt").write_text("".join(f"{f} {fmt_floats(cam_to_world(f, '00'))}\n" for f in frames))
 
-    cars = moving_cars(spec, seed, all_frames.astype(float), len(parked) + 1, ego_x)
+    cars = (route_cars(route, spec.speed, seed, ego_s, len(parked) + 1) if spec.route
+            else moving_cars(spec, seed, all_frames.astype(float), len(parked) + 1, ego_x))
     boxes: list[dict] = []
     for o in parked:
         boxes.append({"label": "car", "instance": o["instance"], "timestamp": -1, "start_frame": int(frames[0]), "end_frame": int(frames[-1]), "transform": _box_transform(o["center"], o["yaw"])})
@@ -310,7 +323,7 @@ def generate_drive(
                     if int(f) not in test_set:  # held-out frames give no points: their images are the test
                         collect_dynamic_points(tc, view, spec.static_points_per_frame // 5, dyn_rng, dyn, cars, int(f))
             done += 1
-            report(done / n_total, f"rendered frame {int(f)} camera {cam}")
+            report(done / n_total, f"frame {int(f) + 1}/{len(all_frames)} camera {cam}")
 
     if pts_xyz:
         write_point_map(
@@ -370,5 +383,8 @@ def generate_drive(
         "test_frames": test_frames,
         "styles": style_files,
     }
+    if spec.route:  # what the route is: its turns, the ego's distance, the moving cars by kind
+        facts["route"] = {"length_m": route.length, "ego_distance_m": float(np.linalg.norm(np.diff(imu[frames, :2, 3], axis=0), axis=1).sum()),
+                          "turns_deg": turn_total_deg(yaw[frames]), "cars": {k: sum(c["kind"] == k for c in cars) for k in ("ahead", "overtaking", "oncoming")}}
     (root / "drive.json").write_text(json.dumps(facts, indent=1))
     return DriveResult(root, seq, [int(f) for f in frames], [int(f) for f in all_frames[:first]], cams, imu[frames], c2p, r_rect, boxes, test_frames, style_files)

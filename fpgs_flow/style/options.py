@@ -27,7 +27,7 @@ class StylizeOptions(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
     iterations: int = int_field(2, ge=1, le=1000, description="iterative transfer passes (paper: 2)")
-    temperature: float = float_field(100.0, gt=0, description="softmax temperature of the style attention")
+    temperature: float = float_field(100.0, gt=0, le=1e6, description="softmax temperature of the style attention")
     attention: Literal["dot", "cosine"] = Field("dot", description="similarity of the style attention")
     eps: float = float_field(0.01, ge=0, description="added to sigma_c in AdaIN (official: 0.01)")
     opacity_threshold: float = float_field(0.0, ge=0, lt=1, description="statistics use Gaussians with opacity > this")

@@ -9,7 +9,7 @@ per axis instead of the tight opacity box; compare with a tolerance).
 
 The mapping to gsplat's arguments is one function, :func:`gsplat_arguments`,
 and the call that rasterizes them is injectable: :func:`gsplat_rasterization`
-(CUDA) by default; tests/test_gsplat_reference.py hands the same arguments to
+(CUDA) by default; tests/gaussians/test_gsplat_reference.py hands the same arguments to
 gsplat's pure-torch reference ``gsplat.rendering._rasterization`` on CPU.
 """
 
