@@ -385,6 +385,7 @@ def generate_drive(
     }
     if spec.route:  # what the route is: its turns, the ego's distance, the moving cars by kind
         facts["route"] = {"length_m": route.length, "ego_distance_m": float(np.linalg.norm(np.diff(imu[frames, :2, 3], axis=0), axis=1).sum()),
+                          "corners_deg": [90 * k for k in route.spec.turns],
                           "turns_deg": turn_total_deg(yaw[frames]), "cars": {k: sum(c["kind"] == k for c in cars) for k in ("ahead", "overtaking", "oncoming")}}
     (root / "drive.json").write_text(json.dumps(facts, indent=1))
     return DriveResult(root, seq, [int(f) for f in frames], [int(f) for f in all_frames[:first]], cams, imu[frames], c2p, r_rect, boxes, test_frames, style_files)
