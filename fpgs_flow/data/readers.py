@@ -30,7 +30,6 @@ from abc import ABC, abstractmethod
 import re
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from importlib.metadata import entry_points
 from pathlib import Path
 from typing import Any, ClassVar, TypeVar
 
@@ -38,6 +37,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from fpgs_flow.errors import UserInputError
 from fpgs_flow.imagefiles import IMAGE_SUFFIXES
+from fpgs_flow.plugins import PluginGroup
 from fpgs_flow.recorded_paths import logical_path
 
 from .common import ImageChecker
@@ -136,9 +136,8 @@ class DatasetReader(ABC):
 
 
 _REGISTRY: dict[str, DatasetReader] = {}
-_loaded = False
-#: entry point -> why it could not be imported (named when its reader is asked for)
-_FAILED: dict[str, str] = {}
+_builtins_loaded = False
+_PLUGINS = PluginGroup(ENTRY_POINT_GROUP)
 
 R = TypeVar("R", bound=type[DatasetReader])
 
@@ -169,16 +168,12 @@ def load_readers() -> Mapping[str, DatasetReader]:
     when the pipeline is loaded). A plugin that fails to import is left out
     and named when a reader that is missing is asked for: one broken
     package does not take the other readers (or the CLI) down with it."""
-    global _loaded
-    if not _loaded:
-        _loaded = True  # first: a plugin that looks a reader up while importing sees the builtins
+    global _builtins_loaded
+    if not _builtins_loaded:
+        _builtins_loaded = True  # first: a plugin that looks a reader up while importing sees the builtins
         for name in BUILTIN_MODULES:
             importlib.import_module(name)
-        for ep in sorted(entry_points(group=ENTRY_POINT_GROUP), key=lambda e: e.name):
-            try:
-                importlib.import_module(ep.value.split(":")[0].strip())
-            except Exception as e:  # a plugin's own bug or missing dependency
-                _FAILED[f"{ep.name} = {ep.value}"] = f"{type(e).__name__}: {e}".splitlines()[0]
+    _PLUGINS.load()
     return _REGISTRY
 
 
@@ -191,9 +186,8 @@ def get_reader(name: str) -> DatasetReader:
     try:
         return readers[name]
     except KeyError:
-        failed = "".join(f"; the {ENTRY_POINT_GROUP} entry point {ep} failed to import ({why})" for ep, why in _FAILED.items())
         raise UserInputError(f"unknown reader {name!r}; choose one of {', '.join(sorted(readers))} (a plugin "
-                             f"registers more: docs/datasets.md, 'Adding a dataset reader'){failed}") from None
+                             f"registers more: docs/datasets.md, 'Adding a dataset reader'){_PLUGINS.failures()}") from None
 
 
 def check_reader_name(name: str) -> str:

@@ -23,12 +23,12 @@ import importlib
 import importlib.util
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from importlib.metadata import entry_points
 from typing import Any
 
 import torch
 
 from fpgs_flow.errors import UserInputError
+from fpgs_flow.plugins import PluginGroup
 
 from ..camera import Camera
 from .projection import Projected, project
@@ -75,9 +75,7 @@ class RenderBackend:
 
 
 _BACKENDS: dict[str, RenderBackend] = {}
-_plugins_loaded = False
-#: entry point -> why it could not be imported (named when an unknown backend is asked for)
-_FAILED: dict[str, str] = {}
+_PLUGINS = PluginGroup(ENTRY_POINT_GROUP)
 
 
 def render_backend(name: str, *, description: str, devices: tuple[str, ...] | None = ("cpu",),
@@ -102,14 +100,7 @@ def backends() -> Mapping[str, RenderBackend]:
     """The registry: the built-in backends and those of the entry-point group
     (a plugin that fails to import is left out, and named when a backend
     that is missing is asked for: the others keep working)."""
-    global _plugins_loaded
-    if not _plugins_loaded:
-        _plugins_loaded = True
-        for ep in sorted(entry_points(group=ENTRY_POINT_GROUP), key=lambda e: e.name):
-            try:
-                importlib.import_module(ep.value.split(":")[0].strip())
-            except Exception as e:  # a plugin's own bug or missing dependency
-                _FAILED[f"{ep.name} = {ep.value}"] = f"{type(e).__name__}: {e}".splitlines()[0]
+    _PLUGINS.load()
     return _BACKENDS
 
 
@@ -121,8 +112,8 @@ def backend_names() -> list[str]:
 def check_backend_name(name: str) -> str:
     """``name`` when ``backend=`` accepts it; ValueError otherwise (validators)."""
     if name not in backend_names():
-        failed = "".join(f"; the {ENTRY_POINT_GROUP} entry point {ep} failed to import ({why})" for ep, why in _FAILED.items())
-        raise UserInputError(f"unknown render backend {name!r}; choose one of {', '.join(backend_names())}{failed}")
+        raise UserInputError(f"unknown render backend {name!r}; choose one of {', '.join(backend_names())}"
+                             f"{_PLUGINS.failures()}")
     return name
 
 
