@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -144,3 +145,20 @@ def parse_frame_range(text: str | None) -> tuple[int | None, int | None]:
     if start is not None and end is not None and end < start:
         raise UserInputError(f"frame range {text!r}: END is before START")
     return start, end
+
+
+def checked_frame_range(text: str | None) -> str | None:
+    """``text`` when it is a frame range (for the validators of every ``frames`` knob)."""
+    parse_frame_range(text)
+    return text
+
+
+def camera_names(v: Any) -> Any:
+    """Camera names as a manifest or the command line give them ("00,01",
+    [0, 1], ["00"]), numeric ones zero-padded to two digits as KITTI-360 names
+    its image_0X folders; anything else is left for the field's type to refuse."""
+    items = v.split(",") if isinstance(v, str) else v
+    if not isinstance(items, (list, tuple)):
+        return v
+    names = [str(c).strip() for c in items if str(c).strip()]
+    return [c.zfill(2) if c.isdigit() else c for c in names]

@@ -37,13 +37,13 @@ from fpgs_flow.engine.yamlsource import YAMLSourceError, load_yaml_with_lines
 from fpgs_flow.errors import UserInputError
 from fpgs_flow.recorded_paths import logical_path
 
-from .common import parse_frame_range
+from .common import camera_names, checked_frame_range
 
 
 class SyntheticSpec(BaseModel):
     model_config = ConfigDict(extra="forbid")
     kind: Literal["city", "drive"]
-    size: Literal["tiny", "small", "medium", "large"] = "small"
+    size: Literal["tiny", "small", "medium", "large", "long", "long_tiny"] = "small"
     seed: int = Field(0, ge=0, le=2**32 - 1, strict=True)
     #: city only: also write the scene block's .ply, a surfel stand-in for a
     #: trained scene of about this many Gaussians (fpgs-flow synth surfels)
@@ -71,6 +71,8 @@ class SyntheticSpec(BaseModel):
             raise ValueError("surfel_fit_anneal_lr_scale scales the anneal epochs: give surfel_fit_anneal_epochs too")
         if self.kind == "drive" and (self.size == "large" or self.surfels is not None):
             raise ValueError("the synthetic drive has no size large and no surfels (city only)")
+        if self.kind == "city" and self.size in ("long", "long_tiny"):
+            raise ValueError(f"the synthetic city has no size {self.size} (the drive's curved route only)")
         return self
 
 
@@ -123,15 +125,12 @@ class DatasetSpec(BaseModel):
     @field_validator("frames")
     @classmethod
     def _frames(cls, v: str | None) -> str | None:
-        parse_frame_range(v)
-        return v
+        return checked_frame_range(v)
 
     @field_validator("cameras", mode="before")
     @classmethod
     def _cameras(cls, v: Any) -> Any:
-        if v is None:
-            return v
-        return [str(c).zfill(2) if str(c).isdigit() else str(c) for c in v]
+        return camera_names(v)
 
 
 def load_dataset_spec(path: str | Path) -> dict[str, Any]:

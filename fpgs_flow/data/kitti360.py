@@ -25,7 +25,7 @@ from pydantic import field_validator
 from fpgs_flow.errors import UserInputError
 
 from . import labels as L
-from .common import ImageChecker, check_size, parse_frame_range, split_for
+from .common import ImageChecker, camera_names, check_size, checked_frame_range, parse_frame_range, split_for
 from .manifest import IngestResult, require_finite_rows
 from .readers import DatasetReader, ReadContext, ReaderOptions, dataset_root, has_images, option, register_reader, tree
 
@@ -266,14 +266,12 @@ class Kitti360Options(ReaderOptions):
     @field_validator("frames")
     @classmethod
     def _frames(cls, v: str | None) -> str | None:
-        parse_frame_range(v)
-        return v
+        return checked_frame_range(v)
 
     @field_validator("cameras", mode="before")
     @classmethod
     def _cameras(cls, v: Any) -> Any:
-        items = v.split(",") if isinstance(v, str) else v  # the CLI's "00,01"
-        return tuple(str(c).strip().zfill(2) for c in items if str(c).strip()) if isinstance(items, (list, tuple)) else v
+        return camera_names(v)  # the CLI's "00,01" as well
 
 
 @register_reader
