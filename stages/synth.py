@@ -11,7 +11,7 @@ from fpgs_flow.params import seed_field
 
 class SynthParams(StageParams):
     kind: Literal["city", "drive"] = "city"
-    size: Literal["tiny", "small", "medium", "large"] = "small"  # large: the city only
+    size: Literal["tiny", "small", "medium", "large", "long", "long_tiny"] = "small"  # large: the city only; long*: the drive only
     seed: int = seed_field()
 
 

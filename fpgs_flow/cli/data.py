@@ -22,6 +22,7 @@ ingest_app = typer.Typer(no_args_is_help=True, help="Read a dataset into a parqu
 synth_app = typer.Typer(no_args_is_help=True, help="Generate a synthetic dataset in a real on-disk format.")
 
 SIZE_HELP = "tiny (tests), small (demo / reconstruction), medium (benchmarks)"
+DRIVE_SIZE_HELP = SIZE_HELP + ", long (1,000 frames over 1.2 km with 3 turns), long_tiny (its CI stand-in)"
 SEED = typer.Option(0, min=0, max=2**32 - 1, help="Random seed; same seed, same dataset.")
 CITY_SIZE_HELP = SIZE_HELP + ", large (city scale: 624 views, 248 m town)"
 
@@ -190,7 +191,7 @@ def synth_city(
 @synth_app.command("drive")
 def synth_drive(
     out: Path = typer.Option(..., "--out", help="Dataset folder to write (KITTI-360 layout)."),
-    size: str = typer.Option("small", help=SIZE_HELP),
+    size: str = typer.Option("small", help=DRIVE_SIZE_HELP),
     seed: int = SEED,
     overwrite: bool = OVERWRITE,
 ) -> None:
