@@ -4,24 +4,16 @@ trained by streaming the stored feature maps; reports held-out cosine."""
 from __future__ import annotations
 
 from fpgs_flow.engine import StageContext, StageError, StageParams, stage
-from fpgs_flow.params import config_from, int_field, shared
-from fpgs_flow.semantics.ae_config import AETrainConfig
+from fpgs_flow.params import config_from, int_field
+from fpgs_flow.semantics.ae_config import AESchedule, AETrainConfig
 
 
-class AutoencoderParams(StageParams):
-    """The knobs of :class:`~fpgs_flow.semantics.autoencoder.AETrainConfig`
-    (one definition) and the held-out frames."""
+class AutoencoderParams(StageParams, AESchedule):
+    """The knobs of :class:`~fpgs_flow.semantics.ae_config.AESchedule` (one
+    definition, flat in the pipeline) and the held-out frames."""
 
-    epochs: int = shared(AETrainConfig, "epochs")
-    min_steps: int = shared(AETrainConfig, "min_steps")
-    lr: float = shared(AETrainConfig, "lr")
-    cos_weight: float = shared(AETrainConfig, "cos_weight")
-    pixels_per_frame: int = shared(AETrainConfig, "pixels_per_frame")
-    max_pixels_per_step: int = shared(AETrainConfig, "max_pixels_per_step")
-    latent_dim: int = shared(AETrainConfig, "latent_dim")
     #: Held-out frames: the "test" split when the store has it, else every k-th frame.
     holdout_every: int = int_field(8, ge=0, le=1_000_000)
-    seed: int = shared(AETrainConfig, "seed")
 
     def train_config(self) -> AETrainConfig:
         """The trainer's config: these values of its knobs, library defaults for the rest."""

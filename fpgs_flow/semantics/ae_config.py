@@ -1,6 +1,6 @@
 """The training schedule of the semantic autoencoder, :class:`AETrainConfig`
 (used by :mod:`.autoencoder`): no torch here, so the ``autoencoder`` stage,
-which exposes its knobs (``fpgs_flow.params.shared``), imports it lightly."""
+whose params are :class:`AESchedule`'s knobs, imports it lightly."""
 
 from __future__ import annotations
 
@@ -9,9 +9,10 @@ from pydantic import BaseModel, ConfigDict
 from ..params import MAX_STEPS, float_field, int_field, seed_field
 
 
-class AETrainConfig(BaseModel):
-    """The training schedule; the ``autoencoder`` stage exposes its knobs
-    (fpgs_flow.params.shared). Strict: pass Python numbers."""
+class AESchedule(BaseModel):
+    """The knobs of the training schedule a pipeline sets: the ``autoencoder``
+    stage's params are these (by inheritance, flat in pipeline.yaml). Strict:
+    pass Python numbers."""
 
     model_config = ConfigDict(extra="forbid")
     epochs: int = int_field(5, ge=1, le=100_000)
@@ -20,10 +21,16 @@ class AETrainConfig(BaseModel):
     pixels_per_frame: int = int_field(8192, ge=1, le=100_000_000, description=(
         "pixels drawn per frame per epoch, uniformly over the whole frame and without replacement "
         "(not crops: see fpgs_flow.semantics.autoencoder)"))
-    frames_per_step: int = int_field(1, ge=1, le=1_000_000, description="frames whose pixels form one optimiser step")
     max_pixels_per_step: int = int_field(8192, ge=1, le=100_000_000, description=(
         "cap on pixels per step (random subset of the frames' pixels), bounds step time"))
     min_steps: int = int_field(300, ge=0, le=MAX_STEPS, description=(
         "small scenes have few frames: run extra epochs until at least this many steps"))
     latent_dim: int = int_field(16, ge=1, le=4096)
     seed: int = seed_field()
+
+
+class AETrainConfig(AESchedule):
+    """The whole training schedule: the pipeline's knobs and those only
+    library callers set."""
+
+    frames_per_step: int = int_field(1, ge=1, le=1_000_000, description="frames whose pixels form one optimiser step")
