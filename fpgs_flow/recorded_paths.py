@@ -2,15 +2,25 @@
 its project is copied or moved, or mounted elsewhere by cluster workers.
 
 An artifact never records an absolute path of the machine that wrote it: a
-path is written relative to a folder the reader knows (the artifact folder
-holding the file, a dataset root) and resolved against it when read. Files
-written before this rule hold absolute paths; they are still read as they are.
+path is written relative to a folder the reader knows and resolved against it
+when read. Which folder follows the cache key, so that one key names one set
+of bytes wherever the workspace sits: a path inside the workspace (another
+artifact, the artifact's own files) is relative to the artifact folder, which
+moves with it; a path outside it (a dataset, a style image) is relative to the
+project folder, the pipeline file's, against which the key names those files.
+That form is written ``project:REL`` (:class:`RecordedPaths`). Files written
+before this rule hold absolute paths, or paths relative to the artifact
+folder; they are still read as they are.
 """
 
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
 from pathlib import Path
+
+#: the prefix of a path recorded relative to the project folder
+PROJECT = "project:"
 
 
 def logical_path(path: str | Path) -> Path:
@@ -34,21 +44,55 @@ def relative_path(path: str | Path, base: str | Path) -> str:
         return target.as_posix()
 
 
-def resolve_recorded(recorded: str | Path, base: str | Path) -> Path:
-    """A recorded path made absolute: a relative one against ``base`` (where
-    it was recorded from), an absolute one (an older artifact) as it is."""
+def resolve_recorded(recorded: str | Path, base: str | Path, project: str | Path | None = None) -> Path:
+    """A recorded path made absolute: ``project:REL`` against the project
+    folder (``project``; the current folder when the reader does not know it,
+    as for a command given an artifact's path), another relative one against
+    ``base`` (where it was recorded from), an absolute one (an older artifact)
+    as it is."""
+    text = str(recorded)
+    if text.startswith(PROJECT):
+        return (Path(project if project is not None else ".").resolve() / text[len(PROJECT):]).resolve()
     p = Path(recorded)
     return p if p.is_absolute() else (Path(base).resolve() / p).resolve()
 
 
+def _under(path: Path, folder: Path) -> bool:
+    return path == folder or folder in path.parents
+
+
+@dataclass(frozen=True)
+class RecordedPaths:
+    """How a task records a path: against its artifact folder when the path
+    lies in the ``workspace``, else against the ``project`` folder (as
+    ``project:REL``). Without a project (a stage called by hand, a CLI
+    command) every path is relative to the folder holding the record."""
+
+    project: Path | None = None
+    workspace: Path | None = None
+
+    def record(self, path: str | Path, folder: str | Path) -> str:
+        if self.project is None or self.workspace is None or self.inside_workspace(path):
+            return relative_path(path, folder)
+        return PROJECT + relative_path(path, self.project)
+
+    def inside_workspace(self, path: str | Path) -> bool:
+        """Whether ``path`` (by its name, or where its links lead) is in the workspace."""
+        ws = Path(self.workspace or "/nonexistent")
+        return _under(logical_path(path), logical_path(ws)) or _under(Path(path).resolve(), ws.resolve())
+
+
 def is_inside(recorded: str | Path) -> bool:
     """Whether a relative recorded path stays inside the folder it is relative
-    to (``undistorted``, not ``../dataset`` nor an absolute path)."""
+    to (``undistorted``, not ``../dataset``, ``project:ds`` nor an absolute path)."""
     p = Path(recorded)
-    return not p.is_absolute() and ".." not in p.parts
+    return not str(recorded).startswith(PROJECT) and not p.is_absolute() and ".." not in p.parts
 
 
 def rebased(recorded: str | Path, old_base: str | Path, new_base: str | Path) -> str:
     """A path recorded relative to ``old_base``, re-expressed relative to
-    ``new_base`` (for a fact copied into a file that lives elsewhere)."""
+    ``new_base`` (for a fact copied into a file that lives elsewhere); one
+    recorded against the project folder stays as it is."""
+    if str(recorded).startswith(PROJECT):
+        return str(recorded)
     return relative_path(resolve_recorded(recorded, old_base), new_base)

@@ -107,13 +107,20 @@ class ManifestKind(Kind):
     def load_in(self, path: Path, ctx: Any) -> Any:
         from fpgs_flow.data.manifest import load_manifest
 
-        return load_manifest(Path(path), dataset_root=context_dataset_root(ctx))
+        return load_manifest(Path(path), dataset_root=context_dataset_root(ctx), project=context_project(ctx))
 
 
 def context_dataset_root(ctx: Any) -> str | None:
     """The pipeline's dataset root as the engine resolved it for the task
     (``ctx.dataset["root"]``), or None: the fallback of a manifest's root."""
     return (getattr(ctx, "dataset", None) or {}).get("root")
+
+
+def context_project(ctx: Any) -> Path | None:
+    """The pipeline's folder, against which a task records paths outside the
+    workspace (``project:REL``), or None (a context built by hand)."""
+    paths = getattr(ctx, "paths", None)
+    return getattr(paths, "project", None)
 
 
 def _features(path: Path):

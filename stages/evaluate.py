@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING, Literal
 
 from fpgs_flow.engine import Input, StageContext, StageError, StageParams, stage
 from fpgs_flow.params import config_from
-from fpgs_flow.recorded_paths import rebased, relative_path
+from fpgs_flow.recorded_paths import rebased
 from fpgs_flow.evaluation.evaluate import EvalOptions
 
 from ._kinds import context_dataset_root
@@ -88,7 +88,7 @@ def _evaluate_files(params: StageParams, dataset, partition) -> dict[str, Path |
 
 @stage(
     "evaluate",
-    version="2",
+    version="3",  # 3: style references recorded against the project folder
     params=EvaluateParams,
     inputs={"original": "views", "stylized": "views", "baseline": Input("views", required=False),
             "autoencoder": Input("autoencoder", required=False)},
@@ -138,8 +138,8 @@ def write_evaluation(ctx: StageContext, opt: EvalOptions, original: ViewSet, sty
                                 "stylized": {s: rebased_info(v, ctx.out_dir) for s, v in stylized.items()}}}
     for style, summary in summaries.items():
         fidelity = summary.get("style_fidelity") or {}
-        if "references" in fidelity:  # relative to metrics.json's folder, so a moved workspace keeps them
-            fidelity["references"] = [relative_path(f, ctx.out_dir) for f in fidelity["references"]]
+        if "references" in fidelity:  # style images: against the project (ctx.paths), as the key names them
+            fidelity["references"] = [ctx.paths.record(f, ctx.out_dir) for f in fidelity["references"]]
         result["styles"][style] = summary
     result["semantic_accuracy"] = semantic
     ctx.save("metrics.json", _finite(result))

@@ -106,7 +106,7 @@ def _external_inputs(params: IngestParams, dataset: Mapping[str, Any] | None, pa
 
 @stage(
     "ingest",
-    version="1",
+    version="2",  # 2: dataset.json records a dataset outside the workspace against the project folder
     params=IngestParams,
     inputs={"dataset": Input("dataset", required=False)},
     outputs={"manifest": "manifest"},
@@ -131,7 +131,8 @@ def ingest(ctx: StageContext[IngestParams]) -> None:
     if CACHE_OPTION in reader.options.model_fields:
         options.setdefault(CACHE_OPTION, out / "undistorted")  # derived images belong to the artifact
     # an artifact holds no stat memo (machine facts): see fpgs_flow.data.ingest
-    m = run_ingest(reader.name, opts["root"], out, sequences=opts["sequences"], progress=ctx.progress, memo=False, **options)
+    m = run_ingest(reader.name, opts["root"], out, sequences=opts["sequences"], progress=ctx.progress, memo=False,
+                   paths=ctx.paths, **options)
     ctx.record(
         reader=reader.name,
         frames=m.n_frames,

@@ -44,7 +44,7 @@ class RenderParams(StageParams):
 
 @stage(
     "render",
-    version="2",
+    version="3",  # 3: a dataset root outside the workspace recorded against the project folder
     params=RenderParams,
     inputs={"store": "gaussians", "manifest": "manifest"},
     outputs={"views": "views", "views.parquet": "file"},
@@ -78,8 +78,8 @@ def render_views(ctx: StageContext[RenderParams]) -> None:
     # timings go to the run's record (_meta.json), never into the artifact: two builds of one key match byte for byte
     rows = [{**r, "render_seconds": None} for r in rows]
     write_index(rows, ctx.output("views.parquet"))
-    # paths relative to this views folder (ViewSet.dataset_root resolves them): a moved workspace stays valid
-    info = {"dataset_root": relative_path(manifest.root, out), "reader": manifest.info.get("reader"),
+    # recorded as ctx.paths says (ViewSet.dataset_root resolves them): the bytes do not depend on the workspace's place
+    info = {"dataset_root": ctx.paths.record(manifest.root, out), "reader": manifest.info.get("reader"),
             "store": relative_path(store.path, out),
             "n_gaussians": store.n, "sh_degree": store.sh_degree, "stylized": store.attrs.get("stylized"),
             "partition": dict(ctx.partition), "params": p.model_dump(mode="json")}

@@ -16,7 +16,7 @@ from fpgs_flow.evaluation.overview import STILL_MAX_GAUSSIANS
 from fpgs_flow.params import int_field
 from fpgs_flow.recorded_paths import resolve_recorded
 
-from ._kinds import context_dataset_root, write_json
+from ._kinds import context_dataset_root, context_project, write_json
 from .evaluate import rebase_metrics, style_dataset_files
 
 
@@ -123,7 +123,7 @@ def _sections(ctx: StageContext[ReportParams], metrics: dict, original, stylized
                 cols["palette ground truth"] = gt
             views.append(ViewImages(r["view_id"], cols))
         sm = metrics["styles"].get(style, {})
-        refs = [f for x in (sm.get("style_fidelity") or {}).get("references", []) if (f := resolve_recorded(x, out)).is_file()]
+        refs = [f for x in (sm.get("style_fidelity") or {}).get("references", []) if (f := resolve_recorded(x, out, context_project(ctx))).is_file()]
         heat = []
         fig = figures.get(style) or figures.get("")
         if fig is not None:

@@ -143,9 +143,14 @@ def one_line_usage() -> Iterator[None]:
         while ctx is not None and ctx.parent is not None:  # the root's name is the program's
             names.insert(0, ctx.info_name or "")
             ctx = ctx.parent
-        text = " ".join(exc.format_message().split())  # typer wraps long messages
+        param = getattr(exc, "param", None)
+        opts = [o for o in getattr(param, "opts", None) or [] if o.startswith("--")]
+        bad_value = bool(opts and getattr(exc, "message", None))
+        # a bad value is named as a bad params value is (--iterations: ...)
+        text = f"{opts[0]}: {exc.message}" if bad_value else exc.format_message()
+        text = " ".join(text.split())  # typer wraps long messages
         where = " ".join(n for n in names if n)
-        fail(f"{where}: {text}" if where else text)
+        fail(text if bad_value or not where else f"{where}: {text}")
 
 
 class OneLineUsageGroup(TyperGroup):

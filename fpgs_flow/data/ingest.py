@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from fpgs_flow.errors import UserInputError
+from fpgs_flow.recorded_paths import RecordedPaths
 
 from .common import ImageChecker
 from .manifest import IngestResult, Manifest, load_manifest, write_manifest
@@ -30,7 +31,8 @@ def _checker(out: Path, memo: bool) -> ImageChecker:
 
 
 def ingest(reader: str, root: str | Path, out_dir: str | Path, *, sequences: list[str] | None = None,
-           progress: Callable[[float, str], None] | None = None, memo: bool = True, **options: Any) -> Manifest:
+           progress: Callable[[float, str], None] | None = None, memo: bool = True,
+           paths: RecordedPaths | None = None, **options: Any) -> Manifest:
     """Read ``root`` with ``reader`` and write the manifest into ``out_dir``.
 
     ``sequences`` (a per-sequence reader: KITTI-360) reads each of them and
@@ -42,7 +44,10 @@ def ingest(reader: str, root: str | Path, out_dir: str | Path, *, sequences: lis
     memo holds this machine's inodes and times, which have no place in an
     artifact (two builds of one key must match byte for byte). The manifest
     files are replaced atomically and only once the whole dataset read
-    succeeded.
+    succeeded. ``paths`` says how dataset.json records its paths (the
+    ingest stage's: a dataset outside the workspace against the project
+    folder, as its key names the dataset's files; default: relative to
+    ``out_dir``).
     """
     r = get_reader(reader)
     if sequences is not None and not r.per_sequence:
@@ -63,8 +68,8 @@ def ingest(reader: str, root: str | Path, out_dir: str | Path, *, sequences: lis
     merged = _merge(parts)
     merged.extra["images_decoded"] = checker.decoded
     merged.extra["images_reused"] = checker.reused
-    write_manifest(merged, out)
-    return load_manifest(out)
+    write_manifest(merged, out, paths)
+    return load_manifest(out, project=paths.project if paths is not None else None)
 
 
 def ingest_sequences(root: str | Path, sequences: list[str], out_dir: str | Path, *, reader: str = "kitti360",

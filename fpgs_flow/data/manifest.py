@@ -9,12 +9,16 @@ Schema version 1 (documented in docs/datasets.md):
 - ``dynamic_points.parquet`` (optional): points of moving objects, each with
   its instance id and the frame index it was measured at (KITTI-360's
   dynamic LiDAR maps).
-- ``dataset.json``: schema_version, reader, root (the dataset root, relative
-  to the manifest folder, e.g. ``../../../../../datasets/city`` or, for an
-  undistorted copy kept in the ingest artifact, ``undistorted``; image paths
-  are relative to it), sequences, undistorted, counts of skipped frames. No
-  path in it is absolute (older manifests with an absolute root still load),
-  so a workspace moved with its project keeps working; see :func:`manifest_root`.
+- ``dataset.json``: schema_version, reader, root (the dataset root; image
+  paths are relative to it), sequences, undistorted, counts of skipped
+  frames. No path in it is absolute (older manifests with an absolute root
+  still load). A path is recorded as :class:`fpgs_flow.recorded_paths.RecordedPaths`
+  says: the ingest stage writes a dataset of the project as
+  ``project:datasets/city``, against the project folder as its key names the
+  dataset's files, so the manifest's bytes do not depend on where the
+  workspace sits; an undistorted copy kept in the artifact is ``undistorted``;
+  ``fpgs-flow ingest --out`` writes paths relative to the manifest folder.
+  See :func:`manifest_root`.
 """
 
 from __future__ import annotations
@@ -32,7 +36,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from fpgs_flow.errors import UserInputError
-from fpgs_flow.recorded_paths import is_inside, relative_path, resolve_recorded
+from fpgs_flow.recorded_paths import PROJECT, RecordedPaths, is_inside, resolve_recorded
 
 SCHEMA_VERSION = 1
 
@@ -251,11 +255,13 @@ def _atomic_write_table(table: pa.Table, path: Path) -> None:
         raise
 
 
-def write_manifest(result: IngestResult, out_dir: str | Path) -> Path:
+def write_manifest(result: IngestResult, out_dir: str | Path, paths: RecordedPaths | None = None) -> Path:
     """Write the tables and dataset.json into ``out_dir``. Each file is written
     to a temporary name and renamed, so a failed ingest leaves an earlier
-    manifest intact."""
+    manifest intact. ``paths`` says how its paths are recorded (default:
+    relative to ``out_dir``)."""
     out = Path(out_dir)
+    paths = paths or RecordedPaths()
     out.mkdir(parents=True, exist_ok=True)
     if not result.frames:
         raise UserInputError(f"no frames to write for dataset {result.root} (skipped: {result.skipped})")
@@ -277,16 +283,16 @@ def write_manifest(result: IngestResult, out_dir: str | Path) -> Path:
     info = {
         "schema_version": SCHEMA_VERSION,
         "reader": result.reader,
-        "root": relative_path(result.root, out),
+        "root": paths.record(result.root, out),
         "sequences": result.sequences,
         "undistorted": bool(result.undistorted),
         "n_frames": len(result.frames),
         "skipped": result.skipped,
     }
     if result.source_root is not None:
-        info["source_root"] = relative_path(result.source_root, out)
-    # a reader's extra paths (the COLMAP model folder...) are made relative too
-    info.update({k: _portable(v, out) for k, v in result.extra.items()})
+        info["source_root"] = paths.record(result.source_root, out)
+    # a reader's extra paths (the COLMAP model folder...) are recorded the same way
+    info.update({k: _portable(v, out, paths) for k, v in result.extra.items()})
     tmp = out / "dataset.json.tmp"
     tmp.write_text(json.dumps(info, indent=1))
     os.replace(tmp, out / "dataset.json")
@@ -305,23 +311,30 @@ def read_manifest_table(manifest_dir: str | Path, table: str, columns: list[str]
     return pq.read_table(f, columns=columns) if f.is_file() else None
 
 
-def _portable(value: Any, out: Path) -> Any:
-    """An absolute path among a reader's extra facts, relative to ``out``."""
+def _portable(value: Any, out: Path, paths: RecordedPaths) -> Any:
+    """An absolute path among a reader's extra facts, recorded by ``paths``."""
     if isinstance(value, Path) or (isinstance(value, str) and os.path.isabs(value)):
-        return relative_path(value, out)
+        return paths.record(value, out)
     return value
 
 
-def manifest_root(manifest_dir: str | Path, recorded: str, dataset_root: str | Path | None = None) -> Path:
+def manifest_root(manifest_dir: str | Path, recorded: str, dataset_root: str | Path | None = None,
+                  project: str | Path | None = None) -> Path:
     """The dataset root of a manifest folder whose dataset.json records
-    ``recorded`` (relative to the folder; absolute in older manifests).
+    ``recorded`` (``project:REL``: relative to the ``project`` folder; else
+    relative to the manifest folder; absolute in older manifests).
 
     When that root does not exist here (the dataset lives outside a project
     that was moved, or cluster workers mount it elsewhere), the pipeline's
     current dataset root ``dataset_root`` is used instead, unless the
     recorded root is inside the manifest folder (an undistorted copy must be
-    there). Neither existing is a one-line UserInputError."""
-    found = resolve_recorded(recorded, manifest_dir)
+    there). A root recorded against the project, read where the project
+    folder is not known, is the pipeline's dataset root when one is given
+    (the ingest key names the dataset's files by their place in the project,
+    so a key holds one such root). Neither existing is a one-line UserInputError."""
+    if recorded.startswith(PROJECT) and project is None and dataset_root is not None and Path(dataset_root).is_dir():
+        return Path(dataset_root)
+    found = resolve_recorded(recorded, manifest_dir, project)
     if found.is_dir():
         return found
     if dataset_root is not None and not is_inside(recorded) and Path(dataset_root).is_dir():
@@ -333,9 +346,10 @@ def manifest_root(manifest_dir: str | Path, recorded: str, dataset_root: str | P
         "manifest 'root' at the dataset, or re-run the ingest (`fpgs-flow run ... --force ingest`)")
 
 
-def load_manifest(path: str | Path, dataset_root: str | Path | None = None) -> Manifest:
+def load_manifest(path: str | Path, dataset_root: str | Path | None = None, project: str | Path | None = None) -> Manifest:
     """Load a manifest folder written by the ingest stage; its dataset root
-    is resolved by :func:`manifest_root` (``dataset_root``: the pipeline's)."""
+    is resolved by :func:`manifest_root` (``dataset_root``: the pipeline's,
+    ``project``: the pipeline's folder)."""
     p = Path(path)
     info_file = p / "dataset.json"
     frames_file = manifest_table_file(p, "frames")
@@ -356,6 +370,6 @@ def load_manifest(path: str | Path, dataset_root: str | Path | None = None) -> M
         raise UserInputError(f"{frames_file}: missing columns {', '.join(missing)}")
     if not isinstance(info.get("root"), str):
         raise UserInputError(f"{info_file}: field 'root' is missing or not a path")
-    root = manifest_root(p, info["root"], dataset_root)
+    root = manifest_root(p, info["root"], dataset_root, project)
     return Manifest(path=p, root=root, info=info, frames=frames, objects=read_manifest_table(p, "objects"),
                     points=read_manifest_table(p, "points"), dynamic_points=read_manifest_table(p, "dynamic_points"))

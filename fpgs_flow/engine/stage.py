@@ -23,6 +23,8 @@ from typing import Any, Generic, TypeVar
 
 from pydantic import BaseModel
 
+from fpgs_flow.recorded_paths import RecordedPaths
+
 from .declarations import Input, InputSource, NoParams, Output, StageError, StageParams, run_stage
 from .kinds import UNTYPED, get_kind, outputs_meant, untyped_kind
 from .partitions import partitioning_problem
@@ -48,20 +50,17 @@ class StageContext(Generic[P]):
     out_dir: Path
     #: This task's partition, e.g. {"block": "b003"} or {} for "none".
     partition: Mapping[str, str]
-    #: The loaded dataset manifest (data_manifests/*.yaml) with ``root``
-    #: resolved to an absolute path, or None when the pipeline names none.
+    #: The loaded dataset manifest with ``root`` made absolute, or None when the pipeline names none.
     dataset: Mapping[str, Any] | None = None
-    #: Files attached to this partition's values, e.g. the reference images
-    #: of a style: {"style": [Path, ...]}.
+    #: Files attached to this partition's values, e.g. a style's references: {"style": [Path, ...]}.
     partition_files: Mapping[str, list[Path]] = field(default_factory=dict)
     #: Only for a stage declared with ``reads_upstream_meta=True``: the
     #: recorded facts of every task upstream of this one, direct or not, by
     #: task id: {"merge[_]": {"stage", "partition", "seconds", "started",
     #: "finished", "host", "record"}}. They are part of this task's key.
     upstream_meta: Mapping[str, Mapping[str, Any]] = field(default_factory=dict)
-    #: Only for a stage declared with ``reads_pipeline_file=True``: the
-    #: pipeline file's name in its folder (``pipeline_drive.yaml``; never a
-    #: path), e.g. to show a command that opens its results. Part of the key.
+    #: Only for a stage declared with ``reads_pipeline_file=True``: the pipeline file's name
+    #: (``pipeline_drive.yaml``; never a path), e.g. for a command that opens its results. In the key.
     pipeline_file: str | None = None
     #: input name -> the artifact kind this stage type expects there (set
     #: by the engine, or by calling the stage function directly)
@@ -69,11 +68,12 @@ class StageContext(Generic[P]):
     #: input name -> where the engine resolved it from; a context built by
     #: hand has none and hands each given path to the kind's loader as it is
     sources: Mapping[str, InputSource] = field(default_factory=dict)
-    #: output name -> its artifact kind (what :meth:`save` writes it as; set
-    #: by the engine, or by calling the stage function directly)
+    #: output name -> its artifact kind (what :meth:`save` writes it as; set by the engine or the caller)
     output_kinds: Mapping[str, str] = field(default_factory=dict)
     #: Threads this task may use (torch.set_num_threads is already applied).
     num_threads: int = 1
+    #: how to record a path: ``paths.record(p, folder)`` (fpgs_flow.recorded_paths)
+    paths: RecordedPaths = field(default_factory=RecordedPaths)
     log: logging.Logger = field(default_factory=lambda: logging.getLogger("fpgs_flow.stage"))
     _progress: Callable[[float, str], None] | None = None
     _published: dict[str, list[str]] = field(default_factory=dict)

@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from fpgs_flow.os_failures import with_path
+from fpgs_flow.recorded_paths import RecordedPaths
 
 from . import readtrace
 from .artifacts import META_FILE, ArtifactStore, commit, write_meta_last
@@ -171,6 +172,8 @@ def execute_task(spec: TaskSpec, *upstream: Any) -> dict[str, Any]:
             sources={k: InputSource(**{**v, "optional": tuple(v.get("optional", ()))}) for k, v in spec.sources.items()},
             output_kinds=dict(st.output_kinds),
             num_threads=threads,
+            # paths outside the workspace are recorded against the project, as the key names them
+            paths=RecordedPaths(project=Path(spec.base), workspace=store.workspace),
             log=logging.getLogger(f"fpgs_flow.stage.{spec.stage}"),
             _progress=lambda f, m: _emit_progress(spec.task_id, f, m),
         )

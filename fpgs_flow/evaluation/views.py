@@ -294,16 +294,21 @@ class ViewSet:
         info = json.loads(info_file.read_text()) if info_file.is_file() else {}
         return cls(folder, pq.read_table(index).to_pylist(), info)
 
-    def dataset_root(self, fallback: str | Path | None = None) -> Path | None:
+    def dataset_root(self, fallback: str | Path | None = None, project: str | Path | None = None) -> Path | None:
         """The dataset root of the rendered frames: ``_info.json``'s
-        ``dataset_root`` (relative to this views folder; absolute in older
-        renders) when it exists here, else ``fallback`` (the pipeline's
-        current dataset root), else None."""
-        from fpgs_flow.recorded_paths import resolve_recorded
+        ``dataset_root`` (relative to this views folder, or ``project:REL``
+        to the ``project`` folder; absolute in older renders) when it exists
+        here, else ``fallback`` (the pipeline's current dataset root), else
+        None. A ``project:`` root read without its project is the fallback
+        (the render's key holds the ingest's, which names the dataset by its
+        place in the project)."""
+        from fpgs_flow.recorded_paths import PROJECT, resolve_recorded
 
         recorded = self.info.get("dataset_root")
+        if recorded and str(recorded).startswith(PROJECT) and project is None and fallback is not None:
+            return Path(fallback)
         if recorded:
-            found = resolve_recorded(recorded, self.folder)
+            found = resolve_recorded(recorded, self.folder, project)
             if found.is_dir():
                 return found
         return Path(fallback) if fallback is not None else None

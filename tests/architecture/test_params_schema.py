@@ -95,7 +95,7 @@ def test_stylize_help_shows_the_models_help_bounds_and_defaults() -> None:
         info = StylizeOptions.model_fields[name]
         assert field_help(info) in text, name
         assert f"[default: {info.default}]" in text, name
-    assert "(1 <= x <= 1000)" in text and "(x > 0)" in text
+    assert "(1 <= x <= 1000)" in text and "(0 < x <= 1000000.0)" in text
 
 
 @pytest.mark.parametrize("key,value", [("iterations", 0), ("iterations", 1001), ("temperature", 0.0)])

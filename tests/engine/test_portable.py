@@ -102,8 +102,8 @@ def test_no_artifact_holds_an_absolute_path_of_the_project(project):
     needles = sorted({str(project), str(project.resolve()), str(project.parent), str(WEIGHTS), str(WEIGHTS.resolve())})
     assert _holders(ws, needles) == []
     info = json.loads(next(ws.glob("artifacts/ingest/_/*/manifest/dataset.json")).read_text())
-    assert info["root"] == "../../../../../../ds"  # ws/artifacts/ingest/_/KEY/manifest -> proj/ds
-    assert not Path(info["model_dir"]).is_absolute()
+    assert info["root"] == "project:ds"  # against the project, as the ingest key names the dataset's files
+    assert info["model_dir"] == "project:ds/sparse/0"
 
 
 def test_moved_project_is_cached_and_force_features_runs(project, tmp_path):

@@ -1,0 +1,100 @@
+"""Paths an artifact records agree with its key (issue 37, found by the
+hostile round). The key names a dataset's files by their place in the
+project; the ingest manifest recorded the dataset root relative to its own
+folder, so a workspace one folder deeper built other bytes under the same
+key, and a moved workspace read whatever sat at the old relative place."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+
+from fpgs_flow.engine.config import load_pipeline
+from fpgs_flow.engine.execute import run_pipeline
+from support.engine_pipelines import artifact_digests
+
+PIPELINE = """\
+workspace: {ws}
+dataset: city.yaml
+stages:
+  - {{name: ingest, uses: ingest}}
+  - name: features
+    uses: features
+    inputs: {{manifest: ingest.manifest}}
+    params: {{encoder: {{name: labels}}}}
+"""
+
+
+def _project(folder: Path, city: Path, ws: str = "ws") -> Path:
+    shutil.copytree(city, folder / "city")
+    (folder / "city.yaml").write_text("name: city\nreader: colmap\nroot: city\nsequences: ['0']\ntest_every: 8\n")
+    (folder / "pipeline.yaml").write_text(PIPELINE.format(ws=ws))
+    return folder / "pipeline.yaml"
+
+
+def _manifest_dir(ws: Path) -> Path:
+    (found,) = ws.glob("artifacts/ingest/_/*/manifest")
+    return found
+
+
+@pytest.fixture
+def built(tmp_path: Path, tiny_city: Path) -> Path:
+    path = _project(tmp_path / "a", tiny_city)
+    assert run_pipeline(load_pipeline(path)).ok
+    return tmp_path / "a"
+
+
+def test_a_workspace_one_folder_deeper_builds_the_same_bytes_under_the_same_key(built, tmp_path, tiny_city):
+    deeper = _project(tmp_path / "b", tiny_city, ws="deeper/ws")
+    assert run_pipeline(load_pipeline(deeper)).ok
+    a, b = artifact_digests(built / "ws"), artifact_digests(tmp_path / "b" / "deeper" / "ws")
+    assert set(a) == set(b)  # the same keys...
+    assert a == b  # ...so the same bytes
+    info = json.loads((_manifest_dir(built / "ws") / "dataset.json").read_text())
+    assert info["root"] == "project:city"  # against the project folder, as the key names the files
+
+
+def test_a_moved_workspace_never_reads_a_dataset_at_the_old_relative_place(built):
+    from fpgs_flow.engine.kinds import get_kind
+    from fpgs_flow.engine.stage import StageContext
+    from fpgs_flow.recorded_paths import RecordedPaths
+
+    (built / "deeper").mkdir()
+    shutil.move(built / "ws", built / "deeper" / "ws")
+    path = built / "pipeline.yaml"
+    path.write_text(PIPELINE.format(ws="deeper/ws"))
+    # a decoy where a root recorded relative to the artifact folder now points
+    shutil.copytree(built / "city", built / "deeper" / "city")
+    plan = run_pipeline(load_pipeline(path), dry_run=True)
+    assert not plan.ids("would run")  # same keys: cached
+    manifest = _manifest_dir(built / "deeper" / "ws")
+    ctx = StageContext(stage_name="features", params=None, inputs={}, out_dir=built / "out", partition={},
+                       dataset={"root": str(built / "city")},
+                       paths=RecordedPaths(project=built, workspace=built / "deeper" / "ws"))
+    m = get_kind("manifest").load_in(manifest, ctx)
+    assert m.root == (built / "city").resolve()
+    # and a run after the move reads the project's dataset, executing nothing
+    res = run_pipeline(load_pipeline(path))
+    assert res.ok and not res.ids("executed")
+
+
+def test_paths_inside_the_workspace_stay_relative_to_the_artifact(tmp_path):
+    from fpgs_flow.recorded_paths import RecordedPaths, rebased, resolve_recorded
+
+    ws = tmp_path / "p" / "ws"
+    art = ws / "artifacts" / "ingest" / "_" / "k" / "manifest"
+    paths = RecordedPaths(project=tmp_path / "p", workspace=ws)
+    undistorted = art / "undistorted"
+    synth = ws / "artifacts" / "synth" / "_" / "k2" / "dataset"
+    outside = tmp_path / "datasets" / "city"
+    for p in (undistorted, synth, outside):
+        p.mkdir(parents=True)
+    assert paths.record(undistorted, art) == "undistorted"
+    assert paths.record(synth, art) == "../../../../synth/_/k2/dataset"
+    assert paths.record(outside, art) == "project:../datasets/city"
+    assert resolve_recorded("project:../datasets/city", art, tmp_path / "p") == outside.resolve()
+    assert rebased("project:../datasets/city", art, tmp_path) == "project:../datasets/city"
+    assert RecordedPaths().record(outside, art) == "../../../../../../../datasets/city"  # no project: as before
