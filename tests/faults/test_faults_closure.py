@@ -176,7 +176,7 @@ def test_a_replaced_label_map_reruns_the_dictionary_under_a_new_key(tmp_path, ti
     assert second.ids("executed") == ["dictionary[style=sunset]"]
     assert second.artifacts["dictionary[style=sunset]"] != first.artifacts["dictionary[style=sunset]"]
     # a label map put beside the reference later is read first: that is a change too
-    shutil.copy(label_map, label_map.parents[2] / "images" / "ref_00.labels.png")
+    shutil.copy(label_map, label_map.parents[1] / "images" / "ref_00.labels.png")
     assert _plan(path) == {"dictionary[style=sunset]": "input changed (ref_00.labels.png)"}
 
 
