@@ -33,6 +33,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from fpgs_flow.engine.write_paths import url_problem
 from fpgs_flow.engine.yamlsource import YAMLSourceError, load_yaml_with_lines
 from fpgs_flow.errors import UserInputError
 from fpgs_flow.recorded_paths import logical_path
@@ -126,6 +127,14 @@ class DatasetSpec(BaseModel):
     @classmethod
     def _frames(cls, v: str | None) -> str | None:
         return checked_frame_range(v)
+
+    @field_validator("root")
+    @classmethod
+    def _root(cls, v: str) -> str:
+        problem = url_problem(v)
+        if problem:
+            raise ValueError(problem)
+        return v
 
     @field_validator("cameras", mode="before")
     @classmethod

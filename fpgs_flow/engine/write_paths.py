@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import errno
 import os
+import re
 from pathlib import Path
 
 from .yamlsource import shown
@@ -17,8 +18,25 @@ MAX_NAME_BYTES = 255
 MAX_PATH_DEPTH = 128
 
 
+#: "s3://", "gs://", "file://", ...: a URL, not a folder name with a colon
+_URL = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]*://")
+
+
+def url_problem(text: str) -> str | None:
+    """Why ``text`` cannot be taken as a path when it is a URL: object-store
+    workspaces and dataset roots are not supported yet, and a URL taken as a
+    relative path would silently be a local folder named ``s3:``."""
+    if _URL.match(text):
+        return (f"{shown(text)} is a URL; workspaces, dataset roots and publish destinations must be local "
+                f"(or mounted) folders for now: object storage is not supported yet")
+    return None
+
+
 def path_problem(text: str) -> str | None:
     """Why ``text`` (a path as written in a pipeline) cannot be a path, or None."""
+    problem = url_problem(text)
+    if problem:
+        return problem
     if "\0" in text:
         return f"{shown(text)} holds a NUL character"
     bad = next((c for c in text if not c.isprintable()), None)
