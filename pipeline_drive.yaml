@@ -2,7 +2,9 @@
 # use from data_manifests/sample_drive.yaml), reconstructed per sequence as
 # time-variant Gaussians (static background + one Gaussian set per moving
 # car, placed by its per-frame 3D box), restyled per (sequence, style), and
-# rendered as a PNG sequence + mp4 with a .ply of the scene at one frame.
+# rendered as a PNG sequence + mp4 with a .ply of the scene at one frame,
+# and written out per style as an augmented KITTI-360 dataset (every posed
+# frame of cameras 00 and 01, the source's labels, poses and calibration).
 #
 #   FPGS_FLOW_WEIGHTS=../shared/weights fpgs-flow batch-stylize pipeline_drive.yaml
 #   FPGS_FLOW_WEIGHTS=../shared/weights fpgs-flow batch-stylize pipeline_drive.yaml --styles MY_STYLES/
@@ -16,6 +18,8 @@ workspace: workspace/drive
 dataset: data_manifests/sample_drive.yaml
 # one style per sub-folder of the drive's styles/ (sunset, winter, night)
 styles: workspace/datasets/sample_drive/styles
+# the augmented frames of a (sequence, style) render in this many parallel tasks
+view_chunks: 2
 
 stages:
   - name: ingest
@@ -71,9 +75,24 @@ stages:
     inputs: {store: stylize.store, boxes: reconstruct, manifest: ingest.manifest}
     params: {frames: all, camera: "00", fps: 10, sh_degree: 0}
 
+  # augmented dataset: every posed frame of both cameras at the source
+  # resolution, in view_chunks parallel parts, assembled per style into one
+  # KITTI-360 tree of all sequences (docs/dynamic.md, Augmented datasets)
+  - name: augment_frames
+    uses: augment_frames
+    partition: sequence_style_chunk
+    inputs: {store: stylize.store, boxes: reconstruct, manifest: ingest.manifest}
+    params: {cameras: ["00", "01"], sh_degree: 0}
+
+  - name: augment
+    uses: augment_dataset
+    partition: style
+    inputs: {frames: augment_frames.frames, manifest: ingest.manifest}
+
 publish:
   outputs/drive/{sequence}/{style}.mp4: frames.video.mp4
   outputs/drive/{sequence}/{style}.ply: frames.scene.ply
+  outputs/drive_kitti360/{style}: augment.dataset
 
 scheduler:
   workers: 0

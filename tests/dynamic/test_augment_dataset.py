@@ -1,0 +1,224 @@
+"""Augmented KITTI-360 datasets (augment_frames + augment_dataset, issue 34
+item 5) on the tiny synthetic drive: the published tree reads back through
+`fpgs-flow ingest kitti360` as the source does, its images are the stylised
+renders, unposed frames are listed and bad params are one-line errors."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+SEQ = "2013_05_28_drive_0000_sync"
+WEIGHTS = Path(__file__).resolve().parents[3] / "shared" / "weights"
+
+PIPELINE = """workspace: ws
+dataset: drive.yaml
+styles: styles
+view_chunks: 2
+stages:
+  - {name: ingest, uses: ingest, partition: sequence}
+  - name: recon
+    uses: reconstruct_4d
+    partition: sequence
+    inputs: {manifest: ingest.manifest}
+    params: {iterations: 5, sh_degree: 0, densify_from: 1000, random_points_per_box: 100, checkpoint_every: 0}
+  - {name: dictionary, uses: style_dictionary, partition: style, params: {semantic: false}}
+  - name: stylize
+    uses: stylize
+    partition: sequence_style
+    inputs: {store: recon.store, dictionary: dictionary}
+    params: {semantic: false}
+  - name: frames
+    uses: render_frames
+    partition: sequence_style
+    inputs: {store: stylize.store, boxes: recon, manifest: ingest.manifest}
+    params: {frames: all, camera: "01", video: false, sh_degree: 0}
+  - name: augment_frames
+    uses: augment_frames
+    partition: sequence_style_chunk
+    inputs: {store: stylize.store, boxes: recon, manifest: ingest.manifest}
+    params: {sh_degree: 0}
+  - name: augment
+    uses: augment_dataset
+    partition: style
+    inputs: {frames: augment_frames.frames, manifest: ingest.manifest}
+publish:
+  out/{style}: augment.dataset
+"""
+
+
+def _artifact(ws: Path, stage: str, label: str) -> Path:
+    (folder,) = [p for p in (ws / "artifacts" / stage / label).iterdir() if not p.name.startswith(".")]
+    return folder
+
+
+@pytest.fixture(scope="module")
+def built(tiny_drive, tmp_path_factory):
+    """The tiny drive, stylised (one style) and written out as an augmented
+    dataset through the engine, in 2 chunks."""
+    if not WEIGHTS.is_dir():
+        pytest.skip("needs ../shared/weights")
+    from fpgs_flow.engine.config import load_pipeline
+    from fpgs_flow.engine.execute import run_pipeline
+
+    d = tmp_path_factory.mktemp("augment")
+    shutil.copytree(tiny_drive / "styles" / "sunset" / "images", d / "styles" / "sunset" / "images")
+    (d / "drive.yaml").write_text(f"name: d\nreader: kitti360\nroot: {tiny_drive}\nsequences: [{SEQ}]\ntest_every: 4\n")
+    (d / "pipeline.yaml").write_text(PIPELINE)
+    old = os.environ.get("FPGS_FLOW_WEIGHTS")
+    os.environ["FPGS_FLOW_WEIGHTS"] = str(WEIGHTS)
+    try:
+        res = run_pipeline(load_pipeline(d / "pipeline.yaml"))
+    finally:
+        os.environ.pop("FPGS_FLOW_WEIGHTS") if old is None else os.environ.__setitem__("FPGS_FLOW_WEIGHTS", old)
+    assert res.ok, res.errors
+    assert sum(1 for k in res.statuses if k.startswith("augment_frames[")) == 2
+    return d
+
+
+def _ingest(root: Path, out: Path, *extra: str) -> list[dict]:
+    import pyarrow.parquet as pq
+    from typer.testing import CliRunner
+
+    from fpgs_flow.cli.app import app
+
+    r = CliRunner().invoke(app, ["ingest", "kitti360", str(root), "--sequence", SEQ, "--test-every", "4",
+                                 "--out", str(out), *extra])
+    assert r.exit_code == 0, r.output
+    return pq.read_table(out / "frames.parquet").to_pylist()
+
+
+def test_the_augmented_tree_reads_back_as_the_source(built, tiny_drive, tmp_path):
+    import pyarrow.parquet as pq
+
+    tree = built / "out" / "sunset"
+    assert tree.is_symlink() and (tree / "calibration" / "perspective.txt").is_file()
+    aug, src = _ingest(tree, tmp_path / "a"), _ingest(tiny_drive, tmp_path / "s")
+    # same frame ids, poses, splits, intrinsics, image and label paths, row by row
+    assert len(aug) == len(src) == 12 and aug == src
+    assert pq.read_table(tmp_path / "a" / "objects.parquet").equals(pq.read_table(tmp_path / "s" / "objects.parquet"))
+    for r in aug:  # both cameras, named as in the source
+        assert (tree / r["image_path"]).is_file() and r["semantic_path"] and (tree / r["semantic_path"]).is_file()
+    # the source's files are hard links (one file system here), not copies
+    rel = f"data_poses/{SEQ}/poses.txt"
+    assert os.stat(tree / rel).st_ino == os.stat(tiny_drive / rel).st_ino
+    info = json.loads((tree / "augmentation.json").read_text())["sequences"][SEQ]
+    assert info["cameras"] == ["00", "01"] and info["images"] == 12
+
+
+def test_the_augmented_frames_are_the_stylised_renders(built, tiny_drive, tmp_path):
+    import cv2
+    import torch
+
+    from fpgs_flow.data.ingest import ingest_sequences
+    from fpgs_flow.dynamic.boxes import BoxTracks
+    from fpgs_flow.dynamic.render import camera_at, render_at
+    from fpgs_flow.gaussians.tensors import GaussianTensors
+
+    ws, tree = built / "ws", built / "out" / "sunset"
+    label = f"sequence={SEQ},style=sunset"
+    rendered = sorted((_artifact(ws, "frames", label) / "frames").glob("frame_*.png"))
+    assert len(rendered) == 6
+    for p in rendered:  # render_frames of the stylised store, camera 01
+        a = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+        b = cv2.imread(str(tree / f"data_2d_raw/{SEQ}/image_01/data_rect/{int(p.stem[6:]):010d}.png"), cv2.IMREAD_UNCHANGED)
+        src = cv2.imread(str(tiny_drive / f"data_2d_raw/{SEQ}/image_01/data_rect/{int(p.stem[6:]):010d}.png"))
+        assert a.shape == b.shape == src.shape and np.array_equal(a, b)
+    # camera 00, frame 5: the same frame rendered here
+    g = GaussianTensors.from_store(_artifact(ws, "stylize", label) / "store")
+    tracks = BoxTracks.load(_artifact(ws, "recon", f"sequence={SEQ}") / "boxes.json")
+    rows = ingest_sequences(tiny_drive, [SEQ], tmp_path / "m").frame_rows()
+    with torch.no_grad():
+        fr = render_at(g, tracks, camera_at(rows, 5, "00"), 5.0, sh_degree=0, background=(0.0, 0.0, 0.0))
+    want = (np.clip(fr.rgb, 0, 1) * 255.0 + 0.5).astype(np.uint8)
+    got = cv2.imread(str(tree / f"data_2d_raw/{SEQ}/image_00/data_rect/0000000005.png"))[..., ::-1]
+    assert np.array_equal(got, want) and want.std() > 1  # not a blank frame
+
+
+def _run(fn, params, inputs, out, partition):
+    from fpgs_flow.engine import StageContext
+
+    out.mkdir(parents=True)
+    getattr(fn, "fn", fn)(StageContext(stage_name="x", params=params, inputs=inputs, out_dir=out, partition=partition))
+    return out
+
+
+def test_an_unposed_frame_is_listed_not_dropped(built, tiny_drive, tmp_path):
+    from fpgs_flow.data.ingest import ingest_sequences
+    from fpgs_flow.data.kitti360 import read_kitti360
+    from stages.augment_dataset import (
+        AugmentDatasetParams,
+        AugmentFramesParams,
+        augment_dataset,
+        augment_frames,
+    )
+
+    src = tmp_path / "src"
+    shutil.copytree(tiny_drive, src, ignore=shutil.ignore_patterns("styles"))
+    for name in ("poses.txt", "cam0_to_world.txt"):  # frame 5 loses its pose
+        f = src / "data_poses" / SEQ / name
+        f.write_text("".join(line for line in f.read_text().splitlines(True) if line.split()[0] != "5"))
+    man = tmp_path / "manifest"
+    ingest_sequences(src, [SEQ], man, frames="3:7")
+    ws = built / "ws"
+    label = f"sequence={SEQ},style=sunset"
+    store, rec = _artifact(ws, "stylize", label) / "store", _artifact(ws, "recon", f"sequence={SEQ}")
+    fr = _run(augment_frames, AugmentFramesParams(cameras=["00"]), {"store": store, "boxes": rec, "manifest": man},
+              tmp_path / "frames", {"sequence": SEQ})
+    ds = _run(augment_dataset, AugmentDatasetParams(link="copy"), {"frames": fr / "frames", "manifest": man},
+              tmp_path / "ds", {})
+    tree = ds / "dataset"
+    listed = json.loads((tree / "augmentation.json").read_text())["sequences"][SEQ]["not_rendered"]
+    reasons = {r["frame"]: r["reason"] for r in listed}
+    assert all(r["camera"] == "00" for r in listed) and sorted(reasons) == [0, 1, 2, 5]
+    assert reasons[5] == reasons[0] == f"no pose in data_poses/{SEQ}/poses.txt"
+    assert reasons[2] == "outside the ingested frames 3:7"  # posed, but not in the ingested range
+    made = sorted(p.name for p in (tree / f"data_2d_raw/{SEQ}/image_00/data_rect").iterdir())
+    assert made == [f"{f:010d}.png" for f in (3, 4, 6, 7)] and not (tree / f"data_2d_raw/{SEQ}/image_01").exists()
+    assert os.stat(tree / "calibration" / "perspective.txt").st_ino != os.stat(src / "calibration" / "perspective.txt").st_ino
+    back = read_kitti360(tree, SEQ, frames="3:7", cameras=["00"])
+    assert [r["frame_index"] for r in back.frames] == [3, 4, 6, 7]
+
+
+def test_bad_params_and_missing_frames_are_one_line_errors(built, tiny_drive, tmp_path):
+    from pydantic import ValidationError
+
+    from fpgs_flow.data.ingest import ingest_sequences
+    from fpgs_flow.engine import StageError
+    from fpgs_flow.engine.config import load_pipeline
+    from fpgs_flow.engine.yamlsource import PipelineError
+    from fpgs_flow.errors import UserInputError
+    from stages.augment_dataset import (
+        AugmentDatasetParams,
+        AugmentFramesParams,
+        augment_dataset,
+        augment_frames,
+    )
+
+    with pytest.raises(ValidationError, match="camera '05' is not a KITTI-360 perspective camera"):
+        AugmentFramesParams(cameras=["05"])
+    bad = built / "bad.yaml"
+    bad.write_text(PIPELINE.replace("params: {sh_degree: 0}", 'params: {sh_degree: 0, cameras: ["02"]}'))
+    with pytest.raises(PipelineError) as exc:
+        load_pipeline(bad)
+    assert len(str(exc.value).splitlines()) == 1 and "bad.yaml:" in str(exc.value) and "'02'" in str(exc.value)
+    # a camera the ingest did not read, named with the manifest
+    man = tmp_path / "manifest"
+    ingest_sequences(tiny_drive, [SEQ], man, cameras=["00"])
+    ws = built / "ws"
+    store = _artifact(ws, "stylize", f"sequence={SEQ},style=sunset") / "store"
+    rec = _artifact(ws, "recon", f"sequence={SEQ}")
+    with pytest.raises((UserInputError, StageError)) as exc:  # a stage's project error: the task's one line
+        _run(augment_frames, AugmentFramesParams(), {"store": store, "boxes": rec, "manifest": man}, tmp_path / "f", {})
+    assert len(str(exc.value).splitlines()) == 1 and "no frames of camera '01'" in str(exc.value)
+    # one chunk of two: the tree would lack frames, so it is not written
+    part = _artifact(ws, "augment_frames", f"chunk=c000of002,sequence={SEQ},style=sunset") / "frames"
+    full = tmp_path / "full"
+    ingest_sequences(tiny_drive, [SEQ], full)
+    with pytest.raises((UserInputError, StageError), match="is not rendered"):
+        _run(augment_dataset, AugmentDatasetParams(), {"frames": part, "manifest": full}, tmp_path / "d", {})
