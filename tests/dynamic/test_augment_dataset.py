@@ -222,3 +222,49 @@ def test_bad_params_and_missing_frames_are_one_line_errors(built, tiny_drive, tm
     ingest_sequences(tiny_drive, [SEQ], full)
     with pytest.raises((UserInputError, StageError), match="is not rendered"):
         _run(augment_dataset, AugmentDatasetParams(), {"frames": part, "manifest": full}, tmp_path / "d", {})
+
+
+def _source(root: Path, seqs: list[str], calibration: str = "P_rect_00: 1 0 0 0 0 1 0 0 0 0 1 0\n") -> None:
+    (root / "calibration").mkdir(parents=True)
+    (root / "calibration" / "perspective.txt").write_text(calibration)
+    for s in seqs:
+        (root / "data_poses" / s).mkdir(parents=True)
+        (root / "data_poses" / s / "poses.txt").write_text("".join(f"{f} {' '.join(['0'] * 12)}\n" for f in (0, 1, 2)))
+        d = root / "data_2d_raw" / s / "image_00" / "data_rect"
+        d.mkdir(parents=True)
+        for f in range(4):  # frame 3 has no pose
+            (d / f"{f:010d}.png").write_bytes(b"source")
+
+
+def _part(folder: Path, seq: str, frames: list[int]) -> Path:
+    entries = []
+    for f in frames:
+        rel = f"image_00/data_rect/{f:010d}.png"
+        (folder / rel).parent.mkdir(parents=True, exist_ok=True)
+        (folder / rel).write_bytes(f"render {seq} {f}".encode())
+        entries.append({"frame": f, "camera": "00", "image": rel})
+    (folder / "frames.json").write_text(json.dumps({"sequence": seq, "cameras": ["00"], "frames": entries}))
+    return folder
+
+
+def test_sequences_of_one_style_share_one_tree_and_its_calibration(tmp_path):
+    from fpgs_flow.dynamic.augment import SequenceSource, assemble_augmented_dataset
+    from fpgs_flow.errors import UserInputError
+
+    _source(tmp_path / "src", ["a", "b"])
+    posed = [("00", f) for f in (0, 1, 2)]
+    sources = [SequenceSource(s, tmp_path / "src", None, posed) for s in ("a", "b")]
+    parts = [_part(tmp_path / f"{s}{i}", s, [0, 2] if i == 0 else [1]) for s in ("a", "b") for i in (0, 1)]
+    summary = assemble_augmented_dataset(tmp_path / "tree", sources, parts, style="x")
+    tree = tmp_path / "tree"
+    for s in ("a", "b"):
+        assert (tree / f"data_2d_raw/{s}/image_00/data_rect/0000000001.png").read_bytes() == f"render {s} 1".encode()
+        assert summary["sequences"][s]["not_rendered"] == [{"frame": 3, "camera": "00", "reason": f"no pose in data_poses/{s}/poses.txt"}]
+    assert (tree / "calibration" / "perspective.txt").is_file() and summary["files"] == {"hard": 9, "copy": 0}  # 6 renders, calibration once, 2 pose files
+    # a second source with another calibration cannot share the tree
+    _source(tmp_path / "other", ["b"], calibration="P_rect_00: 2 0 0 0 0 2 0 0 0 0 1 0\n")
+    sources[1] = SequenceSource("b", tmp_path / "other", None, posed)
+    with pytest.raises(UserInputError, match="share one calibration"):
+        assemble_augmented_dataset(tmp_path / "tree2", sources, parts)
+    with pytest.raises(UserInputError, match="rendered by two parts"):
+        assemble_augmented_dataset(tmp_path / "tree3", sources[:1], parts[:2] + parts[:1])
