@@ -222,9 +222,12 @@ def synth_surfels(
     psnr: bool = typer.Option(False, "--psnr", help="Also render the test views and report the held-out PSNR."),
     overwrite: bool = OVERWRITE,
 ) -> None:
-    """Surfel Gaussians from the city's true depth, colour and normals: a trained-scene stand-in."""
+    """Surfel Gaussians from the true depth, colour and normals of a synthetic city, or of a drive (its moving
+    cars in their box frames, written as a 4D scene .ply): a trained-scene stand-in."""
     from .outputs import check_files
 
+    if (dataset / "drive.json").is_file():
+        return _drive_surfels(dataset, out, gaussians, max_views, fit_epochs, start, psnr, overwrite)
     if start is None and gaussians is None:
         raise typer.BadParameter("give the target count (or --from a scene to fit further)", param_hint="--gaussians")
     if start is not None and (gaussians is not None or max_views is not None or fit_epochs < 1):
@@ -264,6 +267,25 @@ def synth_surfels(
     if score is not None:
         typer.echo(f"held-out PSNR {score['mean_psnr']:.2f} dB over {len(score['views'])} test views "
                    f"(surface only {score['mean_surface_psnr']:.2f} dB); render {score['render_seconds']:.1f} s")
+
+
+def _drive_surfels(dataset: Path, out: Path, gaussians: Optional[int], max_views: Optional[int], fit_epochs: int,
+                   start: Optional[Path], psnr: bool, overwrite: bool) -> None:
+    from .drive_standin import drive_standin, report
+    from .outputs import check_files
+
+    if gaussians is not None or fit_epochs or start is not None:
+        raise typer.BadParameter("a drive's surfels are placed from every training view, not to a count or "
+                                 "fitted: give --max-views (static views) and --psnr only", param_hint="--dataset")
+    check_files([out], overwrite)
+    update, stop = _progress()
+    try:
+        facts, scores = replace_with(out, lambda p: drive_standin(dataset, p, max_views, psnr, update))
+    except USER_ERRORS as e:
+        stop()
+        _fail(e, out)
+    stop()
+    report(out, facts, scores)
 
 
 def register(app: typer.Typer) -> None:

@@ -48,7 +48,8 @@ def import_ply_cmd(
     for w in result.warnings:
         typer.echo(f"warning: {w}", err=True)
     rotated = ", SH rotated" if result.sh_rotated else ""
-    typer.echo(f"imported {result.n} Gaussians (SH degree {result.sh_degree}{rotated}) into {out}")
+    four_d = "" if result.instance_ids is None else f", 4D: {len(result.instance_ids)} instances in box-local coordinates"
+    typer.echo(f"imported {result.n} Gaussians (SH degree {result.sh_degree}{rotated}{four_d}) into {out}")
     if check is not None:
         typer.echo(f"registration: PSNR {check.pooled_psnr:.2f} dB over {len(check.frames)} training views "
                    f"(their flat mean colour: {check.pooled_flat_psnr:.2f} dB)")
@@ -84,9 +85,11 @@ def export_cmd(
     spz: Optional[Path] = typer.Option(None, "--spz", help="write a Niantic .spz here: about 10x smaller than the .ply and keeps the SH"),
     spz_version: int = typer.Option(3, "--spz-version", min=2, max=3, help="spz version to write: 3 keeps rotations finer than 2"),
     no_normals: bool = typer.Option(False, "--no-normals", help="omit nx ny nz (as gsplat's exporter)"),
+    instances: Optional[bool] = typer.Option(None, "--instances/--no-instances", help="--ply: the 4D scene format, with an int instance_id property (default: when the store holds instance Gaussians, as reconstruct_4d's)"),
     overwrite: bool = OVERWRITE,
 ) -> None:
-    """Export a Gaussian store as .ply, .splat and/or .spz."""
+    """Export a Gaussian store as .ply, .splat and/or .spz (a 4D store as the 4D scene .ply)."""
+    from fpgs_flow.dynamic.scene_ply import store_instance_ids
     from fpgs_flow.gaussians.ply import export_ply, export_splat
     from fpgs_flow.gaussians.spz import export_spz
     from fpgs_flow.gaussians.store import GaussianStore
@@ -96,12 +99,18 @@ def export_cmd(
     check_files([ply, splat, spz], overwrite)
     try:
         s = GaussianStore.open(store)
+        ids = store_instance_ids(s)
     except USER_ERRORS as exc:
         report_error(exc, code=1)
+    with_ids = bool(ids) if instances is None else instances
+    if ids and (splat is not None or spz is not None or not with_ids):
+        typer.echo(f"warning: {store}: {len(ids)} instances are in box-local coordinates, which a file without "
+                   "instance_id places near the origin (render_frames' scene.ply places them at one frame)", err=True)
     if ply is not None:
         with guard(*USER_ERRORS, code=1, path=ply):  # a store with NaN rows is refused as the importer would
-            replace_with(ply, lambda tmp: export_ply(s, tmp, normals=not no_normals))
-        typer.echo(f"wrote {s.n} Gaussians to {ply}")
+            replace_with(ply, lambda tmp: export_ply(s, tmp, normals=not no_normals, instance_ids=with_ids))
+        four_d = f" (4D: instance_id, {len(ids)} instances)" if with_ids else ""
+        typer.echo(f"wrote {s.n} Gaussians to {ply}{four_d}")
     if splat is not None:
         with guard(code=1, path=splat):
             replace_with(splat, lambda tmp: export_splat(s, tmp))

@@ -157,6 +157,8 @@ class ImportResult:
     sh_rotated: bool
     frame: Similarity | None
     warnings: list[str] = field(default_factory=list)
+    #: a 4D scene (an ``instance_id`` property): its instance ids >= 0; None: a static scene
+    instance_ids: list[int] | None = None
 
 
 def import_scene(ply: str | Path, out: str | Path, fmt: str = "inria", transforms: str | Path | None = None,
@@ -180,8 +182,12 @@ def import_scene(ply: str | Path, out: str | Path, fmt: str = "inria", transform
     from .ply import import_ply
 
     store = import_ply(ply, out, rows=rows, chunk_rows=chunk_rows, transform=mapper)
+    instances = store.attrs.get("instance_ids")
+    if instances is not None and frame is not None:  # the boxes are in the dataset frame, not nerfstudio's
+        raise UserInputError(f"{Path(ply).name}: a 4D scene (instance_id) must be in the dataset frame; "
+                             "export it without nerfstudio's normalisation and give no transforms file")
     rotated = frame is not None and frame.rotates and store.sh_degree >= 1
     store.update_attrs(imported={"format": fmt, "sh_rotated": rotated,
                                  "transforms": None if transforms is None else Path(transforms).name})
     return ImportResult(store=store, format=fmt, n=store.n, sh_degree=store.sh_degree, sh_rotated=rotated,
-                        frame=frame, warnings=warnings)
+                        frame=frame, warnings=warnings, instance_ids=instances)

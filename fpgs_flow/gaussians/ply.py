@@ -6,7 +6,10 @@ element): ``x y z nx ny nz f_dc_0..2 f_rest_0..(3K-1) opacity scale_0..2
 rot_0..3`` with raw (pre-activation) values; ``f_rest`` is channel-major
 (``f_rest_{c*K + k-1}`` is coefficient k of channel c). Reading goes by
 property name, so files with or without ``nx ny nz`` (gsplat's exporter) and
-with any SH degree 0..3 are accepted; other properties are ignored.
+with any SH degree 0..3 are accepted; other properties are ignored, except an
+integer ``instance_id`` (the 4D scene format, :mod:`fpgs_flow.dynamic.scene_ply`):
+the writers append it as ``property int instance_id`` when asked, and the
+importer reads it into the store's ``instance_id`` field.
 """
 
 from __future__ import annotations
@@ -51,47 +54,66 @@ def _chunk_to_records(chunk: dict[str, np.ndarray], names: list[str]) -> np.ndar
     return np.ascontiguousarray(rows)
 
 
-def ply_header(n: int, names: list[str]) -> bytes:
-    """The header of a binary little-endian .ply of ``n`` all-float32 vertices."""
+def ply_header(n: int, names: list[str], instance_ids: bool = False) -> bytes:
+    """The header of a binary little-endian .ply of ``n`` float32 vertices
+    (with ``instance_ids``, followed by an int32 ``instance_id``)."""
     lines = ["ply", "format binary_little_endian 1.0", f"element vertex {n}"]
-    lines += [f"property float {name}" for name in names] + ["end_header"]
-    return ("\n".join(lines) + "\n").encode("ascii")
+    lines += [f"property float {name}" for name in names]
+    lines += ["property int instance_id"] if instance_ids else []
+    return ("\n".join(lines + ["end_header"]) + "\n").encode("ascii")
+
+
+def _vertex_bytes(rows: np.ndarray, instance_ids: np.ndarray | None) -> bytes:
+    """The body bytes of float rows, each followed by its int32 instance id when given."""
+    if instance_ids is None:
+        return rows.tobytes()
+    rec = np.empty(len(rows), np.dtype([("f", "<f4", (rows.shape[1],)), ("instance_id", "<i4")]))
+    rec["f"], rec["instance_id"] = rows, instance_ids
+    return rec.tobytes()
 
 
 def export_ply(store: GaussianStore | str | Path, path: str | Path, normals: bool = True,
-               rows: int = DEFAULT_CHUNK_ROWS) -> int:
-    """Stream a store to a binary INRIA .ply; returns the number of rows."""
+               rows: int = DEFAULT_CHUNK_ROWS, instance_ids: bool = False) -> int:
+    """Stream a store to a binary INRIA .ply (``instance_ids``: with the
+    store's ``instance_id`` as an int property); returns the number of rows."""
     if not isinstance(store, GaussianStore):
         store = GaussianStore.open(store)
     names = ply_property_names(store.sh_degree, normals)
     fields = ["means", "sh_dc", "sh_rest", "opacity_logits", "log_scales", "quats"]
+    fields += ["instance_id"] if instance_ids else []
     scan = ValueScan()
     with open(path, "wb") as f:
-        f.write(ply_header(store.n, names))
+        f.write(ply_header(store.n, names, instance_ids))
         for _, _, chunk in store.iter_chunks(fields, rows):
             scan.add(store_columns(chunk))
             if scan.ok:  # past a bad row only counting goes on, to name them all
-                f.write(_chunk_to_records(chunk, names).tobytes())
+                f.write(_vertex_bytes(_chunk_to_records(chunk, names), chunk.get("instance_id")))
     if not scan.ok:
         Path(path).unlink()  # what this call wrote, a .ply fpgs-flow could not import again
         raise UserInputError(scan.message(f"{store.path}: not exported as a .ply"))
     return store.n
 
 
-def write_tensors_ply(gaussians, path: str | Path, rows: int = DEFAULT_CHUNK_ROWS, normals=None) -> int:
+def write_tensors_ply(gaussians, path: str | Path, rows: int = DEFAULT_CHUNK_ROWS, normals=None,
+                      instance_ids: bool = False) -> int:
     """Write Gaussian tensors as a binary INRIA .ply (the bytes
     :func:`export_ply` writes for the same rows), converted ``rows`` at a
-    time; ``normals`` (N, 3) fill ``nx ny nz`` (zeros without). Returns the
-    number of rows."""
+    time; ``normals`` (N, 3) fill ``nx ny nz`` (zeros without);
+    ``instance_ids``: with ``gaussians.instance_ids`` (-1 where None) as an
+    int property. Returns the number of rows."""
     g = gaussians
     names = ply_property_names(g.sh_degree, True)
+    ids = None
+    if instance_ids:
+        ids = (g.instance_ids.detach().cpu().numpy().astype(np.int32) if g.instance_ids is not None
+               else np.full(g.n, -1, np.int32))
 
     def a(x, start: int, stop: int) -> np.ndarray:
         return x[start:stop].detach().cpu().float().numpy()
 
     scan = ValueScan()
     with open(path, "wb") as f:
-        f.write(ply_header(g.n, names))
+        f.write(ply_header(g.n, names, instance_ids))
         for start in range(0, g.n, rows):
             stop = min(start + rows, g.n)
             chunk = {"means": a(g.means, start, stop), "sh_dc": a(g.sh[:, 0, :], start, stop),
@@ -100,7 +122,7 @@ def write_tensors_ply(gaussians, path: str | Path, rows: int = DEFAULT_CHUNK_ROW
                      "normals": None if normals is None else a(normals, start, stop)}
             scan.add(store_columns(chunk))
             if scan.ok:
-                f.write(_chunk_to_records(chunk, names).tobytes())
+                f.write(_vertex_bytes(_chunk_to_records(chunk, names), None if ids is None else ids[start:stop]))
     if not scan.ok:
         Path(path).unlink()
         raise UserInputError(scan.message(f"cannot write {path}"))
@@ -257,7 +279,9 @@ def import_ply(path: str | Path, out: str | Path, rows: int = DEFAULT_CHUNK_ROWS
     check_body_size(path, ply)
     used = _REQUIRED + [f"f_rest_{i}" for i in range(n_rest)]
     check_values(path, ply, vert, used, max(rows, 1))  # before anything is written
-    store = GaussianStore.create(out, n, sh_degree=degree, chunk_rows=chunk_rows, attrs={"source": path.name})
+    instances = _instance_ids(path, vert) if "instance_id" in props else None
+    attrs = {"source": path.name, **({"instance_ids": instances} if instances is not None else {})}
+    store = GaussianStore.create(out, n, sh_degree=degree, chunk_rows=chunk_rows, attrs=attrs)
 
     def col(block: np.ndarray, names: list[str]) -> np.ndarray:
         return np.stack([np.asarray(block[nm], dtype=np.float32) for nm in names], axis=1)
@@ -275,8 +299,23 @@ def import_ply(path: str | Path, out: str | Path, rows: int = DEFAULT_CHUNK_ROWS
             "log_scales": col(block, ["scale_0", "scale_1", "scale_2"]),
             "quats": col(block, ["rot_0", "rot_1", "rot_2", "rot_3"]),
         }
+        if instances is not None:
+            fields["instance_id"] = np.asarray(block["instance_id"], dtype=np.int32)
         store.write_rows(start, fields if transform is None else transform(fields))
     return store
+
+
+def _instance_ids(path: Path, vert: np.ndarray) -> list[int]:
+    """The instance ids >= 0 of an ``instance_id`` property (ascending); an
+    id that is not an integer of at least -1 is refused."""
+    col = vert["instance_id"]
+    if col.dtype.kind not in "iu":
+        raise UserInputError(f"{path}: property instance_id is {col.dtype}, not an integer (int, -1 = static)")
+    lo, hi = (int(col.min()), int(col.max())) if len(col) else (-1, -1)
+    if lo < -1 or hi > np.iinfo(np.int32).max:
+        raise UserInputError(f"{path}: instance_id values {lo}..{hi} are outside -1..{np.iinfo(np.int32).max} "
+                             "(-1 = static, >= 0 an instance)")
+    return [int(i) for i in np.unique(col) if i >= 0]
 
 
 def export_splat(store: GaussianStore | str | Path, path: str | Path, rows: int = DEFAULT_CHUNK_ROWS) -> int:

@@ -121,6 +121,9 @@ def check_registration(gaussians: Any, manifest: Any, views: int = 4, *, min_gai
     if not chosen:
         raise UserInputError(f"{manifest.path}: no frames to check the scene's registration against")
     psnr, flat, mses, flat_mses = [], [], [], []
+    # a 4D scene's instances are box-local (no boxes here): the static part tells whether it lines up
+    ids = getattr(gaussians, "instance_ids", None)
+    hide_instances = {} if ids is not None and bool((ids >= 0).any()) else None
     for r in chosen:
         cam = Camera.from_row(r)
         scale = min(1.0, max_side / max(cam.width, cam.height))
@@ -128,7 +131,8 @@ def check_registration(gaussians: Any, manifest: Any, views: int = 4, *, min_gai
             cam = cam.scaled(scale)
         image = torch.from_numpy(load_image(manifest.image_file(r), cam, r.get("distortion"), scale))
         with torch.no_grad():
-            out = render(gaussians, cam, background=tuple(background), backend=backend).rgb.clamp(0, 1).cpu()
+            out = render(gaussians, cam, background=tuple(background), backend=backend,
+                         instance_transforms=hide_instances).rgb.clamp(0, 1).cpu()
         mse = float(((out.double() - image.double()) ** 2).mean())
         flat_mse = float(image.double().reshape(-1, 3).var(dim=0, unbiased=False).mean())
         mses.append(mse)

@@ -49,10 +49,11 @@ def apply_instance_transforms(gaussians: GaussianTensors, transforms: Mapping[in
     object frame (for SH). ``transforms`` maps instance id -> 4x4
     object-to-world at this time (scale may be baked into the 3x3 part, as
     KITTI-360 boxes do; a torch tensor keeps its autograd graph); rows of
-    instances missing from it are hidden."""
+    instances missing from it are hidden, all of them when it is empty (a
+    frame no box is annotated at); None leaves every row where it is."""
     means = gaussians.means
     covars = covariance_3d(gaussians.quats, gaussians.log_scales)
-    if not transforms or gaussians.instance_ids is None:
+    if transforms is None or gaussians.instance_ids is None:
         return means, covars, None
     dt, dev = means.dtype, means.device
     ids = gaussians.instance_ids
