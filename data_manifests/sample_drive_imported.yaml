@@ -1,7 +1,7 @@
 # The sample drive with a 4D scene trained elsewhere (docs/dynamic.md, 4D scene
 # format): here the drive's surfel stand-in, made once with
 #   fpgs-flow synth drive --size small --seed 0 --out workspace/datasets/sample_drive
-#   fpgs-flow synth surfels --dataset workspace/datasets/sample_drive --max-views 8 --out workspace/datasets/sample_drive_4d.ply
+#   fpgs-flow synth surfels --dataset workspace/datasets/sample_drive --max-views 16 --out workspace/datasets/sample_drive_4d.ply
 # A drive trained with VEGS or Street Gaussians goes in the same place once
 # written in the 4D scene format (instance_id per Gaussian, instances in
 # their box's unit cube).

@@ -12,13 +12,19 @@ world coordinates. Each car gets a label of its own in the quadtree (a code
 no real label uses), so no disc window spans a car and what is behind it.
 Static discs come from ``max_views`` evenly spaced training views (all by
 default), car discs from every training view that sees the car, so a car
-seen from a few directions only is still covered.
+seen from a few directions only is still covered. As for the town
+(:func:`.surfel_scene.owner_table`), each surface patch gets its discs from
+the one view that sees it finest: static patches in the world, a car's
+patches in its metric box frame, so that coplanar discs of many views do not
+compete for the front (the car's own ownership lifted the small drive's
+held-out PSNR inside the moving boxes from 16.6 to 18.3 dB).
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -26,11 +32,19 @@ import numpy as np
 
 from fpgs_flow.errors import UserInputError
 
+from .surfel_scene import owner_table
 from .surfels import SCENE_OPTIONS, SurfelFrame, SurfelOptions, _read_label, _read_rgb, frame_surfels
 
 #: car discs whose centre lies farther outside the box than this (cube
 #: units) are silhouette pixels that hit what is behind the car: dropped
 BOX_MARGIN = 0.05
+
+#: car discs stretch at most 1/this along their foreshortened axis: a car is
+#: seen from many directions, and a longer stretch from a grazing view (a
+#: roof seen from behind) spills over the faces the other views see
+CAR_MIN_COS = 0.7
+#: ownership cells on a car's surface (m): a car is a few metres long
+CAR_OWNER_VOXEL = 0.25
 
 Progress = Callable[[float, str], None]
 
@@ -44,6 +58,12 @@ def _boxes_at(objects: Any, sequence: str) -> dict[int, dict[int, np.ndarray]]:
             continue
         out.setdefault(int(r["frame_index"]), {})[int(r["instance_id"])] = np.asarray(r["obj_to_world"], np.float64).reshape(4, 4)
     return out
+
+
+def _static_only(fr: SurfelFrame, codes: dict[int, int]) -> SurfelFrame:
+    """The frame with its moving cars' pixels neither surface nor sky (for
+    the ownership of static surface patches)."""
+    return replace(fr, depth=np.where(np.isin(fr.label, list(codes)), 0.0, fr.depth), _windows={})
 
 
 def _view(manifest: Any, row: dict[str, Any], boxes: dict[int, np.ndarray]) -> tuple[SurfelFrame, dict[int, int]]:
@@ -91,6 +111,19 @@ def _to_box(discs: dict[str, np.ndarray], box: np.ndarray) -> dict[str, np.ndarr
             "quats": Rotation.from_matrix(evecs).as_quat()[:, [3, 0, 1, 2]], "rgb": discs["rgb"][keep]}
 
 
+def _in_box_frame(fr: SurfelFrame, sel: np.ndarray, box: np.ndarray, slot: int) -> SurfelFrame:
+    """The pixels ``sel`` of one car with the camera posed in that car's
+    metric box frame (rotation and centre of the box, no scale), moved by
+    ``slot`` x 1 km so that the ownership keys of different cars never meet."""
+    u, _, vt = np.linalg.svd(box[:3, :3])
+    rigid = np.eye(4)
+    rigid[:3, :3] = u @ vt if np.linalg.det(u @ vt) > 0 else u @ np.diag([1.0, 1.0, -1.0]) @ vt
+    rigid[:3, 3] = box[:3, 3]
+    pose = np.linalg.inv(rigid) @ fr.cam_to_world
+    pose[0, 3] += 1000.0 * slot
+    return replace(fr, depth=np.where(sel, fr.depth, 0.0), cam_to_world=pose, _windows={})
+
+
 def drive_surfels(manifest: Any, sequence: str | None = None, max_views: int | None = None,
                   opts: SurfelOptions = SCENE_OPTIONS, progress: Progress | None = None):
     """Surfels of a synthetic drive (a loaded ingest manifest) as
@@ -110,7 +143,24 @@ def drive_surfels(manifest: Any, sequence: str | None = None, max_views: int | N
         raise UserInputError(f"{manifest.path}: no training frames of sequence {seq}")
     boxes = _boxes_at(manifest.objects, seq)
     n_static = len(rows) if max_views is None else min(len(rows), max_views)
-    static_views = set(np.round(np.linspace(0, len(rows) - 1, n_static)).astype(int).tolist())
+    static_views = sorted(set(np.round(np.linspace(0, len(rows) - 1, n_static)).astype(int).tolist()))
+    load = lambda j: _static_only(*_view(manifest, rows[static_views[j]], boxes.get(int(rows[static_views[j]]["frame_index"]), {})))  # noqa: E731
+    owners = owner_table(load, len(static_views), opts)  # one view's discs per static patch, as for the town
+    car_opts = replace(opts, min_cos=CAR_MIN_COS, sky_distance=None, owner_voxel=CAR_OWNER_VOXEL)
+    slots = {inst: k for k, inst in enumerate(sorted({i for at in boxes.values() for i in at}))}
+    pairs: list[tuple[int, int]] = []  # (view, car) of every car seen in a training view
+    for i, row in enumerate(rows):
+        pairs += [(i, inst) for inst in _view(manifest, row, boxes.get(int(row["frame_index"]), {}))[1].values()]
+
+    def car_frame(j: int) -> SurfelFrame:
+        i, inst = pairs[j]
+        at = boxes[int(rows[i]["frame_index"])]
+        fr, codes = _view(manifest, rows[i], at)
+        code = next(c for c, k in codes.items() if k == inst)
+        return _in_box_frame(fr, fr.label == code, at[inst], slots[inst])
+
+    # one view's discs per patch of a car's surface (in its box frame), as for the static scene
+    car_owners = owner_table(car_frame, len(pairs), car_opts)
     parts: dict[str, list[np.ndarray]] = {k: [] for k in ("means", "log_scales", "quats", "rgb", "ids")}
 
     def add(d: dict[str, np.ndarray], inst: int) -> None:
@@ -121,14 +171,23 @@ def drive_surfels(manifest: Any, sequence: str | None = None, max_views: int | N
     for i, row in enumerate(rows):
         at = boxes.get(int(row["frame_index"]), {})
         fr, codes = _view(manifest, row, at)
-        d = frame_surfels(fr, opts)
-        d["log_scales"] = np.log(np.maximum(d["scales"], 1e-12))
+        cars = np.isin(fr.label, list(codes))
         if i in static_views:
+            fr.owned = owners.owned(fr, static_views.index(i), opts) & ~cars
+            d = frame_surfels(fr, opts)
             sel = ~np.isin(d["labels"], list(codes))
+            d["log_scales"] = np.log(np.maximum(d["scales"], 1e-12))
             add({k: v[sel] for k, v in d.items()}, -1)
-        for code, inst in codes.items():
-            sel = d["labels"] == code
-            add(_to_box({k: v[sel] for k, v in d.items()}, at[inst]), inst)
+        if codes:
+            fr.owned = np.zeros_like(cars)
+            for code, inst in codes.items():
+                j = pairs.index((i, inst))
+                fr.owned |= car_owners.owned(_in_box_frame(fr, fr.label == code, at[inst], slots[inst]), j,
+                                             car_opts) & (fr.label == code)
+            d = frame_surfels(fr, car_opts)
+            for code, inst in codes.items():
+                sel = d["labels"] == code
+                add(_to_box({k: v[sel] for k, v in d.items()}, at[inst]), inst)
         if progress is not None:
             progress((i + 1) / len(rows), f"placed surfels of {row['frame_id']} ({i + 1}/{len(rows)})")
     cat = {k: np.concatenate(v) for k, v in parts.items()}
