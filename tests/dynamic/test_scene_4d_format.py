@@ -207,3 +207,20 @@ def test_standin_cars_lie_in_their_boxes_and_cover_their_pixels(drive_manifest, 
     assert cars.sum() > 20 and (weight[cars] > 0.5).mean() > 0.9  # the cars' pixels are drawn by their Gaussians
     inside = cv2.dilate(box_mask(cam, tf).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
     assert weight[inside].sum() / weight.sum() > 0.97  # and (their splats' tails aside) nothing outside their boxes
+
+
+def test_synth_surfels_of_a_drive_writes_the_4d_ply_and_scores_it(tiny_drive, tmp_path):
+    from typer.testing import CliRunner
+
+    from fpgs_flow.cli.app import app
+    from fpgs_flow.gaussians.importers import import_scene
+
+    out = tmp_path / "drive_4d.ply"
+    r = CliRunner().invoke(app, ["synth", "surfels", "--dataset", str(tiny_drive), "--out", str(out),
+                                 "--max-views", "2", "--psnr"])
+    assert r.exit_code == 0, r.output
+    assert "on 2 moving cars in their box frames" in r.output and "inside the moving boxes" in r.output
+    assert import_scene(out, tmp_path / "store").instance_ids == [26009, 26010]
+    r = CliRunner().invoke(app, ["synth", "surfels", "--dataset", str(tiny_drive), "--out", str(tmp_path / "x.ply"),
+                                 "--gaussians", "1000"])
+    assert r.exit_code != 0 and "--max-views" in r.output and not (tmp_path / "x.ply").exists()
