@@ -51,7 +51,7 @@ class RenderFramesParams(StageParams):
 
 
 # version 2: no empty video.mp4 when video is off (an optional output)
-@stage("render_frames", version="2", params=RenderFramesParams,
+@stage("render_frames", version="3", params=RenderFramesParams,
        inputs={"store": "gaussians", "boxes": "boxes", "manifest": "manifest"},
        outputs={"frames": "frames", "video.mp4": Output("video", optional=True), "scene.ply": "ply",
                 "frames_ply": "frames"},
@@ -90,7 +90,8 @@ def render_frames(ctx: StageContext[RenderFramesParams]) -> None:
     plys = write_ply_sequence(g, tracks, frames if p.ply_frames else [], ctx.output("frames_ply"),
                               progress=lambda f, msg: ctx.progress(0.45 + 0.45 * f, msg))
     write_json(ctx.output("frames") / "_info.json",
-               {"sequence": seq, "camera": p.camera, "frames": frames, "ply_frame": ply_frame, "store": str(store.path),
+               {"sequence": seq, "camera": p.camera, "frames": frames, "ply_frame": ply_frame,
+                "store": ctx.paths.record(store.path, ctx.output("frames")),  # no machine path in the bytes
                 "partition": dict(ctx.partition),
                 **({"ply_frames": {pl.name: f for pl, f in zip(plys, frames)}} if plys else {})})
     ctx.record(frames=len(frames), ply_frame=ply_frame, n_gaussians=g.n, ply_gaussians=ply_gaussians,
