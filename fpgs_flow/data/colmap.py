@@ -15,14 +15,13 @@ Fisheye and other models are refused.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
 from fpgs_flow.errors import UserInputError
 from fpgs_flow.imagefiles import IMAGE_SUFFIXES
 
-from .common import DEPTH_DIRS, SEMANTIC_DIRS, ImageChecker, check_rigid, check_size, find_sidecar, split_for
+from .common import DEPTH_DIRS, SEMANTIC_DIRS, check_rigid, check_size, find_sidecar, split_for
 from .colmap_model import check_model_files, pose_source
 from .manifest import IngestResult, require_finite_rows
 from .readers import DatasetReader, ReadContext, UndistortOptions, dataset_root, has_images, option, register_reader, tree
@@ -90,19 +89,11 @@ def _model_files(model_dir: Path) -> str:
     return str(model_dir / f"cameras{ext}")
 
 
-def read_colmap(
-    root: str | Path,
-    *,
-    images_dir: str = "images",
-    test_every: int = 8,
-    undistort: str = "opencv",
-    cache_dir: str | Path | None = None,
-    checker: ImageChecker | None = None,
-    progress: Callable[[float, str], None] | None = None,
-) -> IngestResult:
+def read_colmap(root: str | Path, options: ColmapOptions, ctx: ReadContext) -> IngestResult:
     import pycolmap
 
     root = dataset_root(root)
+    images_dir, test_every, undistort, cache_dir = options.images_dir, options.test_every, options.undistort, options.cache_dir
     check_undistort_mode(undistort)
     model_dir = find_model_dir(root)
     # sizes, counts and values first, naming the file: pycolmap trusts a binary
@@ -112,8 +103,7 @@ def read_colmap(
         rec = pycolmap.Reconstruction(str(model_dir))
     except Exception as e:  # pycolmap raises plain RuntimeErrors with C++ text
         raise UserInputError(f"{model_dir}: cannot read COLMAP model: {str(e).strip().splitlines()[-1] if str(e).strip() else type(e).__name__}") from None
-    report = progress or (lambda f, m: None)
-    checker = checker or ImageChecker()
+    report, checker = ctx.progress, ctx.checker
     cams: dict[int, tuple] = {}
     for cid, cam in rec.cameras.items():
         where = f"{_model_files(model_dir)} camera {cid}"
@@ -223,8 +213,7 @@ class ColmapReader(DatasetReader):
         return (root / "sparse").is_dir()
 
     def read(self, root: Path, options: ColmapOptions, ctx: ReadContext) -> IngestResult:
-        return read_colmap(root, images_dir=options.images_dir, test_every=options.test_every, undistort=options.undistort,
-                           cache_dir=options.cache_dir, checker=ctx.checker, progress=ctx.progress)
+        return read_colmap(root, options, ctx)
 
     def files(self, root: Path, options: ColmapOptions) -> list[Path]:
         dirs = ("sparse", options.images_dir, *SEMANTIC_DIRS, *DEPTH_DIRS)

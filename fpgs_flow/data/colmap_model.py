@@ -28,6 +28,7 @@ u64 id, 3 f64 xyz, 3 u8 rgb, f64 error, u64 track length of (u32 image, u32
 from __future__ import annotations
 
 import struct
+from collections.abc import Iterator
 from functools import lru_cache
 from pathlib import Path
 
@@ -104,6 +105,12 @@ class _Cursor:
         self.fits(n, min_bytes, what, "the file")
         return n
 
+    def records(self, what: str, min_bytes: int) -> Iterator[int]:
+        """Each record's index after the checked count; the file must end with the last record."""
+        n = self.count(what, min_bytes)
+        yield from range(n)
+        self.end(n, what)
+
     def fits(self, n: int, each: int, what: str, owner: str) -> None:
         left = len(self.buf) - self.pos
         if n * each > left:
@@ -120,21 +127,18 @@ class _Cursor:
 def check_cameras_bin(path: Path) -> None:
     by_id = {model_id: (name, names) for name, (model_id, names) in camera_models().items()}
     c = _Cursor(path)
-    n = c.count("cameras", 24)
-    for _ in range(n):
+    for _ in c.records("cameras", 24):
         cid, model_id, width, height = c.take("<IiQQ", "a camera")
         if model_id not in by_id:
             raise UserInputError(f"{path} camera {cid}: unknown camera model id {model_id}")
         name, names = by_id[model_id]
         params = c.take(f"<{len(names)}d", f"the {name} parameters of camera {cid}")
         check_camera(f"{path} camera {cid}", name, width, height, list(params))
-    c.end(n, "cameras")
 
 
 def check_rigs_bin(path: Path) -> None:
     c = _Cursor(path)
-    n = c.count("rigs", 8)
-    for _ in range(n):
+    for _ in c.records("rigs", 8):
         rid, sensors = c.take("<II", "a rig")
         if sensors:
             c.take("<iI", f"the reference sensor of rig {rid}")
@@ -143,13 +147,11 @@ def check_rigs_bin(path: Path) -> None:
             kind, sid, has_pose = c.take("<iIB", f"a sensor of rig {rid}")
             if has_pose:
                 check_pose(c.take("<7d", f"the pose of sensor {sid} of rig {rid}"), f"{path} rig {rid} sensor {sid}", "sensor_from_rig pose")
-    c.end(n, "rigs")
 
 
 def check_frames_bin(path: Path) -> None:
     c = _Cursor(path)
-    n = c.count("frames", 68)
-    for _ in range(n):
+    for _ in c.records("frames", 68):
         fid, _rig = c.take("<II", "a frame")
         pose = c.take("<7d", f"the pose of frame {fid}")
         (k,) = c.take("<I", f"the data ids of frame {fid}")
@@ -158,15 +160,13 @@ def check_frames_bin(path: Path) -> None:
         images = [str(d[2]) for d in data if d[0] == _CAMERA_SENSOR]
         label = f" (image {', '.join(images)})" if images else ""
         check_pose(pose, f"{path} frame {fid}{label}", "rig_from_world pose")
-    c.end(n, "frames")
 
 
 def check_images_bin(path: Path) -> dict[int, int]:
     """Image id -> number of 2D points."""
     c = _Cursor(path)
-    n = c.count("images", 73)
     points2d: dict[int, int] = {}
-    for _ in range(n):
+    for _ in c.records("images", 73):
         (iid,) = c.take("<I", "an image id")
         pose = c.take("<7d", f"the pose of image {iid}")
         (cam,) = c.take("<I", f"the camera of image {iid}")
@@ -180,7 +180,6 @@ def check_images_bin(path: Path) -> dict[int, int]:
         c.fits(k, 24, "2D points", f"image {iid} ({name})")
         c.pos += 24 * k
         points2d[iid] = k
-    c.end(n, "images")
     return points2d
 
 

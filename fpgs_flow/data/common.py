@@ -16,6 +16,16 @@ SEMANTIC_DIRS = ("semantics", "semantic")
 DEPTH_DIRS = ("depths", "depth")
 
 
+def read_json(path: Path) -> Any:
+    """The JSON in ``path``; a missing file or bad JSON is one line naming the file (and line)."""
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: not found")
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise UserInputError(f"{path} line {e.lineno}: invalid JSON ({e.msg})") from None
+
+
 def check_rigid(m: np.ndarray, where: str, tol: float = 1e-5) -> np.ndarray:
     """Return ``m`` as a 4x4 float64 rigid transform, or raise ValueError
     naming ``where`` (file, line) when it has NaNs or a non-rotation block."""

@@ -38,6 +38,8 @@ import pyarrow.parquet as pq
 from fpgs_flow.errors import UserInputError
 from fpgs_flow.recorded_paths import PROJECT, RecordedPaths, is_inside, resolve_recorded
 
+from .common import read_json
+
 SCHEMA_VERSION = 1
 
 FRAMES_SCHEMA = pa.schema(
@@ -357,10 +359,7 @@ def load_manifest(path: str | Path, dataset_root: str | Path | None = None, proj
         raise FileNotFoundError(f"{info_file}: not found (is {p} an ingest manifest folder?)")
     if not frames_file.is_file():
         raise FileNotFoundError(f"{frames_file}: not found")
-    try:
-        info = json.loads(info_file.read_text())
-    except json.JSONDecodeError as e:
-        raise UserInputError(f"{info_file}: invalid JSON at line {e.lineno}: {e.msg}") from None
+    info = read_json(info_file)
     version = info.get("schema_version")
     if version != SCHEMA_VERSION:
         raise UserInputError(f"{info_file}: schema_version {version!r} is not supported (this code reads {SCHEMA_VERSION})")

@@ -23,7 +23,7 @@ import numpy as np
 
 from fpgs_flow.errors import UserInputError
 
-from .common import ImageChecker, check_intrinsics, check_rigid, check_size, split_for
+from .common import check_intrinsics, check_rigid, check_size, read_json, split_for
 from .manifest import IngestResult, require_finite
 from .readers import DatasetReader, ReadContext, UndistortOptions, dataset_root, option, register_reader
 from .undistort import Undistorter, check_undistort_mode, unsupported_model
@@ -34,29 +34,15 @@ ADVICE = ("convert the capture to pinhole or OPENCV first (e.g. COLMAP's image_u
           "then ns-process-data or the colmap reader on its output)")
 
 
-def read_nerfstudio(
-    root: str | Path,
-    *,
-    transforms: str = "transforms.json",
-    test_every: int = 8,
-    undistort: str = "opencv",
-    cache_dir: str | Path | None = None,
-    checker: ImageChecker | None = None,
-    progress: Callable[[float, str], None] | None = None,
-) -> IngestResult:
+def read_nerfstudio(root: str | Path, options: NerfstudioOptions, ctx: ReadContext) -> IngestResult:
     root = dataset_root(root)
+    test_every, undistort, cache_dir = options.test_every, options.undistort, options.cache_dir
     check_undistort_mode(undistort)
-    tf = root / transforms
-    if not tf.is_file():
-        raise FileNotFoundError(f"{tf}: not found")
-    try:
-        meta = json.loads(tf.read_text())
-    except json.JSONDecodeError as e:
-        raise UserInputError(f"{tf} line {e.lineno}: invalid JSON ({e.msg})") from None
+    tf = root / options.transforms
+    meta = read_json(tf)
     if not isinstance(meta, dict) or not isinstance(meta.get("frames"), list):
         raise UserInputError(f"{tf}: expected an object with a 'frames' list")
-    report = progress or (lambda f, m: None)
-    checker = checker or ImageChecker()
+    report, checker = ctx.progress, ctx.checker
     rows = []
     skipped = {"no_pose": 0}
     frames = sorted(meta["frames"], key=lambda fr: str(fr.get("file_path", "")))
@@ -186,8 +172,7 @@ class NerfstudioReader(DatasetReader):
         return (root / "transforms.json").is_file()
 
     def read(self, root: Path, options: NerfstudioOptions, ctx: ReadContext) -> IngestResult:
-        return read_nerfstudio(root, transforms=options.transforms, test_every=options.test_every, undistort=options.undistort,
-                               cache_dir=options.cache_dir, checker=ctx.checker, progress=ctx.progress)
+        return read_nerfstudio(root, options, ctx)
 
     def files(self, root: Path, options: NerfstudioOptions) -> list[Path]:
         tf = root / options.transforms
