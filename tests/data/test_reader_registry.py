@@ -29,15 +29,11 @@ from fpgs_flow.data.readers import (
     reader_names,
     register_reader,
 )
-from support.doc_examples import example_in
+from support.doc_examples import examples_of
 
 ROOT = Path(__file__).resolve().parents[2]
-DOC = ROOT / "docs" / "datasets.md"
 MATRIX = [f"m{r}{c}" for r in range(3) for c in range(4)]
-
-
-def doc_example(name: str) -> str:
-    return example_in(DOC, name)
+doc_example = examples_of("datasets.md")
 
 
 def _cli(*args: str, cwd: Path, pythonpath: Path | None = None) -> subprocess.CompletedProcess:
@@ -250,36 +246,21 @@ def test_lookups_detection_and_errors(tmp_path, tiny_city, city_manifest, own_re
         sys.path.remove(str(tmp_path / "site"))
 
 
+#: class attributes of a reader declaration (beside summary and layout) and how registering it fails
+BAD_DECLARATIONS = [
+    ({}, TypeError, "needs a class attribute 'name'"),
+    ({"name": "Posed"}, ValueError, "lower case letters"),
+    ({"name": "no_sequence", "per_sequence": True}, TypeError, "its options need a 'sequence' field"),
+    ({"name": "colmap"}, ValueError, "reader 'colmap' is registered twice"),
+    ({"name": "bad_options", "options": dict}, TypeError, "options must be a ReaderOptions subclass"),
+]
+
+
 def test_a_declaration_is_checked_when_it_is_registered(own_registry):
-    class Nameless(DatasetReader):
-        summary, layout = "x", "x"
-
-    with pytest.raises(TypeError, match="needs a class attribute 'name'"):
-        register_reader(Nameless)
-
-    class Upper(DatasetReader):
-        name, summary, layout = "Posed", "x", "x"
-
-    with pytest.raises(ValueError, match="lower case letters"):
-        register_reader(Upper)
-
-    class NoSequence(DatasetReader):
-        name, summary, layout, per_sequence = "no_sequence", "x", "x", True
-
-    with pytest.raises(TypeError, match="its options need a 'sequence' field"):
-        register_reader(NoSequence)
-
-    class Colmap(DatasetReader):
-        name, summary, layout = "colmap", "x", "x"
-
-    with pytest.raises(ValueError, match="reader 'colmap' is registered twice"):
-        register_reader(Colmap)
-
-    class BadOptions(DatasetReader):
-        name, summary, layout, options = "bad_options", "x", "x", dict  # type: ignore[assignment]
-
-    with pytest.raises(TypeError, match="options must be a ReaderOptions subclass"):
-        register_reader(BadOptions)
+    for attributes, error, message in BAD_DECLARATIONS:
+        declared = type("Declared", (DatasetReader,), {"summary": "x", "layout": "x", **attributes})
+        with pytest.raises(error, match=message):
+            register_reader(declared)
     assert "no_sequence" not in load_readers() and ReaderOptions.model_fields["test_every"].default == 8
 
 

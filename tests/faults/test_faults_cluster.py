@@ -17,6 +17,7 @@ from pathlib import Path
 
 import psutil
 import pytest
+from support.engine_pipelines import source_and_blocks
 
 from fpgs_flow.engine.config import load_pipeline
 from fpgs_flow.engine.execute import run_pipeline
@@ -28,25 +29,14 @@ HERE = Path(__file__).resolve().parents[1] / "support"
 REPO = HERE.parents[1]
 FPGS = [sys.executable, "-m", "fpgs_flow.cli"]
 
-PIPELINE = """\
-workspace: ws
-plugins: [engine_stages]
-stages:
-  - name: source
-    uses: t_source
-    params: {{blocks: {blocks}}}
-  - name: blocks
-    uses: t_block
-    inputs: {{source: source}}
-    params: {{steps: {steps}, sleep: {sleep}}}
-{scheduler}"""
+PIPELINE = "workspace: ws\nplugins: [engine_stages]\nstages:\n"
 
 
 def make_pipeline(folder: Path, *, blocks: int = 2, steps: int = 1, sleep: float = 0.0, scheduler: str = "") -> Path:
     folder.mkdir(parents=True, exist_ok=True)
     shutil.copy(HERE / "engine_stages.py", folder / "engine_stages.py")
     path = folder / "pipeline.yaml"
-    path.write_text(PIPELINE.format(blocks=blocks, steps=steps, sleep=sleep, scheduler=scheduler))
+    path.write_text(PIPELINE + source_and_blocks(blocks, f"steps: {steps}, sleep: {sleep}") + scheduler)
     return path
 
 

@@ -24,14 +24,9 @@ from fpgs_flow.gaussians.render import (
 from fpgs_flow.gaussians.render import backends as registry
 from fpgs_flow.gaussians.synthetic import random_gaussians
 from fpgs_flow.gaussians.tensors import GaussianTensors
-from support.doc_examples import example_in
+from support.doc_examples import examples_of
 
-ROOT = Path(__file__).resolve().parents[2]
-DOC = ROOT / "docs" / "gaussians.md"
-
-
-def doc_example(name: str) -> str:
-    return example_in(DOC, name)
+doc_example = examples_of("gaussians.md")
 
 
 @pytest.fixture()

@@ -10,18 +10,27 @@ HERE = Path(__file__).parent
 REPO = HERE.parents[1]
 
 
-PIPELINE = """\
-workspace: ws
-plugins: [engine_stages]
-styles: styles
-stages:
+def source_and_blocks(blocks: int, block_params: str) -> str:
+    """The first two stages of the engine_stages.py pipelines: a source of
+    ``blocks`` blocks and one t_block task per block (``block_params``: the
+    insides of its params)."""
+    return f"""\
   - name: source
     uses: t_source
     params: {{blocks: {blocks}}}
   - name: blocks
     uses: t_block
     inputs: {{source: source}}
-    params: {{scale: {scale}, steps: {steps}, sleep: {sleep}}}
+    params: {{{block_params}}}
+"""
+
+
+PIPELINE = """\
+workspace: ws
+plugins: [engine_stages]
+styles: styles
+stages:
+{blocks}\
   - name: merge
     uses: t_merge
     inputs: {{blocks: blocks}}
@@ -39,7 +48,8 @@ def make_pipeline(folder: Path, blocks: int = 3, scale: int = 2, steps: int = 1,
     (styles / "red.png").write_bytes(b"red-image")
     (styles / "blue.png").write_bytes(b"blue-image-data")
     path = folder / "pipeline.yaml"
-    path.write_text(PIPELINE.format(blocks=blocks, scale=scale, steps=steps, sleep=sleep))
+    stages = source_and_blocks(blocks, f"scale: {scale}, steps: {steps}, sleep: {sleep}")
+    path.write_text(PIPELINE.format(blocks=stages))
     return path
 
 
