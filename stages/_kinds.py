@@ -153,6 +153,12 @@ def _boxes(path: Path):
     return BoxTracks.load(path)
 
 
+def _segments(path: Path):
+    from fpgs_flow.dynamic.segments import SegmentLayout
+
+    return SegmentLayout.load(path)
+
+
 def _lift_sums(path: Path):
     from fpgs_flow.semantics.lift_store import LiftSums
 
@@ -179,6 +185,7 @@ KINDS = {
     "style_dictionary": Kind("a style dictionary (StyleDictionary)", _dictionary),
     "views": Kind("rendered views (ViewSet; views.parquet beside the folder)", _views),
     "boxes": Kind("per-frame instance boxes (BoxTracks)", _boxes),
+    "segments": Kind("a drive's segments along its trajectory (SegmentLayout)", _segments),
     "lift_sums": Kind("one view part's sums of an average lift (LiftSums)", _lift_sums),
     "json": Kind("a JSON document (its parsed value)", _json, writer=write_json),
     "evaluation": Kind("the evaluation metrics (metrics.json, parsed)", _json, writer=write_json),

@@ -5,7 +5,9 @@ Each Gaussian is given the block whose core holds it (with a ``blocks``
 input), the rows are sorted by block and Morton code out of core, and the
 store records the bounds of every block of rows and each block's row range
 (see :mod:`fpgs_flow.gaussians.spatial`). A lift partitioned by block then
-lifts each block's rows from the views that see them.
+lifts each block's rows from the views that see them. A merged drive
+(``merge_segments``, partitioned per sequence) is sorted by its stored
+block ids: its segments, after its moving instances.
 """
 
 from __future__ import annotations
@@ -24,7 +26,8 @@ class IndexSceneParams(StageParams):
 
 
 @stage("index_scene", version="2", params=IndexSceneParams,
-       inputs={"store": "gaussians", "blocks": Input("blocks", required=False)}, outputs={"store": "gaussians"})
+       inputs={"store": "gaussians", "blocks": Input("blocks", required=False)}, outputs={"store": "gaussians"},
+       partitioning=("none", "sequence"))
 def index_scene(ctx: StageContext[IndexSceneParams]) -> None:
     """Sort the scene by (block, Morton code) and record its spatial index."""
     from fpgs_flow.gaussians.spatial import BLOCK_ROWS_ATTR, sort_spatially

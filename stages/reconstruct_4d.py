@@ -5,13 +5,18 @@ Gaussian ``store`` (``instance_id`` per Gaussian; instances in box-local
 unit cubes), ``metrics.json`` (held-out PSNR, PSNR inside moving boxes,
 counts) and ``boxes.json`` (the per-frame instance transforms, corrected when
 ``learn_box_corrections``), which the renderer needs.
+
+Partitioned by ``sequence_segment`` (with the ``segments`` of
+``segment_drive``), a task reconstructs one segment: the views of its
+window's frames, the instances they see and the static points nearest to
+them or in their view; ``merge_segments`` joins them.
 """
 
 from __future__ import annotations
 
 from typing import Any
 
-from fpgs_flow.engine import StageContext, StageError, stage
+from fpgs_flow.engine import Input, StageContext, StageError, stage
 from fpgs_flow.params import bool_field, float_field, int_field
 
 from ._kinds import context_dataset_root
@@ -33,8 +38,9 @@ class Reconstruct4DParams(TrainingParams):
 
 
 @stage("reconstruct_4d", version="3", params=Reconstruct4DParams,
-       inputs={"manifest": "manifest"}, outputs={"store": "gaussians", "metrics.json": "json", "boxes.json": "boxes"},
-       partitioning=("sequence", "none"))
+       inputs={"manifest": "manifest", "segments": Input("segments", required=False)},
+       outputs={"store": "gaussians", "metrics.json": "json", "boxes.json": "boxes"},
+       partitioning=("sequence", "none", "sequence_segment"))
 def reconstruct_4d(ctx: StageContext[Reconstruct4DParams]) -> None:
     """Train static + per-instance Gaussians moved by the sequence's 3D boxes."""
     import torch
@@ -49,8 +55,11 @@ def reconstruct_4d(ctx: StageContext[Reconstruct4DParams]) -> None:
     if isinstance(manifest, dict):
         raise StageError("reconstruct_4d: 'manifest' input must be one manifest folder")
     sequence, tracks, train_views, test_views = _sequence(ctx, manifest)
+    window = _segment(ctx)
+    if window is not None:
+        tracks, train_views, test_views = _in_window(window, sequence, tracks, train_views, test_views)
     center, extent = scene_extent([v.camera for v in train_views])
-    init, sources = _init(ctx, manifest, sequence, tracks, center, extent)
+    init, sources = _init(ctx, manifest, sequence, tracks, center, extent, window)
     result, tracks_out, hook = _train(ctx, train_views, init, tracks, extent)
     tracks_out.save(ctx.output("boxes.json"))
     ctx.progress(0.95, "evaluating held-out frames")
@@ -63,7 +72,8 @@ def reconstruct_4d(ctx: StageContext[Reconstruct4DParams]) -> None:
         "n_gaussians": result.n_gaussians,
         "n_dynamic_gaussians": int((result.gaussians.instance_ids >= 0).sum()) if result.gaussians.instance_ids is not None else 0,
         "instances": {str(k): v for k, v in sources.items()}, "box_corrections": hook.correction_magnitudes(),
-        "extent": extent,
+        "extent": extent, **({"segment": ctx.partition["segment"],
+                              "frames": [v.camera.frame_index for v in train_views + test_views]} if window else {}),
     })
     ctx.record(psnr_test=ev.get("psnr"), psnr_dynamic_boxes=ev.get("psnr_dynamic"), n_gaussians=result.n_gaussians,
                instances=len(tracks.tracks), train_seconds=round(result.seconds, 2))
@@ -120,20 +130,53 @@ def _sequence(ctx: StageContext[Reconstruct4DParams], manifest) -> tuple[str, An
     return sequence, tracks, train_views, test_views
 
 
-def _init(ctx: StageContext[Reconstruct4DParams], manifest, sequence: str, tracks, center, extent):
-    """(initial static + instance Gaussians, each instance's point source)."""
+def _segment(ctx: StageContext[Reconstruct4DParams]):
+    """(the sequence's SegmentLayout, this task's segment index), or None when
+    the task is not partitioned by segment."""
+    seg = ctx.partition.get("segment")
+    if seg is None:
+        return None
+    if ctx.path("segments") is None:
+        raise StageError("reconstruct_4d: partitioned by segment, it needs the `segments` input (segment_drive)")
+    from fpgs_flow.errors import UserInputError
+
+    layout = ctx.load_one("segments")
+    try:
+        return layout, layout.index_of(seg)
+    except UserInputError as exc:
+        raise StageError(f"reconstruct_4d: {ctx.path('segments')}: {exc}") from exc
+
+
+def _in_window(window, sequence: str, tracks, train_views: list, test_views: list) -> tuple[Any, list, list]:
+    """The tracks and views a segment reconstructs."""
+    layout, k = window
+    in_window = {int(f) for f in layout.window_frames(k)}
+    train_views = [v for v in train_views if v.camera.frame_index in in_window]
+    test_views = [v for v in test_views if v.camera.frame_index in in_window]
+    if not train_views:
+        raise StageError(f"reconstruct_4d: no train views in segment {layout.ids[k]} of sequence {sequence}")
+    return layout.tracks_of(tracks, k), train_views, test_views
+
+
+def _init(ctx: StageContext[Reconstruct4DParams], manifest, sequence: str, tracks, center, extent, window=None):
+    """(initial static + instance Gaussians, each instance's point source);
+    within a segment, the static points near its window's frames or seen from them."""
     from fpgs_flow.dynamic.scene import build_dynamic_init, load_dynamic_points
     from fpgs_flow.recon.init import random_points
     from fpgs_flow.recon.views import load_point_instances, load_points
 
     p = ctx.params
     pts = load_points(manifest, sequence)
+    labels = None
     if pts is None:
         ctx.log.warning("reconstruct_4d: no points.parquet; random static points in the camera bounds")
         static = random_points(p.max_init_points, center - extent, center + extent, seed=p.seed)
     else:
-        static = pts
-    return build_dynamic_init(static[0], static[1], tracks, point_instances=load_point_instances(manifest, sequence)
-                              if pts is not None else None, sh_degree=p.sh_degree,
+        static, labels = pts, load_point_instances(manifest, sequence)
+        if window is not None:
+            keep = window[0].points_for_window(pts[0], window[1])
+            static = (pts[0][keep], pts[1][keep])
+            labels = None if labels is None else labels[keep]
+    return build_dynamic_init(static[0], static[1], tracks, point_instances=labels, sh_degree=p.sh_degree,
                               n_random=p.random_points_per_box, max_static_points=p.max_init_points,
                               seed=p.seed, dynamic_points=load_dynamic_points(manifest, sequence))

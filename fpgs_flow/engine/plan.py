@@ -96,6 +96,24 @@ class Planner:
             values.update(pubd.get(dim, []))
         return sorted(values)
 
+    def _published_for(self, s: ResolvedStage, partition: dict[str, str]) -> bool:
+        """Whether every published value of ``partition`` was published by a
+        task of the same partition of the dimensions the publisher shares
+        with ``s``: the segments of one sequence are not the other's."""
+        for d, v in partition.items():
+            if d in self.p.partition_values:
+                continue
+            pub = publisher_of(self.p, s.name, d)
+            if pub is None or d in self.p.stage(pub).dims:
+                continue
+            shared = [x for x in self.p.stage(pub).dims if x in partition]
+            if not shared:
+                continue
+            if not any(v in self.published.get(t.id, {}).get(d, []) for t in self.tasks.get(pub, [])
+                       if all(t.partition[x] == partition[x] for x in shared)):
+                return False
+        return True
+
     def waiting_on(self, s: ResolvedStage) -> list[str]:
         """Stages whose completion this stage's expansion waits for."""
         out = [r.stage for r in s.inputs.values() if r.stage not in self.tasks]
@@ -147,6 +165,8 @@ class Planner:
         tasks: list[Task] = []
         for combo in itertools.product(*value_lists) if dims else [()]:
             partition = dict(zip(dims, combo))
+            if not self._published_for(s, partition):
+                continue
             label = partition_label(partition)
             files: dict[str, list[Path]] = {}
             for d, v in partition.items():
