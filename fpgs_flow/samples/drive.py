@@ -116,6 +116,12 @@ def _h(r: np.ndarray | None = None, t=(0.0, 0.0, 0.0)) -> np.ndarray:
     return m
 
 
+def capture_timestamp(frame: int) -> str:
+    """timestamps.txt line of a frame: 10 Hz from 08:46:02, minutes carried (a drive runs past a minute)."""
+    s = 8 * 3600 + 46 * 60 + 2 + frame // 10
+    return f"2013-05-28 {s // 3600:02d}:{s // 60 % 60:02d}:{s % 60:02d}.{(frame % 10) * 100000000:09d}"
+
+
 def rig_calibration(seed: int) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray], np.ndarray]:
     """(cam_to_pose for image_00..03, R_rect for 00/01, rectified cam0 -> IMU).
 
@@ -280,7 +286,7 @@ def generate_drive(
     for cam in ("00", "01"):
         ts = root / "data_2d_raw" / seq / f"image_{cam}" / "timestamps.txt"
         ts.parent.mkdir(parents=True, exist_ok=True)
-        ts.write_text("".join(f"2013-05-28 08:46:{2 + f // 10:02d}.{(f % 10) * 100000000:09d}\n" for f in all_frames))
+        ts.write_text("".join(capture_timestamp(int(f)) + "\n" for f in all_frames))
     cams: dict[str, list[TrueCamera]] = {"00": [], "01": []}
     pts_xyz, pts_rgb, pts_sem, pts_inst = [], [], [], []
     # moving-car points (the dynamic map) from a stream of their own, so the

@@ -185,3 +185,16 @@ def test_manifests_take_the_long_sizes():
     if not Path(spec["root"]).is_dir():  # not generated yet: the recipe's synth stage makes it
         _, recipe = dataset_recipe(spec)
         assert recipe["stages"][0]["params"] == {"kind": "drive", "size": "long", "seed": 0}
+
+
+def test_timestamps_run_past_a_minute(tmp_path):
+    """A drive of 1,004 frames at 10 Hz runs 100 s: its timestamps.txt carries
+    the minutes and the reader gets 0.1 s steps throughout."""
+    from fpgs_flow.data.kitti360_files import read_timestamps
+    from fpgs_flow.samples.drive import capture_timestamp
+
+    n = SIZES["long"].unposed + SIZES["long"].n_frames
+    path = tmp_path / "timestamps.txt"
+    path.write_text("".join(capture_timestamp(f) + "\n" for f in range(n)))
+    t = np.asarray(read_timestamps(path))
+    assert len(t) == n and np.allclose(np.diff(t), 0.1)
