@@ -271,3 +271,20 @@ scheduler: {workers: 0, retries: 0}
     assert pieces == ["piece[segment=s000of002,sequence=a]", "piece[segment=s000of003,sequence=b]",
                       "piece[segment=s001of002,sequence=a]", "piece[segment=s001of003,sequence=b]",
                       "piece[segment=s002of003,sequence=b]"]
+
+
+def test_far_points_go_to_the_segment_that_sees_them_most():
+    """The sky ahead of a straight drive is nearest to its last frame but is
+    drawn mostly by the frames before: with far_m it goes to those."""
+    from fpgs_flow.dynamic.segments import SegmentLayout
+
+    pos = np.stack([np.arange(60) * 1.0, np.zeros(60), np.zeros(60)], axis=1)
+    layout = SegmentLayout.build(_cameras(pos), unit="m", length=25.0, overlap=5.0)
+    assert layout.count == 3
+    # beside the road past its end, seen only from the first 40 m; by the road at 20 m
+    sky = np.array([[70.0, 30.0, 0.0], [20.0, 3.0, 0.0]])
+    assert layout.owner_of_points(sky).tolist() == [2, layout.frame_owner[20]]
+    owner = layout.owner_of_points(sky, far_m=10.0)
+    assert owner[1] == layout.frame_owner[20]  # near points keep the nearest-frame rule
+    counts = layout.cameras.view_counts(sky[:1], layout.owner_of_frames(layout.cameras.frame), 3)[0]
+    assert counts[2] < counts[0] and owner[0] == int(np.argmax(counts)) == 0
