@@ -32,29 +32,12 @@ from pathlib import Path
 
 import numpy as np
 
-PIPELINE = """\
-workspace: {ws}
-dataset: {dataset}
-{scheduler}stages:
-  - name: ingest
-    uses: ingest
-  - name: partition
-    uses: partition
-    inputs: {{manifest: ingest.manifest}}
-    params: {{grid: [2, 2]}}
-{prior_stage}  - name: reconstruct
-    uses: reconstruct
-    partition: block
-    inputs: {{manifest: ingest.manifest, blocks: partition.blocks{prior_input}}}
-    params: {params_block}
-  - name: merge
-    uses: merge
-    inputs: {{blocks: partition.blocks, stores: reconstruct.store}}
-  - name: single
-    uses: reconstruct
-    inputs: {{manifest: ingest.manifest}}
-    params: {params_single}
-"""
+from fpgs_flow.samples.city_pipelines import (
+    block_stages,
+    city_manifest,
+    pipeline_head,
+    stage,
+)
 
 
 def scaled_schedule(params: dict, iterations: int, factor: int) -> dict:
@@ -70,12 +53,9 @@ def scaled_schedule(params: dict, iterations: int, factor: int) -> dict:
     return out
 
 
-PRIOR_STAGE = """\
-  - name: prior
-    uses: reconstruct
-    inputs: {{manifest: ingest.manifest}}
-    params: {params_prior}
-"""
+def _inside(params: dict) -> str:
+    """``params`` as the insides of a flow mapping, as ``stage`` takes them."""
+    return json.dumps(params)[1:-1]
 
 
 def write_pipeline(folder: Path, dataset: Path, params: dict, iterations: int, upto: str,
@@ -87,14 +67,12 @@ def write_pipeline(folder: Path, dataset: Path, params: dict, iterations: int, u
     stretched 4x); ``prior``: params of a global prior that every block
     fine-tunes (trained with the partition, before the timed block tasks)."""
     folder.mkdir(parents=True, exist_ok=True)
-    text = PIPELINE.format(
-        ws=folder / "ws", dataset=dataset,
-        scheduler=f"scheduler: {{threads_per_task: {threads_per_task}}}\n" if threads_per_task else "",
-        prior_stage=PRIOR_STAGE.format(params_prior=json.dumps(prior)) if prior else "",
-        prior_input=", prior: prior.store" if prior else "",
-        params_block=json.dumps({**params, "iterations": iterations}),
-        params_single=json.dumps(single or scaled_schedule(params, iterations, 4)),
-    )
+    scheduler = f"scheduler: {{threads_per_task: {threads_per_task}}}\n" if threads_per_task else ""
+    text = (pipeline_head(str(folder / "ws"), str(dataset), extra=scheduler)
+            + block_stages(_inside({**params, "iterations": iterations}), grid="[2, 2]",
+                           prior=_inside(prior) if prior else None)
+            + stage("single", "reconstruct", inputs="manifest: ingest.manifest",
+                    params=_inside(single or scaled_schedule(params, iterations, 4))))
     following = {"partition": "  - name: reconstruct", "merge": "  - name: single", "single": None}[upto]
     if following:
         text = text[: text.index(following)]
@@ -218,7 +196,7 @@ def main() -> None:
     if not data_root.exists():
         generate_city(data_root, args.size, 0)
     dataset = args.out / "city.yaml"
-    dataset.write_text(f"name: city\nreader: colmap\nroot: {data_root}\nsequences: ['0']\ntest_every: 8\n")
+    dataset.write_text(city_manifest(data_root))
 
     result: dict = {"size": args.size, "iterations_per_block": args.iterations, "params": params,
                     "prior_params": prior, "single_params": single_params, "total_iterations": total_blocks}

@@ -29,50 +29,27 @@ import sys
 import time
 from pathlib import Path
 
-PIPELINE = """\
-workspace: ws
-dataset: city.yaml
-view_chunks: {chunks}
-scheduler: {{workers: 1, threads_per_task: 1}}
-stages:
-  - {{name: ingest, uses: ingest}}
-  - name: import_scene
-    uses: import_scene
-    inputs: {{manifest: ingest.manifest}}
-  - name: partition
-    uses: partition
-    inputs: {{manifest: ingest.manifest}}
-    params: {{grid: [2, 2]}}
-  - name: index_scene
-    uses: index_scene
-    inputs: {{store: import_scene.store, blocks: partition.blocks}}
-  - name: features
-    uses: features
-    inputs: {{manifest: ingest.manifest}}
-    params: {{encoder: {{name: labels}}}}
-  - name: autoencoder
-    uses: autoencoder
-    inputs: {{features: features}}
-    params: {{epochs: 1, min_steps: 60}}
-  - name: lift_views
-    uses: lift_views
-    partition: chunk
-    inputs: {{gaussians: index_scene.store, manifest: ingest.manifest, features: features, autoencoder: autoencoder}}
-  - name: lift
-    uses: lift
-    partition: block
-    inputs: {{gaussians: index_scene.store, manifest: ingest.manifest, features: features, autoencoder: autoencoder,
-             sums: lift_views.sums}}
-    params: {{method: average, debug: false}}
-  - name: render_chunks
-    uses: render
-    partition: chunk
-    inputs: {{store: index_scene.store, manifest: ingest.manifest}}
-    params: {{split: all, trajectory_runs: 0, render_latents: false}}
-  - name: render
-    uses: collect_views
-    inputs: {{views: render_chunks}}
-"""
+from fpgs_flow.samples.city_pipelines import (
+    LABEL_FEATURES,
+    chunked_lift,
+    city_manifest,
+    pipeline_head,
+    stage,
+)
+
+
+def pipeline(chunks: int) -> str:
+    """The measured pipeline (pipeline_city_large.yaml's lift and render) on ``chunks`` view chunks."""
+    return (pipeline_head(extra=f"view_chunks: {chunks}\nscheduler: {{workers: 1, threads_per_task: 1}}\n")
+            + stage("import_scene", "import_scene", inputs="manifest: ingest.manifest")
+            + stage("partition", "partition", inputs="manifest: ingest.manifest", params="grid: [2, 2]")
+            + stage("index_scene", "index_scene", inputs="store: import_scene.store, blocks: partition.blocks")
+            + LABEL_FEATURES
+            + stage("autoencoder", "autoencoder", inputs="features: features", params="epochs: 1, min_steps: 60")
+            + chunked_lift("index_scene.store")
+            + stage("render_chunks", "render", partition="chunk", inputs="store: index_scene.store, manifest: ingest.manifest",
+                    params="split: all, trajectory_runs: 0, render_latents: false")
+            + stage("render", "collect_views", inputs="views: render_chunks"))
 
 
 def prepare(out: Path, size: str, gaussians: int, chunks: int) -> Path:
@@ -86,10 +63,8 @@ def prepare(out: Path, size: str, gaussians: int, chunks: int) -> Path:
                               "--gaussians", str(gaussians)], check=True)
     project = out / f"project_{size}_{gaussians}_{chunks}"
     project.mkdir(parents=True, exist_ok=True)
-    (project / "city.yaml").write_text(
-        f"name: city\nreader: colmap\nroot: {data}\nsequences: ['0']\ntest_every: 8\n"
-        f"scene: {{ply: {ply}, format: inria}}\n")
-    (project / "pipeline.yaml").write_text(PIPELINE.format(chunks=chunks))
+    (project / "city.yaml").write_text(city_manifest(data, extra=f"scene: {{ply: {ply}, format: inria}}\n"))
+    (project / "pipeline.yaml").write_text(pipeline(chunks))
     return project / "pipeline.yaml"
 
 

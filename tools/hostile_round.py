@@ -41,53 +41,21 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from fpgs_flow.samples import city_pipelines as city
+
 ROOT = Path(__file__).resolve().parents[1]
 CLI = [sys.executable, "-m", "fpgs_flow.cli"]
 SLOW_S = 2.0  # a hostile file must be answered within this many CPU seconds
 
-MANIFEST = """\
-name: city
-reader: colmap
-root: ds
-sequences: ['0']
-test_every: 8
-references:
-  sunset: styles/sunset/images/*.png
-synthetic: {kind: city, size: tiny, seed: 0}
-"""
+MANIFEST = city.city_manifest(extra="references:\n  sunset: styles/sunset/images/*.png\n"
+                                     "synthetic: {kind: city, size: tiny, seed: 0}\n")
 
 # Cheap stages of every kind the issue names: generation (synth, from the
 # manifest), ingest, blocks and their merge (the store and its .ply), a
 # feature store and a style dictionary that reads the label maps.
-PIPELINE = """\
-workspace: ws
-dataset: city.yaml
-stages:
-  - {name: ingest, uses: ingest}
-  - name: partition
-    uses: partition
-    inputs: {manifest: ingest.manifest}
-    params: {grid: [2, 1]}
-  - name: reconstruct
-    uses: reconstruct
-    partition: block
-    inputs: {manifest: ingest.manifest, blocks: partition.blocks}
-    params: {iterations: 5, densify_from: 100, sh_degree: 0, checkpoint_every: 0}
-  - name: merge
-    uses: merge
-    inputs: {blocks: partition.blocks, stores: reconstruct.store}
-  - name: features
-    uses: features
-    inputs: {manifest: ingest.manifest}
-    params: {encoder: {name: labels}}
-  - name: dictionary
-    uses: style_dictionary
-    partition: style
-    params: {encoder: {name: labels}, clusters: 4}
-publish:
-  outputs/scene.ply: merge.scene.ply
-scheduler: {workers: 0, retries: 0}
-"""
+PIPELINE = (city.pipeline_head() + city.block_stages("iterations: 5, densify_from: 100, sh_degree: 0, checkpoint_every: 0")
+            + city.LABEL_FEATURES + city.stage("dictionary", "style_dictionary", partition="style", params="encoder: {name: labels}, clusters: 4")
+            + "publish:\n  outputs/scene.ply: merge.scene.ply\nscheduler: {workers: 0, retries: 0}\n")
 N_TASKS = 7  # ingest, partition, 2 blocks, merge, features, dictionary
 # what each stage feeds, for a case that removes a stage's artifacts so a run executes it again
 BELOW = {"ingest": ["partition", "reconstruct", "merge", "features"], "partition": ["reconstruct", "merge"],
@@ -988,51 +956,39 @@ def full_disk_run(r: Round, c: Case) -> None:
             c.problem("stale", f"{', '.join(bad[:4])}")
 
 
-def full_disk_export(r: Round, c: Case) -> None:
+def _full_disk_then_again(r: Round, c: Case, command: Callable[[Path], list[str]], size: str, freed: str,
+                          leaves: str | None = None) -> None:
+    """``command`` (of the project folder) writing into a tmpfs of ``size``: a one-line "no space left" (and no
+    truncated ``leaves`` file); once the user has freed space (``freed``) it succeeds."""
     proj = r.fresh(c.name)
     full = proj / "full"
-    store = next((proj / "ws" / "artifacts" / "merge").glob("*/*/store"))
-    with r.tmpfs(full, "64k"):
-        call = r.fpgs("export", str(store), "--ply", "full/scene.ply", cwd=proj)
-        c.record.update(rc=call.rc, line=call.first())
-        r.expect(call.rc != 0 and "no space left" in call.err, f"exit {call.rc}: {call.first()}")
-        r.one_line(call)
-        r.expect(not (full / "scene.ply").exists(), "a truncated scene.ply was left")
-        r.remount(full, "size=16m")
-        again = r.fpgs("export", str(store), "--ply", "full/scene.ply", cwd=proj)
-        c.record.update(again_rc=again.rc)
-        if again.rc != 0:
-            c.problem("unrecoverable", f"export after freeing space: {again.first()}")
-
-
-def full_disk_synth(r: Round, c: Case) -> None:
-    proj = r.fresh(c.name)
-    full = proj / "full"
-    with r.tmpfs(full, "256k"):
-        call = r.fpgs("synth", "city", "--size", "tiny", "--out", "full/city", cwd=proj)
+    args = command(proj)
+    with r.tmpfs(full, size):
+        call = r.fpgs(*args, cwd=proj)
         c.record.update(rc=call.rc, line=call.first())
         r.expect(call.rc != 0 and "no space left" in call.err, f"exit {call.rc}, the message does not say the disk is full: "
                  f"{call.first()}")
         r.one_line(call)
-        r.remount(full, "size=32m")
-        again = r.fpgs("synth", "city", "--size", "tiny", "--out", "full/city", cwd=proj)
+        if leaves is not None:
+            r.expect(not (full / leaves).exists(), f"a truncated {leaves} was left")
+        r.remount(full, f"size={freed}")
+        again = r.fpgs(*args, cwd=proj)
         c.record.update(again_rc=again.rc)
         if again.rc != 0:
-            c.problem("unrecoverable", f"synth after freeing space: {again.first()}")
+            c.problem("unrecoverable", f"{args[0]} after freeing space: {again.first()}")
+
+
+def full_disk_export(r: Round, c: Case) -> None:
+    _full_disk_then_again(r, c, lambda proj: ["export", str(next((proj / "ws" / "artifacts" / "merge").glob("*/*/store"))),
+                                              "--ply", "full/scene.ply"], "64k", "16m", leaves="scene.ply")
+
+
+def full_disk_synth(r: Round, c: Case) -> None:
+    _full_disk_then_again(r, c, lambda proj: ["synth", "city", "--size", "tiny", "--out", "full/city"], "256k", "32m")
 
 
 def full_disk_import(r: Round, c: Case) -> None:
-    proj = r.fresh(c.name)
-    full = proj / "full"
-    with r.tmpfs(full, "64k"):
-        call = r.fpgs("import-ply", "outputs/scene.ply", "--out", "full/store", cwd=proj)
-        c.record.update(rc=call.rc, line=call.first())
-        r.expect(call.rc != 0 and "no space left" in call.err, f"exit {call.rc}: {call.first()}")
-        r.one_line(call)
-        r.remount(full, "size=16m")
-        again = r.fpgs("import-ply", "outputs/scene.ply", "--out", "full/store", cwd=proj)
-        if again.rc != 0:
-            c.problem("unrecoverable", f"import-ply after freeing space: {again.first()}")
+    _full_disk_then_again(r, c, lambda proj: ["import-ply", "outputs/scene.ply", "--out", "full/store"], "64k", "16m")
 
 
 CASES += [Case("item4: run on a 2 MB workspace", "full-disk", full_disk_run),

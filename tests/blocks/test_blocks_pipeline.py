@@ -11,33 +11,14 @@ import numpy as np
 from fpgs_flow.engine.config import load_pipeline
 from fpgs_flow.engine.execute import run_pipeline
 from fpgs_flow.engine.workspace_contents import pipeline_status
+from fpgs_flow.samples.city_pipelines import block_stages, city_manifest, pipeline_head
 from support.fault_injection import with_fault_injection
 
-PIPELINE = """\
-workspace: ws
-dataset: city.yaml
-stages:
-  - name: ingest
-    uses: ingest
-  - name: partition
-    uses: partition
-    inputs: {manifest: ingest.manifest}
-    params: {grid: [2, 2]}
-  - name: reconstruct
-    uses: reconstruct
-    partition: block
-    inputs: {manifest: ingest.manifest, blocks: partition.blocks}
-    params: {iterations: 30, densify_from: 10, densify_every: 10, sh_degree: 1}
-  - name: merge
-    uses: merge
-    inputs: {blocks: partition.blocks, stores: reconstruct.store}
-"""
+PIPELINE = pipeline_head() + block_stages("iterations: 30, densify_from: 10, densify_every: 10, sh_degree: 1", grid="[2, 2]")
 
 
 def write_pipeline(folder, city_root):
-    (folder / "city.yaml").write_text(
-        f"name: city\nreader: colmap\nroot: {city_root}\nsequences: ['0']\ntest_every: 8\n"
-    )
+    (folder / "city.yaml").write_text(city_manifest(city_root))
     (folder / "pipeline.yaml").write_text(PIPELINE)
     return folder / "pipeline.yaml"
 
@@ -80,22 +61,9 @@ def test_failed_block_is_resumed_alone_and_merge_is_seamless(tmp_path, tiny_city
 
 
 # The same blocks, fine-tuned from a global prior (an unpartitioned reconstruct)
-PRIOR_PIPELINE = PIPELINE.replace("""  - name: reconstruct
-    uses: reconstruct
-    partition: block
-    inputs: {manifest: ingest.manifest, blocks: partition.blocks}
-    params: {iterations: 30, densify_from: 10, densify_every: 10, sh_degree: 1}
-""", """  - name: prior
-    uses: reconstruct
-    inputs: {manifest: ingest.manifest}
-    params: {iterations: 30, densify_from: 10, densify_every: 10, sh_degree: 1, sh_increase_every: 10, sky_points: 100}
-  - name: reconstruct
-    uses: reconstruct
-    partition: block
-    inputs: {manifest: ingest.manifest, blocks: partition.blocks, prior: prior.store}
-    params: {iterations: 8, densify_from: 100, sh_degree: 1, sh_increase_every: 1000}
-""")
-assert "prior.store" in PRIOR_PIPELINE
+PRIOR_PIPELINE = pipeline_head() + block_stages(
+    "iterations: 8, densify_from: 100, sh_degree: 1, sh_increase_every: 1000", grid="[2, 2]",
+    prior="iterations: 30, densify_from: 10, densify_every: 10, sh_degree: 1, sh_increase_every: 10, sky_points: 100")
 
 
 def test_blocks_fine_tune_a_global_prior(tmp_path, tiny_city):

@@ -14,20 +14,17 @@ from typer.testing import CliRunner
 from fpgs_flow.data.manifest import IngestResult, load_manifest, write_manifest
 from fpgs_flow.errors import UserInputError
 from fpgs_flow.recorded_paths import rebased, relative_path, resolve_recorded
+from fpgs_flow.samples.city_pipelines import (
+    LABEL_FEATURES,
+    SUNSET,
+    city_manifest,
+    pipeline_head,
+)
 
 WEIGHTS = Path(__file__).resolve().parents[3] / "shared" / "weights"
 
 # every stage type that records a path, on the tiny city, kept quick
-PIPELINE = """\
-workspace: ws
-dataset: city.yaml
-styles: {sunset: ds/styles/sunset/images/*.png}
-stages:
-  - {name: ingest, uses: ingest}
-  - name: features
-    uses: features
-    inputs: {manifest: ingest.manifest}
-    params: {encoder: {name: labels}}
+PIPELINE = pipeline_head(extra=SUNSET) + LABEL_FEATURES + """\
   - name: reconstruct
     uses: reconstruct
     inputs: {manifest: ingest.manifest}
@@ -78,7 +75,7 @@ def project(tmp_path_factory, tiny_city):
     mp.setenv("FPGS_FLOW_WEIGHTS", str(WEIGHTS))
     folder = tmp_path_factory.mktemp("portable") / "proj"
     shutil.copytree(tiny_city, folder / "ds")
-    (folder / "city.yaml").write_text("name: city\nreader: colmap\nroot: ds\nsequences: ['0']\ntest_every: 8\n")
+    (folder / "city.yaml").write_text(city_manifest())
     (folder / "pipeline.yaml").write_text(PIPELINE)
     r = _cli("run", str(folder / "pipeline.yaml"), "--no-progress")
     assert r.exit_code == 0, r.output

@@ -26,6 +26,7 @@ from fpgs_flow.engine.config import load_pipeline
 from fpgs_flow.engine.execute import run_pipeline
 from fpgs_flow.engine.task_states import TaskStatus
 from fpgs_flow.engine.verify import verify_pipeline
+from fpgs_flow.samples import city_pipelines as city
 from support.closure_pipelines import (
     DRIVE,
     DRIVE_SEQUENCE,
@@ -180,12 +181,7 @@ def test_a_replaced_label_map_reruns_the_dictionary_under_a_new_key(tmp_path, ti
     assert _plan(path) == {"dictionary[style=sunset]": "input changed (ref_00.labels.png)"}
 
 
-STYLE_NETS = """\
-workspace: ws
-dataset: city.yaml
-styles: {sunset: ds/styles/sunset/images/*.png}
-stages:
-  - {name: ingest, uses: ingest}
+STYLE_NETS = city.pipeline_head(extra=city.SUNSET) + """\
   - {name: reconstruct, uses: reconstruct, inputs: {manifest: ingest.manifest}, params: {iterations: 3}}
   - {name: render, uses: render, inputs: {store: reconstruct.store, manifest: ingest.manifest}}
   - {name: scene_cache, uses: style_scene_cache, inputs: {store: reconstruct.store}}
@@ -209,7 +205,7 @@ def test_the_weights_found_through_the_environment_are_in_the_keys(tmp_path, tin
         (weights / name).write_bytes(name.encode())
     monkeypatch.setenv("FPGS_FLOW_WEIGHTS", str(weights))
     shutil.copytree(tiny_city, tmp_path / "ds")
-    (tmp_path / "city.yaml").write_text("name: city\nreader: colmap\nroot: ds\nsequences: ['0']\ntest_every: 8\n")
+    (tmp_path / "city.yaml").write_text(city.city_manifest())
     path = tmp_path / "pipeline.yaml"
     path.write_text(STYLE_NETS)
 
@@ -249,25 +245,8 @@ def test_a_replaced_palette_ground_truth_reruns_the_evaluations(traced_runs):
 
 # --- a corrupt input is not consumed ------------------------------------------------
 
-BLOCKS = """\
-workspace: ws
-dataset: city.yaml
-stages:
-  - {name: ingest, uses: ingest}
-  - name: partition
-    uses: partition
-    inputs: {manifest: ingest.manifest}
-    params: {grid: [2, 1]}
-  - name: reconstruct
-    uses: reconstruct
-    partition: block
-    inputs: {manifest: ingest.manifest, blocks: partition.blocks}
-    params: {iterations: 3, densify_from: 100, sh_degree: 0, sky_points: 20}
-  - name: merge
-    uses: merge
-    inputs: {blocks: partition.blocks, stores: reconstruct.store}
-scheduler: {workers: 0}
-"""
+BLOCKS = (city.pipeline_head() + city.block_stages("iterations: 3, densify_from: 100, sh_degree: 0, sky_points: 20")
+          + "scheduler: {workers: 0}\n")
 
 
 def _meta(artifact: Path) -> dict:
@@ -275,7 +254,7 @@ def _meta(artifact: Path) -> dict:
 
 
 def test_an_edited_blocks_json_is_refused_and_resume_rebuilds_it_first(tmp_path, tiny_city):
-    (tmp_path / "city.yaml").write_text(f"name: city\nreader: colmap\nroot: {tiny_city}\nsequences: ['0']\ntest_every: 8\n")
+    (tmp_path / "city.yaml").write_text(city.city_manifest(tiny_city))
     path = tmp_path / "pipeline.yaml"
     path.write_text(BLOCKS)
     clean = run_pipeline(load_pipeline(path))

@@ -14,24 +14,17 @@ import pytest
 
 from fpgs_flow.engine.config import load_pipeline
 from fpgs_flow.engine.execute import run_pipeline
+from fpgs_flow.samples.city_pipelines import LABEL_FEATURES, city_manifest, pipeline_head
 from support.engine_pipelines import artifact_digests
 
-PIPELINE = """\
-workspace: {ws}
-dataset: city.yaml
-stages:
-  - {{name: ingest, uses: ingest}}
-  - name: features
-    uses: features
-    inputs: {{manifest: ingest.manifest}}
-    params: {{encoder: {{name: labels}}}}
-"""
+def pipeline(ws: str) -> str:
+    return pipeline_head(ws) + LABEL_FEATURES
 
 
 def _project(folder: Path, city: Path, ws: str = "ws") -> Path:
     shutil.copytree(city, folder / "city")
-    (folder / "city.yaml").write_text("name: city\nreader: colmap\nroot: city\nsequences: ['0']\ntest_every: 8\n")
-    (folder / "pipeline.yaml").write_text(PIPELINE.format(ws=ws))
+    (folder / "city.yaml").write_text(city_manifest("city"))
+    (folder / "pipeline.yaml").write_text(pipeline(ws))
     return folder / "pipeline.yaml"
 
 
@@ -65,7 +58,7 @@ def test_a_moved_workspace_never_reads_a_dataset_at_the_old_relative_place(built
     (built / "deeper").mkdir()
     shutil.move(built / "ws", built / "deeper" / "ws")
     path = built / "pipeline.yaml"
-    path.write_text(PIPELINE.format(ws="deeper/ws"))
+    path.write_text(pipeline("deeper/ws"))
     # a decoy where a root recorded relative to the artifact folder now points
     shutil.copytree(built / "city", built / "deeper" / "city")
     plan = run_pipeline(load_pipeline(path), dry_run=True)

@@ -14,19 +14,13 @@ from pathlib import Path
 
 import pytest
 
+from fpgs_flow.samples.city_pipelines import city_manifest, pipeline_head, stage
+
 FPGS = [sys.executable, "-m", "fpgs_flow.cli"]
 ROOT = Path(__file__).resolve().parents[2]
 
-PIPELINE = """\
-workspace: ws
-dataset: city.yaml
-stages:
-  - {name: ingest, uses: ingest}
-  - name: reconstruct
-    uses: reconstruct
-    inputs: {manifest: ingest.manifest}
-    params: {iterations: 5, densify_from: 100, sh_degree: 0, checkpoint_every: 0}
-"""
+PIPELINE = pipeline_head() + stage("reconstruct", "reconstruct", inputs="manifest: ingest.manifest",
+                                  params="iterations: 5, densify_from: 100, sh_degree: 0, checkpoint_every: 0")
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess:
@@ -38,7 +32,7 @@ def _cli(*args: str) -> subprocess.CompletedProcess:
 def project(tmp_path: Path, tiny_city: Path) -> Path:
     city = tmp_path / "city"
     shutil.copytree(tiny_city, city)
-    (tmp_path / "city.yaml").write_text("name: city\nreader: colmap\nroot: city\nsequences: ['0']\ntest_every: 8\n")
+    (tmp_path / "city.yaml").write_text(city_manifest("city"))
     (tmp_path / "pipeline.yaml").write_text(PIPELINE)
     out = _cli("run", str(tmp_path / "pipeline.yaml"), "--no-progress")
     assert out.returncode == 0, out.stderr

@@ -9,125 +9,112 @@ import hashlib
 import shutil
 from pathlib import Path
 
+from fpgs_flow.samples.city_pipelines import (
+    LABEL_FEATURES,
+    SUNSET,
+    block_stages,
+    chunked_lift,
+    city_manifest,
+    pipeline_head,
+)
+
 WEIGHTS = Path(__file__).resolve().parents[3] / "shared" / "weights"
 
-#: the sample pipeline's graph (blocks, semantics, a style, the 2D baseline,
-#: evaluation, report) and the city-scale one's view chunks (index, lift in
-#: view parts, chunked renders joined, chunked evaluations collected)
-CITY = """\
-workspace: {workspace}
-dataset: city.yaml
-styles: {{sunset: ds/styles/sunset/images/*.png}}
-view_chunks: 2
-stages:
-  - {{name: ingest, uses: ingest}}
-  - name: partition
-    uses: partition
-    inputs: {{manifest: ingest.manifest}}
-    params: {{grid: [2, 1]}}
-  - name: reconstruct
-    uses: reconstruct
-    partition: block
-    inputs: {{manifest: ingest.manifest, blocks: partition.blocks}}
-    params: {{iterations: 10, densify_from: 5, densify_every: 5, densify_until: 8, sh_degree: 0, sky_points: 50}}
-  - name: merge
-    uses: merge
-    inputs: {{blocks: partition.blocks, stores: reconstruct.store}}
-  - name: features
-    uses: features
-    inputs: {{manifest: ingest.manifest}}
-    params: {{encoder: {{name: labels}}}}
+#: the stages of city_pipeline between the features and the chunked lift, and after it
+_CITY_MIDDLE = """\
   - name: autoencoder
     uses: autoencoder
-    inputs: {{features: features}}
-    params: {{epochs: 1, min_steps: 20, pixels_per_frame: 512, max_pixels_per_step: 1024}}
+    inputs: {features: features}
+    params: {epochs: 1, min_steps: 20, pixels_per_frame: 512, max_pixels_per_step: 1024}
   - name: lift
     uses: lift
-    inputs: {{gaussians: merge.store, manifest: ingest.manifest, features: features, autoencoder: autoencoder}}
-    params: {{method: average}}
+    inputs: {gaussians: merge.store, manifest: ingest.manifest, features: features, autoencoder: autoencoder}
+    params: {method: average}
   - name: scene_cache
     uses: style_scene_cache
-    inputs: {{store: lift.store, autoencoder: autoencoder}}
+    inputs: {store: lift.store, autoencoder: autoencoder}
   - name: dictionary
     uses: style_dictionary
     partition: style
-    params: {{encoder: {{name: labels}}, clusters: 3}}
+    params: {encoder: {name: labels}, clusters: 3}
   - name: stylize
     uses: stylize
     partition: style
-    inputs: {{store: lift.store, dictionary: dictionary, scene_cache: scene_cache}}
-    params: {{iterations: 1}}
-  - {{name: spz, uses: export_spz, partition: style, inputs: {{store: stylize.store}}}}
-  - {{name: surfels, uses: synth_surfels, params: {{gaussians: 500}}}}
+    inputs: {store: lift.store, dictionary: dictionary, scene_cache: scene_cache}
+    params: {iterations: 1}
+  - {name: spz, uses: export_spz, partition: style, inputs: {store: stylize.store}}
+  - {name: surfels, uses: synth_surfels, params: {gaussians: 500}}
   - name: render_original
     uses: render
-    inputs: {{store: lift.store, manifest: ingest.manifest}}
-    params: {{trajectory_runs: 1, trajectory_length: 3}}
+    inputs: {store: lift.store, manifest: ingest.manifest}
+    params: {trajectory_runs: 1, trajectory_length: 3}
   - name: render_stylized
     uses: render
     partition: style
-    inputs: {{store: stylize.store, manifest: ingest.manifest}}
-    params: {{trajectory_runs: 1, trajectory_length: 3}}
+    inputs: {store: stylize.store, manifest: ingest.manifest}
+    params: {trajectory_runs: 1, trajectory_length: 3}
   - name: baseline2d
     uses: baseline2d
     partition: style
-    inputs: {{views: render_original.views, dictionary: dictionary, autoencoder: autoencoder}}
+    inputs: {views: render_original.views, dictionary: dictionary, autoencoder: autoencoder}
   - name: evaluate
     uses: evaluate
     partition: style
-    inputs: {{original: render_original, stylized: render_stylized, baseline: baseline2d, autoencoder: autoencoder}}
+    inputs: {original: render_original, stylized: render_stylized, baseline: baseline2d, autoencoder: autoencoder}
   - name: report
     uses: report
-    inputs: {{evaluation: evaluate, original: render_original, stylized: render_stylized, baseline: baseline2d,
-             heatmaps: lift.debug, scene: merge.store}}
+    inputs: {evaluation: evaluate, original: render_original, stylized: render_stylized, baseline: baseline2d,
+             heatmaps: lift.debug, scene: merge.store}
   - name: index_scene
     uses: index_scene
-    inputs: {{store: merge.store, blocks: partition.blocks}}
-    params: {{chunk_rows: 256}}
-  - name: lift_views
-    uses: lift_views
-    partition: chunk
-    inputs: {{gaussians: index_scene.store, manifest: ingest.manifest, features: features, autoencoder: autoencoder}}
-  - name: lift_blocks
-    uses: lift
-    partition: block
-    inputs: {{gaussians: index_scene.store, manifest: ingest.manifest, features: features, autoencoder: autoencoder,
-             sums: lift_views.sums}}
-    params: {{method: average, debug: false}}
+    inputs: {store: merge.store, blocks: partition.blocks}
+    params: {chunk_rows: 256}
+"""
+_CITY_END = """\
   - name: render_chunks
     uses: render
     partition: chunk
-    inputs: {{store: lift.store, manifest: ingest.manifest}}
-    params: {{trajectory_runs: 0}}
+    inputs: {store: lift.store, manifest: ingest.manifest}
+    params: {trajectory_runs: 0}
   - name: render_collected
     uses: collect_views
-    inputs: {{views: render_chunks}}
+    inputs: {views: render_chunks}
   - name: stylized_chunks
     uses: render
     partition: chunk_style
-    inputs: {{store: stylize.store, manifest: ingest.manifest}}
-    params: {{trajectory_runs: 0, render_latents: false}}
+    inputs: {store: stylize.store, manifest: ingest.manifest}
+    params: {trajectory_runs: 0, render_latents: false}
   - name: stylized_collected
     uses: collect_views
     partition: style
-    inputs: {{views: stylized_chunks}}
+    inputs: {views: stylized_chunks}
   - name: evaluate_chunks
     uses: evaluate_views
     partition: chunk_style
-    inputs: {{original: render_collected, stylized: stylized_collected}}
+    inputs: {original: render_collected, stylized: stylized_collected}
   - name: evaluate_collected
     uses: collect_evaluation
     partition: style
-    inputs: {{parts: evaluate_chunks, original: render_collected, stylized: stylized_collected}}
+    inputs: {parts: evaluate_chunks, original: render_collected, stylized: stylized_collected}
   - name: semantics_chunks
     uses: evaluate_semantics
     partition: chunk
-    inputs: {{original: render_chunks, autoencoder: autoencoder}}
+    inputs: {original: render_chunks, autoencoder: autoencoder}
   - name: semantics
     uses: collect_semantics
-    inputs: {{parts: semantics_chunks}}
-scheduler: {{workers: 0, threads_per_task: {threads}}}
+    inputs: {parts: semantics_chunks}
 """
+
+
+def city_pipeline(workspace: str = "ws", threads: int = 1) -> str:
+    """The sample pipeline's graph (blocks, semantics, a style, the 2D baseline,
+    evaluation, report) and the city-scale one's view chunks (index, lift in
+    view parts, chunked renders joined, chunked evaluations collected)."""
+    return (pipeline_head(workspace, extra=SUNSET + "view_chunks: 2\n")
+            + block_stages("iterations: 10, densify_from: 5, densify_every: 5, densify_until: 8, sh_degree: 0, sky_points: 50")
+            + LABEL_FEATURES + _CITY_MIDDLE + chunked_lift("index_scene.store", name="lift_blocks") + _CITY_END
+            + f"scheduler: {{workers: 0, threads_per_task: {threads}}}\n")
+
 
 #: a scene trained elsewhere (a .ply beside the dataset manifest), imported
 SCENE = """\
@@ -179,9 +166,9 @@ def city_project(folder: Path, city: Path, workspace: str = "ws", threads: int =
     """``folder`` with a copy of the tiny city and CITY as pipeline.yaml."""
     if not (folder / "ds").exists():
         shutil.copytree(city, folder / "ds")
-    (folder / "city.yaml").write_text("name: city\nreader: colmap\nroot: ds\nsequences: ['0']\ntest_every: 8\n")
+    (folder / "city.yaml").write_text(city_manifest())
     path = folder / f"{workspace}.yaml"
-    path.write_text(CITY.format(workspace=workspace, threads=threads))
+    path.write_text(city_pipeline(workspace, threads))
     return path
 
 
