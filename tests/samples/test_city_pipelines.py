@@ -5,20 +5,13 @@ from __future__ import annotations
 
 import yaml
 
-from fpgs_flow.samples.city_pipelines import (
-    LABEL_FEATURES,
-    SUNSET,
-    block_stages,
-    chunked_lift,
-    city_manifest,
-    pipeline_head,
-    stage,
-)
+from fpgs_flow.samples import city_pipelines as city
 
 
 def test_the_pieces_parse_to_the_stages_they_name():
-    text = pipeline_head("deeper/ws", extra=SUNSET) + block_stages("iterations: 3", prior="iterations: 5") + LABEL_FEATURES
-    text += chunked_lift("merge.store") + stage("render", "render", partition="chunk", inputs="store: lift.store")
+    text = (city.pipeline_head("deeper/ws", extra=city.SUNSET) + city.block_stages("iterations: 3", prior="iterations: 5")
+            + city.LABEL_FEATURES + city.chunked_lift("merge.store")
+            + city.stage("render", "render", partition="chunk", inputs="store: lift.store"))
     doc = yaml.safe_load(text)
     assert doc["workspace"] == "deeper/ws" and doc["dataset"] == "city.yaml"
     assert doc["styles"] == {"sunset": "ds/styles/sunset/images/*.png"}
@@ -32,9 +25,9 @@ def test_the_pieces_parse_to_the_stages_they_name():
                                      "params": {"iterations": 3}}
     assert stages["features"]["params"] == {"encoder": {"name": "labels"}}
     assert stages["lift"]["inputs"]["sums"] == "lift_views.sums" and stages["lift"]["inputs"]["gaussians"] == "merge.store"
-    assert "prior" not in yaml.safe_load(pipeline_head() + block_stages("iterations: 3"))["stages"][2]["inputs"]
+    assert "prior" not in yaml.safe_load(city.pipeline_head() + city.block_stages("iterations: 3"))["stages"][2]["inputs"]
 
 
 def test_the_manifest_names_the_city_root():
-    assert yaml.safe_load(city_manifest("town", extra="scene: {ply: s.ply}\n")) == {
+    assert yaml.safe_load(city.city_manifest("town", extra="scene: {ply: s.ply}\n")) == {
         "name": "city", "reader": "colmap", "root": "town", "sequences": ["0"], "test_every": 8, "scene": {"ply": "s.ply"}}
