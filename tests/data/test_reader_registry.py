@@ -179,7 +179,8 @@ def test_the_docs_pipeline_runs_with_the_reader_as_its_only_plugin(tmp_path, tin
     assert {t: v["status"] for t, v in tasks.items()} == {
         "ingest[_]": "executed", "partition[_]": "executed", "reconstruct[_]": "executed", "render[_]": "executed"}
     art = project / "ws" / "artifacts"
-    m = load_manifest(next((art / "ingest" / "_").iterdir()) / "manifest")
+    # recorded against the pipeline's folder (project:garden): resolved as the pipeline resolves it
+    m = load_manifest(next((art / "ingest" / "_").iterdir()) / "manifest", project=project)
     assert m.info["reader"] == "posed_folder" and m.n_frames == 16
     assert [r["split"] for r in m.frame_rows()].count("test") == 4  # the manifest's test_every: 4
     assert json.loads((next((art / "partition" / "_").iterdir()) / "blocks" / "blocks.json").read_text())
