@@ -22,7 +22,8 @@ scene (original or stylised) written out as an augmented KITTI-360 dataset.
 
 from __future__ import annotations
 
-from typing import Literal
+from pathlib import Path
+from typing import Any, Literal, Mapping
 
 from pydantic import Field, field_validator
 
@@ -73,8 +74,23 @@ class AugmentDatasetParams(StageParams):
     link: Literal["hard", "copy"] = "hard"
 
 
+def _linked_source_files(params: AugmentDatasetParams, dataset: Mapping[str, Any] | None,
+                         partition: Mapping[str, str]) -> list[Path]:
+    """The dataset's files the tree links (calibration, poses, labels, boxes,
+    LiDAR maps): their content is the tree's, so they are in its key."""
+    from fpgs_flow.data.kitti360_files import CAMERAS
+    from fpgs_flow.data.kitti360_tree import companion_files
+
+    root = (dataset or {}).get("root")
+    if not root:  # a dataset made by a stage: its artifact's key covers it
+        return []
+    sequences = [partition["sequence"]] if partition.get("sequence") else list((dataset or {}).get("sequences") or [])
+    return [Path(root) / f for s in sequences for f in companion_files(root, s, CAMERAS)]
+
+
 @stage("augment_dataset", version="1", params=AugmentDatasetParams,
        inputs={"frames": "frames", "manifest": "manifest"}, outputs={"dataset": "dataset"},
+       external_inputs=_linked_source_files,
        partitioning=("style", "none", "sequence_style", "sequence"))
 def augment_dataset(ctx: StageContext[AugmentDatasetParams]) -> None:
     """Assemble the rendered chunks into one KITTI-360 tree with the source's other files."""

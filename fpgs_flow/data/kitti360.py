@@ -300,8 +300,9 @@ class Kitti360Reader(DatasetReader):
     def files(self, root: Path, options: Kitti360Options) -> list[Path]:
         files = tree(root / "calibration")
         for s in [options.sequence] if options.sequence else self.sequences(root):
+            # data_3d_semantics: the static and the dynamic LiDAR maps are both read
             for d in (f"data_poses/{s}", f"data_2d_raw/{s}", f"data_2d_semantics/train/{s}",
-                      f"data_3d_semantics/train/{s}/static", f"depths/{s}"):
+                      f"data_3d_semantics/train/{s}", f"depths/{s}"):
                 files += tree(root / d)
             files += [f for split in ("train", "train_full") if (f := root / "data_3d_bboxes" / split / f"{s}.xml").is_file()]
         return files

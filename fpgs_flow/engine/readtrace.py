@@ -258,6 +258,22 @@ def disable() -> None:
     ENABLED = False
 
 
+def _listable(files: Iterable[str], dataset: Mapping[str, Any] | None) -> frozenset[str]:
+    """The folders a task may list: those holding a declared file, and below
+    the dataset's root every folder above one (walking a declared subtree of
+    the dataset lists them; their names are the declared files' own)."""
+    root = _norm(str((dataset or {}).get("root") or "")).rstrip("/") if (dataset or {}).get("root") else None
+    out = set()
+    for f in files:
+        d = os.path.dirname(f)
+        out.add(d)
+        while root and d.startswith(root + "/"):
+            d = os.path.dirname(d)
+            if d != root:
+                out.add(d)
+    return frozenset(out)
+
+
 @contextlib.contextmanager
 def tracing(spec: Any, out_dir: Path) -> Iterator[None]:
     """Record the reads of the task of ``spec`` outside its declared inputs
@@ -265,7 +281,7 @@ def tracing(spec: Any, out_dir: Path) -> Iterator[None]:
     global _active
     roots, files = declared_reads(spec, out_dir)
     traced.append((spec.task_id, spec.stage_type))
-    _active = _Active(spec.task_id, tuple(roots), frozenset(files), frozenset(os.path.dirname(f) for f in files), set(), [])
+    _active = _Active(spec.task_id, tuple(roots), frozenset(files), _listable(files, spec.dataset), set(), [])
     try:
         yield
     finally:

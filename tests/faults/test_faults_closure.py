@@ -29,6 +29,8 @@ from fpgs_flow.engine.verify import verify_pipeline
 from fpgs_flow.samples import city_pipelines as city
 from support.closure_pipelines import (
     DRIVE,
+    DRIVE_MANIFEST,
+    DRIVE_SEGMENTS,
     DRIVE_SEQUENCE,
     SCENE,
     WEIGHTS,
@@ -53,10 +55,11 @@ def tracer():
 
 
 @pytest.fixture(scope="module")
-def traced_runs(tmp_path_factory, tiny_city):
-    """The three tiny pipelines of closure_pipelines run under the tracer:
+def traced_runs(tmp_path_factory, tiny_city, tiny_drive):
+    """The four tiny pipelines of closure_pipelines run under the tracer:
     the city (21 stage types), a scene imported from a .ply, the drive made
-    by the synth stage and reconstructed in 4D."""
+    by the synth stage and reconstructed in 4D, and a drive cut into
+    segments, merged and written out as an augmented dataset."""
     if not WEIGHTS.is_dir():
         pytest.skip("needs ../shared/weights (the style networks)")
     from fpgs_flow.gaussians.ply import export_ply
@@ -78,6 +81,10 @@ def traced_runs(tmp_path_factory, tiny_city):
         results["scene"] = run_pipeline(load_pipeline(folder / "scene.yaml"))
         (folder / "drive.yaml").write_text(DRIVE.format(workspace="ws_drive", sequence=DRIVE_SEQUENCE))
         results["drive"] = run_pipeline(load_pipeline(folder / "drive.yaml"))
+        shutil.copytree(tiny_drive, folder / "drive_ds")
+        (folder / "drive_manifest.yaml").write_text(DRIVE_MANIFEST.format(sequence=DRIVE_SEQUENCE))
+        (folder / "segments.yaml").write_text(DRIVE_SEGMENTS.format(workspace="ws_segments"))
+        results["segments"] = run_pipeline(load_pipeline(folder / "segments.yaml"))
         found = list(readtrace.violations)
         types = {t for _, t in readtrace.traced}
     finally:

@@ -154,6 +154,40 @@ scheduler: {{workers: 0}}
 """
 
 
+#: a drive from its dataset manifest (drive_ds/, the tiny drive), cut into
+#: segments reconstructed apart and merged, written out as an augmented
+#: KITTI-360 tree
+DRIVE_MANIFEST = "name: tiny_drive\nreader: kitti360\nroot: drive_ds\nsequences: ['{sequence}']\ntest_every: 4\n"
+DRIVE_SEGMENTS = """\
+workspace: {workspace}
+dataset: drive_manifest.yaml
+view_chunks: 2
+stages:
+  - {{name: ingest, uses: ingest, partition: sequence}}
+  - name: segments
+    uses: segment_drive
+    inputs: {{manifest: ingest.manifest}}
+    params: {{length_frames: 4, overlap_frames: 1}}
+  - name: recon
+    uses: reconstruct_4d
+    partition: sequence_segment
+    inputs: {{manifest: ingest.manifest, segments: segments}}
+    params: {{iterations: 5, sh_degree: 0, densify_from: 1000, random_points_per_box: 50, checkpoint_every: 0}}
+  - name: merged
+    uses: merge_segments
+    inputs: {{segments: segments, stores: recon.store, boxes: recon, manifest: ingest.manifest}}
+  - name: aug_frames
+    uses: augment_frames
+    partition: sequence_chunk
+    inputs: {{store: merged.store, boxes: merged, manifest: ingest.manifest}}
+  - name: augmented
+    uses: augment_dataset
+    partition: sequence
+    inputs: {{frames: aug_frames.frames, manifest: ingest.manifest}}
+scheduler: {{workers: 0}}
+"""
+
+
 def c_readers() -> list[tuple[object, str]]:
     """The readers in C++ the stages call, for readtrace.enable (they raise no audit event themselves)."""
     import cv2
