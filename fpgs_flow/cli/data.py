@@ -222,8 +222,9 @@ def synth_surfels(
     psnr: bool = typer.Option(False, "--psnr", help="Also render the test views and report the held-out PSNR."),
     overwrite: bool = OVERWRITE,
 ) -> None:
-    """Surfel Gaussians from the true depth, colour and normals of a synthetic city, or of a drive (its moving
-    cars in their box frames, written as a 4D scene .ply): a trained-scene stand-in."""
+    """Surfel Gaussians from the true depth, colour and normals of a synthetic city or drive: a trained-scene stand-in.
+
+    A drive's moving cars are placed in their box frames and written as a 4D scene .ply."""
     from .outputs import check_files
 
     if (dataset / "drive.json").is_file():
