@@ -9,7 +9,7 @@ it, plus each test frame's distance to the nearest segment boundary)."""
 from __future__ import annotations
 
 from fpgs_flow.engine import Input, Output, StageContext, StageError, StageParams, stage
-from fpgs_flow.params import float_field
+from fpgs_flow.params import RGB, float_field
 
 from ._kinds import context_dataset_root
 from .reconstruct import use_task_threads
@@ -24,7 +24,7 @@ class MergeSegmentsParams(StageParams):
     #: test frames this close to a segment boundary (in the segments' unit)
     #: are reported apart as ``near_boundary``; None: within half the overlap
     near_boundary: float | None = float_field(None, ge=0)
-    background: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    background: RGB = (0.0, 0.0, 0.0)
     #: the held-out views' scale: the segments' ``resolution_scale``
     resolution_scale: float = float_field(1.0, gt=0, le=1)
 

@@ -11,10 +11,16 @@ from fpgs_flow.engine import StageContext, StageError, StageParams, stage
 from fpgs_flow.params import float_field, int_field
 
 
+#: windows of a few hundred metres keep a CPU reconstruction of a segment
+#: within memory; the overlap gives the merge shared views at each boundary
+DEFAULT_LENGTH_M, DEFAULT_OVERLAP_M = 200.0, 30.0
+
+
 class SegmentParams(StageParams):
     """A window length and its overlap, both in metres along the driven
     trajectory or both in frames: ``{length_m: 200, overlap_m: 30}`` or
-    ``{length_frames: 300, overlap_frames: 40}``."""
+    ``{length_frames: 300, overlap_frames: 40}``; neither set: 200 m
+    windows sharing 30 m."""
 
     length_m: float | None = float_field(None, gt=0)
     overlap_m: float | None = float_field(None, ge=0)
@@ -25,8 +31,10 @@ class SegmentParams(StageParams):
     def _one_unit(self) -> SegmentParams:
         metres = self.length_m is not None or self.overlap_m is not None
         frames = self.length_frames is not None or self.overlap_frames is not None
-        if metres == frames:
-            raise ValueError("set length_m (with overlap_m) or length_frames (with overlap_frames), not both or neither")
+        if metres and frames:
+            raise ValueError("set length_m (with overlap_m) or length_frames (with overlap_frames), not both")
+        if not metres and not frames:
+            return self  # the default windows (unit())
         length, overlap = (self.length_m, self.overlap_m) if metres else (self.length_frames, self.overlap_frames)
         if length is None:
             raise ValueError(f"overlap_{'m' if metres else 'frames'} needs length_{'m' if metres else 'frames'}")
@@ -36,6 +44,8 @@ class SegmentParams(StageParams):
 
     def unit(self) -> tuple[str, float, float]:
         """(unit, length, overlap) with the unit ``m`` or ``frames``."""
+        if self.length_m is None and self.length_frames is None:
+            return "m", DEFAULT_LENGTH_M, DEFAULT_OVERLAP_M
         if self.length_m is not None:
             return "m", float(self.length_m), float(self.overlap_m or 0.0)
         return "frames", float(self.length_frames or 0), float(self.overlap_frames or 0)

@@ -107,7 +107,8 @@ def test_segment_params_take_one_unit(tmp_path):
 
     assert SegmentParams(length_m=200, overlap_m=30).unit() == ("m", 200.0, 30.0)
     assert SegmentParams(length_frames=300, overlap_frames=40).unit() == ("frames", 300.0, 40.0)
-    for bad in ({}, {"length_m": 100, "overlap_frames": 3}, {"length_m": 50, "overlap_m": 50},
+    assert SegmentParams().unit() == ("m", 200.0, 30.0)  # neither set: the default windows
+    for bad in ({"length_m": 100, "overlap_frames": 3}, {"length_m": 50, "overlap_m": 50},
                 {"overlap_m": 5}, {"length_frames": 10.5}):
         with pytest.raises(ValidationError):
             SegmentParams(**bad)
