@@ -85,7 +85,8 @@ def test_cli_errors_are_one_line(tmp_path: Path) -> None:
     assert r.exit_code == 2 and "not found" in r.output
     r = CliRunner().invoke(app, ["stylize", "--scene", str(tmp_path / "none"), "--style", "x.png", "--out", str(tmp_path / "o"),
                                  "--precision", "float16"])
-    assert r.exit_code == 2 and "--precision must be float32 or bfloat16" in r.output
+    # one line naming the option and its choices, checked as the option is parsed
+    assert r.exit_code == 2 and r.output.strip().splitlines() == ["error: --precision: Input should be 'float32' or 'bfloat16'"]
 
 
 def test_cli_train_decoder(tmp_path: Path) -> None:
