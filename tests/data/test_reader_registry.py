@@ -139,27 +139,24 @@ def test_the_docs_reader_ingests_via_the_cli_registered_by_an_entry_point(tmp_pa
     assert r.returncode == 1 and "missing.csv: pose table not found" in r.stderr, r.stderr
 
 
-def test_init_writes_a_loadable_pipeline_for_the_docs_reader(tmp_path, tiny_city, city_manifest):
+def test_init_writes_a_loadable_pipeline_for_the_docs_reader(tmp_path, tiny_city, city_manifest, monkeypatch):
     site = plugin_site(tmp_path / "site")
     posed_folder(tmp_path / "garden", tiny_city, city_manifest)
     (tmp_path / "styles" / "sunset").mkdir(parents=True)
     shutil.copy(next((tiny_city / "styles").rglob("*.png")), tmp_path / "styles" / "sunset" / "ref.png")
-    env = {"FPGS_FLOW_WEIGHTS": str(tmp_path / "no_weights"), "FPGS_FLOW_CACHE": str(tmp_path / "no_cache")}
-    os.environ.update(env)  # no DINO weights: semantic matching off, whatever this machine holds
-    try:
-        r = _cli("init", "--dataset", "garden", "--styles", "styles", "--out", "garden.yaml", cwd=tmp_path, pythonpath=site)
-        assert r.returncode == 0, r.stdout + r.stderr
-        assert "reader: posed_folder\n" in (tmp_path / "data_manifests" / "garden.yaml").read_text()
-        assert "next: fpgs-flow run garden.yaml" in r.stdout
-        r = _cli("plan", "garden.yaml", cwd=tmp_path, pythonpath=site)
-        assert r.returncode == 0 and "ingest[_]" in r.stdout + r.stderr, r.stdout + r.stderr
-        # named, not detected; a reader that does not know the folder says what it looked for
-        r = _cli("init", "--dataset", "garden", "--reader", "colmap", "--styles", "styles", "--out", "c.yaml", cwd=tmp_path,
-                 pythonpath=site)
-        assert r.returncode == 2 and "--dataset" in r.stderr and "no sparse/ there; is it a colmap dataset folder?" in r.stderr
-    finally:
-        for k in env:
-            os.environ.pop(k)
+    # no DINO weights: semantic matching off, whatever this machine holds (restored after the test)
+    monkeypatch.setenv("FPGS_FLOW_WEIGHTS", str(tmp_path / "no_weights"))
+    monkeypatch.setenv("FPGS_FLOW_CACHE", str(tmp_path / "no_cache"))
+    r = _cli("init", "--dataset", "garden", "--styles", "styles", "--out", "garden.yaml", cwd=tmp_path, pythonpath=site)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "reader: posed_folder\n" in (tmp_path / "data_manifests" / "garden.yaml").read_text()
+    assert "next: fpgs-flow run garden.yaml" in r.stdout
+    r = _cli("plan", "garden.yaml", cwd=tmp_path, pythonpath=site)
+    assert r.returncode == 0 and "ingest[_]" in r.stdout + r.stderr, r.stdout + r.stderr
+    # named, not detected; a reader that does not know the folder says what it looked for
+    r = _cli("init", "--dataset", "garden", "--reader", "colmap", "--styles", "styles", "--out", "c.yaml", cwd=tmp_path,
+             pythonpath=site)
+    assert r.returncode == 2 and "--dataset" in r.stderr and "no sparse/ there; is it a colmap dataset folder?" in r.stderr
 
 
 def test_the_docs_pipeline_runs_with_the_reader_as_its_only_plugin(tmp_path, tiny_city, city_manifest):
