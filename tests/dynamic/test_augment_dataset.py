@@ -13,31 +13,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from support.drive_pipelines import drive_head, stylized_frames
+
 SEQ = "2013_05_28_drive_0000_sync"
 WEIGHTS = Path(__file__).resolve().parents[3] / "shared" / "weights"
 
-PIPELINE = """workspace: ws
-dataset: drive.yaml
-styles: styles
-view_chunks: 2
-stages:
-  - {name: ingest, uses: ingest, partition: sequence}
-  - name: recon
-    uses: reconstruct_4d
-    partition: sequence
-    inputs: {manifest: ingest.manifest}
-    params: {iterations: 5, sh_degree: 0, densify_from: 1000, random_points_per_box: 100, checkpoint_every: 0}
-  - {name: dictionary, uses: style_dictionary, partition: style, params: {semantic: false}}
-  - name: stylize
-    uses: stylize
-    partition: sequence_style
-    inputs: {store: recon.store, dictionary: dictionary}
-    params: {semantic: false}
-  - name: frames
-    uses: render_frames
-    partition: sequence_style
-    inputs: {store: stylize.store, boxes: recon, manifest: ingest.manifest}
-    params: {frames: all, camera: "01", video: false, sh_degree: 0}
+PIPELINE = drive_head(5, "view_chunks: 2\n") + stylized_frames('{frames: all, camera: "01", video: false, sh_degree: 0}') + """\
   - name: augment_frames
     uses: augment_frames
     partition: sequence_style_chunk

@@ -11,6 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from support.drive_pipelines import drive_head, stylized_frames
+
 SEQ = "2013_05_28_drive_0000_sync"
 WEIGHTS = Path(__file__).resolve().parents[3] / "shared" / "weights"
 
@@ -185,30 +187,9 @@ def test_reconstruct_4d_and_render_frames_stages(drive_manifest, tmp_path):
 
 
 # ingest and a short 4D reconstruction per sequence, shared by the pipelines below
-HEAD = """workspace: ws
-dataset: drive.yaml
-styles: styles
-stages:
-  - {name: ingest, uses: ingest, partition: sequence}
-  - name: recon
-    uses: reconstruct_4d
-    partition: sequence
-    inputs: {manifest: ingest.manifest}
-    params: {iterations: 15, sh_degree: 0, densify_from: 1000, random_points_per_box: 100, checkpoint_every: 0}
-"""
+HEAD = drive_head(15)
 
-PIPELINE = HEAD + """  - {name: dictionary, uses: style_dictionary, partition: style, params: {semantic: false}}
-  - name: stylize
-    uses: stylize
-    partition: sequence_style
-    inputs: {store: recon.store, dictionary: dictionary}
-    params: {semantic: false}
-  - name: frames
-    uses: render_frames
-    partition: sequence_style
-    inputs: {store: stylize.store, boxes: recon, manifest: ingest.manifest}
-    params: {frames: "4:6"}
-"""
+PIPELINE = HEAD + stylized_frames('{frames: "4:6"}')
 
 
 @pytest.mark.skipif(not WEIGHTS.is_dir(), reason="needs ../shared/weights")
@@ -232,7 +213,7 @@ def test_batch_stylize_adds_only_the_new_style(tiny_drive, tmp_path, monkeypatch
     cv2.imwrite(str(img), (cv2.imread(str(img)) * 0.5).astype(np.uint8))
     second = run_pipeline(load_pipeline(tmp_path / "pipeline.yaml"))
     executed = sorted(k for k, v in second.statuses.items() if v == "executed")
-    assert executed == [f"dictionary[style=dusk]", f"frames[sequence={SEQ},style=dusk]", f"stylize[sequence={SEQ},style=dusk]"]
+    assert executed == ["dictionary[style=dusk]", f"frames[sequence={SEQ},style=dusk]", f"stylize[sequence={SEQ},style=dusk]"]
     record = json.loads((tmp_path / "ws" / "runs" / f"{second.run_id}.json").read_text())
     assert sum(1 for t in record["tasks"].values() if t["status"] == "executed") == 3
 
