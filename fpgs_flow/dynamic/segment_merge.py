@@ -2,7 +2,8 @@
 
 Each segment keeps only what it owns (:mod:`.segments`): its static
 Gaussians whose nearest trajectory frame lies in its core, and the
-Gaussians of the instances whose track's middle frame it owns. An instance
+Gaussians of the instances it owns (most of the frames that see one lie in
+its core: :meth:`.SegmentLayout.instance_owner`). An instance
 seen by several segments thus comes from one of them, with that segment's
 track (its learned box corrections, if any). Static rows carry their
 segment's index as ``block_id``; instance rows carry -1, so that a spatial
