@@ -63,20 +63,26 @@ def _bin_tiles(bbox: np.ndarray, order: np.ndarray, tiles_x: int, n_tiles: int, 
 
 @njit(cache=True, inline="always")
 def _tile_bounds(t, tiles_x, tile, width, height):
-    """Pixel bounds [x_lo, x_hi) x [y_lo, y_hi) of tile ``t`` (clipped at the image edge)."""
+    """Pixel bounds [x_lo, x_hi) x [y_lo, y_hi) of tile ``t`` (clipped at the
+    image edge), its width in pixels and its pixel count."""
     x_lo, y_lo = (t % tiles_x) * tile, (t // tiles_x) * tile
-    return x_lo, y_lo, min(x_lo + tile, width), min(y_lo + tile, height)
+    x_hi, y_hi = min(x_lo + tile, width), min(y_lo + tile, height)
+    return x_lo, y_lo, x_hi, y_hi, x_hi - x_lo, (x_hi - x_lo) * (y_hi - y_lo)
+
+
+@njit(cache=True, inline="always")
+def _window(bbox, g, x_lo, y_lo, x_hi, y_hi):
+    """The pixels of Gaussian ``g``'s box inside the tile: x range, y range."""
+    return (max(bbox[g, 0], x_lo), min(bbox[g, 2], x_hi - 1) + 1,
+            max(bbox[g, 1], y_lo), min(bbox[g, 3], y_hi - 1) + 1)
 
 
 @njit(parallel=True, cache=True, error_model="numpy")
 def _forward(means2d, conics, opac, colors, bbox, tile_start, pairs, width, height, tiles_x, tile, background,
              out, t_final, n_contrib):
-    n_tiles = tile_start.shape[0] - 1
     n_ch = colors.shape[1]
-    for t in prange(n_tiles):
-        x_lo, y_lo, x_hi, y_hi = _tile_bounds(t, tiles_x, tile, width, height)
-        tw = x_hi - x_lo
-        n_px = tw * (y_hi - y_lo)
+    for t in prange(tile_start.shape[0] - 1):
+        x_lo, y_lo, x_hi, y_hi, tw, n_px = _tile_bounds(t, tiles_x, tile, width, height)
         trans = np.ones(n_px, np.float64)
         acc = np.zeros((n_px, n_ch), np.float64)
         last = np.zeros(n_px, np.int64)
@@ -89,9 +95,10 @@ def _forward(means2d, conics, opac, colors, bbox, tile_start, pairs, width, heig
             g = pairs[k]
             mx, my = means2d[g, 0], means2d[g, 1]
             ca, cb, cc, o = conics[g, 0], conics[g, 1], conics[g, 2], opac[g]
-            for py in range(max(bbox[g, 1], y_lo), min(bbox[g, 3], y_hi - 1) + 1):
+            px0, px1, py0, py1 = _window(bbox, g, x_lo, y_lo, x_hi, y_hi)
+            for py in range(py0, py1):
                 dy = my - (py + 0.5)
-                for px in range(max(bbox[g, 0], x_lo), min(bbox[g, 2], x_hi - 1) + 1):
+                for px in range(px0, px1):
                     li = (py - y_lo) * tw + (px - x_lo)
                     if done[li]:
                         continue
@@ -126,12 +133,9 @@ def _forward(means2d, conics, opac, colors, bbox, tile_start, pairs, width, heig
 @njit(parallel=True, cache=True, error_model="numpy")
 def _backward(means2d, conics, opac, colors, bbox, tile_start, pairs, width, height, tiles_x, tile, background,
               t_final, n_contrib, grad_out, grad_alpha, g_mean, g_conic, g_opac, g_color):
-    n_tiles = tile_start.shape[0] - 1
     n_ch = colors.shape[1]
-    for t in prange(n_tiles):
-        x_lo, y_lo, x_hi, y_hi = _tile_bounds(t, tiles_x, tile, width, height)
-        tw = x_hi - x_lo
-        n_px = tw * (y_hi - y_lo)
+    for t in prange(tile_start.shape[0] - 1):
+        x_lo, y_lo, x_hi, y_hi, tw, n_px = _tile_bounds(t, tiles_x, tile, width, height)
         trans = np.empty(n_px, np.float64)
         accum = np.zeros((n_px, n_ch), np.float64)
         last_color = np.zeros((n_px, n_ch), np.float64)
@@ -157,9 +161,10 @@ def _backward(means2d, conics, opac, colors, bbox, tile_start, pairs, width, hei
             ca, cb, cc, o = conics[g, 0], conics[g, 1], conics[g, 2], opac[g]
             gmx = gmy = gca = gcb = gcc = gop = 0.0
             gcol[:] = 0.0
-            for py in range(max(bbox[g, 1], y_lo), min(bbox[g, 3], y_hi - 1) + 1):
+            px0, px1, py0, py1 = _window(bbox, g, x_lo, y_lo, x_hi, y_hi)
+            for py in range(py0, py1):
                 dy = my - (py + 0.5)
-                for px in range(max(bbox[g, 0], x_lo), min(bbox[g, 2], x_hi - 1) + 1):
+                for px in range(px0, px1):
                     if kl >= n_contrib[py, px]:
                         continue
                     li = (py - y_lo) * tw + (px - x_lo)
