@@ -40,6 +40,70 @@ def entered_groups(ox, oy, oz, ix, iy, iz, lo, hi):
     return enter[:nh], hit[:nh], np.argsort(enter[:nh])
 
 
+@numba.njit(cache=True, inline="always")
+def box_entry(m, ox, oy, oz, dx, dy, dz, bc, bh, brt):
+    """Entry distance of the ray into oriented box ``m`` (slab test in its
+    frame), -inf when the ray misses it."""
+    px, py, pz = ox - bc[m, 0], oy - bc[m, 1], oz - bc[m, 2]
+    tnear = -np.inf
+    tfar = np.inf
+    for a in range(3):
+        ol = brt[m, a, 0] * px + brt[m, a, 1] * py + brt[m, a, 2] * pz
+        dl = brt[m, a, 0] * dx + brt[m, a, 1] * dy + brt[m, a, 2] * dz
+        if abs(dl) < 1e-12:
+            dl = 1e-12
+        t1 = (-bh[m, a] - ol) / dl
+        t2 = (bh[m, a] - ol) / dl
+        if t1 > t2:
+            t1, t2 = t2, t1
+        if t1 > tnear:
+            tnear = t1
+        if t2 < tfar:
+            tfar = t2
+    return tnear if tfar >= tnear else -np.inf
+
+
+@numba.njit(cache=True, inline="always")
+def sphere_entry(s, ox, oy, oz, dx, dy, dz, sc, sr):
+    """Entry distance of the (unit) ray into sphere ``s``, -inf when it misses it."""
+    qx, qy, qz = ox - sc[s, 0], oy - sc[s, 1], oz - sc[s, 2]
+    b = qx * dx + qy * dy + qz * dz
+    c = qx * qx + qy * qy + qz * qz - sr[s] * sr[s]
+    disc = b * b - c
+    if disc >= 0.0:
+        return -b - np.sqrt(disc)
+    return -np.inf
+
+
+@numba.njit(cache=True, inline="always")
+def closest_in_groups(code, ox, oy, oz, dx, dy, dz, ix, iy, iz, lo, hi, start, members, bc, bh, brt, sc, sr,
+                      best, kind, idx, any_hit):
+    """(best, kind, idx, found) after the members of one primitive kind
+    (``code`` 1: boxes, 2: spheres): groups are visited front to back and
+    the visit stops at the first group that starts beyond the closest hit so
+    far; ties go to the lower index; with ``any_hit`` the first hit ends it."""
+    found = False
+    enter, hit_g, order = entered_groups(ox, oy, oz, ix, iy, iz, lo, hi)
+    for q in range(order.shape[0]):
+        g = hit_g[order[q]]
+        if found or enter[order[q]] > best * (1.0 + 1e-9) + 1e-9:
+            break
+        for j in range(start[g], start[g + 1]):
+            m = members[j]
+            if code == 1:
+                t = box_entry(m, ox, oy, oz, dx, dy, dz, bc, bh, brt)
+            else:
+                t = sphere_entry(m, ox, oy, oz, dx, dy, dz, sc, sr)
+            if t > 1e-4 and (t < best or (t == best and kind == code and m < idx)):
+                best = t
+                kind = code
+                idx = m
+                if any_hit:
+                    found = True
+                    break
+    return best, kind, idx, found
+
+
 # Rays are independent: prange spreads them over the cores (results do not
 # depend on the thread count).
 @numba.njit(cache=True, parallel=True)
@@ -63,60 +127,11 @@ def kernel(o, d, bc, bh, brt, sc, sr, gb_lo, gb_hi, gb_start, gb_idx, gs_lo, gs_
                 best = tg
                 kind = 0
                 idx = 0
-        found = False
-        # Visit box groups front to back and stop at the first group that
-        # starts beyond the closest hit so far.
-        enter, hit_g, order = entered_groups(ox, oy, oz, ix, iy, iz, gb_lo, gb_hi)
-        for q in range(order.shape[0]):
-            g = hit_g[order[q]]
-            if found or enter[order[q]] > best * (1.0 + 1e-9) + 1e-9:
-                break
-            for j in range(gb_start[g], gb_start[g + 1]):
-                m = gb_idx[j]
-                px, py, pz = ox - bc[m, 0], oy - bc[m, 1], oz - bc[m, 2]
-                tnear = -np.inf
-                tfar = np.inf
-                for a in range(3):
-                    ol = brt[m, a, 0] * px + brt[m, a, 1] * py + brt[m, a, 2] * pz
-                    dl = brt[m, a, 0] * dx + brt[m, a, 1] * dy + brt[m, a, 2] * dz
-                    if abs(dl) < 1e-12:
-                        dl = 1e-12
-                    t1 = (-bh[m, a] - ol) / dl
-                    t2 = (bh[m, a] - ol) / dl
-                    if t1 > t2:
-                        t1, t2 = t2, t1
-                    if t1 > tnear:
-                        tnear = t1
-                    if t2 < tfar:
-                        tfar = t2
-                if tfar >= tnear and tnear > 1e-4 and (tnear < best or (tnear == best and kind == 1 and m < idx)):
-                    best = tnear
-                    kind = 1
-                    idx = m
-                    if any_hit:
-                        found = True
-                        break
+        best, kind, idx, found = closest_in_groups(1, ox, oy, oz, dx, dy, dz, ix, iy, iz, gb_lo, gb_hi, gb_start, gb_idx,
+                                                   bc, bh, brt, sc, sr, best, kind, idx, any_hit)
         if not found:
-            enter_s, hit_s, order_s = entered_groups(ox, oy, oz, ix, iy, iz, gs_lo, gs_hi)
-            for q in range(order_s.shape[0]):
-                g = hit_s[order_s[q]]
-                if found or enter_s[order_s[q]] > best * (1.0 + 1e-9) + 1e-9:
-                    break
-                for j in range(gs_start[g], gs_start[g + 1]):
-                    s = gs_idx[j]
-                    qx, qy, qz = ox - sc[s, 0], oy - sc[s, 1], oz - sc[s, 2]
-                    b = qx * dx + qy * dy + qz * dz
-                    c = qx * qx + qy * qy + qz * qz - sr[s] * sr[s]
-                    disc = b * b - c
-                    if disc >= 0.0:
-                        ts = -b - np.sqrt(disc)
-                        if ts > 1e-4 and (ts < best or (ts == best and kind == 2 and s < idx)):
-                            best = ts
-                            kind = 2
-                            idx = s
-                            if any_hit:
-                                found = True
-                                break
+            best, kind, idx, found = closest_in_groups(2, ox, oy, oz, dx, dy, dz, ix, iy, iz, gs_lo, gs_hi, gs_start,
+                                                       gs_idx, bc, bh, brt, sc, sr, best, kind, idx, any_hit)
         t_out[r] = best
         kind_out[r] = kind
         idx_out[r] = idx
