@@ -14,6 +14,9 @@ that is re-run in the same output folder resumes from its last checkpoint.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
 from typing import Literal
 
 from fpgs_flow.engine import Input, StageContext, StageError, StageParams, stage
@@ -56,17 +59,11 @@ class ReconstructParams(TrainingParams):
        partitioning=("none", "sequence", "block"))
 def reconstruct(ctx: StageContext[ReconstructParams]) -> None:
     """Train 3D Gaussians on the manifest's train views; report held-out PSNR."""
-    import torch
-
     from fpgs_flow.recon.trainer import evaluate, train
     from fpgs_flow.recon.views import scene_extent
 
     p = ctx.params
-    torch.manual_seed(p.seed)
-    use_task_threads(ctx.num_threads)
-    manifest = ctx.path("manifest")  # the library's readers take the folder
-    if isinstance(manifest, dict):
-        raise StageError("reconstruct: 'manifest' input must be one manifest folder")
+    manifest = start_training(ctx, "reconstruct")
     frame_ids, bounds, all_bounds = _block(ctx)
     prior = ctx.path("prior")
     if isinstance(prior, dict):
@@ -78,19 +75,26 @@ def reconstruct(ctx: StageContext[ReconstructParams]) -> None:
     def progress(frac: float, msg: str) -> None:
         ctx.progress(0.02 + 0.93 * frac, msg)
 
-    # The raster kernels carry the parallel work; torch's own ops here are small
-    # per-Gaussian ones, and a multi-threaded torch pool beside the kernel
-    # threads was 3-8x slower on 2 shared cores (benchmarks/bench_render.py).
-    torch_threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    with one_torch_thread():
         result = train(train_views, init, cfg, extent, checkpoint_path=ctx.output("store"), progress=progress)
-    finally:
-        torch.set_num_threads(torch_threads)
     ctx.progress(0.96, "evaluating held-out views")
     ev = evaluate(result.gaussians, test_views, p.background) if test_views else {"psnr": None, "psnr_per_view": []}
     _done(ctx, ev, result, len(train_views), len(test_views), extent, foreign_share, init.n,
           cfg.schedule_offset if prior is not None else None)
+
+
+def start_training(ctx: StageContext, name: str) -> Path:
+    """The opening of a training stage: torch seeded with ``seed``, the raster
+    kernels on this task's thread allowance; returns the ``manifest`` folder
+    (the library's readers take the folder)."""
+    import torch
+
+    torch.manual_seed(ctx.params.seed)
+    use_task_threads(ctx.num_threads)
+    manifest = ctx.path("manifest")
+    if isinstance(manifest, dict):
+        raise StageError(f"{name}: 'manifest' input must be one manifest folder")
+    return manifest
 
 
 def use_task_threads(n: int) -> None:
@@ -101,6 +105,22 @@ def use_task_threads(n: int) -> None:
         set_threads(n)
     except ImportError:
         pass
+
+
+@contextmanager
+def one_torch_thread() -> Iterator[None]:
+    """torch on one thread while training: the raster kernels carry the
+    parallel work, torch's own ops there are small per-Gaussian ones, and a
+    multi-threaded torch pool beside the kernel threads was 3-8x slower on 2
+    shared cores (benchmarks/bench_render.py)."""
+    import torch
+
+    torch_threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(torch_threads)
 
 
 def _block(ctx: StageContext[ReconstructParams]) -> tuple[list | None, list | None, list]:

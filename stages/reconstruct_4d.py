@@ -20,7 +20,7 @@ from fpgs_flow.engine import Input, StageContext, StageError, stage
 from fpgs_flow.params import bool_field, float_field, int_field
 
 from ._kinds import context_dataset_root
-from .reconstruct import TrainingParams, use_task_threads
+from .reconstruct import TrainingParams, one_torch_thread, start_training
 
 
 class Reconstruct4DParams(TrainingParams):
@@ -43,17 +43,11 @@ class Reconstruct4DParams(TrainingParams):
        partitioning=("sequence", "none", "sequence_segment"))
 def reconstruct_4d(ctx: StageContext[Reconstruct4DParams]) -> None:
     """Train static + per-instance Gaussians moved by the sequence's 3D boxes."""
-    import torch
-
     from fpgs_flow.dynamic.metrics import evaluate_4d
     from fpgs_flow.recon.views import scene_extent
 
     p = ctx.params
-    torch.manual_seed(p.seed)
-    use_task_threads(ctx.num_threads)
-    manifest = ctx.path("manifest")  # the library's readers take the folder
-    if isinstance(manifest, dict):
-        raise StageError("reconstruct_4d: 'manifest' input must be one manifest folder")
+    manifest = start_training(ctx, "reconstruct_4d")
     sequence, tracks, train_views, test_views = _sequence(ctx, manifest)
     window = _segment(ctx)
     if window is not None:
@@ -82,22 +76,16 @@ def reconstruct_4d(ctx: StageContext[Reconstruct4DParams]) -> None:
 
 def _train(ctx: StageContext[Reconstruct4DParams], train_views, init, tracks, extent):
     """train_4d with torch on one thread: the raster kernels carry the
-    parallel work (see stages/reconstruct.py)."""
-    import torch
-
+    parallel work (see one_torch_thread)."""
     from fpgs_flow.dynamic.train import train_4d
 
     p = ctx.params
-    torch_threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    with one_torch_thread():
         return train_4d(
             train_views, init, tracks, p.train_config(), extent, learn_corrections=p.learn_box_corrections,
             checkpoint_path=ctx.output("store"), progress=lambda f, msg: ctx.progress(0.02 + 0.9 * f, msg),
             world_units=p.world_units, cube_margin=p.cube_margin, dynamic_view_weight=p.dynamic_view_weight,
             view_dependent_instances=p.view_dependent_instances)
-    finally:
-        torch.set_num_threads(torch_threads)
 
 
 def _sequence(ctx: StageContext[Reconstruct4DParams], manifest) -> tuple[str, Any, list, list]:
