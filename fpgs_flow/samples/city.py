@@ -26,10 +26,8 @@ from typing import Callable
 
 import numpy as np
 
-from fpgs_flow.errors import UserInputError
-
 from fpgs_flow.data import labels as L
-from .files import sample_tracks, write_colmap_model, write_view
+from .files import sample_tracks, start_dataset, write_colmap_model, write_view
 from .palettes import DAY, STYLE_NAMES, get_palette
 from .views import TrueCamera, look_at, pinhole, render_view
 from .world import WALL, World, WorldBuilder
@@ -248,12 +246,7 @@ def generate_city(
     """Render the synthetic town and write it as a COLMAP dataset into
     ``out_dir`` (see the module docstring for the layout). Deterministic in
     (size, seed)."""
-    if size not in SIZES:
-        raise UserInputError(f"unknown city size {size!r}; choose one of {', '.join(SIZES)}")
-    spec = SIZES[size]
-    root = Path(out_dir)
-    root.mkdir(parents=True, exist_ok=True)
-    report = progress or (lambda f, m: None)
+    spec, root, report = start_dataset(out_dir, size, SIZES, "city", progress)
     world = build_city_world(spec, seed)
     cameras = city_cameras(spec, seed)
     refs = reference_cameras(spec, seed)

@@ -38,10 +38,8 @@ from typing import Callable
 
 import numpy as np
 
-from fpgs_flow.errors import UserInputError
-
 from fpgs_flow.data import labels as L
-from .files import write_png
+from .files import start_dataset, write_png
 from .drive_route import ROUTES, Route, build_route_static, ego_imu_poses, route_cars, turn_total_deg
 from .kitti360_files import (collect_dynamic_points, collect_static_points, fmt_floats, write_bbox_xml,
                              write_calibration, write_point_map)
@@ -229,12 +227,7 @@ def generate_drive(
     """Render the synthetic drive and write it in the KITTI-360 layout.
     ``test_every`` must match the ingest's split rule for the stylisation
     ground truth (``styles/<style>/test_views``) to cover the test frames."""
-    if size not in SIZES:
-        raise UserInputError(f"unknown drive size {size!r}; choose one of {', '.join(SIZES)}")
-    spec = SIZES[size]
-    root = Path(out_dir)
-    root.mkdir(parents=True, exist_ok=True)
-    report = progress or (lambda f, m: None)
+    spec, root, report = start_dataset(out_dir, size, SIZES, "drive", progress)
     seq = SEQUENCE
     n_refs = spec.n_references
     rng = np.random.default_rng(seed + 9)

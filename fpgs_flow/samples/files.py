@@ -3,8 +3,10 @@ COLMAP model (through pycolmap), and rendered views as PNG / NPY files."""
 
 from __future__ import annotations
 
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
 
@@ -12,6 +14,21 @@ from fpgs_flow.errors import UserInputError
 
 from fpgs_flow.data import labels as L
 from .views import RenderedView, TrueCamera
+
+Spec = TypeVar("Spec")
+Progress = Callable[[float, str], None]
+
+
+def start_dataset(out_dir: str | Path, size: str, sizes: Mapping[str, Spec], what: str,
+                  progress: Progress | None) -> tuple[Spec, Path, Progress]:
+    """(the spec of ``size``, the output folder, created, and the progress
+    callback or a silent one) for a generator of ``what`` ("city", "drive");
+    an unknown size is one line naming the choices."""
+    if size not in sizes:
+        raise UserInputError(f"unknown {what} size {size!r}; choose one of {', '.join(sizes)}")
+    root = Path(out_dir)
+    root.mkdir(parents=True, exist_ok=True)
+    return sizes[size], root, progress or (lambda f, m: None)
 
 
 # --------------------------------------------------------------------------
