@@ -313,6 +313,23 @@ def read_manifest_table(manifest_dir: str | Path, table: str, columns: list[str]
     return pq.read_table(f, columns=columns) if f.is_file() else None
 
 
+def read_sequence_rows(manifest_dir: str | Path, table: str, sequence: str | None) -> pa.Table | None:
+    """The :func:`sequence_rows` of one table of a manifest folder; None when
+    the folder has no such table or the sequence no rows in it."""
+    t = read_manifest_table(manifest_dir, table)
+    if t is None:
+        return None
+    t = sequence_rows(t, sequence)
+    return t if t.num_rows else None
+
+
+def xyz_rgb(table: pa.Table) -> tuple[np.ndarray, np.ndarray]:
+    """(xyz float64 (N, 3), rgb uint8 (N, 3)) of a points table's rows."""
+    xyz = np.stack([table.column(k).to_numpy() for k in ("x", "y", "z")], axis=1).astype(np.float64)
+    rgb = np.stack([table.column(k).to_numpy() for k in ("r", "g", "b")], axis=1).astype(np.uint8)
+    return xyz, rgb
+
+
 def _portable(value: Any, out: Path, paths: RecordedPaths) -> Any:
     """An absolute path among a reader's extra facts, recorded by ``paths``."""
     if isinstance(value, Path) or (isinstance(value, str) and os.path.isabs(value)):

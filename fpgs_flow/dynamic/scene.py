@@ -42,22 +42,13 @@ class DynamicPoints:
 
 def load_dynamic_points(manifest_dir, sequence: str | None = None) -> DynamicPoints | None:
     """The manifest's ``dynamic_points.parquet`` (of one sequence), or None."""
-    from pathlib import Path
+    from ..data.manifest import read_sequence_rows, xyz_rgb
 
-    import pyarrow.parquet as pq
-
-    from ..data.manifest import sequence_rows
-
-    path = Path(manifest_dir) / "dynamic_points.parquet"
-    if not path.is_file():
+    t = read_sequence_rows(manifest_dir, "dynamic_points", sequence)
+    if t is None:
         return None
-    t = sequence_rows(pq.read_table(path), sequence)
-    if t.num_rows == 0:
-        return None
-    col = lambda k: t.column(k).to_numpy()  # noqa: E731
-    return DynamicPoints(np.stack([col("x"), col("y"), col("z")], axis=1).astype(np.float64),
-                         np.stack([col("r"), col("g"), col("b")], axis=1).astype(np.uint8),
-                         col("instance_id").astype(np.int64), col("timestamp").astype(np.int64))
+    return DynamicPoints(*xyz_rgb(t), t.column("instance_id").to_numpy().astype(np.int64),
+                         t.column("timestamp").to_numpy().astype(np.int64))
 
 
 #: fewer timestamped points than this in a box: random initialisation instead

@@ -51,19 +51,10 @@ def load_views(manifest_dir: str | Path, split: str | None = "train", sequence: 
 
 def load_points(manifest_dir: str | Path, sequence: str | None = None) -> tuple[np.ndarray, np.ndarray] | None:
     """(xyz float64 (N,3), rgb uint8 (N,3)) of points.parquet, or None."""
-    import pyarrow.parquet as pq
+    from ..data.manifest import read_sequence_rows, xyz_rgb
 
-    from ..data.manifest import sequence_rows
-
-    path = Path(manifest_dir) / "points.parquet"
-    if not path.is_file():
-        return None
-    t = sequence_rows(pq.read_table(path), sequence)
-    if t.num_rows == 0:
-        return None
-    xyz = np.stack([t.column(k).to_numpy() for k in ("x", "y", "z")], axis=1).astype(np.float64)
-    rgb = np.stack([t.column(k).to_numpy() for k in ("r", "g", "b")], axis=1).astype(np.uint8)
-    return xyz, rgb
+    t = read_sequence_rows(manifest_dir, "points", sequence)
+    return None if t is None else xyz_rgb(t)
 
 
 def load_point_instances(manifest_dir: str | Path, sequence: str | None = None) -> np.ndarray | None:
