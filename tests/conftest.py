@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 # fixtures shared across the test packages (tests/support/ is on the path)
-pytest_plugins = ["support.walls", "support.sample_pipeline", "support.os_faults"]
+pytest_plugins = ["support.walls", "support.sample_pipeline", "support.os_faults", "support.splat_transform"]
 
 
 @pytest.fixture(scope="session")

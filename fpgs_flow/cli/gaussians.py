@@ -84,26 +84,31 @@ def export_cmd(
     splat: Optional[Path] = typer.Option(None, "--splat", help="write a .splat (antimatter15 / gsplat) here"),
     spz: Optional[Path] = typer.Option(None, "--spz", help="write a Niantic .spz here: about 10x smaller than the .ply and keeps the SH"),
     spz_version: int = typer.Option(3, "--spz-version", min=2, max=3, help="spz version to write: 3 keeps rotations finer than 2"),
+    lod: Optional[Path] = typer.Option(None, "--lod", help="write streamed levels of detail into this folder: lod-meta.json and compressed .ply files, as the PlayCanvas engine / SuperSplat viewer stream them"),
+    lod_levels: int = typer.Option(4, "--lod-levels", min=1, max=12, help="--lod: levels, each keeping the more important half of the one before"),
     no_normals: bool = typer.Option(False, "--no-normals", help="omit nx ny nz (as gsplat's exporter)"),
     instances: Optional[bool] = typer.Option(None, "--instances/--no-instances", help="--ply: the 4D scene format, with an int instance_id property (default: when the store holds instance Gaussians, as reconstruct_4d's)"),
     overwrite: bool = OVERWRITE,
 ) -> None:
-    """Export a Gaussian store as .ply, .splat and/or .spz (a 4D store as the 4D scene .ply)."""
+    """Export a Gaussian store as .ply, .splat, .spz and/or streamed LOD levels (a 4D store as the 4D scene .ply)."""
     from fpgs_flow.dynamic.scene_ply import store_instance_ids
+    from fpgs_flow.gaussians.lod import export_lod, is_lod_folder
     from fpgs_flow.gaussians.ply import export_ply, export_splat
     from fpgs_flow.gaussians.spz import export_spz
     from fpgs_flow.gaussians.store import GaussianStore
 
-    if ply is None and splat is None and spz is None:
-        _fail("nothing to do: give --ply, --splat and/or --spz")
+    if ply is None and splat is None and spz is None and lod is None:
+        _fail("nothing to do: give --ply, --splat, --spz and/or --lod")
     check_files([ply, splat, spz], overwrite)
+    if lod is not None:
+        check_folder(lod, overwrite, is_lod_folder, "an LOD folder (lod-meta.json)")
     try:
         s = GaussianStore.open(store)
         ids = store_instance_ids(s)
     except USER_ERRORS as exc:
         report_error(exc, code=1)
     with_ids = bool(ids) if instances is None else instances
-    if ids and (splat is not None or spz is not None or not with_ids):
+    if ids and (splat is not None or spz is not None or lod is not None or not with_ids):
         typer.echo(f"warning: {store}: {len(ids)} instances are in box-local coordinates, which a file without "
                    "instance_id places near the origin (render_frames' scene.ply places them at one frame)", err=True)
     if ply is not None:
@@ -122,6 +127,11 @@ def export_cmd(
             typer.echo(f"warning: {spz}: {name} of {rows} Gaussians clamped to the range a .spz holds", err=True)
         typer.echo(f"wrote {s.n} Gaussians to {spz} (version {result.version}, SH degree {result.sh_degree}, "
                    f"{result.fractional_bits} fractional bits)")
+    if lod is not None:
+        with guard(*USER_ERRORS, code=1, path=lod):
+            levels = replace_with(lod, lambda tmp: export_lod(s, tmp, levels=lod_levels))
+        typer.echo(f"wrote {len(levels.counts)} levels ({', '.join(map(str, levels.counts))} Gaussians) in "
+                   f"{len(levels.files)} files and {levels.leaves} leaves to {lod / 'lod-meta.json'}")
 
 
 def render_cmd(
