@@ -21,7 +21,7 @@ import numpy as np
 from fpgs_flow.errors import UserInputError
 from fpgs_flow.imagefiles import IMAGE_SUFFIXES
 
-from .common import DEPTH_DIRS, SEMANTIC_DIRS, check_rigid, check_size, find_sidecar, split_for
+from .common import DEPTH_DIRS, SEMANTIC_DIRS, camera_columns, check_rigid, check_size, find_sidecar, split_for
 from .colmap_model import check_model_files, pose_source
 from .manifest import IngestResult, require_finite_rows
 from .readers import DatasetReader, ReadContext, UndistortOptions, dataset_root, has_images, option, register_reader, tree
@@ -155,15 +155,7 @@ def read_colmap(root: str | Path, options: ColmapOptions, ctx: ReadContext) -> I
                 "frame_index": i,
                 "timestamp": None,
                 "image_path": rel,
-                "width": w,
-                "height": h,
-                "camera_model": "OPENCV" if dist else "PINHOLE",
-                "fx": fx,
-                "fy": fy,
-                "cx": cx,
-                "cy": cy,
-                "distortion": list(dist),
-                "cam_to_world": c2w.reshape(-1).tolist(),
+                **camera_columns(w, h, fx, fy, cx, cy, dist, c2w),
                 "split": split_for(i, test_every),
                 "semantic_path": sem,
                 "depth_path": dep,

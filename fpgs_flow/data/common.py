@@ -63,6 +63,23 @@ def check_intrinsics(where: str, sizes: dict[str, float], focals: dict[str, floa
                 raise UserInputError(f"{where}: {kind} {field} is {value:g}; it must be a finite number above 0")
 
 
+def camera_columns(width: int, height: int, fx: float, fy: float, cx: float, cy: float, distortion: list[float],
+                   cam_to_world: np.ndarray) -> dict[str, Any]:
+    """The camera columns of a frames.parquet row, in the schema's order: the
+    model is OPENCV when there are distortion coefficients, else PINHOLE."""
+    return {
+        "width": width,
+        "height": height,
+        "camera_model": "OPENCV" if distortion else "PINHOLE",
+        "fx": fx,
+        "fy": fy,
+        "cx": cx,
+        "cy": cy,
+        "distortion": list(distortion),
+        "cam_to_world": cam_to_world.reshape(-1).tolist(),
+    }
+
+
 def split_for(index: int, test_every: int) -> str:
     """LLFF/3DGS rule: every ``test_every``-th frame (index % n == 0) is a
     test frame; ``test_every <= 0`` puts every frame in train."""

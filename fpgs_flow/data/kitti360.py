@@ -25,7 +25,7 @@ from pydantic import field_validator
 from fpgs_flow.errors import UserInputError
 
 from . import labels as L
-from .common import ImageChecker, camera_names, check_size, checked_frame_range, parse_frame_range, split_for
+from .common import ImageChecker, camera_columns, camera_names, check_size, checked_frame_range, parse_frame_range, split_for
 from .manifest import IngestResult, require_finite_rows
 from .readers import DatasetReader, ReadContext, ReaderOptions, dataset_root, has_images, option, register_reader, tree
 
@@ -216,15 +216,7 @@ def read_kitti360(
                     "frame_index": int(f),
                     "timestamp": stamps[f] if stamps is not None and f < len(stamps) else None,
                     "image_path": rel,
-                    "width": w,
-                    "height": h,
-                    "camera_model": "PINHOLE",
-                    "fx": float(k[0, 0]),
-                    "fy": float(k[1, 1]),
-                    "cx": float(k[0, 2]),
-                    "cy": float(k[1, 2]),
-                    "distortion": [],
-                    "cam_to_world": c2w.reshape(-1).tolist(),
+                    **camera_columns(w, h, float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2]), [], c2w),
                     "split": split_for(i, test_every),
                     "semantic_path": sem if (root / sem).is_file() else None,
                     "depth_path": dep if (root / dep).is_file() else None,

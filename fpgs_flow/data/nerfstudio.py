@@ -23,7 +23,7 @@ import numpy as np
 
 from fpgs_flow.errors import UserInputError
 
-from .common import check_intrinsics, check_rigid, check_size, read_json, split_for
+from .common import camera_columns, check_intrinsics, check_rigid, check_size, read_json, split_for
 from .manifest import IngestResult, require_finite
 from .readers import DatasetReader, ReadContext, UndistortOptions, dataset_root, option, register_reader
 from .undistort import Undistorter, check_undistort_mode, unsupported_model
@@ -90,15 +90,7 @@ def read_nerfstudio(root: str | Path, options: NerfstudioOptions, ctx: ReadConte
                 "frame_index": len(rows),
                 "timestamp": float(fr["timestamp"]) if fr.get("timestamp") is not None else None,
                 "image_path": rel,
-                "width": w,
-                "height": h,
-                "camera_model": "OPENCV" if dist else "PINHOLE",
-                "fx": fx,
-                "fy": fy,
-                "cx": cx,
-                "cy": cy,
-                "distortion": dist,
-                "cam_to_world": c2w.reshape(-1).tolist(),
+                **camera_columns(w, h, fx, fy, cx, cy, dist, c2w),
                 "split": "",
                 "semantic_path": sem,
                 "depth_path": depth,

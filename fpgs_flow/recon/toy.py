@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..data.common import camera_columns
 from ..gaussians.camera import Camera
 from ..gaussians.render import render
 from ..gaussians.layout import SH_C0
@@ -50,9 +51,8 @@ def write_toy_manifest(root: str | Path, n_views: int = 12, width: int = 48, hei
         name = f"images/v{i:03d}.png"
         cv2.imwrite(str(root / name), cv2.cvtColor((img * 255 + 0.5).astype(np.uint8), cv2.COLOR_RGB2BGR))
         rows.append({"frame_id": f"v{i:03d}", "sequence": "seq0", "camera": "cam0", "frame_index": i,
-                     "timestamp": float(i), "image_path": name, "width": width, "height": height,
-                     "camera_model": "PINHOLE", "fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy,
-                     "distortion": [], "cam_to_world": cam.cam_to_world.reshape(-1).tolist(),
+                     "timestamp": float(i), "image_path": name,
+                     **camera_columns(width, height, cam.fx, cam.fy, cam.cx, cam.cy, [], cam.cam_to_world),
                      "split": "test" if i % test_every == 0 else "train", "semantic_path": None, "depth_path": None})
     man = root / "manifest"
     man.mkdir(exist_ok=True)
