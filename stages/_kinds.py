@@ -8,8 +8,10 @@ Handlers import their library inside ``load``, so that registering them
 
 from __future__ import annotations
 
+import importlib
 import json
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any, Callable
 
@@ -123,46 +125,14 @@ def context_project(ctx: Any) -> Path | None:
     return getattr(paths, "project", None)
 
 
-def _features(path: Path):
-    from fpgs_flow.semantics.features import FeatureStore
-
-    return FeatureStore.open(path)
-
-
-def _dictionary(path: Path):
-    from fpgs_flow.style.dictionary import StyleDictionary
-
-    return StyleDictionary.load(path)
+def _open(module: str, cls: str, method: str, path: Path) -> Any:
+    """``cls.method(path)``, ``module`` imported at this first load, not when the kinds register."""
+    return getattr(getattr(importlib.import_module(module), cls), method)(path)
 
 
-def _scene_cache(path: Path):
-    from fpgs_flow.style.scene_cache import SceneCache
-
-    return SceneCache.open(path)
-
-
-def _views(path: Path):
-    from fpgs_flow.evaluation.views import ViewSet
-
-    return ViewSet.open(path)
-
-
-def _boxes(path: Path):
-    from fpgs_flow.dynamic.boxes import BoxTracks
-
-    return BoxTracks.load(path)
-
-
-def _segments(path: Path):
-    from fpgs_flow.dynamic.segments import SegmentLayout
-
-    return SegmentLayout.load(path)
-
-
-def _lift_sums(path: Path):
-    from fpgs_flow.semantics.lift_store import LiftSums
-
-    return LiftSums.open(path)
+def _opener(module: str, cls: str, method: str = "open") -> Callable[[Path], Any]:
+    """The reader of a kind that one classmethod of a library class loads."""
+    return partial(_open, module, cls, method)
 
 
 def _json(path: Path) -> Any:
@@ -179,14 +149,14 @@ KINDS = {
     "gaussians": Kind("a Gaussian store (GaussianStore, opened read-only)", _store, _describe_store),
     "manifest": ManifestKind("an ingest manifest (fpgs_flow.data.manifest.Manifest)", _manifest),
     "blocks": Kind("a block layout (BlocksArtifact: .layout(), .cameras())", BlocksArtifact),
-    "features": Kind("a semantic feature store (FeatureStore)", _features),
+    "features": Kind("a semantic feature store (FeatureStore)", _opener("fpgs_flow.semantics.features", "FeatureStore")),
     "autoencoder": Kind("a semantic autoencoder (AutoencoderArtifact: .model(), .file, .extra())", AutoencoderArtifact),
-    "scene_cache": Kind("a scene style cache (SceneCache)", _scene_cache),
-    "style_dictionary": Kind("a style dictionary (StyleDictionary)", _dictionary),
-    "views": Kind("rendered views (ViewSet; views.parquet beside the folder)", _views),
-    "boxes": Kind("per-frame instance boxes (BoxTracks)", _boxes),
-    "segments": Kind("a drive's segments along its trajectory (SegmentLayout)", _segments),
-    "lift_sums": Kind("one view part's sums of an average lift (LiftSums)", _lift_sums),
+    "scene_cache": Kind("a scene style cache (SceneCache)", _opener("fpgs_flow.style.scene_cache", "SceneCache")),
+    "style_dictionary": Kind("a style dictionary (StyleDictionary)", _opener("fpgs_flow.style.dictionary", "StyleDictionary", "load")),
+    "views": Kind("rendered views (ViewSet; views.parquet beside the folder)", _opener("fpgs_flow.evaluation.views", "ViewSet")),
+    "boxes": Kind("per-frame instance boxes (BoxTracks)", _opener("fpgs_flow.dynamic.boxes", "BoxTracks", "load")),
+    "segments": Kind("a drive's segments along its trajectory (SegmentLayout)", _opener("fpgs_flow.dynamic.segments", "SegmentLayout", "load")),
+    "lift_sums": Kind("one view part's sums of an average lift (LiftSums)", _opener("fpgs_flow.semantics.lift_store", "LiftSums")),
     "json": Kind("a JSON document (its parsed value)", _json, writer=write_json),
     "evaluation": Kind("the evaluation metrics (metrics.json, parsed)", _json, writer=write_json),
     "evaluation_part": Kind("one view part's evaluation sums of a style (part.json, parsed)", _json, writer=write_json),
