@@ -316,3 +316,36 @@ def test_slabs_give_the_same_file(store, tmp_path):
     sizes = [write_compressed_ply(f, tmp_path / f"{slab}.ply", rows, slab=slab) for slab in (256, 700, 1 << 20)]
     files = {(tmp_path / f"{slab}.ply").read_bytes() for slab in (256, 700, 1 << 20)}  # 700: 512 a slab
     assert len(set(sizes)) == 1 and len(files) == 1
+
+
+def test_engine_renders_the_levels_in_chromium(tmp_path, splat_transform):
+    """The PlayCanvas engine streams our LOD and draws it: with its default
+    budget (1M splats) all of level 0, as its render of the store's .ply
+    within the compressed .ply's quantisation; with a 6,000-splat budget
+    coarser levels, a sparser picture of the same scene."""
+    from fpgs_flow.gaussians.ply import export_ply
+    from support.engine_page import render
+
+    rng = np.random.default_rng(5)
+    n = 20_000
+    sh = (rng.normal(size=(n, 16, 3)) * 0.1).astype(np.float32)
+    sh[:, 0] = rng.uniform(-1.5, 1.5, (n, 3))
+    g = GaussianTensors(means=torch.tensor(rng.uniform(-4, 4, (n, 3)).astype(np.float32)),
+                        quats=torch.tensor(rng.normal(size=(n, 4)).astype(np.float32)),
+                        log_scales=torch.tensor(rng.uniform(-4, -2, (n, 3)).astype(np.float32)),
+                        opacity_logits=torch.tensor((rng.normal(size=n) + 1).astype(np.float32)), sh=torch.tensor(sh))
+    scene = g.to_store(tmp_path / "scene.zarr")
+    result = export_lod(scene, tmp_path / "lod", levels=3, chunk_count=4096, chunk_extent=2.0)
+    assert result.leaves > 50 and result.counts[2] < 6_000 < result.counts[1]
+    export_ply(scene, tmp_path / "scene.ply")
+    build = engine_sources(splat_transform).parents[1] / "playcanvas.mjs"
+    ply = render(build, tmp_path, "scene.ply", (0.0, 0.0, 12.0))
+    full = render(build, tmp_path, f"lod/{META_NAME}", (0.0, 0.0, 12.0))
+    coarse = render(build, tmp_path, f"lod/{META_NAME}", (0.0, 0.0, 12.0), budget=6_000)
+
+    def psnr(a: np.ndarray, b: np.ndarray) -> float:
+        return float(10 * np.log10(1.0 / max(float(np.mean((a - b) ** 2)), 1e-12)))
+
+    assert ply.mean() > 0.1  # the scene is in view
+    assert psnr(full, ply) > 40.0
+    assert 12.0 < psnr(coarse, ply) < 30.0 and coarse.mean() < full.mean()
