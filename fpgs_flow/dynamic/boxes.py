@@ -30,6 +30,19 @@ DYNAMIC_LABEL_IDS = (26, 27, 28, 29, 30)
 FORMAT_VERSION = 1
 
 
+def read_document(p: Path, version: int) -> dict:
+    """The JSON object in ``p``, which must say ``format_version: version``;
+    bad JSON or another version is one line naming the file (a missing file
+    raises FileNotFoundError)."""
+    try:
+        d = json.loads(p.read_text())
+    except json.JSONDecodeError as e:
+        raise UserInputError(f"{p}: malformed JSON (line {e.lineno})") from None
+    if d.get("format_version") != version:
+        raise UserInputError(f"{p}: format_version {d.get('format_version')!r} is not {version}")
+    return d
+
+
 def polar_split(m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """3x3 ``m`` = R @ S with R a rotation and S symmetric positive (box stretch)."""
     u, s, vt = np.linalg.svd(np.asarray(m, np.float64))
@@ -184,12 +197,7 @@ class BoxTracks:
             p = p / "boxes.json"
         if not p.is_file():
             raise FileNotFoundError(f"{p}: boxes file not found")
-        try:
-            d = json.loads(p.read_text())
-        except json.JSONDecodeError as e:
-            raise UserInputError(f"{p}: malformed JSON (line {e.lineno})") from None
-        if d.get("format_version") != FORMAT_VERSION:
-            raise UserInputError(f"{p}: format_version {d.get('format_version')!r} is not {FORMAT_VERSION}")
+        d = read_document(p, FORMAT_VERSION)
         tracks = {}
         for i, e in enumerate(d.get("instances", [])):
             try:

@@ -39,7 +39,7 @@ import numpy as np
 
 from fpgs_flow.errors import UserInputError
 
-from .boxes import BoxTracks, InstanceTrack
+from .boxes import BoxTracks, InstanceTrack, read_document
 
 Unit = Literal["m", "frames"]
 FORMAT_VERSION = 1
@@ -336,13 +336,9 @@ class SegmentLayout:
         if p.is_dir():
             p = p / "segments.json"
         try:
-            d = json.loads(p.read_text())
+            d = read_document(p, FORMAT_VERSION)
         except FileNotFoundError:
             raise UserInputError(f"{p}: segments file not found") from None
-        except json.JSONDecodeError as e:
-            raise UserInputError(f"{p}: malformed JSON (line {e.lineno})") from None
-        if d.get("format_version") != FORMAT_VERSION:
-            raise UserInputError(f"{p}: format_version {d.get('format_version')!r} is not {FORMAT_VERSION}")
         try:
             t, c = d["trajectory"], d.get("cameras")
             cams = None if c is None else FrameCameras(np.asarray(c["frame"], np.int64),
