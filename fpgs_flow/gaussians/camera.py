@@ -16,6 +16,15 @@ import numpy as np
 from fpgs_flow.errors import UserInputError
 
 
+def rigid_inverse(m: np.ndarray) -> np.ndarray:
+    """The inverse of a 4x4 rigid transform (rotation transposed, no general inverse)."""
+    out = np.eye(4)
+    r = m[:3, :3]
+    out[:3, :3] = r.T
+    out[:3, 3] = -r.T @ m[:3, 3]
+    return out
+
+
 @dataclass
 class Camera:
     width: int
@@ -66,12 +75,7 @@ class Camera:
     @property
     def world_to_cam(self) -> np.ndarray:
         """4x4 world-to-camera (rigid inverse of cam_to_world)."""
-        r = self.cam_to_world[:3, :3]
-        t = self.cam_to_world[:3, 3]
-        out = np.eye(4)
-        out[:3, :3] = r.T
-        out[:3, 3] = -r.T @ t
-        return out
+        return rigid_inverse(self.cam_to_world)
 
     @property
     def K(self) -> np.ndarray:

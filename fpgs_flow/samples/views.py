@@ -6,6 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from fpgs_flow.gaussians.camera import rigid_inverse
+
 from .palettes import Palette
 from .shading import shade
 from .world import World
@@ -46,14 +48,6 @@ class TrueCamera:
             "cam_to_world": self.cam_to_world.reshape(-1).tolist(),
             "frame_index": self.frame_index,
         }
-
-
-def rigid_inverse(m: np.ndarray) -> np.ndarray:
-    out = np.eye(4)
-    r = m[:3, :3]
-    out[:3, :3] = r.T
-    out[:3, 3] = -r.T @ m[:3, 3]
-    return out
 
 
 def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
