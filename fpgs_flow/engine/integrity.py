@@ -13,7 +13,7 @@ from .artifacts import META_FILE
 from .hashing import file_sha256, tree_digest
 
 
-def _listing(root: Path) -> list[str]:
+def artifact_files(root: Path) -> list[str]:
     """Relative paths of the files under root (the metadata file excluded)."""
     out: list[str] = []
     for dirpath, _dirnames, filenames in os.walk(root):
@@ -38,7 +38,7 @@ def artifact_problem(folder: Path, meta: dict[str, Any]) -> str | None:
         if tree_digest(folder, exclude=[META_FILE]) != recorded:
             return "contents differ from the recorded digest (built before per-file digests were kept)"
         return None
-    present = set(_listing(folder))
+    present = set(artifact_files(folder))
     for rel in sorted(present | set(files)):
         if rel not in present:
             return f"missing {rel}"

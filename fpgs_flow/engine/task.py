@@ -16,9 +16,10 @@ from fpgs_flow.os_failures import with_path
 from fpgs_flow.recorded_paths import RecordedPaths
 
 from . import readtrace
-from .artifacts import META_FILE, ArtifactStore, commit, write_meta_last
+from .artifacts import ArtifactStore, commit, write_meta_last
 from .hashing import digest_of_files, file_digests, file_identity, file_sha256
 from .hooks import run_before_task
+from .integrity import artifact_files
 from .lock import holds
 from .stage import InputSource, StageContext, StageError, run_stage
 
@@ -85,12 +86,7 @@ def input_problem(artifact: Path) -> str | None:
     if not isinstance(files, dict):
         return None
     stats = meta.get("outputs_stat") or {}
-    present = set()
-    for dirpath, _dirs, names in os.walk(artifact):
-        for fn in names:
-            rel = (Path(dirpath) / fn).relative_to(artifact).as_posix()
-            if rel != META_FILE:
-                present.add(rel)
+    present = set(artifact_files(artifact))
     for rel in sorted(present | set(files)):
         if rel not in files:
             return f"{artifact / rel} is not one of its files (added after it was built)"
