@@ -9,12 +9,17 @@ in [-1, 1]^3, written once to WORKDIR as a store); with it, any store or
 .ply (``--manifest`` adds its cameras and the view starts at the first).
 Phases, from one clock started before the server:
 
-- ``ready_s``: the scene read and subsampled to the budget, the splats
-  converted and queued, the server listening (:class:`SceneViewer`);
+- ``ready_s``: the first level picked (the ``--first`` most important
+  Gaussians of a quick pass), converted and queued, the server listening
+  (:class:`SceneViewer`);
 - ``connected_s``: Chromium started, page and client code loaded, the
   websocket open;
-- ``first_frame_s``: the first frame the browser draws with the splats on it
-  (``client.get_render`` polled until at least 1 % of the pixels are covered).
+- ``first_frame_s``: the first frame the browser draws with the first level
+  on it (``client.get_render`` polled by the viewer until at least 1 % of
+  the pixels are covered: :attr:`SceneViewer.progress`);
+- ``full_s``: every level of the budget drawn (each is sent once the tab has
+  drawn the one before); ``levels``: each level's rows and when it was sent
+  and drawn.
 
 ``--png`` also saves a screenshot of the whole page (3D view and control
 panel) through the DevTools protocol, as docs/viewer.png is made.
@@ -96,6 +101,7 @@ def main() -> None:
     ap.add_argument("--scene", type=Path, action="append", default=[], help="store or .ply (repeatable: styles)")
     ap.add_argument("--manifest", type=Path)
     ap.add_argument("--budget", type=int, default=None, help="default: the viewer's")
+    ap.add_argument("--first", type=int, default=None, help="the first level's Gaussians (default: the viewer's)")
     ap.add_argument("--workdir", type=Path, default=Path("/tmp/bench_viewer"))
     ap.add_argument("--size", default="1280x800", help="browser window")
     ap.add_argument("--png", type=Path, help="save a page screenshot here")
@@ -105,8 +111,10 @@ def main() -> None:
     args = ap.parse_args()
 
     from fpgs_flow.viewer.budget import DEFAULT_BUDGET
+    from fpgs_flow.viewer.progressive import DEFAULT_FIRST
     from fpgs_flow.viewer.cameras import rotation_of
-    from fpgs_flow.viewer.server import SceneViewer, local_content
+    from fpgs_flow.viewer.discover import local_content
+    from fpgs_flow.viewer.server import SceneViewer
 
     chromium = next((shutil.which(n) for n in ("chromium", "chromium-browser", "google-chrome") if shutil.which(n)), None)
     if chromium is None:
@@ -118,8 +126,9 @@ def main() -> None:
     budget = args.budget or DEFAULT_BUDGET
     width, height = (int(v) for v in args.size.split("x"))
 
-    t0 = time.perf_counter()
-    viewer = SceneViewer(local_content(scenes, args.manifest), port=0, budget=budget)
+    t0 = t_start = time.perf_counter()
+    first_level = args.first or DEFAULT_FIRST
+    viewer = SceneViewer(local_content(scenes, args.manifest), port=0, budget=budget, first=first_level)
     ready = time.perf_counter() - t0
     profile = tempfile.mkdtemp(prefix="fpgs-bench-chromium-")
     devtools = free_port()
@@ -137,16 +146,19 @@ def main() -> None:
         connected = time.perf_counter() - t0
         print(f"ready {ready:.1f} s, connected {connected:.1f} s", file=sys.stderr, flush=True)
         client = clients[0]
-        renders, coverage = 0, 0.0
-        while time.perf_counter() < deadline:
-            rgba = client.get_render(120, 160, transport_format="png", timeout=600)
-            renders += 1
-            coverage = float((rgba[..., 3] > 0).mean())
-            if coverage >= 0.01:
-                break
+        # the viewer's own record: its first level drawn (a render with splats
+        # on 1 % of it), each later level sent once the one before is drawn;
+        # a second poller here would only slow the browser down
+        while "drawn_at" not in viewer.progress[0] and not viewer.refined.is_set() and time.perf_counter() < deadline:
             time.sleep(0.05)
-        first = time.perf_counter() - t0
+        if "drawn_at" not in viewer.progress[0]:
+            raise SystemExit(f"the first level was not drawn ({viewer.refine_error or 'timed out'})")
+        first = viewer.progress[0]["drawn_at"] - t0
         print(f"first frame {first:.1f} s", file=sys.stderr, flush=True)
+        viewer.refined.wait(timeout=max(1.0, deadline - time.perf_counter()))
+        drawn = viewer.progress[-1].get("drawn_at") if viewer.refined.is_set() else None
+        full = None if drawn is None else drawn - t_start
+        print(f"full budget drawn {full:.1f} s" if full is not None else "full budget not drawn", file=sys.stderr, flush=True)
         if args.png:
             if args.show:
                 viewer.show(args.show)
@@ -167,7 +179,10 @@ def main() -> None:
         "scene": [str(s) for s in scenes], "gaussians": viewer.rows.total, "budget": budget,
         "sent": viewer.rows.n, "splat_buffer_mb": round(32 * viewer.rows.n / 1e6, 1),
         "scene_write_s": round(scene_write_s, 2), "ready_s": round(ready, 2), "connected_s": round(connected, 2),
-        "first_frame_s": round(first, 2), "renders_polled": renders, "coverage": round(coverage, 3),
+        "first_frame_s": round(first, 2),
+        "first_level": first_level, "full_s": None if full is None else round(full, 2), "refine_error": viewer.refine_error,
+        "levels": [{"rows": p["rows"], "sent_s": round(p["sent_at"] - t_start, 2),
+                    "drawn_s": round(p["drawn_at"] - t_start, 2) if "drawn_at" in p else None} for p in viewer.progress],
         "python_peak_rss_gb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6, 2),
         "window": args.size, "webgl": "SwiftShader (CPU)", "cpus": os.cpu_count(), "machine": platform.machine(),
         "png": str(args.png) if args.png else None,

@@ -10,6 +10,7 @@ from typing import Optional
 import typer
 
 from fpgs_flow.viewer.budget import DEFAULT_BUDGET, MAX_BUDGET, MIN_BUDGET
+from fpgs_flow.viewer.progressive import DEFAULT_FIRST
 
 from .error_boundary import fail, guarded
 
@@ -23,11 +24,14 @@ def view_cmd(
     port: int = typer.Option(8080, "--port", min=0, max=65535, help="port (the next free one if taken; 0: any free port)"),
     budget: int = typer.Option(DEFAULT_BUDGET, "--budget", min=MIN_BUDGET, max=MAX_BUDGET,
                                help="most Gaussians sent to the browser (the most important by opacity x projected size)"),
+    first: int = typer.Option(DEFAULT_FIRST, "--first", min=MIN_BUDGET, max=MAX_BUDGET,
+                              help="Gaussians of the first level, drawn within seconds; the rest of the budget follows in larger levels"),
     verbose: bool = typer.Option(False, "--verbose", "-v", help="show tracebacks"),
 ) -> None:
     """Open the original and stylised scenes in the browser: style switch and A/B, dataset cameras as bookmarks, block boxes, a time slider for 4D."""
     from fpgs_flow.viewer.discover import find_content
-    from fpgs_flow.viewer.server import SceneViewer, local_content
+    from fpgs_flow.viewer.discover import local_content
+    from fpgs_flow.viewer.server import SceneViewer
 
     if pipeline is not None and scene:
         fail("give a pipeline file or --scene, not both")
@@ -36,12 +40,13 @@ def view_cmd(
 
     def start() -> SceneViewer:
         content = local_content(scene, manifest) if scene else find_content(pipeline or Path("pipeline.yaml"), sequence)
-        return SceneViewer(content, host=host, port=port, budget=budget)
+        return SceneViewer(content, host=host, port=port, budget=budget, first=first)
 
     viewer = guarded(verbose, start)
     n, total = viewer.rows.n, viewer.rows.total
     typer.echo(f"viewer: {viewer.url}")
-    typer.echo(f"  {len(viewer.content.scenes)} scene(s), {n:,} of {total:,} Gaussians sent; Ctrl-C stops", err=True)
+    typer.echo(f"  {len(viewer.content.scenes)} scene(s), {total:,} Gaussians: the {n:,} most important first, "
+               f"then up to {min(budget, total):,} as the browser draws; Ctrl-C stops", err=True)
     try:
         while True:
             time.sleep(3600)

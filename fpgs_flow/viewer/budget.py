@@ -47,13 +47,27 @@ class SplatRows:
     sh_dc: np.ndarray
     instance_id: np.ndarray
     total: int  # rows in the source
+    score: np.ndarray | None = None  # importance of each row (see :func:`importance`)
 
     @property
     def n(self) -> int:
         return int(len(self.index))
 
     def where(self, mask: np.ndarray) -> SplatRows:
-        return SplatRows(self.index[mask], *(getattr(self, f)[mask] for f in FIELDS), total=self.total)
+        return SplatRows(self.index[mask], *(getattr(self, f)[mask] for f in FIELDS), total=self.total,
+                         score=None if self.score is None else self.score[mask])
+
+    def sorted_by_row(self) -> SplatRows:
+        return self.where(np.argsort(self.index, kind="stable"))
+
+
+def concat_rows(parts: Sequence[SplatRows]) -> SplatRows:
+    """The rows of several disjoint selections of one source, ascending."""
+    scores = [p.score for p in parts]
+    rows = SplatRows(np.concatenate([p.index for p in parts]),
+                     *(np.concatenate([getattr(p, f) for p in parts]) for f in FIELDS), total=parts[0].total,
+                     score=None if any(s is None for s in scores) else np.concatenate(scores))
+    return rows.sorted_by_row()
 
 
 class PlySource:
@@ -75,17 +89,21 @@ class PlySource:
     def n(self) -> int:
         return int(len(self._vertex))
 
+    def read(self, fields: Sequence[str], start: int = 0, stop: int | None = None) -> dict[str, np.ndarray]:
+        block = self._vertex[start:self.n if stop is None else stop]
+        out = {}
+        for f in fields:
+            if f == "instance_id":
+                out[f] = np.full(len(block), -1, np.int32)
+            else:
+                cols = [np.asarray(block[c], np.float32) for c in _PLY_COLUMNS[f]]
+                out[f] = cols[0] if f == "opacity_logits" else np.stack(cols, axis=1)
+        return out
+
     def iter_chunks(self, fields: Sequence[str], rows: int = 65_536) -> Iterator[tuple[int, int, dict[str, np.ndarray]]]:
         for start in range(0, self.n, rows):
-            block = self._vertex[start:start + rows]
-            out = {}
-            for f in fields:
-                if f == "instance_id":
-                    out[f] = np.full(len(block), -1, np.int32)
-                else:
-                    cols = [np.asarray(block[c], np.float32) for c in _PLY_COLUMNS[f]]
-                    out[f] = cols[0] if f == "opacity_logits" else np.stack(cols, axis=1)
-            yield start, start + len(block), out
+            stop = min(start + rows, self.n)
+            yield start, stop, self.read(fields, start, stop)
 
 
 def open_scene(path: str | Path):
@@ -115,9 +133,12 @@ def importance(chunk: dict[str, np.ndarray], cameras=None) -> np.ndarray:
     return score
 
 
-def select(source, budget: int, camera_centres: np.ndarray | None = None, rows: int | None = None) -> SplatRows:
+def select(source, budget: int, camera_centres: np.ndarray | None = None, rows: int | None = None,
+           every: int = 1) -> SplatRows:
     """The ``budget`` most important Gaussians of ``source`` (see the module
-    doc), streamed through its chunks; all of them when it has no more."""
+    doc), streamed through its chunks; all of them when it has no more.
+    ``every``: read only every so many chunks (a quick first pick of a large
+    scene; a spatially sorted store is sampled evenly in space)."""
     if not MIN_BUDGET <= budget <= MAX_BUDGET:
         raise UserInputError(f"budget {budget} is outside {MIN_BUDGET}..{MAX_BUDGET}")
     tree = None
@@ -125,16 +146,18 @@ def select(source, budget: int, camera_centres: np.ndarray | None = None, rows: 
         from scipy.spatial import cKDTree
 
         tree = cKDTree(np.asarray(camera_centres, np.float64))
-    keep_all = source.n <= budget
     parts: list[tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]] = []
     held, floor = 0, -np.inf
-    for start, stop, chunk in source.iter_chunks(list(FIELDS), rows or 65_536):
+    step = int(rows or 65_536)
+    for start in range(0, source.n, step * every):
+        stop = min(start + step, source.n)
+        chunk = source.read(list(FIELDS), start, stop)
         idx = np.arange(start, stop, dtype=np.int64)
-        score = np.zeros(stop - start) if keep_all else importance(chunk, tree)
+        score = importance(chunk, tree)  # also when all are kept: it orders the viewer's refinement
         sel = score >= floor  # rows below the current k-th best never make it
         parts.append((idx[sel], score[sel], {f: chunk[f][sel] for f in FIELDS}))
         held += int(sel.sum())
-        if not keep_all and held > 2 * budget:
+        if held > 2 * budget:
             parts = [_top(parts, budget)]
             floor, held = float(parts[0][1].min()), budget
     if not parts:
@@ -143,7 +166,8 @@ def select(source, budget: int, camera_centres: np.ndarray | None = None, rows: 
     if len(idx) > budget:
         idx, score, data = _concat([_top([(idx, score, data)], budget)])
     order = np.argsort(idx, kind="stable")
-    return SplatRows(idx[order], *(np.ascontiguousarray(data[f][order]) for f in FIELDS), total=source.n)
+    return SplatRows(idx[order], *(np.ascontiguousarray(data[f][order]) for f in FIELDS), total=source.n,
+                     score=score[order])
 
 
 def colours_at(source, index: np.ndarray, rows: int | None = None) -> np.ndarray:

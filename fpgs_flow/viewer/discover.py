@@ -112,3 +112,21 @@ def _original(p, style_stage, plain_stores) -> tuple:
     if not plain_stores:
         raise UserInputError(f"{p.path}: no Gaussian store outside the style partitions, nothing to compare with")
     return plain_stores[-1], _outputs_of(plain_stores[-1], "gaussians")[0]
+
+
+def local_content(scenes: list[Path], manifest: Path | None = None) -> ViewerContent:
+    """What ``fpgs-flow view --scene A --scene B ... [--manifest M]`` shows:
+    each store or .ply by its name, the first as the scene the others are
+    compared with."""
+    names: dict[str, Path] = {}
+    for s in scenes:
+        path = Path(s)
+        stem = path.stem if path.suffix.lower() == ".ply" else path.name
+        if stem in ("store", "scene") and path.parent.name:  # `fpgs-flow stylize --out NAME` writes NAME/store
+            stem = path.parent.name
+        name, k = stem, 2
+        while name in names:  # two files of one name: number them
+            name, k = f"{stem} ({k})", k + 1
+        names[name] = Path(s)
+    first = next(iter(names))
+    return ViewerContent(names.pop(first), first, styles=names, manifest=manifest)

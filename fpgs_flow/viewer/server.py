@@ -14,21 +14,27 @@ import contextlib
 import io
 import logging
 import threading
-from pathlib import Path
+import time
 
 import numpy as np
 
-from .budget import DEFAULT_BUDGET, SplatRows, colours_at, open_scene, select
+from .budget import DEFAULT_BUDGET, SplatRows, colours_at, concat_rows, open_scene, select
 from .cameras import ViewerPose, move_client
 from .discover import ViewerContent
-from .splats import SplatArrays, dynamic_splats, static_splats
+from .progressive import DEFAULT_FACTOR, DEFAULT_FIRST, first_level, refinement_levels
+from .splats import SplatArrays, dynamic_splats, rgb_of, static_splats
 
 
 class SceneViewer:
-    """A running viewer of ``content``; :attr:`url` is where to open it."""
+    """A running viewer of ``content``; :attr:`url` is where to open it.
+
+    The scene goes out in levels (:mod:`.progressive`): ``first`` Gaussians
+    at once, then the rest of ``budget`` in levels ``factor`` times larger,
+    each sent once the first browser tab has drawn the one before
+    (:attr:`progress` records when). :attr:`refined` is set when all are."""
 
     def __init__(self, content: ViewerContent, *, host: str = "127.0.0.1", port: int = 8080,
-                 budget: int = DEFAULT_BUDGET) -> None:
+                 budget: int = DEFAULT_BUDGET, first: int = DEFAULT_FIRST, factor: int = DEFAULT_FACTOR) -> None:
         import viser
 
         from fpgs_flow.engine import get_kind
@@ -36,27 +42,46 @@ class SceneViewer:
 
         load_entry_points()  # the artifact kinds (manifest, boxes, blocks) register with the stage modules
         self.content = content
-        self.budget = budget
+        self.budget, self.factor = budget, factor
         self.cameras = self._load_cameras(get_kind)
         self.tracks = get_kind("boxes").load(content.boxes) if content.boxes is not None else None
         self.layout = get_kind("blocks").load(content.blocks).layout() if content.blocks is not None else None
         centres = np.array([c.center for c in self.cameras]) if self.cameras else None
         self._camera_centres = centres
-        self.rows = select(open_scene(content.original), budget, centres)
-        self._colours: dict[str, np.ndarray | SplatRows | None] = {next(iter(content.scenes)): None}
+        self.progress: list[dict[str, float | int]] = []  # per level: rows, sent_at, drawn_at (time.perf_counter)
+        self.levels = [first_level(open_scene(content.original), first, budget, centres)]
+        self._rows: SplatRows | None = None
+        self._colours: dict[tuple[str, int], np.ndarray] = {}  # (style, level) -> its colours at the level's rows
+        self._own: dict[str, SplatRows | None] = {}  # a scene with geometry of its own: its selection
         self._lock = threading.RLock()
+        self._stopping = threading.Event()
+        self.refined = threading.Event()
+        self.refine_error: str | None = None
+        self._opening_ready = threading.Event()
+        self._opening = None
         # the websocket library logs every closed browser tab as an error with a traceback
         logging.getLogger("websockets").setLevel(logging.CRITICAL)
         with contextlib.redirect_stdout(io.StringIO()):  # viser prints a banner; `fpgs-flow view` prints the URL
             self.server = viser.ViserServer(host=host, port=port, label="fpgs-flow view", verbose=False)
         self.shown = next(iter(content.scenes))
         self.frame: float | None = None
-        self._static = self._moving = None
+        self._nodes: list = []  # the static splat group of each level (None: nothing static in it)
+        self._node_geometry: str | None = None  # "" for the levels' rows, else the scene with rows of its own
+        self._moving = None
         self._build_scene()
         self._build_gui()
         self.show(self.shown)
         if self.tracks is not None:
             self.set_frame(self.frame_control.value)
+        threading.Thread(target=self._refine, name="fpgs-view-refine", daemon=True).start()
+
+    @property
+    def rows(self) -> SplatRows:
+        """Every Gaussian sent so far, ascending by row."""
+        with self._lock:
+            if self._rows is None:
+                self._rows = concat_rows(self.levels)
+            return self._rows
 
     # ------------------------------------------------------------------ loading
     def _load_cameras(self, get_kind) -> list:
@@ -68,18 +93,42 @@ class SceneViewer:
         seq = self.content.sequence
         return [Camera.from_row(r) for r in rows if seq is None or r.get("sequence") in (None, seq)]
 
-    def scene_rows(self, name: str) -> tuple[SplatRows, np.ndarray | None]:
-        """The kept rows of scene ``name`` and its colours at them (None: the
-        rows' own). A stylised store with the scene's row count shares its
-        geometry (stylize rewrites colours only): only its colours are read."""
-        if name not in self._colours:
+    def own_rows(self, name: str) -> SplatRows | None:
+        """The selection of scene ``name`` when it has geometry of its own;
+        None when it shares the original's (a stylised store with the scene's
+        row count: stylize rewrites colours only), whose levels it is drawn by."""
+        if name == self._original_name:
+            return None
+        if name not in self._own:
             source = open_scene(self.content.scenes[name])
-            if source.n == self.rows.total:
-                self._colours[name] = colours_at(source, self.rows.index)
-            else:
-                self._colours[name] = select(source, self.budget, self._camera_centres)
-        got = self._colours[name]
-        return (got, None) if isinstance(got, SplatRows) else (self.rows, got)
+            shares = source.n == self.levels[0].total
+            self._own[name] = None if shares else select(source, self.budget, self._camera_centres)
+        return self._own[name]
+
+    def level_colours(self, name: str, k: int) -> np.ndarray | None:
+        """The colours of scene ``name`` at level ``k``'s rows (None: the rows'
+        own); only colours are read of a scene that shares the geometry."""
+        if name == self._original_name:
+            return None
+        if (name, k) not in self._colours:
+            self._colours[name, k] = colours_at(open_scene(self.content.scenes[name]), self.levels[k].index)
+        return self._colours[name, k]
+
+    def scene_rows(self, name: str) -> tuple[SplatRows, np.ndarray | None]:
+        """All rows of scene ``name`` sent so far and its colours at them
+        (None: the rows' own)."""
+        own = self.own_rows(name)
+        if own is not None:
+            return own, None
+        dc = [self.level_colours(name, k) for k in range(len(self.levels))]
+        if dc[0] is None:
+            return self.rows, None
+        order = np.argsort(np.concatenate([lv.index for lv in self.levels]), kind="stable")
+        return self.rows, np.concatenate(dc)[order]
+
+    @property
+    def _original_name(self) -> str:
+        return next(iter(self.content.scenes))
 
     # ------------------------------------------------------------------ scene
     def _build_scene(self) -> None:
@@ -137,11 +186,26 @@ class SceneViewer:
 
     # ------------------------------------------------------------------ actions
     def show(self, name: str) -> None:
-        """Draw scene ``name`` (the original or a style) in every client."""
+        """Draw scene ``name`` (the original or a style) in every client. A
+        style of the same geometry only recolours the splat groups sent."""
         with self._lock:
-            rows, dc = self.scene_rows(name)
             self.shown = name
-            self._static = self._send("/scene/static", static_splats(rows, dc), self._static)
+            own = self.own_rows(name)
+            parts = [(own, None)] if own is not None else [(lv, self.level_colours(name, k)) for k, lv in enumerate(self.levels)]
+            geometry = "" if own is None else name
+            for k, (rows, dc) in enumerate(parts):
+                node = self._nodes[k] if k < len(self._nodes) else None
+                if node is not None and geometry == self._node_geometry:
+                    node.rgbs = rgb_of((rows.sh_dc if dc is None else dc)[rows.instance_id < 0])
+                elif k < len(self._nodes):
+                    self._nodes[k] = self._send(f"/scene/static/{k}", static_splats(rows, dc), node)
+                else:
+                    self._nodes.append(self._send(f"/scene/static/{k}", static_splats(rows, dc), None))
+            for node in self._nodes[len(parts):]:
+                if node is not None:
+                    node.remove()
+            del self._nodes[len(parts):]
+            self._node_geometry = geometry
             if self.tracks is not None and self.frame is not None:
                 self._place_moving(self.frame)
             if self.style_control.value != name:
@@ -181,15 +245,88 @@ class SceneViewer:
         (framed on the scene's ground content, above the capture's camera
         paths: :func:`fpgs_flow.evaluation.overview.opening_view`), computed
         once from the whole original scene, as the still is."""
+        self._opening_ready.wait(timeout=120)
+        if self._opening is not None:
+            cam, target = self._opening
+            move_client(client, ViewerPose.of(cam), look_distance=float(np.linalg.norm(cam.center - target)))
+
+    def _frame_opening(self) -> None:
         from fpgs_flow.evaluation.overview import framing_points, opening_view
 
-        if self.rows.n == 0:
-            return
-        if getattr(self, "_opening", None) is None:
+        try:
             points = framing_points(open_scene(self.content.original))
-            self._opening = opening_view(points if len(points) else self.rows.means, self._c2w, 960, 540)
-        cam, target = self._opening
-        move_client(client, ViewerPose.of(cam), look_distance=float(np.linalg.norm(cam.center - target)))
+            means = points if len(points) else self.levels[0].means
+            if len(means):
+                self._opening = opening_view(means, self._c2w, 960, 540)
+        finally:
+            self._opening_ready.set()
+
+    # ------------------------------------------------------------------ levels
+    def _refine(self) -> None:
+        """The opening view, then the levels after the first (see the class
+        doc), each once the previous one is drawn; a failure keeps what is
+        shown and says why in :attr:`refine_error`."""
+        import sys
+
+        try:
+            self._frame_opening()
+            first = self.levels[0]
+            self._mark_sent(0)
+            rest: list[SplatRows] = []
+            if first.n < min(self.budget, first.total):
+                full = select(open_scene(self.content.original), self.budget, self._camera_centres)
+                rest = refinement_levels(full, first, self.budget, self.factor)
+            self._wait_drawn(0)
+            for level in rest:
+                if self._stopping.is_set():
+                    return
+                self._add_level(level)
+                self._wait_drawn(len(self.levels) - 1)
+        except Exception as exc:  # the viewer keeps showing the levels it has
+            self.refine_error = f"{type(exc).__name__}: {exc}"
+            print(f"viewer: refinement stopped at {self.rows.n:,} Gaussians: {self.refine_error}", file=sys.stderr)
+        finally:
+            self.refined.set()
+
+    def _mark_sent(self, k: int) -> None:
+        self.progress.append({"level": k, "rows": self.levels[k].n, "sent_at": time.perf_counter()})
+
+    def _add_level(self, level: SplatRows) -> None:
+        with self._lock:
+            self.levels.append(level)
+            self._rows = None
+            self._mark_sent(len(self.levels) - 1)
+            self.show(self.shown)  # recolours nothing already sent; adds the new group
+            self._count.content = self._count_text()
+
+    def _wait_drawn(self, k: int, patience: float = 120.0) -> None:
+        """Until the first connected tab has drawn level ``k``: for the first,
+        a render it returns with splats on 1 % of it (viser draws a group
+        once its camera has moved and the sort is done); for a later one, the
+        second render returned after the level was sent (the client mounts a
+        new group a frame after its message). Gives up after ``patience`` s."""
+        returned, deadline = 0, time.perf_counter() + patience
+        while not self._stopping.is_set() and time.perf_counter() < deadline:
+            clients = list(self.server.get_clients().values())
+            if not clients:
+                deadline = time.perf_counter() + patience  # nobody is looking yet: wait for a tab
+                time.sleep(0.1)
+                continue
+            try:  # smaller renders than this come back empty from viser's client
+                rgba = clients[0].get_render(120, 160, transport_format="png", timeout=patience)
+            except Exception:  # the tab closed or timed out: ask the next one
+                time.sleep(0.1)
+                continue
+            returned += 1
+            if (returned >= 2 if k else (rgba[..., 3] > 0).mean() >= 0.01):
+                self.progress[k]["drawn_at"] = time.perf_counter()
+                return
+            time.sleep(0.05)
+
+    def _count_text(self) -> str:
+        rows = self.rows
+        more = "" if self.refined.is_set() or rows.n >= min(self.budget, rows.total) else ", more on the way"
+        return f"{rows.n:,} of {rows.total:,} Gaussians (budget {self.budget:,}{more}); colours at SH degree 0"
 
     def go_to(self, client, index: int) -> None:
         """Move ``client``'s view to dataset camera ``index`` (a bookmark)."""
@@ -205,8 +342,7 @@ class SceneViewer:
             self.b_control = gui.add_dropdown("B", names, initial_value=names[min(1, len(names) - 1)],
                                               hint="the scene the A/B button swaps in")
             ab = gui.add_button("A/B", hint="swap the shown scene with B")
-            shown, total = self.rows.n, self.rows.total
-            gui.add_markdown(f"{shown:,} of {total:,} Gaussians (budget {self.budget:,}); colours at SH degree 0")
+            self._count = gui.add_markdown(self._count_text())
         self.style_control.on_update(lambda _: self.style_control.value != self.shown and self.pick(self.style_control.value))
         ab.on_click(lambda _: self.toggle_ab())
         if self.cameras:
@@ -243,23 +379,7 @@ class SceneViewer:
         return f"http://{shown}:{self.server.get_port()}/"
 
     def stop(self) -> None:
+        self._stopping.set()
         with contextlib.redirect_stdout(io.StringIO()):  # viser's "Server stopped"
             self.server.stop()
 
-
-def local_content(scenes: list[Path], manifest: Path | None = None) -> ViewerContent:
-    """What ``fpgs-flow view --scene A --scene B ... [--manifest M]`` shows:
-    each store or .ply by its name, the first as the scene the others are
-    compared with."""
-    names: dict[str, Path] = {}
-    for s in scenes:
-        path = Path(s)
-        stem = path.stem if path.suffix.lower() == ".ply" else path.name
-        if stem in ("store", "scene") and path.parent.name:  # `fpgs-flow stylize --out NAME` writes NAME/store
-            stem = path.parent.name
-        name, k = stem, 2
-        while name in names:  # two files of one name: number them
-            name, k = f"{stem} ({k})", k + 1
-        names[name] = Path(s)
-    first = next(iter(names))
-    return ViewerContent(names.pop(first), first, styles=names, manifest=manifest)

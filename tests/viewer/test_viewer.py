@@ -10,11 +10,9 @@ from __future__ import annotations
 
 import http.client
 import os
-import shutil
 import signal
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 from pathlib import Path
@@ -22,7 +20,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-CHROMIUM = next((shutil.which(n) for n in ("chromium", "chromium-browser", "google-chrome") if shutil.which(n)), None)
+from support.browser import chromium_client, psnr, screenshot, shot_size
+
 W, H = 160, 120
 CAR = 7
 
@@ -141,11 +140,6 @@ def cpu_render(store_path: Path, camera, frame: float, boxes: Path) -> np.ndarra
     return res.rgb.clamp(0, 1).numpy()
 
 
-def psnr(a: np.ndarray, b: np.ndarray) -> float:
-    mse = float(np.mean((np.asarray(a, np.float64) - np.asarray(b, np.float64)) ** 2))
-    return 10 * np.log10(1.0 / max(mse, 1e-12))
-
-
 # ---------------------------------------------------------------- without a browser
 def test_budget_keeps_the_most_important_streaming(tmp_path):
     from fpgs_flow.gaussians.store import GaussianStore
@@ -210,53 +204,18 @@ def test_camera_conversion_round_trip():
 # ---------------------------------------------------------------- in Chromium
 @pytest.fixture(scope="module")
 def browser_viewer(project):
-    if CHROMIUM is None:
-        pytest.skip("chromium is not installed (Debian: apt-get install chromium)")
     from fpgs_flow.viewer.discover import find_content
     from fpgs_flow.viewer.server import SceneViewer
 
     viewer = SceneViewer(find_content(project), port=0)
-    profile = tempfile.mkdtemp(prefix="fpgs-chromium-")
-    proc = subprocess.Popen([CHROMIUM, "--headless", "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
-                             "--disable-dev-shm-usage", f"--user-data-dir={profile}", "--window-size=1280,800",
-                             "--remote-debugging-port=0", viewer.url], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        deadline = time.time() + 40
-        while not viewer.server.get_clients() and time.time() < deadline:
-            time.sleep(0.1)
-        clients = list(viewer.server.get_clients().values())
-        assert clients, "headless chromium did not connect to the viewer"
-        client = clients[0]
-        while not np.allclose(client.camera.position, viewer.poses[0].position) and time.time() < deadline:
-            time.sleep(0.1)  # the connect callback puts a new client at the first camera
-        yield viewer, client
+        with chromium_client(viewer) as client:
+            deadline = time.time() + 40
+            while not np.allclose(client.camera.position, viewer.poses[0].position) and time.time() < deadline:
+                time.sleep(0.1)  # the connect callback puts a new client at the first camera
+            yield viewer, client
     finally:
-        proc.terminate()
-        proc.wait(timeout=20)
         viewer.stop()
-        shutil.rmtree(profile, ignore_errors=True)
-
-
-def shot_size(client) -> tuple[int, int]:
-    """W wide at the browser canvas's aspect: viser projects the splats of a
-    render with the canvas's aspect, whatever size is asked for."""
-    return W, int(round(W * client.camera.image_height / client.camera.image_width))
-
-
-def screenshot(client, tries: int = 8) -> np.ndarray:
-    """The client's view over black (viser's PNG is RGBA, transparent
-    background), once it has settled: a new splat buffer reaches the
-    browser's sorter and textures a few frames after the message."""
-    w, h = shot_size(client)
-    prev = None
-    for _ in range(tries):
-        time.sleep(0.3)
-        rgba = client.get_render(h, w, transport_format="png", timeout=30).astype(np.float64) / 255.0
-        shot = rgba[..., :3] * rgba[..., 3:4]
-        if prev is not None and psnr(shot, prev) > 45:
-            break
-        prev = shot
-    return shot
 
 
 @pytest.mark.chromium
