@@ -43,6 +43,7 @@ _CITY_MIDDLE = """\
     inputs: {store: lift.store, dictionary: dictionary, scene_cache: scene_cache}
     params: {iterations: 1}
   - {name: spz, uses: export_spz, partition: style, inputs: {store: stylize.store}}
+  - {name: lod, uses: export_lod, partition: style, inputs: {store: stylize.store}, params: {levels: 2}}
   - {name: surfels, uses: synth_surfels, params: {gaussians: 500}}
   - name: render_original
     uses: render
