@@ -15,6 +15,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from support.export_pipelines import export_project
+from support.splat_transform import convert, engine_sources, ply_fields
 from typer.testing import CliRunner
 
 from fpgs_flow.cli.app import app
@@ -23,7 +25,6 @@ from fpgs_flow.gaussians.compressed_ply import CHUNK, SH_C0, read_compressed_ply
 from fpgs_flow.gaussians.lod import META_NAME, export_lod, importance
 from fpgs_flow.gaussians.store import GaussianStore
 from fpgs_flow.gaussians.tensors import GaussianTensors
-from support.splat_transform import convert, engine_sources, ply_fields
 
 LEVELS = 3
 
@@ -199,46 +200,14 @@ def test_cli_export_lod(store, tmp_path):
 
 # ----------------------------------------------------------------------------- the export_lod stage
 
-SCENE_PLUGIN = """\
-from fpgs_flow.engine import stage
-
-
-@stage("t_lod_gaussians", version="1", outputs={"store": "gaussians"}, partitioning=("style",))
-def t_lod_gaussians(ctx):
-    from fpgs_flow.gaussians.synthetic import random_gaussians
-
-    seed = sum(map(ord, ctx.partition["style"]))
-    random_gaussians(900, seed=seed, extent=5.0).to_store(ctx.output("store"))
-"""
-
-LOD_PIPELINE = """\
-workspace: ws
-plugins: [lod_scene]
-styles: styles
-stages:
-  - name: scene
-    uses: t_lod_gaussians
-    partition: style
-  - name: lod
-    uses: export_lod
-    partition: style
-    inputs: {store: scene.store}
-    params: {levels: 3, chunk_count: 256, chunk_extent: 4.0}
-publish:
-  outputs/lod_{style}: lod.lod
-"""
-
 
 def test_pipeline_publishes_the_lod_folder_per_style(tmp_path):
     from fpgs_flow.engine.config import load_pipeline
     from fpgs_flow.engine.execute import run_pipeline
 
-    (tmp_path / "styles").mkdir()
-    for name in ("red", "blue"):
-        (tmp_path / "styles" / f"{name}.png").write_bytes(name.encode())
-    (tmp_path / "lod_scene.py").write_text(SCENE_PLUGIN)
-    (tmp_path / "pipeline.yaml").write_text(LOD_PIPELINE)
-    result = run_pipeline(load_pipeline(tmp_path / "pipeline.yaml"))
+    pipeline = export_project(tmp_path, 900, "{name: lod, uses: export_lod, partition: style, inputs: {store: scene.store}, "
+                          "params: {levels: 3, chunk_count: 256, chunk_extent: 4.0}}", "outputs/lod_{style}: lod.lod")
+    result = run_pipeline(load_pipeline(pipeline))
     assert result.ok, result.statuses
     for style in ("red", "blue"):
         published = tmp_path / "outputs" / f"lod_{style}"
@@ -248,7 +217,7 @@ def test_pipeline_publishes_the_lod_folder_per_style(tmp_path):
         assert len(meta["filenames"]) > 3
         for name in meta["filenames"]:
             assert read_compressed_ply(published / name)["means"].shape[1] == 3
-    again = run_pipeline(load_pipeline(tmp_path / "pipeline.yaml"))
+    again = run_pipeline(load_pipeline(pipeline))
     assert not again.ids("executed")  # cached: nothing is written twice
 
 
@@ -323,8 +292,9 @@ def test_engine_renders_the_levels_in_chromium(tmp_path, splat_transform):
     budget (1M splats) all of level 0, as its render of the store's .ply
     within the compressed .ply's quantisation; with a 6,000-splat budget
     coarser levels, a sparser picture of the same scene."""
-    from fpgs_flow.gaussians.ply import export_ply
     from support.engine_page import render
+
+    from fpgs_flow.gaussians.ply import export_ply
 
     rng = np.random.default_rng(5)
     n = 20_000

@@ -11,6 +11,9 @@ import struct
 import numpy as np
 import pytest
 import torch
+from support.export_pipelines import export_project
+from support.splat_transform import convert as _convert
+from support.splat_transform import ply_fields as _ply_fields
 from typer.testing import CliRunner
 
 from fpgs_flow.cli.app import app
@@ -19,8 +22,6 @@ from fpgs_flow.gaussians.ply import export_ply
 from fpgs_flow.gaussians.spz import COLOR_SCALE, export_spz, read_spz
 from fpgs_flow.gaussians.store import GaussianStore
 from fpgs_flow.gaussians.tensors import GaussianTensors
-from support.splat_transform import convert as _convert
-from support.splat_transform import ply_fields as _ply_fields
 
 
 def _scene(n: int = 3000, degree: int = 3, seed: int = 0, extent: float = 40.0) -> GaussianTensors:
@@ -190,45 +191,14 @@ def test_reader_names_the_file_of_a_bad_spz(store, tmp_path, damage, message):
 
 # ----------------------------------------------------------------------------- the export_spz stage
 
-SCENE_PLUGIN = """\
-from fpgs_flow.engine import stage
-
-
-@stage("t_gaussians", version="1", outputs={"store": "gaussians"}, partitioning=("style",))
-def t_gaussians(ctx):
-    from fpgs_flow.gaussians.synthetic import random_gaussians
-
-    seed = sum(map(ord, ctx.partition["style"]))
-    random_gaussians(700, seed=seed, extent=5.0).to_store(ctx.output("store"))
-"""
-
-SPZ_PIPELINE = """\
-workspace: ws
-plugins: [spz_scene]
-styles: styles
-stages:
-  - name: scene
-    uses: t_gaussians
-    partition: style
-  - name: spz
-    uses: export_spz
-    partition: style
-    inputs: {store: scene.store}
-publish:
-  outputs/scene_{style}.spz: spz.scene.spz
-"""
-
 
 def test_pipeline_publishes_a_spz_per_style(tmp_path):
     from fpgs_flow.engine.config import load_pipeline
     from fpgs_flow.engine.execute import run_pipeline
 
-    (tmp_path / "styles").mkdir()
-    for name in ("red", "blue"):
-        (tmp_path / "styles" / f"{name}.png").write_bytes(name.encode())
-    (tmp_path / "spz_scene.py").write_text(SCENE_PLUGIN)
-    (tmp_path / "pipeline.yaml").write_text(SPZ_PIPELINE)
-    result = run_pipeline(load_pipeline(tmp_path / "pipeline.yaml"))
+    pipeline = export_project(tmp_path, 700, "{name: spz, uses: export_spz, partition: style, inputs: {store: scene.store}}",
+                          "outputs/scene_{style}.spz: spz.scene.spz")
+    result = run_pipeline(load_pipeline(pipeline))
     assert result.ok, result.statuses
     for style in ("red", "blue"):
         published = tmp_path / "outputs" / f"scene_{style}.spz"
@@ -238,7 +208,7 @@ def test_pipeline_publishes_a_spz_per_style(tmp_path):
         back = read_spz(published)
         assert back.n == 700 and back.sh_degree == 3
         assert_within_quantisation(back.fields, GaussianStore.open(stores[0]).read(), back.fractional_bits, 3)
-    again = run_pipeline(load_pipeline(tmp_path / "pipeline.yaml"))
+    again = run_pipeline(load_pipeline(pipeline))
     assert not again.ids("executed")  # cached: nothing is written twice
 
 

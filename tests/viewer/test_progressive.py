@@ -9,7 +9,6 @@ import time
 
 import numpy as np
 import pytest
-
 from support.browser import chromium_client, psnr, screenshot, shot_size
 
 TINT = np.float32([1.0, 0.3, 0.2])

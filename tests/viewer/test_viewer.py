@@ -19,7 +19,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from support.browser import chromium_client, psnr, screenshot, shot_size
 
 W, H = 160, 120
