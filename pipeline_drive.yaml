@@ -9,8 +9,10 @@
 #   FPGS_FLOW_WEIGHTS=../shared/weights fpgs-flow batch-stylize pipeline_drive.yaml
 #   FPGS_FLOW_WEIGHTS=../shared/weights fpgs-flow batch-stylize pipeline_drive.yaml --styles MY_STYLES/
 #
-# Adding a style runs only that style's dictionary / stylize / render_frames
-# tasks; a failed (sequence, style) task is redone alone by `fpgs-flow resume`.
+# Adding a style runs only that style's tasks (dictionary, stylize, frames,
+# augment_frames, its tree); adding a sequence runs only that sequence's, and
+# re-links each style's tree (docs/dynamic.md, Batches). A failed (sequence,
+# style) task is redone alone by `fpgs-flow resume`.
 # The semantic field is lifted per sequence onto static and moving Gaussians
 # alike (each view rendered with its frame's boxes), so the stylisation
 # matches parts as in pipeline.yaml; colours do not depend on time.

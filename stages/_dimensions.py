@@ -52,7 +52,8 @@ def read_dataset(path: Path) -> dict[str, Any]:
     return spec
 
 
-@dimension("sequence", missing="the dataset manifest lists no sequences")
+# a sequence's tasks are keyed by its own entry of ``sequences``: adding one re-runs no other
+@dimension("sequence", dataset_key="sequences", missing="the dataset manifest lists no sequences")
 def sequences(src: DimensionSource) -> dict[str, list[Path]]:
     seqs = (src.dataset or {}).get("sequences") or []
     return {str(q["name"]) if isinstance(q, dict) else str(q): [] for q in seqs}

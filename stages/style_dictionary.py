@@ -45,6 +45,7 @@ class StyleDictionaryParams(StageParams):
     partitioning=("style",),
     external_inputs=dictionary_weights,
     companions=_label_maps,
+    reads_dataset=False,  # a style's references and weights only: a sequence added leaves it cached
 )
 def style_dictionary(ctx: StageContext[StyleDictionaryParams]) -> None:
     """Cluster each reference's semantic tokens and store per-cluster style codes."""

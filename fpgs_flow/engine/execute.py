@@ -23,7 +23,7 @@ from .cluster import ClusterLost, ClusterWatch, dask_client
 from fpgs_flow.os_failures import describe_error
 from .lock import WorkspaceLock, mark_workspace
 from .pipeline_model import MAX_RETRIES, MAX_WORKERS, Pipeline, ResolvedStage, publisher_of
-from .plan import Planner, Task
+from .plan import Planner, Task, task_dataset
 from .publish import publish_results
 from .runrecord import RunRecord
 from .task_states import TaskStatus
@@ -256,7 +256,7 @@ class _Runner:
             base=str(self.p.path.parent), params=s.params.model_dump(mode="python"), partition=t.partition,
             inputs={k: ({lk: str(lv) for lk, lv in v.items()} if isinstance(v, dict) else str(v)) for k, v in t.inputs.items()},
             key=t.key, identity=t.identity, artifact_dir=str(t.artifact_dir), outputs=list(s.type.outputs),
-            dataset=self.p.dataset, partition_files={k: [str(x) for x in v] for k, v in t.partition_files.items()},
+            dataset=task_dataset(self.p, s, t.partition), partition_files={k: [str(x) for x in v] for k, v in t.partition_files.items()},
             num_threads=self.opts.threads, share_threads=self.opts.share_threads, force=t.stage in self.opts.force,
             fence=self.fence,
             sources={k: {"ref": str(r), "output": r.output, "outputs": dict(self.p.stage(r.stage).type.output_kinds),

@@ -98,16 +98,21 @@ class PlanDimension:
     schema: Any = None
     #: completes "partitioned per <name> but ..." when there are no values
     missing: str = "it has no values"
+    #: the dataset manifest key that lists the values (``sequences``): a task
+    #: partitioned by the dimension is keyed by its own entry of that list only
+    dataset_key: str | None = None
 
 
 _DIMENSIONS: dict[str, PlanDimension] = {}
 
 
 def dimension(name: str, *, key: str | None = None, schema: Any = None,
-              missing: str | None = None) -> Callable[[Provider], Provider]:
+              missing: str | None = None, dataset_key: str | None = None) -> Callable[[Provider], Provider]:
     """Register the provider of plan-time dimension ``name``. ``key`` (with
     its pydantic ``schema``) becomes an optional top-level key of
-    pipeline.yaml whose value the provider gets as ``source.value``."""
+    pipeline.yaml whose value the provider gets as ``source.value``.
+    ``dataset_key``: the dataset manifest's list of the values, if that is
+    where they come from (see :func:`dataset_for_partition`)."""
     if not _DIM_NAME.match(name):
         raise ValueError(f"dimension {name!r}: use lowercase letters and digits")
 
@@ -117,7 +122,7 @@ def dimension(name: str, *, key: str | None = None, schema: Any = None,
             raise ValueError(f"dimension {name!r} is registered twice ({old.provider.__module__} and {func.__module__})")
         if key is not None and any(d.key == key and d.name != name for d in _DIMENSIONS.values()):
             raise ValueError(f"dimension {name!r}: pipeline key {key!r} is already read by another dimension")
-        _DIMENSIONS[name] = PlanDimension(name, func, key, schema, missing or "it has no values")
+        _DIMENSIONS[name] = PlanDimension(name, func, key, schema, missing or "it has no values", dataset_key)
         return func
 
     return register
@@ -204,4 +209,20 @@ def dataset_identity(dataset: Mapping[str, Any] | None) -> dict[str, Any]:
         inner = {u.split(".", 1)[1] for u in unkeyed if u.startswith(f"{k}.")}
         if k not in unkeyed:
             out[k] = {a: b for a, b in v.items() if a not in inner} if inner and isinstance(v, Mapping) else v
+    return out
+
+
+def dataset_for_partition(dataset: Mapping[str, Any] | None, partition: Mapping[str, str]) -> dict[str, Any] | None:
+    """``dataset`` as a task of ``partition`` sees it: the list of each
+    dimension it is partitioned by (a dimension with a ``dataset_key``) holds
+    only the task's own entry, so that adding a sequence to the manifest
+    leaves the keys of the other sequences' tasks as they were. A task not
+    partitioned by the dimension sees, and is keyed by, the whole list."""
+    if dataset is None:
+        return None
+    out = dict(dataset)
+    for d in _DIMENSIONS.values():
+        k = d.dataset_key
+        if k and d.name in partition and isinstance(out.get(k), list):
+            out[k] = [q for q in out[k] if str(q.get("name") if isinstance(q, Mapping) else q) == partition[d.name]]
     return out

@@ -23,6 +23,7 @@ from .artifacts import ArtifactStore, partition_label
 from .pipeline_model import Pipeline, ResolvedStage, publisher_of
 from .hashing import FingerprintCache, hash_obj
 from .integrity import artifact_problem
+from .partitions import dataset_for_partition
 
 #: The recorded facts of an artifact's ``_meta.json`` that a stage declared
 #: with ``reads_upstream_meta`` gets of each upstream task (and is keyed by).
@@ -31,6 +32,12 @@ UPSTREAM_FACTS = ("seconds", "started", "finished", "host", "record")
 #: prefix of an external input keyed by the name its stage gave it (a
 #: weights file found through FPGS_FLOW_WEIGHTS), not by its place
 NAMED_EXTERNAL = "@"
+
+
+def task_dataset(p: Pipeline, s: ResolvedStage, partition: Mapping[str, str]) -> dict[str, Any] | None:
+    """The dataset manifest a task of ``s`` is handed: none for a stage that
+    does not read it, else the manifest as its partition sees it."""
+    return dataset_for_partition(p.dataset, partition) if s.type.reads_dataset else None
 
 
 @dataclass
@@ -72,9 +79,6 @@ class Planner:
         self.read_only = read_only
         self.tasks: dict[str, list[Task]] = {}  # stage -> tasks, once expanded
         self.published: dict[str, dict[str, list[str]]] = {}  # task id -> published dims
-        # where the dataset's files live is not part of a key (their content
-        # is, via the stages' external inputs), so a moved project keeps its cache
-        self._dataset_hash = hash_obj(pipeline.dataset_keyed)
 
     # -- partition values ---------------------------------------------------
 
@@ -138,7 +142,7 @@ class Planner:
         paths: list[Path] = []
         named: dict[str, Path | None] = {}
         if s.type.external_inputs is not None:
-            got = s.type.external_inputs(s.params, self.p.dataset, partition)
+            got = s.type.external_inputs(s.params, task_dataset(self.p, s, partition), partition)
             if isinstance(got, Mapping):  # files outside the project (weights): keyed by name, not place
                 named = dict(got)
             else:
@@ -199,8 +203,12 @@ class Planner:
                 "partition": partition,
                 "upstream": upstream,
                 "external": self._external(s, partition, files),
-                "dataset": self._dataset_hash,
             }
+            # where the dataset's files live is not part of a key (their content is, via
+            # the stages' external inputs), so a moved project keeps its cache; a task
+            # partitioned by sequence is keyed by its own sequence's entry only
+            if s.type.reads_dataset:
+                identity["dataset"] = hash_obj(dataset_for_partition(self.p.dataset_keyed, partition))
             if s.type.reads_upstream_meta:  # only then: other stages' keys stay as they were
                 identity["upstream_meta"] = self._upstream_facts(deps)
             if s.type.reads_pipeline_file:  # a name, not a path: a moved project keeps its keys
@@ -273,7 +281,7 @@ class Planner:
             )
             shown = ", ".join(Path(c).name for c in changed[:3]) + (" ..." if len(changed) > 3 else "")
             return f"input changed ({shown})"
-        if old.get("dataset") != new["dataset"]:
+        if old.get("dataset") != new.get("dataset"):
             return "dataset manifest changed"
         if old.get("upstream") != new["upstream"]:
             ups = sorted(

@@ -285,6 +285,8 @@ class StageType:
     #: The stage is handed the pipeline file's name (StageContext.pipeline_file),
     #: part of its key.
     reads_pipeline_file: bool = False
+    #: False: the stage is handed no dataset manifest, and none is in its key
+    reads_dataset: bool = True
     doc: str = ""
     #: input name -> the artifact kind it expects (None: any)
     input_kinds: Mapping[str, str | None] = field(default_factory=dict)
@@ -314,29 +316,27 @@ def stage(
     publishes: Sequence[str] = (),
     reads_upstream_meta: bool = False,
     reads_pipeline_file: bool = False,
+    reads_dataset: bool = True,
 ) -> Callable[[Callable[[StageContext], None]], Callable[[StageContext], None]]:
     """Register a stage type.
 
-    ``inputs`` is a list of required input names or a mapping name -> the
-    artifact kind it expects (required), an :class:`Input`, or a bool
-    (required, any kind). ``outputs`` maps each output name to its artifact
-    kind (:mod:`.kinds`) or to an :class:`Output` (``Output("video",
-    optional=True)``: one the stage may leave out); a list of names declares
-    untyped outputs (``file`` for a name with a suffix, else ``folder``). ``partitioning`` is one partitioning or a sequence of the
-    supported ones, the first being the default; a partitioning is ``none``
-    or the dimensions it combines joined by ``_`` (``sequence_style``), each
-    supplied at plan time (:func:`fpgs_flow.engine.dimension`) or published
-    by an upstream stage. ``publishes`` names the
-    partition dimensions (e.g. ``block``) that this stage defines for its
-    downstream stages. ``reads_upstream_meta`` hands the stage the recorded
-    facts (timings, host, ``ctx.record`` facts) of every task upstream of it
-    as ``ctx.upstream_meta`` and makes them part of its key, so it is expanded
-    once those tasks have finished and runs again when their facts change.
-    ``external_inputs`` names the files outside the pipeline's artifacts it
-    reads (see :data:`ExternalInputs`), ``companions`` those it reads beside
-    each partition file (see :data:`Companions`): every file a stage reads is
-    part of its key. ``reads_pipeline_file`` hands it the pipeline file's name as
-    ``ctx.pipeline_file`` (part of its key: renaming the file re-runs it).
+    ``inputs`` is a list of required input names or a mapping name -> the artifact kind it expects
+    (required), an :class:`Input`, or a bool (required, any kind). ``outputs`` maps each output name to
+    its artifact kind (:mod:`.kinds`) or to an :class:`Output` (``Output("video", optional=True)``: one
+    the stage may leave out); a list of names declares untyped outputs (``file`` for a name with a
+    suffix, else ``folder``). ``partitioning`` is one partitioning or a sequence of the supported ones,
+    the first being the default; a partitioning is ``none`` or the dimensions it combines joined by
+    ``_`` (``sequence_style``), each supplied at plan time (:func:`fpgs_flow.engine.dimension`) or
+    published by an upstream stage. ``publishes`` names the partition dimensions (e.g. ``block``) that
+    this stage defines for its downstream stages. ``reads_upstream_meta`` hands the stage the recorded
+    facts (timings, host, ``ctx.record`` facts) of every task upstream of it as ``ctx.upstream_meta``
+    and makes them part of its key, so it is expanded once those tasks have finished and runs again
+    when their facts change. ``external_inputs`` names the files outside the pipeline's artifacts it
+    reads (see :data:`ExternalInputs`), ``companions`` those it reads beside each partition file (see
+    :data:`Companions`): every file a stage reads is part of its key. ``reads_pipeline_file`` hands it
+    the pipeline file's name as ``ctx.pipeline_file`` (part of its key: renaming the file re-runs it).
+    ``reads_dataset=False``: the stage is handed no dataset manifest (``ctx.dataset`` is None), and
+    none is part of its key (a sequence added to the manifest leaves it cached).
     """
     parts = (partitioning,) if isinstance(partitioning, str) else tuple(partitioning)
     for p in parts:
@@ -368,6 +368,7 @@ def stage(
             publishes=tuple(publishes),
             reads_upstream_meta=bool(reads_upstream_meta),
             reads_pipeline_file=bool(reads_pipeline_file),
+            reads_dataset=bool(reads_dataset),
             doc=(func.__doc__ or "").strip(),
             input_kinds={n: d.kind for n, d in decl.items()},
             output_kinds=outs,
