@@ -71,6 +71,7 @@ class SceneViewer:
         self._build_scene()
         self._build_gui()
         self.show(self.shown)
+        self._mark_sent(0)
         if self.tracks is not None:
             self.set_frame(self.frame_control.value)
         threading.Thread(target=self._refine, name="fpgs-view-refine", daemon=True).start()
@@ -270,13 +271,11 @@ class SceneViewer:
 
         try:
             self._frame_opening()
-            first = self.levels[0]
-            self._mark_sent(0)
-            rest: list[SplatRows] = []
+            self._wait_drawn(0)  # the pass over the whole scene would slow the first frame: it comes after
+            first, rest = self.levels[0], []
             if first.n < min(self.budget, first.total):
                 full = select(open_scene(self.content.original), self.budget, self._camera_centres)
                 rest = refinement_levels(full, first, self.budget, self.factor)
-            self._wait_drawn(0)
             for level in rest:
                 if self._stopping.is_set():
                     return
@@ -302,18 +301,20 @@ class SceneViewer:
     def _wait_drawn(self, k: int, patience: float = 120.0) -> None:
         """Until the first connected tab has drawn level ``k``: for the first,
         a render it returns with splats on 1 % of it (viser draws a group
-        once its camera has moved and the sort is done); for a later one, the
+        once its camera has moved and the sort is done; after ``patience`` s
+        without one, the next level goes out anyway); for a later one, the
         second render returned after the level was sent (the client mounts a
-        new group a frame after its message). Gives up after ``patience`` s."""
+        new group a frame after its message; software WebGL may take minutes
+        over a million splats, so it is waited for as long as the tab is open)."""
         returned, deadline = 0, time.perf_counter() + patience
-        while not self._stopping.is_set() and time.perf_counter() < deadline:
+        while not self._stopping.is_set() and (k or time.perf_counter() < deadline):
             clients = list(self.server.get_clients().values())
             if not clients:
                 deadline = time.perf_counter() + patience  # nobody is looking yet: wait for a tab
                 time.sleep(0.1)
                 continue
             try:  # smaller renders than this come back empty from viser's client
-                rgba = clients[0].get_render(120, 160, transport_format="png", timeout=patience)
+                rgba = clients[0].get_render(120, 160, transport_format="png", timeout=3600)
             except Exception:  # the tab closed or timed out: ask the next one
                 time.sleep(0.1)
                 continue
