@@ -2,6 +2,17 @@
 pair rasterizer (reference) measured in the same run. Prints JSON.
 
     .venv/bin/python benchmarks/bench_render.py [--configs 5000x160x120,20000x256x192,100000x256x192]
+    .venv/bin/python benchmarks/bench_render.py --configs 1000000x384x288 --no-reference --no-train
+
+Each config also gets a roofline (issue 35, ``roofline``): per phase of one
+numba render (project, bin+sort, blend) its time, its work (Gaussians
+projected, tile-Gaussian pairs, pixel-Gaussian blends: ``render.work``), the
+achieved rate, the rate of :mod:`roofline`'s microbenchmark of the same
+operation measured in the same run, and the fraction; in total, the time the
+limits would take for the whole work over the measured render time. A
+training iteration is scored in blend equivalents per second: the forward's
+blends once and the backward's (the same pairs replayed, about twice the
+arithmetic) twice, against the blend limit.
 
 Scene: N random Gaussians in the cube [-1, 1]^3 (log-scales uniform in
 [-4.5, -3.5], random rotations/opacities, SH degree 3) seen from distance 2.5
@@ -31,7 +42,65 @@ def _time(fn, warmup: int, reps: int, max_s: float) -> float:
     return (time.perf_counter() - t0) / n
 
 
-def bench(n: int, w: int, h: int, backend: str, reps: int, max_s: float) -> dict:
+def _rate(seconds: float, work: int, limit: float) -> dict:
+    rate = work / seconds
+    return {"seconds": round(seconds, 5), "work": work, "rate_per_s": round(rate), "limit_per_s": round(limit),
+            "fraction": round(rate / limit, 4)}
+
+
+def roofline(g, cam, t_render: float, reps: int, max_s: float) -> dict:
+    """Phase times and work of one numba render against this run's limits."""
+    import numpy as np
+    from roofline import machine_rates
+
+    from fpgs_flow.gaussians.render import apply_instance_transforms
+    from fpgs_flow.gaussians.render import tiles_numba as tn
+    from fpgs_flow.gaussians.render.projection import project
+    from fpgs_flow.gaussians.render.work import render_work
+
+    w, h, tile = cam.width, cam.height, tn.TILE
+    tiles_x, tiles_y = -(-w // tile), -(-h // tile)
+    with torch.no_grad():
+        means, covars, _ = apply_instance_transforms(g, None)
+        opac = torch.sigmoid(g.opacity_logits)
+
+        def proj():  # project(), then the visible rows as numpy (what the numba backend hands its kernels)
+            p = project(means, covars, opac, cam)
+            idx = torch.nonzero(p.visible, as_tuple=False)[:, 0]
+            return [x[idx].contiguous().numpy() for x in (p.means2d, p.conics, opac, p.depths, p.bbox)]
+
+        m2, cn, op, depths, bb = proj()
+        order = np.argsort(depths, kind="stable").astype(np.int64)
+        tile_start, pairs = tn._bin_tiles(bb, order, tiles_x, tiles_x * tiles_y, tile)
+        values = np.random.default_rng(0).random((m2.shape[0], 4)).astype(np.float32)  # RGB | depth
+        out = np.empty((h, w, 4), np.float32)
+        t_final, n_contrib, bg = np.empty((h, w)), np.empty((h, w), np.int64), np.zeros(4)
+
+        def sort():
+            o = np.argsort(depths, kind="stable").astype(np.int64)
+            return tn._bin_tiles(bb, o, tiles_x, tiles_x * tiles_y, tile)
+
+        def blend():
+            with tn._LAUNCH_LOCK:
+                tn._forward(m2, cn, op, values, bb, tile_start, pairs, w, h, tiles_x, tile, bg, out, t_final, n_contrib)
+
+        times = {k: _time(f, 1, reps, max_s) for k, f in (("project", proj), ("bin_sort", sort), ("blend", blend))}
+        work = render_work(g, cam)
+    lim = machine_rates(work.projected, work.pairs)
+    phases = {"project": _rate(times["project"], work.projected, lim["project_per_s"]),
+              "bin_sort": _rate(times["bin_sort"], work.pairs, lim["sort_keys_per_s"]),
+              "blend": _rate(times["blend"], work.blends, lim["blend_per_s"])}
+    limit_s = work.projected / lim["project_per_s"] + work.pairs / lim["sort_keys_per_s"] + work.blends / lim["blend_per_s"]
+    res = {"work": work.to_dict(), "phases": phases, "numba_threads": lim["numba_threads"],
+           "total": {"seconds": round(t_render, 5), "phases_seconds": round(sum(times.values()), 5),
+                     # covariances, SH colours and the autograd wrapper: outside the three phases, no limit
+                     "other_seconds": round(t_render - sum(times.values()), 5),
+                     "limit_seconds": round(limit_s, 5), "fraction": round(limit_s / t_render, 4)}}
+    return res
+
+
+def bench(n: int, w: int, h: int, backend: str, reps: int, max_s: float, train: bool = True,
+          with_roofline: bool = False) -> dict:
     from fpgs_flow.gaussians.camera import Camera
     from fpgs_flow.gaussians.render import render
     from fpgs_flow.gaussians.synthetic import random_gaussians
@@ -56,8 +125,16 @@ def bench(n: int, w: int, h: int, backend: str, reps: int, max_s: float) -> dict
             render(g, cam, backend=backend)
 
     t_fwd = _time(fwd, 1, reps, max_s)
-    t_it = _time(step, 1, reps, max_s)
-    return {"render_fps": round(1.0 / t_fwd, 3), "train_it_per_s": round(1.0 / t_it, 3)}
+    res = {"render_fps": round(1.0 / t_fwd, 3)}
+    if with_roofline:  # before training moves the Gaussians
+        res["roofline"] = roofline(g, cam, t_fwd, reps, max_s)
+    if train:
+        t_it = _time(step, 1, reps, max_s)
+        res["train_it_per_s"] = round(1.0 / t_it, 3)
+        if with_roofline:
+            rf = res["roofline"]
+            rf["train"] = _rate(t_it, 3 * rf["work"]["blends"], rf["phases"]["blend"]["limit_per_s"])
+    return res
 
 
 def main() -> None:
@@ -67,16 +144,19 @@ def main() -> None:
     ap.add_argument("--max-seconds", type=float, default=20.0, help="per measurement")
     ap.add_argument("--threads", type=int, default=int(os.environ.get("FPGS_THREADS", "0")) or None)
     ap.add_argument("--no-reference", action="store_true")
+    ap.add_argument("--no-train", dest="train", action="store_false", help="render only (no training iterations)")
+    ap.add_argument("--no-roofline", dest="roofline", action="store_false")
     a = ap.parse_args()
     if a.threads:
         torch.set_num_threads(a.threads)
     results = []
     for spec in a.configs.split(","):
         n, w, h = (int(x) for x in spec.lower().split("x"))
-        row = {"n_gaussians": n, "width": w, "height": h, "cpu": bench(n, w, h, "cpu", a.reps, a.max_seconds)}
+        row = {"n_gaussians": n, "width": w, "height": h, "cpu": bench(n, w, h, "cpu", a.reps, a.max_seconds, a.train, a.roofline)}
         if not a.no_reference:
-            row["reference_torch_pairs"] = bench(n, w, h, "torch", max(2, a.reps // 2), a.max_seconds)
-            row["speedup_train"] = round(row["cpu"]["train_it_per_s"] / row["reference_torch_pairs"]["train_it_per_s"], 2)
+            row["reference_torch_pairs"] = bench(n, w, h, "torch", max(2, a.reps // 2), a.max_seconds, a.train)
+            if a.train:
+                row["speedup_train"] = round(row["cpu"]["train_it_per_s"] / row["reference_torch_pairs"]["train_it_per_s"], 2)
             row["speedup_render"] = round(row["cpu"]["render_fps"] / row["reference_torch_pairs"]["render_fps"], 2)
         results.append(row)
         print(json.dumps(row), flush=True)

@@ -39,6 +39,21 @@ def matmul_gflops(size: int = 2048, reps: int = 7) -> float:
     return 2 * size**3 / statistics.median(ts) / 1e9
 
 
+def same_shape_gflops(nets, rank: int, t_rows: int) -> float:
+    """float32 matmul GFLOP/s on the transfer kernel's layer shapes (its fused
+    3->64 input layer, MLP VGGNet, the attention logits and style lookup, the
+    decoder) at its sub-chunk rows, measured now (issue 35's roofline)."""
+    from roofline import linear_chain_gflops
+
+    from fpgs_flow.style.transfer import COMPUTE_ROWS
+
+    m, dec = nets.mlp_vgg.model, nets.decoder
+    c = m[5].out_features
+    shapes = [(3, m[1].out_features), (m[3].in_features, m[3].out_features), (m[5].in_features, c), (rank, t_rows),
+              (t_rows, 2 * c), (dec.hidden.in_features, dec.hidden.out_features), (dec.out.in_features, dec.out.out_features)]
+    return linear_chain_gflops(shapes, COMPUTE_ROWS)
+
+
 def rss_gb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024**2
 
@@ -140,6 +155,7 @@ def main() -> None:
 
     dictionary = StyleDictionary.concat(parts)
     res["dictionary_rows"] = dictionary.size
+    same_before = same_shape_gflops(nets, args.rank, dictionary.size)
     res["cluster_seconds_per_reference"] = cluster_s
 
     t = time.perf_counter()
@@ -195,6 +211,9 @@ def main() -> None:
     res["matmul_gflops_after"] = matmul_gflops()
     ref = max(res["matmul_gflops_before"], res["matmul_gflops_after"])
     res["fraction_of_matmul_rate"] = res["gflops_reached"] / ref
+    # small shapes suffer most from a shared machine: measured before and after too, the better taken
+    res["matmul_gflops_same_shapes_before_after"] = [same_before, same_shape_gflops(nets, args.rank, dictionary.size)]
+    res["fraction_of_same_shape_matmul_rate"] = res["gflops_reached"] / max(res["matmul_gflops_same_shapes_before_after"])
     res["peak_rss_gb"] = rss_gb()
     res["targets"] = {"peak_rss_gb<=3": res["peak_rss_gb"] <= 3.0, "extra_style_s<=30": rep.seconds <= 30.0,
                       "bfloat16_extra_style_s<=30": res.get("bfloat16_extra_style_seconds", float("inf")) <= 30.0,

@@ -82,6 +82,15 @@ def num(v: Any, unit: str = "") -> str:
     return f"{v}{unit}" if isinstance(v, str) else f"{v:g}{unit}"
 
 
+def _si(v: float) -> str:
+    """``2.84M``, ``117M``, ``19k``."""
+    return next((f"{v / d:.3g}{u}" for d, u in ((1e9, "G"), (1e6, "M"), (1e3, "k")) if abs(v) >= d), f"{v:.3g}")
+
+
+def _ms(s: float) -> str:
+    return f"{s:.3g} s" if s >= 1 else f"{s * 1e3:.3g} ms"
+
+
 def commit(r: Record) -> str:
     return f"`{r['commit']}`" if r.get("commit") else "—"
 
@@ -145,6 +154,22 @@ def t_semantic_ablation(res: dict[str, list[Record]]) -> Table:
              "`semantic: off`", "views matched beats off"], rows)
 
 
+def roofline_rows(records: Sequence[Record]) -> list[list[str]]:
+    """Issue 35: a row per config of the latest render records with a roofline."""
+    rows = []
+    for r in records:
+        for cfg, c in r["numbers"].get("roofline_configs", {}).items():
+            n, w, h = cfg.split("x")
+            ph = [c["phases"][k] for k in ("project", "bin_sort", "blend")]
+            names, fracs = "project / bin+sort / blend / whole render", [f"{v['fraction']:.0%}" for v in ph] + [f"{c['total']['fraction']:.0%}"]
+            if "train" in c:
+                names, fracs = names + " / training iteration", fracs + [f"{c['train']['fraction']:.0%}"]
+            rows.append([f"roofline, {_si(int(n))} at {w}x{h}: fraction of the limit, {names}", "**" + " / ".join(fracs) + "**",
+                         "limits " + " / ".join(_si(v["limit"]) for v in ph) + " per s; work " +
+                         " / ".join(_si(v["work"]) for v in ph) + f"; render {_ms(c['total']['s'])}"])
+    return rows
+
+
 def t_gaussians(res: dict[str, list[Record]]) -> Table:
     c = latest(res["render"], lambda r: "configs" in r["numbers"])["numbers"]["configs"]
     rows = []
@@ -153,6 +178,7 @@ def t_gaussians(res: dict[str, list[Record]]) -> Table:
         rows.append([f"training it/s, {int(n) // 1000}k Gaussians at {w}x{h}", f"{v['train_it_s']:g}", f"{v['train_it_s_reference']:g}"])
     rows.append(["render frames/s, " + " / ".join(f"{int(k.split('x')[0]) // 1000}k" for k in c),
                  " / ".join(f"{v['render_fps']:g}" for v in c.values()), " / ".join(f"{v['render_fps_reference']:g}" for v in c.values())])
+    rows += roofline_rows(res["render"])
     s = latest(res["store"])["numbers"]
     rows.append([f"{s['n'] // 1_000_000}M-Gaussian store: write, read (peak RSS)",
                  f"{s['write_s']:g} s, {s['read_s']:g} s ({s['peak_rss_mb_write']} / {s['peak_rss_mb_read']} MB)",
@@ -198,6 +224,9 @@ def t_stylize(res: dict[str, list[Record]]) -> Table:
         n = r["numbers"]
         matmul = (" / ".join(map(num, n["matmul_gflops_before_after"])) if "matmul_gflops_before_after" in n
                   else num(n["matmul_gflops_range"]))
+        if "matmul_gflops_same_shapes_before_after" in n:  # issue 35: the kernel's own shapes too
+            matmul += (f"; the kernel's shapes {' / '.join(map(num, n['matmul_gflops_same_shapes_before_after']))}, "
+                       f"reached {num(n['gflops_reached'])} (**{n['fraction_of_same_shape_matmul']:.0%}**)")
         rows.append([r["what"].split(":")[0], date(r), commit(r), matmul, f"**{num(n['extra_style_s'], ' s')}**",
                      " + ".join(map(num, n["passes_s"])) + " s",
                      num(n.get("bfloat16_style_s"), " s"), num(n["peak_rss_gb"], " GB"), num(n.get("scene_cache_s"), " s")])
