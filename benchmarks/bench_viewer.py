@@ -102,6 +102,7 @@ def main() -> None:
     ap.add_argument("--manifest", type=Path)
     ap.add_argument("--budget", type=int, default=None, help="default: the viewer's")
     ap.add_argument("--first", type=int, default=None, help="the first level's Gaussians (default: the viewer's)")
+    ap.add_argument("--first-only", action="store_true", help="stop after the first frame (no full_s)")
     ap.add_argument("--workdir", type=Path, default=Path("/tmp/bench_viewer"))
     ap.add_argument("--size", default="1280x800", help="browser window")
     ap.add_argument("--png", type=Path, help="save a page screenshot here")
@@ -137,7 +138,7 @@ def main() -> None:
                              f"--window-size={width},{height}", f"--remote-debugging-port={devtools}", viewer.url],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        deadline = time.perf_counter() + 600
+        deadline = time.perf_counter() + 1800
         while not viewer.server.get_clients() and time.perf_counter() < deadline:
             time.sleep(0.05)
         clients = list(viewer.server.get_clients().values())
@@ -155,7 +156,8 @@ def main() -> None:
             raise SystemExit(f"the first level was not drawn ({viewer.refine_error or 'timed out'})")
         first = viewer.progress[0]["drawn_at"] - t0
         print(f"first frame {first:.1f} s", file=sys.stderr, flush=True)
-        viewer.refined.wait(timeout=max(1.0, deadline - time.perf_counter()))
+        if not args.first_only:
+            viewer.refined.wait(timeout=max(1.0, deadline - time.perf_counter()))
         drawn = viewer.progress[-1].get("drawn_at") if viewer.refined.is_set() else None
         full = None if drawn is None else drawn - t_start
         print(f"full budget drawn {full:.1f} s" if full is not None else "full budget not drawn", file=sys.stderr, flush=True)

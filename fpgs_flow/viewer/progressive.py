@@ -18,7 +18,7 @@ from .budget import SplatRows, select
 
 #: the first level: what software WebGL sorts and draws within seconds
 #: (benchmarks/bench_viewer.py measures it)
-DEFAULT_FIRST = 20_000
+DEFAULT_FIRST = 10_000
 #: each further level is this many times the one before
 DEFAULT_FACTOR = 8
 #: rows the first level's pass reads at most: of a larger scene every k-th
