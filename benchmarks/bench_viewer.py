@@ -9,9 +9,9 @@ in [-1, 1]^3, written once to WORKDIR as a store); with it, any store or
 .ply (``--manifest`` adds its cameras and the view starts at the first).
 Phases, from one clock started before the server:
 
-- ``ready_s``: the first level picked (the ``--first`` most important
-  Gaussians of a quick pass), converted and queued, the server listening
-  (:class:`SceneViewer`);
+- ``ready_s``: the server listening (:class:`SceneViewer`; the scene is
+  read in the background from then on); ``first_sent_s``: the first level
+  (the ``--first`` most important Gaussians of a quick pass) queued;
 - ``connected_s``: Chromium started, page and client code loaded, the
   websocket open;
 - ``first_frame_s``: the first frame the browser draws with the first level
@@ -150,9 +150,10 @@ def main() -> None:
         # the viewer's own record: its first level drawn (a render with splats
         # on 1 % of it), each later level sent once the one before is drawn;
         # a second poller here would only slow the browser down
-        while "drawn_at" not in viewer.progress[0] and not viewer.refined.is_set() and time.perf_counter() < deadline:
+        drawn = lambda: bool(viewer.progress) and "drawn_at" in viewer.progress[0]  # noqa: E731
+        while not drawn() and not viewer.refined.is_set() and time.perf_counter() < deadline:
             time.sleep(0.05)
-        if "drawn_at" not in viewer.progress[0]:
+        if not drawn():
             raise SystemExit(f"the first level was not drawn ({viewer.refine_error or 'timed out'})")
         first = viewer.progress[0]["drawn_at"] - t0
         print(f"first frame {first:.1f} s", file=sys.stderr, flush=True)
@@ -181,7 +182,7 @@ def main() -> None:
         "scene": [str(s) for s in scenes], "gaussians": viewer.rows.total, "budget": budget,
         "sent": viewer.rows.n, "splat_buffer_mb": round(32 * viewer.rows.n / 1e6, 1),
         "scene_write_s": round(scene_write_s, 2), "ready_s": round(ready, 2), "connected_s": round(connected, 2),
-        "first_frame_s": round(first, 2),
+        "first_sent_s": round(viewer.progress[0]["sent_at"] - t_start, 2), "first_frame_s": round(first, 2),
         "first_level": first_level, "full_s": None if full is None else round(full, 2), "refine_error": viewer.refine_error,
         "levels": [{"rows": p["rows"], "sent_s": round(p["sent_at"] - t_start, 2),
                     "drawn_s": round(p["drawn_at"] - t_start, 2) if "drawn_at" in p else None} for p in viewer.progress],

@@ -43,10 +43,10 @@ def view_cmd(
         return SceneViewer(content, host=host, port=port, budget=budget, first=first)
 
     viewer = guarded(verbose, start)
-    n, total = viewer.rows.n, viewer.rows.total
+    total = viewer.total
     typer.echo(f"viewer: {viewer.url}")
-    typer.echo(f"  {len(viewer.content.scenes)} scene(s), {total:,} Gaussians: the {n:,} most important first, "
-               f"then up to {min(budget, total):,} as the browser draws; Ctrl-C stops", err=True)
+    typer.echo(f"  {len(viewer.content.scenes)} scene(s), {total:,} Gaussians: the {min(first, budget, total):,} most "
+               f"important first, then up to {min(budget, total):,} as the browser draws; Ctrl-C stops", err=True)
     try:
         while True:
             time.sleep(3600)

@@ -65,3 +65,23 @@ def client_pose(client) -> ViewerPose:
     cam = client.camera
     return ViewerPose(np.asarray(cam.wxyz, np.float64), np.asarray(cam.position, np.float64), float(cam.fov),
                       float(cam.aspect))
+
+
+def block_boxes(layout) -> list:
+    """(block, centre, wxyz, dimensions) of each block's core, in world
+    space (outer sides, unbounded in the layout, end at the expanded region)."""
+    from fpgs_flow.gaussians.importers import rotation_to_quat
+
+    if layout is None:
+        return []
+    f = layout.frame
+    rot = np.stack([f.u, f.v, f.up], axis=1)  # ground axes as columns
+    out = []
+    for b in layout.blocks:
+        lo = np.where(np.isfinite(b.core_min), b.core_min, b.expanded_min)
+        hi = np.where(np.isfinite(b.core_max), b.core_max, b.expanded_max)
+        h0, h1 = b.height_range
+        mid = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, (h0 + h1) / 2])
+        dims = (float(hi[0] - lo[0]), float(hi[1] - lo[1]), float(max(h1 - h0, 1e-3)))
+        out.append((b, f.origin + rot @ mid, rotation_to_quat(rot), dims))
+    return out

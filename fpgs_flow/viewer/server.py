@@ -19,7 +19,7 @@ import time
 import numpy as np
 
 from .budget import DEFAULT_BUDGET, SplatRows, colours_at, concat_rows, open_scene, select
-from .cameras import ViewerPose, move_client
+from .cameras import ViewerPose, block_boxes, move_client
 from .discover import ViewerContent
 from .progressive import DEFAULT_FACTOR, DEFAULT_FIRST, first_level, refinement_levels
 from .splats import SplatArrays, dynamic_splats, rgb_of, static_splats
@@ -28,10 +28,12 @@ from .splats import SplatArrays, dynamic_splats, rgb_of, static_splats
 class SceneViewer:
     """A running viewer of ``content``; :attr:`url` is where to open it.
 
-    The scene goes out in levels (:mod:`.progressive`): ``first`` Gaussians
-    at once, then the rest of ``budget`` in levels ``factor`` times larger,
-    each sent once the first browser tab has drawn the one before
-    (:attr:`progress` records when). :attr:`refined` is set when all are."""
+    The server listens at once, while the scene is read. It goes out in
+    levels (:mod:`.progressive`): ``first`` Gaussians as soon as they are
+    picked (:attr:`first_sent` is set then), then the rest of ``budget`` in
+    levels ``factor`` times larger, each sent once the first browser tab has
+    drawn the one before (:attr:`progress` records when). :attr:`refined`
+    is set when all are."""
 
     def __init__(self, content: ViewerContent, *, host: str = "127.0.0.1", port: int = 8080,
                  budget: int = DEFAULT_BUDGET, first: int = DEFAULT_FIRST, factor: int = DEFAULT_FACTOR) -> None:
@@ -49,7 +51,11 @@ class SceneViewer:
         centres = np.array([c.center for c in self.cameras]) if self.cameras else None
         self._camera_centres = centres
         self.progress: list[dict[str, float | int]] = []  # per level: rows, sent_at, drawn_at (time.perf_counter)
-        self.levels = [first_level(open_scene(content.original), first, budget, centres)]
+        source = open_scene(content.original)  # a missing or unreadable scene fails here, in one line
+        self.total = int(source.n)
+        self.levels: list[SplatRows] = []
+        self._first = first
+        self.first_sent = threading.Event()
         self._rows: SplatRows | None = None
         self._colours: dict[tuple[str, int], np.ndarray] = {}  # (style, level) -> its colours at the level's rows
         self._own: dict[str, SplatRows | None] = {}  # a scene with geometry of its own: its selection
@@ -70,15 +76,14 @@ class SceneViewer:
         self._moving = None
         self._build_scene()
         self._build_gui()
-        self.show(self.shown)
-        self._mark_sent(0)
-        if self.tracks is not None:
-            self.set_frame(self.frame_control.value)
+        # the opening view and the first level are read side by side, while a tab loads the page
+        threading.Thread(target=self._frame_opening, name="fpgs-view-opening", daemon=True).start()
         threading.Thread(target=self._refine, name="fpgs-view-refine", daemon=True).start()
 
     @property
     def rows(self) -> SplatRows:
-        """Every Gaussian sent so far, ascending by row."""
+        """Every Gaussian sent so far, ascending by row (waits for the first level)."""
+        self._wait_first()
         with self._lock:
             if self._rows is None:
                 self._rows = concat_rows(self.levels)
@@ -148,7 +153,7 @@ class SceneViewer:
             h.on_click(lambda ev, i=i: self.go_to(ev.client, i))
             self.frusta.append(h)
         self.boxes = [scene.add_box(f"/blocks/{b.block_id}", color=(40, 120, 255), dimensions=dims, wireframe=True,
-                                    wxyz=wxyz, position=centre) for b, centre, wxyz, dims in self._block_boxes()]
+                                    wxyz=wxyz, position=centre) for b, centre, wxyz, dims in block_boxes(self.layout)]
 
     def _frustum_scale(self) -> float:
         if len(self.cameras) < 2:
@@ -157,25 +162,6 @@ class SceneViewer:
 
         d, _ = cKDTree(self._camera_centres).query(self._camera_centres, k=2)
         return float(np.clip(0.5 * np.median(d[:, 1]), 1e-3, 10.0))
-
-    def _block_boxes(self):
-        """(block, centre, wxyz, dimensions) of each block's core, in world
-        space (outer sides, unbounded in the layout, end at the expanded region)."""
-        from fpgs_flow.gaussians.importers import rotation_to_quat
-
-        if self.layout is None:
-            return []
-        f = self.layout.frame
-        rot = np.stack([f.u, f.v, f.up], axis=1)  # ground axes as columns
-        out = []
-        for b in self.layout.blocks:
-            lo = np.where(np.isfinite(b.core_min), b.core_min, b.expanded_min)
-            hi = np.where(np.isfinite(b.core_max), b.core_max, b.expanded_max)
-            h0, h1 = b.height_range
-            mid = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, (h0 + h1) / 2])
-            dims = (float(hi[0] - lo[0]), float(hi[1] - lo[1]), float(max(h1 - h0, 1e-3)))
-            out.append((b, f.origin + rot @ mid, rotation_to_quat(rot), dims))
-        return out
 
     def _send(self, name: str, splats: SplatArrays, handle):
         if handle is not None:
@@ -186,9 +172,14 @@ class SceneViewer:
                                                      splats.opacities)
 
     # ------------------------------------------------------------------ actions
+    def _wait_first(self, timeout: float = 600.0) -> None:
+        if threading.current_thread().name != "fpgs-view-refine" and not self.first_sent.wait(timeout):
+            raise TimeoutError(f"the first level of {self.content.original} was not read in {timeout:g} s")
+
     def show(self, name: str) -> None:
         """Draw scene ``name`` (the original or a style) in every client. A
         style of the same geometry only recolours the splat groups sent."""
+        self._wait_first()
         with self._lock:
             self.shown = name
             own = self.own_rows(name)
@@ -214,6 +205,7 @@ class SceneViewer:
 
     def set_frame(self, frame: float) -> None:
         """Place the moving instances at ``frame`` (a 4D scene)."""
+        self._wait_first()
         with self._lock:
             self.frame = float(frame)
             self._place_moving(self.frame)
@@ -256,21 +248,34 @@ class SceneViewer:
 
         try:
             points = framing_points(open_scene(self.content.original))
-            means = points if len(points) else self.levels[0].means
+            means = points if len(points) else self.rows.means
             if len(means):
                 self._opening = opening_view(means, self._c2w, 960, 540)
+        except Exception as exc:  # a tab then opens at viser's default camera
+            import sys
+
+            print(f"viewer: no opening view for {self.content.original}: {type(exc).__name__}: {exc}", file=sys.stderr)
         finally:
             self._opening_ready.set()
 
     # ------------------------------------------------------------------ levels
     def _refine(self) -> None:
-        """The opening view, then the levels after the first (see the class
-        doc), each once the previous one is drawn; a failure keeps what is
+        """The first level, then the levels after it (see the class doc),
+        each once the previous one is drawn; a failure keeps what is
         shown and says why in :attr:`refine_error`."""
         import sys
 
         try:
-            self._frame_opening()
+            level = first_level(open_scene(self.content.original), self._first, self.budget, self._camera_centres)
+            with self._lock:
+                self.levels.append(level)
+                self._rows = None
+                self.show(self.shown)
+                if self.tracks is not None:
+                    self.set_frame(self.frame_control.value)
+                self._mark_sent(0)
+                self._count.content = self._count_text()
+            self.first_sent.set()
             self._wait_drawn(0)  # the pass over the whole scene would slow the first frame: it comes after
             first, rest = self.levels[0], []
             if first.n < min(self.budget, first.total):
@@ -283,8 +288,11 @@ class SceneViewer:
                 self._wait_drawn(len(self.levels) - 1)
         except Exception as exc:  # the viewer keeps showing the levels it has
             self.refine_error = f"{type(exc).__name__}: {exc}"
-            print(f"viewer: refinement stopped at {self.rows.n:,} Gaussians: {self.refine_error}", file=sys.stderr)
+            sent = sum(lv.n for lv in self.levels)
+            print(f"viewer: reading {self.content.original} stopped at {sent:,} Gaussians sent: {self.refine_error}",
+                  file=sys.stderr)
         finally:
+            self.first_sent.set()  # nothing more comes: nobody waits for it
             self.refined.set()
 
     def _mark_sent(self, k: int) -> None:
@@ -325,9 +333,9 @@ class SceneViewer:
             time.sleep(0.05)
 
     def _count_text(self) -> str:
-        rows = self.rows
-        more = "" if self.refined.is_set() or rows.n >= min(self.budget, rows.total) else ", more on the way"
-        return f"{rows.n:,} of {rows.total:,} Gaussians (budget {self.budget:,}{more}); colours at SH degree 0"
+        sent = sum(lv.n for lv in self.levels)
+        more = "" if self.refined.is_set() or sent >= min(self.budget, self.total) else ", more on the way"
+        return f"{sent:,} of {self.total:,} Gaussians (budget {self.budget:,}{more}); colours at SH degree 0"
 
     def go_to(self, client, index: int) -> None:
         """Move ``client``'s view to dataset camera ``index`` (a bookmark)."""

@@ -72,6 +72,7 @@ def test_browser_draws_every_level_then_the_style_recolours_them(tmp_path):
     wall(tmp_path / "warm", tint=TINT)
     viewer = SceneViewer(local_content([tmp_path / "wall", tmp_path / "warm"]), port=0, budget=9000, first=1000, factor=2)
     try:
+        assert viewer.first_sent.wait(60) and viewer.total == 9000
         assert viewer.rows.n == 1000  # before any tab has drawn it, only the first level is out
         with chromium_client(viewer) as client:
             assert viewer.refined.wait(timeout=300) and viewer.refine_error is None
