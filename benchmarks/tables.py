@@ -322,9 +322,17 @@ def t_growth_views(res: dict[str, list[Record]]) -> Table:
 
 
 def t_viewer(res: dict[str, list[Record]]) -> Table:
-    rows = [[n["scene"], f"{n['gaussians']:,}", f"{n['budget']:,}", f"{n['sent']:,} ({n['buffer_mb']:g} MB)", f"{n['ready_s']:g} s",
-             f"{n['connected_s']:g} s", f"**{n['first_frame_s']:g} s**", cpu(r)] for r in res["viewer"] for n in [r["numbers"]]]
-    return (["scene", "Gaussians", "budget", "sent (buffer)", "ready", "connected", "first frame", "machine"], rows)
+    """The viewer sending levels (issue 38), and the all-at-once runs marked ``compare``."""
+    def levels(n: dict[str, Any]) -> str:
+        return " + ".join(f"{lv['rows']:,}" for lv in n["levels"]) if "levels" in n else "all at once"
+
+    def full(n: dict[str, Any]) -> str:
+        return f"{n['full_s']:g} s" if n.get("full_s") is not None else f"{n['first_frame_s']:g} s"
+
+    kept = [r for r in res["viewer"] if "levels" in r["numbers"] or r.get("compare")]
+    rows = [[n["scene"], f"{n['gaussians']:,}", levels(n), f"{n['ready_s']:g} s", f"{n['connected_s']:g} s",
+             f"**{n['first_frame_s']:g} s**", full(n), cpu(r)] for r in kept for n in [r["numbers"]]]
+    return (["scene", "Gaussians", "sent (levels)", "ready", "connected", "first frame", "full budget", "machine"], rows)
 
 
 TABLES: dict[str, Callable[[dict[str, list[Record]]], Table]] = {
