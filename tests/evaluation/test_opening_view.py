@@ -142,7 +142,11 @@ def test_without_cameras_the_bounds_are_robust_quantiles():
 
 
 def test_the_viewer_opens_a_new_tab_at_the_still(tmp_path):
-    """``SceneViewer.open_view`` (the connect callback) puts a client at the still's camera."""
+    """``SceneViewer.open_view`` (the connect callback) puts a client at the
+    still's camera, framed (``_frame_opening``, a background thread of the
+    viewer) from the whole scene."""
+    import threading
+
     from fpgs_flow.viewer.budget import open_scene, select
     from fpgs_flow.viewer.server import SceneViewer
 
@@ -152,9 +156,11 @@ def test_the_viewer_opens_a_new_tab_at_the_still(tmp_path):
                                  cam_to_worlds=cams)
     centres = cams[:, :3, 3]
     viewer = SimpleNamespace(content=SimpleNamespace(original=tmp_path / "town"), _c2w=cams, _opening=None,
-                             rows=select(open_scene(tmp_path / "town"), 20_000, centres))
+                             _opening_ready=threading.Event(), rows=select(open_scene(tmp_path / "town"), 20_000, centres))
     camera = SimpleNamespace(position=None, look_at=None, up_direction=None, fov=None, wxyz=None, aspect=960 / 540)
     client = SimpleNamespace(camera=camera, atomic=contextlib.nullcontext)
+    SceneViewer._frame_opening(viewer)
+    assert viewer._opening_ready.is_set()
     SceneViewer.open_view(viewer, client)
     assert np.allclose(camera.position, info["eye"], atol=1e-3)
     want, target = opening_view(framing_points(store), cams, 960, 540)
