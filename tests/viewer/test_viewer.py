@@ -209,9 +209,11 @@ def browser_viewer(project):
     viewer = SceneViewer(find_content(project), port=0)
     try:
         with chromium_client(viewer) as client:
+            assert viewer._opening_ready.wait(40) and viewer._opening is not None
             deadline = time.time() + 40
-            while not np.allclose(client.camera.position, viewer.poses[0].position) and time.time() < deadline:
-                time.sleep(0.1)  # the connect callback puts a new client at the first camera
+            while not np.allclose(client.camera.position, viewer._opening[0].center, atol=1e-4) and time.time() < deadline:
+                time.sleep(0.1)  # the connect callback puts a new client at the opening view
+            assert np.allclose(client.camera.position, viewer._opening[0].center, atol=1e-4)
             yield viewer, client
     finally:
         viewer.stop()
