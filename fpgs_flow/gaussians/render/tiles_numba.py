@@ -77,6 +77,18 @@ def _window(bbox, g, x_lo, y_lo, x_hi, y_hi):
             max(bbox[g, 1], y_lo), min(bbox[g, 3], y_hi - 1) + 1)
 
 
+@njit(cache=True, inline="always")
+def _alpha(ca, cb, cc, o, dx, dy):
+    """The alpha of a Gaussian (conic ``ca, cb, cc``, opacity ``o``) at the
+    offset ``dx, dy`` of a pixel centre from its mean, capped at ALPHA_MAX;
+    0.0 where the power is positive or the alpha under 1/255 (not blended)."""
+    power = -0.5 * (ca * dx * dx + cc * dy * dy) - cb * dx * dy
+    if power > 0.0:
+        return 0.0
+    alpha = min(ALPHA_MAX, o * math.exp(power))
+    return alpha if alpha >= ALPHA_MIN else 0.0
+
+
 @njit(parallel=True, cache=True, error_model="numpy")
 def _forward(means2d, conics, opac, colors, bbox, tile_start, pairs, width, height, tiles_x, tile, background,
              out, t_final, n_contrib):
@@ -102,12 +114,8 @@ def _forward(means2d, conics, opac, colors, bbox, tile_start, pairs, width, heig
                     li = (py - y_lo) * tw + (px - x_lo)
                     if done[li]:
                         continue
-                    dx = mx - (px + 0.5)
-                    power = -0.5 * (ca * dx * dx + cc * dy * dy) - cb * dx * dy
-                    if power > 0.0:
-                        continue
-                    alpha = min(ALPHA_MAX, o * math.exp(power))
-                    if alpha < ALPHA_MIN:
+                    alpha = _alpha(ca, cb, cc, o, mx - (px + 0.5), dy)
+                    if alpha == 0.0:
                         continue
                     test_t = trans[li] * (1.0 - alpha)
                     if test_t < T_MIN:

@@ -10,7 +10,6 @@ T < 1e-4, the tile's early exit) without the colour arithmetic.
 
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -18,8 +17,8 @@ import numpy as np
 import torch
 from numba import njit, prange
 
-from .projection import ALPHA_MAX, ALPHA_MIN, T_MIN
-from .tiles_numba import _LAUNCH_LOCK, TILE, _bin_tiles, _tile_bounds, _window
+from .projection import T_MIN
+from .tiles_numba import _LAUNCH_LOCK, TILE, _alpha, _bin_tiles, _tile_bounds, _window
 
 
 @dataclass(frozen=True)
@@ -60,12 +59,8 @@ def _count(means2d, conics, opac, bbox, tile_start, pairs, width, height, tiles_
                     if done[li]:
                         continue
                     n_test += 1
-                    dx = mx - (px + 0.5)
-                    power = -0.5 * (ca * dx * dx + cc * dy * dy) - cb * dx * dy
-                    if power > 0.0:
-                        continue
-                    alpha = min(ALPHA_MAX, o * math.exp(power))
-                    if alpha < ALPHA_MIN:
+                    alpha = _alpha(ca, cb, cc, o, mx - (px + 0.5), dy)
+                    if alpha == 0.0:
                         continue
                     test_t = trans[li] * (1.0 - alpha)
                     if test_t < T_MIN:
