@@ -59,6 +59,7 @@ class SceneViewer:
         self._rows: SplatRows | None = None
         self._colours: dict[tuple[str, int], np.ndarray] = {}  # (style, level) -> its colours at the level's rows
         self._own: dict[str, SplatRows | None] = {}  # a scene with geometry of its own: its selection
+        self._gathered: dict = {}  # scene_rows' colours of a style over every level, for one (style, level count)
         self._lock = threading.RLock()
         self._stopping = threading.Event()
         self.refined = threading.Event()
@@ -126,11 +127,14 @@ class SceneViewer:
         own = self.own_rows(name)
         if own is not None:
             return own, None
-        dc = [self.level_colours(name, k) for k in range(len(self.levels))]
-        if dc[0] is None:
+        if name == self._original_name:
             return self.rows, None
-        order = np.argsort(np.concatenate([lv.index for lv in self.levels]), kind="stable")
-        return self.rows, np.concatenate(dc)[order]
+        key = (name, len(self.levels))  # the time slider asks again at every frame: gathered once per level count
+        if self._gathered.get("key") != key:
+            dc = [self.level_colours(name, k) for k in range(len(self.levels))]
+            order = np.argsort(np.concatenate([lv.index for lv in self.levels]), kind="stable")
+            self._gathered = {"key": key, "dc": np.concatenate(dc)[order]}
+        return self.rows, self._gathered["dc"]
 
     @property
     def _original_name(self) -> str:
@@ -185,14 +189,13 @@ class SceneViewer:
             own = self.own_rows(name)
             parts = [(own, None)] if own is not None else [(lv, self.level_colours(name, k)) for k, lv in enumerate(self.levels)]
             geometry = "" if own is None else name
+            self._nodes += [None] * (len(parts) - len(self._nodes))
             for k, (rows, dc) in enumerate(parts):
-                node = self._nodes[k] if k < len(self._nodes) else None
+                node = self._nodes[k]
                 if node is not None and geometry == self._node_geometry:
                     node.rgbs = rgb_of((rows.sh_dc if dc is None else dc)[rows.instance_id < 0])
-                elif k < len(self._nodes):
-                    self._nodes[k] = self._send(f"/scene/static/{k}", static_splats(rows, dc), node)
                 else:
-                    self._nodes.append(self._send(f"/scene/static/{k}", static_splats(rows, dc), None))
+                    self._nodes[k] = self._send(f"/scene/static/{k}", static_splats(rows, dc), node)
             for node in self._nodes[len(parts):]:
                 if node is not None:
                     node.remove()
@@ -302,8 +305,11 @@ class SceneViewer:
         with self._lock:
             self.levels.append(level)
             self._rows = None
-            self._mark_sent(len(self.levels) - 1)
-            self.show(self.shown)  # recolours nothing already sent; adds the new group
+            self._mark_sent(k := len(self.levels) - 1)
+            if self.own_rows(self.shown) is None:  # drawn by the levels: only the new group goes out
+                self._nodes.append(self._send(f"/scene/static/{k}", static_splats(level, self.level_colours(self.shown, k)), None))
+                if self.tracks is not None and self.frame is not None and (level.instance_id >= 0).any():
+                    self._place_moving(self.frame)
             self._count.content = self._count_text()
 
     def _wait_drawn(self, k: int, patience: float = 120.0) -> None:
