@@ -65,7 +65,7 @@ def importance(log_scales: np.ndarray, opacity_logits: np.ndarray) -> np.ndarray
     covers of a view, up to the view's distance (non-finite: 0)."""
     s = np.exp(np.sort(log_scales.astype(np.float64), axis=1))
     opacity = 1.0 / (1.0 + np.exp(-opacity_logits.astype(np.float64)))
-    return np.nan_to_num(opacity * s[:, -1] * s[:, -2], nan=0.0, posinf=0.0)
+    return np.nan_to_num(opacity * (s[:, -1] * s[:, -2]), nan=0.0, posinf=0.0)
 
 
 def _leaves(means: np.ndarray, idx: np.ndarray, count: int, extent: float, out: list) -> dict:

@@ -121,10 +121,9 @@ def open_scene(path: str | Path):
 def importance(chunk: dict[str, np.ndarray], cameras=None) -> np.ndarray:
     """Opacity x projected area of each Gaussian (inf for moving instances).
     ``cameras``: a scipy cKDTree of the camera centres, or None."""
-    scales = np.exp(np.sort(chunk["log_scales"].astype(np.float64), axis=1))
-    area = scales[:, -1] * scales[:, -2]
-    opacity = 1.0 / (1.0 + np.exp(-chunk["opacity_logits"].astype(np.float64)))
-    score = opacity * area
+    from fpgs_flow.gaussians.lod import importance as opacity_times_area
+
+    score = opacity_times_area(chunk["log_scales"], chunk["opacity_logits"])
     if cameras is not None:
         dist, _ = cameras.query(chunk["means"].astype(np.float64))
         score = score / np.maximum(dist, 1e-3) ** 2
