@@ -17,30 +17,15 @@ import cv2
 import numpy as np
 import pytest
 
-from support.drive_pipelines import drive_head
+from support.drive_pipelines import drive_head, semantic_stylize
 
 WEIGHTS = Path(__file__).resolve().parents[3] / "shared" / "weights"
 SEQS = [f"2013_05_28_drive_{i:04d}_sync" for i in (0, 2, 3)]
 STYLES = ("sunset", "winter", "night")
 
 # pipeline_drive.yaml's stages, with the tiny drive's short schedules
-PIPELINE = drive_head(5, "view_chunks: 2\n") + """\
-  - {name: features, uses: features, partition: sequence, inputs: {manifest: ingest.manifest},
-     params: {encoder: {name: labels}}}
-  - {name: autoencoder, uses: autoencoder, partition: sequence, inputs: {features: features},
-     params: {epochs: 1, min_steps: 20, max_pixels_per_step: 1024}}
-  - name: lift
-    uses: lift
-    partition: sequence
-    inputs: {gaussians: recon.store, manifest: ingest.manifest, features: features, autoencoder: autoencoder}
-    params: {method: average}
-  - {name: scene_cache, uses: style_scene_cache, partition: sequence, inputs: {store: lift.store, autoencoder: autoencoder}}
-  - {name: dictionary, uses: style_dictionary, partition: style, params: {encoder: {name: labels}, clusters: 4}}
-  - name: stylize
-    uses: stylize
-    partition: sequence_style
-    inputs: {store: lift.store, dictionary: dictionary, scene_cache: scene_cache}
-    params: {iterations: 2, temperature: 100, content_stats: matched, zero_sh_rest: true}
+PIPELINE = drive_head(5, "view_chunks: 2\n") + semantic_stylize(
+    20, "{method: average}", "{iterations: 2, temperature: 100, content_stats: matched, zero_sh_rest: true}") + """\
   - name: frames
     uses: render_frames
     partition: sequence_style

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from support.drive_pipelines import drive_head, stylized_frames
+from support.drive_pipelines import drive_head, semantic_stylize, stylized_frames
 
 SEQ = "2013_05_28_drive_0000_sync"
 WEIGHTS = Path(__file__).resolve().parents[3] / "shared" / "weights"
@@ -218,22 +218,7 @@ def test_batch_stylize_adds_only_the_new_style(tiny_drive, tmp_path, monkeypatch
     assert sum(1 for t in record["tasks"].values() if t["status"] == "executed") == 3
 
 
-SEMANTIC_PIPELINE = HEAD + """  - {name: features, uses: features, partition: sequence, inputs: {manifest: ingest.manifest},
-     params: {encoder: {name: labels}}}
-  - {name: autoencoder, uses: autoencoder, partition: sequence, inputs: {features: features},
-     params: {epochs: 1, min_steps: 40, max_pixels_per_step: 1024}}
-  - name: lift
-    uses: lift
-    partition: sequence
-    inputs: {gaussians: recon.store, manifest: ingest.manifest, features: features, autoencoder: autoencoder}
-    params: {debug: false}
-  - {name: scene_cache, uses: style_scene_cache, partition: sequence, inputs: {store: lift.store, autoencoder: autoencoder}}
-  - {name: dictionary, uses: style_dictionary, partition: style, params: {encoder: {name: labels}, clusters: 4}}
-  - name: stylize
-    uses: stylize
-    partition: sequence_style
-    inputs: {store: lift.store, dictionary: dictionary, scene_cache: scene_cache}
-"""
+SEMANTIC_PIPELINE = HEAD + semantic_stylize(40, "{debug: false}")
 
 
 def test_semantic_stylisation_of_a_4d_scene(tiny_drive, tmp_path, monkeypatch):

@@ -34,3 +34,26 @@ def stylized_frames(frames_params: str) -> str:
     partition: sequence_style
     inputs: {store: stylize.store, boxes: recon, manifest: ingest.manifest}
 """ + f"    params: {frames_params}\n"
+
+
+def semantic_stylize(min_steps: int, lift_params: str, stylize_params: str | None = None) -> str:
+    """The semantic field per sequence (labels encoder, a short autoencoder of
+    ``min_steps``, lift with ``lift_params``, the scene cache), a style
+    dictionary and stylize per (sequence, style) of the lifted store."""
+    text = """  - {name: features, uses: features, partition: sequence, inputs: {manifest: ingest.manifest},
+     params: {encoder: {name: labels}}}
+  - {name: autoencoder, uses: autoencoder, partition: sequence, inputs: {features: features},
+""" + f"""     params: {{epochs: 1, min_steps: {min_steps}, max_pixels_per_step: 1024}}}}
+  - name: lift
+    uses: lift
+    partition: sequence
+    inputs: {{gaussians: recon.store, manifest: ingest.manifest, features: features, autoencoder: autoencoder}}
+    params: {lift_params}
+""" + """  - {name: scene_cache, uses: style_scene_cache, partition: sequence, inputs: {store: lift.store, autoencoder: autoencoder}}
+  - {name: dictionary, uses: style_dictionary, partition: style, params: {encoder: {name: labels}, clusters: 4}}
+  - name: stylize
+    uses: stylize
+    partition: sequence_style
+    inputs: {store: lift.store, dictionary: dictionary, scene_cache: scene_cache}
+"""
+    return text if stylize_params is None else text + f"    params: {stylize_params}\n"
