@@ -8,7 +8,8 @@ Backends (``backend=``) are registered in :mod:`.backends`:
 - ``"auto"``: the best available backend for the tensors' device:
   ``"gsplat"`` on CUDA, else as ``"cpu"``.
 - ``"cpu"``: ``"numba"``, fused numba tile kernels (:mod:`.tiles_numba`),
-  falling back to ``"torch"`` when numba is not installed.
+  falling back to ``"torch"`` when numba is not installed. When no gradient
+  is needed it runs the inference-only renderer (:mod:`.infer`) instead.
 - ``"torch"``: plain-torch sparse pixel/Gaussian pairs (:mod:`.pairs`).
 - ``"dense"``: brute-force reference (:mod:`.dense`), tiny scenes only.
 - ``"gsplat"``: gsplat's CUDA ``rasterization``, imported lazily.
@@ -26,7 +27,16 @@ import torch
 
 from ..camera import Camera
 from ..tensors import GaussianTensors
-from .backends import RenderBackend, Splats, backend_names, check_backend_name, rasterize, render_backend, resolve_backend
+from . import infer
+from .backends import (
+    RenderBackend,
+    Splats,
+    backend_names,
+    check_backend_name,
+    rasterize,
+    render_backend,
+    resolve_backend,
+)
 from .projection import covariance_3d
 from .sh import eval_sh
 
@@ -88,10 +98,15 @@ def render(
     instance_transforms: Mapping[int, Any] | None = None,
     colors: torch.Tensor | None = None,
     near: float = 0.01,
+    inference: bool | None = None,
 ) -> RenderResult:
     """Render one view; differentiable w.r.t. every Gaussian tensor and
     ``features`` (N, C). ``colors`` (N, 3) replaces the SH colours (e.g.
-    decoded style colours). ``sh_degree`` caps the SH degree used."""
+    decoded style colours). ``sh_degree`` caps the SH degree used.
+    On the numba backend, when no gradient is needed (``torch.no_grad()`` or
+    no input requiring grad) and ``inference`` is not False, the
+    inference-only renderer draws the same image; its ``meta`` then holds
+    only ``drawn`` (the Gaussians composited), no densification statistics."""
     g = gaussians
     n = g.n
     dt, dev = g.means.dtype, g.means.device
@@ -101,6 +116,16 @@ def render(
         raise ValueError(f"colors must be (N={n}, 3), got {tuple(colors.shape)}")
     be = resolve_backend(backend, dev)
     deg = g.sh_degree if sh_degree is None else max(0, min(int(sh_degree), g.sh_degree))
+    if background is None:
+        bg = torch.zeros(3, dtype=dt, device=dev)
+    else:
+        bg = torch.as_tensor(background, dtype=dt, device=dev).reshape(3)
+    n_feat = 0 if features is None else int(features.shape[1])
+    bg_all = torch.cat([bg, torch.zeros(1 + n_feat, dtype=dt, device=dev)])
+    moved = list((instance_transforms or {}).values())
+    if be == "numba" and inference is not False and infer.supports(g) and not infer.needs_grad(g, features, colors, bg, *moved):
+        image, alpha, drawn = infer.rasterize_inference(g, camera, deg, features, colors, bg_all, instance_transforms, near)
+        return _result(image, alpha, features is not None, {"drawn": drawn})
 
     means, covars, inv_a = apply_instance_transforms(g, instance_transforms)
     hidden = torch.isnan(means).any(-1)
@@ -114,22 +139,20 @@ def render(
         dirs = dirs / dirs.norm(dim=-1, keepdim=True).clamp_min(1e-12)
         dirs = torch.nan_to_num(dirs)
         colors = torch.clamp_min(eval_sh(g.sh, dirs, deg) + 0.5, 0.0)
-    if background is None:
-        bg = torch.zeros(3, dtype=dt, device=dev)
-    else:
-        bg = torch.as_tensor(background, dtype=dt, device=dev).reshape(3)
-    n_feat = 0 if features is None else int(features.shape[1])
-    bg_all = torch.cat([bg, torch.zeros(1 + n_feat, dtype=dt, device=dev)])
     w2c = torch.as_tensor(camera.world_to_cam, dtype=dt, device=dev)
     depth_cam = (means @ w2c[:3, :3].T + w2c[:3, 3])[:, 2:3]
     channels = [colors, depth_cam] + ([features.to(dt)] if features is not None else [])
     values = torch.cat(channels, dim=1)
     image, alpha, meta = rasterize(be, Splats(means, covars, opacities, values, bg_all, camera, near))
-    rgb = image[..., :3]
+    return _result(image, alpha, features is not None, meta)
+
+
+def _result(image: torch.Tensor, alpha: torch.Tensor, with_features: bool, meta: dict[str, Any]) -> RenderResult:
+    """The channels of a rasterized stack (RGB | depth x alpha | features) as a RenderResult."""
     acc_depth = image[..., 3]
     depth = torch.where(alpha > 1e-6, acc_depth / alpha.clamp_min(1e-6), torch.zeros_like(acc_depth))
-    feats = image[..., 4:] if features is not None else None
-    return RenderResult(rgb=rgb, depth=depth, alpha=alpha, features=feats, meta=meta)
+    feats = image[..., 4:] if with_features else None
+    return RenderResult(rgb=image[..., :3], depth=depth, alpha=alpha, features=feats, meta=meta)
 
 
 __all__ = ["RenderBackend", "RenderResult", "Splats", "apply_instance_transforms", "backend_names", "check_backend_name",
