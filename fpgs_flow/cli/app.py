@@ -31,23 +31,28 @@ WORKERS = typer.Option(None, "--workers", "-w", help="start a dask LocalCluster 
 SCHEDULER = typer.Option(None, "--scheduler", help="address of an existing dask.distributed scheduler, e.g. tcp://HOST:8786")
 RETRIES = typer.Option(None, "--retries", help="retries of a failed task")
 PROGRESS = typer.Option(True, "--progress/--no-progress")
+WORKSPACE = typer.Option(None, "--workspace", help="a folder or object-store URL (s3://bucket/prefix) in place of the pipeline's workspace:")
 
 
 # the one error boundary of the CLI lives in .errors; re-exported for old imports
 __all__ = ["app", "fail", "guarded", "main"]
 
 
-def _load(pipeline: Path, styles: str | list[str] | None = None, prepare: bool = False, reporter=None):
+def _load(pipeline: Path, styles: str | list[str] | None = None, prepare: bool = False, reporter=None,
+          workspace: str | None = None):
     """The pipeline; with ``prepare`` (the commands that write), a dataset
     that must be made first is made, by its own cached stages."""
     from fpgs_flow.engine.config import load_pipeline
     from fpgs_flow.engine.prepare import load_prepared
 
     overrides = {"style": styles} if styles is not None else None  # --styles replaces the style dimension
-    return load_prepared(pipeline, overrides, reporter=reporter) if prepare else load_pipeline(pipeline, overrides)
+    if prepare:
+        return load_prepared(pipeline, overrides, reporter=reporter, workspace=workspace)
+    return load_pipeline(pipeline, overrides, workspace)
 
 
-def _run(pipeline: Path, *, workers, scheduler, force, retries, dry_run, progress, verbose, mode, styles=None):
+def _run(pipeline: Path, *, workers, scheduler, force, retries, dry_run, progress, verbose, mode, styles=None,
+         workspace=None):
     from fpgs_flow.engine.execute import check_run_options, run_pipeline
     from fpgs_flow.os_failures import writing  # a full disk's write errors name no file: name the workspace
 
@@ -58,10 +63,10 @@ def _run(pipeline: Path, *, workers, scheduler, force, retries, dry_run, progres
     def go():
         check_run_options(workers, retries, scheduler)  # before loading: a synthetic dataset may be generated
         if dry_run:  # planning writes nothing
-            p = _load(pipeline, styles)
+            p = _load(pipeline, styles, workspace=workspace)
         else:  # a dataset that must be made first: its own stages run first, with their own bars
             with RichReporter(enabled=progress, dry_run=False) as rep:
-                p = _load(pipeline, styles, prepare=True, reporter=rep)
+                p = _load(pipeline, styles, prepare=True, reporter=rep, workspace=workspace)
         with RichReporter(enabled=progress, dry_run=dry_run) as rep, writing(p.workspace):
             res = run_pipeline(
                 p, workers=workers, address=scheduler, retries=retries, force=force,
@@ -79,7 +84,7 @@ def _run(pipeline: Path, *, workers, scheduler, force, retries, dry_run, progres
             typer.echo(f"  {stage_name}[*]: {why}", err=True)
         return
     summary = ", ".join(f"{counts.get(k, 0)} {k}" for k in ("executed", "cached", "failed", "skipped"))
-    record = p.workspace / "runs" / f"{res.run_id}.json"
+    record = (p.remote or p.workspace) / "runs" / f"{res.run_id}.json"
     if res.record_error:  # a full disk: the run ended all the same; readers count its unfinished tasks as failed
         typer.echo(f"run {res.run_id}: {summary} ({wall:.1f} s); record not saved: {res.record_error}", err=True)
     else:
@@ -106,11 +111,12 @@ def run(
     retries: int = RETRIES,
     dry_run: bool = typer.Option(False, "--dry-run", help="show what would run and why, run nothing"),
     progress: bool = PROGRESS,
+    workspace: str = WORKSPACE,
     verbose: bool = VERBOSE,
 ) -> None:
     """Run a pipeline; cached stage partitions are not executed again."""
     _run(pipeline, workers=workers, scheduler=scheduler, force=force, retries=retries, dry_run=dry_run,
-         progress=progress, verbose=verbose, mode="run")
+         progress=progress, verbose=verbose, mode="run", workspace=workspace)
 
 
 @app.command()
@@ -120,18 +126,19 @@ def resume(
     scheduler: str = SCHEDULER,
     retries: int = RETRIES,
     progress: bool = PROGRESS,
+    workspace: str = WORKSPACE,
     verbose: bool = VERBOSE,
 ) -> None:
     """Build only what is failed, missing, stale or corrupt (every cached artifact is verified first)."""
     _run(pipeline, workers=workers, scheduler=scheduler, force=[], retries=retries, dry_run=False,
-         progress=progress, verbose=verbose, mode="resume")
+         progress=progress, verbose=verbose, mode="resume", workspace=workspace)
 
 
 @app.command()
-def plan(pipeline: Path = PIPELINE_ARG, verbose: bool = VERBOSE) -> None:
+def plan(pipeline: Path = PIPELINE_ARG, workspace: str = WORKSPACE, verbose: bool = VERBOSE) -> None:
     """What `run` would execute and why (new, params changed, input changed, code version changed, upstream changed)."""
     _run(pipeline, workers=None, scheduler=None, force=[], retries=None, dry_run=True,
-         progress=True, verbose=verbose, mode="plan")
+         progress=True, verbose=verbose, mode="plan", workspace=workspace)
 
 
 @app.command("batch-stylize")
@@ -162,12 +169,13 @@ def batch_stylize(
 def status(
     pipeline: Path = PIPELINE_ARG,
     as_json: bool = typer.Option(False, "--json", help="machine-readable output"),
+    workspace: str = WORKSPACE,
     verbose: bool = VERBOSE,
 ) -> None:
     """Stage x partition table: done / cached / failed / missing, with timings."""
     from fpgs_flow.engine.workspace_contents import pipeline_status
 
-    rows = guarded(verbose, lambda: pipeline_status(_load(pipeline)))
+    rows = guarded(verbose, lambda: pipeline_status(_load(pipeline, workspace=workspace)))
     if as_json:
         typer.echo(json.dumps([r.as_dict() for r in rows], indent=1))
         return
@@ -185,11 +193,11 @@ def status(
 
 
 @app.command()
-def verify(pipeline: Path = PIPELINE_ARG, verbose: bool = VERBOSE) -> None:
+def verify(pipeline: Path = PIPELINE_ARG, workspace: str = WORKSPACE, verbose: bool = VERBOSE) -> None:
     """Re-hash the pipeline's cached artifacts and compare with the digests recorded when they were built; one line per corrupt artifact naming its folder and the first file that differs. Exit code 1 when any is corrupt (`fpgs-flow resume` rebuilds them). Writes nothing."""
     from fpgs_flow.engine.verify import verify_pipeline
 
-    report = guarded(verbose, lambda: verify_pipeline(_load(pipeline)))
+    report = guarded(verbose, lambda: verify_pipeline(_load(pipeline, workspace=workspace)))
     for c in report.corrupt:
         typer.echo(f"corrupt {c.task_id}: {c.folder}: {c.problem}")
     for stage_name in report.waiting:

@@ -25,7 +25,7 @@ from .partitions import (
     partitioning_problem, plan_dimensions,
 )
 from .artifacts import partition_value_problem
-from .write_paths import path_problem, publish_path, resolve_workspace, workspace_problem
+from .write_paths import client_folder, path_problem, publish_path, remote_workspace, resolve_workspace, workspace_problem
 from .publish import publish_rules
 from .kinds import UNTYPED, artifact_kinds, kind_mismatch, outputs_meant
 from .stage import StageType
@@ -80,6 +80,8 @@ class StageConfig(BaseModel):
 class PipelineConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
     workspace: str = ".fpgs"
+    #: fsspec options of an object-store workspace (endpoint_url, profile...); kept out of keys and records
+    storage_options: dict[str, Any] = Field(default_factory=dict)
     dataset: str | None = None
     #: extra modules that register stage types (importable names; the
     #: pipeline's folder is on the import path)
@@ -107,14 +109,15 @@ def pipeline_schema(dims: Mapping[str, PlanDimension]) -> type[PipelineConfig]:
 # Resolution, step by step
 
 
-def load_pipeline(path: str | Path, overrides: Mapping[str, Any] | None = None) -> Pipeline:
+def load_pipeline(path: str | Path, overrides: Mapping[str, Any] | None = None, workspace: str | None = None) -> Pipeline:
     """Read, validate and resolve a pipeline file. Raises PipelineError.
 
     ``overrides`` maps a plan-time dimension to a replacement its provider
     understands (the command line's ``--styles`` is ``{"style": ...}``).
     Loading writes nothing: a dataset that must be made first raises
     :class:`~.partitions.DatasetNotReady` (:func:`.prepare.load_prepared`
-    makes it, as run, resume and batch-stylize do)."""
+    makes it, as run, resume and batch-stylize do). ``workspace`` replaces
+    the file's ``workspace:`` (the command line's ``--workspace``)."""
     cfg_path = Path(path)
     data, lines = _read(cfg_path)
     base = cfg_path.resolve().parent
@@ -124,11 +127,13 @@ def load_pipeline(path: str | Path, overrides: Mapping[str, Any] | None = None) 
         cfg = pipeline_schema(dims).model_validate(data)
     except ValidationError as exc:
         raise pydantic_error(cfg_path, lines, exc) from None
+    written = cfg.workspace if workspace is None else workspace
     try:
-        workspace = resolve_workspace(cfg.workspace, base)
+        remote = remote_workspace(written, cfg.storage_options)
+        workspace = client_folder(remote) if remote else resolve_workspace(written, base)
     except ValueError as exc:
         raise located_error(cfg_path, lines, ("workspace",), str(exc)) from None
-    problem = workspace_problem(workspace, base)
+    problem = None if remote else workspace_problem(workspace, base)
     if problem:
         raise located_error(cfg_path, lines, ("workspace",), problem)
     dataset_path, dataset = _dataset(cfg, base, cfg_path, lines)
@@ -137,6 +142,7 @@ def load_pipeline(path: str | Path, overrides: Mapping[str, Any] | None = None) 
     pipeline = Pipeline(
         path=cfg_path.resolve(),
         workspace=workspace,
+        remote=remote,
         dataset_path=dataset_path,
         dataset=dataset,
         dataset_keyed=dataset_identity(dataset),

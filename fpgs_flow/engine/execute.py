@@ -22,6 +22,7 @@ from fpgs_flow.errors import UserInputError
 from .cluster import ClusterLost, ClusterWatch, dask_client
 from fpgs_flow.os_failures import describe_error
 from .lock import WorkspaceLock, mark_workspace
+from .remote_lock import RemoteWorkspaceLock, mark_remote_workspace
 from .pipeline_model import MAX_RETRIES, MAX_WORKERS, Pipeline, ResolvedStage, publisher_of
 from .plan import Planner, Task, task_dataset
 from .publish import publish_results
@@ -157,12 +158,14 @@ def run_pipeline(
     if dry_run:
         return _plan_only(pipeline, set(opts.force), rep)
 
-    with WorkspaceLock(pipeline.workspace) as lock:
-        mark_workspace(pipeline.workspace)  # made or adopted by fpgs-flow: `clean` may delete here
+    remote = pipeline.remote
+    with (RemoteWorkspaceLock(remote) if remote is not None else WorkspaceLock(pipeline.workspace)) as lock:
+        # made or adopted by fpgs-flow: `clean` may delete here
+        mark_remote_workspace(remote) if remote is not None else mark_workspace(pipeline.workspace)
         # resume also re-hashes cached artifacts and rebuilds corrupt ones; run does not (it would read every artifact)
         planner = Planner(pipeline, set(opts.force), verify=(opts.mode == "resume"))
         planner.store.remove_incomplete()
-        record = RunRecord(pipeline.workspace, pipeline.path, opts.mode, token=lock.token)
+        record = RunRecord(remote or pipeline.workspace, pipeline.path, opts.mode, token=lock.token)
         result = RunResult(run_id=record.run_id)
         runner = _Runner(pipeline, planner, record, result, rep, opts, fence=lock.token)
         try:
@@ -259,6 +262,7 @@ class _Runner:
             dataset=task_dataset(self.p, s, t.partition), partition_files={k: [str(x) for x in v] for k, v in t.partition_files.items()},
             num_threads=self.opts.threads, share_threads=self.opts.share_threads, force=t.stage in self.opts.force,
             fence=self.fence,
+            storage=None if self.p.remote is None else {"url": self.p.remote.url, "options": self.p.remote.options},
             sources={k: {"ref": str(r), "output": r.output, "outputs": dict(self.p.stage(r.stage).type.output_kinds),
                          "optional": list(self.p.stage(r.stage).type.optional_outputs)}
                      for k, r in s.inputs.items()},
@@ -354,7 +358,8 @@ class _Runner:
         if fut.status == "finished":
             res = self.watch.result(fut)
             self.planner.published[t.id] = res.get("published", {})
-            self._set(t, TaskStatus(res["status"]), seconds=res.get("seconds"))
+            extra = {"transfer": res["transfer"]} if res.get("transfer") else {}  # an object-store workspace's bytes
+            self._set(t, TaskStatus(res["status"]), seconds=res.get("seconds"), usage=res.get("usage"), **extra)
         else:
             if fut.status == "cancelled":
                 error = self.watch.cancel_reason(fut)

@@ -11,6 +11,7 @@ from typing import Any
 
 from .artifacts import META_FILE
 from .hashing import file_sha256, tree_digest
+from .objectstore import Location
 
 
 def artifact_files(root: Path) -> list[str]:
@@ -24,12 +25,16 @@ def artifact_files(root: Path) -> list[str]:
     return sorted(out)
 
 
-def artifact_problem(folder: Path, meta: dict[str, Any]) -> str | None:
+def artifact_problem(folder: Path | Location, meta: dict[str, Any]) -> str | None:
     """The first difference between an artifact folder and its recorded
     digests, as a short phrase naming the file ("values.json differs",
     "missing result.json", "extra notes.txt"), or None when it matches.
     Artifacts built before per-file digests were recorded are checked
     against their tree digest as a whole; one with no digest passes."""
+    if isinstance(folder, Location):  # an object-store workspace's artifact
+        from .remote_artifacts import remote_artifact_problem
+
+        return remote_artifact_problem(folder, meta)
     files = meta.get("outputs_files")
     if not isinstance(files, dict):
         recorded = meta.get("outputs_digest")

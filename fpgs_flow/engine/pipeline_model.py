@@ -8,6 +8,8 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from .objectstore import Location
+
 from .partitions import partition_dims
 from .stage import StageType
 
@@ -67,7 +69,10 @@ class PublishRule(BaseModel):
 class Pipeline(BaseModel):
     model_config = ConfigDict(arbitrary_types_allowed=True)
     path: Path
+    #: the workspace folder; for an object-store workspace the client's own
+    #: memo folder (engine/write_paths.client_folder), and ``remote`` is where it is
     workspace: Path
+    remote: Location | None = None
     dataset_path: Path | None
     dataset: dict[str, Any] | None
     #: the dataset's facts that go into every task's key

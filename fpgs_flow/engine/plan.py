@@ -20,6 +20,7 @@ from typing import Any
 from fpgs_flow.recorded_paths import relative_path
 
 from .artifacts import ArtifactStore, partition_label
+from .remote_artifacts import RemoteArtifactStore
 from .pipeline_model import Pipeline, ResolvedStage, publisher_of
 from .hashing import FingerprintCache, hash_obj
 from .integrity import artifact_problem
@@ -72,7 +73,8 @@ class Planner:
         if read_only and verify:
             raise ValueError("a read-only planner cannot set corrupt artifacts aside")
         self.p = pipeline
-        self.store = ArtifactStore(pipeline.workspace)
+        self.store: ArtifactStore | RemoteArtifactStore = (
+            RemoteArtifactStore(pipeline.remote) if pipeline.remote is not None else ArtifactStore(pipeline.workspace))
         self.fingerprints = FingerprintCache(pipeline.workspace / "cache" / "fingerprints.json", persist=not read_only)
         self.force = set(force or ())
         self.verify = verify

@@ -25,21 +25,22 @@ from .yamlsource import PipelineError
 _MAX_ROUNDS = 3
 
 
-def load_prepared(path: str | Path, overrides: Mapping[str, Any] | None = None, *, reporter: Any = None) -> Pipeline:
+def load_prepared(path: str | Path, overrides: Mapping[str, Any] | None = None, *, reporter: Any = None,
+                  workspace: str | None = None) -> Pipeline:
     """:func:`~.config.load_pipeline`, first running the pipeline that makes
     its dataset where one is needed; a failure of that run is one line."""
     from .execute import run_pipeline  # late: execute imports the config side
 
     for _ in range(_MAX_ROUNDS):
         try:
-            return load_pipeline(path, overrides)
+            return load_pipeline(path, overrides, workspace)
         except DatasetNotReady as exc:
             recipe = write_recipe(exc.recipe_path, exc.recipe, exc.comment)
             res = run_pipeline(load_pipeline(recipe), reporter=reporter)
             if not res.ok:
                 first = next(iter(res.errors.values()), "") or "not finished"
                 raise PipelineError(f"{recipe}: making the dataset failed: {first.splitlines()[0]}") from None
-    return load_pipeline(path, overrides)
+    return load_pipeline(path, overrides, workspace)
 
 
 def write_recipe(path: Path, recipe: Mapping[str, Any], header: str = "") -> Path:

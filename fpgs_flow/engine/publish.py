@@ -6,10 +6,11 @@ import contextlib
 import logging
 import os
 import re
+import shutil
 import string
 from collections.abc import Mapping
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from .pipeline_model import InputRef, PublishRule
 from .write_paths import path_problem, publish_path
@@ -103,6 +104,11 @@ def publish_results(p: Pipeline, planner: Planner, result: RunResult) -> dict[st
             except (ValueError, KeyError) as exc:
                 log.warning("publish: %s; not published", exc)
                 continue
+            if p.remote is not None:  # nothing to link to on this disk: a copy, fetched once per artifact
+                copied = _copy_down(planner.store.valid(t.stage, t.label, t.key), t.artifact_dir, rule.source.output, dest)
+                if copied is not None:
+                    out[str(dest)] = copied
+                continue
             if not os.path.lexists(target):  # an optional output the task left out (a disabled video)
                 if dest.is_symlink() and _made_by_publish(dest, p.workspace):
                     dest.unlink()  # not left pointing at an older run's
@@ -117,6 +123,42 @@ def publish_results(p: Pipeline, planner: Planner, result: RunResult) -> dict[st
             _link(os.path.relpath(target, dest.parent), dest)
             out[str(dest)] = target
     return out
+
+
+#: beside a destination copied from an object-store workspace: the URL it was copied from
+COPIED_FROM = ".{name}.published-from"
+
+
+def _copy_down(meta: dict | None, artifact: Any, output: str | None, dest: Path) -> Any:
+    """Copy a committed artifact's output (a file or a folder) to ``dest``,
+    through a sibling replaced at once; the source URL, or None when the
+    task left that optional output out or ``dest`` is the user's."""
+    from . import objectstore as obj
+
+    if meta is None:
+        return None
+    files = meta.get("outputs_files") or {}
+    if output and not any(f == output or f.startswith(output + "/") for f in files):
+        return None
+    src = artifact / meta["attempt"] / output if output else artifact / meta["attempt"]
+    marker = dest.with_name(COPIED_FROM.format(name=dest.name))
+    if os.path.lexists(dest) and not marker.is_file():
+        log.warning("publish: %s exists and was not published by fpgs-flow; left as it is", dest)
+        return None
+    if marker.is_file() and marker.read_text() == src.url and os.path.lexists(dest):
+        return src  # this very artifact is there already
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dest.with_name(f".{dest.name}.copy-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    inside = [f for f in files if not output or f == output or f.startswith(output + "/")]
+    for rel in inside:
+        sub = rel[len(output):].lstrip("/") if output else rel
+        obj.download_file(artifact / meta["attempt"] / rel, tmp / sub if sub else tmp)
+    if os.path.isdir(dest) and not os.path.islink(dest):
+        shutil.rmtree(dest)
+    os.replace(tmp, dest)
+    marker.write_text(src.url)
+    return src
 
 
 def _link(target: str, dest: Path) -> None:

@@ -23,6 +23,9 @@ from typing import Any
 from fpgs_flow.os_failures import with_path
 
 from fpgs_flow.os_failures import describe_error
+from . import objectstore as obj
+from .objectstore import Location
+from .remote_lock import lock_alive
 from .task_states import SUMMARY, TaskStatus
 
 #: the error of a task that was out when its run ended without recording its end
@@ -30,8 +33,11 @@ UNFINISHED = "the run ended before this task finished (it was killed, or its rec
 
 
 class RunRecord:
-    def __init__(self, workspace: Path, pipeline_path: Path, mode: str, token: str | None = None):
-        self.workspace = Path(workspace)
+    """``workspace``: a folder, or an object-store workspace's Location (its
+    records are objects under ``runs/``, each PUT whole)."""
+
+    def __init__(self, workspace: Path | Location, pipeline_path: Path, mode: str, token: str | None = None):
+        self.workspace = workspace if isinstance(workspace, Location) else Path(workspace)
         self.dir = self.workspace / "runs"
         self.run_id = new_run_id()
         #: why the last save failed (None: the record on disk is current)
@@ -51,7 +57,8 @@ class RunRecord:
         if token is not None:  # under the lock: no other run is alive, so an unfinished latest record is over
             close_dead_record(self.workspace)
         try:
-            self.dir.mkdir(parents=True, exist_ok=True)
+            if isinstance(self.dir, Path):
+                self.dir.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
             self.save_error = describe_error(exc)
             return
@@ -60,7 +67,7 @@ class RunRecord:
                 _write_atomic(self.dir / "latest", self.run_id)
 
     @property
-    def path(self) -> Path:
+    def path(self) -> Path | Location:
         return self.dir / f"{self.run_id}.json"
 
     def set(self, task_id: str, status: TaskStatus | str, **info: Any) -> None:
@@ -91,9 +98,13 @@ class RunRecord:
         return True
 
 
-def _write_atomic(path: Path, text: str) -> None:
+def _write_atomic(path: Path | Location, text: str) -> None:
     """Replace ``path`` with ``text`` through a temporary beside it; a failed
-    write removes the temporary and leaves ``path`` as it was."""
+    write removes the temporary and leaves ``path`` as it was (an object is
+    put whole)."""
+    if isinstance(path, Location):
+        obj.put(path, text.encode())
+        return
     tmp = path.with_name(f".{path.name}.part-{os.getpid()}")
     try:
         with open(tmp, "w") as f:
@@ -124,7 +135,7 @@ def new_run_id(now: float | None = None) -> str:
     return stamp + "-" + uuid.uuid4().hex[:6]
 
 
-def run_alive(workspace: Path, record: dict[str, Any]) -> bool:
+def run_alive(workspace: Path | Location, record: dict[str, Any]) -> bool:
     """Whether the run of an unfinished ``record`` may still be going: the
     workspace's lock file names its token, and the holder's process exists
     (on this host) or holds the lock (on another). A released lock leaves the
@@ -186,19 +197,29 @@ def settle(record: dict[str, Any], alive: bool) -> dict[str, Any]:
     return record
 
 
-def _latest_path(workspace: Path) -> Path | None:
-    d = Path(workspace) / "runs"
+def _read_text(path: Path | Location) -> str:
+    """The file's or object's text; OSError when there is none."""
+    if isinstance(path, Location):
+        data = obj.read_bytes(path)
+        if data is None:
+            raise FileNotFoundError(path.url)
+        return data.decode()
+    return path.read_text()
+
+
+def _latest_path(workspace: Path | Location) -> Path | Location | None:
+    d = workspace / "runs" if isinstance(workspace, Location) else Path(workspace) / "runs"
     try:
-        return d / f"{(d / 'latest').read_text().strip()}.json"
-    except OSError:
+        return d / f"{_read_text(d / 'latest').strip()}.json"
+    except (OSError, UnicodeDecodeError):
         return None
 
 
-def latest_record(workspace: Path) -> dict[str, Any] | None:
+def latest_record(workspace: Path | Location) -> dict[str, Any] | None:
     """The latest run's record, settled (see :func:`settle`), or None."""
     path = _latest_path(workspace)
     try:
-        rec = json.loads(path.read_text()) if path is not None else None
+        rec = json.loads(_read_text(path)) if path is not None else None
     except (OSError, ValueError):
         return None
     if not isinstance(rec, dict):
@@ -206,13 +227,13 @@ def latest_record(workspace: Path) -> dict[str, Any] | None:
     return settle(rec, rec.get("finished") is None and run_alive(workspace, rec))
 
 
-def close_dead_record(workspace: Path) -> None:
+def close_dead_record(workspace: Path | Location) -> None:
     """Write the latest record's end when its run died before writing it
     (call under the workspace lock: then no other run is alive). Best effort:
     readers settle such a record themselves."""
     path = _latest_path(workspace)
     try:
-        rec = json.loads(path.read_text()) if path is not None else None
+        rec = json.loads(_read_text(path)) if path is not None else None
     except (OSError, ValueError):
         return
     if isinstance(rec, dict) and rec.get("finished") is None and path is not None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import os
+import resource
 import shutil
 import socket
 import time
@@ -54,6 +55,9 @@ class TaskSpec:
     #: input name -> {"ref", "output", "outputs": {name: kind}} of its
     #: upstream (how ctx.load resolves it; not part of the key)
     sources: dict[str, dict[str, Any]] = field(default_factory=dict)
+    #: {"url", "options"} of an object-store workspace (engine/remote_task.py);
+    #: None for a workspace on a (shared) disk
+    storage: dict[str, Any] | None = None
 
 
 def _emit_progress(task_id: str, fraction: float, message: str) -> None:
@@ -63,6 +67,19 @@ def _emit_progress(task_id: str, fraction: float, message: str) -> None:
         get_worker().log_event(PROGRESS_TOPIC, {"task": task_id, "fraction": fraction, "message": message})
     except (ImportError, ValueError):  # not on a dask worker
         pass
+
+
+def process_usage() -> dict[str, float]:
+    """This process's CPU seconds (user, system) and page faults so far; a
+    task's are the difference over its run (a worker runs one task at a time,
+    so the process's count is the task's, its idle dask threads aside)."""
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return {"user_s": r.ru_utime, "system_s": r.ru_stime, "minor_faults": r.ru_minflt, "major_faults": r.ru_majflt}
+
+
+def usage_since(before: dict[str, float]) -> dict[str, float]:
+    now = process_usage()
+    return {k: round(now[k] - before[k], 3) if k.endswith("_s") else int(now[k] - before[k]) for k in now}
 
 
 def _artifact_of(path: Path, root: Path) -> Path | None:
@@ -120,6 +137,79 @@ def check_inputs(spec: TaskSpec, root: Path) -> None:
                 raise StageError(f"input {name!r}: {problem}; `fpgs-flow resume` rebuilds it")
 
 
+def run_into(spec: TaskSpec, st: Any, tmp: Path, workspace: Path) -> dict[str, Any]:
+    """Run the stage of ``spec`` into the empty folder ``tmp``; the
+    artifact's metadata (written last into ``tmp``: its presence marks the
+    folder complete). ``workspace``: where recorded paths are relative to."""
+    threads = spec.num_threads
+    if spec.share_threads:  # a task alone on the machine gets every core, two share them
+        from .cluster import TorchThreads, busy_local_workers, share_of_cores
+
+        threads = share_of_cores(busy_local_workers())
+        TorchThreads.set_threads(threads, numba_too=True)
+    params = st.params_model.model_validate(spec.params)
+    inputs = {
+        k: ({lk: Path(lv) for lk, lv in v.items()} if isinstance(v, dict) else Path(v))
+        for k, v in spec.inputs.items()
+    }
+    ctx = StageContext(
+        stage_name=spec.stage,
+        params=params,
+        inputs=inputs,
+        out_dir=tmp,
+        partition=dict(spec.partition),
+        dataset=spec.dataset,
+        partition_files={k: [Path(p) for p in v] for k, v in spec.partition_files.items()},
+        # the facts are in the identity (so in the key) of a stage that reads them
+        upstream_meta=spec.identity.get("upstream_meta", {}),
+        pipeline_file=spec.identity.get("pipeline_file"),
+        input_kinds=dict(st.input_kinds),
+        sources={k: InputSource(**{**v, "optional": tuple(v.get("optional", ()))}) for k, v in spec.sources.items()},
+        output_kinds=dict(st.output_kinds),
+        num_threads=threads,
+        # paths outside the workspace are recorded against the project, as the key names them
+        paths=RecordedPaths(project=Path(spec.base), workspace=workspace),
+        log=logging.getLogger(f"fpgs_flow.stage.{spec.stage}"),
+        _progress=lambda f, m: _emit_progress(spec.task_id, f, m),
+    )
+    started, usage = time.time(), process_usage()
+    if readtrace.ENABLED:  # the input-closure check of the tests (--workers 0)
+        with readtrace.tracing(spec, tmp):
+            run_stage(st.func, ctx)
+    else:
+        run_stage(st.func, ctx)
+    finished, usage = time.time(), usage_since(usage)
+    missing = [o for o in st.outputs if o not in st.optional_outputs and not (tmp / o).exists()]
+    if missing:
+        raise StageError(f"stage {spec.stage!r} did not write its declared output(s): {', '.join(missing)}")
+    files = file_digests(tmp)  # per file, so `fpgs-flow verify` can name the one that changed
+    # what each file's stat was when hashed: a consumer checks its inputs
+    # against these without re-reading them (see input_problem)
+    stats = {rel: file_identity((tmp / rel).stat()) for rel in files}
+    meta = {
+        "key": spec.key,
+        "stage": spec.stage,
+        "stage_type": spec.stage_type,
+        "partition": spec.partition,
+        "identity": spec.identity,
+        "outputs": list(st.outputs),
+        "outputs_digest": digest_of_files(files),
+        "outputs_files": files,
+        "outputs_stat": stats,
+        "published": ctx._published,
+        "record": ctx._extra_meta,
+        "started": started,
+        "finished": finished,
+        "seconds": round(finished - started, 4),
+        # CPU and page faults of the stage (not part of any key): docs/engine.md "Kernel time"
+        "usage": usage,
+        "host": socket.gethostname(),
+        "pid": os.getpid(),
+    }
+    write_meta_last(tmp, meta)
+    return meta
+
+
 def execute_task(spec: TaskSpec, *upstream: Any) -> dict[str, Any]:
     """Run one stage partition into a temporary folder, then rename it into
     place. ``upstream`` only orders the task after its dependencies."""
@@ -129,6 +219,10 @@ def execute_task(spec: TaskSpec, *upstream: Any) -> dict[str, Any]:
     spec = localize(spec)  # a worker that mounts the workspace elsewhere
     types = load_stage_types(spec.plugins, Path(spec.base))
     st = types[spec.stage_type]
+    if spec.storage is not None:  # an object-store workspace: nothing of it is on this machine's disk
+        from .remote_task import execute_remote_task
+
+        return execute_remote_task(spec, st, run_into)
     final = Path(spec.artifact_dir)
     store = ArtifactStore(final.parents[3])
     if not spec.force:
@@ -139,73 +233,10 @@ def execute_task(spec: TaskSpec, *upstream: Any) -> dict[str, Any]:
     run_before_task(spec)  # a plugin's task hooks (engine/hooks.py)
     check_inputs(spec, store.root)
 
-    threads = spec.num_threads
-    if spec.share_threads:  # a task alone on the machine gets every core, two share them
-        from .cluster import TorchThreads, busy_local_workers, share_of_cores
-
-        threads = share_of_cores(busy_local_workers())
-        TorchThreads.set_threads(threads, numba_too=True)
     tmp = final.parent / f".tmp-{spec.key[:12]}-{uuid.uuid4().hex[:8]}"
     tmp.mkdir(parents=True)
     try:
-        params = st.params_model.model_validate(spec.params)
-        inputs = {
-            k: ({lk: Path(lv) for lk, lv in v.items()} if isinstance(v, dict) else Path(v))
-            for k, v in spec.inputs.items()
-        }
-        ctx = StageContext(
-            stage_name=spec.stage,
-            params=params,
-            inputs=inputs,
-            out_dir=tmp,
-            partition=dict(spec.partition),
-            dataset=spec.dataset,
-            partition_files={k: [Path(p) for p in v] for k, v in spec.partition_files.items()},
-            # the facts are in the identity (so in the key) of a stage that reads them
-            upstream_meta=spec.identity.get("upstream_meta", {}),
-            pipeline_file=spec.identity.get("pipeline_file"),
-            input_kinds=dict(st.input_kinds),
-            sources={k: InputSource(**{**v, "optional": tuple(v.get("optional", ()))}) for k, v in spec.sources.items()},
-            output_kinds=dict(st.output_kinds),
-            num_threads=threads,
-            # paths outside the workspace are recorded against the project, as the key names them
-            paths=RecordedPaths(project=Path(spec.base), workspace=store.workspace),
-            log=logging.getLogger(f"fpgs_flow.stage.{spec.stage}"),
-            _progress=lambda f, m: _emit_progress(spec.task_id, f, m),
-        )
-        started = time.time()
-        if readtrace.ENABLED:  # the input-closure check of the tests (--workers 0)
-            with readtrace.tracing(spec, tmp):
-                run_stage(st.func, ctx)
-        else:
-            run_stage(st.func, ctx)
-        finished = time.time()
-        missing = [o for o in st.outputs if o not in st.optional_outputs and not (tmp / o).exists()]
-        if missing:
-            raise StageError(f"stage {spec.stage!r} did not write its declared output(s): {', '.join(missing)}")
-        files = file_digests(tmp)  # per file, so `fpgs-flow verify` can name the one that changed
-        # what each file's stat was when hashed: a consumer checks its inputs
-        # against these without re-reading them (see input_problem)
-        stats = {rel: file_identity((tmp / rel).stat()) for rel in files}
-        meta = {
-            "key": spec.key,
-            "stage": spec.stage,
-            "stage_type": spec.stage_type,
-            "partition": spec.partition,
-            "identity": spec.identity,
-            "outputs": list(st.outputs),
-            "outputs_digest": digest_of_files(files),
-            "outputs_files": files,
-            "outputs_stat": stats,
-            "published": ctx._published,
-            "record": ctx._extra_meta,
-            "started": started,
-            "finished": finished,
-            "seconds": round(finished - started, 4),
-            "host": socket.gethostname(),
-            "pid": os.getpid(),
-        }
-        write_meta_last(tmp, meta)
+        meta = run_into(spec, st, tmp, store.workspace)
         if spec.fence is not None and not holds(store.workspace, spec.fence):
             raise StageError(
                 f"run {spec.fence} no longer holds the workspace {store.workspace}; result discarded"
@@ -215,4 +246,5 @@ def execute_task(spec: TaskSpec, *upstream: Any) -> dict[str, Any]:
         shutil.rmtree(tmp, ignore_errors=True)
         with_path(exc, final)  # a full disk's write errors name no file: name the artifact
         raise
-    return {"task": spec.task_id, "status": "executed", "published": meta["published"], "seconds": meta["seconds"]}
+    return {"task": spec.task_id, "status": "executed", "published": meta["published"], "seconds": meta["seconds"],
+            "usage": meta["usage"]}

@@ -36,7 +36,7 @@ def pipeline_status(p: Pipeline) -> list[StatusRow]:
     never built, stale or skipped; waiting: partitions unknown yet.
     Writes nothing into the workspace."""
     planner = Planner(p, read_only=True)
-    last = latest_record(p.workspace) or {"tasks": {}}
+    last = latest_record(p.remote or p.workspace) or {"tasks": {}}
     rows: list[StatusRow] = []
     for s in p.stages:
         if not planner.can_expand(s):

@@ -7,7 +7,9 @@ import errno
 import os
 import re
 from pathlib import Path
+from typing import Any
 
+from .objectstore import Location
 from .yamlsource import shown
 
 #: bounds on a path a pipeline writes (workspace, dataset, publish:): the
@@ -23,13 +25,46 @@ _URL = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]*://")
 
 
 def url_problem(text: str) -> str | None:
-    """Why ``text`` cannot be taken as a path when it is a URL: object-store
-    workspaces and dataset roots are not supported yet, and a URL taken as a
-    relative path would silently be a local folder named ``s3:``."""
+    """Why ``text`` cannot be taken as a path when it is a URL: dataset roots
+    and publish destinations on object stores are not supported yet, and a
+    URL taken as a relative path would silently be a local folder named ``s3:``."""
     if _URL.match(text):
-        return (f"{shown(text)} is a URL; workspaces, dataset roots and publish destinations must be local "
-                f"(or mounted) folders for now: object storage is not supported yet")
+        return (f"{shown(text)} is a URL; dataset roots and publish destinations must be local "
+                f"(or mounted) folders for now: only the workspace may be on an object store")
     return None
+
+
+#: the object stores a workspace may be on (fsspec protocols); ``file://`` is a local folder
+OBJECT_STORE_SCHEMES = ("s3", "s3a", "gs", "gcs", "az", "abfs", "abfss", "memory")
+
+
+def remote_workspace(written: str, options: dict[str, Any] | None = None) -> Location | None:
+    """The object-store location of a workspace written as a URL, or None
+    for a local folder (``file://`` included); ValueError saying why a URL
+    cannot be a workspace."""
+    if not _URL.match(written):
+        return None
+    scheme, rest = written.split("://", 1)
+    if scheme.lower() == "file":
+        return None
+    if scheme.lower() not in OBJECT_STORE_SCHEMES:
+        raise ValueError(f"{shown(written)}: {scheme}:// is not an object store fpgs-flow keeps workspaces on "
+                         f"(one of {', '.join(s + '://' for s in OBJECT_STORE_SCHEMES)})")
+    if not rest.strip("/") and scheme.lower() != "memory":
+        raise ValueError(f"{shown(written)} names no bucket")
+    if any(part in (".", "..") for part in rest.split("/")):
+        raise ValueError(f"{shown(written)} holds a '.' or '..' folder")
+    return Location(written, dict(options or {}))
+
+
+def client_folder(remote: Location) -> Path:
+    """The client's own folder for an object-store workspace: memo caches
+    only (file digests), never an artifact."""
+    import hashlib
+    import tempfile
+
+    root = Path(os.environ.get("FPGS_FLOW_CACHE") or Path(tempfile.gettempdir()) / f"fpgs-flow-cache-{os.getuid()}")
+    return root / "workspaces" / hashlib.sha256(remote.url.encode()).hexdigest()[:16]
 
 
 def path_problem(text: str) -> str | None:
@@ -56,6 +91,8 @@ def path_problem(text: str) -> str | None:
 def resolve_workspace(written: str, base: Path) -> Path:
     """The workspace folder ``written`` in a pipeline in ``base``, ``~``
     expanded, as an absolute path; raises ValueError saying why it cannot be."""
+    if written.lower().startswith("file://"):
+        written = written[len("file://"):]
     problem = path_problem(written)
     if problem:
         raise ValueError(problem)

@@ -41,17 +41,22 @@ class LocalDask:
                 pr.wait(timeout=10)
 
 
-def start_local_dask(cwd: Path, env: dict[str, str], n_workers: int = 1) -> LocalDask:
+def start_local_dask(cwd: Path, env: dict[str, str], n_workers: int = 1, worker_dirs: list[Path] | None = None) -> LocalDask:
     """Start a scheduler and ``n_workers`` single-threaded workers without
-    nannies (so killing one kills it); returns once they are all connected."""
+    nannies (so killing one kills it); returns once they are all connected.
+    ``worker_dirs``: a folder of its own for each worker (its cwd and its
+    dask local directory), for workers that share no folder with the client."""
     port = free_port()
     address = f"tcp://127.0.0.1:{port}"
     quiet = {"env": env, "cwd": cwd, "stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
     cluster = LocalDask(address, subprocess.Popen([str(BIN / "dask"), "scheduler", "--port", str(port), *LOOPBACK_ONLY], **quiet))
     try:
-        for _ in range(n_workers):
+        for i in range(n_workers):
+            own = {} if worker_dirs is None else {"cwd": worker_dirs[i]}
+            local = [] if worker_dirs is None else ["--local-directory", str(worker_dirs[i])]
             cluster.workers.append(subprocess.Popen(
-                [str(BIN / "dask"), "worker", address, "--nthreads", "1", "--no-nanny", *LOOPBACK_ONLY], **quiet))
+                [str(BIN / "dask"), "worker", address, "--nthreads", "1", "--no-nanny", *local, *LOOPBACK_ONLY],
+                **{**quiet, **own}))
         from distributed import Client
 
         with Client(address, timeout="30s") as c:
@@ -63,8 +68,8 @@ def start_local_dask(cwd: Path, env: dict[str, str], n_workers: int = 1) -> Loca
 
 
 @contextlib.contextmanager
-def local_dask(cwd: Path, env: dict[str, str], n_workers: int = 1) -> Iterator[LocalDask]:
-    cluster = start_local_dask(cwd, env, n_workers)
+def local_dask(cwd: Path, env: dict[str, str], n_workers: int = 1, worker_dirs: list[Path] | None = None) -> Iterator[LocalDask]:
+    cluster = start_local_dask(cwd, env, n_workers, worker_dirs)
     try:
         yield cluster
     finally:

@@ -1,0 +1,66 @@
+"""A task of an object-store workspace, on a worker that shares no folder
+with the client: fetch the input artifacts into the worker's own cache, run
+the stage into local scratch space, upload the result as one attempt and
+commit it (engine/remote_artifacts.py)."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import shutil
+import tempfile
+import uuid
+from pathlib import Path
+from collections.abc import Callable
+from typing import Any
+
+from .hooks import run_before_task
+from .objectstore import Location
+from .remote_artifacts import RemoteArtifactStore, fetch_inputs
+from .remote_lock import holds
+from .stage import StageError
+
+#: where a process keeps the artifacts it fetched and its scratch folders
+CACHE_ENV = "FPGS_FLOW_CACHE"
+
+
+def worker_cache() -> Path:
+    """This process's cache folder: ``FPGS_FLOW_CACHE``, else the dask
+    worker's own local directory, else a folder under the system's temp."""
+    if os.environ.get(CACHE_ENV):
+        return Path(os.environ[CACHE_ENV])
+    try:
+        from distributed import get_worker
+
+        return Path(get_worker().local_directory) / "fpgs-flow-cache"
+    except (ImportError, ValueError):
+        return Path(tempfile.gettempdir()) / f"fpgs-flow-cache-{os.getuid()}"
+
+
+def execute_remote_task(spec: Any, st: Any, run_into: Callable[..., dict[str, Any]]) -> dict[str, Any]:
+    """:func:`.task.execute_task` for a spec whose ``storage`` names an
+    object-store workspace; ``run_into`` is :func:`.task.run_into` (passed
+    in: the task module imports this one)."""
+    workspace = Location(spec.storage["url"], spec.storage.get("options") or {})
+    store = RemoteArtifactStore(workspace)
+    artifact = Location(spec.artifact_dir, workspace.options)
+    if not spec.force:
+        meta = store.read_meta(artifact)
+        if meta is not None and meta.get("key") == spec.key:  # done meanwhile (a retried or duplicated task)
+            return {"task": spec.task_id, "status": "cached", "published": meta.get("published", {}), "seconds": 0.0}
+    run_before_task(spec)
+    cache = worker_cache()
+    inputs, downloaded = fetch_inputs(spec.inputs, store.root, cache)
+    tmp = cache / "scratch" / f"{spec.stage}-{spec.key[:12]}-{uuid.uuid4().hex[:8]}"
+    tmp.mkdir(parents=True)
+    try:
+        meta = run_into(dataclasses.replace(spec, inputs=inputs), st, tmp, cache)
+        meta["transfer"] = {"downloaded_bytes": downloaded}
+        if spec.fence is not None and not holds(workspace, spec.fence):
+            raise StageError(f"run {spec.fence} no longer holds the workspace {workspace.url}; result discarded")
+        committed, uploaded = store.commit(artifact, tmp, meta, replace=spec.force)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    status = "executed" if committed else "cached"
+    return {"task": spec.task_id, "status": status, "published": meta["published"], "seconds": meta["seconds"],
+            "usage": meta.get("usage"), "transfer": {"downloaded_bytes": downloaded, "uploaded_bytes": uploaded}}

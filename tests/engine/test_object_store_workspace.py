@@ -1,0 +1,215 @@
+"""A workspace on an object store (issue 36), against a real S3 protocol
+server (moto's server mode): the same artifacts as on disk, commits that a
+killed or racing writer cannot break, the lock, verify / resume, and one
+line for a bad URL or a store that does not answer."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from support.dask_cluster import local_dask
+from support.engine_pipelines import REPO, artifact_digests, executed, make_pipeline
+from support.s3_server import SECRET_KEY, s3_server
+
+from fpgs_flow.engine.config import load_pipeline
+from fpgs_flow.engine.execute import run_pipeline
+from fpgs_flow.engine.lock import WorkspaceLocked
+from fpgs_flow.engine.objectstore import Location, read_json
+from fpgs_flow.engine.remote_artifacts import RemoteArtifactStore
+from fpgs_flow.engine.remote_lock import RemoteWorkspaceLock, holds
+
+FPGS = [sys.executable, "-m", "fpgs_flow.cli"]
+
+
+@pytest.fixture(scope="module")
+def s3():
+    with s3_server() as server:
+        yield server
+
+
+@pytest.fixture()
+def cache(tmp_path, monkeypatch):
+    """This process's own cache and memo folders (not the machine's)."""
+    monkeypatch.setenv("FPGS_FLOW_CACHE", str(tmp_path / "client-cache"))
+    return tmp_path / "client-cache"
+
+
+def remote_digests(s3, prefix: str) -> dict[str, tuple[str, str]]:
+    """{stage[partition]: (key, outputs digest)} from the commit records."""
+    fs = s3.fs()
+    out = {}
+    for name in sorted(fs.glob(f"{s3.bucket}/{prefix}/artifacts/*/*/*/_meta.json")):
+        m = json.loads(fs.cat_file(name))
+        out[f"{m['stage']}[{name.split('/')[-3]}]"] = (m["key"], m["outputs_digest"])
+    return out
+
+
+def test_workers_sharing_no_folder_build_the_same_artifacts_as_a_local_run(s3, tmp_path, cache):
+    path = make_pipeline(tmp_path / "project")
+    local = run_pipeline(load_pipeline(path), workers=0)
+    assert local.ok
+    # the credentials as a user may write them in pipeline.yaml: they must be written nowhere
+    text = path.read_text().replace("workspace: ws", "workspace: s3://{b}/city\nstorage_options: {{key: {k}, secret: {s}}}".format(
+        b=s3.bucket, k=os.environ["AWS_ACCESS_KEY_ID"], s=SECRET_KEY))
+    path.write_text(text)
+    # each worker in a folder of its own, with its own copy of the plugin module (as a cluster's image has it)
+    dirs = []
+    for i in range(2):
+        d = tmp_path / f"worker{i}"
+        d.mkdir()
+        shutil.copy(path.parent / "engine_stages.py", d)
+        dirs.append(d)
+    env = {k: v for k, v in os.environ.items() if k != "FPGS_FLOW_CACHE"}
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO), str(dirs[0])])
+    with local_dask(tmp_path, env, n_workers=2, worker_dirs=dirs) as cluster:
+        res = run_pipeline(load_pipeline(path), address=cluster.address)
+        assert res.ok, res.errors
+        assert len(executed(res)) == 7
+        again = run_pipeline(load_pipeline(path), address=cluster.address)
+        assert executed(again) == [] and again.ok
+    assert remote_digests(s3, "city") == artifact_digests(path.parent / "ws")
+    # the workers fetched what their tasks read into their own folders
+    fetched = [p for d in dirs for p in d.rglob("fpgs-flow-cache/artifacts/*/*/*/_meta.json")]
+    assert fetched, "no worker fetched an input into its own cache"
+    # the client's disk holds the memo folder only: no artifact, lock or record
+    assert not list(cache.rglob("_meta.json")) and not list(cache.rglob("*.lock"))
+    fs = s3.fs()
+    for name in fs.find(f"{s3.bucket}/city"):
+        assert SECRET_KEY.encode() not in fs.cat_file(name), f"{name} holds the secret key"
+    record = json.loads(fs.cat_file(f"{s3.bucket}/city/runs/{res.run_id}.json"))
+    moved = [t.get("transfer") for t in record["tasks"].values() if t.get("status") == "executed"]
+    assert all(m and m["uploaded_bytes"] > 0 for m in moved)
+    assert sum(m["downloaded_bytes"] for m in moved) > 0
+
+
+def test_an_attempt_without_a_commit_record_is_never_taken_as_done(s3, tmp_path, cache):
+    path = make_pipeline(tmp_path / "project")
+    url = f"s3://{s3.bucket}/partial"
+    first = run_pipeline(load_pipeline(path, workspace=url), workers=0)
+    before = remote_digests(s3, "partial")
+    fs = s3.fs()
+    # a writer killed after its uploads, before its commit: its objects stay, its record does not
+    meta_name = next(n for n in fs.find(f"{s3.bucket}/partial/artifacts/merge") if n.endswith("_meta.json"))
+    fs.rm(meta_name)
+    p = load_pipeline(path, workspace=url)
+    rows = {(r.stage, r.partition): r.state for r in __import__("fpgs_flow.engine.workspace_contents", fromlist=["x"]).pipeline_status(p)}
+    assert rows[("merge", "_")] == "missing"
+    res = run_pipeline(p, workers=0)
+    assert executed(res) == ["merge[_]"] and first.ok
+    assert remote_digests(s3, "partial") == before
+    # the orphan attempt was deleted under the lock: one attempt per artifact is left
+    key_dir = meta_name.rsplit("/", 1)[0]
+    assert len([n for n in fs.ls(key_dir, refresh=True) if n.rsplit("/", 1)[-1].startswith("a-")]) == 1
+
+
+def test_two_attempts_at_one_key_never_mix(s3, tmp_path):
+    ws = Location(f"s3://{s3.bucket}/race")
+    art = RemoteArtifactStore(ws).path("st", "_", "k" * 32)
+    fs = s3.fs()
+    metas = []
+    for n in range(2):
+        d = tmp_path / f"attempt{n}"
+        d.mkdir()
+        (d / "out.txt").write_text(f"attempt {n}")
+        import hashlib
+
+        metas.append({"key": "k" * 32, "outputs_files": {"out.txt": hashlib.sha256(f"attempt {n}".encode()).hexdigest()}})
+        committed, sent = RemoteArtifactStore.commit(art, d, metas[-1])
+        assert committed == (n == 0) and sent == len(f"attempt {n}")
+    record = read_json(art / "_meta.json")
+    attempts = [n.rsplit("/", 1)[-1] for n in fs.ls(art.path, refresh=True) if "/a-" in n]
+    assert attempts == [record["attempt"]], "the loser's objects were left beside the winner's"
+    assert fs.cat_file(f"{art.path}/{record['attempt']}/out.txt") == b"attempt 0"
+    # a forced rebuild swaps the record (If-Match) and then deletes the old attempt
+    assert RemoteArtifactStore.commit(art, tmp_path / "attempt1", metas[1], replace=True)[0]
+    record = read_json(art / "_meta.json")
+    assert [n.rsplit("/", 1)[-1] for n in fs.ls(art.path, refresh=True) if "/a-" in n] == [record["attempt"]]
+    assert fs.cat_file(f"{art.path}/{record['attempt']}/out.txt") == b"attempt 1"
+
+
+def test_one_run_per_workspace_and_a_stale_lock_is_taken_over(s3):
+    ws = Location(f"s3://{s3.bucket}/locked")
+    with RemoteWorkspaceLock(ws, heartbeat_s=0.2) as first:
+        with pytest.raises(WorkspaceLocked, match=f"workspace s3://{s3.bucket}/locked is in use by pid {os.getpid()}"):
+            RemoteWorkspaceLock(ws).__enter__()
+        assert holds(ws, first.token)
+    assert not holds(ws, first.token) and read_json(ws / ".lock") is None
+    # a holder that died without releasing: its heartbeat stops, the lock goes stale and is taken over
+    dead = RemoteWorkspaceLock(ws, heartbeat_s=3600)
+    dead.__enter__()
+    dead._stop.set()
+    time.sleep(1.2)
+    with RemoteWorkspaceLock(ws, stale_after_s=1.0) as second:
+        assert holds(ws, second.token) and not holds(ws, dead.token)
+    assert dead._tag is not None
+
+
+def test_verify_names_a_garbage_object_and_resume_rebuilds_exactly_that_artifact(s3, tmp_path, cache):
+    path = make_pipeline(tmp_path / "project")
+    url = f"s3://{s3.bucket}/verified"
+    assert run_pipeline(load_pipeline(path, workspace=url), workers=0).ok
+    before = remote_digests(s3, "verified")
+    fs = s3.fs()
+    victim = next(n for n in fs.find(f"{s3.bucket}/verified/artifacts/blocks") if n.endswith("result.json"))
+    fs.pipe_file(victim, b"garbage")
+    env = {k: v for k, v in os.environ.items()}
+    out = subprocess.run(FPGS + ["verify", str(path), "--workspace", url], capture_output=True, text=True, env=env)
+    assert out.returncode == 1, out.stderr
+    assert f"s3://{victim}" in out.stdout and "differs" in out.stdout, out.stdout
+    res = run_pipeline(load_pipeline(path, workspace=url), workers=0, mode="resume")
+    label = victim.split("/")[-4]
+    assert executed(res) == [f"blocks[{label}]"]
+    assert remote_digests(s3, "verified") == before
+
+
+@pytest.mark.parametrize("case", ["missing bucket", "no answer"])
+def test_a_store_that_cannot_be_used_is_one_line_naming_the_url(s3, tmp_path, case):
+    path = make_pipeline(tmp_path / "project")
+    if case == "missing bucket":
+        url = "s3://no-such-bucket-fpgs/ws"
+        extra = ""
+    else:  # nothing listens there: a short timeout and no retries, as a user would set for a flaky store
+        from support.dask_cluster import free_port
+
+        url = "s3://bucket/ws"
+        extra = ("storage_options: {endpoint_url: 'http://127.0.0.1:%d', config_kwargs: {connect_timeout: 1, "
+                 "read_timeout: 1, retries: {max_attempts: 1}}}\n" % free_port())
+    path.write_text(path.read_text().replace("workspace: ws", f"workspace: {url}\n{extra}"))
+    env = dict(os.environ, FPGS_FLOW_CACHE=str(tmp_path / "c"))
+    t0 = time.time()
+    out = subprocess.run(FPGS + ["run", str(path), "--workers", "0", "--no-progress"], capture_output=True, text=True,
+                         env=env, timeout=120)
+    assert out.returncode != 0
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1, out.stderr
+    assert url in lines[0] and "Traceback" not in out.stderr and SECRET_KEY not in out.stderr, lines[0]
+    assert time.time() - t0 < 60
+
+
+def test_publish_copies_from_a_remote_workspace_to_a_local_folder(s3, tmp_path, cache):
+    path = make_pipeline(tmp_path / "project")
+    path.write_text(path.read_text() + "publish:\n  out/total.json: merge.total.json\n  out/{style}: styled\n")
+    local = run_pipeline(load_pipeline(path), workers=0)
+    expected = {k: Path(v).read_bytes() for k, v in ((d, path.parent / d) for d in ("out/total.json", "out/red/styled.json"))}
+    assert local.ok
+    for d in ("out/total.json", "out/red", "out/blue"):
+        (path.parent / d).unlink()
+    url = f"s3://{s3.bucket}/published"
+    res = run_pipeline(load_pipeline(path, workspace=url), workers=0)
+    assert res.ok and set(res.published) >= {str(path.parent / "out/total.json")}
+    for rel, data in expected.items():
+        got = path.parent / rel
+        assert got.is_file() and not got.is_symlink() and got.read_bytes() == data
+    # a second run finds the copies current; a file of the user's in the way is left as it is
+    shutil.rmtree(path.parent / "out/blue")
+    (path.parent / "out/.blue.published-from").unlink()
+    (path.parent / "out/blue").write_text("the user's")
+    again = run_pipeline(load_pipeline(path, workspace=url), workers=0)
+    assert executed(again) == [] and (path.parent / "out/blue").read_text() == "the user's"
