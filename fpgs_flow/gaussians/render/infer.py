@@ -31,6 +31,32 @@ from ..tensors import GaussianTensors
 _LOGIT_MIN = float(np.log(1.0 / 254.0)) - 1e-3
 
 
+class _Scratch:
+    """The intermediates of a render, kept from view to view (used under the
+    launch lock only): a freed temporary of a few MB was mapped and faulted
+    in again page by page each view, and the faults cost a third of the
+    render's CPU time. ``release_buffers()`` gives them back."""
+
+    def __init__(self) -> None:
+        self.buffers: dict[str, np.ndarray] = {}
+
+    def take(self, name: str, shape: tuple[int, ...], dtype: Any) -> np.ndarray:
+        size = int(np.prod(shape)) * np.dtype(dtype).itemsize
+        buf = self.buffers.get(name)
+        if buf is None or buf.nbytes < size:
+            buf = np.empty(max(size, int(1.25 * (0 if buf is None else buf.nbytes))), np.uint8)
+            self.buffers[name] = buf
+        return buf[:size].view(dtype).reshape(shape)
+
+
+_SCRATCH = _Scratch()
+
+
+def release_buffers() -> None:
+    """Free the buffers the inference renderer keeps between views."""
+    _SCRATCH.buffers.clear()
+
+
 def needs_grad(g: GaussianTensors, *tensors: Any) -> bool:
     """Whether a render of ``g`` (and ``tensors``: features, colours,
     background, instance matrices) must keep what backward needs."""
@@ -125,32 +151,41 @@ def rasterize_inference(g: GaussianTensors, camera: Camera, sh_degree: int, feat
             clock.append(time.perf_counter())
             timings[name] = timings.get(name, 0.0) + clock[-1] - clock[-2]
 
+    take = _SCRATCH.take
     with _LAUNCH_LOCK:
-        keep = np.empty(means.shape[0], np.uint8)
+        n = means.shape[0]
+        keep, idx = take("keep", (n,), np.uint8), take("idx", (n,), np.int64)
         k.cull(means, scales, logits, slots, amat, anorm2, w2c, cam, _LOGIT_MIN, keep)
-        idx = np.flatnonzero(keep)
+        m = k.compact(keep, threads, idx)
+        idx = idx[:m]
         lap("cull")
-        m = idx.shape[0]
-        params, box = np.empty((m, 6), dt), np.empty((m, 4), np.int32)
-        values, depth, valid = np.empty((m, n_ch), dt), np.empty(m, means.dtype), np.empty(m, np.bool_)
+        params, box = take("params", (m, 6), dt), take("box", (m, 4), np.int32)
+        values, depth, valid = take("values", (m, n_ch), dt), take("depth", (m,), means.dtype), take("valid", (m,), np.bool_)
         k.project(idx, means, quats, scales, logits, sh, int(sh_degree), cols, feats, slots, amat, ainv, w2c, w2c_t, cam,
                   center, params, box, values, depth, valid)
-        sel = np.flatnonzero(valid)
+        sel = take("sel", (m,), np.int64)
+        n_vis = k.compact(valid, threads, sel)
+        sel = sel[:n_vis]
         lap("project")
-        if sel.shape[0] == 0:
+        if n_vis == 0:
             out[:] = bg.astype(dt)
             alpha[:] = 0
             return torch.from_numpy(out), torch.from_numpy(alpha), 0
         keys = depth[sel]
         if keys.dtype == np.float32 and near > 0:  # positive floats order as their bits
-            order = sel[k.radix_argsort(keys.view(np.uint32))]
+            rank = take("rank", (n_vis,), np.int64)
+            k.radix_argsort(keys.view(np.uint32), threads, rank, take("rank_tmp", (n_vis,), np.int64),
+                            take("key", (n_vis,), np.uint32), take("key_tmp", (n_vis,), np.uint32))
         else:
-            order = sel[np.argsort(keys, kind="stable")]
-        n_vis = order.shape[0]
+            rank = np.argsort(keys, kind="stable")
+        order = sel[rank]
         lap("sort")
-        params_s, box_s, values_s = np.empty((n_vis, 6), dt), np.empty((n_vis, 4), np.int32), np.empty((n_vis, n_ch), dt)
+        params_s, box_s = take("params_s", (n_vis, 6), dt), take("box_s", (n_vis, 4), np.int32)
+        values_s = take("values_s", (n_vis, n_ch), dt)
         k.gather_sorted(order, params, box, values, params_s, box_s, values_s)
-        tile_start, rec = k.bin_tiles(params_s, box_s, values_s, tiles_x, tiles_x * tiles_y, TILE, threads)
+        tile_start, fill = k.bin_count(box_s, tiles_x, tiles_x * tiles_y, TILE, threads)
+        rec = take("records", (int(tile_start[-1]), 10 + n_ch), dt)
+        k.bin_fill(params_s, box_s, values_s, tiles_x, TILE, fill, rec)
         schedule = np.argsort(-np.diff(tile_start), kind="stable")
         lap("bin")
         k.blend(rec, tile_start, schedule, threads, w, h, tiles_x, TILE, bg, out, alpha)
@@ -158,4 +193,4 @@ def rasterize_inference(g: GaussianTensors, camera: Camera, sh_degree: int, feat
     return torch.from_numpy(out), torch.from_numpy(alpha), n_vis
 
 
-__all__ = ["needs_grad", "rasterize_inference", "supports"]
+__all__ = ["needs_grad", "rasterize_inference", "release_buffers", "supports"]

@@ -80,9 +80,12 @@ def cull(means, log_scales, logits, slots, amat, anorm2, w2c, cam, logit_min, ke
         px = w2c[0, 0] * x + w2c[0, 1] * y + w2c[0, 2] * z + w2c[0, 3]
         py = w2c[1, 0] * x + w2c[1, 1] * y + w2c[1, 2] * z + w2c[1, 3]
         iz = 1.0 / pz
+        mx, my = fx * px * iz + cx, fy * py * iz + cy
+        if 0.0 <= mx <= w and 0.0 <= my <= h:  # centred on screen: kept without the bound
+            keep[i] = 1
+            continue
         ls = max(log_scales[i, 0], max(log_scales[i, 1], log_scales[i, 2]))
         s2 = math.exp(2.0 * ls) * (anorm2[s] if s >= 0 else 1.0)
-        mx, my = fx * px * iz + cx, fy * py * iz + cy
         ex = math.sqrt(LEVEL_MAX * ((fx * iz * kx) ** 2 * s2 + EPS2D)) + 1.0
         ey = math.sqrt(LEVEL_MAX * ((fy * iz * ky) ** 2 * s2 + EPS2D)) + 1.0
         if mx + ex < 0.5 or mx - ex > w - 0.5 or my + ey < 0.5 or my - ey > h - 0.5:
@@ -190,36 +193,73 @@ def project(idx, means, quats, log_scales, logits, sh, deg, colors, feats, slots
             values[j, 4 + c] = feats[i, c]
 
 
-@njit(cache=True)
-def radix_argsort(keys):
+@njit(parallel=True, cache=True)
+def compact(mask, n_parts, out):
+    """np.flatnonzero(mask) (int64, ascending) into the start of ``out``
+    (at least as long as ``mask``), ``n_parts`` slices at once; returns its length."""
+    n = mask.shape[0]
+    step = (n + n_parts - 1) // n_parts
+    counts = np.zeros(n_parts + 1, np.int64)
+    for p in prange(n_parts):
+        c = 0
+        for i in range(p * step, min(n, (p + 1) * step)):
+            c += mask[i] != 0
+        counts[p + 1] = c
+    for p in range(n_parts):
+        counts[p + 1] += counts[p]
+    for p in prange(n_parts):
+        at = counts[p]
+        for i in range(p * step, min(n, (p + 1) * step)):
+            if mask[i] != 0:
+                out[at] = i
+                at += 1
+    return counts[n_parts]
+
+
+@njit(parallel=True, cache=True)
+def radix_argsort(keys, n_parts, order, tmp, k_cur, k_tmp):
     """Stable argsort of uint32 ``keys`` (the bits of positive float32
-    depths, ordered as the floats): three passes of 11 bits, the keys moved
-    with their indices (no gather of the keys)."""
+    depths, ordered as the floats): three passes of 11 bits, each counted
+    and scattered by ``n_parts`` slices in parallel (slice p's items of a
+    digit after slice p-1's: stable), the keys moved with their indices.
+    order, tmp (int64), k_cur, k_tmp (uint32): work buffers of len(keys);
+    the result is in ``order`` (three passes: it ends in the other buffer, copied back)."""
     n = keys.shape[0]
-    order, tmp = np.arange(n).astype(np.int64), np.empty(n, np.int64)
-    k_cur, k_tmp = keys.copy(), np.empty(n, keys.dtype)
-    count = np.empty(2049, np.int64)
+    for i in prange(n):
+        order[i] = i
+        k_cur[i] = keys[i]
+    res = order
+    step = (n + n_parts - 1) // n_parts
+    count = np.empty((n_parts, 2048), np.int64)
     for shift in (0, 11, 22):
-        count[:] = 0
-        for i in range(n):
-            count[((k_cur[i] >> shift) & 2047) + 1] += 1
-        for b in range(2048):
-            count[b + 1] += count[b]
-        for i in range(n):
-            d = (k_cur[i] >> shift) & 2047
-            at = count[d]
-            tmp[at] = order[i]
-            k_tmp[at] = k_cur[i]
-            count[d] = at + 1
+        for p in prange(n_parts):
+            count[p, :] = 0
+            for i in range(p * step, min(n, (p + 1) * step)):
+                count[p, (k_cur[i] >> shift) & 2047] += 1
+        at = 0
+        for d in range(2048):
+            for p in range(n_parts):
+                c = count[p, d]
+                count[p, d] = at
+                at += c
+        for p in prange(n_parts):
+            for i in range(p * step, min(n, (p + 1) * step)):
+                d = (k_cur[i] >> shift) & 2047
+                q = count[p, d]
+                tmp[q] = order[i]
+                k_tmp[q] = k_cur[i]
+                count[p, d] = q + 1
         order, tmp = tmp, order
         k_cur, k_tmp = k_tmp, k_cur
-    return order
+    for i in prange(n):
+        res[i] = order[i]
 
 
 @njit(parallel=True, cache=True)
 def gather_sorted(order, params, box, values, params_s, box_s, values_s):
-    """Rows of ``order`` (front to back) packed contiguously: the blend reads
-    each tile's Gaussians in increasing memory order."""
+    """Rows of ``order`` (front to back) packed contiguously: the binning
+    then reads them in order (reading them through ``order`` in both of its
+    passes took twice as long)."""
     for r in prange(order.shape[0]):
         g = order[r]
         for k in range(6):
@@ -231,13 +271,12 @@ def gather_sorted(order, params, box, values, params_s, box_s, values_s):
 
 
 @njit(parallel=True, cache=True)
-def bin_tiles(params, box, values, tiles_x, n_tiles, tile, n_parts):
-    """Counting sort of the (tile, depth rank) pairs, ``n_parts`` slices of
-    the depth order counted and filled in parallel: tile_start (T + 1,) and
-    one record per pair, each tile's in depth order: screen mean, conic,
-    opacity, box (x0, y0, x1, y1), values. The blend then reads each tile's
-    Gaussians as one contiguous run (gathering them there was most of its time)."""
-    n, n_ch = box.shape[0], values.shape[1]
+def bin_count(box, tiles_x, n_tiles, tile, n_parts):
+    """The counting sort's first half: tile_start (T + 1,) of the (tile,
+    depth rank) pairs of the Gaussians ``box`` (front to back), and where
+    slice p of that order writes its first pair of each tile (slices after
+    one another: each tile's pairs stay in depth order)."""
+    n = box.shape[0]
     counts = np.zeros((n_parts, n_tiles), np.int64)
     step = (n + n_parts - 1) // n_parts
     for p in prange(n_parts):
@@ -254,7 +293,17 @@ def bin_tiles(params, box, values, tiles_x, n_tiles, tile, n_parts):
             fill[p, t] = at
             at += counts[p, t]
     tile_start[n_tiles] = at
-    rec = np.empty((at, 10 + n_ch), params.dtype)
+    return tile_start, fill
+
+
+@njit(parallel=True, cache=True)
+def bin_fill(params, box, values, tiles_x, tile, fill, rec):
+    """The second half: one record per pair, each tile's in depth order:
+    screen mean, conic, opacity, box (x0, y0, x1, y1), values. The blend
+    then reads each tile's Gaussians as one contiguous run (gathering them
+    there was most of its time)."""
+    n, n_ch, n_parts = box.shape[0], values.shape[1], fill.shape[0]
+    step = (n + n_parts - 1) // n_parts
     for p in prange(n_parts):
         for r in range(p * step, min(n, (p + 1) * step)):
             for ty in range(box[r, 1] // tile, box[r, 3] // tile + 1):
@@ -268,7 +317,6 @@ def bin_tiles(params, box, values, tiles_x, n_tiles, tile, n_parts):
                     for c in range(n_ch):
                         rec[q, 10 + c] = values[r, c]
                     fill[p, t] = q + 1
-    return tile_start, rec
 
 
 @njit(parallel=True, cache=True, error_model="numpy")
@@ -326,4 +374,4 @@ def blend(rec, tile_start, schedule, n_workers, width, height, tiles_x, tile, ba
                     alpha_out[py, px] = 1.0 - trans[li]
 
 
-__all__ = ["bin_tiles", "blend", "cull", "gather_sorted", "project", "radix_argsort"]
+__all__ = ["bin_count", "bin_fill", "blend", "compact", "cull", "gather_sorted", "project", "radix_argsort"]
