@@ -23,12 +23,14 @@ from .cluster import ClusterLost, ClusterWatch, dask_client
 from fpgs_flow.os_failures import describe_error
 from .lock import WorkspaceLock, mark_workspace
 from .remote_lock import RemoteWorkspaceLock, mark_remote_workspace
+from .shipping import Shipper
+from .task_spec import task_spec
 from .pipeline_model import MAX_RETRIES, MAX_WORKERS, Pipeline, ResolvedStage, publisher_of
-from .plan import Planner, Task, task_dataset
+from .plan import Planner, Task
 from .publish import publish_results
 from .runrecord import RunRecord
 from .task_states import TaskStatus
-from .task import PROGRESS_TOPIC, TaskSpec, execute_task
+from .task import PROGRESS_TOPIC, execute_task
 
 log = logging.getLogger("fpgs_flow.engine")
 
@@ -196,6 +198,9 @@ class _Runner:
         self.client: Any = None
         self.ac: Any = None
         self.watch: ClusterWatch | None = None
+        #: an object-store workspace's workers see none of this machine's files: they are shipped
+        self.shipper = None if p.remote is None else Shipper(
+            p.remote, planner.fingerprints, p.workspace / "cache" / "shipped.json")
 
     # -- client, lazily: an all-cached run never starts dask ------------------
 
@@ -253,26 +258,12 @@ class _Runner:
                 return f"{pub} failed, so its {d} partitions are unknown"
         return None
 
-    def _spec(self, t: Task, s: ResolvedStage) -> TaskSpec:
-        return TaskSpec(
-            task_id=t.id, stage=t.stage, stage_type=s.type.name, plugins=list(self.p.plugins),
-            base=str(self.p.path.parent), params=s.params.model_dump(mode="python"), partition=t.partition,
-            inputs={k: ({lk: str(lv) for lk, lv in v.items()} if isinstance(v, dict) else str(v)) for k, v in t.inputs.items()},
-            key=t.key, identity=t.identity, artifact_dir=str(t.artifact_dir), outputs=list(s.type.outputs),
-            dataset=task_dataset(self.p, s, t.partition), partition_files={k: [str(x) for x in v] for k, v in t.partition_files.items()},
-            num_threads=self.opts.threads, share_threads=self.opts.share_threads, force=t.stage in self.opts.force,
-            fence=self.fence,
-            storage=None if self.p.remote is None else {"url": self.p.remote.url, "options": self.p.remote.options},
-            sources={k: {"ref": str(r), "output": r.output, "outputs": dict(self.p.stage(r.stage).type.output_kinds),
-                         "optional": list(self.p.stage(r.stage).type.optional_outputs)}
-                     for k, r in s.inputs.items()},
-        )
-
     def _submit(self, t: Task, s: ResolvedStage) -> None:
         self._ensure_client()
         deps = [self.futures[d] for d in t.deps if d in self.futures]
         dask_key = f"{t.stage}-{t.label}-{t.key[:12]}-{self.record.run_id}"
-        fut = self.client.submit(execute_task, self._spec(t, s), *deps, key=dask_key, retries=self.opts.retries, pure=False)
+        spec = task_spec(self.p, s, t, self.opts, fence=self.fence, shipper=self.shipper)
+        fut = self.client.submit(execute_task, spec, *deps, key=dask_key, retries=self.opts.retries, pure=False)
         self.futures[t.id] = fut
         self.key_to_id[dask_key] = t.id
         self.ac.add(fut)
@@ -290,6 +281,8 @@ class _Runner:
             self._classify()
         finally:
             self._close_client()
+            if self.shipper is not None:
+                self.shipper.save()
 
     def _schedule(self, pending: list[ResolvedStage]) -> None:
         while True:

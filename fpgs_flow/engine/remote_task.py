@@ -18,6 +18,8 @@ from .hooks import run_before_task
 from .objectstore import Location
 from .remote_artifacts import RemoteArtifactStore, fetch_inputs
 from .remote_lock import holds
+from .shipping import receive
+from .worker_paths import map_paths
 from .stage import StageError
 
 #: where a process keeps the artifacts it fetched and its scratch folders
@@ -50,6 +52,10 @@ def execute_remote_task(spec: Any, st: Any, run_into: Callable[..., dict[str, An
             return {"task": spec.task_id, "status": "cached", "published": meta.get("published", {}), "seconds": 0.0}
     run_before_task(spec)
     cache = worker_cache()
+    if spec.shipped:  # the client's dataset folder and partition files, laid out in this worker's cache
+        pairs = sorted(receive(spec.shipped, workspace, cache), key=lambda p: -len(p[0]))
+        spec = dataclasses.replace(spec, dataset=map_paths(spec.dataset, pairs),
+                                   partition_files=map_paths(spec.partition_files, pairs))
     inputs, downloaded = fetch_inputs(spec.inputs, store.root, cache)
     tmp = cache / "scratch" / f"{spec.stage}-{spec.key[:12]}-{uuid.uuid4().hex[:8]}"
     tmp.mkdir(parents=True)

@@ -139,7 +139,13 @@ def run_alive(workspace: Path | Location, record: dict[str, Any]) -> bool:
     """Whether the run of an unfinished ``record`` may still be going: the
     workspace's lock file names its token, and the holder's process exists
     (on this host) or holds the lock (on another). A released lock leaves the
-    file empty; a killed run leaves its token but no process."""
+    file empty; a killed run leaves its token but no process. On an object
+    store: the lock object names its token and its heartbeat is fresh."""
+    if isinstance(workspace, Location):
+        try:
+            return lock_alive(workspace, record.get("lock"))
+        except obj.StoreError:
+            return False
     lock = Path(workspace) / ".lock"
     try:
         info = json.loads(lock.read_text() or "{}")

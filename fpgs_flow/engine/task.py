@@ -58,6 +58,8 @@ class TaskSpec:
     #: {"url", "options"} of an object-store workspace (engine/remote_task.py);
     #: None for a workspace on a (shared) disk
     storage: dict[str, Any] | None = None
+    #: the client's files this task reads, shipped through that store (engine/shipping.py)
+    shipped: dict[str, Any] | None = None
 
 
 def _emit_progress(task_id: str, fraction: float, message: str) -> None:

@@ -14,7 +14,7 @@ import time
 from pathlib import Path
 
 import pytest
-from support.dask_cluster import local_dask
+from support.dask_cluster import can_hide_folders, local_dask
 from support.engine_pipelines import REPO, artifact_digests, executed, make_pipeline
 from support.s3_server import SECRET_KEY, s3_server
 
@@ -68,16 +68,27 @@ def test_workers_sharing_no_folder_build_the_same_artifacts_as_a_local_run(s3, t
         dirs.append(d)
     env = {k: v for k, v in os.environ.items() if k != "FPGS_FLOW_CACHE"}
     env["PYTHONPATH"] = os.pathsep.join([str(REPO), str(dirs[0])])
-    with local_dask(tmp_path, env, n_workers=2, worker_dirs=dirs) as cluster:
+    # the workers see the client's project (its style images) and cache as empty folders, where the machine allows
+    hide = [path.parent, cache] if can_hide_folders() else None
+    cache.mkdir(parents=True, exist_ok=True)
+    with local_dask(tmp_path, env, n_workers=2, worker_dirs=dirs, hide=hide) as cluster:
+        if hide:
+            from distributed import Client
+
+            with Client(cluster.address) as c:
+                seen = c.run(os.listdir, str(path.parent))
+                assert len(seen) == 2 and all(v == [] for v in seen.values()), seen
         res = run_pipeline(load_pipeline(path), address=cluster.address)
         assert res.ok, res.errors
         assert len(executed(res)) == 7
         again = run_pipeline(load_pipeline(path), address=cluster.address)
         assert executed(again) == [] and again.ok
     assert remote_digests(s3, "city") == artifact_digests(path.parent / "ws")
-    # the workers fetched what their tasks read into their own folders
+    # the workers fetched what their tasks read into their own folders: artifacts, and the style images shipped
     fetched = [p for d in dirs for p in d.rglob("fpgs-flow-cache/artifacts/*/*/*/_meta.json")]
     assert fetched, "no worker fetched an input into its own cache"
+    styles = {p.read_bytes() for d in dirs for p in d.rglob("fpgs-flow-cache/files/*/*.png")}
+    assert styles == {b"red-image", b"blue-image-data"}
     # the client's disk holds the memo folder only: no artifact, lock or record
     assert not list(cache.rglob("_meta.json")) and not list(cache.rglob("*.lock"))
     fs = s3.fs()
@@ -213,3 +224,83 @@ def test_publish_copies_from_a_remote_workspace_to_a_local_folder(s3, tmp_path, 
     (path.parent / "out/blue").write_text("the user's")
     again = run_pipeline(load_pipeline(path, workspace=url), workers=0)
     assert executed(again) == [] and (path.parent / "out/blue").read_text() == "the user's"
+
+
+BIG_PLUGIN = '''
+from fpgs_flow.engine import StageParams, stage
+
+
+class BigParams(StageParams):
+    files: int = 120
+    size: int = 250_000
+
+
+@stage("t_big", version="1", params=BigParams, inputs=["total"], outputs=["store"])
+def t_big(ctx):
+    """A store of many chunks (deterministic bytes), slow enough to upload to be caught at it."""
+    import hashlib
+
+    folder = ctx.output("store")
+    folder.mkdir()
+    seed = (ctx.inputs["total"] / "total.json").read_bytes()
+    for i in range(ctx.params.files):
+        block = hashlib.sha256(seed + str(i).encode()).digest()
+        (folder / f"c{i:04d}").write_bytes(block * (ctx.params.size // len(block)))
+'''
+BIG_STAGE = "  - name: big\n    uses: t_big\n    inputs: {total: merge}\n"
+
+
+def test_a_worker_killed_while_uploading_leaves_nothing_that_status_takes_as_done(s3, tmp_path, cache):
+    import threading
+
+    from support.engine_pipelines import make_extended_pipeline
+
+    from fpgs_flow.engine.workspace_contents import pipeline_status
+
+    path = make_extended_pipeline(tmp_path / "project", "big_stages", BIG_PLUGIN, BIG_STAGE)
+    assert run_pipeline(load_pipeline(path), workers=0).ok
+    expected = artifact_digests(path.parent / "ws")
+    url = f"s3://{s3.bucket}/killed"
+    fs = s3.fs()
+    prefix = f"{s3.bucket}/killed/artifacts/big"
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(REPO), str(path.parent)]))
+    env.pop("FPGS_FLOW_CACHE", None)
+    with local_dask(tmp_path, env, n_workers=2) as cluster:
+        from distributed import Client
+
+        box: dict = {}
+        runner = threading.Thread(target=lambda: box.update(res=run_pipeline(load_pipeline(path, workspace=url),
+                                                                             address=cluster.address)))
+        runner.start()
+        killed, states = False, []
+        with Client(cluster.address) as c:
+            while runner.is_alive():
+                names = fs.find(prefix) if fs.exists(prefix) else []
+                fs.invalidate_cache()
+                row = next((r for r in pipeline_status(load_pipeline(path, workspace=url)) if r.stage == "big"), None)
+                committed = any(n.endswith("_meta.json") for n in names)
+                states.append((row.state if row else None, committed))
+                if row is not None and row.state in ("done", "cached"):
+                    # listed as built only once committed, and then whole
+                    meta = RemoteArtifactStore(Location(url)).previous("big", "_")
+                    assert meta is not None and len(meta["outputs_files"]) == 120
+                if not killed and not committed and len([n for n in names if "/a-" in n]) >= 5:
+                    busy = [w for w, keys in c.processing().items() if any(str(k).startswith("big-") for k in keys)]
+                    pids = c.run(os.getpid, workers=busy)
+                    for pid in pids.values():
+                        os.kill(pid, 9)  # mid-upload: some of the attempt's objects are there, no commit record
+                    killed = True
+                time.sleep(0.05)
+        runner.join()
+    assert killed, "the upload finished before it could be interrupted"
+    res = box["res"]
+    if not res.ok:  # the run may have ended with the worker; resume builds what is missing
+        with local_dask(tmp_path, env, n_workers=1) as cluster:
+            res = run_pipeline(load_pipeline(path, workspace=url), address=cluster.address, mode="resume")
+    assert res.ok, res.errors
+    assert remote_digests(s3, "killed") == expected
+    out = subprocess.run(FPGS + ["verify", str(path), "--workspace", url], capture_output=True, text=True)
+    assert out.returncode == 0, out.stdout + out.stderr
+    # the killed attempt's objects are gone: one attempt is left
+    attempts = {n.split("/")[6] for n in fs.find(prefix) if "/a-" in n}
+    assert len(attempts) == 1

@@ -41,11 +41,27 @@ class LocalDask:
                 pr.wait(timeout=10)
 
 
-def start_local_dask(cwd: Path, env: dict[str, str], n_workers: int = 1, worker_dirs: list[Path] | None = None) -> LocalDask:
+def can_hide_folders() -> bool:
+    """Whether this machine lets a process see an empty folder where the
+    others see files (a private mount namespace: root, or user namespaces)."""
+    probe = subprocess.run(["unshare", "--mount", "--propagation", "private", "true"], capture_output=True)
+    return probe.returncode == 0
+
+
+def _hiding(folders: list[Path], command: list[str]) -> list[str]:
+    """``command`` run where each of ``folders`` is an empty tmpfs: a worker
+    that cannot see the client's files, as on another machine."""
+    mounts = " && ".join(f"mount -t tmpfs none '{f}'" for f in folders)
+    return ["unshare", "--mount", "--propagation", "private", "sh", "-c", f'{mounts} && exec "$@"', "sh", *command]
+
+
+def start_local_dask(cwd: Path, env: dict[str, str], n_workers: int = 1, worker_dirs: list[Path] | None = None,
+                     hide: list[Path] | None = None) -> LocalDask:
     """Start a scheduler and ``n_workers`` single-threaded workers without
     nannies (so killing one kills it); returns once they are all connected.
     ``worker_dirs``: a folder of its own for each worker (its cwd and its
-    dask local directory), for workers that share no folder with the client."""
+    dask local directory), for workers that share no folder with the client;
+    ``hide``: folders the workers see empty (:func:`can_hide_folders`)."""
     port = free_port()
     address = f"tcp://127.0.0.1:{port}"
     quiet = {"env": env, "cwd": cwd, "stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL}
@@ -54,9 +70,8 @@ def start_local_dask(cwd: Path, env: dict[str, str], n_workers: int = 1, worker_
         for i in range(n_workers):
             own = {} if worker_dirs is None else {"cwd": worker_dirs[i]}
             local = [] if worker_dirs is None else ["--local-directory", str(worker_dirs[i])]
-            cluster.workers.append(subprocess.Popen(
-                [str(BIN / "dask"), "worker", address, "--nthreads", "1", "--no-nanny", *local, *LOOPBACK_ONLY],
-                **{**quiet, **own}))
+            command = [str(BIN / "dask"), "worker", address, "--nthreads", "1", "--no-nanny", *local, *LOOPBACK_ONLY]
+            cluster.workers.append(subprocess.Popen(_hiding(hide, command) if hide else command, **{**quiet, **own}))
         from distributed import Client
 
         with Client(address, timeout="30s") as c:
@@ -68,8 +83,9 @@ def start_local_dask(cwd: Path, env: dict[str, str], n_workers: int = 1, worker_
 
 
 @contextlib.contextmanager
-def local_dask(cwd: Path, env: dict[str, str], n_workers: int = 1, worker_dirs: list[Path] | None = None) -> Iterator[LocalDask]:
-    cluster = start_local_dask(cwd, env, n_workers, worker_dirs)
+def local_dask(cwd: Path, env: dict[str, str], n_workers: int = 1, worker_dirs: list[Path] | None = None,
+               hide: list[Path] | None = None) -> Iterator[LocalDask]:
+    cluster = start_local_dask(cwd, env, n_workers, worker_dirs, hide)
     try:
         yield cluster
     finally:

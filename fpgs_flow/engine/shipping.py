@@ -1,0 +1,159 @@
+"""The client's files that a task reads outside the workspace (the dataset's
+folder, its partition's files such as style images), shipped through an
+object-store workspace to workers that cannot see the client's disk.
+
+The client uploads each file once, by content (``inputs/<sha256>``; a file
+already there is not sent again, and a memo in the client's own folder spares
+the question on the next run). A task's spec then names, for each client
+path, the digests of the files under it. The worker fetches each digest
+once into its cache, checks it, and lays the files out again under a folder
+of its own, to which the task's paths are mapped (:mod:`.worker_paths`).
+Which values are paths is not the engine's business: every absolute path in
+the dataset facts and the partition files that exists on the client is
+shipped, as what it is (a folder or a file).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import uuid
+from pathlib import Path
+from typing import Any
+
+from . import objectstore as obj
+from .hashing import FingerprintCache, file_sha256
+from .objectstore import Location
+
+INPUTS = "inputs"
+
+
+class Shipper:
+    """The client's side: what has been sent to one workspace, remembered in
+    ``memo`` (a JSON list of digests in the client's folder)."""
+
+    def __init__(self, workspace: Location, fingerprints: FingerprintCache, memo: Path):
+        self.inputs = workspace.child(INPUTS)
+        self.fingerprints = fingerprints
+        self.memo = memo
+        try:
+            self._sent: set[str] = set(json.loads(memo.read_text()))
+        except (OSError, ValueError, TypeError):
+            self._sent = set()
+        self.uploaded_bytes = 0
+
+    def _send(self, path: Path) -> str:
+        sha = self.fingerprints.digest(path)
+        if sha not in self._sent:
+            target = self.inputs / sha
+            if obj.etag(target) is None:
+                self.uploaded_bytes += _upload(path, target)
+            self._sent.add(sha)
+        return sha
+
+    def ship(self, *values: Any) -> dict[str, dict[str, Any]]:
+        """{"trees": {client folder: {relative path: digest}}, "files":
+        {client file: digest}} for every existing absolute path in ``values``
+        (nested dicts and lists), uploading what the store lacks."""
+        trees: dict[str, dict[str, str]] = {}
+        files: dict[str, str] = {}
+        for text in sorted(set(_absolute_paths(values))):
+            path = Path(text)
+            if path.is_dir():
+                if text not in trees:
+                    trees[text] = {rel: self._send(path / rel) for rel in _files_under(path)}
+            elif path.is_file():
+                files[text] = self._send(path)
+        return {"trees": trees, "files": files}
+
+    def save(self) -> None:
+        try:
+            self.memo.parent.mkdir(parents=True, exist_ok=True)
+            tmp = self.memo.with_name(f".{self.memo.name}.{os.getpid()}")
+            tmp.write_text(json.dumps(sorted(self._sent)))
+            os.replace(tmp, self.memo)
+        except OSError:
+            pass  # a memo only: the next run asks the store again
+
+
+def _upload(path: Path, target: Location) -> int:
+    try:
+        target.fs().put_file(str(path), target.path)
+    except Exception as exc:
+        raise obj.store_failure(target, exc) from None
+    return path.stat().st_size
+
+
+def _absolute_paths(value: Any) -> list[str]:
+    if isinstance(value, (str, Path)):
+        text = str(value)
+        return [text] if os.path.isabs(text) and not obj.is_url(text) and os.path.exists(text) else []
+    if isinstance(value, dict):
+        return [p for v in value.values() for p in _absolute_paths(v)]
+    if isinstance(value, (list, tuple)):
+        return [p for v in value for p in _absolute_paths(v)]
+    return []
+
+
+def _files_under(root: Path) -> list[str]:
+    out = []
+    for dirpath, _dirs, names in os.walk(root, followlinks=True):
+        for name in names:
+            out.append((Path(dirpath) / name).relative_to(root).as_posix())
+    return sorted(out)
+
+
+# -- the worker's side ------------------------------------------------------------
+
+
+def _blob(inputs: Location, sha: str, cache: Path) -> Path:
+    """The shipped file ``sha`` in this worker's cache, fetched and checked once."""
+    path = cache / INPUTS / sha
+    if path.is_file():
+        return path
+    obj.download_file(inputs / sha, path)
+    if file_sha256(path) != sha:
+        path.unlink(missing_ok=True)
+        raise obj.StoreError(f"{(inputs / sha).url}: its content does not match its name (a damaged upload)")
+    return path
+
+
+def _lay_out(dest: Path, listing: dict[str, str], inputs: Location, cache: Path) -> Path:
+    """The files of ``listing`` under ``dest`` (hard links to the cache), made once."""
+    if (dest / ".complete").is_file():
+        return dest
+    tmp = dest.with_name(f".{dest.name}.part-{uuid.uuid4().hex[:6]}")
+    try:
+        for rel, sha in sorted(listing.items()):
+            blob = _blob(inputs, sha, cache)
+            (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
+            try:
+                os.link(blob, tmp / rel)
+            except OSError:  # another filesystem: a copy
+                shutil.copyfile(blob, tmp / rel)
+        tmp.mkdir(parents=True, exist_ok=True)
+        (tmp / ".complete").write_text("")
+        try:
+            os.replace(tmp, dest)
+        except OSError:  # laid out by another task of this worker meanwhile
+            if not (dest / ".complete").is_file():
+                raise
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return dest
+
+
+def receive(shipped: dict[str, dict[str, Any]], workspace: Location, cache: Path) -> list[tuple[str, str]]:
+    """Fetch what a task was shipped; the (client path, worker path) pairs
+    its paths are to be mapped by."""
+    inputs = workspace.child(INPUTS)
+    pairs = []
+    for client, listing in sorted(shipped.get("trees", {}).items()):
+        name = hashlib.sha256(json.dumps(sorted(listing.items())).encode()).hexdigest()[:16]
+        pairs.append((client, str(_lay_out(cache / "trees" / name, listing, inputs, cache))))
+    for client, sha in sorted(shipped.get("files", {}).items()):
+        folder = _lay_out(cache / "files" / sha, {Path(client).name: sha}, inputs, cache)
+        pairs.append((client, str(folder / Path(client).name)))
+    return pairs
