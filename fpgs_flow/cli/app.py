@@ -184,11 +184,13 @@ def status(
 
     colours = {"done": "green", "cached": "cyan", "failed": "red", "missing": "yellow", "waiting": "magenta"}
     table = Table(title=f"{pipeline}")
-    for col in ("stage", "partition", "state", "seconds", "detail"):
+    moved = any(r.transfer for r in rows)  # an object-store workspace: the bytes each task moved
+    for col in ("stage", "partition", "state", "seconds", *(("up MB", "down MB") if moved else ()), "detail"):
         table.add_column(col)
     for r in rows:
         secs = f"{r.seconds:.2f}" if r.seconds is not None else ""
-        table.add_row(r.stage, r.partition, f"[{colours[r.state]}]{r.state}[/]", secs, r.detail)
+        mb = [f"{(r.transfer or {}).get(k, 0) / 1e6:.2f}" if r.transfer else "" for k in ("uploaded_bytes", "downloaded_bytes")]
+        table.add_row(r.stage, r.partition, f"[{colours[r.state]}]{r.state}[/]", secs, *(mb if moved else ()), r.detail)
     Console().print(table)
 
 
@@ -215,6 +217,7 @@ def verify(pipeline: Path = PIPELINE_ARG, workspace: str = WORKSPACE, verbose: b
 def clean(
     pipeline: Path = PIPELINE_ARG,
     all_: bool = typer.Option(False, "--all", help="delete every artifact, not only unused ones"),
+    workspace: str = WORKSPACE,
     verbose: bool = VERBOSE,
 ) -> None:
     """Delete artifacts the pipeline no longer uses (or all with --all); only in a workspace that carries fpgs-flow's marker."""
@@ -222,7 +225,12 @@ def clean(
     from fpgs_flow.engine.workspace_contents import CleanResult, clean_workspace, require_marked_workspace
 
     def go():
-        p = _load(pipeline)
+        p = _load(pipeline, workspace=workspace)
+        if p.remote is not None:  # the marker is checked, and the lock taken, on the store
+            from fpgs_flow.engine.remote_lock import RemoteWorkspaceLock
+
+            with RemoteWorkspaceLock(p.remote):
+                return clean_workspace(p, everything=all_)
         if not p.workspace.is_dir():
             return CleanResult()
         require_marked_workspace(p.workspace)  # before the lock: it writes .lock into the folder

@@ -10,7 +10,8 @@ once into its cache, checks it, and lays the files out again under a folder
 of its own, to which the task's paths are mapped (:mod:`.worker_paths`).
 Which values are paths is not the engine's business: every absolute path in
 the dataset facts and the partition files that exists on the client is
-shipped, as what it is (a folder or a file).
+shipped, with the files the stage says it reads beside them or outside the
+project: a folder whole, files together under their common folder.
 """
 
 from __future__ import annotations
@@ -53,20 +54,27 @@ class Shipper:
             self._sent.add(sha)
         return sha
 
-    def ship(self, *values: Any) -> dict[str, dict[str, Any]]:
-        """{"trees": {client folder: {relative path: digest}}, "files":
-        {client file: digest}} for every existing absolute path in ``values``
-        (nested dicts and lists), uploading what the store lacks."""
+    def ship(self, *values: Any, companions: tuple[str, ...] = ()) -> dict[str, dict[str, Any]]:
+        """{"trees": {client folder: {relative path: digest}}} for every
+        existing absolute path in ``values`` (nested dicts and lists),
+        uploading what the store lacks. A folder is shipped whole; the files
+        (and their ``companions``, the files a stage reads beside them) go
+        together in one tree under their common folder, so that a stage that
+        looks beside a file finds its neighbours where it looks."""
         trees: dict[str, dict[str, str]] = {}
-        files: dict[str, str] = {}
-        for text in sorted(set(_absolute_paths(values))):
+        loose: set[str] = set()
+        for text in sorted(set(_absolute_paths(values)) | {str(c) for c in companions if os.path.exists(c)}):
             path = Path(text)
             if path.is_dir():
                 if text not in trees:
                     trees[text] = {rel: self._send(path / rel) for rel in _files_under(path)}
             elif path.is_file():
-                files[text] = self._send(path)
-        return {"trees": trees, "files": files}
+                loose.add(text)
+        if loose:
+            top = os.path.commonpath([os.path.dirname(f) for f in loose])
+            listing = {os.path.relpath(f, top): self._send(Path(f)) for f in sorted(loose)}
+            trees[top] = {**trees.get(top, {}), **listing}
+        return {"trees": trees}
 
     def save(self) -> None:
         try:
@@ -153,7 +161,4 @@ def receive(shipped: dict[str, dict[str, Any]], workspace: Location, cache: Path
     for client, listing in sorted(shipped.get("trees", {}).items()):
         name = hashlib.sha256(json.dumps(sorted(listing.items())).encode()).hexdigest()[:16]
         pairs.append((client, str(_lay_out(cache / "trees" / name, listing, inputs, cache))))
-    for client, sha in sorted(shipped.get("files", {}).items()):
-        folder = _lay_out(cache / "files" / sha, {Path(client).name: sha}, inputs, cache)
-        pairs.append((client, str(folder / Path(client).name)))
     return pairs

@@ -4,11 +4,27 @@ store and the shipped files of an object-store workspace)."""
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
 from .pipeline_model import Pipeline, ResolvedStage
 from .plan import Task, task_dataset
 from .task import TaskSpec
+
+
+def _read_beside(s: ResolvedStage, t: Task, dataset: Any) -> tuple[str, ...]:
+    """The files a task reads that its spec does not name: those beside its
+    partition files (a reference's label map) and its external inputs (the
+    paths its key hashes)."""
+    out = []
+    if s.type.companions is not None:
+        out += [str(c) for group in t.partition_files.values() for f in group for c in s.type.companions(Path(f))]
+    if s.type.external_inputs is not None:
+        got = s.type.external_inputs(s.params, dataset, t.partition)
+        if not isinstance(got, Mapping):  # a mapping names files by name (weights): each worker has its own
+            out += [str(q) for q in got]
+    return tuple(out)
 
 
 def task_spec(p: Pipeline, s: ResolvedStage, t: Task, opts: Any, *, fence: str | None, shipper: Any = None) -> TaskSpec:
@@ -25,7 +41,7 @@ def task_spec(p: Pipeline, s: ResolvedStage, t: Task, opts: Any, *, fence: str |
         num_threads=opts.threads, share_threads=opts.share_threads, force=t.stage in opts.force,
         fence=fence,
         storage=None if p.remote is None else {"url": p.remote.url, "options": p.remote.options},
-        shipped=None if shipper is None else shipper.ship(dataset, files),
+        shipped=None if shipper is None else shipper.ship(dataset, files, companions=_read_beside(s, t, dataset)),
         sources={k: {"ref": str(r), "output": r.output, "outputs": dict(p.stage(r.stage).type.output_kinds),
                      "optional": list(p.stage(r.stage).type.optional_outputs)}
                  for k, r in s.inputs.items()},

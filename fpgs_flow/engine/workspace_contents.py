@@ -25,6 +25,8 @@ class StatusRow:
     seconds: float | None = None
     key: str | None = None
     detail: str = ""
+    #: bytes the task moved through an object-store workspace ({"uploaded_bytes", "downloaded_bytes"})
+    transfer: dict[str, int] | None = None
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -49,7 +51,8 @@ def pipeline_status(p: Pipeline) -> list[StatusRow]:
             if t.cached:
                 built_now = entry.get("status") == TaskStatus.EXECUTED and entry.get("key") == t.key
                 state = RowState.DONE if built_now else RowState.CACHED
-                rows.append(StatusRow(s.name, t.label, state, t.cached_meta.get("seconds"), t.key))
+                rows.append(StatusRow(s.name, t.label, state, t.cached_meta.get("seconds"), t.key,
+                                      transfer=t.cached_meta.get("transfer")))
             elif entry.get("status") == TaskStatus.FAILED and entry.get("key") == t.key:
                 rows.append(StatusRow(s.name, t.label, RowState.FAILED, None, t.key, entry.get("error", "")))
             else:
@@ -77,6 +80,8 @@ def clean_workspace(p: Pipeline, everything: bool = False) -> CleanResult:
     not list, or a run's ``.tmp-`` / ``.old-`` folder. Anything else under
     ``artifacts/`` is kept and reported."""
     res = CleanResult()
+    if p.remote is not None:
+        return _clean_remote(p, everything)
     if not p.workspace.is_dir():
         return res
     require_marked_workspace(p.workspace)
@@ -124,6 +129,47 @@ def clean_workspace(p: Pipeline, everything: bool = False) -> CleanResult:
         _remove_if_empty(stage_dir)
     if everything:
         _remove_if_empty(root)
+    return res
+
+
+def _clean_remote(p: Pipeline, everything: bool) -> CleanResult:
+    """:func:`clean_workspace` on an object store: one listing of the
+    artifacts; an unused one loses its commit record first, then its
+    objects. Objects outside the layout are kept and reported."""
+    from . import objectstore as obj
+    from .remote_artifacts import ATTEMPT_PREFIX
+
+    assert p.remote is not None
+    if obj.read_json(p.remote / WORKSPACE_MARKER) is None:
+        raise PipelineError(f"workspace {p.remote.url} has no {WORKSPACE_MARKER} marker, so clean deletes nothing there")
+    planner = Planner(p)
+    res = CleanResult(removed=planner.store.remove_incomplete())
+    keep: dict[str, set[str]] = {}
+    for s in p.stages if not everything else ():
+        if not planner.can_expand(s):
+            keep[s.name] = {"*"}  # partitions unknown: keep what is there
+        else:
+            keep[s.name] = {t.artifact_dir.url for t in planner.expand(s)}
+    root = planner.store.root
+    base = root.path.rstrip("/")
+    try:
+        names = root.fs().find(base)
+    except Exception as exc:
+        raise obj.store_failure(root, exc) from None
+    artifacts: set[str] = set()
+    for name in names:
+        parts = name[len(base) + 1:].split("/")
+        if len(parts) >= 4 and (parts[3] == META_FILE or parts[3].startswith(ATTEMPT_PREFIX)):
+            artifacts.add("/".join(parts[:3]))
+        else:
+            res.kept.append((Path(name), "not an object of an fpgs-flow artifact"))
+    for rel in sorted(artifacts):
+        stage = rel.split("/", 1)[0]
+        art = root.child(rel)
+        if "*" in keep.get(stage, set()) or art.url in keep.get(stage, set()):
+            continue
+        planner.store.set_aside(art)
+        res.removed += 1
     return res
 
 

@@ -87,7 +87,7 @@ def test_workers_sharing_no_folder_build_the_same_artifacts_as_a_local_run(s3, t
     # the workers fetched what their tasks read into their own folders: artifacts, and the style images shipped
     fetched = [p for d in dirs for p in d.rglob("fpgs-flow-cache/artifacts/*/*/*/_meta.json")]
     assert fetched, "no worker fetched an input into its own cache"
-    styles = {p.read_bytes() for d in dirs for p in d.rglob("fpgs-flow-cache/files/*/*.png")}
+    styles = {p.read_bytes() for d in dirs for p in d.rglob("fpgs-flow-cache/trees/*/*.png")}
     assert styles == {b"red-image", b"blue-image-data"}
     # the client's disk holds the memo folder only: no artifact, lock or record
     assert not list(cache.rglob("_meta.json")) and not list(cache.rglob("*.lock"))
@@ -169,8 +169,13 @@ def test_verify_names_a_garbage_object_and_resume_rebuilds_exactly_that_artifact
     before = remote_digests(s3, "verified")
     fs = s3.fs()
     victim = next(n for n in fs.find(f"{s3.bucket}/verified/artifacts/blocks") if n.endswith("result.json"))
-    fs.pipe_file(victim, b"garbage")
     env = {k: v for k, v in os.environ.items()}
+    # status reads the store: every row built, with the bytes its task moved
+    out = subprocess.run(FPGS + ["status", str(path), "--json", "--workspace", url], capture_output=True, text=True, env=env)
+    rows = json.loads(out.stdout)
+    assert {r["state"] for r in rows} == {"done"} and all(r["transfer"]["uploaded_bytes"] > 0 for r in rows)
+    assert any(r["transfer"]["downloaded_bytes"] > 0 for r in rows)
+    fs.pipe_file(victim, b"garbage")
     out = subprocess.run(FPGS + ["verify", str(path), "--workspace", url], capture_output=True, text=True, env=env)
     assert out.returncode == 1, out.stderr
     assert f"s3://{victim}" in out.stdout and "differs" in out.stdout, out.stdout
@@ -304,3 +309,23 @@ def test_a_worker_killed_while_uploading_leaves_nothing_that_status_takes_as_don
     # the killed attempt's objects are gone: one attempt is left
     attempts = {n.split("/")[6] for n in fs.find(prefix) if "/a-" in n}
     assert len(attempts) == 1
+
+
+def test_clean_on_a_store_deletes_only_what_the_pipeline_no_longer_uses(s3, tmp_path, cache):
+    path = make_pipeline(tmp_path / "project")
+    url = f"s3://{s3.bucket}/cleaned"
+    assert run_pipeline(load_pipeline(path, workspace=url), workers=0).ok
+    old = remote_digests(s3, "cleaned")
+    path.write_text(path.read_text().replace("scale: 2", "scale: 3"))  # new block keys; source keeps its own
+    assert run_pipeline(load_pipeline(path, workspace=url), workers=0).ok
+    fs = s3.fs()
+    fs.pipe_file(f"{s3.bucket}/cleaned/artifacts/notes.txt", b"a user's file")
+    out = subprocess.run(FPGS + ["clean", str(path), "--workspace", url], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    now = remote_digests(s3, "cleaned")
+    assert now["source[_]"] == old["source[_]"] and len(now) == 7
+    assert all(now[k] != old[k] for k in now if k.startswith("blocks["))
+    assert "removed 6 artifact folder(s)" in out.stderr and "notes.txt" in out.stderr
+    assert fs.cat_file(f"{s3.bucket}/cleaned/artifacts/notes.txt") == b"a user's file"
+    out = subprocess.run(FPGS + ["clean", str(path), "--all", "--workspace", url], capture_output=True, text=True)
+    assert out.returncode == 0 and remote_digests(s3, "cleaned") == {}

@@ -1,0 +1,127 @@
+"""One pipeline on a local workspace and on an ``s3://`` workspace (moto's S3
+server, started here), each on a ``dask scheduler`` with N workers; on the
+store, the workers run in folders of their own and, where the machine
+allows, cannot see the project or the client's cache at all. Prints JSON:
+both wall times and their ratio, whether every artifact's key and digest
+agree, the tasks a second run executes, and the bytes each stage moved.
+
+    python benchmarks/bench_object_store.py --tiny-city [--workers 2]
+    python benchmarks/bench_object_store.py --pipeline pipeline.yaml --workers 2
+
+``--tiny-city`` builds the tiny synthetic city with every built-in stage
+type (the pipeline of tests/faults/test_reproducible.py). Needs the style
+weights (``FPGS_FLOW_WEIGHTS``) for pipelines that stylise.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shutil
+import sys
+import tempfile
+import time
+from collections import defaultdict
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parent
+sys.path.insert(0, str(REPO / "tests"))
+
+#: stages whose key holds the run's timings: another run, another key (docs/reliability.md)
+TIMED = {"report"}
+
+
+def _digests(metas: list[dict]) -> dict[str, tuple[str, str]]:
+    return {f"{m['stage']}[{m.get('label') or ','.join(f'{k}={v}' for k, v in sorted(m['partition'].items())) or '_'}]":
+            (m["key"], m["outputs_digest"]) for m in metas if m["stage"] not in TIMED}
+
+
+def _local_metas(ws: Path) -> list[dict]:
+    return [json.loads(p.read_text()) for p in sorted((ws / "artifacts").glob("*/*/*/_meta.json"))]
+
+
+def _remote_metas(fs, prefix: str) -> list[dict]:
+    return [json.loads(fs.cat_file(n)) for n in sorted(fs.glob(f"{prefix}/artifacts/*/*/*/_meta.json"))]
+
+
+def _run(pipeline: Path, workspace: str, address: str) -> tuple[float, object]:
+    from fpgs_flow.engine.config import load_pipeline
+    from fpgs_flow.engine.execute import run_pipeline
+    from fpgs_flow.engine.prepare import load_prepared
+
+    t0 = time.perf_counter()
+    load_prepared(pipeline, workspace=workspace)
+    res = run_pipeline(load_pipeline(pipeline, workspace=workspace), address=address)
+    return time.perf_counter() - t0, res
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--pipeline", type=Path)
+    ap.add_argument("--tiny-city", action="store_true")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--out", type=Path, default=HERE / "results" / "object_store.json")
+    args = ap.parse_args()
+    from support.dask_cluster import can_hide_folders, local_dask
+    from support.s3_server import s3_server
+
+    scratch = Path(tempfile.mkdtemp(prefix="bench-object-store-"))
+    if args.tiny_city:
+        from support.closure_pipelines import city_project
+
+        from fpgs_flow.samples.city import generate_city
+
+        generate_city(scratch / "tiny_city", "tiny", 0)
+        pipeline = city_project(scratch / "project", scratch / "tiny_city")
+        name = "tiny city (every built-in stage type)"
+    else:
+        pipeline = args.pipeline.resolve()
+        name = str(args.pipeline)
+    os.environ["FPGS_FLOW_CACHE"] = str(scratch / "client-cache")
+    out: dict = {"bench": "object_store", "pipeline": name, "workers": args.workers, "host": platform.node(),
+                 "cpus": os.cpu_count(), "load_before": os.getloadavg()[0]}
+    with s3_server() as s3:  # it sets the AWS_* variables the workers inherit
+        env = {k: v for k, v in os.environ.items() if k != "FPGS_FLOW_CACHE"}
+        env["PYTHONPATH"] = os.pathsep.join([str(REPO), str(pipeline.parent)])
+        local_ws = scratch / "local-ws"
+        with local_dask(scratch, env, n_workers=args.workers) as cluster:
+            out["local_s"], local = _run(pipeline, str(local_ws), cluster.address)
+        assert local.ok, local.errors
+        dirs = [scratch / f"worker{i}" for i in range(args.workers)]
+        for d in dirs:
+            d.mkdir()
+        (scratch / "client-cache").mkdir(exist_ok=True)
+        hide = [pipeline.parent, scratch / "client-cache"] if can_hide_folders() else None
+        out["workers_see_the_project"] = hide is None
+        url = f"s3://{s3.bucket}/ws"
+        with local_dask(scratch, env, n_workers=args.workers, worker_dirs=dirs, hide=hide) as cluster:
+            out["s3_s"], remote = _run(pipeline, url, cluster.address)
+            assert remote.ok, remote.errors
+            out["s3_second_run_s"], again = _run(pipeline, url, cluster.address)
+        out["s3_over_local"] = round(out["s3_s"] / out["local_s"], 3)
+        out["second_run_executed"] = len(again.ids("executed"))
+        fs = s3.fs()
+        a, b = _digests(_local_metas(local_ws)), _digests(_remote_metas(fs, f"{s3.bucket}/ws"))
+        out["artifacts"] = len(a)
+        out["digests_equal"] = a == b
+        out["differ"] = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))[:20]
+        record = json.loads(fs.cat_file(f"{s3.bucket}/ws/runs/{remote.run_id}.json"))
+        moved: dict[str, dict[str, int]] = defaultdict(lambda: {"uploaded_bytes": 0, "downloaded_bytes": 0, "tasks": 0})
+        for entry in record["tasks"].values():
+            if entry.get("transfer"):
+                row = moved[entry["stage"]]
+                row["tasks"] += 1
+                for k in ("uploaded_bytes", "downloaded_bytes"):
+                    row[k] += int(entry["transfer"].get(k, 0))
+        out["bytes_by_stage"] = dict(sorted(moved.items()))
+    out["load_after"] = os.getloadavg()[0]
+    shutil.rmtree(scratch, ignore_errors=True)
+    print(json.dumps(out, indent=1))
+    args.out.write_text(json.dumps(out, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()
