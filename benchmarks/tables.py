@@ -1,4 +1,4 @@
-"""Regenerate the tables of docs/benchmarks.md from benchmarks/results/*.json.
+"""Regenerate the tables of docs/benchmarks.md (and docs/dynamic.md) from benchmarks/results/*.json.
 
 Each results file is a list of records, one per measurement, oldest first:
 ``{"date", "commit", "command", "machine", "numbers", ...}`` (``date`` and
@@ -13,8 +13,8 @@ each generated table between markers::
 and this script rewrites what is between them, so a number lives in one
 place (the JSON) and the page cannot drift from it.
 
-    python benchmarks/tables.py           # rewrite docs/benchmarks.md
-    python benchmarks/tables.py --check   # exit 1 if the page is out of date
+    python benchmarks/tables.py           # rewrite the pages
+    python benchmarks/tables.py --check   # exit 1 if a page is out of date
 """
 from __future__ import annotations
 
@@ -29,6 +29,8 @@ from typing import Any
 REPO = Path(__file__).resolve().parent.parent
 RESULTS = REPO / "benchmarks" / "results"
 PAGE = REPO / "docs" / "benchmarks.md"
+#: the pages with generated tables (benchmarks.md stays short: a topic's own page may hold its table)
+PAGES = (PAGE, REPO / "docs" / "dynamic.md")
 REQUIRED = ("date", "commit", "command", "machine", "numbers")
 
 Record = dict[str, Any]
@@ -241,6 +243,19 @@ def t_dynamic(res: dict[str, list[Record]]) -> Table:
     return (["model", "iterations", "held-out PSNR", "PSNR inside moving boxes", "Gaussians", "time", "date"], rows)
 
 
+def t_seams(res: dict[str, list[Record]]) -> Table:
+    r = latest(res["seams"])
+    rows = []
+    for style, n in r["numbers"]["styles"].items():
+        b = n["boxes"]
+        g = lambda v: f"{v:.2g}"  # noqa: E731 - errors in [0, 1], two figures
+        rows.append([style, f"{n['pairs_inside']} / {n['pairs_straddling']}", f"{n['ratio_inside']:.2f}",
+                     f"{n['ratio_straddling']:.2f}", f"**{n['seam_ratio']:.2f}**", f"{n['control_seam_ratio']:.2f}",
+                     f"{g(b['warp_3d'])} / {g(b['warp_2d'])} / {g(b['warp_original'])} ({b['pairs']} pairs)"])
+    return (["style", "pairs inside / straddling", "3D / 2D inside segments", "3D / 2D straddling",
+             "seam ratio (<= 1.2)", "per-segment control", "in the moving boxes: 3D / 2D / original"], rows)
+
+
 def t_surfel_scenes(res: dict[str, list[Record]]) -> Table:
     rows = []
     for r in res["surfel_scenes"]:
@@ -338,7 +353,7 @@ def t_viewer(res: dict[str, list[Record]]) -> Table:
 TABLES: dict[str, Callable[[dict[str, list[Record]]], Table]] = {
     "sample_pipeline": t_sample_pipeline, "sample_styles": t_sample_styles, "semantic_ablation": t_semantic_ablation,
     "gaussians": t_gaussians, "blocks": t_blocks, "lifting": t_lifting, "stylize": t_stylize,
-    "dynamic": t_dynamic, "surfel_scenes": t_surfel_scenes,
+    "dynamic": t_dynamic, "seams": t_seams, "surfel_scenes": t_surfel_scenes,
     "city_scale_runs": t_city_runs,
     "city_stages": t_city_stages, "workers": t_workers, "growth_n": t_growth_n,
     "growth_views": t_growth_views, "viewer": t_viewer,
@@ -375,27 +390,39 @@ def render_page(text: str, results: dict[str, list[Record]], page: Path = PAGE) 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--check", action="store_true", help="exit 1 if the page's tables differ from what the results give")
-    ap.add_argument("--page", type=Path, default=PAGE)
+    ap.add_argument("--page", type=Path, default=None, help="one page (default: every page with tables)")
     ap.add_argument("--results", type=Path, default=RESULTS)
     args = ap.parse_args(argv)
     try:
-        text = args.page.read_text()
-        new = render_page(text, load_results(args.results), args.page)
+        results = load_results(args.results)
+    except (ResultsError, OSError) as e:
+        print(f"tables.py: {e}", file=sys.stderr)
+        return 2
+    worst = 0
+    for page in [args.page] if args.page is not None else PAGES:
+        worst = max(worst, _one_page(page, results, args.check))
+    return worst
+
+
+def _one_page(page: Path, results: dict[str, list[Record]], check: bool) -> int:
+    try:
+        text = page.read_text()
+        new = render_page(text, results, page)
     except (ResultsError, OSError) as e:
         print(f"tables.py: {e}", file=sys.stderr)
         return 2
     if not MARKER.search(text):
-        print(f"tables.py: {args.page}: no <!-- table:NAME --> markers", file=sys.stderr)
+        print(f"tables.py: {page}: no <!-- table:NAME --> markers", file=sys.stderr)
         return 2
-    if args.check:
+    if check:
         if new != text:
             stale = [m.group(2) for m, n in zip(MARKER.finditer(text), MARKER.finditer(new)) if m.group(3) != n.group(3)]
-            print(f"tables.py: {args.page} is out of date (tables: {', '.join(stale) or 'layout'}); "
+            print(f"tables.py: {page} is out of date (tables: {', '.join(stale) or 'layout'}); "
                   "run python benchmarks/tables.py", file=sys.stderr)
             return 1
         return 0
     if new != text:
-        args.page.write_text(new)
+        page.write_text(new)
     return 0
 
 
