@@ -4,6 +4,11 @@ pair rasterizer (reference) measured in the same run. Prints JSON.
     .venv/bin/python benchmarks/bench_render.py [--configs 5000x160x120,20000x256x192,100000x256x192]
     .venv/bin/python benchmarks/bench_render.py --configs 1000000x384x288 --no-reference --no-train
 
+``render_fps`` is the numba autograd path's forward (``inference=False``, as
+before issue 35's inference path), ``render_fps_inference`` the
+inference-only path that ``render()`` takes without gradients
+(benchmarks/bench_render_infer.py measures it at city scale).
+
 Each config also gets a roofline (issue 35, ``roofline``): per phase of one
 numba render (project, bin+sort, blend) its time, its work (Gaussians
 projected, tile-Gaussian pairs, pixel-Gaussian blends: ``render.work``), the
@@ -120,12 +125,13 @@ def bench(n: int, w: int, h: int, backend: str, reps: int, max_s: float, train: 
         loss.backward()
         opt.step()
 
-    def fwd() -> None:
+    def fwd(inference: bool = False) -> None:
         with torch.no_grad():
-            render(g, cam, backend=backend)
+            render(g, cam, backend=backend, inference=inference)
 
+    # the autograd path's forward (what the roofline's phases time); the inference-only path beside it
     t_fwd = _time(fwd, 1, reps, max_s)
-    res = {"render_fps": round(1.0 / t_fwd, 3)}
+    res = {"render_fps": round(1.0 / t_fwd, 3), "render_fps_inference": round(1.0 / _time(lambda: fwd(True), 1, reps, max_s), 3)}
     if with_roofline:  # before training moves the Gaussians
         res["roofline"] = roofline(g, cam, t_fwd, reps, max_s)
     if train:
