@@ -120,7 +120,21 @@ def main() -> None:
     out["load_after"] = os.getloadavg()[0]
     shutil.rmtree(scratch, ignore_errors=True)
     print(json.dumps(out, indent=1))
-    args.out.write_text(json.dumps(out, indent=1) + "\n")
+    _append(args.out, out, " ".join(["python", "benchmarks/bench_object_store.py", *sys.argv[1:]]))
+
+
+def _append(path: Path, out: dict, command: str) -> None:
+    """Add this run to the results file (a list of records, benchmarks/tables.py's format)."""
+    import subprocess
+
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout.strip()
+    records = json.loads(path.read_text()) if path.is_file() else []
+    records.append({
+        "date": time.strftime("%Y-%m-%d"), "commit": commit or None, "what": out["pipeline"], "command": command,
+        "machine": {"cores": out["cpus"], "gpu": None, "load": f"{out['load_before']:.1f} before, {out['load_after']:.1f} after"},
+        "numbers": {k: v for k, v in out.items() if k not in ("bench", "pipeline", "host", "cpus", "load_before", "load_after")},
+    })
+    path.write_text(json.dumps(records, indent=1) + "\n")
 
 
 if __name__ == "__main__":

@@ -15,7 +15,9 @@ folder; they are still read as they are.
 
 from __future__ import annotations
 
+import contextlib
 import os
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -44,6 +46,33 @@ def relative_path(path: str | Path, base: str | Path) -> str:
         return target.as_posix()
 
 
+#: (the client's prefix, this process's) of the folders a task reads at
+#: another place than the client (files shipped to a worker of an
+#: object-store workspace): paths are recorded as the client names them and
+#: resolved to where they are here, so artifacts do not depend on the worker
+_ALIASES: list[tuple[str, str]] = []
+
+
+@contextlib.contextmanager
+def aliased(pairs: list[tuple[str, str]]) -> Iterator[None]:
+    """Within this block, :class:`RecordedPaths` and :func:`resolve_recorded`
+    translate by ``pairs`` (client prefix, local prefix)."""
+    saved = list(_ALIASES)
+    _ALIASES[:] = sorted(pairs, key=lambda p: -len(p[1]))
+    try:
+        yield
+    finally:
+        _ALIASES[:] = saved
+
+
+def _translate(path: str, src: int) -> str:
+    for pair in sorted(_ALIASES, key=lambda p: -len(p[src])):
+        prefix = pair[src]
+        if path == prefix or path.startswith(prefix.rstrip("/") + "/"):
+            return pair[1 - src] + path[len(prefix):]
+    return path
+
+
 def resolve_recorded(recorded: str | Path, base: str | Path, project: str | Path | None = None) -> Path:
     """A recorded path made absolute: ``project:REL`` against the project
     folder (``project``; the current folder when the reader does not know it,
@@ -52,7 +81,8 @@ def resolve_recorded(recorded: str | Path, base: str | Path, project: str | Path
     as it is."""
     text = str(recorded)
     if text.startswith(PROJECT):
-        return (Path(project if project is not None else ".").resolve() / text[len(PROJECT):]).resolve()
+        found = (Path(project if project is not None else ".").resolve() / text[len(PROJECT):]).resolve()
+        return Path(_translate(str(found), 0)) if _ALIASES else found
     p = Path(recorded)
     return p if p.is_absolute() else (Path(base).resolve() / p).resolve()
 
@@ -74,6 +104,8 @@ class RecordedPaths:
     def record(self, path: str | Path, folder: str | Path) -> str:
         if self.project is None or self.workspace is None or self.inside_workspace(path):
             return relative_path(path, folder)
+        if _ALIASES:  # a shipped file: named as on the client
+            path = _translate(str(logical_path(path)), 1)
         return PROJECT + relative_path(path, self.project)
 
     def inside_workspace(self, path: str | Path) -> bool:

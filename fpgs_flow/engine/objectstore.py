@@ -20,6 +20,7 @@ import json
 import os
 import re
 import threading
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -130,16 +131,77 @@ class Location:
         return self.url.rsplit("/", 1)[-1]
 
     def fs(self) -> Any:
-        return _filesystem(self.scheme, self.options)
+        return _Guarded(self.url, _filesystem(self.scheme, self.options))
 
     @property
     def path(self) -> str:
         """The location in the filesystem's own terms (``bucket/prefix``)."""
-        fs = self.fs()
-        return fs._strip_protocol(self.url)
+        return _filesystem(self.scheme, self.options)._strip_protocol(self.url)
 
     def error(self, exc: BaseException) -> StoreError:
         return StoreError(describe_store_error(exc, self.url, self.options))
+
+
+#: seconds a call that moves no bulk data (a listing, a record, a HEAD) may take
+#: before the store counts as not answering; transfers get this plus 1 s per MB
+STORE_TIMEOUT_S = float(os.environ.get("FPGS_FLOW_STORE_TIMEOUT_S", "60"))
+_SMALL_CALLS = {"cat_file", "info", "pipe_file", "rm", "ls", "find", "exists", "glob", "mkdir"}
+_TRANSFERS = {"put_file", "get_file"}
+#: store (scheme://bucket) -> when it last failed to answer: calls fail at once for a while after
+_DOWN: dict[str, float] = {}
+
+
+class _Guarded:
+    """An fsspec filesystem whose calls end: each runs under a deadline,
+    and once a store has not answered, further calls in this process fail
+    at once for ``STORE_TIMEOUT_S`` (a run that lost its store ends instead
+    of waiting out every call's retries in turn)."""
+
+    def __init__(self, url: str, fs: Any):
+        self._url, self._fs = url, fs
+        self._store = "/".join(url.split("/", 3)[:3])
+
+    def __getattr__(self, name: str) -> Any:
+        attr = getattr(self._fs, name)
+        if name not in _SMALL_CALLS and name not in _TRANSFERS:
+            return attr
+
+        def call(*args: Any, **kwargs: Any) -> Any:
+            since = _DOWN.get(self._store)
+            if since is not None and time.time() - since < STORE_TIMEOUT_S:
+                raise StoreError(f"{self._url}: the store did not answer (since {time.strftime('%H:%M:%S', time.localtime(since))})")
+            limit = STORE_TIMEOUT_S
+            if name == "put_file":
+                limit += os.path.getsize(args[0]) / 1e6
+            elif name == "get_file":
+                limit = None  # its size is unknown here; the library's read timeout bounds each read
+            done: dict[str, Any] = {}
+
+            def run() -> None:
+                try:
+                    done["value"] = attr(*args, **kwargs)
+                except BaseException as exc:  # handed to the caller's thread
+                    done["error"] = exc
+            worker = threading.Thread(target=run, daemon=True)
+            worker.start()
+            worker.join(limit)
+            if worker.is_alive():
+                _DOWN[self._store] = time.time()
+                raise StoreError(f"{self._url}: the store did not answer within {limit:.0f} s")
+            if "error" in done:
+                exc = done["error"]
+                if is_store_failure(exc) and not isinstance(exc, (FileNotFoundError, FileExistsError, PermissionError)) \
+                        and _unanswered(exc):
+                    _DOWN[self._store] = time.time()
+                raise exc
+            _DOWN.pop(self._store, None)
+            return done.get("value")
+        return call
+
+
+def _unanswered(exc: BaseException) -> bool:
+    text = f"{type(exc).__name__} {exc}".lower()
+    return any(w in text for w in ("timeout", "timed out", "connect", "unreachable", "reset by peer"))
 
 
 _FILESYSTEMS: dict[str, Any] = {}

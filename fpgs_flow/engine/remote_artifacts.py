@@ -146,8 +146,10 @@ def _sha256(path: Path) -> str:
 
 
 def fetch_artifact(artifact: Location, cache: Path) -> tuple[Path, int]:
-    """The local copy of a committed artifact in ``cache`` (a worker's own
-    folder), fetched once per attempt: (its folder, bytes downloaded now).
+    """The local copy of a committed artifact in ``cache`` (a worker's
+    mirror of the workspace: ``artifacts/<stage>/<partition>/<key>``, as on
+    disk, so that paths recorded between artifacts read the same), fetched
+    once per attempt: (its folder, bytes downloaded now).
     Every file is checked against the digest its commit record holds, so a
     task never computes from an object that changed after it was built.
     Raises :class:`~.objectstore.StoreError` naming the object otherwise."""
@@ -155,9 +157,14 @@ def fetch_artifact(artifact: Location, cache: Path) -> tuple[Path, int]:
     if meta is None or not str(meta.get("attempt", "")).startswith(ATTEMPT_PREFIX):
         raise obj.StoreError(f"{artifact.url}: no committed artifact there (its commit record {META_FILE} is missing)")
     stage, label, key = artifact.url.rsplit("/", 3)[1:]
-    dest = cache / "artifacts" / stage / label / f"{key}-{meta['attempt']}"
-    if (dest / META_FILE).is_file():
+    dest = cache / "artifacts" / stage / label / key
+    held = (json.loads((dest / META_FILE).read_text()) if (dest / META_FILE).is_file() else {}).get("attempt")
+    if held == meta["attempt"]:
         return dest, 0
+    if dest.exists():  # a copy of an attempt since replaced (a forced rebuild): out of the way first
+        stale = dest.with_name(f".old-{key}-{uuid.uuid4().hex[:6]}")
+        os.replace(dest, stale)
+        shutil.rmtree(stale, ignore_errors=True)
     tmp = dest.with_name(f".{dest.name}.part-{os.getpid()}-{uuid.uuid4().hex[:6]}")
     got = 0
     try:

@@ -6,6 +6,7 @@ commit it (engine/remote_artifacts.py)."""
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import os
 import shutil
 import tempfile
@@ -13,6 +14,8 @@ import uuid
 from pathlib import Path
 from collections.abc import Callable
 from typing import Any
+
+from fpgs_flow.recorded_paths import aliased
 
 from .hooks import run_before_task
 from .objectstore import Location
@@ -52,15 +55,20 @@ def execute_remote_task(spec: Any, st: Any, run_into: Callable[..., dict[str, An
             return {"task": spec.task_id, "status": "cached", "published": meta.get("published", {}), "seconds": 0.0}
     run_before_task(spec)
     cache = worker_cache()
+    pairs: list[tuple[str, str]] = []
     if spec.shipped:  # the client's dataset folder and partition files, laid out in this worker's cache
         pairs = sorted(receive(spec.shipped, workspace, cache), key=lambda p: -len(p[0]))
         spec = dataclasses.replace(spec, dataset=map_paths(spec.dataset, pairs),
                                    partition_files=map_paths(spec.partition_files, pairs))
-    inputs, downloaded = fetch_inputs(spec.inputs, store.root, cache)
-    tmp = cache / "scratch" / f"{spec.stage}-{spec.key[:12]}-{uuid.uuid4().hex[:8]}"
+    # this worker's mirror of the workspace: inputs and the task's scratch folder where they are on disk
+    mirror = cache / "workspaces" / hashlib.sha256(workspace.url.encode()).hexdigest()[:16]
+    inputs, downloaded = fetch_inputs(spec.inputs, store.root, mirror)
+    label = spec.artifact_dir.rstrip("/").rsplit("/", 2)[1]
+    tmp = mirror / "artifacts" / spec.stage / label / f".tmp-{spec.key[:12]}-{uuid.uuid4().hex[:8]}"
     tmp.mkdir(parents=True)
     try:
-        meta = run_into(dataclasses.replace(spec, inputs=inputs), st, tmp, cache)
+        with aliased(pairs):  # paths are recorded as the client names them
+            meta = run_into(dataclasses.replace(spec, inputs=inputs), st, tmp, mirror)
         meta["transfer"] = {"downloaded_bytes": downloaded}
         if spec.fence is not None and not holds(workspace, spec.fence):
             raise StageError(f"run {spec.fence} no longer holds the workspace {workspace.url}; result discarded")

@@ -85,7 +85,7 @@ def test_workers_sharing_no_folder_build_the_same_artifacts_as_a_local_run(s3, t
         assert executed(again) == [] and again.ok
     assert remote_digests(s3, "city") == artifact_digests(path.parent / "ws")
     # the workers fetched what their tasks read into their own folders: artifacts, and the style images shipped
-    fetched = [p for d in dirs for p in d.rglob("fpgs-flow-cache/artifacts/*/*/*/_meta.json")]
+    fetched = [p for d in dirs for p in d.rglob("fpgs-flow-cache/workspaces/*/artifacts/*/*/*/_meta.json")]
     assert fetched, "no worker fetched an input into its own cache"
     styles = {p.read_bytes() for d in dirs for p in d.rglob("fpgs-flow-cache/trees/*/*.png")}
     assert styles == {b"red-image", b"blue-image-data"}
@@ -329,3 +329,54 @@ def test_clean_on_a_store_deletes_only_what_the_pipeline_no_longer_uses(s3, tmp_
     assert fs.cat_file(f"{s3.bucket}/cleaned/artifacts/notes.txt") == b"a user's file"
     out = subprocess.run(FPGS + ["clean", str(path), "--all", "--workspace", url], capture_output=True, text=True)
     assert out.returncode == 0 and remote_digests(s3, "cleaned") == {}
+
+
+def test_a_run_that_loses_the_store_ends_within_its_timeout_and_keeps_what_it_committed(s3, tmp_path, cache):
+    from support.s3_server import PausableProxy
+
+    port = int(s3.endpoint.rsplit(":", 1)[1])
+    proxy = PausableProxy(port)
+    path = make_pipeline(tmp_path / "project", sleep=1.5)
+    url = f"s3://{s3.bucket}/outage"
+    options = ("storage_options: {endpoint_url: 'http://127.0.0.1:%d', config_kwargs: {connect_timeout: 2, "
+               "read_timeout: 2, retries: {max_attempts: 1}}}\n" % proxy.port)
+    path.write_text(path.read_text().replace("workspace: ws", f"workspace: {url}\n{options}"))
+    env = dict(os.environ, FPGS_FLOW_CACHE=str(tmp_path / "c"), FPGS_FLOW_LOCK_STALE_S="3", FPGS_FLOW_LOCK_HEARTBEAT_S="1",
+               FPGS_FLOW_STORE_TIMEOUT_S="8")
+    run = subprocess.Popen(FPGS + ["run", str(path), "--workers", "0", "--no-progress"], env=env,
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    fs = s3.fs()
+    deadline = time.time() + 90
+    while not fs.glob(f"{s3.bucket}/outage/artifacts/blocks/*/*/_meta.json") and time.time() < deadline:
+        time.sleep(0.1)
+        fs.invalidate_cache()
+    proxy.paused.set()  # the store stops answering while blocks are being built
+    t0 = time.time()
+    _, err = run.communicate(timeout=120)
+    ended = time.time() - t0
+    proxy.paused.clear()
+    assert run.returncode != 0 and ended < 8 + 20, (ended, err)  # the configured timeout, and the run's own end
+    assert "Traceback" not in err and SECRET_KEY not in err, err
+    assert any(f"127.0.0.1:{proxy.port}" in line or url in line for line in err.splitlines()), err
+    # what was committed before the outage is intact, and resume builds the rest
+    committed = remote_digests(s3, "outage")
+    assert committed and "source[_]" in committed
+    time.sleep(3.5)  # the lock the run could not release goes stale (3 s here, 60 s by default)
+    out = subprocess.run(FPGS + ["resume", str(path), "--workers", "0", "--no-progress"], env=env,
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    after = remote_digests(s3, "outage")
+    assert all(after[k] == v for k, v in committed.items()) and len(after) == 7
+
+
+def test_a_shipped_file_is_recorded_as_the_client_names_it_and_read_where_it_is(tmp_path):
+    from fpgs_flow.recorded_paths import RecordedPaths, aliased, resolve_recorded
+
+    client, here = tmp_path / "client" / "project", tmp_path / "worker" / "trees" / "ab12"
+    (here / "ds").mkdir(parents=True)
+    paths = RecordedPaths(project=client, workspace=tmp_path / "worker" / "ws")
+    with aliased([(str(client), str(here))]):
+        recorded = paths.record(here / "ds" / "img.png", tmp_path / "worker" / "ws" / "artifacts" / "a")
+        assert recorded == "project:ds/img.png"  # what a local run records: the artifact is the same bytes
+        assert resolve_recorded(recorded, tmp_path, client) == here / "ds" / "img.png"
+    assert resolve_recorded(recorded, tmp_path, client) == client / "ds" / "img.png"
