@@ -78,8 +78,23 @@ def _import_checked(ply: Path, out: Path, source: str, transforms: Optional[Path
     return result, check
 
 
+def _local_store(text: str) -> Path:
+    """The store to open: a folder as given, or an object-store artifact's
+    store fetched once into this machine's cache (credentials from the
+    store's usual environment)."""
+    from fpgs_flow.engine.objectstore import Location, is_url
+
+    if not is_url(text):
+        return Path(text)
+    from fpgs_flow.engine.remote_artifacts import local_copy
+    from fpgs_flow.engine.write_paths import client_folder
+
+    head = text.rpartition("/artifacts/")[0] or text
+    return local_copy(Location(text), client_folder(Location(head)) / "mirror")
+
+
 def export_cmd(
-    store: Path = typer.Argument(..., help="Gaussian store (zarr folder)"),
+    store: str = typer.Argument(..., help="Gaussian store (zarr folder), or its URL in an object-store workspace (s3://.../artifacts/STAGE/PARTITION/KEY/store)"),
     ply: Optional[Path] = typer.Option(None, "--ply", help="write an INRIA-layout .ply here"),
     splat: Optional[Path] = typer.Option(None, "--splat", help="write a .splat (antimatter15 / gsplat) here"),
     spz: Optional[Path] = typer.Option(None, "--spz", help="write a Niantic .spz here: about 10x smaller than the .ply and keeps the SH"),
@@ -103,7 +118,7 @@ def export_cmd(
     if lod is not None:
         check_folder(lod, overwrite, is_lod_folder, "an LOD folder (lod-meta.json)")
     try:
-        s = GaussianStore.open(store)
+        s = GaussianStore.open(_local_store(store))
         ids = store_instance_ids(s)
     except USER_ERRORS as exc:
         report_error(exc, code=1)

@@ -26,6 +26,7 @@ def view_cmd(
                                help="most Gaussians sent to the browser (the most important by opacity x projected size)"),
     first: int = typer.Option(DEFAULT_FIRST, "--first", min=MIN_BUDGET, max=MAX_BUDGET,
                               help="Gaussians of the first level, drawn within seconds; the rest of the budget follows in larger levels"),
+    workspace: Optional[str] = typer.Option(None, "--workspace", help="a folder or object-store URL in place of the pipeline's workspace: (an s3:// one's stores are fetched once)"),
     verbose: bool = typer.Option(False, "--verbose", "-v", help="show tracebacks"),
 ) -> None:
     """Open the original and stylised scenes in the browser: style switch and A/B, dataset cameras as bookmarks, block boxes, a time slider for 4D."""
@@ -39,7 +40,7 @@ def view_cmd(
         fail("--manifest goes with --scene (a pipeline's cameras come from its ingest stage)")
 
     def start() -> SceneViewer:
-        content = local_content(scene, manifest) if scene else find_content(pipeline or Path("pipeline.yaml"), sequence)
+        content = local_content(scene, manifest) if scene else find_content(pipeline or Path("pipeline.yaml"), sequence, workspace)
         return SceneViewer(content, host=host, port=port, budget=budget, first=first)
 
     viewer = guarded(verbose, start)

@@ -240,3 +240,19 @@ def remote_artifact_problem(artifact: Location, meta: dict[str, Any]) -> str | N
         if h.hexdigest() != files[rel]:
             return f"{attempt.child(rel).url} differs"
     return None
+
+
+def local_copy(path: Any, cache: Path) -> Path:
+    """``path`` itself when it is local; for a Location inside a committed
+    artifact (``.../artifacts/<stage>/<partition>/<key>/<file>``), that
+    file in a local copy of the artifact under ``cache`` (fetched once):
+    what a command that reads an artifact (view, export) opens."""
+    if not isinstance(path, Location):
+        return Path(path)
+    head, sep, _ = path.url.rpartition("/artifacts/")
+    found = split_artifact_url(path.url, Location(head + "/artifacts", path.options)) if sep else None
+    if found is None:
+        raise obj.StoreError(f"{path.url}: not inside an artifact of an fpgs-flow workspace (.../artifacts/STAGE/PARTITION/KEY/...)")
+    artifact, inside = found
+    folder, _ = fetch_artifact(artifact, cache)
+    return folder / inside if inside else folder

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from fpgs_flow.errors import UserInputError
 
@@ -58,12 +59,28 @@ def _one_cached(tasks, stage, out: str, sequence: str | None) -> Path | None:
     return cached[0].artifact_dir / out if cached else None
 
 
-def find_content(pipeline_file: str | Path, sequence: str | None = None) -> ViewerContent:
-    """The cached artifacts of ``pipeline_file`` the viewer shows (see the module doc)."""
+def find_content(pipeline_file: str | Path, sequence: str | None = None, workspace: str | None = None) -> ViewerContent:
+    """The cached artifacts of ``pipeline_file`` the viewer shows (see the
+    module doc); ``workspace`` replaces the file's (an ``s3://`` one's
+    artifacts are fetched into the client's folder once)."""
     from fpgs_flow.engine.config import load_pipeline
+
+    p = load_pipeline(Path(pipeline_file), workspace=workspace)
+    content = _find(p, pipeline_file, sequence)
+    if p.remote is not None:
+        from fpgs_flow.engine.remote_artifacts import local_copy
+
+        mirror = p.workspace / "mirror"
+        for attr in ("original", "manifest", "blocks", "boxes"):
+            if getattr(content, attr, None) is not None:
+                setattr(content, attr, local_copy(getattr(content, attr), mirror))
+        content.styles = {k: local_copy(v, mirror) for k, v in content.styles.items()}
+    return content
+
+
+def _find(p: Any, pipeline_file: str | Path, sequence: str | None) -> ViewerContent:
     from fpgs_flow.engine.plan import Planner
 
-    p = load_pipeline(Path(pipeline_file))
     planner = Planner(p, read_only=True)
     tasks = {}
     for s in p.stages:

@@ -380,3 +380,37 @@ def test_a_shipped_file_is_recorded_as_the_client_names_it_and_read_where_it_is(
         assert recorded == "project:ds/img.png"  # what a local run records: the artifact is the same bytes
         assert resolve_recorded(recorded, tmp_path, client) == here / "ds" / "img.png"
     assert resolve_recorded(recorded, tmp_path, client) == client / "ds" / "img.png"
+
+
+GAUSS_PLUGIN = '''
+from fpgs_flow.engine import StageParams, stage
+
+
+@stage("t_gauss", version="1", inputs=["total"], outputs={"store": "gaussians"})
+def t_gauss(ctx):
+    """A small Gaussian store (the viewer and export read it)."""
+    from fpgs_flow.gaussians.synthetic import random_gaussians
+
+    random_gaussians(300, sh_degree=1, seed=3).to_store(ctx.output("store"), chunk_rows=128)
+'''
+GAUSS_STAGE = "  - name: scene\n    uses: t_gauss\n    inputs: {total: merge}\n"
+
+
+def test_view_and_export_read_a_store_from_an_s3_workspace(s3, tmp_path, cache):
+    from support.engine_pipelines import make_extended_pipeline
+
+    from fpgs_flow.viewer.discover import find_content
+
+    path = make_extended_pipeline(tmp_path / "project", "gauss_stages", GAUSS_PLUGIN, GAUSS_STAGE)
+    local = run_pipeline(load_pipeline(path), workers=0)
+    url = f"s3://{s3.bucket}/viewed"
+    assert local.ok and run_pipeline(load_pipeline(path, workspace=url), workers=0).ok
+    content = find_content(path, workspace=url)
+    assert content.original.is_dir() and not str(content.original).startswith("s3:")
+    key_dir = next(n for n in s3.fs().find(f"{s3.bucket}/viewed/artifacts/scene") if n.endswith("_meta.json")).rsplit("/", 1)[0]
+    outs = []
+    for source, name in ((f"s3://{key_dir}/store", "remote.ply"), (str(local.artifacts["scene[_]"] / "store"), "local.ply")):
+        out = subprocess.run(FPGS + ["export", source, "--ply", str(tmp_path / name)], capture_output=True, text=True)
+        assert out.returncode == 0, out.stderr
+        outs.append((tmp_path / name).read_bytes())
+    assert outs[0] == outs[1] and len(outs[0]) > 300 * 50
