@@ -30,7 +30,7 @@ from fpgs_flow.recorded_paths import logical_path
 StylesConfig = dict[str, list[str] | str] | str | None
 
 
-@dataset_loader(unkeyed=("references", "root", "spec_path", "scene.ply", "scene.transforms"))
+@dataset_loader(unkeyed=("references", "root", "root_url", "spec_path", "scene.ply", "scene.transforms"))
 def read_dataset(path: Path) -> dict[str, Any]:
     """A dataset manifest, validated, with ``root`` made absolute; a folder
     is a dataset root whose reader is detected at ingest. A synthetic

@@ -131,6 +131,10 @@ class DatasetSpec(BaseModel):
     @field_validator("root")
     @classmethod
     def _root(cls, v: str) -> str:
+        from fpgs_flow.engine.write_paths import OBJECT_STORE_SCHEMES
+
+        if "://" in v and v.split("://", 1)[0].lower() in OBJECT_STORE_SCHEMES:
+            return v  # a dataset on an object store: mirrored at load (load_dataset_spec)
         problem = url_problem(v)
         if problem:
             raise ValueError(problem)
@@ -140,6 +144,21 @@ class DatasetSpec(BaseModel):
     @classmethod
     def _cameras(cls, v: Any) -> Any:
         return camera_names(v)
+
+
+def _mirrored(url: str) -> Path:
+    """This machine's mirror of a dataset root on an object store (its
+    credentials from the store's usual environment), brought up to date."""
+    import os
+    import tempfile
+
+    from fpgs_flow.engine.mirror import mirror, mirror_folder
+    from fpgs_flow.engine.objectstore import Location
+
+    cache = Path(os.environ.get("FPGS_FLOW_CACHE") or Path(tempfile.gettempdir()) / f"fpgs-flow-cache-{os.getuid()}")
+    dest = mirror_folder(url.rstrip("/"), cache / "datasets")
+    mirror(Location(url), dest)
+    return dest
 
 
 def load_dataset_spec(path: str | Path) -> dict[str, Any]:
@@ -170,8 +189,14 @@ def load_dataset_spec(path: str | Path) -> dict[str, Any]:
         line = next((lines[loc[:i]] for i in range(len(loc), 0, -1) if loc[:i] in lines), None)
         where = f"{p} line {line}" if line else str(p)
         raise UserInputError(f"{where}: field '{field}': {err['msg']}") from None
-    root = logical_path(p.resolve().parent / spec.root)  # a published link keeps its name
     out = spec.model_dump()
+    if "://" in spec.root:  # on an object store: read from this machine's mirror, which workers mirror too
+        if spec.synthetic is not None:
+            raise UserInputError(f"{p}: field 'root': a synthetic dataset is made on a local disk, not at {spec.root}")
+        root = _mirrored(spec.root)
+        out["root_url"] = spec.root
+    else:
+        root = logical_path(p.resolve().parent / spec.root)  # a published link keeps its name
     out["root"] = str(root)
     out["spec_path"] = str(p.resolve())
     if spec.synthetic is not None and spec.synthetic.surfels is None:

@@ -26,6 +26,7 @@ from typing import Any
 
 from . import objectstore as obj
 from .hashing import FingerprintCache, file_sha256
+from .mirror import MIRROR_MARKER, mirror, mirror_folder
 from .objectstore import Location
 
 INPUTS = "inputs"
@@ -65,6 +66,11 @@ class Shipper:
         loose: set[str] = set()
         for text in sorted(set(_absolute_paths(values)) | {str(c) for c in companions if os.path.exists(c)}):
             path = Path(text)
+            top = _mirror_root(path)  # a file of a dataset mirrored from a store: the worker mirrors it too
+            found = None if top is None else _mirrored_from(top)
+            if found is not None:
+                trees[str(top)] = {"@url": found[0], "@listing": found[1]}
+                continue
             if path.is_dir():
                 if text not in trees:
                     trees[text] = {rel: self._send(path / rel) for rel in _files_under(path)}
@@ -84,6 +90,23 @@ class Shipper:
             os.replace(tmp, self.memo)
         except OSError:
             pass  # a memo only: the next run asks the store again
+
+
+def _mirror_root(path: Path) -> Path | None:
+    """The folder mirrored from a store that holds ``path`` (or is it), or None."""
+    for folder in (path, *path.parents):
+        if (folder / MIRROR_MARKER).is_file():
+            return folder
+    return None
+
+
+def _mirrored_from(folder: Path) -> tuple[str, dict[str, str]] | None:
+    """(URL, listing) of a folder that is a mirror of a store's, or None."""
+    try:
+        info = json.loads((folder / MIRROR_MARKER).read_text())
+        return str(info["url"]), dict(info["files"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
 
 
 def _upload(path: Path, target: Location) -> int:
@@ -159,6 +182,12 @@ def receive(shipped: dict[str, dict[str, Any]], workspace: Location, cache: Path
     inputs = workspace.child(INPUTS)
     pairs = []
     for client, listing in sorted(shipped.get("trees", {}).items()):
+        if "@url" in listing:  # mirrored by this worker from the store the client planned it from
+            source = Location(listing["@url"], workspace.options if listing["@url"].startswith(workspace.scheme) else {})
+            dest = mirror_folder(source.url, cache / "datasets")
+            mirror(source, dest, expected=listing["@listing"])
+            pairs.append((client, str(dest)))
+            continue
         name = hashlib.sha256(json.dumps(sorted(listing.items())).encode()).hexdigest()[:16]
         pairs.append((client, str(_lay_out(cache / "trees" / name, listing, inputs, cache))))
     return pairs

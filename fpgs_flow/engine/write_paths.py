@@ -25,12 +25,12 @@ _URL = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]*://")
 
 
 def url_problem(text: str) -> str | None:
-    """Why ``text`` cannot be taken as a path when it is a URL: dataset roots
-    and publish destinations on object stores are not supported yet, and a
+    """Why ``text`` cannot be taken as a path when it is a URL (a publish
+    destination on a store, a dataset root of a scheme that is no store): a
     URL taken as a relative path would silently be a local folder named ``s3:``."""
     if _URL.match(text):
-        return (f"{shown(text)} is a URL; dataset roots and publish destinations must be local "
-                f"(or mounted) folders for now: only the workspace may be on an object store")
+        return (f"{shown(text)} is a URL of no object store; publish destinations must be local (or mounted) "
+                f"folders, and only the workspace and a dataset root may be on an object store (s3://, gs://, az://)")
     return None
 
 

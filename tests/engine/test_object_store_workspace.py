@@ -414,3 +414,34 @@ def test_view_and_export_read_a_store_from_an_s3_workspace(s3, tmp_path, cache):
         assert out.returncode == 0, out.stderr
         outs.append((tmp_path / name).read_bytes())
     assert outs[0] == outs[1] and len(outs[0]) > 300 * 50
+
+
+def test_a_dataset_on_the_store_is_read_by_the_workers_from_there(s3, tmp_path, cache, tiny_city):
+    from fpgs_flow.samples.city_pipelines import city_manifest
+
+    fs = s3.fs()
+    fs.put(str(tiny_city), f"{s3.bucket}/datasets/tiny_city", recursive=True)
+    project = tmp_path / "project"
+    project.mkdir()
+    (project / "city.yaml").write_text(city_manifest(f"s3://{s3.bucket}/datasets/tiny_city"))
+    path = project / "pipeline.yaml"
+    path.write_text("workspace: ws\ndataset: city.yaml\nstages:\n  - {name: ingest, uses: ingest}\n")
+    local = run_pipeline(load_pipeline(path), workers=0)  # the client's mirror of the dataset, a local workspace
+    assert local.ok, local.errors
+    mirrors = list(cache.glob("datasets/*/.fpgs-flow-mirror.json"))
+    assert len(mirrors) == 1
+    dirs = [tmp_path / f"worker{i}" for i in range(2)]
+    for d in dirs:
+        d.mkdir()
+    env = {k: v for k, v in os.environ.items() if k != "FPGS_FLOW_CACHE"}
+    env["PYTHONPATH"] = str(REPO)
+    hide = [project, cache] if can_hide_folders() else None  # the workers see neither the project nor the client's mirror
+    url = f"s3://{s3.bucket}/from-store"
+    with local_dask(tmp_path, env, n_workers=2, worker_dirs=dirs, hide=hide) as cluster:
+        res = run_pipeline(load_pipeline(path, workspace=url), address=cluster.address)
+    assert res.ok, res.errors
+    assert remote_digests(s3, "from-store") == artifact_digests(project / "ws")
+    # the worker that ran ingest mirrored the dataset itself, from the store: of the project, only the manifest was shipped
+    assert [p for d in dirs for p in d.rglob("fpgs-flow-cache/datasets/*/.fpgs-flow-mirror.json")]
+    shipped = fs.find(f"{s3.bucket}/from-store/inputs")
+    assert [fs.cat_file(n) for n in shipped] == [(project / "city.yaml").read_bytes()]

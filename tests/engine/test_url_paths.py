@@ -39,10 +39,10 @@ def test_a_file_url_workspace_is_the_local_folder(tmp_path):
 
 
 def test_a_url_dataset_root_and_publish_destination_are_refused(tmp_path):
-    (tmp_path / "d.yaml").write_text("name: d\nreader: colmap\nroot: s3://bucket/city\n")
+    (tmp_path / "d.yaml").write_text("name: d\nreader: colmap\nroot: ftp://host/city\n")
     (tmp_path / "p.yaml").write_text("workspace: ws\ndataset: d.yaml\nstages: []\n")
     line, = _plan(tmp_path / "p.yaml").stderr.strip().splitlines()
-    assert "d.yaml line 3" in line and "s3://bucket/city" in line and "only the workspace" in line
+    assert "d.yaml line 3" in line and "ftp://host/city" in line and "only the workspace" in line
     (tmp_path / "q.yaml").write_text(
         "workspace: ws\nplugins: []\nstages:\n  - {name: s, uses: synth}\npublish:\n  gs://b/x: s.dataset\n")
     out = _plan(tmp_path / "q.yaml")
