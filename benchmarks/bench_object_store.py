@@ -52,8 +52,8 @@ def _run(pipeline: Path, workspace: str, address: str) -> tuple[float, object]:
     from fpgs_flow.engine.execute import run_pipeline
     from fpgs_flow.engine.prepare import load_prepared
 
+    load_prepared(pipeline, workspace=workspace)  # a dataset made first is not part of either time
     t0 = time.perf_counter()
-    load_prepared(pipeline, workspace=workspace)
     res = run_pipeline(load_pipeline(pipeline, workspace=workspace), address=address)
     return time.perf_counter() - t0, res
 
@@ -77,8 +77,11 @@ def main() -> None:
         generate_city(scratch / "tiny_city", "tiny", 0)
         pipeline = city_project(scratch / "project", scratch / "tiny_city")
         name = "tiny city (every built-in stage type)"
-    else:
-        pipeline = args.pipeline.resolve()
+    else:  # a copy of the pipeline's folder (not its workspace): its publish links stay as they are
+        src = args.pipeline.resolve().parent
+        shutil.copytree(src, scratch / "project", symlinks=True, ignore=shutil.ignore_patterns(
+            "workspace", ".fpgs", ".git", ".ci-venv", "__pycache__", "outputs", "report", "*.egg-info"))
+        pipeline = scratch / "project" / args.pipeline.name
         name = str(args.pipeline)
     os.environ["FPGS_FLOW_CACHE"] = str(scratch / "client-cache")
     out: dict = {"bench": "object_store", "pipeline": name, "workers": args.workers, "host": platform.node(),
