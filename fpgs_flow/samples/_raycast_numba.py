@@ -2,8 +2,17 @@
 so that numba is only loaded when a synthetic dataset is rendered. Compiled
 code is cached on disk (``__pycache__``) after the first run."""
 
+import os
+
 import numba
 import numpy as np
+
+# numba picks its threading layer once, at the first parallel launch in the
+# process: the renderer's choice (workqueue, see gaussians/render/tiles_numba)
+# must hold when synthetic data is ray cast first, or numba's OpenMP layer
+# loads a second libgomp beside torch's.
+if "NUMBA_THREADING_LAYER" not in os.environ:
+    numba.config.THREADING_LAYER = "workqueue"
 
 
 @numba.njit(cache=True, inline="always")

@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+import textwrap
+
 import numpy as np
 import pytest
 
@@ -60,3 +65,24 @@ def test_box_and_ground_distances():
     h = intersect(world, o, d)
     np.testing.assert_allclose(h.t[:2], [9.0, 1.0])
     assert list(h.kind) == [1, 0, -1] and np.isinf(h.t[2])
+
+
+def test_ray_casting_first_keeps_the_renderers_threading_layer():
+    """numba picks its threading layer at the first parallel launch: ray
+    casting before any render (a synthetic dataset generated in the process
+    that then trains) must not pick the OpenMP layer, which loads a second
+    libgomp beside torch's."""
+    code = textwrap.dedent("""
+        import os
+        import numba, numpy as np, torch
+        from fpgs_flow.samples.city import SIZES, build_city_world
+        from fpgs_flow.samples.raycast import intersect
+        intersect(build_city_world(SIZES["tiny"], 0), np.array([[0.0, 0.0, 10.0]]), np.array([[0.0, 0.0, -1.0]]),
+                  backend="numba")
+        maps = open("/proc/self/maps").read() if os.path.exists("/proc/self/maps") else ""
+        print(numba.threading_layer(), len({line.split()[-1] for line in maps.splitlines() if "libgomp" in line}))
+    """)
+    env = {k: v for k, v in os.environ.items() if k != "NUMBA_THREADING_LAYER"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True).stdout.split()
+    assert out[0] == "workqueue"
+    assert int(out[1]) <= 1  # torch's own libgomp at most
