@@ -72,6 +72,16 @@ def test_instance_transforms_and_hidden_instances():
         assert max(_max_diff(new, old).values()) <= 1e-4 and max(_max_diff(new, ref).values()) <= 1e-3
 
 
+def test_a_pose_of_an_instance_the_scene_lacks_is_not_inverted():
+    # a drive's boxes name instances a segment has no Gaussians of; a degenerate pose of one is harmless
+    g = random_gaussians(500, sh_degree=1, seed=6, log_scale_range=(-3.5, -2.0))
+    g = GaussianTensors(g.means, g.quats, g.log_scales, g.opacity_logits, g.sh, instance_ids=torch.arange(g.n) % 2 - 1)
+    with torch.no_grad():
+        with_extra = render(g, _cam(), instance_transforms={0: np.eye(4), 7: np.zeros((4, 4))})
+        without = render(g, _cam(), instance_transforms={0: np.eye(4)})
+    assert torch.equal(with_extra.rgb, without.rgb)
+
+
 def test_colour_override_and_background():
     g = random_gaussians(1500, sh_degree=3, seed=5, log_scale_range=(-3.5, -2.0))
     colors = torch.rand(g.n, 3, generator=torch.Generator().manual_seed(6))

@@ -99,7 +99,13 @@ def _instances(g: GaussianTensors, transforms: Mapping[int, Any] | None, dt: Any
     if not keys:
         return slots, *none[1:]
     a = np.stack(mats)
-    return (slots, np.ascontiguousarray(a[:, :3, :4]).astype(dt), np.linalg.inv(a[:, :3, :3]),
+    # only the poses of instances this scene holds are inverted: a box of the drive's annotations with
+    # no Gaussians here (singular, or degenerate) must not stop the render, as it does not the autograd path
+    ainv = np.broadcast_to(np.eye(3), (len(keys), 3, 3)).copy()
+    used = np.zeros(len(keys), bool)
+    used[slots[slots >= 0]] = True
+    ainv[used] = np.linalg.inv(a[used, :3, :3])
+    return (slots, np.ascontiguousarray(a[:, :3, :4]).astype(dt), ainv,
             (a[:, :3, :3] ** 2).sum((1, 2)) * (1.0 + 1e-6))
 
 
