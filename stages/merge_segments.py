@@ -41,7 +41,7 @@ def _by_segment(value, name: str) -> dict:
     return out
 
 
-@stage("merge_segments", version="1", params=MergeSegmentsParams,
+@stage("merge_segments", version="2", params=MergeSegmentsParams,
        inputs={"segments": "segments", "stores": "gaussians", "boxes": "boxes",
                "manifest": Input("manifest", required=False)},
        outputs={"store": "gaussians", "boxes.json": "boxes", "merge.json": "json",

@@ -37,7 +37,7 @@ class Reconstruct4DParams(TrainingParams):
     view_dependent_instances: bool = bool_field(False)
 
 
-@stage("reconstruct_4d", version="3", params=Reconstruct4DParams,
+@stage("reconstruct_4d", version="4", params=Reconstruct4DParams,
        inputs={"manifest": "manifest", "segments": Input("segments", required=False)},
        outputs={"store": "gaussians", "metrics.json": "json", "boxes.json": "boxes"},
        partitioning=("sequence", "none", "sequence_segment"))

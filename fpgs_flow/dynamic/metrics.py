@@ -14,19 +14,33 @@ from .boxes import BoxTracks
 _CORNERS = np.array([[x, y, z] for x in (-0.5, 0.5) for y in (-0.5, 0.5) for z in (-0.5, 0.5)], np.float64)
 
 
+#: the box's 12 edges: corner pairs that differ in one coordinate
+_EDGES = [(i, j) for i in range(8) for j in range(i + 1, 8) if int(np.sum(_CORNERS[i] != _CORNERS[j])) == 1]
+_NEAR = 0.05
+
+
 def box_mask(camera, transforms: Mapping[int, np.ndarray]) -> np.ndarray:
-    """(H, W) bool: pixels inside the convex hull of a projected box (boxes
-    with a corner behind the camera are clipped to the image when visible)."""
+    """(H, W) bool: pixels inside the projected box. A box partly behind the
+    camera (a car alongside) is cut at the near plane first: the hull of its
+    corners in front and of the points where its edges cross that plane. A
+    pose that is not finite covers nothing."""
     import cv2
 
     mask = np.zeros((camera.height, camera.width), np.uint8)
     w2c = camera.world_to_cam
     for m in transforms.values():
-        world = _CORNERS @ np.asarray(m)[:3, :3].T + np.asarray(m)[:3, 3]
-        pc = world @ w2c[:3, :3].T + w2c[:3, 3]
-        if np.all(pc[:, 2] <= 0.05):
+        m = np.asarray(m, np.float64)
+        if not np.all(np.isfinite(m)):
             continue
-        pc = pc[pc[:, 2] > 0.05]
+        world = _CORNERS @ m[:3, :3].T + m[:3, 3]
+        pc = world @ w2c[:3, :3].T + w2c[:3, 3]
+        front = pc[:, 2] > _NEAR
+        if not front.any():
+            continue
+        cut = [pc[i] + (pc[j] - pc[i]) * ((_NEAR - pc[i, 2]) / (pc[j, 2] - pc[i, 2]))
+               for i, j in _EDGES if front[i] != front[j]]
+        pc = np.concatenate([pc[front], np.asarray(cut).reshape(-1, 3)])
+        pc[:, 2] = np.maximum(pc[:, 2], _NEAR)
         uv = np.stack([camera.fx * pc[:, 0] / pc[:, 2] + camera.cx, camera.fy * pc[:, 1] / pc[:, 2] + camera.cy], 1)
         uv = np.clip(uv, -4 * camera.width, 5 * camera.width)  # keep cv2 integer maths sane
         hull = cv2.convexHull(np.round(uv - 0.5).astype(np.int32))

@@ -124,9 +124,9 @@ def test_boxes_put_the_cars_on_the_road_where_the_images_show_them(drive, manife
         cam = camera_at(rows, f, "00")
         for iid, m in tracks.transforms_at(float(f)).items():
             pix = inst == iid  # label * 1000 + instance, as in the instance maps
-            corners = _UNIT @ m[:3, :3].T + m[:3, 3]
-            if pix.sum() < 20 or (corners @ cam.world_to_cam[:3, :3].T + cam.world_to_cam[:3, 3])[:, 2].min() < 0.1:
-                continue  # box_mask drops corners behind the camera: a car alongside is under-covered
+            if pix.sum() < 20:
+                continue
+            # a car alongside has corners behind the camera: its box is cut at the near plane, not shrunk
             assert (box_mask(cam, {iid: m})[pix]).mean() > 0.9
             cols = np.flatnonzero(pix.any(axis=0))
             low = pix.shape[0] - 1 - np.argmax(pix[::-1, cols], axis=0)  # lowest car pixel per column
