@@ -11,6 +11,8 @@ from pathlib import Path
 
 import typer
 
+from fpgs_flow import allocator
+
 from . import data, gaussians, init, semantics, style, view
 from .error_boundary import USER_ERRORS, OneLineUsageGroup, fail, guarded, last_resort
 
@@ -261,6 +263,7 @@ for _area in (data, gaussians, init, semantics, style, view):
 
 
 def main() -> None:
+    allocator.apply()  # before any large array: docs/engine.md "Memory allocator"
     try:
         app()
     except KeyboardInterrupt:

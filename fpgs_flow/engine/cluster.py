@@ -10,6 +10,7 @@ import os
 import time
 from typing import Any
 
+from fpgs_flow import allocator
 from fpgs_flow.errors import UserInputError
 
 LOOPBACK = "127.0.0.1"
@@ -61,6 +62,21 @@ class TorchThreads:
         self.set_threads(self.n, numba_too="numba" in sys.modules)
 
 
+class Allocator:
+    """dask worker plugin: the malloc settings of fpgs_flow/allocator.py on
+    every worker (one started elsewhere too, whatever its environment), and
+    a worker's free memory given back after each task."""
+
+    name = "fpgs-flow-allocator"
+
+    def setup(self, worker: Any) -> None:
+        allocator.apply()
+
+    def transition(self, key: Any, start: str, finish: str, **kwargs: Any) -> None:
+        if start == "executing":
+            allocator.release()
+
+
 def check_address(address: str) -> None:
     """Refuse a scheduler address dask cannot parse, in one line naming it
     (dask's own ValueError surfaces from deep inside the connection)."""
@@ -83,12 +99,14 @@ def dask_client(workers: int, address: str | None, threads: int, share_threads: 
     from distributed.diagnostics.plugin import WorkerPlugin
 
     plugin_cls = type("TorchThreadsPlugin", (TorchThreads, WorkerPlugin), {})
+    allocator_cls = type("AllocatorPlugin", (Allocator, WorkerPlugin), {})
     # task errors are reported by the engine, once, as one line each
     logging.getLogger("distributed").setLevel(logging.CRITICAL)
     # (dask's logging config gives the client its own level; a lost scheduler
     # would otherwise print a traceback of the reconnection that close() ends)
     logging.getLogger("distributed.client").setLevel(logging.CRITICAL)
     cluster = None
+    allocator.apply()  # this process: the client, and the tasks of an in-process cluster
     # The scheduler and every worker start an HTTP server (health and
     # metrics) even without a dashboard, on 0.0.0.0 by default in this
     # process: bind it, and everything else we start, to the loopback only.
@@ -107,7 +125,11 @@ def dask_client(workers: int, address: str | None, threads: int, share_threads: 
         # and that one then waits although another worker is free (on the
         # city run a 4 s task waited 5 min behind the autoencoder). At 1.0 a
         # task goes to the first worker that is free.
-        with dask.config.set({"distributed.scheduler.worker-saturation": 1.0}):
+        # dask's nanny starts workers with its own malloc settings
+        # (MALLOC_TRIM_THRESHOLD_=65536): ours replace them (fpgs_flow/allocator.py)
+        environ = allocator.spawn_environ(dask.config.get("distributed.nanny.pre-spawn-environ", {}))
+        with dask.config.set({"distributed.scheduler.worker-saturation": 1.0,
+                              "distributed.nanny.pre-spawn-environ": environ}):
             cluster = distributed.LocalCluster(
                 n_workers=workers, threads_per_worker=1, processes=True, host=LOOPBACK, **loopback,
             )
@@ -116,6 +138,7 @@ def dask_client(workers: int, address: str | None, threads: int, share_threads: 
         client = distributed.Client(processes=False, n_workers=1, threads_per_worker=1, **loopback)
     try:
         client.register_plugin(plugin_cls(threads, share_threads))
+        client.register_plugin(allocator_cls())
         yield client
     finally:
         with contextlib.suppress(Exception):
