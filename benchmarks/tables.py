@@ -121,8 +121,8 @@ def latest(records: Sequence[Record], pred: Callable[[Record], bool] = lambda r:
 # Each t_NAME gives the (headers, rows) of the page's table NAME. A table may
 # show fewer records than its file holds; the comment at the filter says which.
 
-#: The sample pipeline's runs shown: those since the Intel CPU and the shared days of 2026-12-17.
-SAMPLE_SINCE = "2026-12-20"
+#: The sample pipeline's runs shown: the latest days' (all since the AMD CPU of 2026-12-17 in the JSON).
+SAMPLE_SINCE = "2026-12-24"
 
 
 def t_sample_pipeline(res: dict[str, list[Record]]) -> Table:
@@ -134,9 +134,14 @@ def t_sample_pipeline(res: dict[str, list[Record]]) -> Table:
         wall = dur(n["wall_s"]) + (f" ({n['engine_s']:g} s in the engine)" if "engine_s" in n else "")
         second = f"{num(n.get('second_run_s'), ' s')}, {n['second_run_executed']} of {n['tasks']} run" if "second_run_s" in n else "—"
         acc = num(n.get("semantic_accuracy"))
-        rows.append([date(r), commit(r), cpu(r), wall, num(n.get("peak_rss_gb"), " GB"), second, num(n.get("merged_gaussians")), acc])
-    return (["date", "commit", "machine", "wall, fresh clone → report", "peak RSS", "unchanged second run",
-             "merged Gaussians", "semantic accuracy"], rows)
+        kernel = "—"  # issue 35: the kernel's share of the CPU time, from /usr/bin/time -v
+        if "system_s" in n:
+            share = n["system_s"] / (n["user_s"] + n["system_s"])
+            kernel = f"{n['user_s']:,.0f} / {n['system_s']:,.0f} s (**{share:.0%}**), {_si(n['minor_faults'])}"
+        rows.append([date(r), commit(r), cpu(r), wall, kernel, num(n.get("peak_rss_gb"), " GB"), second,
+                     num(n.get("merged_gaussians")), acc])
+    return (["date", "commit", "machine", "wall, fresh clone → report", "CPU user / system (system share), minor faults",
+             "peak RSS", "unchanged second run", "merged Gaussians", "semantic accuracy"], rows)
 
 
 def t_sample_styles(res: dict[str, list[Record]]) -> Table:
