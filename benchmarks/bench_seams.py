@@ -27,14 +27,9 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))  # benchmarks/built.py, when imported from elsewhere
 
-
-def _one(folder: Path, pattern: str) -> Path:
-    """The newest match (earlier params leave older artifacts beside it)."""
-    found = sorted(folder.glob(pattern), key=lambda p: p.stat().st_mtime)
-    if not found:
-        raise SystemExit(f"{folder}: no {pattern} (run the pipeline first)")
-    return found[-1]
+from built import newest  # noqa: E402
 
 
 def _stylize_options(pipeline_file: Path):
@@ -86,12 +81,12 @@ def main() -> None:
     t0 = time.perf_counter()
     pipeline = load_pipeline(args.pipeline)
     art = pipeline.workspace / "artifacts"
-    layout = SegmentLayout.load(_one(art, "segments/*/*/segments.json"))
-    tracks = BoxTracks.load(_one(art, "merged/*/*/boxes.json"))
-    rows = [r for r in load_manifest(_one(art, "ingest/*/*/manifest"), dataset_root=(pipeline.dataset or {}).get("root"),
+    layout = SegmentLayout.load(newest(art, "segments/*/*/segments.json"))
+    tracks = BoxTracks.load(newest(art, "merged/*/*/boxes.json"))
+    rows = [r for r in load_manifest(newest(art, "ingest/*/*/manifest"), dataset_root=(pipeline.dataset or {}).get("root"),
                                      project=pipeline.path.resolve().parent).frame_rows() if r["sequence"] == layout.sequence]
-    lifted = GaussianTensors.from_store(_one(art, "lift/*/*/store"))
-    ae = load_autoencoder(_one(art, "autoencoder/*/*/autoencoder.pt"))
+    lifted = GaussianTensors.from_store(newest(art, "lift/*/*/store"))
+    ae = load_autoencoder(newest(art, "autoencoder/*/*/autoencoder.pt"))
     nets, _ = load_style_nets()
     opts = _stylize_options(args.pipeline)
     styles = args.styles.split(",") if args.styles else sorted(
@@ -111,8 +106,8 @@ def main() -> None:
            "options": opts.model_dump(mode="json"), "styles": {}}
     for style in styles:
         ts = time.perf_counter()
-        dictionary = StyleDictionary.load(_one(art, f"dictionary/style={style}/*/dictionary"))
-        styled = GaussianTensors.from_store(_one(art, f"stylize/*style={style}/*/store"))
+        dictionary = StyleDictionary.load(newest(art, f"dictionary/style={style}/*/dictionary"))
+        styled = GaussianTensors.from_store(newest(art, f"stylize/*style={style}/*/store"))
         per_segment = []
         for m in members:  # the control: each segment stylised on its own
             idx = np.flatnonzero(m)

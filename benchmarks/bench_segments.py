@@ -17,14 +17,9 @@ import sys
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))  # benchmarks/built.py, when imported from elsewhere
 
-
-def _one(folder: Path, pattern: str) -> Path:
-    """The newest match (earlier params leave older artifacts beside it)."""
-    found = sorted(folder.glob(pattern), key=lambda p: p.stat().st_mtime)
-    if not found:
-        raise SystemExit(f"{folder}: no {pattern} (run the pipeline first)")
-    return found[-1]
+from built import newest  # noqa: E402
 
 
 def main() -> None:
@@ -41,13 +36,13 @@ def main() -> None:
 
     pipeline = load_pipeline(args.pipeline)
     art = pipeline.workspace / "artifacts"
-    whole_dir = _one(art, "whole/*/*/metrics.json").parent
-    merged = json.loads(_one(art, "merged/*/*/metrics.json").read_text())
-    layout = SegmentLayout.load(_one(art, "segments/*/*/segments.json"))
+    whole_dir = newest(art, "whole/*/*/metrics.json").parent
+    merged = json.loads(newest(art, "merged/*/*/metrics.json").read_text())
+    layout = SegmentLayout.load(newest(art, "segments/*/*/segments.json"))
     whole = json.loads((whole_dir / "metrics.json").read_text())
     seq = whole["sequence"]
     # reconstruct_4d evaluates the test views in the manifest's row order
-    rows = load_manifest(_one(art, "ingest/*/*/manifest"), dataset_root=(pipeline.dataset or {}).get("root"),
+    rows = load_manifest(newest(art, "ingest/*/*/manifest"), dataset_root=(pipeline.dataset or {}).get("root"),
                          project=pipeline.path.resolve().parent).frame_rows("test")
     frames = [int(r["frame_index"]) for r in rows if r["sequence"] == seq]
     near = 0.5 * layout.overlap
