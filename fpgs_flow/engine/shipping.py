@@ -73,7 +73,7 @@ class Shipper:
                 continue
             if path.is_dir():
                 if text not in trees:
-                    trees[text] = {rel: self._send(path / rel) for rel in _files_under(path)}
+                    trees[text] = self._listing_object({rel: self._send(path / rel) for rel in _files_under(path)})
             elif path.is_file():
                 loose.add(text)
         if loose:
@@ -81,6 +81,18 @@ class Shipper:
             listing = {os.path.relpath(f, top): self._send(Path(f)) for f in sorted(loose)}
             trees[top] = {**trees.get(top, {}), **listing}
         return {"trees": trees}
+
+    def _listing_object(self, listing: dict[str, str]) -> dict[str, str]:
+        """A folder's listing, sent once as an object of its own: the spec of
+        every task that reads the folder names its digest only."""
+        data = json.dumps(listing, sort_keys=True).encode()
+        sha = hashlib.sha256(data).hexdigest()
+        if sha not in self._sent:
+            if obj.etag(self.inputs / sha) is None:
+                obj.put(self.inputs / sha, data)
+                self.uploaded_bytes += len(data)
+            self._sent.add(sha)
+        return {"@listing_object": sha}
 
     def save(self) -> None:
         try:
@@ -188,6 +200,8 @@ def receive(shipped: dict[str, dict[str, Any]], workspace: Location, cache: Path
             mirror(source, dest, expected=listing["@listing"])
             pairs.append((client, str(dest)))
             continue
+        if "@listing_object" in listing:  # a folder's listing, sent once
+            listing = json.loads(_blob(inputs, listing["@listing_object"], cache).read_text())
         name = hashlib.sha256(json.dumps(sorted(listing.items())).encode()).hexdigest()[:16]
         pairs.append((client, str(_lay_out(cache / "trees" / name, listing, inputs, cache))))
     return pairs

@@ -41,7 +41,11 @@ def task_spec(p: Pipeline, s: ResolvedStage, t: Task, opts: Any, *, fence: str |
         num_threads=opts.threads, share_threads=opts.share_threads, force=t.stage in opts.force,
         fence=fence,
         storage=None if p.remote is None else {"url": p.remote.url, "options": p.remote.options},
-        shipped=None if shipper is None else shipper.ship(dataset, files, companions=_read_beside(s, t, dataset)),
+        # every task gets the dataset's folder: one that does not read the dataset itself still reads
+        # files an upstream artifact recorded in it (a manifest's images, as ``project:`` paths)
+        shipped=None if shipper is None else shipper.ship(
+            dataset if dataset is not None else {"root": (p.dataset or {}).get("root")}, files,
+            companions=_read_beside(s, t, dataset)),
         sources={k: {"ref": str(r), "output": r.output, "outputs": dict(p.stage(r.stage).type.output_kinds),
                      "optional": list(p.stage(r.stage).type.optional_outputs)}
                  for k, r in s.inputs.items()},
