@@ -35,8 +35,10 @@ TIMED = {"report"}
 
 
 def _digests(metas: list[dict]) -> dict[str, tuple[str, str]]:
-    return {f"{m['stage']}[{m.get('label') or ','.join(f'{k}={v}' for k, v in sorted(m['partition'].items())) or '_'}]":
-            (m["key"], m["outputs_digest"]) for m in metas if m["stage"] not in TIMED}
+    from fpgs_flow.engine.artifacts import partition_label
+
+    return {f"{m['stage']}[{partition_label(m['partition'])}]": (m["key"], m["outputs_digest"])
+            for m in metas if m["stage"] not in TIMED}
 
 
 def _local_metas(ws: Path) -> list[dict]:

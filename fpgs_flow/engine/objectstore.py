@@ -273,6 +273,11 @@ def put(loc: Location, data: bytes) -> None:
         raise store_failure(loc, exc) from None
 
 
+def _precondition_failed(exc: BaseException) -> bool:
+    """Whether a conditional write was refused (HTTP 412), as s3fs reports it."""
+    return "pre-condition" in str(exc) or "PreconditionFailed" in str(exc)
+
+
 def put_new(loc: Location, data: bytes) -> bool:
     """Create the object only if there is none (``If-None-Match: *``);
     False when one was there. The primitive of commits and of the lock."""
@@ -281,7 +286,7 @@ def put_new(loc: Location, data: bytes) -> bool:
     except FileExistsError:
         return False
     except Exception as exc:
-        if "pre-condition" in str(exc) or "PreconditionFailed" in str(exc):
+        if _precondition_failed(exc):
             return False
         raise store_failure(loc, exc) from None
     return True
@@ -297,7 +302,7 @@ def put_if_match(loc: Location, data: bytes, tag: str) -> bool:
         try:
             fs.pipe_file(loc.path, data, IfMatch=tag)
         except Exception as exc:
-            if "pre-condition" in str(exc) or "PreconditionFailed" in str(exc) or isinstance(exc, FileNotFoundError):
+            if _precondition_failed(exc) or isinstance(exc, FileNotFoundError):
                 return False
             raise store_failure(loc, exc) from None
         return True

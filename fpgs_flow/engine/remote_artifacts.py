@@ -28,7 +28,7 @@ from typing import Any
 
 from . import objectstore as obj
 from .artifacts import META_FILE
-from .hashing import file_identity
+from .hashing import file_identity, file_sha256
 from .objectstore import Location
 
 ATTEMPT_PREFIX = "a-"
@@ -137,14 +137,6 @@ def split_artifact_url(url: str, root: Location) -> tuple[Location, str] | None:
     return root.child(*parts[:3]), "/".join(parts[3:])
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def fetch_artifact(artifact: Location, cache: Path) -> tuple[Path, int]:
     """The local copy of a committed artifact in ``cache`` (a worker's
     mirror of the workspace: ``artifacts/<stage>/<partition>/<key>``, as on
@@ -171,7 +163,7 @@ def fetch_artifact(artifact: Location, cache: Path) -> tuple[Path, int]:
         for rel, digest in sorted(meta.get("outputs_files", {}).items()):
             src = artifact.child(meta["attempt"], rel)
             got += obj.download_file(src, tmp / rel)
-            if _sha256(tmp / rel) != digest:
+            if file_sha256(tmp / rel) != digest:
                 raise obj.StoreError(f"{src.url}: its content no longer matches the digest recorded at commit; "
                                      "`fpgs-flow resume` rebuilds it")
         # the local copy's own stat memo: the engine's input check then trusts it without re-hashing
