@@ -7,6 +7,7 @@ agree, the tasks a second run executes, and the bytes each stage moved.
 
     python benchmarks/bench_object_store.py --tiny-city [--workers 2]
     python benchmarks/bench_object_store.py --pipeline pipeline.yaml --workers 2
+    python benchmarks/bench_object_store.py --tiny-city --keep --out /dev/null   # keeps both workspaces
 
 ``--tiny-city`` builds the tiny synthetic city with every built-in stage
 type (the pipeline of tests/faults/test_reproducible.py). Needs the style
@@ -34,11 +35,16 @@ sys.path.insert(0, str(REPO / "tests"))
 TIMED = {"report"}
 
 
-def _digests(metas: list[dict]) -> dict[str, tuple[str, str]]:
+def _by_label(metas: list[dict]) -> dict[str, dict]:
     from fpgs_flow.engine.artifacts import partition_label
 
-    return {f"{m['stage']}[{partition_label(m['partition'])}]": (m["key"], m["outputs_digest"])
-            for m in metas if m["stage"] not in TIMED}
+    return {f"{m['stage']}[{partition_label(m['partition'])}]": m for m in metas if m["stage"] not in TIMED}
+
+
+def _differing_files(a: dict, b: dict, limit: int = 8) -> list[str]:
+    """The files of one artifact whose digests differ between two builds (what to look at first)."""
+    fa, fb = a.get("outputs_files") or {}, b.get("outputs_files") or {}
+    return sorted(f for f in set(fa) | set(fb) if fa.get(f) != fb.get(f))[:limit]
 
 
 def _local_metas(ws: Path) -> list[dict]:
@@ -66,6 +72,7 @@ def main() -> None:
     ap.add_argument("--tiny-city", action="store_true")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", type=Path, default=HERE / "results" / "object_store.json")
+    ap.add_argument("--keep", action="store_true", help="keep both workspaces (printed) to compare artifacts that differ")
     args = ap.parse_args()
     from support.dask_cluster import can_hide_folders, local_dask
     from support.s3_server import s3_server
@@ -109,10 +116,15 @@ def main() -> None:
         out["s3_over_local"] = round(out["s3_s"] / out["local_s"], 3)
         out["second_run_executed"] = len(again.ids("executed"))
         fs = s3.fs()
-        a, b = _digests(_local_metas(local_ws)), _digests(_remote_metas(fs, f"{s3.bucket}/ws"))
+        ma, mb = _by_label(_local_metas(local_ws)), _by_label(_remote_metas(fs, f"{s3.bucket}/ws"))
+        a = {k: (m["key"], m["outputs_digest"]) for k, m in ma.items()}
+        b = {k: (m["key"], m["outputs_digest"]) for k, m in mb.items()}
         out["artifacts"] = len(a)
         out["digests_equal"] = a == b
         out["differ"] = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))[:20]
+        out["differing_files"] = {k: _differing_files(ma.get(k, {}), mb.get(k, {})) for k in out["differ"]}
+        if args.keep:
+            fs.get(f"{s3.bucket}/ws", str(scratch / "s3-ws"), recursive=True)
         record = json.loads(fs.cat_file(f"{s3.bucket}/ws/runs/{remote.run_id}.json"))
         moved: dict[str, dict[str, int]] = defaultdict(lambda: {"uploaded_bytes": 0, "downloaded_bytes": 0, "tasks": 0})
         for entry in record["tasks"].values():
@@ -123,7 +135,10 @@ def main() -> None:
                     row[k] += int(entry["transfer"].get(k, 0))
         out["bytes_by_stage"] = dict(sorted(moved.items()))
     out["load_after"] = os.getloadavg()[0]
-    shutil.rmtree(scratch, ignore_errors=True)
+    if args.keep:
+        print(f"kept: {scratch} (local-ws, s3-ws)", file=sys.stderr)
+    else:
+        shutil.rmtree(scratch, ignore_errors=True)
     print(json.dumps(out, indent=1))
     _append(args.out, out, " ".join(["python", "benchmarks/bench_object_store.py", *sys.argv[1:]]))
 

@@ -13,11 +13,11 @@ from .outputs import OVERWRITE, check_files
 
 
 def init_cmd(
-    colmap: Optional[Path] = typer.Option(None, "--colmap", help="a COLMAP dataset folder (images/, sparse/0)"),
-    kitti360: Optional[Path] = typer.Option(None, "--kitti360", help="a KITTI-360 root (calibration/, data_poses/, data_2d_raw/)"),
+    colmap: Optional[str] = typer.Option(None, "--colmap", help="a COLMAP dataset folder (images/, sparse/0), or its s3:// (any object-store) URL"),
+    kitti360: Optional[str] = typer.Option(None, "--kitti360", help="a KITTI-360 root (calibration/, data_poses/, data_2d_raw/)"),
     sequence: list[str] = typer.Option([], "--sequence", help="with --kitti360: a sequence (repeatable)"),
-    nerfstudio: Optional[Path] = typer.Option(None, "--nerfstudio", help="a nerfstudio dataset folder (transforms.json)"),
-    dataset: Optional[Path] = typer.Option(None, "--dataset", help="a dataset folder of any registered reader, a plugin's too (the reader is detected, or named with --reader)"),
+    nerfstudio: Optional[str] = typer.Option(None, "--nerfstudio", help="a nerfstudio dataset folder (transforms.json)"),
+    dataset: Optional[str] = typer.Option(None, "--dataset", help="a dataset folder of any registered reader, a plugin's too (the reader is detected, or named with --reader)"),
     reader_name: Optional[str] = typer.Option(None, "--reader", help="with --dataset: the reader that reads it (default: detected from the folder)"),
     ply: Optional[Path] = typer.Option(None, "--ply", help="a scene trained elsewhere: import it instead of reconstructing"),
     ply_format: str = typer.Option("inria", "--ply-format", help="the .ply's trainer: inria, gsplat or nerfstudio"),
@@ -45,7 +45,13 @@ def init_cmd(
         fail("--sequence goes with --kitti360")
     if out.suffix not in (".yaml", ".yml"):
         fail(f"--out {out}: give a .yaml file name for the pipeline")
-    reader, root = given[0]
+    reader, given_root = given[0]
+    flag = "--dataset" if dataset is not None else f"--{reader}"
+    if given_root.lower().startswith("file://"):
+        given_root = given_root[len("file://"):]
+    root_url = given_root.rstrip("/") if "://" in given_root else None
+    # a root on an object store is read from this machine's mirror, the one the run then brings up to date
+    root = _mirror(flag, root_url) if root_url else Path(given_root)
     if not reader:
         reader = guarded(verbose, lambda: get_reader(reader_name).name if reader_name else detect_reader(root))
 
@@ -54,7 +60,7 @@ def init_cmd(
 
     cap = Capture(reader=reader, root=absolute(root), styles=absolute(styles), sequences=list(sequence),  # type: ignore[arg-type]
                   ply=absolute(ply), ply_format=ply_format, transforms=absolute(transforms),  # type: ignore[arg-type]
-                  flag="--dataset" if dataset is not None else None)
+                  flag=flag, root_url=root_url)
     target = absolute(out)
     result, texts = guarded(verbose, lambda: init_project(cap, target, preset))  # type: ignore[arg-type]
     check_files(texts, overwrite)
@@ -72,6 +78,21 @@ def init_cmd(
         typer.echo(f"warning: {w}", err=True)
     run = "batch-stylize" if get_reader(reader).per_sequence else "run"
     typer.echo(f"next: fpgs-flow {run} {out}")
+
+
+def _mirror(flag: str, url: str) -> Path:
+    """This machine's copy of a dataset root on an object store (one-line errors name the URL)."""
+    from fpgs_flow.data.dataset_spec import mirrored_root
+    from fpgs_flow.engine.objectstore import StoreError
+    from fpgs_flow.engine.write_paths import remote_workspace
+
+    try:
+        remote_workspace(url)  # the schemes a workspace may be on, a bucket named
+        return mirrored_root(url)
+    except ValueError as exc:
+        fail(f"{flag} {exc}")
+    except StoreError as exc:  # it names the URL
+        fail(f"{flag}: {exc}")
 
 
 def register(app: typer.Typer) -> None:

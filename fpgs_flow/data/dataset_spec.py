@@ -146,7 +146,7 @@ class DatasetSpec(BaseModel):
         return camera_names(v)
 
 
-def _mirrored(url: str) -> Path:
+def mirrored_root(url: str) -> Path:
     """This machine's mirror of a dataset root on an object store (its
     credentials from the store's usual environment), brought up to date."""
     import os
@@ -193,7 +193,7 @@ def load_dataset_spec(path: str | Path) -> dict[str, Any]:
     if "://" in spec.root:  # on an object store: read from this machine's mirror, which workers mirror too
         if spec.synthetic is not None:
             raise UserInputError(f"{p}: field 'root': a synthetic dataset is made on a local disk, not at {spec.root}")
-        root = _mirrored(spec.root)
+        root = mirrored_root(spec.root)
         out["root_url"] = spec.root
     else:
         root = logical_path(p.resolve().parent / spec.root)  # a published link keeps its name

@@ -67,6 +67,14 @@ class Capture:
     transforms: Path | None = None
     #: the option that named the folder, for messages (default ``--<reader>``)
     flag: str | None = None
+    #: a root on an object store (``s3://...``): ``root`` is then this machine's mirror of it,
+    #: read to detect the layout, and the manifest names the URL
+    root_url: str | None = None
+
+    @property
+    def root_name(self) -> str:
+        """The root as the user gave it (its URL, not the mirror's folder)."""
+        return self.root_url or str(self.root)
 
 
 @dataclass
@@ -126,16 +134,16 @@ def check_capture(cap: Capture) -> None:
     reader = _reader(cap)
     flag = cap.flag or f"--{cap.reader}"
     if not cap.root.is_dir():
-        raise UserInputError(f"{flag} {cap.root}: not a folder")
+        raise UserInputError(f"{flag} {cap.root_name}: not a folder")
     if not reader.detect(cap.root):
-        raise UserInputError(f"{flag} {cap.root}: no {reader.layout} there; is it a {cap.reader} dataset folder?")
+        raise UserInputError(f"{flag} {cap.root_name}: no {reader.layout} there; is it a {cap.reader} dataset folder?")
     if reader.per_sequence:
         if not cap.sequences:
             raise UserInputError(f"{flag} needs at least one --sequence (it has "
                                  f"{', '.join(reader.sequences(cap.root)) or 'none'})")
         for s in cap.sequences:
             if s not in reader.sequences(cap.root):
-                raise UserInputError(f"--sequence {s}: not a sequence of {cap.root} (it has "
+                raise UserInputError(f"--sequence {s}: not a sequence of {cap.root_name} (it has "
                                      f"{', '.join(reader.sequences(cap.root)) or 'none'})")
         if cap.ply is not None:
             raise UserInputError(f"--ply goes with a reader of one scene, not {cap.reader} (its sequences are "
@@ -153,7 +161,7 @@ def dataset_text(cap: Capture, name: str, at: Path) -> str:
     """The data manifest written at ``at`` (its paths relative to it)."""
     base = at.parent
     lines = [f"# written by `fpgs-flow init` for {name}; paths are relative to this file",
-             f"name: {name}", f"reader: {cap.reader}", f"root: {relative_path(cap.root, base)}"]
+             f"name: {name}", f"reader: {cap.reader}", f"root: {cap.root_url or relative_path(cap.root, base)}"]
     reader = _reader(cap)
     if reader.per_sequence:
         lines += [f"sequences: {json.dumps(cap.sequences)}", *reader.init_lines]

@@ -120,6 +120,32 @@ def test_empty_style_folder_is_refused(capture, monkeypatch):
     assert r.exit_code == 2 and "holds no images" in r.output
 
 
+def test_a_capture_on_an_object_store_is_named_by_its_url(capture, monkeypatch):
+    """``--colmap s3://...``: detected from this machine's mirror, written as the URL."""
+    from support.s3_server import s3_server
+
+    monkeypatch.setenv("FPGS_FLOW_CACHE", str(capture / "cache"))
+    monkeypatch.chdir(capture)
+    with s3_server() as s3:
+        s3.fs().put(str(capture / "capture"), f"{s3.bucket}/captures/block7", recursive=True)
+        url = f"s3://{s3.bucket}/captures/block7"
+        r = _init("--colmap", url + "/", "--styles", "styles", "--out", "remote.yaml")
+        assert r.exit_code == 0, r.output
+        assert "semantic encoder: labels" in r.output  # the label maps were found in the mirror
+        text = (capture / "data_manifests" / "remote.yaml").read_text()
+        assert f"root: {url}\n" in text and str(capture / "cache") not in text
+        spec = load_dataset_spec(capture / "data_manifests" / "remote.yaml")
+        assert spec["reader"] == "colmap" and (Path(spec["root"]) / "sparse" / "0").is_dir()
+        assert {"reconstruct", "report"} <= set(_stages(capture / "remote.yaml"))
+        for bad, said in ((f"s3://{s3.bucket}/captures/none", "no objects there"),
+                          ("s3://no-such-bucket-fpgs/x", "not found"),
+                          ("ftp://host/x", "not an object store")):
+            r = _init("--colmap", bad, "--styles", "styles", "--out", "bad.yaml")
+            lines = r.output.strip().splitlines()
+            assert r.exit_code == 2 and len(lines) == 1 and bad in lines[0] and said in lines[0], r.output
+            assert "Traceback" not in r.output
+
+
 def test_kitti360_template_validates():
     spec = load_dataset_spec(REPO / "data_manifests" / "kitti360.yaml")
     assert spec["reader"] == "kitti360" and len(spec["sequences"]) >= 3 and spec["frames"]

@@ -185,12 +185,34 @@ def test_verify_names_a_garbage_object_and_resume_rebuilds_exactly_that_artifact
     assert remote_digests(s3, "verified") == before
 
 
-@pytest.mark.parametrize("case", ["missing bucket", "no answer"])
-def test_a_store_that_cannot_be_used_is_one_line_naming_the_url(s3, tmp_path, case):
+@pytest.fixture()
+def authenticating(s3):
+    """The server checks signatures for the duration (moto's IAM emulation:
+    a key it never issued is refused as on AWS), then trusts every key again."""
+    import requests
+
+    requests.post(f"{s3.endpoint}/moto-api/reset-auth", data=b"0", timeout=10).raise_for_status()
+    try:
+        yield
+    finally:
+        requests.post(f"{s3.endpoint}/moto-api/reset-auth", data=b"inf", timeout=10).raise_for_status()
+
+
+WRONG_SECRET = "fpgs-flow-wrong-secret-never-shown"
+
+
+@pytest.mark.parametrize("case", ["missing bucket", "no answer", "wrong credentials"])
+def test_a_store_that_cannot_be_used_is_one_line_naming_the_url(s3, tmp_path, case, request):
     path = make_pipeline(tmp_path / "project")
+    env = dict(os.environ, FPGS_FLOW_CACHE=str(tmp_path / "c"))
     if case == "missing bucket":
         url = "s3://no-such-bucket-fpgs/ws"
         extra = ""
+    elif case == "wrong credentials":  # a key the store never issued, as from a stale profile
+        request.getfixturevalue("authenticating")
+        url = f"s3://{s3.bucket}/denied"
+        extra = ""
+        env.update(AWS_ACCESS_KEY_ID="AKIAFPGSFLOWWRONGKEY", AWS_SECRET_ACCESS_KEY=WRONG_SECRET)
     else:  # nothing listens there: a short timeout and no retries, as a user would set for a flaky store
         from support.dask_cluster import free_port
 
@@ -198,14 +220,16 @@ def test_a_store_that_cannot_be_used_is_one_line_naming_the_url(s3, tmp_path, ca
         extra = ("storage_options: {endpoint_url: 'http://127.0.0.1:%d', config_kwargs: {connect_timeout: 1, "
                  "read_timeout: 1, retries: {max_attempts: 1}}}\n" % free_port())
     path.write_text(path.read_text().replace("workspace: ws", f"workspace: {url}\n{extra}"))
-    env = dict(os.environ, FPGS_FLOW_CACHE=str(tmp_path / "c"))
     t0 = time.time()
     out = subprocess.run(FPGS + ["run", str(path), "--workers", "0", "--no-progress"], capture_output=True, text=True,
                          env=env, timeout=120)
     assert out.returncode != 0
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1, out.stderr
-    assert url in lines[0] and "Traceback" not in out.stderr and SECRET_KEY not in out.stderr, lines[0]
+    assert url in lines[0] and "Traceback" not in out.stderr, lines[0]
+    assert SECRET_KEY not in out.stderr + out.stdout and WRONG_SECRET not in out.stderr + out.stdout
+    if case == "wrong credentials":
+        assert "access denied" in lines[0], lines[0]
     assert time.time() - t0 < 60
 
 
