@@ -39,10 +39,11 @@ def matmul_gflops(size: int = 2048, reps: int = 7) -> float:
     return 2 * size**3 / statistics.median(ts) / 1e9
 
 
-def same_shape_gflops(nets, rank: int, t_rows: int) -> float:
+def same_shape_gflops(nets, rank: int, t_rows: int, backend: str = "mkl") -> float:
     """float32 matmul GFLOP/s on the transfer kernel's layer shapes (its fused
     3->64 input layer, MLP VGGNet, the attention logits and style lookup, the
-    decoder) at its sub-chunk rows, measured now (issue 35's roofline)."""
+    decoder) at its sub-chunk rows, measured now (issue 35's roofline), with
+    MKL (``torch.mm``) or oneDNN (the kernel's own matmuls, where torch has them)."""
     from roofline import linear_chain_gflops
 
     from fpgs_flow.style.transfer import COMPUTE_ROWS
@@ -51,7 +52,7 @@ def same_shape_gflops(nets, rank: int, t_rows: int) -> float:
     c = m[5].out_features
     shapes = [(3, m[1].out_features), (m[3].in_features, m[3].out_features), (m[5].in_features, c), (rank, t_rows),
               (t_rows, 2 * c), (dec.hidden.in_features, dec.hidden.out_features), (dec.out.in_features, dec.out.out_features)]
-    return linear_chain_gflops(shapes, COMPUTE_ROWS)
+    return linear_chain_gflops(shapes, COMPUTE_ROWS, backend=backend)
 
 
 def rss_gb() -> float:
@@ -133,6 +134,9 @@ def main() -> None:
     from fpgs_flow.style.transfer import stylize_store
     from fpgs_flow.style.vgg import mlp_vgg_pixels
 
+    from fpgs_flow import allocator
+
+    allocator.apply()  # the malloc settings of the CLI and the engine's workers, where the stage runs
     torch.set_num_threads(2)
     work = Path(args.workdir)
     shutil.rmtree(work, ignore_errors=True)
@@ -156,6 +160,8 @@ def main() -> None:
     dictionary = StyleDictionary.concat(parts)
     res["dictionary_rows"] = dictionary.size
     same_before = same_shape_gflops(nets, args.rank, dictionary.size)
+    onednn = torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")
+    onednn_before = same_shape_gflops(nets, args.rank, dictionary.size, "onednn") if onednn else None
     res["cluster_seconds_per_reference"] = cluster_s
 
     t = time.perf_counter()
@@ -175,16 +181,18 @@ def main() -> None:
     res["explained_variance"] = cache.group.attrs["explained_variance"]
     res["rss_after_cache_gb"] = rss_gb()
 
-    styles = []
+    styles, cpu_seconds = [], []
     # two styles in float32 (the second is the "extra style"), then with --bfloat16 the
     # second again in bfloat16, compared colour by colour with its float32 result
     runs = [(0, "float32"), (1, "float32")] + ([(1, "bfloat16")] if args.bf16 else [])
     for j, (k, precision) in enumerate(runs):
         d = StyleDictionary.concat(parts[k:] + parts[:k])  # a different style each time
+        cpu0 = time.process_time()
         with torch.no_grad():
             _, rep = stylize_store(store, work / f"out{j}", d, nets, cache=cache,
                                    options=StylizeOptions(iterations=2, precision=precision),
                                    ply_path=work / f"out{j}.ply" if args.ply else None, ply_template=template)
+        cpu_seconds.append(time.process_time() - cpu0)  # every thread of this process
         styles.append(rep)
         if args.ply:
             res["ply_bytes"] = (work / f"out{j}.ply").stat().st_size
@@ -214,6 +222,18 @@ def main() -> None:
     # small shapes suffer most from a shared machine: measured before and after too, the better taken
     res["matmul_gflops_same_shapes_before_after"] = [same_before, same_shape_gflops(nets, args.rank, dictionary.size)]
     res["fraction_of_same_shape_matmul_rate"] = res["gflops_reached"] / max(res["matmul_gflops_same_shapes_before_after"])
+    if onednn:
+        res["onednn_gflops_same_shapes_before_after"] = [onednn_before, same_shape_gflops(nets, args.rank, dictionary.size, "onednn")]
+        res["fraction_of_same_shape_onednn_rate"] = res["gflops_reached"] / max(res["onednn_gflops_same_shapes_before_after"])
+    # CPU time: what the style cost this machine, whoever else ran on it (the wall time
+    # above is also the share of the cores the other processes left)
+    res["extra_style_cpu_seconds"] = cpu_seconds[len(styles) - 1]
+    res["gflop_per_cpu_second"] = rep.flops / res["extra_style_cpu_seconds"] / 1e9
+    # against one thread's share of the references: what the kernel makes of the CPU time it gets
+    per_core = {"mkl": max(res["matmul_gflops_same_shapes_before_after"]) / res["threads"]}
+    if onednn:
+        per_core["onednn"] = max(res["onednn_gflops_same_shapes_before_after"]) / res["threads"]
+    res["fraction_of_same_shape_rate_per_cpu_second"] = {k: res["gflop_per_cpu_second"] / v for k, v in per_core.items()}
     res["peak_rss_gb"] = rss_gb()
     res["targets"] = {"peak_rss_gb<=3": res["peak_rss_gb"] <= 3.0, "extra_style_s<=30": rep.seconds <= 30.0,
                       "bfloat16_extra_style_s<=30": res.get("bfloat16_extra_style_seconds", float("inf")) <= 30.0,

@@ -10,8 +10,9 @@
   pixel, evaluates the Gaussian (power, exp, alpha tests) and composites 4
   channels front to back over a short list held in cache: no gather, no
   pixel lookups, the arithmetic alone.
-- :func:`linear_chain_gflops`: GFLOP/s of float32 ``F.linear`` over a chain of
-  layer shapes at a given row count (the stylise kernel's shapes).
+- :func:`linear_chain_gflops`: GFLOP/s of float32 matmuls (MKL, or oneDNN's
+  linear) over a chain of layer shapes at a given row count (the stylise
+  kernel's shapes).
 
 The numba kernels (compiled in each run, not cached) run on as many threads as the renderer's (numba's thread
 count); each rate is the best of ``reps`` timed runs after a warm-up.
@@ -150,21 +151,31 @@ def blend_rate(n_px: int = 1 << 16, n_gauss: int = 64, reps: int = 3, seed: int 
 
 
 def linear_chain_gflops(shapes: Sequence[tuple[int, int]], rows: int, reps: int = 50, seed: int = 0,
-                        warm_s: float = 2.0) -> float:
-    """GFLOP/s of float32 ``F.linear`` for each (in, out) of ``shapes`` in
-    turn on ``rows`` rows (no bias): total FLOPs over the sum of each layer's
-    best time, after ``warm_s`` seconds of the same matmuls (on this shared
-    machine the first seconds of small matmuls ran 10-100x slower)."""
+                        warm_s: float = 2.0, backend: str = "mkl") -> float:
+    """GFLOP/s of float32 matmuls for each (in, out) of ``shapes`` in turn on
+    ``rows`` rows (no bias): total FLOPs over the sum of each layer's best
+    time, after ``warm_s`` seconds of the same matmuls (on this shared
+    machine the first seconds of small matmuls ran 10-100x slower).
+    ``backend``: ``mkl`` is ``torch.mm`` (MKL's sgemm, what ``F.linear``
+    calls), ``onednn`` oneDNN's linear primitive (what the stylise kernel
+    calls where torch has it)."""
     g = torch.Generator().manual_seed(seed)
     layers = [(torch.randn(rows, i, generator=g), torch.randn(o, i, generator=g), torch.empty(rows, o)) for i, o in shapes]
+    if backend == "onednn":
+        op = torch.ops.mkldnn._linear_pointwise
+        run = lambda x, w, out: op(x, w, None, "none", [], "")  # noqa: E731
+    elif backend == "mkl":
+        run = lambda x, w, out: torch.mm(x, w.T, out=out)  # noqa: E731
+    else:
+        raise ValueError(f"unknown backend {backend!r} (mkl or onednn)")
     # run them for a while first: measured cold, small matmuls came out 10-100x slower
     t0 = time.perf_counter()
     while time.perf_counter() - t0 < warm_s:
         for x, w, out in layers:
-            torch.mm(x, w.T, out=out)
+            run(x, w, out)
     total_s = 0.0
     for x, w, out in layers:  # each layer's best time: noise in one does not spoil the others
-        total_s += _best(lambda x=x, w=w, out=out: torch.mm(x, w.T, out=out), reps)
+        total_s += _best(lambda x=x, w=w, out=out: run(x, w, out), reps)
     return 2.0 * rows * sum(i * o for i, o in shapes) / total_s / 1e9
 
 

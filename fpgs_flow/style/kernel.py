@@ -8,7 +8,13 @@ matmuls, so the kernel:
 
 * composes MLP VGGNet's first two layers (a 1x1 colour transform followed by
   a linear layer, no nonlinearity between them) into one;
-* applies every ReLU in place;
+* evaluates each float32 layer with oneDNN's linear primitive with the ReLU
+  (or the output's sigmoid) fused into it (:func:`linear_act`). On these
+  shapes (3..256 columns) MKL's sgemm, which ``F.linear`` calls, reached
+  40-75 GFLOP/s on one thread of an AMD EPYC, oneDNN 95-180 (it picks the
+  widest vector unit of any x86 CPU, MKL only of Intel's), and the layer's
+  bias and activation cost no extra pass over memory; without oneDNN the
+  kernel uses ``F.linear`` and in-place activations;
 * folds AdaIN with global content statistics into the style table: since the
   attention rows sum to 1,
   ``A sigma * (f - mu_c) / (sigma_c + eps) + A mu = f * (A sigma') + A (mu - sigma' mu_c)``
@@ -17,15 +23,17 @@ matmuls, so the kernel:
   mean/std, content mean/std) with one matmul.
 
 ``precision="bfloat16"`` runs the hidden layers (64 -> 64, 64 -> 128 and the
-decoder's 128 -> 128) and the table lookups in bfloat16, with float32 input
-layer, softmax, output layer and statistics. The official code evaluates
-these MLPs in half precision too (tiny-cuda-nn). On CPUs with AMX or
+decoder's 128 -> 128) and the table lookups in bfloat16 (``F.linear``), with
+float32 input layer, softmax, output layer and statistics. The official code
+evaluates these MLPs in half precision too (tiny-cuda-nn). On CPUs with AMX or
 AVX512-BF16 its matmuls are about 3x faster and a whole style 10-30 % faster;
 elsewhere it is slower. Colours then differ from float32 by about 2e-3 on
 average (below one 8-bit step).
 """
 
 from __future__ import annotations
+
+import functools
 
 import torch
 import torch.nn.functional as F
@@ -44,6 +52,28 @@ def bf16_matmul_supported() -> bool:
         return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
     except (AttributeError, RuntimeError):
         return False
+
+
+@functools.cache
+def onednn_linear_available() -> bool:
+    """Whether torch has oneDNN's fused linear + activation op and it runs here."""
+    try:
+        op = torch.ops.mkldnn._linear_pointwise
+        x, w = torch.ones(2, 3), torch.ones(4, 3)
+        return bool(torch.backends.mkldnn.is_available()) and torch.equal(op(x, w, None, "relu", [], ""), x @ w.T)
+    except (AttributeError, RuntimeError):
+        return False
+
+
+_ACT = {"none": lambda t: t, "relu": torch.Tensor.relu_, "sigmoid": torch.Tensor.sigmoid_}
+
+
+def linear_act(x: Tensor, w: Tensor, b: Tensor | None, act: str = "none") -> Tensor:
+    """``act(x @ w.T + b)`` (act: none, relu or sigmoid): one oneDNN primitive
+    for float32 where available, else ``F.linear`` and an in-place activation."""
+    if x.dtype == torch.float32 and w.dtype == torch.float32 and onednn_linear_available():
+        return torch.ops.mkldnn._linear_pointwise(x, w, b, act, [], "")
+    return _ACT[act](F.linear(x, w, b))
 
 
 class TransferKernel:
@@ -68,6 +98,7 @@ class TransferKernel:
         self.b_out = None if dec.out.bias is None else dec.out.bias.detach().float()
         self.channels = int(self.w_feat.shape[0])
         self._table: Tensor | None = None
+        self._table_t: Tensor | None = None
         self._matched = False
         self._eps = 0.0
 
@@ -77,9 +108,9 @@ class TransferKernel:
     # ------------------------------------------------------------------ features
     def features(self, rgb: Tensor) -> Tensor:
         """relu2_1 features (n, C) of colours (n, 3) in [0, 1], in the kernel's dtype."""
-        h = F.linear(rgb.float(), self.w_in, self.b_in).relu_().to(self.dtype)
-        h = F.linear(h, self.w_mid, self.b_mid).relu_()
-        return F.linear(h, self.w_feat, self.b_feat).relu_()
+        h = linear_act(rgb.float(), self.w_in, self.b_in, "relu").to(self.dtype)
+        h = linear_act(h, self.w_mid, self.b_mid, "relu")
+        return linear_act(h, self.w_feat, self.b_feat, "relu")
 
     # ---------------------------------------------------------------- statistics
     def set_global(self, style_mean: Tensor, style_std: Tensor, mu_c: Tensor, sd_c: Tensor, eps: float) -> None:
@@ -87,13 +118,18 @@ class TransferKernel:
         (T, C), or one row (1, C) / (C,) without semantics."""
         scale = style_std.float().reshape(-1, self.channels) / (sd_c.float() + eps)
         shift = style_mean.float().reshape(-1, self.channels) - scale * mu_c.float()
-        # cast once per pass, not per chunk
-        self._table, self._matched = torch.cat([scale, shift], dim=1).to(self.dtype), False
+        self._set_table(torch.cat([scale, shift], dim=1), matched=False)
 
     def set_matched(self, style_mean: Tensor, style_std: Tensor, row_mean: Tensor, row_std: Tensor, eps: float) -> None:
         """Content statistics per dictionary row (T, C) (``content_stats: matched``)."""
-        self._table = torch.cat([t.float() for t in (style_mean, style_std, row_mean, row_std)], dim=1).to(self.dtype)
-        self._matched, self._eps = True, eps
+        self._set_table(torch.cat([t.float() for t in (style_mean, style_std, row_mean, row_std)], dim=1), matched=True)
+        self._eps = eps
+
+    def _set_table(self, table: Tensor, matched: bool) -> None:
+        # cast once per pass, not per chunk; the lookup's weight is the (columns, T) transpose
+        self._table = table.detach().to(self.dtype)
+        self._table_t = self._table.t().contiguous()
+        self._matched = matched
 
     def transfer(self, f: Tensor, attn: Tensor | None) -> Tensor:
         """New SH DC (n, 3) of features ``f`` (from :meth:`features`) under
@@ -107,12 +143,11 @@ class TransferKernel:
             code = self._table[0]
             x = torch.addcmul(code[c:], f, code[:c])
         else:
-            codes = attn.to(self.dtype) @ self._table
+            codes = linear_act(attn.to(self.dtype), self._table_t, None)
             if self._matched:
                 mean_w, std_w, mean_c, std_c = codes.split(c, dim=1)
                 x = torch.addcmul(mean_w, f - mean_c, std_w / (std_c + self._eps))
             else:
                 x = torch.addcmul(codes[:, c:], f, codes[:, :c])
-        h = F.linear(x, self.w_hid, self.b_hid).relu_()
-        rgb = torch.sigmoid_(F.linear(h.float(), self.w_out, self.b_out))
-        return rgb.sub_(0.5).div_(SH_C0)
+        h = linear_act(x, self.w_hid, self.b_hid, "relu")
+        return linear_act(h.float(), self.w_out, self.b_out, "sigmoid").sub_(0.5).div_(SH_C0)

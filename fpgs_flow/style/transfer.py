@@ -1,11 +1,15 @@
 """The streamed stylisation of a Gaussian store (:func:`stylize_store`).
 
 It computes what :func:`fpgs_flow.style.dense.stylize_dense` computes, with
-never more than one chunk of the scene in memory: global statistics are merged
+at most two shards of the scene in memory (the one being finished and the
+next, already being computed): global statistics are merged
 exactly across chunks (Chan), and the statistics of iteration t+1 are
 accumulated while iteration t is written, so T iterations cost T passes. The
-per-chunk arithmetic is :class:`fpgs_flow.style.kernel.TransferKernel`; the
-scene-only work comes from a :class:`fpgs_flow.style.scene_cache.SceneCache`.
+per-chunk arithmetic is :class:`fpgs_flow.style.kernel.TransferKernel`, run
+on sub-chunks spread over torch's thread count of single-threaded workers
+(:class:`fpgs_flow.style.workers.ChunkWorkers`) while the main thread reads
+and writes; the scene-only work comes from a
+:class:`fpgs_flow.style.scene_cache.SceneCache`.
 """
 
 from __future__ import annotations
@@ -26,13 +30,18 @@ from fpgs_flow.errors import UserInputError
 from .adain import MatchedMoments, RunningMoments
 from .dense import dc_to_rgb, opaque_mask
 from .dictionary import StyleDictionary, dictionary_global_code
-from .kernel import TransferKernel, bf16_matmul_supported
+from .kernel import TransferKernel, bf16_matmul_supported, linear_act
 from .networks import StyleNets
 from .options import Progress, StylizeOptions
 from .scene_cache import SceneCache, row_chunks
+from .workers import ChunkWorkers
 
-#: rows of one compute sub-chunk (stays in CPU caches)
-COMPUTE_ROWS = 8192
+#: rows of one compute sub-chunk: its (rows, 128) float32 temporaries (2 MB)
+#: stay in one core's L2 (on the 2-core EPYC 8,192 rows took about 25 % more CPU time)
+COMPUTE_ROWS = 4096
+#: rows read at a time (the scene cache's and the store's chunk rows): compute
+#: starts on the first piece while the rest of a shard is read
+PIECE_ROWS = 65536
 
 
 @dataclass
@@ -83,7 +92,7 @@ class _AttentionFromCache:
                                  "(different semantic encoders for scene and references?)")
         self.cosine = opt.attention == "cosine"
         k = torch.nn.functional.normalize(keys, dim=-1) if self.cosine else keys
-        self.proj = (basis.T @ k.T) / opt.temperature  # (r, T)
+        self.proj_t = ((k @ basis) / opt.temperature).contiguous()  # (T, r): the logits' linear layer
         self.offset = (mean @ k.T) / opt.temperature  # (T,)
         self.cache = cache
 
@@ -94,7 +103,7 @@ class _AttentionFromCache:
         norms = np.asarray(self.cache.group["norms"][bs:be]) if self.cosine else None
 
         def weights(s: int, e: int) -> Tensor:
-            logits = torch.from_numpy(coeffs[s:e]).float() @ self.proj + self.offset
+            logits = linear_act(torch.from_numpy(coeffs[s:e]).float(), self.proj_t, self.offset)
             if norms is not None:
                 logits = logits / torch.from_numpy(norms[s:e]).clamp_min(1e-12)[:, None]
             return torch.softmax(logits, dim=-1)
@@ -127,57 +136,103 @@ def _write_template_ply(writer: Any, sh_dc: np.ndarray, means: np.ndarray) -> An
         return None
 
 
+def _moments_of(kernel: TransferKernel, f: Tensor, opaque: Tensor, attn: Tensor | None, t_rows: int | None,
+                need_moments: bool = True) -> tuple[RunningMoments | None, MatchedMoments | None]:
+    """One sub-chunk's content moments (its opaque rows), and per dictionary row
+    with ``t_rows`` (``matched``); merged in order by the caller."""
+    f = f.float()
+    if not bool(opaque.all()):  # with threshold 0 every finite opacity passes: no gather
+        f, attn = f[opaque], None if attn is None else attn[opaque]
+    moments = RunningMoments.of(f) if need_moments else None
+    rows = MatchedMoments.empty(t_rows, kernel.channels).add(attn, f) if t_rows else None
+    return moments, rows
+
+
+def _merge(total: tuple[RunningMoments | None, MatchedMoments | None],
+           part: tuple[RunningMoments | None, MatchedMoments | None]) -> tuple[RunningMoments | None, MatchedMoments | None]:
+    m, r = total
+    if m is not None and part[0] is not None:
+        m = m.merge(part[0])
+    if r is not None and part[1] is not None:
+        r = MatchedMoments(r.weight + part[1].weight, r.s1 + part[1].s1, r.s2 + part[1].s2)
+    return m, r
+
+
 def _scan_input(store: Any, kernel: TransferKernel, attention: _AttentionFromCache | None, t_rows: int, rows: int,
-                opacity_threshold: float, need_moments: bool) -> tuple[RunningMoments, MatchedMoments | None]:
+                opacity_threshold: float, need_moments: bool, workers: ChunkWorkers) -> tuple[RunningMoments, MatchedMoments | None]:
     """A pass over the input colours: their content moments (when not cached)
     and, given the attention, their moments per dictionary row (``matched``)."""
-    scan = RunningMoments.empty(kernel.channels)
-    rows_stats = MatchedMoments.empty(t_rows, kernel.channels) if attention is not None else None
+    total = (RunningMoments.empty(kernel.channels), MatchedMoments.empty(t_rows, kernel.channels) if attention is not None else None)
     for bs, be in row_chunks(store.n, max(rows, int(store.shard_rows))):
         blk = store.read(["sh_dc", "opacity_logits"], bs, be)
         weights = attention.block(bs, be) if attention is not None else None
-        for s, e in row_chunks(be - bs, rows):
-            f = kernel.features(dc_to_rgb(torch.from_numpy(blk["sh_dc"][s:e]))).float()
+
+        def work(r: tuple[int, int]) -> tuple[RunningMoments | None, MatchedMoments | None]:
+            s, e = r
+            f = kernel.features(dc_to_rgb(torch.from_numpy(blk["sh_dc"][s:e])))
             opaque = opaque_mask(torch.from_numpy(blk["opacity_logits"][s:e]), opacity_threshold)
-            if need_moments:
-                scan = scan.add(f[opaque])
-            if weights is not None:
-                rows_stats = rows_stats.add(weights(s, e)[opaque], f[opaque])
-    return scan, rows_stats
+            return _moments_of(kernel, f, opaque, weights(s, e) if weights is not None else None,
+                               t_rows if weights is not None else None, need_moments)
+
+        for part in workers.map(work, row_chunks(be - bs, rows)):
+            total = _merge(total, part)
+    return total
+
+
+def _transfer_rows(kernel: TransferKernel, piece: dict[str, np.ndarray], out: np.ndarray, weights: Any, s: int, e: int,
+                   opacity_threshold: float, stats: bool, t_rows: int | None) -> tuple[RunningMoments | None, MatchedMoments | None]:
+    """One sub-chunk, rows [s, e) of a piece (``weights``: its attention; ``out``:
+    the piece's rows of the new colours), and with ``stats`` the moments of the
+    new colours' features for the next iteration."""
+    attn = weights(s, e) if weights is not None else None
+    dc = kernel.transfer(kernel.features(dc_to_rgb(torch.from_numpy(piece["sh_dc"][s:e]))), attn)
+    out[s:e] = dc.numpy()  # rows of its own: the threads never write the same ones
+    if not stats:
+        return None, None
+    opaque = opaque_mask(torch.from_numpy(piece["opacity_logits"][s:e]), opacity_threshold)
+    return _moments_of(kernel, kernel.features(dc_to_rgb(dc)), opaque, attn, t_rows)
 
 
 def _transfer_pass(
     src: Any, out: Any, kernel: TransferKernel, attention: _AttentionFromCache | None, io_ranges: list[tuple[int, int]],
     rows: int, opacity_threshold: float, *, next_stats: tuple[int, int | None] | None, zero_rest: int,
-    ply_writer: Any, progress: Progress | None,
+    ply_writer: Any, progress: Progress | None, workers: ChunkWorkers,
 ) -> tuple[RunningMoments | None, MatchedMoments | None, Any]:
     """One iteration: read ``src``'s colours shard by shard, transfer them with
     the kernel's current statistics, write them to ``out`` (and the .ply).
     With ``next_stats`` = (channels, dictionary rows or None) the moments of
-    the new colours for the next iteration are accumulated on the way."""
+    the new colours for the next iteration are accumulated on the way.
+
+    The compute threads wait for I/O only at the start and the end of a
+    pass: a shard's sub-chunks are queued piece by piece as its rows are
+    read, and the next shard is read and queued before this one is written."""
     nxt = RunningMoments.empty(next_stats[0]) if next_stats else None
     nxt_rows = MatchedMoments.empty(next_stats[1], next_stats[0]) if next_stats and next_stats[1] else None
-    for i, (bs, be) in enumerate(io_ranges):
-        fields = ["sh_dc", "opacity_logits"] + (["means"] if ply_writer is not None else [])
-        block = src.read(fields, bs, be)
-        weights = attention.block(bs, be) if attention is not None else None
-        new_dc = np.empty_like(block["sh_dc"])
-        for s, e in row_chunks(be - bs, rows):
-            attn = weights(s, e) if weights is not None else None
-            dc = kernel.transfer(kernel.features(dc_to_rgb(torch.from_numpy(block["sh_dc"][s:e]))), attn)
-            new_dc[s:e] = dc.numpy()
-            if nxt is not None:
-                f2 = kernel.features(dc_to_rgb(dc)).float()
-                opaque = opaque_mask(torch.from_numpy(block["opacity_logits"][s:e]), opacity_threshold)
-                nxt = nxt.add(f2[opaque])
-                if nxt_rows is not None:
-                    nxt_rows = nxt_rows.add(attn[opaque], f2[opaque])
+
+    def queue(bs: int, be: int) -> tuple[int, int, np.ndarray, list[Any]]:
+        # piece by piece: the threads start on the first piece while the rest is read
+        new_dc = np.empty((be - bs, 3), np.float32)
+        jobs = []
+        for ps, pe in row_chunks(be - bs, max(rows, PIECE_ROWS)):
+            piece = src.read(["sh_dc", "opacity_logits"], bs + ps, bs + pe)
+            weights = attention.block(bs + ps, bs + pe) if attention is not None else None
+            jobs += [workers.submit(_transfer_rows, kernel, piece, new_dc[ps:pe], weights, s, e, opacity_threshold,
+                                    nxt is not None, next_stats[1] if nxt_rows is not None else None)
+                     for s, e in row_chunks(pe - ps, rows)]
+        return bs, be, new_dc, jobs
+
+    pending = queue(*io_ranges[0]) if io_ranges else None
+    for i in range(len(io_ranges)):
+        bs, be, new_dc, jobs = pending
+        pending = queue(*io_ranges[i + 1]) if i + 1 < len(io_ranges) else None
+        for job in jobs:  # in order: the merged statistics are a sequential run's
+            nxt, nxt_rows = _merge((nxt, nxt_rows), job.result())
         write = {"sh_dc": new_dc}
         if zero_rest:
             write["sh_rest"] = np.zeros((be - bs, zero_rest, 3), np.float32)
         out.write_rows(bs, write)
         if ply_writer is not None:
-            ply_writer = _write_template_ply(ply_writer, new_dc, block["means"])
+            ply_writer = _write_template_ply(ply_writer, new_dc, src.read(["means"], bs, be)["means"])
         if progress is not None:
             progress((i + 1) / len(io_ranges), f"{be}/{out.n}")
     return nxt, nxt_rows, ply_writer
@@ -233,42 +288,43 @@ def stylize_store(
     if moments is not None and cache.group.attrs.get("opacity_threshold", 0.0) != opt.opacity_threshold:
         moments = None
     used_cached = moments is not None
-    rows_stats = None
-    if moments is None or matched:  # first streaming pass: statistics of the input colours
-        scan, rows_stats = _scan_input(store, kernel, attention if matched else None, dictionary.size, rows,
-                                       opt.opacity_threshold, need_moments=moments is None)
-        moments = moments or scan
-    if moments.n < 2:  # no content statistics to normalise by
-        raise UserInputError(f"{store.path}: {moments.n:g} Gaussians have opacity > {opt.opacity_threshold}, "
-                             "the content statistics need at least 2; lower opacity_threshold")
-    mean_before = moments.mean.tolist()
-    pass_seconds = []
-    io_ranges = row_chunks(n, max(rows, int(out.shard_rows)))  # write whole shards: no read-modify-write
-    ply_writer = None  # the last pass writes the .ply as it goes: the colours are not read back
-    try:
-        for it in range(opt.iterations):
-            tp = time.perf_counter()
-            mu_c = torch.from_numpy(moments.mean).float()
-            sd_c = torch.from_numpy(moments.std(unbiased=True)).float()
-            if matched:
-                kernel.set_matched(style_mean, style_std, *rows_stats.finalize(mu_c, sd_c), eps=opt.eps)
-            else:
-                kernel.set_global(style_mean, style_std, mu_c, sd_c, eps=opt.eps)
-            last = it == opt.iterations - 1
-            if last and ply_path is not None:
-                ply_writer = _open_template_ply(ply_template, ply_path, out, zero_sh_rest="sh_rest" in rewritten)
-            moments, rows_stats, ply_writer = _transfer_pass(
-                store if it == 0 else out, out, kernel, attention, io_ranges, rows, opt.opacity_threshold,
-                next_stats=None if last else (dim, dictionary.size if matched else None),
-                zero_rest=num_rest if (it == 0 and "sh_rest" in rewritten) else 0, ply_writer=ply_writer,
-                progress=None if progress is None else (
-                    lambda f, msg, it=it: progress((it + f) / opt.iterations, f"iteration {it + 1}/{opt.iterations}: {msg}")))
-            pass_seconds.append(time.perf_counter() - tp)
-    except BaseException:
-        if ply_writer is not None:  # an incomplete .ply must not stay open (or look finished)
-            ply_writer.close()
-            Path(ply_path).unlink(missing_ok=True)
-        raise
+    with ChunkWorkers() as workers:  # compute threads: torch's thread count, restored after
+        rows_stats = None
+        if moments is None or matched:  # first streaming pass: statistics of the input colours
+            scan, rows_stats = _scan_input(store, kernel, attention if matched else None, dictionary.size, rows,
+                                           opt.opacity_threshold, need_moments=moments is None, workers=workers)
+            moments = moments or scan
+        if moments.n < 2:  # no content statistics to normalise by
+            raise UserInputError(f"{store.path}: {moments.n:g} Gaussians have opacity > {opt.opacity_threshold}, "
+                                 "the content statistics need at least 2; lower opacity_threshold")
+        mean_before = moments.mean.tolist()
+        pass_seconds = []
+        io_ranges = row_chunks(n, max(rows, int(out.shard_rows)))  # write whole shards: no read-modify-write
+        ply_writer = None  # the last pass writes the .ply as it goes: the colours are not read back
+        try:
+            for it in range(opt.iterations):
+                tp = time.perf_counter()
+                mu_c = torch.from_numpy(moments.mean).float()
+                sd_c = torch.from_numpy(moments.std(unbiased=True)).float()
+                if matched:
+                    kernel.set_matched(style_mean, style_std, *rows_stats.finalize(mu_c, sd_c), eps=opt.eps)
+                else:
+                    kernel.set_global(style_mean, style_std, mu_c, sd_c, eps=opt.eps)
+                last = it == opt.iterations - 1
+                if last and ply_path is not None:
+                    ply_writer = _open_template_ply(ply_template, ply_path, out, zero_sh_rest="sh_rest" in rewritten)
+                moments, rows_stats, ply_writer = _transfer_pass(
+                    store if it == 0 else out, out, kernel, attention, io_ranges, rows, opt.opacity_threshold,
+                    next_stats=None if last else (dim, dictionary.size if matched else None),
+                    zero_rest=num_rest if (it == 0 and "sh_rest" in rewritten) else 0, ply_writer=ply_writer, workers=workers,
+                    progress=None if progress is None else (
+                        lambda f, msg, it=it: progress((it + f) / opt.iterations, f"iteration {it + 1}/{opt.iterations}: {msg}")))
+                pass_seconds.append(time.perf_counter() - tp)
+        except BaseException:
+            if ply_writer is not None:  # an incomplete .ply must not stay open (or look finished)
+                ply_writer.close()
+                Path(ply_path).unlink(missing_ok=True)
+            raise
     out.update_attrs(stylized=json.dumps({"semantic": semantic, "iterations": opt.iterations,
                                           "temperature": opt.temperature, "content_stats": opt.content_stats if semantic else "global",
                                           "precision": opt.precision, "sources": dictionary.sources}))
