@@ -78,13 +78,15 @@ def resolve_recorded(recorded: str | Path, base: str | Path, project: str | Path
     folder (``project``; the current folder when the reader does not know it,
     as for a command given an artifact's path), another relative one against
     ``base`` (where it was recorded from), an absolute one (an older artifact)
-    as it is."""
+    as it is. The inverse of :func:`relative_path`: the folder is resolved,
+    the path below it is not (a link in it keeps its name, so recording the
+    result again gives the same bytes as on a machine with a real folder there)."""
     text = str(recorded)
     if text.startswith(PROJECT):
-        found = (Path(project if project is not None else ".").resolve() / text[len(PROJECT):]).resolve()
+        found = logical_path(Path(project if project is not None else ".").resolve() / text[len(PROJECT):])
         return Path(_translate(str(found), 0)) if _ALIASES else found
     p = Path(recorded)
-    return p if p.is_absolute() else (Path(base).resolve() / p).resolve()
+    return p if p.is_absolute() else logical_path(Path(base).resolve() / p)
 
 
 def _under(path: Path, folder: Path) -> bool:

@@ -91,3 +91,29 @@ def test_paths_inside_the_workspace_stay_relative_to_the_artifact(tmp_path):
     assert resolve_recorded("project:../datasets/city", art, tmp_path / "p") == outside.resolve()
     assert rebased("project:../datasets/city", art, tmp_path) == "project:../datasets/city"
     assert RecordedPaths().record(outside, art) == "../../../../../../../datasets/city"  # no project: as before
+
+
+def test_a_path_read_back_through_a_link_records_the_same_bytes(tmp_path):
+    """A dataset root published as a link (the sample city's, into its synth
+    artifact) is read back by its name, not where the link points: a task
+    that records it again writes what a worker with a real folder at that
+    name writes, so the artifact does not depend on the link."""
+    from fpgs_flow.recorded_paths import RecordedPaths, resolve_recorded
+
+    project = tmp_path / "p"
+    ws = project / "workspace" / "run"
+    out = ws / "artifacts" / "render" / "_" / "k" / "views"
+    real = project / "workspace" / "datasets" / ".samples" / "city" / "dataset"
+    for p in (out, real / "images"):
+        p.mkdir(parents=True)
+    link = project / "workspace" / "datasets" / "city"
+    link.symlink_to(real.relative_to(link.parent), target_is_directory=True)
+    paths = RecordedPaths(project=project, workspace=ws)
+    recorded = paths.record(link, out)
+    assert recorded == "project:workspace/datasets/city"
+    for base in (out, ws):
+        back = resolve_recorded(recorded, base, project)
+        assert back == link and (back / "images").is_dir()
+        assert paths.record(back, out) == recorded
+    # a path relative to its artifact through a link keeps the link too
+    assert resolve_recorded("../../../../../../datasets/city/images", out) == link / "images"
