@@ -12,6 +12,15 @@ agree, the tasks a second run executes, and the bytes each stage moved.
 ``--tiny-city`` builds the tiny synthetic city with every built-in stage
 type (the pipeline of tests/faults/test_reproducible.py). Needs the style
 weights (``FPGS_FLOW_WEIGHTS``) for pipelines that stylise.
+
+``--city-views N`` renders the test views of the city-scale town
+(``workspace/datasets/city_large``, made by ``fpgs-flow synth city --size
+large``) from a surfel scene of N Gaussians (placed once, kept beside the
+town), imported, indexed in space and rendered in ``view_chunks`` parallel
+tasks: the bytes each worker downloads per rendered view against the bytes
+that view draws (and reads, on a local workspace):
+
+    python benchmarks/bench_object_store.py --city-views 1000000 --workers 2
 """
 
 from __future__ import annotations
@@ -70,6 +79,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--pipeline", type=Path)
     ap.add_argument("--tiny-city", action="store_true")
+    ap.add_argument("--city-views", type=int, default=None, metavar="N",
+                    help="render the city-scale town's test views from N surfels (bytes per view)")
+    ap.add_argument("--town", type=Path, default=REPO / "workspace" / "datasets" / "city_large")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", type=Path, default=HERE / "results" / "object_store.json")
     ap.add_argument("--keep", action="store_true", help="keep both workspaces (printed) to compare artifacts that differ")
@@ -86,6 +98,9 @@ def main() -> None:
         generate_city(scratch / "tiny_city", "tiny", 0)
         pipeline = city_project(scratch / "project", scratch / "tiny_city")
         name = "tiny city (every built-in stage type)"
+    elif args.city_views:
+        pipeline = city_views_project(scratch / "project", args.town.resolve(), args.city_views)
+        name = f"city-scale town's test views, {args.city_views:,} surfels, imported, indexed, rendered in 8 chunks"
     else:  # a copy of the pipeline's folder (not its workspace): its publish links stay as they are
         src = args.pipeline.resolve().parent
         shutil.copytree(src, scratch / "project", symlinks=True, ignore=shutil.ignore_patterns(
@@ -134,6 +149,8 @@ def main() -> None:
                 for k in ("uploaded_bytes", "downloaded_bytes"):
                     row[k] += int(entry["transfer"].get(k, 0))
         out["bytes_by_stage"] = dict(sorted(moved.items()))
+        if args.city_views:
+            out["per_view"] = bytes_per_view(_local_metas(local_ws), record, _remote_metas(fs, f"{s3.bucket}/ws"))
     out["load_after"] = os.getloadavg()[0]
     if args.keep:
         print(f"kept: {scratch} (local-ws, s3-ws)", file=sys.stderr)
@@ -141,6 +158,54 @@ def main() -> None:
         shutil.rmtree(scratch, ignore_errors=True)
     print(json.dumps(out, indent=1))
     _append(args.out, out, " ".join(["python", "benchmarks/bench_object_store.py", *sys.argv[1:]]))
+
+
+def city_views_project(folder: Path, town: Path, n: int) -> Path:
+    """A project that imports N surfels of ``town`` and renders its test views in 8 chunks."""
+    import subprocess
+
+    if not (town / "sparse").is_dir():
+        sys.exit(f"{town}: no town there; make it with `fpgs-flow synth city --size large --seed 0 --out {town}`")
+    ply = town.parent / f"{town.name}_surfels_{n}.ply"
+    if not ply.is_file():  # placed, not fitted: the bytes a view draws do not depend on the fit
+        subprocess.run([sys.executable, "-m", "fpgs_flow.cli", "synth", "surfels", "--dataset", str(town),
+                        "--gaussians", str(n), "--out", str(ply)], check=True)
+    (folder / "data_manifests").mkdir(parents=True)
+    (folder / "data_manifests" / "town.yaml").write_text(
+        f"name: town\nreader: colmap\nroot: {town}\nsequences: ['0']\ntest_every: 8\n"
+        f"scene: {{ply: {ply}, format: inria}}\n")
+    path = folder / "pipeline.yaml"
+    path.write_text("""workspace: ws
+dataset: data_manifests/town.yaml
+view_chunks: 8
+stages:
+  - {name: ingest, uses: ingest}
+  - {name: import_scene, uses: import_scene, inputs: {manifest: ingest.manifest}}
+  - {name: partition, uses: partition, inputs: {manifest: ingest.manifest}, params: {grid: [3, 3], edges: point_quantiles}}
+  - {name: index_scene, uses: index_scene, inputs: {store: import_scene.store, blocks: partition.blocks}}
+  - {name: render, uses: render, partition: chunk, inputs: {store: index_scene.store, manifest: ingest.manifest},
+     params: {trajectory_runs: 0, render_latents: false}}
+""")
+    return path
+
+
+def bytes_per_view(local: list[dict], record: dict, remote: list[dict]) -> dict:
+    """Per rendered view: what a local run reads and draws, and what the
+    s3 run's workers downloaded for the render tasks (each worker fetches an
+    input once and keeps it for its later tasks)."""
+    def rec(metas: list[dict]) -> list[dict]:
+        return [m["record"] for m in metas if m["stage"] == "render" and (m.get("record") or {}).get("views")]
+
+    views = sum(r["views"] for r in rec(local))
+    drawn = sum(r["bytes_drawn_per_view"] * r["views"] for r in rec(local)) / max(1, views)
+    read = sum(r["bytes_read_per_view"] * r["views"] for r in rec(local)) / max(1, views)
+    down = sum(int((e.get("transfer") or {}).get("downloaded_bytes", 0)) for e in record["tasks"].values()
+               if e.get("stage") == "render")
+    remote_views = sum(r["views"] for r in rec(remote))
+    per_view = down / max(1, remote_views)
+    return {"views": views, "drawn_bytes": int(drawn), "local_read_bytes": int(read),
+            "local_read_over_drawn": round(read / max(1.0, drawn), 3), "s3_render_downloads_bytes": down,
+            "s3_downloaded_bytes": int(per_view), "s3_downloaded_over_drawn": round(per_view / max(1.0, drawn), 3)}
 
 
 def _append(path: Path, out: dict, command: str) -> None:
