@@ -58,36 +58,38 @@ def roofline(g, cam, t_render: float, reps: int, max_s: float) -> dict:
     import numpy as np
     from roofline import machine_rates
 
-    from fpgs_flow.gaussians.render import apply_instance_transforms
+    from fpgs_flow.gaussians.render import prep_numba as pn
+    from fpgs_flow.gaussians.render import tiles_kernels as tk
     from fpgs_flow.gaussians.render import tiles_numba as tn
-    from fpgs_flow.gaussians.render.projection import project
     from fpgs_flow.gaussians.render.work import render_work
 
     w, h, tile = cam.width, cam.height, tn.TILE
     tiles_x, tiles_y = -(-w // tile), -(-h // tile)
     with torch.no_grad():
-        means, covars, _ = apply_instance_transforms(g, None)
         opac = torch.sigmoid(g.opacity_logits)
 
-        def proj():  # project(), then the visible rows as numpy (what the numba backend hands its kernels)
-            p = project(means, covars, opac, cam)
-            idx = torch.nonzero(p.visible, as_tuple=False)[:, 0]
-            return [x[idx].contiguous().numpy() for x in (p.means2d, p.conics, opac, p.depths, p.bbox)]
+        # the training render's numba projection (covariances, EWA, box) of all rows, then its visible rows;
+        # without the SH colours it computes in the same loop (the limit's loop has none)
+        def proj():
+            m2d, conics, depth, _, bbox, vis, _ = pn._Prep.apply(g.means, g.quats, g.log_scales, g.sh, opac, 0, cam, 0.01)
+            idx = torch.nonzero(vis, as_tuple=False)[:, 0]
+            return [x[idx].contiguous().numpy() for x in (m2d, conics, opac, depth, bbox)]
 
         m2, cn, op, depths, bb = proj()
-        order = np.argsort(depths, kind="stable").astype(np.int64)
-        tile_start, pairs = tn._bin_tiles(bb, order, tiles_x, tiles_x * tiles_y, tile)
         values = np.random.default_rng(0).random((m2.shape[0], 4)).astype(np.float32)  # RGB | depth
         out = np.empty((h, w, 4), np.float32)
         t_final, n_contrib, bg = np.empty((h, w)), np.empty((h, w), np.int64), np.zeros(4)
 
-        def sort():
-            o = np.argsort(depths, kind="stable").astype(np.int64)
-            return tn._bin_tiles(bb, o, tiles_x, tiles_x * tiles_y, tile)
+        def sort():  # depth order, the rows packed in it, binned into tiles with one record per pair
+            o = tn._depth_order(depths)
+            m, c, q, b, v = (np.take(x, o, axis=0) for x in (m2, cn, op, bb, values))
+            return tk.bin_records(b, m, c, q, v, tiles_x, tiles_x * tiles_y, tile)
+
+        tile_start, _, rec = sort()
 
         def blend():
             with tn._LAUNCH_LOCK:
-                tn._forward(m2, cn, op, values, bb, tile_start, pairs, w, h, tiles_x, tile, bg, out, t_final, n_contrib)
+                tk.forward(rec, tile_start, w, h, tiles_x, tile, bg, out, t_final, n_contrib)
 
         times = {k: _time(f, 1, reps, max_s) for k, f in (("project", proj), ("bin_sort", sort), ("blend", blend))}
         work = render_work(g, cam)

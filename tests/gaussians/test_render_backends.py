@@ -53,6 +53,23 @@ def test_gradients_match_dense(backend):
         assert torch.allclose(a, b, rtol=1e-8, atol=1e-10 * b.abs().max().item() + 1e-12)
 
 
+@pytest.mark.parametrize("cap", [None, 1])
+def test_numba_preprocessing_gradients_at_sh_degree_3(cap):
+    # render.prep_numba's hand-written backward (covariance, projection, SH of every degree) against autograd
+    g = random_gaussians(200, sh_degree=3, seed=2, log_scale_range=(-3.5, -2.0), dtype=torch.float64)
+
+    def grads(be):
+        leaves = [t.clone().requires_grad_(True) for t in (g.means, g.quats, g.log_scales, g.opacity_logits, g.sh)]
+        r = render(GaussianTensors(*leaves), _cam(), backend=be, sh_degree=cap, background=(0.1, 0.2, 0.3))
+        r.meta["means2d"].retain_grad()
+        w = torch.Generator().manual_seed(7)
+        (sum((x * torch.randn(x.shape, generator=w, dtype=x.dtype)).sum() for x in (r.rgb, r.alpha, r.depth))).backward()
+        return [t.grad for t in leaves] + [r.meta["means2d"].grad, r.meta["radii"]]
+
+    for a, b in zip(grads("cpu"), grads("dense")):
+        assert torch.allclose(a, b, rtol=1e-8, atol=1e-10 * b.abs().max().item() + 1e-12)
+
+
 def test_gradcheck_all_parameters_float64():
     g = random_gaussians(5, sh_degree=1, seed=5, log_scale_range=(-1.5, -1.0), dtype=torch.float64)
     cam = Camera.look_at([0.0, 0.0, -3.0], [0, 0, 0], width=9, height=7, fov_x_deg=50)

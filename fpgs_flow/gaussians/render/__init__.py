@@ -126,6 +126,12 @@ def render(
     if be == "numba" and inference is not False and infer.supports(g) and not infer.needs_grad(g, features, colors, bg, *moved):
         image, alpha, drawn = infer.rasterize_inference(g, camera, deg, features, colors, bg_all, instance_transforms, near)
         return _result(image, alpha, features is not None, {"drawn": drawn})
+    if be == "numba" and (instance_transforms is None or g.instance_ids is None) and infer.supports(g):
+        # covariances, projection and SH colours in numba too
+        from .prep_numba import rasterize_training
+
+        image, alpha, meta = rasterize_training(g, camera, deg, features, colors, bg_all, near)
+        return _result(image, alpha, features is not None, meta)
 
     means, covars, inv_a = apply_instance_transforms(g, instance_transforms)
     hidden = torch.isnan(means).any(-1)

@@ -19,7 +19,7 @@ from numba import njit, prange
 
 from .projection import EPS2D, T_MIN
 from .sh import SH_C0, SH_C1, SH_C2, SH_C3
-from .tiles_numba import _alpha, _tile_bounds
+from .tiles_kernels import _alpha, _tile_bounds
 
 # 2 ln(255): the largest "level" of the tight box (opacity 1), with a margin
 LEVEL_MAX = 2.0 * math.log(255.0) * (1.0 + 1e-5) + 1e-6
@@ -323,7 +323,7 @@ def bin_fill(params, box, values, tiles_x, tile, fill, rec):
 def blend(rec, tile_start, schedule, n_workers, width, height, tiles_x, tile, background, out, alpha_out):
     """Front-to-back compositing per tile, each pixel stopping before the
     Gaussian that takes its transmittance below T_MIN and each tile when all
-    its pixels stopped (:func:`.tiles_numba._forward`'s decisions). The done
+    its pixels stopped (:func:`.tiles_kernels.forward`'s decisions). The done
     pixels are a bit mask per tile row, so a Gaussian over finished pixels
     costs one test per row. Worker w takes the tiles schedule[w::n_workers]
     (tiles sorted by pair count)."""
