@@ -162,18 +162,20 @@ def t_semantic_ablation(res: dict[str, list[Record]]) -> Table:
 
 
 def roofline_rows(records: Sequence[Record]) -> list[list[str]]:
-    """Issue 35: a row per config of the latest render records with a roofline."""
+    """Issue 35: a row per config of the render records with a roofline, from the latest record of that config."""
+    configs: dict[str, dict] = {}
+    for r in records:  # in date order: a later record of a config replaces its numbers
+        configs.update(r["numbers"].get("roofline_configs", {}))
     rows = []
-    for r in records:
-        for cfg, c in r["numbers"].get("roofline_configs", {}).items():
-            n, w, h = cfg.split("x")
-            ph = [c["phases"][k] for k in ("project", "bin_sort", "blend")]
-            names, fracs = "project / bin+sort / blend / whole render", [f"{v['fraction']:.0%}" for v in ph] + [f"{c['total']['fraction']:.0%}"]
-            if "train" in c:
-                names, fracs = names + " / training iteration", fracs + [f"{c['train']['fraction']:.0%}"]
-            rows.append([f"roofline, {_si(int(n))} at {w}x{h}: fraction of the limit, {names}", "**" + " / ".join(fracs) + "**",
-                         "limits " + " / ".join(_si(v["limit"]) for v in ph) + " per s; work " +
-                         " / ".join(_si(v["work"]) for v in ph) + f"; render {_ms(c['total']['s'])}"])
+    for cfg, c in configs.items():
+        n, w, h = cfg.split("x")
+        ph = [c["phases"][k] for k in ("project", "bin_sort", "blend")]
+        names, fracs = "project / bin+sort / blend / whole render", [f"{v['fraction']:.0%}" for v in ph] + [f"{c['total']['fraction']:.0%}"]
+        if "train" in c:
+            names, fracs = names + " / training iteration", fracs + [f"{c['train']['fraction']:.0%}"]
+        rows.append([f"roofline, {_si(int(n))} at {w}x{h}: fraction of the limit, {names}", "**" + " / ".join(fracs) + "**",
+                     "limits " + " / ".join(_si(v["limit"]) for v in ph) + " per s; work " +
+                     " / ".join(_si(v["work"]) for v in ph) + f"; render {_ms(c['total']['s'])}"])
     return rows
 
 
