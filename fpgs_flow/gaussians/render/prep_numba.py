@@ -24,6 +24,7 @@ from ..tensors import GaussianTensors
 from .infer_kernels import _rot_scale
 from .projection import EPS2D
 from .sh import SH_C0, SH_C1, SH_C2, SH_C3
+from .tiles_numba import _LAUNCH_LOCK
 
 _CHUNK = 256  # Gaussians per parallel task (its scratch arrays are allocated once)
 
@@ -272,7 +273,8 @@ class _Prep(torch.autograd.Function):
         depth, col = np.empty(n, dt), np.empty((n, 3), dt)
         bbox, vis, radii = np.empty((n, 4), np.int64), np.empty(n, np.bool_), np.empty(n, dt)
         arrs = [_np(t) for t in (means, quats, log_scales, opac, sh)]
-        _prep_forward(*arrs, n_basis, w2c, cam, center, m2, cn, depth, col, bbox, vis, radii)
+        with _LAUNCH_LOCK:  # numba's workqueue takes one parallel launch at a time
+            _prep_forward(*arrs, n_basis, w2c, cam, center, m2, cn, depth, col, bbox, vis, radii)
         ctx.extra = (arrs, n_basis, w2c, cam, center, col)
         fixed = (torch.from_numpy(bbox), torch.from_numpy(vis), torch.from_numpy(radii))
         ctx.mark_non_differentiable(*fixed)
@@ -286,8 +288,9 @@ class _Prep(torch.autograd.Function):
         gm, gcn, gd, gcol = zeros(g_m2d, n, 2), zeros(g_conic, n, 3), zeros(g_depth, n), zeros(g_color, n, 3)
         d_means, d_quats, d_scales = np.empty((n, 3), dt), np.zeros((n, 4), dt), np.zeros((n, 3), dt)
         d_sh = np.empty(sh.shape, dt) if n_basis > 0 else np.zeros((0, 0, 3), dt)  # every row written
-        _prep_backward(means, quats, scales, sh, n_basis, w2c, cam, center, col, gm, gcn, gd, gcol,
-                       d_means, d_quats, d_scales, d_sh)
+        with _LAUNCH_LOCK:
+            _prep_backward(means, quats, scales, sh, n_basis, w2c, cam, center, col, gm, gcn, gd, gcol,
+                           d_means, d_quats, d_scales, d_sh)
         t = torch.from_numpy
         return t(d_means), t(d_quats), t(d_scales), (t(d_sh) if n_basis > 0 else None), None, None, None, None
 

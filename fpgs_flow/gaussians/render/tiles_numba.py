@@ -108,7 +108,8 @@ class _TileRasterize(torch.autograd.Function):
     def forward(ctx, means2d, conics, opacities, colors, depths, bbox, width, height, background):
         dt = colors.dtype
         tiles_x, tiles_y = -(-width // TILE), -(-height // TILE)
-        order = _depth_order(_np(depths))
+        with _LAUNCH_LOCK:  # the radix sort is a parallel kernel too
+            order = _depth_order(_np(depths))
         # The kernels read the Gaussians in depth order, packed: each tile's
         # list is then ascending in memory (reading them through the order
         # cost most of the binning's time at 100k Gaussians).
