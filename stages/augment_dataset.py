@@ -62,7 +62,10 @@ def augment_frames(ctx: StageContext[AugmentFramesParams]) -> None:
     seq = ctx.partition.get("sequence") or tracks.sequence or (m.sequences[0] if len(m.sequences) == 1 else None)
     rows = posed_frames(m.frame_rows(), seq, p.cameras, where=str(m.path))
     part = chunk_part(ctx.partition["chunk"]) if "chunk" in ctx.partition else (0, 1)
-    done = render_augmented_frames(GaussianTensors.from_store(store), tracks, rows, ctx.output("frames"),
+    # a spatially indexed store (index_scene) is read frame by frame, what each camera sees;
+    # otherwise the whole scene is held as tensors
+    gaussians = store if store.row_bounds is not None else GaussianTensors.from_store(store)
+    done = render_augmented_frames(gaussians, tracks, rows, ctx.output("frames"),
                                    sequence=str(seq or rows[0]["sequence"]), part=part, progress=ctx.progress,
                                    sh_degree=p.sh_degree, background=p.background)
     ctx.record(images=len(done), cameras=p.cameras, part=list(part), n_gaussians=store.n)

@@ -220,6 +220,7 @@ def synth_surfels(
     start: Optional[Path] = typer.Option(None, "--from", help="Fit this surfel .ply further instead of placing discs "
                                                               "(with --fit-epochs, without --gaussians)."),
     psnr: bool = typer.Option(False, "--psnr", help="Also render the test views and report the held-out PSNR."),
+    frames: Optional[str] = typer.Option(None, "--frames", help="A drive's frame range START:END (inclusive; default: all)."),
     overwrite: bool = OVERWRITE,
 ) -> None:
     """Surfel Gaussians from the true depth, colour and normals of a synthetic city or drive: a trained-scene stand-in.
@@ -228,7 +229,9 @@ def synth_surfels(
     from .outputs import check_files
 
     if (dataset / "drive.json").is_file():
-        return _drive_surfels(dataset, out, gaussians, max_views, fit_epochs, start, psnr, overwrite)
+        return _drive_surfels(dataset, out, gaussians, max_views, fit_epochs, start, psnr, overwrite, frames)
+    if frames is not None:
+        raise typer.BadParameter("a frame range is a drive's (a folder with drive.json)", param_hint="--frames")
     if start is None and gaussians is None:
         raise typer.BadParameter("give the target count (or --from a scene to fit further)", param_hint="--gaussians")
     if start is not None and (gaussians is not None or max_views is not None or fit_epochs < 1):
@@ -271,7 +274,7 @@ def synth_surfels(
 
 
 def _drive_surfels(dataset: Path, out: Path, gaussians: Optional[int], max_views: Optional[int], fit_epochs: int,
-                   start: Optional[Path], psnr: bool, overwrite: bool) -> None:
+                   start: Optional[Path], psnr: bool, overwrite: bool, frames: Optional[str] = None) -> None:
     from .drive_standin import drive_standin, report
     from .outputs import check_files
 
@@ -281,7 +284,7 @@ def _drive_surfels(dataset: Path, out: Path, gaussians: Optional[int], max_views
     check_files([out], overwrite)
     update, stop = _progress()
     try:
-        facts, scores = replace_with(out, lambda p: drive_standin(dataset, p, max_views, psnr, update))
+        facts, scores = replace_with(out, lambda p: drive_standin(dataset, p, max_views, psnr, update, frames))
     except USER_ERRORS as e:
         stop()
         _fail(e, out)

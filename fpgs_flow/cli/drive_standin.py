@@ -16,9 +16,10 @@ Progress = Callable[[float, str], None]
 
 
 def drive_standin(dataset: Path, out: Path, max_views: Optional[int], psnr: bool,
-                  progress: Progress) -> tuple[dict[str, Any], dict[str, Any] | None]:
+                  progress: Progress, frames: Optional[str] = None) -> tuple[dict[str, Any], dict[str, Any] | None]:
     """Read the drive through the kitti360 reader (the cameras, split and
-    boxes a pipeline's ingest gives), place and write its surfels; with
+    boxes a pipeline's ingest gives; ``frames`` START:END the reader's frame
+    range, as a manifest's ``frames:``), place and write its surfels; with
     ``psnr`` also render its test views. Returns (facts, scores or None)."""
     from fpgs_flow.data.ingest import ingest_sequences
     from fpgs_flow.errors import UserInputError
@@ -31,7 +32,7 @@ def drive_standin(dataset: Path, out: Path, max_views: Optional[int], psnr: bool
         raise UserInputError(f"{facts_file}: not a synthetic drive's facts ({exc})") from None
     with tempfile.TemporaryDirectory(prefix="drive_manifest_") as tmp:
         m = ingest_sequences(dataset, [info["sequence"]], Path(tmp) / "manifest", test_every=int(info.get("test_every", 8)),
-                             memo=False)
+                             memo=False, **({"frames": frames} if frames else {}))
         facts = write_drive_surfels(m, out, progress=progress, max_views=max_views)
         return facts, (_scores(out, m, progress) if psnr else None)
 

@@ -70,13 +70,23 @@ def render_augmented_frames(gaussians: Any, tracks: BoxTracks, rows: Sequence[Ma
     (:func:`posed_frames`): every count-th posed frame from the index-th, all
     its cameras (the cost per frame changes along a drive, so strided parts
     take alike), with the boxes of the frame, each at its row's camera and
-    size. Writes ``image_0X/data_rect/<frame:010d>.png`` and
-    ``frames.json``; returns its entries."""
+    size. ``gaussians`` is a GaussianTensors, or a spatially indexed
+    GaussianStore from which each image reads only what its camera can see
+    (:func:`fpgs_flow.gaussians.visible.read_view`: the same image, without
+    holding the whole drive or drawing all of it per frame). Writes
+    ``image_0X/data_rect/<frame:010d>.png`` and ``frames.json``; returns its
+    entries."""
     from fpgs_flow.evaluation.parts import of_part
     from fpgs_flow.evaluation.views import write_rgb_png
     from fpgs_flow.gaussians.camera import Camera
+    from fpgs_flow.gaussians.store import GaussianStore
+    from fpgs_flow.gaussians.visible import RENDER_FIELDS, ShardCache, read_view
 
     from .render import render_at
+
+    store = gaussians if isinstance(gaussians, GaussianStore) else None
+    cache = None if store is None else ShardCache(store)  # a drive's frames see mostly the same shards
+    fields = tuple(f for f in RENDER_FIELDS if f != "latents")  # colours only: latents would double the bytes read
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -86,7 +96,9 @@ def render_augmented_frames(gaussians: Any, tracks: BoxTracks, rows: Sequence[Ma
     for i, r in enumerate(mine):
         cam, f = str(r["camera"]), int(r["frame_index"])
         # the row's own pose: camera_at() at an integer frame gives this camera, without a search per frame
-        fr = render_at(gaussians, tracks, Camera.from_row(r), float(f), **render_kwargs)
+        camera = Camera.from_row(r)
+        seen = gaussians if store is None else read_view(store, camera, fields=fields, cache=cache, per_gaussian=False).gaussians
+        fr = render_at(seen, tracks, camera, float(f), **render_kwargs)
         rel = f"image_{cam}/data_rect/{f:010d}.png"
         (out / rel).parent.mkdir(parents=True, exist_ok=True)
         write_rgb_png(out / rel, fr.rgb)

@@ -9,6 +9,7 @@ out cannot reach a pixel.
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -36,18 +37,68 @@ class ViewGaussians:
     bytes_drawn: int
 
 
+class ShardCache:
+    """Decoded shards of a store's rows, least recently used dropped past
+    ``max_bytes``: the views of one drive or street see mostly the same
+    shards, and decoding them again for every view cost more than rendering
+    it (6-8 s per 704x188 view of a 1.3M-Gaussian drive on 2 shared cores,
+    against 1.1-1.6 s to render it). Reads whole shards (one zarr read per
+    field), so memory is bounded by ``max_bytes`` plus one view's rows; a
+    view that sees more than ``max_bytes`` evicts what it reads (no gain)."""
+
+    def __init__(self, store: GaussianStore, max_bytes: int = 512 << 20) -> None:
+        self.store, self.max_bytes = store, int(max_bytes)
+        self.rows = int(store.shard_rows)
+        self._shards: OrderedDict[int, dict[str, np.ndarray]] = OrderedDict()
+        self._bytes = 0
+
+    def _shard(self, k: int, names: list[str]) -> dict[str, np.ndarray]:
+        got = self._shards.get(k)
+        if got is not None and all(n in got for n in names):
+            self._shards.move_to_end(k)
+            return got
+        if got is not None:  # other fields asked for: read it again whole
+            self._bytes -= sum(v.nbytes for v in self._shards.pop(k).values())
+        got = self.store.read(names, k * self.rows, (k + 1) * self.rows)
+        self._shards[k] = got
+        self._bytes += sum(v.nbytes for v in got.values())
+        while self._bytes > self.max_bytes and len(self._shards) > 1:
+            self._bytes -= sum(v.nbytes for v in self._shards.popitem(last=False)[1].values())
+        return got
+
+    def read_ranges(self, ranges: list[tuple[int, int]], names: list[str]) -> dict[str, np.ndarray]:
+        """As :meth:`GaussianStore.read_ranges`, from the cached shards."""
+        parts: list[dict[str, np.ndarray]] = []
+        for a, b in ranges:
+            for k in range(a // self.rows, (b - 1) // self.rows + 1):
+                lo, hi = max(a, k * self.rows) - k * self.rows, min(b, (k + 1) * self.rows) - k * self.rows
+                sh = self._shard(k, names)
+                parts.append({n: sh[n][lo:hi] for n in names})
+        if not parts:
+            return self.store.read_ranges([], names)
+        return {n: np.concatenate([p[n] for p in parts]) for n in names}
+
+
 def read_view(store: GaussianStore, camera: Camera, fields: tuple[str, ...] = RENDER_FIELDS, near: float = 0.01,
-              device: Any = "cpu") -> ViewGaussians:
-    """The store's Gaussians that may reach ``camera``'s image."""
+              device: Any = "cpu", cache: ShardCache | None = None, per_gaussian: bool = True) -> ViewGaussians:
+    """The store's Gaussians that may reach ``camera``'s image (through
+    ``cache`` when given: then ``bytes_read`` counts the shards it decoded).
+    ``per_gaussian=False`` keeps every row of the blocks that meet the
+    frustum: the renderer culls the rest itself, sooner than the test here
+    (a second of numpy per 1.2M rows on 2 shared cores), and the image is
+    the same."""
     names = [f for f in fields if f in store.fields]
     for need in ("means", "log_scales"):
         if need not in names:
             names.append(need)
     before = store.bytes_read
     ranges = store.rows_in_frustum(camera, near)
-    data = store.read_ranges(ranges, names)
+    data = store.read_ranges(ranges, names) if cache is None else cache.read_ranges(ranges, names)
     read = store.bytes_read - before
     rows = np.concatenate([np.arange(a, b, dtype=np.int64) for a, b in ranges]) if ranges else np.zeros(0, np.int64)
+    if not per_gaussian:
+        drawn = int(sum(v.nbytes for v in data.values()))
+        return ViewGaussians(GaussianTensors.from_arrays(data, device=device), rows, read, drawn)
     lo, hi = gaussian_extent(data["means"], data["log_scales"])
     keep = boxes_in_frustum(lo, hi, frustum_planes(camera, near))
     if "instance_id" in data:

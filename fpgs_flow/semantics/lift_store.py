@@ -31,14 +31,15 @@ def _accumulate_store(store, views: LatentViews, a: int, b: int, backend: str,
     rendered. Returns (num, den, views used); when no view reaches a row, num
     is zeros of width ``latent_dim`` (default: the first map's)."""
     from fpgs_flow.gaussians.render import render
-    from fpgs_flow.gaussians.visible import read_view
+    from fpgs_flow.gaussians.visible import ShardCache, read_view
 
+    cache = ShardCache(store)  # consecutive views see mostly the same shards
     num: np.ndarray | None = None
     den = np.zeros(b - a, dtype=np.float64)
     used = 0
     for vi in range(len(views)):
         cam, zmap = views[vi]
-        vg = read_view(store, cam, fields=LIFT_FIELDS)
+        vg = read_view(store, cam, fields=LIFT_FIELDS, cache=cache)
         mine = (vg.rows >= a) & (vg.rows < b)
         if progress is not None:
             progress((vi + 1) / len(views), f"average: view {vi + 1}/{len(views)} ({vg.gaussians.n} Gaussians read)")

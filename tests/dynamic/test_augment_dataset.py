@@ -166,6 +166,32 @@ def test_an_unposed_frame_is_listed_not_dropped(built, tiny_drive, tmp_path):
     assert [r["frame_index"] for r in back.frames] == [3, 4, 6, 7]
 
 
+def test_an_indexed_store_renders_each_frame_from_what_it_sees(built, tmp_path):
+    """augment_frames on the stylised store sorted and indexed (index_scene)
+    reads per image only what its camera can see, and writes the same images."""
+    import cv2
+
+    from fpgs_flow.gaussians.spatial import sort_spatially
+    from fpgs_flow.gaussians.store import GaussianStore
+    from stages.augment_dataset import AugmentFramesParams, augment_frames
+
+    ws = built / "ws"
+    label = f"sequence={SEQ},style=sunset"
+    src = GaussianStore.open(_artifact(ws, "stylize", label) / "store")
+    indexed = sort_spatially(src, tmp_path / "indexed", chunk_rows=256)
+    assert indexed.row_bounds is not None and src.row_bounds is None
+    man, rec = _artifact(ws, "ingest", f"sequence={SEQ}") / "manifest", _artifact(ws, "recon", f"sequence={SEQ}")
+    outs = {}
+    for name, store in (("whole", src.path), ("indexed", indexed.path)):
+        outs[name] = _run(augment_frames, AugmentFramesParams(cameras=["00", "01"], sh_degree=0),
+                          {"store": store, "boxes": rec, "manifest": man}, tmp_path / name, {"sequence": SEQ}) / "frames"
+    images = sorted(p.relative_to(outs["whole"]) for p in outs["whole"].rglob("*.png"))
+    assert len(images) == 12
+    for rel in images:
+        a, b = (cv2.imread(str(outs[k] / rel), cv2.IMREAD_UNCHANGED) for k in ("whole", "indexed"))
+        assert a.shape == b.shape and np.abs(a.astype(int) - b.astype(int)).max() <= 1, rel
+
+
 def test_bad_params_and_missing_frames_are_one_line_errors(built, tiny_drive, tmp_path):
     from pydantic import ValidationError
 

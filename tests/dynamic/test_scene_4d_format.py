@@ -224,3 +224,27 @@ def test_synth_surfels_of_a_drive_writes_the_4d_ply_and_scores_it(tiny_drive, tm
     r = CliRunner().invoke(app, ["synth", "surfels", "--dataset", str(tiny_drive), "--out", str(tmp_path / "x.ply"),
                                  "--gaussians", "1000"])
     assert r.exit_code != 0 and "--max-views" in r.output and not (tmp_path / "x.ply").exists()
+
+
+def test_synth_surfels_of_part_of_a_drive_places_only_those_frames(tiny_drive, tmp_path):
+    """``--frames START:END``: the stand-in of part of a drive (as a manifest's
+    ``frames:`` cuts it), so a shorter drive gets a smaller scene."""
+    from typer.testing import CliRunner
+
+    import re
+
+    from fpgs_flow.cli.app import app
+
+    counts = {}
+    for name, extra in (("all", []), ("part", ["--frames", "3:5"])):
+        out = tmp_path / f"{name}.ply"
+        r = CliRunner().invoke(app, ["synth", "surfels", "--dataset", str(tiny_drive), "--out", str(out),
+                                     "--max-views", "2", *extra])
+        assert r.exit_code == 0, r.output
+        counts[name] = int(re.search(r": (\d+) surfels", r.output).group(1))
+    assert 0 < counts["part"] < counts["all"]
+    city = tmp_path / "city"
+    city.mkdir()
+    r = CliRunner().invoke(app, ["synth", "surfels", "--dataset", str(city), "--out", str(tmp_path / "c.ply"),
+                                 "--gaussians", "10", "--frames", "0:2"])
+    assert r.exit_code != 0 and "--frames" in r.output

@@ -97,6 +97,30 @@ def test_rows_in_frustum_is_conservative_and_selective(tmp_path, seed):
     assert sum(b - a for a, b in ranges) < 0.8 * dst.n  # a 50 degree view of a wide scene reads a part
 
 
+def test_a_shard_cache_reads_what_the_store_reads_and_stays_bounded(tmp_path):
+    from fpgs_flow.gaussians.visible import ShardCache, read_view
+
+    dst = sort_spatially(_scattered_store(tmp_path / "src"), tmp_path / "dst")
+    one_shard = sum(v.nbytes for v in dst.read(["row_id", "means", "log_scales"], 0, dst.shard_rows).values())
+    cache = ShardCache(dst, max_bytes=2 * one_shard)  # two of the five shards: views evict
+    views = ShardCache(dst)
+    rng = np.random.default_rng(0)
+    for _ in range(6):
+        eye = rng.uniform([-40, -2, -40], [40, 2, 40])
+        cam = Camera.look_at(eye, eye + np.array([rng.uniform(-1, 1), 0.0, rng.uniform(-1, 1)]) * 10, width=64,
+                             height=48, fov_x_deg=50)
+        ranges = dst.rows_in_frustum(cam)
+        want = dst.read_ranges(ranges, ["row_id", "means", "log_scales"])
+        got = cache.read_ranges(ranges, ["row_id", "means", "log_scales"])
+        assert all(np.array_equal(want[k], got[k]) for k in want)
+        assert cache._bytes <= 2 * one_shard
+        culled = read_view(dst, cam)
+        blocks = read_view(dst, cam, cache=views, per_gaussian=False)
+        # whole blocks: every row the per-Gaussian test keeps, in the same order, and no row outside the blocks
+        assert np.isin(culled.rows, blocks.rows).all() and np.array_equal(np.sort(blocks.rows), blocks.rows)
+        assert len(blocks.rows) == sum(b - a for a, b in ranges)
+
+
 def test_store_without_index_returns_all_rows(tmp_path):
     s = _scattered_store(tmp_path / "s", n=300)
     assert s.row_bounds is None
