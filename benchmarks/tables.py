@@ -236,6 +236,13 @@ def t_stylize(res: dict[str, list[Record]]) -> Table:
         if "matmul_gflops_same_shapes_before_after" in n:  # issue 35: the kernel's own shapes too
             matmul += (f"; the kernel's shapes {' / '.join(map(num, n['matmul_gflops_same_shapes_before_after']))}, "
                        f"reached {num(n['gflops_reached'])} (**{n['fraction_of_same_shape_matmul']:.0%}**)")
+        if "onednn_gflops_same_shapes_before_after" in n:  # the same shapes with oneDNN, the kernel's matmuls since
+            matmul += (f"; with oneDNN {' / '.join(map(num, n['onednn_gflops_same_shapes_before_after']))} "
+                       f"(**{n['fraction_of_same_shape_onednn']:.0%}**)")
+        if "gflop_per_cpu_s" in n:  # what the style cost in CPU time, whatever else ran on the machine
+            matmul += f"; {num(n['gflop_per_cpu_s'])} GFLOP per CPU-second ({num(n['extra_style_cpu_s'], ' s')})"
+        if r["machine"].get("load"):
+            matmul += f"; {r['machine']['load']}"
         rows.append([r["what"].split(":")[0], date(r), commit(r), matmul, f"**{num(n['extra_style_s'], ' s')}**",
                      " + ".join(map(num, n["passes_s"])) + " s",
                      num(n.get("bfloat16_style_s"), " s"), num(n["peak_rss_gb"], " GB"), num(n.get("scene_cache_s"), " s")])

@@ -9,8 +9,8 @@ matmuls, so the kernel:
 * composes MLP VGGNet's first two layers (a 1x1 colour transform followed by
   a linear layer, no nonlinearity between them) into one;
 * evaluates each float32 layer with oneDNN's linear primitive with the ReLU
-  (or the output's sigmoid) fused into it (:func:`linear_act`). On these
-  shapes (3..256 columns) MKL's sgemm, which ``F.linear`` calls, reached
+  (or the output's sigmoid) fused into it (:func:`linear_act`). On its 30-
+  to 256-column layers MKL's sgemm, which ``F.linear`` calls, reached
   40-75 GFLOP/s on one thread of an AMD EPYC, oneDNN 95-180 (it picks the
   widest vector unit of any x86 CPU, MKL only of Intel's), and the layer's
   bias and activation cost no extra pass over memory; without oneDNN the
