@@ -29,7 +29,8 @@ stages:
     uses: autoencoder
     partition: sequence
     inputs: {features: features}
-    params: {epochs: 2, min_steps: 120, max_pixels_per_step: 2048}
+    # a bounded number of steps over all frames: a longer drive holds no more classes
+    params: {epochs: 2, min_steps: 120, max_pixels_per_step: 2048, max_steps: 1000}
   - name: lift
     uses: lift
     partition: sequence

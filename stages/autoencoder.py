@@ -3,6 +3,10 @@ trained by streaming the stored feature maps; reports held-out cosine."""
 
 from __future__ import annotations
 
+from typing import Any
+
+from pydantic import SerializationInfo, SerializerFunctionWrapHandler, model_serializer
+
 from fpgs_flow.engine import StageContext, StageError, StageParams, stage
 from fpgs_flow.params import config_from, int_field
 from fpgs_flow.semantics.ae_config import AESchedule, AETrainConfig
@@ -14,6 +18,15 @@ class AutoencoderParams(StageParams, AESchedule):
 
     #: Held-out frames: the "test" split when the store has it, else every k-th frame.
     holdout_every: int = int_field(8, ge=0, le=1_000_000)
+
+    @model_serializer(mode="wrap")
+    def _dump(self, handler: SerializerFunctionWrapHandler, info: SerializationInfo) -> dict[str, Any]:
+        # max_steps left out of the dump (so of the key) while unset: the
+        # autoencoders of pipelines that do not cap their steps keep their keys
+        d = handler(self)
+        if self.max_steps is None:
+            d.pop("max_steps", None)
+        return d
 
     def train_config(self) -> AETrainConfig:
         """The trainer's config: these values of its knobs, library defaults for the rest."""

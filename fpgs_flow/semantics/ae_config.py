@@ -4,7 +4,7 @@ whose params are :class:`AESchedule`'s knobs, imports it lightly."""
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel, ConfigDict, model_validator
 
 from ..params import MAX_STEPS, float_field, int_field, seed_field
 
@@ -27,6 +27,15 @@ class AESchedule(BaseModel):
         "small scenes have few frames: run extra epochs until at least this many steps"))
     latent_dim: int = int_field(16, ge=1, le=4096)
     seed: int = seed_field()
+    max_steps: int | None = int_field(None, ge=1, le=MAX_STEPS, description=(
+        "cap on the optimiser steps (unset: one step per frame per epoch): a long drive's epochs then draw each "
+        "step's pixels from several frames, so the steps stop growing with the frame count"))
+
+    @model_validator(mode="after")
+    def _steps(self) -> AESchedule:
+        if self.max_steps is not None and self.min_steps > self.max_steps:
+            raise ValueError(f"min_steps {self.min_steps} is above max_steps {self.max_steps}")
+        return self
 
 
 class AETrainConfig(AESchedule):

@@ -173,17 +173,23 @@ def train_autoencoder(source: FrameSource, frames: Sequence[int], cfg: AETrainCo
     model = SemanticAutoencoder(in_dim=in_dim, latent_dim=cfg.latent_dim)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     result = AETrainResult(model=model)
-    steps_per_epoch = -(-len(frames) // cfg.frames_per_step)
+    per_step, per_frame = cfg.frames_per_step, cfg.pixels_per_frame
+    if cfg.max_steps is not None and cfg.epochs * -(-len(frames) // per_step) > cfg.max_steps:
+        # more frames than the step budget: each step pools a few frames, and
+        # draws from each only its share of the step's pixels (not 8,192 to drop)
+        per_step = -(-cfg.epochs * len(frames) // cfg.max_steps)
+        per_frame = min(per_frame, -(-cfg.max_pixels_per_step // per_step))
+    steps_per_epoch = -(-len(frames) // per_step)
     epochs = max(cfg.epochs, -(-cfg.min_steps // steps_per_epoch))
     result.epochs = epochs
     total = epochs * len(frames)
     done = 0
     for epoch in range(epochs):
         order = rng.permutation(len(frames))
-        for s in range(0, len(order), cfg.frames_per_step):
+        for s in range(0, len(order), per_step):
             batch = []
-            for j in order[s : s + cfg.frames_per_step]:
-                batch.append(_frame_pixels(source, frames[int(j)], cfg.pixels_per_frame, rng))
+            for j in order[s : s + per_step]:
+                batch.append(_frame_pixels(source, frames[int(j)], per_frame, rng))
                 done += 1
             x = torch.from_numpy(np.concatenate(batch))
             if x.shape[0] > cfg.max_pixels_per_step:

@@ -117,6 +117,23 @@ def test_autoencoder_streaming_training_reaches_high_cosine():
     assert (pred == (x @ keys.T).argmax(-1)).float().mean() > 0.99
 
 
+def test_max_steps_caps_the_steps_of_many_frames_and_still_sees_every_frame():
+    """A long drive: 2 epochs of 60 frames with max_steps 24 pool 5 frames a
+    step (24 steps, every frame read twice), each giving its share of the
+    step's pixels; below the cap nothing changes."""
+    src = CountingSource(60)
+    cfg = AETrainConfig(epochs=2, min_steps=0, max_steps=24, max_pixels_per_step=500, pixels_per_frame=1024)
+    res = train_autoencoder(src, list(range(60)), cfg)
+    assert res.steps == 24 and res.epochs == 2 and src.reads == 2 * 60 + 1
+    assert res.losses[-1] < res.losses[0]
+    uncapped = train_autoencoder(CountingSource(8), list(range(6)), AETrainConfig(epochs=2, min_steps=12, max_steps=100,
+                                                                                  pixels_per_frame=256))
+    plain = train_autoencoder(CountingSource(8), list(range(6)), AETrainConfig(epochs=2, min_steps=12, pixels_per_frame=256))
+    assert uncapped.steps == plain.steps == 12 and uncapped.losses == plain.losses
+    with pytest.raises(ValueError, match="min_steps 300 is above max_steps 100"):
+        AETrainConfig(min_steps=300, max_steps=100)
+
+
 def test_pixel_sampling_reaches_every_pixel_equally_often():
     h, w = 24, 32
     fmap = np.arange(h * w, dtype=np.float32).reshape(h, w, 1)
