@@ -7,8 +7,8 @@
 #
 #   FPGS_FLOW_WEIGHTS=../shared/weights fpgs-flow run pipeline_drive_long.yaml
 #
-# benchmarks/pipeline_drive_long_250.yaml and _500.yaml are this pipeline on
-# the drive's first 250 and 500 frames (docs/dynamic.md, "The long drive").
+# benchmarks/pipeline_drive_long_125.yaml, _250.yaml and _500.yaml are this pipeline on
+# the drive's first 125, 250 and 500 frames (docs/dynamic.md, "The long drive at scale").
 workspace: workspace/drive_long
 dataset: data_manifests/sample_drive_long_imported.yaml
 # one style per sub-folder (sunset, winter, night)

@@ -156,7 +156,7 @@ def render_rate(n: int, frames: int) -> dict[str, Any]:
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--lengths", default="250,500,1000", help="frame counts (250, 500, 1000)")
+    ap.add_argument("--lengths", default="250,500,1000", help="frame counts (125, 250, 500, 1000)")
     ap.add_argument("--collect", action="store_true", help="read the workspaces only, run nothing")
     ap.add_argument("--render-frames", type=int, default=0,
                     help="only time augment_frames' renders of this many frames of each length's built index store")
@@ -166,7 +166,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     lengths, standins = [], {}
     for n in [int(x) for x in a.lengths.split(",")]:
         if not pipeline(n).is_file():
-            raise SystemExit(f"{pipeline(n)}: no pipeline for {n} frames (250, 500 or 1000)")
+            raise SystemExit(f"{pipeline(n)}: no pipeline for {n} frames (125, 250, 500 or 1000)")
         if a.render_frames:
             lengths.append({"frames": n, "render": render_rate(n, a.render_frames)})
             print(json.dumps(lengths[-1]), flush=True)

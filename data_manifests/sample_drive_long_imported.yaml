@@ -4,8 +4,8 @@
 #   fpgs-flow synth drive --size long --seed 0 --out workspace/datasets/sample_drive_long
 #   fpgs-flow synth surfels --dataset workspace/datasets/sample_drive_long --frames 4:1003 --max-views 125 --out workspace/standins/sample_drive_long_4d.ply
 # (static discs from one training view in 8 frames, spread along the drive).
-# benchmarks/drive_long_250.yaml and drive_long_500.yaml are the same drive
-# cut to its first 250 and 500 frames, each with the stand-in of those frames.
+# benchmarks/drive_long_125.yaml, _250.yaml and _500.yaml are the same drive
+# cut to its first 125, 250 and 500 frames, each with the stand-in of those frames.
 name: sample_drive_long
 description: The long synthetic drive with a 4D scene .ply to import.
 reader: kitti360
