@@ -166,10 +166,12 @@ def test_an_unposed_frame_is_listed_not_dropped(built, tiny_drive, tmp_path):
     assert [r["frame_index"] for r in back.frames] == [3, 4, 6, 7]
 
 
-def test_an_indexed_store_renders_each_frame_from_what_it_sees(built, tmp_path):
+def test_an_indexed_store_renders_each_frame_from_what_it_sees(built, tmp_path, monkeypatch):
     """augment_frames on the stylised store sorted and indexed (index_scene)
     reads per image only what its camera can see, and writes the same images."""
     import cv2
+
+    monkeypatch.chdir(built)  # the stage is called without the engine: project: paths resolve from here
 
     from fpgs_flow.gaussians.spatial import sort_spatially
     from fpgs_flow.gaussians.store import GaussianStore
@@ -178,7 +180,7 @@ def test_an_indexed_store_renders_each_frame_from_what_it_sees(built, tmp_path):
     ws = built / "ws"
     label = f"sequence={SEQ},style=sunset"
     src = GaussianStore.open(_artifact(ws, "stylize", label) / "store")
-    indexed = sort_spatially(src, tmp_path / "indexed", chunk_rows=256)
+    indexed = sort_spatially(src, tmp_path / "indexed_store", chunk_rows=256)
     assert indexed.row_bounds is not None and src.row_bounds is None
     man, rec = _artifact(ws, "ingest", f"sequence={SEQ}") / "manifest", _artifact(ws, "recon", f"sequence={SEQ}")
     outs = {}
