@@ -225,6 +225,18 @@ def _filesystem(scheme: str, options: dict[str, Any]) -> Any:
     return fs
 
 
+def forget_filesystems() -> None:
+    """Drop this process's open filesystems and what it noted of stores that
+    did not answer, fsspec's own instance cache too: the next call opens them
+    again from the environment as it is now (its ``AWS_*`` variables changed,
+    as when tests start one local server after another)."""
+    with _FS_LOCK:
+        for fs in _FILESYSTEMS.values():
+            type(fs).clear_instance_cache()
+        _FILESYSTEMS.clear()
+        _DOWN.clear()
+
+
 # -- reading and writing whole objects ----------------------------------------
 
 

@@ -38,6 +38,8 @@ def s3_server(bucket: str = "fpgs-test") -> Iterator[S3Server]:
     this process for the duration (child processes inherit them)."""
     from moto.server import ThreadedMotoServer
 
+    from fpgs_flow.engine.objectstore import forget_filesystems
+
     server = ThreadedMotoServer(ip_address="127.0.0.1", port=0, verbose=False)
     server.start()
     host, port = server.get_host_and_port()
@@ -45,15 +47,29 @@ def s3_server(bucket: str = "fpgs-test") -> Iterator[S3Server]:
     saved = {k: os.environ.get(k) for k in s3.env}
     os.environ.update(s3.env)
     try:
+        # moto's state lives in this process, shared by every server it starts:
+        # each server begins empty (an earlier test's buckets and auth setting gone)
+        _reset(s3.endpoint)
+        forget_filesystems()
         s3.fs().mkdir(bucket)
         yield s3
     finally:
+        with contextlib.suppress(Exception):  # the server may be gone with the failure being reported
+            _reset(s3.endpoint)
+        forget_filesystems()
         for k, v in saved.items():
             if v is None:
                 os.environ.pop(k, None)
             else:
                 os.environ[k] = v
         server.stop()
+
+
+def _reset(endpoint: str) -> None:
+    import requests
+
+    requests.post(f"{endpoint}/moto-api/reset", timeout=30).raise_for_status()
+    requests.post(f"{endpoint}/moto-api/reset-auth", data=b"inf", timeout=30).raise_for_status()
 
 
 class PausableProxy:
