@@ -196,9 +196,10 @@ def bytes_per_view(local: list[dict], record: dict, remote: list[dict]) -> dict:
     def rec(metas: list[dict]) -> list[dict]:
         return [m["record"] for m in metas if m["stage"] == "render" and (m.get("record") or {}).get("views")]
 
-    views = sum(r["views"] for r in rec(local))
-    drawn = sum(r["bytes_drawn_per_view"] * r["views"] for r in rec(local)) / max(1, views)
-    read = sum(r["bytes_read_per_view"] * r["views"] for r in rec(local)) / max(1, views)
+    renders = rec(local)
+    views = sum(r["views"] for r in renders)
+    drawn = sum(r["bytes_drawn_per_view"] * r["views"] for r in renders) / max(1, views)
+    read = sum(r["bytes_read_per_view"] * r["views"] for r in renders) / max(1, views)
     down = sum(int((e.get("transfer") or {}).get("downloaded_bytes", 0)) for e in record["tasks"].values()
                if e.get("stage") == "render")
     remote_views = sum(r["views"] for r in rec(remote))
