@@ -21,6 +21,13 @@ tasks: the bytes each worker downloads per rendered view against the bytes
 that view draws (and reads, on a local workspace):
 
     python benchmarks/bench_object_store.py --city-views 1000000 --workers 2
+
+``--datasets DIR`` puts DIR at the copied project's ``workspace/datasets``
+(a link), for pipelines whose datasets take long to make: the city-scale
+file's town and fitted 3M surfels. The workers on the store see DIR empty,
+so they read the datasets only through what the client ships:
+
+    python benchmarks/bench_object_store.py --pipeline pipeline_city_large.yaml --datasets workspace/datasets
 """
 
 from __future__ import annotations
@@ -82,6 +89,8 @@ def main() -> None:
     ap.add_argument("--city-views", type=int, default=None, metavar="N",
                     help="render the city-scale town's test views from N surfels (bytes per view)")
     ap.add_argument("--town", type=Path, default=REPO / "workspace" / "datasets" / "city_large")
+    ap.add_argument("--datasets", type=Path, default=None, metavar="DIR",
+                    help="link DIR as the copied project's workspace/datasets (datasets made before, not remade)")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", type=Path, default=HERE / "results" / "object_store.json")
     ap.add_argument("--keep", action="store_true", help="keep both workspaces (printed) to compare artifacts that differ")
@@ -107,6 +116,9 @@ def main() -> None:
             "workspace", ".fpgs", ".git", ".ci-venv", "__pycache__", "outputs", "report", "*.egg-info"))
         pipeline = scratch / "project" / args.pipeline.name
         name = str(args.pipeline)
+        if args.datasets:
+            (scratch / "project" / "workspace").mkdir()
+            (scratch / "project" / "workspace" / "datasets").symlink_to(args.datasets.resolve())
     os.environ["FPGS_FLOW_CACHE"] = str(scratch / "client-cache")
     out: dict = {"bench": "object_store", "pipeline": name, "workers": args.workers, "host": platform.node(),
                  "cpus": os.cpu_count(), "load_before": os.getloadavg()[0]}
@@ -121,7 +133,8 @@ def main() -> None:
         for d in dirs:
             d.mkdir()
         (scratch / "client-cache").mkdir(exist_ok=True)
-        hide = [pipeline.parent, scratch / "client-cache"] if can_hide_folders() else None
+        seen_by_client = [pipeline.parent, scratch / "client-cache"] + ([args.datasets.resolve()] if args.datasets else [])
+        hide = seen_by_client if can_hide_folders() else None
         out["workers_see_the_project"] = hide is None
         url = f"s3://{s3.bucket}/ws"
         with local_dask(scratch, env, n_workers=args.workers, worker_dirs=dirs, hide=hide) as cluster:
