@@ -10,7 +10,9 @@ file shows is in ``frames/_info.json``).
 Inputs: ``store`` (a Gaussian store with instance ids, e.g. ``reconstruct_4d``
 or ``stylize``), ``boxes`` (the ``reconstruct_4d`` artifact or its
 boxes.json), ``manifest`` (cameras). Partitioned per sequence, or per
-(sequence, style) after a stylisation.
+(sequence, style) after a stylisation. A spatially indexed store
+(``index_scene``) is never loaded whole: each frame reads what its camera
+sees, and the .ply files are placed and written part by part.
 """
 
 from __future__ import annotations
@@ -60,9 +62,7 @@ def render_frames(ctx: StageContext[RenderFramesParams]) -> None:
     """Render a 4D scene at frame indices to PNGs + mp4, and a .ply at one frame."""
     from fpgs_flow.dynamic.boxes import parse_frame_selection
     from fpgs_flow.dynamic.render import render_sequence, write_video
-    from fpgs_flow.dynamic.ply_frames import write_ply_sequence
-    from fpgs_flow.gaussians.ply import write_tensors_ply
-    from fpgs_flow.dynamic.scene import world_gaussians_at
+    from fpgs_flow.dynamic.ply_frames import write_ply_sequence, write_scene_ply
     from fpgs_flow.gaussians.tensors import GaussianTensors
 
     p = ctx.params
@@ -76,7 +76,8 @@ def render_frames(ctx: StageContext[RenderFramesParams]) -> None:
     if not cam_rows:
         raise StageError(f"{mpath}: no frames of camera {p.camera!r} in sequence {seq}")
     frames = parse_frame_selection(p.frames, [int(r["frame_index"]) for r in cam_rows])
-    g = GaussianTensors.from_store(store)
+    # a spatially indexed store (index_scene) is read frame by frame, what each camera sees
+    g = store if store.row_bounds is not None else GaussianTensors.from_store(store)
     ctx.progress(0.0, f"rendering {len(frames)} frames")
     pngs = render_sequence(g, tracks, rows, frames, ctx.output("frames"), camera=p.camera, scale=p.scale,
                            depth=p.depth, sh_degree=p.sh_degree, background=p.background,
@@ -84,9 +85,7 @@ def render_frames(ctx: StageContext[RenderFramesParams]) -> None:
     if p.video:  # an optional output: absent when disabled
         write_video(pngs, ctx.output("video.mp4"), p.fps)
     ply_frame = p.ply_frame if p.ply_frame is not None else frames[len(frames) // 2]
-    placed = world_gaussians_at(g, tracks.transforms_at(float(ply_frame)))
-    ply_gaussians = write_tensors_ply(placed, ctx.output("scene.ply"))
-    del placed  # one placed copy of the scene at a time
+    ply_gaussians = write_scene_ply(g, tracks, float(ply_frame), ctx.output("scene.ply"))  # placed part by part
     plys = write_ply_sequence(g, tracks, frames if p.ply_frames else [], ctx.output("frames_ply"),
                               progress=lambda f, msg: ctx.progress(0.45 + 0.45 * f, msg))
     write_json(ctx.output("frames") / "_info.json",
@@ -94,5 +93,5 @@ def render_frames(ctx: StageContext[RenderFramesParams]) -> None:
                 "store": ctx.paths.record(store.path, ctx.output("frames")),  # no machine path in the bytes
                 "partition": dict(ctx.partition),
                 **({"ply_frames": {pl.name: f for pl, f in zip(plys, frames)}} if plys else {})})
-    ctx.record(frames=len(frames), ply_frame=ply_frame, n_gaussians=g.n, ply_gaussians=ply_gaussians,
+    ctx.record(frames=len(frames), ply_frame=ply_frame, n_gaussians=store.n, ply_gaussians=ply_gaussians,
                **({"ply_frames": len(plys)} if p.ply_frames else {}))

@@ -79,14 +79,11 @@ def render_augmented_frames(gaussians: Any, tracks: BoxTracks, rows: Sequence[Ma
     from fpgs_flow.evaluation.parts import of_part
     from fpgs_flow.evaluation.views import write_rgb_png
     from fpgs_flow.gaussians.camera import Camera
-    from fpgs_flow.gaussians.store import GaussianStore
-    from fpgs_flow.gaussians.visible import RENDER_FIELDS, ShardCache, read_view
+    from fpgs_flow.gaussians.visible import view_source
 
     from .render import render_at
 
-    store = gaussians if isinstance(gaussians, GaussianStore) else None
-    cache = None if store is None else ShardCache(store)  # a drive's frames see mostly the same shards
-    fields = tuple(f for f in RENDER_FIELDS if f != "latents")  # colours only: latents would double the bytes read
+    seen_by = view_source(gaussians)
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -97,8 +94,7 @@ def render_augmented_frames(gaussians: Any, tracks: BoxTracks, rows: Sequence[Ma
         cam, f = str(r["camera"]), int(r["frame_index"])
         # the row's own pose: camera_at() at an integer frame gives this camera, without a search per frame
         camera = Camera.from_row(r)
-        seen = gaussians if store is None else read_view(store, camera, fields=fields, cache=cache, per_gaussian=False).gaussians
-        fr = render_at(seen, tracks, camera, float(f), **render_kwargs)
+        fr = render_at(seen_by(camera), tracks, camera, float(f), **render_kwargs)
         rel = f"image_{cam}/data_rect/{f:010d}.png"
         (out / rel).parent.mkdir(parents=True, exist_ok=True)
         write_rgb_png(out / rel, fr.rgb)

@@ -14,7 +14,7 @@ importer reads it into the store's ``instance_id`` field.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 
 import numpy as np
@@ -101,32 +101,45 @@ def write_tensors_ply(gaussians, path: str | Path, rows: int = DEFAULT_CHUNK_ROW
     time; ``normals`` (N, 3) fill ``nx ny nz`` (zeros without);
     ``instance_ids``: with ``gaussians.instance_ids`` (-1 where None) as an
     int property. Returns the number of rows."""
-    g = gaussians
-    names = ply_property_names(g.sh_degree, True)
-    ids = None
-    if instance_ids:
-        ids = (g.instance_ids.detach().cpu().numpy().astype(np.int32) if g.instance_ids is not None
-               else np.full(g.n, -1, np.int32))
+    return write_tensor_parts_ply([gaussians], path, gaussians.n, gaussians.sh_degree, rows, normals, instance_ids)
+
+
+def write_tensor_parts_ply(parts: Iterable, path: str | Path, n: int, sh_degree: int,
+                           rows: int = DEFAULT_CHUNK_ROWS, normals=None, instance_ids: bool = False) -> int:
+    """:func:`write_tensors_ply` of the rows of several GaussianTensors, one
+    after the other, ``n`` in all (the header's count, before the first
+    part), each part taken when the one before is written: a scene streamed
+    from a store is never held whole. ``normals`` (n, 3) run over all parts."""
+    names = ply_property_names(sh_degree, True)
 
     def a(x, start: int, stop: int) -> np.ndarray:
         return x[start:stop].detach().cpu().float().numpy()
 
-    scan = ValueScan()
+    scan, done = ValueScan(), 0
     with open(path, "wb") as f:
-        f.write(ply_header(g.n, names, instance_ids))
-        for start in range(0, g.n, rows):
-            stop = min(start + rows, g.n)
-            chunk = {"means": a(g.means, start, stop), "sh_dc": a(g.sh[:, 0, :], start, stop),
-                     "sh_rest": a(g.sh[:, 1:, :], start, stop), "opacity_logits": a(g.opacity_logits, start, stop),
-                     "log_scales": a(g.log_scales, start, stop), "quats": a(g.quats, start, stop),
-                     "normals": None if normals is None else a(normals, start, stop)}
-            scan.add(store_columns(chunk))
-            if scan.ok:
-                f.write(_vertex_bytes(_chunk_to_records(chunk, names), None if ids is None else ids[start:stop]))
-    if not scan.ok:
+        f.write(ply_header(n, names, instance_ids))
+        for g in parts:
+            if g.sh_degree != sh_degree:
+                raise UserInputError(f"{path}: a part of SH degree {g.sh_degree} in a .ply of degree {sh_degree}")
+            ids = None
+            if instance_ids:
+                ids = (g.instance_ids.detach().cpu().numpy().astype(np.int32) if g.instance_ids is not None
+                       else np.full(g.n, -1, np.int32))
+            for start in range(0, g.n, rows):
+                stop = min(start + rows, g.n)
+                chunk = {"means": a(g.means, start, stop), "sh_dc": a(g.sh[:, 0, :], start, stop),
+                         "sh_rest": a(g.sh[:, 1:, :], start, stop), "opacity_logits": a(g.opacity_logits, start, stop),
+                         "log_scales": a(g.log_scales, start, stop), "quats": a(g.quats, start, stop),
+                         "normals": None if normals is None else a(normals, done + start, done + stop)}
+                scan.add(store_columns(chunk))
+                if scan.ok:
+                    f.write(_vertex_bytes(_chunk_to_records(chunk, names), None if ids is None else ids[start:stop]))
+            done += g.n
+    if not scan.ok or done != n:
         Path(path).unlink()
-        raise UserInputError(scan.message(f"cannot write {path}"))
-    return g.n
+        raise UserInputError(scan.message(f"cannot write {path}") if not scan.ok
+                             else f"cannot write {path}: {done} rows given for a header of {n}")
+    return n
 
 
 def _read_ply_header(f) -> tuple[int, list[str]]:  # type: ignore[no-untyped-def]

@@ -10,6 +10,7 @@ out cannot reach a pixel.
 from __future__ import annotations
 
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -24,6 +25,8 @@ if TYPE_CHECKING:
 
 #: the fields a render needs (plus latents / ids when the store has them)
 RENDER_FIELDS = ("means", "quats", "log_scales", "opacity_logits", "sh_dc", "sh_rest", "latents", "instance_id", "block_id")
+#: what an RGB render reads: latents would double the bytes read
+COLOUR_FIELDS = tuple(f for f in RENDER_FIELDS if f != "latents")
 
 
 @dataclass
@@ -106,3 +109,19 @@ def read_view(store: GaussianStore, camera: Camera, fields: tuple[str, ...] = RE
     data = {k: v[keep] for k, v in data.items()}
     drawn = int(sum(v.nbytes for v in data.values()))
     return ViewGaussians(GaussianTensors.from_arrays(data, device=device), rows[keep], read, drawn)
+
+
+def view_source(gaussians: GaussianTensors | GaussianStore,
+                fields: tuple[str, ...] = COLOUR_FIELDS) -> Callable[[Camera], GaussianTensors]:
+    """What to render each view of a sequence from: ``gaussians`` itself
+    (tensors), or, from a store, the rows of the blocks that meet the view's
+    frustum (:func:`read_view`, ``per_gaussian=False``; every moving
+    instance's rows, which the renderer places by the frame's boxes), read
+    through one :class:`ShardCache` for all the views: the views of a drive
+    see mostly the same shards. The images are those of the whole store."""
+    from .store import GaussianStore  # store.py imports tensors.py, as this module does
+
+    if not isinstance(gaussians, GaussianStore):
+        return lambda camera: gaussians
+    store, cache = gaussians, ShardCache(gaussians)
+    return lambda camera: read_view(store, camera, fields=fields, cache=cache, per_gaussian=False).gaussians

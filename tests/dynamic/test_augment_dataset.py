@@ -194,6 +194,62 @@ def test_an_indexed_store_renders_each_frame_from_what_it_sees(built, tmp_path, 
         assert a.shape == b.shape and np.abs(a.astype(int) - b.astype(int)).max() <= 1, rel
 
 
+def _ply_rows(path: Path) -> np.ndarray:
+    from plyfile import PlyData
+
+    v = PlyData.read(str(path))["vertex"].data
+    rows = np.stack([v[name] for name in v.dtype.names], axis=1)
+    return rows[np.lexsort(rows.T[::-1])]  # an indexed store holds the same rows in another order
+
+
+def test_render_frames_reads_an_indexed_store_frame_by_frame(built, tmp_path, monkeypatch):
+    """render_frames of the stylised store sorted and indexed: each frame
+    read from what its camera sees gives the whole store's images (to 1 of
+    255), and scene.ply and the per-frame .ply files, placed and written
+    part by part, hold the same rows (bytes for bytes from the whole store)."""
+    import cv2
+
+    monkeypatch.chdir(built)  # the stage is called without the engine: project: paths resolve from here
+
+    from fpgs_flow.dynamic.boxes import BoxTracks
+    from fpgs_flow.dynamic.ply_frames import write_scene_ply
+    from fpgs_flow.dynamic.scene import world_gaussians_at
+    from fpgs_flow.gaussians.ply import write_tensors_ply
+    from fpgs_flow.gaussians.spatial import sort_spatially
+    from fpgs_flow.gaussians.store import GaussianStore
+    from fpgs_flow.gaussians.tensors import GaussianTensors
+    from stages.render_frames import RenderFramesParams, render_frames
+
+    ws = built / "ws"
+    src = GaussianStore.open(_artifact(ws, "stylize", f"sequence={SEQ},style=sunset") / "store")
+    indexed = sort_spatially(src, tmp_path / "indexed_store", chunk_rows=256)
+    assert indexed.row_bounds is not None
+    man, rec = _artifact(ws, "ingest", f"sequence={SEQ}") / "manifest", _artifact(ws, "recon", f"sequence={SEQ}")
+    outs = {name: _run(render_frames, RenderFramesParams(camera="00", video=False, sh_degree=0, ply_frames=True),
+                       {"store": store, "boxes": rec, "manifest": man}, tmp_path / name, {"sequence": SEQ})
+            for name, store in (("whole", src.path), ("indexed", indexed.path))}
+    pngs = sorted(p.name for p in (outs["whole"] / "frames").glob("*.png"))
+    assert len(pngs) == 6
+    for name in pngs:
+        a, b = (cv2.imread(str(outs[k] / "frames" / name), cv2.IMREAD_UNCHANGED) for k in ("whole", "indexed"))
+        assert a.shape == b.shape and np.abs(a.astype(int) - b.astype(int)).max() <= 1, name
+    plys = ["scene.ply"] + [f"frames_ply/{p.name}" for p in sorted((outs["whole"] / "frames_ply").glob("*.ply"))]
+    assert len(plys) == 7
+    for rel in plys:
+        assert np.array_equal(_ply_rows(outs["whole"] / rel), _ply_rows(outs["indexed"] / rel)), rel
+    # the streamed scene.ply is the one the whole placed scene gave, also past the boxes (instances dropped)
+    tracks, g = BoxTracks.load(rec / "boxes.json"), GaussianTensors.from_store(src)
+    frame = json.loads((outs["whole"] / "frames" / "_info.json").read_text())["ply_frame"]
+    past = max(tr.span[1] for tr in tracks.tracks.values()) + 1.0
+    for f, ply in ((frame, outs["whole"] / "scene.ply"), (past, tmp_path / "past.ply")):
+        if f == past:
+            assert write_scene_ply(src, tracks, f, ply, rows=300) == int((g.instance_ids < 0).sum()) < g.n
+        assert write_tensors_ply(world_gaussians_at(g, tracks.transforms_at(f)), tmp_path / "placed.ply") > 0
+        assert (tmp_path / "placed.ply").read_bytes() == ply.read_bytes(), f
+    write_scene_ply(indexed, tracks, past, tmp_path / "past_indexed.ply", rows=300)
+    assert np.array_equal(_ply_rows(tmp_path / "past.ply"), _ply_rows(tmp_path / "past_indexed.ply"))
+
+
 def test_bad_params_and_missing_frames_are_one_line_errors(built, tiny_drive, tmp_path):
     from pydantic import ValidationError
 
