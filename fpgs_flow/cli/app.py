@@ -187,12 +187,14 @@ def status(
     colours = {"done": "green", "cached": "cyan", "failed": "red", "missing": "yellow", "waiting": "magenta"}
     table = Table(title=f"{pipeline}")
     moved = any(r.transfer for r in rows)  # an object-store workspace: the bytes each task moved
-    for col in ("stage", "partition", "state", "seconds", *(("up MB", "down MB") if moved else ()), "detail"):
+    for col in ("stage", "partition", "state", "seconds", "peak MB", *(("up MB", "down MB") if moved else ()), "detail"):
         table.add_column(col)
     for r in rows:
         secs = f"{r.seconds:.2f}" if r.seconds is not None else ""
+        peak = f"{r.peak_rss_bytes / 1e6:.0f}" if r.peak_rss_bytes is not None else ""  # the task's process, sampled
         mb = [f"{(r.transfer or {}).get(k, 0) / 1e6:.2f}" if r.transfer else "" for k in ("uploaded_bytes", "downloaded_bytes")]
-        table.add_row(r.stage, r.partition, f"[{colours[r.state]}]{r.state}[/]", secs, *(mb if moved else ()), r.detail)
+        table.add_row(r.stage, r.partition, f"[{colours[r.state]}]{r.state}[/]", secs, peak, *(mb if moved else ()),
+                      r.detail)
     Console().print(table)
 
 

@@ -352,7 +352,8 @@ class _Runner:
             res = self.watch.result(fut)
             self.planner.published[t.id] = res.get("published", {})
             extra = {"transfer": res["transfer"]} if res.get("transfer") else {}  # an object-store workspace's bytes
-            self._set(t, TaskStatus(res["status"]), seconds=res.get("seconds"), usage=res.get("usage"), **extra)
+            self._set(t, TaskStatus(res["status"]), seconds=res.get("seconds"), usage=res.get("usage"),
+                      memory=res.get("memory"), **extra)
         else:
             if fut.status == "cancelled":
                 error = self.watch.cancel_reason(fut)

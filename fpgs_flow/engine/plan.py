@@ -29,6 +29,9 @@ from .partitions import dataset_for_partition
 #: The recorded facts of an artifact's ``_meta.json`` that a stage declared
 #: with ``reads_upstream_meta`` gets of each upstream task (and is keyed by).
 UPSTREAM_FACTS = ("seconds", "started", "finished", "host", "record")
+#: facts only newer artifacts record (engine/memory.py), handed on when
+#: present: a downstream key of an artifact built before keeps its value
+OPTIONAL_UPSTREAM_FACTS = ("memory",)
 
 #: prefix of an external input keyed by the name its stage gave it (a
 #: weights file found through FPGS_FLOW_WEIGHTS), not by its place
@@ -254,7 +257,8 @@ class Planner:
                 continue
             t = by_id[tid]
             meta = t.cached_meta or self.store.valid(t.stage, t.label, t.key) or {}
-            facts[tid] = {"stage": t.stage, "partition": t.partition, **{f: meta.get(f) for f in UPSTREAM_FACTS}}
+            facts[tid] = {"stage": t.stage, "partition": t.partition, **{f: meta.get(f) for f in UPSTREAM_FACTS},
+                          **{f: meta[f] for f in OPTIONAL_UPSTREAM_FACTS if f in meta}}
             todo.extend(t.deps)
         return dict(sorted(facts.items()))
 

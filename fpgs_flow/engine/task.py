@@ -22,6 +22,7 @@ from .hashing import digest_of_files, file_digests, file_identity, file_sha256
 from .hooks import run_before_task
 from .integrity import artifact_files
 from .lock import holds
+from .memory import PeakRSS
 from .stage import InputSource, StageContext, StageError, run_stage
 
 PROGRESS_TOPIC = "fpgs-flow-progress"
@@ -175,11 +176,12 @@ def run_into(spec: TaskSpec, st: Any, tmp: Path, workspace: Path) -> dict[str, A
         _progress=lambda f, m: _emit_progress(spec.task_id, f, m),
     )
     started, usage = time.time(), process_usage()
-    if readtrace.ENABLED:  # the input-closure check of the tests (--workers 0)
-        with readtrace.tracing(spec, tmp):
+    with PeakRSS() as memory:
+        if readtrace.ENABLED:  # the input-closure check of the tests (--workers 0)
+            with readtrace.tracing(spec, tmp):
+                run_stage(st.func, ctx)
+        else:
             run_stage(st.func, ctx)
-    else:
-        run_stage(st.func, ctx)
     finished, usage = time.time(), usage_since(usage)
     missing = [o for o in st.outputs if o not in st.optional_outputs and not (tmp / o).exists()]
     if missing:
@@ -205,6 +207,8 @@ def run_into(spec: TaskSpec, st: Any, tmp: Path, workspace: Path) -> dict[str, A
         "seconds": round(finished - started, 4),
         # CPU and page faults of the stage (not part of any key): docs/engine.md "Kernel time"
         "usage": usage,
+        # this process's resident memory over the stage (not part of any key): engine/memory.py
+        "memory": memory.as_dict(),
         "host": socket.gethostname(),
         "pid": os.getpid(),
     }
@@ -249,4 +253,4 @@ def execute_task(spec: TaskSpec, *upstream: Any) -> dict[str, Any]:
         with_path(exc, final)  # a full disk's write errors name no file: name the artifact
         raise
     return {"task": spec.task_id, "status": "executed", "published": meta["published"], "seconds": meta["seconds"],
-            "usage": meta["usage"]}
+            "usage": meta["usage"], "memory": meta["memory"]}

@@ -27,6 +27,8 @@ class StatusRow:
     detail: str = ""
     #: bytes the task moved through an object-store workspace ({"uploaded_bytes", "downloaded_bytes"})
     transfer: dict[str, int] | None = None
+    #: the task's peak resident memory when it was built (engine/memory.py); None before it recorded one
+    peak_rss_bytes: int | None = None
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -52,7 +54,8 @@ def pipeline_status(p: Pipeline) -> list[StatusRow]:
                 built_now = entry.get("status") == TaskStatus.EXECUTED and entry.get("key") == t.key
                 state = RowState.DONE if built_now else RowState.CACHED
                 rows.append(StatusRow(s.name, t.label, state, t.cached_meta.get("seconds"), t.key,
-                                      transfer=t.cached_meta.get("transfer")))
+                                      transfer=t.cached_meta.get("transfer"),
+                                      peak_rss_bytes=(t.cached_meta.get("memory") or {}).get("peak_rss_bytes")))
             elif entry.get("status") == TaskStatus.FAILED and entry.get("key") == t.key:
                 rows.append(StatusRow(s.name, t.label, RowState.FAILED, None, t.key, entry.get("error", "")))
             else:

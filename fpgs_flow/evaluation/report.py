@@ -52,7 +52,8 @@ class ViewerSection:
 
 
 #: task id -> the facts recorded when the task's artifact was built:
-#: {"stage", "seconds", "started", "finished", "host", "record": {...}}
+#: {"stage", "seconds", "started", "finished", "host", "record": {...}},
+#: and "memory": {"peak_rss_bytes", ...} where the task recorded it
 TaskFacts = Mapping[str, Mapping[str, Any]]
 
 
@@ -61,17 +62,22 @@ def _number(v: Any) -> float | None:
 
 
 def stage_timings(tasks: TaskFacts | None) -> list[dict[str, Any]]:
-    """Per stage: tasks, seconds (sum and max over partitions), the hosts
-    that built them and when the newest finished (epoch seconds or None)."""
+    """Per stage: tasks, seconds (sum and max over partitions), the largest
+    peak resident memory of a task (bytes; None when none recorded one), the
+    hosts that built them and when the newest finished (epoch seconds or None)."""
     acc: dict[str, dict[str, Any]] = {}
     for tid, t in (tasks or {}).items():
         name = t.get("stage") or tid.split("[")[0]
-        e = acc.setdefault(name, {"stage": name, "tasks": 0, "seconds": 0.0, "max_seconds": 0.0, "hosts": [], "finished": None})
+        e = acc.setdefault(name, {"stage": name, "tasks": 0, "seconds": 0.0, "max_seconds": 0.0, "max_peak_rss": None,
+                                  "hosts": [], "finished": None})
         e["tasks"] += 1
         s = _number(t.get("seconds"))
         if s is not None:
             e["seconds"] += s
             e["max_seconds"] = max(e["max_seconds"], s)
+        peak = _number((t.get("memory") or {}).get("peak_rss_bytes"))
+        if peak is not None:
+            e["max_peak_rss"] = max(e["max_peak_rss"] or 0.0, peak)
         if t.get("host") and t["host"] not in e["hosts"]:
             e["hosts"] = sorted([*e["hosts"], str(t["host"])])
         f = _number(t.get("finished"))
@@ -175,9 +181,9 @@ section{border-top:2px solid #eee;padding-top:8px;margin-top:18px}
 </section>{% endfor %}
 {% if semantic %}<section><h2>Semantic accuracy (lifted field vs. label maps)</h2><table><tr><th>pixel accuracy</th><th>mean IoU</th><th>views</th></tr>
 <tr><td>{{ semantic.pixel_accuracy }}</td><td>{{ semantic.miou }}</td><td>{{ semantic.views }}</td></tr></table></section>{% endif %}
-<section><h2>Stage timings</h2>{% if timings %}<table><tr><th>stage</th><th>tasks</th><th>seconds (sum)</th><th>seconds (max task)</th><th>finished (newest)</th><th>host</th></tr>
-{% for t in timings %}<tr><td>{{ t.stage }}</td><td>{{ t.tasks }}</td><td>{{ t.seconds }}</td><td>{{ t.max_seconds }}</td><td>{{ t.finished }}</td><td>{{ t.hosts }}</td></tr>{% endfor %}</table>
-<p class="sub">Seconds each artifact took when it was built (a cached one keeps the time of the run that built it).</p>
+<section><h2>Stage timings</h2>{% if timings %}<table><tr><th>stage</th><th>tasks</th><th>seconds (sum)</th><th>seconds (max task)</th><th>peak RSS MB (max task)</th><th>finished (newest)</th><th>host</th></tr>
+{% for t in timings %}<tr><td>{{ t.stage }}</td><td>{{ t.tasks }}</td><td>{{ t.seconds }}</td><td>{{ t.max_seconds }}</td><td>{{ t.max_peak_rss }}</td><td>{{ t.finished }}</td><td>{{ t.hosts }}</td></tr>{% endfor %}</table>
+<p class="sub">Seconds each artifact took when it was built (a cached one keeps the time of the run that built it); peak RSS: the resident memory of the process that ran the task, sampled while it ran.</p>
 {% else %}<p>No task facts were available.</p>{% endif %}</section>
 <section><h2>Encoders and weights used</h2>{% if provenance %}<table><tr><th>task</th><th>facts</th></tr>
 {% for p in provenance %}<tr><td>{{ p.task }}</td><td style="text-align:left">{{ p.facts }}</td></tr>{% endfor %}</table>
@@ -267,6 +273,7 @@ def build_report(
     per_stage = stage_timings(tasks)
     newest = max((t["finished"] for t in per_stage if t["finished"] is not None), default=None)
     timings = [{**t, "seconds": f"{t['seconds']:.2f}", "max_seconds": f"{t['max_seconds']:.2f}",
+                "max_peak_rss": "–" if t["max_peak_rss"] is None else f"{t['max_peak_rss'] / 1e6:.0f}",
                 "finished": _when(t["finished"]), "hosts": ", ".join(t["hosts"]) or "–"} for t in per_stage]
     headline = {"head": ["style", "pairs", "RMSE FPGS", "RMSE 2D baseline", "FPGS / 2D"], "rows": head_rows} if head_rows else None
     sem = None

@@ -69,6 +69,14 @@ def test_stage_timings_aggregate():
     assert stage_timings(None) == []
 
 
+def test_stage_timings_take_the_largest_peak_memory():
+    facts = {"a[block=1]": {"stage": "a", "memory": {"peak_rss_bytes": 300e6}},
+             "a[block=2]": {"stage": "a", "memory": {"peak_rss_bytes": 500e6}},
+             "b[_]": {"stage": "b", "seconds": 1.0}}  # an artifact built before tasks recorded memory
+    t = {e["stage"]: e for e in stage_timings(facts)}
+    assert t["a"]["max_peak_rss"] == 500e6 and t["b"]["max_peak_rss"] is None
+
+
 
 
 @pytest.mark.chromium
