@@ -154,9 +154,12 @@ def mirrored_root(url: str) -> Path:
 
     from fpgs_flow.engine.mirror import mirror, mirror_folder
     from fpgs_flow.engine.objectstore import Location
+    from fpgs_flow.engine.worker_cache import pin
 
     cache = Path(os.environ.get("FPGS_FLOW_CACHE") or Path(tempfile.gettempdir()) / f"fpgs-flow-cache-{os.getuid()}")
     dest = mirror_folder(url.rstrip("/"), cache / "datasets")
+    dest.mkdir(parents=True, exist_ok=True)
+    pin(dest)  # planned from for this whole process: a worker's eviction sharing the folder must leave it
     mirror(Location(url), dest)
     return dest
 

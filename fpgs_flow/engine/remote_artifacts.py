@@ -30,6 +30,7 @@ from . import objectstore as obj
 from .artifacts import META_FILE
 from .hashing import file_identity, file_sha256
 from .objectstore import Location
+from .worker_cache import Leases
 
 ATTEMPT_PREFIX = "a-"
 
@@ -137,19 +138,23 @@ def split_artifact_url(url: str, root: Location) -> tuple[Location, str] | None:
     return root.child(*parts[:3]), "/".join(parts[3:])
 
 
-def fetch_artifact(artifact: Location, cache: Path) -> tuple[Path, int]:
+def fetch_artifact(artifact: Location, cache: Path, leases: Leases | None = None) -> tuple[Path, int]:
     """The local copy of a committed artifact in ``cache`` (a worker's
     mirror of the workspace: ``artifacts/<stage>/<partition>/<key>``, as on
     disk, so that paths recorded between artifacts read the same), fetched
     once per attempt: (its folder, bytes downloaded now).
     Every file is checked against the digest its commit record holds, so a
     task never computes from an object that changed after it was built.
+    With ``leases``, the copy is held (and marked used) until they are
+    released: no eviction takes it meanwhile (engine/worker_cache.py).
     Raises :class:`~.objectstore.StoreError` naming the object otherwise."""
     meta = RemoteArtifactStore.read_meta(artifact)
     if meta is None or not str(meta.get("attempt", "")).startswith(ATTEMPT_PREFIX):
         raise obj.StoreError(f"{artifact.url}: no committed artifact there (its commit record {META_FILE} is missing)")
     stage, label, key = artifact.url.rsplit("/", 3)[1:]
     dest = cache / "artifacts" / stage / label / key
+    if leases is not None:
+        leases.hold(dest)  # before reading it: an evictor may not take it from under us
     held = (json.loads((dest / META_FILE).read_text()) if (dest / META_FILE).is_file() else {}).get("attempt")
     if held == meta["attempt"]:
         return dest, 0
@@ -170,19 +175,27 @@ def fetch_artifact(artifact: Location, cache: Path) -> tuple[Path, int]:
         local = dict(meta, outputs_stat={rel: file_identity((tmp / rel).stat()) for rel in meta.get("outputs_files", {})})
         (tmp / META_FILE).write_text(json.dumps(local, sort_keys=True, default=str))
         tmp.parent.mkdir(parents=True, exist_ok=True)
-        try:
-            os.replace(tmp, dest)
-        except OSError:  # another task of this worker fetched it meanwhile
-            if not (dest / META_FILE).is_file():
-                raise
+        if leases is not None:  # held from before it has its name: no evictor sees it unheld
+            leases.hold(tmp)
+            if not leases.moved(tmp, dest):  # another task of this worker fetched it meanwhile
+                if not leases.hold(dest) or not (dest / META_FILE).is_file():
+                    raise obj.StoreError(f"{artifact.url}: its copy in {dest.parent} could not be put in place")
+        else:
+            try:
+                os.replace(tmp, dest)
+            except OSError:  # another task of this worker fetched it meanwhile
+                if not (dest / META_FILE).is_file():
+                    raise
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return dest, got
 
 
-def fetch_inputs(inputs: dict[str, Any], root: Location, cache: Path) -> tuple[dict[str, Any], int]:
+def fetch_inputs(inputs: dict[str, Any], root: Location, cache: Path,
+                 leases: Leases | None = None) -> tuple[dict[str, Any], int]:
     """A task's inputs with every URL under ``root`` replaced by the path of
-    its local copy (fetched into ``cache``), and the bytes downloaded."""
+    its local copy (fetched into ``cache``, held by ``leases``), and the
+    bytes downloaded."""
     total = 0
     fetched: dict[str, Path] = {}
 
@@ -193,7 +206,7 @@ def fetch_inputs(inputs: dict[str, Any], root: Location, cache: Path) -> tuple[d
             return value
         artifact, inside = found
         if artifact.url not in fetched:
-            fetched[artifact.url], n = fetch_artifact(artifact, cache)
+            fetched[artifact.url], n = fetch_artifact(artifact, cache, leases)
             total += n
         return str(fetched[artifact.url] / inside) if inside else str(fetched[artifact.url])
 

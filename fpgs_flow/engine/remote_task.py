@@ -22,6 +22,7 @@ from .objectstore import Location
 from .remote_artifacts import RemoteArtifactStore, fetch_inputs
 from .remote_lock import holds
 from .shipping import receive
+from .worker_cache import Leases, cache_budget, trim_after_task
 from .worker_paths import map_paths
 from .stage import StageError
 
@@ -55,14 +56,30 @@ def execute_remote_task(spec: Any, st: Any, run_into: Callable[..., dict[str, An
             return {"task": spec.task_id, "status": "cached", "published": meta.get("published", {}), "seconds": 0.0}
     run_before_task(spec)
     cache = worker_cache()
+    cache_budget()  # a bad FPGS_FLOW_CACHE_MAX_BYTES fails the task before it fetches anything
+    leases = Leases()  # every cache entry this task uses, held until it has committed and trimmed the cache
+    try:
+        res = _fetch_run_commit(spec, st, run_into, workspace, store, artifact, cache, leases)
+    finally:
+        try:
+            evicted = trim_after_task(cache)  # a failed task trims too
+        finally:
+            leases.release()
+    if evicted:  # the run record's (the commit record was written before)
+        res["transfer"].update(evicted)
+    return res
+
+
+def _fetch_run_commit(spec: Any, st: Any, run_into: Callable[..., dict[str, Any]], workspace: Location,
+                      store: RemoteArtifactStore, artifact: Location, cache: Path, leases: Leases) -> dict[str, Any]:
     pairs: list[tuple[str, str]] = []
     if spec.shipped:  # the client's dataset folder and partition files, laid out in this worker's cache
-        pairs = sorted(receive(spec.shipped, workspace, cache), key=lambda p: -len(p[0]))
+        pairs = sorted(receive(spec.shipped, workspace, cache, leases), key=lambda p: -len(p[0]))
         spec = dataclasses.replace(spec, dataset=map_paths(spec.dataset, pairs),
                                    partition_files=map_paths(spec.partition_files, pairs))
     # this worker's mirror of the workspace: inputs and the task's scratch folder where they are on disk
     mirror = cache / "workspaces" / hashlib.sha256(workspace.url.encode()).hexdigest()[:16]
-    inputs, downloaded = fetch_inputs(spec.inputs, store.root, mirror)
+    inputs, downloaded = fetch_inputs(spec.inputs, store.root, mirror, leases)
     label = spec.artifact_dir.rstrip("/").rsplit("/", 2)[1]
     tmp = mirror / "artifacts" / spec.stage / label / f".tmp-{spec.key[:12]}-{uuid.uuid4().hex[:8]}"
     tmp.mkdir(parents=True)

@@ -28,6 +28,7 @@ from . import objectstore as obj
 from .hashing import FingerprintCache, file_sha256
 from .mirror import MIRROR_MARKER, mirror, mirror_folder
 from .objectstore import Location
+from .worker_cache import Leases
 
 INPUTS = "inputs"
 
@@ -151,26 +152,36 @@ def _files_under(root: Path) -> list[str]:
 # -- the worker's side ------------------------------------------------------------
 
 
-def _blob(inputs: Location, sha: str, cache: Path) -> Path:
-    """The shipped file ``sha`` in this worker's cache, fetched and checked once."""
+def _blob(inputs: Location, sha: str, cache: Path, leases: Leases | None = None) -> Path:
+    """The shipped file ``sha`` in this worker's cache, fetched and checked
+    once (held by ``leases`` until they are released)."""
     path = cache / INPUTS / sha
-    if path.is_file():
+    if path.is_file() if leases is None else leases.hold(path):
         return path
-    obj.download_file(inputs / sha, path)
-    if file_sha256(path) != sha:
-        path.unlink(missing_ok=True)
-        raise obj.StoreError(f"{(inputs / sha).url}: its content does not match its name (a damaged upload)")
+    tmp = path.with_name(f".{sha}.get-{uuid.uuid4().hex[:8]}")
+    try:
+        obj.download_file(inputs / sha, tmp)
+        if file_sha256(tmp) != sha:
+            raise obj.StoreError(f"{(inputs / sha).url}: its content does not match its name (a damaged upload)")
+        if leases is None:
+            os.replace(tmp, path)
+        else:  # held from before it has its name: no evictor sees it unheld
+            leases.hold(tmp)
+            if not leases.moved(tmp, path) and not leases.hold(path):  # fetched by another task meanwhile
+                raise obj.StoreError(f"{(inputs / sha).url}: its copy {path} could not be put in place")
+    finally:
+        tmp.unlink(missing_ok=True)
     return path
 
 
-def _lay_out(dest: Path, listing: dict[str, str], inputs: Location, cache: Path) -> Path:
+def _lay_out(dest: Path, listing: dict[str, str], inputs: Location, cache: Path, leases: Leases | None = None) -> Path:
     """The files of ``listing`` under ``dest`` (hard links to the cache), made once."""
-    if (dest / ".complete").is_file():
+    if (leases is None or leases.hold(dest)) and (dest / ".complete").is_file():
         return dest
     tmp = dest.with_name(f".{dest.name}.part-{uuid.uuid4().hex[:6]}")
     try:
         for rel, sha in sorted(listing.items()):
-            blob = _blob(inputs, sha, cache)
+            blob = _blob(inputs, sha, cache, leases)
             (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
             try:
                 os.link(blob, tmp / rel)
@@ -178,30 +189,41 @@ def _lay_out(dest: Path, listing: dict[str, str], inputs: Location, cache: Path)
                 shutil.copyfile(blob, tmp / rel)
         tmp.mkdir(parents=True, exist_ok=True)
         (tmp / ".complete").write_text("")
-        try:
-            os.replace(tmp, dest)
-        except OSError:  # laid out by another task of this worker meanwhile
-            if not (dest / ".complete").is_file():
-                raise
+        if leases is not None:
+            leases.hold(tmp)
+            if not leases.moved(tmp, dest) and not (leases.hold(dest) and (dest / ".complete").is_file()):
+                raise OSError(f"{dest}: a folder of shipped files could not be put in place")
+        else:
+            try:
+                os.replace(tmp, dest)
+            except OSError:  # laid out by another task of this worker meanwhile
+                if not (dest / ".complete").is_file():
+                    raise
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return dest
 
 
-def receive(shipped: dict[str, dict[str, Any]], workspace: Location, cache: Path) -> list[tuple[str, str]]:
-    """Fetch what a task was shipped; the (client path, worker path) pairs
-    its paths are to be mapped by."""
+def receive(shipped: dict[str, dict[str, Any]], workspace: Location, cache: Path,
+            leases: Leases | None = None) -> list[tuple[str, str]]:
+    """Fetch what a task was shipped (what it uses held by ``leases``); the
+    (client path, worker path) pairs its paths are to be mapped by."""
     inputs = workspace.child(INPUTS)
     pairs = []
     for client, listing in sorted(shipped.get("trees", {}).items()):
         if "@url" in listing:  # mirrored by this worker from the store the client planned it from
             source = Location(listing["@url"], workspace.options if listing["@url"].startswith(workspace.scheme) else {})
             dest = mirror_folder(source.url, cache / "datasets")
+            if leases is not None:  # held before it is filled: an evictor never takes a mirror half made
+                for _ in range(3):
+                    dest.mkdir(parents=True, exist_ok=True)
+                    if leases.hold(dest):
+                        break
             mirror(source, dest, expected=listing["@listing"])
             pairs.append((client, str(dest)))
             continue
         if "@listing_object" in listing:  # a folder's listing, sent once
-            listing = json.loads(_blob(inputs, listing["@listing_object"], cache).read_text())
+            listing = json.loads(_blob(inputs, listing["@listing_object"], cache, leases).read_text())
         name = hashlib.sha256(json.dumps(sorted(listing.items())).encode()).hexdigest()[:16]
-        pairs.append((client, str(_lay_out(cache / "trees" / name, listing, inputs, cache))))
+        pairs.append((client, str(_lay_out(cache / "trees" / name, listing, inputs, cache, leases))))
     return pairs
