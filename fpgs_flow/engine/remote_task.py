@@ -94,4 +94,5 @@ def _fetch_run_commit(spec: Any, st: Any, run_into: Callable[..., dict[str, Any]
         shutil.rmtree(tmp, ignore_errors=True)
     status = "executed" if committed else "cached"
     return {"task": spec.task_id, "status": status, "published": meta["published"], "seconds": meta["seconds"],
-            "usage": meta.get("usage"), "transfer": {"downloaded_bytes": downloaded, "uploaded_bytes": uploaded}}
+            "usage": meta.get("usage"), "memory": meta.get("memory"),
+            "transfer": {"downloaded_bytes": downloaded, "uploaded_bytes": uploaded}}

@@ -98,6 +98,9 @@ def test_workers_sharing_no_folder_build_the_same_artifacts_as_a_local_run(s3, t
     moved = [t.get("transfer") for t in record["tasks"].values() if t.get("status") == "executed"]
     assert all(m and m["uploaded_bytes"] > 0 for m in moved)
     assert sum(m["downloaded_bytes"] for m in moved) > 0
+    # and each task's resident memory, measured in the worker that ran it (engine/memory.py)
+    peaks = [t["memory"]["peak_rss_bytes"] for t in record["tasks"].values() if t.get("status") == "executed"]
+    assert len(peaks) == 7 and min(peaks) > 0
 
 
 def test_an_attempt_without_a_commit_record_is_never_taken_as_done(s3, tmp_path, cache):
