@@ -243,6 +243,8 @@ def clean(
 
     res = guarded(verbose, go)
     typer.echo(f"removed {res.removed} artifact folder(s)", err=True)
+    if res.inputs_removed:
+        typer.echo(f"removed {res.inputs_removed} shipped input file(s) from the store", err=True)
     shown = 20  # a user's tree under artifacts/ may be large: its first entries are enough to find it
     for path, why in res.kept[:shown]:
         typer.echo(f"  kept {path}: {why}", err=True)

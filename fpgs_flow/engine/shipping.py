@@ -4,7 +4,9 @@ object-store workspace to workers that cannot see the client's disk.
 
 The client uploads each file once, by content (``inputs/<sha256>``; a file
 already there is not sent again, and a memo in the client's own folder spares
-the question on the next run). A task's spec then names, for each client
+the question on the next run). ``clean --all`` empties ``inputs/``; it first
+writes a new generation (``inputs.generation``), and a memo of another
+generation is dropped, so no client trusts an object that is gone. A task's spec then names, for each client
 path, the digests of the files under it. The worker fetches each digest
 once into its cache, checks it, and lays the files out again under a folder
 of its own, to which the task's paths are mapped (:mod:`.worker_paths`).
@@ -31,6 +33,8 @@ from .objectstore import Location
 from .worker_cache import Leases
 
 INPUTS = "inputs"
+#: a name written anew whenever ``inputs/`` is emptied: memos of an older one are void
+GENERATION = "inputs.generation"
 
 
 class Shipper:
@@ -41,10 +45,16 @@ class Shipper:
         self.inputs = workspace.child(INPUTS)
         self.fingerprints = fingerprints
         self.memo = memo
+        self.generation = input_generation(workspace)  # one request a run
+        self._sent: set[str] = set()
         try:
-            self._sent: set[str] = set(json.loads(memo.read_text()))
+            held = json.loads(memo.read_text())
         except (OSError, ValueError, TypeError):
-            self._sent = set()
+            held = None
+        if isinstance(held, dict) and held.get("generation") == self.generation:
+            self._sent = set(held.get("sent") or [])
+        elif isinstance(held, list) and self.generation is None:  # a memo from before generations: inputs/ never emptied
+            self._sent = set(held)
         self.uploaded_bytes = 0
 
     def _send(self, path: Path) -> str:
@@ -99,10 +109,29 @@ class Shipper:
         try:
             self.memo.parent.mkdir(parents=True, exist_ok=True)
             tmp = self.memo.with_name(f".{self.memo.name}.{os.getpid()}")
-            tmp.write_text(json.dumps(sorted(self._sent)))
+            tmp.write_text(json.dumps({"generation": self.generation, "sent": sorted(self._sent)}))
             os.replace(tmp, self.memo)
         except OSError:
             pass  # a memo only: the next run asks the store again
+
+
+def input_generation(workspace: Location) -> str | None:
+    """The workspace's current generation of ``inputs/`` (None: never emptied)."""
+    data = obj.read_bytes(workspace.child(GENERATION))
+    return None if data is None else data.decode("utf-8", "replace").strip()
+
+
+def empty_inputs(workspace: Location) -> int:
+    """Delete every shipped file of ``workspace`` (call under its lock); the
+    new generation is written first, so a client's memo never outlives the
+    objects it names, even when the deletion stops halfway. Returns the
+    number of objects deleted."""
+    inputs = workspace.child(INPUTS)
+    obj.put(workspace.child(GENERATION), uuid.uuid4().hex.encode())
+    names = obj.list_names(inputs)
+    if names:
+        obj.delete(inputs, recursive=True)
+    return len(names)
 
 
 def _mirror_root(path: Path) -> Path | None:

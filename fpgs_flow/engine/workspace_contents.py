@@ -71,6 +71,8 @@ class CleanResult:
 
     removed: int = 0
     kept: list[tuple[Path, str]] = field(default_factory=list)
+    #: objects of an object-store workspace's ``inputs/`` deleted (``--all`` only)
+    inputs_removed: int = 0
 
 
 def clean_workspace(p: Pipeline, everything: bool = False) -> CleanResult:
@@ -138,7 +140,8 @@ def clean_workspace(p: Pipeline, everything: bool = False) -> CleanResult:
 def _clean_remote(p: Pipeline, everything: bool) -> CleanResult:
     """:func:`clean_workspace` on an object store: one listing of the
     artifacts; an unused one loses its commit record first, then its
-    objects. Objects outside the layout are kept and reported."""
+    objects. Objects outside the layout are kept and reported. With
+    ``everything``, the shipped client files (``inputs/``) go too."""
     from . import objectstore as obj
     from .remote_artifacts import ATTEMPT_PREFIX
 
@@ -173,6 +176,10 @@ def _clean_remote(p: Pipeline, everything: bool) -> CleanResult:
             continue
         planner.store.set_aside(art)
         res.removed += 1
+    if everything:  # the client files shipped for tasks: the next run sends what it needs again
+        from .shipping import empty_inputs
+
+        res.inputs_removed = empty_inputs(p.remote)
     return res
 
 

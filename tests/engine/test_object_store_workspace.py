@@ -354,8 +354,37 @@ def test_clean_on_a_store_deletes_only_what_the_pipeline_no_longer_uses(s3, tmp_
     assert all(now[k] != old[k] for k in now if k.startswith("blocks["))
     assert "removed 6 artifact folder(s)" in out.stderr and "notes.txt" in out.stderr
     assert fs.cat_file(f"{s3.bucket}/cleaned/artifacts/notes.txt") == b"a user's file"
+    assert fs.find(f"{s3.bucket}/cleaned/inputs")  # the client's files its tasks read
     out = subprocess.run(FPGS + ["clean", str(path), "--all", "--workspace", url], capture_output=True, text=True)
     assert out.returncode == 0 and remote_digests(s3, "cleaned") == {}
+    fs.invalidate_cache()
+    assert fs.find(f"{s3.bucket}/cleaned/inputs") == [] and "shipped input file(s)" in out.stderr
+    # the client's memo of what it sent is void now: the next run sends its files again
+    res = run_pipeline(load_pipeline(path, workspace=url), workers=0)
+    assert res.ok, res.errors
+    fs.invalidate_cache()
+    assert fs.find(f"{s3.bucket}/cleaned/inputs") and remote_digests(s3, "cleaned") == now
+
+
+def test_a_memo_of_shipped_files_is_trusted_only_for_its_generation_of_inputs(s3, tmp_path):
+    from fpgs_flow.engine.hashing import FingerprintCache
+    from fpgs_flow.engine.shipping import Shipper, empty_inputs
+
+    ws = Location(f"s3://{s3.bucket}/generations")
+    (tmp_path / "data").mkdir()
+    (tmp_path / "data" / "a.txt").write_text("a file of the client's")
+    memo = tmp_path / "shipped.json"
+
+    def ship() -> int:
+        shipper = Shipper(ws, FingerprintCache(tmp_path / "fp.json"), memo)
+        shipper.ship({"root": str(tmp_path / "data")})
+        shipper.save()
+        return shipper.uploaded_bytes
+
+    assert ship() > 0 and ship() == 0  # sent once; the memo spares the question
+    assert empty_inputs(ws) >= 2  # the file and the folder's listing
+    assert ship() > 0  # the memo named objects of the old generation: asked and sent again
+    assert ship() == 0
 
 
 def test_a_run_that_loses_the_store_ends_within_its_timeout_and_keeps_what_it_committed(s3, tmp_path, cache):
