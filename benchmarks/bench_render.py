@@ -22,7 +22,8 @@ arithmetic) twice, against the blend limit.
 Scene: N random Gaussians in the cube [-1, 1]^3 (log-scales uniform in
 [-4.5, -3.5], random rotations/opacities, SH degree 3) seen from distance 2.5
 with a 60 degree horizontal field of view. A training iteration is render +
-L1 loss + backward + Adam step on every Gaussian parameter.
+L1 loss + backward + Adam step on every Gaussian parameter (torch's fused Adam, as
+the trainer's).
 """
 
 from __future__ import annotations
@@ -36,14 +37,17 @@ import time
 import torch
 
 
-def _time(fn, warmup: int, reps: int, max_s: float) -> float:
+def _time(fn, warmup: int, reps: int, max_s: float, cpu: list | None = None) -> float:
+    """Wall seconds per call; ``cpu`` gets the process's CPU seconds per call (a shared machine's wall time is noisy)."""
     for _ in range(warmup):
         fn()
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     n = 0
     while n < reps and (n == 0 or time.perf_counter() - t0 < max_s):
         fn()
         n += 1
+    if cpu is not None:
+        cpu.append((time.process_time() - c0) / n)
     return (time.perf_counter() - t0) / n
 
 
@@ -116,16 +120,33 @@ def bench(n: int, w: int, h: int, backend: str, reps: int, max_s: float, train: 
     params = [g.means, g.quats, g.log_scales, g.opacity_logits, g.sh]
     for p in params:
         p.requires_grad_(True)
-    opt = torch.optim.Adam(params, lr=1e-3)
+    opt = torch.optim.Adam(params, lr=1e-3, fused=True)  # as the trainer's (recon/model.py)
     cam = Camera.look_at([0, 0, -2.5], [0, 0, 0], width=w, height=h, fov_x_deg=60)
     target = torch.rand(h, w, 3, generator=torch.Generator().manual_seed(1))
 
-    def step() -> None:
+    def step(marks: list | None = None) -> None:
         out = render(g, cam, backend=backend)
         loss = (out.rgb - target).abs().mean()
+        if marks is not None:
+            marks.append((time.perf_counter(), time.process_time()))
         opt.zero_grad(set_to_none=True)
         loss.backward()
+        if marks is not None:
+            marks.append((time.perf_counter(), time.process_time()))
         opt.step()
+        if marks is not None:
+            marks.append((time.perf_counter(), time.process_time()))
+
+    def step_phases(n: int) -> dict:
+        """Wall and CPU ms of a step's phases (render + loss, backward, Adam), means of ``n`` steps."""
+        acc = {k: [0.0, 0.0] for k in ("render", "backward", "adam")}
+        for _ in range(n):
+            marks = [(time.perf_counter(), time.process_time())]
+            step(marks)
+            for k, a, b in zip(acc, marks, marks[1:]):
+                acc[k][0] += b[0] - a[0]
+                acc[k][1] += b[1] - a[1]
+        return {k: {"wall_ms": round(1e3 * w / n, 2), "cpu_ms": round(1e3 * c / n, 2)} for k, (w, c) in acc.items()}
 
     def fwd(inference: bool = False) -> None:
         with torch.no_grad():
@@ -137,8 +158,11 @@ def bench(n: int, w: int, h: int, backend: str, reps: int, max_s: float, train: 
     if with_roofline:  # before training moves the Gaussians
         res["roofline"] = roofline(g, cam, t_fwd, reps, max_s)
     if train:
-        t_it = _time(step, 1, reps, max_s)
+        cpu: list[float] = []
+        t_it = _time(step, 1, reps, max_s, cpu)
         res["train_it_per_s"] = round(1.0 / t_it, 3)
+        res["train_cpu_ms_per_it"] = round(1e3 * cpu[0], 2)
+        res["train_phases"] = step_phases(reps)
         if with_roofline:
             rf = res["roofline"]
             rf["train"] = _rate(t_it, 3 * rf["work"]["blends"], rf["phases"]["blend"]["limit_per_s"])

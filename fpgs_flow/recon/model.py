@@ -48,8 +48,10 @@ class GaussianModel:
         self.instance_ids = None if g.instance_ids is None else g.instance_ids.detach().clone().long()
         lrs = {"means": cfg.lr_means_init * extent, "quats": cfg.lr_quats, "log_scales": cfg.lr_scales,
                "opacity_logits": cfg.lr_opacity, "sh_dc": cfg.lr_sh_dc, "sh_rest": cfg.lr_sh_rest}
+        # fused: one pass over each tensor (torch's CPU default runs ~10 ops, each a full pass with a temporary):
+        # Adam of 100k Gaussians 40 -> 4 ms a step, the same parameters to float32 round-off (tests/recon/test_optimizer.py)
         self.opt = torch.optim.Adam([{"params": [self.params[n]], "lr": lrs[n], "name": n} for n in PARAM_NAMES],
-                                    lr=0.0, eps=1e-15)
+                                    lr=0.0, eps=1e-15, fused=True)
         self.reset_stats()
 
     @property
