@@ -77,3 +77,54 @@ def test_opaque_stack_terminates():
     assert work.projected == 3
     assert work.blends == blends < work.candidates == tests
     assert stopped > 10  # the centre pixels (alpha > 0.954) end at their third Gaussian
+
+
+def _replay(g, cam, tile=16):
+    """Brute force of every count, pixel by pixel front to back (float64 rows), and the pair count."""
+    from fpgs_flow.gaussians.render import apply_instance_transforms
+
+    means, covars, _ = apply_instance_transforms(g, None)
+    opac = torch.sigmoid(g.opacity_logits)
+    p = project(means, covars, opac, cam, near=0.01)
+    idx = torch.nonzero(p.visible)[:, 0]
+    m2, cn, op, bb = p.means2d[idx].double().numpy(), p.conics[idx].double().numpy(), opac[idx].double().numpy(), p.bbox[idx].numpy()
+    order = np.argsort(p.depths[idx].numpy(), kind="stable")
+    t0, t1 = bb[:, :2] // tile, bb[:, 2:] // tile
+    pairs = int(((t1 - t0 + 1).prod(axis=1)).sum())
+    tests = blends = prefix = 0
+    for py in range(cam.height):
+        for px in range(cam.width):
+            ty, tx = py // tile, px // tile
+            in_tile = order[(t0[order, 0] <= tx) & (tx <= t1[order, 0]) & (t0[order, 1] <= ty) & (ty <= t1[order, 1])]
+            t, last = 1.0, 0
+            for k, i in enumerate(in_tile):
+                if not (bb[i, 0] <= px <= bb[i, 2] and bb[i, 1] <= py <= bb[i, 3]):
+                    continue
+                tests += 1
+                dx, dy = m2[i, 0] - (px + 0.5), m2[i, 1] - (py + 0.5)
+                power = -0.5 * (cn[i, 0] * dx * dx + cn[i, 2] * dy * dy) - cn[i, 1] * dx * dy
+                alpha = 0.0 if power > 0 else min(ALPHA_MAX, op[i] * math.exp(power))
+                if alpha < ALPHA_MIN:
+                    continue
+                if t * (1 - alpha) < T_MIN:
+                    break
+                t *= 1 - alpha
+                blends += 1
+                last = k + 1
+            prefix += last
+    return len(idx), pairs, tests, blends, prefix
+
+
+def test_random_scene_counts_equal_a_replay():
+    # work.py bins with the renderer's kernel (tiles_kernels.bin_records) in the renderer's depth order: float32
+    # rows over 4096 take the radix sort; every count of a float64 scene against the per-pixel replay
+    from fpgs_flow.gaussians.synthetic import random_gaussians
+
+    cam = Camera.look_at([0.0, 0.3, -2.5], [0, 0, 0], width=40, height=28, fov_x_deg=60)
+    g32 = random_gaussians(6000, sh_degree=0, seed=5, log_scale_range=(-3.5, -2.5))
+    w32 = render_work(g32, cam)
+    assert w32.projected > 4096 and (w32.projected, w32.pairs) == _replay(g32, cam)[:2]
+    g64 = random_gaussians(1500, sh_degree=0, seed=6, log_scale_range=(-3.5, -2.5), dtype=torch.float64)
+    w = render_work(g64, cam)
+    assert (w.projected, w.pairs, w.candidates, w.blends, w.list_prefix) == _replay(g64, cam)
+    assert w.blends > 1000 and w.candidates > w.blends

@@ -37,28 +37,6 @@ _LAUNCH_LOCK = threading.Lock()
 
 
 @njit(cache=True, error_model="numpy")
-def _bin_tiles(bbox: np.ndarray, order: np.ndarray, tiles_x: int, n_tiles: int, tile: int):
-    counts = np.zeros(n_tiles + 1, np.int64)
-    for oi in range(order.shape[0]):
-        g = order[oi]
-        for ty in range(bbox[g, 1] // tile, bbox[g, 3] // tile + 1):
-            for tx in range(bbox[g, 0] // tile, bbox[g, 2] // tile + 1):
-                counts[ty * tiles_x + tx + 1] += 1
-    for t in range(n_tiles):
-        counts[t + 1] += counts[t]
-    fill = counts[:-1].copy()
-    pairs = np.empty(counts[n_tiles], np.int32)
-    for oi in range(order.shape[0]):
-        g = order[oi]
-        for ty in range(bbox[g, 1] // tile, bbox[g, 3] // tile + 1):
-            for tx in range(bbox[g, 0] // tile, bbox[g, 2] // tile + 1):
-                t = ty * tiles_x + tx
-                pairs[fill[t]] = g
-                fill[t] += 1
-    return counts, pairs
-
-
-@njit(cache=True, error_model="numpy")
 def _reduce_pairs(pairs, g_mean_p, g_conic_p, g_opac_p, g_color_p, g_mean, g_conic, g_opac, g_color):
     for k in range(pairs.shape[0]):
         g = pairs[k]
@@ -178,4 +156,4 @@ def set_threads(n: int) -> None:
 
 
 # the shared helpers are re-exported for render.work and the inference kernels
-__all__ = ["TILE", "_alpha", "_bin_tiles", "_tile_bounds", "_window", "rasterize_tiles", "set_threads"]
+__all__ = ["TILE", "_alpha", "_depth_order", "_tile_bounds", "_window", "rasterize_tiles", "set_threads"]

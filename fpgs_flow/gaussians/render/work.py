@@ -1,9 +1,10 @@
 """Work counters of the numba tile rasterizer, for rooflines (issue 35).
 
 Counting inside the forward kernel would slow every render, so the counts
-come from a separate pass over the same intermediate arrays (the depth
-order, the tile bins and the per-pixel decisions of
-:mod:`.tiles_numba`), run only when asked for. The counting kernel repeats
+come from a separate pass over the same intermediate arrays (the renderer's
+depth order, the rows packed in it and binned by
+:func:`.tiles_kernels.bin_records`, the kernel's per-pixel decisions), run
+only when asked for. The counting kernel repeats
 the forward kernel's tests (power > 0, alpha < 1/255, early termination at
 T < 1e-4, the tile's early exit) without the colour arithmetic.
 """
@@ -18,7 +19,8 @@ import torch
 from numba import njit, prange
 
 from .projection import T_MIN
-from .tiles_numba import _LAUNCH_LOCK, TILE, _alpha, _bin_tiles, _tile_bounds, _window
+from .tiles_kernels import bin_records
+from .tiles_numba import _LAUNCH_LOCK, TILE, _alpha, _depth_order, _tile_bounds, _window
 
 
 @dataclass(frozen=True)
@@ -87,13 +89,15 @@ def tile_work(means2d: torch.Tensor, conics: torch.Tensor, opacities: torch.Tens
     n = int(means2d.shape[0])
     if n == 0:
         return TileWork(0, 0, 0, 0, 0, width * height)
-    bb = np_(bbox).astype(np.int64, copy=False)
-    order = np.argsort(np_(depths), kind="stable").astype(np.int64)
-    tile_start, pairs = _bin_tiles(bb, order, tiles_x, n_tiles, TILE)
+    with _LAUNCH_LOCK:  # the radix sort is a parallel kernel
+        order = _depth_order(np_(depths))
+    # as the renderer: rows packed in depth order, binned by the same kernel (no colours: records of 10 values)
+    m2, cn, op = (np.take(np_(x), order, axis=0) for x in (means2d, conics, opacities))
+    bb = np.take(np_(bbox), order, axis=0).astype(np.int64, copy=False)
     tested, blended, prefix = (np.zeros(n_tiles, np.int64) for _ in range(3))
     with _LAUNCH_LOCK:
-        _count(np_(means2d), np_(conics), np_(opacities), bb, tile_start, pairs, width, height, tiles_x, TILE,
-               tested, blended, prefix)
+        tile_start, pairs, _ = bin_records(bb, m2, cn, op, np.empty((n, 0), m2.dtype), tiles_x, n_tiles, TILE)
+        _count(m2, cn, op, bb, tile_start, pairs, width, height, tiles_x, TILE, tested, blended, prefix)
     return TileWork(n, int(pairs.shape[0]), int(tested.sum()), int(blended.sum()), int(prefix.sum()), width * height)
 
 
