@@ -57,6 +57,8 @@ stages:
     partition: sequence_style
     inputs: {store: lift.store, dictionary: dictionary, scene_cache: scene_cache}
     params: {iterations: 2, temperature: 100, content_stats: matched, zero_sh_rest: true}
+  # no far plane (param far): this stand-in's sky is Gaussians 20 km out, which
+  # any far cuts (docs/dynamic.md, "A far plane")
   - name: augment_frames
     uses: augment_frames
     partition: sequence_style_chunk

@@ -364,10 +364,30 @@ def t_viewer(res: dict[str, list[Record]]) -> Table:
     return (["scene", "Gaussians", "sent (levels)", "ready", "connected", "first frame", "full budget", "machine"], rows)
 
 
+def t_far_plane(res: dict[str, list[Record]]) -> Table:
+    """docs/dynamic.md, "A far plane": every record (one per drive length), each far in run order."""
+    rows = []
+    for r in res["far_plane"]:
+        n = r["numbers"]
+        seen_none = False
+        for x in n["results"]:
+            far = "none" if x["far"] is None else f"{x['far']:g} m"
+            if x["far"] is None:
+                far += " (again)" if seen_none else ""
+                seen_none = True
+            psnr = "" if x["psnr_all_db"] is None else f"{x['psnr_all_db']:g} dB ({x['psnr_all_db_worst_image']:g})"
+            near = "" if x["psnr_nearer_than_far_db"] is None else f"{x['psnr_nearer_than_far_db']:g} dB"
+            rows.append([f"{n['frames']} ({n['rows']:,})", far, f"{x['rows_read_mean']:,} / {x['rows_read_max']:,}",
+                         f"{x['s_per_image_after_first']:g}", f"{x['peak_rss_mib']:,.0f} MiB", psnr, near,
+                         f"{100 * x['pixels_nearer_than_far']:.1f}%", f"{x['load_average_1min']:g}"])
+    return (["frames (rows)", "far", "rows read per image, mean / max", "s per image", "peak RSS",
+             "PSNR, all pixels (worst image)", "PSNR, pixels nearer than far", "pixels nearer than far", "load"], rows)
+
+
 TABLES: dict[str, Callable[[dict[str, list[Record]]], Table]] = {
     "sample_pipeline": t_sample_pipeline, "sample_styles": t_sample_styles, "semantic_ablation": t_semantic_ablation,
     "gaussians": t_gaussians, "blocks": t_blocks, "lifting": t_lifting, "stylize": t_stylize,
-    "dynamic": t_dynamic, "seams": t_seams, "surfel_scenes": t_surfel_scenes,
+    "dynamic": t_dynamic, "seams": t_seams, "far_plane": t_far_plane, "surfel_scenes": t_surfel_scenes,
     "city_scale_runs": t_city_runs,
     "city_stages": t_city_stages, "workers": t_workers, "growth_n": t_growth_n,
     "growth_views": t_growth_views, "viewer": t_viewer,

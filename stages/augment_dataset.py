@@ -25,10 +25,17 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Literal, Mapping
 
-from pydantic import Field, field_validator
+from pydantic import (
+    Field,
+    SerializationInfo,
+    SerializerFunctionWrapHandler,
+    field_validator,
+    model_serializer,
+)
 
 from fpgs_flow.engine import StageContext, StageParams, stage
-from fpgs_flow.params import RGB, int_field
+from fpgs_flow.gaussians.far import FarOptions
+from fpgs_flow.params import RGB, int_field, shared
 
 
 class AugmentFramesParams(StageParams):
@@ -36,6 +43,16 @@ class AugmentFramesParams(StageParams):
     cameras: list[str] = Field(default_factory=lambda: ["00", "01"])
     sh_degree: int | None = int_field(None, ge=0, le=3)
     background: RGB = (0.0, 0.0, 0.0)
+    #: far plane of every image in metres (null: none)
+    far: float | None = shared(FarOptions, "far")
+
+    @model_serializer(mode="wrap")
+    def _dump(self, handler: SerializerFunctionWrapHandler, info: SerializationInfo) -> dict[str, Any]:
+        # left out of the dump (so of the key) while unset: existing artifacts keep their keys
+        d = handler(self)
+        if self.far is None:
+            d.pop("far", None)
+        return d
 
     @field_validator("cameras")
     @classmethod
@@ -67,8 +84,9 @@ def augment_frames(ctx: StageContext[AugmentFramesParams]) -> None:
     gaussians = store if store.row_bounds is not None else GaussianTensors.from_store(store)
     done = render_augmented_frames(gaussians, tracks, rows, ctx.output("frames"),
                                    sequence=str(seq or rows[0]["sequence"]), part=part, progress=ctx.progress,
-                                   sh_degree=p.sh_degree, background=p.background)
-    ctx.record(images=len(done), cameras=p.cameras, part=list(part), n_gaussians=store.n)
+                                   sh_degree=p.sh_degree, background=p.background, far=p.far)
+    ctx.record(images=len(done), cameras=p.cameras, part=list(part), n_gaussians=store.n,
+               **({"far": p.far} if p.far is not None else {}))
 
 
 class AugmentDatasetParams(StageParams):

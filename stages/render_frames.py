@@ -22,7 +22,8 @@ from typing import Any
 from pydantic import SerializationInfo, SerializerFunctionWrapHandler, model_serializer
 
 from fpgs_flow.engine import Output, StageContext, StageError, StageParams, stage
-from fpgs_flow.params import RGB, bool_field, float_field, int_field
+from fpgs_flow.gaussians.far import FarOptions
+from fpgs_flow.params import RGB, bool_field, float_field, int_field, shared
 
 from ._kinds import write_json
 
@@ -41,14 +42,18 @@ class RenderFramesParams(StageParams):
     depth: bool = bool_field(False)
     #: also one .ply per rendered frame in frames_ply/ (a numbered sequence)
     ply_frames: bool = bool_field(False)
+    #: far plane of the frames in metres (null: none); the .ply files are whole
+    far: float | None = shared(FarOptions, "far")
 
     @model_serializer(mode="wrap")
     def _dump(self, handler: SerializerFunctionWrapHandler, info: SerializationInfo) -> dict[str, Any]:
         # Left out of the dump (so of the key) while off: the artifacts of
-        # pipelines that do not ask for .ply frames keep their keys.
+        # pipelines that do not ask for .ply frames (or a far plane) keep their keys.
         d = handler(self)
         if not self.ply_frames:
             d.pop("ply_frames", None)
+        if self.far is None:
+            d.pop("far", None)
         return d
 
 
@@ -80,7 +85,7 @@ def render_frames(ctx: StageContext[RenderFramesParams]) -> None:
     g = store if store.row_bounds is not None else GaussianTensors.from_store(store)
     ctx.progress(0.0, f"rendering {len(frames)} frames")
     pngs = render_sequence(g, tracks, rows, frames, ctx.output("frames"), camera=p.camera, scale=p.scale,
-                           depth=p.depth, sh_degree=p.sh_degree, background=p.background,
+                           depth=p.depth, sh_degree=p.sh_degree, background=p.background, far=p.far,
                            progress=lambda f, msg: ctx.progress((0.45 if p.ply_frames else 0.9) * f, msg))
     if p.video:  # an optional output: absent when disabled
         write_video(pngs, ctx.output("video.mp4"), p.fps)
@@ -94,4 +99,4 @@ def render_frames(ctx: StageContext[RenderFramesParams]) -> None:
                 "partition": dict(ctx.partition),
                 **({"ply_frames": {pl.name: f for pl, f in zip(plys, frames)}} if plys else {})})
     ctx.record(frames=len(frames), ply_frame=ply_frame, n_gaussians=store.n, ply_gaussians=ply_gaussians,
-               **({"ply_frames": len(plys)} if p.ply_frames else {}))
+               **({"ply_frames": len(plys)} if p.ply_frames else {}), **({"far": p.far} if p.far is not None else {}))

@@ -65,7 +65,7 @@ def posed_frames(rows: Sequence[Mapping[str, Any]], sequence: str | None, camera
 
 def render_augmented_frames(gaussians: Any, tracks: BoxTracks, rows: Sequence[Mapping[str, Any]], out_dir: str | Path,
                             *, sequence: str, part: tuple[int, int] = (0, 1), progress: Progress | None = None,
-                            **render_kwargs: Any) -> list[dict]:
+                            far: float | None = None, **render_kwargs: Any) -> list[dict]:
     """Render part ``(index, count)`` of the frames of ``rows``
     (:func:`posed_frames`): every count-th posed frame from the index-th, all
     its cameras (the cost per frame changes along a drive, so strided parts
@@ -73,7 +73,9 @@ def render_augmented_frames(gaussians: Any, tracks: BoxTracks, rows: Sequence[Ma
     size. ``gaussians`` is a GaussianTensors, or a spatially indexed
     GaussianStore from which each image reads only what its camera can see
     (:func:`fpgs_flow.gaussians.visible.read_view`: the same image, without
-    holding the whole drive or drawing all of it per frame). Writes
+    holding the whole drive or drawing all of it per frame). ``far``
+    (metres, None: no limit) is every image's far plane, on the read and in
+    the render (:mod:`fpgs_flow.gaussians.far`). Writes
     ``image_0X/data_rect/<frame:010d>.png`` and ``frames.json``; returns its
     entries."""
     from fpgs_flow.evaluation.parts import of_part
@@ -83,7 +85,7 @@ def render_augmented_frames(gaussians: Any, tracks: BoxTracks, rows: Sequence[Ma
 
     from .render import render_at
 
-    seen_by = view_source(gaussians)
+    seen_by = view_source(gaussians, far=far)
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -94,7 +96,7 @@ def render_augmented_frames(gaussians: Any, tracks: BoxTracks, rows: Sequence[Ma
         cam, f = str(r["camera"]), int(r["frame_index"])
         # the row's own pose: camera_at() at an integer frame gives this camera, without a search per frame
         camera = Camera.from_row(r)
-        fr = render_at(seen_by(camera), tracks, camera, float(f), **render_kwargs)
+        fr = render_at(seen_by(camera), tracks, camera, float(f), far=far, **render_kwargs)
         rel = f"image_{cam}/data_rect/{f:010d}.png"
         (out / rel).parent.mkdir(parents=True, exist_ok=True)
         write_rgb_png(out / rel, fr.rgb)

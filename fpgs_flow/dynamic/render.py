@@ -72,22 +72,25 @@ def render_at(gaussians, tracks: BoxTracks, camera, frame: float, **render_kwarg
 
 def render_sequence(gaussians, tracks: BoxTracks, rows: Sequence[Mapping[str, Any]], frames: Sequence[float],
                     out_dir: str | Path, *, camera: str | None = None, scale: float = 1.0, depth: bool = False,
-                    progress: Callable[[float, str], None] | None = None, **render_kwargs: Any) -> list[Path]:
+                    progress: Callable[[float, str], None] | None = None, far: float | None = None,
+                    **render_kwargs: Any) -> list[Path]:
     """PNG per frame (``frame_000123.png``, fractional frames ``frame_000123.50.png``)
     into ``out_dir``; with ``depth`` also ``.depth.npy``. ``gaussians`` is a
     GaussianTensors, or a spatially indexed GaussianStore from which each
     frame reads only what its camera can see (:func:`~fpgs_flow.gaussians.visible.view_source`:
-    the same images, without holding the whole drive). Returns the PNG paths."""
+    the same images, without holding the whole drive). ``far`` (metres,
+    None: no limit) is the far plane of every frame, on the read and in
+    the render (:mod:`fpgs_flow.gaussians.far`). Returns the PNG paths."""
     from ..evaluation.views import write_rgb_png
     from ..gaussians.visible import view_source
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    seen_by = view_source(gaussians)
+    seen_by = view_source(gaussians, far=far)
     paths = []
     for i, f in enumerate(frames):
         cam = camera_at(rows, f, camera, scale)
-        fr = render_at(seen_by(cam), tracks, cam, f, **render_kwargs)
+        fr = render_at(seen_by(cam), tracks, cam, f, far=far, **render_kwargs)
         name = f"frame_{int(f):06d}" + ("" if float(f).is_integer() else f"{f - int(f):.2f}"[1:])
         write_rgb_png(out / f"{name}.png", fr.rgb)
         if depth:

@@ -4,7 +4,9 @@ A view reads only the blocks of rows whose recorded bounds meet its frustum
 (:meth:`GaussianStore.rows_in_frustum`), then drops the Gaussians whose own
 3-sigma sphere misses it; moving instances (object coordinates) are always
 kept. Rendering that subset gives the image of the whole scene: what is left
-out cannot reach a pixel.
+out cannot reach a pixel. With a far limit (``far``, :mod:`.far`) the
+frustum also has a far plane, and the renderer, given the same ``far``,
+hides the same Gaussians of the whole scene.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from .camera import Camera
+from .far import beyond_far, check_far
 from .spatial import boxes_in_frustum, frustum_planes, gaussian_extent
 from .tensors import GaussianTensors
 
@@ -83,19 +86,25 @@ class ShardCache:
 
 
 def read_view(store: GaussianStore, camera: Camera, fields: tuple[str, ...] = RENDER_FIELDS, near: float = 0.01,
-              device: Any = "cpu", cache: ShardCache | None = None, per_gaussian: bool = True) -> ViewGaussians:
+              device: Any = "cpu", cache: ShardCache | None = None, per_gaussian: bool = True,
+              far: float | None = None) -> ViewGaussians:
     """The store's Gaussians that may reach ``camera``'s image (through
     ``cache`` when given: then ``bytes_read`` counts the shards it decoded).
+    ``far`` (metres, None: no limit) adds a far plane: row blocks wholly
+    beyond it are not read, and static Gaussians whose bounding sphere lies
+    beyond it are dropped (:func:`~fpgs_flow.gaussians.far.beyond_far`);
+    moving instances are kept (the renderer tests them where it places them).
     ``per_gaussian=False`` keeps every row of the blocks that meet the
     frustum: the renderer culls the rest itself, sooner than the test here
     (a second of numpy per 1.2M rows on 2 shared cores), and the image is
     the same."""
+    far = check_far(far, near)
     names = [f for f in fields if f in store.fields]
     for need in ("means", "log_scales"):
         if need not in names:
             names.append(need)
     before = store.bytes_read
-    ranges = store.rows_in_frustum(camera, near)
+    ranges = store.rows_in_frustum(camera, near, far)
     data = store.read_ranges(ranges, names) if cache is None else cache.read_ranges(ranges, names)
     read = store.bytes_read - before
     rows = np.concatenate([np.arange(a, b, dtype=np.int64) for a, b in ranges]) if ranges else np.zeros(0, np.int64)
@@ -103,7 +112,9 @@ def read_view(store: GaussianStore, camera: Camera, fields: tuple[str, ...] = RE
         drawn = int(sum(v.nbytes for v in data.values()))
         return ViewGaussians(GaussianTensors.from_arrays(data, device=device), rows, read, drawn)
     lo, hi = gaussian_extent(data["means"], data["log_scales"])
-    keep = boxes_in_frustum(lo, hi, frustum_planes(camera, near))
+    keep = boxes_in_frustum(lo, hi, frustum_planes(camera, near, far))
+    if far is not None:  # the renderer's own sphere test (far_hidden)
+        keep &= ~beyond_far(data["means"], data["log_scales"], camera, far)
     if "instance_id" in data:
         keep |= data["instance_id"] >= 0
     data = {k: v[keep] for k, v in data.items()}
@@ -111,17 +122,20 @@ def read_view(store: GaussianStore, camera: Camera, fields: tuple[str, ...] = RE
     return ViewGaussians(GaussianTensors.from_arrays(data, device=device), rows[keep], read, drawn)
 
 
-def view_source(gaussians: GaussianTensors | GaussianStore,
-                fields: tuple[str, ...] = COLOUR_FIELDS) -> Callable[[Camera], GaussianTensors]:
+def view_source(gaussians: GaussianTensors | GaussianStore, fields: tuple[str, ...] = COLOUR_FIELDS,
+                far: float | None = None) -> Callable[[Camera], GaussianTensors]:
     """What to render each view of a sequence from: ``gaussians`` itself
     (tensors), or, from a store, the rows of the blocks that meet the view's
     frustum (:func:`read_view`, ``per_gaussian=False``; every moving
     instance's rows, which the renderer places by the frame's boxes), read
     through one :class:`ShardCache` for all the views: the views of a drive
-    see mostly the same shards. The images are those of the whole store."""
+    see mostly the same shards. The images are those of the whole store;
+    with ``far``, the blocks wholly beyond it are not read (render with the
+    same ``far``: the renderer hides the rest, on either path)."""
     from .store import GaussianStore  # store.py imports tensors.py, as this module does
 
     if not isinstance(gaussians, GaussianStore):
         return lambda camera: gaussians
     store, cache = gaussians, ShardCache(gaussians)
-    return lambda camera: read_view(store, camera, fields=fields, cache=cache, per_gaussian=False).gaussians
+    return lambda camera: read_view(store, camera, fields=fields, cache=cache, per_gaussian=False,
+                                   far=far).gaussians

@@ -17,14 +17,17 @@ from fpgs_flow.cli.app import app
 from fpgs_flow.cli.modeloptions import field_help
 from fpgs_flow.engine.config import PipelineError, load_pipeline
 from fpgs_flow.evaluation.evaluate import EvalOptions
+from fpgs_flow.gaussians.far import FarOptions
 from fpgs_flow.recon.config import TrainConfig
 from fpgs_flow.semantics.ae_config import AETrainConfig
 from fpgs_flow.style.options import StylizeOptions
+from stages.augment_dataset import AugmentFramesParams
 from stages.autoencoder import AutoencoderParams
 from stages.baseline2d import Baseline2DParams
 from stages.evaluate import EvaluateParams
 from stages.reconstruct import ReconstructParams, TrainingParams
 from stages.reconstruct_4d import Reconstruct4DParams
+from stages.render_frames import RenderFramesParams
 from stages.stylize import StyleSceneCacheParams, StylizeParams
 from support.sample_pipeline import _with_param
 
@@ -33,6 +36,7 @@ EXPOSES: dict[type[BaseModel], type[BaseModel]] = {
     TrainingParams: TrainConfig, ReconstructParams: TrainConfig, Reconstruct4DParams: TrainConfig,
     StylizeParams: StylizeOptions, StyleSceneCacheParams: StylizeOptions, Baseline2DParams: StylizeOptions,
     AutoencoderParams: AETrainConfig, EvaluateParams: EvalOptions,
+    AugmentFramesParams: FarOptions, RenderFramesParams: FarOptions,
 }
 
 

@@ -26,6 +26,7 @@ import numpy as np
 import torch
 
 from ..camera import Camera
+from ..far import check_far, far_hidden
 from ..tensors import GaussianTensors
 from . import infer
 from .backends import (
@@ -99,6 +100,7 @@ def render(
     colors: torch.Tensor | None = None,
     near: float = 0.01,
     inference: bool | None = None,
+    far: float | None = None,
 ) -> RenderResult:
     """Render one view; differentiable w.r.t. every Gaussian tensor and
     ``features`` (N, C). ``colors`` (N, 3) replaces the SH colours (e.g.
@@ -106,8 +108,15 @@ def render(
     On the numba backend, when no gradient is needed (``torch.no_grad()`` or
     no input requiring grad) and ``inference`` is not False, the
     inference-only renderer draws the same image; its ``meta`` then holds
-    only ``drawn`` (the Gaussians composited), no densification statistics."""
+    only ``drawn`` (the Gaussians composited), no densification statistics.
+    ``far`` (metres of camera depth, None: no limit) hides the Gaussians
+    wholly beyond it, instances where ``instance_transforms`` place them
+    (:func:`~fpgs_flow.gaussians.far.far_hidden`: zero opacity, on every
+    backend alike)."""
     g = gaussians
+    far = check_far(far, near)
+    if far is not None:
+        g = far_hidden(g, camera, far, instance_transforms)
     n = g.n
     dt, dev = g.means.dtype, g.means.device
     if features is not None and (features.dim() != 2 or features.shape[0] != n):
