@@ -57,7 +57,7 @@ class _Frames:
         return s.splits[i]
 
 
-@stage("autoencoder", version="2", params=AutoencoderParams, inputs={"features": "features"},
+@stage("autoencoder", version="3", params=AutoencoderParams, inputs={"features": "features"},
        outputs={"autoencoder.pt": "autoencoder", "report.json": "json"}, partitioning=("none", "sequence"))
 def autoencoder(ctx: StageContext[AutoencoderParams]) -> None:
     """Train the scene autoencoder on every stored frame map except the held-out ones."""

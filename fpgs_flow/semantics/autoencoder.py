@@ -15,12 +15,17 @@ sample city a crop-trained autoencoder decoded the sky as vegetation on 2 of
 
 Training streams frames from a feature store: one frame map is in memory at a
 time (plus the pixels drawn from it), so scenes with thousands of frames train
-in constant memory.
+in constant memory. A class-id store's step (the ``labels`` encoder's maps)
+runs the network on each distinct class of its pixels once, weighted by its
+pixel count: the same loss and gradient as per pixel (up to float rounding)
+from the same draws, at a few rows instead of thousands (docs/dynamic.md,
+issue 34: 0.29 s of CPU a step on the long drive down to 12 ms).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
@@ -128,6 +133,15 @@ def autoencoder_loss(recon: torch.Tensor, target: torch.Tensor, cos_weight: floa
     return F.mse_loss(recon, target) + cos_weight * (1.0 - F.cosine_similarity(recon, target, dim=-1)).mean()
 
 
+def weighted_autoencoder_loss(recon: torch.Tensor, target: torch.Tensor, counts: torch.Tensor,
+                              cos_weight: float = 1.0) -> torch.Tensor:
+    """:func:`autoencoder_loss` of the batch in which row k of ``target`` is
+    ``counts[k]`` pixels: each row's terms weighted by its share of them."""
+    share = counts.to(recon.dtype) / counts.sum()
+    sq = ((recon - target) ** 2).mean(-1)
+    return (share * sq).sum() + cos_weight * (share * (1.0 - F.cosine_similarity(recon, target, dim=-1))).sum()
+
+
 @dataclass
 class AETrainResult:
     model: SemanticAutoencoder
@@ -155,14 +169,49 @@ def _frame_pixels(source: FrameSource, i: int, count: int, rng: np.random.Genera
         return sample_pixels(source.read(i), count, rng)
     from .labels import class_embedding_table
 
+    return class_embedding_table()[_frame_ids(source, i, count, rng)]
+
+
+def _frame_ids(source: FrameSource, i: int, count: int, rng: np.random.Generator) -> np.ndarray:
+    """The class ids of :func:`_frame_pixels`' pixels (a class-id source)."""
     ids = source.read_ids(i).reshape(-1)  # type: ignore[attr-defined]
     idx = _pixel_draw(ids.size, count, rng)
-    return class_embedding_table()[ids if idx is None else ids[idx]]
+    return ids if idx is None else ids[idx]
+
+
+def _step_loss(model: SemanticAutoencoder, rows: np.ndarray, per_class: bool, cos_weight: float) -> torch.Tensor:
+    """The loss of one step's pixels: feature rows, or a class-id source's ids."""
+    if rows.ndim == 2:
+        x = torch.from_numpy(rows)
+        return autoencoder_loss(model(x), x, cos_weight)
+    from .labels import class_embedding_table
+
+    if not per_class:  # the per-pixel reference
+        x = torch.from_numpy(class_embedding_table()[rows])
+        return autoencoder_loss(model(x), x, cos_weight)
+    ids, counts = np.unique(rows, return_counts=True)
+    x = torch.from_numpy(class_embedding_table()[ids])
+    return weighted_autoencoder_loss(model(x), x, torch.from_numpy(counts), cos_weight)
+
+
+@contextmanager
+def _torch_threads(n: int | None) -> Iterator[None]:
+    """torch's (process-wide) thread count set to ``n`` for the block (None: left as it is)."""
+    before = torch.get_num_threads()
+    if n is not None:
+        torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def train_autoencoder(source: FrameSource, frames: Sequence[int], cfg: AETrainConfig | None = None,
-                      progress: Callable[[float, str], None] | None = None) -> AETrainResult:
-    """Train on the feature maps of ``frames`` read one at a time from ``source``."""
+                      progress: Callable[[float, str], None] | None = None, per_class: bool = True) -> AETrainResult:
+    """Train on the feature maps of ``frames`` read one at a time from ``source``.
+
+    ``per_class=False`` runs a class-id source's steps pixel by pixel (the
+    reference its per-class steps are tested against)."""
     cfg = cfg or AETrainConfig()
     if not frames:
         raise ValueError("autoencoder: no training frames")
@@ -184,24 +233,29 @@ def train_autoencoder(source: FrameSource, frames: Sequence[int], cfg: AETrainCo
     result.epochs = epochs
     total = epochs * len(frames)
     done = 0
-    for epoch in range(epochs):
-        order = rng.permutation(len(frames))
-        for s in range(0, len(order), per_step):
-            batch = []
-            for j in order[s : s + per_step]:
-                batch.append(_frame_pixels(source, frames[int(j)], per_frame, rng))
-                done += 1
-            x = torch.from_numpy(np.concatenate(batch))
-            if x.shape[0] > cfg.max_pixels_per_step:
-                x = x[torch.randperm(x.shape[0], generator=gen)[: cfg.max_pixels_per_step]]
-            loss = autoencoder_loss(model(x), x, cfg.cos_weight)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            result.losses.append(float(loss.detach()))
-            result.steps += 1
-            if progress is not None:
-                progress(done / total, f"epoch {epoch + 1}/{epochs} loss {result.losses[-1]:.4f}")
+    draw = _frame_ids if _coded(source) else _frame_pixels
+    # a class-id step multiplies a few rows: a second thread only waits on
+    # the first (about 7x the step's time on 2 busy cores, docs/dynamic.md), and
+    # one thread's sums do not depend on the machine's thread count
+    with _torch_threads(1 if per_class and _coded(source) else None):
+        for epoch in range(epochs):
+            order = rng.permutation(len(frames))
+            for s in range(0, len(order), per_step):
+                batch = []
+                for j in order[s : s + per_step]:
+                    batch.append(draw(source, frames[int(j)], per_frame, rng))
+                    done += 1
+                rows = np.concatenate(batch)
+                if rows.shape[0] > cfg.max_pixels_per_step:  # the subset picked before expanding ids to features
+                    rows = rows[torch.randperm(rows.shape[0], generator=gen)[: cfg.max_pixels_per_step].numpy()]
+                loss = _step_loss(model, rows, per_class, cfg.cos_weight)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                result.losses.append(float(loss.detach()))
+                result.steps += 1
+                if progress is not None:
+                    progress(done / total, f"epoch {epoch + 1}/{epochs} loss {result.losses[-1]:.4f}")
     model.eval()
     return result
 
