@@ -30,7 +30,7 @@ from . import objectstore as obj
 from .artifacts import META_FILE
 from .hashing import file_identity, file_sha256
 from .objectstore import Location
-from .worker_cache import Leases
+from .worker_cache import Leases, put_in_place
 
 ATTEMPT_PREFIX = "a-"
 
@@ -175,17 +175,9 @@ def fetch_artifact(artifact: Location, cache: Path, leases: Leases | None = None
         local = dict(meta, outputs_stat={rel: file_identity((tmp / rel).stat()) for rel in meta.get("outputs_files", {})})
         (tmp / META_FILE).write_text(json.dumps(local, sort_keys=True, default=str))
         tmp.parent.mkdir(parents=True, exist_ok=True)
-        if leases is not None:  # held from before it has its name: no evictor sees it unheld
-            leases.hold(tmp)
-            if not leases.moved(tmp, dest):  # another task of this worker fetched it meanwhile
-                if not leases.hold(dest) or not (dest / META_FILE).is_file():
-                    raise obj.StoreError(f"{artifact.url}: its copy in {dest.parent} could not be put in place")
-        else:
-            try:
-                os.replace(tmp, dest)
-            except OSError:  # another task of this worker fetched it meanwhile
-                if not (dest / META_FILE).is_file():
-                    raise
+        # another task of this worker may have fetched it meanwhile: then its copy stands
+        if not put_in_place(tmp, dest, leases, lambda d: (d / META_FILE).is_file()):
+            raise obj.StoreError(f"{artifact.url}: its copy in {dest.parent} could not be put in place")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return dest, got

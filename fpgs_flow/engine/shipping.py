@@ -30,7 +30,7 @@ from . import objectstore as obj
 from .hashing import FingerprintCache, file_sha256
 from .mirror import MIRROR_MARKER, mirror, mirror_folder
 from .objectstore import Location
-from .worker_cache import Leases
+from .worker_cache import Leases, put_in_place
 
 INPUTS = "inputs"
 #: a name written anew whenever ``inputs/`` is emptied: memos of an older one are void
@@ -192,12 +192,8 @@ def _blob(inputs: Location, sha: str, cache: Path, leases: Leases | None = None)
         obj.download_file(inputs / sha, tmp)
         if file_sha256(tmp) != sha:
             raise obj.StoreError(f"{(inputs / sha).url}: its content does not match its name (a damaged upload)")
-        if leases is None:
-            os.replace(tmp, path)
-        else:  # held from before it has its name: no evictor sees it unheld
-            leases.hold(tmp)
-            if not leases.moved(tmp, path) and not leases.hold(path):  # fetched by another task meanwhile
-                raise obj.StoreError(f"{(inputs / sha).url}: its copy {path} could not be put in place")
+        if not put_in_place(tmp, path, leases, Path.is_file):  # or fetched by another task meanwhile
+            raise obj.StoreError(f"{(inputs / sha).url}: its copy {path} could not be put in place")
     finally:
         tmp.unlink(missing_ok=True)
     return path
@@ -218,16 +214,9 @@ def _lay_out(dest: Path, listing: dict[str, str], inputs: Location, cache: Path,
                 shutil.copyfile(blob, tmp / rel)
         tmp.mkdir(parents=True, exist_ok=True)
         (tmp / ".complete").write_text("")
-        if leases is not None:
-            leases.hold(tmp)
-            if not leases.moved(tmp, dest) and not (leases.hold(dest) and (dest / ".complete").is_file()):
-                raise OSError(f"{dest}: a folder of shipped files could not be put in place")
-        else:
-            try:
-                os.replace(tmp, dest)
-            except OSError:  # laid out by another task of this worker meanwhile
-                if not (dest / ".complete").is_file():
-                    raise
+        # or laid out by another task of this worker meanwhile
+        if not put_in_place(tmp, dest, leases, lambda d: (d / ".complete").is_file()):
+            raise OSError(f"{dest}: a folder of shipped files could not be put in place")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return dest

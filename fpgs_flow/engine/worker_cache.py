@@ -27,6 +27,7 @@ import shutil
 import threading
 import time
 import uuid
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -131,6 +132,24 @@ class Leases:
             for fd in self._fds.values():
                 os.close(fd)  # closing the file drops its lock
             self._fds.clear()
+
+
+def put_in_place(tmp: Path, dest: Path, leases: Leases | None, ready: Callable[[Path], bool]) -> bool:
+    """Give ``tmp`` (made by this task under a dot-name) its name ``dest``
+    in the cache; when another task put it there first, theirs stands if
+    ``ready`` says it is whole. With ``leases``, the entry is held from
+    before it has its name (no evictor sees it unheld) and under it after:
+    False when neither copy can be had. Without, a failed rename to an entry
+    that is not ready raises its OSError."""
+    if leases is None:
+        try:
+            os.replace(tmp, dest)
+        except OSError:
+            if not ready(dest):
+                raise
+        return True
+    leases.hold(tmp)
+    return leases.moved(tmp, dest) or (leases.hold(dest) and ready(dest))
 
 
 #: entries this process uses for its whole life (the client's planning mirror of a dataset)

@@ -24,8 +24,7 @@ issue 34: 0.29 s of CPU a step on the long drive down to 12 ms).
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
@@ -36,6 +35,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from fpgs_flow.errors import UserInputError
+from fpgs_flow.torch_threads import torch_threads
 from fpgs_flow.torchfiles import torch_load
 
 from ..os_failures import torch_save
@@ -194,18 +194,6 @@ def _step_loss(model: SemanticAutoencoder, rows: np.ndarray, per_class: bool, co
     return weighted_autoencoder_loss(model(x), x, torch.from_numpy(counts), cos_weight)
 
 
-@contextmanager
-def _torch_threads(n: int | None) -> Iterator[None]:
-    """torch's (process-wide) thread count set to ``n`` for the block (None: left as it is)."""
-    before = torch.get_num_threads()
-    if n is not None:
-        torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
-
-
 def train_autoencoder(source: FrameSource, frames: Sequence[int], cfg: AETrainConfig | None = None,
                       progress: Callable[[float, str], None] | None = None, per_class: bool = True) -> AETrainResult:
     """Train on the feature maps of ``frames`` read one at a time from ``source``.
@@ -237,7 +225,7 @@ def train_autoencoder(source: FrameSource, frames: Sequence[int], cfg: AETrainCo
     # a class-id step multiplies a few rows: a second thread only waits on
     # the first (about 7x the step's time on 2 busy cores, docs/dynamic.md), and
     # one thread's sums do not depend on the machine's thread count
-    with _torch_threads(1 if per_class and _coded(source) else None):
+    with torch_threads(1 if per_class and _coded(source) else None):
         for epoch in range(epochs):
             order = rng.permutation(len(frames))
             for s in range(0, len(order), per_step):

@@ -21,6 +21,7 @@ import torch
 from torch import Tensor
 
 from fpgs_flow.errors import UserInputError
+from fpgs_flow.torch_threads import torch_threads
 
 from .adain import RunningMoments
 from .dense import dc_to_rgb, opaque_mask
@@ -125,12 +126,8 @@ def build_scene_cache(
             # LAPACK's threaded eigensolver gives last-bit different results
             # for another thread count (--workers 0 vs 2): one thread for this
             # small (dim x dim) problem, so one key gives one basis
-            threads = torch.get_num_threads()
-            torch.set_num_threads(1)
-            try:
+            with torch_threads(1):
                 evals, evecs = torch.linalg.eigh(cov)
-            finally:
-                torch.set_num_threads(threads)
             order = torch.argsort(evals, descending=True)
             evals, evecs = evals[order].clamp_min(0), evecs[:, order]
             basis = evecs[:, :rank]
